@@ -1,0 +1,1 @@
+//! Stage 4: the arm and gripper over Kinova's Kortex protocol, behind a safety envelope.

@@ -1,0 +1,1 @@
+//! Operator commands: text, push-to-talk button, voice.

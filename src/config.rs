@@ -1,0 +1,1 @@
+//! graspd.toml: parsed strictly, validated into typed values.

@@ -1,0 +1,1 @@
+//! The pipeline that joins the stages: threads, channels, per-command results.

@@ -1,0 +1,1 @@
+//! Offline scoring of a model package with VCoT-Grasp's metric.

@@ -1,0 +1,1 @@
+//! Stage 3: pixel grasp → base-frame arm pose (intrinsics, hand-eye calibration).

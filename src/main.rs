@@ -1,0 +1,3 @@
+fn main() {
+    println!("graspd {}", env!("CARGO_PKG_VERSION"));
+}

@@ -1,0 +1,1 @@
+//! Stage 2: VCoT-Grasp inference (detect → zoom-in crop → grasp) on libtorch.
