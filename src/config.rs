@@ -1,1 +1,341 @@
-//! graspd.toml: parsed strictly, validated into typed values.
+//! `graspd.toml`: parsed strictly (unknown keys are errors), then validated into
+//! typed values. Every error names the file, the key path and the line/column,
+//! because an operator editing a deployment file on a robot cell should never have
+//! to guess which line broke start-up.
+//!
+//! Each pipeline stage owns its settings type (`camera::CameraSettings`, ...) and
+//! its own `validate()`, which returns `(key path inside the section, message)`
+//! pairs; this module turns those into located [`FieldError`]s.
+
+use std::fmt;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use crate::{arm, camera, command, geometry, model};
+
+/// One problem in a configuration file, located as precisely as the parser allows.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FieldError {
+    pub file: PathBuf,
+    /// Dotted key path, e.g. `arm.workspace.x_max`; empty for a syntax error.
+    pub key: String,
+    /// 1-based line and column, when the key could be found in the file.
+    pub line_col: Option<(usize, usize)>,
+    pub message: String,
+}
+
+impl fmt::Display for FieldError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file.display())?;
+        if let Some((line, col)) = self.line_col {
+            write!(f, ":{line}:{col}")?;
+        }
+        if !self.key.is_empty() {
+            write!(f, ": `{}`", self.key)?;
+        }
+        write!(f, ": {}", self.message)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}", display_all(.0))]
+    Invalid(Vec<FieldError>),
+    #[error("credentials: {0}")]
+    Credentials(String),
+}
+
+fn display_all(errors: &[FieldError]) -> String {
+    let lines: Vec<String> = errors.iter().map(|e| e.to_string()).collect();
+    lines.join("\n")
+}
+
+impl ConfigError {
+    /// The located errors, if this is a validation failure.
+    pub fn field_errors(&self) -> &[FieldError] {
+        match self {
+            ConfigError::Invalid(v) => v,
+            _ => &[],
+        }
+    }
+}
+
+/// The whole deployment configuration of one robot cell.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub camera: camera::CameraSettings,
+    pub model: model::ModelSettings,
+    pub geometry: geometry::GeometrySettings,
+    pub arm: arm::ArmSettings,
+    pub credentials: CredentialSource,
+    pub commands: command::CommandSettings,
+    #[serde(default)]
+    pub dry_run: DryRunSettings,
+    #[serde(default)]
+    pub runtime: RuntimeSettings,
+}
+
+/// Where the Kortex password comes from. Never inline by default: a file, or a
+/// systemd credential (`LoadCredential=` exposes it under `$CREDENTIALS_DIRECTORY`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CredentialSource {
+    pub username: String,
+    /// Path to a file whose first line is the password.
+    #[serde(default)]
+    pub password_file: Option<PathBuf>,
+    /// Name of a systemd credential, read from `$CREDENTIALS_DIRECTORY/<name>`.
+    #[serde(default)]
+    pub systemd_credential: Option<String>,
+    /// Inline password: refused unless `allow_inline_password = true` (bench setups only).
+    #[serde(default)]
+    pub password: Option<String>,
+    #[serde(default)]
+    pub allow_inline_password: bool,
+}
+
+impl CredentialSource {
+    fn validate(&self) -> Vec<(String, String)> {
+        let mut errs = Vec::new();
+        if self.username.trim().is_empty() {
+            errs.push(("username".into(), "must not be empty".into()));
+        }
+        let sources = [
+            self.password_file.is_some(),
+            self.systemd_credential.is_some(),
+            self.password.is_some(),
+        ]
+        .iter()
+        .filter(|b| **b)
+        .count();
+        if sources != 1 {
+            errs.push((
+                "password_file".into(),
+                format!(
+                    "exactly one of password_file, systemd_credential, password must be set ({sources} are)"
+                ),
+            ));
+        }
+        if self.password.is_some() && !self.allow_inline_password {
+            errs.push((
+                "password".into(),
+                "inline passwords are refused; use password_file or systemd_credential \
+                 (or set allow_inline_password = true on a bench setup)"
+                    .into(),
+            ));
+        }
+        errs
+    }
+
+    /// Reads the password from its source. Done at connect time, not at parse time,
+    /// so that `check-config` works on a machine without the secret.
+    pub fn resolve(&self) -> Result<(String, String), ConfigError> {
+        let read = |p: &Path| {
+            std::fs::read_to_string(p)
+                .map(|s| s.lines().next().unwrap_or("").to_string())
+                .map_err(|e| ConfigError::Credentials(format!("cannot read {}: {e}", p.display())))
+        };
+        let password = if let Some(p) = &self.password_file {
+            read(p)?
+        } else if let Some(name) = &self.systemd_credential {
+            let dir = std::env::var_os("CREDENTIALS_DIRECTORY").ok_or_else(|| {
+                ConfigError::Credentials(format!(
+                    "systemd credential `{name}` requested but $CREDENTIALS_DIRECTORY is not set \
+                     (run under systemd with LoadCredential=)"
+                ))
+            })?;
+            read(&Path::new(&dir).join(name))?
+        } else if let Some(p) = &self.password {
+            p.clone()
+        } else {
+            return Err(ConfigError::Credentials("no password source".into()));
+        };
+        Ok((self.username.clone(), password))
+    }
+}
+
+/// Offline mode: recorded frames in, motion plan recorded, no motion frame out.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DryRunSettings {
+    /// When true, `graspd run` itself never sends a motion frame.
+    #[serde(default)]
+    pub enabled: bool,
+    /// Where dry-run writes annotated images and result records.
+    #[serde(default = "default_out_dir")]
+    pub out_dir: PathBuf,
+}
+
+fn default_out_dir() -> PathBuf {
+    PathBuf::from("out")
+}
+
+impl Default for DryRunSettings {
+    fn default() -> Self {
+        DryRunSettings { enabled: false, out_dir: default_out_dir() }
+    }
+}
+
+/// Process-level knobs.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeSettings {
+    /// libtorch intra-op threads; 0 = one per core.
+    #[serde(default = "default_threads")]
+    pub inference_threads: usize,
+}
+
+fn default_threads() -> usize {
+    0
+}
+
+impl Default for RuntimeSettings {
+    fn default() -> Self {
+        RuntimeSettings { inference_threads: default_threads() }
+    }
+}
+
+impl Config {
+    /// Reads, parses and validates a config file. Relative paths inside it are
+    /// resolved against the file's directory, so a config can be moved with its
+    /// calibration files.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        Self::from_str_at(&text, path)
+    }
+
+    /// Parses `text` as if it were the file at `path` (used for messages and for
+    /// resolving relative paths).
+    pub fn from_str_at(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let locate = |key: &str, span: Option<Range<usize>>| FieldError {
+            file: path.to_path_buf(),
+            key: key.to_string(),
+            line_col: span.or_else(|| key_span(text, key)).map(|s| line_col(text, s.start)),
+            message: String::new(),
+        };
+        let de = toml::de::Deserializer::parse(text).map_err(|e| {
+            let mut fe = locate("", e.span());
+            fe.message = e.message().to_string();
+            ConfigError::Invalid(vec![fe])
+        })?;
+        let mut config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = clean_path(&e.path().to_string());
+            let inner = e.into_inner();
+            let mut fe = locate(&key, inner.span());
+            fe.message = inner.message().to_string();
+            ConfigError::Invalid(vec![fe])
+        })?;
+
+        let mut errors = Vec::new();
+        let mut section = |name: &str, errs: Vec<(String, String)>| {
+            for (k, msg) in errs {
+                let key = if k.is_empty() { name.to_string() } else { format!("{name}.{k}") };
+                let mut fe = locate(&key, None);
+                fe.message = msg;
+                errors.push(fe);
+            }
+        };
+        section("camera", config.camera.validate());
+        section("model", config.model.validate());
+        section("geometry", config.geometry.validate());
+        section("arm", config.arm.validate());
+        section("credentials", config.credentials.validate());
+        section("commands", config.commands.validate());
+        if !errors.is_empty() {
+            return Err(ConfigError::Invalid(errors));
+        }
+        let base = path.parent().unwrap_or(Path::new("."));
+        config.resolve_paths(base);
+        Ok(config)
+    }
+
+    fn resolve_paths(&mut self, base: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() && !p.as_os_str().is_empty() {
+                *p = base.join(&*p);
+            }
+        };
+        fix(&mut self.model.package);
+        self.camera.resolve_paths(base);
+        self.geometry.resolve_paths(base);
+        if let Some(p) = self.credentials.password_file.as_mut() {
+            fix(p);
+        }
+    }
+}
+
+/// serde_path_to_error writes `?` for positions it could not name; drop them.
+fn clean_path(p: &str) -> String {
+    if p == "." {
+        return String::new();
+    }
+    p.replace(".?", "").trim_start_matches('?').to_string()
+}
+
+/// 1-based (line, column) of a byte offset.
+fn line_col(text: &str, offset: usize) -> (usize, usize) {
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, col)
+}
+
+/// Span of the deepest key of `path` that exists in the document: a missing
+/// key is reported at its parent table, which is where it has to be added.
+fn key_span(text: &str, path: &str) -> Option<Range<usize>> {
+    use toml::de::{DeTable, DeValue};
+    let doc = DeTable::parse(text).ok()?;
+    let mut table = doc.get_ref();
+    let mut best: Option<Range<usize>> = None;
+    for part in path.split('.').filter(|p| !p.is_empty()) {
+        let Some((key, value)) = table.iter().find(|(k, _)| k.get_ref().as_ref() == part) else {
+            break;
+        };
+        best = Some(key.span());
+        match value.get_ref() {
+            DeValue::Table(t) => table = t,
+            _ => break,
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn line_col_counts_from_one() {
+        let t = "a = 1\nbb = 2\n";
+        assert_eq!(line_col(t, 0), (1, 1));
+        assert_eq!(line_col(t, 6), (2, 1));
+        assert_eq!(line_col(t, 9), (2, 4));
+    }
+
+    #[test]
+    fn key_span_finds_nested_keys() {
+        let t = "[arm]\naddress = \"x\"\n[arm.workspace]\nx_max = 0.5\n";
+        let s = key_span(t, "arm.workspace.x_max").unwrap();
+        assert_eq!(line_col(t, s.start), (4, 1));
+        // Missing leaf: the parent's position.
+        let s = key_span(t, "arm.workspace.y_max").unwrap();
+        assert_eq!(line_col(t, s.start).0, 3);
+    }
+
+    #[test]
+    fn clean_path_drops_unknown_segments() {
+        assert_eq!(clean_path("."), "");
+        assert_eq!(clean_path("arm.workspace.x_max"), "arm.workspace.x_max");
+        assert_eq!(clean_path("camera.controls.?"), "camera.controls");
+    }
+}

@@ -9,4 +9,5 @@ pub mod config;
 pub mod daemon;
 pub mod eval;
 pub mod geometry;
+pub mod logging;
 pub mod model;

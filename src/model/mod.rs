@@ -1,1 +1,157 @@
-//! Stage 2: VCoT-Grasp inference (detect → zoom-in crop → grasp) on libtorch.
+//! Stage 2: VCoT-Grasp inference (detect → zoom-in crop → grasp).
+//!
+//! The model package (`models/export.py`) holds TorchScript pieces; this module
+//! owns everything around them: preprocessing, prompts, embedding merge, masks,
+//! the greedy loop with its KV cache, the crop rule and output decoding. The
+//! pieces run on libtorch behind the `libtorch` feature; without it,
+//! [`load`] answers [`ModelError::NoLibtorch`].
+
+pub mod decode;
+pub mod manifest;
+pub mod preprocess;
+pub mod prompt;
+#[cfg(feature = "libtorch")]
+mod torch;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+pub use decode::{CropRegion, PixelBox, PixelGrasp};
+pub use manifest::{Head, Manifest, MaskConvention};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("graspd was built without libtorch (rebuild with the default `libtorch` feature)")]
+    NoLibtorch,
+    #[error("model package: {0}")]
+    Package(String),
+    #[error("tokenizer: {0}")]
+    Tokenizer(String),
+    #[error("bad input: {0}")]
+    BadInput(String),
+    /// The model ran but its output cannot be a grasp: the query fails, nothing moves.
+    #[error("bad model output: {0}")]
+    BadOutput(String),
+    #[error("libtorch: {0}")]
+    Torch(String),
+}
+
+/// Special token ids of the package's tokenizer (PaliGemma layout).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+pub struct TokenIds {
+    pub pad: i64,
+    pub eos: i64,
+    pub bos: i64,
+    pub newline: i64,
+    pub image: i64,
+    pub action: i64,
+    pub loc0: i64,
+    pub loc_count: i64,
+}
+
+/// `[model]` in graspd.toml.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSettings {
+    /// Model package folder written by `models/export.py`.
+    pub package: PathBuf,
+    /// `cpu` or `cuda` (`cuda:N`).
+    #[serde(default = "default_device")]
+    pub device: String,
+}
+
+fn default_device() -> String {
+    "cpu".into()
+}
+
+impl ModelSettings {
+    pub fn validate(&self) -> Vec<(String, String)> {
+        let mut errs = Vec::new();
+        if self.package.as_os_str().is_empty() {
+            errs.push(("package".into(), "must name a model package folder".into()));
+        }
+        let d = self.device.as_str();
+        let cuda_ok = d.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok());
+        if d != "cpu" && d != "cuda" && !cuda_ok {
+            errs.push(("device".into(), format!("`{d}` is not a device (cpu, cuda, cuda:N)")));
+        }
+        errs
+    }
+}
+
+/// Wall time of each stage of one query.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct QueryTimings {
+    pub preprocess: Duration,
+    pub encode_image: Duration,
+    pub detect: Duration,
+    pub encode_crop: Duration,
+    pub grasp: Duration,
+    pub total: Duration,
+}
+
+/// Everything one VCoT query produced, for logging, annotation and evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct QueryOutput {
+    pub object: String,
+    /// Turn-1 generated ids (4 `<loc>` tokens when it worked).
+    pub detect_ids: Vec<i64>,
+    pub bbox: PixelBox,
+    pub crop: CropRegion,
+    /// MLP head: the 22 raw head outputs; LM head: empty.
+    pub actions: Vec<f32>,
+    /// LM head: the 5 generated ids; MLP head: empty.
+    pub grasp_ids: Vec<i64>,
+    /// In working-image pixels (working_size²).
+    pub grasp: PixelGrasp,
+    pub timings: QueryTimings,
+}
+
+/// The model stage as the daemon and `eval` see it: a working image (already
+/// `working_size`², see [`preprocess::working_image`]) and an object name in,
+/// a grasp in working-image pixels out.
+pub trait GraspModel: Send {
+    fn working_size(&self) -> u32;
+    fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError>;
+}
+
+/// Loads a model package with libtorch.
+#[cfg(feature = "libtorch")]
+pub fn load(package: &Path, device: &str) -> Result<Box<dyn GraspModel>, ModelError> {
+    Ok(Box::new(torch::TorchVcot::load(package, device)?))
+}
+
+/// Without libtorch there is no model backend.
+#[cfg(not(feature = "libtorch"))]
+pub fn load(_package: &Path, _device: &str) -> Result<Box<dyn GraspModel>, ModelError> {
+    Err(ModelError::NoLibtorch)
+}
+
+/// A scripted model for tests of the stages around inference (daemon, eval):
+/// returns the queued outputs in order, and fails when none is left.
+pub struct FakeModel {
+    pub outputs: std::collections::VecDeque<Result<QueryOutput, ModelError>>,
+    pub queries: Vec<String>,
+}
+
+impl FakeModel {
+    pub fn new(outputs: Vec<Result<QueryOutput, ModelError>>) -> FakeModel {
+        FakeModel { outputs: outputs.into(), queries: Vec::new() }
+    }
+}
+
+impl GraspModel for FakeModel {
+    fn working_size(&self) -> u32 {
+        416
+    }
+    fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
+        if working.dimensions() != (416, 416) {
+            return Err(ModelError::BadInput(format!("working image is {:?}, expected 416x416", working.dimensions())));
+        }
+        self.queries.push(object.to_string());
+        self.outputs.pop_front().unwrap_or_else(|| Err(ModelError::BadOutput("fake model has no output left".into())))
+    }
+}

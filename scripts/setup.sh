@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up of a fresh Debian 12 machine for graspd:
+# Debian packages, the project venv with torch==2.13.0 (libtorch for tch, and
+# the Python exporter/reference), the generated tiny models and fixtures, and
+# the Rust build. Downloads only from the package registries.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+step() { printf '\n== %s\n' "$*"; }
+SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+
+APT_PKGS=(protobuf-compiler libclang-dev pkg-config)
+missing=()
+for p in "${APT_PKGS[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  step "apt: ${missing[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+fi
+
+# Python venv: torch 2.13.0 is both libtorch for tch (LIBTORCH=.venv/libtorch, see
+# .cargo/config.toml) and the exporter's torch. transformers is for the reference.
+if [ ! -e .venv/.graspd-ok ]; then
+  step "python venv (.venv) with torch==2.13.0"
+  python3 -m venv .venv
+  .venv/bin/pip install -q uv
+  .venv/bin/uv pip install --python .venv/bin/python --native-tls -q -r models/requirements.txt
+  touch .venv/.graspd-ok
+fi
+ln -sfn "$(cd .venv && ls -d lib/python3*/site-packages/torch)" .venv/libtorch
+
+step "generated models and fixtures (target/fixtures)"
+bash models/make_fixtures.sh target/fixtures
+
+step "cargo build"
+cargo build --locked 2>&1 | tail -n 3

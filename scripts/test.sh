@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# The whole test suite, from a fresh machine: set-up, then every test.
+# .ci/run calls exactly this.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+# One libtorch thread per test process: the suite runs tests in parallel on 2 cores.
+export OMP_NUM_THREADS=1
+echo "== cargo test (default features: libtorch)"
+cargo test --locked
+echo "== cargo test --no-default-features (no libtorch)"
+cargo test --locked --no-default-features

@@ -1,0 +1,222 @@
+//! Image preprocessing, bit-exact with what the reference feeds the model:
+//! Pillow's BICUBIC resample (antialiased, fixed-point, horizontal pass then
+//! vertical pass through an 8-bit intermediate) and SigLIP normalisation.
+//!
+//! Why re-implement Pillow: the model was trained and evaluated on Pillow's
+//! output; a different bicubic (e.g. a float kernel without Pillow's rounding)
+//! moves pixels by one or two LSB and can flip a greedy `<loc>` token.
+
+use image::RgbImage;
+
+/// Pillow: `PRECISION_BITS = 32 - 8 - 2`.
+const PRECISION_BITS: u32 = 22;
+
+fn bicubic(x: f64) -> f64 {
+    const A: f64 = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * A
+    } else {
+        0.0
+    }
+}
+
+/// Per-output-pixel source window and fixed-point weights (Pillow's `precompute_coeffs`
+/// followed by `normalize_coeffs_8bpc`).
+struct Coeffs {
+    ksize: usize,
+    /// (first source index, number of taps) per output pixel.
+    bounds: Vec<(usize, usize)>,
+    weights: Vec<i32>,
+}
+
+fn coeffs(in_size: usize, out_size: usize) -> Coeffs {
+    const SUPPORT: f64 = 2.0;
+    let scale = in_size as f64 / out_size as f64;
+    let filterscale = scale.max(1.0);
+    let support = SUPPORT * filterscale;
+    let ksize = support.ceil() as usize * 2 + 1;
+    let mut bounds = Vec::with_capacity(out_size);
+    let mut weights = vec![0i32; out_size * ksize];
+    let mut k = vec![0f64; ksize];
+    for xx in 0..out_size {
+        let center = (xx as f64 + 0.5) * scale;
+        let ss = 1.0 / filterscale;
+        // C's (int) cast truncates toward zero; the max/min clamp follows.
+        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize - xmin;
+        let mut ww = 0.0;
+        for (x, kx) in k.iter_mut().enumerate().take(xmax) {
+            let w = bicubic((x as f64 + xmin as f64 - center + 0.5) * ss);
+            *kx = w;
+            ww += w;
+        }
+        for x in 0..ksize {
+            let w = if x < xmax && ww != 0.0 { k[x] / ww } else if x < xmax { k[x] } else { 0.0 };
+            let fixed = w * (1u32 << PRECISION_BITS) as f64;
+            weights[xx * ksize + x] = if w < 0.0 { (-0.5 + fixed) as i32 } else { (0.5 + fixed) as i32 };
+        }
+        bounds.push((xmin, xmax));
+    }
+    Coeffs { ksize, bounds, weights }
+}
+
+#[inline]
+fn clip8(v: i64) -> u8 {
+    if v >= (1i64 << PRECISION_BITS << 8) {
+        255
+    } else if v <= 0 {
+        0
+    } else {
+        (v >> PRECISION_BITS) as u8
+    }
+}
+
+/// `PIL.Image.resize((w, h), Image.BICUBIC)` for an RGB image.
+pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
+    let (in_w, in_h) = (src.width() as usize, src.height() as usize);
+    let (out_w, out_h) = (out_w as usize, out_h as usize);
+    let horiz = coeffs(in_w, out_w);
+    let vert = coeffs(in_h, out_h);
+    let need_h = out_w != in_w;
+    let need_v = out_h != in_h;
+    let half = 1i64 << (PRECISION_BITS - 1);
+
+    // Horizontal pass over only the rows the vertical pass will read.
+    let (row_first, row_last) = if need_v {
+        let (f, _) = vert.bounds[0];
+        let (l, n) = vert.bounds[out_h - 1];
+        (f, l + n)
+    } else {
+        (0, in_h)
+    };
+    let src_raw = src.as_raw();
+    let tmp_h = row_last - row_first;
+    let tmp_w = if need_h { out_w } else { in_w };
+    let mut tmp = vec![0u8; tmp_w * tmp_h * 3];
+    if need_h {
+        for y in 0..tmp_h {
+            let row = &src_raw[(y + row_first) * in_w * 3..][..in_w * 3];
+            for xx in 0..out_w {
+                let (xmin, n) = horiz.bounds[xx];
+                let k = &horiz.weights[xx * horiz.ksize..][..n];
+                for c in 0..3 {
+                    let mut ss = half;
+                    for (x, &kx) in k.iter().enumerate() {
+                        ss += row[(x + xmin) * 3 + c] as i64 * kx as i64;
+                    }
+                    tmp[(y * out_w + xx) * 3 + c] = clip8(ss);
+                }
+            }
+        }
+    } else {
+        tmp.copy_from_slice(&src_raw[row_first * in_w * 3..row_last * in_w * 3]);
+    }
+    if !need_v {
+        return RgbImage::from_raw(tmp_w as u32, tmp_h as u32, tmp).expect("buffer sized above");
+    }
+    let mut out = vec![0u8; out_w * out_h * 3];
+    for yy in 0..out_h {
+        let (ymin, n) = vert.bounds[yy];
+        let ymin = ymin - row_first;
+        let k = &vert.weights[yy * vert.ksize..][..n];
+        for i in 0..tmp_w * 3 {
+            let mut ss = half;
+            for (y, &ky) in k.iter().enumerate() {
+                ss += tmp[(y + ymin) * tmp_w * 3 + i] as i64 * ky as i64;
+            }
+            out[yy * out_w * 3 + i] = clip8(ss);
+        }
+    }
+    RgbImage::from_raw(out_w as u32, out_h as u32, out).expect("buffer sized above")
+}
+
+/// The VCoT demo's working image: the top-left square of side min(w, h), resized to
+/// `size` (416). A camera-specific region of interest is the geometry stage's job;
+/// this is the reference behaviour used on recorded frames and datasets.
+pub fn working_image(img: &RgbImage, size: u32) -> RgbImage {
+    let m = img.width().min(img.height());
+    let square = image::imageops::crop_imm(img, 0, 0, m, m).to_image();
+    if m == size {
+        square
+    } else {
+        resize_bicubic(&square, size, size)
+    }
+}
+
+/// SigLIP input: resize to `size`² (Pillow bicubic), ×1/255 (in f64, then f32, as
+/// numpy does), (x − mean)/std, channels first. Returns `3·size·size` floats.
+pub fn siglip_pixels(img: &RgbImage, size: u32, mean: [f32; 3], std: [f32; 3]) -> Vec<f32> {
+    let resized;
+    let img = if img.width() == size && img.height() == size {
+        img
+    } else {
+        resized = resize_bicubic(img, size, size);
+        &resized
+    };
+    let plane = (size * size) as usize;
+    let mut out = vec![0f32; 3 * plane];
+    for (i, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            let v = (px.0[c] as f64 * (1.0 / 255.0)) as f32;
+            out[c * plane + i] = (v - mean[c]) / std[c];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gradient(w: u32, h: u32) -> RgbImage {
+        RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7 % 256) as u8, (y * 5 % 256) as u8, ((x + y) % 256) as u8]))
+    }
+
+    #[test]
+    fn weights_sum_to_one_in_fixed_point() {
+        for (i, o) in [(416, 224), (100, 224), (640, 416), (7, 3)] {
+            let c = coeffs(i, o);
+            for xx in 0..o {
+                let s: i64 = c.weights[xx * c.ksize..][..c.ksize].iter().map(|&w| w as i64).sum();
+                assert!((s - (1 << PRECISION_BITS)).abs() <= c.ksize as i64, "{i}->{o} at {xx}: {s}");
+            }
+        }
+    }
+
+    #[test]
+    fn constant_image_stays_constant() {
+        let img = RgbImage::from_pixel(416, 416, image::Rgb([10, 128, 250]));
+        for (w, h) in [(224, 224), (600, 300)] {
+            let out = resize_bicubic(&img, w, h);
+            assert!(out.pixels().all(|p| p.0 == [10, 128, 250]));
+        }
+    }
+
+    #[test]
+    fn same_size_is_identity() {
+        let img = gradient(50, 40);
+        assert_eq!(resize_bicubic(&img, 50, 40), img);
+    }
+
+    #[test]
+    fn working_image_is_top_left_square() {
+        let img = gradient(640, 480);
+        let w = working_image(&img, 480);
+        assert_eq!(w.dimensions(), (480, 480));
+        assert_eq!(w.get_pixel(479, 0), img.get_pixel(479, 0));
+    }
+
+    #[test]
+    fn siglip_range_and_layout() {
+        let img = RgbImage::from_fn(224, 224, |x, _| image::Rgb([if x < 112 { 0 } else { 255 }, 255, 0]));
+        let px = siglip_pixels(&img, 224, [0.5; 3], [0.5; 3]);
+        assert_eq!(px.len(), 3 * 224 * 224);
+        assert_eq!(px[0], -1.0); // R plane, x = 0
+        assert_eq!(px[200], 1.0); // R plane, x = 200
+        assert_eq!(px[224 * 224], 1.0); // G plane
+        assert_eq!(px[2 * 224 * 224], -1.0); // B plane
+    }
+}

@@ -1,0 +1,72 @@
+//! Prompt token sequences for both turns (VCoT fact sheet §2.2, §4.1):
+//! `<image>`×n · `<bos>` · text · [`<action>`×22] · `\n`. The tokenizer adds no
+//! special tokens of its own; `<bos>` and `\n` are placed here.
+
+use std::path::Path;
+
+use super::{Head, Manifest, ModelError, TokenIds};
+
+pub struct Prompter {
+    tokenizer: tokenizers::Tokenizer,
+    ids: TokenIds,
+    image_tokens: usize,
+    action_tokens: usize,
+    head: Head,
+}
+
+impl Prompter {
+    pub fn load(package: &Path, manifest: &Manifest) -> Result<Prompter, ModelError> {
+        let path = package.join("tokenizer.json");
+        let tokenizer = tokenizers::Tokenizer::from_file(&path)
+            .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))?;
+        Ok(Prompter {
+            tokenizer,
+            ids: manifest.token_ids,
+            image_tokens: manifest.image_tokens,
+            action_tokens: manifest.num_action_tokens,
+            head: manifest.head,
+        })
+    }
+
+    fn text(&self, text: &str) -> Result<Vec<i64>, ModelError> {
+        let enc = self.tokenizer.encode(text, false).map_err(|e| ModelError::Tokenizer(e.to_string()))?;
+        Ok(enc.get_ids().iter().map(|&i| i as i64).collect())
+    }
+
+    fn build(&self, images: usize, text: &str, actions: usize) -> Result<Vec<i64>, ModelError> {
+        let mut ids = vec![self.ids.image; images * self.image_tokens];
+        ids.push(self.ids.bos);
+        ids.extend(self.text(text)?);
+        ids.extend(std::iter::repeat_n(self.ids.action, actions));
+        ids.push(self.ids.newline);
+        Ok(ids)
+    }
+
+    /// Turn 1: one image, `detect {object}`.
+    pub fn detect(&self, object: &str) -> Result<Vec<i64>, ModelError> {
+        self.build(1, &format!("detect {object}"), 0)
+    }
+
+    /// Turn 2: the working image and the crop, `grasp the {object}`, and for the
+    /// MLP head the `<action>` placeholders it reads.
+    pub fn grasp(&self, object: &str) -> Result<Vec<i64>, ModelError> {
+        let actions = if self.head == Head::Mlp { self.action_tokens } else { 0 };
+        self.build(2, &format!("grasp the {object}"), actions)
+    }
+}
+
+/// Refuses object names that cannot be a prompt: empty, control characters,
+/// or long enough to be a pasted paragraph.
+pub fn check_object(object: &str) -> Result<&str, ModelError> {
+    let o = object.trim();
+    if o.is_empty() {
+        return Err(ModelError::BadInput("object name is empty".into()));
+    }
+    if o.chars().any(|c| c.is_control()) {
+        return Err(ModelError::BadInput("object name contains control characters".into()));
+    }
+    if o.chars().count() > 64 {
+        return Err(ModelError::BadInput(format!("object name is {} characters long (max 64)", o.chars().count())));
+    }
+    Ok(o)
+}

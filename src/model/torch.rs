@@ -1,0 +1,240 @@
+//! The VCoT query on libtorch: TorchScript pieces from the model package, with
+//! the prompt assembly, embedding merge, masks and greedy KV-cache loop here.
+
+use std::path::Path;
+use std::time::Instant;
+
+use image::RgbImage;
+use tch::{CModule, Device, IValue, Kind, Tensor};
+
+use super::decode::{self, PixelBox};
+use super::prompt::{self, Prompter};
+use super::{preprocess, GraspModel, Head, Manifest, MaskConvention, ModelError, QueryOutput, QueryTimings};
+
+/// Additive mask value for blocked positions (softmax weight exactly 0).
+const BLOCKED: f64 = -1e30;
+
+fn torch_err(e: tch::TchError) -> ModelError {
+    ModelError::Torch(e.to_string())
+}
+
+pub struct TorchVcot {
+    manifest: Manifest,
+    prompter: Prompter,
+    device: Device,
+    encode_images: CModule,
+    embed_tokens: CModule,
+    decoder: CModule,
+    /// Turn-2 forward with the MLP action head; absent for the LM head.
+    grasp: Option<CModule>,
+}
+
+fn parse_device(d: &str) -> Result<Device, ModelError> {
+    let dev = match d {
+        "cpu" => return Ok(Device::Cpu),
+        "cuda" => Device::Cuda(0),
+        _ => match d.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
+            Some(n) => Device::Cuda(n),
+            None => return Err(ModelError::Package(format!("unknown device `{d}`"))),
+        },
+    };
+    if !tch::Cuda::is_available() {
+        return Err(ModelError::Package(format!("device `{d}` requested but CUDA is not available to libtorch")));
+    }
+    Ok(dev)
+}
+
+impl TorchVcot {
+    pub fn load(package: &Path, device: &str) -> Result<TorchVcot, ModelError> {
+        let manifest = Manifest::load(package)?;
+        let prompter = Prompter::load(package, &manifest)?;
+        let device = parse_device(device)?;
+        // The profiling executor makes the first calls take seconds for no
+        // steady-state gain on these graphs (measured in libtorch.md).
+        tch::jit::set_graph_executor_optimize(false);
+        let load = |name: &str| -> Result<CModule, ModelError> {
+            let path = package.join(name);
+            let mut m = CModule::load_on_device(&path, device)
+                .map_err(|e| ModelError::Package(format!("cannot load {}: {e}", path.display())))?;
+            m.set_eval();
+            Ok(m)
+        };
+        let grasp = match manifest.head {
+            Head::Mlp => Some(load("grasp.pt")?),
+            Head::Lm => None,
+        };
+        Ok(TorchVcot {
+            encode_images: load("encode_images.pt")?,
+            embed_tokens: load("embed_tokens.pt")?,
+            decoder: load("decoder.pt")?,
+            grasp,
+            manifest,
+            prompter,
+            device,
+        })
+    }
+
+    /// SigLIP features of the given images, `[n·image_tokens, D]`.
+    fn encode(&self, images: &[&RgbImage]) -> Result<Tensor, ModelError> {
+        let s = self.manifest.image_size;
+        let mut px = Vec::with_capacity(images.len() * 3 * (s * s) as usize);
+        for img in images {
+            px.extend(preprocess::siglip_pixels(img, s, self.manifest.image_mean, self.manifest.image_std));
+        }
+        let x = Tensor::from_slice(&px).view([images.len() as i64, 3, s as i64, s as i64]).to_device(self.device);
+        let f = self.encode_images.forward_ts(&[x]).map_err(torch_err)?;
+        let expect = [images.len() as i64, self.manifest.image_tokens as i64, self.manifest.hidden_size as i64];
+        if f.size() != expect {
+            return Err(ModelError::BadOutput(format!("encode_images gave {:?}, expected {expect:?}", f.size())));
+        }
+        Ok(f.view([-1, self.manifest.hidden_size as i64]))
+    }
+
+    /// Token embeddings with the `<image>` rows replaced by image features, in order.
+    fn embed(&self, ids: &[i64], features: Option<&Tensor>) -> Result<Tensor, ModelError> {
+        let t = Tensor::from_slice(ids).view([1, -1]).to_device(self.device);
+        let mut e = self.embed_tokens.forward_ts(&[t]).map_err(torch_err)?;
+        let image_pos: Vec<i64> =
+            ids.iter().enumerate().filter(|(_, &id)| id == self.manifest.token_ids.image).map(|(i, _)| i as i64).collect();
+        if let Some(f) = features {
+            if f.size()[0] != image_pos.len() as i64 {
+                return Err(ModelError::BadInput(format!(
+                    "{} image features for {} <image> tokens",
+                    f.size()[0],
+                    image_pos.len()
+                )));
+            }
+            let index = Tensor::from_slice(&image_pos).to_device(self.device);
+            e = e.index_copy(1, &index, &f.unsqueeze(0));
+        }
+        Ok(e)
+    }
+
+    /// Additive attention bias for `t` new tokens after `past` cached ones.
+    fn bias(&self, t: i64, past: i64, prompt: bool) -> Tensor {
+        let zeros = Tensor::zeros([1, 1, t, past + t], (Kind::Float, self.device));
+        if prompt && self.manifest.mask == MaskConvention::Causal {
+            // Query i (absolute past + i) may not see keys after itself.
+            let blocked = Tensor::ones([t, past + t], (Kind::Float, self.device)).triu(past + 1) * BLOCKED;
+            zeros + blocked.view([1, 1, t, past + t])
+        } else {
+            // Prefix-bidirectional prompt, or a single decode step that sees its whole past.
+            zeros
+        }
+    }
+
+    fn positions(&self, from: i64, n: i64) -> Tensor {
+        Tensor::arange_start(from, from + n, (Kind::Int64, self.device)).view([1, n])
+    }
+
+    fn decoder_step(&self, embeds: Tensor, pos: Tensor, bias: Tensor, k: Tensor, v: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
+        let out = self
+            .decoder
+            .forward_is(&[IValue::Tensor(embeds), IValue::Tensor(pos), IValue::Tensor(bias), IValue::Tensor(k), IValue::Tensor(v)])
+            .map_err(torch_err)?;
+        let IValue::Tuple(mut parts) = out else {
+            return Err(ModelError::BadOutput("decoder did not return a tuple".into()));
+        };
+        if parts.len() != 3 {
+            return Err(ModelError::BadOutput(format!("decoder returned {} values, expected 3", parts.len())));
+        }
+        let (Some(IValue::Tensor(v)), Some(IValue::Tensor(k)), Some(IValue::Tensor(logits))) = (parts.pop(), parts.pop(), parts.pop())
+        else {
+            return Err(ModelError::BadOutput("decoder returned non-tensors".into()));
+        };
+        let next = logits.argmax(-1, false).view([-1]).int64_value(&[0]);
+        Ok((next, k, v))
+    }
+
+    /// Greedy decoding of up to `n` tokens with a KV cache (HF `generate` with
+    /// `do_sample=False`): stops early at `<eos>`, which is kept in the result.
+    fn greedy(&self, ids: &[i64], features: &Tensor, n: usize) -> Result<Vec<i64>, ModelError> {
+        let m = &self.manifest;
+        let l = ids.len() as i64;
+        let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
+        let embeds = self.embed(ids, Some(features))?;
+        let (mut tok, mut k, mut v) = self.decoder_step(embeds, self.positions(1, l), self.bias(l, 0, true), empty.shallow_clone(), empty)?;
+        let mut out = vec![tok];
+        while out.len() < n && tok != m.token_ids.eos {
+            let past = k.size()[3];
+            let e = self.embed(&[tok], None)?;
+            // PaliGemma positions are 1-based: the first fed-back token is at L + 1.
+            let pos = self.positions(l + out.len() as i64, 1);
+            (tok, k, v) = self.decoder_step(e, pos, self.bias(1, past, false), k, v)?;
+            out.push(tok);
+        }
+        Ok(out)
+    }
+
+    fn mlp_actions(&self, ids: &[i64], features: &Tensor) -> Result<Vec<f32>, ModelError> {
+        let grasp = self.grasp.as_ref().ok_or_else(|| ModelError::Package("MLP head package without grasp.pt".into()))?;
+        let l = ids.len() as i64;
+        let action_pos: Vec<i64> =
+            ids.iter().enumerate().filter(|(_, &id)| id == self.manifest.token_ids.action).map(|(i, _)| i as i64).collect();
+        let embeds = self.embed(ids, Some(features))?;
+        let index = Tensor::from_slice(&action_pos).to_device(self.device);
+        let a = grasp.forward_ts(&[embeds, self.positions(1, l), self.bias(l, 0, true), index]).map_err(torch_err)?;
+        let a = a.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1);
+        Vec::<f32>::try_from(&a).map_err(torch_err)
+    }
+}
+
+impl GraspModel for TorchVcot {
+    fn working_size(&self) -> u32 {
+        self.manifest.working_size
+    }
+
+    fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
+        let _guard = tch::no_grad_guard();
+        let t0 = Instant::now();
+        let object = prompt::check_object(object)?;
+        let size = self.manifest.working_size;
+        if working.dimensions() != (size, size) {
+            return Err(ModelError::BadInput(format!("working image is {:?}, expected {size}x{size}", working.dimensions())));
+        }
+        let mut timings = QueryTimings::default();
+        let ids1 = self.prompter.detect(object)?;
+        let ids2 = self.prompter.grasp(object)?;
+        timings.preprocess = t0.elapsed();
+
+        let t = Instant::now();
+        let feat_w = self.encode(&[working])?;
+        timings.encode_image = t.elapsed();
+
+        let t = Instant::now();
+        let detect_ids = self.greedy(&ids1, &feat_w, 4)?;
+        timings.detect = t.elapsed();
+        let bbox: PixelBox = decode::decode_box(&detect_ids, &self.manifest.token_ids, size)?;
+        let crop = decode::crop_region(bbox, size as i64, size as i64);
+
+        let t = Instant::now();
+        let crop_img = image::imageops::crop_imm(
+            working,
+            crop.left as u32,
+            crop.top as u32,
+            (crop.right - crop.left) as u32,
+            (crop.bottom - crop.top) as u32,
+        )
+        .to_image();
+        let feat_c = self.encode(&[&crop_img])?;
+        let features = Tensor::cat(&[feat_w, feat_c], 0);
+        timings.encode_crop = t.elapsed();
+
+        let t = Instant::now();
+        let (actions, grasp_ids, grasp) = match self.manifest.head {
+            Head::Mlp => {
+                let a = self.mlp_actions(&ids2, &features)?;
+                let g = decode::decode_mlp(&a, size, self.manifest.angle_bins)?;
+                (a, Vec::new(), g)
+            }
+            Head::Lm => {
+                let ids = self.greedy(&ids2, &features, 5)?;
+                let g = decode::decode_lm(&ids, &self.manifest.token_ids, size)?;
+                (Vec::new(), ids, g)
+            }
+        };
+        timings.grasp = t.elapsed();
+        timings.total = t0.elapsed();
+        Ok(QueryOutput { object: object.to_string(), detect_ids, bbox, crop, actions, grasp_ids, grasp, timings })
+    }
+}
