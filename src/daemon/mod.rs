@@ -1,1 +1,2 @@
 //! The pipeline that joins the stages: threads, channels, per-command results.
+pub mod annotate;

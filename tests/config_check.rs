@@ -1,0 +1,146 @@
+//! graspd.toml parsing: the shipped config is valid, and each invalid variant is
+//! refused with a message naming the file, the bad key and its line.
+
+use std::path::{Path, PathBuf};
+
+use graspd::config::{Config, ConfigError};
+
+fn shipped_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/graspd.toml")
+}
+
+fn shipped() -> String {
+    std::fs::read_to_string(shipped_path()).unwrap()
+}
+
+/// Line (1-based) of the first line of `text` that starts with `prefix`.
+fn line_of(text: &str, prefix: &str) -> usize {
+    text.lines().position(|l| l.trim_start().starts_with(prefix)).expect(prefix) + 1
+}
+
+fn errors_of(text: &str) -> Vec<graspd::config::FieldError> {
+    match Config::from_str_at(text, Path::new("cell.toml")) {
+        Ok(_) => panic!("config was accepted:\n{text}"),
+        Err(ConfigError::Invalid(v)) => v,
+        Err(e) => panic!("unexpected error kind: {e}"),
+    }
+}
+
+/// Replaces the first line starting with `from` by `to`.
+fn edit(text: &str, from: &str, to: &str) -> String {
+    let mut done = false;
+    text.lines()
+        .map(|l| {
+            if !done && l.trim_start().starts_with(from) {
+                done = true;
+                to.to_string()
+            } else {
+                l.to_string()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn insert_after(text: &str, after: &str, line: &str) -> String {
+    let mut out = Vec::new();
+    let mut done = false;
+    for l in text.lines() {
+        out.push(l.to_string());
+        if !done && l.trim_start().starts_with(after) {
+            out.push(line.to_string());
+            done = true;
+        }
+    }
+    assert!(done, "no line starts with {after}");
+    out.join("\n")
+}
+
+#[test]
+fn shipped_config_is_valid_and_resolves_paths() {
+    let c = Config::load(&shipped_path()).expect("shipped config");
+    assert!(c.model.package.is_absolute() || c.model.package.starts_with(env!("CARGO_MANIFEST_DIR")));
+    assert_eq!(c.credentials.username, "admin");
+}
+
+#[test]
+fn unknown_key_is_named_with_its_line() {
+    let text = insert_after(&shipped(), "device = ", "devise = \"cpu\"");
+    let errs = errors_of(&text);
+    assert_eq!(errs.len(), 1);
+    let e = &errs[0];
+    assert_eq!(e.key, "model.devise");
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "devise"));
+    let msg = e.to_string();
+    assert!(msg.starts_with("cell.toml:"), "{msg}");
+    assert!(msg.contains("unknown field `devise`"), "{msg}");
+}
+
+#[test]
+fn unknown_section_is_refused() {
+    let text = format!("{}\n[gripperz]\nx = 1\n", shipped());
+    let e = &errors_of(&text)[0];
+    assert!(e.to_string().contains("gripperz"), "{e}");
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "[gripperz]"));
+}
+
+#[test]
+fn wrong_type_names_key_and_line() {
+    let text = edit(&shipped(), "device = ", "device = 5");
+    let e = &errors_of(&text)[0];
+    assert_eq!(e.key, "model.device");
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "device = 5"));
+}
+
+#[test]
+fn invalid_value_is_caught_by_validation() {
+    let text = edit(&shipped(), "device = ", "device = \"tpu\"");
+    let e = &errors_of(&text)[0];
+    assert_eq!(e.key, "model.device");
+    assert!(e.message.contains("tpu"));
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "device = \"tpu\""));
+}
+
+#[test]
+fn missing_section_is_named() {
+    let text = shipped().replace("[model]", "[model_gone]");
+    let errs = errors_of(&text);
+    assert!(errs[0].to_string().contains("model"), "{}", errs[0]);
+}
+
+#[test]
+fn syntax_error_has_a_line() {
+    let text = edit(&shipped(), "device = ", "device = \"cpu");
+    let e = &errors_of(&text)[0];
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "device = \"cpu"));
+}
+
+#[test]
+fn inline_password_is_refused_by_default() {
+    let text = edit(&shipped(), "systemd_credential", "password = \"admin\"");
+    let e = &errors_of(&text)[0];
+    assert_eq!(e.key, "credentials.password");
+    assert!(e.message.contains("inline passwords are refused"));
+    // Allowed only when asked for explicitly.
+    let ok = insert_after(&text, "password = ", "allow_inline_password = true");
+    Config::from_str_at(&ok, Path::new("cell.toml")).unwrap();
+}
+
+#[test]
+fn password_source_must_be_unique() {
+    let text = insert_after(&shipped(), "systemd_credential", "password_file = \"/etc/graspd/pw\"");
+    let e = &errors_of(&text)[0];
+    assert!(e.message.contains("exactly one of"), "{e}");
+}
+
+#[test]
+fn systemd_credential_is_read_from_credentials_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("kortex-password"), "s3cret\n").unwrap();
+    let c = Config::from_str_at(&shipped(), &shipped_path()).unwrap();
+    // SAFETY: this is the only test in this binary that touches the variable.
+    unsafe { std::env::set_var("CREDENTIALS_DIRECTORY", dir.path()) };
+    assert_eq!(c.credentials.resolve().unwrap(), ("admin".to_string(), "s3cret".to_string()));
+    unsafe { std::env::remove_var("CREDENTIALS_DIRECTORY") };
+    assert!(c.credentials.resolve().unwrap_err().to_string().contains("CREDENTIALS_DIRECTORY"));
+}
