@@ -1,1 +1,2 @@
 //! Offline scoring of a model package with VCoT-Grasp's metric.
+pub mod torchfile;

@@ -1,0 +1,85 @@
+//! VCoT query latency on libtorch, per stage, for each model package given
+//! (default: the generated tiny fp32 and int8 packages). The first package is
+//! the baseline; every other one is printed as a ratio against it, measured in
+//! the same process on the same image.
+//!
+//!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--threads N]]
+
+#[cfg(feature = "libtorch")]
+fn main() {
+    use std::path::PathBuf;
+    use std::time::Duration;
+
+    let mut args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let mut take = |flag: &str, default: usize| -> usize {
+        match args.iter().position(|a| a == flag) {
+            Some(i) => {
+                let v = args[i + 1].parse().expect("number");
+                args.drain(i..=i + 1);
+                v
+            }
+            None => default,
+        }
+    };
+    let iters = take("--iters", 20);
+    let threads = take("--threads", 1);
+    tch::set_num_threads(threads as i32);
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let packages: Vec<PathBuf> = if args.is_empty() {
+        ["tiny-mlp-fp32", "tiny-mlp-int8", "tiny-lm-fp32", "tiny-lm-int8"]
+            .iter()
+            .map(|p| root.join("target/fixtures/packages").join(p))
+            .filter(|p| p.exists())
+            .collect()
+    } else {
+        args.iter().map(PathBuf::from).collect()
+    };
+    let frame = image::open(root.join("firmware_config/recorded/frame_000.png")).expect("recorded frame").to_rgb8();
+
+    let median = |mut v: Vec<Duration>| {
+        v.sort();
+        v[v.len() / 2]
+    };
+    let mut baseline: Option<f64> = None;
+    println!("threads={threads} iters={iters}");
+    println!("{:<40} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}", "package", "encode", "detect", "crop+enc", "grasp", "total", "ratio");
+    for p in packages {
+        let mut m = graspd::model::load(&p, "cpu").expect("load package");
+        let working = graspd::model::preprocess::working_image(&frame, m.working_size());
+        // Warm-up: first calls pay one-time allocation costs.
+        for _ in 0..2 {
+            let _ = m.query(&working, "red cup");
+        }
+        let mut stages: [Vec<Duration>; 5] = Default::default();
+        for _ in 0..iters {
+            match m.query(&working, "red cup") {
+                Ok(o) => {
+                    let t = &o.timings;
+                    for (s, d) in stages.iter_mut().zip([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total]) {
+                        s.push(d);
+                    }
+                }
+                Err(e) => {
+                    println!("{:<40} query failed: {e}", p.display());
+                    break;
+                }
+            }
+        }
+        if stages[4].is_empty() {
+            continue;
+        }
+        let med: Vec<Duration> = stages.into_iter().map(median).collect();
+        let total = med[4].as_secs_f64();
+        let ratio = total / *baseline.get_or_insert(total);
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        println!(
+            "{:<40} {:>10.2?} {:>10.2?} {:>10.2?} {:>10.2?} {:>10.2?} {:>8.3}",
+            name, med[0], med[1], med[2], med[3], med[4], ratio
+        );
+    }
+}
+
+#[cfg(not(feature = "libtorch"))]
+fn main() {
+    eprintln!("vcot bench needs the libtorch feature");
+}
