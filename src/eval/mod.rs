@@ -1,2 +1,3 @@
 //! Offline scoring of a model package with VCoT-Grasp's metric.
 pub mod torchfile;
+pub mod dataset;

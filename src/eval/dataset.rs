@@ -1,0 +1,202 @@
+//! The Grasp-Anything / VCoT-GraspSet layout, read as downloaded:
+//! `image/<scene>.jpg`, `grasp_label_positive/<scene>_<k>.pt` (N×6 tensors:
+//! quality, x, y, w, h, θ°), `mask/<scene>_<k>.npy`, and split CSVs with rows
+//! `<scene>_<k>,object,description` (no header).
+
+use std::path::{Path, PathBuf};
+
+use super::torchfile;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}:{line}: {msg}")]
+    Split { path: String, line: usize, msg: String },
+    #[error("{0}")]
+    Io(String),
+    #[error(transparent)]
+    Labels(#[from] torchfile::TorchFileError),
+    #[error("{path}: {msg}")]
+    Bad { path: String, msg: String },
+}
+
+/// One row of a split file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleRef {
+    /// `<scene>_<k>`
+    pub id: String,
+    pub scene: String,
+    pub object: String,
+    pub description: String,
+}
+
+/// A ground-truth grasp in the 416-px image: centre, opening w, jaw h, θ degrees.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GtGrasp {
+    pub quality: f64,
+    pub x: f64,
+    pub y: f64,
+    pub w: f64,
+    pub h: f64,
+    pub theta_deg: f64,
+}
+
+/// Splits one CSV line, honouring double quotes (descriptions contain commas).
+fn csv_fields(line: &str) -> Vec<String> {
+    let mut out = vec![String::new()];
+    let mut quoted = false;
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        match c {
+            '"' if quoted && chars.peek() == Some(&'"') => {
+                chars.next();
+                out.last_mut().unwrap().push('"');
+            }
+            '"' => quoted = !quoted,
+            ',' if !quoted => out.push(String::new()),
+            _ => out.last_mut().unwrap().push(c),
+        }
+    }
+    out
+}
+
+pub fn read_split(path: &Path) -> Result<Vec<SampleRef>, DatasetError> {
+    let p = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::Io(format!("{p}: {e}")))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim_end_matches('\r');
+        if line.trim().is_empty() {
+            continue;
+        }
+        let err = |msg: String| DatasetError::Split { path: p.clone(), line: i + 1, msg };
+        let f = csv_fields(line);
+        if f.len() < 2 {
+            return Err(err(format!("expected `id,object,description`, got {} field(s)", f.len())));
+        }
+        let id = f[0].trim().to_string();
+        let Some((scene, k)) = id.rsplit_once('_') else {
+            return Err(err(format!("grasp id `{id}` is not `<scene>_<k>`")));
+        };
+        if k.parse::<u32>().is_err() || scene.is_empty() {
+            return Err(err(format!("grasp id `{id}` is not `<scene>_<k>`")));
+        }
+        let object = f[1].trim().to_string();
+        if object.is_empty() {
+            return Err(err(format!("sample `{id}` has no object name")));
+        }
+        out.push(SampleRef { scene: scene.to_string(), id, object, description: f.get(2).cloned().unwrap_or_default() });
+    }
+    Ok(out)
+}
+
+pub struct Dataset {
+    pub root: PathBuf,
+}
+
+impl Dataset {
+    pub fn open(root: &Path) -> Result<Dataset, DatasetError> {
+        for sub in ["image", "grasp_label_positive"] {
+            if !root.join(sub).is_dir() {
+                return Err(DatasetError::Io(format!(
+                    "{}: no `{sub}/` folder (expected the Grasp-Anything layout)",
+                    root.display()
+                )));
+            }
+        }
+        Ok(Dataset { root: root.to_path_buf() })
+    }
+
+    pub fn image_path(&self, s: &SampleRef) -> PathBuf {
+        let jpg = self.root.join("image").join(format!("{}.jpg", s.scene));
+        if jpg.exists() {
+            jpg
+        } else {
+            self.root.join("image").join(format!("{}.png", s.scene))
+        }
+    }
+
+    /// All positive grasps of a sample (VCoT scores against every row).
+    pub fn grasps(&self, s: &SampleRef) -> Result<Vec<GtGrasp>, DatasetError> {
+        let path = self.root.join("grasp_label_positive").join(format!("{}.pt", s.id));
+        let t = torchfile::load(&path)?;
+        if t.shape.len() != 2 || t.shape[1] != 6 {
+            return Err(DatasetError::Bad { path: path.display().to_string(), msg: format!("labels have shape {:?}, expected N×6", t.shape) });
+        }
+        Ok(t.rows().map(|r| GtGrasp { quality: r[0], x: r[1], y: r[2], w: r[3], h: r[4], theta_deg: r[5] }).collect())
+    }
+
+    /// The object's box from its mask (inclusive pixel extent), when the mask exists.
+    pub fn mask_box(&self, s: &SampleRef) -> Result<Option<(usize, usize, usize, usize)>, DatasetError> {
+        let path = self.root.join("mask").join(format!("{}.npy", s.id));
+        if !path.exists() {
+            return Ok(None);
+        }
+        let (shape, data) = read_npy_bool(&path)?;
+        let (h, w) = (shape[0], shape[1]);
+        let (mut x1, mut y1, mut x2, mut y2) = (usize::MAX, usize::MAX, 0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                if data[y * w + x] {
+                    x1 = x1.min(x);
+                    y1 = y1.min(y);
+                    x2 = x2.max(x);
+                    y2 = y2.max(y);
+                }
+            }
+        }
+        Ok((x1 != usize::MAX).then_some((x1, y1, x2, y2)))
+    }
+}
+
+/// A 2-D boolean (or uint8) `.npy` array in C order.
+fn read_npy_bool(path: &Path) -> Result<(Vec<usize>, Vec<bool>), DatasetError> {
+    let p = path.display().to_string();
+    let bad = |msg: &str| DatasetError::Bad { path: p.clone(), msg: msg.to_string() };
+    let b = std::fs::read(path).map_err(|e| DatasetError::Io(format!("{p}: {e}")))?;
+    if b.len() < 10 || &b[..6] != b"\x93NUMPY" {
+        return Err(bad("not a .npy file"));
+    }
+    let (hlen, start) = if b[6] == 1 {
+        (u16::from_le_bytes([b[8], b[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
+    };
+    let header = std::str::from_utf8(b.get(start..start + hlen).ok_or_else(|| bad("truncated header"))?).map_err(|_| bad("bad header"))?;
+    if !(header.contains("'|b1'") || header.contains("'|u1'")) {
+        return Err(bad("mask dtype is not bool/uint8"));
+    }
+    if header.contains("'fortran_order': True") {
+        return Err(bad("Fortran-order masks are not supported"));
+    }
+    let shape_txt = header.split("'shape':").nth(1).and_then(|s| s.split(')').next()).ok_or_else(|| bad("no shape"))?;
+    let shape: Vec<usize> = shape_txt.trim_start_matches([' ', '(']).split(',').filter_map(|s| s.trim().parse().ok()).collect();
+    if shape.len() != 2 {
+        return Err(bad("mask is not 2-D"));
+    }
+    let data = b.get(start + hlen..start + hlen + shape[0] * shape[1]).ok_or_else(|| bad("truncated data"))?;
+    Ok((shape, data.iter().map(|&x| x != 0).collect()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn csv_with_quotes() {
+        assert_eq!(csv_fields(r#"ab_1,red cup,"a cup, on a ""table""""#), vec!["ab_1", "red cup", r#"a cup, on a "table""#]);
+        assert_eq!(csv_fields("a_0,apple,"), vec!["a_0", "apple", ""]);
+    }
+
+    #[test]
+    fn split_errors_name_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.csv");
+        std::fs::write(&p, "abc_0,apple,x\nnounderscore,cup,y\n").unwrap();
+        let e = read_split(&p).unwrap_err().to_string();
+        assert!(e.contains("s.csv:2:") && e.contains("nounderscore"), "{e}");
+        std::fs::write(&p, "abc_0,apple,x\n\nabc_1,cutting board,\"board, wood\"\n").unwrap();
+        let s = read_split(&p).unwrap();
+        assert_eq!(s.len(), 2);
+        assert_eq!((s[1].scene.as_str(), s[1].object.as_str()), ("abc", "cutting board"));
+    }
+}
