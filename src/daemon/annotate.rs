@@ -46,6 +46,14 @@ pub fn grasp_corners(g: &PixelGrasp) -> [(f64, f64); 4] {
     [pt(-hw, -hh), pt(hw, -hh), pt(hw, hh), pt(-hw, hh)]
 }
 
+/// A grasp rectangle's outline in one colour (ground truth in eval images).
+pub fn draw_outline(img: &mut RgbImage, g: &PixelGrasp, c: Rgb<u8>) {
+    let k = grasp_corners(g);
+    for i in 0..4 {
+        line(img, k[i], k[(i + 1) % 4], c, 1);
+    }
+}
+
 pub fn draw_grasp(img: &mut RgbImage, g: &PixelGrasp) {
     let k = grasp_corners(g);
     // Long sides (along the opening) thin, jaw sides thick.

@@ -36,9 +36,9 @@ pub struct PixelGrasp {
     pub theta_deg: f64,
 }
 
-fn loc_values(ids: &[i64], tok: &TokenIds, want: usize) -> Result<Vec<i64>, ModelError> {
+fn loc_values(ids: &[i64], tok: &TokenIds, want: usize) -> Result<Vec<i64>, String> {
     if ids.len() != want {
-        return Err(ModelError::BadOutput(format!("expected {want} tokens, got {} ({ids:?})", ids.len())));
+        return Err(format!("expected {want} tokens, got {} ({ids:?})", ids.len()));
     }
     ids.iter()
         .map(|&id| {
@@ -46,7 +46,7 @@ fn loc_values(ids: &[i64], tok: &TokenIds, want: usize) -> Result<Vec<i64>, Mode
             if (0..tok.loc_count).contains(&n) {
                 Ok(n)
             } else {
-                Err(ModelError::BadOutput(format!("token {id} is not a <loc> token (in {ids:?})")))
+                Err(format!("token {id} is not a <loc> token (in {ids:?})"))
             }
         })
         .collect()
@@ -55,10 +55,10 @@ fn loc_values(ids: &[i64], tok: &TokenIds, want: usize) -> Result<Vec<i64>, Mode
 /// Turn-1 output: 4 `<loc>` ids in PaliGemma order (y1, x1, y2, x2) → a box in W.
 /// Strict: y2 > y1 and x2 > x1 on the raw numbers; pixel = int(n/1023 · size).
 pub fn decode_box(ids: &[i64], tok: &TokenIds, size: u32) -> Result<PixelBox, ModelError> {
-    let n = loc_values(ids, tok, 4)?;
+    let n = loc_values(ids, tok, 4).map_err(ModelError::BoxDecode)?;
     let (y1, x1, y2, x2) = (n[0], n[1], n[2], n[3]);
     if y2 <= y1 || x2 <= x1 {
-        return Err(ModelError::BadOutput(format!(
+        return Err(ModelError::BoxDecode(format!(
             "degenerate box: loc values (y1, x1, y2, x2) = ({y1}, {x1}, {y2}, {x2})"
         )));
     }
@@ -138,7 +138,7 @@ pub fn decode_mlp(actions: &[f32], size: u32, bins: usize) -> Result<PixelGrasp,
 /// LM head (`LM_pretrained`): 5 `<loc>` ids, order x, y, w, h, θ; x..h = int(n/1023·size),
 /// θ = n/1023 · 180 degrees.
 pub fn decode_lm(ids: &[i64], tok: &TokenIds, size: u32) -> Result<PixelGrasp, ModelError> {
-    let n = loc_values(ids, tok, 5)?;
+    let n = loc_values(ids, tok, 5).map_err(|m| ModelError::BadOutput(format!("grasp tokens: {m}")))?;
     let bins = (tok.loc_count - 1) as f64;
     let px = |v: i64| ((v as f64 / bins) * size as f64).trunc();
     Ok(PixelGrasp {

@@ -32,6 +32,9 @@ pub enum ModelError {
     Tokenizer(String),
     #[error("bad input: {0}")]
     BadInput(String),
+    /// Turn 1 did not produce a valid box: the query fails, nothing moves.
+    #[error("box decode failed: {0}")]
+    BoxDecode(String),
     /// The model ran but its output cannot be a grasp: the query fails, nothing moves.
     #[error("bad model output: {0}")]
     BadOutput(String),
