@@ -1,0 +1,342 @@
+#!/usr/bin/env python3
+"""Write a random-weight VCoT-Grasp checkpoint folder in the released checkpoint's layout.
+
+The released weights (zhanghr2001/VCoT-Grasp, 3B) cannot be downloaded here, so tests and benchmarks
+run on random checkpoints of the same architecture. Everything downstream (reference.py, export.py,
+the Rust runtime) must not be able to tell them apart from the real thing by layout:
+
+* config.json: VCoT-style (model_type paligemma, text_config, vision_config, image_token_index,
+  dummy_action_token_index, bos/eos/pad ids, projection_dim, arch_config.action_head).
+* model.safetensors with the real key names (spec §6.1): `image_encoder.vision_model.*`,
+  `image_projector.linear.*`, `language_model.model.*`, `language_model.lm_head.weight`,
+  `action_head.model.{layer_norm1,fc1,mlp_resnet_blocks.0.ffn.0 (LayerNorm),
+  mlp_resnet_blocks.0.ffn.1 (Linear),layer_norm2,fc2}.*` (MLP head only).
+* tokenizer.json (built with `tokenizers`) with PaliGemma's special-token layout.
+
+Differences from the real checkpoint, on purpose:
+* The LM head is UNTIED (`language_model.lm_head.weight` is written). With random tied embeddings
+  greedy decoding just repeats the last input token (libtorch.md pitfall). The real checkpoint is
+  tied; the loader ties when the key is absent.
+* "Demo-friendly" weights (on by default): the `<loc>` rows of the LM head are scaled up so `<loc>`
+  tokens tend to win greedy decoding, and the action head's fc2 is set so its outputs sit near
+  0.25 +- 0.08 (x, y, w, h land in ~40-170 px of 416). The head applies ONE set of weights to all
+  22 positions, so per-index ranges (x, y vs w, h) cannot be set honestly; all 22 share the range.
+  These are properties of random weights, not of VCoT: a random checkpoint's boxes mean nothing.
+* `--require-valid IMAGE OBJECT` tries seeds from --seed upwards until the reference pipeline
+  decodes a valid box and an in-image grasp on that image, and prints the seed it used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import save_file
+from tokenizers import AddedToken, Tokenizer, decoders, models, normalizers, pre_tokenizers, trainers
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from vcot_common import LOC_COUNT, WORKING_SIZE, ActionHead, log  # noqa: E402
+
+# Words the prompts and the synthetic scenes use, so they tokenize into few pieces.
+OBJECT_NAMES = [
+    "apple", "banana", "orange", "lemon", "carrot", "cup", "mug", "bottle", "bowl", "plate", "knife",
+    "fork", "spoon", "scissors", "phone", "remote", "book", "toy", "ball", "box", "can", "jar", "pen",
+    "pencil", "marker", "glasses", "watch", "wallet", "key", "brush", "toothbrush", "hammer",
+    "screwdriver", "wrench", "pliers", "cutting board", "teddy bear", "sponge", "towel", "hat", "shoe",
+    "bag", "laptop", "mouse", "keyboard", "camera", "cube", "cylinder", "block", "red cup", "blue box",
+    "green ball", "yellow banana", "tape", "stapler", "tray", "vase", "candle", "clock", "lamp",
+]
+CORPUS_WORDS = (
+    "detect grasp the a an of on in and with to is it this that table object left right top bottom "
+    "red green blue yellow black white small large round square wooden metal plastic glass picture "
+    "there are some near next beside front behind robot gripper hand pick up put place scene image "
+    "photo kitchen desk floor shelf"
+)
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Sizes of one checkpoint preset. Only the geometry that must match PaliGemma is fixed."""
+
+    base_vocab: int  # ids [0, base_vocab) are the "Gemma" text vocabulary; <loc0000> = base_vocab
+    newline_id: int | None  # where "\n" goes (None: right after the specials)
+    vision_hidden: int
+    vision_inter: int
+    vision_layers: int
+    vision_heads: int
+    text_hidden: int
+    text_inter: int
+    text_layers: int
+    text_heads: int
+    text_kv_heads: int
+    head_dim: int
+    vocab_pad_multiple: int
+    head_hidden: int = 256  # action head width (spec §4.2: 256, as in the real head)
+
+
+PRESETS = {
+    # A few MB. "\n" deliberately NOT at 108, so a runtime that hard-codes Gemma ids fails its tests.
+    "tiny": Preset(base_vocab=1024, newline_id=None, vision_hidden=32, vision_inter=64, vision_layers=2,
+                   vision_heads=2, text_hidden=64, text_inter=128, text_layers=2, text_heads=4,
+                   text_kv_heads=2, head_dim=16, vocab_pad_multiple=64, head_hidden=64),
+    # Real token ids and vocabulary size (257216 rows), tens of millions of parameters (mostly the
+    # 257216 x 128 embedding and the untied LM head): for benchmarks of the real I/O sizes.
+    "small": Preset(base_vocab=256000, newline_id=108, vision_hidden=192, vision_inter=768, vision_layers=4,
+                    vision_heads=3, text_hidden=128, text_inter=512, text_layers=4, text_heads=4,
+                    text_kv_heads=2, head_dim=32, vocab_pad_multiple=64),
+}
+
+
+def _train_pieces(vocab_size: int) -> tuple[list[str], list[tuple[str, str]]]:
+    """Learn a small BPE over prompt-like text; returns (pieces in id order, merges).
+
+    Metaspace splitting with prepend_scheme "never" makes every piece either start with "▁" or sit
+    at the very start of the string, the way Gemma's SentencePiece (no dummy prefix) behaves.
+    """
+    lines = []
+    for name in OBJECT_NAMES:
+        lines += [f"detect {name}", f"grasp the {name}", f"a {name} on the table"]
+    lines.append(CORPUS_WORDS)
+    tok = Tokenizer(models.BPE(unk_token="<unk>"))
+    tok.normalizer = normalizers.Replace(" ", "▁")
+    tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="never", split=True)
+    alphabet = [chr(c) for c in range(32, 127) if chr(c) != " "] + ["▁"]
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, initial_alphabet=alphabet, special_tokens=[],
+                                  show_progress=False, min_frequency=1)
+    tok.train_from_iterator(lines * 3, trainer=trainer)
+    model = json.loads(tok.to_str())["model"]
+    pieces = sorted(model["vocab"], key=model["vocab"].get)
+    merges = [tuple(m) if isinstance(m, list) else tuple(m.split(" ")) for m in model["merges"]]
+    return pieces, merges
+
+
+def build_tokenizer(p: Preset) -> Tokenizer:
+    """A Gemma/PaliGemma-shaped tokenizer.json.
+
+    Layout: <pad> 0, <eos> 1, <bos> 2, <unk> 3, "\\n", byte-fallback pieces <0x00>..<0xFF>, learned
+    pieces, `<unusedN>` filler up to base_vocab, then <loc0000>..<loc1023>, <seg000>..<seg127>,
+    <image>, <action> (spec §6.5). Normaliser replaces " " by "▁", no pre-tokenizer, BPE with byte
+    fallback: the structure of GemmaTokenizerFast's tokenizer.json.
+    """
+    vocab: dict[str, int] = {}
+    slots: list[str | None] = [None] * p.base_vocab
+    for i, s in enumerate(["<pad>", "<eos>", "<bos>", "<unk>"]):
+        slots[i] = s
+    nl = p.newline_id if p.newline_id is not None else 4
+    slots[nl] = "\n"
+    nxt = 4
+
+    def put(piece: str) -> None:
+        nonlocal nxt
+        while slots[nxt] is not None:
+            nxt += 1
+        slots[nxt] = piece
+
+    if p.newline_id is not None:  # real layout: <unusedN> fill the gap before "\n" (Gemma has 4..107 reserved)
+        for j in range(4, p.newline_id):
+            slots[j] = f"<unused{j - 4}>"
+    for b in range(256):
+        put(f"<0x{b:02X}>")
+    room = p.base_vocab - sum(s is not None for s in slots)
+    pieces, merges = _train_pieces(min(700, room))
+    for piece in pieces:
+        if piece not in ("\n",):
+            put(piece)
+    filler = 0
+    for j in range(p.base_vocab):
+        if slots[j] is None:
+            slots[j] = f"<unused_fill{filler}>"
+            filler += 1
+    for j, s in enumerate(slots):
+        vocab[s] = j
+    extra = [f"<loc{i:04d}>" for i in range(LOC_COUNT)] + [f"<seg{i:03d}>" for i in range(128)]
+    extra += ["<image>", "<action>"]
+    for s in extra:
+        vocab[s] = len(vocab)
+    tok = Tokenizer(models.BPE(vocab=vocab, merges=merges, unk_token="<unk>", byte_fallback=True, fuse_unk=True))
+    tok.normalizer = normalizers.Replace(" ", "▁")
+    tok.pre_tokenizer = None
+    tok.decoder = decoders.Sequence([decoders.Replace("▁", " "), decoders.ByteFallback(), decoders.Fuse()])
+    special = ["<pad>", "<eos>", "<bos>", "<unk>", "<image>", "<action>"]
+    tok.add_special_tokens([AddedToken(s, special=True, normalized=False) for s in special])
+    tok.add_tokens([AddedToken(s, special=False, normalized=False) for s in extra[:-2]])
+    return tok
+
+
+def make_config(p: Preset, head: str, tok: Tokenizer, seed: int, demo: bool, preset_name: str) -> dict:
+    tid = tok.token_to_id
+    n_tok = tok.get_vocab_size()
+    vocab_rows = -(-n_tok // p.vocab_pad_multiple) * p.vocab_pad_multiple
+    return {
+        "model_type": "paligemma",
+        "architectures": ["GraspLlmForConditionalGeneration"],
+        "_vocab_size": n_tok,
+        "bos_token_id": tid("<bos>"), "eos_token_id": tid("<eos>"), "pad_token_id": tid("<pad>"),
+        "image_token_index": tid("<image>"),
+        "dummy_action_token_index": tid("<action>"),
+        "projection_dim": p.text_hidden,
+        "hidden_size": p.text_hidden,
+        "torch_dtype": "float32",
+        "arch_config": {"use_bbox": True, "action_head": "MLP" if head == "mlp" else "LM_pretrained"},
+        "text_config": {
+            "model_type": "gemma2", "hidden_size": p.text_hidden, "intermediate_size": p.text_inter,
+            "num_hidden_layers": p.text_layers, "num_attention_heads": p.text_heads,
+            "num_key_value_heads": p.text_kv_heads, "head_dim": p.head_dim,
+            "query_pre_attn_scalar": p.head_dim, "attn_logit_softcapping": 50.0,
+            "final_logit_softcapping": 30.0, "hidden_activation": "gelu_pytorch_tanh",
+            "sliding_window": 4096, "cache_implementation": "hybrid", "eos_token_id": [tid("<eos>")],
+            "bos_token_id": tid("<bos>"), "pad_token_id": tid("<pad>"),
+            "vocab_size": vocab_rows, "num_image_tokens": 256, "rms_norm_eps": 1e-6,
+            "rope_theta": 10000.0, "max_position_embeddings": 8192,
+            "tie_word_embeddings": False,
+        },
+        "vision_config": {
+            "model_type": "siglip_vision_model", "hidden_size": p.vision_hidden,
+            "intermediate_size": p.vision_inter, "num_hidden_layers": p.vision_layers,
+            "num_attention_heads": p.vision_heads, "patch_size": 14, "image_size": 224,
+            "num_positions": 256, "num_image_tokens": 256, "projection_dim": p.text_hidden,
+            "vision_use_head": False, "layer_norm_eps": 1e-6, "hidden_act": "gelu_pytorch_tanh",
+        },
+        "graspd_random_checkpoint": {
+            "preset": preset_name, "seed": seed, "demo_friendly": demo,
+            "note": "RANDOM WEIGHTS for tests/benchmarks. Boxes and grasps are meaningless; demo_friendly "
+                    "only biases <loc> logits and the action-head output range.",
+        },
+    }
+
+
+def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool) -> dict[str, torch.Tensor]:
+    """Unit-variance-preserving random weights under the released key names.
+
+    Norm weights get small random offsets (not zeros/ones) so a runtime that skipped or misread a
+    norm would fail parity instead of passing by accident.
+    """
+    g = torch.Generator().manual_seed(seed)
+
+    def normal(*shape: int, std: float) -> torch.Tensor:
+        return torch.randn(*shape, generator=g) * std
+
+    tc, vc = config["text_config"], config["vision_config"]
+    D, Dv, V = tc["hidden_size"], vc["hidden_size"], tc["vocab_size"]
+    hd, H, Hkv, F = tc["head_dim"], tc["num_attention_heads"], tc["num_key_value_heads"], tc["intermediate_size"]
+    w: dict[str, torch.Tensor] = {}
+    pv = "image_encoder.vision_model."
+    w[pv + "embeddings.patch_embedding.weight"] = normal(Dv, 3, 14, 14, std=(3 * 14 * 14) ** -0.5)
+    w[pv + "embeddings.patch_embedding.bias"] = normal(Dv, std=0.02)
+    w[pv + "embeddings.position_embedding.weight"] = normal(256, Dv, std=0.5)
+    for i in range(vc["num_hidden_layers"]):
+        pre = f"{pv}encoder.layers.{i}."
+        for ln in ("layer_norm1", "layer_norm2"):
+            w[pre + ln + ".weight"] = 1 + normal(Dv, std=0.1)
+            w[pre + ln + ".bias"] = normal(Dv, std=0.1)
+        for proj in ("q_proj", "k_proj", "v_proj", "out_proj"):
+            w[f"{pre}self_attn.{proj}.weight"] = normal(Dv, Dv, std=Dv ** -0.5)
+            w[f"{pre}self_attn.{proj}.bias"] = normal(Dv, std=0.02)
+        w[pre + "mlp.fc1.weight"] = normal(vc["intermediate_size"], Dv, std=Dv ** -0.5)
+        w[pre + "mlp.fc1.bias"] = normal(vc["intermediate_size"], std=0.02)
+        w[pre + "mlp.fc2.weight"] = normal(Dv, vc["intermediate_size"], std=vc["intermediate_size"] ** -0.5)
+        w[pre + "mlp.fc2.bias"] = normal(Dv, std=0.02)
+    w[pv + "post_layernorm.weight"] = 1 + normal(Dv, std=0.1)
+    w[pv + "post_layernorm.bias"] = normal(Dv, std=0.1)
+    w["image_projector.linear.weight"] = normal(D, Dv, std=Dv ** -0.5)
+    w["image_projector.linear.bias"] = normal(D, std=0.02)
+
+    pl = "language_model.model."
+    w[pl + "embed_tokens.weight"] = normal(V, D, std=D ** -0.5)  # x sqrt(D) in the model -> unit scale
+    for i in range(tc["num_hidden_layers"]):
+        pre = f"{pl}layers.{i}."
+        w[pre + "self_attn.q_proj.weight"] = normal(H * hd, D, std=D ** -0.5)
+        w[pre + "self_attn.k_proj.weight"] = normal(Hkv * hd, D, std=D ** -0.5)
+        w[pre + "self_attn.v_proj.weight"] = normal(Hkv * hd, D, std=D ** -0.5)
+        w[pre + "self_attn.o_proj.weight"] = normal(D, H * hd, std=(H * hd) ** -0.5)
+        w[pre + "mlp.gate_proj.weight"] = normal(F, D, std=D ** -0.5)
+        w[pre + "mlp.up_proj.weight"] = normal(F, D, std=D ** -0.5)
+        w[pre + "mlp.down_proj.weight"] = normal(D, F, std=F ** -0.5)
+        for ln in ("input_layernorm", "post_attention_layernorm", "pre_feedforward_layernorm",
+                   "post_feedforward_layernorm"):
+            w[pre + ln + ".weight"] = normal(D, std=0.1)  # Gemma RMSNorm scales by (1 + w)
+    w[pl + "norm.weight"] = normal(D, std=0.1)
+    lm_head = normal(V, D, std=D ** -0.5)
+    if demo:
+        # <loc> rows x4: their logits' spread grows 4x, so the best <loc> beats every other token.
+        lm_head[p.base_vocab:p.base_vocab + LOC_COUNT] *= 4.0
+    w["language_model.lm_head.weight"] = lm_head
+
+    if head == "mlp":
+        ah = ActionHead(D, hidden_dim=p.head_hidden)
+        for name, t in ah.state_dict().items():
+            shape = tuple(t.shape)
+            if "layer_norm" in name or name.startswith("model.mlp_resnet_blocks.0.ffn.0"):
+                val = (1 + normal(*shape, std=0.1)) if name.endswith("weight") else normal(*shape, std=0.1)
+            elif name.endswith("weight"):
+                val = normal(*shape, std=shape[1] ** -0.5)
+            else:
+                val = normal(*shape, std=0.02)
+            w["action_head." + name] = val
+        if demo:
+            # One scalar head for all 22 positions: outputs ~0.25 +- 0.08 (see module docstring).
+            w["action_head.model.fc2.weight"] = normal(1, p.head_hidden, std=0.08 * p.head_hidden ** -0.5)
+            w["action_head.model.fc2.bias"] = torch.tensor([0.25])
+    return {k: v.contiguous() for k, v in w.items()}
+
+
+def write_checkpoint(out: Path, preset_name: str, head: str, seed: int, demo: bool) -> None:
+    p = PRESETS[preset_name]
+    out.mkdir(parents=True, exist_ok=True)
+    tok = build_tokenizer(p)
+    config = make_config(p, head, tok, seed, demo, preset_name)
+    weights = random_weights(p, config, head, seed, demo)
+    (out / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    tok.save(str(out / "tokenizer.json"))
+    save_file(weights, str(out / "model.safetensors"), metadata={"format": "pt"})
+    n = sum(t.numel() for t in weights.values())
+    log(f"wrote {out} ({preset_name}, head={head}, seed={seed}, demo_friendly={demo}): {n:,} parameters")
+
+
+def _query_is_valid(ckpt: Path, image: Path, obj: str) -> tuple[bool, str]:
+    from reference import ReferenceOptions, load_reference, run_query  # local import: heavy
+
+    ref = load_reference(ckpt, ReferenceOptions())
+    res = run_query(ref, image, obj)
+    if not res.ok:
+        return False, res.error or "failed"
+    g = res.grasp
+    inside = 0 <= g["x"] < WORKING_SIZE and 0 <= g["y"] < WORKING_SIZE and g["w"] > 0 and g["h"] > 0
+    return inside, f"box {res.bbox_px} grasp {g}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="tiny")
+    ap.add_argument("--head", choices=["mlp", "lm"], default="mlp")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--no-demo-friendly", action="store_true",
+                    help="plain random weights (no <loc> bias in the LM head, default action-head range)")
+    ap.add_argument("--require-valid", nargs=2, metavar=("IMAGE", "OBJECT"),
+                    help="try seeds from --seed up until the reference decodes a valid box and an "
+                         "in-image grasp on IMAGE for OBJECT")
+    ap.add_argument("--max-tries", type=int, default=200)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    demo = not args.no_demo_friendly
+    if not args.require_valid:
+        write_checkpoint(args.out, args.preset, args.head, args.seed, demo)
+        return
+    image, obj = Path(args.require_valid[0]), args.require_valid[1]
+    for seed in range(args.seed, args.seed + args.max_tries):
+        write_checkpoint(args.out, args.preset, args.head, seed, demo)
+        ok, why = _query_is_valid(args.out, image, obj)
+        log(f"seed {seed}: {'valid' if ok else 'invalid'} ({why})")
+        if ok:
+            print(f"seed {seed}")
+            return
+    sys.exit(f"no seed in [{args.seed}, {args.seed + args.max_tries}) gives a valid query on {image}")
+
+
+if __name__ == "__main__":
+    main()

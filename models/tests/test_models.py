@@ -1,0 +1,288 @@
+"""Tests of the Python side: spec rules, tokenizer layout, checkpoint loading paths, export parity.
+
+Run: .venv/bin/python -m pytest models/tests -q   (~1 min on 2 cores; tiny models only)
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from safetensors.torch import load_file, save_file
+
+HERE = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(HERE))
+torch.set_num_threads(1)
+
+from convert_dataset import convert  # noqa: E402
+from export import TorchScriptRunner, compare, export, prepare_model  # noqa: E402
+from make_checkpoint import PRESETS, build_tokenizer, write_checkpoint  # noqa: E402
+from make_dataset import generate  # noqa: E402
+from make_scene import tabletop_scene  # noqa: E402
+from reference import (  # noqa: E402
+    HFRunner, attn_bias, box_from_locs, crop_region, decode_grasp_mlp, decode_locs, run_query, siglip_pixels,
+    working_image,
+)
+from vcot_common import load_checkpoint  # noqa: E402
+
+
+# --- spec rules ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("box,region", [
+    ((100, 120, 180, 200), (85, 105, 195, 215)),
+    ((5, 400, 25, 414), (0, 316, 100, 416)),
+    ((200, 10, 390, 60), (185, 0, 405, 220)),
+    ((0, 0, 416, 416), (0, 0, 416, 416)),
+    ((0, 0, 1, 1), (0, 0, 416, 416)),
+])
+def test_crop_rule_matches_spec_table(box, region):
+    assert crop_region(box) == region
+
+
+def test_box_decode_worked_example():
+    locs = decode_locs("<loc0300><loc0200><loc0700><loc0650>", 4)
+    assert locs == [300, 200, 700, 650]
+    assert box_from_locs(locs) == ((81, 121, 264, 284), None)
+
+
+@pytest.mark.parametrize("text,locs", [("<loc0300><loc0200><loc0700>", None), ("<loc0300><loc0200>a1<loc0700><loc0650>", None)])
+def test_box_decode_needs_exactly_four_numbers(text, locs):
+    assert decode_locs(text, 4) is locs
+
+
+def test_degenerate_box_is_an_error():
+    box, err = box_from_locs([300, 200, 300, 650])
+    assert box is None and "y2>y1" in err
+
+
+def test_mlp_grasp_decode_truncates_and_bins():
+    a = torch.zeros(22)
+    a[:4] = torch.tensor([0.5, 0.25, 0.1, 0.9999])
+    a[4 + 7] = 3.0
+    assert decode_grasp_mlp(a) == {"x": 208, "y": 104, "w": 41, "h": 415, "theta_deg": 70.0}
+
+
+def test_attn_bias_modes():
+    pb = attn_bias(3, 0, 3, "prefix_bidirectional", torch.float32)
+    assert (pb == 0).all()
+    c = attn_bias(3, 0, 3, "causal", torch.float32)
+    assert c[0, 0, 0, 1] < -1e30 and c[0, 0, 2, 0] == 0
+    step = attn_bias(1, 5, 3, "causal", torch.float32)
+    assert step.shape == (1, 1, 1, 6) and (step == 0).all()
+
+
+def test_pixels_match_transformers_siglip_processor():
+    from transformers.models.siglip.image_processing_pil_siglip import SiglipImageProcessorPil
+
+    proc = SiglipImageProcessorPil(do_resize=True, size={"height": 224, "width": 224}, resample=3, do_rescale=True,
+                                   rescale_factor=1 / 255, do_normalize=True, image_mean=[0.5] * 3, image_std=[0.5] * 3)
+    W = working_image(tabletop_scene(seed=3))
+    crop = W.crop(crop_region((100, 120, 180, 200)))
+    for img in (W, crop):
+        ref = proc(images=img, return_tensors="pt")["pixel_values"][0]
+        assert torch.equal(ref, siglip_pixels(img))
+
+
+def test_working_image_is_top_left_square():
+    img = Image.new("RGB", (640, 480), (0, 0, 0))
+    img.paste((255, 0, 0), (480, 0, 640, 480))  # right strip outside the top-left square
+    W = working_image(img)
+    assert W.size == (416, 416) and max(np.asarray(W)[..., 0].ravel()) == 0
+
+
+# --- tokenizer ----------------------------------------------------------------------------------
+def test_small_tokenizer_has_real_paligemma_ids():
+    tok = build_tokenizer(PRESETS["small"])
+    ids = {s: tok.token_to_id(s) for s in ("<pad>", "<eos>", "<bos>", "<unk>", "\n", "<loc0000>", "<loc1023>",
+                                            "<seg000>", "<seg127>", "<image>", "<action>")}
+    assert ids == {"<pad>": 0, "<eos>": 1, "<bos>": 2, "<unk>": 3, "\n": 108, "<loc0000>": 256000,
+                   "<loc1023>": 257023, "<seg000>": 257024, "<seg127>": 257151, "<image>": 257152, "<action>": 257153}
+    enc = tok.encode("detect apple", add_special_tokens=False)
+    assert enc.tokens == ["detect", "▁apple"]  # no dummy prefix, Gemma-style "▁"
+
+
+def test_tiny_tokenizer_byte_fallback_roundtrip():
+    tok = build_tokenizer(PRESETS["tiny"])
+    text = "grasp the zébra mug\n"
+    assert tok.decode(tok.encode(text, add_special_tokens=False).ids, skip_special_tokens=False) == text
+
+
+# --- checkpoints and export ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    d = tmp_path_factory.mktemp("models")
+    scene = d / "scene.png"
+    tabletop_scene(seed=0).save(scene)
+    return d, scene
+
+
+def _ckpt(work, head, seed):
+    d, _ = work
+    out = d / f"ck-{head}-{seed}"
+    if not out.exists():
+        write_checkpoint(out, "tiny", head, seed, demo=True)
+    return out
+
+
+def _objects():
+    return ["cup", "blue box", "cutting board"]
+
+
+@pytest.mark.parametrize("head,seed", [("mlp", 0), ("lm", 102), ("mlp", 7)])
+def test_export_parity_token_for_token(work, head, seed):
+    d, scene = work
+    ck = _ckpt(work, head, seed)
+    pkg = d / f"pkg-{head}-{seed}"
+    manifest = export(ck, pkg, head=head)
+    assert manifest["head"] == head and ("grasp" in manifest["files"]) == (head == "mlp")
+    ref = HFRunner(load_checkpoint(ck), "prefix_bidirectional")
+    ts = TorchScriptRunner(pkg)
+    for obj in _objects():
+        rep = compare(run_query(ref, scene, obj), run_query(ts, scene, obj))
+        assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
+        assert all(v < 1e-5 for k, v in rep.items() if k.startswith("max_abs_diff")), rep
+
+
+def test_comparison_is_not_vacuous(work):
+    """A package with the attention soft-cap baked in must differ from the no-soft-cap reference,
+    and the causal mask must change the logits: the parity check can fail."""
+    d, scene = work
+    ck = _ckpt(work, "mlp", 0)
+    pkg = d / "pkg-softcap"
+    export(ck, pkg, attn_softcap=5.0)
+    ref = run_query(HFRunner(load_checkpoint(ck), "prefix_bidirectional"), scene, "cup")
+    got = run_query(TorchScriptRunner(pkg), scene, "cup")
+    assert compare(ref, got)["max_abs_diff_turn1_step_logits"] > 1e-4
+    causal = run_query(HFRunner(load_checkpoint(ck), "causal"), scene, "cup")
+    assert (causal.tensors["turn1_step_logits"][0] - ref.tensors["turn1_step_logits"][0]).abs().max() > 1e-4
+
+
+def test_image_changes_the_output(work):
+    _, scene = work
+    ref = HFRunner(load_checkpoint(_ckpt(work, "mlp", 0)), "prefix_bidirectional")
+    a = run_query(ref, scene, "cup").tensors["turn1_step_logits"][0]
+    b = run_query(ref, tabletop_scene(seed=5, cup_at=(0.7, 0.3)), "cup").tensors["turn1_step_logits"][0]
+    assert (a - b).abs().max() > 1e-3
+
+
+def test_tied_and_sharded_checkpoint_like_the_release(work):
+    """The released checkpoint has no lm_head.weight (tied) and may be sharded: both must load."""
+    d, scene = work
+    src = _ckpt(work, "lm", 102)
+    ck = d / "ck-tied-sharded"
+    ck.mkdir(exist_ok=True)
+    for f in ("config.json", "tokenizer.json"):
+        shutil.copyfile(src / f, ck / f)
+    w = load_file(str(src / "model.safetensors"))
+    del w["language_model.lm_head.weight"]
+    keys = sorted(w)
+    shards = {"model-00001-of-00002.safetensors": keys[: len(keys) // 2],
+              "model-00002-of-00002.safetensors": keys[len(keys) // 2:]}
+    weight_map = {}
+    for name, ks in shards.items():
+        save_file({k: w[k] for k in ks}, str(ck / name))
+        weight_map.update({k: name for k in ks})
+    (ck / "model.safetensors.index.json").write_text(json.dumps({"metadata": {}, "weight_map": weight_map}))
+    m = load_checkpoint(ck)
+    assert m.tied_head and m.lm.lm_head.weight.data_ptr() == m.lm.model.embed_tokens.weight.data_ptr()
+    pkg = d / "pkg-tied"
+    export(ck, pkg)
+    rep = compare(run_query(HFRunner(m, "prefix_bidirectional"), scene, "cup"),
+                  run_query(TorchScriptRunner(pkg), scene, "cup"))
+    assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
+
+
+def test_int8_package_matches_quantized_reference(work):
+    d, scene = work
+    ck = _ckpt(work, "mlp", 0)
+    pkg = d / "pkg-int8"
+    manifest = export(ck, pkg, quantize="int8")
+    assert manifest["quantization"] == "dynamic_int8"
+    ref = HFRunner(prepare_model(ck, "fp32", None, None, "int8"), "prefix_bidirectional")
+    rep = compare(run_query(ref, scene, "cup"), run_query(TorchScriptRunner(pkg), scene, "cup"))
+    assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
+
+
+def test_bf16_package_matches_bf16_reference(work):
+    d, scene = work
+    ck = _ckpt(work, "mlp", 0)
+    pkg = d / "pkg-bf16"
+    export(ck, pkg, dtype_name="bf16")
+    ref = HFRunner(load_checkpoint(ck, torch.bfloat16), "prefix_bidirectional")
+    rep = compare(run_query(ref, scene, "cup"), run_query(TorchScriptRunner(pkg), scene, "cup"))
+    assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
+
+
+def test_head_override_and_missing_head_weights(work):
+    d, _ = work
+    ck = _ckpt(work, "lm", 102)
+    with pytest.raises(ValueError, match="no action_head"):
+        load_checkpoint(ck, head_override="mlp")
+    assert load_checkpoint(_ckpt(work, "mlp", 0), head_override="lm").head == "lm"
+
+
+# --- dataset ------------------------------------------------------------------------------------
+def test_dataset_roundtrip(tmp_path):
+    n = generate(tmp_path, scenes=3, seed=1)
+    rows = [l.split(",") for l in (tmp_path / "split" / "test.csv").read_text().splitlines()]
+    assert len(rows) == n and all(len(r) == 3 for r in rows)
+    convert(tmp_path, tmp_path / "labels.jsonl", None)
+    first = (tmp_path / "labels.jsonl").read_bytes()
+    convert(tmp_path, tmp_path / "labels.jsonl", None)
+    assert (tmp_path / "labels.jsonl").read_bytes() == first  # idempotent
+    recs = [json.loads(l) for l in first.decode().splitlines()]
+    assert len(recs) == n
+    for r in recs:
+        m = np.load(tmp_path / "mask" / f"{r['id']}.npy")
+        ys, xs = np.nonzero(m)
+        assert r["bbox"] == [xs.min(), ys.min(), xs.max(), ys.max()] and r["mask_pixels"] >= 400
+        g = torch.load(tmp_path / "grasp_label_positive" / f"{r['id']}.pt")
+        assert np.allclose(np.asarray(r["grasps"]), g.numpy(), atol=1e-5)
+        assert (tmp_path / r["image"]).exists()
+
+
+# --- the released checkpoint's config (spec §11), without its 6 GB of weights ---------------------
+REAL_CONFIG = {
+    "model_type": "paligemma", "architectures": ["GraspLlmForConditionalGeneration"], "_vocab_size": 257154,
+    "_attn_implementation": "flash_attention_2", "bos_token_id": 2, "eos_token_id": 1, "pad_token_id": 0,
+    "image_token_index": 257152, "dummy_action_token_index": 257153, "projection_dim": 2304,
+    "torch_dtype": "bfloat16",
+    "text_config": {"model_type": "gemma2", "hidden_size": 2304, "intermediate_size": 9216, "num_hidden_layers": 26,
+                    "num_attention_heads": 8, "num_key_value_heads": 4, "query_pre_attn_scalar": 256,
+                    "attn_logit_softcapping": 50.0, "final_logit_softcapping": 30.0,
+                    "hidden_activation": "gelu_pytorch_tanh", "sliding_window": 4096,
+                    "cache_implementation": "hybrid", "eos_token_id": [1, 107], "vocab_size": 257216,
+                    "num_image_tokens": 256, "_attn_implementation": "flash_attention_2"},
+    "vision_config": {"model_type": "siglip_vision_model", "hidden_size": 1152, "intermediate_size": 4304,
+                      "num_hidden_layers": 27, "num_attention_heads": 16, "patch_size": 14, "num_positions": 256,
+                      "num_image_tokens": 256, "projection_dim": 2304, "vision_use_head": False},
+}
+
+
+def test_real_config_builds_the_3b_shapes_and_key_names(work):
+    """Meta-device build from the released config: dims per spec §6.1 and the same key names as
+    our generated checkpoints (so a real model.safetensors maps onto the modules)."""
+    import torch.nn as nn
+    from transformers import Gemma2ForCausalLM, SiglipVisionModel
+
+    from vcot_common import ActionHead, text_config_from, vision_config_from
+
+    tc, vc = text_config_from(REAL_CONFIG, None), vision_config_from(REAL_CONFIG)
+    assert (tc.head_dim, tc.rms_norm_eps, tc.attn_logit_softcapping, vc.image_size) == (256, 1e-6, None, 224)
+    with torch.device("meta"):
+        parts = {"image_encoder.vision_model.": SiglipVisionModel(vc),
+                 "image_projector.linear.": nn.Linear(1152, 2304),
+                 "language_model.": Gemma2ForCausalLM(tc), "action_head.": ActionHead(2304)}
+    shapes = {p + k: tuple(v.shape) for p, m in parts.items() for k, v in m.state_dict().items()}
+    n = sum(int(np.prod(s)) for k, s in shapes.items() if k != "language_model.lm_head.weight")  # tied
+    assert 3.02e9 < n < 3.05e9, n  # spec §6.1: ~3.033 B
+    assert shapes["language_model.model.layers.25.self_attn.k_proj.weight"] == (1024, 2304)
+    assert shapes["action_head.model.mlp_resnet_blocks.0.ffn.1.weight"] == (256, 256)
+    generated = set(load_file(str(_ckpt(work, "mlp", 0) / "model.safetensors")))
+    strip = lambda k: ".".join(p for p in k.split(".") if not p.isdigit())  # noqa: E731 - layer indices differ
+    assert {strip(k) for k in generated} == {strip(k) for k in shapes}
