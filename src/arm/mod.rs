@@ -1,2 +1,362 @@
 //! Stage 4: the arm and gripper over Kinova's Kortex protocol, behind a safety envelope.
+//!
+//! Layers, bottom up:
+//! - [`kortex`]: the wire protocol (codec, client, fake arm server);
+//! - [`Arm`]: the hardware boundary trait, implemented by [`kortex::KortexClient`]
+//!   and by [`DryRunArm`] (records the plan, sends no motion);
+//! - [`safety`]: the envelope every target is checked against before it is sent;
+//! - [`motion`]: the grasp sequence built on `Arm`;
+//! - [`cli`]: what `graspd arm …` and `graspd fake-arm` call.
+//!
+//! Units inside graspd: metres and radians. Degrees only appear in Kortex
+//! messages, converted in [`ArmPose::to_kortex`] / [`ArmPose::from_kortex`].
+
+pub mod cli;
 pub mod kortex;
+pub mod motion;
+pub mod safety;
+pub mod settings;
+
+use std::time::Duration;
+
+use thiserror::Error;
+
+pub use kortex::client::{KortexClient, KortexConfig, KortexError};
+pub use safety::{SafetyEnvelope, SafetyViolation};
+pub use settings::{ArmCredentials, ArmSettings, PlacePose, WorkspaceBox};
+
+/// A tool pose in the arm's base frame: position in metres, orientation as
+/// extrinsic X-Y-Z Euler angles in radians (R = Rz(θz)·Ry(θy)·Rx(θx), the
+/// Kortex convention, see shared/docs/handeye.md A5).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArmPose {
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub theta_x: f64,
+    pub theta_y: f64,
+    pub theta_z: f64,
+}
+
+impl ArmPose {
+    /// Tool z pointing straight down (−z_base), rotated `yaw` about base z:
+    /// R = Rz(yaw)·Rx(180°), i.e. Kortex (180°, 0, yaw).
+    pub fn top_down(x: f64, y: f64, z: f64, yaw: f64) -> Self {
+        Self { x, y, z, theta_x: std::f64::consts::PI, theta_y: 0.0, theta_z: yaw }
+    }
+
+    /// Same orientation, different position.
+    pub fn with_position(self, x: f64, y: f64, z: f64) -> Self {
+        Self { x, y, z, ..self }
+    }
+
+    pub fn position(&self) -> [f64; 3] {
+        [self.x, self.y, self.z]
+    }
+
+    /// Kortex `Pose`: metres and degrees, as f32.
+    pub fn to_kortex(&self) -> kortex::proto::base::Pose {
+        kortex::proto::base::Pose {
+            x: self.x as f32,
+            y: self.y as f32,
+            z: self.z as f32,
+            theta_x: self.theta_x.to_degrees() as f32,
+            theta_y: self.theta_y.to_degrees() as f32,
+            theta_z: self.theta_z.to_degrees() as f32,
+        }
+    }
+
+    pub fn from_kortex(p: &kortex::proto::base::Pose) -> Self {
+        Self {
+            x: f64::from(p.x),
+            y: f64::from(p.y),
+            z: f64::from(p.z),
+            theta_x: f64::from(p.theta_x).to_radians(),
+            theta_y: f64::from(p.theta_y).to_radians(),
+            theta_z: f64::from(p.theta_z).to_radians(),
+        }
+    }
+
+    pub fn is_finite(&self) -> bool {
+        [self.x, self.y, self.z, self.theta_x, self.theta_y, self.theta_z].iter().all(|v| v.is_finite())
+    }
+}
+
+impl std::fmt::Display for ArmPose {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "({:.4}, {:.4}, {:.4}) m, ({:.2}, {:.2}, {:.2})°",
+            self.x,
+            self.y,
+            self.z,
+            self.theta_x.to_degrees(),
+            self.theta_y.to_degrees(),
+            self.theta_z.to_degrees()
+        )
+    }
+}
+
+/// Cartesian speed limits for one move.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CartesianSpeed {
+    /// Translation speed, m/s.
+    pub linear_mps: f64,
+    /// Orientation speed, rad/s (sent to Kortex in deg/s).
+    pub angular_radps: f64,
+}
+
+/// `Common.ArmState` as a Rust enum; unknown values are kept.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ArmState {
+    BaseInitialization,
+    Idle,
+    Initialization,
+    InFault,
+    Maintenance,
+    ServoingLowLevel,
+    ServoingReady,
+    ServoingPlayingSequence,
+    ServoingManuallyControlled,
+    BrakeReleasing,
+    Other(i32),
+}
+
+impl ArmState {
+    pub fn from_kortex(v: i32) -> Self {
+        match v {
+            1 => Self::BaseInitialization,
+            2 => Self::Idle,
+            3 => Self::Initialization,
+            4 => Self::InFault,
+            5 => Self::Maintenance,
+            6 => Self::ServoingLowLevel,
+            7 => Self::ServoingReady,
+            8 => Self::ServoingPlayingSequence,
+            9 => Self::ServoingManuallyControlled,
+            10 => Self::BrakeReleasing,
+            other => Self::Other(other),
+        }
+    }
+}
+
+/// Errors of the arm stage.
+#[derive(Debug, Error)]
+pub enum ArmError {
+    #[error(transparent)]
+    Kortex(#[from] KortexError),
+    #[error("target refused by the safety envelope: {0}")]
+    Safety(#[from] SafetyViolation),
+    #[error("{what} was aborted by the arm: {reason} (sub-code {sub_code})")]
+    Aborted { what: String, sub_code: u32, reason: String },
+    #[error("{what} did not finish within {timeout_s:.1} s")]
+    MotionTimeout { what: String, timeout_s: f64 },
+    #[error("invalid request: {0}")]
+    InvalidInput(String),
+    #[error("the arm reports no gripper finger")]
+    NoGripper,
+    #[error("grasp step {step} ({description}) failed: {source}; stop {stop_outcome}")]
+    StepFailed {
+        step: usize,
+        description: String,
+        #[source]
+        source: Box<ArmError>,
+        /// "sent" or why Stop could not be sent.
+        stop_outcome: String,
+    },
+}
+
+/// The hardware boundary: one Gen3 arm with its gripper.
+///
+/// Motion calls block until the arm reports the end of the motion (or fail);
+/// they never check the safety envelope themselves — [`motion`] and [`cli`]
+/// do that before calling.
+pub trait Arm {
+    /// Moves the tool to `target` at `speed`; waits for ACTION_END.
+    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError>;
+    /// Runs the stored joint-angle action called `action_name` (e.g. "Home"); waits for ACTION_END.
+    fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError>;
+    /// Gripper position, 0 = fully open, 1 = fully closed; waits until the
+    /// fingers stop moving and returns the measured position.
+    fn set_gripper(&mut self, position: f64, timeout: Duration) -> Result<f64, ArmError>;
+    /// Stops any arm motion now.
+    fn stop(&mut self) -> Result<(), ArmError>;
+    fn emergency_stop(&mut self) -> Result<(), ArmError>;
+    fn clear_faults(&mut self) -> Result<(), ArmError>;
+    fn measured_pose(&mut self) -> Result<ArmPose, ArmError>;
+    /// Measured gripper position 0..1, `None` if no gripper is reported.
+    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError>;
+    fn arm_state(&mut self) -> Result<ArmState, ArmError>;
+}
+
+/// One motion command as recorded by [`DryRunArm`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlannedMotion {
+    MoveTo { target: ArmPose, speed: CartesianSpeed },
+    Home { action_name: String },
+    Gripper { position: f64 },
+    Stop,
+}
+
+/// Dry run: records every motion command and sends none. Reads (pose, state,
+/// gripper) go to `inner` when one is given, so a dry run against a real arm
+/// still sees real measurements; without one they fail.
+pub struct DryRunArm<A: Arm> {
+    inner: Option<A>,
+    plan: Vec<PlannedMotion>,
+}
+
+impl<A: Arm> DryRunArm<A> {
+    pub fn new(inner: Option<A>) -> Self {
+        Self { inner, plan: Vec::new() }
+    }
+    pub fn plan(&self) -> &[PlannedMotion] {
+        &self.plan
+    }
+    pub fn into_inner(self) -> Option<A> {
+        self.inner
+    }
+    fn read<T>(&mut self, f: impl FnOnce(&mut A) -> Result<T, ArmError>) -> Result<T, ArmError> {
+        match self.inner.as_mut() {
+            Some(a) => f(a),
+            None => Err(ArmError::InvalidInput("dry run without an arm connection has no measurements".into())),
+        }
+    }
+}
+
+impl<A: Arm> Arm for DryRunArm<A> {
+    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, _timeout: Duration) -> Result<(), ArmError> {
+        log::info!("dry run: would move to {target}");
+        self.plan.push(PlannedMotion::MoveTo { target: *target, speed: *speed });
+        Ok(())
+    }
+    fn home(&mut self, action_name: &str, _timeout: Duration) -> Result<(), ArmError> {
+        log::info!("dry run: would run action {action_name:?}");
+        self.plan.push(PlannedMotion::Home { action_name: action_name.to_owned() });
+        Ok(())
+    }
+    fn set_gripper(&mut self, position: f64, _timeout: Duration) -> Result<f64, ArmError> {
+        log::info!("dry run: would set the gripper to {position:.3}");
+        self.plan.push(PlannedMotion::Gripper { position });
+        Ok(position)
+    }
+    fn stop(&mut self) -> Result<(), ArmError> {
+        // Stop is not motion; recording it keeps the plan honest about faults.
+        self.plan.push(PlannedMotion::Stop);
+        Ok(())
+    }
+    fn emergency_stop(&mut self) -> Result<(), ArmError> {
+        self.read(|a| a.emergency_stop())
+    }
+    fn clear_faults(&mut self) -> Result<(), ArmError> {
+        self.read(|a| a.clear_faults())
+    }
+    fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+        self.read(|a| a.measured_pose())
+    }
+    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
+        self.read(|a| a.measured_gripper())
+    }
+    fn arm_state(&mut self) -> Result<ArmState, ArmError> {
+        self.read(|a| a.arm_state())
+    }
+}
+
+impl<A: Arm + ?Sized> Arm for &mut A {
+    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
+        (**self).move_to_pose(target, speed, timeout)
+    }
+    fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError> {
+        (**self).home(action_name, timeout)
+    }
+    fn set_gripper(&mut self, position: f64, timeout: Duration) -> Result<f64, ArmError> {
+        (**self).set_gripper(position, timeout)
+    }
+    fn stop(&mut self) -> Result<(), ArmError> {
+        (**self).stop()
+    }
+    fn emergency_stop(&mut self) -> Result<(), ArmError> {
+        (**self).emergency_stop()
+    }
+    fn clear_faults(&mut self) -> Result<(), ArmError> {
+        (**self).clear_faults()
+    }
+    fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+        (**self).measured_pose()
+    }
+    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
+        (**self).measured_gripper()
+    }
+    fn arm_state(&mut self) -> Result<ArmState, ArmError> {
+        (**self).arm_state()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kortex_pose_is_metres_and_degrees() {
+        let p = ArmPose::top_down(0.5, -0.1, 0.2, std::f64::consts::FRAC_PI_4);
+        let k = p.to_kortex();
+        assert_eq!((k.x, k.y, k.z), (0.5, -0.1, 0.2));
+        assert!((k.theta_x - 180.0).abs() < 1e-4);
+        assert_eq!(k.theta_y, 0.0);
+        assert!((k.theta_z - 45.0).abs() < 1e-4);
+        let back = ArmPose::from_kortex(&k);
+        assert!((back.theta_z - p.theta_z).abs() < 1e-6);
+        assert!((back.x - p.x).abs() < 1e-6);
+    }
+
+    #[test]
+    fn dry_run_records_motion_and_fails_reads_without_an_arm() {
+        let mut dry: DryRunArm<NeverArm> = DryRunArm::new(None);
+        let speed = CartesianSpeed { linear_mps: 0.1, angular_radps: 0.5 };
+        let pose = ArmPose::top_down(0.4, 0.0, 0.3, 0.0);
+        dry.move_to_pose(&pose, &speed, Duration::from_secs(1)).unwrap();
+        dry.set_gripper(0.2, Duration::from_secs(1)).unwrap();
+        dry.home("Home", Duration::from_secs(1)).unwrap();
+        assert_eq!(
+            dry.plan(),
+            &[
+                PlannedMotion::MoveTo { target: pose, speed },
+                PlannedMotion::Gripper { position: 0.2 },
+                PlannedMotion::Home { action_name: "Home".into() }
+            ]
+        );
+        assert!(dry.measured_pose().is_err());
+    }
+
+    /// An arm type that is never constructed; only used as a type parameter.
+    enum NeverArm {}
+    impl Arm for NeverArm {
+        fn move_to_pose(&mut self, _: &ArmPose, _: &CartesianSpeed, _: Duration) -> Result<(), ArmError> {
+            match *self {}
+        }
+        fn home(&mut self, _: &str, _: Duration) -> Result<(), ArmError> {
+            match *self {}
+        }
+        fn set_gripper(&mut self, _: f64, _: Duration) -> Result<f64, ArmError> {
+            match *self {}
+        }
+        fn stop(&mut self) -> Result<(), ArmError> {
+            match *self {}
+        }
+        fn emergency_stop(&mut self) -> Result<(), ArmError> {
+            match *self {}
+        }
+        fn clear_faults(&mut self) -> Result<(), ArmError> {
+            match *self {}
+        }
+        fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+            match *self {}
+        }
+        fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
+            match *self {}
+        }
+        fn arm_state(&mut self) -> Result<ArmState, ArmError> {
+            match *self {}
+        }
+    }
+}

@@ -1,0 +1,164 @@
+//! Entry points for `graspd fake-arm` and `graspd arm <command>`.
+
+use std::convert::Infallible;
+
+use serde::Serialize;
+
+use super::kortex::fake::{FakeArmConfig, FakeError, FakeKortexServer};
+use super::kortex::KortexClient;
+use super::motion::{home_checked, move_checked};
+use super::settings::{ArmCredentials, ArmSettings};
+use super::{Arm, ArmError, ArmPose, ArmState, DryRunArm};
+
+/// `graspd fake-arm --listen 127.0.0.1:PORT`: serves until the process is killed.
+pub fn run_fake_arm(listen: &str, cfg: FakeArmConfig) -> Result<Infallible, FakeError> {
+    let server = FakeKortexServer::start(listen, cfg)?;
+    log::info!("fake arm ready on {}", server.addr());
+    server.serve_forever()
+}
+
+/// Connects and opens a session (settings must have passed `validate`).
+pub fn connect(settings: &ArmSettings, credentials: &ArmCredentials) -> Result<KortexClient, ArmError> {
+    Ok(KortexClient::connect(settings.kortex_config(credentials))?)
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum ArmCommand {
+    Status,
+    Home,
+    Stop,
+    Open,
+    Close,
+    /// Gripper position 0 (open) … 1 (closed).
+    Gripper(f64),
+    Move(ArmPose),
+    ClearFaults,
+}
+
+/// Parses `x,y,z,theta_x,theta_y,theta_z` in metres and degrees (Kortex units).
+pub fn parse_pose_arg(s: &str) -> Result<ArmPose, ArmError> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| ArmError::InvalidInput(format!("pose {s:?}: {e}; expected x,y,z,tx,ty,tz (m, deg)")))?;
+    if v.len() != 6 {
+        return Err(ArmError::InvalidInput(format!("pose {s:?} has {} values; expected x,y,z,tx,ty,tz (m, deg)", v.len())));
+    }
+    let p = ArmPose { x: v[0], y: v[1], z: v[2], theta_x: v[3].to_radians(), theta_y: v[4].to_radians(), theta_z: v[5].to_radians() };
+    if !p.is_finite() {
+        return Err(ArmError::InvalidInput(format!("pose {s:?} is not finite")));
+    }
+    Ok(p)
+}
+
+/// Printable outcome of one command (`--json` prints `serde_json` of it).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ArmCommandOutput {
+    pub command: String,
+    pub ok: bool,
+    pub dry_run: bool,
+    pub state: Option<String>,
+    /// x, y, z (m), theta_x, theta_y, theta_z (deg): the Kortex convention.
+    pub pose: Option<[f64; 6]>,
+    pub gripper: Option<f64>,
+}
+
+impl std::fmt::Display for ArmCommandOutput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: ok{}", self.command, if self.dry_run { " (dry run, nothing sent)" } else { "" })?;
+        if let Some(s) = &self.state {
+            write!(f, "\n  state:   {s}")?;
+        }
+        if let Some(p) = &self.pose {
+            write!(f, "\n  pose:    x={:.4} y={:.4} z={:.4} m, θ=({:.2}, {:.2}, {:.2})°", p[0], p[1], p[2], p[3], p[4], p[5])?;
+        }
+        if let Some(g) = self.gripper {
+            write!(f, "\n  gripper: {g:.3} (0 open, 1 closed)")?;
+        }
+        Ok(())
+    }
+}
+
+fn pose_array(p: &ArmPose) -> [f64; 6] {
+    [p.x, p.y, p.z, p.theta_x.to_degrees(), p.theta_y.to_degrees(), p.theta_z.to_degrees()]
+}
+
+fn state_name(s: ArmState) -> String {
+    format!("{s:?}")
+}
+
+/// Runs one `graspd arm` command on a connected arm. Motion goes through the
+/// safety envelope; with `settings.dry_run` it is only recorded.
+pub fn run_arm_command(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result<ArmCommandOutput, ArmError> {
+    if settings.dry_run {
+        let mut dry = DryRunArm::new(Some(arm));
+        let mut out = run_on(&mut dry, cmd, settings)?;
+        out.dry_run = true;
+        return Ok(out);
+    }
+    run_on(arm, cmd, settings)
+}
+
+fn run_on(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result<ArmCommandOutput, ArmError> {
+    let mut out = ArmCommandOutput { command: String::new(), ok: true, dry_run: false, state: None, pose: None, gripper: None };
+    match cmd {
+        ArmCommand::Status => {
+            out.command = "status".into();
+            out.state = Some(state_name(arm.arm_state()?));
+            out.pose = Some(pose_array(&arm.measured_pose()?));
+            out.gripper = arm.measured_gripper()?;
+        }
+        ArmCommand::Home => {
+            out.command = "home".into();
+            home_checked(arm, settings)?;
+        }
+        ArmCommand::Stop => {
+            out.command = "stop".into();
+            arm.stop()?;
+        }
+        ArmCommand::ClearFaults => {
+            out.command = "clear-faults".into();
+            arm.clear_faults()?;
+            out.state = Some(state_name(arm.arm_state()?));
+        }
+        ArmCommand::Open | ArmCommand::Close | ArmCommand::Gripper(_) => {
+            let (name, position) = match cmd {
+                ArmCommand::Open => ("open", 0.0),
+                ArmCommand::Close => ("close", 1.0),
+                ArmCommand::Gripper(p) => ("gripper", *p),
+                _ => unreachable!("matched above"),
+            };
+            out.command = name.into();
+            if !(position.is_finite() && (0.0..=1.0).contains(&position)) {
+                return Err(ArmError::InvalidInput(format!("gripper position {position} is outside 0..1")));
+            }
+            out.gripper = Some(arm.set_gripper(position, settings.gripper_timeout()).map_err(|e| {
+                let _ = arm.stop();
+                e
+            })?);
+        }
+        ArmCommand::Move(target) => {
+            out.command = "move".into();
+            move_checked(arm, target, settings)?;
+            out.pose = Some(pose_array(target));
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_argument_is_metres_and_degrees() {
+        let p = parse_pose_arg("0.5, 0.1,0.2,180,0,45").unwrap();
+        assert_eq!((p.x, p.y, p.z), (0.5, 0.1, 0.2));
+        assert!((p.theta_x - std::f64::consts::PI).abs() < 1e-12);
+        assert!((p.theta_z - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+        assert!(parse_pose_arg("1,2,3").is_err());
+        assert!(parse_pose_arg("1,2,3,4,5,x").is_err());
+        assert!(parse_pose_arg("1,2,3,4,5,inf").is_err());
+    }
+}
