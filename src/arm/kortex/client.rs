@@ -106,6 +106,8 @@ pub enum KortexError {
     ActionNotFound { name: String, kind: &'static str, available: Vec<String> },
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
+    #[error("notification subscription {handle} was ended by Unsubscribe")]
+    SubscriptionEnded { handle: u32 },
 }
 
 impl KortexError {
@@ -308,6 +310,9 @@ impl ActionSubscription {
             Ok(n) => Ok(n),
             Err(RecvTimeoutError::Timeout) => {
                 Err(KortexError::Timeout { call: "ActionTopic notification", timeout_ms: timeout.as_millis() })
+            }
+            Err(RecvTimeoutError::Disconnected) if self.conn.is_alive() => {
+                Err(KortexError::SubscriptionEnded { handle: self.handle })
             }
             Err(RecvTimeoutError::Disconnected) => {
                 Err(KortexError::ConnectionLost { call: "ActionTopic notification", reason: self.conn.dead_reason() })
