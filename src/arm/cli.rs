@@ -4,15 +4,19 @@ use std::convert::Infallible;
 
 use serde::Serialize;
 
-use super::kortex::fake::{FakeArmConfig, FakeError, FakeKortexServer};
+use super::kortex::fake::{FakeArmConfig, FakeError, FakeFault, FakeKortexServer};
 use super::kortex::KortexClient;
 use super::motion::{home_checked, move_checked};
 use super::settings::{ArmCredentials, ArmSettings};
 use super::{Arm, ArmError, ArmPose, ArmState, DryRunArm};
 
-/// `graspd fake-arm --listen 127.0.0.1:PORT`: serves until the process is killed.
-pub fn run_fake_arm(listen: &str, cfg: FakeArmConfig) -> Result<Infallible, FakeError> {
+/// `graspd fake-arm --listen 127.0.0.1:PORT [--fault SPEC]…`: serves until
+/// the process is killed. Fault specs: see `FakeFault::from_str`.
+pub fn run_fake_arm(listen: &str, cfg: FakeArmConfig, faults: &[FakeFault]) -> Result<Infallible, FakeError> {
     let server = FakeKortexServer::start(listen, cfg)?;
+    for f in faults {
+        server.inject(f.clone());
+    }
     log::info!("fake arm ready on {}", server.addr());
     server.serve_forever()
 }

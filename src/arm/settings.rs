@@ -70,6 +70,8 @@ pub struct ArmSettings {
     /// Arm IP or host name.
     pub address: String,
     pub port: u16,
+    /// Kortex user; the password is never stored here (see `credentials`).
+    pub username: String,
     pub connect_timeout_ms: u64,
     /// Per-call reply timeout.
     pub call_timeout_ms: u64,
@@ -115,6 +117,7 @@ impl Default for ArmSettings {
         Self {
             address: "192.168.1.10".into(),
             port: 10000,
+            username: "admin".into(),
             connect_timeout_ms: 2000,
             call_timeout_ms: 3000,
             session_inactivity_timeout_ms: 60_000,
@@ -148,6 +151,9 @@ impl ArmSettings {
         let mut err = |k: &str, m: String| errs.push((k.to_owned(), m));
         if self.address.trim().is_empty() {
             err("address", "must not be empty".into());
+        }
+        if self.username.is_empty() {
+            err("username", "must not be empty".into());
         }
         if self.port == 0 {
             err("port", "must not be 0 (the Kortex TCP port is 10000)".into());
@@ -242,6 +248,11 @@ impl ArmSettings {
         CartesianSpeed { linear_mps: self.linear_speed_mps, angular_radps: self.angular_speed_dps.to_radians() }
     }
 
+    /// The login for `username` with a password from the caller's credential source.
+    pub fn credentials(&self, password: String) -> ArmCredentials {
+        ArmCredentials { username: self.username.clone(), password }
+    }
+
     /// Client parameters for these settings and the given login.
     pub fn kortex_config(&self, credentials: &ArmCredentials) -> KortexConfig {
         KortexConfig {
@@ -293,7 +304,8 @@ mod tests {
 
     #[test]
     fn credentials_are_not_printed() {
-        let c = ArmCredentials { username: "admin".into(), password: "s3cret".into() };
+        let c = ArmSettings::default().credentials("s3cret".into());
+        assert_eq!(c.username, "admin");
         assert!(!format!("{c:?}").contains("s3cret"));
         assert!(!format!("{:?}", ArmSettings::default().kortex_config(&c)).contains("s3cret"));
     }

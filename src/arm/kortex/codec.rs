@@ -209,34 +209,59 @@ impl KortexFrame {
         self.frame_info.error_code != 0
     }
 
-    /// The serialized `Kinova.Api.Frame` (without the stream prefix).
-    pub fn encode_body(&self) -> Result<Vec<u8>, CodecError> {
+    fn header_msg(&self) -> HeaderMsg {
+        HeaderMsg {
+            frame_info: self.frame_info.to_word(),
+            message_info: self.message_info.to_word(),
+            service_info: self.service_info.to_word(),
+            payload_info: self.payload.len() as u32,
+        }
+    }
+
+    /// Length of the serialized Frame; same field rules as prost's generated
+    /// code (header always present, empty payload elided).
+    fn body_len(&self, header: &HeaderMsg) -> usize {
+        let payload = if self.payload.is_empty() { 0 } else { prost::encoding::bytes::encoded_len(2, &self.payload) };
+        prost::encoding::message::encoded_len(1, header) + payload
+    }
+
+    fn encode_body_into(&self, header: &HeaderMsg, out: &mut Vec<u8>) {
+        prost::encoding::message::encode(1, header, out);
+        if !self.payload.is_empty() {
+            prost::encoding::bytes::encode(2, &self.payload, out);
+        }
+    }
+
+    fn checked_len(&self, header: &HeaderMsg) -> Result<usize, CodecError> {
         if self.payload.len() > MAX_PAYLOAD_LEN {
             return Err(CodecError::PayloadTooLarge { len: self.payload.len() });
         }
-        let msg = FrameMsg {
-            header: Some(HeaderMsg {
-                frame_info: self.frame_info.to_word(),
-                message_info: self.message_info.to_word(),
-                service_info: self.service_info.to_word(),
-                payload_info: self.payload.len() as u32,
-            }),
-            payload: self.payload.clone(),
-        };
-        let body = msg.encode_to_vec();
-        if body.len() > MAX_FRAME_LEN {
-            return Err(CodecError::FrameTooLarge { len: body.len() });
+        let len = self.body_len(header);
+        if len > MAX_FRAME_LEN {
+            return Err(CodecError::FrameTooLarge { len });
         }
-        Ok(body)
+        Ok(len)
     }
 
-    /// Magic + length + frame in one buffer, ready for a single `write_all` (§1.2).
+    /// The serialized `Kinova.Api.Frame` (without the stream prefix).
+    pub fn encode_body(&self) -> Result<Vec<u8>, CodecError> {
+        let header = self.header_msg();
+        let mut out = Vec::with_capacity(self.checked_len(&header)?);
+        self.encode_body_into(&header, &mut out);
+        Ok(out)
+    }
+
+    /// Magic + length + frame in one buffer, ready for a single `write_all`
+    /// (§1.2). Encodes straight into that buffer: one allocation, no copy of
+    /// the payload besides the final one.
     pub fn encode(&self) -> Result<Vec<u8>, CodecError> {
-        let body = self.encode_body()?;
-        let mut out = Vec::with_capacity(PREFIX_LEN + body.len());
+        let header = self.header_msg();
+        let len = self.checked_len(&header)?;
+        let mut out = Vec::with_capacity(PREFIX_LEN + len);
         out.extend_from_slice(&MAGIC);
-        out.extend_from_slice(&(body.len() as u32).to_be_bytes());
-        out.extend_from_slice(&body);
+        out.extend_from_slice(&(len as u32).to_be_bytes());
+        self.encode_body_into(&header, &mut out);
+        debug_assert_eq!(out.len(), PREFIX_LEN + len);
         Ok(out)
     }
 
@@ -354,6 +379,9 @@ mod tests {
     fn roundtrip(wire: &[u8]) -> KortexFrame {
         let f = read_frame(&mut &wire[..]).expect("decodes");
         assert_eq!(f.encode().expect("encodes"), wire, "re-encoding must give the same bytes");
+        // The hand-rolled field writer agrees with prost's generated encoder.
+        let msg = FrameMsg { header: Some(f.header_msg()), payload: f.payload.clone() };
+        assert_eq!(f.encode_body().unwrap(), msg.encode_to_vec());
         f
     }
 

@@ -25,6 +25,8 @@ use super::uids;
 pub enum FakeError {
     #[error("the fake arm only listens on loopback addresses, not {0}")]
     NotLoopback(SocketAddr),
+    #[error("fault {spec:?}: {reason}")]
+    BadFault { spec: String, reason: String },
     #[error("listen address {addr:?} is not IP:PORT: {reason}")]
     BadAddress { addr: String, reason: String },
     #[error("cannot listen on {addr}: {source}")]
@@ -86,6 +88,43 @@ pub enum FakeFault {
     DelayReply { uid: u32, delay: Duration },
     /// The next reply to `uid` is garbage bytes (bad magic).
     MalformedReply { uid: u32 },
+}
+
+impl std::str::FromStr for FakeFault {
+    type Err = FakeError;
+
+    /// Flag syntax for `graspd fake-arm --fault …` (uids in hex, 0x optional):
+    /// `abort[:SUB]`, `drop`, `stall`, `error:UID:CODE:SUB[:TEXT]`,
+    /// `no-reply:UID`, `delay:UID:MS`, `malformed:UID`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = |reason: &str| FakeError::BadFault { spec: s.to_owned(), reason: reason.to_owned() };
+        let parts: Vec<&str> = s.split(':').collect();
+        let uid = |i: usize| -> Result<u32, FakeError> {
+            let t = parts.get(i).ok_or_else(|| bad("missing function uid"))?;
+            u32::from_str_radix(t.trim_start_matches("0x"), 16).map_err(|_| bad("function uid is not hex"))
+        };
+        let num = |i: usize, what: &str| -> Result<u32, FakeError> {
+            parts.get(i).ok_or_else(|| bad(what))?.parse::<u32>().map_err(|_| bad(what))
+        };
+        let sub = |v: u32| SubErrorCodes::try_from(v as i32).map_err(|_| bad("unknown sub-error code"));
+        Ok(match parts[0] {
+            "abort" => FakeFault::AbortNextMove {
+                sub_code: if parts.len() > 1 { sub(num(1, "sub-code")?)? } else { SubErrorCodes::ControlManualStop },
+            },
+            "drop" => FakeFault::DropConnectionOnNextMove,
+            "stall" => FakeFault::StallNextMove,
+            "error" => FakeFault::ErrorReply {
+                uid: uid(1)?,
+                code: ErrorCodes::try_from(num(2, "error code")? as i32).map_err(|_| bad("unknown error code"))?,
+                sub_code: sub(num(3, "sub-code")?)?,
+                text: parts.get(4..).map(|t| t.join(":")).unwrap_or_default(),
+            },
+            "no-reply" => FakeFault::NoReply { uid: uid(1)? },
+            "delay" => FakeFault::DelayReply { uid: uid(1)?, delay: Duration::from_millis(u64::from(num(2, "delay in ms")?)) },
+            "malformed" => FakeFault::MalformedReply { uid: uid(1)? },
+            _ => return Err(bad("unknown fault kind (abort, drop, stall, error, no-reply, delay, malformed)")),
+        })
+    }
 }
 
 /// One frame the fake received, with the index of its TCP connection (0-based, in accept order).
@@ -390,6 +429,9 @@ fn connection_loop(mut reader: TcpStream, conn: &Arc<FakeConn>, shared: &Arc<Sha
                 return;
             }
         };
+        if uids::is_motion_uid(frame.uid()) {
+            log::info!("fake arm: motion command {} on connection {}", uids::uid_name(frame.uid()), conn.index);
+        }
         lock(&shared.frames).push(RecordedFrame { connection: conn.index, at: Instant::now(), frame: frame.clone() });
         if frame.frame_type() != Some(FrameType::Request) {
             log::warn!("fake arm: ignoring non-request frame type {}", frame.frame_info.frame_type);
@@ -775,6 +817,20 @@ mod tests {
         assert_eq!(r.frame_info.sub_error_code, SubErrorCodes::UnsupportedService as u16);
         assert_eq!(fake.frames().len(), 5);
         assert_eq!(fake.sessions_created(), 1);
+    }
+
+    #[test]
+    fn fault_flags_parse() {
+        assert_eq!("drop".parse::<FakeFault>().unwrap(), FakeFault::DropConnectionOnNextMove);
+        assert_eq!("abort:56".parse::<FakeFault>().unwrap(), FakeFault::AbortNextMove { sub_code: SubErrorCodes::ControlOutsideWorkspace });
+        assert_eq!(
+            "error:0x20030:3:22:robot in fault".parse::<FakeFault>().unwrap(),
+            FakeFault::ErrorReply { uid: 0x20030, code: ErrorCodes::ErrorDevice, sub_code: SubErrorCodes::RobotInFault, text: "robot in fault".into() }
+        );
+        assert_eq!("delay:200af:150".parse::<FakeFault>().unwrap(), FakeFault::DelayReply { uid: 0x200af, delay: Duration::from_millis(150) });
+        for bad in ["", "explode", "error:zz:3:22", "abort:9999", "delay:200af"] {
+            assert!(bad.parse::<FakeFault>().is_err(), "{bad:?}");
+        }
     }
 
     #[test]
