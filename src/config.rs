@@ -89,7 +89,6 @@ pub struct Config {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CredentialSource {
-    pub username: String,
     /// Path to a file whose first line is the password.
     #[serde(default)]
     pub password_file: Option<PathBuf>,
@@ -106,9 +105,6 @@ pub struct CredentialSource {
 impl CredentialSource {
     fn validate(&self) -> Vec<(String, String)> {
         let mut errs = Vec::new();
-        if self.username.trim().is_empty() {
-            errs.push(("username".into(), "must not be empty".into()));
-        }
         let sources = [
             self.password_file.is_some(),
             self.systemd_credential.is_some(),
@@ -138,7 +134,7 @@ impl CredentialSource {
 
     /// Reads the password from its source. Done at connect time, not at parse time,
     /// so that `check-config` works on a machine without the secret.
-    pub fn resolve(&self) -> Result<(String, String), ConfigError> {
+    pub fn resolve(&self) -> Result<String, ConfigError> {
         let read = |p: &Path| {
             std::fs::read_to_string(p)
                 .map(|s| s.lines().next().unwrap_or("").to_string())
@@ -159,7 +155,7 @@ impl CredentialSource {
         } else {
             return Err(ConfigError::Credentials("no password source".into()));
         };
-        Ok((self.username.clone(), password))
+        Ok(password)
     }
 }
 
@@ -256,6 +252,8 @@ impl Config {
         }
         let base = path.parent().unwrap_or(Path::new("."));
         config.resolve_paths(base);
+        // One switch for dry-run: the arm stage obeys the top-level section.
+        config.arm.dry_run |= config.dry_run.enabled;
         Ok(config)
     }
 

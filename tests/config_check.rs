@@ -60,7 +60,7 @@ fn insert_after(text: &str, after: &str, line: &str) -> String {
 fn shipped_config_is_valid_and_resolves_paths() {
     let c = Config::load(&shipped_path()).expect("shipped config");
     assert!(c.model.package.is_absolute() || c.model.package.starts_with(env!("CARGO_MANIFEST_DIR")));
-    assert_eq!(c.credentials.username, "admin");
+    assert_eq!(c.arm.username, "admin");
 }
 
 #[test]
@@ -140,7 +140,7 @@ fn systemd_credential_is_read_from_credentials_directory() {
     let c = Config::from_str_at(&shipped(), &shipped_path()).unwrap();
     // SAFETY: this is the only test in this binary that touches the variable.
     unsafe { std::env::set_var("CREDENTIALS_DIRECTORY", dir.path()) };
-    assert_eq!(c.credentials.resolve().unwrap(), ("admin".to_string(), "s3cret".to_string()));
+    assert_eq!(c.credentials.resolve().unwrap(), "s3cret");
     unsafe { std::env::remove_var("CREDENTIALS_DIRECTORY") };
     assert!(c.credentials.resolve().unwrap_err().to_string().contains("CREDENTIALS_DIRECTORY"));
 }

@@ -74,9 +74,7 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, &[u8]>, String> {
 #[derive(Debug, Clone)]
 enum Val {
     None,
-    Bool(bool),
     Int(i64),
-    Float(f64),
     Str(String),
     Global(String),
     Tuple(Vec<Val>),
@@ -166,8 +164,7 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
             b'(' => stack.push(Val::Mark),   // MARK
             b')' => stack.push(Val::Tuple(vec![])),
             b'N' => stack.push(Val::None),
-            0x88 => stack.push(Val::Bool(true)),
-            0x89 => stack.push(Val::Bool(false)),
+            0x88 | 0x89 => stack.push(Val::Other), // NEWTRUE / NEWFALSE (requires_grad)
             b'}' | b']' => stack.push(Val::Other), // EMPTY_DICT / EMPTY_LIST: contents unused here
             b'K' => stack.push(Val::Int(take(&mut i, 1)?[0] as i64)),
             b'M' => stack.push(Val::Int(u16::from_le_bytes(take(&mut i, 2)?.try_into().unwrap()) as i64)),
@@ -185,7 +182,10 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
                 }
                 stack.push(Val::Int(v));
             }
-            b'G' => stack.push(Val::Float(f64::from_be_bytes(take(&mut i, 8)?.try_into().unwrap()))),
+            b'G' => {
+                take(&mut i, 8)?; // BINFLOAT: no float argument matters here
+                stack.push(Val::Other);
+            }
             b'X' | 0x8c | b'U' | b'T' => {
                 let n = match op {
                     b'X' | b'T' => u32::from_le_bytes(take(&mut i, 4)?.try_into().unwrap()) as usize,

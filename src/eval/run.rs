@@ -1,0 +1,334 @@
+//! `graspd eval`: every sample of a split through the same runtime the daemon
+//! uses, scored with VCoT's metric. Several models are run on the same samples
+//! so that what an export or int8 quantization cost shows as disagreements.
+
+use std::collections::{BTreeMap, HashSet};
+use std::io::{BufRead, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::dataset::{Dataset, DatasetError, SampleRef};
+use super::metric::{self, GraspRect, SuccessRule};
+use crate::model::{preprocess, GraspModel, ModelError, PixelGrasp};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error("{0}")]
+    Io(String),
+    #[error("model `{0}`: {1}")]
+    Model(String, ModelError),
+}
+
+/// One model's result on one sample: a line of `predictions-<model>.jsonl`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Prediction {
+    pub id: String,
+    pub object: String,
+    pub success: bool,
+    /// Why no grasp was produced (box decode failure, bad output), if so.
+    pub failure: Option<String>,
+    pub box_decoded: bool,
+    pub grasp: Option<[f64; 5]>,
+    pub best_iou: f64,
+    pub latency_ms: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ModelReport {
+    pub model: String,
+    pub samples: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    pub box_decode_failures: usize,
+    pub per_object: BTreeMap<String, (usize, usize)>,
+    pub latency_ms_p50: f64,
+    pub latency_ms_p90: f64,
+    pub latency_ms_p99: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct EvalReport {
+    pub rule: String,
+    pub interrupted: bool,
+    pub models: Vec<ModelReport>,
+    /// Sample ids where the models' success flags differ (comparison mode).
+    pub disagreements: Vec<String>,
+}
+
+pub struct EvalOptions {
+    pub limit: Option<usize>,
+    pub rule: SuccessRule,
+    pub out: Option<PathBuf>,
+    pub resume: bool,
+    /// Checked between samples: set by the Ctrl-C handler.
+    pub stop: &'static AtomicBool,
+    pub progress: bool,
+}
+
+/// Scores one prediction against all ground-truth grasps of its sample.
+pub fn score(grasp: &PixelGrasp, gts: &[super::dataset::GtGrasp], rule: SuccessRule) -> (bool, f64) {
+    let pred = GraspRect::new(grasp.x, grasp.y, grasp.w, grasp.h, grasp.theta_deg);
+    let mut best = 0.0f64;
+    let mut ok = false;
+    for g in gts {
+        let gt = GraspRect::new(g.x, g.y, g.w, g.h, g.theta_deg);
+        best = best.max(metric::iou(&pred, &gt));
+        ok |= metric::success(&pred, &gt, rule);
+    }
+    (ok, best)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+fn report_of(model: &str, preds: &[Prediction]) -> ModelReport {
+    let mut r = ModelReport { model: model.to_string(), samples: preds.len(), ..Default::default() };
+    let mut lat: Vec<f64> = Vec::new();
+    for p in preds {
+        let e = r.per_object.entry(p.object.clone()).or_default();
+        e.1 += 1;
+        if p.success {
+            r.successes += 1;
+            e.0 += 1;
+        }
+        if !p.box_decoded {
+            r.box_decode_failures += 1;
+        }
+        lat.push(p.latency_ms);
+    }
+    lat.sort_by(f64::total_cmp);
+    r.success_rate = if preds.is_empty() { 0.0 } else { r.successes as f64 / preds.len() as f64 };
+    r.latency_ms_p50 = percentile(&lat, 0.5);
+    r.latency_ms_p90 = percentile(&lat, 0.9);
+    r.latency_ms_p99 = percentile(&lat, 0.99);
+    r
+}
+
+fn read_jsonl(path: &Path) -> Result<Vec<Prediction>, EvalError> {
+    let f = std::fs::File::open(path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+    let mut out = Vec::new();
+    for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
+        let line = line.map_err(|e| EvalError::Io(e.to_string()))?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        // A line cut short by an interrupt is dropped, and that sample runs again.
+        match serde_json::from_str(&line) {
+            Ok(p) => out.push(p),
+            Err(e) => log::warn!("{}:{}: skipping unreadable line ({e})", path.display(), i + 1),
+        }
+    }
+    Ok(out)
+}
+
+struct Progress {
+    enabled: bool,
+    start: Instant,
+    total: usize,
+    last: Instant,
+}
+
+impl Progress {
+    fn tick(&mut self, done: usize) {
+        if !self.enabled || (self.last.elapsed() < Duration::from_millis(500) && done < self.total) {
+            return;
+        }
+        self.last = Instant::now();
+        let rate = done as f64 / self.start.elapsed().as_secs_f64().max(1e-9);
+        let eta = (self.total - done) as f64 / rate.max(1e-9);
+        let width = 30;
+        let filled = width * done / self.total.max(1);
+        eprint!(
+            "\r[{}{}] {done}/{} {rate:.2} samples/s ETA {eta:.0}s ",
+            "#".repeat(filled),
+            " ".repeat(width - filled),
+            self.total
+        );
+        if done == self.total {
+            eprintln!();
+        }
+    }
+}
+
+/// Runs every model on the split's samples (the same samples for all).
+pub fn run(
+    models: &mut [(String, Box<dyn GraspModel>)],
+    dataset: &Dataset,
+    samples: &[SampleRef],
+    opts: &EvalOptions,
+) -> Result<EvalReport, EvalError> {
+    let samples = &samples[..opts.limit.unwrap_or(samples.len()).min(samples.len())];
+    let mut all: Vec<Vec<Prediction>> = Vec::new();
+    let mut writers = Vec::new();
+    if let Some(out) = &opts.out {
+        std::fs::create_dir_all(out.join("failures")).map_err(|e| EvalError::Io(format!("{}: {e}", out.display())))?;
+    }
+    for (name, _) in models.iter() {
+        let mut preds = Vec::new();
+        if let Some(out) = &opts.out {
+            let path = out.join(format!("predictions-{}.jsonl", sanitize(name)));
+            if opts.resume && path.exists() {
+                preds = read_jsonl(&path)?;
+            }
+            let mut f = std::fs::File::create(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+            // Rewrite what was kept so the file holds only whole lines.
+            for p in &preds {
+                writeln!(f, "{}", serde_json::to_string(p).unwrap()).map_err(|e| EvalError::Io(e.to_string()))?;
+            }
+            writers.push(Some(f));
+        } else {
+            writers.push(None);
+        }
+        all.push(preds);
+    }
+
+    let mut progress = Progress { enabled: opts.progress, start: Instant::now(), total: samples.len(), last: Instant::now() };
+    let mut interrupted = false;
+    for (n, s) in samples.iter().enumerate() {
+        if opts.stop.load(Ordering::Relaxed) {
+            interrupted = true;
+            break;
+        }
+        let mut image: Option<image::RgbImage> = None;
+        let mut gts = None;
+        for (mi, (name, model)) in models.iter_mut().enumerate() {
+            if all[mi].iter().any(|p| p.id == s.id) {
+                continue;
+            }
+            let img = match &image {
+                Some(i) => i,
+                None => {
+                    let path = dataset.image_path(s);
+                    let i = image::open(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?.to_rgb8();
+                    image.insert(preprocess::working_image(&i, model.working_size()))
+                }
+            };
+            let gts = match &gts {
+                Some(g) => g,
+                None => gts.insert(dataset.grasps(s)?),
+            };
+            let t = Instant::now();
+            let result = model.query(img, &s.object);
+            let latency_ms = t.elapsed().as_secs_f64() * 1e3;
+            let pred = match &result {
+                Ok(o) => {
+                    let (success, best_iou) = score(&o.grasp, gts, opts.rule);
+                    let g = o.grasp;
+                    Prediction {
+                        id: s.id.clone(),
+                        object: s.object.clone(),
+                        success,
+                        failure: None,
+                        box_decoded: true,
+                        grasp: Some([g.x, g.y, g.w, g.h, g.theta_deg]),
+                        best_iou,
+                        latency_ms,
+                    }
+                }
+                Err(e @ (ModelError::BoxDecode(_) | ModelError::BadOutput(_))) => Prediction {
+                    id: s.id.clone(),
+                    object: s.object.clone(),
+                    success: false,
+                    box_decoded: !matches!(e, ModelError::BoxDecode(_)),
+                    failure: Some(e.to_string()),
+                    grasp: None,
+                    best_iou: 0.0,
+                    latency_ms,
+                },
+                Err(e) => return Err(EvalError::Model(name.clone(), clone_err(e))),
+            };
+            if let (Some(out), false) = (&opts.out, pred.success) {
+                let (bbox, crop, grasp) = match &result {
+                    Ok(o) => (Some(&o.bbox), Some(&o.crop), Some(&o.grasp)),
+                    Err(_) => (None, None, None),
+                };
+                let mut a = crate::daemon::annotate::annotate(img, bbox, crop, grasp);
+                for g in gts.iter() {
+                    let gt = PixelGrasp { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg };
+                    crate::daemon::annotate::draw_outline(&mut a, &gt, image::Rgb([255, 0, 255]));
+                }
+                let path = out.join("failures").join(format!("{}-{}.png", s.id, sanitize(name)));
+                a.save(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+            }
+            if let Some(f) = writers[mi].as_mut() {
+                writeln!(f, "{}", serde_json::to_string(&pred).unwrap()).map_err(|e| EvalError::Io(e.to_string()))?;
+                f.flush().map_err(|e| EvalError::Io(e.to_string()))?;
+            }
+            all[mi].push(pred);
+        }
+        progress.tick(n + 1);
+    }
+    if interrupted && opts.progress {
+        eprintln!("\ninterrupted: partial result");
+    }
+
+    // Only samples every model has scored count, so comparisons are like for like.
+    let ids: Vec<&str> = samples.iter().map(|s| s.id.as_str()).collect();
+    let done: HashSet<&str> =
+        ids.iter().copied().filter(|id| all.iter().all(|preds| preds.iter().any(|p| p.id == *id))).collect();
+    let mut report = EvalReport { rule: format!("{:?}", opts.rule), interrupted, ..Default::default() };
+    for ((name, _), preds) in models.iter().zip(&all) {
+        let kept: Vec<Prediction> = preds.iter().filter(|p| done.contains(p.id.as_str())).cloned().collect();
+        report.models.push(report_of(name, &kept));
+    }
+    if all.len() > 1 {
+        for id in ids.iter().filter(|id| done.contains(**id)) {
+            let flags: Vec<bool> = all.iter().map(|preds| preds.iter().find(|p| p.id == *id).unwrap().success).collect();
+            if flags.iter().any(|f| *f != flags[0]) {
+                report.disagreements.push(id.to_string());
+            }
+        }
+    }
+    Ok(report)
+}
+
+fn clone_err(e: &ModelError) -> ModelError {
+    match e {
+        ModelError::NoLibtorch => ModelError::NoLibtorch,
+        other => ModelError::Torch(other.to_string()),
+    }
+}
+
+fn sanitize(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+impl EvalReport {
+    /// A human-readable summary.
+    pub fn text(&self) -> String {
+        let mut s = String::new();
+        for m in &self.models {
+            s += &format!(
+                "{}: {}/{} = {:.2}% success ({}), {} box-decode failures, latency p50 {:.1} ms p90 {:.1} ms p99 {:.1} ms\n",
+                m.model,
+                m.successes,
+                m.samples,
+                100.0 * m.success_rate,
+                self.rule,
+                m.box_decode_failures,
+                m.latency_ms_p50,
+                m.latency_ms_p90,
+                m.latency_ms_p99
+            );
+            for (obj, (ok, n)) in &m.per_object {
+                s += &format!("    {obj:<24} {ok}/{n}\n");
+            }
+        }
+        if self.models.len() > 1 {
+            s += &format!("disagreements: {} samples {:?}\n", self.disagreements.len(), self.disagreements);
+        }
+        if self.interrupted {
+            s += "(interrupted: partial result; rerun with --resume to continue)\n";
+        }
+        s
+    }
+}
