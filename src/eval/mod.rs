@@ -1,1 +1,3 @@
 //! Offline scoring of a model package with VCoT-Grasp's metric.
+
+pub mod metric;

@@ -1,0 +1,693 @@
+//! Hand-eye calibration, AX = XB (handeye.md A1, A3, A6).
+//!
+//! Samples pair the arm's measured pose base_T_gripper with the target pose cam_T_target
+//! from a chessboard/ArUco/AprilTag detector (the detector itself is not in this module).
+//! Following OpenCV's `calibrateHandEye`, a motion is built for every pair i < j:
+//! A = Hg_j⁻¹·Hg_i, B = Hc_j·Hc_i⁻¹, where Hg = base_T_gripper for eye-in-hand (the
+//! unknown X = gripper_T_camera) and Hg = (base_T_gripper)⁻¹ for eye-to-hand (X =
+//! base_T_camera); Hc = cam_T_target in both.
+//!
+//! Methods: Tsai–Lenz and Park–Martin (separable: rotation, then translation by least
+//! squares), Daniilidis (dual quaternions, simultaneous), and a joint Levenberg–Marquardt
+//! refinement (the default) that starts from the best classical result and minimises the
+//! per-sample residual of the implied fixed transform Y = Hg_i·X·Hc_i jointly over X and
+//! Y, with rotation weighted by the observed translation/rotation noise ratio. Per sample
+//! rather than per pair, every measurement enters once instead of N−1 times.
+
+use std::fmt;
+use std::path::Path;
+
+use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3, Vector4};
+use serde::{Deserialize, Serialize};
+
+use super::extrinsics::{utc_now_iso8601, Extrinsics, ExtrinsicsFile, HandEyeSetup, SampleResidual, TransformRepr};
+use super::frames::{Base, Camera, KortexPose, Pose, Target, Tool};
+use super::GeometryError;
+
+/// A motion must rotate at least this much for its axis to count in the degeneracy check.
+const MIN_MOTION_DEG: f64 = 2.0;
+/// The rotation axes of the motions must spread at least this much (OpenCV: "2 motions
+/// with non parallel rotation axes").
+const MIN_AXIS_SPREAD_DEG: f64 = 5.0;
+/// Translations above this look like millimetres, not metres (handeye.md A6).
+const MAX_PLAUSIBLE_TRANSLATION_M: f64 = 5.0;
+
+/// The solver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum HandEyeMethod {
+    Tsai,
+    Park,
+    Daniilidis,
+    /// Joint nonlinear refinement from the best classical estimate.
+    #[default]
+    Refined,
+}
+
+impl HandEyeMethod {
+    pub const ALL: [HandEyeMethod; 4] = [HandEyeMethod::Tsai, HandEyeMethod::Park, HandEyeMethod::Daniilidis, HandEyeMethod::Refined];
+
+    /// Parses `tsai`, `park`, `daniilidis` or `refined` (case-insensitive).
+    pub fn parse(s: &str) -> Result<Self, GeometryError> {
+        match s.to_ascii_lowercase().as_str() {
+            "tsai" | "tsai-lenz" | "tsai_lenz" => Ok(HandEyeMethod::Tsai),
+            "park" | "park-martin" | "park_martin" => Ok(HandEyeMethod::Park),
+            "daniilidis" => Ok(HandEyeMethod::Daniilidis),
+            "refined" | "lm" => Ok(HandEyeMethod::Refined),
+            _ => Err(GeometryError::BadArgument(format!("hand-eye method {s:?}: expected tsai, park, daniilidis or refined"))),
+        }
+    }
+    pub fn name(&self) -> &'static str {
+        match self {
+            HandEyeMethod::Tsai => "tsai",
+            HandEyeMethod::Park => "park",
+            HandEyeMethod::Daniilidis => "daniilidis",
+            HandEyeMethod::Refined => "refined",
+        }
+    }
+}
+
+impl fmt::Display for HandEyeMethod {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One calibration sample.
+#[derive(Debug, Clone, Copy)]
+pub struct HandEyeSample {
+    /// The arm's measured tool pose (forward kinematics / Kortex feedback).
+    pub base_t_gripper: Pose<Base, Tool>,
+    /// The target's pose in the camera (solvePnP output, **metres**).
+    pub cam_t_target: Pose<Camera, Target>,
+}
+
+/// A solved calibration.
+#[derive(Debug, Clone)]
+pub struct HandEyeSolution {
+    pub extrinsics: Extrinsics,
+    pub method: HandEyeMethod,
+    /// The implied fixed transform: base_T_target (eye-in-hand) or gripper_T_target
+    /// (eye-to-hand), averaged over the samples.
+    pub fixed: Isometry3<f64>,
+    pub residuals: Vec<SampleResidual>,
+    pub rms_mm: f64,
+    pub rms_deg: f64,
+}
+
+/// Solves hand-eye calibration for `setup` with `method`.
+pub fn solve_hand_eye(samples: &[HandEyeSample], setup: HandEyeSetup, method: HandEyeMethod) -> Result<HandEyeSolution, GeometryError> {
+    let (hg, hc) = measurements(samples, setup)?;
+    check_plausible_units(samples)?;
+    let (a, b) = motions(&hg, &hc);
+    check_degenerate(&a)?;
+    let x = match method {
+        HandEyeMethod::Tsai => tsai(&a, &b)?,
+        HandEyeMethod::Park => park(&a, &b)?,
+        HandEyeMethod::Daniilidis => daniilidis(&a, &b)?,
+        HandEyeMethod::Refined => {
+            // Start from the classical estimate that best explains the data.
+            let mut best: Option<(f64, Isometry3<f64>)> = None;
+            for x0 in [tsai(&a, &b), park(&a, &b), daniilidis(&a, &b)].into_iter().flatten() {
+                let (_, res) = fixed_and_residuals(&hg, &hc, &x0);
+                let c = res.iter().map(|r| r.translation_mm.powi(2) + r.rotation_deg.powi(2)).sum::<f64>();
+                if best.as_ref().is_none_or(|(bc, _)| c < *bc) {
+                    best = Some((c, x0));
+                }
+            }
+            let (_, x0) = best.ok_or_else(|| GeometryError::HandEyeDegenerate("no classical method produced an estimate".into()))?;
+            refine(&hg, &hc, &x0)
+        }
+    };
+    let (fixed, residuals) = fixed_and_residuals(&hg, &hc, &x);
+    let n = residuals.len() as f64;
+    let rms_mm = (residuals.iter().map(|r| r.translation_mm.powi(2)).sum::<f64>() / n).sqrt();
+    let rms_deg = (residuals.iter().map(|r| r.rotation_deg.powi(2)).sum::<f64>() / n).sqrt();
+    let extrinsics = match setup {
+        HandEyeSetup::EyeInHand => Extrinsics::EyeInHand { tool_t_camera: Pose::from_isometry(x) },
+        HandEyeSetup::EyeToHand => Extrinsics::EyeToHand { base_t_camera: Pose::from_isometry(x) },
+    };
+    log::info!("hand-eye {setup:?} with {method}: {} samples, residual rms {rms_mm:.3} mm / {rms_deg:.4}°", samples.len());
+    Ok(HandEyeSolution { extrinsics, method, fixed, residuals, rms_mm, rms_deg })
+}
+
+fn measurements(samples: &[HandEyeSample], setup: HandEyeSetup) -> Result<(Vec<Isometry3<f64>>, Vec<Isometry3<f64>>), GeometryError> {
+    if samples.len() < 3 {
+        return Err(GeometryError::HandEyeDegenerate(format!(
+            "{} samples; at least 3 are required (10–15 with rotations about two axes recommended)",
+            samples.len()
+        )));
+    }
+    let hg = samples
+        .iter()
+        .map(|s| match setup {
+            HandEyeSetup::EyeInHand => *s.base_t_gripper.isometry(),
+            HandEyeSetup::EyeToHand => s.base_t_gripper.isometry().inverse(),
+        })
+        .collect();
+    let hc = samples.iter().map(|s| *s.cam_t_target.isometry()).collect();
+    Ok((hg, hc))
+}
+
+fn check_plausible_units(samples: &[HandEyeSample]) -> Result<(), GeometryError> {
+    for (i, s) in samples.iter().enumerate() {
+        let tc = s.cam_t_target.translation().norm();
+        let tg = s.base_t_gripper.translation().norm();
+        if tc > MAX_PLAUSIBLE_TRANSLATION_M || tg > MAX_PLAUSIBLE_TRANSLATION_M {
+            return Err(GeometryError::HandEyeDegenerate(format!(
+                "sample {i}: translation of {:.1} m is implausible; is the board (or the pose) in millimetres? graspd needs metres",
+                tc.max(tg)
+            )));
+        }
+    }
+    Ok(())
+}
+
+type Motions = Vec<Isometry3<f64>>;
+
+fn motions(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>]) -> (Motions, Motions) {
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    for i in 0..hg.len() {
+        for j in (i + 1)..hg.len() {
+            a.push(hg[j].inverse() * hg[i]);
+            b.push(hc[j] * hc[i].inverse());
+        }
+    }
+    (a, b)
+}
+
+fn check_degenerate(a: &[Isometry3<f64>]) -> Result<(), GeometryError> {
+    let axes: Vec<Vector3<f64>> = a
+        .iter()
+        .filter_map(|m| m.rotation.axis_angle())
+        .filter(|(_, ang)| ang.to_degrees() >= MIN_MOTION_DEG)
+        .map(|(ax, _)| ax.into_inner())
+        .collect();
+    if axes.len() < 2 {
+        return Err(GeometryError::HandEyeDegenerate(format!(
+            "the gripper rotates less than {MIN_MOTION_DEG}° between (almost) all samples; rotation cannot be observed"
+        )));
+    }
+    let mut spread: f64 = 0.0;
+    for i in 0..axes.len() {
+        for j in (i + 1)..axes.len() {
+            let c = axes[i].dot(&axes[j]).abs().min(1.0);
+            spread = spread.max(c.acos().to_degrees());
+        }
+    }
+    if spread < MIN_AXIS_SPREAD_DEG {
+        return Err(GeometryError::HandEyeDegenerate(format!(
+            "all motions rotate about nearly the same axis (spread {spread:.2}° < {MIN_AXIS_SPREAD_DEG}°); \
+             add poses that rotate the gripper about a second axis"
+        )));
+    }
+    Ok(())
+}
+
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Least-squares solve of a stacked system via SVD.
+fn lstsq(m: DMatrix<f64>, rhs: DVector<f64>, what: &str) -> Result<DVector<f64>, GeometryError> {
+    m.svd(true, true)
+        .solve(&rhs, 1e-12)
+        .map_err(|e| GeometryError::HandEyeDegenerate(format!("{what}: least-squares solve failed ({e})")))
+}
+
+/// Translation given the rotation: (R_A − I)·t = R_X·t_B − t_A, stacked.
+fn solve_translation(a: &[Isometry3<f64>], b: &[Isometry3<f64>], rx: &Rotation3<f64>) -> Result<Vector3<f64>, GeometryError> {
+    let k = a.len();
+    let mut m = DMatrix::zeros(3 * k, 3);
+    let mut rhs = DVector::zeros(3 * k);
+    for (i, (ai, bi)) in a.iter().zip(b).enumerate() {
+        let ra = ai.rotation.to_rotation_matrix().into_inner() - Matrix3::identity();
+        m.fixed_view_mut::<3, 3>(3 * i, 0).copy_from(&ra);
+        let r = rx * bi.translation.vector - ai.translation.vector;
+        rhs.fixed_rows_mut::<3>(3 * i).copy_from(&r);
+    }
+    let t = lstsq(m, rhs, "translation")?;
+    Ok(Vector3::new(t[0], t[1], t[2]))
+}
+
+/// Tsai & Lenz 1989, as in OpenCV's `calibrateHandEyeTsai`.
+fn tsai(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
+    // Modified Rodrigues vector 2·sin(θ/2)·axis.
+    let pvec = |q: &UnitQuaternion<f64>| -> Vector3<f64> {
+        match q.axis_angle() {
+            Some((ax, ang)) => ax.into_inner() * (2.0 * (ang / 2.0).sin()),
+            None => Vector3::zeros(),
+        }
+    };
+    let k = a.len();
+    let mut m = DMatrix::zeros(3 * k, 3);
+    let mut rhs = DVector::zeros(3 * k);
+    for (i, (ai, bi)) in a.iter().zip(b).enumerate() {
+        let pg = pvec(&ai.rotation);
+        let pc = pvec(&bi.rotation);
+        m.fixed_view_mut::<3, 3>(3 * i, 0).copy_from(&skew(&(pg + pc)));
+        rhs.fixed_rows_mut::<3>(3 * i).copy_from(&(pc - pg));
+    }
+    let s = lstsq(m, rhs, "Tsai rotation")?;
+    let pp = Vector3::new(s[0], s[1], s[2]);
+    let p = pp * (2.0 / (1.0 + pp.norm_squared()).sqrt());
+    let n2 = p.norm_squared();
+    let r = Matrix3::identity() * (1.0 - n2 / 2.0) + (p * p.transpose() + skew(&p) * (4.0 - n2).max(0.0).sqrt()) * 0.5;
+    let rot = Rotation3::from_matrix_eps(&r, 1e-15, 100, Rotation3::identity());
+    let t = solve_translation(a, b, &rot)?;
+    Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot)))
+}
+
+/// Park & Martin 1994: the rotation that best maps the log vectors β_i of B onto α_i of
+/// A (R = (MᵀM)^{−½}Mᵀ, computed as the polar factor via SVD with a det = +1 guard).
+fn park(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
+    let mut h = Matrix3::zeros();
+    for (ai, bi) in a.iter().zip(b) {
+        let alpha = ai.rotation.scaled_axis();
+        let beta = bi.rotation.scaled_axis();
+        h += alpha * beta.transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, vt) = match (svd.u, svd.v_t) {
+        (Some(u), Some(vt)) => (u, vt),
+        _ => return Err(GeometryError::HandEyeDegenerate("Park: SVD failed".into())),
+    };
+    let d = (u * vt).determinant().signum();
+    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
+    let rot = Rotation3::from_matrix_unchecked(r);
+    let t = solve_translation(a, b, &rot)?;
+    Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot)))
+}
+
+/// Daniilidis 1999: X as a unit dual quaternion from the 2-D null space of the stacked
+/// screw-congruence equations.
+fn daniilidis(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
+    // Dual quaternion (real, dual) of an isometry, with the real scalar part ≥ 0.
+    let dq = |m: &Isometry3<f64>| -> (Quaternion<f64>, Quaternion<f64>) {
+        let mut r = *m.rotation.quaternion();
+        if r.w < 0.0 {
+            r = -r;
+        }
+        let t = m.translation.vector;
+        let d = Quaternion::new(0.0, t.x, t.y, t.z) * r * 0.5;
+        (r, d)
+    };
+    let k = a.len();
+    let mut t = DMatrix::zeros(6 * k, 8);
+    for (i, (ai, bi)) in a.iter().zip(b).enumerate() {
+        let (qa, qa_d) = dq(ai);
+        let (qb, qb_d) = dq(bi);
+        let (av, bv, adv, bdv) = (qa.imag(), qb.imag(), qa_d.imag(), qb_d.imag());
+        let r0 = 6 * i;
+        t.fixed_view_mut::<3, 1>(r0, 0).copy_from(&(av - bv));
+        t.fixed_view_mut::<3, 3>(r0, 1).copy_from(&skew(&(av + bv)));
+        t.fixed_view_mut::<3, 1>(r0 + 3, 0).copy_from(&(adv - bdv));
+        t.fixed_view_mut::<3, 3>(r0 + 3, 1).copy_from(&skew(&(adv + bdv)));
+        t.fixed_view_mut::<3, 1>(r0 + 3, 4).copy_from(&(av - bv));
+        t.fixed_view_mut::<3, 3>(r0 + 3, 5).copy_from(&skew(&(av + bv)));
+    }
+    // Null space via the eigenvectors of TᵀT with the two smallest eigenvalues (SVD of
+    // the 8×8 normal matrix keeps the code free of sort-order assumptions).
+    let svd = (t.transpose() * &t).svd(true, true);
+    let vt = svd.v_t.ok_or_else(|| GeometryError::HandEyeDegenerate("Daniilidis: SVD failed".into()))?;
+    let mut order: Vec<usize> = (0..8).collect();
+    order.sort_by(|&i, &j| svd.singular_values[i].total_cmp(&svd.singular_values[j]));
+    let v1 = vt.row(order[0]).transpose();
+    let v2 = vt.row(order[1]).transpose();
+    let (u1, w1) = (Vector4::new(v1[0], v1[1], v1[2], v1[3]), Vector4::new(v1[4], v1[5], v1[6], v1[7]));
+    let (u2, w2) = (Vector4::new(v2[0], v2[1], v2[2], v2[3]), Vector4::new(v2[4], v2[5], v2[6], v2[7]));
+    // q = λ1 u1 + λ2 u2, q' = λ1 w1 + λ2 w2 with q·q' = 0 (a quadratic form in λ) and |q| = 1.
+    let (qa, qb, qc) = (u1.dot(&w1), u1.dot(&w2) + u2.dot(&w1), u2.dot(&w2));
+    let form = nalgebra::Matrix2::new(qa, qb / 2.0, qb / 2.0, qc);
+    let eig = form.symmetric_eigen();
+    let (mu, e) = (eig.eigenvalues, eig.eigenvectors);
+    let (i_pos, i_neg) = if mu[0] >= mu[1] { (0, 1) } else { (1, 0) };
+    let (m1, m2) = (mu[i_pos].max(0.0), (-mu[i_neg]).max(0.0));
+    let (e1, e2) = (e.column(i_pos).into_owned(), e.column(i_neg).into_owned());
+    let mut best: Option<(f64, nalgebra::Vector2<f64>)> = None;
+    for sign in [1.0, -1.0] {
+        let mut l = e1 * m2.sqrt() + e2 * (sign * m1.sqrt());
+        if l.norm() < 1e-300 {
+            l = e1; // both eigenvalues 0: any direction satisfies the constraint
+        }
+        let l = l.normalize();
+        let qn = (u1 * l[0] + u2 * l[1]).norm();
+        if best.as_ref().is_none_or(|(b, _)| qn > *b) {
+            best = Some((qn, l));
+        }
+    }
+    let (qn, l) = best.expect("two candidates");
+    if qn < 1e-9 {
+        return Err(GeometryError::HandEyeDegenerate("Daniilidis: no rotation in the null space".into()));
+    }
+    let l = l / qn;
+    let qr = u1 * l[0] + u2 * l[1];
+    let qd = w1 * l[0] + w2 * l[1];
+    let qr = Quaternion::new(qr[0], qr[1], qr[2], qr[3]);
+    let qd = Quaternion::new(qd[0], qd[1], qd[2], qd[3]);
+    let tq = qd * qr.conjugate() * 2.0;
+    let rot = UnitQuaternion::from_quaternion(qr);
+    Ok(Isometry3::from_parts(Translation3::new(tq.i, tq.j, tq.k), rot))
+}
+
+/// Chordal mean of rotations + mean translation.
+fn mean_isometry(ms: &[Isometry3<f64>]) -> Isometry3<f64> {
+    let mut rs = Matrix3::zeros();
+    let mut t = Vector3::zeros();
+    for m in ms {
+        rs += m.rotation.to_rotation_matrix().into_inner();
+        t += m.translation.vector;
+    }
+    let rot = Rotation3::from_matrix_eps(&rs, 1e-15, 200, ms[0].rotation.to_rotation_matrix());
+    Isometry3::from_parts(Translation3::from(t / ms.len() as f64), UnitQuaternion::from_rotation_matrix(&rot))
+}
+
+/// The implied fixed transform Y_i = Hg_i·X·Hc_i, its mean, and each sample's deviation
+/// from it (handeye.md A6: a physical-units residual that also exposes swapped inputs).
+fn fixed_and_residuals(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x: &Isometry3<f64>) -> (Isometry3<f64>, Vec<SampleResidual>) {
+    let ys: Vec<Isometry3<f64>> = hg.iter().zip(hc).map(|(g, c)| g * x * c).collect();
+    let mean = mean_isometry(&ys);
+    let res = ys
+        .iter()
+        .enumerate()
+        .map(|(index, y)| SampleResidual {
+            index,
+            translation_mm: (y.translation.vector - mean.translation.vector).norm() * 1000.0,
+            rotation_deg: (mean.rotation.inverse() * y.rotation).angle().to_degrees(),
+        })
+        .collect();
+    (mean, res)
+}
+
+fn perturb(m: &Isometry3<f64>, d: &[f64]) -> Isometry3<f64> {
+    let local = Isometry3::from_parts(
+        Translation3::new(d[3], d[4], d[5]),
+        UnitQuaternion::from_scaled_axis(Vector3::new(d[0], d[1], d[2])),
+    );
+    m * local
+}
+
+/// Residuals of Y⁻¹·Hg_i·X·Hc_i (identity when consistent): [w·log R; t] per sample.
+fn residual_vector(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x: &Isometry3<f64>, y: &Isometry3<f64>, w: f64) -> DVector<f64> {
+    let yi = y.inverse();
+    let mut r = DVector::zeros(6 * hg.len());
+    for (i, (g, c)) in hg.iter().zip(hc).enumerate() {
+        let e = yi * g * x * c;
+        let rv = e.rotation.scaled_axis() * w;
+        let tv = e.translation.vector;
+        r.fixed_rows_mut::<3>(6 * i).copy_from(&rv);
+        r.fixed_rows_mut::<3>(6 * i + 3).copy_from(&tv);
+    }
+    r
+}
+
+/// Joint Levenberg–Marquardt over X and Y (12 parameters), numeric Jacobian.
+fn refine(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x0: &Isometry3<f64>) -> Isometry3<f64> {
+    let (y0, res) = fixed_and_residuals(hg, hc, x0);
+    // Weight rotation residuals (rad) to the scale of translation residuals (m) observed
+    // at the start, so neither dominates; clamp for noise-free or odd data.
+    let rms_t = (res.iter().map(|r| (r.translation_mm / 1000.0).powi(2)).sum::<f64>() / res.len() as f64).sqrt();
+    let rms_r = (res.iter().map(|r| r.rotation_deg.to_radians().powi(2)).sum::<f64>() / res.len() as f64).sqrt();
+    let w = if rms_r > 1e-12 && rms_t > 1e-12 { (rms_t / rms_r).clamp(0.01, 10.0) } else { 0.5 };
+    let (mut x, mut y) = (*x0, y0);
+    let mut r = residual_vector(hg, hc, &x, &y, w);
+    let mut cost = r.norm_squared();
+    let mut lambda = 1e-3;
+    let h = 1e-7;
+    for _ in 0..100 {
+        let mut j = DMatrix::zeros(r.len(), 12);
+        for p in 0..12 {
+            let mut d = [0.0; 6];
+            d[p % 6] = h;
+            let mut dm = d;
+            dm[p % 6] = -h;
+            let (rp, rm) = if p < 6 {
+                (residual_vector(hg, hc, &perturb(&x, &d), &y, w), residual_vector(hg, hc, &perturb(&x, &dm), &y, w))
+            } else {
+                (residual_vector(hg, hc, &x, &perturb(&y, &d), w), residual_vector(hg, hc, &x, &perturb(&y, &dm), w))
+            };
+            j.set_column(p, &((rp - rm) / (2.0 * h)));
+        }
+        let jt = j.transpose();
+        let jtj = &jt * &j;
+        let g = &jt * &r;
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut a = jtj.clone();
+            for k in 0..12 {
+                a[(k, k)] += lambda * jtj[(k, k)].max(1e-12);
+            }
+            let Some(step) = a.cholesky().map(|c| c.solve(&(-&g))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let xn = perturb(&x, &step.as_slice()[0..6]);
+            let yn = perturb(&y, &step.as_slice()[6..12]);
+            let rn = residual_vector(hg, hc, &xn, &yn, w);
+            let cn = rn.norm_squared();
+            if cn < cost {
+                let small = step.norm() < 1e-13 || (cost - cn) < 1e-18 * cost.max(1e-300);
+                x = xn;
+                y = yn;
+                r = rn;
+                cost = cn;
+                lambda = (lambda / 3.0).max(1e-12);
+                improved = !small;
+                break;
+            }
+            lambda *= 4.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    x
+}
+
+// ---------------------------------------------------------------------------------
+// Samples file and `graspd calibrate solve`.
+
+/// One record of the samples file.
+///
+/// Robot pose: `base_T_gripper` (4×4 row-major, metres) **or** `robot_pose` (Kortex
+/// units: metres and degrees, extrinsic XYZ). Target pose in the camera: `cam_T_target`
+/// (4×4, metres) **or** `target_rvec` (Rodrigues, radians) + `target_tvec_m` (metres) as
+/// solvePnP gives them — convert a board measured in millimetres first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SampleRecord {
+    #[serde(rename = "base_T_gripper", default, skip_serializing_if = "Option::is_none")]
+    pub base_t_gripper: Option<[[f64; 4]; 4]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_pose: Option<KortexPose>,
+    #[serde(rename = "cam_T_target", default, skip_serializing_if = "Option::is_none")]
+    pub cam_t_target: Option<[[f64; 4]; 4]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_rvec: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_tvec_m: Option<[f64; 3]>,
+    /// Free text the collector may record (image file name, …); ignored by the solver.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
+}
+
+impl SampleRecord {
+    pub fn to_sample(&self) -> Result<HandEyeSample, String> {
+        let base_t_gripper = match (&self.base_t_gripper, &self.robot_pose) {
+            (Some(m), None) => Pose::from_rows(m).map_err(|e| format!("base_T_gripper: {e}"))?,
+            (None, Some(k)) => k.to_pose().map_err(|e| format!("robot_pose: {e}"))?,
+            _ => return Err("give exactly one of base_T_gripper or robot_pose".into()),
+        };
+        let cam_t_target = match (&self.cam_t_target, &self.target_rvec, &self.target_tvec_m) {
+            (Some(m), None, None) => Pose::from_rows(m).map_err(|e| format!("cam_T_target: {e}"))?,
+            (None, Some(r), Some(t)) => {
+                if r.iter().chain(t).any(|v| !v.is_finite()) {
+                    return Err("target_rvec/target_tvec_m has a non-finite value".into());
+                }
+                Pose::from_parts(Rotation3::from_scaled_axis(Vector3::from(*r)), Vector3::from(*t))
+            }
+            _ => return Err("give exactly one of cam_T_target or target_rvec + target_tvec_m".into()),
+        };
+        Ok(HandEyeSample { base_t_gripper, cam_t_target })
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SamplesDoc {
+    samples: Vec<SampleRecord>,
+}
+
+/// Parses a samples file: a JSON document `{"samples": [record, …]}` or JSON Lines (one
+/// record per line; blank lines skipped).
+pub fn parse_samples(text: &str) -> Result<Vec<HandEyeSample>, String> {
+    let trimmed = text.trim_start();
+    let records: Vec<(usize, SampleRecord)> = if trimmed.starts_with('{') && serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| v.get("samples").is_some()) {
+        let doc: SamplesDoc = serde_json::from_str(text).map_err(|e| e.to_string())?;
+        doc.samples.into_iter().enumerate().map(|(i, r)| (i, r)).collect()
+    } else {
+        let mut out = Vec::new();
+        for (ln, line) in text.lines().enumerate() {
+            if line.trim().is_empty() {
+                continue;
+            }
+            let r: SampleRecord = serde_json::from_str(line).map_err(|e| format!("line {}: {e}", ln + 1))?;
+            out.push((ln, r));
+        }
+        out
+    };
+    records
+        .iter()
+        .enumerate()
+        .map(|(k, (ln, r))| r.to_sample().map_err(|e| format!("sample {k} (line/index {}): {e}", ln + 1)))
+        .collect()
+}
+
+/// What `graspd calibrate solve --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct HandEyeReport {
+    pub setup: HandEyeSetup,
+    pub method: HandEyeMethod,
+    /// gripper_T_camera (eye-in-hand) or base_T_camera (eye-to-hand), 4×4 row-major, metres.
+    pub transform: [[f64; 4]; 4],
+    pub samples: usize,
+    pub residual_rms_mm: f64,
+    pub residual_rms_deg: f64,
+    pub residuals: Vec<SampleResidual>,
+    pub date: String,
+    pub out: String,
+}
+
+/// `graspd calibrate solve --samples FILE --setup … [--method …] --out FILE`: reads the
+/// samples, solves, writes the extrinsics file and returns the report.
+pub fn solve_from_files(samples_path: &Path, setup: HandEyeSetup, method: HandEyeMethod, out_path: &Path) -> Result<HandEyeReport, GeometryError> {
+    let text = std::fs::read_to_string(samples_path).map_err(|e| GeometryError::Io { path: samples_path.to_owned(), source: e })?;
+    let samples = parse_samples(&text).map_err(|message| GeometryError::SamplesFile { path: samples_path.to_owned(), message })?;
+    let sol = solve_hand_eye(&samples, setup, method)?;
+    let date = utc_now_iso8601();
+    let mut file = ExtrinsicsFile::new(&sol.extrinsics);
+    file.method = Some(method.name().to_owned());
+    file.date = Some(date.clone());
+    file.samples = Some(samples.len());
+    file.residual_rms_mm = Some(sol.rms_mm);
+    file.residual_rms_deg = Some(sol.rms_deg);
+    file.residuals = sol.residuals.clone();
+    debug_assert!(matches!(file.gripper_t_camera.as_ref().or(file.base_t_camera.as_ref()), Some(TransformRepr::Matrix(_))));
+    file.save(out_path)?;
+    Ok(HandEyeReport {
+        setup,
+        method,
+        transform: sol.extrinsics.rows(),
+        samples: samples.len(),
+        residual_rms_mm: sol.rms_mm,
+        residual_rms_deg: sol.rms_deg,
+        residuals: sol.residuals,
+        date,
+        out: out_path.display().to_string(),
+    })
+}
+
+/// Rotation and translation error between an estimate and the truth: (degrees, mm).
+pub fn pose_error(est: &Isometry3<f64>, truth: &Isometry3<f64>) -> (f64, f64) {
+    let d = truth.inverse() * est;
+    (d.rotation.angle().to_degrees(), (est.translation.vector - truth.translation.vector).norm() * 1000.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::frames::{rot_x, rot_y, rot_z};
+
+    fn iso(r: Rotation3<f64>, t: [f64; 3]) -> Isometry3<f64> {
+        Isometry3::from_parts(Translation3::new(t[0], t[1], t[2]), UnitQuaternion::from_rotation_matrix(&r))
+    }
+
+    /// Eye-in-hand samples from a known X around a fixed board.
+    fn eye_in_hand(x: &Isometry3<f64>) -> Vec<HandEyeSample> {
+        let base_t_target = iso(rot_z(0.2), [0.6, 0.05, 0.0]);
+        let mut out = Vec::new();
+        for k in 0..8 {
+            let a = k as f64;
+            // Camera ~0.4 m above the board, tilted by up to ~35° about varying axes.
+            let r = rot_z(0.7 * a) * rot_x(0.5 * (a * 1.3).sin()) * rot_y(0.5 * (a * 0.7).cos()) * rot_x(std::f64::consts::PI);
+            let base_t_cam = iso(r, [0.6 + 0.05 * (a).sin(), 0.05 * a.cos(), 0.4]);
+            let base_t_gripper = base_t_cam * x.inverse();
+            let cam_t_target = base_t_cam.inverse() * base_t_target;
+            out.push(HandEyeSample { base_t_gripper: Pose::from_isometry(base_t_gripper), cam_t_target: Pose::from_isometry(cam_t_target) });
+        }
+        out
+    }
+
+    #[test]
+    fn every_method_recovers_noise_free_eye_in_hand() {
+        let x = iso(rot_z(0.3) * rot_x(0.1), [0.03, -0.05, 0.1]);
+        let s = eye_in_hand(&x);
+        for m in HandEyeMethod::ALL {
+            let sol = solve_hand_eye(&s, HandEyeSetup::EyeInHand, m).unwrap();
+            let Extrinsics::EyeInHand { tool_t_camera } = sol.extrinsics else { panic!() };
+            let (dr, dt) = pose_error(tool_t_camera.isometry(), &x);
+            assert!(dr.to_radians() < 1e-9 && dt / 1000.0 < 1e-9, "{m}: {dr}° {dt} mm");
+            assert!(sol.rms_mm < 1e-6, "{m}");
+        }
+    }
+
+    #[test]
+    fn too_few_and_degenerate_sets_are_refused() {
+        let x = iso(rot_z(0.3), [0.03, -0.05, 0.1]);
+        let s = eye_in_hand(&x);
+        let e = solve_hand_eye(&s[..2], HandEyeSetup::EyeInHand, HandEyeMethod::Tsai).unwrap_err();
+        assert!(e.to_string().contains("at least 3"), "{e}");
+        // Rotations about base z only: one axis.
+        let base_t_target = iso(rot_z(0.0), [0.6, 0.0, 0.0]);
+        let s: Vec<HandEyeSample> = (0..6)
+            .map(|k| {
+                let base_t_cam = iso(rot_z(0.4 * k as f64) * rot_x(std::f64::consts::PI), [0.6, 0.0, 0.4]);
+                HandEyeSample {
+                    base_t_gripper: Pose::from_isometry(base_t_cam * x.inverse()),
+                    cam_t_target: Pose::from_isometry(base_t_cam.inverse() * base_t_target),
+                }
+            })
+            .collect();
+        let e = solve_hand_eye(&s, HandEyeSetup::EyeInHand, HandEyeMethod::Refined).unwrap_err();
+        assert!(e.to_string().contains("same axis"), "{e}");
+    }
+
+    #[test]
+    fn millimetre_boards_are_caught() {
+        let x = iso(rot_z(0.3), [0.03, -0.05, 0.1]);
+        let mut s = eye_in_hand(&x);
+        for smp in &mut s {
+            let t = smp.cam_t_target.translation() * 1000.0;
+            smp.cam_t_target = Pose::from_parts(smp.cam_t_target.rotation(), t);
+        }
+        let e = solve_hand_eye(&s, HandEyeSetup::EyeInHand, HandEyeMethod::Park).unwrap_err();
+        assert!(e.to_string().contains("millimetres"), "{e}");
+    }
+
+    #[test]
+    fn samples_file_both_forms() {
+        let jsonl = concat!(
+            "{\"robot_pose\":{\"x\":0.4,\"y\":0.0,\"z\":0.3,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90},\"target_rvec\":[0,0,0.1],\"target_tvec_m\":[0,0,0.4]}\n",
+            "\n",
+            "{\"base_T_gripper\":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],\"cam_T_target\":[[1,0,0,0],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]],\"note\":\"img_0001.png\"}\n"
+        );
+        let s = parse_samples(jsonl).unwrap();
+        assert_eq!(s.len(), 2);
+        assert!((s[0].cam_t_target.translation().z - 0.4).abs() < 1e-15);
+        let doc = "{\"samples\":[{\"base_T_gripper\":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],\"cam_T_target\":[[1,0,0,0],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]]}]}";
+        assert_eq!(parse_samples(doc).unwrap().len(), 1);
+        let e = parse_samples("{\"robot_pose\":{\"x\":0,\"y\":0,\"z\":0,\"theta_x\":0,\"theta_y\":0,\"theta_z\":0}}\n").unwrap_err();
+        assert!(e.contains("cam_T_target"), "{e}");
+        let e = parse_samples("{\"bogus\":1}\n").unwrap_err();
+        assert!(e.contains("line 1"), "{e}");
+    }
+
+    #[test]
+    fn method_names() {
+        for m in HandEyeMethod::ALL {
+            assert_eq!(HandEyeMethod::parse(m.name()).unwrap(), m);
+        }
+        assert!(HandEyeMethod::parse("horaud").is_err());
+    }
+}
