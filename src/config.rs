@@ -247,6 +247,16 @@ impl Config {
         section("arm", config.arm.validate());
         section("credentials", config.credentials.validate());
         section("commands", config.commands.validate());
+        // Both stages describe the same table; one number must not drift from the other.
+        if config.geometry.table_z_m != config.arm.table_z_m {
+            section(
+                "geometry",
+                vec![(
+                    "table_z_m".into(),
+                    format!("{} differs from arm.table_z_m ({}): both describe the same table", config.geometry.table_z_m, config.arm.table_z_m),
+                )],
+            );
+        }
         if !errors.is_empty() {
             return Err(ConfigError::Invalid(errors));
         }
@@ -264,8 +274,9 @@ impl Config {
             }
         };
         fix(&mut self.model.package);
+        fix(&mut self.geometry.intrinsics_path);
+        fix(&mut self.geometry.extrinsics_path);
         self.camera.resolve_paths(base);
-        self.geometry.resolve_paths(base);
         if let Some(p) = self.credentials.password_file.as_mut() {
             fix(p);
         }

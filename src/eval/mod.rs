@@ -1,3 +1,6 @@
 //! Offline scoring of a model package with VCoT-Grasp's metric.
-pub mod torchfile;
+
 pub mod dataset;
+pub mod metric;
+pub mod run;
+pub mod torchfile;
