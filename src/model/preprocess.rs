@@ -138,8 +138,14 @@ pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
 /// this is the reference behaviour used on recorded frames and datasets.
 pub fn working_image(img: &RgbImage, size: u32) -> RgbImage {
     let m = img.width().min(img.height());
-    let square = image::imageops::crop_imm(img, 0, 0, m, m).to_image();
-    if m == size {
+    working_image_from(img, 0, 0, m, size)
+}
+
+/// The working image from a square region of interest (left, top, side) of the
+/// camera frame (`geometry::WorkingImageMap` describes the same region).
+pub fn working_image_from(img: &RgbImage, x0: u32, y0: u32, side: u32, size: u32) -> RgbImage {
+    let square = image::imageops::crop_imm(img, x0, y0, side, side).to_image();
+    if side == size {
         square
     } else {
         resize_bicubic(&square, size, size)
