@@ -16,7 +16,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-pub use decode::{FrameDecoder, jpeg_payload, yuyv_to_rgb};
+pub use decode::{jpeg_payload, jpeg_to_rgb, yuyv_to_rgb, FrameDecoder};
 pub use recorded::{record, Recording, RecordedFrame, RecordedSource, RECORDING_FILE};
 pub use settings::{CameraSettings, ControlValue, SourceKind};
 pub use v4l2::{doctor, ControlReport, V4l2Source};

@@ -250,6 +250,18 @@ pub fn set_control(device: &str, key: &str, value: i64) -> Result<(), CameraErro
     Ok(())
 }
 
+/// Current value of the control named `key` (normalized name) on `device`.
+pub fn control_value(device: &str, key: &str) -> Result<i64, CameraError> {
+    let path = resolve_device(device);
+    let dev = Device::with_path(&path).map_err(|source| CameraError::Open { device: device.into(), source })?;
+    let controls = list_controls(&dev).map_err(ioctl_err(device, "VIDIOC_QUERY_EXT_CTRL"))?;
+    let c = controls
+        .iter()
+        .find(|c| c.key == key)
+        .ok_or_else(|| CameraError::Control { device: device.into(), name: key.into(), reason: "no such control".into() })?;
+    get_control(&dev, c.id).map(i64::from).map_err(ioctl_err(device, "VIDIOC_G_CTRL"))
+}
+
 /// Human-readable listing of a device for `graspd doctor`: identity, inputs, formats with
 /// their sizes and frame rates, and controls with ranges and current values.
 pub fn doctor(device: &str) -> Result<String, CameraError> {
@@ -643,9 +655,7 @@ fn capture_thread(settings: CameraSettings, first: Opened, shared: Arc<Shared>) 
         shared.set_state("streaming".into());
         let Opened { dev, stream, .. } = o;
         let (end, stream) = stream_loop(&device, stream, &format, &shared, &mut spare);
-        // The v4l crate's Stream::drop panics if STREAMOFF fails with anything but ENODEV;
-        // contain that so a dying camera cannot take the thread with it.
-        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || drop(stream)));
+        release_stream(&device, stream);
         drop(dev);
         match end {
             StreamEnd::Stop => break,
@@ -660,6 +670,24 @@ fn capture_thread(settings: CameraSettings, first: Opened, shared: Arc<Shared>) 
     slot.stopped = Some("source closed".into());
     drop(slot);
     shared.cond.notify_all();
+}
+
+/// Stop and unmap. The v4l crate's Drop impls panic when STREAMOFF or REQBUFS(0) fail with
+/// anything but ENODEV (and a second panic while unwinding would abort), so stop first and
+/// leak the mappings of a stream that cannot be stopped rather than crash the daemon.
+fn release_stream(device: &str, mut stream: MmapStream<'static>) {
+    use v4l::io::traits::Stream as _;
+    match stream.stop() {
+        Err(e) if e.raw_os_error() != Some(ENODEV) => {
+            log::error!("{device}: STREAMOFF failed ({e}); leaking its buffers");
+            std::mem::forget(stream);
+        }
+        _ => {
+            if std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || drop(stream))).is_err() {
+                log::error!("{device}: releasing the capture buffers failed");
+            }
+        }
+    }
 }
 
 /// Sleep for the back-off (waking early on stop), then double it up to the maximum.
