@@ -166,9 +166,20 @@ pub struct DryRunSettings {
     /// When true, `graspd run` itself never sends a motion frame.
     #[serde(default)]
     pub enabled: bool,
+    /// Recorded frames `graspd dry-run` replays (a folder of images or a graspd recording).
+    #[serde(default = "default_frames")]
+    pub frames: PathBuf,
+    /// Tool pose (Kortex units: metres, degrees) at which the recorded frames were
+    /// taken; needed for an eye-in-hand camera, since no arm is asked.
+    #[serde(default)]
+    pub capture_pose: Option<crate::geometry::KortexPose>,
     /// Where dry-run writes annotated images and result records.
     #[serde(default = "default_out_dir")]
     pub out_dir: PathBuf,
+}
+
+fn default_frames() -> PathBuf {
+    PathBuf::from("recorded")
 }
 
 fn default_out_dir() -> PathBuf {
@@ -177,7 +188,7 @@ fn default_out_dir() -> PathBuf {
 
 impl Default for DryRunSettings {
     fn default() -> Self {
-        DryRunSettings { enabled: false, out_dir: default_out_dir() }
+        DryRunSettings { enabled: false, frames: default_frames(), capture_pose: None, out_dir: default_out_dir() }
     }
 }
 
@@ -276,7 +287,9 @@ impl Config {
         fix(&mut self.model.package);
         fix(&mut self.geometry.intrinsics_path);
         fix(&mut self.geometry.extrinsics_path);
-        self.camera.resolve_paths(base);
+        fix(&mut self.camera.recorded_dir);
+        fix(&mut self.dry_run.frames);
+        fix(&mut self.dry_run.out_dir);
         if let Some(p) = self.credentials.password_file.as_mut() {
             fix(p);
         }
