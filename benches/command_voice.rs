@@ -5,6 +5,7 @@
 //! PocketSphinx in grammar mode, then parsed. Prints word accuracy, command accuracy,
 //! decode latency and the real-time factor (decode time / audio length; baseline 1.0
 //! = as slow as the speech itself), and the confidence of out-of-grammar inputs.
+//! Env: MIN_CONFIDENCE (default 0.5), REJECT_OTHER=1 for the background-word loop.
 #[path = "../tests/command/speech.rs"]
 mod speech;
 
@@ -22,11 +23,13 @@ fn expected(s: &str) -> Command {
 }
 
 fn main() {
-    let min_conf: f32 = std::env::var("MIN_CONFIDENCE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.3);
+    let min_conf: f32 = std::env::var("MIN_CONFIDENCE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
     let dir = tempfile::tempdir().unwrap();
     let vocab = Vocabulary::new(speech::OBJECTS);
     let t = Instant::now();
-    let mut stt = PocketSphinx::new(Path::new("/usr/share/pocketsphinx/model/en-us"), &vocab, 16000).expect("engine");
+    let reject = std::env::var("REJECT_OTHER").map(|v| v == "1").unwrap_or(false);
+    println!("background-word loop in the grammar: {reject}");
+    let mut stt = PocketSphinx::new(Path::new("/usr/share/pocketsphinx/model/en-us"), &vocab, 16000, reject).expect("engine");
     let init = t.elapsed();
     let parser = UtteranceParser::new(vocab, true);
 
@@ -51,6 +54,9 @@ fn main() {
                 if right {
                     exact += 1;
                     confs_right.push(tr.confidence);
+                    if tr.confidence < min_conf {
+                        println!("  unsure-but-right {voice:6} {speed} {text:?} (conf {:.2}, score/frame {:.1})", tr.confidence, tr.score_per_frame);
+                    }
                 } else {
                     confs_wrong.push(tr.confidence);
                     println!("  miss  {voice:6} {speed} {text:?} → {:?} (conf {:.2}, score/frame {:.1})", tr.text, tr.confidence, tr.score_per_frame);
@@ -89,7 +95,7 @@ fn main() {
         let (pcm, _) = read_wav(&wav).unwrap();
         let tr = stt.transcribe(&pcm).unwrap();
         let (_, r) = understand(&mut stt, &pcm, &parser, min_conf);
-        println!("  {name:28} → {:32} conf {:.2} score/frame {:7.1} → {}", format!("{:?}", tr.text), tr.confidence, tr.score_per_frame,
+        println!("  {name:28} → {:32} conf {:.2} score/frame {:6.1} → {}", format!("{:?}", tr.text), tr.confidence, tr.score_per_frame,
             match r { Ok(p) => format!("ACCEPTED {:?}", p.command), Err(e) => format!("refused ({e})") });
     }
 }

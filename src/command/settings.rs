@@ -93,6 +93,11 @@ pub struct VoiceSettings {
     pub min_confidence: f32,
     /// ALSA capture device for `arecord -D`.
     pub arecord_device: String,
+    /// Add a loop of common English words to the grammar so that other speech is
+    /// refused instead of forced onto a command. Off by default: on synthetic speech
+    /// it rejected every out-of-grammar input but also most commands (53/132 right
+    /// vs 120/132 without; benches/command_voice.rs).
+    pub reject_other_speech: bool,
 }
 
 impl Default for VoiceSettings {
@@ -101,8 +106,9 @@ impl Default for VoiceSettings {
             engine: VoiceEngine::Pocketsphinx,
             model_path: PathBuf::from("/usr/share/pocketsphinx/model/en-us"),
             sample_rate: 16000,
-            min_confidence: 0.3,
+            min_confidence: 0.5,
             arecord_device: "default".into(),
+            reject_other_speech: false,
         }
     }
 }

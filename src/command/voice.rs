@@ -24,7 +24,9 @@ use std::time::{Duration, Instant};
 pub struct Transcript {
     /// The recognised words ("" when nothing matched the grammar).
     pub text: String,
-    /// 0..1: the posterior probability of the best path in the recogniser's lattice.
+    /// 0..1, from the acoustic score per frame ([`score_to_confidence`]); 0 for an
+    /// empty transcript. (PocketSphinx's lattice posterior, `ps_get_prob`, is 1.0
+    /// for every grammar result, so it is no use here.)
     pub confidence: f32,
     /// Acoustic score of the best path per 10 ms frame (log domain, ≤ 0): a second,
     /// weaker quality measure, logged for tuning.
@@ -65,9 +67,30 @@ pub fn understand(
             reason: format!("heard {:?} but only with confidence {:.2} (need {:.2})", t.text, t.confidence, min_confidence),
         })
     } else {
-        parser.parse(&t.text)
+        parser.parse(&t.text).map_err(|e| match e {
+            CommandError::Unrecognized { .. } => CommandError::PleaseRepeat { reason: format!("heard {:?}, which is not a command", t.text) },
+            other => other,
+        })
     };
     (Some(t), result)
+}
+
+/// The configured recogniser, or `None` for `engine = "none"`.
+pub fn open_engine(settings: &super::CommandSettings) -> Result<Option<Box<dyn SpeechToText>>, CommandError> {
+    let v = &settings.voice;
+    match v.engine {
+        super::VoiceEngine::None => Ok(None),
+        super::VoiceEngine::Pocketsphinx => {
+            let vocabulary = Vocabulary::new(&settings.objects);
+            let ps = PocketSphinx::new(&v.model_path, &vocabulary, v.sample_rate, v.reject_other_speech)?;
+            Ok(Some(Box::new(ps)))
+        }
+    }
+}
+
+/// The configured microphone: `arecord` on the configured device.
+pub fn open_recorder(settings: &super::CommandSettings) -> Arecord {
+    Arecord::new(&settings.voice.arecord_device, settings.voice.sample_rate, Duration::from_millis(settings.button.max_record_ms))
 }
 
 // ---------------------------------------------------------------- grammar
@@ -76,8 +99,11 @@ pub fn understand(
 const VOICE_VERBS: &[&str] = &["grasp", "grab", "pick up", "take"];
 
 /// The JSGF grammar for the given vocabulary: "[please] VERB [the|a] OBJECT [please]",
-/// "stop", "stop the arm", "status".
-pub fn jsgf_grammar(vocabulary: &Vocabulary) -> Result<String, CommandError> {
+/// "stop", "stop the arm", "status" — and, when `background` is not empty, a loop
+/// of those words as one more alternative. Speech that is not a command then finds
+/// its best path through the background words (and is refused by the parser)
+/// instead of being forced onto the nearest command.
+pub fn jsgf_grammar(vocabulary: &Vocabulary, background: &[String]) -> Result<String, CommandError> {
     let objects: Vec<&str> = vocabulary.entries().collect();
     if objects.is_empty() {
         return Err(CommandError::Engine("the voice grammar needs at least one object in command.objects".into()));
@@ -87,10 +113,15 @@ pub fn jsgf_grammar(vocabulary: &Vocabulary) -> Result<String, CommandError> {
             return Err(CommandError::Engine(format!("object {o:?}: the recogniser only takes plain English words")));
         }
     }
+    let (other_alt, other_rule) = if background.is_empty() {
+        (String::new(), String::new())
+    } else {
+        (" | <other>".to_string(), format!("<other> = <bg>+;\n<bg> = {};\n", background.join(" | ")))
+    };
     Ok(format!(
-        "#JSGF V1.0;\ngrammar graspd;\npublic <command> = <grasp> | <stop> | status;\n\
+        "#JSGF V1.0;\ngrammar graspd;\npublic <command> = <grasp> | <stop> | status{other_alt};\n\
          <grasp> = [please] <verb> [the | a] <object> [please];\n\
-         <verb> = {};\n<object> = {};\n<stop> = stop [the arm];\n",
+         <verb> = {};\n<object> = {};\n<stop> = stop [the arm];\n{other_rule}",
         VOICE_VERBS.join(" | "),
         objects.join(" | ")
     ))
@@ -106,12 +137,41 @@ pub fn grammar_words(vocabulary: &Vocabulary) -> Vec<String> {
     w
 }
 
+/// Common English words for the grammar's background loop (see [`jsgf_grammar`]).
+const BACKGROUND_WORDS: &[&str] = &[
+    "hello", "hi", "how", "are", "you", "what", "time", "is", "it", "where", "when", "why", "who",
+    "i", "we", "they", "he", "she", "this", "that", "there", "here", "and", "or", "but", "not", "no",
+    "yes", "do", "does", "did", "have", "has", "had", "be", "was", "were", "will", "would", "can",
+    "could", "should", "go", "going", "come", "see", "look", "know", "think", "want", "like", "make",
+    "give", "tell", "say", "said", "put", "throw", "away", "over", "under", "on", "in", "out", "off",
+    "to", "from", "with", "for", "of", "at", "by", "my", "your", "our", "their", "me", "him", "her",
+    "one", "two", "three", "four", "five", "ten", "good", "bad", "big", "small", "new", "old", "now",
+    "then", "today", "tomorrow", "day", "night", "man", "woman", "people", "water", "food", "house",
+    "car", "door", "window", "table", "chair", "phone", "book", "music", "weather", "purple", "pink",
+    "orange", "elephant", "dog", "cat", "bird", "fish", "money", "work", "home", "school", "open",
+    "close", "turn", "move", "left", "right", "up", "down", "fast", "slow", "very", "much", "many",
+    "thing", "something", "nothing", "okay", "well", "just", "really", "maybe", "sorry", "thanks",
+];
+
 /// Extra pronunciations: espeak-ng and many speakers say "grasp" with /ɑː/.
 const EXTRA_PRONUNCIATIONS: &[(&str, &str)] = &[("grasp", "G R AA S P")];
 
 /// A small pronunciation dictionary for `words`, cut out of a CMU-format dictionary
 /// (all variants "word", "word(2)", ...). Fails naming every word it lacks.
 pub fn small_dictionary(full_dict: &Path, words: &[String]) -> Result<String, CommandError> {
+    let (dict, missing) = cut_dictionary(full_dict, words)?;
+    if !missing.is_empty() {
+        return Err(CommandError::Engine(format!(
+            "no pronunciation for {} in {}; use other object names",
+            missing.join(", "),
+            full_dict.display()
+        )));
+    }
+    Ok(dict)
+}
+
+/// The dictionary lines for `words` and the words it has no line for.
+fn cut_dictionary(full_dict: &Path, words: &[String]) -> Result<(String, Vec<String>), CommandError> {
     let text = std::fs::read_to_string(full_dict)
         .map_err(|e| CommandError::Engine(format!("dictionary {}: {e} (run tests/command/setup-voice.sh)", full_dict.display())))?;
     let wanted: std::collections::HashSet<&str> = words.iter().map(String::as_str).collect();
@@ -125,20 +185,13 @@ pub fn small_dictionary(full_dict: &Path, words: &[String]) -> Result<String, Co
             out.push_str(&format!("{head} {}\n", phones.trim()));
         }
     }
-    let missing: Vec<&str> = words.iter().map(String::as_str).filter(|w| !found.contains_key(w)).collect();
-    if !missing.is_empty() {
-        return Err(CommandError::Engine(format!(
-            "no pronunciation for {} in {}; use other object names",
-            missing.join(", "),
-            full_dict.display()
-        )));
-    }
+    let missing: Vec<String> = words.iter().filter(|w| !found.contains_key(w.as_str())).cloned().collect();
     for (word, phones) in EXTRA_PRONUNCIATIONS {
         if let Some(n) = found.get(word) {
             out.push_str(&format!("{word}({}) {phones}\n", n + 1));
         }
     }
-    Ok(out)
+    Ok((out, missing))
 }
 
 // ---------------------------------------------------------------- PocketSphinx FFI
@@ -149,10 +202,6 @@ struct PsDecoder {
 }
 #[repr(C)]
 struct CmdLn {
-    _p: [u8; 0],
-}
-#[repr(C)]
-struct LogMath {
     _p: [u8; 0],
 }
 
@@ -171,10 +220,7 @@ struct PsApi {
     ps_process_raw: unsafe extern "C" fn(*mut PsDecoder, *const i16, usize, c_int, c_int) -> c_int,
     ps_end_utt: unsafe extern "C" fn(*mut PsDecoder) -> c_int,
     ps_get_hyp: unsafe extern "C" fn(*mut PsDecoder, *mut i32) -> *const c_char,
-    ps_get_prob: unsafe extern "C" fn(*mut PsDecoder) -> i32,
     ps_get_n_frames: unsafe extern "C" fn(*mut PsDecoder) -> c_int,
-    ps_get_logmath: unsafe extern "C" fn(*mut PsDecoder) -> *mut LogMath,
-    logmath_exp: unsafe extern "C" fn(*mut LogMath, c_int) -> f64,
 }
 
 /// The library's soname in Debian 12.
@@ -204,10 +250,7 @@ impl PsApi {
             ps_process_raw: sym!(ps_process_raw),
             ps_end_utt: sym!(ps_end_utt),
             ps_get_hyp: sym!(ps_get_hyp),
-            ps_get_prob: sym!(ps_get_prob),
             ps_get_n_frames: sym!(ps_get_n_frames),
-            ps_get_logmath: sym!(ps_get_logmath),
-            logmath_exp: sym!(logmath_exp),
             _lib: lib,
         })
     }
@@ -220,6 +263,8 @@ pub struct PocketSphinx {
     sample_rate: u32,
 }
 
+const COMMAND_SEARCH: &str = "graspd";
+
 // SAFETY: the decoder is only touched through &mut self, so never from two threads
 // at once; PocketSphinx has no thread-affine state.
 unsafe impl Send for PocketSphinx {}
@@ -227,10 +272,66 @@ unsafe impl Send for PocketSphinx {}
 impl PocketSphinx {
     /// Loads the acoustic model from `model_dir` (holding `en-us/` and
     /// `cmudict-en-us.dict`) and sets the grasp grammar for `vocabulary`.
-    pub fn new(model_dir: &Path, vocabulary: &Vocabulary, sample_rate: u32) -> Result<Self, CommandError> {
-        let grammar = jsgf_grammar(vocabulary)?;
-        let dict = small_dictionary(&model_dir.join("cmudict-en-us.dict"), &grammar_words(vocabulary))?;
+    /// With `reject_other_speech`, the grammar carries the background-word loop.
+    pub fn new(model_dir: &Path, vocabulary: &Vocabulary, sample_rate: u32, reject_other_speech: bool) -> Result<Self, CommandError> {
+        let full = model_dir.join("cmudict-en-us.dict");
+        let command_words = grammar_words(vocabulary);
+        // Command words must all be pronounceable; background words are best effort
+        // and never include a command word (that would make commands ambiguous).
+        let mut dict = small_dictionary(&full, &command_words)?;
+        let mut background = Vec::new();
+        if reject_other_speech {
+            let candidates: Vec<String> =
+                BACKGROUND_WORDS.iter().map(|w| w.to_string()).filter(|w| !command_words.contains(w)).collect();
+            let (bg_dict, missing) = cut_dictionary(&full, &candidates)?;
+            dict.push_str(&bg_dict);
+            background = candidates.into_iter().filter(|w| !missing.contains(w)).collect();
+        }
+        let grammar = jsgf_grammar(vocabulary, &background)?;
         Self::with_grammar(&model_dir.join("en-us"), &grammar, &dict, sample_rate)
+    }
+
+    fn add_search(&mut self, name: &str, jsgf: &str) -> Result<(), CommandError> {
+        let n = CString::new(name).expect("static name");
+        let g = CString::new(jsgf).map_err(|_| CommandError::Engine("grammar with a NUL byte".into()))?;
+        // SAFETY: valid decoder and C strings.
+        if unsafe { (self.api.ps_set_jsgf_string)(self.ps, n.as_ptr(), g.as_ptr()) } != 0 {
+            return Err(CommandError::Engine(format!("pocketsphinx rejected grammar {name} (a word missing from the dictionary?)")));
+        }
+        Ok(())
+    }
+
+    fn use_search(&mut self, name: &str) -> Result<(), CommandError> {
+        let n = CString::new(name).expect("static name");
+        // SAFETY: valid decoder and C string.
+        if unsafe { (self.api.ps_set_search)(self.ps, n.as_ptr()) } != 0 {
+            return Err(CommandError::Engine(format!("pocketsphinx could not switch to grammar {name}")));
+        }
+        Ok(())
+    }
+
+    /// One decode with the current search: (hypothesis, score, frames).
+    fn decode(&mut self, pcm: &[i16]) -> Result<(String, i32, i32), CommandError> {
+        let api = &self.api;
+        // SAFETY: valid decoder; the pcm slices live across each call.
+        unsafe {
+            if (api.ps_start_utt)(self.ps) < 0 {
+                return Err(CommandError::Engine("ps_start_utt failed".into()));
+            }
+            for chunk in pcm.chunks(2048) {
+                if (api.ps_process_raw)(self.ps, chunk.as_ptr(), chunk.len(), 0, 0) < 0 {
+                    (api.ps_end_utt)(self.ps);
+                    return Err(CommandError::Engine("ps_process_raw failed".into()));
+                }
+            }
+            if (api.ps_end_utt)(self.ps) < 0 {
+                return Err(CommandError::Engine("ps_end_utt failed".into()));
+            }
+            let mut score = 0i32;
+            let hyp = (api.ps_get_hyp)(self.ps, &mut score);
+            let text = if hyp.is_null() { String::new() } else { CStr::from_ptr(hyp).to_string_lossy().trim().to_string() };
+            Ok((text, score, (api.ps_get_n_frames)(self.ps)))
+        }
     }
 
     /// Builds a decoder from an acoustic model directory, a JSGF grammar and a
@@ -271,52 +372,29 @@ impl PocketSphinx {
         if ps.is_null() {
             return Err(CommandError::Engine(format!("pocketsphinx could not load the model at {}", hmm.display())));
         }
-        let me = PocketSphinx { api, ps, sample_rate };
-        let name = CString::new("graspd").expect("static");
-        let g = CString::new(jsgf).map_err(|_| CommandError::Engine("grammar with a NUL byte".into()))?;
-        // SAFETY: valid decoder and C strings.
-        unsafe {
-            if (me.api.ps_set_jsgf_string)(me.ps, name.as_ptr(), g.as_ptr()) != 0 {
-                return Err(CommandError::Engine("pocketsphinx rejected the grammar (a word missing from the dictionary?)".into()));
-            }
-            if (me.api.ps_set_search)(me.ps, name.as_ptr()) != 0 {
-                return Err(CommandError::Engine("pocketsphinx could not switch to the grammar".into()));
-            }
-        }
+        let mut me = PocketSphinx { api, ps, sample_rate };
+        me.add_search(COMMAND_SEARCH, jsgf)?;
+        me.use_search(COMMAND_SEARCH)?;
         Ok(me)
     }
+}
+
+/// Maps the per-frame acoustic score onto 0..1 (a logistic centred on −45, the
+/// region where espeak-ng test speech that was decoded wrongly or forced onto the
+/// grammar starts; see benches/command_voice.rs). A weak measure: tune the
+/// threshold on recordings of the real microphone.
+pub fn score_to_confidence(score_per_frame: f64) -> f32 {
+    (1.0 / (1.0 + (-(score_per_frame + 45.0) / 3.0).exp())) as f32
 }
 
 impl SpeechToText for PocketSphinx {
     fn transcribe(&mut self, pcm: &[i16]) -> Result<Transcript, CommandError> {
         let start = Instant::now();
-        let api = &self.api;
-        // SAFETY: valid decoder; the pcm slices live across each call.
-        let (text, score, frames, prob) = unsafe {
-            if (api.ps_start_utt)(self.ps) < 0 {
-                return Err(CommandError::Engine("ps_start_utt failed".into()));
-            }
-            for chunk in pcm.chunks(2048) {
-                if (api.ps_process_raw)(self.ps, chunk.as_ptr(), chunk.len(), 0, 0) < 0 {
-                    (api.ps_end_utt)(self.ps);
-                    return Err(CommandError::Engine("ps_process_raw failed".into()));
-                }
-            }
-            if (api.ps_end_utt)(self.ps) < 0 {
-                return Err(CommandError::Engine("ps_end_utt failed".into()));
-            }
-            let mut score = 0i32;
-            let hyp = (api.ps_get_hyp)(self.ps, &mut score);
-            let text = if hyp.is_null() { String::new() } else { CStr::from_ptr(hyp).to_string_lossy().into_owned() };
-            let frames = (api.ps_get_n_frames)(self.ps);
-            let logp = (api.ps_get_prob)(self.ps);
-            let prob = (api.logmath_exp)((api.ps_get_logmath)(self.ps), logp);
-            (text, score, frames, prob)
-        };
-        let text = text.trim().to_string();
+        let (text, score, frames) = self.decode(pcm)?;
+        let score_per_frame = if frames > 0 { score as f64 / frames as f64 } else { 0.0 };
         Ok(Transcript {
-            confidence: if text.is_empty() { 0.0 } else { prob.clamp(0.0, 1.0) as f32 },
-            score_per_frame: if frames > 0 { score as f64 / frames as f64 } else { 0.0 },
+            confidence: if text.is_empty() { 0.0 } else { score_to_confidence(score_per_frame) },
+            score_per_frame,
             text,
             audio: Duration::from_secs_f64(pcm.len() as f64 / self.sample_rate as f64),
             decode_time: start.elapsed(),
@@ -530,11 +608,14 @@ mod tests {
     #[test]
     fn grammar_lists_the_vocabulary() {
         let v = Vocabulary::new(&["red cup", "Tennis Ball"]);
-        let g = jsgf_grammar(&v).unwrap();
+        let g = jsgf_grammar(&v, &[]).unwrap();
         assert!(g.starts_with("#JSGF V1.0;"));
         assert!(g.contains("<object> = red cup | tennis ball;"), "{g}");
-        assert!(jsgf_grammar(&Vocabulary::default()).is_err());
-        assert!(jsgf_grammar(&Vocabulary::new(&["cup2"])).is_err());
+        assert!(!g.contains("<other>"));
+        let g = jsgf_grammar(&v, &["hello".into(), "time".into()]).unwrap();
+        assert!(g.contains("| status | <other>;") && g.contains("<bg> = hello | time;"), "{g}");
+        assert!(jsgf_grammar(&Vocabulary::default(), &[]).is_err());
+        assert!(jsgf_grammar(&Vocabulary::new(&["cup2"]), &[]).is_err());
         let w = grammar_words(&v);
         for word in ["grasp", "pick", "up", "red", "cup", "tennis", "ball", "stop", "arm", "status"] {
             assert!(w.iter().any(|x| x == word), "{word} missing");
@@ -554,8 +635,19 @@ mod tests {
     }
 
     #[test]
-    fn understand_refuses_empty_and_unsure() {
+    fn confidence_mapping_is_monotonic() {
+        assert!(score_to_confidence(-30.0) > 0.99);
+        assert!((score_to_confidence(-45.0) - 0.5).abs() < 1e-6);
+        assert!(score_to_confidence(-60.0) < 0.01);
+        assert!(score_to_confidence(-40.0) > score_to_confidence(-41.0));
+    }
+
+    #[test]
+    fn understand_refuses_empty_unsure_and_background_speech() {
         let p = UtteranceParser::new(Vocabulary::new(&["red cup"]), false);
+        let mut s = FakeSpeech::new(&[("hello how are you", 0.9)]);
+        let e = understand(&mut s, &[0; 10], &p, 0.5).1.unwrap_err().to_string();
+        assert!(e.starts_with("please repeat") && e.contains("not a command"), "{e}");
         let mut s = FakeSpeech::new(&[("grasp the red cup", 0.9), ("", 0.0), ("grasp the red cup", 0.1)]);
         let (t, r) = understand(&mut s, &[0; 10], &p, 0.5);
         assert_eq!(t.unwrap().text, "grasp the red cup");
@@ -589,7 +681,7 @@ mod tests {
 
     #[test]
     fn missing_model_is_a_clear_error() {
-        let e = PocketSphinx::new(Path::new("/nonexistent/model"), &Vocabulary::new(&["cup"]), 16000).err().unwrap().to_string();
+        let e = PocketSphinx::new(Path::new("/nonexistent/model"), &Vocabulary::new(&["cup"]), 16000, true).err().unwrap().to_string();
         assert!(e.contains("/nonexistent/model"), "{e}");
     }
 }
