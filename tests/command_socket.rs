@@ -258,3 +258,27 @@ fn channel_handler_serves_a_daemon_loop() {
     drop(server); // drops the handler, which closes the channel
     assert_eq!(daemon.join().unwrap(), 3);
 }
+
+#[test]
+fn server_from_settings_reads_the_token_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = dir.path().join("token");
+    std::fs::write(&token, "tok-0123456789abcdef\n").unwrap();
+    let settings: graspd::command::CommandSettings = toml::from_str(&format!(
+        "socket_path = \"{}\"\nsocket_mode = \"0600\"\ntcp_listen = \"127.0.0.1:0\"\ntcp_token_file = \"{}\"\nobjects = [\"red cup\"]\nstrict_objects = true\n",
+        dir.path().join("c.sock").display(),
+        token.display()
+    ))
+    .unwrap();
+    assert!(settings.validate().is_empty(), "{:?}", settings.validate());
+    let daemon = Daemon::new();
+    let server = ControlServer::from_settings(&settings, daemon.clone()).unwrap();
+    let addr = server.tcp_addr().unwrap();
+    let r = send_tcp(addr, &WireRequest { token: Some("tok-0123456789abcdef".into()), ..WireRequest::grasp_object("red cpu", false) }).unwrap();
+    assert_eq!(r.fields["object"], "red cup");
+    let r = send(server.socket_path(), &WireRequest::grasp_object("banana", false)).unwrap();
+    assert!(!r.ok && r.error.unwrap().contains("not in the configured vocabulary"));
+    std::fs::write(&token, "short\n").unwrap();
+    let e = ControlServer::from_settings(&settings, daemon).err().unwrap().to_string();
+    assert!(e.contains("at least 16"), "{e}");
+}

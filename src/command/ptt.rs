@@ -113,6 +113,37 @@ impl PushToTalkLoop<'_> {
     }
 }
 
+/// Opens the configured button, microphone and recogniser here (so a bad device
+/// or model fails start-up with its reason) and runs the loop on its own thread.
+/// `None` when no button is configured. The thread ends when `shutdown` is set
+/// (Ok) or the button fails (its error); outcomes are logged.
+pub fn spawn_push_to_talk(
+    settings: &super::CommandSettings,
+    handler: std::sync::Arc<dyn CommandHandler>,
+    shutdown: std::sync::Arc<AtomicBool>,
+) -> Result<Option<std::thread::JoinHandle<Result<(), CommandError>>>, CommandError> {
+    let Some(mut source) = super::button::open(&settings.button)? else { return Ok(None) };
+    let Some(mut stt) = super::voice::open_engine(settings)? else {
+        return Err(CommandError::Engine("a button is configured but voice.engine is \"none\"".into()));
+    };
+    let mut recorder = super::voice::open_recorder(settings);
+    let parser = UtteranceParser::from_settings(settings);
+    let button = settings.button.clone();
+    let min_confidence = settings.voice.min_confidence;
+    let t = std::thread::Builder::new()
+        .name("graspd-ptt".into())
+        .spawn(move || {
+            PushToTalkLoop { recorder: &mut recorder, stt: stt.as_mut(), parser: &parser, handler: handler.as_ref(), min_confidence }
+                .run(source.as_mut(), &button, &shutdown, |o| match o {
+                    PttOutcome::Sent { request, response } => log::info!("push-to-talk: {:?} → {}", request.command, response.to_line().trim_end()),
+                    PttOutcome::Refused { error, .. } => log::warn!("push-to-talk: {error}"),
+                    PttOutcome::Cancelled => log::debug!("push-to-talk: cancelled"),
+                })
+        })
+        .map_err(|e| CommandError::Engine(format!("cannot start the push-to-talk thread: {e}")))?;
+    Ok(Some(t))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -128,6 +159,19 @@ mod tests {
             self.0.lock().unwrap().push(r.command);
             Response::ok(Some(self.0.lock().unwrap().len() as u64))
         }
+    }
+
+    #[test]
+    fn no_button_means_no_thread_and_a_bad_device_fails_start_up() {
+        let h: std::sync::Arc<dyn CommandHandler> = std::sync::Arc::new(Recorder::default());
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let s = crate::command::CommandSettings::default();
+        assert!(spawn_push_to_talk(&s, h.clone(), stop.clone()).unwrap().is_none());
+        let mut s = crate::command::CommandSettings { objects: vec!["cup".into()], ..Default::default() };
+        s.button.kind = crate::command::ButtonKind::Evdev;
+        s.button.device = "/dev/input/graspd-missing".into();
+        let e = spawn_push_to_talk(&s, h, stop).err().unwrap().to_string();
+        assert!(e.contains("/dev/input/graspd-missing"), "{e}");
     }
 
     #[test]

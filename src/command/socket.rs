@@ -102,6 +102,12 @@ struct Shared {
 }
 
 impl ControlServer {
+    /// From the `[command]` settings: socket, group, mode, optional TCP + token,
+    /// and the object vocabulary for correction.
+    pub fn from_settings(settings: &CommandSettings, handler: Arc<dyn CommandHandler>) -> Result<Self, CommandError> {
+        Self::start(ServerConfig::from_settings(settings)?, UtteranceParser::from_settings(settings), handler)
+    }
+
     /// Binds the Unix socket (and TCP if configured) and starts serving.
     pub fn start(config: ServerConfig, parser: UtteranceParser, handler: Arc<dyn CommandHandler>) -> Result<Self, CommandError> {
         let unix = bind_unix(&config)?;

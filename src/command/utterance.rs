@@ -264,6 +264,11 @@ impl UtteranceParser {
         UtteranceParser { vocabulary, strict }
     }
 
+    /// From `command.objects` and `command.strict_objects`.
+    pub fn from_settings(settings: &super::CommandSettings) -> Self {
+        Self::new(Vocabulary::new(&settings.objects), settings.strict_objects)
+    }
+
     pub fn vocabulary(&self) -> &Vocabulary {
         &self.vocabulary
     }
