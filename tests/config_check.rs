@@ -65,7 +65,7 @@ fn shipped_config_is_valid_and_resolves_paths() {
 
 #[test]
 fn unknown_key_is_named_with_its_line() {
-    let text = insert_after(&shipped(), "device = ", "devise = \"cpu\"");
+    let text = insert_after(&shipped(), "device = \"cpu\"", "devise = \"cpu\"");
     let errs = errors_of(&text);
     assert_eq!(errs.len(), 1);
     let e = &errs[0];
@@ -86,7 +86,7 @@ fn unknown_section_is_refused() {
 
 #[test]
 fn wrong_type_names_key_and_line() {
-    let text = edit(&shipped(), "device = ", "device = 5");
+    let text = edit(&shipped(), "device = \"cpu\"", "device = 5");
     let e = &errors_of(&text)[0];
     assert_eq!(e.key, "model.device");
     assert_eq!(e.line_col.unwrap().0, line_of(&text, "device = 5"));
@@ -94,7 +94,7 @@ fn wrong_type_names_key_and_line() {
 
 #[test]
 fn invalid_value_is_caught_by_validation() {
-    let text = edit(&shipped(), "device = ", "device = \"tpu\"");
+    let text = edit(&shipped(), "device = \"cpu\"", "device = \"tpu\"");
     let e = &errors_of(&text)[0];
     assert_eq!(e.key, "model.device");
     assert!(e.message.contains("tpu"));
@@ -110,7 +110,7 @@ fn missing_section_is_named() {
 
 #[test]
 fn syntax_error_has_a_line() {
-    let text = edit(&shipped(), "device = ", "device = \"cpu");
+    let text = edit(&shipped(), "device = \"cpu\"", "device = \"cpu");
     let e = &errors_of(&text)[0];
     assert_eq!(e.line_col.unwrap().0, line_of(&text, "device = \"cpu"));
 }
