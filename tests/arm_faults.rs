@@ -181,3 +181,32 @@ fn connect_to_a_closed_port_fails_with_a_clear_error() {
     let err = KortexClient::connect(cfg).err().expect("nothing listens");
     assert!(err.to_string().contains("cannot connect"), "{err}");
 }
+
+#[test]
+fn gripper_that_never_settles_times_out_and_stops() {
+    // 0.05 of the stroke per second: far too slow for a 0.3 s gripper timeout.
+    let fake = fake_with(graspd::arm::kortex::FakeArmConfig { gripper_speed_per_s: 0.05, ..Default::default() });
+    let settings = ArmSettings { gripper_timeout_s: 0.3, ..settings_for(&fake) };
+    let mut arm = client(&fake);
+    let err = run_grasp(&mut arm, &grasp(), &settings).unwrap_err();
+    let ArmError::StepFailed { step, source, stop_outcome, .. } = &err else { panic!("{err}") };
+    assert_eq!(*step, 1, "the opening step");
+    assert!(matches!(source.as_ref(), ArmError::MotionTimeout { .. }), "{source}");
+    assert_eq!(stop_outcome, "sent");
+    let frames = fake.frames();
+    assert_eq!(count_uid(&frames, uids::EXECUTE_ACTION), 0, "no arm move after the gripper failed");
+    assert_eq!(count_uid(&frames, uids::STOP), 1);
+}
+
+#[test]
+fn a_failed_stop_is_reported_not_hidden() {
+    let fake = fast_fake();
+    let settings = ArmSettings { call_timeout_ms: 300, ..settings_for(&fake) };
+    let mut arm = KortexClient::connect(settings.kortex_config(&creds())).unwrap();
+    fake.inject(FakeFault::AbortNextMove { sub_code: SubErrorCodes::ControlManualStop });
+    fake.inject(FakeFault::NoReply { uid: uids::STOP });
+    let err = run_grasp(&mut arm, &grasp(), &settings).unwrap_err();
+    let ArmError::StepFailed { stop_outcome, .. } = &err else { panic!("{err}") };
+    assert!(stop_outcome.starts_with("failed") && stop_outcome.contains("Stop"), "{stop_outcome}");
+    assert!(err.to_string().contains("stop failed"), "{err}");
+}

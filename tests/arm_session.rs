@@ -79,3 +79,28 @@ fn action_notifications_reach_the_subscriber() {
 }
 
 use prost::Message;
+
+#[test]
+fn fake_arm_entry_point_serves_and_applies_flag_faults() {
+    use graspd::arm::cli::run_fake_arm;
+    use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault};
+    use graspd::arm::{Arm, ArmError, ArmPose};
+    // Find a free loopback port, then serve on it from a thread (it never returns).
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let faults: Vec<FakeFault> = vec!["abort:56".parse().unwrap()];
+    std::thread::spawn(move || {
+        let cfg = FakeArmConfig { time_scale: 0.02, ..FakeArmConfig::default() };
+        let _ = run_fake_arm(&format!("127.0.0.1:{port}"), cfg, &faults);
+    });
+    let settings = graspd::arm::ArmSettings { address: "127.0.0.1".into(), port, ..Default::default() };
+    let mut arm = (0..50)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(20));
+            graspd::arm::cli::connect(&settings, &creds()).ok()
+        })
+        .expect("fake-arm entry point accepts a session");
+    let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);
+    let err = arm.move_to_pose(&target, &settings.speed(), Duration::from_secs(5)).unwrap_err();
+    assert!(matches!(err, ArmError::Aborted { sub_code: 56, .. }), "{err}");
+    arm.move_to_pose(&target, &settings.speed(), Duration::from_secs(5)).unwrap();
+}

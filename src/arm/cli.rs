@@ -6,7 +6,7 @@ use serde::Serialize;
 
 use super::kortex::fake::{FakeArmConfig, FakeError, FakeFault, FakeKortexServer};
 use super::kortex::KortexClient;
-use super::motion::{home_checked, move_checked};
+use super::motion::{home_checked, move_checked, stop_after_failure};
 use super::settings::{ArmCredentials, ArmSettings};
 use super::{Arm, ArmError, ArmPose, ArmState, DryRunArm};
 
@@ -137,10 +137,13 @@ fn run_on(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result
             if !(position.is_finite() && (0.0..=1.0).contains(&position)) {
                 return Err(ArmError::InvalidInput(format!("gripper position {position} is outside 0..1")));
             }
-            out.gripper = Some(arm.set_gripper(position, settings.gripper_timeout()).map_err(|e| {
-                let _ = arm.stop();
-                e
-            })?);
+            match arm.set_gripper(position, settings.gripper_timeout()) {
+                Ok(v) => out.gripper = Some(v),
+                Err(e) => {
+                    let stop_outcome = stop_after_failure(arm);
+                    return Err(ArmError::StepFailed { step: 1, description: name.into(), source: Box::new(e), stop_outcome });
+                }
+            }
         }
         ArmCommand::Move(target) => {
             out.command = "move".into();

@@ -101,7 +101,7 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
 }
 
 /// Sends Stop after a failure and says how that went.
-fn stop_after_failure(arm: &mut dyn Arm) -> String {
+pub(crate) fn stop_after_failure(arm: &mut dyn Arm) -> String {
     match arm.stop() {
         Ok(()) => "sent".into(),
         Err(e) => {

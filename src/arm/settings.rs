@@ -281,8 +281,7 @@ mod tests {
 
     #[test]
     fn bad_values_are_reported_with_their_key() {
-        let mut s = ArmSettings::default();
-        s.linear_speed_mps = 0.0;
+        let mut s = ArmSettings { linear_speed_mps: 0.0, ..ArmSettings::default() };
         s.workspace.x_min = 1.0;
         s.gripper_max_opening_m = 0.0;
         s.place = Some(PlacePose { x: 5.0, y: 0.0, z: 0.2, yaw_deg: 0.0 });
