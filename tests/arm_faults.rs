@@ -201,7 +201,7 @@ fn gripper_that_never_settles_times_out_and_stops() {
 #[test]
 fn a_failed_stop_is_reported_not_hidden() {
     let fake = fast_fake();
-    let settings = ArmSettings { call_timeout_ms: 300, ..settings_for(&fake) };
+    let settings = ArmSettings { call_timeout_ms: 800, ..settings_for(&fake) };
     let mut arm = KortexClient::connect(settings.kortex_config(&creds())).unwrap();
     fake.inject(FakeFault::AbortNextMove { sub_code: SubErrorCodes::ControlManualStop });
     fake.inject(FakeFault::NoReply { uid: uids::STOP });

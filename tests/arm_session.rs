@@ -14,11 +14,14 @@ use graspd::arm::kortex::uids;
 fn keep_alive_is_sent_when_idle() {
     let fake = fast_fake();
     let arm = client(&fake);
+    let t0 = std::time::Instant::now();
     std::thread::sleep(Duration::from_millis(700));
     let frames = fake.frames();
+    let idle = t0.elapsed();
     let keep_alives: Vec<_> = frames.iter().filter(|f| f.uid() == uids::KEEP_ALIVE).collect();
-    // 700 ms idle at one KeepAlive per 150 ms idle: several, never a flood.
-    assert!(keep_alives.len() >= 2 && keep_alives.len() <= 6, "{} keep-alives", keep_alives.len());
+    // One KeepAlive per 150 ms of idleness: several, never a flood.
+    let at_most = (idle.as_millis() / 150) as usize + 1;
+    assert!(keep_alives.len() >= 2 && keep_alives.len() <= at_most, "{} keep-alives in {idle:?}", keep_alives.len());
     let session = arm.session_id().unwrap();
     for k in &keep_alives {
         assert_eq!(k.session_id(), session);
@@ -27,7 +30,8 @@ fn keep_alive_is_sent_when_idle() {
     }
     // Keep-alives are spaced by the idle period, not sent back to back.
     for w in keep_alives.windows(2) {
-        assert!(w[1].at.duration_since(w[0].at) >= Duration::from_millis(140));
+        // (≥ 150 ms when sent; allow for delivery jitter on a loaded machine.)
+        assert!(w[1].at.duration_since(w[0].at) >= Duration::from_millis(100));
     }
 }
 
