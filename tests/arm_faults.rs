@@ -145,15 +145,23 @@ fn missing_reply_times_out_per_call_and_the_link_stays_usable() {
 }
 
 #[test]
-fn malformed_reply_drops_the_link_and_the_next_call_reconnects() {
+fn malformed_reply_drops_the_link_reads_retry_and_motion_does_not() {
     let fake = fast_fake();
     let arm = client(&fake);
+    // A read: the garbage drops the link, the read is re-sent on a new session.
     fake.inject(FakeFault::MalformedReply { uid: uids::GET_MEASURED_CARTESIAN_POSE });
-    let err = arm.get_measured_cartesian_pose().unwrap_err();
-    assert!(matches!(err, KortexError::ConnectionLost { .. }), "{err}");
-    assert!(err.to_string().contains("bad frame magic"), "{err}");
     assert!(arm.get_measured_cartesian_pose().is_ok());
     assert_eq!(arm.connections_opened(), 2);
+    assert_eq!(count_uid(&fake.frames(), uids::GET_MEASURED_CARTESIAN_POSE), 2);
+    // A motion command: the caller gets the error, nothing is re-sent.
+    fake.inject(FakeFault::MalformedReply { uid: uids::EXECUTE_ACTION });
+    let pose = graspd::arm::kortex::proto::base::Pose { x: 0.5, z: 0.3, theta_x: 180.0, ..Default::default() };
+    let err = arm.reach_pose(&pose, None).unwrap_err();
+    assert!(matches!(err, KortexError::ConnectionLost { .. }), "{err}");
+    assert!(err.to_string().contains("bad frame magic"), "{err}");
+    assert_eq!(count_uid(&fake.frames(), uids::EXECUTE_ACTION), 1);
+    assert!(arm.get_arm_state().is_ok());
+    assert_eq!(arm.connections_opened(), 3);
 }
 
 #[test]
@@ -209,4 +217,21 @@ fn a_failed_stop_is_reported_not_hidden() {
     let ArmError::StepFailed { stop_outcome, .. } = &err else { panic!("{err}") };
     assert!(stop_outcome.starts_with("failed") && stop_outcome.contains("Stop"), "{stop_outcome}");
     assert!(err.to_string().contains("stop failed"), "{err}");
+}
+
+#[test]
+fn idle_drop_reads_recover_and_motion_is_never_sent_twice() {
+    let fake = fast_fake();
+    let settings = settings_for(&fake);
+    let mut arm = client(&fake);
+    // Reads recover whether or not the client has noticed the drop yet.
+    fake.drop_all_connections();
+    assert!(arm.get_arm_state().is_ok());
+    assert_eq!(arm.connections_opened(), 2);
+    // A move right after a drop either fails (nothing re-sent) or runs once on
+    // the new session; it is never sent twice.
+    fake.drop_all_connections();
+    let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);
+    let _ = arm.move_to_pose(&target, &settings.speed(), settings.move_timeout());
+    assert!(count_uid(&fake.frames(), uids::EXECUTE_ACTION) <= 1);
 }

@@ -459,8 +459,19 @@ impl KortexClient {
     }
 
     /// Raw call with an explicit timeout: returns the reply payload.
+    ///
+    /// If the connection turns out to be dead, an idempotent call (a read,
+    /// Stop, ClearFaults…) is sent once more on a fresh session. A motion
+    /// command never is: the caller gets `ConnectionLost` and decides.
     pub fn call_raw(&self, uid: u32, payload: Vec<u8>, timeout: Duration) -> Result<Vec<u8>, KortexError> {
-        self.connection()?.call(uid, payload, timeout)
+        let retry = is_retry_safe(uid).then(|| payload.clone());
+        match (self.connection()?.call(uid, payload, timeout), retry) {
+            (Err(e @ (KortexError::ConnectionLost { .. } | KortexError::Send { .. })), Some(payload)) => {
+                log::info!("{}: {e}; retrying once on a new session", uids::uid_name(uid));
+                self.connection()?.call(uid, payload, timeout)
+            }
+            (result, _) => result,
+        }
     }
 
     fn call<M: Message + Default>(&self, uid: u32, input: &impl Message, expected: &'static str) -> Result<M, KortexError> {
@@ -617,6 +628,16 @@ impl Drop for KortexClient {
     }
 }
 
+/// Calls that may be re-sent after a lost connection: nothing that moves the
+/// arm, and nothing tied to the old session.
+fn is_retry_safe(uid: u32) -> bool {
+    !uids::is_motion_uid(uid)
+        && !matches!(
+            uid,
+            uids::CREATE_SESSION | uids::CLOSE_SESSION | uids::KEEP_ALIVE | uids::UNSUBSCRIBE | uids::ON_NOTIFICATION_ACTION_TOPIC
+        )
+}
+
 /// The ad-hoc Action for ExecuteAction(reach_pose).
 pub fn reach_pose_action(target: &base::Pose, speed: Option<base::CartesianSpeed>) -> base::Action {
     base::Action {
@@ -682,6 +703,16 @@ mod tests {
             last_sent: Mutex::new(Instant::now()),
         };
         (conn, b)
+    }
+
+    #[test]
+    fn only_idempotent_calls_are_retried() {
+        for uid in [uids::GET_ARM_STATE, uids::STOP, uids::CLEAR_FAULTS, uids::APPLY_EMERGENCY_STOP, uids::READ_ALL_ACTIONS] {
+            assert!(is_retry_safe(uid), "{}", uids::uid_name(uid));
+        }
+        for uid in [uids::EXECUTE_ACTION, uids::EXECUTE_ACTION_FROM_REFERENCE, uids::SEND_GRIPPER_COMMAND, uids::CREATE_SESSION, uids::UNSUBSCRIBE] {
+            assert!(!is_retry_safe(uid), "{}", uids::uid_name(uid));
+        }
     }
 
     #[test]
