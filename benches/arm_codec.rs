@@ -10,17 +10,24 @@ use graspd::arm::kortex::proto::{base, FrameMsg, HeaderMsg};
 use graspd::arm::kortex::uids;
 use prost::Message;
 
-const N: u32 = 200_000;
+const N: u32 = 100_000;
+const ROUNDS: usize = 9;
 
+/// Best of several rounds: the build machine is shared, and the minimum is
+/// the least disturbed estimate.
 fn time_ns(mut f: impl FnMut()) -> f64 {
     for _ in 0..N / 10 {
         f(); // warm-up
     }
-    let t = Instant::now();
-    for _ in 0..N {
-        f();
-    }
-    t.elapsed().as_nanos() as f64 / f64::from(N)
+    (0..ROUNDS)
+        .map(|_| {
+            let t = Instant::now();
+            for _ in 0..N {
+                f();
+            }
+            t.elapsed().as_nanos() as f64 / f64::from(N)
+        })
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn main() {
@@ -48,10 +55,14 @@ fn main() {
     let base_dec = time_ns(|| {
         black_box(FrameMsg::decode(black_box(&body[..])).unwrap());
     });
+    let ours_body = time_ns(|| {
+        black_box(KortexFrame::decode_body(black_box(&body[..])).unwrap());
+    });
     let ours_dec = time_ns(|| {
         black_box(read_frame(&mut black_box(&wire[..])).unwrap());
     });
-    println!("ExecuteAction frame: {} bytes on the wire ({} payload), {N} iterations", wire.len(), payload.len());
+    println!("ExecuteAction frame: {} bytes on the wire ({} payload), best of {ROUNDS} x {N} iterations", wire.len(), payload.len());
     println!("encode: plain prost {base_enc:7.1} ns/frame | Kortex codec (typed header + prefix) {ours_enc:7.1} ns/frame | ratio {:.2}", ours_enc / base_enc);
-    println!("decode: plain prost {base_dec:7.1} ns/frame | Kortex codec (prefix checks + typed header) {ours_dec:7.1} ns/frame | ratio {:.2}", ours_dec / base_dec);
+    println!("decode: plain prost {base_dec:7.1} ns/frame | KortexFrame::decode_body (checks + typed header) {ours_body:7.1} ns/frame | ratio {:.2}", ours_body / base_dec);
+    println!("decode: plain prost {base_dec:7.1} ns/frame | read_frame from a byte stream (prefix, body buffer, decode) {ours_dec:7.1} ns/frame | ratio {:.2}", ours_dec / base_dec);
 }

@@ -1,4 +1,14 @@
 //! Entry points for `graspd fake-arm` and `graspd arm <command>`.
+//!
+//! Wiring in main.rs (sketch):
+//! ```text
+//! graspd fake-arm --listen 127.0.0.1:10000 [--fault drop|stall|abort[:SUB]|error:UID:CODE:SUB[:TEXT]|…]
+//!     run_fake_arm(&listen, FakeArmConfig::default(), &faults /* each parsed with str::parse::<FakeFault> */)
+//! graspd arm status|home|stop|open|close|clear-faults|gripper P|move --pose x,y,z,tx,ty,tz [--json]
+//!     let mut arm = connect(&cfg.arm, &cfg.arm.credentials(password))?;
+//!     let out = run_arm_command(&mut arm, &cmd, &cfg.arm)?;   // ArmCommand::Move(parse_pose_arg(s)?)
+//!     println!("{}", if json { serde_json::to_string(&out)? } else { out.to_string() });
+//! ```
 
 use std::convert::Infallible;
 
