@@ -12,7 +12,13 @@ fn main() {
 /// `protoc` from PATH or $PROTOC (Debian `protobuf-compiler`); nothing is downloaded.
 fn compile_kortex_protos() {
     const DIR: &str = "src/arm/kortex/proto";
-    const FILES: [&str; 5] = ["errors.proto", "frame.proto", "common.proto", "session.proto", "base.proto"];
+    const FILES: [&str; 5] = [
+        "errors.proto",
+        "frame.proto",
+        "common.proto",
+        "session.proto",
+        "base.proto",
+    ];
     let paths: Vec<String> = FILES.iter().map(|f| format!("{DIR}/{f}")).collect();
     for p in &paths {
         println!("cargo:rerun-if-changed={p}");

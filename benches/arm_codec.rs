@@ -31,8 +31,22 @@ fn time_ns(mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    let pose = base::Pose { x: 0.5, y: 0.1, z: 0.13, theta_x: 180.0, theta_y: 0.0, theta_z: -60.0 };
-    let payload = reach_pose_action(&pose, Some(base::CartesianSpeed { translation: 0.1, orientation: 30.0 })).encode_to_vec();
+    let pose = base::Pose {
+        x: 0.5,
+        y: 0.1,
+        z: 0.13,
+        theta_x: 180.0,
+        theta_y: 0.0,
+        theta_z: -60.0,
+    };
+    let payload = reach_pose_action(
+        &pose,
+        Some(base::CartesianSpeed {
+            translation: 0.1,
+            orientation: 30.0,
+        }),
+    )
+    .encode_to_vec();
     let frame = KortexFrame::request(7, 3, uids::EXECUTE_ACTION, payload.clone());
     let msg = FrameMsg {
         header: Some(HeaderMsg {
@@ -61,7 +75,11 @@ fn main() {
     let ours_dec = time_ns(|| {
         black_box(read_frame(&mut black_box(&wire[..])).unwrap());
     });
-    println!("ExecuteAction frame: {} bytes on the wire ({} payload), best of {ROUNDS} x {N} iterations", wire.len(), payload.len());
+    println!(
+        "ExecuteAction frame: {} bytes on the wire ({} payload), best of {ROUNDS} x {N} iterations",
+        wire.len(),
+        payload.len()
+    );
     println!("encode: plain prost {base_enc:7.1} ns/frame | Kortex codec (typed header + prefix) {ours_enc:7.1} ns/frame | ratio {:.2}", ours_enc / base_enc);
     println!("decode: plain prost {base_dec:7.1} ns/frame | KortexFrame::decode_body (checks + typed header) {ours_body:7.1} ns/frame | ratio {:.2}", ours_body / base_dec);
     println!("decode: plain prost {base_dec:7.1} ns/frame | read_frame from a byte stream (prefix, body buffer, decode) {ours_dec:7.1} ns/frame | ratio {:.2}", ours_dec / base_dec);

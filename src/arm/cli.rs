@@ -22,7 +22,11 @@ use super::{Arm, ArmError, ArmPose, ArmState, DryRunArm};
 
 /// `graspd fake-arm --listen 127.0.0.1:PORT [--fault SPEC]…`: serves until
 /// the process is killed. Fault specs: see `FakeFault::from_str`.
-pub fn run_fake_arm(listen: &str, cfg: FakeArmConfig, faults: &[FakeFault]) -> Result<Infallible, FakeError> {
+pub fn run_fake_arm(
+    listen: &str,
+    cfg: FakeArmConfig,
+    faults: &[FakeFault],
+) -> Result<Infallible, FakeError> {
     let server = FakeKortexServer::start(listen, cfg)?;
     for f in faults {
         server.inject(f.clone());
@@ -32,7 +36,10 @@ pub fn run_fake_arm(listen: &str, cfg: FakeArmConfig, faults: &[FakeFault]) -> R
 }
 
 /// Connects and opens a session (settings must have passed `validate`).
-pub fn connect(settings: &ArmSettings, credentials: &ArmCredentials) -> Result<KortexClient, ArmError> {
+pub fn connect(
+    settings: &ArmSettings,
+    credentials: &ArmCredentials,
+) -> Result<KortexClient, ArmError> {
     Ok(KortexClient::connect(settings.kortex_config(credentials))?)
 }
 
@@ -55,11 +62,23 @@ pub fn parse_pose_arg(s: &str) -> Result<ArmPose, ArmError> {
         .split(',')
         .map(|p| p.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|e| ArmError::InvalidInput(format!("pose {s:?}: {e}; expected x,y,z,tx,ty,tz (m, deg)")))?;
+        .map_err(|e| {
+            ArmError::InvalidInput(format!("pose {s:?}: {e}; expected x,y,z,tx,ty,tz (m, deg)"))
+        })?;
     if v.len() != 6 {
-        return Err(ArmError::InvalidInput(format!("pose {s:?} has {} values; expected x,y,z,tx,ty,tz (m, deg)", v.len())));
+        return Err(ArmError::InvalidInput(format!(
+            "pose {s:?} has {} values; expected x,y,z,tx,ty,tz (m, deg)",
+            v.len()
+        )));
     }
-    let p = ArmPose { x: v[0], y: v[1], z: v[2], theta_x: v[3].to_radians(), theta_y: v[4].to_radians(), theta_z: v[5].to_radians() };
+    let p = ArmPose {
+        x: v[0],
+        y: v[1],
+        z: v[2],
+        theta_x: v[3].to_radians(),
+        theta_y: v[4].to_radians(),
+        theta_z: v[5].to_radians(),
+    };
     if !p.is_finite() {
         return Err(ArmError::InvalidInput(format!("pose {s:?} is not finite")));
     }
@@ -80,12 +99,25 @@ pub struct ArmCommandOutput {
 
 impl std::fmt::Display for ArmCommandOutput {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}: ok{}", self.command, if self.dry_run { " (dry run, nothing sent)" } else { "" })?;
+        write!(
+            f,
+            "{}: ok{}",
+            self.command,
+            if self.dry_run {
+                " (dry run, nothing sent)"
+            } else {
+                ""
+            }
+        )?;
         if let Some(s) = &self.state {
             write!(f, "\n  state:   {s}")?;
         }
         if let Some(p) = &self.pose {
-            write!(f, "\n  pose:    x={:.4} y={:.4} z={:.4} m, θ=({:.2}, {:.2}, {:.2})°", p[0], p[1], p[2], p[3], p[4], p[5])?;
+            write!(
+                f,
+                "\n  pose:    x={:.4} y={:.4} z={:.4} m, θ=({:.2}, {:.2}, {:.2})°",
+                p[0], p[1], p[2], p[3], p[4], p[5]
+            )?;
         }
         if let Some(g) = self.gripper {
             write!(f, "\n  gripper: {g:.3} (0 open, 1 closed)")?;
@@ -95,7 +127,14 @@ impl std::fmt::Display for ArmCommandOutput {
 }
 
 fn pose_array(p: &ArmPose) -> [f64; 6] {
-    [p.x, p.y, p.z, p.theta_x.to_degrees(), p.theta_y.to_degrees(), p.theta_z.to_degrees()]
+    [
+        p.x,
+        p.y,
+        p.z,
+        p.theta_x.to_degrees(),
+        p.theta_y.to_degrees(),
+        p.theta_z.to_degrees(),
+    ]
 }
 
 fn state_name(s: ArmState) -> String {
@@ -104,7 +143,11 @@ fn state_name(s: ArmState) -> String {
 
 /// Runs one `graspd arm` command on a connected arm. Motion goes through the
 /// safety envelope; with `settings.dry_run` it is only recorded.
-pub fn run_arm_command(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result<ArmCommandOutput, ArmError> {
+pub fn run_arm_command(
+    arm: &mut dyn Arm,
+    cmd: &ArmCommand,
+    settings: &ArmSettings,
+) -> Result<ArmCommandOutput, ArmError> {
     if settings.dry_run {
         let mut dry = DryRunArm::new(Some(arm));
         let mut out = run_on(&mut dry, cmd, settings)?;
@@ -114,8 +157,19 @@ pub fn run_arm_command(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettin
     run_on(arm, cmd, settings)
 }
 
-fn run_on(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result<ArmCommandOutput, ArmError> {
-    let mut out = ArmCommandOutput { command: String::new(), ok: true, dry_run: false, state: None, pose: None, gripper: None };
+fn run_on(
+    arm: &mut dyn Arm,
+    cmd: &ArmCommand,
+    settings: &ArmSettings,
+) -> Result<ArmCommandOutput, ArmError> {
+    let mut out = ArmCommandOutput {
+        command: String::new(),
+        ok: true,
+        dry_run: false,
+        state: None,
+        pose: None,
+        gripper: None,
+    };
     match cmd {
         ArmCommand::Status => {
             out.command = "status".into();
@@ -136,22 +190,36 @@ fn run_on(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result
             arm.clear_faults()?;
             out.state = Some(state_name(arm.arm_state()?));
         }
-        ArmCommand::Open | ArmCommand::Close | ArmCommand::Gripper(_) => {
-            let (name, position) = match cmd {
-                ArmCommand::Open => ("open", 0.0),
-                ArmCommand::Close => ("close", 1.0),
-                ArmCommand::Gripper(p) => ("gripper", *p),
-                _ => unreachable!("matched above"),
-            };
+        ArmCommand::Open => {
+            return run_on(arm, &ArmCommand::Gripper(0.0), settings).map(|o| ArmCommandOutput {
+                command: "open".into(),
+                ..o
+            })
+        }
+        ArmCommand::Close => {
+            return run_on(arm, &ArmCommand::Gripper(1.0), settings).map(|o| ArmCommandOutput {
+                command: "close".into(),
+                ..o
+            })
+        }
+        ArmCommand::Gripper(p) => {
+            let (name, position) = ("gripper", *p);
             out.command = name.into();
             if !(position.is_finite() && (0.0..=1.0).contains(&position)) {
-                return Err(ArmError::InvalidInput(format!("gripper position {position} is outside 0..1")));
+                return Err(ArmError::InvalidInput(format!(
+                    "gripper position {position} is outside 0..1"
+                )));
             }
             match arm.set_gripper(position, settings.gripper_timeout()) {
                 Ok(v) => out.gripper = Some(v),
                 Err(e) => {
                     let stop_outcome = stop_after_failure(arm);
-                    return Err(ArmError::StepFailed { step: 1, description: name.into(), source: Box::new(e), stop_outcome });
+                    return Err(ArmError::StepFailed {
+                        step: 1,
+                        description: name.into(),
+                        source: Box::new(e),
+                        stop_outcome,
+                    });
                 }
             }
         }

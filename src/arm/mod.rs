@@ -42,7 +42,14 @@ impl ArmPose {
     /// Tool z pointing straight down (−z_base), rotated `yaw` about base z:
     /// R = Rz(yaw)·Rx(180°), i.e. Kortex (180°, 0, yaw).
     pub fn top_down(x: f64, y: f64, z: f64, yaw: f64) -> Self {
-        Self { x, y, z, theta_x: std::f64::consts::PI, theta_y: 0.0, theta_z: yaw }
+        Self {
+            x,
+            y,
+            z,
+            theta_x: std::f64::consts::PI,
+            theta_y: 0.0,
+            theta_z: yaw,
+        }
     }
 
     /// Same orientation, different position.
@@ -78,7 +85,16 @@ impl ArmPose {
     }
 
     pub fn is_finite(&self) -> bool {
-        [self.x, self.y, self.z, self.theta_x, self.theta_y, self.theta_z].iter().all(|v| v.is_finite())
+        [
+            self.x,
+            self.y,
+            self.z,
+            self.theta_x,
+            self.theta_y,
+            self.theta_z,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
     }
 }
 
@@ -148,7 +164,11 @@ pub enum ArmError {
     #[error("target refused by the safety envelope: {0}")]
     Safety(#[from] SafetyViolation),
     #[error("{what} was aborted by the arm: {reason} (sub-code {sub_code})")]
-    Aborted { what: String, sub_code: u32, reason: String },
+    Aborted {
+        what: String,
+        sub_code: u32,
+        reason: String,
+    },
     #[error("{what} did not finish within {timeout_s:.1} s")]
     MotionTimeout { what: String, timeout_s: f64 },
     #[error("invalid request: {0}")]
@@ -173,7 +193,12 @@ pub enum ArmError {
 /// do that before calling.
 pub trait Arm {
     /// Moves the tool to `target` at `speed`; waits for ACTION_END.
-    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError>;
+    fn move_to_pose(
+        &mut self,
+        target: &ArmPose,
+        speed: &CartesianSpeed,
+        timeout: Duration,
+    ) -> Result<(), ArmError>;
     /// Runs the stored joint-angle action called `action_name` (e.g. "Home"); waits for ACTION_END.
     fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError>;
     /// Gripper position, 0 = fully open, 1 = fully closed; waits until the
@@ -192,9 +217,16 @@ pub trait Arm {
 /// One motion command as recorded by [`DryRunArm`].
 #[derive(Debug, Clone, PartialEq)]
 pub enum PlannedMotion {
-    MoveTo { target: ArmPose, speed: CartesianSpeed },
-    Home { action_name: String },
-    Gripper { position: f64 },
+    MoveTo {
+        target: ArmPose,
+        speed: CartesianSpeed,
+    },
+    Home {
+        action_name: String,
+    },
+    Gripper {
+        position: f64,
+    },
     Stop,
 }
 
@@ -208,7 +240,10 @@ pub struct DryRunArm<A: Arm> {
 
 impl<A: Arm> DryRunArm<A> {
     pub fn new(inner: Option<A>) -> Self {
-        Self { inner, plan: Vec::new() }
+        Self {
+            inner,
+            plan: Vec::new(),
+        }
     }
     pub fn plan(&self) -> &[PlannedMotion] {
         &self.plan
@@ -219,20 +254,32 @@ impl<A: Arm> DryRunArm<A> {
     fn read<T>(&mut self, f: impl FnOnce(&mut A) -> Result<T, ArmError>) -> Result<T, ArmError> {
         match self.inner.as_mut() {
             Some(a) => f(a),
-            None => Err(ArmError::InvalidInput("dry run without an arm connection has no measurements".into())),
+            None => Err(ArmError::InvalidInput(
+                "dry run without an arm connection has no measurements".into(),
+            )),
         }
     }
 }
 
 impl<A: Arm> Arm for DryRunArm<A> {
-    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, _timeout: Duration) -> Result<(), ArmError> {
+    fn move_to_pose(
+        &mut self,
+        target: &ArmPose,
+        speed: &CartesianSpeed,
+        _timeout: Duration,
+    ) -> Result<(), ArmError> {
         log::info!("dry run: would move to {target}");
-        self.plan.push(PlannedMotion::MoveTo { target: *target, speed: *speed });
+        self.plan.push(PlannedMotion::MoveTo {
+            target: *target,
+            speed: *speed,
+        });
         Ok(())
     }
     fn home(&mut self, action_name: &str, _timeout: Duration) -> Result<(), ArmError> {
         log::info!("dry run: would run action {action_name:?}");
-        self.plan.push(PlannedMotion::Home { action_name: action_name.to_owned() });
+        self.plan.push(PlannedMotion::Home {
+            action_name: action_name.to_owned(),
+        });
         Ok(())
     }
     fn set_gripper(&mut self, position: f64, _timeout: Duration) -> Result<f64, ArmError> {
@@ -263,7 +310,12 @@ impl<A: Arm> Arm for DryRunArm<A> {
 }
 
 impl<A: Arm + ?Sized> Arm for &mut A {
-    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
+    fn move_to_pose(
+        &mut self,
+        target: &ArmPose,
+        speed: &CartesianSpeed,
+        timeout: Duration,
+    ) -> Result<(), ArmError> {
         (**self).move_to_pose(target, speed, timeout)
     }
     fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError> {
@@ -312,17 +364,26 @@ mod tests {
     #[test]
     fn dry_run_records_motion_and_fails_reads_without_an_arm() {
         let mut dry: DryRunArm<NeverArm> = DryRunArm::new(None);
-        let speed = CartesianSpeed { linear_mps: 0.1, angular_radps: 0.5 };
+        let speed = CartesianSpeed {
+            linear_mps: 0.1,
+            angular_radps: 0.5,
+        };
         let pose = ArmPose::top_down(0.4, 0.0, 0.3, 0.0);
-        dry.move_to_pose(&pose, &speed, Duration::from_secs(1)).unwrap();
+        dry.move_to_pose(&pose, &speed, Duration::from_secs(1))
+            .unwrap();
         dry.set_gripper(0.2, Duration::from_secs(1)).unwrap();
         dry.home("Home", Duration::from_secs(1)).unwrap();
         assert_eq!(
             dry.plan(),
             &[
-                PlannedMotion::MoveTo { target: pose, speed },
+                PlannedMotion::MoveTo {
+                    target: pose,
+                    speed
+                },
                 PlannedMotion::Gripper { position: 0.2 },
-                PlannedMotion::Home { action_name: "Home".into() }
+                PlannedMotion::Home {
+                    action_name: "Home".into()
+                }
             ]
         );
         assert!(dry.measured_pose().is_err());
@@ -331,7 +392,12 @@ mod tests {
     /// An arm type that is never constructed; only used as a type parameter.
     enum NeverArm {}
     impl Arm for NeverArm {
-        fn move_to_pose(&mut self, _: &ArmPose, _: &CartesianSpeed, _: Duration) -> Result<(), ArmError> {
+        fn move_to_pose(
+            &mut self,
+            _: &ArmPose,
+            _: &CartesianSpeed,
+            _: Duration,
+        ) -> Result<(), ArmError> {
             match *self {}
         }
         fn home(&mut self, _: &str, _: Duration) -> Result<(), ArmError> {

@@ -27,7 +27,9 @@ pub struct GraspTarget {
 #[derive(Debug, Clone, PartialEq)]
 pub enum StepKind {
     /// Gripper position, 0 = open … 1 = closed.
-    Gripper { position: f64 },
+    Gripper {
+        position: f64,
+    },
     MoveTo(ArmPose),
     /// Run the stored joint action of this name.
     Home(String),
@@ -61,7 +63,10 @@ pub fn fold_yaw(yaw: f64) -> f64 {
 pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Step>, ArmError> {
     let env = SafetyEnvelope::from_settings(settings);
     if !grasp.yaw.is_finite() {
-        return Err(ArmError::InvalidInput(format!("grasp yaw {} is not a number", grasp.yaw)));
+        return Err(ArmError::InvalidInput(format!(
+            "grasp yaw {} is not a number",
+            grasp.yaw
+        )));
     }
     env.check_opening(grasp.opening)?;
     // Open wider than the object by the margin, as far as the stroke allows.
@@ -74,23 +79,57 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     let lift = at.with_position(x, y, z + settings.lift_height_m);
 
     let mut steps = vec![
-        Step { label: "open gripper", kind: StepKind::Gripper { position: open_position } },
-        Step { label: "pre-grasp", kind: StepKind::MoveTo(pre) },
-        Step { label: "descend", kind: StepKind::MoveTo(at) },
-        Step { label: "close gripper", kind: StepKind::Gripper { position: 1.0 } },
-        Step { label: "lift", kind: StepKind::MoveTo(lift) },
+        Step {
+            label: "open gripper",
+            kind: StepKind::Gripper {
+                position: open_position,
+            },
+        },
+        Step {
+            label: "pre-grasp",
+            kind: StepKind::MoveTo(pre),
+        },
+        Step {
+            label: "descend",
+            kind: StepKind::MoveTo(at),
+        },
+        Step {
+            label: "close gripper",
+            kind: StepKind::Gripper { position: 1.0 },
+        },
+        Step {
+            label: "lift",
+            kind: StepKind::MoveTo(lift),
+        },
     ];
     if let Some(place) = &settings.place {
         let p = place.to_pose();
         let above = p.with_position(p.x, p.y, p.z + settings.approach_clearance_m);
         steps.extend([
-            Step { label: "above place", kind: StepKind::MoveTo(above) },
-            Step { label: "place", kind: StepKind::MoveTo(p) },
-            Step { label: "release", kind: StepKind::Gripper { position: open_position } },
-            Step { label: "retreat", kind: StepKind::MoveTo(above) },
+            Step {
+                label: "above place",
+                kind: StepKind::MoveTo(above),
+            },
+            Step {
+                label: "place",
+                kind: StepKind::MoveTo(p),
+            },
+            Step {
+                label: "release",
+                kind: StepKind::Gripper {
+                    position: open_position,
+                },
+            },
+            Step {
+                label: "retreat",
+                kind: StepKind::MoveTo(above),
+            },
         ]);
     } else if settings.home_after_grasp {
-        steps.push(Step { label: "home", kind: StepKind::Home(settings.home_action_name.clone()) });
+        steps.push(Step {
+            label: "home",
+            kind: StepKind::Home(settings.home_action_name.clone()),
+        });
     }
     for s in &steps {
         if let StepKind::MoveTo(p) = &s.kind {
@@ -112,10 +151,17 @@ pub(crate) fn stop_after_failure(arm: &mut dyn Arm) -> String {
 }
 
 /// Runs a checked plan step by step. Each target is re-checked right before it is sent.
-pub fn execute_plan(arm: &mut dyn Arm, steps: &[Step], settings: &ArmSettings) -> Result<GraspReport, ArmError> {
+pub fn execute_plan(
+    arm: &mut dyn Arm,
+    steps: &[Step],
+    settings: &ArmSettings,
+) -> Result<GraspReport, ArmError> {
     let env = SafetyEnvelope::from_settings(settings);
     let speed = settings.speed();
-    let mut report = GraspReport { steps_done: 0, closed_position: None };
+    let mut report = GraspReport {
+        steps_done: 0,
+        closed_position: None,
+    };
     for (i, step) in steps.iter().enumerate() {
         log::info!("grasp step {}: {}", i + 1, step.label);
         let result = match &step.kind {
@@ -123,16 +169,23 @@ pub fn execute_plan(arm: &mut dyn Arm, steps: &[Step], settings: &ArmSettings) -
                 .check_pose(p)
                 .map_err(ArmError::from)
                 .and_then(|()| arm.move_to_pose(p, &speed, settings.move_timeout())),
-            StepKind::Gripper { position } => arm.set_gripper(*position, settings.gripper_timeout()).map(|measured| {
-                if *position >= 1.0 {
-                    report.closed_position = Some(measured);
-                }
-            }),
+            StepKind::Gripper { position } => arm
+                .set_gripper(*position, settings.gripper_timeout())
+                .map(|measured| {
+                    if *position >= 1.0 {
+                        report.closed_position = Some(measured);
+                    }
+                }),
             StepKind::Home(name) => arm.home(name, settings.move_timeout()),
         };
         if let Err(e) = result {
             let stop_outcome = stop_after_failure(arm);
-            return Err(ArmError::StepFailed { step: i + 1, description: step.label.to_owned(), source: Box::new(e), stop_outcome });
+            return Err(ArmError::StepFailed {
+                step: i + 1,
+                description: step.label.to_owned(),
+                source: Box::new(e),
+                stop_outcome,
+            });
         }
         report.steps_done = i + 1;
     }
@@ -140,26 +193,46 @@ pub fn execute_plan(arm: &mut dyn Arm, steps: &[Step], settings: &ArmSettings) -
 }
 
 /// Plans, checks and runs a grasp.
-pub fn run_grasp(arm: &mut dyn Arm, grasp: &GraspTarget, settings: &ArmSettings) -> Result<GraspReport, ArmError> {
+pub fn run_grasp(
+    arm: &mut dyn Arm,
+    grasp: &GraspTarget,
+    settings: &ArmSettings,
+) -> Result<GraspReport, ArmError> {
     let plan = plan_grasp(grasp, settings)?;
     execute_plan(arm, &plan, settings)
 }
 
 /// One checked move (for `graspd arm move`): envelope first, Stop on failure.
-pub fn move_checked(arm: &mut dyn Arm, target: &ArmPose, settings: &ArmSettings) -> Result<(), ArmError> {
+pub fn move_checked(
+    arm: &mut dyn Arm,
+    target: &ArmPose,
+    settings: &ArmSettings,
+) -> Result<(), ArmError> {
     SafetyEnvelope::from_settings(settings).check_pose(target)?;
-    arm.move_to_pose(target, &settings.speed(), settings.move_timeout()).map_err(|e| {
-        let stop_outcome = stop_after_failure(arm);
-        ArmError::StepFailed { step: 1, description: "move".into(), source: Box::new(e), stop_outcome }
-    })
+    arm.move_to_pose(target, &settings.speed(), settings.move_timeout())
+        .map_err(|e| {
+            let stop_outcome = stop_after_failure(arm);
+            ArmError::StepFailed {
+                step: 1,
+                description: "move".into(),
+                source: Box::new(e),
+                stop_outcome,
+            }
+        })
 }
 
 /// Runs the Home action, Stop on failure.
 pub fn home_checked(arm: &mut dyn Arm, settings: &ArmSettings) -> Result<(), ArmError> {
-    arm.home(&settings.home_action_name, settings.move_timeout()).map_err(|e| {
-        let stop_outcome = stop_after_failure(arm);
-        ArmError::StepFailed { step: 1, description: "home".into(), source: Box::new(e), stop_outcome }
-    })
+    arm.home(&settings.home_action_name, settings.move_timeout())
+        .map_err(|e| {
+            let stop_outcome = stop_after_failure(arm);
+            ArmError::StepFailed {
+                step: 1,
+                description: "home".into(),
+                source: Box::new(e),
+                stop_outcome,
+            }
+        })
 }
 
 #[cfg(test)]
@@ -168,14 +241,29 @@ mod tests {
     use crate::arm::settings::PlacePose;
 
     fn grasp() -> GraspTarget {
-        GraspTarget { position: [0.5, 0.1, 0.03], yaw: 2.0, opening: 0.04 }
+        GraspTarget {
+            position: [0.5, 0.1, 0.03],
+            yaw: 2.0,
+            opening: 0.04,
+        }
     }
 
     #[test]
     fn yaw_folds_into_the_symmetric_range() {
-        for (input, want) in [(0.0, 0.0), (FRAC_PI_2, FRAC_PI_2), (-FRAC_PI_2, FRAC_PI_2), (PI, 0.0), (2.0, 2.0 - PI), (-2.0, PI - 2.0), (7.0 * PI + 0.1, 0.1)] {
+        for (input, want) in [
+            (0.0, 0.0),
+            (FRAC_PI_2, FRAC_PI_2),
+            (-FRAC_PI_2, FRAC_PI_2),
+            (PI, 0.0),
+            (2.0, 2.0 - PI),
+            (-2.0, PI - 2.0),
+            (7.0 * PI + 0.1, 0.1),
+        ] {
             let got = fold_yaw(input);
-            assert!((got - want).abs() < 1e-9, "fold({input}) = {got}, want {want}");
+            assert!(
+                (got - want).abs() < 1e-9,
+                "fold({input}) = {got}, want {want}"
+            );
             assert!(got > -FRAC_PI_2 && got <= FRAC_PI_2 + 1e-12);
         }
     }
@@ -185,16 +273,36 @@ mod tests {
         let s = ArmSettings::default();
         let plan = plan_grasp(&grasp(), &s).unwrap();
         let labels: Vec<_> = plan.iter().map(|s| s.label).collect();
-        assert_eq!(labels, ["open gripper", "pre-grasp", "descend", "close gripper", "lift", "home"]);
+        assert_eq!(
+            labels,
+            [
+                "open gripper",
+                "pre-grasp",
+                "descend",
+                "close gripper",
+                "lift",
+                "home"
+            ]
+        );
         // Opening 0.04 + margin 0.01 = 0.05 of 0.085 → position (0.085-0.05)/0.085.
         match plan[0].kind {
             StepKind::Gripper { position } => assert!((position - 0.035 / 0.085).abs() < 1e-12),
             ref k => panic!("{k:?}"),
         }
-        let StepKind::MoveTo(pre) = plan[1].kind else { panic!() };
-        let StepKind::MoveTo(at) = plan[2].kind else { panic!() };
-        let StepKind::MoveTo(lift) = plan[4].kind else { panic!() };
-        assert!((pre.z - 0.13).abs() < 1e-12 && (at.z - 0.03).abs() < 1e-12 && (lift.z - 0.18).abs() < 1e-12);
+        let StepKind::MoveTo(pre) = plan[1].kind else {
+            panic!()
+        };
+        let StepKind::MoveTo(at) = plan[2].kind else {
+            panic!()
+        };
+        let StepKind::MoveTo(lift) = plan[4].kind else {
+            panic!()
+        };
+        assert!(
+            (pre.z - 0.13).abs() < 1e-12
+                && (at.z - 0.03).abs() < 1e-12
+                && (lift.z - 0.18).abs() < 1e-12
+        );
         assert_eq!((pre.x, pre.y), (at.x, at.y), "descent is straight down");
         assert!((at.theta_x - PI).abs() < 1e-12 && at.theta_y == 0.0);
         assert!((at.theta_z - (2.0 - PI)).abs() < 1e-12, "yaw folded");
@@ -202,22 +310,65 @@ mod tests {
 
     #[test]
     fn plan_with_place_releases_and_retreats() {
-        let s = ArmSettings { place: Some(PlacePose { x: 0.4, y: -0.3, z: 0.05, yaw_deg: 90.0 }), ..ArmSettings::default() };
-        let labels: Vec<_> = plan_grasp(&grasp(), &s).unwrap().iter().map(|s| s.label).collect();
-        assert_eq!(labels, ["open gripper", "pre-grasp", "descend", "close gripper", "lift", "above place", "place", "release", "retreat"]);
+        let s = ArmSettings {
+            place: Some(PlacePose {
+                x: 0.4,
+                y: -0.3,
+                z: 0.05,
+                yaw_deg: 90.0,
+            }),
+            ..ArmSettings::default()
+        };
+        let labels: Vec<_> = plan_grasp(&grasp(), &s)
+            .unwrap()
+            .iter()
+            .map(|s| s.label)
+            .collect();
+        assert_eq!(
+            labels,
+            [
+                "open gripper",
+                "pre-grasp",
+                "descend",
+                "close gripper",
+                "lift",
+                "above place",
+                "place",
+                "release",
+                "retreat"
+            ]
+        );
     }
 
     #[test]
     fn plan_refuses_before_anything_is_sent() {
         let s = ArmSettings::default();
-        let too_wide = GraspTarget { opening: 0.1, ..grasp() };
-        assert!(matches!(plan_grasp(&too_wide, &s), Err(ArmError::Safety(_))));
-        let outside = GraspTarget { position: [1.5, 0.0, 0.1], ..grasp() };
+        let too_wide = GraspTarget {
+            opening: 0.1,
+            ..grasp()
+        };
+        assert!(matches!(
+            plan_grasp(&too_wide, &s),
+            Err(ArmError::Safety(_))
+        ));
+        let outside = GraspTarget {
+            position: [1.5, 0.0, 0.1],
+            ..grasp()
+        };
         assert!(matches!(plan_grasp(&outside, &s), Err(ArmError::Safety(_))));
         // The pre-grasp is above z_max although the grasp point is fine.
-        let high = GraspTarget { position: [0.5, 0.0, 0.65], ..grasp() };
+        let high = GraspTarget {
+            position: [0.5, 0.0, 0.65],
+            ..grasp()
+        };
         assert!(matches!(plan_grasp(&high, &s), Err(ArmError::Safety(_))));
-        let nan = GraspTarget { yaw: f64::NAN, ..grasp() };
-        assert!(matches!(plan_grasp(&nan, &s), Err(ArmError::InvalidInput(_))));
+        let nan = GraspTarget {
+            yaw: f64::NAN,
+            ..grasp()
+        };
+        assert!(matches!(
+            plan_grasp(&nan, &s),
+            Err(ArmError::InvalidInput(_))
+        ));
     }
 }

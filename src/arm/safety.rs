@@ -11,11 +11,22 @@ pub enum SafetyViolation {
     #[error("pose {0:?} has a non-finite coordinate")]
     NotFinite(ArmPose),
     #[error("({x:.3}, {y:.3}, {z:.3}) m is outside the workspace box {bounds:?}")]
-    OutsideWorkspace { x: f64, y: f64, z: f64, bounds: WorkspaceBox },
+    OutsideWorkspace {
+        x: f64,
+        y: f64,
+        z: f64,
+        bounds: WorkspaceBox,
+    },
     #[error("z = {z:.3} m is below the table plane + minimum height ({floor:.3} m)")]
     BelowTable { z: f64, floor: f64 },
     #[error("({x:.3}, {y:.3}, {z:.3}) m is {distance:.3} m from the base, beyond the {reach:.3} m reach")]
-    OutOfReach { x: f64, y: f64, z: f64, distance: f64, reach: f64 },
+    OutOfReach {
+        x: f64,
+        y: f64,
+        z: f64,
+        distance: f64,
+        reach: f64,
+    },
     #[error("gripper opening {opening:.4} m is outside the gripper's {min:.4}..{max:.4} m")]
     OpeningOutOfRange { opening: f64, min: f64, max: f64 },
 }
@@ -49,14 +60,28 @@ impl SafetyEnvelope {
         }
         let (x, y, z) = (p.x, p.y, p.z);
         if z < self.floor_z {
-            return Err(SafetyViolation::BelowTable { z, floor: self.floor_z });
+            return Err(SafetyViolation::BelowTable {
+                z,
+                floor: self.floor_z,
+            });
         }
         if !self.workspace.contains([x, y, z]) {
-            return Err(SafetyViolation::OutsideWorkspace { x, y, z, bounds: self.workspace });
+            return Err(SafetyViolation::OutsideWorkspace {
+                x,
+                y,
+                z,
+                bounds: self.workspace,
+            });
         }
         let distance = (x * x + y * y + z * z).sqrt();
         if distance > self.reach_radius {
-            return Err(SafetyViolation::OutOfReach { x, y, z, distance, reach: self.reach_radius });
+            return Err(SafetyViolation::OutOfReach {
+                x,
+                y,
+                z,
+                distance,
+                reach: self.reach_radius,
+            });
         }
         Ok(())
     }
@@ -64,7 +89,11 @@ impl SafetyEnvelope {
     /// Accepts a gripper opening (metres) or says why not.
     pub fn check_opening(&self, opening: f64) -> Result<(), SafetyViolation> {
         if !(opening.is_finite() && opening >= self.min_opening && opening <= self.max_opening) {
-            return Err(SafetyViolation::OpeningOutOfRange { opening, min: self.min_opening, max: self.max_opening });
+            return Err(SafetyViolation::OpeningOutOfRange {
+                opening,
+                min: self.min_opening,
+                max: self.max_opening,
+            });
         }
         Ok(())
     }
@@ -86,20 +115,44 @@ mod tests {
 
     #[test]
     fn accepts_a_pose_inside_everything() {
-        assert_eq!(env().check_pose(&ArmPose::top_down(0.5, 0.0, 0.2, 0.3)), Ok(()));
+        assert_eq!(
+            env().check_pose(&ArmPose::top_down(0.5, 0.0, 0.2, 0.3)),
+            Ok(())
+        );
     }
 
     #[test]
     fn refuses_each_violation_with_its_reason() {
         let e = env();
-        assert!(matches!(e.check_pose(&ArmPose::top_down(0.5, 0.0, 0.005, 0.0)), Err(SafetyViolation::BelowTable { .. })));
-        assert!(matches!(e.check_pose(&ArmPose::top_down(0.1, 0.0, 0.2, 0.0)), Err(SafetyViolation::OutsideWorkspace { .. })));
-        assert!(matches!(e.check_pose(&ArmPose::top_down(0.5, 0.0, f64::NAN, 0.0)), Err(SafetyViolation::NotFinite(_))));
+        assert!(matches!(
+            e.check_pose(&ArmPose::top_down(0.5, 0.0, 0.005, 0.0)),
+            Err(SafetyViolation::BelowTable { .. })
+        ));
+        assert!(matches!(
+            e.check_pose(&ArmPose::top_down(0.1, 0.0, 0.2, 0.0)),
+            Err(SafetyViolation::OutsideWorkspace { .. })
+        ));
+        assert!(matches!(
+            e.check_pose(&ArmPose::top_down(0.5, 0.0, f64::NAN, 0.0)),
+            Err(SafetyViolation::NotFinite(_))
+        ));
         // Inside the box corner but beyond the reach sphere.
-        assert!(matches!(e.check_pose(&ArmPose::top_down(0.8, 0.45, 0.6, 0.0)), Err(SafetyViolation::OutOfReach { .. })));
-        assert!(matches!(e.check_opening(0.09), Err(SafetyViolation::OpeningOutOfRange { .. })));
-        assert!(matches!(e.check_opening(-0.001), Err(SafetyViolation::OpeningOutOfRange { .. })));
-        let msg = e.check_pose(&ArmPose::top_down(0.5, 0.0, 0.0, 0.0)).unwrap_err().to_string();
+        assert!(matches!(
+            e.check_pose(&ArmPose::top_down(0.8, 0.45, 0.6, 0.0)),
+            Err(SafetyViolation::OutOfReach { .. })
+        ));
+        assert!(matches!(
+            e.check_opening(0.09),
+            Err(SafetyViolation::OpeningOutOfRange { .. })
+        ));
+        assert!(matches!(
+            e.check_opening(-0.001),
+            Err(SafetyViolation::OpeningOutOfRange { .. })
+        ));
+        let msg = e
+            .check_pose(&ArmPose::top_down(0.5, 0.0, 0.0, 0.0))
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("below the table"), "{msg}");
     }
 

@@ -23,13 +23,22 @@ pub struct WorkspaceBox {
 impl Default for WorkspaceBox {
     /// A table-top region in front of a Gen3 mounted at the table edge.
     fn default() -> Self {
-        Self { x_min: 0.20, x_max: 0.80, y_min: -0.45, y_max: 0.45, z_min: -0.05, z_max: 0.70 }
+        Self {
+            x_min: 0.20,
+            x_max: 0.80,
+            y_min: -0.45,
+            y_max: 0.45,
+            z_min: -0.05,
+            z_max: 0.70,
+        }
     }
 }
 
 impl WorkspaceBox {
     pub fn contains(&self, p: [f64; 3]) -> bool {
-        (self.x_min..=self.x_max).contains(&p[0]) && (self.y_min..=self.y_max).contains(&p[1]) && (self.z_min..=self.z_max).contains(&p[2])
+        (self.x_min..=self.x_max).contains(&p[0])
+            && (self.y_min..=self.y_max).contains(&p[1])
+            && (self.z_min..=self.z_max).contains(&p[2])
     }
 }
 
@@ -60,7 +69,10 @@ pub struct ArmCredentials {
 
 impl std::fmt::Debug for ArmCredentials {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ArmCredentials").field("username", &self.username).field("password", &"<redacted>").finish()
+        f.debug_struct("ArmCredentials")
+            .field("username", &self.username)
+            .field("password", &"<redacted>")
+            .finish()
     }
 }
 
@@ -156,18 +168,33 @@ impl ArmSettings {
             err("username", "must not be empty".into());
         }
         if self.port == 0 {
-            err("port", "must not be 0 (the Kortex TCP port is 10000)".into());
+            err(
+                "port",
+                "must not be 0 (the Kortex TCP port is 10000)".into(),
+            );
         }
-        for (k, v) in [("connect_timeout_ms", self.connect_timeout_ms), ("call_timeout_ms", self.call_timeout_ms)] {
+        for (k, v) in [
+            ("connect_timeout_ms", self.connect_timeout_ms),
+            ("call_timeout_ms", self.call_timeout_ms),
+        ] {
             if v == 0 {
                 err(k, "must be > 0".into());
             }
         }
         if self.connection_inactivity_timeout_ms < 300 {
-            err("connection_inactivity_timeout_ms", format!("{} ms is shorter than the 150 ms keep-alive can guarantee; use ≥ 300", self.connection_inactivity_timeout_ms));
+            err(
+                "connection_inactivity_timeout_ms",
+                format!(
+                    "{} ms is shorter than the 150 ms keep-alive can guarantee; use ≥ 300",
+                    self.connection_inactivity_timeout_ms
+                ),
+            );
         }
         if u64::from(self.session_inactivity_timeout_ms) < self.call_timeout_ms {
-            err("session_inactivity_timeout_ms", "must be at least call_timeout_ms".into());
+            err(
+                "session_inactivity_timeout_ms",
+                "must be at least call_timeout_ms".into(),
+            );
         }
         let positive = [
             ("move_timeout_s", self.move_timeout_s),
@@ -183,10 +210,16 @@ impl ArmSettings {
         }
         // Gen3 limits: 0.5 m/s Cartesian, ~100 deg/s orientation (Kinova user guide).
         if self.linear_speed_mps > 0.5 {
-            err("linear_speed_mps", format!("{} m/s exceeds the Gen3's 0.5 m/s", self.linear_speed_mps));
+            err(
+                "linear_speed_mps",
+                format!("{} m/s exceeds the Gen3's 0.5 m/s", self.linear_speed_mps),
+            );
         }
         if self.angular_speed_dps > 100.0 {
-            err("angular_speed_dps", format!("{} deg/s exceeds 100 deg/s", self.angular_speed_dps));
+            err(
+                "angular_speed_dps",
+                format!("{} deg/s exceeds 100 deg/s", self.angular_speed_dps),
+            );
         }
         let non_negative = [
             ("approach_clearance_m", self.approach_clearance_m),
@@ -206,20 +239,44 @@ impl ArmSettings {
         if !self.tool_yaw_offset_deg.is_finite() {
             err("tool_yaw_offset_deg", "must be a number".into());
         }
-        if !(self.gripper_max_opening_m.is_finite() && self.gripper_max_opening_m > self.gripper_min_opening_m) {
-            err("gripper_max_opening_m", format!("must exceed gripper_min_opening_m ({})", self.gripper_min_opening_m));
+        if !(self.gripper_max_opening_m.is_finite()
+            && self.gripper_max_opening_m > self.gripper_min_opening_m)
+        {
+            err(
+                "gripper_max_opening_m",
+                format!(
+                    "must exceed gripper_min_opening_m ({})",
+                    self.gripper_min_opening_m
+                ),
+            );
         }
         if self.gripper_max_opening_m > 0.2 {
-            err("gripper_max_opening_m", format!("{} m is not a parallel gripper stroke (2F-85: 0.085)", self.gripper_max_opening_m));
+            err(
+                "gripper_max_opening_m",
+                format!(
+                    "{} m is not a parallel gripper stroke (2F-85: 0.085)",
+                    self.gripper_max_opening_m
+                ),
+            );
         }
         let w = &self.workspace;
-        for (axis, lo, hi) in [("x", w.x_min, w.x_max), ("y", w.y_min, w.y_max), ("z", w.z_min, w.z_max)] {
+        for (axis, lo, hi) in [
+            ("x", w.x_min, w.x_max),
+            ("y", w.y_min, w.y_max),
+            ("z", w.z_min, w.z_max),
+        ] {
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                err(&format!("workspace.{axis}_max"), format!("{axis}_min ({lo}) must be below {axis}_max ({hi})"));
+                err(
+                    &format!("workspace.{axis}_max"),
+                    format!("{axis}_min ({lo}) must be below {axis}_max ({hi})"),
+                );
             }
         }
         if self.table_z_m + self.min_height_m > w.z_max {
-            err("min_height_m", "table_z_m + min_height_m is above workspace.z_max: nothing is reachable".into());
+            err(
+                "min_height_m",
+                "table_z_m + min_height_m is above workspace.z_max: nothing is reachable".into(),
+            );
         }
         if self.home_action_name.trim().is_empty() {
             err("home_action_name", "must not be empty".into());
@@ -228,9 +285,15 @@ impl ArmSettings {
             if ![p.x, p.y, p.z, p.yaw_deg].iter().all(|v| v.is_finite()) {
                 err("place", "all coordinates must be numbers".into());
             } else if !w.contains([p.x, p.y, p.z]) {
-                err("place", format!("({}, {}, {}) is outside the workspace box", p.x, p.y, p.z));
+                err(
+                    "place",
+                    format!("({}, {}, {}) is outside the workspace box", p.x, p.y, p.z),
+                );
             } else if p.z < self.table_z_m + self.min_height_m {
-                err("place.z", format!("{} m is below table_z_m + min_height_m", p.z));
+                err(
+                    "place.z",
+                    format!("{} m is below table_z_m + min_height_m", p.z),
+                );
             }
         }
         errs
@@ -245,12 +308,18 @@ impl ArmSettings {
     }
 
     pub fn speed(&self) -> CartesianSpeed {
-        CartesianSpeed { linear_mps: self.linear_speed_mps, angular_radps: self.angular_speed_dps.to_radians() }
+        CartesianSpeed {
+            linear_mps: self.linear_speed_mps,
+            angular_radps: self.angular_speed_dps.to_radians(),
+        }
     }
 
     /// The login for `username` with a password from the caller's credential source.
     pub fn credentials(&self, password: String) -> ArmCredentials {
-        ArmCredentials { username: self.username.clone(), password }
+        ArmCredentials {
+            username: self.username.clone(),
+            password,
+        }
     }
 
     /// Client parameters for these settings and the given login.
@@ -276,19 +345,33 @@ mod tests {
     fn defaults_are_valid() {
         assert_eq!(ArmSettings::default().validate(), vec![]);
         assert_eq!(ArmSettings::default().port, 10000);
-        assert_eq!(ArmSettings::default().move_timeout(), Duration::from_secs(20));
+        assert_eq!(
+            ArmSettings::default().move_timeout(),
+            Duration::from_secs(20)
+        );
     }
 
     #[test]
     fn bad_values_are_reported_with_their_key() {
-        let mut s = ArmSettings { linear_speed_mps: 0.0, ..ArmSettings::default() };
+        let mut s = ArmSettings {
+            linear_speed_mps: 0.0,
+            ..ArmSettings::default()
+        };
         s.workspace.x_min = 1.0;
         s.gripper_max_opening_m = 0.0;
-        s.place = Some(PlacePose { x: 5.0, y: 0.0, z: 0.2, yaw_deg: 0.0 });
+        s.place = Some(PlacePose {
+            x: 5.0,
+            y: 0.0,
+            z: 0.2,
+            yaw_deg: 0.0,
+        });
         let keys: Vec<String> = s.validate().into_iter().map(|(k, _)| k).collect();
         assert!(keys.contains(&"linear_speed_mps".to_string()), "{keys:?}");
         assert!(keys.contains(&"workspace.x_max".to_string()), "{keys:?}");
-        assert!(keys.contains(&"gripper_max_opening_m".to_string()), "{keys:?}");
+        assert!(
+            keys.contains(&"gripper_max_opening_m".to_string()),
+            "{keys:?}"
+        );
         assert!(keys.contains(&"place".to_string()), "{keys:?}");
     }
 

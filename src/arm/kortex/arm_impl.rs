@@ -17,25 +17,39 @@ const GRIPPER_TOLERANCE: f64 = 0.01;
 const GRIPPER_STILL: f64 = 0.002;
 const GRIPPER_STABLE_POLLS: usize = 5;
 
-fn wait_for_action_end(sub: &ActionSubscription, what: &str, timeout: Duration) -> Result<(), ArmError> {
+fn wait_for_action_end(
+    sub: &ActionSubscription,
+    what: &str,
+    timeout: Duration,
+) -> Result<(), ArmError> {
     let deadline = Instant::now() + timeout;
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
-            return Err(ArmError::MotionTimeout { what: what.to_owned(), timeout_s: timeout.as_secs_f64() });
+            return Err(ArmError::MotionTimeout {
+                what: what.to_owned(),
+                timeout_s: timeout.as_secs_f64(),
+            });
         }
         match sub.recv_timeout(left) {
             Ok(n) => match base::ActionEvent::try_from(n.action_event) {
                 Ok(base::ActionEvent::ActionEnd) => return Ok(()),
                 Ok(base::ActionEvent::ActionAbort) => {
                     let sub_code = n.abort_details as u32;
-                    return Err(ArmError::Aborted { what: what.to_owned(), sub_code, reason: sub_error_name(sub_code) });
+                    return Err(ArmError::Aborted {
+                        what: what.to_owned(),
+                        sub_code,
+                        reason: sub_error_name(sub_code),
+                    });
                 }
                 // START, FEEDBACK, PREPROCESS_* …: not the end of the action.
                 other => log::debug!("{what}: action event {other:?}"),
             },
             Err(KortexError::Timeout { .. }) => {
-                return Err(ArmError::MotionTimeout { what: what.to_owned(), timeout_s: timeout.as_secs_f64() })
+                return Err(ArmError::MotionTimeout {
+                    what: what.to_owned(),
+                    timeout_s: timeout.as_secs_f64(),
+                })
             }
             Err(e) => return Err(e.into()),
         }
@@ -51,7 +65,9 @@ impl KortexClient {
     ) -> Result<(), ArmError> {
         // Subscribe before starting, so the END cannot be missed.
         let sub = self.subscribe_action_topic()?;
-        let result = start(self).map_err(ArmError::from).and_then(|()| wait_for_action_end(&sub, what, timeout));
+        let result = start(self)
+            .map_err(ArmError::from)
+            .and_then(|()| wait_for_action_end(&sub, what, timeout));
         if let Err(e) = self.unsubscribe(&sub) {
             log::warn!("{what}: Unsubscribe failed: {e}");
         }
@@ -60,9 +76,16 @@ impl KortexClient {
 }
 
 impl Arm for KortexClient {
-    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
+    fn move_to_pose(
+        &mut self,
+        target: &ArmPose,
+        speed: &CartesianSpeed,
+        timeout: Duration,
+    ) -> Result<(), ArmError> {
         if !target.is_finite() {
-            return Err(ArmError::InvalidInput(format!("target pose {target:?} is not finite")));
+            return Err(ArmError::InvalidInput(format!(
+                "target pose {target:?} is not finite"
+            )));
         }
         let pose = target.to_kortex();
         let speed = base::CartesianSpeed {
@@ -95,7 +118,9 @@ impl Arm for KortexClient {
             history.push(v);
             if history.len() > GRIPPER_STABLE_POLLS {
                 let window = &history[history.len() - GRIPPER_STABLE_POLLS - 1..];
-                let (lo, hi) = window.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                let (lo, hi) = window
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |(lo, hi), &x| (lo.min(x), hi.max(x)));
                 if hi - lo < GRIPPER_STILL {
                     return Ok(v);
                 }

@@ -60,8 +60,14 @@ impl std::fmt::Debug for KortexConfig {
             .field("password", &"<redacted>")
             .field("connect_timeout", &self.connect_timeout)
             .field("call_timeout", &self.call_timeout)
-            .field("session_inactivity_timeout_ms", &self.session_inactivity_timeout_ms)
-            .field("connection_inactivity_timeout_ms", &self.connection_inactivity_timeout_ms)
+            .field(
+                "session_inactivity_timeout_ms",
+                &self.session_inactivity_timeout_ms,
+            )
+            .field(
+                "connection_inactivity_timeout_ms",
+                &self.connection_inactivity_timeout_ms,
+            )
             .finish()
     }
 }
@@ -78,9 +84,19 @@ pub enum KortexError {
         source: std::io::Error,
     },
     #[error("{call} refused by the arm: {code_name} ({code}) / {sub_name} ({sub_code}): {text}")]
-    Server { call: &'static str, code: u32, code_name: String, sub_code: u32, sub_name: String, text: String },
+    Server {
+        call: &'static str,
+        code: u32,
+        code_name: String,
+        sub_code: u32,
+        sub_name: String,
+        text: String,
+    },
     #[error("{call}: no reply within {timeout_ms} ms")]
-    Timeout { call: &'static str, timeout_ms: u128 },
+    Timeout {
+        call: &'static str,
+        timeout_ms: u128,
+    },
     #[error("{call}: connection to the arm lost ({reason}); the command was not re-sent")]
     ConnectionLost { call: &'static str, reason: String },
     #[error("{call}: could not send the request: {source}")]
@@ -103,7 +119,11 @@ pub enum KortexError {
     #[error("the client was closed")]
     Closed,
     #[error("no {kind} action named {name:?} on the arm (found: {available:?})")]
-    ActionNotFound { name: String, kind: &'static str, available: Vec<String> },
+    ActionNotFound {
+        name: String,
+        kind: &'static str,
+        available: Vec<String>,
+    },
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
     #[error("notification subscription {handle} was ended by Unsubscribe")]
@@ -115,14 +135,23 @@ impl KortexError {
     /// the `Error` payload, falling back to the header fields.
     fn from_error_frame(call: &'static str, f: &KortexFrame) -> Self {
         let (code, sub_code, text) = match ErrorMsg::decode(&f.payload[..]) {
-            Ok(e) if e.error_code != 0 => (e.error_code as u32, e.error_sub_code, e.error_sub_string),
+            Ok(e) if e.error_code != 0 => {
+                (e.error_code as u32, e.error_sub_code, e.error_sub_string)
+            }
             _ => (
                 u32::from(f.frame_info.error_code),
                 u32::from(f.frame_info.sub_error_code),
                 "error details were not received from the arm".to_owned(),
             ),
         };
-        Self::Server { call, code, code_name: error_code_name(code), sub_code, sub_name: sub_error_name(sub_code), text }
+        Self::Server {
+            call,
+            code,
+            code_name: error_code_name(code),
+            sub_code,
+            sub_name: sub_error_name(sub_code),
+            text,
+        }
     }
 
     /// True if this is a server error with the given sub-code.
@@ -132,11 +161,15 @@ impl KortexError {
 }
 
 pub fn error_code_name(code: u32) -> String {
-    ErrorCodes::try_from(code as i32).map(|c| c.as_str_name().to_owned()).unwrap_or_else(|_| format!("ERROR_{code}"))
+    ErrorCodes::try_from(code as i32)
+        .map(|c| c.as_str_name().to_owned())
+        .unwrap_or_else(|_| format!("ERROR_{code}"))
 }
 
 pub fn sub_error_name(code: u32) -> String {
-    SubErrorCodes::try_from(code as i32).map(|c| c.as_str_name().to_owned()).unwrap_or_else(|_| format!("SUB_ERROR_{code}"))
+    SubErrorCodes::try_from(code as i32)
+        .map(|c| c.as_str_name().to_owned())
+        .unwrap_or_else(|_| format!("SUB_ERROR_{code}"))
 }
 
 /// Reply routes of one connection. `alive` is flipped under the same lock
@@ -196,7 +229,10 @@ impl Connection {
     fn register(&self, call: &'static str, tx: Sender<KortexFrame>) -> Result<u16, KortexError> {
         let mut r = lock(&self.routes);
         if !r.alive {
-            return Err(KortexError::ConnectionLost { call, reason: r.dead_reason.clone() });
+            return Err(KortexError::ConnectionLost {
+                call,
+                reason: r.dead_reason.clone(),
+            });
         }
         for _ in 0..=u16::MAX as u32 {
             r.next_id = r.next_id.wrapping_add(1);
@@ -232,21 +268,31 @@ impl Connection {
                 drop(w);
                 self.unregister(id);
                 self.kill(&format!("write failed: {e}"));
-                return Err(KortexError::Send { call: name, source: e });
+                return Err(KortexError::Send {
+                    call: name,
+                    source: e,
+                });
             }
             *lock(&self.last_sent) = Instant::now();
         }
-        log::trace!("sent {name} (msg {id}, session {})", frame.message_info.session_id);
+        log::trace!(
+            "sent {name} (msg {id}, session {})",
+            frame.message_info.session_id
+        );
         match rx.recv_timeout(timeout) {
             Ok(resp) if resp.is_error() => Err(KortexError::from_error_frame(name, &resp)),
             Ok(resp) => Ok(resp.payload),
             Err(RecvTimeoutError::Timeout) => {
                 self.unregister(id);
-                Err(KortexError::Timeout { call: name, timeout_ms: timeout.as_millis() })
+                Err(KortexError::Timeout {
+                    call: name,
+                    timeout_ms: timeout.as_millis(),
+                })
             }
-            Err(RecvTimeoutError::Disconnected) => {
-                Err(KortexError::ConnectionLost { call: name, reason: self.dead_reason() })
-            }
+            Err(RecvTimeoutError::Disconnected) => Err(KortexError::ConnectionLost {
+                call: name,
+                reason: self.dead_reason(),
+            }),
         }
     }
 
@@ -265,13 +311,19 @@ impl Connection {
                     Some(tx) => {
                         let _ = tx.send(frame);
                     }
-                    None => log::warn!("reply to unknown message id {id} ({}) dropped", uids::uid_name(frame.uid())),
+                    None => log::warn!(
+                        "reply to unknown message id {id} ({}) dropped",
+                        uids::uid_name(frame.uid())
+                    ),
                 }
             }
             Some(FrameType::Notification) => {
                 let handle = frame.message_info.message_id;
                 if frame.service_info.service_id() != uids::SERVICE_BASE {
-                    log::debug!("notification from service {} ignored", frame.service_info.service_id());
+                    log::debug!(
+                        "notification from service {} ignored",
+                        frame.service_info.service_id()
+                    );
                     return;
                 }
                 let tx = lock(&self.routes).action_subs.get(&handle).cloned();
@@ -286,7 +338,10 @@ impl Connection {
                     Err(e) => log::warn!("undecodable ActionNotification on handle {handle}: {e}"),
                 }
             }
-            other => log::warn!("unsupported frame type {other:?} ({}) dropped", frame.frame_info.frame_type),
+            other => log::warn!(
+                "unsupported frame type {other:?} ({}) dropped",
+                frame.frame_info.frame_type
+            ),
         }
     }
 }
@@ -308,15 +363,19 @@ impl ActionSubscription {
     pub fn recv_timeout(&self, timeout: Duration) -> Result<base::ActionNotification, KortexError> {
         match self.rx.recv_timeout(timeout) {
             Ok(n) => Ok(n),
-            Err(RecvTimeoutError::Timeout) => {
-                Err(KortexError::Timeout { call: "ActionTopic notification", timeout_ms: timeout.as_millis() })
-            }
+            Err(RecvTimeoutError::Timeout) => Err(KortexError::Timeout {
+                call: "ActionTopic notification",
+                timeout_ms: timeout.as_millis(),
+            }),
             Err(RecvTimeoutError::Disconnected) if self.conn.is_alive() => {
-                Err(KortexError::SubscriptionEnded { handle: self.handle })
+                Err(KortexError::SubscriptionEnded {
+                    handle: self.handle,
+                })
             }
-            Err(RecvTimeoutError::Disconnected) => {
-                Err(KortexError::ConnectionLost { call: "ActionTopic notification", reason: self.conn.dead_reason() })
-            }
+            Err(RecvTimeoutError::Disconnected) => Err(KortexError::ConnectionLost {
+                call: "ActionTopic notification",
+                reason: self.conn.dead_reason(),
+            }),
         }
     }
 }
@@ -357,7 +416,10 @@ impl KortexClient {
 
     /// Session id of the current connection, `None` if it is down.
     pub fn session_id(&self) -> Option<u16> {
-        lock(&self.inner.conn).as_ref().filter(|c| c.is_alive()).map(|c| c.session())
+        lock(&self.inner.conn)
+            .as_ref()
+            .filter(|c| c.is_alive())
+            .map(|c| c.session())
     }
 
     /// How many connections (each with its own session) were opened so far.
@@ -375,7 +437,10 @@ impl KortexClient {
             if c.is_alive() {
                 return Ok(c.clone());
             }
-            log::info!("Kortex connection {} is down; reconnecting with a new session", c.generation);
+            log::info!(
+                "Kortex connection {} is down; reconnecting with a new session",
+                c.generation
+            );
         }
         let conn = self.open()?;
         *slot = Some(conn.clone());
@@ -387,7 +452,10 @@ impl KortexClient {
         let addr_text = format!("{}:{}", cfg.host, cfg.port);
         let addrs: Vec<SocketAddr> = addr_text
             .to_socket_addrs()
-            .map_err(|e| KortexError::Resolve { addr: addr_text.clone(), reason: e.to_string() })?
+            .map_err(|e| KortexError::Resolve {
+                addr: addr_text.clone(),
+                reason: e.to_string(),
+            })?
             .collect();
         let mut last_err = None;
         let mut stream = None;
@@ -403,13 +471,24 @@ impl KortexClient {
         let stream = match stream {
             Some(s) => s,
             None => {
-                let source = last_err.unwrap_or_else(|| std::io::Error::other("address resolved to nothing"));
-                return Err(KortexError::Connect { addr: addr_text, timeout_ms: cfg.connect_timeout.as_millis(), source });
+                let source = last_err
+                    .unwrap_or_else(|| std::io::Error::other("address resolved to nothing"));
+                return Err(KortexError::Connect {
+                    addr: addr_text,
+                    timeout_ms: cfg.connect_timeout.as_millis(),
+                    source,
+                });
             }
         };
-        let io_err = |source| KortexError::Connect { addr: addr_text.clone(), timeout_ms: cfg.connect_timeout.as_millis(), source };
+        let io_err = |source| KortexError::Connect {
+            addr: addr_text.clone(),
+            timeout_ms: cfg.connect_timeout.as_millis(),
+            source,
+        };
         stream.set_nodelay(true).map_err(io_err)?;
-        stream.set_write_timeout(Some(cfg.call_timeout)).map_err(io_err)?;
+        stream
+            .set_write_timeout(Some(cfg.call_timeout))
+            .map_err(io_err)?;
         let reader = stream.try_clone().map_err(io_err)?;
         let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
         let conn = Arc::new(Connection {
@@ -443,7 +522,10 @@ impl KortexClient {
             let _ = reader_thread.join();
             return Err(e);
         }
-        log::info!("Kortex session {} open on {addr_text} (connection {generation})", conn.session());
+        log::info!(
+            "Kortex session {} open on {addr_text} (connection {generation})",
+            conn.session()
+        );
         let ka_thread = {
             let conn = conn.clone();
             thread::Builder::new()
@@ -463,24 +545,45 @@ impl KortexClient {
     /// If the connection turns out to be dead, an idempotent call (a read,
     /// Stop, ClearFaults…) is sent once more on a fresh session. A motion
     /// command never is: the caller gets `ConnectionLost` and decides.
-    pub fn call_raw(&self, uid: u32, payload: Vec<u8>, timeout: Duration) -> Result<Vec<u8>, KortexError> {
+    pub fn call_raw(
+        &self,
+        uid: u32,
+        payload: Vec<u8>,
+        timeout: Duration,
+    ) -> Result<Vec<u8>, KortexError> {
         let retry = is_retry_safe(uid).then(|| payload.clone());
         match (self.connection()?.call(uid, payload, timeout), retry) {
-            (Err(e @ (KortexError::ConnectionLost { .. } | KortexError::Send { .. })), Some(payload)) => {
-                log::info!("{}: {e}; retrying once on a new session", uids::uid_name(uid));
+            (
+                Err(e @ (KortexError::ConnectionLost { .. } | KortexError::Send { .. })),
+                Some(payload),
+            ) => {
+                log::info!(
+                    "{}: {e}; retrying once on a new session",
+                    uids::uid_name(uid)
+                );
                 self.connection()?.call(uid, payload, timeout)
             }
             (result, _) => result,
         }
     }
 
-    fn call<M: Message + Default>(&self, uid: u32, input: &impl Message, expected: &'static str) -> Result<M, KortexError> {
+    fn call<M: Message + Default>(
+        &self,
+        uid: u32,
+        input: &impl Message,
+        expected: &'static str,
+    ) -> Result<M, KortexError> {
         let reply = self.call_raw(uid, input.encode_to_vec(), self.inner.cfg.call_timeout)?;
-        M::decode(&reply[..]).map_err(|source| KortexError::BadReply { call: uids::uid_name(uid), expected, source })
+        M::decode(&reply[..]).map_err(|source| KortexError::BadReply {
+            call: uids::uid_name(uid),
+            expected,
+            source,
+        })
     }
 
     fn call_empty(&self, uid: u32, input: &impl Message) -> Result<(), KortexError> {
-        self.call_raw(uid, input.encode_to_vec(), self.inner.cfg.call_timeout).map(|_| ())
+        self.call_raw(uid, input.encode_to_vec(), self.inner.cfg.call_timeout)
+            .map(|_| ())
     }
 
     /// Subscribes to ActionTopic (empty NotificationOptions, as the examples).
@@ -491,10 +594,12 @@ impl KortexClient {
             common::NotificationOptions::default().encode_to_vec(),
             self.inner.cfg.call_timeout,
         )?;
-        let handle = common::NotificationHandle::decode(&reply[..]).map_err(|source| KortexError::BadReply {
-            call: "OnNotificationActionTopic",
-            expected: "NotificationHandle",
-            source,
+        let handle = common::NotificationHandle::decode(&reply[..]).map_err(|source| {
+            KortexError::BadReply {
+                call: "OnNotificationActionTopic",
+                expected: "NotificationHandle",
+                source,
+            }
         })?;
         let (tx, rx) = unbounded();
         {
@@ -504,23 +609,32 @@ impl KortexClient {
                 r.action_subs.insert(handle.identifier as u16, tx);
             }
         }
-        Ok(ActionSubscription { handle: handle.identifier, generation: conn.generation, rx, conn })
+        Ok(ActionSubscription {
+            handle: handle.identifier,
+            generation: conn.generation,
+            rx,
+            conn,
+        })
     }
 
     /// Ends a subscription. A subscription of a connection that has since
     /// died is already gone on the arm's side, so nothing is sent for it.
     pub fn unsubscribe(&self, sub: &ActionSubscription) -> Result<(), KortexError> {
-        lock(&sub.conn.routes).action_subs.remove(&(sub.handle as u16));
+        lock(&sub.conn.routes)
+            .action_subs
+            .remove(&(sub.handle as u16));
         let current = lock(&self.inner.conn).clone();
         match current {
-            Some(c) if c.generation == sub.generation && c.is_alive() => {
-                c.call(
+            Some(c) if c.generation == sub.generation && c.is_alive() => c
+                .call(
                     uids::UNSUBSCRIBE,
-                    common::NotificationHandle { identifier: sub.handle }.encode_to_vec(),
+                    common::NotificationHandle {
+                        identifier: sub.handle,
+                    }
+                    .encode_to_vec(),
                     self.inner.cfg.call_timeout,
                 )
-                .map(|_| ())
-            }
+                .map(|_| ()),
             _ => Ok(()),
         }
     }
@@ -531,20 +645,36 @@ impl KortexClient {
     }
 
     /// Ad-hoc reach_pose action with a Cartesian speed constraint.
-    pub fn reach_pose(&self, target: &base::Pose, speed: Option<base::CartesianSpeed>) -> Result<(), KortexError> {
+    pub fn reach_pose(
+        &self,
+        target: &base::Pose,
+        speed: Option<base::CartesianSpeed>,
+    ) -> Result<(), KortexError> {
         self.execute_action(&reach_pose_action(target, speed))
     }
 
-    pub fn read_all_actions(&self, action_type: base::ActionType) -> Result<Vec<base::Action>, KortexError> {
-        let list: base::ActionList =
-            self.call(uids::READ_ALL_ACTIONS, &base::RequestedActionType { action_type: action_type as i32 }, "ActionList")?;
+    pub fn read_all_actions(
+        &self,
+        action_type: base::ActionType,
+    ) -> Result<Vec<base::Action>, KortexError> {
+        let list: base::ActionList = self.call(
+            uids::READ_ALL_ACTIONS,
+            &base::RequestedActionType {
+                action_type: action_type as i32,
+            },
+            "ActionList",
+        )?;
         Ok(list.action_list)
     }
 
     /// Looks up a stored REACH_JOINT_ANGLES action by name (the examples' way to find "Home").
     pub fn find_joint_action(&self, name: &str) -> Result<base::ActionHandle, KortexError> {
         let actions = self.read_all_actions(base::ActionType::ReachJointAngles)?;
-        match actions.iter().find(|a| a.name == name).and_then(|a| a.handle) {
+        match actions
+            .iter()
+            .find(|a| a.name == name)
+            .and_then(|a| a.handle)
+        {
             Some(h) => Ok(h),
             None => Err(KortexError::ActionNotFound {
                 name: name.to_owned(),
@@ -554,18 +684,28 @@ impl KortexClient {
         }
     }
 
-    pub fn execute_action_from_reference(&self, handle: &base::ActionHandle) -> Result<(), KortexError> {
+    pub fn execute_action_from_reference(
+        &self,
+        handle: &base::ActionHandle,
+    ) -> Result<(), KortexError> {
         self.call_empty(uids::EXECUTE_ACTION_FROM_REFERENCE, handle)
     }
 
     /// Gripper position command, 0 = open … 1 = closed, finger 1 (as the examples).
     pub fn send_gripper_position(&self, position: f64) -> Result<(), KortexError> {
         if !position.is_finite() || !(0.0..=1.0).contains(&position) {
-            return Err(KortexError::InvalidArgument(format!("gripper position {position} is outside 0..1")));
+            return Err(KortexError::InvalidArgument(format!(
+                "gripper position {position} is outside 0..1"
+            )));
         }
         let cmd = base::GripperCommand {
             mode: base::GripperMode::GripperPosition as i32,
-            gripper: Some(base::Gripper { finger: vec![base::Finger { finger_identifier: 1, value: position as f32 }] }),
+            gripper: Some(base::Gripper {
+                finger: vec![base::Finger {
+                    finger_identifier: 1,
+                    value: position as f32,
+                }],
+            }),
             duration: 0,
         };
         self.call_empty(uids::SEND_GRIPPER_COMMAND, &cmd)
@@ -579,14 +719,20 @@ impl KortexClient {
     pub fn get_measured_gripper_position(&self) -> Result<Option<f32>, KortexError> {
         let g: base::Gripper = self.call(
             uids::GET_MEASURED_GRIPPER_MOVEMENT,
-            &base::GripperRequest { mode: base::GripperMode::GripperPosition as i32 },
+            &base::GripperRequest {
+                mode: base::GripperMode::GripperPosition as i32,
+            },
             "Gripper",
         )?;
         Ok(g.finger.first().map(|f| f.value))
     }
 
     pub fn get_arm_state(&self) -> Result<base::ArmStateInformation, KortexError> {
-        self.call(uids::GET_ARM_STATE, &common::Empty {}, "ArmStateInformation")
+        self.call(
+            uids::GET_ARM_STATE,
+            &common::Empty {},
+            "ArmStateInformation",
+        )
     }
 
     pub fn stop(&self) -> Result<(), KortexError> {
@@ -634,7 +780,11 @@ fn is_retry_safe(uid: u32) -> bool {
     !uids::is_motion_uid(uid)
         && !matches!(
             uid,
-            uids::CREATE_SESSION | uids::CLOSE_SESSION | uids::KEEP_ALIVE | uids::UNSUBSCRIBE | uids::ON_NOTIFICATION_ACTION_TOPIC
+            uids::CREATE_SESSION
+                | uids::CLOSE_SESSION
+                | uids::KEEP_ALIVE
+                | uids::UNSUBSCRIBE
+                | uids::ON_NOTIFICATION_ACTION_TOPIC
         )
 }
 
@@ -642,12 +792,14 @@ fn is_retry_safe(uid: u32) -> bool {
 pub fn reach_pose_action(target: &base::Pose, speed: Option<base::CartesianSpeed>) -> base::Action {
     base::Action {
         name: "graspd reach_pose".into(),
-        action_parameters: Some(base::action::ActionParameters::ReachPose(base::ConstrainedPose {
-            target_pose: Some(*target),
-            constraint: speed.map(|s| base::CartesianTrajectoryConstraint {
-                r#type: Some(base::cartesian_trajectory_constraint::Type::Speed(s)),
-            }),
-        })),
+        action_parameters: Some(base::action::ActionParameters::ReachPose(
+            base::ConstrainedPose {
+                target_pose: Some(*target),
+                constraint: speed.map(|s| base::CartesianTrajectoryConstraint {
+                    r#type: Some(base::cartesian_trajectory_constraint::Type::Speed(s)),
+                }),
+            },
+        )),
         ..Default::default()
     }
 }
@@ -707,10 +859,22 @@ mod tests {
 
     #[test]
     fn only_idempotent_calls_are_retried() {
-        for uid in [uids::GET_ARM_STATE, uids::STOP, uids::CLEAR_FAULTS, uids::APPLY_EMERGENCY_STOP, uids::READ_ALL_ACTIONS] {
+        for uid in [
+            uids::GET_ARM_STATE,
+            uids::STOP,
+            uids::CLEAR_FAULTS,
+            uids::APPLY_EMERGENCY_STOP,
+            uids::READ_ALL_ACTIONS,
+        ] {
             assert!(is_retry_safe(uid), "{}", uids::uid_name(uid));
         }
-        for uid in [uids::EXECUTE_ACTION, uids::EXECUTE_ACTION_FROM_REFERENCE, uids::SEND_GRIPPER_COMMAND, uids::CREATE_SESSION, uids::UNSUBSCRIBE] {
+        for uid in [
+            uids::EXECUTE_ACTION,
+            uids::EXECUTE_ACTION_FROM_REFERENCE,
+            uids::SEND_GRIPPER_COMMAND,
+            uids::CREATE_SESSION,
+            uids::UNSUBSCRIBE,
+        ] {
             assert!(!is_retry_safe(uid), "{}", uids::uid_name(uid));
         }
     }
@@ -743,9 +907,22 @@ mod tests {
         let (conn, _peer) = test_conn();
         let (tx, rx) = unbounded();
         lock(&conn.routes).action_subs.insert(3, tx);
-        let n = base::ActionNotification { action_event: base::ActionEvent::ActionEnd as i32, ..Default::default() };
-        conn.dispatch(KortexFrame::notification(7, 3, uids::ON_NOTIFICATION_ACTION_TOPIC, n.encode_to_vec()));
-        conn.dispatch(KortexFrame::notification(7, 9, uids::ON_NOTIFICATION_ACTION_TOPIC, n.encode_to_vec()));
+        let n = base::ActionNotification {
+            action_event: base::ActionEvent::ActionEnd as i32,
+            ..Default::default()
+        };
+        conn.dispatch(KortexFrame::notification(
+            7,
+            3,
+            uids::ON_NOTIFICATION_ACTION_TOPIC,
+            n.encode_to_vec(),
+        ));
+        conn.dispatch(KortexFrame::notification(
+            7,
+            9,
+            uids::ON_NOTIFICATION_ACTION_TOPIC,
+            n.encode_to_vec(),
+        ));
         assert_eq!(rx.try_recv().unwrap(), n);
         assert!(rx.try_recv().is_err(), "handle 9 is not ours");
     }
@@ -755,7 +932,14 @@ mod tests {
         let req = KortexFrame::request(7, 3, uids::EXECUTE_ACTION, vec![]);
         let f = KortexFrame::error_response_to(&req, 7, 3, 22, "robot in fault");
         match KortexError::from_error_frame("ExecuteAction", &f) {
-            KortexError::Server { code, code_name, sub_code, sub_name, text, .. } => {
+            KortexError::Server {
+                code,
+                code_name,
+                sub_code,
+                sub_name,
+                text,
+                ..
+            } => {
                 assert_eq!((code, sub_code), (3, 22));
                 assert_eq!(code_name, "ERROR_DEVICE");
                 assert_eq!(sub_name, "ROBOT_IN_FAULT");
@@ -767,7 +951,9 @@ mod tests {
         let mut bare = KortexFrame::response_to(&req, 7, vec![]);
         bare.frame_info.error_code = 1;
         bare.frame_info.sub_error_code = 5;
-        assert!(KortexError::from_error_frame("X", &bare).is_sub_code(SubErrorCodes::UnsupportedMethod));
+        assert!(
+            KortexError::from_error_frame("X", &bare).is_sub_code(SubErrorCodes::UnsupportedMethod)
+        );
     }
 
     /// Bounded property test: arbitrary frames never panic the dispatcher.
@@ -786,8 +972,10 @@ mod tests {
         for _ in 0..20_000 {
             let mut f = KortexFrame::request(0, 0, 0, vec![]);
             f.frame_info = super::super::codec::FrameInfo::from_word(next() as u32);
-            f.message_info = super::super::codec::MessageInfo::from_word((next() as u32) & 0xFFFF_0003);
-            f.service_info = super::super::codec::ServiceInfo::from_word(next() as u32 & 0xF002_FFFF);
+            f.message_info =
+                super::super::codec::MessageInfo::from_word((next() as u32) & 0xFFFF_0003);
+            f.service_info =
+                super::super::codec::ServiceInfo::from_word(next() as u32 & 0xF002_FFFF);
             f.payload = (0..next() % 24).map(|_| next() as u8).collect();
             conn.dispatch(f);
         }

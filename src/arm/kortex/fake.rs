@@ -61,7 +61,14 @@ impl Default for FakeArmConfig {
         Self {
             username: "admin".into(),
             password: "admin".into(),
-            home_pose: base::Pose { x: 0.457, y: 0.0013, z: 0.434, theta_x: 90.0, theta_y: 0.0, theta_z: 90.0 },
+            home_pose: base::Pose {
+                x: 0.457,
+                y: 0.0013,
+                z: 0.434,
+                theta_x: 90.0,
+                theta_y: 0.0,
+                theta_z: 90.0,
+            },
             default_speed_mps: 0.1,
             time_scale: 1.0,
             home_duration: Duration::from_secs(3),
@@ -81,7 +88,12 @@ pub enum FakeFault {
     /// The next move sends START and never ends (for client timeouts).
     StallNextMove,
     /// The next call of `uid` gets this error reply.
-    ErrorReply { uid: u32, code: ErrorCodes, sub_code: SubErrorCodes, text: String },
+    ErrorReply {
+        uid: u32,
+        code: ErrorCodes,
+        sub_code: SubErrorCodes,
+        text: String,
+    },
     /// The next call of `uid` is recorded and never answered.
     NoReply { uid: u32 },
     /// The next call of `uid` is answered after `delay`.
@@ -97,32 +109,53 @@ impl std::str::FromStr for FakeFault {
     /// `abort[:SUB]`, `drop`, `stall`, `error:UID:CODE:SUB[:TEXT]`,
     /// `no-reply:UID`, `delay:UID:MS`, `malformed:UID`.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let bad = |reason: &str| FakeError::BadFault { spec: s.to_owned(), reason: reason.to_owned() };
+        let bad = |reason: &str| FakeError::BadFault {
+            spec: s.to_owned(),
+            reason: reason.to_owned(),
+        };
         let parts: Vec<&str> = s.split(':').collect();
         let uid = |i: usize| -> Result<u32, FakeError> {
             let t = parts.get(i).ok_or_else(|| bad("missing function uid"))?;
-            u32::from_str_radix(t.trim_start_matches("0x"), 16).map_err(|_| bad("function uid is not hex"))
+            u32::from_str_radix(t.trim_start_matches("0x"), 16)
+                .map_err(|_| bad("function uid is not hex"))
         };
         let num = |i: usize, what: &str| -> Result<u32, FakeError> {
-            parts.get(i).ok_or_else(|| bad(what))?.parse::<u32>().map_err(|_| bad(what))
+            parts
+                .get(i)
+                .ok_or_else(|| bad(what))?
+                .parse::<u32>()
+                .map_err(|_| bad(what))
         };
-        let sub = |v: u32| SubErrorCodes::try_from(v as i32).map_err(|_| bad("unknown sub-error code"));
+        let sub =
+            |v: u32| SubErrorCodes::try_from(v as i32).map_err(|_| bad("unknown sub-error code"));
         Ok(match parts[0] {
             "abort" => FakeFault::AbortNextMove {
-                sub_code: if parts.len() > 1 { sub(num(1, "sub-code")?)? } else { SubErrorCodes::ControlManualStop },
+                sub_code: if parts.len() > 1 {
+                    sub(num(1, "sub-code")?)?
+                } else {
+                    SubErrorCodes::ControlManualStop
+                },
             },
             "drop" => FakeFault::DropConnectionOnNextMove,
             "stall" => FakeFault::StallNextMove,
             "error" => FakeFault::ErrorReply {
                 uid: uid(1)?,
-                code: ErrorCodes::try_from(num(2, "error code")? as i32).map_err(|_| bad("unknown error code"))?,
+                code: ErrorCodes::try_from(num(2, "error code")? as i32)
+                    .map_err(|_| bad("unknown error code"))?,
                 sub_code: sub(num(3, "sub-code")?)?,
                 text: parts.get(4..).map(|t| t.join(":")).unwrap_or_default(),
             },
             "no-reply" => FakeFault::NoReply { uid: uid(1)? },
-            "delay" => FakeFault::DelayReply { uid: uid(1)?, delay: Duration::from_millis(u64::from(num(2, "delay in ms")?)) },
+            "delay" => FakeFault::DelayReply {
+                uid: uid(1)?,
+                delay: Duration::from_millis(u64::from(num(2, "delay in ms")?)),
+            },
             "malformed" => FakeFault::MalformedReply { uid: uid(1)? },
-            _ => return Err(bad("unknown fault kind (abort, drop, stall, error, no-reply, delay, malformed)")),
+            _ => {
+                return Err(bad(
+                    "unknown fault kind (abort, drop, stall, error, no-reply, delay, malformed)",
+                ))
+            }
         })
     }
 }
@@ -170,7 +203,8 @@ impl Motion {
         let t = if self.duration.is_zero() {
             1.0
         } else {
-            (now.duration_since(self.start).as_secs_f64() / self.duration.as_secs_f64()).min(1.0) as f32
+            (now.duration_since(self.start).as_secs_f64() / self.duration.as_secs_f64()).min(1.0)
+                as f32
         };
         lerp_pose(&self.from, &self.to, t)
     }
@@ -274,19 +308,34 @@ impl FakeKortexServer {
     pub fn start(addr: &str, cfg: FakeArmConfig) -> Result<Self, FakeError> {
         // Checked before binding: a fake arm must never be reachable from the network.
         let wanted: SocketAddr =
-            addr.parse().map_err(|e: std::net::AddrParseError| FakeError::BadAddress { addr: addr.to_owned(), reason: e.to_string() })?;
+            addr.parse()
+                .map_err(|e: std::net::AddrParseError| FakeError::BadAddress {
+                    addr: addr.to_owned(),
+                    reason: e.to_string(),
+                })?;
         if !wanted.ip().is_loopback() {
             return Err(FakeError::NotLoopback(wanted));
         }
-        let listener = TcpListener::bind(wanted).map_err(|source| FakeError::Bind { addr: addr.to_owned(), source })?;
-        let local = listener.local_addr().map_err(|source| FakeError::Bind { addr: addr.to_owned(), source })?;
+        let listener = TcpListener::bind(wanted).map_err(|source| FakeError::Bind {
+            addr: addr.to_owned(),
+            source,
+        })?;
+        let local = listener.local_addr().map_err(|source| FakeError::Bind {
+            addr: addr.to_owned(),
+            source,
+        })?;
         let now = Instant::now();
         let shared = Arc::new(Shared {
             sim: Mutex::new(ArmSim {
                 pose: cfg.home_pose,
                 motion: None,
                 motion_handle: base::ActionHandle::default(),
-                gripper: GripperMotion { from: 0.0, to: 0.0, start: now, speed: cfg.gripper_speed_per_s },
+                gripper: GripperMotion {
+                    from: 0.0,
+                    to: 0.0,
+                    start: now,
+                    speed: cfg.gripper_speed_per_s,
+                },
                 state: common::ArmState::ArmstateServoingReady as i32,
                 next_motion_id: 1,
             }),
@@ -304,10 +353,17 @@ impl FakeKortexServer {
             thread::Builder::new()
                 .name("fake-arm-accept".into())
                 .spawn(move || accept_loop(&listener, &shared))
-                .map_err(|source| FakeError::Bind { addr: addr.to_owned(), source })?
+                .map_err(|source| FakeError::Bind {
+                    addr: addr.to_owned(),
+                    source,
+                })?
         };
         log::info!("fake Kortex arm listening on {local}");
-        Ok(Self { addr: local, shared, accept: Some(accept) })
+        Ok(Self {
+            addr: local,
+            shared,
+            accept: Some(accept),
+        })
     }
 
     /// Loopback, free port, default behaviour.
@@ -331,7 +387,10 @@ impl FakeKortexServer {
 
     /// The received frames that command motion (see [`uids::is_motion_uid`]).
     pub fn motion_frames(&self) -> Vec<RecordedFrame> {
-        self.frames().into_iter().filter(|f| uids::is_motion_uid(f.uid())).collect()
+        self.frames()
+            .into_iter()
+            .filter(|f| uids::is_motion_uid(f.uid()))
+            .collect()
     }
 
     pub fn clear_frames(&self) {
@@ -399,7 +458,9 @@ fn accept_loop(listener: &TcpListener, shared: &Arc<Shared>) {
             }
         };
         let _ = stream.set_nodelay(true);
-        let Ok(reader) = stream.try_clone() else { continue };
+        let Ok(reader) = stream.try_clone() else {
+            continue;
+        };
         let conn = {
             let mut conns = lock(&shared.conns);
             let c = Arc::new(FakeConn {
@@ -430,11 +491,22 @@ fn connection_loop(mut reader: TcpStream, conn: &Arc<FakeConn>, shared: &Arc<Sha
             }
         };
         if uids::is_motion_uid(frame.uid()) {
-            log::info!("fake arm: motion command {} on connection {}", uids::uid_name(frame.uid()), conn.index);
+            log::info!(
+                "fake arm: motion command {} on connection {}",
+                uids::uid_name(frame.uid()),
+                conn.index
+            );
         }
-        lock(&shared.frames).push(RecordedFrame { connection: conn.index, at: Instant::now(), frame: frame.clone() });
+        lock(&shared.frames).push(RecordedFrame {
+            connection: conn.index,
+            at: Instant::now(),
+            frame: frame.clone(),
+        });
         if frame.frame_type() != Some(FrameType::Request) {
-            log::warn!("fake arm: ignoring non-request frame type {}", frame.frame_info.frame_type);
+            log::warn!(
+                "fake arm: ignoring non-request frame type {}",
+                frame.frame_info.frame_type
+            );
             continue;
         }
         handle_request(&frame, conn, shared);
@@ -455,17 +527,37 @@ enum Reply {
 
 fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>) {
     let uid = req.uid();
-    if take_fault(shared, |f| matches!(f, FakeFault::NoReply { uid: u } if *u == uid)).is_some() {
+    if take_fault(
+        shared,
+        |f| matches!(f, FakeFault::NoReply { uid: u } if *u == uid),
+    )
+    .is_some()
+    {
         log::info!("fake arm: not answering {} (injected)", uids::uid_name(uid));
         return;
     }
-    let delay = match take_fault(shared, |f| matches!(f, FakeFault::DelayReply { uid: u, .. } if *u == uid)) {
+    let delay = match take_fault(
+        shared,
+        |f| matches!(f, FakeFault::DelayReply { uid: u, .. } if *u == uid),
+    ) {
         Some(FakeFault::DelayReply { delay, .. }) => Some(delay),
         _ => None,
     };
-    let malformed = take_fault(shared, |f| matches!(f, FakeFault::MalformedReply { uid: u } if *u == uid)).is_some();
-    let injected_error = match take_fault(shared, |f| matches!(f, FakeFault::ErrorReply { uid: u, .. } if *u == uid)) {
-        Some(FakeFault::ErrorReply { code, sub_code, text, .. }) => Some(Reply::Err(code, sub_code, text)),
+    let malformed = take_fault(
+        shared,
+        |f| matches!(f, FakeFault::MalformedReply { uid: u } if *u == uid),
+    )
+    .is_some();
+    let injected_error = match take_fault(
+        shared,
+        |f| matches!(f, FakeFault::ErrorReply { uid: u, .. } if *u == uid),
+    ) {
+        Some(FakeFault::ErrorReply {
+            code,
+            sub_code,
+            text,
+            ..
+        }) => Some(Reply::Err(code, sub_code, text)),
         _ => None,
     };
 
@@ -476,7 +568,11 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
     } else if uid == uids::CREATE_SESSION {
         create_session(req, conn, shared)
     } else if session == 0 || req.message_info.session_id != session {
-        Reply::Err(ErrorCodes::ErrorProtocolServer, SubErrorCodes::InvalidSession, "no valid session on this connection".into())
+        Reply::Err(
+            ErrorCodes::ErrorProtocolServer,
+            SubErrorCodes::InvalidSession,
+            "no valid session on this connection".into(),
+        )
     } else {
         serve(req, conn, shared, &mut after)
     };
@@ -484,7 +580,9 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
     let session = conn.session.load(Ordering::SeqCst);
     let frame = match reply {
         Reply::Ok(payload) => KortexFrame::response_to(req, session, payload),
-        Reply::Err(code, sub, text) => KortexFrame::error_response_to(req, session, code as u8, sub as u16, &text),
+        Reply::Err(code, sub, text) => {
+            KortexFrame::error_response_to(req, session, code as u8, sub as u16, &text)
+        }
     };
     let send = {
         let conn = conn.clone();
@@ -504,10 +602,12 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
     };
     match delay {
         Some(d) => {
-            let _ = thread::Builder::new().name("fake-arm-delay".into()).spawn(move || {
-                thread::sleep(d);
-                send();
-            });
+            let _ = thread::Builder::new()
+                .name("fake-arm-delay".into())
+                .spawn(move || {
+                    thread::sleep(d);
+                    send();
+                });
         }
         None => send(),
     }
@@ -516,27 +616,57 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
 fn create_session(req: &KortexFrame, conn: &FakeConn, shared: &Shared) -> Reply {
     let info = match session::CreateSessionInfo::decode(&req.payload[..]) {
         Ok(i) => i,
-        Err(e) => return Reply::Err(ErrorCodes::ErrorProtocolServer, SubErrorCodes::PayloadDecodingErr, e.to_string()),
+        Err(e) => {
+            return Reply::Err(
+                ErrorCodes::ErrorProtocolServer,
+                SubErrorCodes::PayloadDecodingErr,
+                e.to_string(),
+            )
+        }
     };
     if info.username != shared.cfg.username {
-        return Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::UserNotFound, format!("no user {:?}", info.username));
+        return Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::UserNotFound,
+            format!("no user {:?}", info.username),
+        );
     }
     if info.password != shared.cfg.password {
-        return Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::InvalidPassword, "wrong password".into());
+        return Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::InvalidPassword,
+            "wrong password".into(),
+        );
     }
     // Non-zero, increasing session ids; 0 means "no session".
-    let mut id = shared.next_session.fetch_add(1, Ordering::SeqCst).wrapping_add(1);
+    let mut id = shared
+        .next_session
+        .fetch_add(1, Ordering::SeqCst)
+        .wrapping_add(1);
     if id == 0 {
-        id = shared.next_session.fetch_add(1, Ordering::SeqCst).wrapping_add(1);
+        id = shared
+            .next_session
+            .fetch_add(1, Ordering::SeqCst)
+            .wrapping_add(1);
     }
     conn.session.store(id, Ordering::SeqCst);
     shared.sessions_created.fetch_add(1, Ordering::SeqCst);
-    log::info!("fake arm: session {id} for {:?} on connection {}", info.username, conn.index);
+    log::info!(
+        "fake arm: session {id} for {:?} on connection {}",
+        info.username,
+        conn.index
+    );
     Reply::Ok(Vec::new())
 }
 
 fn decode<M: Message + Default>(req: &KortexFrame) -> Result<M, Reply> {
-    M::decode(&req.payload[..]).map_err(|e| Reply::Err(ErrorCodes::ErrorProtocolServer, SubErrorCodes::PayloadDecodingErr, e.to_string()))
+    M::decode(&req.payload[..]).map_err(|e| {
+        Reply::Err(
+            ErrorCodes::ErrorProtocolServer,
+            SubErrorCodes::PayloadDecodingErr,
+            e.to_string(),
+        )
+    })
 }
 
 fn current_pose(sim: &ArmSim, now: Instant) -> base::Pose {
@@ -547,7 +677,12 @@ fn distance(a: &base::Pose, b: &base::Pose) -> f32 {
     ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt()
 }
 
-fn serve(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>, after: &mut Option<Box<dyn FnOnce() + Send>>) -> Reply {
+fn serve(
+    req: &KortexFrame,
+    conn: &Arc<FakeConn>,
+    shared: &Arc<Shared>,
+    after: &mut Option<Box<dyn FnOnce() + Send>>,
+) -> Reply {
     let r = match req.uid() {
         uids::CLOSE_SESSION | uids::KEEP_ALIVE => Ok(Vec::new()),
         uids::ON_NOTIFICATION_ACTION_TOPIC => {
@@ -562,14 +697,27 @@ fn serve(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>, after: &
                     hs.remove(i);
                     Ok(Vec::new())
                 }
-                None => Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::EntityNotFound, format!("no subscription {}", h.identifier))),
+                None => Err(Reply::Err(
+                    ErrorCodes::ErrorDevice,
+                    SubErrorCodes::EntityNotFound,
+                    format!("no subscription {}", h.identifier),
+                )),
             }
         }),
-        uids::EXECUTE_ACTION => decode::<base::Action>(req).and_then(|a| execute_action(&a, conn, shared, after)),
+        uids::EXECUTE_ACTION => {
+            decode::<base::Action>(req).and_then(|a| execute_action(&a, conn, shared, after))
+        }
         uids::EXECUTE_ACTION_FROM_REFERENCE => decode::<base::ActionHandle>(req).and_then(|h| {
             let stored = stored_actions();
-            let Some(action) = stored.iter().find(|a| a.handle.map(|x| x.identifier) == Some(h.identifier)) else {
-                return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::EntityNotFound, format!("no action {}", h.identifier)));
+            let Some(action) = stored
+                .iter()
+                .find(|a| a.handle.map(|x| x.identifier) == Some(h.identifier))
+            else {
+                return Err(Reply::Err(
+                    ErrorCodes::ErrorDevice,
+                    SubErrorCodes::EntityNotFound,
+                    format!("no action {}", h.identifier),
+                ));
             };
             let handle = action.handle.unwrap_or_default();
             // Joint actions are simulated as a move to the home pose for any stored action.
@@ -579,14 +727,24 @@ fn serve(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>, after: &
         uids::READ_ALL_ACTIONS => decode::<base::RequestedActionType>(req).map(|t| {
             let list: Vec<_> = stored_actions()
                 .into_iter()
-                .filter(|a| t.action_type == 0 || a.handle.map(|h| h.action_type) == Some(t.action_type))
+                .filter(|a| {
+                    t.action_type == 0 || a.handle.map(|h| h.action_type) == Some(t.action_type)
+                })
                 .collect();
             base::ActionList { action_list: list }.encode_to_vec()
         }),
-        uids::SEND_GRIPPER_COMMAND => decode::<base::GripperCommand>(req).and_then(|c| gripper_command(&c, shared)),
+        uids::SEND_GRIPPER_COMMAND => {
+            decode::<base::GripperCommand>(req).and_then(|c| gripper_command(&c, shared))
+        }
         uids::GET_MEASURED_GRIPPER_MOVEMENT => {
             let v = lock(&shared.sim).gripper.at(Instant::now());
-            Ok(base::Gripper { finger: vec![base::Finger { finger_identifier: 1, value: v }] }.encode_to_vec())
+            Ok(base::Gripper {
+                finger: vec![base::Finger {
+                    finger_identifier: 1,
+                    value: v,
+                }],
+            }
+            .encode_to_vec())
         }
         uids::GET_MEASURED_CARTESIAN_POSE => {
             let sim = lock(&shared.sim);
@@ -594,7 +752,11 @@ fn serve(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>, after: &
         }
         uids::GET_ARM_STATE => {
             let state = lock(&shared.sim).state;
-            Ok(base::ArmStateInformation { active_state: state, connection: None }.encode_to_vec())
+            Ok(base::ArmStateInformation {
+                active_state: state,
+                connection: None,
+            }
+            .encode_to_vec())
         }
         uids::STOP | uids::STOP_ACTION => {
             abort_motion(shared, SubErrorCodes::ControlManualStop);
@@ -614,7 +776,11 @@ fn serve(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>, after: &
                 uids::SERVICE_SESSION | uids::SERVICE_BASE => SubErrorCodes::UnsupportedMethod,
                 _ => SubErrorCodes::UnsupportedService,
             };
-            Err(Reply::Err(ErrorCodes::ErrorProtocolServer, sub, format!("function uid {uid:#x} is not supported")))
+            Err(Reply::Err(
+                ErrorCodes::ErrorProtocolServer,
+                sub,
+                format!("function uid {uid:#x} is not supported"),
+            ))
         }
     };
     match r {
@@ -627,38 +793,90 @@ fn in_fault(shared: &Shared) -> bool {
     lock(&shared.sim).state == common::ArmState::ArmstateInFault as i32
 }
 
-fn execute_action(a: &base::Action, conn: &Arc<FakeConn>, shared: &Arc<Shared>, after: &mut Option<Box<dyn FnOnce() + Send>>) -> Result<Vec<u8>, Reply> {
+fn execute_action(
+    a: &base::Action,
+    conn: &Arc<FakeConn>,
+    shared: &Arc<Shared>,
+    after: &mut Option<Box<dyn FnOnce() + Send>>,
+) -> Result<Vec<u8>, Reply> {
     match &a.action_parameters {
         Some(base::action::ActionParameters::ReachPose(cp)) => {
             let Some(target) = cp.target_pose else {
-                return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::InvalidParam, "reach_pose without target_pose".into()));
+                return Err(Reply::Err(
+                    ErrorCodes::ErrorDevice,
+                    SubErrorCodes::InvalidParam,
+                    "reach_pose without target_pose".into(),
+                ));
             };
             let speed = match cp.constraint.and_then(|c| c.r#type) {
-                Some(base::cartesian_trajectory_constraint::Type::Speed(s)) if s.translation > 0.0 => s.translation,
+                Some(base::cartesian_trajectory_constraint::Type::Speed(s))
+                    if s.translation > 0.0 =>
+                {
+                    s.translation
+                }
                 Some(base::cartesian_trajectory_constraint::Type::Speed(s)) => {
-                    return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::ControlInvalidSpeed, format!("translation speed {}", s.translation)));
+                    return Err(Reply::Err(
+                        ErrorCodes::ErrorDevice,
+                        SubErrorCodes::ControlInvalidSpeed,
+                        format!("translation speed {}", s.translation),
+                    ));
                 }
                 _ => shared.cfg.default_speed_mps,
             };
-            let from = { let sim = lock(&shared.sim); current_pose(&sim, Instant::now()) };
+            let from = {
+                let sim = lock(&shared.sim);
+                current_pose(&sim, Instant::now())
+            };
             let secs = f64::from(distance(&from, &target) / speed) * shared.cfg.time_scale;
-            let handle = base::ActionHandle { identifier: 0, action_type: base::ActionType::ReachPose as i32, permission: 0 };
-            start_motion(target, Duration::from_secs_f64(secs.max(0.0)), handle, conn, shared, after)
+            let handle = base::ActionHandle {
+                identifier: 0,
+                action_type: base::ActionType::ReachPose as i32,
+                permission: 0,
+            };
+            start_motion(
+                target,
+                Duration::from_secs_f64(secs.max(0.0)),
+                handle,
+                conn,
+                shared,
+                after,
+            )
         }
         Some(base::action::ActionParameters::SendGripperCommand(c)) => gripper_command(c, shared),
-        _ => Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::UnsupportedAction, format!("action {:?} is not simulated", a.name))),
+        _ => Err(Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::UnsupportedAction,
+            format!("action {:?} is not simulated", a.name),
+        )),
     }
 }
 
 fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>, Reply> {
     if c.mode != base::GripperMode::GripperPosition as i32 {
-        return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::UnsupportedOption, "the fake gripper only does position mode".into()));
+        return Err(Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::UnsupportedOption,
+            "the fake gripper only does position mode".into(),
+        ));
     }
-    let Some(value) = c.gripper.as_ref().and_then(|g| g.finger.first()).map(|f| f.value) else {
-        return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::InvalidParam, "gripper command without a finger".into()));
+    let Some(value) = c
+        .gripper
+        .as_ref()
+        .and_then(|g| g.finger.first())
+        .map(|f| f.value)
+    else {
+        return Err(Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::InvalidParam,
+            "gripper command without a finger".into(),
+        ));
     };
     if !(0.0..=1.0).contains(&value) {
-        return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::InvalidParam, format!("finger position {value} outside 0..1")));
+        return Err(Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::InvalidParam,
+            format!("finger position {value} outside 0..1"),
+        ));
     }
     let mut sim = lock(&shared.sim);
     let now = Instant::now();
@@ -670,16 +888,31 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
         }
     }
     let speed = shared.cfg.gripper_speed_per_s / shared.cfg.time_scale.max(1e-6) as f32;
-    sim.gripper = GripperMotion { from, to, start: now, speed };
+    sim.gripper = GripperMotion {
+        from,
+        to,
+        start: now,
+        speed,
+    };
     Ok(Vec::new())
 }
 
-fn notify_all(shared: &Shared, event: base::ActionEvent, handle: base::ActionHandle, abort: SubErrorCodes) {
-    let since = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
+fn notify_all(
+    shared: &Shared,
+    event: base::ActionEvent,
+    handle: base::ActionHandle,
+    abort: SubErrorCodes,
+) {
+    let since = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default();
     let note = base::ActionNotification {
         action_event: event as i32,
         handle: Some(handle),
-        timestamp: Some(common::Timestamp { sec: since.as_secs() as u32, usec: since.subsec_micros() }),
+        timestamp: Some(common::Timestamp {
+            sec: since.as_secs() as u32,
+            usec: since.subsec_micros(),
+        }),
         abort_details: abort as i32,
         ..Default::default()
     };
@@ -689,7 +922,12 @@ fn notify_all(shared: &Shared, event: base::ActionEvent, handle: base::ActionHan
         let session = c.session.load(Ordering::SeqCst);
         let handles = lock(&c.action_handles).clone();
         for h in handles {
-            c.send(&KortexFrame::notification(session, h, uids::ON_NOTIFICATION_ACTION_TOPIC, payload.clone()));
+            c.send(&KortexFrame::notification(
+                session,
+                h,
+                uids::ON_NOTIFICATION_ACTION_TOPIC,
+                payload.clone(),
+            ));
         }
     }
 }
@@ -720,12 +958,21 @@ fn start_motion(
     after: &mut Option<Box<dyn FnOnce() + Send>>,
 ) -> Result<Vec<u8>, Reply> {
     if in_fault(shared) {
-        return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::RobotInFault, "robot in fault".into()));
+        return Err(Reply::Err(
+            ErrorCodes::ErrorDevice,
+            SubErrorCodes::RobotInFault,
+            "robot in fault".into(),
+        ));
     }
     // A new action pre-empts the one in progress.
     abort_motion(shared, SubErrorCodes::ControlManualStop);
     let fault = take_fault(shared, |f| {
-        matches!(f, FakeFault::AbortNextMove { .. } | FakeFault::DropConnectionOnNextMove | FakeFault::StallNextMove)
+        matches!(
+            f,
+            FakeFault::AbortNextMove { .. }
+                | FakeFault::DropConnectionOnNextMove
+                | FakeFault::StallNextMove
+        )
     });
     let id = {
         let mut sim = lock(&shared.sim);
@@ -733,7 +980,13 @@ fn start_motion(
         let id = sim.next_motion_id;
         sim.next_motion_id += 1;
         let from = current_pose(&sim, now);
-        sim.motion = Some(Motion { id, from, to: target, start: now, duration });
+        sim.motion = Some(Motion {
+            id,
+            from,
+            to: target,
+            start: now,
+            duration,
+        });
         sim.motion_handle = handle;
         id
     };
@@ -741,41 +994,56 @@ fn start_motion(
     let conn = conn.clone();
     // Notifications go out after the reply, from a timer thread.
     *after = Some(Box::new(move || {
-        let _ = thread::Builder::new().name("fake-arm-motion".into()).spawn(move || {
-            notify_all(&shared, base::ActionEvent::ActionStart, handle, SubErrorCodes::SubErrorNone);
-            match fault {
-                Some(FakeFault::AbortNextMove { sub_code }) => {
-                    thread::sleep(duration / 2);
-                    abort_motion(&shared, sub_code);
-                    return;
-                }
-                Some(FakeFault::DropConnectionOnNextMove) => {
-                    thread::sleep(duration / 2);
-                    log::info!("fake arm: dropping connection {} mid-move (injected)", conn.index);
-                    conn.drop_connection();
-                    // Like the real arm on connection loss, stop the motion.
-                    abort_motion(&shared, SubErrorCodes::DeviceDisconnected);
-                    return;
-                }
-                Some(FakeFault::StallNextMove) => return,
-                _ => {}
-            }
-            thread::sleep(duration);
-            let finished = {
-                let mut sim = lock(&shared.sim);
-                match sim.motion {
-                    Some(m) if m.id == id => {
-                        sim.pose = m.to;
-                        sim.motion = None;
-                        true
+        let _ = thread::Builder::new()
+            .name("fake-arm-motion".into())
+            .spawn(move || {
+                notify_all(
+                    &shared,
+                    base::ActionEvent::ActionStart,
+                    handle,
+                    SubErrorCodes::SubErrorNone,
+                );
+                match fault {
+                    Some(FakeFault::AbortNextMove { sub_code }) => {
+                        thread::sleep(duration / 2);
+                        abort_motion(&shared, sub_code);
+                        return;
                     }
-                    _ => false, // stopped or pre-empted meanwhile
+                    Some(FakeFault::DropConnectionOnNextMove) => {
+                        thread::sleep(duration / 2);
+                        log::info!(
+                            "fake arm: dropping connection {} mid-move (injected)",
+                            conn.index
+                        );
+                        conn.drop_connection();
+                        // Like the real arm on connection loss, stop the motion.
+                        abort_motion(&shared, SubErrorCodes::DeviceDisconnected);
+                        return;
+                    }
+                    Some(FakeFault::StallNextMove) => return,
+                    _ => {}
                 }
-            };
-            if finished {
-                notify_all(&shared, base::ActionEvent::ActionEnd, handle, SubErrorCodes::SubErrorNone);
-            }
-        });
+                thread::sleep(duration);
+                let finished = {
+                    let mut sim = lock(&shared.sim);
+                    match sim.motion {
+                        Some(m) if m.id == id => {
+                            sim.pose = m.to;
+                            sim.motion = None;
+                            true
+                        }
+                        _ => false, // stopped or pre-empted meanwhile
+                    }
+                };
+                if finished {
+                    notify_all(
+                        &shared,
+                        base::ActionEvent::ActionEnd,
+                        handle,
+                        SubErrorCodes::SubErrorNone,
+                    );
+                }
+            });
     }));
     Ok(Vec::new())
 }
@@ -785,8 +1053,19 @@ mod tests {
     use super::*;
     use crate::arm::kortex::codec::read_frame;
 
-    fn raw_call(s: &mut TcpStream, session: u16, id: u16, uid: u32, payload: Vec<u8>) -> KortexFrame {
-        s.write_all(&KortexFrame::request(session, id, uid, payload).encode().unwrap()).unwrap();
+    fn raw_call(
+        s: &mut TcpStream,
+        session: u16,
+        id: u16,
+        uid: u32,
+        payload: Vec<u8>,
+    ) -> KortexFrame {
+        s.write_all(
+            &KortexFrame::request(session, id, uid, payload)
+                .encode()
+                .unwrap(),
+        )
+        .unwrap();
         read_frame(s).unwrap()
     }
 
@@ -797,13 +1076,27 @@ mod tests {
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
         // A call without a session is refused.
         let r = raw_call(&mut s, 0, 1, uids::GET_ARM_STATE, vec![]);
-        assert_eq!((r.frame_info.error_code, r.frame_info.sub_error_code), (1, SubErrorCodes::InvalidSession as u16));
+        assert_eq!(
+            (r.frame_info.error_code, r.frame_info.sub_error_code),
+            (1, SubErrorCodes::InvalidSession as u16)
+        );
         // Wrong password.
-        let bad = session::CreateSessionInfo { username: "admin".into(), password: "nope".into(), ..Default::default() };
+        let bad = session::CreateSessionInfo {
+            username: "admin".into(),
+            password: "nope".into(),
+            ..Default::default()
+        };
         let r = raw_call(&mut s, 0, 2, uids::CREATE_SESSION, bad.encode_to_vec());
-        assert_eq!(r.frame_info.sub_error_code, SubErrorCodes::InvalidPassword as u16);
+        assert_eq!(
+            r.frame_info.sub_error_code,
+            SubErrorCodes::InvalidPassword as u16
+        );
         // Good session: the id is in the reply's upper message_info bits.
-        let good = session::CreateSessionInfo { username: "admin".into(), password: "admin".into(), ..Default::default() };
+        let good = session::CreateSessionInfo {
+            username: "admin".into(),
+            password: "admin".into(),
+            ..Default::default()
+        };
         let r = raw_call(&mut s, 0, 3, uids::CREATE_SESSION, good.encode_to_vec());
         assert!(!r.is_error());
         let sid = r.message_info.session_id;
@@ -812,22 +1105,49 @@ mod tests {
         assert_eq!(r.service_info.to_word(), 0x1001_0001);
         // Unknown uids get the doc's error reply.
         let r = raw_call(&mut s, sid, 4, 0x2002a, vec![]);
-        assert_eq!((r.frame_info.error_code, r.frame_info.sub_error_code), (1, SubErrorCodes::UnsupportedMethod as u16));
+        assert_eq!(
+            (r.frame_info.error_code, r.frame_info.sub_error_code),
+            (1, SubErrorCodes::UnsupportedMethod as u16)
+        );
         let r = raw_call(&mut s, sid, 5, 0x170001, vec![]);
-        assert_eq!(r.frame_info.sub_error_code, SubErrorCodes::UnsupportedService as u16);
+        assert_eq!(
+            r.frame_info.sub_error_code,
+            SubErrorCodes::UnsupportedService as u16
+        );
         assert_eq!(fake.frames().len(), 5);
         assert_eq!(fake.sessions_created(), 1);
     }
 
     #[test]
     fn fault_flags_parse() {
-        assert_eq!("drop".parse::<FakeFault>().unwrap(), FakeFault::DropConnectionOnNextMove);
-        assert_eq!("abort:56".parse::<FakeFault>().unwrap(), FakeFault::AbortNextMove { sub_code: SubErrorCodes::ControlOutsideWorkspace });
         assert_eq!(
-            "error:0x20030:3:22:robot in fault".parse::<FakeFault>().unwrap(),
-            FakeFault::ErrorReply { uid: 0x20030, code: ErrorCodes::ErrorDevice, sub_code: SubErrorCodes::RobotInFault, text: "robot in fault".into() }
+            "drop".parse::<FakeFault>().unwrap(),
+            FakeFault::DropConnectionOnNextMove
         );
-        assert_eq!("delay:200af:150".parse::<FakeFault>().unwrap(), FakeFault::DelayReply { uid: 0x200af, delay: Duration::from_millis(150) });
+        assert_eq!(
+            "abort:56".parse::<FakeFault>().unwrap(),
+            FakeFault::AbortNextMove {
+                sub_code: SubErrorCodes::ControlOutsideWorkspace
+            }
+        );
+        assert_eq!(
+            "error:0x20030:3:22:robot in fault"
+                .parse::<FakeFault>()
+                .unwrap(),
+            FakeFault::ErrorReply {
+                uid: 0x20030,
+                code: ErrorCodes::ErrorDevice,
+                sub_code: SubErrorCodes::RobotInFault,
+                text: "robot in fault".into()
+            }
+        );
+        assert_eq!(
+            "delay:200af:150".parse::<FakeFault>().unwrap(),
+            FakeFault::DelayReply {
+                uid: 0x200af,
+                delay: Duration::from_millis(150)
+            }
+        );
         for bad in ["", "explode", "error:zz:3:22", "abort:9999", "delay:200af"] {
             assert!(bad.parse::<FakeFault>().is_err(), "{bad:?}");
         }
@@ -836,7 +1156,13 @@ mod tests {
     #[test]
     fn refuses_non_loopback_addresses() {
         // Refused before anything is bound.
-        assert!(matches!(FakeKortexServer::start("0.0.0.0:0", FakeArmConfig::default()), Err(FakeError::NotLoopback(_))));
-        assert!(matches!(FakeKortexServer::start("localhost:x", FakeArmConfig::default()), Err(FakeError::BadAddress { .. })));
+        assert!(matches!(
+            FakeKortexServer::start("0.0.0.0:0", FakeArmConfig::default()),
+            Err(FakeError::NotLoopback(_))
+        ));
+        assert!(matches!(
+            FakeKortexServer::start("localhost:x", FakeArmConfig::default()),
+            Err(FakeError::BadAddress { .. })
+        ));
     }
 }

@@ -19,4 +19,7 @@ pub mod kinova {
 }
 
 pub use kinova::api::{base, common, session};
-pub use kinova::api::{Error as ErrorMsg, ErrorCodes, Frame as FrameMsg, FrameTypes, Header as HeaderMsg, SubErrorCodes};
+pub use kinova::api::{
+    Error as ErrorMsg, ErrorCodes, Frame as FrameMsg, FrameTypes, Header as HeaderMsg,
+    SubErrorCodes,
+};
