@@ -1119,6 +1119,30 @@ mod tests {
     }
 
     #[test]
+    fn garbage_from_a_client_drops_only_that_connection() {
+        let fake = FakeKortexServer::start_local(FakeArmConfig::default()).unwrap();
+        for junk in [
+            &b"hello"[..],
+            &[0u8; 64][..],
+            &[
+                0x07, 0x78, 0x45, 0x74, 0x52, 0x6f, 0x4b, 0x07, 0, 0, 0, 3, 0xff, 0xff, 0xff,
+            ][..],
+        ] {
+            let mut s = TcpStream::connect(fake.addr()).unwrap();
+            s.write_all(junk).unwrap();
+            drop(s);
+        }
+        let mut s = TcpStream::connect(fake.addr()).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let good = session::CreateSessionInfo {
+            username: "admin".into(),
+            password: "admin".into(),
+            ..Default::default()
+        };
+        assert!(!raw_call(&mut s, 0, 1, uids::CREATE_SESSION, good.encode_to_vec()).is_error());
+    }
+
+    #[test]
     fn fault_flags_parse() {
         assert_eq!(
             "drop".parse::<FakeFault>().unwrap(),
