@@ -14,6 +14,8 @@ Package interface (what the Rust runtime is written against; all boundaries floa
   grasp.pt          (MLP head only) forward(inputs_embeds f32[1,L,D], position_ids i64[1,L],
                             attn_bias f32[1,1,L,L], action_index i64[A]) -> f32[A]
                     (final-norm hidden states at those positions -> action head; no LM head).
+                    The MLP package's decoder.pt also has a method `grasp` with this signature over
+                    the same (shared) weights, so a runtime can skip loading grasp.pt.
   tokenizer.json    copied from the checkpoint.
   manifest.json     dims, token ids, mask convention, soft-caps, dtype, quantization, source hash.
 
@@ -141,6 +143,26 @@ class Grasp(nn.Module):
         return self.head(picked).float()
 
 
+class DecoderWithGrasp(nn.Module):
+    """decoder.pt for MLP-head packages: `forward` is the decoder, and a second method `grasp` is
+    grasp.pt's forward over the SAME weight tensors (TorchScript stores shared tensors once).
+
+    A runtime that calls `decoder.grasp(...)` (tch: `method_is("grasp", ..)`) need not load grasp.pt,
+    whose copy of the decoder layers costs ~5 GB (bf16) for the real 3B model.
+    """
+
+    def __init__(self, m: VCoTModel) -> None:
+        super().__init__()
+        self.decoder = Decoder(m)
+        self.action = Grasp(m)
+
+    def forward(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
+        return self.decoder(inputs_embeds, position_ids, attn_bias, past_k, past_v)
+
+    def grasp(self, inputs_embeds, position_ids, attn_bias, action_index):
+        return self.action(inputs_embeds, position_ids, attn_bias, action_index)
+
+
 # --- Driving a package (the Rust runtime's algorithm, in Python) --------------------------------
 class TorchScriptRunner:
     """Runs a model package exactly through its TorchScript interface (mirror of the Rust runtime)."""
@@ -197,8 +219,13 @@ class TorchScriptRunner:
     def actions(self, ids: list[int], feats: torch.Tensor) -> torch.Tensor:
         L = len(ids)
         where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
-        return self.grasp(self._embeds(ids, feats), torch.arange(1, L + 1)[None],
-                          attn_bias(L, 0, L, self.mask, torch.float32), where)
+        args = (self._embeds(ids, feats), torch.arange(1, L + 1)[None], attn_bias(L, 0, L, self.mask, torch.float32), where)
+        a = self.grasp(*args)
+        if hasattr(self.decoder, "grasp"):  # the shared-weights method must agree with grasp.pt exactly
+            b = self.decoder.grasp(*args)
+            if not torch.equal(a, b):
+                raise AssertionError(f"decoder.grasp differs from grasp.pt by {(a - b).abs().max():.3e}")
+        return a
 
 
 # --- Export --------------------------------------------------------------------------------------
@@ -221,11 +248,16 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
     return m
 
 
-def _trace(name: str, module: nn.Module, example: tuple, out: Path, device: str) -> str:
+def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out: Path, device: str) -> str:
+    """Trace `module` (one example tuple, or {method: example} for several methods) and save it."""
     t = time.perf_counter()
     log(f"[{name}] tracing ...")
+    module.to(device)  # wrapper-level buffers (the sqrt(D) normaliser) too
     with torch.no_grad():
-        traced = torch.jit.trace(module, example, check_trace=False)
+        if isinstance(example, dict):
+            traced = torch.jit.trace_module(module, example, check_trace=False)
+        else:
+            traced = torch.jit.trace(module, example, check_trace=False)
     fname = f"{name}.pt"
     traced.save(str(out / fname))
     log(f"[{name}] saved {fname} ({(out / fname).stat().st_size / 1e6:.1f} MB, {time.perf_counter() - t:.1f} s)")
@@ -262,12 +294,14 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
           torch.zeros(1, 1, T, P + T, device=dev), torch.randn(NL, 1, Hkv, P, hd, device=dev),
           torch.randn(NL, 1, Hkv, P, hd, device=dev))
     log(f"[decoder] {NL} layers")
-    files["decoder"] = _trace("decoder", Decoder(m), ex, out, device)
     if m.head == "mlp":
         L = 7
-        ex = (torch.randn(1, L, D, device=dev) * D ** -0.5, torch.arange(1, L + 1, device=dev)[None],
-              torch.zeros(1, 1, L, L, device=dev), torch.tensor([2, 3, 5], device=dev))
-        files["grasp"] = _trace("grasp", Grasp(m), ex, out, device)
+        ex_g = (torch.randn(1, L, D, device=dev) * D ** -0.5, torch.arange(1, L + 1, device=dev)[None],
+                torch.zeros(1, 1, L, L, device=dev), torch.tensor([2, 3, 5], device=dev))
+        files["decoder"] = _trace("decoder", DecoderWithGrasp(m), {"forward": ex, "grasp": ex_g}, out, device)
+        files["grasp"] = _trace("grasp", Grasp(m), ex_g, out, device)
+    else:
+        files["decoder"] = _trace("decoder", Decoder(m), ex, out, device)
     shutil.copyfile(ckpt / "tokenizer.json", out / "tokenizer.json")
     files["tokenizer"] = "tokenizer.json"
     log("[hash] source checkpoint sha256")
@@ -367,7 +401,9 @@ def main() -> None:
     if image is None:
         from make_scene import tabletop_scene
 
-        image = args.out / ".verify_scene.png"
+        import tempfile
+
+        image = Path(tempfile.mkdtemp()) / "verify_scene.png"  # not inside the package
         tabletop_scene(seed=0).save(image)
     rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
                  args.attn_softcap, args.quantize)

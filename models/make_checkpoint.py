@@ -213,7 +213,9 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool) ->
     """Unit-variance-preserving random weights under the released key names.
 
     Norm weights get small random offsets (not zeros/ones) so a runtime that skipped or misread a
-    norm would fail parity instead of passing by accident.
+    norm would fail parity instead of passing by accident. Decoder q/k projections are 3x the
+    unit scale so that different images/objects give different tokens (a parity test where every
+    query decodes the same ids would not catch a wrong prompt).
     """
     g = torch.Generator().manual_seed(seed)
 
@@ -249,8 +251,10 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool) ->
     w[pl + "embed_tokens.weight"] = normal(V, D, std=D ** -0.5)  # x sqrt(D) in the model -> unit scale
     for i in range(tc["num_hidden_layers"]):
         pre = f"{pl}layers.{i}."
-        w[pre + "self_attn.q_proj.weight"] = normal(H * hd, D, std=D ** -0.5)
-        w[pre + "self_attn.k_proj.weight"] = normal(Hkv * hd, D, std=D ** -0.5)
+        # q/k x3: sharper attention, so the output depends on which image and object were given
+        # (at unit scale attention is near-uniform over ~260 keys and every query decodes alike).
+        w[pre + "self_attn.q_proj.weight"] = normal(H * hd, D, std=3 * D ** -0.5)
+        w[pre + "self_attn.k_proj.weight"] = normal(Hkv * hd, D, std=3 * D ** -0.5)
         w[pre + "self_attn.v_proj.weight"] = normal(Hkv * hd, D, std=D ** -0.5)
         w[pre + "self_attn.o_proj.weight"] = normal(D, H * hd, std=(H * hd) ** -0.5)
         w[pre + "mlp.gate_proj.weight"] = normal(F, D, std=D ** -0.5)

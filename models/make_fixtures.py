@@ -32,16 +32,7 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from convert_dataset import convert  # noqa: E402
-from export import TorchScriptRunner, compare, export, prepare_model  # noqa: E402
-from make_checkpoint import write_checkpoint  # noqa: E402
-from make_dataset import generate as generate_dataset  # noqa: E402
-from make_scene import DEMO_FRAME, tabletop_scene  # noqa: E402
-from reference import HFRunner, dump, run_query  # noqa: E402
-from vcot_common import WORKING_SIZE, load_checkpoint, log  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 DEMO_OBJECT = "cup"
@@ -55,12 +46,30 @@ CASES = [
 
 
 def sources_hash() -> str:
+    """Generator sources + library versions: cheap to compute before importing torch."""
+    from importlib.metadata import version
+
     h = hashlib.sha256()
     for f in sorted(HERE.glob("*.py")) + [HERE / "make_fixtures.sh"]:
         if f.exists():
             h.update(f.name.encode() + f.read_bytes())
-    h.update(torch.__version__.encode())
+    for pkg in ("torch", "transformers", "tokenizers", "pillow"):
+        h.update(f"{pkg}=={version(pkg)}".encode())
     return h.hexdigest()
+
+
+def _heavy_imports() -> None:
+    """torch + transformers take ~8 s to import; only pay that when something must be rebuilt."""
+    global torch, TorchScriptRunner, compare, export, prepare_model, write_checkpoint, generate_dataset
+    global DEMO_FRAME, tabletop_scene, HFRunner, dump, run_query, WORKING_SIZE, load_checkpoint, log, convert
+    import torch  # noqa: F401
+    from convert_dataset import convert
+    from export import TorchScriptRunner, compare, export, prepare_model
+    from make_checkpoint import write_checkpoint
+    from make_dataset import generate as generate_dataset
+    from make_scene import DEMO_FRAME, tabletop_scene
+    from reference import HFRunner, dump, run_query
+    from vcot_common import WORKING_SIZE, load_checkpoint, log
 
 
 def make_scenes(out: Path) -> dict[str, Path]:
@@ -144,13 +153,15 @@ def main() -> None:
     ap.add_argument("out", type=Path, nargs="?", default=HERE.parent / "target" / "fixtures")
     ap.add_argument("--force", action="store_true", help="rebuild even if STAMP matches")
     args = ap.parse_args()
-    torch.set_num_threads(1)
     out: Path = args.out
     stamp = out / "STAMP"
     h = sources_hash()
-    if not args.force and stamp.exists() and stamp.read_text().strip() == h and DEMO_FRAME.exists():
-        log(f"fixtures in {out} are up to date (STAMP {h[:12]})")
+    demo_frame = HERE.parent / "firmware_config" / "recorded" / "frame_000.png"
+    if not args.force and stamp.exists() and stamp.read_text().strip() == h and demo_frame.exists():
+        print(f"fixtures in {out} are up to date (STAMP {h[:12]})", file=sys.stderr)
         return
+    _heavy_imports()
+    torch.set_num_threads(1)
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     t = time.perf_counter()

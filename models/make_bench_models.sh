@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Build the "small" benchmark models (68.9 M params, real ids and 257216-row vocabulary) under OUT
+# (default <repo>/target/bench): a checkpoint whose seed gives a valid query on the demo frame,
+# and fp32 + int8 model packages, each parity-checked against the reference after export.
+# Takes ~2-3 min on the shared 2-core box; skips what already exists (delete OUT to rebuild).
+# Usage: models/make_bench_models.sh [OUT]
+set -euo pipefail
+here="$(cd "$(dirname "$0")" && pwd)"
+repo="$(dirname "$here")"
+py="${PYTHON:-$repo/.venv/bin/python}"
+out="${1:-$repo/target/bench}"
+frame="$repo/firmware_config/recorded/frame_000.png"
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
+mkdir -p "$out"
+if [ ! -f "$out/small-mlp/model.safetensors" ]; then
+  "$py" "$here/make_checkpoint.py" --preset small --head mlp --seed 0 --out "$out/small-mlp" \
+    --require-valid "$frame" cup
+fi
+for q in fp32 int8; do
+  pkg="$out/small-mlp-$q"
+  [ -f "$pkg/manifest.json" ] && continue
+  extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
+  start=$(date +%s)
+  "$py" "$here/export.py" --checkpoint "$out/small-mlp" --out "$pkg" "${extra[@]}" \
+    --verify-image "$frame" --verify-object cup
+  echo "export $q: $(( $(date +%s) - start )) s" >&2
+done
+echo "bench models in $out: small-mlp (checkpoint), small-mlp-fp32, small-mlp-int8 (packages)" >&2
