@@ -11,11 +11,10 @@ Package interface (what the Rust runtime is written against; all boundaries floa
                             past_k f32[NL,1,Hkv,P,hd], past_v f32[NL,1,Hkv,P,hd])
                     -> (logits f32[1,V] at the last position after the final soft-cap,
                         k f32[NL,1,Hkv,P+T,hd], v f32[NL,1,Hkv,P+T,hd]).  Prefill: P=0. Steps: T=1.
-  grasp.pt          (MLP head only) forward(inputs_embeds f32[1,L,D], position_ids i64[1,L],
-                            attn_bias f32[1,1,L,L], action_index i64[A]) -> f32[A]
+                    MLP head only, a second method over the same weights:
+                    grasp(inputs_embeds f32[1,L,D], position_ids i64[1,L],
+                          attn_bias f32[1,1,L,L], action_index i64[A]) -> f32[A]
                     (final-norm hidden states at those positions -> action head; no LM head).
-                    The MLP package's decoder.pt also has a method `grasp` with this signature over
-                    the same (shared) weights, so a runtime can skip loading grasp.pt.
   tokenizer.json    copied from the checkpoint.
   manifest.json     dims, token ids, mask convention, soft-caps, dtype, quantization, source hash.
 
@@ -144,11 +143,9 @@ class Grasp(nn.Module):
 
 
 class DecoderWithGrasp(nn.Module):
-    """decoder.pt for MLP-head packages: `forward` is the decoder, and a second method `grasp` is
-    grasp.pt's forward over the SAME weight tensors (TorchScript stores shared tensors once).
-
-    A runtime that calls `decoder.grasp(...)` (tch: `method_is("grasp", ..)`) need not load grasp.pt,
-    whose copy of the decoder layers costs ~5 GB (bf16) for the real 3B model.
+    """decoder.pt for MLP-head packages: `forward` is the decoder, and a second method `grasp`
+    (the `Grasp` wrapper's forward) runs turn 2 into the action head over the SAME weight tensors
+    (TorchScript stores shared tensors once; the runtime calls it with `method_is("grasp", ..)`).
     """
 
     def __init__(self, m: VCoTModel) -> None:
@@ -176,7 +173,6 @@ class TorchScriptRunner:
         self.encode = torch.jit.load(str(pkg / files["encode_images"]))
         self.embed = torch.jit.load(str(pkg / files["embed_tokens"]))
         self.decoder = torch.jit.load(str(pkg / files["decoder"]))
-        self.grasp = torch.jit.load(str(pkg / files["grasp"])) if "grasp" in files else None
         self.tokenizer = Tokenizer.from_file(str(pkg / files["tokenizer"]))
         t = mf["token_ids"]
         self.ids = TokenIds(t["pad"], t["eos"], t["bos"], t["newline"], t["image"], t["action"], t["loc0"], t["loc_count"])
@@ -220,12 +216,7 @@ class TorchScriptRunner:
         L = len(ids)
         where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
         args = (self._embeds(ids, feats), torch.arange(1, L + 1)[None], attn_bias(L, 0, L, self.mask, torch.float32), where)
-        a = self.grasp(*args)
-        if hasattr(self.decoder, "grasp"):  # the shared-weights method must agree with grasp.pt exactly
-            b = self.decoder.grasp(*args)
-            if not torch.equal(a, b):
-                raise AssertionError(f"decoder.grasp differs from grasp.pt by {(a - b).abs().max():.3e}")
-        return a
+        return self.decoder.grasp(*args)
 
 
 # --- Export --------------------------------------------------------------------------------------
@@ -298,8 +289,9 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         L = 7
         ex_g = (torch.randn(1, L, D, device=dev) * D ** -0.5, torch.arange(1, L + 1, device=dev)[None],
                 torch.zeros(1, 1, L, L, device=dev), torch.tensor([2, 3, 5], device=dev))
+        # One module, two methods over the same weights: a separate grasp.pt would hold a
+        # second copy of every decoder layer (about 5 GB for the released 3B model).
         files["decoder"] = _trace("decoder", DecoderWithGrasp(m), {"forward": ex, "grasp": ex_g}, out, device)
-        files["grasp"] = _trace("grasp", Grasp(m), ex_g, out, device)
     else:
         files["decoder"] = _trace("decoder", Decoder(m), ex, out, device)
     shutil.copyfile(ckpt / "tokenizer.json", out / "tokenizer.json")

@@ -24,9 +24,9 @@ pub struct TorchVcot {
     device: Device,
     encode_images: CModule,
     embed_tokens: CModule,
+    /// `forward`: prefill / cached step; MLP packages add a `grasp` method (turn 2
+    /// with the action head) over the same weights.
     decoder: CModule,
-    /// Turn-2 forward with the MLP action head; absent for the LM head.
-    grasp: Option<CModule>,
 }
 
 fn parse_device(d: &str) -> Result<Device, ModelError> {
@@ -59,15 +59,10 @@ impl TorchVcot {
             m.set_eval();
             Ok(m)
         };
-        let grasp = match manifest.head {
-            Head::Mlp => Some(load("grasp.pt")?),
-            Head::Lm => None,
-        };
         Ok(TorchVcot {
             encode_images: load("encode_images.pt")?,
             embed_tokens: load("embed_tokens.pt")?,
             decoder: load("decoder.pt")?,
-            grasp,
             manifest,
             prompter,
             device,
@@ -167,13 +162,18 @@ impl TorchVcot {
     }
 
     fn mlp_actions(&self, ids: &[i64], features: &Tensor) -> Result<Vec<f32>, ModelError> {
-        let grasp = self.grasp.as_ref().ok_or_else(|| ModelError::Package("MLP head package without grasp.pt".into()))?;
         let l = ids.len() as i64;
         let action_pos: Vec<i64> =
             ids.iter().enumerate().filter(|(_, &id)| id == self.manifest.token_ids.action).map(|(i, _)| i as i64).collect();
         let embeds = self.embed(ids, Some(features))?;
         let index = Tensor::from_slice(&action_pos).to_device(self.device);
-        let a = grasp.forward_ts(&[embeds, self.positions(1, l), self.bias(l, 0, true), index]).map_err(torch_err)?;
+        let args = [embeds, self.positions(1, l), self.bias(l, 0, true), index].map(IValue::Tensor);
+        let a = match self.decoder.method_is("grasp", &args).map_err(|e| {
+            ModelError::Package(format!("decoder.pt has no usable `grasp` method (MLP head): {e}"))
+        })? {
+            IValue::Tensor(t) => t,
+            other => return Err(ModelError::BadOutput(format!("decoder.grasp returned {other:?}"))),
+        };
         let a = a.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1);
         Vec::<f32>::try_from(&a).map_err(torch_err)
     }
