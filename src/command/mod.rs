@@ -17,8 +17,12 @@ pub mod socket;
 pub mod utterance;
 pub mod voice;
 
-pub use protocol::{ChannelHandler, CommandHandler, Envelope, Origin, Request, Response, WireRequest};
-pub use settings::{BusyPolicy, ButtonKind, ButtonSettings, CommandSettings, VoiceEngine, VoiceSettings};
+pub use protocol::{
+    ChannelHandler, CommandHandler, Envelope, Origin, Request, Response, WireRequest,
+};
+pub use settings::{
+    BusyPolicy, ButtonKind, ButtonSettings, CommandSettings, VoiceEngine, VoiceSettings,
+};
 pub use utterance::{Command, ParsedUtterance, UtteranceParser, Vocabulary};
 
 use std::path::PathBuf;
@@ -44,11 +48,21 @@ pub enum CommandError {
 
     /// The control socket could not be set up.
     #[error("control socket {path}: {what}: {source}")]
-    Socket { path: String, what: String, #[source] source: std::io::Error },
+    Socket {
+        path: String,
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
 
     /// A client-side failure talking to the daemon.
     #[error("talking to graspd at {target}: {what}: {source}")]
-    Client { target: String, what: String, #[source] source: std::io::Error },
+    Client {
+        target: String,
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
 
     /// The daemon answered something that is not a protocol response.
     #[error("graspd at {target} answered garbage: {reason}")]
@@ -64,7 +78,11 @@ pub enum CommandError {
 
     /// A button device failed.
     #[error("button device {device}: {what}: {reason}")]
-    Button { device: String, what: String, reason: String },
+    Button {
+        device: String,
+        what: String,
+        reason: String,
+    },
 
     /// Audio capture or WAV reading failed.
     #[error("audio {source_name}: {reason}")]

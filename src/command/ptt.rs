@@ -15,9 +15,15 @@ use std::time::Duration;
 #[derive(Debug)]
 pub enum PttOutcome {
     /// A command went to the daemon.
-    Sent { request: Request, response: Response },
+    Sent {
+        request: Request,
+        response: Response,
+    },
     /// The recording was not acted on; `error` says why ("please repeat: ...").
-    Refused { transcript: Option<Transcript>, error: String },
+    Refused {
+        transcript: Option<Transcript>,
+        error: String,
+    },
     /// The press was too short or was overtaken by a stop.
     Cancelled,
 }
@@ -70,7 +76,10 @@ impl PushToTalkLoop<'_> {
             PttAction::StartRecording => {
                 if let Err(e) = self.recorder.start() {
                     log::error!("push-to-talk: {e}");
-                    return Some(PttOutcome::Refused { transcript: None, error: e.to_string() });
+                    return Some(PttOutcome::Refused {
+                        transcript: None,
+                        error: e.to_string(),
+                    });
                 }
                 None
             }
@@ -79,24 +88,46 @@ impl PushToTalkLoop<'_> {
                 Some(PttOutcome::Cancelled)
             }
             PttAction::Stop => {
-                let request = Request { command: Command::Stop, wait: false, origin: Origin::Voice { transcript: "(stop button)".into(), confidence: 1.0 }, utterance: None, corrected_from: None };
+                let request = Request {
+                    command: Command::Stop,
+                    wait: false,
+                    origin: Origin::Voice {
+                        transcript: "(stop button)".into(),
+                        confidence: 1.0,
+                    },
+                    utterance: None,
+                    corrected_from: None,
+                };
                 let response = self.handler.handle(request.clone());
                 Some(PttOutcome::Sent { request, response })
             }
             PttAction::FinishRecording { held } => {
                 let pcm = match self.recorder.stop() {
                     Ok(p) => p,
-                    Err(e) => return Some(PttOutcome::Refused { transcript: None, error: e.to_string() }),
+                    Err(e) => {
+                        return Some(PttOutcome::Refused {
+                            transcript: None,
+                            error: e.to_string(),
+                        })
+                    }
                 };
-                log::debug!("push-to-talk: held {} ms, {} samples", held.as_millis(), pcm.len());
-                let (transcript, parsed) = understand(self.stt, &pcm, self.parser, self.min_confidence);
+                log::debug!(
+                    "push-to-talk: held {} ms, {} samples",
+                    held.as_millis(),
+                    pcm.len()
+                );
+                let (transcript, parsed) =
+                    understand(self.stt, &pcm, self.parser, self.min_confidence);
                 match parsed {
                     Ok(p) => {
                         let t = transcript.expect("a parse implies a transcript");
                         let request = Request {
                             command: p.command,
                             wait: false,
-                            origin: Origin::Voice { transcript: t.text.clone(), confidence: t.confidence },
+                            origin: Origin::Voice {
+                                transcript: t.text.clone(),
+                                confidence: t.confidence,
+                            },
                             utterance: Some(t.text),
                             corrected_from: p.corrected_from,
                         };
@@ -105,7 +136,10 @@ impl PushToTalkLoop<'_> {
                     }
                     Err(e) => {
                         log::warn!("push-to-talk: {e}");
-                        Some(PttOutcome::Refused { transcript, error: e.to_string() })
+                        Some(PttOutcome::Refused {
+                            transcript,
+                            error: e.to_string(),
+                        })
                     }
                 }
             }
@@ -122,9 +156,13 @@ pub fn spawn_push_to_talk(
     handler: std::sync::Arc<dyn CommandHandler>,
     shutdown: std::sync::Arc<AtomicBool>,
 ) -> Result<Option<std::thread::JoinHandle<Result<(), CommandError>>>, CommandError> {
-    let Some(mut source) = super::button::open(&settings.button)? else { return Ok(None) };
+    let Some(mut source) = super::button::open(&settings.button)? else {
+        return Ok(None);
+    };
     let Some(mut stt) = super::voice::open_engine(settings)? else {
-        return Err(CommandError::Engine("a button is configured but voice.engine is \"none\"".into()));
+        return Err(CommandError::Engine(
+            "a button is configured but voice.engine is \"none\"".into(),
+        ));
     };
     let mut recorder = super::voice::open_recorder(settings);
     let parser = UtteranceParser::from_settings(settings);
@@ -133,12 +171,22 @@ pub fn spawn_push_to_talk(
     let t = std::thread::Builder::new()
         .name("graspd-ptt".into())
         .spawn(move || {
-            PushToTalkLoop { recorder: &mut recorder, stt: stt.as_mut(), parser: &parser, handler: handler.as_ref(), min_confidence }
-                .run(source.as_mut(), &button, &shutdown, |o| match o {
-                    PttOutcome::Sent { request, response } => log::info!("push-to-talk: {:?} → {}", request.command, response.to_line().trim_end()),
-                    PttOutcome::Refused { error, .. } => log::warn!("push-to-talk: {error}"),
-                    PttOutcome::Cancelled => log::debug!("push-to-talk: cancelled"),
-                })
+            PushToTalkLoop {
+                recorder: &mut recorder,
+                stt: stt.as_mut(),
+                parser: &parser,
+                handler: handler.as_ref(),
+                min_confidence,
+            }
+            .run(source.as_mut(), &button, &shutdown, |o| match o {
+                PttOutcome::Sent { request, response } => log::info!(
+                    "push-to-talk: {:?} → {}",
+                    request.command,
+                    response.to_line().trim_end()
+                ),
+                PttOutcome::Refused { error, .. } => log::warn!("push-to-talk: {error}"),
+                PttOutcome::Cancelled => log::debug!("push-to-talk: cancelled"),
+            })
         })
         .map_err(|e| CommandError::Engine(format!("cannot start the push-to-talk thread: {e}")))?;
     Ok(Some(t))
@@ -166,8 +214,13 @@ mod tests {
         let h: std::sync::Arc<dyn CommandHandler> = std::sync::Arc::new(Recorder::default());
         let stop = std::sync::Arc::new(AtomicBool::new(false));
         let s = crate::command::CommandSettings::default();
-        assert!(spawn_push_to_talk(&s, h.clone(), stop.clone()).unwrap().is_none());
-        let mut s = crate::command::CommandSettings { objects: vec!["cup".into()], ..Default::default() };
+        assert!(spawn_push_to_talk(&s, h.clone(), stop.clone())
+            .unwrap()
+            .is_none());
+        let mut s = crate::command::CommandSettings {
+            objects: vec!["cup".into()],
+            ..Default::default()
+        };
         s.button.kind = crate::command::ButtonKind::Evdev;
         s.button.device = "/dev/input/graspd-missing".into();
         let e = spawn_push_to_talk(&s, h, stop).err().unwrap().to_string();
@@ -176,26 +229,54 @@ mod tests {
 
     #[test]
     fn presses_become_commands_and_refusals() {
-        let settings = ButtonSettings { long_press_ms: 0, ..Default::default() };
+        let settings = ButtonSettings {
+            long_press_ms: 0,
+            ..Default::default()
+        };
         let mut button = FakeButton::new(
             &[
-                (1000, Key::Talk, true), (2500, Key::Talk, false),  // → grasp
-                (4000, Key::Talk, true), (4050, Key::Talk, false),  // too short
-                (5000, Key::Talk, true), (6000, Key::Talk, false),  // unsure → refused
-                (7000, Key::Talk, true), (7500, Key::Stop, true), (7600, Key::Stop, false), (8000, Key::Talk, false),
+                (1000, Key::Talk, true),
+                (2500, Key::Talk, false), // → grasp
+                (4000, Key::Talk, true),
+                (4050, Key::Talk, false), // too short
+                (5000, Key::Talk, true),
+                (6000, Key::Talk, false), // unsure → refused
+                (7000, Key::Talk, true),
+                (7500, Key::Stop, true),
+                (7600, Key::Stop, false),
+                (8000, Key::Talk, false),
             ],
             Duration::from_secs(1),
         );
         let mut rec = FakeRecorder::new(vec![vec![1; 24000], vec![2; 16000]]);
-        let mut stt = FakeSpeech::new(&[("please grab a tennis ball", 0.9), ("grasp the red cup", 0.05)]);
+        let mut stt = FakeSpeech::new(&[
+            ("please grab a tennis ball", 0.9),
+            ("grasp the red cup", 0.05),
+        ]);
         let parser = UtteranceParser::new(Vocabulary::new(&["tennis ball", "red cup"]), true);
         let handler = Recorder::default();
         let mut outcomes = Vec::new();
-        let err = PushToTalkLoop { recorder: &mut rec, stt: &mut stt, parser: &parser, handler: &handler, min_confidence: 0.3 }
-            .run(&mut button, &settings, &AtomicBool::new(false), |o| outcomes.push(o))
-            .unwrap_err();
+        let err = PushToTalkLoop {
+            recorder: &mut rec,
+            stt: &mut stt,
+            parser: &parser,
+            handler: &handler,
+            min_confidence: 0.3,
+        }
+        .run(&mut button, &settings, &AtomicBool::new(false), |o| {
+            outcomes.push(o)
+        })
+        .unwrap_err();
         assert!(err.to_string().contains("device closed"));
-        assert_eq!(*handler.0.lock().unwrap(), vec![Command::Grasp { object: "tennis ball".into() }, Command::Stop]);
+        assert_eq!(
+            *handler.0.lock().unwrap(),
+            vec![
+                Command::Grasp {
+                    object: "tennis ball".into()
+                },
+                Command::Stop
+            ]
+        );
         assert_eq!(stt.heard, vec![24000, 16000]);
         assert_eq!((rec.starts, rec.cancels), (4, 2));
         let kinds: Vec<String> = outcomes
@@ -206,6 +287,15 @@ mod tests {
                 PttOutcome::Cancelled => "cancelled".into(),
             })
             .collect();
-        assert_eq!(kinds, ["sent grasp", "cancelled", "refused please repeat", "cancelled", "sent stop"]);
+        assert_eq!(
+            kinds,
+            [
+                "sent grasp",
+                "cancelled",
+                "refused please repeat",
+                "cancelled",
+                "sent stop"
+            ]
+        );
     }
 }

@@ -42,24 +42,40 @@ impl ServerConfig {
     pub fn from_settings(s: &CommandSettings) -> Result<Self, CommandError> {
         let tcp = match (&s.tcp_listen, &s.tcp_token_file) {
             (Some(addr), Some(file)) => {
-                let addr: SocketAddr = addr.parse().map_err(|_| CommandError::BadRequest(format!("tcp_listen {addr:?} is not address:port")))?;
+                let addr: SocketAddr = addr.parse().map_err(|_| {
+                    CommandError::BadRequest(format!("tcp_listen {addr:?} is not address:port"))
+                })?;
                 Some((addr, read_token(file)?))
             }
             (Some(_), None) => {
-                return Err(CommandError::Token { path: PathBuf::new(), reason: "tcp_listen is set without tcp_token_file".into() })
+                return Err(CommandError::Token {
+                    path: PathBuf::new(),
+                    reason: "tcp_listen is set without tcp_token_file".into(),
+                })
             }
             _ => None,
         };
-        Ok(ServerConfig { socket_path: s.socket_path.clone(), socket_group: s.socket_group.clone(), socket_mode: s.socket_mode, tcp })
+        Ok(ServerConfig {
+            socket_path: s.socket_path.clone(),
+            socket_group: s.socket_group.clone(),
+            socket_mode: s.socket_mode,
+            tcp,
+        })
     }
 }
 
 /// Reads the TCP token: the file's first line, at least 16 characters.
 pub fn read_token(path: &Path) -> Result<String, CommandError> {
-    let text = std::fs::read_to_string(path).map_err(|e| CommandError::Token { path: path.into(), reason: e.to_string() })?;
+    let text = std::fs::read_to_string(path).map_err(|e| CommandError::Token {
+        path: path.into(),
+        reason: e.to_string(),
+    })?;
     let token = text.lines().next().unwrap_or("").trim().to_string();
     if token.len() < 16 {
-        return Err(CommandError::Token { path: path.into(), reason: format!("the token is {} characters; use at least 16", token.len()) });
+        return Err(CommandError::Token {
+            path: path.into(),
+            reason: format!("the token is {} characters; use at least 16", token.len()),
+        });
     }
     Ok(token)
 }
@@ -72,7 +88,15 @@ pub fn group_id(name: &str) -> Result<libc::gid_t, CommandError> {
         let mut grp: libc::group = unsafe { std::mem::zeroed() };
         let mut result: *mut libc::group = std::ptr::null_mut();
         // SAFETY: all pointers are valid for the call; buf outlives it.
-        let rc = unsafe { libc::getgrnam_r(cname.as_ptr(), &mut grp, buf.as_mut_ptr(), buf.len(), &mut result) };
+        let rc = unsafe {
+            libc::getgrnam_r(
+                cname.as_ptr(),
+                &mut grp,
+                buf.as_mut_ptr(),
+                buf.len(),
+                &mut result,
+            )
+        };
         if rc == libc::ERANGE && buf.len() < 1 << 20 {
             buf.resize(buf.len() * 2, 0);
             continue;
@@ -104,38 +128,71 @@ struct Shared {
 impl ControlServer {
     /// From the `[command]` settings: socket, group, mode, optional TCP + token,
     /// and the object vocabulary for correction.
-    pub fn from_settings(settings: &CommandSettings, handler: Arc<dyn CommandHandler>) -> Result<Self, CommandError> {
-        Self::start(ServerConfig::from_settings(settings)?, UtteranceParser::from_settings(settings), handler)
+    pub fn from_settings(
+        settings: &CommandSettings,
+        handler: Arc<dyn CommandHandler>,
+    ) -> Result<Self, CommandError> {
+        Self::start(
+            ServerConfig::from_settings(settings)?,
+            UtteranceParser::from_settings(settings),
+            handler,
+        )
     }
 
     /// Binds the Unix socket (and TCP if configured) and starts serving.
-    pub fn start(config: ServerConfig, parser: UtteranceParser, handler: Arc<dyn CommandHandler>) -> Result<Self, CommandError> {
+    pub fn start(
+        config: ServerConfig,
+        parser: UtteranceParser,
+        handler: Arc<dyn CommandHandler>,
+    ) -> Result<Self, CommandError> {
         let unix = bind_unix(&config)?;
         let tcp = match &config.tcp {
             Some((addr, token)) => {
-                let l = TcpListener::bind(addr).map_err(|e| CommandError::Socket { path: addr.to_string(), what: "bind TCP".into(), source: e })?;
-                let bound = l.local_addr().map_err(|e| CommandError::Socket { path: addr.to_string(), what: "local_addr".into(), source: e })?;
+                let l = TcpListener::bind(addr).map_err(|e| CommandError::Socket {
+                    path: addr.to_string(),
+                    what: "bind TCP".into(),
+                    source: e,
+                })?;
+                let bound = l.local_addr().map_err(|e| CommandError::Socket {
+                    path: addr.to_string(),
+                    what: "local_addr".into(),
+                    source: e,
+                })?;
                 log::warn!("control: TCP listener on {bound}; requests need the token");
                 Some((l, bound, token.clone()))
             }
             None => None,
         };
         let shutdown = Arc::new(AtomicBool::new(false));
-        let shared = Arc::new(Shared { parser, handler, shutdown: shutdown.clone(), connections: AtomicUsize::new(0) });
+        let shared = Arc::new(Shared {
+            parser,
+            handler,
+            shutdown: shutdown.clone(),
+            connections: AtomicUsize::new(0),
+        });
         let mut accept_threads = Vec::new();
         {
             let shared = shared.clone();
             let path = config.socket_path.clone();
-            accept_threads.push(spawn("graspd-ctl-unix", move || accept_unix(unix, shared, path))?);
+            accept_threads.push(spawn("graspd-ctl-unix", move || {
+                accept_unix(unix, shared, path)
+            })?);
         }
         let mut tcp_addr = None;
         if let Some((l, bound, token)) = tcp {
             tcp_addr = Some(bound);
             let shared = shared.clone();
-            accept_threads.push(spawn("graspd-ctl-tcp", move || accept_tcp(l, shared, token))?);
+            accept_threads.push(spawn("graspd-ctl-tcp", move || {
+                accept_tcp(l, shared, token)
+            })?);
         }
         log::info!("control: listening on {}", config.socket_path.display());
-        Ok(ControlServer { shutdown, accept_threads, socket_path: config.socket_path, tcp_addr })
+        Ok(ControlServer {
+            shutdown,
+            accept_threads,
+            socket_path: config.socket_path,
+            tcp_addr,
+        })
     }
 
     pub fn socket_path(&self) -> &Path {
@@ -173,46 +230,77 @@ fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>
     std::thread::Builder::new()
         .name(name.into())
         .spawn(f)
-        .map_err(|e| CommandError::Socket { path: name.into(), what: "spawn thread".into(), source: e })
+        .map_err(|e| CommandError::Socket {
+            path: name.into(),
+            what: "spawn thread".into(),
+            source: e,
+        })
 }
 
 fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
     let path = &config.socket_path;
-    let err = |what: &str, e: std::io::Error| CommandError::Socket { path: path.display().to_string(), what: what.into(), source: e };
+    let err = |what: &str, e: std::io::Error| CommandError::Socket {
+        path: path.display().to_string(),
+        what: what.into(),
+        source: e,
+    };
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| err("create the directory", e))?;
     }
     match std::fs::symlink_metadata(path) {
         Ok(meta) if meta.file_type().is_socket() => {
             if UnixStream::connect(path).is_ok() {
-                return Err(err("in use", std::io::Error::new(std::io::ErrorKind::AddrInUse, "another graspd is listening on it")));
+                return Err(err(
+                    "in use",
+                    std::io::Error::new(
+                        std::io::ErrorKind::AddrInUse,
+                        "another graspd is listening on it",
+                    ),
+                ));
             }
             // Left over from a crash: nobody listens on it.
             std::fs::remove_file(path).map_err(|e| err("remove the stale socket", e))?;
         }
         Ok(_) => {
-            return Err(err("exists", std::io::Error::new(std::io::ErrorKind::AlreadyExists, "it is not a socket; refusing to replace it")))
+            return Err(err(
+                "exists",
+                std::io::Error::new(
+                    std::io::ErrorKind::AlreadyExists,
+                    "it is not a socket; refusing to replace it",
+                ),
+            ))
         }
         Err(_) => {}
     }
     let listener = UnixListener::bind(path).map_err(|e| err("bind", e))?;
-    std::fs::set_permissions(path, std::fs::Permissions::from_mode(config.socket_mode)).map_err(|e| err("chmod", e))?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(config.socket_mode))
+        .map_err(|e| err("chmod", e))?;
     if let Some(group) = &config.socket_group {
         let gid = group_id(group)?;
-        let cpath = CString::new(path.as_os_str().as_encoded_bytes()).map_err(|_| err("path", std::io::ErrorKind::InvalidInput.into()))?;
+        let cpath = CString::new(path.as_os_str().as_encoded_bytes())
+            .map_err(|_| err("path", std::io::ErrorKind::InvalidInput.into()))?;
         // uid -1: leave the owner alone, change only the group.
         // SAFETY: cpath is a valid NUL-terminated string.
         if unsafe { libc::chown(cpath.as_ptr(), u32::MAX, gid) } != 0 {
-            return Err(err(&format!("chown to group {group}"), std::io::Error::last_os_error()));
+            return Err(err(
+                &format!("chown to group {group}"),
+                std::io::Error::last_os_error(),
+            ));
         }
     }
-    listener.set_nonblocking(true).map_err(|e| err("set non-blocking", e))?;
+    listener
+        .set_nonblocking(true)
+        .map_err(|e| err("set non-blocking", e))?;
     Ok(listener)
 }
 
 /// Waits until `fd` is readable or the poll interval passes.
 fn readable(fd: RawFd, timeout: Duration) -> bool {
-    let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    let mut p = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
     // SAFETY: one valid pollfd.
     unsafe { libc::poll(&mut p, 1, timeout.as_millis() as libc::c_int) > 0 }
 }
@@ -272,7 +360,15 @@ fn accept_tcp(listener: TcpListener, shared: Arc<Shared>, token: String) {
                     let _ = stream.set_nonblocking(false);
                     let _ = stream.set_nodelay(true);
                     match stream.try_clone() {
-                        Ok(w) => serve(stream, w, &shared, Origin::Tcp { peer: peer.to_string() }, Some(&token)),
+                        Ok(w) => serve(
+                            stream,
+                            w,
+                            &shared,
+                            Origin::Tcp {
+                                peer: peer.to_string(),
+                            },
+                            Some(&token),
+                        ),
                         Err(e) => log::warn!("control: clone stream: {e}"),
                     }
                 });
@@ -299,10 +395,12 @@ fn admit(shared: &Shared) -> bool {
 /// Runs `serve` on its own thread; the connection was admitted.
 fn start_connection(shared: &Arc<Shared>, serve: impl FnOnce() + Send + 'static) {
     let s = shared.clone();
-    let spawned = std::thread::Builder::new().name("graspd-ctl-conn".into()).spawn(move || {
-        serve();
-        s.connections.fetch_sub(1, Ordering::SeqCst);
-    });
+    let spawned = std::thread::Builder::new()
+        .name("graspd-ctl-conn".into())
+        .spawn(move || {
+            serve();
+            s.connections.fetch_sub(1, Ordering::SeqCst);
+        });
     if let Err(e) = spawned {
         shared.connections.fetch_sub(1, Ordering::SeqCst);
         log::warn!("control: cannot start a connection thread: {e}");
@@ -310,7 +408,11 @@ fn start_connection(shared: &Arc<Shared>, serve: impl FnOnce() + Send + 'static)
 }
 
 fn refuse_full(mut w: impl Write) {
-    let _ = w.write_all(Response::error(format!("too many connections (at most {MAX_CONNECTIONS})")).to_line().as_bytes());
+    let _ = w.write_all(
+        Response::error(format!("too many connections (at most {MAX_CONNECTIONS})"))
+            .to_line()
+            .as_bytes(),
+    );
 }
 
 /// A stream whose reads time out, so the serving thread sees shutdown.
@@ -319,7 +421,13 @@ impl TimedRead for UnixStream {}
 impl TimedRead for TcpStream {}
 
 /// Serves one connection: a reply line for every request line, until EOF.
-fn serve<R: TimedRead, W: Write>(reader: R, mut writer: W, shared: &Shared, origin: Origin, token: Option<&str>) {
+fn serve<R: TimedRead, W: Write>(
+    reader: R,
+    mut writer: W,
+    shared: &Shared,
+    origin: Origin,
+    token: Option<&str>,
+) {
     let fd = reader.as_raw_fd();
     let mut reader = BufReader::new(reader);
     let mut line = Vec::new();
@@ -333,7 +441,7 @@ fn serve<R: TimedRead, W: Write>(reader: R, mut writer: W, shared: &Shared, orig
         }
         let limit = (MAX_LINE + 1 - line.len()) as u64;
         match (&mut reader).take(limit).read_until(b'\n', &mut line) {
-            Ok(0) => return, // EOF
+            Ok(0) => return,                                                            // EOF
             Ok(_) if line.last() != Some(&b'\n') && line.len() <= MAX_LINE => continue, // partial line
             Ok(_) => {}
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
@@ -343,12 +451,20 @@ fn serve<R: TimedRead, W: Write>(reader: R, mut writer: W, shared: &Shared, orig
             }
         }
         if line.len() > MAX_LINE {
-            let _ = writer.write_all(Response::error(format!("request longer than {MAX_LINE} bytes")).to_line().as_bytes());
+            let _ = writer.write_all(
+                Response::error(format!("request longer than {MAX_LINE} bytes"))
+                    .to_line()
+                    .as_bytes(),
+            );
             return;
         }
         let response = answer(&line, shared, &origin, token);
         line.clear();
-        if writer.write_all(response.to_line().as_bytes()).and_then(|_| writer.flush()).is_err() {
+        if writer
+            .write_all(response.to_line().as_bytes())
+            .and_then(|_| writer.flush())
+            .is_err()
+        {
             return;
         }
     }
@@ -377,7 +493,11 @@ fn answer(line: &[u8], shared: &Shared, origin: &Origin, token: Option<&str>) ->
         Err(e) => return Response::error(e.to_string()),
     };
     if let Some(expected) = token {
-        if !wire.token.as_deref().is_some_and(|t| token_matches(t, expected)) {
+        if !wire
+            .token
+            .as_deref()
+            .is_some_and(|t| token_matches(t, expected))
+        {
             log::warn!("control: {origin:?}: missing or wrong token");
             return Response::error("missing or wrong token");
         }
@@ -398,41 +518,90 @@ fn answer(line: &[u8], shared: &Shared, origin: &Origin, token: Option<&str>) ->
 /// `wait` the reply must come within 30 s; with it, there is no limit.
 pub fn send(socket_path: &Path, request: &WireRequest) -> Result<Response, CommandError> {
     let target = socket_path.display().to_string();
-    let cerr = |what: &str, e| CommandError::Client { target: target.clone(), what: what.into(), source: e };
-    let stream = UnixStream::connect(socket_path).map_err(|e| cerr("connect (is graspd running, and are you in its group?)", e))?;
-    let timeout = if request.wait { None } else { Some(Duration::from_secs(30)) };
-    stream.set_read_timeout(timeout).map_err(|e| cerr("set timeout", e))?;
+    let cerr = |what: &str, e| CommandError::Client {
+        target: target.clone(),
+        what: what.into(),
+        source: e,
+    };
+    let stream = UnixStream::connect(socket_path)
+        .map_err(|e| cerr("connect (is graspd running, and are you in its group?)", e))?;
+    let timeout = if request.wait {
+        None
+    } else {
+        Some(Duration::from_secs(30))
+    };
+    stream
+        .set_read_timeout(timeout)
+        .map_err(|e| cerr("set timeout", e))?;
     exchange(&stream, &stream, request, &target)
 }
 
 /// Like [`send`], over the TCP listener (the request must carry the token).
 pub fn send_tcp(addr: SocketAddr, request: &WireRequest) -> Result<Response, CommandError> {
     let target = addr.to_string();
-    let stream = TcpStream::connect_timeout(&addr, Duration::from_secs(5))
-        .map_err(|e| CommandError::Client { target: target.clone(), what: "connect".into(), source: e })?;
-    let timeout = if request.wait { None } else { Some(Duration::from_secs(30)) };
+    let stream = TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map_err(|e| {
+        CommandError::Client {
+            target: target.clone(),
+            what: "connect".into(),
+            source: e,
+        }
+    })?;
+    let timeout = if request.wait {
+        None
+    } else {
+        Some(Duration::from_secs(30))
+    };
     let _ = stream.set_read_timeout(timeout);
     exchange(&stream, &stream, request, &target)
 }
 
-fn exchange<R: Read, W: Write>(r: R, mut w: W, request: &WireRequest, target: &str) -> Result<Response, CommandError> {
-    let cerr = |what: &str, e| CommandError::Client { target: target.into(), what: what.into(), source: e };
-    let mut line = serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
+fn exchange<R: Read, W: Write>(
+    r: R,
+    mut w: W,
+    request: &WireRequest,
+    target: &str,
+) -> Result<Response, CommandError> {
+    let cerr = |what: &str, e| CommandError::Client {
+        target: target.into(),
+        what: what.into(),
+        source: e,
+    };
+    let mut line =
+        serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
     line.push('\n');
-    w.write_all(line.as_bytes()).and_then(|_| w.flush()).map_err(|e| cerr("send", e))?;
+    w.write_all(line.as_bytes())
+        .and_then(|_| w.flush())
+        .map_err(|e| cerr("send", e))?;
     let mut reply = String::new();
-    BufReader::new(r.take(MAX_LINE as u64 * 16)).read_line(&mut reply).map_err(|e| cerr("read the reply", e))?;
+    BufReader::new(r.take(MAX_LINE as u64 * 16))
+        .read_line(&mut reply)
+        .map_err(|e| cerr("read the reply", e))?;
     if reply.is_empty() {
-        return Err(CommandError::BadResponse { target: target.into(), reason: "connection closed without a reply".into() });
+        return Err(CommandError::BadResponse {
+            target: target.into(),
+            reason: "connection closed without a reply".into(),
+        });
     }
-    serde_json::from_str(&reply).map_err(|e| CommandError::BadResponse { target: target.into(), reason: format!("{e}: {reply:?}") })
+    serde_json::from_str(&reply).map_err(|e| CommandError::BadResponse {
+        target: target.into(),
+        reason: format!("{e}: {reply:?}"),
+    })
 }
 
 /// What `graspd grasp TEXT [--json] [--wait]` does: sends the grasp and returns the
 /// text to print and whether the daemon accepted it (for the exit code).
-pub fn grasp_cli(socket_path: &Path, text: &str, wait: bool, json: bool) -> Result<(String, bool), CommandError> {
+pub fn grasp_cli(
+    socket_path: &Path,
+    text: &str,
+    wait: bool,
+    json: bool,
+) -> Result<(String, bool), CommandError> {
     let response = send(socket_path, &WireRequest::from_cli_text(text, wait))?;
-    let out = if json { response.to_line().trim_end().to_string() } else { response.to_human() };
+    let out = if json {
+        response.to_line().trim_end().to_string()
+    } else {
+        response.to_human()
+    };
     Ok((out, response.ok))
 }
 
@@ -460,7 +629,10 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("t");
         std::fs::write(&p, "short\n").unwrap();
-        assert!(read_token(&p).unwrap_err().to_string().contains("at least 16"));
+        assert!(read_token(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("at least 16"));
         std::fs::write(&p, "0123456789abcdef0123\nignored\n").unwrap();
         assert_eq!(read_token(&p).unwrap(), "0123456789abcdef0123");
         assert!(read_token(&d.path().join("missing")).is_err());
