@@ -158,6 +158,14 @@ fn socket_has_mode_and_group_and_serves_requests() {
     );
     let req = &daemon.seen.lock().unwrap()[0];
     assert_eq!(req.corrected_from.as_deref(), Some("red cpu"));
+    // The record can say who asked: the peer's uid and pid from SO_PEERCRED.
+    assert_eq!(
+        req.origin,
+        graspd::command::Origin::Socket {
+            uid: Some(unsafe { libc::geteuid() }),
+            pid: Some(std::process::id() as i32)
+        }
+    );
 
     server.shutdown();
     assert!(!path.exists(), "socket file removed at shutdown");

@@ -84,8 +84,8 @@ impl WireRequest {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
 pub enum Origin {
-    /// The Unix control socket.
-    Socket,
+    /// The Unix control socket, with the peer's credentials (SO_PEERCRED) for the record.
+    Socket { uid: Option<u32>, pid: Option<i32> },
     /// The TCP listener, with the peer address.
     Tcp { peer: String },
     /// Push-to-talk voice, with what was heard.
@@ -285,7 +285,14 @@ mod tests {
 
     fn req(line: &str) -> Result<Request, CommandError> {
         let p = UtteranceParser::new(Vocabulary::new(&["red cup", "banana"]), false);
-        Request::from_wire(&WireRequest::from_line(line)?, &p, Origin::Socket)
+        Request::from_wire(
+            &WireRequest::from_line(line)?,
+            &p,
+            Origin::Socket {
+                uid: None,
+                pid: None,
+            },
+        )
     }
 
     #[test]
@@ -391,7 +398,10 @@ mod tests {
         let stop = Request {
             command: Command::Stop,
             wait: false,
-            origin: Origin::Socket,
+            origin: Origin::Socket {
+                uid: None,
+                pid: None,
+            },
             utterance: None,
             corrected_from: None,
         };

@@ -294,6 +294,31 @@ fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
     Ok(listener)
 }
 
+/// The connecting process's uid and pid (SO_PEERCRED), for logs and the record.
+fn peer_credentials(stream: &UnixStream) -> (Option<u32>, Option<i32>) {
+    let mut cred = libc::ucred {
+        pid: 0,
+        uid: 0,
+        gid: 0,
+    };
+    let mut len = std::mem::size_of::<libc::ucred>() as libc::socklen_t;
+    // SAFETY: cred and len are valid for getsockopt to write.
+    let rc = unsafe {
+        libc::getsockopt(
+            stream.as_raw_fd(),
+            libc::SOL_SOCKET,
+            libc::SO_PEERCRED,
+            &mut cred as *mut libc::ucred as *mut libc::c_void,
+            &mut len,
+        )
+    };
+    if rc == 0 {
+        (Some(cred.uid), Some(cred.pid))
+    } else {
+        (None, None)
+    }
+}
+
 /// Waits until `fd` is readable or the poll interval passes.
 fn readable(fd: RawFd, timeout: Duration) -> bool {
     let mut p = libc::pollfd {
@@ -320,12 +345,19 @@ fn accept_unix(listener: UnixListener, shared: Arc<Shared>, path: PathBuf) {
                 let shared2 = shared.clone();
                 start_connection(&shared, move || {
                     let shared = shared2;
-                    if let Err(e) = stream.set_nonblocking(false) {
+                    // Blocking reads with a timeout, so the thread notices shutdown.
+                    if let Err(e) = stream
+                        .set_nonblocking(false)
+                        .and_then(|_| stream.set_read_timeout(Some(POLL_INTERVAL)))
+                    {
                         log::warn!("control: {e}");
                         return;
                     }
                     match stream.try_clone() {
-                        Ok(w) => serve(stream, w, &shared, Origin::Socket, None),
+                        Ok(w) => {
+                            let (uid, pid) = peer_credentials(&stream);
+                            serve(stream, w, &shared, Origin::Socket { uid, pid }, None)
+                        }
                         Err(e) => log::warn!("control: clone stream: {e}"),
                     }
                 });
@@ -358,6 +390,7 @@ fn accept_tcp(listener: TcpListener, shared: Arc<Shared>, token: String) {
                 start_connection(&shared, move || {
                     let shared = shared2;
                     let _ = stream.set_nonblocking(false);
+                    let _ = stream.set_read_timeout(Some(POLL_INTERVAL));
                     let _ = stream.set_nodelay(true);
                     match stream.try_clone() {
                         Ok(w) => serve(
@@ -444,7 +477,17 @@ fn serve<R: TimedRead, W: Write>(
             Ok(0) => return,                                                            // EOF
             Ok(_) if line.last() != Some(&b'\n') && line.len() <= MAX_LINE => continue, // partial line
             Ok(_) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            // Timeouts keep the bytes read so far in `line`; look at shutdown and go on.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::Interrupted
+                        | std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                continue
+            }
             Err(e) => {
                 log::debug!("control: read: {e}");
                 return;
