@@ -224,6 +224,16 @@ fn malformed_lines_get_errors_and_the_connection_survives() {
             .unwrap()
             .ok
     );
+    // A client that sends half a line and goes quiet does not pin its connection
+    // thread: after shutdown the server closes it (EOF, not the 10 s read timeout).
+    let (mut w2, mut r2) = line_client(server.socket_path());
+    w2.write_all(b"{\"cmd\":").unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let path = server.socket_path().to_path_buf();
+    server.shutdown();
+    assert!(!path.exists());
+    let mut rest = String::new();
+    assert_eq!(r2.read_line(&mut rest).expect("EOF, not a timeout"), 0);
 }
 
 #[test]
