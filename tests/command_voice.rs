@@ -264,6 +264,16 @@ fn push_to_talk_end_to_end() {
         }
         o => panic!("{o:?}"),
     }
+    assert!(
+        matches!(&seen[1].origin, graspd::command::Origin::Voice { transcript, .. } if transcript == "stop"),
+        "the spoken stop: {:?}",
+        seen[1].origin
+    );
+    assert_eq!(
+        seen[2].origin,
+        graspd::command::Origin::Button,
+        "the stop key"
+    );
     assert_eq!(refusals.len(), 1, "{refusals:?}");
     assert!(refusals[0].starts_with("please repeat"), "{refusals:?}");
 }

@@ -90,6 +90,8 @@ pub enum Origin {
     Tcp { peer: String },
     /// Push-to-talk voice, with what was heard.
     Voice { transcript: String, confidence: f32 },
+    /// The stop button (or a long press of push-to-talk).
+    Button,
 }
 
 /// A parsed, checked request for the daemon.

@@ -91,10 +91,7 @@ impl PushToTalkLoop<'_> {
                 let request = Request {
                     command: Command::Stop,
                     wait: false,
-                    origin: Origin::Voice {
-                        transcript: "(stop button)".into(),
-                        confidence: 1.0,
-                    },
+                    origin: Origin::Button,
                     utterance: None,
                     corrected_from: None,
                 };
