@@ -28,7 +28,7 @@ pub use settings::{ArmCredentials, ArmSettings, PlacePose, WorkspaceBox};
 /// A tool pose in the arm's base frame: position in metres, orientation as
 /// extrinsic X-Y-Z Euler angles in radians (R = Rz(θz)·Ry(θy)·Rx(θx), the
 /// Kortex convention, see shared/docs/handeye.md A5).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct ArmPose {
     pub x: f64,
     pub y: f64,
@@ -114,7 +114,7 @@ impl std::fmt::Display for ArmPose {
 }
 
 /// Cartesian speed limits for one move.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct CartesianSpeed {
     /// Translation speed, m/s.
     pub linear_mps: f64,
@@ -215,7 +215,8 @@ pub trait Arm {
 }
 
 /// One motion command as recorded by [`DryRunArm`].
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum PlannedMotion {
     MoveTo {
         target: ArmPose,
@@ -247,6 +248,10 @@ impl<A: Arm> DryRunArm<A> {
     }
     pub fn plan(&self) -> &[PlannedMotion] {
         &self.plan
+    }
+    /// The plan recorded so far, leaving it empty for the next command.
+    pub fn take_plan(&mut self) -> Vec<PlannedMotion> {
+        std::mem::take(&mut self.plan)
     }
     pub fn into_inner(self) -> Option<A> {
         self.inner
