@@ -519,6 +519,10 @@ impl V4l2Source {
     /// Open and negotiate now (errors such as a refused format come back here), then
     /// stream on a background thread.
     pub fn open(settings: &CameraSettings) -> Result<V4l2Source, CameraError> {
+        let problems = settings.validate();
+        if !problems.is_empty() {
+            return Err(CameraError::Settings(problems));
+        }
         let opened = open_and_negotiate(settings)?;
         let shared = Arc::new(Shared::default());
         let format = opened.format.clone();

@@ -152,7 +152,7 @@ grep -E '^(RESULT|GOLDEN|LOG|T_|TEST_EXIT|INSMOD)' serial.log >&2 || true
 # --- verdict --------------------------------------------------------------------------------
 fail=0
 expected="refuse doctor yuyv_640x480 yuyv_1280x720 yuyv_1920x1080 golden record_replay controls drops disconnect_reconnect"
-[ -n "$LB_KO" ] && expected="$expected mjpeg_640x480 mjpeg_2592x1944"
+[ -n "$LB_KO" ] && expected="$expected mjpeg_640x480 mjpeg_640x480_corrupt mjpeg_2592x1944"
 for name in $expected; do
   line=$(grep -E "^RESULT $name (PASS|FAIL)" serial.log | tail -1 || true)
   case "$line" in

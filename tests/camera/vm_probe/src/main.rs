@@ -46,7 +46,7 @@ fn main() {
         "doctor" => ("doctor".into(), doctor_check(&a(1))),
         "drops" => ("drops".into(), drops(&a(1))),
         "disconnect" => ("disconnect_reconnect".into(), disconnect(&a(1))),
-        "mjpeg" => (format!("mjpeg_{}x{}", n(2), n(3)), mjpeg(&a(1), n(2), n(3), n(4), Path::new(&a(5)))),
+        "mjpeg" => (format!("mjpeg_{}x{}{}", n(2), n(3), if a(6) == "corrupt" { "_corrupt" } else { "" }), mjpeg(&a(1), n(2), n(3), n(4), Path::new(&a(5)), a(6) == "corrupt")),
         other => (format!("usage_{other}"), Err("subcommands: gen yuyv refuse golden record controls doctor drops disconnect mjpeg".into())),
     };
     let ok = result.is_ok();
@@ -321,7 +321,9 @@ fn disconnect(dev: &str) -> Check {
 }
 
 /// Feed JPEGs into a v4l2loopback output node from a thread, capture them through graspd.
-fn mjpeg(dev: &str, w: u32, h: u32, frames: u32, jpg: &Path) -> Check {
+/// With `inject_corrupt`, every other frame written is a JPEG cut off in its scan data: those
+/// must be counted as corrupt and never delivered.
+fn mjpeg(dev: &str, w: u32, h: u32, frames: u32, jpg: &Path, inject_corrupt: bool) -> Check {
     use v4l::video::Output;
     let jpeg = std::fs::read(jpg).map_err(|e| format!("{}: {e}", jpg.display()))?;
     let out = v4l::Device::with_path(dev).map_err(|e| format!("open output {dev}: {e}"))?;
@@ -335,9 +337,10 @@ fn mjpeg(dev: &str, w: u32, h: u32, frames: u32, jpg: &Path) -> Check {
         let mut out = out;
         let mut n = 0u32;
         while !stop2.load(Ordering::SeqCst) {
-            match out.write(&jpeg) {
-                Ok(k) if k == jpeg.len() => n += 1,
-                Ok(k) => return Err(format!("short write {k}/{}", jpeg.len())),
+            let frame = if inject_corrupt && n % 2 == 1 { &jpeg[..jpeg.len() / 2] } else { &jpeg[..] };
+            match out.write(frame) {
+                Ok(k) if k == frame.len() => n += 1,
+                Ok(k) => return Err(format!("short write {k}/{}", frame.len())),
                 Err(e) => return Err(format!("write: {e}")),
             }
             std::thread::sleep(Duration::from_millis(66));
@@ -367,8 +370,11 @@ fn mjpeg(dev: &str, w: u32, h: u32, frames: u32, jpg: &Path) -> Check {
         errs.push(format!("{e:.2}"));
     }
     let stats = src.stats();
-    if stats.corrupt != 0 {
+    if !inject_corrupt && stats.corrupt != 0 {
         return Err(format!("padded loopback buffers counted as corrupt: {stats:?}"));
+    }
+    if inject_corrupt && (stats.corrupt == 0 || stats.corrupt > stats.captured / 2 + 1) {
+        return Err(format!("half the frames written were truncated, but corrupt = {} of {} captured", stats.corrupt, stats.captured));
     }
     // Producer gone: a dead camera must give a timeout, not block.
     stop.store(true, Ordering::SeqCst);
