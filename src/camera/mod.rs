@@ -6,6 +6,7 @@
 //! dry-run, and both decode through the same [`decode`] code.
 
 pub mod decode;
+mod fake;
 mod recorded;
 mod settings;
 pub mod v4l2;
@@ -17,6 +18,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 
 pub use decode::{jpeg_payload, jpeg_to_rgb, yuyv_to_rgb, FrameDecoder};
+pub use fake::FakeCamera;
 pub use recorded::{record, Recording, RecordedFrame, RecordedSource, RECORDING_FILE};
 pub use settings::{CameraSettings, ControlValue, SourceKind};
 pub use v4l2::{doctor, ControlReport, V4l2Source};
@@ -188,5 +190,36 @@ impl CameraError {
     /// Corruption counts as a skipped frame rather than a failure of the source.
     pub fn is_corrupt(&self) -> bool {
         matches!(self, CameraError::Corrupt(_))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn open_source_validates_and_picks_the_recorded_source() {
+        let bad = CameraSettings { width: 7, ..Default::default() };
+        let e = open_source(&bad).err().expect("invalid settings must be refused");
+        assert!(e.to_string().contains("camera.width"), "{e}");
+
+        let dir = tempfile::tempdir().unwrap();
+        let img = image::RgbImage::from_pixel(8, 6, image::Rgb([1, 2, 3]));
+        img.save(dir.path().join("0001.png")).unwrap();
+        let s = CameraSettings { source: SourceKind::Recorded, recorded_dir: dir.path().into(), loop_recording: true, ..Default::default() };
+        let mut src = open_source(&s).unwrap();
+        for _ in 0..3 {
+            assert_eq!(src.latest(Duration::ZERO).unwrap().rgb, img); // loops over the one frame
+        }
+        assert!(src.describe().starts_with("recorded:"));
+    }
+
+    #[test]
+    fn fourcc_mapping_round_trips() {
+        for f in [PixelFormat::Mjpeg, PixelFormat::Yuyv] {
+            assert_eq!(PixelFormat::from_fourcc(f.fourcc().unwrap()), Some(f));
+        }
+        assert_eq!(PixelFormat::Rgb24.fourcc(), None);
+        assert_eq!(PixelFormat::from_fourcc(*b"NV12"), None);
     }
 }
