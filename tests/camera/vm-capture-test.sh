@@ -30,10 +30,16 @@ command -v qemu-system-x86_64 >/dev/null || need_pkgs+=(qemu-system-x86)
 command -v cpio >/dev/null || need_pkgs+=(cpio)
 command -v modprobe >/dev/null || need_pkgs+=(kmod)
 command -v bc >/dev/null || need_pkgs+=(bc)
+command -v python3 >/dev/null || need_pkgs+=(python3)
+if [ "$LOOPBACK" = 1 ]; then
+  command -v make >/dev/null || need_pkgs+=(make)
+  command -v strip >/dev/null || need_pkgs+=(binutils)
+fi
 if [ ${#need_pkgs[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ]; then
     log "installing ${need_pkgs[*]}"
-    apt-get install -y --no-install-recommends "${need_pkgs[@]}" >"$WORK/apt.log" 2>&1 || true
+    apt-get install -y --no-install-recommends "${need_pkgs[@]}" >"$WORK/apt.log" 2>&1 ||
+      { apt-get update >>"$WORK/apt.log" 2>&1 && apt-get install -y --no-install-recommends "${need_pkgs[@]}" >>"$WORK/apt.log" 2>&1; } || true
   fi
 fi
 if ! qemu-system-x86_64 --version >/dev/null 2>&1; then
@@ -46,7 +52,12 @@ done
 
 # --- pinned Debian kernel (the ABI that linux-image-amd64 depends on) ----------------------
 cd "$WORK"
-KPKG=${KERNEL_PKG:-$(apt-cache depends linux-image-amd64 2>/dev/null | awk '/Depends: linux-image-[0-9]/{print $2; exit}')}
+kpkg() { apt-cache depends linux-image-amd64 2>/dev/null | awk '/Depends: linux-image-[0-9]/{print $2; exit}'; }
+KPKG=${KERNEL_PKG:-$(kpkg)}
+if [ -z "$KPKG" ] && [ "$(id -u)" = 0 ]; then   # fresh container: no package lists yet
+  apt-get update >"$WORK/apt-update.log" 2>&1 || true
+  KPKG=$(kpkg)
+fi
 [ -n "$KPKG" ] || { echo "FAIL: cannot resolve the linux-image-amd64 kernel package"; exit 1; }
 KVER=${KPKG#linux-image-}
 if [ ! -f "kernel-$KVER/.done" ]; then
