@@ -29,24 +29,35 @@ enum Cmd {
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
     },
-    /// Send a grasp command to a running daemon.
+    /// Send a grasp command to a running daemon ("red cup", "pick up the banana", "stop").
     Grasp {
-        /// Object name or utterance ("red cup", "pick up the banana").
         what: String,
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
+        /// Control socket (default: the config's commands.socket_path).
+        #[arg(long)]
+        socket: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+        /// Answer when the grasp has finished, with its result.
         #[arg(long)]
         wait: bool,
     },
-    /// A grasp on recorded frames: camera replay → model → pose → motion plan, no motion sent.
+    /// A grasp on recorded frames: replay → model → pose → checked motion plan, nothing sent.
     DryRun {
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
         /// Object name or utterance.
-        #[arg(long, default_value = "red cup")]
+        #[arg(long, default_value = "cup")]
         object: String,
+        /// Recorded frames (default: the config's dry_run.frames).
+        #[arg(long)]
+        frames: Option<PathBuf>,
+        /// Model package (default: the config's model.package).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -64,23 +75,101 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Hand-eye calibration.
-    Calibrate,
-    /// Score model packages on a Grasp-Anything-layout dataset.
-    Eval,
-    /// Talk to the arm directly (status, home, stop, open, close).
-    Arm,
+    /// Pixel grasp (camera pixels) → base-frame pose.
+    PixelToPose {
+        #[arg(long)]
+        intrinsics: PathBuf,
+        #[arg(long)]
+        extrinsics: PathBuf,
+        #[arg(long, allow_hyphen_values = true)]
+        table_z: f64,
+        /// Tool pose at capture (eye-in-hand): x,y,z,theta_x,theta_y,theta_z (m, deg).
+        #[arg(long, allow_hyphen_values = true)]
+        arm_pose: Option<String>,
+        /// x,y,w,h,theta (camera pixels, degrees).
+        #[arg(long, allow_hyphen_values = true)]
+        grasp: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Hand-eye calibration: solve AX = XB from collected samples, write the extrinsics file.
+    Calibrate {
+        /// JSONL samples (robot pose + target pose in the camera), see src/geometry/handeye.rs.
+        #[arg(long)]
+        samples: PathBuf,
+        /// eye_in_hand or eye_to_hand.
+        #[arg(long, default_value = "eye_in_hand")]
+        setup: String,
+        /// tsai, park, daniilidis or refined.
+        #[arg(long, default_value = "refined")]
+        method: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Score model packages on a Grasp-Anything-layout dataset with VCoT's metric.
+    Eval {
+        /// Model package; repeat to compare packages on the same samples.
+        #[arg(long = "model", required = true)]
+        models: Vec<PathBuf>,
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Split CSV (`<scene>_<k>,object,description`).
+        #[arg(long)]
+        split: PathBuf,
+        #[arg(long)]
+        limit: Option<usize>,
+        /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
+        #[arg(long, default_value = "vcot")]
+        rule: String,
+        #[arg(long)]
+        json: bool,
+        /// Per-sample predictions (JSONL) and annotated failures.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Continue from the JSONL in --out.
+        #[arg(long)]
+        resume: bool,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// Talk to the arm directly: status, home, stop, open, close, clear-faults, gripper P, move X,Y,Z,TX,TY,TZ.
+    Arm {
+        action: String,
+        value: Option<String>,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Serve a fake Kortex arm on loopback, for tests and demos.
-    FakeArm,
+    FakeArm {
+        #[arg(long, default_value = "127.0.0.1:10000")]
+        listen: String,
+        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID.
+        #[arg(long = "fault")]
+        faults: Vec<String>,
+    },
     /// List the camera's formats and controls.
-    Doctor,
+    Doctor {
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        /// Device (default: the config's camera.device).
+        #[arg(long)]
+        device: Option<String>,
+    },
+    /// Record frames from the configured camera for dry-run replay.
+    Record {
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        frames: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Validate a configuration file and print the typed result.
     CheckConfig { file: PathBuf },
-}
-
-fn not_built(name: &str) -> ExitCode {
-    eprintln!("graspd {name}: not implemented in this build yet");
-    ExitCode::from(2)
 }
 
 fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
@@ -111,30 +200,192 @@ fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: b
     Ok(())
 }
 
+fn print<T: serde::Serialize + std::fmt::Display>(v: &T, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(v)?);
+    } else {
+        println!("{v}");
+    }
+    Ok(())
+}
+
+fn dry_run(config: PathBuf, object: String, frames: Option<PathBuf>, model: Option<PathBuf>, out: Option<PathBuf>, json: bool) -> anyhow::Result<bool> {
+    let mut cfg = Config::load(&config)?;
+    if let Some(f) = frames {
+        cfg.dry_run.frames = f;
+    }
+    if let Some(m) = model {
+        cfg.model.package = m;
+    }
+    if let Some(o) = out {
+        cfg.dry_run.out_dir = o;
+    }
+    let (rec, written) = graspd::daemon::dry_run(&cfg, &object)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rec)?);
+    } else {
+        println!("{}", rec.summary());
+        for m in &rec.motions {
+            println!("  planned (not sent): {}", serde_json::to_string(m)?);
+        }
+        for p in &written {
+            println!("  wrote {}", p.display());
+        }
+    }
+    Ok(rec.outcome == graspd::daemon::pipeline::Outcome::Succeeded)
+}
+
+fn eval(
+    models: Vec<PathBuf>,
+    dataset: PathBuf,
+    split: PathBuf,
+    limit: Option<usize>,
+    rule: String,
+    json: bool,
+    out: Option<PathBuf>,
+    resume: bool,
+    device: String,
+) -> anyhow::Result<()> {
+    use graspd::eval::{dataset::Dataset, metric::SuccessRule, run};
+    static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    extern "C" fn on_int(_: libc::c_int) {
+        STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+    let rule = match rule.as_str() {
+        "vcot" => SuccessRule::Vcot,
+        "classic" => SuccessRule::ClassicModPi,
+        other => anyhow::bail!("--rule {other}: expected vcot or classic"),
+    };
+    if resume && out.is_none() {
+        anyhow::bail!("--resume needs --out (where the predictions are)");
+    }
+    let ds = Dataset::open(&dataset)?;
+    let samples = graspd::eval::dataset::read_split(&split)?;
+    let mut loaded = Vec::new();
+    for m in &models {
+        let name = m.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| m.display().to_string());
+        loaded.push((name, graspd::model::load(m, &device).with_context(|| format!("loading {}", m.display()))?));
+    }
+    // SAFETY: the handler only stores to an atomic.
+    unsafe { libc::signal(libc::SIGINT, on_int as *const () as libc::sighandler_t) };
+    let opts = run::EvalOptions { limit, rule, out, resume, stop: &STOP, progress: !json };
+    let report = run::run(&mut loaded, &ds, &samples, &opts)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.text());
+    }
+    Ok(())
+}
+
+fn arm(action: String, value: Option<String>, config: PathBuf, json: bool) -> anyhow::Result<()> {
+    use graspd::arm::cli::{connect, parse_pose_arg, run_arm_command, ArmCommand};
+    let cfg = Config::load(&config)?;
+    let cmd = match (action.as_str(), value) {
+        ("status", None) => ArmCommand::Status,
+        ("home", None) => ArmCommand::Home,
+        ("stop", None) => ArmCommand::Stop,
+        ("open", None) => ArmCommand::Open,
+        ("close", None) => ArmCommand::Close,
+        ("clear-faults", None) => ArmCommand::ClearFaults,
+        ("gripper", Some(v)) => ArmCommand::Gripper(v.parse().context("gripper position 0..1")?),
+        ("move", Some(v)) => ArmCommand::Move(parse_pose_arg(&v)?),
+        (a, v) => anyhow::bail!("arm {a} {}: expected status|home|stop|open|close|clear-faults|gripper P|move X,Y,Z,TX,TY,TZ", v.unwrap_or_default()),
+    };
+    if cfg.dry_run.enabled && !matches!(cmd, ArmCommand::Status | ArmCommand::Stop) {
+        anyhow::bail!("dry_run.enabled is set: graspd arm only reads status or stops");
+    }
+    let password = cfg.credentials.resolve()?;
+    let mut client = connect(&cfg.arm, &cfg.arm.credentials(password))?;
+    let out = run_arm_command(&mut client, &cmd, &cfg.arm)?;
+    print(&out, json)
+}
+
 fn main() -> ExitCode {
     graspd::logging::init();
     let cli = Cli::parse();
-    let result = match cli.cmd {
+    let result: anyhow::Result<bool> = match cli.cmd {
         Cmd::CheckConfig { file } => match load_config(&file) {
             Ok(c) => {
                 println!("{c:#?}");
                 println!("{}: OK", file.display());
-                Ok(())
+                Ok(true)
             }
             Err(code) => return code,
         },
-        Cmd::Infer { model, image, object, device, json } => infer(model, image, object, device, json),
-        Cmd::Run { .. } => return not_built("run"),
-        Cmd::Grasp { .. } => return not_built("grasp"),
-        Cmd::DryRun { .. } => return not_built("dry-run"),
-        Cmd::Calibrate => return not_built("calibrate"),
-        Cmd::Eval => return not_built("eval"),
-        Cmd::Arm => return not_built("arm"),
-        Cmd::FakeArm => return not_built("fake-arm"),
-        Cmd::Doctor => return not_built("doctor"),
+        Cmd::Infer { model, image, object, device, json } => infer(model, image, object, device, json).map(|_| true),
+        Cmd::DryRun { config, object, frames, model, out, json } => dry_run(config, object, frames, model, out, json),
+        Cmd::Run { config } => match load_config(&config) {
+            Ok(cfg) => graspd::daemon::service::run(&cfg).map(|_| true).map_err(Into::into),
+            Err(code) => return code,
+        },
+        Cmd::Grasp { what, config, socket, json, wait } => (|| {
+            let socket = match socket {
+                Some(s) => s,
+                None => Config::load(&config)?.commands.socket_path,
+            };
+            let (text, ok) = graspd::command::socket::grasp_cli(&socket, &what, wait, json)?;
+            println!("{text}");
+            Ok(ok)
+        })(),
+        Cmd::PixelToPose { intrinsics, extrinsics, table_z, arm_pose, grasp, json } => (|| {
+            let arm_pose = arm_pose.map(|p| graspd::geometry::KortexPose::parse_csv(&p)).transpose()?;
+            let g = graspd::geometry::GraspPx::parse_csv(&grasp)?;
+            let r = graspd::geometry::pixel_to_pose_cli(&intrinsics, &extrinsics, table_z, arm_pose, (g.x, g.y, g.w, g.h, g.theta_deg))?;
+            if json {
+                println!("{}", serde_json::to_string(&r)?);
+            } else {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            }
+            Ok(true)
+        })(),
+        Cmd::Calibrate { samples, setup, method, out, json } => (|| {
+            let setup = match setup.as_str() {
+                "eye_in_hand" => graspd::geometry::HandEyeSetup::EyeInHand,
+                "eye_to_hand" => graspd::geometry::HandEyeSetup::EyeToHand,
+                other => anyhow::bail!("--setup {other}: expected eye_in_hand or eye_to_hand"),
+            };
+            let method = graspd::geometry::HandEyeMethod::parse(&method)?;
+            let r = graspd::geometry::solve_from_files(&samples, setup, method, &out)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{:?} {}: {} samples, residual {:.2} mm / {:.3}°, wrote {}",
+                    r.setup, r.method, r.samples, r.residual_rms_mm, r.residual_rms_deg, r.out
+                );
+            }
+            Ok(true)
+        })(),
+        Cmd::Eval { models, dataset, split, limit, rule, json, out, resume, device } => {
+            eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
+        }
+        Cmd::Arm { action, value, config, json } => arm(action, value, config, json).map(|_| true),
+        Cmd::FakeArm { listen, faults } => (|| {
+            let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
+                faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
+            graspd::arm::cli::run_fake_arm(&listen, Default::default(), &faults)?;
+            Ok(true)
+        })(),
+        Cmd::Doctor { config, device } => (|| {
+            let device = match device {
+                Some(d) => d,
+                None => Config::load(&config)?.camera.device,
+            };
+            println!("{}", graspd::camera::v4l2::doctor(&device)?);
+            Ok(true)
+        })(),
+        Cmd::Record { config, frames, out } => (|| {
+            let cfg = Config::load(&config)?;
+            let mut source = graspd::camera::open_source(&cfg.camera)?;
+            let rec = graspd::camera::record(source.as_mut(), frames, &out)?;
+            println!("recorded {} frames to {}", rec.frames.len(), out.display());
+            Ok(true)
+        })(),
     };
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(1),
         Err(e) => {
             eprintln!("graspd: {e:#}");
             ExitCode::from(1)

@@ -178,13 +178,15 @@ fn folder_recording(dir: &Path) -> Result<Recording, CameraError> {
         .collect();
     files.sort();
     let mjpeg = files.first().is_some_and(|f| !f.to_ascii_lowercase().ends_with(".png"));
+    // The first frame's size (read from its header): what calibration is checked against.
+    // A folder that mixes sizes still reports each frame's own.
+    let (width, height) = files.first().and_then(|f| image::image_dimensions(dir.join(f)).ok()).unwrap_or((0, 0));
     let frames = files
         .into_iter()
         .enumerate()
         .map(|(i, file)| RecordedFrame { file, timestamp_us: i as u64 * FOLDER_FRAME_INTERVAL.as_micros() as u64, sequence: i as u32 })
         .collect();
-    // width/height 0: a plain folder may mix sizes; each frame reports its own.
-    let format = StreamFormat { pixel_format: if mjpeg { PixelFormat::Mjpeg } else { PixelFormat::Rgb24 }, width: 0, height: 0, stride: 0, fps: 1e6 / FOLDER_FRAME_INTERVAL.as_micros() as f64 };
+    let format = StreamFormat { pixel_format: if mjpeg { PixelFormat::Mjpeg } else { PixelFormat::Rgb24 }, width, height, stride: 0, fps: 1e6 / FOLDER_FRAME_INTERVAL.as_micros() as f64 };
     Ok(Recording { version: RECORDING_VERSION, source: format!("folder:{}", dir.display()), format, frames, dropped: 0, corrupt: 0 })
 }
 

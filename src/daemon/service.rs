@@ -1,0 +1,412 @@
+//! `graspd run`: the daemon.
+//!
+//! Threads and the channels between them, with their policies:
+//! - **control socket** (one thread per client, in `command::socket`) and
+//!   **push-to-talk** call [`DaemonHandle::handle`];
+//! - grasp commands go into a **bounded job queue**: while one runs, another is
+//!   answered "busy" with the running id (`busy_policy = "reject"`) or queued
+//!   (`"queue"`, at most [`QUEUE_CAPACITY`]);
+//! - the **inference thread** owns the camera (whose own capture thread keeps only
+//!   the latest frame), the model (loaded once at start-up) and the geometry;
+//! - the **arm thread** owns the motion link and runs one checked grasp sequence
+//!   at a time, then hands the record back;
+//! - **stop** never queues: it marks the running command cancelled (the arm
+//!   interlock refuses its next motion), drops queued ones and sends Kortex Stop
+//!   on a second session of its own, so it goes through while the motion session
+//!   waits on an action.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, Receiver, Sender};
+use serde::Serialize;
+
+use super::pipeline::{self, ArmLink, GraspRecord, Outcome, Perception};
+use super::DaemonError;
+use crate::arm::motion::GraspTarget;
+use crate::arm::{ArmSettings, KortexClient};
+use crate::command::{BusyPolicy, Command, CommandHandler, Request, Response};
+
+/// Grasp commands that may wait behind the running one (`busy_policy = "queue"`).
+pub const QUEUE_CAPACITY: usize = 8;
+/// Finished records kept for `wait` replies.
+const KEEP_FINISHED: usize = 32;
+
+struct Job {
+    id: u64,
+    object: String,
+    /// The stop epoch when it was accepted: a stop since then cancels it.
+    epoch: u64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct Running {
+    id: u64,
+    object: String,
+    stage: &'static str,
+    #[serde(skip)]
+    cancel: Arc<AtomicBool>,
+}
+
+#[derive(Default)]
+struct State {
+    next_id: u64,
+    running: Option<Running>,
+    queued: VecDeque<u64>,
+    last: Option<GraspRecord>,
+    finished: HashMap<u64, GraspRecord>,
+    order: VecDeque<u64>,
+    /// The job queue's sending end; `None` once shutting down (which ends the
+    /// inference loop, and with it the arm loop).
+    jobs: Option<Sender<Job>>,
+}
+
+struct Shared {
+    state: Mutex<State>,
+    changed: Condvar,
+    stop_epoch: AtomicU64,
+    policy: BusyPolicy,
+    dry_run: bool,
+    /// A separate Kortex session used only for Stop (and capture-pose reads).
+    stop_link: Option<Arc<KortexClient>>,
+    out_dir: Option<std::path::PathBuf>,
+}
+
+fn lock(s: &Shared) -> MutexGuard<'_, State> {
+    // A panicked worker must not take the stop path down with it.
+    s.state.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Shared {
+    fn finish(&self, rec: GraspRecord) {
+        log::info!("{}", rec.summary());
+        let mut st = lock(self);
+        if st.running.as_ref().is_some_and(|r| r.id == rec.id) {
+            st.running = None;
+        }
+        st.queued.retain(|q| *q != rec.id);
+        st.order.push_back(rec.id);
+        if st.order.len() > KEEP_FINISHED {
+            if let Some(old) = st.order.pop_front() {
+                st.finished.remove(&old);
+            }
+        }
+        st.finished.insert(rec.id, rec.clone());
+        st.last = Some(rec);
+        drop(st);
+        self.changed.notify_all();
+    }
+
+    fn set_stage(&self, id: u64, stage: &'static str) {
+        if let Some(r) = lock(self).running.as_mut().filter(|r| r.id == id) {
+            r.stage = stage;
+        }
+    }
+}
+
+/// The running daemon's command entry point (a [`CommandHandler`]).
+#[derive(Clone)]
+pub struct DaemonHandle {
+    shared: Arc<Shared>,
+}
+
+impl DaemonHandle {
+    fn grasp(&self, object: String, wait: bool) -> Response {
+        let s = &self.shared;
+        let id = {
+            let mut st = lock(s);
+            let busy = st.running.is_some() || !st.queued.is_empty();
+            if busy && s.policy == BusyPolicy::Reject {
+                let running = st.running.as_ref().map(|r| r.id).or(st.queued.front().copied());
+                return Response::error(format!("busy: command #{} is running", running.unwrap_or(0)))
+                    .with("running_id", running);
+            }
+            st.next_id += 1;
+            let id = st.next_id;
+            let job = Job { id, object: object.clone(), epoch: s.stop_epoch.load(Ordering::SeqCst) };
+            let Some(jobs) = st.jobs.as_ref() else {
+                return Response::error("graspd is shutting down");
+            };
+            if jobs.try_send(job).is_err() {
+                return Response::error(format!("queue full ({QUEUE_CAPACITY} commands waiting)"));
+            }
+            st.queued.push_back(id);
+            id
+        };
+        log::info!("command #{id}: grasp \"{object}\"");
+        if !wait {
+            return Response::ok(Some(id)).with("object", object);
+        }
+        let mut st = lock(s);
+        loop {
+            if let Some(rec) = st.finished.get(&id) {
+                let ok = rec.outcome == Outcome::Succeeded;
+                let mut r = if ok { Response::ok(Some(id)) } else { Response::error(rec.summary()) };
+                r.id = Some(id);
+                return r.with("result", rec);
+            }
+            st = s.changed.wait(st).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+
+    /// Stops now: cancels the running command, drops the queue, sends Kortex Stop.
+    pub fn stop(&self) -> Response {
+        let s = &self.shared;
+        s.stop_epoch.fetch_add(1, Ordering::SeqCst);
+        let (running, dropped) = {
+            let st = lock(s);
+            if let Some(r) = &st.running {
+                r.cancel.store(true, Ordering::SeqCst);
+            }
+            (st.running.as_ref().map(|r| r.id), st.queued.iter().filter(|q| Some(**q) != st.running.as_ref().map(|r| r.id)).count())
+        };
+        let mut resp = Response::ok(running).with("dropped_queued", dropped);
+        match &s.stop_link {
+            Some(link) => match link.stop() {
+                Ok(()) => resp = resp.with("arm", "Stop sent"),
+                Err(e) => {
+                    log::error!("stop: Kortex Stop failed: {e}");
+                    resp = Response::error(format!("Kortex Stop failed: {e}")).with("cancelled_id", running);
+                }
+            },
+            None => resp = resp.with("arm", if s.dry_run { "dry-run: nothing moving" } else { "no arm link" }),
+        }
+        log::warn!("stop: cancelled {:?}, dropped {dropped} queued", running);
+        resp
+    }
+
+    fn status(&self) -> Response {
+        let st = lock(&self.shared);
+        let state = if st.running.is_some() { "running" } else { "idle" };
+        Response::ok(None)
+            .with("state", state)
+            .with("running", st.running.clone())
+            .with("queued", st.queued.len())
+            .with("dry_run", self.shared.dry_run)
+            .with("last_id", st.last.as_ref().map(|r| r.id))
+    }
+
+    fn last(&self) -> Response {
+        match &lock(&self.shared).last {
+            Some(r) => Response::ok(Some(r.id)).with("result", r),
+            None => Response::error("no command has finished yet"),
+        }
+    }
+
+    /// Blocks until command `id` has finished (for tests and `dry-run`-style callers).
+    pub fn wait_for(&self, id: u64, timeout: Duration) -> Option<GraspRecord> {
+        let deadline = Instant::now() + timeout;
+        let mut st = lock(&self.shared);
+        loop {
+            if let Some(r) = st.finished.get(&id) {
+                return Some(r.clone());
+            }
+            let left = deadline.checked_duration_since(Instant::now())?;
+            st = self.shared.changed.wait_timeout(st, left).unwrap_or_else(|p| p.into_inner()).0;
+        }
+    }
+}
+
+impl CommandHandler for DaemonHandle {
+    fn handle(&self, request: Request) -> Response {
+        match request.command {
+            Command::Grasp { object } => {
+                let r = self.grasp(object, request.wait);
+                match request.corrected_from {
+                    Some(from) => r.with("corrected_from", from),
+                    None => r,
+                }
+            }
+            Command::Stop => self.stop(),
+            Command::Status => self.status(),
+            Command::Last => self.last(),
+        }
+    }
+}
+
+/// The pipeline threads (no command inputs): what tests drive through [`DaemonHandle`].
+pub struct Pipeline {
+    pub handle: DaemonHandle,
+    threads: Vec<JoinHandle<()>>,
+}
+
+struct ArmJob {
+    rec: GraspRecord,
+    target: GraspTarget,
+    cancel: Arc<AtomicBool>,
+    done: Sender<()>,
+}
+
+impl Pipeline {
+    /// Starts the inference and arm threads around built stages.
+    pub fn start(
+        mut perception: Perception,
+        mut link: ArmLink,
+        arm_settings: ArmSettings,
+        stop_link: Option<Arc<KortexClient>>,
+        policy: BusyPolicy,
+        out_dir: Option<std::path::PathBuf>,
+    ) -> Result<Pipeline, DaemonError> {
+        let (jobs_tx, jobs_rx): (Sender<Job>, Receiver<Job>) = bounded(QUEUE_CAPACITY);
+        let dry_run = link.is_dry_run();
+        let shared = Arc::new(Shared {
+            state: Mutex::new(State { jobs: Some(jobs_tx), ..State::default() }),
+            changed: Condvar::new(),
+            stop_epoch: AtomicU64::new(0),
+            policy,
+            dry_run,
+            stop_link,
+            out_dir,
+        });
+        // One grasp in flight: the next perception waits until the arm is done (an
+        // eye-in-hand camera must not look while the arm moves).
+        let (arm_tx, arm_rx) = bounded::<ArmJob>(1);
+
+        let s = shared.clone();
+        let inference = std::thread::Builder::new()
+            .name("graspd-infer".into())
+            .spawn(move || {
+                for job in jobs_rx.iter() {
+                    let cancel = Arc::new(AtomicBool::new(false));
+                    let mut rec = GraspRecord::new(job.id, &job.object, dry_run);
+                    {
+                        let mut st = lock(&s);
+                        st.queued.retain(|q| *q != job.id);
+                        if job.epoch != s.stop_epoch.load(Ordering::SeqCst) {
+                            drop(st);
+                            rec.outcome = Outcome::Stopped;
+                            rec.reason = Some("stopped before it started".into());
+                            s.finish(rec);
+                            continue;
+                        }
+                        st.running = Some(Running { id: job.id, object: job.object.clone(), stage: "perception", cancel: cancel.clone() });
+                    }
+                    let t = Instant::now();
+                    let (target, working) = perception.perceive(&mut rec);
+                    if let (Some(out), Some(w)) = (&s.out_dir, working.as_ref()) {
+                        if let Err(e) = super::write_outputs(out, &rec, Some(w)) {
+                            log::warn!("{e}");
+                        }
+                    }
+                    match target {
+                        Some(target) if !cancel.load(Ordering::SeqCst) => {
+                            s.set_stage(job.id, "arm");
+                            let (done_tx, done_rx) = bounded(1);
+                            if arm_tx.send(ArmJob { rec, target, cancel, done: done_tx }).is_err() {
+                                log::error!("arm thread is gone");
+                                break;
+                            }
+                            let _ = done_rx.recv();
+                        }
+                        Some(_) => {
+                            rec.outcome = Outcome::Stopped;
+                            rec.reason = Some("stopped before the arm moved".into());
+                            rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
+                            s.finish(rec);
+                        }
+                        None => {
+                            rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
+                            s.finish(rec);
+                        }
+                    }
+                }
+            })
+            .map_err(|e| DaemonError::Setup(format!("cannot start the inference thread: {e}")))?;
+
+        let s = shared.clone();
+        let arm = std::thread::Builder::new()
+            .name("graspd-arm".into())
+            .spawn(move || {
+                for mut job in arm_rx.iter() {
+                    let t = Instant::now();
+                    pipeline::execute(&mut link, &job.target, &arm_settings, &job.cancel, &mut job.rec);
+                    job.rec.timings.total_ms += t.elapsed().as_secs_f64() * 1e3;
+                    s.finish(job.rec);
+                    let _ = job.done.send(());
+                }
+            })
+            .map_err(|e| DaemonError::Setup(format!("cannot start the arm thread: {e}")))?;
+
+        Ok(Pipeline { handle: DaemonHandle { shared }, threads: vec![inference, arm] })
+    }
+
+    /// Stops the arm, lets the running command end, and joins the threads.
+    pub fn shutdown(self) {
+        self.handle.stop();
+        lock(&self.handle.shared).jobs = None;
+        for t in self.threads {
+            let _ = t.join();
+        }
+    }
+}
+
+static SIGNALLED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    SIGNALLED.store(true, Ordering::SeqCst);
+}
+
+/// `graspd run`: builds every stage from the config, serves commands until
+/// SIGTERM/SIGINT, then stops the arm and closes its sessions.
+pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
+    use crate::arm::DryRunArm;
+    use crate::geometry::HandEyeSetup;
+    use pipeline::CapturePose;
+
+    super::set_inference_threads(cfg.runtime.inference_threads);
+    let dry_run = cfg.dry_run.enabled || cfg.arm.dry_run;
+    let connect = || -> Result<KortexClient, DaemonError> {
+        let password = cfg.credentials.resolve()?;
+        Ok(crate::arm::cli::connect(&cfg.arm, &cfg.arm.credentials(password))?)
+    };
+    // The stop/pose session first: without a way to stop, nothing may move.
+    let stop_link = match connect() {
+        Ok(c) => Some(Arc::new(c)),
+        Err(e) if dry_run => {
+            log::warn!("dry-run without an arm connection: {e}");
+            None
+        }
+        Err(e) => return Err(e),
+    };
+    let link = if dry_run { ArmLink::DryRun(DryRunArm::new(None)) } else { ArmLink::Live(connect()?) };
+    let capture = match (cfg.geometry.mode, &stop_link) {
+        (HandEyeSetup::EyeToHand, _) => CapturePose::NotNeeded,
+        (HandEyeSetup::EyeInHand, Some(c)) => CapturePose::Measured(c.clone()),
+        (HandEyeSetup::EyeInHand, None) => match &cfg.dry_run.capture_pose {
+            Some(p) => CapturePose::Fixed(p.to_pose()?),
+            None => return Err(DaemonError::Setup("eye-in-hand needs the arm's pose, and no arm is connected".into())),
+        },
+    };
+    let camera = crate::camera::open_source(&cfg.camera)?;
+    log::info!("camera: {}", camera.describe());
+    let perception = super::build_perception(cfg, camera, capture)?;
+    let mut arm_settings = cfg.arm.clone();
+    arm_settings.dry_run = dry_run;
+    let pipeline = Pipeline::start(perception, link, arm_settings, stop_link, cfg.commands.busy_policy, Some(cfg.dry_run.out_dir.clone()))?;
+    let handler: Arc<dyn CommandHandler> = Arc::new(pipeline.handle.clone());
+    let server = crate::command::socket::ControlServer::from_settings(&cfg.commands, handler.clone())?;
+    log::info!("control socket at {}", server.socket_path().display());
+    let ptt_shutdown = Arc::new(AtomicBool::new(false));
+    let ptt = crate::command::ptt::spawn_push_to_talk(&cfg.commands, handler, ptt_shutdown.clone())?;
+
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+    }
+    log::info!("graspd ready{}", if dry_run { " (dry-run: no motion is sent)" } else { "" });
+    while !SIGNALLED.load(Ordering::SeqCst) {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    log::info!("shutting down: stopping the arm");
+    ptt_shutdown.store(true, Ordering::SeqCst);
+    server.shutdown();
+    pipeline.shutdown();
+    if let Some(t) = ptt {
+        let _ = t.join();
+    }
+    Ok(())
+}
