@@ -123,6 +123,9 @@ impl Stats {
     fn mean(v: &[f64]) -> f64 {
         v.iter().sum::<f64>() / v.len() as f64
     }
+    fn max(v: &[f64]) -> f64 {
+        v.iter().cloned().fold(0.0, f64::max)
+    }
     fn p95(v: &[f64]) -> f64 {
         let mut s = v.to_vec();
         s.sort_by(f64::total_cmp);
@@ -152,15 +155,17 @@ fn monte_carlo(setup: HandEyeSetup, n: usize, trials: usize, seed: u64) -> Vec<(
 
 fn print_table(setup: HandEyeSetup, n: usize, trials: usize, res: &[(HandEyeMethod, Stats)]) {
     eprintln!("\n{setup:?}, {n} samples, {trials} trials, noise 0.5 mm + 0.05° per axis on robot and target poses");
-    eprintln!("{:<11} {:>12} {:>12} {:>12} {:>12}", "method", "rot mean °", "rot p95 °", "t mean mm", "t p95 mm");
+    eprintln!("{:<11} {:>11} {:>10} {:>10} {:>10} {:>10} {:>10}", "method", "rot mean °", "rot p95 °", "rot max °", "t mean mm", "t p95 mm", "t max mm");
     for (m, st) in res {
         eprintln!(
-            "{:<11} {:>12.4} {:>12.4} {:>12.3} {:>12.3}",
+            "{:<11} {:>11.4} {:>10.4} {:>10.4} {:>10.3} {:>10.3} {:>10.3}",
             m.name(),
             Stats::mean(&st.rot_deg),
             Stats::p95(&st.rot_deg),
+            Stats::max(&st.rot_deg),
             Stats::mean(&st.t_mm),
-            Stats::p95(&st.t_mm)
+            Stats::p95(&st.t_mm),
+            Stats::max(&st.t_mm)
         );
     }
 }
@@ -178,8 +183,10 @@ fn check_monte_carlo(trials: usize, slack: f64) {
                 let worst_r = st.rot_deg.iter().cloned().fold(0.0, f64::max);
                 let worst_t = st.t_mm.iter().cloned().fold(0.0, f64::max);
                 assert!(worst_r.to_radians() < 2e-2 && worst_t < 50.0, "{m}: worst {worst_r}° {worst_t} mm");
-                // With σ = 0.05°/0.5 mm, a sane solver stays within a few σ·√(1/n) scale.
+                // With σ = 0.05°/0.5 mm every method stays well inside those bars; an
+                // outlier trial (e.g. a sign slip on a near-180° motion) would not.
                 assert!(Stats::mean(&st.rot_deg) < 0.2 && Stats::mean(&st.t_mm) < 3.0, "{m}: mean error too large");
+                assert!(worst_r < 0.6 && worst_t < 10.0, "{m}: outlier trial {worst_r}° {worst_t} mm");
             }
             let best = |f: &dyn Fn(&Stats) -> f64| {
                 res.iter().filter(|(m, _)| *m != HandEyeMethod::Refined).map(|(_, s)| f(s)).fold(f64::INFINITY, f64::min)

@@ -5,6 +5,23 @@
 //! = base_T_gripper. Frames are zero-sized marker types, so `Pose<A, B> * Pose<B, C>`
 //! compiles to `Pose<A, C>` and composing in the wrong order is a type error.
 //!
+//! ```
+//! use graspd::geometry::frames::{Base, Camera, Pose, Tool};
+//! let base_t_tool = Pose::<Base, Tool>::identity();
+//! let tool_t_cam = Pose::<Tool, Camera>::identity();
+//! let base_t_cam: Pose<Base, Camera> = base_t_tool * tool_t_cam;
+//! # let _ = base_t_cam;
+//! ```
+//!
+//! Composing frames that do not chain is a compile error:
+//!
+//! ```compile_fail
+//! use graspd::geometry::frames::{Base, Camera, Pose, Target, Tool};
+//! let base_t_tool = Pose::<Base, Tool>::identity();
+//! let cam_t_target = Pose::<Camera, Target>::identity();
+//! let _ = base_t_tool * cam_t_target; // Tool ≠ Camera
+//! ```
+//!
 //! Inside graspd everything is metres and radians. Kortex speaks metres and *degrees*
 //! with extrinsic X-Y-Z Euler angles (R = Rz(θz)·Ry(θy)·Rx(θx)); [`KortexPose`] and its
 //! two conversion functions are the only place where that convention lives.

@@ -231,11 +231,44 @@ fn solve_translation(a: &[Isometry3<f64>], b: &[Isometry3<f64>], rx: &Rotation3<
     Ok(Vector3::new(t[0], t[1], t[2]))
 }
 
-/// Tsai & Lenz 1989, as in OpenCV's `calibrateHandEyeTsai`.
+/// Motions rotating more than this have an ill-defined axis sign under noise (θ about u
+/// vs 2π − θ about −u), so the first pass of each method leaves them out and the second
+/// pass takes the representation that agrees with the first estimate.
+const AMBIGUOUS_ANGLE_DEG: f64 = 170.0;
+
+/// The motions whose A and B both rotate less than [`AMBIGUOUS_ANGLE_DEG`]; all of them
+/// if fewer than three remain.
+fn unambiguous(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> (Motions, Motions) {
+    let lim = AMBIGUOUS_ANGLE_DEG.to_radians();
+    let (fa, fb): (Vec<_>, Vec<_>) = a.iter().zip(b).filter(|(x, y)| x.rotation.angle() < lim && y.rotation.angle() < lim).map(|(x, y)| (*x, *y)).unzip();
+    if fa.len() < 3 {
+        (a.to_vec(), b.to_vec())
+    } else {
+        (fa, fb)
+    }
+}
+
+/// Tsai & Lenz 1989 (OpenCV's `calibrateHandEyeTsai`), in two passes. Tsai solves for
+/// tan(θ_X/2)·axis, which diverges as X's rotation nears 180° — as a downward-looking
+/// eye-to-hand camera's does. So the second pass solves A′X′ = X′B for the small
+/// correction X′ to the first estimate R1 (A′ = R1ᵀ·A·R1), far from that singularity.
 fn tsai(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
+    let rot = |m: &[Isometry3<f64>]| -> Vec<Rotation3<f64>> { m.iter().map(|x| x.rotation.to_rotation_matrix()).collect() };
+    let (a1, b1) = unambiguous(a, b);
+    let r1 = tsai_rotation(&rot(&a1), &rot(&b1), false)?;
+    let a2: Vec<Rotation3<f64>> = rot(a).iter().map(|ra| r1.inverse() * ra * r1).collect();
+    let r2 = tsai_rotation(&a2, &rot(b), true)?;
+    let r = r1 * r2;
+    let t = solve_translation(a, b, &r)?;
+    Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&r)))
+}
+
+/// Tsai's rotation step. `align`: X is near identity, so pick for B the axis sign that
+/// agrees with A's.
+fn tsai_rotation(a: &[Rotation3<f64>], b: &[Rotation3<f64>], align: bool) -> Result<Rotation3<f64>, GeometryError> {
     // Modified Rodrigues vector 2·sin(θ/2)·axis.
-    let pvec = |q: &UnitQuaternion<f64>| -> Vector3<f64> {
-        match q.axis_angle() {
+    let pvec = |r: &Rotation3<f64>| -> Vector3<f64> {
+        match r.axis_angle() {
             Some((ax, ang)) => ax.into_inner() * (2.0 * (ang / 2.0).sin()),
             None => Vector3::zeros(),
         }
@@ -243,9 +276,12 @@ fn tsai(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, Ge
     let k = a.len();
     let mut m = DMatrix::zeros(3 * k, 3);
     let mut rhs = DVector::zeros(3 * k);
-    for (i, (ai, bi)) in a.iter().zip(b).enumerate() {
-        let pg = pvec(&ai.rotation);
-        let pc = pvec(&bi.rotation);
+    for (i, (ra, rb)) in a.iter().zip(b).enumerate() {
+        let pg = pvec(ra);
+        let mut pc = pvec(rb);
+        if align && pg.dot(&pc) < 0.0 {
+            pc = -pc; // the same rotation written as 2π − θ about −axis
+        }
         m.fixed_view_mut::<3, 3>(3 * i, 0).copy_from(&skew(&(pg + pc)));
         rhs.fixed_rows_mut::<3>(3 * i).copy_from(&(pc - pg));
     }
@@ -254,18 +290,31 @@ fn tsai(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, Ge
     let p = pp * (2.0 / (1.0 + pp.norm_squared()).sqrt());
     let n2 = p.norm_squared();
     let r = Matrix3::identity() * (1.0 - n2 / 2.0) + (p * p.transpose() + skew(&p) * (4.0 - n2).max(0.0).sqrt()) * 0.5;
-    let rot = Rotation3::from_matrix_eps(&r, 1e-15, 100, Rotation3::identity());
-    let t = solve_translation(a, b, &rot)?;
-    Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot)))
+    Ok(Rotation3::from_matrix_eps(&r, 1e-15, 100, Rotation3::identity()))
 }
 
 /// Park & Martin 1994: the rotation that best maps the log vectors β_i of B onto α_i of
 /// A (R = (MᵀM)^{−½}Mᵀ, computed as the polar factor via SVD with a det = +1 guard).
+/// Second pass: near-180° motions enter with the log that agrees with the first estimate.
 fn park(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
+    let (a1, b1) = unambiguous(a, b);
+    let r1 = park_rotation(&a1, &b1, None)?;
+    let r = park_rotation(a, b, Some(&r1))?;
+    let t = solve_translation(a, b, &r)?;
+    Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&r)))
+}
+
+fn park_rotation(a: &[Isometry3<f64>], b: &[Isometry3<f64>], reference: Option<&Rotation3<f64>>) -> Result<Rotation3<f64>, GeometryError> {
     let mut h = Matrix3::zeros();
     for (ai, bi) in a.iter().zip(b) {
         let alpha = ai.rotation.scaled_axis();
-        let beta = bi.rotation.scaled_axis();
+        let mut beta = bi.rotation.scaled_axis();
+        if let Some(r) = reference {
+            let th = beta.norm();
+            if th > 1e-12 && alpha.dot(&(r * beta)) < 0.0 {
+                beta = -beta / th * (2.0 * std::f64::consts::PI - th);
+            }
+        }
         h += alpha * beta.transpose();
     }
     let svd = h.svd(true, true);
@@ -274,30 +323,43 @@ fn park(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, Ge
         _ => return Err(GeometryError::HandEyeDegenerate("Park: SVD failed".into())),
     };
     let d = (u * vt).determinant().signum();
-    let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt;
-    let rot = Rotation3::from_matrix_unchecked(r);
-    let t = solve_translation(a, b, &rot)?;
-    Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot)))
+    Ok(Rotation3::from_matrix_unchecked(u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * vt))
 }
 
 /// Daniilidis 1999: X as a unit dual quaternion from the 2-D null space of the stacked
-/// screw-congruence equations.
+/// screw-congruence equations. Each motion's quaternions need matching signs (q and −q
+/// are the same rotation); "scalar part ≥ 0" fails for motions near 180°, so a first pass
+/// without those fixes X's rotation and the second pass signs every B to agree with it.
 fn daniilidis(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
-    // Dual quaternion (real, dual) of an isometry, with the real scalar part ≥ 0.
-    let dq = |m: &Isometry3<f64>| -> (Quaternion<f64>, Quaternion<f64>) {
-        let mut r = *m.rotation.quaternion();
-        if r.w < 0.0 {
-            r = -r;
-        }
+    let (a1, b1) = unambiguous(a, b);
+    let x1 = daniilidis_solve(&a1, &b1, None)?;
+    daniilidis_solve(a, b, Some(x1.rotation.quaternion()))
+}
+
+fn daniilidis_solve(a: &[Isometry3<f64>], b: &[Isometry3<f64>], reference: Option<&Quaternion<f64>>) -> Result<Isometry3<f64>, GeometryError> {
+    // Dual quaternion (real, dual) of an isometry with the real part's sign given.
+    let dq = |m: &Isometry3<f64>, r: Quaternion<f64>| -> (Quaternion<f64>, Quaternion<f64>) {
         let t = m.translation.vector;
-        let d = Quaternion::new(0.0, t.x, t.y, t.z) * r * 0.5;
-        (r, d)
+        (r, Quaternion::new(0.0, t.x, t.y, t.z) * r * 0.5)
     };
     let k = a.len();
     let mut t = DMatrix::zeros(6 * k, 8);
     for (i, (ai, bi)) in a.iter().zip(b).enumerate() {
-        let (qa, qa_d) = dq(ai);
-        let (qb, qb_d) = dq(bi);
+        let mut ra = *ai.rotation.quaternion();
+        if ra.w < 0.0 {
+            ra = -ra;
+        }
+        let mut rb = *bi.rotation.quaternion();
+        let flip = match reference {
+            // a·q = q·b must hold: take the sign of b that satisfies it better.
+            Some(q) => (ra * q - q * rb).norm() > (ra * q + q * rb).norm(),
+            None => rb.w < 0.0,
+        };
+        if flip {
+            rb = -rb;
+        }
+        let (qa, qa_d) = dq(ai, ra);
+        let (qb, qb_d) = dq(bi, rb);
         let (av, bv, adv, bdv) = (qa.imag(), qb.imag(), qa_d.imag(), qb_d.imag());
         let r0 = 6 * i;
         t.fixed_view_mut::<3, 1>(r0, 0).copy_from(&(av - bv));

@@ -401,6 +401,18 @@ mod tests {
     }
 
     #[test]
+    fn ros_message_dumps() {
+        // `ros2 topic echo --once /camera_info` (lower-case k, d) and ROS 1 (K, D).
+        let ros2 = "header: {frame_id: cam}\nheight: 480\nwidth: 640\ndistortion_model: plumb_bob\nd: [0.1, -0.2, 0.0, 0.0, 0.0]\n\
+                    k: [600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0]\nr: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nbinning_x: 0\n";
+        let (i, f) = Intrinsics::parse(ros2).unwrap();
+        assert_eq!(f, IntrinsicsFormat::RosCameraInfo);
+        assert_eq!((i.width, i.height, i.fx, i.cx, i.dist.k1), (640, 480, 600.0, 320.0, 0.1));
+        let ros1 = "height: 480\nwidth: 640\ndistortion_model: plumb_bob\nD: [0.1, -0.2, 0.0, 0.0]\nK: [600.0, 0.0, 320.0, 0.0, 600.0, 240.0, 0.0, 0.0, 1.0]\n";
+        assert_eq!(Intrinsics::parse(ros1).unwrap().0, i);
+    }
+
+    #[test]
     fn bad_files_say_what_is_wrong() {
         let e = Intrinsics::parse("image_width: 640\nimage_height: 480\ncamera_matrix: [1,0,0,0,1,0,0,0,1]\n").unwrap_err();
         assert!(e.to_string().contains("distortion"), "{e}");
