@@ -208,7 +208,10 @@ fn cli_hand_computed_eye_to_hand() {
     let k = r.kortex_pose;
     assert!((k.theta_x - 180.0).abs() < 1e-9 && k.theta_y.abs() < 1e-9 && (k.theta_z - 60.0).abs() < 1e-9, "{k:?}");
     // The JSON has exactly the documented shape.
-    let v: serde_json::Value = serde_json::from_str(&serde_json::to_string(&r).unwrap()).unwrap();
+    let text = serde_json::to_string(&r).unwrap();
+    eprintln!("{text}");
+    assert!(text.starts_with("{\"position_base_m\":["), "{text}");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     let mut keys: Vec<_> = v.as_object().unwrap().keys().cloned().collect();
     keys.sort();
     assert_eq!(keys, ["kortex_pose", "position_base_m", "width_m", "yaw_deg"]);

@@ -161,7 +161,10 @@ impl<To, From> Pose<To, From> {
             )));
         }
         let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
-        let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
+        // Start from the quaternion of the (nearly orthonormal) block so that an exact
+        // rotation comes back bit-for-bit close, then polish to the nearest rotation.
+        let guess = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)).to_rotation_matrix();
+        let rot = Rotation3::from_matrix_eps(&r, 1e-15, 100, guess);
         Ok(Self::from_parts(rot, t))
     }
 
@@ -341,9 +344,10 @@ impl KortexPose {
             x: t.x,
             y: t.y,
             z: t.z,
-            theta_x: tx,
-            theta_y: theta_y.to_degrees(),
-            theta_z: theta_z.to_degrees(),
+            // `+ 0.0` turns −0.0 into 0.0 for tidy output.
+            theta_x: tx + 0.0,
+            theta_y: theta_y.to_degrees() + 0.0,
+            theta_z: theta_z.to_degrees() + 0.0,
         }
     }
 }

@@ -32,6 +32,9 @@ const MIN_AXIS_SPREAD_DEG: f64 = 5.0;
 /// Translations above this look like millimetres, not metres (handeye.md A6).
 const MAX_PLAUSIBLE_TRANSLATION_M: f64 = 5.0;
 
+/// A list of rigid transforms (measurements or pairwise motions).
+type Motions = Vec<Isometry3<f64>>;
+
 /// The solver.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -131,7 +134,7 @@ pub fn solve_hand_eye(samples: &[HandEyeSample], setup: HandEyeSetup, method: Ha
     Ok(HandEyeSolution { extrinsics, method, fixed, residuals, rms_mm, rms_deg })
 }
 
-fn measurements(samples: &[HandEyeSample], setup: HandEyeSetup) -> Result<(Vec<Isometry3<f64>>, Vec<Isometry3<f64>>), GeometryError> {
+fn measurements(samples: &[HandEyeSample], setup: HandEyeSetup) -> Result<(Motions, Motions), GeometryError> {
     if samples.len() < 3 {
         return Err(GeometryError::HandEyeDegenerate(format!(
             "{} samples; at least 3 are required (10–15 with rotations about two axes recommended)",
@@ -163,7 +166,6 @@ fn check_plausible_units(samples: &[HandEyeSample]) -> Result<(), GeometryError>
     Ok(())
 }
 
-type Motions = Vec<Isometry3<f64>>;
 
 fn motions(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>]) -> (Motions, Motions) {
     let mut a = Vec::new();
@@ -735,7 +737,7 @@ pub fn parse_samples(text: &str) -> Result<Vec<HandEyeSample>, String> {
     let trimmed = text.trim_start();
     let records: Vec<(usize, SampleRecord)> = if trimmed.starts_with('{') && serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| v.get("samples").is_some()) {
         let doc: SamplesDoc = serde_json::from_str(text).map_err(|e| e.to_string())?;
-        doc.samples.into_iter().enumerate().map(|(i, r)| (i, r)).collect()
+        doc.samples.into_iter().enumerate().collect()
     } else {
         let mut out = Vec::new();
         for (ln, line) in text.lines().enumerate() {
