@@ -221,6 +221,13 @@ mod tests {
     }
 
     #[test]
+    fn setup_names() {
+        assert_eq!(HandEyeSetup::parse("eye-in-hand").unwrap(), HandEyeSetup::EyeInHand);
+        assert_eq!(HandEyeSetup::parse("eye_to_hand").unwrap(), HandEyeSetup::EyeToHand);
+        assert!(HandEyeSetup::parse("eye-on-base").unwrap_err().to_string().contains("eye-in-hand"));
+    }
+
+    #[test]
     fn hand_written_minimal_file_loads() {
         let text = "setup: eye_to_hand\nbase_T_camera:\n  - [1, 0, 0, 0.5]\n  - [0, -1, 0, 0.0]\n  - [0, 0, -1, 0.8]\n  - [0, 0, 0, 1]\n";
         let f: ExtrinsicsFile = serde_yaml::from_str(text).unwrap();
