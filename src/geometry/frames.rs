@@ -5,6 +5,23 @@
 //! = base_T_gripper. Frames are zero-sized marker types, so `Pose<A, B> * Pose<B, C>`
 //! compiles to `Pose<A, C>` and composing in the wrong order is a type error.
 //!
+//! ```
+//! use graspd::geometry::frames::{Base, Camera, Pose, Tool};
+//! let base_t_tool = Pose::<Base, Tool>::identity();
+//! let tool_t_cam = Pose::<Tool, Camera>::identity();
+//! let base_t_cam: Pose<Base, Camera> = base_t_tool * tool_t_cam;
+//! # let _ = base_t_cam;
+//! ```
+//!
+//! Composing frames that do not chain is a compile error:
+//!
+//! ```compile_fail
+//! use graspd::geometry::frames::{Base, Camera, Pose, Target, Tool};
+//! let base_t_tool = Pose::<Base, Tool>::identity();
+//! let cam_t_target = Pose::<Camera, Target>::identity();
+//! let _ = base_t_tool * cam_t_target; // Tool ≠ Camera
+//! ```
+//!
 //! Inside graspd everything is metres and radians. Kortex speaks metres and *degrees*
 //! with extrinsic X-Y-Z Euler angles (R = Rz(θz)·Ry(θy)·Rx(θx)); [`KortexPose`] and its
 //! two conversion functions are the only place where that convention lives.
@@ -144,7 +161,10 @@ impl<To, From> Pose<To, From> {
             )));
         }
         let t = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
-        let rot = Rotation3::from_matrix_eps(&r, 1e-12, 100, Rotation3::identity());
+        // Start from the quaternion of the (nearly orthonormal) block so that an exact
+        // rotation comes back bit-for-bit close, then polish to the nearest rotation.
+        let guess = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)).to_rotation_matrix();
+        let rot = Rotation3::from_matrix_eps(&r, 1e-15, 100, guess);
         Ok(Self::from_parts(rot, t))
     }
 
@@ -324,9 +344,10 @@ impl KortexPose {
             x: t.x,
             y: t.y,
             z: t.z,
-            theta_x: tx,
-            theta_y: theta_y.to_degrees(),
-            theta_z: theta_z.to_degrees(),
+            // `+ 0.0` turns −0.0 into 0.0 for tidy output.
+            theta_x: tx + 0.0,
+            theta_y: theta_y.to_degrees() + 0.0,
+            theta_z: theta_z.to_degrees() + 0.0,
         }
     }
 }
