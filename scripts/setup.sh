@@ -9,13 +9,18 @@ cd "$(dirname "$0")/.."
 step() { printf '\n== %s\n' "$*"; }
 SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
 
-APT_PKGS=(protobuf-compiler libclang-dev pkg-config)
+# protoc for the Kortex .proto files; libclang for the v4l2 bindings; QEMU and friends for
+# the real-kernel V4L2 capture test (tests/camera/); PocketSphinx, ALSA, espeak-ng and sox
+# for voice commands and their tests.
+APT_PKGS=(protobuf-compiler libclang-dev pkg-config
+          qemu-system-x86 cpio kmod bc make binutils
+          libpocketsphinx3 libsphinxbase3 pocketsphinx-en-us alsa-utils espeak-ng sox)
 missing=()
 for p in "${APT_PKGS[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then
   step "apt: ${missing[*]}"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
 fi
 
 # Python venv: torch 2.13.0 is both libtorch for tch (LIBTORCH=.venv/libtorch, see

@@ -8,5 +8,7 @@ cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
 echo "== cargo test (default features: libtorch)"
 cargo test --locked
-echo "== cargo test --no-default-features (no libtorch)"
+echo "== cargo test --no-default-features (no libtorch; includes the QEMU V4L2 capture test)"
 cargo test --locked --no-default-features
+echo "== python: generator, reference, exporter"
+.venv/bin/python -m pytest -q models/tests

@@ -5,6 +5,10 @@
 //! reason printed, only when qemu cannot run on this machine at all (script exit 77).
 //! Time-boxed: the whole script is killed after CAMERA_VM_TEST_TIMEOUT seconds (default
 //! 1500, which covers a first build of the probe on a slow machine).
+//!
+//! The probe always builds graspd without libtorch, so this runs once, in the test
+//! command's `--no-default-features` pass, not twice.
+#![cfg(not(feature = "libtorch"))]
 
 use std::io::Read;
 use std::os::unix::process::CommandExt;
