@@ -139,7 +139,9 @@ def test_export_parity_token_for_token(work, head, seed):
     ck = _ckpt(work, head, seed)
     pkg = d / f"pkg-{head}-{seed}"
     manifest = export(ck, pkg, head=head)
-    assert manifest["head"] == head and ("grasp" in manifest["files"]) == (head == "mlp")
+    assert manifest["head"] == head and "grasp" not in manifest["files"]
+    # MLP packages carry turn 2 as a second method of decoder.pt, over the same weights.
+    assert hasattr(torch.jit.load(str(pkg / "decoder.pt")), "grasp") == (head == "mlp")
     ref = HFRunner(load_checkpoint(ck), "prefix_bidirectional")
     ts = TorchScriptRunner(pkg)
     for obj in _objects():

@@ -1,0 +1,95 @@
+//! `graspd eval` on the synthetic Grasp-Anything-layout dataset that
+//! models/make_dataset.py generates (scripts/setup.sh → target/fixtures/dataset).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use graspd::eval::dataset::{read_split, Dataset};
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures")
+}
+
+/// Our torch.save reader against the Python converter's JSON of the same files.
+#[test]
+fn labels_read_from_pt_match_the_python_conversion() {
+    let root = fixtures().join("dataset");
+    let ds = Dataset::open(&root).unwrap();
+    let samples = read_split(&root.join("split/test.csv")).unwrap();
+    assert!(samples.len() >= 10, "only {} samples", samples.len());
+    let jsonl = std::fs::read_to_string(root.join("labels.jsonl")).unwrap();
+    let mut checked = 0;
+    for line in jsonl.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let id = v["id"].as_str().unwrap();
+        let Some(s) = samples.iter().find(|s| s.id == id) else { continue };
+        let ours = ds.grasps(s).unwrap();
+        let theirs = v["grasps"].as_array().unwrap();
+        assert_eq!(ours.len(), theirs.len(), "{id}");
+        for (a, b) in ours.iter().zip(theirs) {
+            let b: Vec<f64> = b.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let a = [a.quality, a.x, a.y, a.w, a.h, a.theta_deg];
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-4, "{id}: {a:?} vs {b:?}");
+            }
+        }
+        if let Some(bb) = v["bbox"].as_array() {
+            let (x1, y1, x2, y2) = ds.mask_box(s).unwrap().unwrap();
+            let bb: Vec<usize> = bb.iter().map(|x| x.as_u64().unwrap() as usize).collect();
+            assert_eq!(vec![x1, y1, x2, y2], bb, "{id}: box from mask");
+        }
+        checked += 1;
+    }
+    assert_eq!(checked, samples.len());
+}
+
+#[cfg(feature = "libtorch")]
+#[test]
+fn eval_compares_fp32_and_int8_and_resumes() {
+    let pk = fixtures().join("packages");
+    let ds = fixtures().join("dataset");
+    let out = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_graspd"))
+            .env("OMP_NUM_THREADS", "1")
+            .arg("eval")
+            .arg("--model")
+            .arg(pk.join("tiny-mlp-fp32"))
+            .arg("--model")
+            .arg(pk.join("tiny-mlp-int8"))
+            .arg("--dataset")
+            .arg(&ds)
+            .arg("--split")
+            .arg(ds.join("split/test.csv"))
+            .arg("--json")
+            .arg("--out")
+            .arg(out.path())
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+    };
+    let first = run(&["--limit", "4"]);
+    let models = first["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2);
+    for m in models {
+        assert_eq!(m["samples"], 4);
+        let rate = m["success_rate"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&rate));
+        assert!(m["box_decode_failures"].as_u64().unwrap() <= 4);
+    }
+    let before = std::fs::read_to_string(out.path().join("predictions-tiny-mlp-fp32.jsonl")).unwrap();
+    assert_eq!(before.lines().count(), 4);
+    // Resume: the 4 done samples are kept, the rest of the split is run.
+    let n = read_split(&ds.join("split/test.csv")).unwrap().len();
+    let all = run(&["--resume"]);
+    assert_eq!(all["models"][0]["samples"], n);
+    let lines = std::fs::read_to_string(out.path().join("predictions-tiny-mlp-fp32.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), n);
+    assert!(lines.starts_with(&before), "resume rewrote the samples already done");
+    // Failures are drawn for inspection.
+    let failures = std::fs::read_dir(out.path().join("failures")).unwrap().count();
+    let successes: u64 = all["models"].as_array().unwrap().iter().map(|m| m["successes"].as_u64().unwrap()).sum();
+    assert_eq!(failures as u64, 2 * n as u64 - successes);
+}
