@@ -74,6 +74,9 @@ enum Cmd {
         device: String,
         #[arg(long)]
         json: bool,
+        /// Write the working image with the box, the crop and the grasp drawn.
+        #[arg(long)]
+        annotate: Option<PathBuf>,
     },
     /// Pixel grasp (camera pixels) → base-frame pose.
     PixelToPose {
@@ -182,13 +185,21 @@ fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
     })
 }
 
-fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: bool) -> anyhow::Result<()> {
+fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: bool, annotate: Option<PathBuf>) -> anyhow::Result<()> {
     let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
     let img = image::open(&image).with_context(|| format!("reading {}", image.display()))?.to_rgb8();
     let working = graspd::model::preprocess::working_image(&img, m.working_size());
-    let out = m.query(&working, &object)?;
+    let result = m.query(&working, &object);
+    if let (Some(path), Ok(out)) = (&annotate, &result) {
+        graspd::daemon::annotate::annotate(&working, Some(&out.bbox), Some(&out.crop), Some(&out.grasp))
+            .save(path)
+            .with_context(|| format!("writing {}", path.display()))?;
+    } else if let Some(path) = &annotate {
+        working.save(path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let out = result?;
     if json {
-        println!("{}", serde_json::to_string_pretty(&out)?);
+        println!("{}", serde_json::to_string_pretty(&out.infer_json(m.head()))?);
     } else {
         let g = out.grasp;
         println!(
@@ -313,7 +324,7 @@ fn main() -> ExitCode {
             }
             Err(code) => return code,
         },
-        Cmd::Infer { model, image, object, device, json } => infer(model, image, object, device, json).map(|_| true),
+        Cmd::Infer { model, image, object, device, json, annotate } => infer(model, image, object, device, json, annotate).map(|_| true),
         Cmd::DryRun { config, object, frames, model, out, json } => dry_run(config, object, frames, model, out, json),
         Cmd::Run { config } => match load_config(&config) {
             Ok(cfg) => graspd::daemon::service::run(&cfg).map(|_| true).map_err(Into::into),

@@ -78,3 +78,30 @@ fn dry_run_without_libtorch_says_so() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("built without libtorch"), "{err}");
 }
+
+#[cfg(feature = "libtorch")]
+#[test]
+fn infer_json_has_exactly_the_documented_keys() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("a.png");
+    // Prompts for which the random-weight packages decode a box (see tests/model_parity.rs).
+    for (head, extra, object) in [("mlp", "actions", "cup"), ("lm", "grasp_token_ids", "blue box")] {
+        let out = graspd()
+            .args(["infer", "--json", "--object", object, "--image", "firmware_config/recorded/frame_000.png", "--model"])
+            .arg(format!("target/fixtures/packages/tiny-{head}-fp32"))
+            .arg("--annotate")
+            .arg(&png)
+            .output()
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|e| panic!("{head}: {e}: {}", String::from_utf8_lossy(&out.stderr)));
+        let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        keys.sort();
+        let mut want = vec!["bbox_px", "crop_px", "detect_token_ids", "grasp", "head", "timings_ms", extra];
+        want.sort();
+        assert_eq!(keys, want, "{head}");
+        assert_eq!(v["head"], head);
+        assert!(v["grasp"]["x"].is_i64() && v["grasp"]["theta_deg"].is_number());
+        assert_eq!(image::open(&png).unwrap().to_rgb8().dimensions(), (416, 416));
+    }
+}

@@ -160,3 +160,45 @@ fn package_errors_are_clear() {
     let e = model::load(dir.path(), "cpu").err().unwrap().to_string();
     assert!(e.contains("format_version 99"), "{e}");
 }
+
+/// What int8 dynamic quantization does to the answers: reported per case (run
+/// with `--nocapture` to see the table), and checked to be a real change of
+/// the computation that keeps the output finite.
+#[test]
+fn int8_against_fp32_is_reported() {
+    tch::set_num_threads(1);
+    for head in ["mlp", "lm"] {
+        let dir = fixtures().join("packages");
+        let mut fp32 = model::load(&dir.join(format!("tiny-{head}-fp32")), "cpu").unwrap();
+        let mut int8 = model::load(&dir.join(format!("tiny-{head}-int8")), "cpu").unwrap();
+        let mut max_action_diff = 0f32;
+        let mut same_box = 0;
+        let mut n = 0;
+        for (case, image, object) in cases() {
+            let img = image::open(&image).unwrap().to_rgb8();
+            let w = preprocess::working_image(&img, 416);
+            let (a, b) = (fp32.query(&w, &object), int8.query(&w, &object));
+            n += 1;
+            match (&a, &b) {
+                (Ok(a), Ok(b)) => {
+                    same_box += (a.bbox == b.bbox) as usize;
+                    if !a.actions.is_empty() {
+                        let d = max_diff(&a.actions, &b.actions);
+                        assert!(d.is_finite());
+                        max_action_diff = max_action_diff.max(d);
+                    }
+                    eprintln!("{head} {case}: fp32 {:?} int8 {:?}", a.grasp, b.grasp);
+                }
+                _ => eprintln!(
+                    "{head} {case}: fp32 {} / int8 {}",
+                    a.as_ref().map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string()),
+                    b.as_ref().map(|_| "ok".to_string()).unwrap_or_else(|e| e.to_string())
+                ),
+            }
+        }
+        eprintln!("{head}: int8 kept the fp32 box in {same_box}/{n} cases; max action difference {max_action_diff:.4}");
+        if head == "mlp" && same_box > 0 {
+            assert!(max_action_diff > 0.0, "int8 changed nothing: was the package quantized?");
+        }
+    }
+}

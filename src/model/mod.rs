@@ -113,11 +113,38 @@ pub struct QueryOutput {
     pub timings: QueryTimings,
 }
 
+impl QueryOutput {
+    /// The `graspd infer --json` form: working-image pixels, integer grasp,
+    /// only the head's own output field, timings in milliseconds.
+    pub fn infer_json(&self, head: Head) -> serde_json::Value {
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        let t = &self.timings;
+        let g = &self.grasp;
+        let mut v = serde_json::json!({
+            "detect_token_ids": self.detect_ids,
+            "bbox_px": [self.bbox.x1, self.bbox.y1, self.bbox.x2, self.bbox.y2],
+            "crop_px": [self.crop.left, self.crop.top, self.crop.right, self.crop.bottom],
+            "head": head,
+            "grasp": {"x": g.x as i64, "y": g.y as i64, "w": g.w as i64, "h": g.h as i64, "theta_deg": g.theta_deg},
+            "timings_ms": {
+                "preprocess": ms(t.preprocess), "encode_image": ms(t.encode_image), "detect": ms(t.detect),
+                "encode_crop": ms(t.encode_crop), "grasp": ms(t.grasp), "total": ms(t.total),
+            },
+        });
+        match head {
+            Head::Mlp => v["actions"] = serde_json::json!(self.actions),
+            Head::Lm => v["grasp_token_ids"] = serde_json::json!(self.grasp_ids),
+        }
+        v
+    }
+}
+
 /// The model stage as the daemon and `eval` see it: a working image (already
 /// `working_size`², see [`preprocess::working_image`]) and an object name in,
 /// a grasp in working-image pixels out.
 pub trait GraspModel: Send {
     fn working_size(&self) -> u32;
+    fn head(&self) -> Head;
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError>;
 }
 
@@ -149,6 +176,9 @@ impl FakeModel {
 impl GraspModel for FakeModel {
     fn working_size(&self) -> u32 {
         416
+    }
+    fn head(&self) -> Head {
+        Head::Mlp
     }
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
         if working.dimensions() != (416, 416) {

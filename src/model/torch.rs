@@ -184,6 +184,10 @@ impl GraspModel for TorchVcot {
         self.manifest.working_size
     }
 
+    fn head(&self) -> Head {
+        self.manifest.head
+    }
+
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
         let _guard = tch::no_grad_guard();
         let t0 = Instant::now();
