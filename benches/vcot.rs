@@ -4,6 +4,10 @@
 //! the same process on the same image.
 //!
 //!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--threads N]]
+//!
+//! `scripts/bench-vcot.sh` runs it on the "small" fp32 and int8 packages with
+//! `--python-ms HF,TS_FP32,TS_INT8`: the Python reference's medians from the same
+//! run, which the Rust figures are then divided by.
 
 #[cfg(feature = "libtorch")]
 fn main() {
@@ -21,6 +25,11 @@ fn main() {
             None => default,
         }
     };
+    let python: Option<Vec<f64>> = args.iter().position(|a| a == "--python-ms").map(|i| {
+        let v = args[i + 1].split(',').map(|x| x.parse().expect("--python-ms HF,TS_FP32,TS_INT8")).collect();
+        args.drain(i..=i + 1);
+        v
+    });
     let iters = take("--iters", 20);
     let threads = take("--threads", 1);
     tch::set_num_threads(threads as i32);
@@ -41,6 +50,7 @@ fn main() {
         v[v.len() / 2]
     };
     let mut baseline: Option<f64> = None;
+    let mut totals_ms = Vec::new();
     println!("threads={threads} iters={iters}");
     println!("{:<40} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}", "package", "encode", "detect", "crop+enc", "grasp", "total", "ratio");
     for p in packages {
@@ -71,11 +81,20 @@ fn main() {
         let med: Vec<Duration> = stages.into_iter().map(median).collect();
         let total = med[4].as_secs_f64();
         let ratio = total / *baseline.get_or_insert(total);
+        totals_ms.push(total * 1e3);
         let name = p.file_name().unwrap().to_string_lossy().to_string();
         println!(
             "{:<40} {:>10.2?} {:>10.2?} {:>10.2?} {:>10.2?} {:>10.2?} {:>8.3}",
             name, med[0], med[1], med[2], med[3], med[4], ratio
         );
+    }
+    if let (Some(py), [rust32, rust8, ..]) = (python, totals_ms.as_slice()) {
+        let (hf, ts32, ts8) = (py[0], py[1], py[2]);
+        println!("\nmedian total per query, ms: python HF reference {hf:.1}, python TorchScript fp32 {ts32:.1} / int8 {ts8:.1}, rust fp32 {rust32:.1} / int8 {rust8:.1}");
+        println!("rust fp32 / python HF reference      = {:.3}", rust32 / hf);
+        println!("rust fp32 / python TorchScript fp32  = {:.3}", rust32 / ts32);
+        println!("rust int8 / python TorchScript int8  = {:.3}", rust8 / ts8);
+        println!("rust int8 speed-up over rust fp32    = {:.2}x", rust32 / rust8);
     }
 }
 

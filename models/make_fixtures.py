@@ -7,6 +7,7 @@ Layout written under OUT (default /work/main/target/fixtures, git-ignored):
   checkpoints/tiny-{mlp,lm}/            random checkpoints (released layout), seeds chosen so the
                                         demo frame decodes a valid box + in-image grasp
   packages/tiny-{mlp,lm}-{fp32,int8}/   model packages (export.py), each with
+  (and tiny-{mlp-seed11,lm-seed111}-fp32, two more seeds for parity)
       expected/<case>.json              the HF reference's result (ids, box, crop, actions, grasp)
       expected/<case>.safetensors       its intermediate tensors (pixel values, features, logits, ids)
       expected/parity.json              reference vs this package through TorchScript, per case
@@ -194,6 +195,19 @@ def main() -> None:
             export(ckpt, pkg, "fp32", quant, "cpu", head)
             results[name] = expected_for_package(ckpt, pkg, head, quant, scenes)
             timings[f"package_{name}"] = time.perf_counter() - t
+    # More seeds for the Rust parity test, taken as they come (no search): whatever they
+    # decode, successes and refusals alike, the runtime must reproduce.
+    for head, seed in (("mlp", 11), ("lm", 111)):
+        t = time.perf_counter()
+        ckpt = out / "checkpoints" / f"tiny-{head}-seed{seed}"
+        write_checkpoint(ckpt, "tiny", head, seed, demo=True)
+        name = f"tiny-{head}-seed{seed}-fp32"
+        pkg = out / "packages" / name
+        if pkg.exists():
+            shutil.rmtree(pkg)
+        export(ckpt, pkg, "fp32", None, "cpu", head)
+        results[name] = expected_for_package(ckpt, pkg, head, None, scenes)
+        timings[f"package_{name}"] = time.perf_counter() - t
     cmp = {h: int8_report(results[f"tiny-{h}-fp32"], results[f"tiny-{h}-int8"]) for h in ("mlp", "lm")}
     (out / "int8_vs_fp32.json").write_text(json.dumps(cmp, indent=1) + "\n")
     timings["total"] = time.perf_counter() - t_all

@@ -143,6 +143,7 @@ fn queries_match_reference() {
             checked_ok += 1;
         }
     }
+    eprintln!("parity: {checked_ok} successful and {checked_fail} refused queries match the reference exactly");
     // The fixtures must exercise both outcomes, or this test proves less than it says.
     assert!(checked_ok >= 8, "only {checked_ok} successful cases compared");
     assert!(checked_fail >= 1, "no reference failure case compared");
