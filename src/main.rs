@@ -23,6 +23,26 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+enum CalibrateCmd {
+    /// Solve AX = XB from collected samples and write the extrinsics file.
+    Solve {
+        /// Samples: JSON `{"samples":[{"base_T_gripper":4x4,"cam_T_target":4x4},...]}` or JSONL.
+        #[arg(long)]
+        samples: PathBuf,
+        /// eye-in-hand or eye-to-hand.
+        #[arg(long, default_value = "eye-in-hand")]
+        setup: String,
+        /// tsai, park, daniilidis or refined (joint nonlinear refinement).
+        #[arg(long, default_value = "refined")]
+        method: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum Cmd {
     /// Run the daemon (the systemd service).
     Run {
@@ -95,22 +115,9 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Hand-eye calibration: solve AX = XB from collected samples, write the extrinsics file.
-    Calibrate {
-        /// JSONL samples (robot pose + target pose in the camera), see src/geometry/handeye.rs.
-        #[arg(long)]
-        samples: PathBuf,
-        /// eye_in_hand or eye_to_hand.
-        #[arg(long, default_value = "eye_in_hand")]
-        setup: String,
-        /// tsai, park, daniilidis or refined.
-        #[arg(long, default_value = "refined")]
-        method: String,
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long)]
-        json: bool,
-    },
+    /// Hand-eye calibration.
+    #[command(subcommand)]
+    Calibrate(CalibrateCmd),
     /// Score model packages on a Grasp-Anything-layout dataset with VCoT's metric.
     Eval {
         /// Model package; repeat to compare packages on the same samples.
@@ -350,11 +357,11 @@ fn main() -> ExitCode {
             }
             Ok(true)
         })(),
-        Cmd::Calibrate { samples, setup, method, out, json } => (|| {
-            let setup = match setup.as_str() {
-                "eye_in_hand" => graspd::geometry::HandEyeSetup::EyeInHand,
-                "eye_to_hand" => graspd::geometry::HandEyeSetup::EyeToHand,
-                other => anyhow::bail!("--setup {other}: expected eye_in_hand or eye_to_hand"),
+        Cmd::Calibrate(CalibrateCmd::Solve { samples, setup, method, out, json }) => (|| {
+            let setup = match setup.replace('_', "-").as_str() {
+                "eye-in-hand" => graspd::geometry::HandEyeSetup::EyeInHand,
+                "eye-to-hand" => graspd::geometry::HandEyeSetup::EyeToHand,
+                other => anyhow::bail!("--setup {other}: expected eye-in-hand or eye-to-hand"),
             };
             let method = graspd::geometry::HandEyeMethod::parse(&method)?;
             let r = graspd::geometry::solve_from_files(&samples, setup, method, &out)?;

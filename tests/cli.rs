@@ -105,3 +105,75 @@ fn infer_json_has_exactly_the_documented_keys() {
         assert_eq!(image::open(&png).unwrap().to_rgb8().dimensions(), (416, 416));
     }
 }
+
+#[test]
+fn pixel_to_pose_prints_the_documented_json() {
+    // A camera 1 m above (0.5, 0) looking straight down: its principal point sees (0.5, 0).
+    let out = graspd()
+        .args([
+            "pixel-to-pose",
+            "--intrinsics",
+            "tests/geometry/ros_camera_info_1280x720.yaml",
+            "--extrinsics",
+            "tests/geometry/extrinsics_eye_to_hand_topdown.yaml",
+            "--table-z",
+            "0.0",
+            "--grasp",
+            "641.82,363.44,60,20,0",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+    keys.sort();
+    assert_eq!(keys, ["kortex_pose", "position_base_m", "width_m", "yaw_deg"]);
+    let p: Vec<f64> = v["position_base_m"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert!((p[0] - 0.5).abs() < 1e-6 && p[1].abs() < 1e-6 && p[2].abs() < 1e-6, "{p:?}");
+    // 60 px at 1 m with f ≈ 912 px: ≈ 65.8 mm.
+    assert!((v["width_m"].as_f64().unwrap() - 60.0 / 912.35).abs() < 1e-3, "{v}");
+}
+
+#[test]
+fn calibrate_solve_recovers_a_known_mount() {
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+    let rows = |m: &Isometry3<f64>| -> Vec<Vec<f64>> {
+        let h = m.to_homogeneous();
+        (0..4).map(|r| (0..4).map(|c| h[(r, c)]).collect()).collect()
+    };
+    // Ground truth: camera 6 cm along tool y, 3 cm back, tilted 5° about x.
+    let x = Isometry3::from_parts(Translation3::new(0.0, 0.06, -0.03), UnitQuaternion::from_euler_angles(0.087, 0.0, 0.0));
+    let base_t_target = Isometry3::from_parts(Translation3::new(0.5, 0.05, 0.0), UnitQuaternion::identity());
+    let mut samples = Vec::new();
+    for i in 0..8 {
+        let a = i as f64;
+        let rot = UnitQuaternion::from_scaled_axis(Vector3::new(0.3 * (a * 1.3).sin(), 0.3 * (a * 0.7).cos(), 0.5 * (a * 0.9).sin()))
+            * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let g = Isometry3::from_parts(Translation3::new(0.45 + 0.05 * a.cos(), 0.05 * a.sin(), 0.35 + 0.02 * a), rot);
+        let c = (g * x).inverse() * base_t_target;
+        samples.push(serde_json::json!({"base_T_gripper": rows(&g), "cam_T_target": rows(&c)}));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("samples.json");
+    std::fs::write(&f, serde_json::json!({ "samples": samples }).to_string()).unwrap();
+    let out_file = dir.path().join("extrinsics.yaml");
+    let out = graspd()
+        .args(["calibrate", "solve", "--setup", "eye-in-hand", "--json", "--samples"])
+        .arg(&f)
+        .arg("--out")
+        .arg(&out_file)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let want = rows(&x);
+    for r in 0..4 {
+        for c in 0..4 {
+            let got = v["transform"][r][c].as_f64().unwrap();
+            assert!((got - want[r][c]).abs() < 1e-6, "transform[{r}][{c}] = {got}, want {}", want[r][c]);
+        }
+    }
+    // The written file is what the daemon reads.
+    graspd::geometry::load_extrinsics(&out_file).unwrap();
+}
