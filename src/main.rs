@@ -161,11 +161,12 @@ enum Cmd {
         #[arg(long = "fault")]
         faults: Vec<String>,
     },
-    /// List the camera's formats and controls.
+    /// Check the cell: config, camera (a test frame), calibration, model (a warm-up
+    /// query), arm (session, state, faults), control socket. Nothing moves.
     Doctor {
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
-        /// Device (default: the config's camera.device).
+        /// Only list this V4L2 device's formats, sizes, frame rates and controls.
         #[arg(long)]
         device: Option<String>,
     },
@@ -386,12 +387,13 @@ fn main() -> ExitCode {
             Ok(true)
         })(),
         Cmd::Doctor { config, device } => (|| {
-            let device = match device {
-                Some(d) => d,
-                None => Config::load(&config)?.camera.device,
-            };
-            println!("{}", graspd::camera::v4l2::doctor(&device)?);
-            Ok(true)
+            if let Some(device) = device {
+                println!("{}", graspd::camera::v4l2::doctor(&device)?);
+                return Ok(true);
+            }
+            let checks = graspd::daemon::doctor::run(&config);
+            print!("{}", graspd::daemon::doctor::table(&checks));
+            Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
         })(),
         Cmd::Record { config, frames, out } => (|| {
             let cfg = Config::load(&config)?;

@@ -2,9 +2,11 @@
 //!
 //! * [`pipeline`]: one command, stage by stage, into a [`pipeline::GraspRecord`];
 //! * [`service`]: `graspd run`: the threads, the command policy and the control socket;
-//! * [`annotate`]: what the model saw and decided, drawn on the working image.
+//! * [`annotate`]: what the model saw and decided, drawn on the working image;
+//! * [`doctor`]: every stage of the cell checked before the first grasp.
 
 pub mod annotate;
+pub mod doctor;
 pub mod pipeline;
 pub mod service;
 

@@ -346,7 +346,11 @@ impl Pipeline {
 static SIGNALLED: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_signal(_: libc::c_int) {
-    SIGNALLED.store(true, Ordering::SeqCst);
+    // A second signal while shutting down exits at once (the operator means it).
+    if SIGNALLED.swap(true, Ordering::SeqCst) {
+        // SAFETY: _exit is async-signal-safe.
+        unsafe { libc::_exit(130) };
+    }
 }
 
 /// `graspd run`: builds every stage from the config, serves commands until
@@ -401,7 +405,7 @@ pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
     while !SIGNALLED.load(Ordering::SeqCst) {
         std::thread::sleep(Duration::from_millis(100));
     }
-    log::info!("shutting down: stopping the arm");
+    log::info!("shutting down: refusing new commands, stopping the arm");
     ptt_shutdown.store(true, Ordering::SeqCst);
     server.shutdown();
     pipeline.shutdown();

@@ -1,0 +1,276 @@
+//! `graspd run` as a process: recorded frames, the generated tiny model, the fake
+//! Kortex arm on loopback (the same server `graspd fake-arm` runs, here in the
+//! test process so its received frames can be asserted on), and `graspd grasp`
+//! over the control socket. Plus voice through the daemon, and every arm fault
+//! surfacing as a failed result with its reason.
+
+#[path = "command/speech.rs"]
+mod speech;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault, FakeKortexServer};
+use graspd::arm::kortex::proto::{ErrorCodes, SubErrorCodes};
+use graspd::arm::kortex::uids;
+use graspd::camera::RecordedSource;
+use graspd::command::button::{FakeButton, Key};
+use graspd::command::ptt::PushToTalkLoop;
+use graspd::command::voice::{read_wav, FakeRecorder, PocketSphinx};
+use graspd::command::{BusyPolicy, ButtonSettings, UtteranceParser, Vocabulary};
+use graspd::config::Config;
+use graspd::daemon::pipeline::{ArmLink, CapturePose, Outcome, Perception, Stage};
+use graspd::daemon::service::Pipeline;
+use graspd::geometry::Geometry;
+use graspd::model::{CropRegion, FakeModel, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
+}
+
+/// The fake arm, resting (and returning Home) at the cell's observe pose: top-down,
+/// 22 cm above the table, where the wrist camera's calibration and frames were made.
+/// On a real Gen3 that is a stored "Observe" action named in `arm.home_action_name`.
+fn fake_arm() -> FakeKortexServer {
+    let home_pose = graspd::arm::kortex::proto::base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
+    FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, ..Default::default() }).unwrap()
+}
+
+fn graspd() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_graspd"));
+    c.env("OMP_NUM_THREADS", "1").env("RUST_LOG", "info");
+    c
+}
+
+/// The shipped cell's config, pointed at loopback, a temp socket and recorded frames.
+fn cell_config(dir: &Path, port: u16, dry_run: bool) -> PathBuf {
+    let fc = root().join("firmware_config");
+    let mut t: toml::Table = std::fs::read_to_string(fc.join("graspd.toml")).unwrap().parse().unwrap();
+    let abs = |p: &str| toml::Value::String(fc.join(p).display().to_string());
+    let set = |t: &mut toml::Table, section: &str, key: &str, v: toml::Value| {
+        t[section].as_table_mut().unwrap().insert(key.into(), v);
+    };
+    set(&mut t, "camera", "source", "recorded".into());
+    set(&mut t, "camera", "recorded_dir", abs("recorded"));
+    set(&mut t, "model", "package", abs("../target/fixtures/packages/tiny-mlp-fp32"));
+    set(&mut t, "geometry", "intrinsics_path", abs("intrinsics.yaml"));
+    set(&mut t, "geometry", "extrinsics_path", abs("extrinsics.yaml"));
+    set(&mut t, "arm", "address", "127.0.0.1".into());
+    set(&mut t, "arm", "port", (port as i64).into());
+    std::fs::write(dir.join("pw"), "admin\n").unwrap();
+    let mut cred = toml::Table::new();
+    cred.insert("password_file".into(), dir.join("pw").display().to_string().into());
+    t.insert("credentials".into(), cred.into());
+    set(&mut t, "commands", "socket_path", dir.join("control.sock").display().to_string().into());
+    t["commands"].as_table_mut().unwrap().remove("socket_group");
+    t["commands"]["button"].as_table_mut().unwrap().insert("kind".into(), "none".into());
+    set(&mut t, "dry_run", "enabled", dry_run.into());
+    set(&mut t, "dry_run", "out_dir", dir.join("out").display().to_string().into());
+    let path = dir.join("graspd.toml");
+    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
+    path
+}
+
+struct Daemon(Child);
+
+impl Daemon {
+    fn start(config: &Path, socket: &Path) -> Daemon {
+        let child = graspd().arg("run").arg("--config").arg(config).stderr(Stdio::piped()).spawn().unwrap();
+        let d = Daemon(child);
+        let t = Instant::now();
+        while !socket.exists() {
+            assert!(t.elapsed() < Duration::from_secs(60), "graspd run did not open its socket");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        d
+    }
+
+    /// SIGTERM, then the exit status and what it logged.
+    fn terminate(mut self) -> (std::process::ExitStatus, String) {
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        let t = Instant::now();
+        loop {
+            if let Some(st) = self.0.try_wait().unwrap() {
+                let mut log = String::new();
+                use std::io::Read;
+                self.0.stderr.take().unwrap().read_to_string(&mut log).unwrap();
+                return (st, log);
+            }
+            assert!(t.elapsed() < Duration::from_secs(15), "graspd run ignored SIGTERM");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn client(socket: &Path, text: &str, wait: bool) -> serde_json::Value {
+    let mut c = graspd();
+    c.arg("grasp").arg(text).arg("--json").arg("--socket").arg(socket);
+    if wait {
+        c.arg("--wait");
+    }
+    let out = c.output().unwrap();
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)))
+}
+
+#[cfg(feature = "libtorch")]
+#[test]
+fn run_takes_text_commands_end_to_end() {
+    let server = fake_arm();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cell_config(dir.path(), server.addr().port(), false);
+    let socket = dir.path().join("control.sock");
+
+    // Doctor first, as a commissioning engineer would.
+    let out = graspd().arg("doctor").arg("--config").arg(&cfg).output().unwrap();
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{table}{}", String::from_utf8_lossy(&out.stderr));
+    for check in ["config", "camera", "calibration", "model", "arm", "control socket"] {
+        assert!(table.lines().any(|l| l.starts_with(check) && l.contains(" ok ")), "{check}:\n{table}");
+    }
+
+    let daemon = Daemon::start(&cfg, &socket);
+    let r = client(&socket, "pick up the cup", true);
+    assert_eq!(r["ok"], true, "{r}");
+    let rec = &r["result"];
+    assert_eq!(rec["outcome"], "succeeded");
+    assert_eq!(rec["object"], "cup");
+    for stage in ["frame_ms", "model_ms", "geometry_ms", "arm_ms", "total_ms"] {
+        assert!(rec["timings"][stage].as_f64().unwrap() >= 0.0, "{stage}");
+    }
+    let executes = server.frames().iter().filter(|f| f.uid() == uids::EXECUTE_ACTION).count();
+    assert_eq!(executes, 3, "pre-grasp, descend, lift");
+    assert!(server.frames().iter().any(|f| f.uid() == uids::EXECUTE_ACTION_FROM_REFERENCE), "Home");
+
+    // Unknown phrasing is refused with a reason; status and last answer.
+    let wire = graspd::command::WireRequest::grasp_utterance("make me a sandwich", false);
+    let r = graspd::command::socket::send(&socket, &wire).unwrap();
+    assert!(!r.ok);
+    assert!(r.error.as_deref().unwrap().contains("cannot understand"), "{}", r.to_human());
+    assert_eq!(client(&socket, "status", false)["state"], "idle");
+    assert_eq!(client(&socket, "last", false)["result"]["outcome"], "succeeded");
+
+    let (status, log) = daemon.terminate();
+    assert!(status.success(), "{log}");
+    assert!(log.contains("shutting down"), "{log}");
+    assert!(!socket.exists(), "socket left behind");
+    // CloseSession on the way out.
+    assert!(server.frames().iter().any(|f| f.uid() == uids::CLOSE_SESSION));
+}
+
+#[cfg(feature = "libtorch")]
+#[test]
+fn dry_run_daemon_sends_no_motion_to_the_arm() {
+    let server = fake_arm();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cell_config(dir.path(), server.addr().port(), true);
+    let socket = dir.path().join("control.sock");
+    let daemon = Daemon::start(&cfg, &socket);
+    let r = client(&socket, "grasp the cup", true);
+    assert_eq!(r["ok"], true, "{r}");
+    assert_eq!(r["result"]["dry_run"], true);
+    assert_eq!(r["result"]["motions"].as_array().unwrap().len(), 6);
+    assert!(dir.path().join(format!("out/grasp-{}.png", r["id"])).exists());
+    let (status, _) = daemon.terminate();
+    assert!(status.success());
+    assert!(server.frames().iter().any(|f| f.uid() == uids::CREATE_SESSION), "the daemon did connect");
+    assert!(server.motion_frames().is_empty(), "dry-run sent {} motion frames", server.motion_frames().len());
+}
+
+// ---- in-process pipeline: the fault table and voice ---------------------------------
+
+fn answer() -> Result<QueryOutput, graspd::model::ModelError> {
+    Ok(QueryOutput {
+        object: "red cup".into(),
+        detect_ids: vec![],
+        bbox: PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 },
+        crop: CropRegion { left: 135, top: 135, right: 275, bottom: 275 },
+        actions: vec![],
+        grasp_ids: vec![],
+        grasp: PixelGrasp { x: 208.0, y: 208.0, w: 40.0, h: 20.0, theta_deg: 30.0 },
+        timings: QueryTimings::default(),
+    })
+}
+
+fn pipeline(server: &FakeKortexServer, n: usize, move_timeout_s: f64) -> Pipeline {
+    let mut cfg = Config::load(&root().join("firmware_config/graspd.toml")).unwrap();
+    cfg.arm.address = "127.0.0.1".into();
+    cfg.arm.port = server.addr().port();
+    cfg.arm.move_timeout_s = move_timeout_s;
+    let connect = || graspd::arm::cli::connect(&cfg.arm, &cfg.arm.credentials("admin".into())).unwrap();
+    let perception = Perception {
+        camera: Box::new(RecordedSource::open(&cfg.dry_run.frames, true).unwrap()),
+        model: Box::new(FakeModel::new((0..n).map(|_| answer()).collect())),
+        geometry: Geometry::load(&cfg.geometry, 640, 480).unwrap(),
+        capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
+        frame_timeout: Duration::from_secs(1),
+    };
+    Pipeline::start(perception, ArmLink::Live(connect()), cfg.arm.clone(), Some(Arc::new(connect())), BusyPolicy::Reject, None).unwrap()
+}
+
+fn grasp(p: &Pipeline, object: &str) -> u64 {
+    use graspd::command::{Command as Cmd, CommandHandler, Origin, Request};
+    let r = p.handle.handle(Request { command: Cmd::Grasp { object: object.into() }, wait: false, origin: Origin::Button, utterance: None, corrected_from: None });
+    r.id.unwrap_or_else(|| panic!("{}", r.to_human()))
+}
+
+#[test]
+fn every_arm_fault_is_a_failed_result_with_its_reason_and_stops_the_arm() {
+    let faults: Vec<(FakeFault, &str)> = vec![
+        (FakeFault::AbortNextMove { sub_code: SubErrorCodes::ControlOutsideWorkspace }, "abort"),
+        (FakeFault::StallNextMove, "did not finish within"),
+        (FakeFault::DropConnectionOnNextMove, "connection"),
+        (
+            FakeFault::ErrorReply {
+                uid: uids::EXECUTE_ACTION,
+                code: ErrorCodes::ErrorDevice,
+                sub_code: SubErrorCodes::RobotInFault,
+                text: "robot in fault".into(),
+            },
+            "ROBOT_IN_FAULT",
+        ),
+    ];
+    for (fault, want) in faults {
+        let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, ..Default::default() }).unwrap();
+        let p = pipeline(&server, 1, 1.0);
+        server.inject(fault.clone());
+        let id = grasp(&p, "red cup");
+        let rec = p.handle.wait_for(id, Duration::from_secs(20)).expect("no result");
+        assert_eq!((rec.outcome, rec.stage), (Outcome::Failed, Some(Stage::Arm)), "{fault:?}: {:?}", rec.reason);
+        let reason = rec.reason.clone().unwrap();
+        assert!(reason.to_lowercase().contains(&want.to_lowercase()), "{fault:?}: {reason}");
+        assert!(server.frames().iter().any(|f| f.uid() == uids::STOP), "{fault:?}: no Stop sent");
+        assert!(!server.is_moving(), "{fault:?}: arm left moving");
+        p.shutdown();
+    }
+}
+
+#[test]
+fn voice_command_runs_a_grasp() {
+    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, ..Default::default() }).unwrap();
+    let p = pipeline(&server, 1, 5.0);
+    let dir = tempfile::tempdir().unwrap();
+    let speech = read_wav(&speech::synthesize(dir.path(), "cmd", "pick up the red cup", "en-us", 160)).unwrap().0;
+    let mut mic = FakeRecorder::new(vec![speech]);
+    let mut button = FakeButton::new(&[(500, Key::Talk, true), (2500, Key::Talk, false)], Duration::from_secs(1));
+    let vocab = Vocabulary::new(speech::OBJECTS);
+    let mut stt = PocketSphinx::new(Path::new("/usr/share/pocketsphinx/model/en-us"), &vocab, 16000, false)
+        .unwrap_or_else(|e| panic!("{e} — run scripts/setup.sh"));
+    let parser = UtteranceParser::new(vocab, true);
+    let _ = PushToTalkLoop { recorder: &mut mic, stt: &mut stt, parser: &parser, handler: &p.handle, min_confidence: 0.5 }
+        .run(&mut button, &ButtonSettings { long_press_ms: 0, ..Default::default() }, &AtomicBool::new(false), |_| {});
+    let rec = p.handle.wait_for(1, Duration::from_secs(20)).expect("the spoken command never reached the pipeline");
+    assert_eq!(rec.object, "red cup");
+    assert_eq!(rec.outcome, Outcome::Succeeded, "{:?}", rec.reason);
+    assert!(server.frames().iter().filter(|f| f.uid() == uids::EXECUTE_ACTION).count() >= 3);
+    p.shutdown();
+}
