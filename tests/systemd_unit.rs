@@ -4,10 +4,13 @@
 use std::process::Command;
 
 fn analyze(args: &[&str]) -> std::process::Output {
-    // verify resolves the unit by file name, so give it a copy in a clean folder.
+    // verify resolves the unit by file name, so give it a copy in a clean folder, with
+    // the binary this build made where the real-robot set-up installs it.
     let dir = tempfile::tempdir().unwrap();
     let unit = dir.path().join("graspd.service");
-    std::fs::copy(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/graspd.service"), &unit).unwrap();
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/graspd.service")).unwrap();
+    assert!(text.contains("/usr/local/bin/graspd"));
+    std::fs::write(&unit, text.replace("/usr/local/bin/graspd", env!("CARGO_BIN_EXE_graspd"))).unwrap();
     Command::new("systemd-analyze")
         .args(args)
         .arg(&unit)
@@ -19,9 +22,7 @@ fn analyze(args: &[&str]) -> std::process::Output {
 fn unit_verifies() {
     let out = analyze(&["verify", "--man=no"]);
     let err = String::from_utf8_lossy(&out.stderr);
-    // The binary is installed by the real-robot set-up, not on the test machine.
-    let problems: Vec<&str> = err.lines().filter(|l| !l.contains("is not executable")).collect();
-    assert!(out.status.success() && problems.is_empty(), "{err}");
+    assert!(out.status.success() && err.trim().is_empty(), "{err}");
 }
 
 #[test]
