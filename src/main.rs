@@ -144,10 +144,14 @@ enum Cmd {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
-    /// Talk to the arm directly: status, home, stop, open, close, clear-faults, gripper P, move X,Y,Z,TX,TY,TZ.
+    /// Talk to the arm directly: status, home, stop, open, close, clear-faults, gripper P, move --pose X,Y,Z,TX,TY,TZ.
     Arm {
         action: String,
+        /// The gripper position (0 open … 1 closed).
         value: Option<String>,
+        /// Target of `move`: x,y,z (m), theta_x,theta_y,theta_z (deg); checked against the workspace.
+        #[arg(long, allow_hyphen_values = true)]
+        pose: Option<String>,
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
         #[arg(long)]
@@ -297,7 +301,7 @@ fn eval(
     Ok(())
 }
 
-fn arm(action: String, value: Option<String>, config: PathBuf, json: bool) -> anyhow::Result<()> {
+fn arm(action: String, value: Option<String>, pose: Option<String>, config: PathBuf, json: bool) -> anyhow::Result<()> {
     use graspd::arm::cli::{connect, parse_pose_arg, run_arm_command, ArmCommand};
     let cfg = Config::load(&config)?;
     let cmd = match (action.as_str(), value) {
@@ -308,7 +312,7 @@ fn arm(action: String, value: Option<String>, config: PathBuf, json: bool) -> an
         ("close", None) => ArmCommand::Close,
         ("clear-faults", None) => ArmCommand::ClearFaults,
         ("gripper", Some(v)) => ArmCommand::Gripper(v.parse().context("gripper position 0..1")?),
-        ("move", Some(v)) => ArmCommand::Move(parse_pose_arg(&v)?),
+        ("move", None) => ArmCommand::Move(parse_pose_arg(&pose.context("move needs --pose x,y,z,theta_x,theta_y,theta_z")?)?),
         (a, v) => anyhow::bail!("arm {a} {}: expected status|home|stop|open|close|clear-faults|gripper P|move X,Y,Z,TX,TY,TZ", v.unwrap_or_default()),
     };
     if cfg.dry_run.enabled && !matches!(cmd, ArmCommand::Status | ArmCommand::Stop) {
@@ -379,7 +383,7 @@ fn main() -> ExitCode {
         Cmd::Eval { models, dataset, split, limit, rule, json, out, resume, device } => {
             eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
         }
-        Cmd::Arm { action, value, config, json } => arm(action, value, config, json).map(|_| true),
+        Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
         Cmd::FakeArm { listen, faults } => (|| {
             let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
                 faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;

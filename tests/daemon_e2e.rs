@@ -3,6 +3,8 @@
 //! test process so its received frames can be asserted on), and `graspd grasp`
 //! over the control socket. Plus voice through the daemon, and every arm fault
 //! surfacing as a failed result with its reason.
+// The process-level tests need the real model; without libtorch their helpers idle.
+#![cfg_attr(not(feature = "libtorch"), allow(dead_code))]
 
 #[path = "command/speech.rs"]
 mod speech;
@@ -273,4 +275,34 @@ fn voice_command_runs_a_grasp() {
     assert_eq!(rec.outcome, Outcome::Succeeded, "{:?}", rec.reason);
     assert!(server.frames().iter().filter(|f| f.uid() == uids::EXECUTE_ACTION).count() >= 3);
     p.shutdown();
+}
+
+/// Bring-up as the README describes it: `graspd fake-arm` in one terminal,
+/// `graspd arm …` in another.
+#[test]
+fn arm_cli_against_the_fake_arm_process() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen = format!("127.0.0.1:{port}");
+    let mut fake = graspd().args(["fake-arm", "--listen", &listen]).stderr(Stdio::null()).spawn().unwrap();
+    let t = Instant::now();
+    while std::net::TcpStream::connect(&listen).is_err() {
+        assert!(t.elapsed() < Duration::from_secs(10), "fake-arm did not listen");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cell_config(dir.path(), port, false);
+    let arm = |args: &[&str]| {
+        let out = graspd().arg("arm").args(args).arg("--json").arg("--config").arg(&cfg).output().unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr))
+    };
+    for args in [&["status"][..], &["gripper", "0.5"], &["move", "--pose", "0.45,0.05,0.30,180,0,90"], &["home"], &["stop"], &["clear-faults"]] {
+        let (ok, out) = arm(args);
+        assert!(ok, "{args:?}: {out}");
+        assert!(out.trim_start().starts_with('{'), "{args:?}: not JSON: {out}");
+    }
+    // Outside the workspace: refused before anything is sent.
+    let (ok, out) = arm(&["move", "--pose", "1.5,0,0.3,180,0,90"]);
+    assert!(!ok && out.contains("workspace"), "{out}");
+    let _ = fake.kill();
+    let _ = fake.wait();
 }
