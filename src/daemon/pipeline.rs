@@ -62,6 +62,7 @@ pub struct PoseInfo {
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StageTimings {
     pub frame_ms: f64,
+    /// The model's own stages, in milliseconds.
     pub model: Option<QueryTimings>,
     pub model_ms: f64,
     pub geometry_ms: f64,

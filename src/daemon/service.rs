@@ -386,7 +386,13 @@ pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
     };
     let camera = crate::camera::open_source(&cfg.camera)?;
     log::info!("camera: {}", camera.describe());
-    let perception = super::build_perception(cfg, camera, capture)?;
+    let mut perception = super::build_perception(cfg, camera, capture)?;
+    // One warm-up query, so the first operator command does not pay libtorch's
+    // first-call costs (allocator, kernel selection).
+    let t = Instant::now();
+    let blank = image::RgbImage::from_pixel(perception.model.working_size(), perception.model.working_size(), image::Rgb([128, 128, 128]));
+    let _ = perception.model.query(&blank, "cup");
+    log::info!("model warm-up query in {:.0?}", t.elapsed());
     let mut arm_settings = cfg.arm.clone();
     arm_settings.dry_run = dry_run;
     let pipeline = Pipeline::start(perception, link, arm_settings, stop_link, cfg.commands.busy_policy, Some(cfg.dry_run.out_dir.clone()))?;

@@ -85,15 +85,25 @@ impl ModelSettings {
     }
 }
 
-/// Wall time of each stage of one query.
+/// Wall time of each stage of one query (serialised in milliseconds).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct QueryTimings {
+    #[serde(serialize_with = "as_ms")]
     pub preprocess: Duration,
+    #[serde(serialize_with = "as_ms")]
     pub encode_image: Duration,
+    #[serde(serialize_with = "as_ms")]
     pub detect: Duration,
+    #[serde(serialize_with = "as_ms")]
     pub encode_crop: Duration,
+    #[serde(serialize_with = "as_ms")]
     pub grasp: Duration,
+    #[serde(serialize_with = "as_ms")]
     pub total: Duration,
+}
+
+fn as_ms<S: serde::Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_f64(d.as_secs_f64() * 1e3)
 }
 
 /// Everything one VCoT query produced, for logging, annotation and evaluation.
