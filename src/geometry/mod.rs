@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub mod collect;
 pub mod extrinsics;
 pub mod frames;
 pub mod grasp;
