@@ -420,7 +420,8 @@ pub struct CollectedSample {
     pub tag_id: u32,
     pub decision_margin: f32,
     pub reprojection_rms_px: f64,
-    pub flip_rms_px: f64,
+    /// RMS of the mirrored planar pose, if it is a distinct minimum.
+    pub flip_rms_px: Option<f64>,
     pub distance_m: f64,
     pub frame_sequence: u32,
     #[serde(skip)]
@@ -459,8 +460,13 @@ impl fmt::Display for CollectReport {
         for s in &self.samples {
             writeln!(
                 f,
-                "  pose {}: tag {} at {:.3} m, margin {:.0}, reprojection {:.3} px (flip {:.3} px)",
-                s.index, s.tag_id, s.distance_m, s.decision_margin, s.reprojection_rms_px, s.flip_rms_px
+                "  pose {}: tag {} at {:.3} m, margin {:.0}, reprojection {:.3} px{}",
+                s.index,
+                s.tag_id,
+                s.distance_m,
+                s.decision_margin,
+                s.reprojection_rms_px,
+                s.flip_rms_px.map(|f| format!(" (mirrored pose {f:.3} px)")).unwrap_or_default()
             )?;
         }
         for s in &self.skipped {
@@ -615,11 +621,13 @@ fn capture(
     if sol.rms_px > opts.max_reprojection_px {
         return Ok(Err(format!("tag {}: corners reproject with {:.3} px RMS (max {} px): blurred, occluded or wrong intrinsics", det.id, sol.rms_px, opts.max_reprojection_px)));
     }
-    if sol.alternative_rms_px < opts.min_flip_ratio * sol.rms_px || sol.alternative_rms_px < sol.rms_px + 0.2 {
-        return Ok(Err(format!(
-            "tag {}: pose ambiguous (mirrored tilt fits with {:.3} px vs {:.3} px); tilt the camera more against the tag",
-            det.id, sol.alternative_rms_px, sol.rms_px
-        )));
+    if let Some(alt) = sol.alternative_rms_px {
+        if alt < opts.min_flip_ratio * sol.rms_px || alt < sol.rms_px + 0.2 {
+            return Ok(Err(format!(
+                "tag {}: pose ambiguous (the mirrored tilt fits with {alt:.3} px vs {:.3} px); tilt the camera more against the tag",
+                det.id, sol.rms_px
+            )));
+        }
     }
     Ok(Ok((det, sol, seq)))
 }
@@ -651,7 +659,8 @@ pub fn select(dets: &[TagDetection], opts: &CollectOptions) -> Result<TagDetecti
 fn pose_change(a: &ArmPose, b: &ArmPose) -> Result<(f64, f64), GeometryError> {
     let (pa, pb) = (arm_pose_to_pose(a)?, arm_pose_to_pose(b)?);
     let d = pa.inverse() * pb;
-    Ok((d.translation().norm() * 1000.0, d.rotation().angle().to_degrees()))
+    // The quaternion's angle: Rotation3::angle is NaN within round-off of the identity.
+    Ok((d.translation().norm() * 1000.0, d.isometry().rotation.angle().to_degrees()))
 }
 
 // ------------------------------------------------------------------------ CLI

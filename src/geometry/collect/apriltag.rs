@@ -16,6 +16,12 @@ use super::CollectError;
 /// The soname in Debian 12 (package libapriltag3).
 pub const LIBAPRILTAG: &str = "libapriltag.so.3";
 
+/// libapriltag 3.3 puts pixel centres at +0.5 (pixel i covers [i, i+1]); OpenCV and
+/// [`Intrinsics`](crate::geometry::Intrinsics) at integers. Measured on rendered tags:
+/// the corners sit 0.50 ± 0.07 px right of and below the true projection.
+/// Left uncorrected this is a 0.3 mm bias at 0.5 m with f = 900 px (handeye.md C6.5).
+pub const PIXEL_CENTRE_OFFSET: f64 = 0.5;
+
 /// Tag families with a plain (non-reversed) border, for which the tag size is the side
 /// of the black square.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -204,8 +210,8 @@ impl AprilTagConfig {
 
 /// One tag found in an image. Corners in camera pixels (OpenCV convention: integer
 /// coordinates at pixel centres), in the library's order: the corners of the tag image
-/// (see [`TagBits`]) at (−1,−1), (1,−1), (1,1), (−1,1) in units of half the black square,
-/// x along the tag image's columns and y along its rows.
+/// (see [`TagBits`]) at (−1,1), (1,1), (1,−1), (−1,−1) in units of half the black square,
+/// x along the tag image's columns and y along its rows ([`super::pnp::tag_corners`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct TagDetection {
     pub id: u32,
@@ -298,12 +304,13 @@ impl AprilTagDetector {
             let items = (*za).data as *const *mut ApriltagDetection;
             for i in 0..n {
                 let d = &**items.add(i);
+                let px = |p: [f64; 2]| [p[0] - PIXEL_CENTRE_OFFSET, p[1] - PIXEL_CENTRE_OFFSET];
                 out.push(TagDetection {
                     id: d.id.max(0) as u32,
                     hamming: d.hamming.max(0) as u32,
                     decision_margin: d.decision_margin,
-                    center_px: d.c,
-                    corners_px: d.p,
+                    center_px: px(d.c),
+                    corners_px: d.p.map(px),
                 });
             }
             (self.api.detections_destroy)(za);

@@ -7,7 +7,7 @@
 //! easy_handeye's "flip"); both are refined and the better one is kept, with the other's
 //! error reported so that a caller can refuse ambiguous views.
 
-use nalgebra::{DMatrix, Matrix3, Rotation3, SMatrix, SVector, Unit, Vector2, Vector3};
+use nalgebra::{DMatrix, Matrix3, Rotation3, SMatrix, SVector, Unit, UnitQuaternion, Vector2, Vector3};
 
 use crate::geometry::frames::{Camera, Pose, Target};
 use crate::geometry::intrinsics::{Intrinsics, UndistortCriteria};
@@ -19,18 +19,20 @@ pub struct PnpSolution {
     pub cam_t_target: Pose<Camera, Target>,
     /// RMS reprojection error of the corners, pixels.
     pub rms_px: f64,
-    /// RMS error of the other (mirrored) planar solution, pixels; close to `rms_px`
-    /// means the view cannot tell the two tilts apart.
-    pub alternative_rms_px: f64,
+    /// RMS error of the other (mirrored) local minimum, pixels; close to `rms_px` means
+    /// the view cannot tell the two tilts apart. `None` when refining from the mirrored
+    /// start came back to the same pose (no second minimum).
+    pub alternative_rms_px: Option<f64>,
 }
 
 /// The four corners of a square tag of side `size_m` in the target frame (z = 0),
-/// in the detector's corner order: tag-image (−1,−1), (1,−1), (1,1), (−1,1).
+/// in libapriltag's corner order: tag-image (−1,1), (1,1), (1,−1), (−1,−1) in units of
+/// half the black square (measured on rendered tags; `tests/geometry_collect.rs`).
 /// Target frame: origin at the tag centre, x along the tag image's columns, y along its
 /// rows, z = x × y into the tag (away from a viewer who reads it).
 pub fn tag_corners(size_m: f64) -> [Vector2<f64>; 4] {
     let s = size_m / 2.0;
-    [Vector2::new(-s, -s), Vector2::new(s, -s), Vector2::new(s, s), Vector2::new(-s, s)]
+    [Vector2::new(-s, s), Vector2::new(s, s), Vector2::new(s, -s), Vector2::new(-s, -s)]
 }
 
 /// Solves for cam_T_target from ≥ 4 points on the target's z = 0 plane and their pixels.
@@ -52,12 +54,21 @@ pub fn solve_planar_pnp(intr: &Intrinsics, object: &[Vector2<f64>], pixels: &[Ve
     let n2 = v * (2.0 * v.dot(&n)) - n;
     let flip = Rotation3::rotation_between(&n, &n2).unwrap_or_else(|| Rotation3::from_axis_angle(&Unit::new_normalize(v.cross(&Vector3::x()).normalize()), std::f64::consts::PI));
     let second = refine(intr, object, pixels, flip * r1, t1);
+    // Within half a degree and a millimetre it is the same answer, however flat the valley.
+    let same = quat_angle(&(first.0.inverse() * second.0)) < 0.5f64.to_radians() && (first.1 - second.1).norm() < 1e-3;
     let (best, other) = if second.2 < first.2 { (second, first) } else { (first, second) };
     let (r, t, rms) = best;
     if !rms.is_finite() || t.z <= 0.0 {
         return Err(GeometryError::BadArgument("planar PnP did not converge to a pose in front of the camera".into()));
     }
-    Ok(PnpSolution { cam_t_target: Pose::from_parts(r, t), rms_px: rms, alternative_rms_px: other.2 })
+    let alternative_rms_px = if same || !other.2.is_finite() || other.1.z <= 0.0 { None } else { Some(other.2) };
+    Ok(PnpSolution { cam_t_target: Pose::from_parts(r, t), rms_px: rms, alternative_rms_px })
+}
+
+/// Rotation angle via the quaternion: `Rotation3::angle` takes acos of the trace and
+/// returns NaN for rotations within round-off of the identity.
+fn quat_angle(r: &Rotation3<f64>) -> f64 {
+    UnitQuaternion::from_rotation_matrix(r).angle()
 }
 
 /// DLT homography (X, Y) → (x′, y′), with the object points scaled to unit size so the
@@ -231,7 +242,7 @@ mod tests {
             let s = solve_planar_pnp(&i, &obj, &px, &UndistortCriteria::default()).unwrap();
             let d = truth.isometry().inverse() * s.cam_t_target.isometry();
             assert!(d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9, "case {k}: {:?} vs {truth:?}", s.cam_t_target);
-            assert!(s.rms_px < 1e-7 && s.alternative_rms_px > s.rms_px);
+            assert!(s.rms_px < 1e-7 && s.alternative_rms_px.is_none_or(|a| a > 1.0), "{:?}", s.alternative_rms_px);
         }
     }
 
