@@ -6,6 +6,7 @@
 #[path = "arm/common.rs"]
 mod common;
 
+use std::path::Path;
 use std::sync::Arc;
 
 use graspd::arm::kortex::fake::FakeKortexServer;
@@ -182,7 +183,7 @@ fn a_pose_outside_the_envelope_is_refused_before_anything_moves() {
 }
 
 #[test]
-fn scripted_detector_skips_ambiguous_and_missing_views_with_reasons() {
+fn scripted_detector_views_are_skipped_with_reasons() {
     let fake = Arc::new(common::fast_fake());
     let arm_settings = settings_for(&fake);
     let mut arm = graspd::arm::cli::connect(&arm_settings, &common::creds()).unwrap();
@@ -198,11 +199,52 @@ fn scripted_detector_skips_ambiguous_and_missing_views_with_reasons() {
     assert!(reasons[1].contains("several tags"), "{}", reasons[1]);
     assert!(reasons[2].contains("decision margin"), "{}", reasons[2]);
     // Four identical corners: the pose cannot be solved.
-    assert!(reasons[3].contains("tag 4"), "{}", reasons[3]);
+    assert!(reasons[3].starts_with("tag 4: pose estimation failed"), "{}", reasons[3]);
     assert!(!report.enough_for_solve);
     // The arm did visit every pose.
     assert_eq!(det.calls, 4);
     let last = fake.pose();
     let want = poses[3].to_kortex();
     assert!((last.x - want.x).abs() < 1e-4 && (last.z - want.z).abs() < 1e-4);
+}
+
+#[test]
+fn frames_exposed_before_the_arrival_are_not_used() {
+    use graspd::camera::{FakeCamera, PixelFormat, StreamFormat};
+    let fake = Arc::new(common::fast_fake());
+    let arm_settings = settings_for(&fake);
+    let mut arm = graspd::arm::cli::connect(&arm_settings, &common::creds()).unwrap();
+    // FakeCamera stamps frames from t = 0, long before CLOCK_MONOTONIC's now.
+    let fmt = StreamFormat { pixel_format: PixelFormat::Yuyv, width: 1280, height: 720, stride: 2560, fps: 30.0 };
+    let mut cam = FakeCamera::new(fmt, (0..3).map(|_| vec![128u8; 1280 * 720 * 2]));
+    let mut det = FakeTargetDetector::new([]);
+    let cs = CollectSettings { settle_s: 0.0, max_stale_frames: 2, ..CollectSettings::default() };
+    let poses = [ArmPose::top_down(0.5, 0.0, 0.35, 0.0)];
+    let report = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(None)).unwrap();
+    assert_eq!(report.samples.len(), 0);
+    assert!(report.skipped[0].reason.contains("no frame exposed after the arm settled"), "{report}");
+    assert_eq!(det.calls, 0, "a stale frame reached the detector");
+}
+
+#[test]
+fn run_collect_refuses_bad_pose_files_and_dry_run_before_connecting() {
+    use graspd::geometry::collect::{run_collect, PoseSource};
+    let dir = tempfile::tempdir().unwrap();
+    let poses = dir.path().join("poses.jsonl");
+    // Port 9 on loopback: nothing listens, so any connection attempt would fail loudly.
+    let arm = ArmSettings { address: "127.0.0.1".into(), port: 9, ..ArmSettings::default() };
+    let creds = common::creds();
+    let cam = graspd::camera::CameraSettings::default();
+    let cs = CollectSettings::default();
+    let out = dir.path().join("samples.json");
+    std::fs::write(&poses, "{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":0}\n{\"x\":1.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":0}\n").unwrap();
+    let e = run_collect(&arm, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::File(poses.clone()), &out).unwrap_err();
+    assert!(matches!(e, CollectError::OutsideEnvelope { index: 1, .. }), "{e}");
+    std::fs::write(&poses, "{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0}\n").unwrap();
+    let e = run_collect(&arm, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::File(poses), &out).unwrap_err();
+    assert!(e.to_string().contains("theta_z"), "{e}");
+    let dry = ArmSettings { dry_run: true, ..arm.clone() };
+    let e = run_collect(&dry, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::Auto(8), &out).unwrap_err();
+    assert!(matches!(e, CollectError::DryRun(8)), "{e}");
+    assert!(!out.exists());
 }

@@ -621,15 +621,19 @@ fn capture(
     if sol.rms_px > opts.max_reprojection_px {
         return Ok(Err(format!("tag {}: corners reproject with {:.3} px RMS (max {} px): blurred, occluded or wrong intrinsics", det.id, sol.rms_px, opts.max_reprojection_px)));
     }
-    if let Some(alt) = sol.alternative_rms_px {
-        if alt < opts.min_flip_ratio * sol.rms_px || alt < sol.rms_px + 0.2 {
-            return Ok(Err(format!(
-                "tag {}: pose ambiguous (the mirrored tilt fits with {alt:.3} px vs {:.3} px); tilt the camera more against the tag",
-                det.id, sol.rms_px
-            )));
-        }
+    if let Some(reason) = ambiguity(&sol, opts) {
+        return Ok(Err(format!("tag {}: {reason}", det.id)));
     }
     Ok(Ok((det, sol, seq)))
+}
+
+/// Why a planar pose cannot be trusted: the mirrored tilt explains the corners almost
+/// as well (handeye.md A3: a marker seen square-on flips between two solutions).
+pub fn ambiguity(sol: &PnpSolution, opts: &CollectOptions) -> Option<String> {
+    let alt = sol.alternative_rms_px?;
+    (alt < opts.min_flip_ratio * sol.rms_px || alt < sol.rms_px + 0.2).then(|| {
+        format!("pose ambiguous (the mirrored tilt fits with {alt:.3} px vs {:.3} px); tilt the camera more against the tag", sol.rms_px)
+    })
 }
 
 /// Picks the calibration tag among the detections, or says why none qualifies.
