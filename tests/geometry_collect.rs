@@ -248,3 +248,30 @@ fn run_collect_refuses_bad_pose_files_and_dry_run_before_connecting() {
     assert!(matches!(e, CollectError::DryRun(8)), "{e}");
     assert!(!out.exists());
 }
+
+#[test]
+fn lens_distortion_and_other_families() {
+    // Barrel distortion in the image, undone on the corners before PnP.
+    let intr = Intrinsics { dist: graspd::geometry::Distortion { k1: -0.12, k2: 0.04, p1: 0.0005, p2: -0.0003, k3: 0.0 }, ..intrinsics() };
+    let mut det = detector();
+    let sc = scene(&det);
+    let truth = Pose::<Camera, Target>::from_parts(rot_x(0.4) * rot_y(-0.25) * rot_z(0.8), Vector3::new(0.12, -0.07, 0.42));
+    let found = det.detect_grey(&render_tag(&intr, &truth, &sc)).unwrap();
+    assert_eq!(found.len(), 1);
+    let px: Vec<Vector2<f64>> = found[0].corners_px.iter().map(|c| Vector2::new(c[0], c[1])).collect();
+    let sol = solve_planar_pnp(&intr, &tag_corners(TAG_SIZE), &px, &UndistortCriteria::default()).unwrap();
+    let (deg, mm) = pose_error(sol.cam_t_target.isometry(), truth.isometry());
+    println!("distorted view at {:.2} m: PnP error {mm:.3} mm / {deg:.4}°, reprojection {:.3} px", truth.translation().norm(), sol.rms_px);
+    assert!(mm < 1.0 && deg < 0.2, "{mm:.3} mm / {deg:.4}°");
+
+    // tag25h9 through the same code path.
+    let cfg = AprilTagConfig { family: graspd::geometry::collect::TagFamily::Tag25h9, ..AprilTagConfig::default() };
+    let mut det25 = AprilTagDetector::new(&cfg).unwrap();
+    let bits = det25.tag_bits(3).unwrap();
+    assert_eq!((bits.total_width, bits.width_at_border), (9, 7));
+    let img = render_tag(&intrinsics(), &truth, &TagScene::new(bits, 0.07));
+    let f = det25.detect_grey(&img).unwrap();
+    assert_eq!(f.iter().map(|d| d.id).collect::<Vec<_>>(), [3]);
+    // A tag36h11 detector does not read a tag25h9 tag.
+    assert!(det.detect_grey(&img).unwrap().is_empty());
+}

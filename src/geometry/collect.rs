@@ -699,6 +699,9 @@ pub fn run_collect(
     }
     let (intr, _) = Intrinsics::load(intrinsics_path)?;
     let mut detector = AprilTagDetector::new(&settings.apriltag)?;
+    if let Some(id) = settings.tag_id.filter(|id| *id >= detector.ncodes()) {
+        return Err(CollectError::Settings(vec![("tag_id".into(), format!("{} has ids 0..{}, not {id}", settings.apriltag.family.name(), detector.ncodes()))]));
+    }
     let mut cam = crate::camera::open_source(camera).map_err(|source| CollectError::Camera { index: 0, collected: 0, source })?;
     let fmt = cam.format();
     intr.check_size(fmt.width, fmt.height)?;
