@@ -79,6 +79,8 @@ pub struct Config {
     pub credentials: CredentialSource,
     pub commands: command::CommandSettings,
     #[serde(default)]
+    pub calibrate: CalibrateSettings,
+    #[serde(default)]
     pub dry_run: DryRunSettings,
     #[serde(default)]
     pub runtime: RuntimeSettings,
@@ -157,6 +159,14 @@ impl CredentialSource {
         };
         Ok(password)
     }
+}
+
+/// `[calibrate]`: how `graspd calibrate collect` takes its samples.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrateSettings {
+    #[serde(default)]
+    pub collect: crate::geometry::collect::CollectSettings,
 }
 
 /// Offline mode: recorded frames in, motion plan recorded, no motion frame out.
@@ -258,6 +268,7 @@ impl Config {
         section("arm", config.arm.validate());
         section("credentials", config.credentials.validate());
         section("commands", config.commands.validate());
+        section("calibrate.collect", config.calibrate.collect.validate());
         // Both stages describe the same table; one number must not drift from the other.
         if config.geometry.table_z_m != config.arm.table_z_m {
             section(

@@ -40,6 +40,22 @@ enum CalibrateCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Move the arm through poses (envelope-checked), detect the AprilTag in each frame,
+    /// and write the samples file `calibrate solve` reads.
+    Collect {
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        /// Poses: JSONL / JSON of Kortex poses x,y,z,theta_x,theta_y,theta_z (m, deg).
+        #[arg(long, conflicts_with = "auto")]
+        poses: Option<PathBuf>,
+        /// Generate N poses on a spherical cap looking at [calibrate.collect.auto] centre.
+        #[arg(long)]
+        auto: Option<usize>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -379,6 +395,20 @@ fn main() -> ExitCode {
                 );
             }
             Ok(true)
+        })(),
+        Cmd::Calibrate(CalibrateCmd::Collect { config, poses, auto, out, json }) => (|| {
+            use graspd::geometry::collect::{run_collect, PoseSource};
+            let cfg = Config::load(&config)?;
+            let source = match (poses, auto) {
+                (Some(f), None) => PoseSource::File(f),
+                (None, Some(n)) => PoseSource::Auto(n),
+                _ => anyhow::bail!("give --poses FILE or --auto N"),
+            };
+            let password = cfg.credentials.resolve()?;
+            let creds = cfg.arm.credentials(password);
+            let report = run_collect(&cfg.arm, &creds, &cfg.camera, &cfg.geometry.intrinsics_path, &cfg.calibrate.collect, &source, &out)?;
+            print(&report, json)?;
+            Ok(report.enough_for_solve)
         })(),
         Cmd::Eval { models, dataset, split, limit, rule, json, out, resume, device } => {
             eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
