@@ -15,6 +15,11 @@ fn main() {
     use std::time::Duration;
 
     let mut args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
+    let python: Option<Vec<f64>> = args.iter().position(|a| a == "--python-ms").map(|i| {
+        let v = args[i + 1].split(',').map(|x| x.parse().expect("--python-ms HF,TS_FP32,TS_INT8")).collect();
+        args.drain(i..=i + 1);
+        v
+    });
     let mut take = |flag: &str, default: usize| -> usize {
         match args.iter().position(|a| a == flag) {
             Some(i) => {
@@ -25,11 +30,6 @@ fn main() {
             None => default,
         }
     };
-    let python: Option<Vec<f64>> = args.iter().position(|a| a == "--python-ms").map(|i| {
-        let v = args[i + 1].split(',').map(|x| x.parse().expect("--python-ms HF,TS_FP32,TS_INT8")).collect();
-        args.drain(i..=i + 1);
-        v
-    });
     let iters = take("--iters", 20);
     let threads = take("--threads", 1);
     tch::set_num_threads(threads as i32);
@@ -58,11 +58,11 @@ fn main() {
         let working = graspd::model::preprocess::working_image(&frame, m.working_size());
         // Warm-up: first calls pay one-time allocation costs.
         for _ in 0..2 {
-            let _ = m.query(&working, "red cup");
+            let _ = m.query(&working, "cup");
         }
         let mut stages: [Vec<Duration>; 5] = Default::default();
         for _ in 0..iters {
-            match m.query(&working, "red cup") {
+            match m.query(&working, "cup") {
                 Ok(o) => {
                     let t = &o.timings;
                     for (s, d) in stages.iter_mut().zip([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total]) {
