@@ -84,6 +84,7 @@ fn eval_compares_fp32_and_int8_and_resumes() {
     // Resume: the 4 done samples are kept, the rest of the split is run.
     let n = read_split(&ds.join("split/test.csv")).unwrap().len();
     let all = run(&["--resume"]);
+    assert!(all["different_predictions"].as_array().unwrap().len() <= n);
     assert_eq!(all["models"][0]["samples"], n);
     let lines = std::fs::read_to_string(out.path().join("predictions-tiny-mlp-fp32.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), n);

@@ -58,6 +58,9 @@ pub struct EvalReport {
     pub models: Vec<ModelReport>,
     /// Sample ids where the models' success flags differ (comparison mode).
     pub disagreements: Vec<String>,
+    /// Sample ids where the models' predictions differ at all (a grasp, or whether
+    /// one decoded): what quantization changed even where the score did not.
+    pub different_predictions: Vec<String>,
 }
 
 pub struct EvalOptions {
@@ -282,9 +285,12 @@ pub fn run(
     }
     if all.len() > 1 {
         for id in ids.iter().filter(|id| done.contains(**id)) {
-            let flags: Vec<bool> = all.iter().map(|preds| preds.iter().find(|p| p.id == *id).unwrap().success).collect();
-            if flags.iter().any(|f| *f != flags[0]) {
+            let preds: Vec<&Prediction> = all.iter().map(|preds| preds.iter().find(|p| p.id == *id).unwrap()).collect();
+            if preds.iter().any(|p| p.success != preds[0].success) {
                 report.disagreements.push(id.to_string());
+            }
+            if preds.iter().any(|p| p.grasp != preds[0].grasp || p.box_decoded != preds[0].box_decoded) {
+                report.different_predictions.push(id.to_string());
             }
         }
     }
@@ -324,11 +330,56 @@ impl EvalReport {
             }
         }
         if self.models.len() > 1 {
-            s += &format!("disagreements: {} samples {:?}\n", self.disagreements.len(), self.disagreements);
+            s += &format!("disagreements (success differs): {} samples {:?}\n", self.disagreements.len(), self.disagreements);
+            s += &format!("different predictions: {} samples\n", self.different_predictions.len());
         }
         if self.interrupted {
             s += "(interrupted: partial result; rerun with --resume to continue)\n";
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::dataset::GtGrasp;
+
+    fn gt(x: f64, y: f64, theta_deg: f64) -> GtGrasp {
+        GtGrasp { quality: 1.0, x, y, w: 60.0, h: 20.0, theta_deg }
+    }
+
+    #[test]
+    fn a_prediction_matching_any_ground_truth_succeeds() {
+        let pred = PixelGrasp { x: 100.0, y: 100.0, w: 60.0, h: 20.0, theta_deg: 10.0 };
+        let gts = [gt(300.0, 300.0, 10.0), gt(100.0, 100.0, 10.0)];
+        let (ok, iou) = score(&pred, &gts, SuccessRule::Vcot);
+        assert!(ok && (iou - 1.0).abs() < 1e-9);
+        // Same rectangle, 40° off: IoU passes, the angle test does not.
+        let (ok, _) = score(&pred, &[gt(100.0, 100.0, 50.0)], SuccessRule::Vcot);
+        assert!(!ok);
+        // 175° vs 5° is a 10° difference for a parallel gripper.
+        let p = PixelGrasp { theta_deg: 175.0, ..pred };
+        assert!(score(&p, &[gt(100.0, 100.0, 5.0)], SuccessRule::Vcot).0);
+        assert!(!score(&pred, &[], SuccessRule::Vcot).0);
+    }
+
+    #[test]
+    fn report_counts_objects_failures_and_percentiles() {
+        let p = |id: &str, obj: &str, success: bool, decoded: bool, ms: f64| Prediction {
+            id: id.into(),
+            object: obj.into(),
+            success,
+            failure: None,
+            box_decoded: decoded,
+            grasp: None,
+            best_iou: 0.0,
+            latency_ms: ms,
+        };
+        let r = report_of("m", &[p("a_0", "cup", true, true, 10.0), p("b_0", "cup", false, false, 30.0), p("c_0", "pen", false, true, 20.0)]);
+        assert_eq!((r.samples, r.successes, r.box_decode_failures), (3, 1, 1));
+        assert!((r.success_rate - 1.0 / 3.0).abs() < 1e-12);
+        assert_eq!(r.per_object["cup"], (1, 2));
+        assert_eq!(r.latency_ms_p50, 20.0);
     }
 }
