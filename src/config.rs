@@ -292,7 +292,7 @@ impl Config {
     fn resolve_paths(&mut self, base: &Path) {
         let fix = |p: &mut PathBuf| {
             if p.is_relative() && !p.as_os_str().is_empty() {
-                *p = base.join(&*p);
+                *p = lexical_join(base, p);
             }
         };
         fix(&mut self.model.package);
@@ -305,6 +305,26 @@ impl Config {
             fix(p);
         }
     }
+}
+
+/// `base/rel` with `..` folded into the base where it can be (`firmware_config/../out`
+/// → `out`), so logs and messages show the path an operator would type.
+fn lexical_join(base: &Path, rel: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = base.to_path_buf();
+    for c in rel.components() {
+        match c {
+            Component::ParentDir if matches!(out.components().next_back(), Some(Component::Normal(_))) => {
+                out.pop();
+            }
+            Component::CurDir => {}
+            other => out.push(other.as_os_str()),
+        }
+    }
+    if out.as_os_str().is_empty() {
+        out.push(".");
+    }
+    out
 }
 
 /// serde_path_to_error writes `?` for positions it could not name; drop them.
@@ -363,6 +383,14 @@ mod tests {
         // Missing leaf: the parent's position.
         let s = key_span(t, "arm.workspace.y_max").unwrap();
         assert_eq!(line_col(t, s.start).0, 3);
+    }
+
+    #[test]
+    fn relative_paths_fold_parent_dirs() {
+        assert_eq!(lexical_join(Path::new("firmware_config"), Path::new("../out")), PathBuf::from("out"));
+        assert_eq!(lexical_join(Path::new("/etc/graspd"), Path::new("intrinsics.yaml")), PathBuf::from("/etc/graspd/intrinsics.yaml"));
+        assert_eq!(lexical_join(Path::new("a"), Path::new("../../b")), PathBuf::from("../b"));
+        assert_eq!(lexical_join(Path::new("a"), Path::new("..")), PathBuf::from("."));
     }
 
     #[test]
