@@ -45,16 +45,7 @@ pub trait ButtonSource: Send {
     fn describe(&self) -> String;
 }
 
-/// CLOCK_MONOTONIC now.
-pub fn monotonic_now() -> Duration {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: valid out-pointer.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
-}
+use crate::camera::monotonic_now;
 
 /// Opens the configured button, or `None` for `kind = "none"`.
 pub fn open(settings: &ButtonSettings) -> Result<Option<Box<dyn ButtonSource>>, CommandError> {

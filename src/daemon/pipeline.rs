@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use crate::arm::motion::{self, GraspReport, GraspTarget};
 use crate::arm::{Arm, ArmError, ArmPose, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
-use crate::camera::{Frame, FrameSource, PixelFormat};
+use crate::camera::{monotonic_now, Frame, FrameSource, PixelFormat};
 use crate::geometry::{Base, Geometry, GraspPx, KortexPose, Pose, Tool};
 use crate::model::{preprocess, CropRegion, GraspModel, PixelBox, PixelGrasp, QueryTimings};
 
@@ -155,13 +155,6 @@ pub fn arm_pose_to_geometry(p: &ArmPose) -> Result<Pose<Base, Tool>, crate::geom
         theta_z: p.theta_z.to_degrees(),
     }
     .to_pose()
-}
-
-fn monotonic_now() -> Duration {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
 }
 
 /// The perception half of the pipeline (camera, model, geometry): runs on the

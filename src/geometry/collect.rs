@@ -518,7 +518,7 @@ pub fn collect(
         let arm_err = |source| CollectError::Arm { index, collected, source };
         log::info!("calibration pose {}/{}: {target}", index + 1, poses.len());
         move_checked(arm, target, settings).map_err(arm_err)?;
-        let arrival = render::monotonic_now();
+        let arrival = crate::camera::monotonic_now();
         std::thread::sleep(opts.settle);
         let ready = arrival + opts.settle;
         let before = arm.measured_pose().map_err(arm_err)?;

@@ -155,13 +155,7 @@ impl FakeTagCamera {
     }
 }
 
-/// CLOCK_MONOTONIC now (the clock V4L2 timestamps use).
-pub fn monotonic_now() -> Duration {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes the timespec we pass.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    Duration::new(ts.tv_sec.max(0) as u64, ts.tv_nsec.clamp(0, 999_999_999) as u32)
-}
+use crate::camera::monotonic_now;
 
 impl FrameSource for FakeTagCamera {
     fn latest(&mut self, _timeout: Duration) -> Result<&Frame, CameraError> {
