@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Build the test fixtures for graspd's Rust parity tests in ONE Python process (imports cost ~8 s).
 
-Layout written under OUT (default /work/main/target/fixtures, git-ignored):
+Layout written under OUT (default <repo>/target/fixtures, git-ignored):
 
   scenes/<name>.png                     test frames (640x480 camera-like, 416x416, 360x480 portrait)
   checkpoints/tiny-{mlp,lm}/            random checkpoints (released layout), seeds chosen so the

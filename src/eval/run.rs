@@ -116,7 +116,9 @@ fn report_of(model: &str, preds: &[Prediction]) -> ModelReport {
     r
 }
 
-fn read_jsonl(path: &Path) -> Result<Vec<Prediction>, EvalError> {
+/// The predictions of an earlier run, with their lines as written (kept verbatim:
+/// re-serialising could change a float's last digit).
+fn read_jsonl(path: &Path) -> Result<Vec<(Prediction, String)>, EvalError> {
     let f = std::fs::File::open(path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
     let mut out = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
@@ -126,7 +128,7 @@ fn read_jsonl(path: &Path) -> Result<Vec<Prediction>, EvalError> {
         }
         // A line cut short by an interrupt is dropped, and that sample runs again.
         match serde_json::from_str(&line) {
-            Ok(p) => out.push(p),
+            Ok(p) => out.push((p, line)),
             Err(e) => log::warn!("{}:{}: skipping unreadable line ({e})", path.display(), i + 1),
         }
     }
@@ -179,13 +181,12 @@ pub fn run(
         let mut preds = Vec::new();
         if let Some(out) = &opts.out {
             let path = out.join(format!("predictions-{}.jsonl", sanitize(name)));
-            if opts.resume && path.exists() {
-                preds = read_jsonl(&path)?;
-            }
+            let kept = if opts.resume && path.exists() { read_jsonl(&path)? } else { Vec::new() };
             let mut f = std::fs::File::create(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
             // Rewrite what was kept so the file holds only whole lines.
-            for p in &preds {
-                writeln!(f, "{}", serde_json::to_string(p).unwrap()).map_err(|e| EvalError::Io(e.to_string()))?;
+            for (p, line) in kept {
+                writeln!(f, "{line}").map_err(|e| EvalError::Io(e.to_string()))?;
+                preds.push(p);
             }
             writers.push(Some(f));
         } else {
