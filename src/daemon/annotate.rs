@@ -4,6 +4,7 @@
 
 use image::{Rgb, RgbImage};
 
+use crate::eval::metric::GraspRect;
 use crate::model::{CropRegion, PixelBox, PixelGrasp};
 
 const YELLOW: Rgb<u8> = Rgb([255, 220, 0]);
@@ -38,12 +39,10 @@ fn rect(img: &mut RgbImage, l: i64, t: i64, r: i64, b: i64, c: Rgb<u8>) {
     }
 }
 
-/// Corners of the grasp rectangle: (x, y) + R(θ)·(±w/2, ±h/2), y down (cv2.boxPoints).
+/// Corners of the grasp rectangle, in the metric's (cv2.boxPoints) order: the
+/// jaw sides are 0–1 and 2–3, the opening sides 1–2 and 3–0.
 pub fn grasp_corners(g: &PixelGrasp) -> [(f64, f64); 4] {
-    let (s, c) = g.theta_deg.to_radians().sin_cos();
-    let pt = |u: f64, v: f64| (g.x + c * u - s * v, g.y + s * u + c * v);
-    let (hw, hh) = (g.w / 2.0, g.h / 2.0);
-    [pt(-hw, -hh), pt(hw, -hh), pt(hw, hh), pt(-hw, hh)]
+    GraspRect::new(g.x, g.y, g.w, g.h, g.theta_deg).corners().map(|[x, y]| (x, y))
 }
 
 /// A grasp rectangle's outline in one colour (ground truth in eval images).
@@ -56,11 +55,11 @@ pub fn draw_outline(img: &mut RgbImage, g: &PixelGrasp, c: Rgb<u8>) {
 
 pub fn draw_grasp(img: &mut RgbImage, g: &PixelGrasp) {
     let k = grasp_corners(g);
-    // Long sides (along the opening) thin, jaw sides thick.
-    line(img, k[0], k[1], GREEN, 1);
-    line(img, k[2], k[3], GREEN, 1);
-    line(img, k[1], k[2], GREEN, 4);
-    line(img, k[3], k[0], GREEN, 4);
+    // Sides along the opening thin, jaw sides thick.
+    line(img, k[1], k[2], GREEN, 1);
+    line(img, k[3], k[0], GREEN, 1);
+    line(img, k[0], k[1], GREEN, 4);
+    line(img, k[2], k[3], GREEN, 4);
     line(img, (g.x - 3.0, g.y), (g.x + 3.0, g.y), RED, 1);
     line(img, (g.x, g.y - 3.0), (g.x, g.y + 3.0), RED, 1);
 }
