@@ -198,6 +198,23 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl Connection {
+    /// A live connection with no session yet and nothing in flight.
+    fn new(generation: u64, stream: TcpStream) -> Connection {
+        Connection {
+            generation,
+            writer: Mutex::new(stream),
+            session_id: AtomicU16::new(0),
+            routes: Mutex::new(Routes {
+                alive: true,
+                dead_reason: String::new(),
+                next_id: 0,
+                pending: HashMap::new(),
+                action_subs: HashMap::new(),
+            }),
+            last_sent: Mutex::new(Instant::now()),
+        }
+    }
+
     fn is_alive(&self) -> bool {
         lock(&self.routes).alive
     }
@@ -491,19 +508,7 @@ impl KortexClient {
             .map_err(io_err)?;
         let reader = stream.try_clone().map_err(io_err)?;
         let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
-        let conn = Arc::new(Connection {
-            generation,
-            writer: Mutex::new(stream),
-            session_id: AtomicU16::new(0),
-            routes: Mutex::new(Routes {
-                alive: true,
-                dead_reason: String::new(),
-                next_id: 0,
-                pending: HashMap::new(),
-                action_subs: HashMap::new(),
-            }),
-            last_sent: Mutex::new(Instant::now()),
-        });
+        let conn = Arc::new(Connection::new(generation, stream));
         let reader_thread = {
             let conn = conn.clone();
             thread::Builder::new()
@@ -841,19 +846,7 @@ mod tests {
         let l = TcpListener::bind("127.0.0.1:0").unwrap();
         let a = TcpStream::connect(l.local_addr().unwrap()).unwrap();
         let (b, _) = l.accept().unwrap();
-        let conn = Connection {
-            generation: 1,
-            writer: Mutex::new(a),
-            session_id: AtomicU16::new(0),
-            routes: Mutex::new(Routes {
-                alive: true,
-                dead_reason: String::new(),
-                next_id: 0,
-                pending: HashMap::new(),
-                action_subs: HashMap::new(),
-            }),
-            last_sent: Mutex::new(Instant::now()),
-        };
+        let conn = Connection::new(1, a);
         (conn, b)
     }
 
