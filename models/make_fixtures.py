@@ -179,6 +179,17 @@ def main() -> None:
         [{"case": c, "image": f"scenes/{s}.png", "object": o} for c, s, o in CASES], indent=1) + "\n")
 
     results: dict[str, dict] = {}
+
+    def package(name: str, ckpt: Path, head: str, quant: str | None) -> None:
+        """Export `ckpt` as packages/<name> and record the reference's expected results."""
+        t = time.perf_counter()
+        pkg = out / "packages" / name
+        if pkg.exists():
+            shutil.rmtree(pkg)
+        export(ckpt, pkg, "fp32", quant, "cpu", head)
+        results[name] = expected_for_package(ckpt, pkg, head, quant, scenes)
+        timings[f"package_{name}"] = time.perf_counter() - t
+
     for head, start in (("mlp", 0), ("lm", 100)):
         t = time.perf_counter()
         ckpt = out / "checkpoints" / f"tiny-{head}"
@@ -187,27 +198,15 @@ def main() -> None:
         log(f"[checkpoint] tiny-{head}: seed {seed}")
         timings[f"checkpoint_{head}"] = time.perf_counter() - t
         for quant in (None, "int8"):
-            t = time.perf_counter()
-            name = f"tiny-{head}-{'int8' if quant else 'fp32'}"
-            pkg = out / "packages" / name
-            if pkg.exists():
-                shutil.rmtree(pkg)
-            export(ckpt, pkg, "fp32", quant, "cpu", head)
-            results[name] = expected_for_package(ckpt, pkg, head, quant, scenes)
-            timings[f"package_{name}"] = time.perf_counter() - t
+            package(f"tiny-{head}-{'int8' if quant else 'fp32'}", ckpt, head, quant)
     # More seeds for the Rust parity test, taken as they come (no search): whatever they
     # decode, successes and refusals alike, the runtime must reproduce.
     for head, seed in (("mlp", 11), ("lm", 111)):
         t = time.perf_counter()
         ckpt = out / "checkpoints" / f"tiny-{head}-seed{seed}"
         write_checkpoint(ckpt, "tiny", head, seed, demo=True)
-        name = f"tiny-{head}-seed{seed}-fp32"
-        pkg = out / "packages" / name
-        if pkg.exists():
-            shutil.rmtree(pkg)
-        export(ckpt, pkg, "fp32", None, "cpu", head)
-        results[name] = expected_for_package(ckpt, pkg, head, None, scenes)
-        timings[f"package_{name}"] = time.perf_counter() - t
+        timings[f"checkpoint_{head}_seed{seed}"] = time.perf_counter() - t
+        package(f"tiny-{head}-seed{seed}-fp32", ckpt, head, None)
     cmp = {h: int8_report(results[f"tiny-{h}-fp32"], results[f"tiny-{h}-int8"]) for h in ("mlp", "lm")}
     (out / "int8_vs_fp32.json").write_text(json.dumps(cmp, indent=1) + "\n")
     timings["total"] = time.perf_counter() - t_all
