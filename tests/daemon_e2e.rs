@@ -8,6 +8,8 @@
 
 #[path = "command/speech.rs"]
 mod speech;
+#[path = "daemon/common.rs"]
+mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -18,16 +20,12 @@ use std::time::{Duration, Instant};
 use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault, FakeKortexServer};
 use graspd::arm::kortex::proto::{ErrorCodes, SubErrorCodes};
 use graspd::arm::kortex::uids;
-use graspd::camera::RecordedSource;
 use graspd::command::button::{FakeButton, Key};
 use graspd::command::ptt::PushToTalkLoop;
 use graspd::command::voice::{read_wav, FakeRecorder, PocketSphinx};
 use graspd::command::{BusyPolicy, ButtonSettings, UtteranceParser, Vocabulary};
-use graspd::config::Config;
-use graspd::daemon::pipeline::{ArmLink, CapturePose, Outcome, Perception, Stage};
+use graspd::daemon::pipeline::{ArmLink, Outcome, Stage};
 use graspd::daemon::service::Pipeline;
-use graspd::geometry::Geometry;
-use graspd::model::{CropRegion, FakeModel, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
@@ -190,38 +188,16 @@ fn dry_run_daemon_sends_no_motion_to_the_arm() {
 
 // ---- in-process pipeline: the fault table and voice ---------------------------------
 
-fn answer() -> Result<QueryOutput, graspd::model::ModelError> {
-    Ok(QueryOutput {
-        object: "red cup".into(),
-        detect_ids: vec![],
-        bbox: PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 },
-        crop: CropRegion { left: 135, top: 135, right: 275, bottom: 275 },
-        actions: vec![],
-        grasp_ids: vec![],
-        grasp: PixelGrasp { x: 208.0, y: 208.0, w: 40.0, h: 20.0, theta_deg: 30.0 },
-        timings: QueryTimings::default(),
-    })
-}
-
 fn pipeline(server: &FakeKortexServer, n: usize, move_timeout_s: f64) -> Pipeline {
-    let mut cfg = Config::load(&root().join("firmware_config/graspd.toml")).unwrap();
-    cfg.arm.address = "127.0.0.1".into();
-    cfg.arm.port = server.addr().port();
+    let mut cfg = common::config();
     cfg.arm.move_timeout_s = move_timeout_s;
-    let connect = || graspd::arm::cli::connect(&cfg.arm, &cfg.arm.credentials("admin".into())).unwrap();
-    let perception = Perception {
-        camera: Box::new(RecordedSource::open(&cfg.dry_run.frames, true).unwrap()),
-        model: Box::new(FakeModel::new((0..n).map(|_| answer()).collect())),
-        geometry: Geometry::load(&cfg.geometry, 640, 480).unwrap(),
-        capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
-        frame_timeout: Duration::from_secs(1),
-    };
-    Pipeline::start(perception, ArmLink::Live(connect()), cfg.arm.clone(), Some(Arc::new(connect())), BusyPolicy::Reject, None).unwrap()
+    let perception = common::perception(&cfg, (0..n).map(|_| common::answer(208.0, 208.0, 40.0)).collect());
+    let link = ArmLink::Live(common::client(&cfg, server));
+    Pipeline::start(perception, link, cfg.arm.clone(), Some(Arc::new(common::client(&cfg, server))), BusyPolicy::Reject, None).unwrap()
 }
 
 fn grasp(p: &Pipeline, object: &str) -> u64 {
-    use graspd::command::{Command as Cmd, CommandHandler, Origin, Request};
-    let r = p.handle.handle(Request { command: Cmd::Grasp { object: object.into() }, wait: false, origin: Origin::Button, utterance: None, corrected_from: None });
+    let r = common::grasp(&p.handle, object, false);
     r.id.unwrap_or_else(|| panic!("{}", r.to_human()))
 }
 

@@ -2,77 +2,28 @@
 //! frames, a scripted model (so these run without libtorch too), the shipped
 //! cell's geometry and arm settings, the real Kortex client and control socket.
 
-use std::path::{Path, PathBuf};
+#[path = "daemon/common.rs"]
+mod common;
+
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use graspd::arm::kortex::fake::{FakeArmConfig, FakeKortexServer};
 use graspd::arm::kortex::uids;
 use graspd::arm::{DryRunArm, KortexClient};
-use graspd::camera::RecordedSource;
-use graspd::command::{BusyPolicy, CommandHandler, CommandSettings, Origin, Request};
-use graspd::config::Config;
-use graspd::daemon::pipeline::{ArmLink, CapturePose, Outcome, Perception, Stage};
+use graspd::command::{BusyPolicy, CommandHandler, CommandSettings};
+use graspd::daemon::pipeline::{ArmLink, Outcome, Stage};
 use graspd::daemon::service::{DaemonHandle, Pipeline};
-use graspd::geometry::Geometry;
-use graspd::model::{CropRegion, FakeModel, ModelError, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
+use graspd::model::ModelError;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
-}
-
-fn config() -> Config {
-    Config::load(&root().join("firmware_config/graspd.toml")).unwrap()
-}
-
-/// A model answer: a grasp at working pixel (x, y), opening w.
-fn answer(x: f64, y: f64, w: f64) -> Result<QueryOutput, ModelError> {
-    Ok(QueryOutput {
-        object: "cup".into(),
-        detect_ids: vec![],
-        bbox: PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 },
-        crop: CropRegion { left: 135, top: 135, right: 275, bottom: 275 },
-        actions: vec![],
-        grasp_ids: vec![],
-        grasp: PixelGrasp { x, y, w, h: 20.0, theta_deg: 30.0 },
-        timings: QueryTimings::default(),
-    })
-}
-
-fn perception(cfg: &Config, outputs: Vec<Result<QueryOutput, ModelError>>) -> Perception {
-    let camera = RecordedSource::open(&cfg.dry_run.frames, true).unwrap();
-    Perception {
-        camera: Box::new(camera),
-        model: Box::new(FakeModel::new(outputs)),
-        geometry: Geometry::load(&cfg.geometry, 640, 480).unwrap(),
-        capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
-        frame_timeout: Duration::from_secs(1),
-    }
-}
+use common::{answer, client, config, grasp, perception, request};
 
 fn fake_arm(time_scale: f64) -> FakeKortexServer {
     FakeKortexServer::start_local(FakeArmConfig { time_scale, ..Default::default() }).unwrap()
 }
 
-fn client(cfg: &Config, server: &FakeKortexServer) -> KortexClient {
-    let mut arm = cfg.arm.clone();
-    arm.address = "127.0.0.1".into();
-    arm.port = server.addr().port();
-    graspd::arm::cli::connect(&arm, &arm.credentials("admin".into())).unwrap()
-}
-
-fn grasp(h: &DaemonHandle, object: &str, wait: bool) -> graspd::command::Response {
-    h.handle(Request {
-        command: graspd::command::Command::Grasp { object: object.into() },
-        wait,
-        origin: Origin::Button,
-        utterance: None,
-        corrected_from: None,
-    })
-}
-
 fn plain(h: &DaemonHandle, command: graspd::command::Command) -> graspd::command::Response {
-    h.handle(Request { command, wait: false, origin: Origin::Button, utterance: None, corrected_from: None })
+    request(h, command, false)
 }
 
 #[test]

@@ -1,0 +1,61 @@
+//! Shared by the daemon tests: the shipped cell's config, a scripted model, the
+//! perception stage around recorded frames, a Kortex client to a fake arm.
+#![allow(dead_code)]
+
+use std::path::Path;
+use std::time::Duration;
+
+use graspd::arm::kortex::fake::FakeKortexServer;
+use graspd::arm::KortexClient;
+use graspd::camera::RecordedSource;
+use graspd::command::{Command, CommandHandler, Origin, Request, Response};
+use graspd::config::Config;
+use graspd::daemon::pipeline::{CapturePose, Perception};
+use graspd::geometry::Geometry;
+use graspd::model::{CropRegion, FakeModel, ModelError, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
+
+pub fn config() -> Config {
+    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/graspd.toml")).unwrap()
+}
+
+/// A model answer: a grasp at working pixel (x, y), opening w.
+pub fn answer(x: f64, y: f64, w: f64) -> Result<QueryOutput, ModelError> {
+    Ok(QueryOutput {
+        object: "cup".into(),
+        detect_ids: vec![],
+        bbox: PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 },
+        crop: CropRegion { left: 135, top: 135, right: 275, bottom: 275 },
+        actions: vec![],
+        grasp_ids: vec![],
+        grasp: PixelGrasp { x, y, w, h: 20.0, theta_deg: 30.0 },
+        timings: QueryTimings::default(),
+    })
+}
+
+/// Recorded frames, the scripted model, the cell's geometry, the dry-run capture pose.
+pub fn perception(cfg: &Config, outputs: Vec<Result<QueryOutput, ModelError>>) -> Perception {
+    Perception {
+        camera: Box::new(RecordedSource::open(&cfg.dry_run.frames, true).unwrap()),
+        model: Box::new(FakeModel::new(outputs)),
+        geometry: Geometry::load(&cfg.geometry, 640, 480).unwrap(),
+        capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
+        frame_timeout: Duration::from_secs(1),
+    }
+}
+
+/// A session with the fake arm, using the cell's arm settings on loopback.
+pub fn client(cfg: &Config, server: &FakeKortexServer) -> KortexClient {
+    let mut arm = cfg.arm.clone();
+    arm.address = "127.0.0.1".into();
+    arm.port = server.addr().port();
+    graspd::arm::cli::connect(&arm, &arm.credentials("admin".into())).unwrap()
+}
+
+/// A command as the button path would send it.
+pub fn request(h: &dyn CommandHandler, command: Command, wait: bool) -> Response {
+    h.handle(Request { command, wait, origin: Origin::Button, utterance: None, corrected_from: None })
+}
+
+pub fn grasp(h: &dyn CommandHandler, object: &str, wait: bool) -> Response {
+    request(h, Command::Grasp { object: object.into() }, wait)
+}
