@@ -51,34 +51,46 @@ fn main() {
     };
     let mut baseline: Option<f64> = None;
     let mut totals_ms = Vec::new();
-    println!("threads={threads} iters={iters}");
+    println!("threads={threads} iters={iters} (packages interleaved: each iteration queries every package once)");
     println!("{:<40} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}", "package", "encode", "detect", "crop+enc", "grasp", "total", "ratio");
-    for p in packages {
-        let mut m = graspd::model::load(&p, "cpu").expect("load package");
-        let working = graspd::model::preprocess::working_image(&frame, m.working_size());
-        // Warm-up: first calls pay one-time allocation costs.
-        for _ in 0..2 {
-            let _ = m.query(&working, "cup");
-        }
-        let mut stages: [Vec<Duration>; 5] = Default::default();
-        for _ in 0..iters {
-            match m.query(&working, "cup") {
+    let mut models: Vec<_> = packages
+        .iter()
+        .map(|p| {
+            let mut m = graspd::model::load(p, "cpu").expect("load package");
+            let working = graspd::model::preprocess::working_image(&frame, m.working_size());
+            // Warm-up: first calls pay one-time allocation costs.
+            for _ in 0..2 {
+                let _ = m.query(&working, "cup");
+            }
+            (m, working)
+        })
+        .collect();
+    // Interleaving spreads the shared machine's slow spells over all packages alike, so the
+    // ratios between them are fairer than from back-to-back blocks.
+    let mut stages: Vec<[Vec<Duration>; 5]> = packages.iter().map(|_| Default::default()).collect();
+    let mut failed: Vec<Option<String>> = vec![None; packages.len()];
+    for _ in 0..iters {
+        for (i, (m, working)) in models.iter_mut().enumerate() {
+            if failed[i].is_some() {
+                continue;
+            }
+            match m.query(working, "cup") {
                 Ok(o) => {
                     let t = &o.timings;
-                    for (s, d) in stages.iter_mut().zip([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total]) {
+                    for (s, d) in stages[i].iter_mut().zip([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total]) {
                         s.push(d);
                     }
                 }
-                Err(e) => {
-                    println!("{:<40} query failed: {e}", p.display());
-                    break;
-                }
+                Err(e) => failed[i] = Some(e.to_string()),
             }
         }
-        if stages[4].is_empty() {
+    }
+    for ((p, st), fail) in packages.iter().zip(stages).zip(failed) {
+        if let Some(e) = fail {
+            println!("{:<40} query failed: {e}", p.display());
             continue;
         }
-        let med: Vec<Duration> = stages.into_iter().map(median).collect();
+        let med: Vec<Duration> = st.into_iter().map(median).collect();
         let total = med[4].as_secs_f64();
         let ratio = total / *baseline.get_or_insert(total);
         totals_ms.push(total * 1e3);

@@ -11,6 +11,9 @@ Package interface (what the Rust runtime is written against; all boundaries floa
                             past_k f32[NL,1,Hkv,P,hd], past_v f32[NL,1,Hkv,P,hd])
                     -> (logits f32[1,V] at the last position after the final soft-cap,
                         k f32[NL,1,Hkv,P+T,hd], v f32[NL,1,Hkv,P+T,hd]).  Prefill: P=0. Steps: T=1.
+                    next_token(same inputs) -> (i64[2] = (greedy token, or -1 if non-finite; rows
+                        scored), k, v): what the runtime calls. fp32 heads are screened by an int8
+                        copy with a rigorous error bound, then rescored exactly (ScreenedGreedyHead).
                     MLP head only, a second method over the same weights:
                     grasp(inputs_embeds f32[1,L,D], position_ids i64[1,L],
                           attn_bias f32[1,1,L,L], action_index i64[A]) -> f32[A]
@@ -41,13 +44,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference import (  # noqa: E402
     MASK_MODES, HFRunner, QueryResult, run_query, attn_bias,
 )
-from transformers.models.gemma2.modeling_gemma2 import apply_rotary_pos_emb, eager_attention_forward  # noqa: E402
+from transformers.integrations.sdpa_attention import sdpa_attention_forward  # noqa: E402
+from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, rotate_half  # noqa: E402
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
-    TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name, load_checkpoint, log,
+    ATTENTION_MODES, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name, load_checkpoint, log,
 )
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: decoder.next_token (exact greedy token without full fp32 logits)
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", message=".*quantize_per_tensor.*")
 warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
@@ -56,7 +60,7 @@ warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
 class EncodeImages(nn.Module):
     def __init__(self, m: VCoTModel) -> None:
         super().__init__()
-        self.vision, self.projector, self.dtype = m.vision, m.projector, m.dtype
+        self.vision, self.projector, self.dtype = m.vision, m.projector, m.dtype  # attention: m's config
         self.sqrt_d = m.hidden_size ** 0.5
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
@@ -73,53 +77,193 @@ class EmbedTokens(nn.Module):
         return nn.functional.embedding(ids, self.weight).float()
 
 
+def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """HF's apply_rotary_pos_emb for one tensor, op for op (queries and keys may keep different rows)."""
+    cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
+    return (x * cos) + (rotate_half(x) * sin)
+
+
 class _Layers(nn.Module):
     """Gemma2 decoder layers as HF runs them (eager attention), with an explicit stacked KV cache."""
 
-    def __init__(self, m: VCoTModel) -> None:
+    def __init__(self, m: VCoTModel, attention: str) -> None:
         super().__init__()
         lm = m.lm.model
+        # sdpa: HF's own SDPA path, the kernel the released model's inference runs (fact sheet §6.4);
+        # it has no attention soft-cap, so a baked-in soft-cap needs eager.
+        self.attention = eager_attention_forward if attention == "eager" else sdpa_attention_forward
         self.layers, self.norm, self.rotary = lm.layers, lm.norm, lm.rotary_emb
         self.dtype = m.dtype
         self.register_buffer("normalizer", m.normalizer(), persistent=False)
         self.softcap = m.attn_softcap
         self.head_dim = m.lm.config.head_dim
+        # Dynamic int8 Linear quantizes its input with one scale per call, taken over all rows, so
+        # a row subset would change the kept rows' values: prune the last layer for float only.
+        self.prune_last = type(lm.layers[-1].self_attn.q_proj) is nn.Linear
 
     def run(self, embeds: torch.Tensor, position_ids: torch.Tensor, bias: torch.Tensor,
-            past_k: torch.Tensor | None, past_v: torch.Tensor | None):
+            past_k: torch.Tensor | None, past_v: torch.Tensor | None, keep: torch.Tensor | None = None):
+        """keep: positions whose final hidden state is returned (None: the last one). The last layer
+        of a float model still computes keys and values for every position (they go to the cache), but its query,
+        attention, o_proj and MLP only for these rows. Every op there is row-wise, so the kept rows
+        equal a full pass's up to float rounding (GEMM blocking): 4e-6 on the small model's logits,
+        tokens identical (the parity tests check it against HF's full forward)."""
         h = embeds.to(self.dtype) * self.normalizer
         bias = bias.to(self.dtype)
         cos, sin = self.rotary(h, position_ids)
         ks, vs = [], []
+        last = len(self.layers) - 1 if self.prune_last else -1
+        pick = (lambda t: t[:, -1:]) if keep is None else (lambda t: t.index_select(1, keep))
         for i, layer in enumerate(self.layers):
             attn = layer.self_attn
-            residual = h
             x = layer.input_layernorm(h)
-            shape = (x.shape[0], x.shape[1], -1, self.head_dim)
-            q = attn.q_proj(x).view(shape).transpose(1, 2)
-            k = attn.k_proj(x).view(shape).transpose(1, 2)
-            v = attn.v_proj(x).view(shape).transpose(1, 2)
-            q, k = apply_rotary_pos_emb(q, k, cos, sin)
+            kv_shape = (x.shape[0], x.shape[1], -1, self.head_dim)
+            k = attn.k_proj(x).view(kv_shape).transpose(1, 2)
+            v = attn.v_proj(x).view(kv_shape).transpose(1, 2)
+            if i == last:  # only the wanted rows from here on
+                h, x, q_cos, q_sin = pick(h), pick(x), pick(cos), pick(sin)
+                bias = bias[:, :, -1:] if keep is None else bias.index_select(2, keep)
+            else:
+                q_cos, q_sin = cos, sin
+            q = attn.q_proj(x).view(x.shape[0], x.shape[1], -1, self.head_dim).transpose(1, 2)
+            q, k = _rope(q, q_cos, q_sin), _rope(k, cos, sin)
             if past_k is not None:
                 k = torch.cat([past_k[i].to(self.dtype), k], dim=2)
                 v = torch.cat([past_v[i].to(self.dtype), v], dim=2)
             ks.append(k)
             vs.append(v)
-            o, _ = eager_attention_forward(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling,
-                                           softcap=self.softcap)
+            if self.softcap is None:
+                o, _ = self.attention(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling)
+            else:
+                o, _ = eager_attention_forward(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling,
+                                               softcap=self.softcap)
             o = attn.o_proj(o.reshape(x.shape[0], x.shape[1], -1))
+            residual = h
             h = residual + layer.post_attention_layernorm(o)
             residual = h
             h = residual + layer.post_feedforward_layernorm(layer.mlp(layer.pre_feedforward_layernorm(h)))
-        return h, ks, vs
+        return (h if self.prune_last else pick(h)), ks, vs
+
+
+class PlainGreedyHead(nn.Module):
+    """argmax of the soft-capped LM head over the whole vocabulary (int8 and bf16 packages,
+    whose own head is what the reference runs). Returns i64[2] = (token, rows scored)."""
+
+    def __init__(self, lm_head: nn.Module, final_softcap: float | None) -> None:
+        super().__init__()
+        self.lm_head = lm_head
+        self.softcap = float(final_softcap or 0.0)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        logits = self.lm_head(h)[0].float()
+        if not bool(torch.isfinite(logits).all()):
+            return torch.tensor([-1, logits.shape[0]])
+        if self.softcap > 0.0:
+            logits = torch.tanh(logits / self.softcap) * self.softcap
+        return torch.stack([logits.argmax(), torch.tensor(logits.shape[0])])
+
+
+class ScreenedGreedyHead(nn.Module):
+    """The exact greedy token of an fp32 LM head without reading the fp32 head at every step.
+
+    The 257216-row head is most of a decode step's memory traffic (1.05 GB per step for the 3B
+    model in fp32). An int8 copy scores every row in a quarter of the bytes; a rigorous bound on
+    that score's error keeps every row that could still be the maximum, and only those rows are
+    scored again in fp32, in whole 64-row blocks (the GEMV then groups rows as the full head does:
+    the values came out bit for bit the reference's in every test). The token is therefore the
+    full head's argmax, first index on ties, not an approximation of it.
+
+    Bound per row r, with x the hidden state and W the fp32 head:
+      |x.W_r - approx_r| <= eps_x * |W_r|_1 + (|x|_1 + D eps_x) * e_w + fp32 rounding,
+    where eps_x >= the activation quantization step (range / 127 covers both 7- and 8-bit
+    ranges and the zero-point nudge) and e_w = max |W - dequant(W_int8)| measured at export.
+    Falls back to the full head when too many rows survive or the soft-cap nears saturation
+    (tanh would then merge values the pre-cap comparison keeps apart).
+    The runtime's parity tests and models/tests check it against the full head's argmax.
+    """
+
+    def __init__(self, lm_head: nn.Linear, final_softcap: float | None, max_candidates: int = 4096) -> None:
+        super().__init__()
+        self.block = 64
+        from torch.ao.quantization import quantize_dynamic
+
+        w = lm_head.weight
+        if w.dtype != torch.float32 or not bool(torch.isfinite(w).all()):
+            raise ValueError("the screened head needs a finite fp32 LM head")
+        self.weight = w  # the same Parameter as the head: stored once in the package
+        copy = nn.Linear(w.shape[1], w.shape[0], bias=False)
+        copy.weight.data = w.detach().clone()
+        self.screen = quantize_dynamic(nn.Sequential(copy), {nn.Linear}, dtype=torch.qint8)[0]
+        deq = self.screen.weight().dequantize()
+        self.register_buffer("row_l1", w.detach().abs().sum(1))
+        self.row_l1_max = float(self.row_l1.max())
+        self.w_err = float((w.detach() - deq).abs().max())
+        self.softcap = float(final_softcap or 0.0)
+        self.max_candidates = max_candidates
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        V = self.weight.shape[0]
+        if not bool(torch.isfinite(h).all()):
+            return torch.tensor([-1, 0])
+        approx = self.screen(h)[0]
+        alpha, beta = self.bound_terms(h)
+        # A lower bound on the maximum exact logit from the best int8 score's row, then one
+        # threshold pass with the loosest row bound, then the per-row bounds on the few survivors
+        # (a top-k here costs 0.9 ms a step; max + compare ~0.4 ms).
+        best = approx.argmax()
+        lo = approx[best] - (self.row_l1[best] * alpha + beta)
+        if self.softcap > 0.0:
+            # Keep rows within a margin of the maximum too: below 3x the cap, tanh's slope keeps
+            # a gap of 1e-3 far above fp32 rounding, so no row left out can tie after capping.
+            lo = lo - 1e-3 * (1.0 + lo.abs())
+        rough = torch.nonzero(approx >= lo - (self.row_l1_max * alpha + beta)).squeeze(1)
+        near = approx.index_select(0, rough)
+        cand = rough.masked_select(near + (self.row_l1.index_select(0, rough) * alpha + beta) >= lo)
+        if cand.numel() > self.max_candidates:
+            return self._full(h)
+        blocks = torch.unique(torch.div(cand, self.block, rounding_mode="floor"))
+        rows = (blocks[:, None] * self.block + torch.arange(self.block)[None, :]).flatten()
+        rows = rows[rows < V]
+        logits = nn.functional.linear(h, self.weight.index_select(0, rows))[0]
+        if self.softcap > 0.0:
+            if float(logits.max()) > 3.0 * self.softcap:
+                return self._full(h)
+            logits = torch.tanh(logits / self.softcap) * self.softcap
+        return torch.stack([rows[logits.argmax()], torch.tensor(cand.numel())])
+
+    @torch.jit.export
+    def bound_terms(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(alpha, beta): |exact_r - approx_r| <= alpha * row_l1[r] + beta for every row r."""
+        D = self.weight.shape[1]
+        eps_x = (h.max().clamp_min(0.0) - h.min().clamp_max(0.0)) / 127.0
+        # D * 2^-23 * |x|_inf * |W_r|_1 covers the rounding of both fp32 dot products.
+        alpha = eps_x + D * 2.0 ** -23 * h.abs().max()
+        beta = (h.abs().sum() + D * eps_x) * self.w_err + 1e-6
+        return alpha, beta
+
+    def _full(self, h: torch.Tensor) -> torch.Tensor:
+        logits = nn.functional.linear(h, self.weight)[0]
+        if self.softcap > 0.0:
+            logits = torch.tanh(logits / self.softcap) * self.softcap
+        return torch.stack([logits.argmax(), torch.tensor(logits.shape[0])])
+
+
+def greedy_head(m: VCoTModel) -> torch.jit.ScriptModule:
+    """The scripted greedy-token head for `Decoder.next_token` (data-dependent control flow, so
+    scripted rather than traced)."""
+    head = m.lm.lm_head
+    if isinstance(head, nn.Linear) and head.weight.dtype == torch.float32 and head.bias is None:
+        return torch.jit.script(ScreenedGreedyHead(head, m.final_softcap))
+    return torch.jit.script(PlainGreedyHead(head, m.final_softcap))
 
 
 class Decoder(nn.Module):
-    def __init__(self, m: VCoTModel) -> None:
+    def __init__(self, m: VCoTModel, attention: str) -> None:
         super().__init__()
-        self.core = _Layers(m)
+        self.core = _Layers(m, attention)
         self.lm_head = m.lm.lm_head
         self.final_softcap = m.final_softcap
+        self.greedy_head = greedy_head(m)
 
     def forward(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
         h, ks, vs = self.core.run(inputs_embeds, position_ids, attn_bias, past_k, past_v)
@@ -128,18 +272,23 @@ class Decoder(nn.Module):
             logits = torch.tanh(logits / self.final_softcap) * self.final_softcap
         return logits.float(), torch.stack(ks).float(), torch.stack(vs).float()
 
+    def next_token(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
+        """The greedy step the runtime uses: (i64[2] = (token or -1 for non-finite, rows scored), k, v)."""
+        h, ks, vs = self.core.run(inputs_embeds, position_ids, attn_bias, past_k, past_v)
+        tok = self.greedy_head(self.core.norm(h[:, -1]))  # in the model's dtype, as forward's head
+        return tok, torch.stack(ks).float(), torch.stack(vs).float()
+
 
 class Grasp(nn.Module):
-    def __init__(self, m: VCoTModel) -> None:
+    def __init__(self, m: VCoTModel, attention: str) -> None:
         super().__init__()
-        self.core = _Layers(m)
+        self.core = _Layers(m, attention)
         self.head = m.action_head
 
     def forward(self, inputs_embeds, position_ids, attn_bias, action_index):
-        h, _, _ = self.core.run(inputs_embeds, position_ids, attn_bias, None, None)
-        # RMSNorm is per position, so normalising only the A selected rows equals HF's full norm.
-        picked = self.core.norm(h[0].index_select(0, action_index))
-        return self.head(picked).float()
+        # Only the A action rows leave the last layer; RMSNorm is per position too.
+        h, _, _ = self.core.run(inputs_embeds, position_ids, attn_bias, None, None, keep=action_index)
+        return self.head(self.core.norm(h[0])).float()
 
 
 class DecoderWithGrasp(nn.Module):
@@ -148,13 +297,16 @@ class DecoderWithGrasp(nn.Module):
     (TorchScript stores shared tensors once; the runtime calls it with `method_is("grasp", ..)`).
     """
 
-    def __init__(self, m: VCoTModel) -> None:
+    def __init__(self, m: VCoTModel, attention: str) -> None:
         super().__init__()
-        self.decoder = Decoder(m)
-        self.action = Grasp(m)
+        self.decoder = Decoder(m, attention)
+        self.action = Grasp(m, attention)
 
     def forward(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
         return self.decoder(inputs_embeds, position_ids, attn_bias, past_k, past_v)
+
+    def next_token(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
+        return self.decoder.next_token(inputs_embeds, position_ids, attn_bias, past_k, past_v)
 
     def grasp(self, inputs_embeds, position_ids, attn_bias, action_index):
         return self.action(inputs_embeds, position_ids, attn_bias, action_index)
@@ -164,9 +316,11 @@ class DecoderWithGrasp(nn.Module):
 class TorchScriptRunner:
     """Runs a model package exactly through its TorchScript interface (mirror of the Rust runtime)."""
 
-    def __init__(self, pkg: Path) -> None:
+    def __init__(self, pkg: Path, keep_logits: bool = True) -> None:
+        """keep_logits: also run the full LM head each step (for parity checks; the runtime does not)."""
         from tokenizers import Tokenizer
 
+        self.keep_logits = keep_logits
         self.manifest = json.loads((pkg / "manifest.json").read_text())
         mf = self.manifest
         files = mf["files"]
@@ -199,10 +353,17 @@ class TorchScriptRunner:
         pk = pv = torch.zeros(self.shape)
         out, logits_all = [], []
         for step in range(n_new):
-            logits, pk, pv = self.decoder(e, pos, bias, pk, pv)
-            nxt = int(torch.argmax(logits[0]))
+            tok, nk, nv = self.decoder.next_token(e, pos, bias, pk, pv)
+            nxt = int(tok[0])
+            if nxt < 0:
+                raise ValueError("the decoder produced non-finite values")
+            if self.keep_logits:  # the full head too: its argmax must be next_token's token
+                logits, _, _ = self.decoder(e, pos, bias, pk, pv)
+                if int(torch.argmax(logits[0])) != nxt:
+                    raise AssertionError(f"next_token gave {nxt}, the full head's argmax is {int(torch.argmax(logits[0]))}")
+                logits_all.append(logits[0])
+            pk, pv = nk, nv
             out.append(nxt)
-            logits_all.append(logits[0])
             if nxt == self.ids.eos:
                 break
             P = L + step
@@ -221,11 +382,11 @@ class TorchScriptRunner:
 
 # --- Export --------------------------------------------------------------------------------------
 def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: float | None,
-                  quantize: str | None, progress: bool = False) -> VCoTModel:
+                  quantize: str | None, progress: bool = False, attention: str | None = None) -> VCoTModel:
     """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to every nn.Linear
     (vision, projector, decoder, LM head, action head). The embedding table stays float: it is a
     lookup, and the real 257216-row table is handled by dtype, not by quantization."""
-    m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress)
+    m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention)
     if quantize:
         from torch.ao.quantization import quantize_dynamic
 
@@ -249,6 +410,10 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
             traced = torch.jit.trace_module(module, example, check_trace=False)
         else:
             traced = torch.jit.trace(module, example, check_trace=False)
+        # Freezing inlines the weights as constants and drops the attribute lookups: the same
+        # values bit for bit, ~20% faster SigLIP (17.5 -> 14.0 ms on the small model, 1 thread).
+        methods = [k for k in example if k != "forward"] if isinstance(example, dict) else []
+        traced = torch.jit.freeze(traced.eval(), preserved_attrs=methods)
     fname = f"{name}.pt"
     traced.save(str(out / fname))
     log(f"[{name}] saved {fname} ({(out / fname).stat().st_size / 1e6:.1f} MB, {time.perf_counter() - t:.1f} s)")
@@ -256,17 +421,25 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
 
 
 def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None = None, device: str = "cpu",
-           head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None) -> dict:
+           head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None,
+           attention: str | None = None) -> dict:
+    if attention is None:  # HF's SDPA (the released model's inference, §6.4) unless a soft-cap needs eager
+        attention = "eager" if attn_softcap is not None else "sdpa"
     if quantize and dtype_name != "fp32":
         raise SystemExit("--quantize int8 works on fp32 weights (torch.ao dynamic quantization); use --dtype fp32")
     if quantize and device != "cpu":
         raise SystemExit("--quantize int8 is CPU-only (torch.ao dynamic quantized Linear has no CUDA kernel)")
+    if attention not in ATTENTION_MODES:
+        raise SystemExit(f"--attention must be one of {ATTENTION_MODES}")
+    if attention == "sdpa" and attn_softcap is not None:
+        raise SystemExit("--attn-softcap needs --attention eager (SDPA has no attention soft-cap)")
+    # The model's own config selects HF's attention function for SigLIP and Gemma2 alike.
     if mask not in MASK_MODES:
         raise SystemExit(f"--mask must be one of {MASK_MODES}")
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     log(f"[load] {ckpt} as {dtype_name}")
-    m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True)
+    m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention)
     tc = m.lm.config
     log(f"[load] head={m.head} D={tc.hidden_size} layers={tc.num_hidden_layers} vocab={tc.vocab_size} "
         f"tied_head={m.tied_head} ({time.perf_counter() - t0:.1f} s)")
@@ -291,9 +464,10 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
                 torch.zeros(1, 1, L, L, device=dev), torch.tensor([2, 3, 5], device=dev))
         # One module, two methods over the same weights: a separate grasp.pt would hold a
         # second copy of every decoder layer (about 5 GB for the released 3B model).
-        files["decoder"] = _trace("decoder", DecoderWithGrasp(m), {"forward": ex, "grasp": ex_g}, out, device)
+        files["decoder"] = _trace("decoder", DecoderWithGrasp(m, attention), {"forward": ex, "next_token": ex, "grasp": ex_g},
+                                  out, device)
     else:
-        files["decoder"] = _trace("decoder", Decoder(m), ex, out, device)
+        files["decoder"] = _trace("decoder", Decoder(m, attention), {"forward": ex, "next_token": ex}, out, device)
     shutil.copyfile(ckpt / "tokenizer.json", out / "tokenizer.json")
     files["tokenizer"] = "tokenizer.json"
     log("[hash] source checkpoint sha256")
@@ -313,6 +487,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "token_ids": m.ids.as_manifest(),
         "mask": mask,
         "attn_softcap": attn_softcap,
+        "attention": attention,
         "final_softcap": m.final_softcap,
         "dtype": dtype_name,
         "quantization": "dynamic_int8" if quantize else None,
@@ -351,13 +526,13 @@ def compare(ref: QueryResult, got: QueryResult) -> dict:
 
 
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
-           attn_softcap: float | None, quantize: str | None = None) -> dict:
+           attn_softcap: float | None, quantize: str | None = None, attention: str | None = None) -> dict:
     """Reload the package's TorchScript modules and compare one query with the HF reference.
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
-    model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize)
+    model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention)
     ref = run_query(HFRunner(model, mask), image, obj)
     got = run_query(TorchScriptRunner(pkg), image, obj)
     rep = compare(ref, got)
@@ -377,13 +552,17 @@ def main() -> None:
                     help="recorded in the manifest; the runtime builds attn_bias accordingly (spec §6.4)")
     ap.add_argument("--attn-softcap", type=float, default=None,
                     help="bake in Gemma2's attention soft-cap (e.g. 50); default off like the reference eval")
+    ap.add_argument("--attention", choices=ATTENTION_MODES,
+                    help="HF attention backend traced into the package: sdpa (what the released model's "
+                         "inference runs, §6.4; the default) or eager (the default with --attn-softcap)")
     ap.add_argument("--verify-image", type=Path, help="image for the post-export parity check")
     ap.add_argument("--verify-object", default="cup")
     ap.add_argument("--no-verify", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask, args.attn_softcap)
+    export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask, args.attn_softcap,
+           args.attention)
     if args.no_verify:
         return
     if args.device != "cpu":
@@ -398,8 +577,9 @@ def main() -> None:
         image = Path(tempfile.mkdtemp()) / "verify_scene.png"  # not inside the package
         tabletop_scene(seed=0).save(image)
     rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
-                 args.attn_softcap, args.quantize)
+                 args.attn_softcap, args.quantize, args.attention)
     if not all(v for k, v in rep.items() if k.endswith("_equal")):
+        (args.out / "manifest.json").unlink()  # an unverified package must not load
         sys.exit("[verify] PARITY FAILURE: the package does not reproduce the reference (see above)")
 
 

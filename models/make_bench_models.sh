@@ -18,7 +18,9 @@ if [ ! -f "$out/small-mlp/model.safetensors" ]; then
 fi
 for q in fp32 int8; do
   pkg="$out/small-mlp-$q"
-  [ -f "$pkg/manifest.json" ] && continue
+  # Re-export when the package format changed (export.py's FORMAT_VERSION).
+  want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/export.py")
+  [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" && continue
   extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
   start=$(date +%s)
   "$py" "$here/export.py" --checkpoint "$out/small-mlp" --out "$pkg" "${extra[@]}" \

@@ -178,6 +178,7 @@ class ReferenceOptions:
     attn_softcap: float | None = None  # SDPA skipped it in the reference eval (§6.4)
     dtype: str = "fp32"
     head: str | None = None  # override config's arch_config.action_head
+    attention: str = "sdpa"  # HF's SDPA: what the released model's inference ran (§6.4); eager for a soft-cap
 
 
 class HFRunner:
@@ -319,7 +320,8 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
     res.turn1_prompt_ids = p1
     new1, logits1 = runner.greedy(p1, feats_w, TURN1_NEW_TOKENS)
     res.detect_token_ids = new1
-    res.tensors["turn1_step_logits"] = torch.stack(logits1)
+    if logits1:  # a runner may skip the full head (TorchScriptRunner(keep_logits=False))
+        res.tensors["turn1_step_logits"] = torch.stack(logits1)
     t2 = time.perf_counter()
     res.timings_ms.update(encode_w=(t1 - t0) * 1e3, turn1=(t2 - t1) * 1e3)
     locs = decode_locs(_decode_text(tok, new1), TURN1_NEW_TOKENS)
@@ -350,7 +352,8 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
     else:
         new2, logits2 = runner.greedy(p2, feats2, LM_HEAD_NEW_TOKENS)
         res.grasp_token_ids = new2
-        res.tensors["turn2_step_logits"] = torch.stack(logits2)
+        if logits2:
+            res.tensors["turn2_step_logits"] = torch.stack(logits2)
         nums = decode_locs(_decode_text(tok, new2), LM_HEAD_NEW_TOKENS)
         if nums is None:
             res.error = f"turn 2 did not give exactly 5 numbers: ids {new2} -> {_decode_text(tok, new2)!r}"
@@ -363,7 +366,7 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
 
 
 def load_reference(ckpt: Path, opts: ReferenceOptions) -> HFRunner:
-    model = load_checkpoint(ckpt, dtype_from_name(opts.dtype), opts.head, opts.attn_softcap)
+    model = load_checkpoint(ckpt, dtype_from_name(opts.dtype), opts.head, opts.attn_softcap, attention=opts.attention)
     return HFRunner(model, opts.mask)
 
 
@@ -397,6 +400,8 @@ def main() -> None:
     ap.add_argument("--attn-softcap", type=float, default=None, help="e.g. 50 (eager/FA2 training); default off")
     ap.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--head", choices=["mlp", "lm"])
+    ap.add_argument("--attention", choices=["sdpa", "eager"], default=None,
+                    help="HF attention backend (sdpa: the released model's inference; eager: needed for --attn-softcap)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=1, help="run the query N times; timings are the median")
     args = ap.parse_args()
@@ -405,9 +410,10 @@ def main() -> None:
     if args.package:
         from export import TorchScriptRunner  # export.py imports this module, so import late
 
-        runner = TorchScriptRunner(args.package)
+        runner = TorchScriptRunner(args.package, keep_logits=args.dump is not None)
     else:
-        runner = load_reference(args.checkpoint, ReferenceOptions(args.mask, args.attn_softcap, args.dtype, args.head))
+        runner = load_reference(args.checkpoint, ReferenceOptions(args.mask, args.attn_softcap, args.dtype, args.head,
+                                                          args.attention or ("eager" if args.attn_softcap else "sdpa")))
     load_ms = (time.perf_counter() - t) * 1e3
     image = Image.open(args.image)
     image.load()

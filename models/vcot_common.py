@@ -178,19 +178,31 @@ def _plain_keys(sub: dict) -> dict:
     return {k: v for k, v in sub.items() if k != "model_type" and not k.startswith("_")}
 
 
-def text_config_from(config: dict, attn_softcap: float | None) -> Gemma2Config:
+ATTENTION_MODES = ("sdpa", "eager")
+
+
+def text_config_from(config: dict, attn_softcap: float | None, attention: str = "eager") -> Gemma2Config:
+    """attention: HF's "sdpa" (what the released model's inference ran, §6.4) or "eager"."""
+    if attention not in ATTENTION_MODES:
+        raise ValueError(f"attention must be one of {ATTENTION_MODES}, not {attention!r}")
+    if attention == "sdpa" and attn_softcap is not None:
+        raise ValueError("an attention soft-cap needs eager attention (SDPA has none)")
     tc = _plain_keys(config["text_config"])
+    # transformers 5 refuses SDPA for Gemma2 when the model is built (because of the soft-cap);
+    # 4.48, which the released code pins, auto-selected it. HF looks the attention function up
+    # from the config at call time, so load_checkpoint switches it after construction.
     cfg = Gemma2Config(**tc, attn_implementation="eager")
+    cfg.graspd_attention = attention
     # SDPA in transformers 4.48 skipped the attention soft-cap (spec §6.4); eager with softcap None is
     # the same math, so the soft-cap is a switch here, not an attention backend choice.
     cfg.attn_logit_softcapping = attn_softcap
     return cfg
 
 
-def vision_config_from(config: dict) -> SiglipVisionConfig:
+def vision_config_from(config: dict, attention: str = "eager") -> SiglipVisionConfig:
     vc = _plain_keys(config["vision_config"])
     vc.setdefault("image_size", IMAGE_SIZE)
-    cfg = SiglipVisionConfig(**vc, attn_implementation="eager")
+    cfg = SiglipVisionConfig(**vc, attn_implementation=attention)
     if cfg.vision_use_head:
         raise ValueError("vision_config.vision_use_head must be false for PaliGemma")
     return cfg
@@ -244,7 +256,8 @@ def _head_geometry(files: list[Path], key_set: set[str]) -> tuple[int, int]:
 
 
 def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_override: str | None = None,
-                    attn_softcap: float | None = None, progress: bool = False) -> VCoTModel:
+                    attn_softcap: float | None = None, progress: bool = False,
+                    attention: str | None = None) -> VCoTModel:
     """Load a VCoT checkpoint folder (released layout) into transformers modules.
 
     Modules are built on the meta device and the tensors assigned as loaded, so a 3B checkpoint
@@ -254,8 +267,10 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
     config = json.loads((ckpt / "config.json").read_text())
     if config.get("model_type") != "paligemma":
         raise ValueError(f"{ckpt}/config.json: model_type is {config.get('model_type')!r}, expected 'paligemma'")
-    tcfg = text_config_from(config, attn_softcap)
-    vcfg = vision_config_from(config)
+    if attention is None:  # HF's SDPA, as the released model's inference ran (§6.4), unless a soft-cap needs eager
+        attention = "eager" if attn_softcap is not None else "sdpa"
+    tcfg = text_config_from(config, attn_softcap, attention)
+    vcfg = vision_config_from(config, attention)
     files = _safetensors_files(ckpt)
 
     keys: list[tuple[Path, str]] = []
@@ -269,6 +284,7 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
         vision = SiglipVisionModel(vcfg)
         projector = nn.Linear(vcfg.hidden_size, tcfg.hidden_size, bias=True)
         lm = Gemma2ForCausalLM(tcfg)
+        lm.config._attn_implementation = tcfg.graspd_attention
         action_head = None
         if head == "mlp":
             action_head = ActionHead(tcfg.hidden_size, *_head_geometry(files, key_set))

@@ -2,10 +2,12 @@
 # VCoT query latency: the Rust runtime against the Python reference, on the same
 # generated "small" checkpoint (68.9 M parameters, real 257216-entry vocabulary),
 # fp32 and int8, one thread, same machine, same run. Prints ratios.
-#   N=7 scripts/bench-vcot.sh
+#   N=9 scripts/bench-vcot.sh
+# The HF reference is measured before and after the Rust runs and the mean of the two
+# medians is the baseline: this VM's speed drifts by 10-20 % over minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-N="${N:-7}"
+N="${N:-9}"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
 models/make_bench_models.sh target/bench
 frame=firmware_config/recorded/frame_000.png
@@ -13,10 +15,19 @@ median_ms() {
   .venv/bin/python models/reference.py "$@" --image "$frame" --object cup --repeat "$N" --threads 1 --json 2>/dev/null |
     .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["timings_ms"]["total"])'
 }
-echo "python: HF transformers reference (fp32 checkpoint)" >&2
-hf=$(median_ms --checkpoint target/bench/small-mlp)
+cargo build --release --bench vcot 2>/dev/null || cargo build --release --bench vcot
+echo "python: HF transformers reference (fp32 checkpoint; SDPA, as the released model's inference)" >&2
+hf1=$(median_ms --checkpoint target/bench/small-mlp)
+eager=$(median_ms --checkpoint target/bench/small-mlp --attention eager)
 echo "python: the packages' TorchScript (fp32, int8)" >&2
 ts32=$(median_ms --package target/bench/small-mlp-fp32)
 ts8=$(median_ms --package target/bench/small-mlp-int8)
-cargo bench --bench vcot -- target/bench/small-mlp-fp32 target/bench/small-mlp-int8 \
-  --iters "$N" --threads 1 --python-ms "$hf,$ts32,$ts8"
+out=$(cargo bench --bench vcot -- target/bench/small-mlp-fp32 target/bench/small-mlp-int8 --iters "$N" --threads 1 \
+  --python-ms "0,$ts32,$ts8" 2>/dev/null)
+hf2=$(median_ms --checkpoint target/bench/small-mlp)
+hf=$(.venv/bin/python -c "print(($hf1 + $hf2) / 2)")
+echo "$out" | sed -n '1,/^$/p'
+echo "python HF reference, SDPA: ${hf1} ms before and ${hf2} ms after the Rust runs (mean ${hf}); eager attention: ${eager} ms"
+echo "$out" | grep -E "^median|^rust" | grep -v "HF reference" | sed "s/python HF reference 0.0, //"
+rust32=$(echo "$out" | sed -n 's/.*rust fp32 \([0-9.]*\) \/ int8.*/\1/p')
+.venv/bin/python -c "print(f'rust fp32 / python HF reference      = {$rust32 / $hf:.3}   (vs eager: {$rust32 / $eager:.3})')"

@@ -147,7 +147,9 @@ def test_export_parity_token_for_token(work, head, seed):
     for obj in _objects():
         rep = compare(run_query(ref, scene, obj), run_query(ts, scene, obj))
         assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
-        assert all(v < 1e-5 for k, v in rep.items() if k.startswith("max_abs_diff")), rep
+        # Logits are ~10-30 in size and the pruned last layer rounds differently (GEMM blocking):
+        # up to ~1.5e-5 measured; features and actions stay within 1e-5.
+        assert all(v < (5e-5 if k.endswith("logits") else 1e-5) for k, v in rep.items() if k.startswith("max_abs_diff")), rep
 
 
 def test_comparison_is_not_vacuous(work):
@@ -156,10 +158,10 @@ def test_comparison_is_not_vacuous(work):
     d, scene = work
     ck = _ckpt(work, "mlp", 0)
     pkg = d / "pkg-softcap"
-    export(ck, pkg, attn_softcap=5.0)
+    export(ck, pkg, attn_softcap=5.0, attention="eager")
     ref = run_query(HFRunner(load_checkpoint(ck), "prefix_bidirectional"), scene, "cup")
     got = run_query(TorchScriptRunner(pkg), scene, "cup")
-    assert compare(ref, got)["max_abs_diff_turn1_step_logits"] > 1e-4
+    assert compare(ref, got)["max_abs_diff_turn1_step_logits"] > 1e-3  # 20x the parity tolerance
     causal = run_query(HFRunner(load_checkpoint(ck), "causal"), scene, "cup")
     assert (causal.tensors["turn1_step_logits"][0] - ref.tensors["turn1_step_logits"][0]).abs().max() > 1e-4
 
@@ -288,3 +290,61 @@ def test_real_config_builds_the_3b_shapes_and_key_names(work):
     generated = set(load_file(str(_ckpt(work, "mlp", 0) / "model.safetensors")))
     strip = lambda k: ".".join(p for p in k.split(".") if not p.isdigit())  # noqa: E731 - layer indices differ
     assert {strip(k) for k in generated} == {strip(k) for k in shapes}
+
+
+def _capped_argmax(h, w, cap):
+    logits = torch.nn.functional.linear(h, w)[0]
+    return int(torch.argmax(torch.tanh(logits / cap) * cap))
+
+
+def test_screened_head_is_the_exact_argmax():
+    """ScreenedGreedyHead (fp32 packages' next_token) must give the full head's argmax: random
+    states at many scales, near-ties below int8 resolution, exact ties (first index wins), a
+    saturated soft-cap, non-finite input; and its error bound must hold row by row."""
+    from export import ScreenedGreedyHead
+
+    g = torch.Generator().manual_seed(3)
+    V, D, cap = 5003, 64, 30.0  # V not a multiple of the 64-row block
+    w = torch.randn(V, D, generator=g) * 0.05
+    w[4000] = w[17] * (1 + 1e-6)  # a near-tie far below int8 resolution
+    w[4001] = w[17]  # an exact tie: the first index must win
+    lin = torch.nn.Linear(D, V, bias=False).requires_grad_(False)
+    lin.weight.copy_(w)
+    head = torch.jit.script(ScreenedGreedyHead(lin, cap))
+    worst = 0.0
+    for i in range(300):
+        h = torch.randn(1, D, generator=g) * (0.1 + 0.2 * (i % 40))
+        if i % 3 == 0:  # aim at the tied rows
+            h = h * 0.1 + w[17][None] * (20 + i % 50)
+        tok, rows = (int(v) for v in head(h))
+        assert tok == _capped_argmax(h, w, cap), i
+        assert 1 <= rows <= V
+        exact = torch.nn.functional.linear(h, w)[0]
+        alpha, beta = head.bound_terms(h)
+        err = (exact - head.screen(h)[0]).abs()
+        worst = max(worst, float((err / (head.row_l1 * alpha + beta)).max()))
+    assert worst < 1.0, worst  # the bound is rigorous (and, at ~1/3, not vacuous)
+    assert int(head(w[17][None] * 400.0)[0]) == 17  # far into the soft-cap: full-head fallback
+    assert int(head(torch.full((1, D), float("nan")))[0]) == -1
+
+
+def test_next_token_matches_the_full_head_in_a_package(work):
+    """decoder.next_token against decoder.forward's full logits, prefill and cached steps."""
+    d, _ = work
+    pkg = d / "pkg-next-token"
+    manifest = export(_ckpt(work, "lm", 102), pkg)
+    dec = torch.jit.load(str(pkg / "decoder.pt"))
+    D, NL = manifest["hidden_size"], manifest["num_layers"]
+    empty = torch.zeros(NL, 1, manifest["num_kv_heads"], 0, manifest["head_dim"])
+    g = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for i in range(60):
+            T = 1 + i % 7
+            e = torch.randn(1, T, D, generator=g) * (0.05 + 0.15 * (i % 9))
+            args = (e, torch.arange(1, T + 1)[None], torch.zeros(1, 1, T, T), empty, empty)
+            logits, k, v = dec(*args)
+            tok, k2, v2 = dec.next_token(*args)
+            assert int(tok[0]) == int(torch.argmax(logits[0])), i
+            assert torch.equal(k, k2) and torch.equal(v, v2)
+            step = (torch.randn(1, 1, D, generator=g) * 0.3, torch.tensor([[T + 1]]), torch.zeros(1, 1, 1, T + 1), k, v)
+            assert int(dec.next_token(*step)[0][0]) == int(torch.argmax(dec(*step)[0][0]))

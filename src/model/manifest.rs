@@ -8,7 +8,8 @@ use serde::Deserialize;
 
 use super::{ModelError, TokenIds};
 
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: `decoder.next_token` returns the greedy token (exact screened fp32 head).
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -69,7 +70,7 @@ impl Manifest {
     fn check(&self) -> Result<(), String> {
         if self.format_version != FORMAT_VERSION {
             return Err(format!(
-                "format_version {} is not supported (this graspd reads {FORMAT_VERSION})",
+                "format_version {} is not supported (this graspd reads {FORMAT_VERSION}; re-export the package with models/export.py)",
                 self.format_version
             ));
         }

@@ -122,22 +122,33 @@ impl TorchVcot {
         Tensor::arange_start(from, from + n, (Kind::Int64, self.device)).view([1, n])
     }
 
+    /// One decoder call through `next_token`: the greedy token comes back as an id (the package
+    /// screens the fp32 head exactly), so no 257216-float logits vector crosses the boundary.
     fn decoder_step(&self, embeds: Tensor, pos: Tensor, bias: Tensor, k: Tensor, v: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
-        let out = self
-            .decoder
-            .forward_is(&[IValue::Tensor(embeds), IValue::Tensor(pos), IValue::Tensor(bias), IValue::Tensor(k), IValue::Tensor(v)])
-            .map_err(torch_err)?;
+        let args = [embeds, pos, bias, k, v].map(IValue::Tensor);
+        let out = self.decoder.method_is("next_token", &args).map_err(torch_err)?;
         let IValue::Tuple(mut parts) = out else {
-            return Err(ModelError::BadOutput("decoder did not return a tuple".into()));
+            return Err(ModelError::BadOutput("decoder.next_token did not return a tuple".into()));
         };
         if parts.len() != 3 {
-            return Err(ModelError::BadOutput(format!("decoder returned {} values, expected 3", parts.len())));
+            return Err(ModelError::BadOutput(format!("decoder.next_token returned {} values, expected 3", parts.len())));
         }
-        let (Some(IValue::Tensor(v)), Some(IValue::Tensor(k)), Some(IValue::Tensor(logits))) = (parts.pop(), parts.pop(), parts.pop())
+        let (Some(IValue::Tensor(v)), Some(IValue::Tensor(k)), Some(IValue::Tensor(tok))) = (parts.pop(), parts.pop(), parts.pop())
         else {
-            return Err(ModelError::BadOutput("decoder returned non-tensors".into()));
+            return Err(ModelError::BadOutput("decoder.next_token returned non-tensors".into()));
         };
-        let next = logits.argmax(-1, false).view([-1]).int64_value(&[0]);
+        if tok.size() != [2] {
+            return Err(ModelError::BadOutput(format!("decoder.next_token gave a token tensor of shape {:?}", tok.size())));
+        }
+        let next = tok.int64_value(&[0]);
+        log::trace!("next token {next} ({} head rows scored)", tok.int64_value(&[1]));
+        if next < 0 || next >= self.manifest.vocab_size as i64 {
+            return Err(ModelError::BadOutput(if next == -1 {
+                "the decoder produced non-finite values (NaN or infinity)".to_string()
+            } else {
+                format!("decoder.next_token gave token {next}, outside the vocabulary")
+            }));
+        }
         Ok((next, k, v))
     }
 
