@@ -1,18 +1,19 @@
 #!/usr/bin/env bash
 # VCoT query latency: the Rust runtime against the Python reference, on the same
 # generated "small" checkpoint (68.9 M parameters, real 257216-entry vocabulary),
-# fp32 and int8, one thread, same machine, same run. Prints ratios.
-#   N=9 scripts/bench-vcot.sh
+# fp32 and int8, THREADS (default 1) libtorch threads for both, same machine, same run. Prints ratios.
+#   N=9 [THREADS=1] scripts/bench-vcot.sh
 # The HF reference is measured before and after the Rust runs and the mean of the two
 # medians is the baseline: this VM's speed drifts by 10-20 % over minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 N="${N:-9}"
-export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
+T="${THREADS:-1}"  # libtorch intra-op threads, the same for Python and Rust
+export OMP_NUM_THREADS="$T" MKL_NUM_THREADS="$T" PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
 models/make_bench_models.sh target/bench
 frame=firmware_config/recorded/frame_000.png
 median_ms() {
-  .venv/bin/python models/reference.py "$@" --image "$frame" --object cup --repeat "$N" --threads 1 --json 2>/dev/null |
+  .venv/bin/python models/reference.py "$@" --image "$frame" --object cup --repeat "$N" --threads "$T" --json 2>/dev/null |
     .venv/bin/python -c 'import json, sys; print(json.load(sys.stdin)["timings_ms"]["total"])'
 }
 cargo build --release --bench vcot 2>/dev/null || cargo build --release --bench vcot
@@ -22,7 +23,7 @@ eager=$(median_ms --checkpoint target/bench/small-mlp --attention eager)
 echo "python: the packages' TorchScript (fp32, int8)" >&2
 ts32=$(median_ms --package target/bench/small-mlp-fp32)
 ts8=$(median_ms --package target/bench/small-mlp-int8)
-out=$(cargo bench --bench vcot -- target/bench/small-mlp-fp32 target/bench/small-mlp-int8 --iters "$N" --threads 1 \
+out=$(cargo bench --bench vcot -- target/bench/small-mlp-fp32 target/bench/small-mlp-int8 --iters "$N" --threads "$T" \
   --python-ms "0,$ts32,$ts8" 2>/dev/null)
 hf2=$(median_ms --checkpoint target/bench/small-mlp)
 hf=$(.venv/bin/python -c "print(($hf1 + $hf2) / 2)")

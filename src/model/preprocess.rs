@@ -63,15 +63,11 @@ fn coeffs(in_size: usize, out_size: usize) -> Coeffs {
     Coeffs { ksize, bounds, weights }
 }
 
+/// Pillow accumulates in a C `int`: with 22 fractional bits and 8-bit samples the sums fit
+/// (255 · 1.3 · 2^22 < 2^31 for the bicubic kernel), so i32 is exact and the same as Pillow.
 #[inline]
-fn clip8(v: i64) -> u8 {
-    if v >= (1i64 << PRECISION_BITS << 8) {
-        255
-    } else if v <= 0 {
-        0
-    } else {
-        (v >> PRECISION_BITS) as u8
-    }
+fn clip8(v: i32) -> u8 {
+    (v >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
 /// `PIL.Image.resize((w, h), Image.BICUBIC)` for an RGB image.
@@ -82,7 +78,7 @@ pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
     let vert = coeffs(in_h, out_h);
     let need_h = out_w != in_w;
     let need_v = out_h != in_h;
-    let half = 1i64 << (PRECISION_BITS - 1);
+    let half = 1i32 << (PRECISION_BITS - 1);
 
     // Horizontal pass over only the rows the vertical pass will read.
     let (row_first, row_last) = if need_v {
@@ -97,18 +93,21 @@ pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
     let tmp_w = if need_h { out_w } else { in_w };
     let mut tmp = vec![0u8; tmp_w * tmp_h * 3];
     if need_h {
-        for y in 0..tmp_h {
+        for (y, out_row) in tmp.chunks_exact_mut(out_w * 3).enumerate() {
             let row = &src_raw[(y + row_first) * in_w * 3..][..in_w * 3];
-            for xx in 0..out_w {
+            for (xx, px) in out_row.chunks_exact_mut(3).enumerate() {
                 let (xmin, n) = horiz.bounds[xx];
                 let k = &horiz.weights[xx * horiz.ksize..][..n];
-                for c in 0..3 {
-                    let mut ss = half;
-                    for (x, &kx) in k.iter().enumerate() {
-                        ss += row[(x + xmin) * 3 + c] as i64 * kx as i64;
-                    }
-                    tmp[(y * out_w + xx) * 3 + c] = clip8(ss);
+                let window = &row[xmin * 3..(xmin + n) * 3];
+                let (mut s0, mut s1, mut s2) = (half, half, half);
+                for (src_px, &kx) in window.chunks_exact(3).zip(k) {
+                    s0 += src_px[0] as i32 * kx;
+                    s1 += src_px[1] as i32 * kx;
+                    s2 += src_px[2] as i32 * kx;
                 }
+                px[0] = clip8(s0);
+                px[1] = clip8(s1);
+                px[2] = clip8(s2);
             }
         }
     } else {
@@ -117,17 +116,24 @@ pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
     if !need_v {
         return RgbImage::from_raw(tmp_w as u32, tmp_h as u32, tmp).expect("buffer sized above");
     }
+    // Vertical pass a whole row at a time: acc += row * k vectorises, and the sum order per
+    // sample (tap by tap) is Pillow's, so the result is the same integer.
+    let stride = tmp_w * 3;
     let mut out = vec![0u8; out_w * out_h * 3];
-    for yy in 0..out_h {
+    let mut acc = vec![0i32; stride];
+    for (yy, out_row) in out.chunks_exact_mut(stride).enumerate() {
         let (ymin, n) = vert.bounds[yy];
         let ymin = ymin - row_first;
         let k = &vert.weights[yy * vert.ksize..][..n];
-        for i in 0..tmp_w * 3 {
-            let mut ss = half;
-            for (y, &ky) in k.iter().enumerate() {
-                ss += tmp[(y + ymin) * tmp_w * 3 + i] as i64 * ky as i64;
+        acc.fill(half);
+        for (y, &ky) in k.iter().enumerate() {
+            let src_row = &tmp[(y + ymin) * stride..][..stride];
+            for (a, &v) in acc.iter_mut().zip(src_row) {
+                *a += v as i32 * ky;
             }
-            out[yy * out_w * 3 + i] = clip8(ss);
+        }
+        for (o, &a) in out_row.iter_mut().zip(&acc) {
+            *o = clip8(a);
         }
     }
     RgbImage::from_raw(out_w as u32, out_h as u32, out).expect("buffer sized above")
@@ -162,13 +168,18 @@ pub fn siglip_pixels(img: &RgbImage, size: u32, mean: [f32; 3], std: [f32; 3]) -
         resized = resize_bicubic(img, size, size);
         &resized
     };
+    // 256 possible values per channel: a table, computed exactly as per pixel before.
+    let lut: [[f32; 256]; 3] = std::array::from_fn(|c| {
+        std::array::from_fn(|v| ((v as f64 * (1.0 / 255.0)) as f32 - mean[c]) / std[c])
+    });
     let plane = (size * size) as usize;
     let mut out = vec![0f32; 3 * plane];
-    for (i, px) in img.pixels().enumerate() {
-        for c in 0..3 {
-            let v = (px.0[c] as f64 * (1.0 / 255.0)) as f32;
-            out[c * plane + i] = (v - mean[c]) / std[c];
-        }
+    let (r, rest) = out.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    for (i, px) in img.as_raw().chunks_exact(3).enumerate() {
+        r[i] = lut[0][px[0] as usize];
+        g[i] = lut[1][px[1] as usize];
+        b[i] = lut[2][px[2] as usize];
     }
     out
 }
