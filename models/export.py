@@ -207,18 +207,19 @@ class ScreenedGreedyHead(nn.Module):
             return torch.tensor([-1, 0])
         approx = self.screen(h)[0]
         alpha, beta = self.bound_terms(h)
-        # A lower bound on the maximum exact logit from the best int8 score's row, then one
-        # threshold pass with the loosest row bound, then the per-row bounds on the few survivors
-        # (a top-k here costs 0.9 ms a step; max + compare ~0.4 ms).
-        best = approx.argmax()
-        lo = approx[best] - (self.row_l1[best] * alpha + beta)
+        # One max and one threshold pass over the vocabulary (argmax or top-k cost 4-9x a max
+        # here): with B the loosest row bound, every row that can still win has approx >= max - 2B;
+        # the per-row bounds then apply to those few.
+        loosest = self.row_l1_max * alpha + beta
+        rough = torch.nonzero(approx >= approx.max() - 2.0 * loosest).squeeze(1)
+        near = approx.index_select(0, rough)
+        near_b = self.row_l1.index_select(0, rough) * alpha + beta
+        lo = (near - near_b).max()  # a lower bound on the maximum exact logit
         if self.softcap > 0.0:
             # Keep rows within a margin of the maximum too: below 3x the cap, tanh's slope keeps
             # a gap of 1e-3 far above fp32 rounding, so no row left out can tie after capping.
             lo = lo - 1e-3 * (1.0 + lo.abs())
-        rough = torch.nonzero(approx >= lo - (self.row_l1_max * alpha + beta)).squeeze(1)
-        near = approx.index_select(0, rough)
-        cand = rough.masked_select(near + (self.row_l1.index_select(0, rough) * alpha + beta) >= lo)
+        cand = rough.masked_select(near + near_b >= lo)
         if cand.numel() > self.max_candidates:
             return self._full(h)
         blocks = torch.unique(torch.div(cand, self.block, rounding_mode="floor"))

@@ -63,7 +63,9 @@ def _heavy_imports() -> None:
     """torch + transformers take ~8 s to import; only pay that when something must be rebuilt."""
     global torch, TorchScriptRunner, compare, export, prepare_model, write_checkpoint, generate_dataset
     global DEMO_FRAME, tabletop_scene, HFRunner, dump, run_query, WORKING_SIZE, load_checkpoint, log, convert
+    global load_file, save_file
     import torch  # noqa: F401
+    from safetensors.torch import load_file, save_file
     from convert_dataset import convert
     from export import TorchScriptRunner, compare, export, prepare_model
     from make_checkpoint import write_checkpoint
@@ -207,6 +209,21 @@ def main() -> None:
         write_checkpoint(ckpt, "tiny", head, seed, demo=True)
         timings[f"checkpoint_{head}_seed{seed}"] = time.perf_counter() - t
         package(f"tiny-{head}-seed{seed}-fp32", ckpt, head, None)
+    # A broken model: NaN in the final norm. The runtime must refuse its output with a typed
+    # error (the package's next_token flags non-finite hidden states), never decode a grasp.
+    t = time.perf_counter()
+    bad = out / "checkpoints" / "tiny-mlp-nan"
+    if bad.exists():
+        shutil.rmtree(bad)
+    shutil.copytree(out / "checkpoints" / "tiny-mlp", bad)
+    w = load_file(str(bad / "model.safetensors"))
+    w["language_model.model.norm.weight"] = torch.full_like(w["language_model.model.norm.weight"], float("nan"))
+    save_file(w, str(bad / "model.safetensors"))
+    nan_pkg = out / "packages-broken" / "tiny-mlp-nan-fp32"
+    if nan_pkg.exists():
+        shutil.rmtree(nan_pkg)
+    export(bad, nan_pkg, "fp32", None, "cpu", "mlp")
+    timings["package_tiny-mlp-nan-fp32"] = time.perf_counter() - t
     cmp = {h: int8_report(results[f"tiny-{h}-fp32"], results[f"tiny-{h}-int8"]) for h in ("mlp", "lm")}
     (out / "int8_vs_fp32.json").write_text(json.dumps(cmp, indent=1) + "\n")
     timings["total"] = time.perf_counter() - t_all

@@ -162,6 +162,21 @@ fn package_errors_are_clear() {
     assert!(e.contains("format_version 99"), "{e}");
 }
 
+/// A model whose hidden states are NaN (generated with a NaN final norm) is refused with a
+/// typed error naming the cause; nothing is decoded from it.
+#[test]
+fn non_finite_model_output_is_a_typed_refusal() {
+    let pkg = fixtures().join("packages-broken/tiny-mlp-nan-fp32");
+    let mut m = model::load(&pkg, "cpu").unwrap_or_else(|e| panic!("{}: {e}", pkg.display()));
+    let (_, image, object) = cases().into_iter().next().unwrap();
+    let frame = image::open(&image).unwrap().to_rgb8();
+    let working = model::preprocess::working_image(&frame, m.working_size());
+    match m.query(&working, &object) {
+        Err(e @ model::ModelError::BadOutput(_)) => assert!(e.to_string().contains("non-finite"), "{e}"),
+        other => panic!("expected a BadOutput refusal, got {other:?}"),
+    }
+}
+
 /// What int8 dynamic quantization does to the answers: reported per case (run
 /// with `--nocapture` to see the table), and checked to be a real change of
 /// the computation that keeps the output finite.
