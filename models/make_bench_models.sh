@@ -18,9 +18,12 @@ if [ ! -f "$out/small-mlp/model.safetensors" ]; then
 fi
 for q in fp32 int8; do
   pkg="$out/small-mlp-$q"
-  # Re-export when the package format changed (export.py's FORMAT_VERSION).
+  # Re-export when the exporter changed since (its format version, or just its code).
   want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/export.py")
-  [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" && continue
+  if [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" &&
+     [ "$pkg/manifest.json" -nt "$here/export.py" ] && [ "$pkg/manifest.json" -nt "$here/vcot_common.py" ]; then
+    continue
+  fi
   extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
   start=$(date +%s)
   "$py" "$here/export.py" --checkpoint "$out/small-mlp" --out "$pkg" "${extra[@]}" \
