@@ -180,6 +180,12 @@ class ScreenedGreedyHead(nn.Module):
     Falls back to the full head when too many rows survive or the soft-cap nears saturation
     (tanh would then merge values the pre-cap comparison keeps apart).
     The runtime's parity tests and models/tests check it against the full head's argmax.
+
+    Costs: an int8 copy of the head in decoder.pt (V x D bytes: 33 MB here, 593 MB for the 3B
+    head). Gains only where the winner's margin exceeds the bound, which is worst-case and grows
+    like D while random logits spread like sqrt(D): the small preset (D=128) keeps 2-41 rows a
+    step; the random layer3b weights (D=2304) never certify, so every step falls back to the full
+    head (still exact, then ~20 % slower than the plain head). A trained head's margins decide.
     """
 
     def __init__(self, lm_head: nn.Linear, final_softcap: float | None, max_candidates: int = 4096) -> None:

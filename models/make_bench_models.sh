@@ -3,7 +3,9 @@
 # (default <repo>/target/bench): a checkpoint whose seed gives a valid query on the demo frame,
 # and fp32 + int8 model packages, each parity-checked against the reference after export.
 # Takes ~2-3 min on the shared 2-core box; skips what already exists (delete OUT to rebuild).
-# Usage: models/make_bench_models.sh [OUT]
+# PRESET=layer3b builds the same from the released model's layer shapes instead (one layer of
+# each, ~4.8 GB checkpoint, ~20 min): target/bench/layer3b-mlp{,-fp32,-int8}.
+# Usage: [PRESET=small|layer3b] models/make_bench_models.sh [OUT]
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 repo="$(dirname "$here")"
@@ -11,13 +13,14 @@ py="${PYTHON:-$repo/.venv/bin/python}"
 out="${1:-$repo/target/bench}"
 frame="$repo/firmware_config/recorded/frame_000.png"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
+preset="${PRESET:-small}"
 mkdir -p "$out"
-if [ ! -f "$out/small-mlp/model.safetensors" ]; then
-  "$py" "$here/make_checkpoint.py" --preset small --head mlp --seed 0 --out "$out/small-mlp" \
+if [ ! -f "$out/$preset-mlp/model.safetensors" ]; then
+  "$py" "$here/make_checkpoint.py" --preset "$preset" --head mlp --seed 0 --out "$out/$preset-mlp" \
     --require-valid "$frame" cup
 fi
 for q in fp32 int8; do
-  pkg="$out/small-mlp-$q"
+  pkg="$out/$preset-mlp-$q"
   # Re-export when the exporter changed since (its format version, or just its code).
   want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/export.py")
   if [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" &&
@@ -26,8 +29,8 @@ for q in fp32 int8; do
   fi
   extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
   start=$(date +%s)
-  "$py" "$here/export.py" --checkpoint "$out/small-mlp" --out "$pkg" "${extra[@]}" \
+  "$py" "$here/export.py" --checkpoint "$out/$preset-mlp" --out "$pkg" "${extra[@]}" \
     --verify-image "$frame" --verify-object cup
   echo "export $q: $(( $(date +%s) - start )) s" >&2
 done
-echo "bench models in $out: small-mlp (checkpoint), small-mlp-fp32, small-mlp-int8 (packages)" >&2
+echo "bench models in $out: $preset-mlp (checkpoint), $preset-mlp-fp32, $preset-mlp-int8 (packages)" >&2

@@ -88,6 +88,13 @@ PRESETS = {
     "small": Preset(base_vocab=256000, newline_id=108, vision_hidden=192, vision_inter=768, vision_layers=4,
                     vision_heads=3, text_hidden=128, text_inter=512, text_layers=4, text_heads=4,
                     text_kv_heads=2, head_dim=32, vocab_pad_multiple=64),
+    # The released PaliGemma2-3B-224's layer shapes (SigLIP So400m 1152/4304/16 heads, Gemma2-2B
+    # 2304/9216, 8 heads over 4 KV heads of 256) with ONE layer of each and the real vocabulary:
+    # ~1.2 B parameters (mostly the 257216 x 2304 embedding and head), ~4.8 GB. Only for
+    # benchmarks: where the compute goes per layer is the real model's, unlike `small`.
+    "layer3b": Preset(base_vocab=256000, newline_id=108, vision_hidden=1152, vision_inter=4304, vision_layers=1,
+                      vision_heads=16, text_hidden=2304, text_inter=9216, text_layers=1, text_heads=8,
+                      text_kv_heads=4, head_dim=256, vocab_pad_multiple=64),
 }
 
 
