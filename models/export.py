@@ -331,6 +331,8 @@ class TorchScriptRunner:
         self.manifest = json.loads((pkg / "manifest.json").read_text())
         mf = self.manifest
         files = mf["files"]
+        if mf.get("quant_engine"):
+            set_quant_engine(mf["quant_engine"])  # before loading: int8 weights pack for it
         self.encode = torch.jit.load(str(pkg / files["encode_images"]))
         self.embed = torch.jit.load(str(pkg / files["embed_tokens"]))
         self.decoder = torch.jit.load(str(pkg / files["decoder"]))
@@ -388,8 +390,22 @@ class TorchScriptRunner:
 
 
 # --- Export --------------------------------------------------------------------------------------
+def default_quant_engine() -> str:
+    """onednn where libtorch has it (int8 Linear on AMX/VNNI: 3-4x fbgemm's speed on prefill
+    shapes here), else x86. fp32 packages' screened head keeps x86 (faster for one row)."""
+    return "onednn" if "onednn" in torch.backends.quantized.supported_engines else "x86"
+
+
+def set_quant_engine(engine: str) -> None:
+    """int8 weights are packed for the engine current when they are quantized or loaded."""
+    if engine not in torch.backends.quantized.supported_engines:
+        raise SystemExit(f"quantized engine {engine!r} not in {torch.backends.quantized.supported_engines}")
+    torch.backends.quantized.engine = engine
+
+
 def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: float | None,
-                  quantize: str | None, progress: bool = False, attention: str | None = None) -> VCoTModel:
+                  quantize: str | None, progress: bool = False, attention: str | None = None,
+                  quant_engine: str | None = None) -> VCoTModel:
     """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to every nn.Linear
     (vision, projector, decoder, LM head, action head). The embedding table stays float: it is a
     lookup, and the real 257216-row table is handled by dtype, not by quantization."""
@@ -397,6 +413,7 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
     if quantize:
         from torch.ao.quantization import quantize_dynamic
 
+        set_quant_engine(quant_engine or default_quant_engine())
         for name in ("vision", "projector", "lm", "action_head"):
             mod = getattr(m, name)
             if mod is None:
@@ -429,7 +446,10 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
 
 def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None = None, device: str = "cpu",
            head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None,
-           attention: str | None = None) -> dict:
+           attention: str | None = None, quant_engine: str | None = None) -> dict:
+    # int8 packages: the engine their Linear layers run on; fp32: the screened head's.
+    quant_engine = quant_engine or (default_quant_engine() if quantize else "x86")
+    set_quant_engine(quant_engine)
     if attention is None:  # HF's SDPA (the released model's inference, §6.4) unless a soft-cap needs eager
         attention = "eager" if attn_softcap is not None else "sdpa"
     if quantize and dtype_name != "fp32":
@@ -446,7 +466,9 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     log(f"[load] {ckpt} as {dtype_name}")
-    m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention)
+    m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention,
+                      quant_engine=quant_engine)
+    set_quant_engine(quant_engine)
     tc = m.lm.config
     log(f"[load] head={m.head} D={tc.hidden_size} layers={tc.num_hidden_layers} vocab={tc.vocab_size} "
         f"tied_head={m.tied_head} ({time.perf_counter() - t0:.1f} s)")
@@ -498,6 +520,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "final_softcap": m.final_softcap,
         "dtype": dtype_name,
         "quantization": "dynamic_int8" if quantize else None,
+        "quant_engine": quant_engine,
         "image_mean": list(IMAGE_MEAN),
         "image_std": list(IMAGE_STD),
         "source_checkpoint_sha256": checkpoint_sha256(ckpt),
@@ -533,13 +556,15 @@ def compare(ref: QueryResult, got: QueryResult) -> dict:
 
 
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
-           attn_softcap: float | None, quantize: str | None = None, attention: str | None = None) -> dict:
+           attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
+           quant_engine: str | None = None) -> dict:
     """Reload the package's TorchScript modules and compare one query with the HF reference.
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
-    model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention)
+    model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
+                          quant_engine=quant_engine)
     ref = run_query(HFRunner(model, mask), image, obj)
     got = run_query(TorchScriptRunner(pkg), image, obj)
     rep = compare(ref, got)
@@ -562,6 +587,9 @@ def main() -> None:
     ap.add_argument("--attention", choices=ATTENTION_MODES,
                     help="HF attention backend traced into the package: sdpa (what the released model's "
                          "inference runs, §6.4; the default) or eager (the default with --attn-softcap)")
+    ap.add_argument("--quant-engine", choices=["onednn", "x86", "fbgemm"],
+                    help="libtorch quantized engine for --quantize int8 (default: onednn if available); "
+                         "recorded in the manifest, the runtime selects it before loading")
     ap.add_argument("--verify-image", type=Path, help="image for the post-export parity check")
     ap.add_argument("--verify-object", default="cup")
     ap.add_argument("--no-verify", action="store_true")
@@ -569,7 +597,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask, args.attn_softcap,
-           args.attention)
+           args.attention, args.quant_engine)
     if args.no_verify:
         return
     if args.device != "cpu":
@@ -584,7 +612,7 @@ def main() -> None:
         image = Path(tempfile.mkdtemp()) / "verify_scene.png"  # not inside the package
         tabletop_scene(seed=0).save(image)
     rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
-                 args.attn_softcap, args.quantize, args.attention)
+                 args.attn_softcap, args.quantize, args.attention, args.quant_engine)
     if not all(v for k, v in rep.items() if k.endswith("_equal")):
         (args.out / "manifest.json").unlink()  # an unverified package must not load
         sys.exit("[verify] PARITY FAILURE: the package does not reproduce the reference (see above)")

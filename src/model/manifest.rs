@@ -50,6 +50,10 @@ pub struct Manifest {
     pub final_softcap: Option<f64>,
     pub dtype: String,
     pub quantization: Option<String>,
+    /// libtorch quantized engine the package's int8 weights are packed for at load time
+    /// ("onednn", "x86", "fbgemm"); absent: leave libtorch's default.
+    #[serde(default)]
+    pub quant_engine: Option<String>,
     pub image_mean: [f32; 3],
     pub image_std: [f32; 3],
     #[serde(default)]

@@ -29,6 +29,29 @@ pub struct TorchVcot {
     decoder: CModule,
 }
 
+extern "C" {
+    /// src/model/qengine.cpp: 0 ok, 1 engine not supported by this libtorch, 2 exception.
+    fn graspd_set_qengine(id: i32) -> i32;
+}
+
+/// Select the quantized engine before loading a package: int8 weights are packed for the
+/// engine current at load time, and keep it (c10::QEngine numbering).
+fn set_quant_engine(name: &str) -> Result<(), ModelError> {
+    let id = match name {
+        "fbgemm" => 1,
+        "qnnpack" => 2,
+        "onednn" => 3,
+        "x86" => 4,
+        other => return Err(ModelError::Package(format!("unknown quant_engine `{other}`"))),
+    };
+    // SAFETY: a plain C function taking an int; it catches every C++ exception itself.
+    match unsafe { graspd_set_qengine(id) } {
+        0 => Ok(()),
+        1 => Err(ModelError::Package(format!("this libtorch has no `{name}` quantized engine"))),
+        _ => Err(ModelError::Package(format!("libtorch refused the `{name}` quantized engine"))),
+    }
+}
+
 fn parse_device(d: &str) -> Result<Device, ModelError> {
     let dev = match d {
         "cpu" => return Ok(Device::Cpu),
@@ -52,6 +75,9 @@ impl TorchVcot {
         // The profiling executor makes the first calls take seconds for no
         // steady-state gain on these graphs (measured in libtorch.md).
         tch::jit::set_graph_executor_optimize(false);
+        if let Some(engine) = &manifest.quant_engine {
+            set_quant_engine(engine)?;
+        }
         let load = |name: &str| -> Result<CModule, ModelError> {
             let path = package.join(name);
             let mut m = CModule::load_on_device(&path, device)
