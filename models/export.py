@@ -435,7 +435,8 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
         else:
             traced = torch.jit.trace(module, example, check_trace=False)
         # Freezing inlines the weights as constants and drops the attribute lookups: the same
-        # values bit for bit, ~20% faster SigLIP (17.5 -> 14.0 ms on the small model, 1 thread).
+        # values bit for bit; SigLIP 17.5 -> 14.0 ms from Python (profiling executor), about
+        # 0.5 ms from Rust, where the graph executor's optimisation is off anyway.
         methods = [k for k in example if k != "forward"] if isinstance(example, dict) else []
         traced = torch.jit.freeze(traced.eval(), preserved_attrs=methods)
     fname = f"{name}.pt"
