@@ -6,8 +6,9 @@
 //!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--threads N]]
 //!
 //! `scripts/bench-vcot.sh` runs it on the "small" fp32 and int8 packages with
-//! `--python-ms HF,TS_FP32,TS_INT8`: the Python reference's medians from the same
-//! run, which the Rust figures are then divided by.
+//! `--python-ms TS_FP32,TS_INT8`: the medians of the same packages driven from Python in
+//! the same run, which the Rust figures are then divided by. The script itself divides by
+//! the HF reference, which it times before and after this binary runs.
 
 #[cfg(feature = "libtorch")]
 fn main() {
@@ -16,7 +17,7 @@ fn main() {
 
     let mut args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
     let python: Option<Vec<f64>> = args.iter().position(|a| a == "--python-ms").map(|i| {
-        let v = args[i + 1].split(',').map(|x| x.parse().expect("--python-ms HF,TS_FP32,TS_INT8")).collect();
+        let v = args[i + 1].split(',').map(|x| x.parse().expect("--python-ms TS_FP32,TS_INT8")).collect();
         args.drain(i..=i + 1);
         v
     });
@@ -101,9 +102,8 @@ fn main() {
         );
     }
     if let (Some(py), [rust32, rust8, ..]) = (python, totals_ms.as_slice()) {
-        let (hf, ts32, ts8) = (py[0], py[1], py[2]);
-        println!("\nmedian total per query, ms: python HF reference {hf:.1}, python TorchScript fp32 {ts32:.1} / int8 {ts8:.1}, rust fp32 {rust32:.1} / int8 {rust8:.1}");
-        println!("rust fp32 / python HF reference      = {:.3}", rust32 / hf);
+        let (ts32, ts8) = (py[0], py[1]);
+        println!("\nmedian total per query, ms: python TorchScript fp32 {ts32:.1} / int8 {ts8:.1}, rust fp32 {rust32:.1} / int8 {rust8:.1}");
         println!("rust fp32 / python TorchScript fp32  = {:.3}", rust32 / ts32);
         println!("rust int8 / python TorchScript int8  = {:.3}", rust8 / ts8);
         println!("rust int8 speed-up over rust fp32    = {:.2}x", rust32 / rust8);

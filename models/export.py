@@ -11,8 +11,8 @@ Package interface (what the Rust runtime is written against; all boundaries floa
                             past_k f32[NL,1,Hkv,P,hd], past_v f32[NL,1,Hkv,P,hd])
                     -> (logits f32[1,V] at the last position after the final soft-cap,
                         k f32[NL,1,Hkv,P+T,hd], v f32[NL,1,Hkv,P+T,hd]).  Prefill: P=0. Steps: T=1.
-                    next_token(same inputs) -> (i64[2] = (greedy token, or -1 if non-finite; rows
-                        scored), k, v): what the runtime calls. fp32 heads are screened by an int8
+                    next_token(same inputs) -> (i64[2] = (greedy token, or -1 if non-finite;
+                        candidate rows), k, v): what the runtime calls. fp32 heads are screened by an int8
                         copy with a rigorous error bound, then rescored exactly (ScreenedGreedyHead).
                     MLP head only, a second method over the same weights:
                     grasp(inputs_embeds f32[1,L,D], position_ids i64[1,L],
@@ -49,6 +49,7 @@ from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, 
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
     ATTENTION_MODES, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name, load_checkpoint, log,
+    resolve_attention,
 )
 
 FORMAT_VERSION = 2  # 2: decoder.next_token (exact greedy token without full fp32 logits)
@@ -106,8 +107,8 @@ class _Layers(nn.Module):
         """keep: positions whose final hidden state is returned (None: the last one). The last layer
         of a float model still computes keys and values for every position (they go to the cache), but its query,
         attention, o_proj and MLP only for these rows. Every op there is row-wise, so the kept rows
-        equal a full pass's up to float rounding (GEMM blocking): 4e-6 on the small model's logits,
-        tokens identical (the parity tests check it against HF's full forward)."""
+        equal a full pass's up to float rounding (GEMM blocking): up to 1.5e-5 measured on the
+        logits, tokens identical (the parity tests check it against HF's full forward)."""
         h = embeds.to(self.dtype) * self.normalizer
         bias = bias.to(self.dtype)
         cos, sin = self.rotary(h, position_ids)
@@ -145,9 +146,16 @@ class _Layers(nn.Module):
         return (h if self.prune_last else pick(h)), ks, vs
 
 
+def _soft_cap(logits: torch.Tensor, cap: float) -> torch.Tensor:
+    """Gemma2's final-logit soft-cap, cap * tanh(x / cap); cap 0 means none."""
+    if cap > 0.0:
+        return torch.tanh(logits / cap) * cap
+    return logits
+
+
 class PlainGreedyHead(nn.Module):
     """argmax of the soft-capped LM head over the whole vocabulary (int8 and bf16 packages,
-    whose own head is what the reference runs). Returns i64[2] = (token, rows scored)."""
+    whose own head is what the reference runs). Returns i64[2] = (token, candidate rows = V)."""
 
     def __init__(self, lm_head: nn.Module, final_softcap: float | None) -> None:
         super().__init__()
@@ -158,9 +166,7 @@ class PlainGreedyHead(nn.Module):
         logits = self.lm_head(h)[0].float()
         if not bool(torch.isfinite(logits).all()):
             return torch.tensor([-1, logits.shape[0]])
-        if self.softcap > 0.0:
-            logits = torch.tanh(logits / self.softcap) * self.softcap
-        return torch.stack([logits.argmax(), torch.tensor(logits.shape[0])])
+        return torch.stack([_soft_cap(logits, self.softcap).argmax(), torch.tensor(logits.shape[0])])
 
 
 class ScreenedGreedyHead(nn.Module):
@@ -232,11 +238,9 @@ class ScreenedGreedyHead(nn.Module):
         rows = (blocks[:, None] * self.block + torch.arange(self.block)[None, :]).flatten()
         rows = rows[rows < V]
         logits = nn.functional.linear(h, self.weight.index_select(0, rows))[0]
-        if self.softcap > 0.0:
-            if float(logits.max()) > 3.0 * self.softcap:
-                return self._full(h)
-            logits = torch.tanh(logits / self.softcap) * self.softcap
-        return torch.stack([rows[logits.argmax()], torch.tensor(cand.numel())])
+        if self.softcap > 0.0 and float(logits.max()) > 3.0 * self.softcap:
+            return self._full(h)
+        return torch.stack([rows[_soft_cap(logits, self.softcap).argmax()], torch.tensor(cand.numel())])
 
     @torch.jit.export
     def bound_terms(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -249,9 +253,7 @@ class ScreenedGreedyHead(nn.Module):
         return alpha, beta
 
     def _full(self, h: torch.Tensor) -> torch.Tensor:
-        logits = nn.functional.linear(h, self.weight)[0]
-        if self.softcap > 0.0:
-            logits = torch.tanh(logits / self.softcap) * self.softcap
+        logits = _soft_cap(nn.functional.linear(h, self.weight)[0], self.softcap)
         return torch.stack([logits.argmax(), torch.tensor(logits.shape[0])])
 
 
@@ -269,18 +271,16 @@ class Decoder(nn.Module):
         super().__init__()
         self.core = _Layers(m, attention)
         self.lm_head = m.lm.lm_head
-        self.final_softcap = m.final_softcap
+        self.final_softcap = float(m.final_softcap or 0.0)
         self.greedy_head = greedy_head(m)
 
     def forward(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
         h, ks, vs = self.core.run(inputs_embeds, position_ids, attn_bias, past_k, past_v)
-        logits = self.lm_head(self.core.norm(h[:, -1]))  # like logits_to_keep=1
-        if self.final_softcap is not None:
-            logits = torch.tanh(logits / self.final_softcap) * self.final_softcap
+        logits = _soft_cap(self.lm_head(self.core.norm(h[:, -1])), self.final_softcap)  # like logits_to_keep=1
         return logits.float(), torch.stack(ks).float(), torch.stack(vs).float()
 
     def next_token(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
-        """The greedy step the runtime uses: (i64[2] = (token or -1 for non-finite, rows scored), k, v)."""
+        """The greedy step the runtime uses: (i64[2] = (token or -1 for non-finite, candidate rows), k, v)."""
         h, ks, vs = self.core.run(inputs_embeds, position_ids, attn_bias, past_k, past_v)
         tok = self.greedy_head(self.core.norm(h[:, -1]))  # in the model's dtype, as forward's head
         return tok, torch.stack(ks).float(), torch.stack(vs).float()
@@ -451,17 +451,14 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     # int8 packages: the engine their Linear layers run on; fp32: the screened head's.
     quant_engine = quant_engine or (default_quant_engine() if quantize else "x86")
     set_quant_engine(quant_engine)
-    if attention is None:  # HF's SDPA (the released model's inference, §6.4) unless a soft-cap needs eager
-        attention = "eager" if attn_softcap is not None else "sdpa"
     if quantize and dtype_name != "fp32":
         raise SystemExit("--quantize int8 works on fp32 weights (torch.ao dynamic quantization); use --dtype fp32")
     if quantize and device != "cpu":
         raise SystemExit("--quantize int8 is CPU-only (torch.ao dynamic quantized Linear has no CUDA kernel)")
-    if attention not in ATTENTION_MODES:
-        raise SystemExit(f"--attention must be one of {ATTENTION_MODES}")
-    if attention == "sdpa" and attn_softcap is not None:
-        raise SystemExit("--attn-softcap needs --attention eager (SDPA has no attention soft-cap)")
-    # The model's own config selects HF's attention function for SigLIP and Gemma2 alike.
+    try:  # the model's own config then selects HF's attention function for SigLIP and Gemma2 alike
+        attention = resolve_attention(attention, attn_softcap)
+    except ValueError as e:
+        raise SystemExit(f"--attention: {e}") from None
     if mask not in MASK_MODES:
         raise SystemExit(f"--mask must be one of {MASK_MODES}")
     t0 = time.perf_counter()
@@ -469,7 +466,6 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     log(f"[load] {ckpt} as {dtype_name}")
     m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention,
                       quant_engine=quant_engine)
-    set_quant_engine(quant_engine)
     tc = m.lm.config
     log(f"[load] head={m.head} D={tc.hidden_size} layers={tc.num_hidden_layers} vocab={tc.vocab_size} "
         f"tied_head={m.tied_head} ({time.perf_counter() - t0:.1f} s)")

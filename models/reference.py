@@ -35,7 +35,8 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, LM_HEAD_NEW_TOKENS, LOC_COUNT, NUM_ACTION_TOKENS,
-    NUM_IMAGE_TOKENS, TURN1_NEW_TOKENS, WORKING_SIZE, TokenIds, VCoTModel, dtype_from_name, load_checkpoint,
+    NUM_IMAGE_TOKENS, TURN1_NEW_TOKENS, WORKING_SIZE, ATTENTION_MODES, TokenIds, VCoTModel, dtype_from_name,
+    load_checkpoint,
 )
 
 MASK_MODES = ("prefix_bidirectional", "causal")
@@ -178,7 +179,7 @@ class ReferenceOptions:
     attn_softcap: float | None = None  # SDPA skipped it in the reference eval (§6.4)
     dtype: str = "fp32"
     head: str | None = None  # override config's arch_config.action_head
-    attention: str = "sdpa"  # HF's SDPA: what the released model's inference ran (§6.4); eager for a soft-cap
+    attention: str | None = None  # None: SDPA (the released model's inference, §6.4), eager with a soft-cap
 
 
 class HFRunner:
@@ -400,7 +401,7 @@ def main() -> None:
     ap.add_argument("--attn-softcap", type=float, default=None, help="e.g. 50 (eager/FA2 training); default off")
     ap.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--head", choices=["mlp", "lm"])
-    ap.add_argument("--attention", choices=["sdpa", "eager"], default=None,
+    ap.add_argument("--attention", choices=ATTENTION_MODES, default=None,
                     help="HF attention backend (sdpa: the released model's inference; eager: needed for --attn-softcap)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=1, help="run the query N times; timings are the median")
@@ -412,8 +413,8 @@ def main() -> None:
 
         runner = TorchScriptRunner(args.package, keep_logits=args.dump is not None)
     else:
-        runner = load_reference(args.checkpoint, ReferenceOptions(args.mask, args.attn_softcap, args.dtype, args.head,
-                                                          args.attention or ("eager" if args.attn_softcap else "sdpa")))
+        opts = ReferenceOptions(args.mask, args.attn_softcap, args.dtype, args.head, args.attention)
+        runner = load_reference(args.checkpoint, opts)
     load_ms = (time.perf_counter() - t) * 1e3
     image = Image.open(args.image)
     image.load()

@@ -181,18 +181,24 @@ def _plain_keys(sub: dict) -> dict:
 ATTENTION_MODES = ("sdpa", "eager")
 
 
-def text_config_from(config: dict, attn_softcap: float | None, attention: str = "eager") -> Gemma2Config:
-    """attention: HF's "sdpa" (what the released model's inference ran, §6.4) or "eager"."""
+def resolve_attention(attention: str | None, attn_softcap: float | None) -> str:
+    """The HF attention backend: as asked, else SDPA (what the released model's inference ran,
+    §6.4) unless an attention soft-cap needs eager (SDPA has none)."""
+    if attention is None:
+        return "eager" if attn_softcap is not None else "sdpa"
     if attention not in ATTENTION_MODES:
         raise ValueError(f"attention must be one of {ATTENTION_MODES}, not {attention!r}")
     if attention == "sdpa" and attn_softcap is not None:
         raise ValueError("an attention soft-cap needs eager attention (SDPA has none)")
+    return attention
+
+
+def text_config_from(config: dict, attn_softcap: float | None) -> Gemma2Config:
+    """Built eager: transformers 5 refuses SDPA for Gemma2 at construction (because of the
+    soft-cap), where 4.48, which the released code pins, auto-selected it. HF looks the attention
+    function up from the config at call time, so load_checkpoint switches it after construction."""
     tc = _plain_keys(config["text_config"])
-    # transformers 5 refuses SDPA for Gemma2 when the model is built (because of the soft-cap);
-    # 4.48, which the released code pins, auto-selected it. HF looks the attention function up
-    # from the config at call time, so load_checkpoint switches it after construction.
     cfg = Gemma2Config(**tc, attn_implementation="eager")
-    cfg.graspd_attention = attention
     # SDPA in transformers 4.48 skipped the attention soft-cap (spec §6.4); eager with softcap None is
     # the same math, so the soft-cap is a switch here, not an attention backend choice.
     cfg.attn_logit_softcapping = attn_softcap
@@ -267,9 +273,8 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
     config = json.loads((ckpt / "config.json").read_text())
     if config.get("model_type") != "paligemma":
         raise ValueError(f"{ckpt}/config.json: model_type is {config.get('model_type')!r}, expected 'paligemma'")
-    if attention is None:  # HF's SDPA, as the released model's inference ran (§6.4), unless a soft-cap needs eager
-        attention = "eager" if attn_softcap is not None else "sdpa"
-    tcfg = text_config_from(config, attn_softcap, attention)
+    attention = resolve_attention(attention, attn_softcap)
+    tcfg = text_config_from(config, attn_softcap)
     vcfg = vision_config_from(config, attention)
     files = _safetensors_files(ckpt)
 
@@ -284,7 +289,7 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
         vision = SiglipVisionModel(vcfg)
         projector = nn.Linear(vcfg.hidden_size, tcfg.hidden_size, bias=True)
         lm = Gemma2ForCausalLM(tcfg)
-        lm.config._attn_implementation = tcfg.graspd_attention
+        lm.config._attn_implementation = attention  # see text_config_from
         action_head = None
         if head == "mlp":
             action_head = ActionHead(tcfg.hidden_size, *_head_geometry(files, key_set))

@@ -26,11 +26,10 @@ echo "python: the packages' TorchScript (fp32, int8)" >&2
 ts32=$(median_ms --package target/bench/$P-mlp-fp32)
 ts8=$(median_ms --package target/bench/$P-mlp-int8)
 out=$(cargo bench --bench vcot -- target/bench/$P-mlp-fp32 target/bench/$P-mlp-int8 --iters "$N" --threads "$T" \
-  --python-ms "0,$ts32,$ts8" 2>/dev/null)
+  --python-ms "$ts32,$ts8" 2>/dev/null)
 hf2=$(median_ms --checkpoint target/bench/$P-mlp)
 hf=$(.venv/bin/python -c "print(($hf1 + $hf2) / 2)")
-echo "$out" | sed -n '1,/^$/p'
+echo "$out"
 echo "python HF reference, SDPA: ${hf1} ms before and ${hf2} ms after the Rust runs (mean ${hf}); eager attention: ${eager} ms"
-echo "$out" | grep -E "^median|^rust" | grep -v "HF reference" | sed "s/python HF reference 0.0, //"
 rust32=$(echo "$out" | sed -n 's/.*rust fp32 \([0-9.]*\) \/ int8.*/\1/p')
 .venv/bin/python -c "print(f'rust fp32 / python HF reference      = {$rust32 / $hf:.3}   (vs eager: {$rust32 / $eager:.3})')"

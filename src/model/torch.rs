@@ -167,7 +167,7 @@ impl TorchVcot {
             return Err(ModelError::BadOutput(format!("decoder.next_token gave a token tensor of shape {:?}", tok.size())));
         }
         let next = tok.int64_value(&[0]);
-        log::trace!("next token {next} ({} candidate head rows rescored in fp32)", tok.int64_value(&[1]));
+        log::trace!("next token {next} ({} candidate head rows)", tok.int64_value(&[1]));
         if next < 0 || next >= self.manifest.vocab_size as i64 {
             return Err(ModelError::BadOutput(if next == -1 {
                 "the decoder produced non-finite values (NaN or infinity)".to_string()
