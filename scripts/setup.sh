@@ -9,6 +9,14 @@ cd "$(dirname "$0")/.."
 step() { printf '\n== %s\n' "$*"; }
 SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
 
+# A fresh set-up takes about 9 GB (venv 4 GB, target/ with both feature sets, the camera
+# VM's kernel). A full disk shows up late and obscurely (a linker's bus error), so say it now.
+free_kb=$(df -Pk . | awk 'NR==2 {print $4}')
+if [ "$free_kb" -lt $((12 * 1024 * 1024)) ]; then
+  printf 'warning: only %s GB free on %s; set-up and tests need about 9 GB\n' \
+    "$((free_kb / 1024 / 1024))" "$(df -P . | awk 'NR==2 {print $6}')" >&2
+fi
+
 # protoc for the Kortex .proto files; libclang for the v4l2 bindings; QEMU and friends for
 # the real-kernel V4L2 capture test (tests/camera/); PocketSphinx, ALSA, espeak-ng and sox
 # for voice commands and their tests; AprilTag for hand-eye sample collection.
@@ -30,7 +38,10 @@ if [ ! -e .venv/.graspd-ok ]; then
   step "python venv (.venv) with torch==2.13.0"
   python3 -m venv .venv
   .venv/bin/pip install -q uv
-  .venv/bin/uv pip install --python .venv/bin/python --native-tls -q -r models/requirements.txt
+  # --no-cache: the wheels are not kept a second time beside the venv (4.7 GB);
+  # triton is excluded: it serves only torch.compile on GPUs, which nothing here uses (0.7 GB).
+  .venv/bin/uv pip install --python .venv/bin/python --native-tls -q --no-cache \
+    --excludes models/requirements-exclude.txt -r models/requirements.txt
   touch .venv/.graspd-ok
 fi
 ln -sfn "$(cd .venv && ls -d lib/python3*/site-packages/torch)" .venv/libtorch
