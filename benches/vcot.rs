@@ -1,26 +1,53 @@
 //! VCoT query latency on libtorch, per stage, for each model package given
-//! (default: the generated tiny fp32 and int8 packages). The first package is
-//! the baseline; every other one is printed as a ratio against it, measured in
-//! the same process on the same image.
+//! (default: the generated tiny fp32 and int8 packages), against Python runs of the
+//! same query in the same timeline.
 //!
-//!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--threads N]]
+//!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--threads N] [--python LABEL=ARGS]...]
 //!
-//! `scripts/bench-vcot.sh` runs it on the "small" fp32 and int8 packages with
-//! `--python-ms TS_FP32,TS_INT8`: the medians of the same packages driven from Python in
-//! the same run, which the Rust figures are then divided by. The script itself divides by
-//! the HF reference, which it times before and after this binary runs.
+//! `--python LABEL=ARGS` starts `models/reference.py ARGS --serve` once (ARGS is
+//! `--checkpoint DIR [--attention eager]` for Hugging Face's forward, or `--package DIR` for a
+//! package's TorchScript driven from Python). Every iteration runs one query on each Python
+//! child, then one on each package: the shared machine's speed drifts by 10-20 % within
+//! minutes, so a ratio is taken per iteration, between runs a second apart, and its median over
+//! the iterations is printed (beside the ratio of the medians). Each side times its own query;
+//! the pipe between them is outside both. `scripts/bench-vcot.sh` passes the "small" packages
+//! and four Python runs: HF with SDPA (the reference), HF eager, TorchScript fp32 and int8.
 
 #[cfg(feature = "libtorch")]
 fn main() {
+    use std::io::{BufRead, BufReader, Write};
     use std::path::PathBuf;
+    use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
     use std::time::Duration;
 
+    /// One `reference.py --serve` process: a line in, one query's timings (JSON) out.
+    struct PythonRun {
+        label: String,
+        child: Child,
+        stdin: ChildStdin,
+        stdout: BufReader<ChildStdout>,
+    }
+    impl PythonRun {
+        fn reply(&mut self) -> serde_json::Value {
+            let mut line = String::new();
+            self.stdout.read_line(&mut line).expect("read from reference.py");
+            serde_json::from_str(&line).unwrap_or_else(|e| panic!("{}: bad reply {line:?}: {e}", self.label))
+        }
+        /// Stage times in ms, in the Rust table's order: encode, detect, crop+encode, grasp, total.
+        fn query(&mut self) -> [f64; 5] {
+            writeln!(self.stdin, "go").and_then(|_| self.stdin.flush()).expect("write to reference.py");
+            let r = self.reply();
+            assert!(r["ok"].as_bool() == Some(true), "{}: the query failed: {r}", self.label);
+            ["encode_w", "turn1", "encode_crop", "turn2", "total"].map(|k| r["timings_ms"][k].as_f64().unwrap_or(0.0))
+        }
+    }
+
     let mut args: Vec<String> = std::env::args().skip(1).filter(|a| a != "--bench").collect();
-    let python: Option<Vec<f64>> = args.iter().position(|a| a == "--python-ms").map(|i| {
-        let v = args[i + 1].split(',').map(|x| x.parse().expect("--python-ms TS_FP32,TS_INT8")).collect();
+    let mut python_specs = Vec::new();
+    while let Some(i) = args.iter().position(|a| a == "--python") {
+        python_specs.push(args[i + 1].clone());
         args.drain(i..=i + 1);
-        v
-    });
+    }
     let mut take = |flag: &str, default: usize| -> usize {
         match args.iter().position(|a| a == flag) {
             Some(i) => {
@@ -44,16 +71,33 @@ fn main() {
     } else {
         args.iter().map(PathBuf::from).collect()
     };
-    let frame = image::open(root.join("firmware_config/recorded/frame_000.png")).expect("recorded frame").to_rgb8();
+    let frame_path = root.join("firmware_config/recorded/frame_000.png");
+    let frame = image::open(&frame_path).expect("recorded frame").to_rgb8();
 
-    let median = |mut v: Vec<Duration>| {
-        v.sort();
-        v[v.len() / 2]
-    };
-    let mut baseline: Option<f64> = None;
-    let mut totals_ms = Vec::new();
-    println!("threads={threads} iters={iters} (packages interleaved: each iteration queries every package once)");
-    println!("{:<40} {:>10} {:>10} {:>10} {:>10} {:>10} {:>8}", "package", "encode", "detect", "crop+enc", "grasp", "total", "ratio");
+    let mut pythons: Vec<PythonRun> = python_specs
+        .iter()
+        .map(|spec| {
+            let (label, rest) = spec.split_once('=').expect("--python LABEL=ARGS");
+            let mut child = Command::new(root.join(".venv/bin/python"))
+                .arg(root.join("models/reference.py"))
+                .args(rest.split_whitespace())
+                .args(["--image", frame_path.to_str().unwrap(), "--object", "cup", "--serve"])
+                .args(["--threads", &threads.to_string()])
+                .env("OMP_NUM_THREADS", threads.to_string())
+                .stdin(Stdio::piped())
+                .stdout(Stdio::piped())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("start models/reference.py");
+            let (stdin, stdout) = (child.stdin.take().unwrap(), BufReader::new(child.stdout.take().unwrap()));
+            let mut run = PythonRun { label: label.to_string(), child, stdin, stdout };
+            assert!(run.reply()["ready"].as_bool() == Some(true), "{label}: reference.py did not start");
+            for _ in 0..2 {
+                run.query(); // warm-up, as for the packages
+            }
+            run
+        })
+        .collect();
     let mut models: Vec<_> = packages
         .iter()
         .map(|p| {
@@ -66,11 +110,16 @@ fn main() {
             (m, working)
         })
         .collect();
-    // Interleaving spreads the shared machine's slow spells over all packages alike, so the
-    // ratios between them are fairer than from back-to-back blocks.
-    let mut stages: Vec<[Vec<Duration>; 5]> = packages.iter().map(|_| Default::default()).collect();
+
+    // ms per stage, per iteration: [run][iteration][stage].
+    let mut py_ms: Vec<Vec<[f64; 5]>> = vec![Vec::new(); pythons.len()];
+    let mut rust_ms: Vec<Vec<[f64; 5]>> = vec![Vec::new(); packages.len()];
     let mut failed: Vec<Option<String>> = vec![None; packages.len()];
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
     for _ in 0..iters {
+        for (i, p) in pythons.iter_mut().enumerate() {
+            py_ms[i].push(p.query());
+        }
         for (i, (m, working)) in models.iter_mut().enumerate() {
             if failed[i].is_some() {
                 continue;
@@ -78,35 +127,52 @@ fn main() {
             match m.query(working, "cup") {
                 Ok(o) => {
                     let t = &o.timings;
-                    for (s, d) in stages[i].iter_mut().zip([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total]) {
-                        s.push(d);
-                    }
+                    rust_ms[i].push([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total].map(ms));
                 }
                 Err(e) => failed[i] = Some(e.to_string()),
             }
         }
     }
-    for ((p, st), fail) in packages.iter().zip(stages).zip(failed) {
-        if let Some(e) = fail {
-            println!("{:<40} query failed: {e}", p.display());
-            continue;
-        }
-        let med: Vec<Duration> = st.into_iter().map(median).collect();
-        let total = med[4].as_secs_f64();
-        let ratio = total / *baseline.get_or_insert(total);
-        totals_ms.push(total * 1e3);
-        let name = p.file_name().unwrap().to_string_lossy().to_string();
-        println!(
-            "{:<40} {:>10.2?} {:>10.2?} {:>10.2?} {:>10.2?} {:>10.2?} {:>8.3}",
-            name, med[0], med[1], med[2], med[3], med[4], ratio
-        );
+    for p in &mut pythons {
+        let _ = p.child.kill();
     }
-    if let (Some(py), [rust32, rust8, ..]) = (python, totals_ms.as_slice()) {
-        let (ts32, ts8) = (py[0], py[1]);
-        println!("\nmedian total per query, ms: python TorchScript fp32 {ts32:.1} / int8 {ts8:.1}, rust fp32 {rust32:.1} / int8 {rust8:.1}");
-        println!("rust fp32 / python TorchScript fp32  = {:.3}", rust32 / ts32);
-        println!("rust int8 / python TorchScript int8  = {:.3}", rust8 / ts8);
-        println!("rust int8 speed-up over rust fp32    = {:.2}x", rust32 / rust8);
+
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let stage_medians = |runs: &[[f64; 5]]| -> [f64; 5] { std::array::from_fn(|s| median(runs.iter().map(|r| r[s]).collect())) };
+    let names: Vec<String> = packages.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    println!("threads={threads} iters={iters} (each iteration: one query per Python run, then one per package)");
+    println!("{:<32} {:>9} {:>9} {:>9} {:>9} {:>9}", "median ms", "encode", "detect", "crop+enc", "grasp", "total");
+    let row = |name: &str, m: [f64; 5]| {
+        println!("{name:<32} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}", m[0], m[1], m[2], m[3], m[4]);
+    };
+    for (p, runs) in pythons.iter().zip(&py_ms) {
+        row(&format!("python {}", p.label), stage_medians(runs));
+    }
+    for ((name, runs), fail) in names.iter().zip(&rust_ms).zip(&failed) {
+        match fail {
+            Some(e) => println!("rust {name:<27} query failed: {e}"),
+            None => row(&format!("rust {name}"), stage_medians(runs)),
+        }
+    }
+    // Paired ratio: median over iterations of a/b within the same iteration.
+    let paired = |a: &[[f64; 5]], b: &[[f64; 5]]| median(a.iter().zip(b).map(|(x, y)| x[4] / y[4]).collect());
+    let of_medians = |a: &[[f64; 5]], b: &[[f64; 5]]| stage_medians(a)[4] / stage_medians(b)[4];
+    println!("\nratios of total time (paired: median over iterations; then the ratio of the medians)");
+    for (name, runs) in names.iter().zip(&rust_ms).filter(|(_, r)| r.len() == iters) {
+        for (p, py) in pythons.iter().zip(&py_ms) {
+            let label = format!("rust {name} / python {}", p.label);
+            println!("{label:<52} = {:.3}  ({:.3})", paired(runs, py), of_medians(runs, py));
+        }
+    }
+    let ok: Vec<usize> = (0..packages.len()).filter(|&i| rust_ms[i].len() == iters).collect();
+    if let Some((&base, rest)) = ok.split_first() {
+        for &i in rest {
+            let label = format!("speed-up of rust {} over rust {}", names[i], names[base]);
+            println!("{label:<52} = {:.2}x ({:.2}x)", 1.0 / paired(&rust_ms[i], &rust_ms[base]), 1.0 / of_medians(&rust_ms[i], &rust_ms[base]));
+        }
     }
 }
 

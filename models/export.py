@@ -153,6 +153,21 @@ def _soft_cap(logits: torch.Tensor, cap: float) -> torch.Tensor:
     return logits
 
 
+def _soft_capped_argmax(logits: torch.Tensor, cap: float, top: torch.Tensor) -> torch.Tensor:
+    """argmax of _soft_cap(logits, cap), first index on ties; top = logits.max().
+
+    Soft-caps only the rows near the top instead of the whole vocabulary (each full pass over
+    257216 logits costs ~0.1 ms). Below 3x the cap, tanh's slope keeps a relative gap of 1e-3 far
+    above fp32 rounding, so no row further down can tie with the top after capping; nearer
+    saturation tanh merges values, and every row is capped."""
+    if cap <= 0.0:
+        return logits.argmax()
+    if float(top) > 3.0 * cap:
+        return _soft_cap(logits, cap).argmax()
+    near = torch.nonzero(logits >= top - 1e-3 * (1.0 + top.abs())).squeeze(1)
+    return near[_soft_cap(logits.index_select(0, near), cap).argmax()]
+
+
 class PlainGreedyHead(nn.Module):
     """argmax of the soft-capped LM head over the whole vocabulary (int8 and bf16 packages,
     whose own head is what the reference runs). Returns i64[2] = (token, candidate rows = V)."""
@@ -164,9 +179,11 @@ class PlainGreedyHead(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         logits = self.lm_head(h)[0].float()
-        if not bool(torch.isfinite(logits).all()):
-            return torch.tensor([-1, logits.shape[0]])
-        return torch.stack([_soft_cap(logits, self.softcap).argmax(), torch.tensor(logits.shape[0])])
+        V = logits.shape[0]
+        lo, hi = torch.aminmax(logits)  # one pass; both propagate NaN
+        if not bool(torch.isfinite(lo) & torch.isfinite(hi)):
+            return torch.tensor([-1, V])
+        return torch.stack([_soft_capped_argmax(logits, self.softcap, hi), torch.tensor(V)])
 
 
 class ScreenedGreedyHead(nn.Module):
@@ -253,8 +270,8 @@ class ScreenedGreedyHead(nn.Module):
         return alpha, beta
 
     def _full(self, h: torch.Tensor) -> torch.Tensor:
-        logits = _soft_cap(nn.functional.linear(h, self.weight)[0], self.softcap)
-        return torch.stack([logits.argmax(), torch.tensor(logits.shape[0])])
+        logits = nn.functional.linear(h, self.weight)[0]
+        return torch.stack([_soft_capped_argmax(logits, self.softcap, logits.max()), torch.tensor(logits.shape[0])])
 
 
 def greedy_head(m: VCoTModel) -> torch.jit.ScriptModule:

@@ -405,6 +405,9 @@ def main() -> None:
                     help="HF attention backend (sdpa: the released model's inference; eager: needed for --attn-softcap)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeat", type=int, default=1, help="run the query N times; timings are the median")
+    ap.add_argument("--serve", action="store_true",
+                    help="load once, then run the query once per line read from stdin and print its timings "
+                         "as one JSON line (benches/vcot.rs interleaves these runs with its own)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     t = time.perf_counter()
@@ -418,6 +421,12 @@ def main() -> None:
     load_ms = (time.perf_counter() - t) * 1e3
     image = Image.open(args.image)
     image.load()
+    if args.serve:
+        print(json.dumps({"ready": True, "load_ms": load_ms}), flush=True)
+        for _ in sys.stdin:
+            r = run_query(runner, image, args.object)
+            print(json.dumps({"ok": r.ok, "timings_ms": r.timings_ms}), flush=True)
+        return
     runs = [run_query(runner, image, args.object) for _ in range(max(1, args.repeat))]
     res = runs[-1]
     res.timings_ms = {k: float(np.median([r.timings_ms.get(k, 0.0) for r in runs])) for k in res.timings_ms}

@@ -328,11 +328,32 @@ def test_screened_head_is_the_exact_argmax():
     assert int(head(torch.full((1, D), float("nan")))[0]) == -1
 
 
-def test_next_token_matches_the_full_head_in_a_package(work):
-    """decoder.next_token against decoder.forward's full logits, prefill and cached steps."""
+def test_soft_capped_argmax_is_the_capped_argmax():
+    """_soft_capped_argmax (the greedy heads' last step) against argmax over every capped logit:
+    spreads from tiny to saturated, ties within fp32 rounding of the top, exact ties, no cap."""
+    from export import _soft_cap, _soft_capped_argmax
+
+    g = torch.Generator().manual_seed(9)
+    for i in range(400):
+        cap = 0.0 if i % 10 == 0 else 30.0
+        x = torch.randn(20011, generator=g) * (0.01 + 0.5 * (i % 200))
+        top = int(x.argmax())
+        if i % 4 == 1:  # rows just below the top: distinct before capping, tied after it far up
+            x[top // 2] = torch.nextafter(x[top], torch.tensor(-1e30))
+            x[top // 3] = x[top] * (1 - 1e-5)
+        if i % 4 == 2:  # an exact tie before the top: the first index must win
+            x[top // 2] = x[top]
+        want = int(_soft_cap(x, cap).argmax())
+        assert int(_soft_capped_argmax(x, cap, x.max())) == want, i
+
+
+@pytest.mark.parametrize("quantize", [None, "int8"])
+def test_next_token_matches_the_full_head_in_a_package(work, quantize):
+    """decoder.next_token against decoder.forward's full logits, prefill and cached steps: the
+    screened head (fp32) and the plain one (int8)."""
     d, _ = work
-    pkg = d / "pkg-next-token"
-    manifest = export(_ckpt(work, "lm", 102), pkg)
+    pkg = d / f"pkg-next-token-{quantize}"
+    manifest = export(_ckpt(work, "lm", 102), pkg, quantize=quantize)
     dec = torch.jit.load(str(pkg / "decoder.pt"))
     D, NL = manifest["hidden_size"], manifest["num_layers"]
     empty = torch.zeros(NL, 1, manifest["num_kv_heads"], 0, manifest["head_dim"])
@@ -348,3 +369,22 @@ def test_next_token_matches_the_full_head_in_a_package(work):
             assert torch.equal(k, k2) and torch.equal(v, v2)
             step = (torch.randn(1, 1, D, generator=g) * 0.3, torch.tensor([[T + 1]]), torch.zeros(1, 1, 1, T + 1), k, v)
             assert int(dec.next_token(*step)[0][0]) == int(torch.argmax(dec(*step)[0][0]))
+
+
+def test_reference_serve_answers_one_query_per_line(work):
+    """reference.py --serve (what benches/vcot.rs interleaves with its own queries): a ready line,
+    then one JSON line of timings per input line, and a clean exit at end of input."""
+    import subprocess
+
+    d, scene = work
+    ckpt = _ckpt(work, "mlp", 0)
+    proc = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve().parents[1] / "reference.py"), "--checkpoint", str(ckpt),
+         "--image", str(scene), "--object", "cup", "--serve"],
+        input="go\ngo\n", capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert lines[0]["ready"] is True and len(lines) == 3
+    for r in lines[1:]:  # a refused query stops early: its timings end where it stopped
+        assert isinstance(r["ok"], bool) and r["timings_ms"]["encode_w"] > 0.0
+        assert not r["ok"] or r["timings_ms"]["total"] > 0.0
