@@ -2,14 +2,17 @@
 //! (default: the generated tiny fp32 and int8 packages), against Python runs of the
 //! same query in the same timeline.
 //!
-//!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--threads N] [--python LABEL=ARGS]...]
+//!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--burst K] [--threads N] [--python LABEL=ARGS]...]
 //!
 //! `--python LABEL=ARGS` starts `models/reference.py ARGS --serve` once (ARGS is
 //! `--checkpoint DIR [--attention eager]` for Hugging Face's forward, or `--package DIR` for a
 //! package's TorchScript driven from Python). Every iteration runs one query on each Python
 //! child, then one on each package: the shared machine's speed drifts by 10-20 % within
 //! minutes, so a ratio is taken per iteration, between runs a second apart, and its median over
-//! the iterations is printed (beside the ratio of the medians). Each side times its own query;
+//! the iterations is printed (beside the ratio of the medians). `--burst K` (default 1) runs K
+//! queries back to back per run and iteration and keeps the one with the median total: K = 1
+//! starts every query with caches the other runs have just filled (a command now and then),
+//! K = 3 measures a process that is already warm (back-to-back commands). Each side times its own query;
 //! the pipe between them is outside both. `scripts/bench-vcot.sh` passes the "small" packages
 //! and four Python runs: HF with SDPA (the reference), HF eager, TorchScript fp32 and int8.
 
@@ -59,6 +62,7 @@ fn main() {
         }
     };
     let iters = take("--iters", 20);
+    let burst = take("--burst", 1).max(1);
     let threads = take("--threads", 1);
     tch::set_num_threads(threads as i32);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -116,19 +120,27 @@ fn main() {
     let mut rust_ms: Vec<Vec<[f64; 5]>> = vec![Vec::new(); packages.len()];
     let mut failed: Vec<Option<String>> = vec![None; packages.len()];
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    // The run of a burst with the median total (its stages stay one query's).
+    let median_run = |mut runs: Vec<[f64; 5]>| {
+        runs.sort_by(|a, b| a[4].total_cmp(&b[4]));
+        runs[runs.len() / 2]
+    };
     for _ in 0..iters {
         for (i, p) in pythons.iter_mut().enumerate() {
-            py_ms[i].push(p.query());
+            py_ms[i].push(median_run((0..burst).map(|_| p.query()).collect()));
         }
         for (i, (m, working)) in models.iter_mut().enumerate() {
-            if failed[i].is_some() {
-                continue;
-            }
-            match m.query(working, "cup") {
-                Ok(o) => {
-                    let t = &o.timings;
-                    rust_ms[i].push([t.encode_image, t.detect, t.encode_crop, t.grasp, t.total].map(ms));
-                }
+            let runs: Result<Vec<[f64; 5]>, _> = (0..burst)
+                .map(|_| {
+                    m.query(working, "cup").map(|o| {
+                        let t = &o.timings;
+                        [t.encode_image, t.detect, t.encode_crop, t.grasp, t.total].map(ms)
+                    })
+                })
+                .collect();
+            match runs {
+                Ok(runs) if failed[i].is_none() => rust_ms[i].push(median_run(runs)),
+                Ok(_) => {}
                 Err(e) => failed[i] = Some(e.to_string()),
             }
         }
@@ -143,7 +155,7 @@ fn main() {
     };
     let stage_medians = |runs: &[[f64; 5]]| -> [f64; 5] { std::array::from_fn(|s| median(runs.iter().map(|r| r[s]).collect())) };
     let names: Vec<String> = packages.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
-    println!("threads={threads} iters={iters} (each iteration: one query per Python run, then one per package)");
+    println!("threads={threads} iters={iters} burst={burst} (each iteration: a burst per Python run, then per package)");
     println!("{:<32} {:>9} {:>9} {:>9} {:>9} {:>9}", "median ms", "encode", "detect", "crop+enc", "grasp", "total");
     let row = |name: &str, m: [f64; 5]| {
         println!("{name:<32} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}", m[0], m[1], m[2], m[3], m[4]);

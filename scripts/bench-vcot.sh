@@ -2,7 +2,8 @@
 # VCoT query latency: the Rust runtime against the Python reference, on the same
 # generated "small" checkpoint (68.9 M parameters, real 257216-entry vocabulary),
 # fp32 and int8, THREADS (default 1) libtorch threads for both, same machine, same run. Prints ratios.
-#   N=9 [THREADS=1] [PRESET=small|layer3b] scripts/bench-vcot.sh
+#   N=9 [BURST=1] [THREADS=1] [PRESET=small|layer3b] scripts/bench-vcot.sh
+# BURST=K: K back-to-back queries per run and iteration, the median one kept (K=3: warm process).
 # PRESET=layer3b: the released model's layer shapes, one layer each (see models/make_checkpoint.py).
 # benches/vcot.rs runs the Python side too, one query at a time between its own, and prints
 # ratios taken within each iteration: this VM's speed drifts by 10-20 % over minutes.
@@ -16,6 +17,9 @@ PRESET="$P" models/make_bench_models.sh target/bench
 b=target/bench/$P-mlp
 cargo build --release --bench vcot 2>/dev/null || cargo build --release --bench vcot
 # hf-sdpa is the reference of the targets: SDPA is the released model's inference attention.
-cargo bench --bench vcot -- "$b-fp32" "$b-int8" --iters "$N" --threads "$T" \
-  --python "hf-sdpa=--checkpoint $b" --python "hf-eager=--checkpoint $b --attention eager" \
-  --python "ts-fp32=--package $b-fp32" --python "ts-int8=--package $b-int8" 2>/dev/null
+runs=(--python "hf-sdpa=--checkpoint $b")
+if [ "$P" = small ]; then  # layer3b: one 5 GB Python process beside the two packages fits in RAM, five do not
+  runs+=(--python "hf-eager=--checkpoint $b --attention eager"
+         --python "ts-fp32=--package $b-fp32" --python "ts-int8=--package $b-int8")
+fi
+cargo bench --bench vcot -- "$b-fp32" "$b-int8" --iters "$N" --burst "${BURST:-1}" --threads "$T" "${runs[@]}" 2>/dev/null
