@@ -151,6 +151,7 @@ impl TorchVcot {
     /// One decoder call through `next_token`: the greedy token comes back as an id (the package
     /// screens the fp32 head exactly), so no 257216-float logits vector crosses the boundary.
     fn decoder_step(&self, embeds: Tensor, pos: Tensor, bias: Tensor, k: Tensor, v: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
+        let t = Instant::now();
         let args = [embeds, pos, bias, k, v].map(IValue::Tensor);
         let out = self.decoder.method_is("next_token", &args).map_err(torch_err)?;
         let IValue::Tuple(mut parts) = out else {
@@ -167,7 +168,7 @@ impl TorchVcot {
             return Err(ModelError::BadOutput(format!("decoder.next_token gave a token tensor of shape {:?}", tok.size())));
         }
         let next = tok.int64_value(&[0]);
-        log::trace!("next token {next} ({} candidate head rows)", tok.int64_value(&[1]));
+        log::trace!("next token {next} ({} candidate head rows, {:.2?})", tok.int64_value(&[1]), t.elapsed());
         if next < 0 || next >= self.manifest.vocab_size as i64 {
             return Err(ModelError::BadOutput(if next == -1 {
                 "the decoder produced non-finite values (NaN or infinity)".to_string()
