@@ -158,11 +158,11 @@ def _soft_capped_argmax(logits: torch.Tensor, cap: float, top: torch.Tensor) -> 
 
     Soft-caps only the rows near the top instead of the whole vocabulary (each full pass over
     257216 logits costs ~0.1 ms). Below 3x the cap, tanh's slope keeps a relative gap of 1e-3 far
-    above fp32 rounding, so no row further down can tie with the top after capping; nearer
-    saturation tanh merges values, and every row is capped."""
+    above fp32 rounding, so no row further down can tie with the top after capping; with the top
+    nearer saturation (either sign) tanh merges values, and every row is capped."""
     if cap <= 0.0:
         return logits.argmax()
-    if float(top) > 3.0 * cap:
+    if abs(float(top)) > 3.0 * cap:
         return _soft_cap(logits, cap).argmax()
     near = torch.nonzero(logits >= top - 1e-3 * (1.0 + top.abs())).squeeze(1)
     return near[_soft_cap(logits.index_select(0, near), cap).argmax()]
@@ -255,7 +255,7 @@ class ScreenedGreedyHead(nn.Module):
         rows = (blocks[:, None] * self.block + torch.arange(self.block)[None, :]).flatten()
         rows = rows[rows < V]
         logits = nn.functional.linear(h, self.weight.index_select(0, rows))[0]
-        if self.softcap > 0.0 and float(logits.max()) > 3.0 * self.softcap:
+        if self.softcap > 0.0 and abs(float(logits.max())) > 3.0 * self.softcap:
             return self._full(h)
         return torch.stack([rows[_soft_cap(logits, self.softcap).argmax()], torch.tensor(cand.numel())])
 

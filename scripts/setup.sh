@@ -12,7 +12,7 @@ SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
 # A fresh set-up takes about 9 GB (venv 4 GB, target/ with both feature sets, the camera
 # VM's kernel). A full disk shows up late and obscurely (a linker's bus error), so say it now.
 free_kb=$(df -Pk . | awk 'NR==2 {print $4}')
-if [ "$free_kb" -lt $((12 * 1024 * 1024)) ]; then
+if [ ! -e .venv/.graspd-ok ] && [ "$free_kb" -lt $((12 * 1024 * 1024)) ]; then
   printf 'warning: only %s GB free on %s; set-up and tests need about 9 GB\n' \
     "$((free_kb / 1024 / 1024))" "$(df -P . | awk 'NR==2 {print $6}')" >&2
 fi

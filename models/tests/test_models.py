@@ -343,6 +343,8 @@ def test_soft_capped_argmax_is_the_capped_argmax():
             x[top // 3] = x[top] * (1 - 1e-5)
         if i % 4 == 2:  # an exact tie before the top: the first index must win
             x[top // 2] = x[top]
+        if i % 8 == 3:  # all far below -3x the cap: capping merges rows far from the top
+            x -= 1000.0
         want = int(_soft_cap(x, cap).argmax())
         assert int(_soft_capped_argmax(x, cap, x.max())) == want, i
 
