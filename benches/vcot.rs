@@ -130,6 +130,9 @@ fn main() {
             py_ms[i].push(median_run((0..burst).map(|_| p.query()).collect()));
         }
         for (i, (m, working)) in models.iter_mut().enumerate() {
+            if failed[i].is_some() {
+                continue;
+            }
             let runs: Result<Vec<[f64; 5]>, _> = (0..burst)
                 .map(|_| {
                     m.query(working, "cup").map(|o| {
@@ -139,8 +142,7 @@ fn main() {
                 })
                 .collect();
             match runs {
-                Ok(runs) if failed[i].is_none() => rust_ms[i].push(median_run(runs)),
-                Ok(_) => {}
+                Ok(runs) => rust_ms[i].push(median_run(runs)),
                 Err(e) => failed[i] = Some(e.to_string()),
             }
         }
