@@ -153,18 +153,28 @@ def _soft_cap(logits: torch.Tensor, cap: float) -> torch.Tensor:
     return logits
 
 
+def _cap_saturates(top: float, cap: float) -> bool:
+    """Whether tanh may merge values near a top logit this far out (either sign): then only a
+    comparison after capping every row is exact."""
+    return abs(top) > 3.0 * cap
+
+
+def _cap_tie_margin(x: torch.Tensor) -> torch.Tensor:
+    """How far below x a logit must be so that it cannot tie with x after the soft-cap: where
+    the cap does not saturate, tanh's slope keeps this relative gap far above fp32 rounding."""
+    return 1e-3 * (1.0 + x.abs())
+
+
 def _soft_capped_argmax(logits: torch.Tensor, cap: float, top: torch.Tensor) -> torch.Tensor:
     """argmax of _soft_cap(logits, cap), first index on ties; top = logits.max().
 
-    Soft-caps only the rows near the top instead of the whole vocabulary (each full pass over
-    257216 logits costs ~0.1 ms). Below 3x the cap, tanh's slope keeps a relative gap of 1e-3 far
-    above fp32 rounding, so no row further down can tie with the top after capping; with the top
-    nearer saturation (either sign) tanh merges values, and every row is capped."""
+    Soft-caps only the rows within the tie margin of the top instead of the whole vocabulary
+    (each full pass over 257216 logits costs ~0.1 ms), unless the cap saturates there."""
     if cap <= 0.0:
         return logits.argmax()
-    if abs(float(top)) > 3.0 * cap:
+    if _cap_saturates(float(top), cap):
         return _soft_cap(logits, cap).argmax()
-    near = torch.nonzero(logits >= top - 1e-3 * (1.0 + top.abs())).squeeze(1)
+    near = torch.nonzero(logits >= top - _cap_tie_margin(top)).squeeze(1)
     return near[_soft_cap(logits.index_select(0, near), cap).argmax()]
 
 
@@ -244,10 +254,8 @@ class ScreenedGreedyHead(nn.Module):
         near = approx.index_select(0, rough)
         near_b = self.row_l1.index_select(0, rough) * alpha + beta
         lo = (near - near_b).max()  # a lower bound on the maximum exact logit
-        if self.softcap > 0.0:
-            # Keep rows within a margin of the maximum too: below 3x the cap, tanh's slope keeps
-            # a gap of 1e-3 far above fp32 rounding, so no row left out can tie after capping.
-            lo = lo - 1e-3 * (1.0 + lo.abs())
+        if self.softcap > 0.0:  # rows that could tie with the maximum after capping stay in too
+            lo = lo - _cap_tie_margin(lo)
         cand = rough.masked_select(near + near_b >= lo)
         if cand.numel() > self.max_candidates:
             return self._full(h)
@@ -255,7 +263,7 @@ class ScreenedGreedyHead(nn.Module):
         rows = (blocks[:, None] * self.block + torch.arange(self.block)[None, :]).flatten()
         rows = rows[rows < V]
         logits = nn.functional.linear(h, self.weight.index_select(0, rows))[0]
-        if self.softcap > 0.0 and abs(float(logits.max())) > 3.0 * self.softcap:
+        if self.softcap > 0.0 and _cap_saturates(float(logits.max()), self.softcap):
             return self._full(h)
         return torch.stack([rows[_soft_cap(logits, self.softcap).argmax()], torch.tensor(cand.numel())])
 
@@ -407,10 +415,13 @@ class TorchScriptRunner:
 
 
 # --- Export --------------------------------------------------------------------------------------
-def default_quant_engine() -> str:
-    """onednn where libtorch has it (int8 Linear on AMX/VNNI: 3-4x fbgemm's speed on prefill
-    shapes here), else x86. fp32 packages' screened head keeps x86 (faster for one row)."""
-    return "onednn" if "onednn" in torch.backends.quantized.supported_engines else "x86"
+def resolve_quant_engine(engine: str | None, quantize: str | None) -> str:
+    """The engine asked for, else: int8 packages onednn where libtorch has it (int8 Linear on
+    AMX/VNNI: 3-4x fbgemm's speed on prefill shapes here), else x86; fp32 packages' screened
+    head x86 (faster for one row)."""
+    if engine:
+        return engine
+    return "onednn" if quantize and "onednn" in torch.backends.quantized.supported_engines else "x86"
 
 
 def set_quant_engine(engine: str) -> None:
@@ -427,10 +438,11 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
     (vision, projector, decoder, LM head, action head). The embedding table stays float: it is a
     lookup, and the real 257216-row table is handled by dtype, not by quantization."""
     m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention)
+    # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy.
+    set_quant_engine(resolve_quant_engine(quant_engine, quantize))
     if quantize:
         from torch.ao.quantization import quantize_dynamic
 
-        set_quant_engine(quant_engine or default_quant_engine())
         for name in ("vision", "projector", "lm", "action_head"):
             mod = getattr(m, name)
             if mod is None:
@@ -465,9 +477,8 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
 def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None = None, device: str = "cpu",
            head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None,
            attention: str | None = None, quant_engine: str | None = None) -> dict:
-    # int8 packages: the engine their Linear layers run on; fp32: the screened head's.
-    quant_engine = quant_engine or (default_quant_engine() if quantize else "x86")
-    set_quant_engine(quant_engine)
+    quant_engine = resolve_quant_engine(quant_engine, quantize)  # recorded in the manifest
+    set_quant_engine(quant_engine)  # an engine this libtorch lacks fails here, before the slow load
     if quantize and dtype_name != "fp32":
         raise SystemExit("--quantize int8 works on fp32 weights (torch.ao dynamic quantization); use --dtype fp32")
     if quantize and device != "cpu":
