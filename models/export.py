@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import sys
@@ -199,67 +200,94 @@ class PlainGreedyHead(nn.Module):
 class ScreenedGreedyHead(nn.Module):
     """The exact greedy token of an fp32 LM head without reading the fp32 head at every step.
 
-    The 257216-row head is most of a decode step's memory traffic (1.05 GB per step for the 3B
-    model in fp32). An int8 copy scores every row in a quarter of the bytes; a rigorous bound on
-    that score's error keeps every row that could still be the maximum, and only those rows are
-    scored again in fp32, in whole 64-row blocks (the GEMV then groups rows as the full head does:
-    the values came out bit for bit the reference's in every test). The token is therefore the
-    full head's argmax, first index on ties, not an approximation of it.
+    The 257216-row head is most of a decode step's memory traffic (2.37 GB per step for the 3B
+    model in fp32). An int8 copy (one scale per row) scores every row in a quarter of the bytes;
+    a rigorous bound on that score's error keeps every row that could still be the maximum, and
+    only those rows are scored again in fp32, in whole 64-row blocks (the GEMV then groups rows as
+    the full head does: the values came out bit for bit the reference's in every test). The token
+    is therefore the full head's argmax, first index on ties, not an approximation of it.
 
-    Bound per row r, with x the hidden state and W the fp32 head:
-      |x.W_r - approx_r| <= eps_x * |W_r|_1 + (|x|_1 + D eps_x) * e_w + fp32 rounding,
-    where eps_x >= the activation quantization step (range / 127 covers both 7- and 8-bit
-    ranges and the zero-point nudge) and e_w = max |W - dequant(W_int8)| measured at export.
-    Falls back to the full head when too many rows survive or the soft-cap nears saturation
-    (tanh would then merge values the pre-cap comparison keeps apart).
-    The runtime's parity tests and models/tests check it against the full head's argmax.
+    The screen scores x in 7-bit digits (fbgemm's int8 GEMV; the int32 sums are exact): x = s1 xi1 + r, and where the candidates left would cost
+    more to re-score than a second read of the int8 head, r = s2 xi2 + r2 as well (then x is exact
+    to ~1/8000 of its range). The bound uses the remainder's own norm, by Cauchy-Schwarz. A dynamic
+    int8 Linear (the screen until format 2's packages) bounds its activation rounding by
+    range/254 * |W_r|_1 instead: 16x the rest on the small preset, and on the release-shaped
+    layer3b weights it kept every row, so the screen never certified.
 
-    Costs: an int8 copy of the head in decoder.pt (V x D bytes: 33 MB here, 593 MB for the 3B
-    head). Gains only where the winner's margin exceeds the bound, which is worst-case and grows
-    like D while random logits spread like sqrt(D): the small preset (D=128) keeps 2-41 rows a
-    step; the random layer3b weights (D=2304) never certify, so every step falls back to the full
-    head (still exact, then ~20 % slower than the plain head). A trained head's margins decide.
+    Bound per row r, with l_r the fp32 logit the full head computes and A_r the screen's score:
+      |l_r - A_r| <= X * c_r + Y * d_r,
+      c_r = |W_r - deq_r|_2 + gamma_D |W_r|_2   (weight rounding; fp32 GEMV rounding, any order),
+      d_r = |deq_r|_2,  X = |x|_2,  Y = |remainder|_2 + 6u (X + ...)  (digits; f32 rounding after
+    the exact int32 sums), by Cauchy-Schwarz on each term (models/tests checks it row by row).
+    Falls back to the full head when too many rows survive, the soft-cap nears saturation (tanh
+    would then merge values the pre-cap comparison keeps apart), x is all zero, or x is not on the
+    CPU (fbgemm is a CPU library).
+
+    Costs: the int8 copy of the head in decoder.pt (V x D bytes: 33 MB here, 593 MB for the 3B
+    head), prepacked for fbgemm.
     """
 
     def __init__(self, lm_head: nn.Linear, final_softcap: float | None, max_candidates: int = 4096) -> None:
         super().__init__()
         self.block = 64
-        from torch.ao.quantization import quantize_dynamic
-
         w = lm_head.weight
         if w.dtype != torch.float32 or not bool(torch.isfinite(w).all()):
             raise ValueError("the screened head needs a finite fp32 LM head")
         self.weight = w  # the same Parameter as the head: stored once in the package
-        copy = nn.Linear(w.shape[1], w.shape[0], bias=False)
-        copy.weight.data = w.detach().clone()
-        self.screen = quantize_dynamic(nn.Sequential(copy), {nn.Linear}, dtype=torch.qint8)[0]
-        deq = self.screen.weight().dequantize()
-        self.register_buffer("row_l1", w.detach().abs().sum(1))
-        self.row_l1_max = float(self.row_l1.max())
-        self.w_err = float((w.detach() - deq).abs().max())
+        V, D = w.shape
+        u = 2.0 ** -24
+        gamma = D * u / (1 - D * u)
+        up = torch.tensor(float("inf"))  # f64 -> f32, then one ulp up: never below the f64 value
+        scale, q = torch.empty(V), torch.empty(V, D, dtype=torch.int8)
+        c, d = torch.empty(V), torch.empty(V)
+        for i in range(0, V, 16384):  # in f64, a chunk at a time (the 3B head is 593 M entries)
+            wd = w[i:i + 16384].detach().double()
+            sc = (wd.abs().amax(1) / 127.0).float()  # the f32 scales the GEMM applies
+            sc = torch.where(sc > 0, sc, torch.ones_like(sc))  # an all-zero row: q = 0
+            qd = torch.round(wd / sc.double()[:, None]).clamp(-127, 127)
+            deq = qd * sc.double()[:, None]
+            scale[i:i + 16384], q[i:i + 16384] = sc, qd.to(torch.int8)
+            c[i:i + 16384] = torch.nextafter(((wd - deq).norm(dim=1) + gamma * wd.norm(dim=1)).float(), up)
+            d[i:i + 16384] = torch.nextafter(deq.norm(dim=1).float(), up)
+        from torch.ao.nn.quantized.dynamic import Linear as DynamicInt8Linear
+
+        # fbgemm's int8 GEMV with its activation quantization made exact: two zero-weight columns
+        # carry -64 and 63, so its range rule picks scale 1, zero point 64, and the 7-bit digits
+        # pass through unchanged (7 bits also cannot saturate pre-VNNI u8 x s8 pair sums).
+        qw = torch._make_per_channel_quantized_tensor(
+            torch.cat([q, torch.zeros(V, 2, dtype=torch.int8)], 1), scale.double(),
+            torch.zeros(V, dtype=torch.int64), 0)
+        self.int8 = DynamicInt8Linear(D + 2, V, bias_=False, dtype=torch.qint8)
+        self.int8.set_weight_bias(qw, None)
+        self.register_buffer("pads", torch.tensor([-64.0, 63.0], dtype=torch.float64))
+        self.register_buffer("c", c)  # |l_r - A_r| <= X c_r + Y d_r (class docstring)
+        self.register_buffer("d", d)
+        self.c_max, self.d_max = float(self.c.max()), float(self.d.max())
         self.softcap = float(final_softcap or 0.0)
         self.max_candidates = max_candidates
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        V = self.weight.shape[0]
+        V, D = self.weight.shape[0], self.weight.shape[1]
         if not bool(torch.isfinite(h).all()):
             return torch.tensor([-1, 0])
-        approx = self.screen(h)[0]
-        alpha, beta = self.bound_terms(h)
-        # One max and one threshold pass over the vocabulary (argmax or top-k cost 4-9x a max
-        # here): with B the loosest row bound, every row that can still win has approx >= max - 2B;
-        # the per-row bounds then apply to those few.
-        loosest = self.row_l1_max * alpha + beta
-        rough = torch.nonzero(approx >= approx.max() - 2.0 * loosest).squeeze(1)
-        near = approx.index_select(0, rough)
-        near_b = self.row_l1.index_select(0, rough) * alpha + beta
-        lo = (near - near_b).max()  # a lower bound on the maximum exact logit
-        if self.softcap > 0.0:  # rows that could tie with the maximum after capping stay in too
-            lo = lo - _cap_tie_margin(lo)
-        cand = rough.masked_select(near + near_b >= lo)
-        if cand.numel() > self.max_candidates:
+        if h.device.type != "cpu" or float(h.abs().max()) == 0.0:
             return self._full(h)
-        blocks = torch.unique(torch.div(cand, self.block, rounding_mode="floor"))
+        xd = h[0].double()
+        X = float(xd.norm()) * (1.0 + 1e-12)
+        approx, s1, xi1 = self._digit(xd)
+        r = xd - s1 * xi1  # x = s1 xi1 + r
+        d1 = float(r.norm()) * (1.0 + 1e-12)
+        cand = self._candidates(approx, X, d1 + 6.0 * 2.0 ** -24 * (X + d1))
+        # A second 7-bit pass over the remainder (the int8 head read again) costs V*D bytes;
+        # re-scoring the candidates in fp32 costs 256 bytes per row of each 64-row block.
+        if cand.numel() > self.max_candidates or self._blocks(cand).numel() * 256 > V:
+            approx2, s2, xi2 = self._digit(r)
+            approx.add_(approx2)
+            d2 = float((r - s2 * xi2).norm()) * (1.0 + 1e-12)  # x = s1 xi1 + s2 xi2 + r2
+            cand = self._candidates(approx, X, d2 + 6.0 * 2.0 ** -24 * (X + 2.0 * d1 + d2))
+            if cand.numel() > self.max_candidates:
+                return self._full(h)
+        blocks = self._blocks(cand)
         rows = (blocks[:, None] * self.block + torch.arange(self.block)[None, :]).flatten()
         rows = rows[rows < V]
         logits = nn.functional.linear(h, self.weight.index_select(0, rows))[0]
@@ -267,15 +295,50 @@ class ScreenedGreedyHead(nn.Module):
             return self._full(h)
         return torch.stack([rows[_soft_cap(logits, self.softcap).argmax()], torch.tensor(cand.numel())])
 
+    def _digit(self, v: torch.Tensor) -> tuple[torch.Tensor, float, torch.Tensor]:
+        """One screening pass over v (f64, [D]): (A, s, xi) with xi = round(v / s) in [-63, 63]
+        and A_r = s * (xi . deq_r) up to f32 rounding after the exact int32 sums."""
+        s = float(torch.tensor(float(v.abs().max()) / 63.0, dtype=torch.float32))  # exact in f32
+        if s == 0.0:
+            return torch.zeros(self.weight.shape[0]), 0.0, torch.zeros_like(v)
+        xi = torch.round(v / s).clamp(-63.0, 63.0)
+        out = self.int8(torch.cat([xi, self.pads]).float()[None])
+        return out[0].mul_(s), s, xi
+
+    def _candidates(self, approx: torch.Tensor, X: float, Y: float) -> torch.Tensor:
+        """Rows whose exact logit may be the maximum (or tie with it after the soft-cap), given
+        |l_r - approx_r| <= X c_r + Y d_r."""
+        top = approx.max()
+        # One threshold pass over the vocabulary first: with B the loosest row bound, a row that
+        # can still win has approx >= top - 2B (- the cap's tie margin); per-row bounds for those.
+        slack = 2.0 * (X * self.c_max + Y * self.d_max) * (1.0 + 2.0 ** -16)
+        if self.softcap > 0.0:
+            slack = slack + float(_cap_tie_margin(top.abs() + slack))
+        rough = torch.nonzero(approx >= top - slack).squeeze(1)
+        near = approx.index_select(0, rough)
+        near_b = (self.c.index_select(0, rough) * X + self.d.index_select(0, rough) * Y) * (1.0 + 2.0 ** -16)
+        lo = (near - near_b).max()  # a lower bound on the maximum exact logit
+        if self.softcap > 0.0:  # rows that could tie with the maximum after capping stay in too
+            lo = lo - _cap_tie_margin(lo)
+        return rough.masked_select(near + near_b >= lo)
+
+    def _blocks(self, cand: torch.Tensor) -> torch.Tensor:
+        return torch.unique(torch.div(cand, self.block, rounding_mode="floor"))
+
     @torch.jit.export
-    def bound_terms(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(alpha, beta): |exact_r - approx_r| <= alpha * row_l1[r] + beta for every row r."""
-        D = self.weight.shape[1]
-        eps_x = (h.max().clamp_min(0.0) - h.min().clamp_max(0.0)) / 127.0
-        # D * 2^-23 * |x|_inf * |W_r|_1 covers the rounding of both fp32 dot products.
-        alpha = eps_x + D * 2.0 ** -23 * h.abs().max()
-        beta = (h.abs().sum() + D * eps_x) * self.w_err + 1e-6
-        return alpha, beta
+    def screen(self, x: torch.Tensor, passes: int) -> tuple[torch.Tensor, float, float]:
+        """(A, X, Y) after 1 or 2 passes, for a finite nonzero x [D]: |l_r - A_r| <= X c_r + Y d_r
+        (for the tests; forward does the same steps, the second only where it pays)."""
+        xd = x.double()
+        X = float(xd.norm()) * (1.0 + 1e-12)
+        approx, s1, xi1 = self._digit(xd)
+        r = xd - s1 * xi1
+        d1 = float(r.norm()) * (1.0 + 1e-12)
+        if passes == 1:
+            return approx, X, d1 + 6.0 * 2.0 ** -24 * (X + d1)
+        approx2, s2, xi2 = self._digit(r)
+        d2 = float((r - s2 * xi2).norm()) * (1.0 + 1e-12)
+        return approx.add_(approx2), X, d2 + 6.0 * 2.0 ** -24 * (X + 2.0 * d1 + d2)
 
     def _full(self, h: torch.Tensor) -> torch.Tensor:
         logits = nn.functional.linear(h, self.weight)[0]
@@ -417,8 +480,8 @@ class TorchScriptRunner:
 # --- Export --------------------------------------------------------------------------------------
 def resolve_quant_engine(engine: str | None, quantize: str | None) -> str:
     """The engine asked for, else: int8 packages onednn where libtorch has it (int8 Linear on
-    AMX/VNNI: 3-4x fbgemm's speed on prefill shapes here), else x86; fp32 packages' screened
-    head x86 (faster for one row)."""
+    AMX/VNNI: 3-4x fbgemm's speed on prefill shapes here), else x86. fp32 packages record x86
+    and use none: their screened head calls oneDNN's int8 GEMM directly."""
     if engine:
         return engine
     return "onednn" if quantize and "onednn" in torch.backends.quantized.supported_engines else "x86"

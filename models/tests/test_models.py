@@ -297,35 +297,44 @@ def _capped_argmax(h, w, cap):
     return int(torch.argmax(torch.tanh(logits / cap) * cap))
 
 
-def test_screened_head_is_the_exact_argmax():
+@pytest.mark.parametrize("V,D", [(5003, 64), (2053, 2304)])
+def test_screened_head_is_the_exact_argmax(V, D):
     """ScreenedGreedyHead (fp32 packages' next_token) must give the full head's argmax: random
     states at many scales, near-ties below int8 resolution, exact ties (first index wins), a
-    saturated soft-cap, non-finite input; and its error bound must hold row by row."""
+    saturated soft-cap, non-finite and all-zero input; and its error bound must hold row by row
+    (D = 2304, the 3B model's width, takes the int32 sums past 2^24, where f32 conversion rounds)."""
     from export import ScreenedGreedyHead
 
     g = torch.Generator().manual_seed(3)
-    V, D, cap = 5003, 64, 30.0  # V not a multiple of the 64-row block
-    w = torch.randn(V, D, generator=g) * 0.05
-    w[4000] = w[17] * (1 + 1e-6)  # a near-tie far below int8 resolution
-    w[4001] = w[17]  # an exact tie: the first index must win
+    cap = 30.0  # V not a multiple of the 64-row block
+    w = torch.randn(V, D, generator=g) * (0.4 / D ** 0.5)
+    w[V - 1000] = w[17] * (1 + 1e-6)  # a near-tie far below int8 resolution
+    w[V - 999] = w[17]  # an exact tie: the first index must win
+    w[40] = 0.0  # an all-zero row (its scale must not divide by zero)
     lin = torch.nn.Linear(D, V, bias=False).requires_grad_(False)
     lin.weight.copy_(w)
     head = torch.jit.script(ScreenedGreedyHead(lin, cap))
-    worst = 0.0
-    for i in range(300):
+    worst, certified = 0.0, 0
+    for i in range(300 if D < 1000 else 60):
         h = torch.randn(1, D, generator=g) * (0.1 + 0.2 * (i % 40))
+        if i % 5 == 4:  # Gemma-like outlier channels
+            h[0, :3] *= 50.0
         if i % 3 == 0:  # aim at the tied rows
-            h = h * 0.1 + w[17][None] * (20 + i % 50)
+            h = h * 0.1 + w[17][None] * (20 + i % 50) * D ** 0.5 / 8
         tok, rows = (int(v) for v in head(h))
         assert tok == _capped_argmax(h, w, cap), i
         assert 1 <= rows <= V
+        certified += rows < V
         exact = torch.nn.functional.linear(h, w)[0]
-        alpha, beta = head.bound_terms(h)
-        err = (exact - head.screen(h)[0]).abs()
-        worst = max(worst, float((err / (head.row_l1 * alpha + beta)).max()))
-    assert worst < 1.0, worst  # the bound is rigorous (and, at ~1/3, not vacuous)
-    assert int(head(w[17][None] * 400.0)[0]) == 17  # far into the soft-cap: full-head fallback
+        for passes in (1, 2):
+            approx, X, Y = head.screen(h[0], passes)
+            err = (exact - approx).abs()
+            worst = max(worst, float((err / (head.c * X + head.d * Y)).max()))
+    assert worst < 1.0, worst  # the bound is rigorous
+    assert certified > 0  # and not vacuous: some states skip the full head
+    assert int(head(w[17][None] * 400.0 * D ** 0.5)[0]) == 17  # far into the soft-cap: full-head fallback
     assert int(head(torch.full((1, D), float("nan")))[0]) == -1
+    assert int(head(torch.zeros(1, D))[0]) == 0  # every logit 0: the first row
 
 
 def test_soft_capped_argmax_is_the_capped_argmax():
