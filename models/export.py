@@ -260,11 +260,30 @@ class ScreenedGreedyHead(nn.Module):
         self.int8 = DynamicInt8Linear(D + 2, V, bias_=False, dtype=torch.qint8)
         self.int8.set_weight_bias(qw, None)
         self.register_buffer("pads", torch.tensor([-64.0, 63.0], dtype=torch.float64))
+        self._check_exact(q, scale)
         self.register_buffer("c", c)  # |l_r - A_r| <= X c_r + Y d_r (class docstring)
         self.register_buffer("d", d)
         self.c_max, self.d_max = float(self.c.max()), float(self.d.max())
         self.softcap = float(final_softcap or 0.0)
         self.max_candidates = max_candidates
+
+    @torch.jit.unused
+    def _check_exact(self, q: torch.Tensor, scale: torch.Tensor) -> None:
+        """The bound assumes the GEMM passes the digits through unchanged (scale 1, zero point 64)
+        and rounds only after exact int32 sums: checked here, on this libtorch and CPU, against
+        f64 (an engine with another range rule would fail it)."""
+        g = torch.Generator().manual_seed(0)
+        rows = torch.randint(0, q.shape[0], (256,), generator=g)
+        for extreme in (False, True):
+            xi = torch.randint(-63, 64, (q.shape[1],), generator=g).double()
+            if extreme:
+                xi = torch.where(xi >= 0, 63.0, -63.0).double()
+            got = self.int8(torch.cat([xi, self.pads]).float()[None])[0, rows].double()
+            want = (q[rows].double() @ xi) * scale[rows].double()
+            tol = 4.0 * 2.0 ** -24 * (q[rows].double().abs() @ xi.abs()) * scale[rows].double()
+            if not bool(((got - want).abs() <= tol).all()):
+                raise RuntimeError(f"quantized engine {torch.backends.quantized.engine!r}: the int8 screen is not "
+                                   "exact here; export with --quant-engine x86")
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         V, D = self.weight.shape[0], self.weight.shape[1]

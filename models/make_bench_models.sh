@@ -5,7 +5,7 @@
 # Takes ~2-3 min on the shared 2-core box; skips what already exists (delete OUT to rebuild).
 # PRESET=layer3b builds the same from the released model's layer shapes instead (one layer of
 # each, ~4.8 GB checkpoint, ~20 min): target/bench/layer3b-mlp{,-fp32,-int8}.
-# Usage: [PRESET=small|layer3b] models/make_bench_models.sh [OUT]
+# Usage: [PRESET=small|layer3b|depth4] models/make_bench_models.sh [OUT]
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 repo="$(dirname "$here")"

@@ -95,6 +95,11 @@ PRESETS = {
     "layer3b": Preset(base_vocab=256000, newline_id=108, vision_hidden=1152, vision_inter=4304, vision_layers=1,
                       vision_heads=16, text_hidden=2304, text_inter=9216, text_layers=1, text_heads=8,
                       text_kv_heads=4, head_dim=256, vocab_pad_multiple=64),
+    # The same shapes with 4 layers of each (~1.5 B parameters, ~6.1 GB): the released model has
+    # 27 + 26, so its layers outweigh the (screened) LM head far more than layer3b's single one.
+    "depth4": Preset(base_vocab=256000, newline_id=108, vision_hidden=1152, vision_inter=4304, vision_layers=4,
+                     vision_heads=16, text_hidden=2304, text_inter=9216, text_layers=4, text_heads=8,
+                     text_kv_heads=4, head_dim=256, vocab_pad_multiple=64),
 }
 
 

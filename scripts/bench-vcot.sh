@@ -2,9 +2,10 @@
 # VCoT query latency: the Rust runtime against the Python reference, on the same
 # generated "small" checkpoint (68.9 M parameters, real 257216-entry vocabulary),
 # fp32 and int8, THREADS (default 1) libtorch threads for both, same machine, same run. Prints ratios.
-#   N=9 [BURST=1] [THREADS=1] [PRESET=small|layer3b] scripts/bench-vcot.sh
+#   N=9 [BURST=1] [THREADS=1] [PRESET=small|layer3b|depth4] scripts/bench-vcot.sh
 # BURST=K: K back-to-back queries per run and iteration, the median one kept (K=3: warm process).
-# PRESET=layer3b: the released model's layer shapes, one layer each (see models/make_checkpoint.py).
+# PRESET=layer3b: the released model's layer shapes, one layer each; depth4: four of each
+# (see models/make_checkpoint.py).
 # benches/vcot.rs runs the Python side too, one query at a time between its own, and prints
 # ratios taken within each iteration: this VM's speed drifts by 10-20 % over minutes.
 set -euo pipefail
