@@ -4,7 +4,8 @@
 # and fp32 + int8 model packages, each parity-checked against the reference after export.
 # Takes ~2-3 min on the shared 2-core box; skips what already exists (delete OUT to rebuild).
 # PRESET=layer3b builds the same from the released model's layer shapes instead (one layer of
-# each, ~4.8 GB checkpoint, ~20 min): target/bench/layer3b-mlp{,-fp32,-int8}.
+# each, ~4.8 GB checkpoint, ~20 min): target/bench/layer3b-mlp{,-fp32,-int8}. PRESET=depth4: four
+# layers of each (~6.1 GB checkpoint, ~17 GB in all).
 # Usage: [PRESET=small|layer3b|depth4] models/make_bench_models.sh [OUT]
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
