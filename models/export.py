@@ -286,24 +286,18 @@ class ScreenedGreedyHead(nn.Module):
                                    "exact here; export with --quant-engine x86")
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        V, D = self.weight.shape[0], self.weight.shape[1]
+        V = self.weight.shape[0]
         if not bool(torch.isfinite(h).all()):
             return torch.tensor([-1, 0])
         if h.device.type != "cpu" or float(h.abs().max()) == 0.0:
             return self._full(h)
-        xd = h[0].double()
-        X = float(xd.norm()) * (1.0 + 1e-12)
-        approx, s1, xi1 = self._digit(xd)
-        r = xd - s1 * xi1  # x = s1 xi1 + r
-        d1 = float(r.norm()) * (1.0 + 1e-12)
-        cand = self._candidates(approx, X, d1 + 6.0 * 2.0 ** -24 * (X + d1))
+        approx, X, Y, r, d1 = self._first_pass(h[0])
+        cand = self._candidates(approx, X, Y)
         # A second 7-bit pass over the remainder (the int8 head read again) costs V*D bytes;
-        # re-scoring the candidates in fp32 costs 256 bytes per row of each 64-row block.
+        # re-scoring the candidates in fp32 costs 4*D bytes per row of each 64-row block.
         if cand.numel() > self.max_candidates or self._blocks(cand).numel() * 256 > V:
-            approx2, s2, xi2 = self._digit(r)
-            approx.add_(approx2)
-            d2 = float((r - s2 * xi2).norm()) * (1.0 + 1e-12)  # x = s1 xi1 + s2 xi2 + r2
-            cand = self._candidates(approx, X, d2 + 6.0 * 2.0 ** -24 * (X + 2.0 * d1 + d2))
+            approx, Y = self._second_pass(approx, X, r, d1)
+            cand = self._candidates(approx, X, Y)
             if cand.numel() > self.max_candidates:
                 return self._full(h)
         blocks = self._blocks(cand)
@@ -344,20 +338,28 @@ class ScreenedGreedyHead(nn.Module):
     def _blocks(self, cand: torch.Tensor) -> torch.Tensor:
         return torch.unique(torch.div(cand, self.block, rounding_mode="floor"))
 
-    @torch.jit.export
-    def screen(self, x: torch.Tensor, passes: int) -> tuple[torch.Tensor, float, float]:
-        """(A, X, Y) after 1 or 2 passes, for a finite nonzero x [D]: |l_r - A_r| <= X c_r + Y d_r
-        (for the tests; forward does the same steps, the second only where it pays)."""
+    def _first_pass(self, x: torch.Tensor) -> tuple[torch.Tensor, float, float, torch.Tensor, float]:
+        """(A, X, Y, r, |r|) with x = s1 xi1 + r and |l_r - A_r| <= X c_r + Y d_r."""
         xd = x.double()
         X = float(xd.norm()) * (1.0 + 1e-12)
         approx, s1, xi1 = self._digit(xd)
         r = xd - s1 * xi1
         d1 = float(r.norm()) * (1.0 + 1e-12)
-        if passes == 1:
-            return approx, X, d1 + 6.0 * 2.0 ** -24 * (X + d1)
+        return approx, X, d1 + 6.0 * 2.0 ** -24 * (X + d1), r, d1
+
+    def _second_pass(self, approx: torch.Tensor, X: float, r: torch.Tensor, d1: float) -> tuple[torch.Tensor, float]:
+        """(A, Y) refined by a pass over r = s2 xi2 + r2 (A is updated in place)."""
         approx2, s2, xi2 = self._digit(r)
         d2 = float((r - s2 * xi2).norm()) * (1.0 + 1e-12)
-        return approx.add_(approx2), X, d2 + 6.0 * 2.0 ** -24 * (X + 2.0 * d1 + d2)
+        return approx.add_(approx2), d2 + 6.0 * 2.0 ** -24 * (X + 2.0 * d1 + d2)
+
+    @torch.jit.export
+    def screen(self, x: torch.Tensor, passes: int) -> tuple[torch.Tensor, float, float]:
+        """(A, X, Y) after 1 or 2 passes, for a finite nonzero x [D] (for the tests)."""
+        approx, X, Y, r, d1 = self._first_pass(x)
+        if passes == 2:
+            approx, Y = self._second_pass(approx, X, r, d1)
+        return approx, X, Y
 
     def _full(self, h: torch.Tensor) -> torch.Tensor:
         logits = nn.functional.linear(h, self.weight)[0]
