@@ -370,7 +370,8 @@ def greedy_head(m: VCoTModel) -> torch.jit.ScriptModule:
     """The scripted greedy-token head for `Decoder.next_token` (data-dependent control flow, so
     scripted rather than traced)."""
     head = m.lm.lm_head
-    if isinstance(head, nn.Linear) and head.weight.dtype == torch.float32 and head.bias is None:
+    if (isinstance(head, nn.Linear) and head.weight.dtype == torch.float32 and head.bias is None
+            and head.weight.device.type == "cpu"):  # on a GPU the full head is cheap; fbgemm is CPU-only
         return torch.jit.script(ScreenedGreedyHead(head, m.final_softcap))
     return torch.jit.script(PlainGreedyHead(head, m.final_softcap))
 
