@@ -7,9 +7,11 @@
 //! `--python LABEL=ARGS` starts `models/reference.py ARGS --serve` once (ARGS is
 //! `--checkpoint DIR [--attention eager]` for Hugging Face's forward, or `--package DIR` for a
 //! package's TorchScript driven from Python). Every iteration runs one query on each Python
-//! child, then one on each package: the shared machine's speed drifts by 10-20 % within
-//! minutes, so a ratio is taken per iteration, between runs a second apart, and its median over
-//! the iterations is printed (beside the ratio of the medians). `--burst K` (default 1) runs K
+//! child and on each package, in an order shuffled per iteration (a run that follows another's
+//! query starts colder, so a fixed order would favour some runs): the shared
+//! machine's speed drifts by 10-20 % within minutes, so a ratio is taken per iteration, between
+//! runs a second apart, and its median over the iterations is printed (beside the ratio of the
+//! medians). `--burst K` (default 1) runs K
 //! queries back to back per run and iteration and keeps the one with the median total: K = 1
 //! starts every query with caches the other runs have just filled (a command now and then),
 //! K = 3 measures a process that is already warm (back-to-back commands). Each side times its own query;
@@ -125,11 +127,27 @@ fn main() {
         runs.sort_by(|a, b| a[4].total_cmp(&b[4]));
         runs[runs.len() / 2]
     };
+    // Each iteration runs every Python child and every package once, in a shuffled order: a run
+    // that follows another's query starts colder (of two packages run one after the other, the
+    // second measured 11-19 % faster, whichever it was), so any fixed order (or a rotation of one,
+    // which keeps each run's predecessor) favours some runs. Fisher-Yates on a fixed xorshift.
+    let slots = pythons.len() + models.len();
+    let mut order: Vec<usize> = (0..slots).collect();
+    let mut rng = 0x9E37_79B9_7F4A_7C15_u64;
     for _ in 0..iters {
-        for (i, p) in pythons.iter_mut().enumerate() {
-            py_ms[i].push(median_run((0..burst).map(|_| p.query()).collect()));
+        for i in (1..slots).rev() {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            order.swap(i, (rng % (i as u64 + 1)) as usize);
         }
-        for (i, (m, working)) in models.iter_mut().enumerate() {
+        for &slot in &order {
+            if slot < pythons.len() {
+                py_ms[slot].push(median_run((0..burst).map(|_| pythons[slot].query()).collect()));
+                continue;
+            }
+            let i = slot - pythons.len();
+            let (m, working) = &mut models[i];
             if failed[i].is_some() {
                 continue;
             }
@@ -157,7 +175,7 @@ fn main() {
     };
     let stage_medians = |runs: &[[f64; 5]]| -> [f64; 5] { std::array::from_fn(|s| median(runs.iter().map(|r| r[s]).collect())) };
     let names: Vec<String> = packages.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
-    println!("threads={threads} iters={iters} burst={burst} (each iteration: a burst per Python run, then per package)");
+    println!("threads={threads} iters={iters} burst={burst} (each iteration: a burst per Python run and per package, order shuffled)");
     println!("{:<32} {:>9} {:>9} {:>9} {:>9} {:>9}", "median ms", "encode", "detect", "crop+enc", "grasp", "total");
     let row = |name: &str, m: [f64; 5]| {
         println!("{name:<32} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>9.1}", m[0], m[1], m[2], m[3], m[4]);
