@@ -189,21 +189,28 @@ fn main() {
             None => row(&format!("rust {name}"), stage_medians(runs)),
         }
     }
-    // Paired ratio: median over iterations of a/b within the same iteration.
-    let paired = |a: &[[f64; 5]], b: &[[f64; 5]]| median(a.iter().zip(b).map(|(x, y)| x[4] / y[4]).collect());
+    // Paired ratio: a/b within each iteration; its median and quartiles over the iterations.
+    let paired = |a: &[[f64; 5]], b: &[[f64; 5]]| {
+        let mut r: Vec<f64> = a.iter().zip(b).map(|(x, y)| x[4] / y[4]).collect();
+        r.sort_by(f64::total_cmp);
+        let q = |f: f64| r[((r.len() - 1) as f64 * f).round() as usize];
+        [q(0.25), q(0.5), q(0.75)]
+    };
     let of_medians = |a: &[[f64; 5]], b: &[[f64; 5]]| stage_medians(a)[4] / stage_medians(b)[4];
-    println!("\nratios of total time (paired: median over iterations; then the ratio of the medians)");
+    println!("\nratios of total time (paired: median over iterations [quartiles]; then the ratio of the medians)");
     for (name, runs) in names.iter().zip(&rust_ms).filter(|(_, r)| r.len() == iters) {
         for (p, py) in pythons.iter().zip(&py_ms) {
             let label = format!("rust {name} / python {}", p.label);
-            println!("{label:<52} = {:.3}  ({:.3})", paired(runs, py), of_medians(runs, py));
+            let [lo, mid, hi] = paired(runs, py);
+            println!("{label:<52} = {mid:.3} [{lo:.3}-{hi:.3}]  ({:.3})", of_medians(runs, py));
         }
     }
     let ok: Vec<usize> = (0..packages.len()).filter(|&i| rust_ms[i].len() == iters).collect();
     if let Some((&base, rest)) = ok.split_first() {
         for &i in rest {
             let label = format!("speed-up of rust {} over rust {}", names[i], names[base]);
-            println!("{label:<52} = {:.2}x ({:.2}x)", 1.0 / paired(&rust_ms[i], &rust_ms[base]), 1.0 / of_medians(&rust_ms[i], &rust_ms[base]));
+            let [lo, mid, hi] = paired(&rust_ms[i], &rust_ms[base]).map(|r| 1.0 / r);
+            println!("{label:<52} = {mid:.2}x [{hi:.2}-{lo:.2}] ({:.2}x)", 1.0 / of_medians(&rust_ms[i], &rust_ms[base]));
         }
     }
 }
