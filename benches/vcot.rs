@@ -10,7 +10,7 @@
 //! child and on each package, in an order shuffled per iteration (a run that follows another's
 //! query starts colder, so a fixed order would favour some runs): the shared
 //! machine's speed drifts by 10-20 % within minutes, so a ratio is taken per iteration, between
-//! runs a second apart, and its median over the iterations is printed (beside the ratio of the
+//! runs a second apart, and its median and quartiles over the iterations are printed (beside the ratio of the
 //! medians). `--burst K` (default 1) runs K
 //! queries back to back per run and iteration and keeps the one with the median total: K = 1
 //! starts every query with caches the other runs have just filled (a command now and then),
