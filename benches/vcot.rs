@@ -7,16 +7,16 @@
 //! `--python LABEL=ARGS` starts `models/reference.py ARGS --serve` once (ARGS is
 //! `--checkpoint DIR [--attention eager]` for Hugging Face's forward, or `--package DIR` for a
 //! package's TorchScript driven from Python). Every iteration runs one query on each Python
-//! child and on each package, in an order shuffled per iteration (a run that follows another's
-//! query starts colder, so a fixed order would favour some runs): the shared
-//! machine's speed drifts by 10-20 % within minutes, so a ratio is taken per iteration, between
-//! runs a second apart, and its median and quartiles over the iterations are printed (beside the ratio of the
-//! medians). `--burst K` (default 1) runs K
-//! queries back to back per run and iteration and keeps the one with the median total: K = 1
-//! starts every query with caches the other runs have just filled (a command now and then),
-//! K = 3 measures a process that is already warm (back-to-back commands). Each side times its own query;
-//! the pipe between them is outside both. `scripts/bench-vcot.sh` passes the "small" packages
-//! and four Python runs: HF with SDPA (the reference), HF eager, TorchScript fp32 and int8.
+//! child and on each package, in an order shuffled per iteration: a run that follows another's
+//! query starts colder, so a fixed order would favour some runs. The shared machine's speed
+//! drifts by 10-20 % within minutes, so a ratio is taken per iteration, between runs a second
+//! apart, and its median and quartiles over the iterations are printed (beside the ratio of the
+//! medians). `--burst K` (default 1) runs K queries back to back per run and iteration and keeps
+//! the one with the median total: K = 1 starts every query with caches the other runs have just
+//! filled (a command now and then), K = 3 measures a process that is already warm (back-to-back
+//! commands). Each side times its own query; the pipe between them is outside both.
+//! `scripts/bench-vcot.sh` passes the packages of one preset and its Python runs: HF with SDPA
+//! (the reference) and, for `small`, HF eager and TorchScript fp32 and int8.
 
 #[cfg(feature = "libtorch")]
 fn main() {
