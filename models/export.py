@@ -207,12 +207,13 @@ class ScreenedGreedyHead(nn.Module):
     the full head does: the values came out bit for bit the reference's in every test). The token
     is therefore the full head's argmax, first index on ties, not an approximation of it.
 
-    The screen scores x in 7-bit digits (fbgemm's int8 GEMV; the int32 sums are exact): x = s1 xi1 + r, and where the candidates left would cost
-    more to re-score than a second read of the int8 head, r = s2 xi2 + r2 as well (then x is exact
-    to ~1/8000 of its range). The bound uses the remainder's own norm, by Cauchy-Schwarz. A dynamic
-    int8 Linear (the screen until format 2's packages) bounds its activation rounding by
-    range/254 * |W_r|_1 instead: 16x the rest on the small preset, and on the release-shaped
-    layer3b weights it kept every row, so the screen never certified.
+    The screen scores x in 7-bit digits with fbgemm's int8 GEMV, whose int32 sums are exact:
+    x = s1 xi1 + r; and where the candidates left would cost more to re-score than a second read
+    of the int8 head, r = s2 xi2 + r2 as well (x is then exact to ~1/8000 of its range). The bound
+    uses the remainder's own norm, by Cauchy-Schwarz. The screen of earlier packages, a dynamic
+    int8 Linear, bounded its activation rounding by range/254 * |W_r|_1 instead: 16x the rest on
+    the small preset, and on the release-shaped layer3b weights it kept every row, so it never
+    certified.
 
     Bound per row r, with l_r the fp32 logit the full head computes and A_r the screen's score:
       |l_r - A_r| <= X * c_r + Y * d_r,
