@@ -241,15 +241,17 @@ class ScreenedGreedyHead(nn.Module):
         up = torch.tensor(float("inf"))  # f64 -> f32, then one ulp up: never below the f64 value
         scale, q = torch.empty(V), torch.empty(V, D, dtype=torch.int8)
         c, d = torch.empty(V), torch.empty(V)
-        for i in range(0, V, 16384):  # in f64, a chunk at a time (the 3B head is 593 M entries)
-            wd = w[i:i + 16384].detach().double()
+        chunk = 16384  # rows at a time in f64 (the 3B head has 593 M entries)
+        for i in range(0, V, chunk):
+            j = min(i + chunk, V)
+            wd = w[i:j].detach().double()
             sc = (wd.abs().amax(1) / 127.0).float()  # the f32 scales the GEMM applies
             sc = torch.where(sc > 0, sc, torch.ones_like(sc))  # an all-zero row: q = 0
             qd = torch.round(wd / sc.double()[:, None]).clamp(-127, 127)
             deq = qd * sc.double()[:, None]
-            scale[i:i + 16384], q[i:i + 16384] = sc, qd.to(torch.int8)
-            c[i:i + 16384] = torch.nextafter(((wd - deq).norm(dim=1) + gamma * wd.norm(dim=1)).float(), up)
-            d[i:i + 16384] = torch.nextafter(deq.norm(dim=1).float(), up)
+            scale[i:j], q[i:j] = sc, qd.to(torch.int8)
+            c[i:j] = torch.nextafter(((wd - deq).norm(dim=1) + gamma * wd.norm(dim=1)).float(), up)
+            d[i:j] = torch.nextafter(deq.norm(dim=1).float(), up)
         from torch.ao.nn.quantized.dynamic import Linear as DynamicInt8Linear
 
         # fbgemm's int8 GEMV with its activation quantization made exact: two zero-weight columns
@@ -279,7 +281,7 @@ class ScreenedGreedyHead(nn.Module):
             xi = torch.randint(-63, 64, (q.shape[1],), generator=g).double()
             if extreme:
                 xi = torch.where(xi >= 0, 63.0, -63.0).double()
-            got = self.int8(torch.cat([xi, self.pads]).float()[None])[0, rows].double()
+            got = self._score_digits(xi)[rows].double()
             want = (q[rows].double() @ xi) * scale[rows].double()
             tol = 4.0 * 2.0 ** -24 * (q[rows].double().abs() @ xi.abs()) * scale[rows].double()
             if not bool(((got - want).abs() <= tol).all()):
@@ -294,14 +296,15 @@ class ScreenedGreedyHead(nn.Module):
             return self._full(h)
         approx, X, Y, r, d1 = self._first_pass(h[0])
         cand = self._candidates(approx, X, Y)
+        blocks = self._blocks(cand)
         # A second 7-bit pass over the remainder (the int8 head read again) costs V*D bytes;
         # re-scoring the candidates in fp32 costs 4*D bytes per row of each 64-row block.
-        if cand.numel() > self.max_candidates or self._blocks(cand).numel() * 256 > V:
+        if cand.numel() > self.max_candidates or blocks.numel() * 256 > V:
             approx, Y = self._second_pass(approx, X, r, d1)
             cand = self._candidates(approx, X, Y)
             if cand.numel() > self.max_candidates:
                 return self._full(h)
-        blocks = self._blocks(cand)
+            blocks = self._blocks(cand)
         rows = (blocks[:, None] * self.block + torch.arange(self.block)[None, :]).flatten()
         rows = rows[rows < V]
         logits = nn.functional.linear(h, self.weight.index_select(0, rows))[0]
@@ -316,8 +319,12 @@ class ScreenedGreedyHead(nn.Module):
         if s == 0.0:
             return torch.zeros(self.weight.shape[0]), 0.0, torch.zeros_like(v)
         xi = torch.round(v / s).clamp(-63.0, 63.0)
-        out = self.int8(torch.cat([xi, self.pads]).float()[None])
-        return out[0].mul_(s), s, xi
+        return self._score_digits(xi).mul_(s), s, xi
+
+    def _score_digits(self, xi: torch.Tensor) -> torch.Tensor:
+        """xi . deq_r for every row r, xi integers in [-63, 63] (f64, [D]): the pad columns make
+        the GEMM's own activation quantization the identity on them."""
+        return self.int8(torch.cat([xi, self.pads]).float()[None])[0]
 
     def _candidates(self, approx: torch.Tensor, X: float, Y: float) -> torch.Tensor:
         """Rows whose exact logit may be the maximum (or tie with it after the soft-cap), given
@@ -503,8 +510,8 @@ class TorchScriptRunner:
 # --- Export --------------------------------------------------------------------------------------
 def resolve_quant_engine(engine: str | None, quantize: str | None) -> str:
     """The engine asked for, else: int8 packages onednn where libtorch has it (int8 Linear on
-    AMX/VNNI: 3-4x fbgemm's speed on prefill shapes here), else x86. fp32 packages record x86
-    and use none: their screened head calls oneDNN's int8 GEMM directly."""
+    AMX/VNNI: 3-4x fbgemm's speed on prefill shapes here), else x86: fp32 packages' screened head
+    packs its int8 copy for fbgemm (faster for one row here: 1.8 against oneDNN's 3.1 ms)."""
     if engine:
         return engine
     return "onednn" if quantize and "onednn" in torch.backends.quantized.supported_engines else "x86"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # VCoT query latency: the Rust runtime against the Python reference, on the same
-# generated "small" checkpoint (68.9 M parameters, real 257216-entry vocabulary),
-# fp32 and int8, THREADS (default 1) libtorch threads for both, same machine, same run. Prints ratios.
+# generated checkpoint (default the "small" preset: 68.9 M parameters, real 257216-entry
+# vocabulary), fp32 and int8, THREADS (default 1) libtorch threads for both, same machine, same run. Prints ratios.
 #   N=9 [BURST=1] [THREADS=1] [PRESET=small|layer3b|depth4] scripts/bench-vcot.sh
 # BURST=K: K back-to-back queries per run and iteration, the median one kept (K=3: warm process).
 # PRESET=layer3b: the released model's layer shapes, one layer each; depth4: four of each
@@ -19,7 +19,7 @@ b=target/bench/$P-mlp
 cargo build --release --bench vcot 2>/dev/null || cargo build --release --bench vcot
 # hf-sdpa is the reference of the targets: SDPA is the released model's inference attention.
 runs=(--python "hf-sdpa=--checkpoint $b")
-if [ "$P" = small ]; then  # layer3b: one 5 GB Python process beside the two packages fits in RAM, five do not
+if [ "$P" = small ]; then  # layer3b/depth4: one 5-6 GB Python process beside the two packages fits in RAM, five do not
   runs+=(--python "hf-eager=--checkpoint $b --attention eager"
          --python "ts-fp32=--package $b-fp32" --python "ts-int8=--package $b-int8")
 fi

@@ -297,7 +297,7 @@ def _capped_argmax(h, w, cap):
     return int(torch.argmax(torch.tanh(logits / cap) * cap))
 
 
-@pytest.mark.parametrize("V,D", [(5003, 64), (2053, 2304)])
+@pytest.mark.parametrize("V,D", [(5003, 64), (2053, 2304)])  # V not a multiple of the 64-row block
 def test_screened_head_is_the_exact_argmax(V, D):
     """ScreenedGreedyHead (fp32 packages' next_token) must give the full head's argmax: random
     states at many scales, near-ties below int8 resolution, exact ties (first index wins), a
@@ -306,7 +306,7 @@ def test_screened_head_is_the_exact_argmax(V, D):
     from export import ScreenedGreedyHead
 
     g = torch.Generator().manual_seed(3)
-    cap = 30.0  # V not a multiple of the 64-row block
+    cap = 30.0
     w = torch.randn(V, D, generator=g) * (0.4 / D ** 0.5)
     w[V - 1000] = w[17] * (1 + 1e-6)  # a near-tie far below int8 resolution
     w[V - 999] = w[17]  # an exact tie: the first index must win
