@@ -7,7 +7,7 @@ use graspd::command::button::{FakeButton, Key};
 use graspd::command::ptt::{PttOutcome, PushToTalkLoop};
 use graspd::command::utterance::{Command, UtteranceParser, Vocabulary};
 use graspd::command::voice::{
-    read_wav, understand, Arecord, AudioRecorder, FakeRecorder, PocketSphinx,
+    read_wav, understand, Arecord, AudioRecorder, FakeRecorder, PocketSphinx, SpeechToText,
 };
 use graspd::command::{ButtonSettings, CommandHandler, CommandSettings, Request, Response};
 use std::path::Path;
@@ -120,6 +120,46 @@ fn engine_refuses_words_it_cannot_pronounce() {
     let mut stt = graspd::command::voice::open_engine(&s).unwrap().unwrap();
     assert_eq!(stt.sample_rate(), 16000);
     assert_eq!(stt.transcribe(&[0; 1600]).unwrap().text, "");
+}
+
+/// Engines built, used and dropped on several threads at once (as the tests of
+/// this file do). sphinxbase's process-wide log file once made this crash: one
+/// engine's `ps_init` closed the log another was writing to. Before the fix this
+/// test died (SIGSEGV, SIGABRT) or hung in one run of three at this size, and in
+/// two of two with 8 threads.
+#[test]
+fn engines_on_parallel_threads_do_not_interfere() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pcm, _) = read_wav(&speech::synthesize(
+        dir.path(),
+        "par",
+        "grasp the red cup",
+        "en-us",
+        160,
+    ))
+    .unwrap();
+    let heard: Vec<Vec<String>> = std::thread::scope(|s| {
+        let threads: Vec<_> = (0..4)
+            .map(|_| {
+                s.spawn(|| {
+                    (0..25)
+                        .map(|_| {
+                            // A fresh engine each round: its start-up is where the
+                            // log file was swapped.
+                            let mut stt = engine();
+                            stt.transcribe(&pcm).unwrap().text
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        threads.into_iter().map(|t| t.join().unwrap()).collect()
+    });
+    for texts in heard {
+        for t in texts {
+            assert_eq!(t, "grasp the red cup");
+        }
+    }
 }
 
 /// arecord through alsa-lib's userspace `file` plugin: the real capture code path

@@ -17,6 +17,7 @@ use std::io::Read;
 use std::os::raw::{c_char, c_int, c_void};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command as Process, Stdio};
+use std::sync::{Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 
 /// What the recogniser heard.
@@ -417,17 +418,49 @@ struct PsApi {
     ps_end_utt: unsafe extern "C" fn(*mut PsDecoder) -> c_int,
     ps_get_hyp: unsafe extern "C" fn(*mut PsDecoder, *mut i32) -> *const c_char,
     ps_get_n_frames: unsafe extern "C" fn(*mut PsDecoder) -> c_int,
+    /// sphinxbase's; found through libpocketsphinx's dependency on libsphinxbase.so.3.
+    err_set_logfp: unsafe extern "C" fn(*mut c_void),
+}
+
+/// sphinxbase keeps process-wide state that is not thread-safe. The worst of it is
+/// the log `FILE*`: `ps_init` with `-logfn` fcloses the previous log file while
+/// another decoder may be writing to it (a SIGSEGV when two engines were built and
+/// used at once). So the library is loaded once per process and never unloaded
+/// (unloading would also reset that state), logging is switched off right after
+/// loading with `err_set_logfp(NULL)`, which only sets a flag, and every call into
+/// the library holds this lock. One engine per daemon: never contended there.
+static LIBRARY: Mutex<()> = Mutex::new(());
+
+/// Holds [`LIBRARY`]; a panic while it was held leaves no broken state behind
+/// (the library calls themselves do not unwind), so poisoning is ignored.
+fn library_lock() -> MutexGuard<'static, ()> {
+    LIBRARY.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 /// The library's soname in Debian 12.
 pub const LIBPOCKETSPHINX: &str = "libpocketsphinx.so.3";
 
 impl PsApi {
+    /// The process's one loaded library. A failure is kept too: installing the
+    /// library later needs a restart, which the error text implies.
+    fn get() -> Result<&'static PsApi, CommandError> {
+        static API: OnceLock<Result<PsApi, String>> = OnceLock::new();
+        API.get_or_init(|| {
+            let api = PsApi::load().map_err(|e| e.to_string())?;
+            // SAFETY: a NULL stream is err_set_logfp's "disable logging"; nothing
+            // else runs in the library yet.
+            unsafe { (api.err_set_logfp)(std::ptr::null_mut()) };
+            Ok(api)
+        })
+        .as_ref()
+        .map_err(|e| CommandError::Engine(e.clone()))
+    }
+
     fn load() -> Result<PsApi, CommandError> {
         // SAFETY: loading a C library whose initialisers have no preconditions.
         let lib = unsafe { libloading::Library::new(LIBPOCKETSPHINX) }.map_err(|e| {
             CommandError::Engine(format!(
-                "{e} (install it with tests/command/setup-voice.sh)"
+                "{e} (install it with tests/command/setup-voice.sh, then restart graspd)"
             ))
         })?;
         macro_rules! sym {
@@ -454,6 +487,7 @@ impl PsApi {
             ps_end_utt: sym!(ps_end_utt),
             ps_get_hyp: sym!(ps_get_hyp),
             ps_get_n_frames: sym!(ps_get_n_frames),
+            err_set_logfp: sym!(err_set_logfp),
             _lib: lib,
         })
     }
@@ -461,7 +495,7 @@ impl PsApi {
 
 /// PocketSphinx in grammar mode. Owns its decoder; use it from one thread at a time.
 pub struct PocketSphinx {
-    api: PsApi,
+    api: &'static PsApi,
     ps: *mut PsDecoder,
     sample_rate: u32,
 }
@@ -469,7 +503,8 @@ pub struct PocketSphinx {
 const COMMAND_SEARCH: &str = "graspd";
 
 // SAFETY: the decoder is only touched through &mut self, so never from two threads
-// at once; PocketSphinx has no thread-affine state.
+// at once, and the library's process-wide state only under LIBRARY; PocketSphinx
+// has no thread-affine state.
 unsafe impl Send for PocketSphinx {}
 
 impl PocketSphinx {
@@ -509,6 +544,7 @@ impl PocketSphinx {
         let n = CString::new(name).expect("static name");
         let g = CString::new(jsgf)
             .map_err(|_| CommandError::Engine("grammar with a NUL byte".into()))?;
+        let _lock = library_lock();
         // SAFETY: valid decoder and C strings.
         if unsafe { (self.api.ps_set_jsgf_string)(self.ps, n.as_ptr(), g.as_ptr()) } != 0 {
             return Err(CommandError::Engine(format!(
@@ -520,6 +556,7 @@ impl PocketSphinx {
 
     fn use_search(&mut self, name: &str) -> Result<(), CommandError> {
         let n = CString::new(name).expect("static name");
+        let _lock = library_lock();
         // SAFETY: valid decoder and C string.
         if unsafe { (self.api.ps_set_search)(self.ps, n.as_ptr()) } != 0 {
             return Err(CommandError::Engine(format!(
@@ -532,6 +569,7 @@ impl PocketSphinx {
     /// One decode with the current search: (hypothesis, score, frames).
     fn decode(&mut self, pcm: &[i16]) -> Result<(String, i32, i32), CommandError> {
         let api = &self.api;
+        let _lock = library_lock();
         // SAFETY: valid decoder; the pcm slices live across each call.
         unsafe {
             if (api.ps_start_utt)(self.ps) < 0 {
@@ -571,7 +609,7 @@ impl PocketSphinx {
                 hmm.display()
             )));
         }
-        let api = PsApi::load()?;
+        let api = PsApi::get()?;
         // The decoder reads the dictionary from a file; it is only needed during init.
         let dict_file = TempFile::write("dict", dictionary)?;
         let args: Vec<CString> = [
@@ -582,8 +620,6 @@ impl PocketSphinx {
             dict_file.0.display().to_string(),
             "-samprate".into(),
             sample_rate.to_string(),
-            "-logfn".into(),
-            "/dev/null".into(),
         ]
         .into_iter()
         .map(|a| {
@@ -591,6 +627,7 @@ impl PocketSphinx {
         })
         .collect::<Result<_, _>>()?;
         let argv: Vec<*const c_char> = args.iter().map(|a| a.as_ptr()).collect();
+        let guard = library_lock();
         // SAFETY: argv points to live C strings; the decoder copies what it keeps.
         let ps = unsafe {
             let cfg = (api.cmd_ln_parse_r)(
@@ -609,6 +646,7 @@ impl PocketSphinx {
             (api.cmd_ln_free_r)(cfg); // the decoder holds its own reference
             ps
         };
+        drop(guard);
         drop(dict_file);
         if ps.is_null() {
             return Err(CommandError::Engine(format!(
@@ -664,6 +702,7 @@ impl SpeechToText for PocketSphinx {
 
 impl Drop for PocketSphinx {
     fn drop(&mut self) {
+        let _lock = library_lock();
         // SAFETY: the decoder was created by ps_init and is freed once.
         unsafe { (self.api.ps_free)(self.ps) };
     }
