@@ -508,13 +508,25 @@ class TorchScriptRunner:
 
 
 # --- Export --------------------------------------------------------------------------------------
+def cpu_has_int8_dot() -> bool:
+    """Whether this CPU has int8 dot-product instructions (VNNI or AMX), from /proc/cpuinfo."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return any(f in flags for f in ("avx512_vnni", "avx_vnni", "amx_int8"))
+
+
 def resolve_quant_engine(engine: str | None, quantize: str | None) -> str:
-    """The engine asked for, else: int8 packages onednn where libtorch has it (int8 Linear on
-    AMX/VNNI: 3-4x fbgemm's speed on prefill shapes here), else x86: fp32 packages' screened head
-    packs its int8 copy for fbgemm (faster for one row here: 1.8 against oneDNN's 3.1 ms)."""
+    """The engine asked for, else: int8 packages onednn where libtorch has it and the CPU has
+    VNNI/AMX (int8 Linear there: 3-4x fbgemm's speed on prefill shapes), else x86 (fbgemm).
+    Without VNNI oneDNN's int8 is the slower one (an AVX-512 Xeon: turn 1 of the small model
+    102 ms against fbgemm's 74 ms). fp32 packages' screened head packs its int8 copy for fbgemm
+    (faster for one row: 1.8 against oneDNN's 3.1 ms)."""
     if engine:
         return engine
-    return "onednn" if quantize and "onednn" in torch.backends.quantized.supported_engines else "x86"
+    onednn = "onednn" in torch.backends.quantized.supported_engines
+    return "onednn" if quantize and onednn and cpu_has_int8_dot() else "x86"
 
 
 def set_quant_engine(engine: str) -> None:
@@ -706,7 +718,8 @@ def main() -> None:
                     help="HF attention backend traced into the package: sdpa (what the released model's "
                          "inference runs, §6.4; the default) or eager (the default with --attn-softcap)")
     ap.add_argument("--quant-engine", choices=["onednn", "x86", "fbgemm"],
-                    help="libtorch quantized engine for --quantize int8 (default: onednn if available); "
+                    help="libtorch quantized engine for --quantize int8 (default: onednn if available and the "
+                         "CPU has VNNI/AMX, else x86); "
                          "recorded in the manifest, the runtime selects it before loading")
     ap.add_argument("--verify-image", type=Path, help="image for the post-export parity check")
     ap.add_argument("--verify-object", default="cup")

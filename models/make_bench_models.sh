@@ -16,22 +16,39 @@ frame="$repo/firmware_config/recorded/frame_000.png"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
 preset="${PRESET:-small}"
 mkdir -p "$out"
-if [ ! -f "$out/$preset-mlp/model.safetensors" ]; then
-  "$py" "$here/make_checkpoint.py" --preset "$preset" --head mlp --seed 0 --out "$out/$preset-mlp" \
-    --require-valid "$frame" cup
-fi
-for q in fp32 int8; do
-  pkg="$out/$preset-mlp-$q"
-  # Re-export when the exporter changed since (its format version, or just its code).
-  want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/export.py")
-  if [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" &&
-     [ "$pkg/manifest.json" -nt "$here/export.py" ] && [ "$pkg/manifest.json" -nt "$here/vcot_common.py" ]; then
-    continue
+ckpt="$out/$preset-mlp"
+seed=0
+while :; do
+  if [ ! -f "$ckpt/model.safetensors" ]; then
+    "$py" "$here/make_checkpoint.py" --preset "$preset" --head mlp --seed "$seed" --out "$ckpt" \
+      --require-valid "$frame" cup
   fi
-  extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
-  start=$(date +%s)
-  "$py" "$here/export.py" --checkpoint "$out/$preset-mlp" --out "$pkg" "${extra[@]}" \
-    --verify-image "$frame" --verify-object cup
-  echo "export $q: $(( $(date +%s) - start )) s" >&2
+  for q in fp32 int8; do
+    pkg="$ckpt-$q"
+    # Re-export when the exporter changed since (its format version, or just its code).
+    want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/export.py")
+    if [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" &&
+       [ "$pkg/manifest.json" -nt "$here/export.py" ] && [ "$pkg/manifest.json" -nt "$here/vcot_common.py" ] &&
+       [ "$pkg/manifest.json" -nt "$ckpt/model.safetensors" ]; then
+      continue
+    fi
+    extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
+    start=$(date +%s)
+    "$py" "$here/export.py" --checkpoint "$ckpt" --out "$pkg" "${extra[@]}" \
+      --verify-image "$frame" --verify-object cup
+    echo "export $q: $(( $(date +%s) - start )) s" >&2
+  done
+  # The seed was chosen on the fp32 reference. int8 rounding (its kernels differ between CPUs)
+  # can move a <loc> token far enough to make the box degenerate (seen on an AVX-512 CPU without
+  # VNNI), and the bench skips a package whose query is refused. So the int8 package must give
+  # a grasp too, or the next seed is tried.
+  if "$py" "$here/reference.py" --package "$ckpt-int8" --image "$frame" --object cup >/dev/null 2>&1; then
+    break
+  fi
+  used=$("$py" -c 'import json,sys; print(json.load(open(sys.argv[1]))["graspd_random_checkpoint"]["seed"])' "$ckpt/config.json")
+  echo "seed $used: the int8 package refuses the demo query; trying seeds from $((used + 1))" >&2
+  [ "$used" -lt 200 ] || { echo "no seed below 200 gives a valid int8 query" >&2; exit 1; }
+  seed=$((used + 1))
+  rm -rf "$ckpt" "$ckpt-fp32" "$ckpt-int8"
 done
 echo "bench models in $out: $preset-mlp (checkpoint), $preset-mlp-fp32, $preset-mlp-int8 (packages)" >&2
