@@ -508,10 +508,10 @@ class TorchScriptRunner:
 
 
 # --- Export --------------------------------------------------------------------------------------
-def cpu_has_int8_dot() -> bool:
+def cpu_has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """Whether this CPU has int8 dot-product instructions (VNNI or AMX), from /proc/cpuinfo."""
     try:
-        flags = Path("/proc/cpuinfo").read_text().split()
+        flags = cpuinfo.read_text().split()
     except OSError:
         return False
     return any(f in flags for f in ("avx512_vnni", "avx_vnni", "amx_int8"))

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Build the "small" benchmark models (68.9 M params, real ids and 257216-row vocabulary) under OUT
-# (default <repo>/target/bench): a checkpoint whose seed gives a valid query on the demo frame,
+# (default <repo>/target/bench): a checkpoint whose seed gives a valid query on the demo frame
+# (with the fp32 reference and with the int8 package),
 # and fp32 + int8 model packages, each parity-checked against the reference after export.
 # Takes ~2-3 min on the shared 2-core box; skips what already exists (delete OUT to rebuild).
 # PRESET=layer3b builds the same from the released model's layer shapes instead (one layer of

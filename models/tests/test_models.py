@@ -21,6 +21,7 @@ sys.path.insert(0, str(HERE))
 torch.set_num_threads(1)
 
 from convert_dataset import convert  # noqa: E402
+import export as export_mod  # noqa: E402
 from export import TorchScriptRunner, compare, export, prepare_model  # noqa: E402
 from make_checkpoint import PRESETS, build_tokenizer, write_checkpoint  # noqa: E402
 from make_dataset import generate  # noqa: E402
@@ -399,3 +400,21 @@ def test_reference_serve_answers_one_query_per_line(work):
     for r in lines[1:]:  # a refused query stops early: its timings end where it stopped
         assert isinstance(r["ok"], bool) and r["timings_ms"]["encode_w"] > 0.0
         assert not r["ok"] or r["timings_ms"]["total"] > 0.0
+
+
+def test_int8_engine_is_onednn_only_with_vnni_or_amx(tmp_path, monkeypatch):
+    info = tmp_path / "cpuinfo"
+    info.write_text("flags\t\t: fpu sse2 avx2 avx512f avx512bw\n")
+    assert not export_mod.cpu_has_int8_dot(info)
+    for flag in ("avx512_vnni", "avx_vnni", "amx_int8"):
+        info.write_text(f"flags\t\t: fpu avx2 {flag} avx512f\n")
+        assert export_mod.cpu_has_int8_dot(info), flag
+    assert not export_mod.cpu_has_int8_dot(tmp_path / "missing")
+
+    monkeypatch.setattr(export_mod, "cpu_has_int8_dot", lambda: False)
+    assert export_mod.resolve_quant_engine(None, "int8") == "x86"
+    assert export_mod.resolve_quant_engine("onednn", "int8") == "onednn"  # asked for: kept
+    monkeypatch.setattr(export_mod, "cpu_has_int8_dot", lambda: True)
+    want = "onednn" if "onednn" in torch.backends.quantized.supported_engines else "x86"
+    assert export_mod.resolve_quant_engine(None, "int8") == want
+    assert export_mod.resolve_quant_engine(None, None) == "x86"  # fp32: the screen packs for fbgemm
