@@ -75,6 +75,10 @@ impl TorchVcot {
         // The profiling executor makes the first calls take seconds for no
         // steady-state gain on these graphs (measured in libtorch.md).
         tch::jit::set_graph_executor_optimize(false);
+        // The engine is process-wide: a package loading on another thread must not switch it
+        // between this one's selection and its weights being packed.
+        static LOADING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _loading = LOADING.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(engine) = &manifest.quant_engine {
             set_quant_engine(engine)?;
         }
