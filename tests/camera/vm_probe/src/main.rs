@@ -252,15 +252,22 @@ fn drops(dev: &str) -> Check {
     let fps = best_fps(dev, PixelFormat::Yuyv, 640, 480)?;
     let mut src = V4l2Source::open(&base(dev, PixelFormat::Yuyv, 640, 480, fps)).map_err(|e| e.to_string())?;
     // 1. A consumer that is away for a while: only the newest frame is kept, the rest are
-    //    counted as dropped.
+    //    counted as dropped (or corrupt). The counters are read BEFORE the first frame is
+    //    taken: all they hold then is older than s1, while by the time latest() has returned
+    //    s1 the emulated VM may already have dropped s1 + 1 (seen in CI: seq 0 -> 39 with
+    //    the count read after s1 one short).
+    let lost = |s: &V4l2Source| {
+        let st = s.stats();
+        st.dropped + st.corrupt
+    };
+    let d1 = lost(&src);
     let s1 = src.latest(Duration::from_secs(10)).map_err(|e| e.to_string())?.sequence;
-    let d1 = src.stats().dropped;
     std::thread::sleep(Duration::from_millis(1500));
     let s2 = src.latest(Duration::from_secs(10)).map_err(|e| e.to_string())?.sequence;
-    let d2 = src.stats().dropped;
+    let d2 = lost(&src);
     let missed = s2.saturating_sub(s1 + 1) as u64;
     if missed == 0 || d2 - d1 < missed {
-        return Err(format!("idle consumer: seq {s1} -> {s2} but dropped only rose {d1} -> {d2}"));
+        return Err(format!("idle consumer: seq {s1} -> {s2} but dropped + corrupt only rose {d1} -> {d2}"));
     }
     // 2. Driver-side drops (vivid skips buffers): the sequence gaps are counted.
     set_control(dev, "percentage_of_dropped_buffers", 50).map_err(|e| e.to_string())?;
