@@ -43,9 +43,11 @@ while :; do
   # can move a <loc> token far enough to make the box degenerate (seen on an AVX-512 CPU without
   # VNNI), and the bench skips a package whose query is refused. So the int8 package must give
   # a grasp too, or the next seed is tried.
-  if "$py" "$here/reference.py" --package "$ckpt-int8" --image "$frame" --object cup >/dev/null 2>&1; then
-    break
-  fi
+  # reference.py exits 2 for a refused query; any other failure is an error, not a reason to
+  # throw this checkpoint away.
+  rc=0; "$py" "$here/reference.py" --package "$ckpt-int8" --image "$frame" --object cup >/dev/null || rc=$?
+  [ "$rc" -eq 0 ] && break
+  [ "$rc" -eq 2 ] || { echo "reference.py failed on $ckpt-int8 (exit $rc)" >&2; exit 1; }
   used=$("$py" -c 'import json,sys; print(json.load(open(sys.argv[1]))["graspd_random_checkpoint"]["seed"])' "$ckpt/config.json")
   echo "seed $used: the int8 package refuses the demo query; trying seeds from $((used + 1))" >&2
   [ "$used" -lt 200 ] || { echo "no seed below 200 gives a valid int8 query" >&2; exit 1; }
