@@ -1,31 +1,37 @@
 //! Build script: compiles the Kortex .proto files and, with libtorch, sets an
 //! rpath so that binaries and tests find libtorch without LD_LIBRARY_PATH
 //! (cargo overwrites LD_LIBRARY_PATH for the processes it spawns) and compiles
-//! the one-function C++ shim src/model/qengine.cpp against libtorch's headers.
+//! the C++ shims src/model/qengine.cpp and src/model/kernels.cpp against libtorch's headers.
 fn main() {
     if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
         if std::env::var_os("CARGO_FEATURE_LIBTORCH").is_some() {
-            compile_qengine_shim(std::path::Path::new(&dir));
+            compile_torch_shims(std::path::Path::new(&dir));
         }
     }
     compile_kortex_protos();
 }
 
-/// `at::globalContext().setQEngine(..)` for any engine (tch's `QEngine` stops at QNNPACK;
-/// onednn runs int8 Linear layers on AMX/VNNI, 3-4x faster than fbgemm here).
-fn compile_qengine_shim(libtorch_lib: &std::path::Path) {
-    const SRC: &str = "src/model/qengine.cpp";
-    println!("cargo:rerun-if-changed={SRC}");
-    let include = libtorch_lib.parent().expect("libtorch lib dir has a parent").join("include");
+/// qengine.cpp: `at::globalContext().setQEngine(..)` for any engine (tch's `QEngine` stops at
+/// QNNPACK; onednn runs int8 Linear layers on AMX/VNNI, 3-4x faster than fbgemm there).
+/// kernels.cpp: graspd's own operators (`graspd::gelu_tanh`), registered at start-up.
+fn compile_torch_shims(libtorch_lib: &std::path::Path) {
+    const SRC: [&str; 2] = ["src/model/qengine.cpp", "src/model/kernels.cpp"];
+    for f in SRC {
+        println!("cargo:rerun-if-changed={f}");
+    }
+    let lib = libtorch_lib.parent().expect("libtorch lib dir has a parent");
     cc::Build::new()
         .cpp(true)
         .std("c++20")
         .define("_GLIBCXX_USE_CXX11_ABI", "1") // PyTorch >= 2.7 wheels use the C++11 ABI
-        .include(&include)
-        .file(SRC)
+        .include(lib.join("include"))
+        .files(SRC)
+        // The kernels are the point of the file: vectorized even in debug builds (tests, dry-run).
+        .opt_level(3)
+        .debug(false)
         .warnings(false)
-        .compile("graspd_qengine");
+        .compile("graspd_torch_shims");
 }
 
 /// Our own Kortex message subset (src/arm/kortex/proto), compiled with the

@@ -2,8 +2,10 @@
 //! (default: the generated tiny fp32 and int8 packages), against Python runs of the
 //! same query in the same timeline.
 //!
-//!     cargo bench --bench vcot [-- PACKAGE... [--iters N] [--burst K] [--threads N] [--python LABEL=ARGS]...]
+//!     cargo bench --bench vcot [-- PACKAGE[@aten]... [--iters N] [--burst K] [--threads N] [--python LABEL=ARGS]...]
 //!
+//! `PACKAGE@aten` runs that package with ATen's kernels for graspd's own operators
+//! (src/model/kernels.cpp), beside the same package with graspd's.
 //! `--python LABEL=ARGS` starts `models/reference.py ARGS --serve` once (ARGS is
 //! `--checkpoint DIR [--attention eager]` for Hugging Face's forward, or `--package DIR` for a
 //! package's TorchScript driven from Python). Every iteration runs one query on each Python
@@ -68,6 +70,10 @@ fn main() {
     let threads = take("--threads", 1);
     tch::set_num_threads(threads as i32);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    // PACKAGE@aten: that package again with ATen's kernels for graspd's operators
+    // (graspd::gelu_tanh), to measure what graspd's own kernels gain in the same timeline.
+    let aten: Vec<bool> = args.iter().map(|a| a.ends_with("@aten")).collect();
+    let args: Vec<String> = args.iter().map(|a| a.trim_end_matches("@aten").to_string()).collect();
     let packages: Vec<PathBuf> = if args.is_empty() {
         ["tiny-mlp-fp32", "tiny-mlp-int8", "tiny-lm-fp32", "tiny-lm-int8"]
             .iter()
@@ -104,9 +110,12 @@ fn main() {
             run
         })
         .collect();
+    let aten = |i: usize| aten.get(i).copied().unwrap_or(false);
     let mut models: Vec<_> = packages
         .iter()
-        .map(|p| {
+        .enumerate()
+        .map(|(i, p)| {
+            graspd::model::use_fast_kernels(!aten(i));
             let mut m = graspd::model::load(p, "cpu").expect("load package");
             let working = graspd::model::preprocess::working_image(&frame, m.working_size());
             // Warm-up: first calls pay one-time allocation costs.
@@ -151,6 +160,7 @@ fn main() {
             if failed[i].is_some() {
                 continue;
             }
+            graspd::model::use_fast_kernels(!aten(i));
             let runs: Result<Vec<[f64; 5]>, _> = (0..burst)
                 .map(|_| {
                     m.query(working, "cup").map(|o| {
@@ -174,7 +184,11 @@ fn main() {
         v[v.len() / 2]
     };
     let stage_medians = |runs: &[[f64; 5]]| -> [f64; 5] { std::array::from_fn(|s| median(runs.iter().map(|r| r[s]).collect())) };
-    let names: Vec<String> = packages.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = packages
+        .iter()
+        .enumerate()
+        .map(|(i, p)| format!("{}{}", p.file_name().unwrap().to_string_lossy(), if aten(i) { "@aten" } else { "" }))
+        .collect();
     println!("threads={threads} iters={iters} burst={burst} (each iteration: a burst per Python run and per package, order shuffled)");
     println!("{:<32} {:>9} {:>9} {:>9} {:>9} {:>9}", "median ms", "encode", "detect", "crop+enc", "grasp", "total");
     let row = |name: &str, m: [f64; 5]| {

@@ -49,11 +49,11 @@ from transformers.integrations.sdpa_attention import sdpa_attention_forward  # n
 from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, rotate_half  # noqa: E402
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
-    ATTENTION_MODES, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name, load_checkpoint, log,
-    resolve_attention,
+    ATTENTION_MODES, CUSTOM_OPS, GraspdGeluTanh, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
+    load_checkpoint, log, resolve_attention,
 )
 
-FORMAT_VERSION = 2  # 2: decoder.next_token (exact greedy token without full fp32 logits)
+FORMAT_VERSION = 3  # 2: decoder.next_token (exact greedy token without full fp32 logits); 3: custom_ops
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", message=".*quantize_per_tensor.*")
 warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
@@ -558,6 +558,20 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
     return m
 
 
+def use_graspd_ops(m: VCoTModel) -> list[str]:
+    """Swap HF's tanh-GELU (SigLIP's and Gemma2's MLPs) for graspd::gelu_tanh, which the graspd
+    runtime runs with its own kernel (~3.5x ATen's on CPU); in Python it is ATen's op, so the
+    package's Python-side arithmetic is unchanged. Returns the graspd ops the modules now call."""
+    swapped = 0
+    for mod in (m.vision, m.lm):
+        for sub in mod.modules():
+            for attr in ("activation_fn", "act_fn"):  # SiglipMLP, Gemma2MLP
+                if type(getattr(sub, attr, None)).__name__ in ("GELUTanh", "PytorchGELUTanh"):
+                    setattr(sub, attr, GraspdGeluTanh())
+                    swapped += 1
+    return ["graspd::gelu_tanh"] if swapped else []
+
+
 def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out: Path, device: str) -> str:
     """Trace `module` (one example tuple, or {method: example} for several methods) and save it."""
     t = time.perf_counter()
@@ -605,6 +619,8 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     for mod in (m.vision, m.projector, m.lm, m.action_head):
         if mod is not None:
             mod.to(device)
+    custom_ops = use_graspd_ops(m)
+    assert set(custom_ops) <= set(CUSTOM_OPS)
 
     D, NL, Hkv, hd = tc.hidden_size, tc.num_hidden_layers, tc.num_key_value_heads, tc.head_dim
     dev = torch.device(device)
@@ -654,6 +670,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "image_mean": list(IMAGE_MEAN),
         "image_std": list(IMAGE_STD),
         "source_checkpoint_sha256": checkpoint_sha256(ckpt),
+        "custom_ops": custom_ops,
         "files": files,
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")

@@ -27,6 +27,24 @@ from tokenizers import Tokenizer
 from transformers import Gemma2Config, Gemma2ForCausalLM, SiglipVisionConfig, SiglipVisionModel
 from transformers.models.gemma2.modeling_gemma2 import Gemma2RotaryEmbedding
 
+# --- graspd's own operators --------------------------------------------------------------------
+# Exported packages may call these; the graspd runtime registers fast CPU kernels for them
+# (src/model/kernels.cpp) under the same schema. Here they are ATen's own ops, so Python drives a
+# package with HF's arithmetic bit for bit, and tracing records the graspd op by name.
+CUSTOM_OPS = ("graspd::gelu_tanh",)
+if not hasattr(torch.ops.graspd, "gelu_tanh"):  # once per process (the module may be re-imported)
+    _GRASPD_LIB = torch.library.Library("graspd", "DEF")
+    _GRASPD_LIB.define("gelu_tanh(Tensor self) -> Tensor")
+    _GRASPD_LIB.impl("gelu_tanh", lambda x: nn.functional.gelu(x, approximate="tanh"), "CompositeExplicitAutograd")
+
+
+class GraspdGeluTanh(nn.Module):
+    """HF's gelu_pytorch_tanh activation (GELUTanh) as graspd::gelu_tanh."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.graspd.gelu_tanh(x)
+
+
 # --- Constants of the VCoT inference flow (spec §1-§4). ---------------------------------------
 WORKING_SIZE = 416  # the working image W is 416x416; boxes and grasps are in W pixels (spec §0.5)
 IMAGE_SIZE = 224  # SigLIP input size (spec §5)

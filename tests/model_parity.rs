@@ -156,8 +156,9 @@ fn package_errors_are_clear() {
     assert!(e.contains("manifest.json"), "{e}");
     // A manifest from a future exporter is refused, not misread.
     let pkg = &packages()[0];
-    let text = std::fs::read_to_string(pkg.join("manifest.json")).unwrap().replace("\"format_version\": 2", "\"format_version\": 99");
-    std::fs::write(dir.path().join("manifest.json"), text).unwrap();
+    let mut manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pkg.join("manifest.json")).unwrap()).unwrap();
+    manifest["format_version"] = 99.into();
+    std::fs::write(dir.path().join("manifest.json"), manifest.to_string()).unwrap();
     let e = model::load(dir.path(), "cpu").err().unwrap().to_string();
     assert!(e.contains("format_version 99"), "{e}");
 }

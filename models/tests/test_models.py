@@ -143,6 +143,13 @@ def test_export_parity_token_for_token(work, head, seed):
     assert manifest["head"] == head and "grasp" not in manifest["files"]
     # MLP packages carry turn 2 as a second method of decoder.pt, over the same weights.
     assert hasattr(torch.jit.load(str(pkg / "decoder.pt")), "grasp") == (head == "mlp")
+    # Every tanh-GELU is graspd's op (the runtime's own kernel), none is left to ATen.
+    assert manifest["custom_ops"] == ["graspd::gelu_tanh"]
+    for name in ("encode_images.pt", "decoder.pt"):
+        mod = torch.jit.load(str(pkg / name))
+        code = "".join(getattr(mod, m).code for m in ("forward", "next_token", "grasp") if hasattr(mod, m))
+        # (the action head's exact erf GELU is not the tanh one, and stays ATen's)
+        assert "ops.graspd.gelu_tanh" in code and 'approximate="tanh"' not in code, name
     ref = HFRunner(load_checkpoint(ck), "prefix_bidirectional")
     ts = TorchScriptRunner(pkg)
     for obj in _objects():

@@ -9,7 +9,8 @@ use serde::Deserialize;
 use super::{ModelError, TokenIds};
 
 /// 2: `decoder.next_token` returns the greedy token (exact screened fp32 head).
-pub const FORMAT_VERSION: u32 = 2;
+/// 3: the modules may call graspd's own operators, listed in `custom_ops`.
+pub const FORMAT_VERSION: u32 = 3;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -58,6 +59,10 @@ pub struct Manifest {
     pub image_std: [f32; 3],
     #[serde(default)]
     pub source_checkpoint_sha256: Option<String>,
+    /// graspd operators the TorchScript modules call ("graspd::gelu_tanh"): the runtime
+    /// must have each registered (src/model/kernels.cpp) before it loads them.
+    #[serde(default)]
+    pub custom_ops: Vec<String>,
 }
 
 impl Manifest {

@@ -158,6 +158,9 @@ pub trait GraspModel: Send {
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError>;
 }
 
+#[cfg(feature = "libtorch")]
+pub use torch::use_fast_kernels;
+
 /// Loads a model package with libtorch.
 #[cfg(feature = "libtorch")]
 pub fn load(package: &Path, device: &str) -> Result<Box<dyn GraspModel>, ModelError> {

@@ -32,6 +32,32 @@ pub struct TorchVcot {
 extern "C" {
     /// src/model/qengine.cpp: 0 ok, 1 engine not supported by this libtorch, 2 exception.
     fn graspd_set_qengine(id: i32) -> i32;
+    /// src/model/kernels.cpp: 1 when the operator ("graspd::gelu_tanh") is registered.
+    fn graspd_has_op(name: *const std::ffi::c_char) -> i32;
+    fn graspd_use_fast_kernels(on: i32);
+}
+
+/// Whether graspd's operators run graspd's kernels (the default) or ATen's (also set by
+/// `GRASPD_KERNELS=aten` in the environment): process-wide, for benchmarks and parity hunts.
+pub fn use_fast_kernels(on: bool) {
+    // SAFETY: stores a flag.
+    unsafe { graspd_use_fast_kernels(on as i32) }
+}
+
+/// Every operator of graspd's own the package calls must be registered in this process.
+fn check_custom_ops(manifest: &Manifest) -> Result<(), ModelError> {
+    for op in &manifest.custom_ops {
+        let name = std::ffi::CString::new(op.as_str())
+            .map_err(|_| ModelError::Package(format!("custom_ops: `{op}` is not an operator name")))?;
+        // SAFETY: a NUL-terminated string that outlives the call; the function catches every C++ exception.
+        if unsafe { graspd_has_op(name.as_ptr()) } != 1 {
+            return Err(ModelError::Package(format!(
+                "the package calls operator `{op}`, which this graspd does not provide (re-export the package \
+                 with the models/export.py of this graspd)"
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// Select the quantized engine before loading a package: int8 weights are packed for the
@@ -82,6 +108,7 @@ impl TorchVcot {
         if let Some(engine) = &manifest.quant_engine {
             set_quant_engine(engine)?;
         }
+        check_custom_ops(&manifest)?;
         let load = |name: &str| -> Result<CModule, ModelError> {
             let path = package.join(name);
             let mut m = CModule::load_on_device(&path, device)
@@ -282,5 +309,68 @@ impl GraspModel for TorchVcot {
         timings.grasp = t.elapsed();
         timings.total = t0.elapsed();
         Ok(QueryOutput { object: object.to_string(), detect_ids, bbox, crop, actions, grasp_ids, grasp, timings })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    extern "C" {
+        fn graspd_gelu_tanh_f32(input: *const f32, output: *mut f32, n: usize);
+    }
+
+    fn fast_gelu(x: &[f32]) -> Vec<f32> {
+        let mut y = vec![0f32; x.len()];
+        // SAFETY: both buffers hold x.len() floats.
+        unsafe { graspd_gelu_tanh_f32(x.as_ptr(), y.as_mut_ptr(), x.len()) };
+        y
+    }
+
+    fn exact_gelu(x: f32) -> f64 {
+        let x = x as f64;
+        0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x * x * x)).tanh())
+    }
+
+    /// graspd::gelu_tanh against an f64 evaluation and against ATen's own kernel, on a dense
+    /// grid over [-20, 20] (an odd length, so the vector loop's tail runs too).
+    #[test]
+    fn gelu_kernel_matches_aten_and_f64() {
+        let x: Vec<f32> = (0..400_001).map(|i| -20.0 + i as f32 * 1e-4).collect();
+        let ours = fast_gelu(&x);
+        let aten = Vec::<f32>::try_from(Tensor::from_slice(&x).gelu("tanh")).unwrap();
+        let (mut err_ours, mut err_aten, mut diff) = (0f64, 0f64, 0f32);
+        for i in 0..x.len() {
+            let want = exact_gelu(x[i]);
+            err_ours = err_ours.max((ours[i] as f64 - want).abs());
+            err_aten = err_aten.max((aten[i] as f64 - want).abs());
+            diff = diff.max((ours[i] - aten[i]).abs());
+        }
+        assert!(err_ours < 6e-7, "max abs error against f64 {err_ours:e} (ATen's: {err_aten:e})");
+        assert!(diff < 1e-6, "max abs difference to ATen {diff:e}");
+        // Far tails: x itself, and an exact zero (ATen's 0.5 x (1 + tanh) gives -0 there too).
+        let tails = fast_gelu(&[30.0, 1e30, -30.0, -1e30, f32::MAX, 0.0]);
+        assert_eq!(tails, [30.0, 1e30, -0.0, -0.0, f32::MAX, 0.0]);
+        assert!(tails[2].is_sign_negative());
+        let bad = fast_gelu(&[f32::NAN, f32::NEG_INFINITY, f32::INFINITY]);
+        assert!(bad[0].is_nan() && bad[1].is_nan() && bad[2] == f32::INFINITY, "{bad:?}");
+    }
+
+    #[test]
+    fn custom_ops_are_registered_and_unknown_ones_refused() {
+        let mut m: Manifest = serde_json::from_value(serde_json::json!({
+            "format_version": crate::model::manifest::FORMAT_VERSION, "head": "mlp", "hidden_size": 8,
+            "vocab_size": 2000, "num_layers": 1, "num_kv_heads": 1, "head_dim": 8, "image_tokens": 4,
+            "image_size": 224, "working_size": 416, "num_action_tokens": 22, "angle_bins": 18,
+            "token_ids": {"pad": 0, "eos": 1, "bos": 2, "newline": 3, "image": 4, "action": 5, "loc0": 10, "loc_count": 1024},
+            "mask": "prefix_bidirectional", "attn_softcap": null, "final_softcap": null, "dtype": "fp32",
+            "quantization": null, "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
+            "custom_ops": ["graspd::gelu_tanh"]
+        }))
+        .unwrap();
+        check_custom_ops(&m).unwrap();
+        m.custom_ops.push("graspd::no_such_op".into());
+        let e = check_custom_ops(&m).unwrap_err().to_string();
+        assert!(e.contains("`graspd::no_such_op`") && e.contains("re-export"), "{e}");
     }
 }
