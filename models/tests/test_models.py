@@ -305,6 +305,23 @@ def _capped_argmax(h, w, cap):
     return int(torch.argmax(torch.tanh(logits / cap) * cap))
 
 
+@pytest.mark.parametrize("V", [5003, 4096, 64, 63])
+def test_screen_threshold_rows_are_nonzeros_rows(V):
+    """The screen's block-wise row selection is nonzero(approx >= t), for any threshold and for
+    vocabularies that are or are not a whole number of 64-row blocks."""
+    from export import ScreenedGreedyHead
+
+    g = torch.Generator().manual_seed(V)
+    lin = torch.nn.Linear(8, V, bias=False).requires_grad_(False)
+    lin.weight.copy_(torch.randn(V, 8, generator=g))
+    head = ScreenedGreedyHead(lin, None)
+    approx = torch.randn(V, generator=g)
+    approx[V // 2] = approx[V // 3]  # equal values at the threshold are kept
+    for t in [float(approx.max()) + 1, float(approx.max()), float(approx[V // 3]), 0.0, float(approx.min()), -1e9]:
+        t = torch.tensor(t)
+        assert torch.equal(head._at_least(approx, t), torch.nonzero(approx >= t).squeeze(1)), float(t)
+
+
 @pytest.mark.parametrize("V,D", [(5003, 64), (2053, 2304)])  # V not a multiple of the 64-row block
 def test_screened_head_is_the_exact_argmax(V, D):
     """ScreenedGreedyHead (fp32 packages' next_token) must give the full head's argmax: random

@@ -70,6 +70,73 @@ fn clip8(v: i32) -> u8 {
     (v >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
+/// `rows` (w x h RGB) transposed: pixel (x, y) moves to index x * h + y.
+fn transpose_rgb(rows: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let mut t = vec![0u8; rows.len()];
+    for (y, row) in rows.chunks_exact(w * 3).enumerate() {
+        for (x, px) in row.chunks_exact(3).enumerate() {
+            t[(x * h + y) * 3..][..3].copy_from_slice(px);
+        }
+    }
+    t
+}
+
+/// Pillow's horizontal pass (`ImagingResampleHorizontal_8bpc`) over `h` rows of width `in_w`.
+/// Per output column the taps run over whole source columns: on the transposed image each
+/// column is one contiguous run, so `acc += column * k` vectorises as the vertical pass does
+/// (3-4x faster than tap by tap per pixel). Integer sums are exact in any order (see `clip8`),
+/// so the bytes are Pillow's.
+fn horizontal_pass(rows: &[u8], in_w: usize, h: usize, horiz: &Coeffs, out_w: usize) -> Vec<u8> {
+    let cols = transpose_rgb(rows, in_w, h);
+    let run = h * 3;
+    let mut out_t = vec![0u8; out_w * run];
+    for (xx, out_col) in out_t.chunks_exact_mut(run).enumerate() {
+        let (xmin, n) = horiz.bounds[xx];
+        accumulate(&cols[xmin * run..(xmin + n) * run], &horiz.weights[xx * horiz.ksize..][..n], out_col);
+    }
+    transpose_rgb(&out_t, h, out_w)
+}
+
+/// out = clip8(half + sum over taps t of src[t] * k[t]) element-wise, where `src` holds the
+/// taps' runs back to back (`k.len()` runs of `out.len()` bytes): both passes' inner loop.
+fn accumulate(src: &[u8], k: &[i32], out: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked just above).
+        return unsafe { accumulate_avx2(src, k, out) };
+    }
+    accumulate_any(src, k, out)
+}
+
+/// The baseline x86-64 target has no 32-bit vector multiply (SSE4.1): with AVX2 the loop runs
+/// 8 lanes at a time, ~4x faster.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn accumulate_avx2(src: &[u8], k: &[i32], out: &mut [u8]) {
+    accumulate_any(src, k, out)
+}
+
+#[inline(always)]
+fn accumulate_any(src: &[u8], k: &[i32], out: &mut [u8]) {
+    const CHUNK: usize = 256; // the i32 accumulators stay in L1
+    let half = 1i32 << (PRECISION_BITS - 1);
+    let run = out.len();
+    let mut acc = [0i32; CHUNK];
+    for start in (0..run).step_by(CHUNK) {
+        let len = CHUNK.min(run - start);
+        let acc = &mut acc[..len];
+        acc.fill(half);
+        for (t, &kt) in k.iter().enumerate() {
+            for (a, &v) in acc.iter_mut().zip(&src[t * run + start..][..len]) {
+                *a += v as i32 * kt;
+            }
+        }
+        for (o, &a) in out[start..start + len].iter_mut().zip(acc.iter()) {
+            *o = clip8(a);
+        }
+    }
+}
+
 /// `PIL.Image.resize((w, h), Image.BICUBIC)` for an RGB image.
 pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
     let (in_w, in_h) = (src.width() as usize, src.height() as usize);
@@ -78,7 +145,6 @@ pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
     let vert = coeffs(in_h, out_h);
     let need_h = out_w != in_w;
     let need_v = out_h != in_h;
-    let half = 1i32 << (PRECISION_BITS - 1);
 
     // Horizontal pass over only the rows the vertical pass will read.
     let (row_first, row_last) = if need_v {
@@ -91,50 +157,22 @@ pub fn resize_bicubic(src: &RgbImage, out_w: u32, out_h: u32) -> RgbImage {
     let src_raw = src.as_raw();
     let tmp_h = row_last - row_first;
     let tmp_w = if need_h { out_w } else { in_w };
-    let mut tmp = vec![0u8; tmp_w * tmp_h * 3];
-    if need_h {
-        for (y, out_row) in tmp.chunks_exact_mut(out_w * 3).enumerate() {
-            let row = &src_raw[(y + row_first) * in_w * 3..][..in_w * 3];
-            for (xx, px) in out_row.chunks_exact_mut(3).enumerate() {
-                let (xmin, n) = horiz.bounds[xx];
-                let k = &horiz.weights[xx * horiz.ksize..][..n];
-                let window = &row[xmin * 3..(xmin + n) * 3];
-                let (mut s0, mut s1, mut s2) = (half, half, half);
-                for (src_px, &kx) in window.chunks_exact(3).zip(k) {
-                    s0 += src_px[0] as i32 * kx;
-                    s1 += src_px[1] as i32 * kx;
-                    s2 += src_px[2] as i32 * kx;
-                }
-                px[0] = clip8(s0);
-                px[1] = clip8(s1);
-                px[2] = clip8(s2);
-            }
-        }
+    let tmp = if need_h {
+        horizontal_pass(&src_raw[row_first * in_w * 3..row_last * in_w * 3], in_w, tmp_h, &horiz, out_w)
     } else {
-        tmp.copy_from_slice(&src_raw[row_first * in_w * 3..row_last * in_w * 3]);
-    }
+        src_raw[row_first * in_w * 3..row_last * in_w * 3].to_vec()
+    };
     if !need_v {
         return RgbImage::from_raw(tmp_w as u32, tmp_h as u32, tmp).expect("buffer sized above");
     }
-    // Vertical pass a whole row at a time: acc += row * k vectorises, and the sum order per
-    // sample (tap by tap) is Pillow's, so the result is the same integer.
+    // Vertical pass a whole row at a time: the taps' rows are contiguous in `tmp`, and the sum
+    // order per sample (tap by tap) is Pillow's, so the result is the same integer.
     let stride = tmp_w * 3;
     let mut out = vec![0u8; out_w * out_h * 3];
-    let mut acc = vec![0i32; stride];
     for (yy, out_row) in out.chunks_exact_mut(stride).enumerate() {
         let (ymin, n) = vert.bounds[yy];
         let ymin = ymin - row_first;
-        let k = &vert.weights[yy * vert.ksize..][..n];
-        acc.fill(half);
-        for (y, &ky) in k.iter().enumerate() {
-            let src_row = &tmp[(y + ymin) * stride..][..stride];
-            for (a, &v) in acc.iter_mut().zip(src_row) {
-                *a += v as i32 * ky;
-            }
-        }
-        for (o, &a) in out_row.iter_mut().zip(&acc) {
-            *o = clip8(a);
-        }
+        accumulate(&tmp[ymin * stride..(ymin + n) * stride], &vert.weights[yy * vert.ksize..][..n], out_row);
     }
     RgbImage::from_raw(out_w as u32, out_h as u32, out).expect("buffer sized above")
 }
@@ -190,6 +228,45 @@ mod tests {
 
     fn gradient(w: u32, h: u32) -> RgbImage {
         RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 7 % 256) as u8, (y * 5 % 256) as u8, ((x + y) % 256) as u8]))
+    }
+
+    /// Pillow's horizontal pass as Pillow writes it, pixel by pixel and tap by tap.
+    fn horizontal_direct(rows: &[u8], in_w: usize, h: usize, horiz: &Coeffs, out_w: usize) -> Vec<u8> {
+        let half = 1i32 << (PRECISION_BITS - 1);
+        let mut out = vec![0u8; out_w * h * 3];
+        for (y, out_row) in out.chunks_exact_mut(out_w * 3).enumerate() {
+            let row = &rows[y * in_w * 3..][..in_w * 3];
+            for (xx, px) in out_row.chunks_exact_mut(3).enumerate() {
+                let (xmin, n) = horiz.bounds[xx];
+                let mut s = [half; 3];
+                for (t, &kx) in horiz.weights[xx * horiz.ksize..][..n].iter().enumerate() {
+                    for c in 0..3 {
+                        s[c] += row[(xmin + t) * 3 + c] as i32 * kx;
+                    }
+                }
+                for c in 0..3 {
+                    px[c] = clip8(s[c]);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn horizontal_pass_equals_the_direct_form() {
+        let mut seed = 0x2545_F491_4F6C_DD1D_u64;
+        for (in_w, h, out_w) in [(416, 9, 224), (190, 7, 224), (640, 3, 416), (7, 5, 3), (3, 4, 11), (224, 2, 224)] {
+            let rows: Vec<u8> = (0..in_w * h * 3)
+                .map(|_| {
+                    seed ^= seed << 13;
+                    seed ^= seed >> 7;
+                    seed ^= seed << 17;
+                    (seed >> 24) as u8
+                })
+                .collect();
+            let c = coeffs(in_w, out_w);
+            assert_eq!(horizontal_pass(&rows, in_w, h, &c, out_w), horizontal_direct(&rows, in_w, h, &c, out_w), "{in_w}->{out_w}");
+        }
     }
 
     #[test]
