@@ -18,6 +18,10 @@ Package interface (what the Rust runtime is written against; all boundaries floa
                     grasp(inputs_embeds f32[1,L,D], position_ids i64[1,L],
                           attn_bias f32[1,1,L,L], action_index i64[A]) -> f32[A]
                     (final-norm hidden states at those positions -> action head; no LM head).
+                    next_token_visible(inputs_embeds, position_ids, past_k, past_v) and
+                    grasp_visible(inputs_embeds, position_ids, action_index): the same with no bias,
+                    for calls where every query sees every key (decode steps; prefix-bidirectional
+                    prompts), bit-identical to an all-zero bias and faster.
   tokenizer.json    copied from the checkpoint.
   manifest.json     dims, token ids, mask convention, soft-caps, dtype, quantization, source hash.
 
@@ -103,7 +107,7 @@ class _Layers(nn.Module):
         # a row subset would change the kept rows' values: prune the last layer for float only.
         self.prune_last = type(lm.layers[-1].self_attn.q_proj) is nn.Linear
 
-    def run(self, embeds: torch.Tensor, position_ids: torch.Tensor, bias: torch.Tensor,
+    def run(self, embeds: torch.Tensor, position_ids: torch.Tensor, bias: torch.Tensor | None,
             past_k: torch.Tensor | None, past_v: torch.Tensor | None, keep: torch.Tensor | None = None):
         """keep: positions whose final hidden state is returned (None: the last one). The last layer
         of a float model still computes keys and values for every position (they go to the cache), but its query,
@@ -111,7 +115,8 @@ class _Layers(nn.Module):
         equal a full pass's up to float rounding (GEMM blocking): up to 1.5e-5 measured on the
         logits, tokens identical (the parity tests check it against HF's full forward)."""
         h = embeds.to(self.dtype) * self.normalizer
-        bias = bias.to(self.dtype)
+        if bias is not None:  # None: every query sees every key (the *_visible methods)
+            bias = bias.to(self.dtype)
         cos, sin = self.rotary(h, position_ids)
         ks, vs = [], []
         last = len(self.layers) - 1 if self.prune_last else -1
@@ -124,7 +129,8 @@ class _Layers(nn.Module):
             v = attn.v_proj(x).view(kv_shape).transpose(1, 2)
             if i == last:  # only the wanted rows from here on
                 h, x, q_cos, q_sin = pick(h), pick(x), pick(cos), pick(sin)
-                bias = bias[:, :, -1:] if keep is None else bias.index_select(2, keep)
+                if bias is not None:
+                    bias = bias[:, :, -1:] if keep is None else bias.index_select(2, keep)
             else:
                 q_cos, q_sin = cos, sin
             q = attn.q_proj(x).view(x.shape[0], x.shape[1], -1, self.head_dim).transpose(1, 2)
@@ -134,11 +140,12 @@ class _Layers(nn.Module):
                 v = torch.cat([past_v[i].to(self.dtype), v], dim=2)
             ks.append(k)
             vs.append(v)
+            # is_causal=False: without a bias HF's SDPA path would otherwise turn causal.
             if self.softcap is None:
-                o, _ = self.attention(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling)
+                o, _ = self.attention(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling, is_causal=False)
             else:
                 o, _ = eager_attention_forward(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling,
-                                               softcap=self.softcap)
+                                               softcap=self.softcap, is_causal=False)
             o = attn.o_proj(o.reshape(x.shape[0], x.shape[1], -1))
             residual = h
             h = residual + layer.post_attention_layernorm(o)
@@ -416,6 +423,14 @@ class Decoder(nn.Module):
         tok = self.greedy_head(self.core.norm(h[:, -1]))  # in the model's dtype, as forward's head
         return tok, torch.stack(ks).float(), torch.stack(vs).float()
 
+    def next_token_visible(self, inputs_embeds, position_ids, past_k, past_v):
+        """next_token where every query sees every key (decode steps; a prefix-bidirectional
+        prompt): no bias at all. SDPA without a mask is bit-identical to an all-zero one and
+        skips reading it (0.8 of 5.0 ms per layer of the 539-token turn 2)."""
+        h, ks, vs = self.core.run(inputs_embeds, position_ids, None, past_k, past_v)
+        tok = self.greedy_head(self.core.norm(h[:, -1]))
+        return tok, torch.stack(ks).float(), torch.stack(vs).float()
+
 
 class Grasp(nn.Module):
     def __init__(self, m: VCoTModel, attention: str) -> None:
@@ -426,6 +441,10 @@ class Grasp(nn.Module):
     def forward(self, inputs_embeds, position_ids, attn_bias, action_index):
         # Only the A action rows leave the last layer; RMSNorm is per position too.
         h, _, _ = self.core.run(inputs_embeds, position_ids, attn_bias, None, None, keep=action_index)
+        return self.head(self.core.norm(h[0])).float()
+
+    def visible(self, inputs_embeds, position_ids, action_index):
+        h, _, _ = self.core.run(inputs_embeds, position_ids, None, None, None, keep=action_index)
         return self.head(self.core.norm(h[0])).float()
 
 
@@ -446,8 +465,15 @@ class DecoderWithGrasp(nn.Module):
     def next_token(self, inputs_embeds, position_ids, attn_bias, past_k, past_v):
         return self.decoder.next_token(inputs_embeds, position_ids, attn_bias, past_k, past_v)
 
+    def next_token_visible(self, inputs_embeds, position_ids, past_k, past_v):
+        return self.decoder.next_token_visible(inputs_embeds, position_ids, past_k, past_v)
+
     def grasp(self, inputs_embeds, position_ids, attn_bias, action_index):
         return self.action(inputs_embeds, position_ids, attn_bias, action_index)
+
+    def grasp_visible(self, inputs_embeds, position_ids, action_index):
+        """grasp for a prefix-bidirectional prompt: no bias (see Decoder.next_token_visible)."""
+        return self.action.visible(inputs_embeds, position_ids, action_index)
 
 
 # --- Driving a package (the Rust runtime's algorithm, in Python) --------------------------------
@@ -493,7 +519,10 @@ class TorchScriptRunner:
         pk = pv = torch.zeros(self.shape)
         out, logits_all = [], []
         for step in range(n_new):
-            tok, nk, nv = self.decoder.next_token(e, pos, bias, pk, pv)
+            if step > 0 or self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
+                tok, nk, nv = self.decoder.next_token_visible(e, pos, pk, pv)
+            else:
+                tok, nk, nv = self.decoder.next_token(e, pos, bias, pk, pv)
             nxt = int(tok[0])
             if nxt < 0:
                 raise ValueError("the decoder produced non-finite values")
@@ -516,8 +545,10 @@ class TorchScriptRunner:
     def actions(self, ids: list[int], feats: torch.Tensor) -> torch.Tensor:
         L = len(ids)
         where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
-        args = (self._embeds(ids, feats), torch.arange(1, L + 1)[None], attn_bias(L, 0, L, self.mask, torch.float32), where)
-        return self.decoder.grasp(*args)
+        e, pos = self._embeds(ids, feats), torch.arange(1, L + 1)[None]
+        if self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
+            return self.decoder.grasp_visible(e, pos, where)
+        return self.decoder.grasp(e, pos, attn_bias(L, 0, L, self.mask, torch.float32), where)
 
 
 # --- Export --------------------------------------------------------------------------------------
@@ -645,6 +676,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     ex = (torch.randn(1, T, D, device=dev) * D ** -0.5, torch.arange(P + 1, P + T + 1, device=dev)[None],
           torch.zeros(1, 1, T, P + T, device=dev), torch.randn(NL, 1, Hkv, P, hd, device=dev),
           torch.randn(NL, 1, Hkv, P, hd, device=dev))
+    ex_v = (ex[0], ex[1], ex[3], ex[4])  # next_token_visible: no bias
     log(f"[decoder] {NL} layers")
     if m.head == "mlp":
         L = 7
@@ -652,10 +684,13 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
                 torch.zeros(1, 1, L, L, device=dev), torch.tensor([2, 3, 5], device=dev))
         # One module, two methods over the same weights: a separate grasp.pt would hold a
         # second copy of every decoder layer (about 5 GB for the released 3B model).
-        files["decoder"] = _trace("decoder", DecoderWithGrasp(m, attention), {"forward": ex, "next_token": ex, "grasp": ex_g},
-                                  out, device)
+        ex_gv = (ex_g[0], ex_g[1], ex_g[3])
+        files["decoder"] = _trace("decoder", DecoderWithGrasp(m, attention),
+                                  {"forward": ex, "next_token": ex, "next_token_visible": ex_v, "grasp": ex_g,
+                                   "grasp_visible": ex_gv}, out, device)
     else:
-        files["decoder"] = _trace("decoder", Decoder(m, attention), {"forward": ex, "next_token": ex}, out, device)
+        files["decoder"] = _trace("decoder", Decoder(m, attention),
+                                  {"forward": ex, "next_token": ex, "next_token_visible": ex_v}, out, device)
     shutil.copyfile(ckpt / "tokenizer.json", out / "tokenizer.json")
     files["tokenizer"] = "tokenizer.json"
     log("[hash] source checkpoint sha256")

@@ -108,8 +108,9 @@ def search_checkpoint(out: Path, head: str, scenes: dict[str, Path], start: int,
     raise SystemExit(f"no seed in [{start}, {start + tries}) gives a valid demo query for head {head}")
 
 
-def expected_for_package(ckpt: Path, pkg: Path, head: str, quantize: str | None, scenes: dict[str, Path]) -> dict:
-    ref_runner = HFRunner(prepare_model(ckpt, "fp32", head, None, quantize), "prefix_bidirectional")
+def expected_for_package(ckpt: Path, pkg: Path, head: str, quantize: str | None, scenes: dict[str, Path],
+                         mask: str = "prefix_bidirectional") -> dict:
+    ref_runner = HFRunner(prepare_model(ckpt, "fp32", head, None, quantize), mask)
     ts_runner = TorchScriptRunner(pkg)
     exp = pkg / "expected"
     exp.mkdir(exist_ok=True)
@@ -182,14 +183,14 @@ def main() -> None:
 
     results: dict[str, dict] = {}
 
-    def package(name: str, ckpt: Path, head: str, quant: str | None) -> None:
+    def package(name: str, ckpt: Path, head: str, quant: str | None, mask: str = "prefix_bidirectional") -> None:
         """Export `ckpt` as packages/<name> and record the reference's expected results."""
         t = time.perf_counter()
         pkg = out / "packages" / name
         if pkg.exists():
             shutil.rmtree(pkg)
-        export(ckpt, pkg, "fp32", quant, "cpu", head)
-        results[name] = expected_for_package(ckpt, pkg, head, quant, scenes)
+        export(ckpt, pkg, "fp32", quant, "cpu", head, mask=mask)
+        results[name] = expected_for_package(ckpt, pkg, head, quant, scenes, mask)
         timings[f"package_{name}"] = time.perf_counter() - t
 
     for head, start in (("mlp", 0), ("lm", 100)):
@@ -209,6 +210,10 @@ def main() -> None:
         write_checkpoint(ckpt, "tiny", head, seed, demo=True)
         timings[f"checkpoint_{head}_seed{seed}"] = time.perf_counter() - t
         package(f"tiny-{head}-seed{seed}-fp32", ckpt, head, None)
+    # The causal mask convention (how FA2 training ran): the runtime's prompts then carry a
+    # bias, where prefix-bidirectional packages run the unbiased *_visible methods.
+    for head in ("mlp", "lm"):
+        package(f"tiny-{head}-causal-fp32", out / "checkpoints" / f"tiny-{head}", head, None, "causal")
     # A broken model: NaN in the final norm. The runtime must refuse its output with a typed
     # error (the package's next_token flags non-finite hidden states), never decode a grasp.
     t = time.perf_counter()

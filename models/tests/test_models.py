@@ -143,11 +143,16 @@ def test_export_parity_token_for_token(work, head, seed):
     assert manifest["head"] == head and "grasp" not in manifest["files"]
     # MLP packages carry turn 2 as a second method of decoder.pt, over the same weights.
     assert hasattr(torch.jit.load(str(pkg / "decoder.pt")), "grasp") == (head == "mlp")
+    if head == "mlp":  # the unbiased turn 2 the runtime calls equals the biased one with zeros
+        dec, D, L = torch.jit.load(str(pkg / "decoder.pt")), manifest["hidden_size"], 9
+        e, pos, where = torch.randn(1, L, D) * 0.1, torch.arange(1, L + 1)[None], torch.tensor([3, 5, 8])
+        assert torch.equal(dec.grasp_visible(e, pos, where), dec.grasp(e, pos, torch.zeros(1, 1, L, L), where))
     # Every tanh-GELU is graspd's op (the runtime's own kernel), none is left to ATen.
     assert manifest["custom_ops"] == ["graspd::gelu_tanh"]
     for name in ("encode_images.pt", "decoder.pt"):
         mod = torch.jit.load(str(pkg / name))
-        code = "".join(getattr(mod, m).code for m in ("forward", "next_token", "grasp") if hasattr(mod, m))
+        methods = ("forward", "next_token", "next_token_visible", "grasp", "grasp_visible")
+        code = "".join(getattr(mod, m).code for m in methods if hasattr(mod, m))
         # (the action head's exact erf GELU is not the tanh one, and stays ATen's)
         assert "ops.graspd.gelu_tanh" in code and 'approximate="tanh"' not in code, name
     ref = HFRunner(load_checkpoint(ck), "prefix_bidirectional")
@@ -403,8 +408,12 @@ def test_next_token_matches_the_full_head_in_a_package(work, quantize):
             tok, k2, v2 = dec.next_token(*args)
             assert int(tok[0]) == int(torch.argmax(logits[0])), i
             assert torch.equal(k, k2) and torch.equal(v, v2)
+            # No bias at all is the same as an all-zero one, bit for bit (what the runtime calls).
+            tok3, k3, v3 = dec.next_token_visible(args[0], args[1], empty, empty)
+            assert torch.equal(tok, tok3) and torch.equal(k, k3) and torch.equal(v, v3), i
             step = (torch.randn(1, 1, D, generator=g) * 0.3, torch.tensor([[T + 1]]), torch.zeros(1, 1, 1, T + 1), k, v)
             assert int(dec.next_token(*step)[0][0]) == int(torch.argmax(dec(*step)[0][0]))
+            assert torch.equal(dec.next_token_visible(step[0], step[1], k, v)[0], dec.next_token(*step)[0])
 
 
 def test_reference_serve_answers_one_query_per_line(work):

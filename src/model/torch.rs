@@ -162,16 +162,17 @@ impl TorchVcot {
         Ok(e)
     }
 
-    /// Additive attention bias for `t` new tokens after `past` cached ones.
-    fn bias(&self, t: i64, past: i64, prompt: bool) -> Tensor {
-        let zeros = Tensor::zeros([1, 1, t, past + t], (Kind::Float, self.device));
-        if prompt && self.manifest.mask == MaskConvention::Causal {
-            // Query i (absolute past + i) may not see keys after itself.
-            let blocked = Tensor::ones([t, past + t], (Kind::Float, self.device)).triu(past + 1) * BLOCKED;
-            zeros + blocked.view([1, 1, t, past + t])
-        } else {
-            // Prefix-bidirectional prompt, or a single decode step that sees its whole past.
-            zeros
+    /// Additive attention bias for a prompt of `t` tokens, or None where every query sees every
+    /// key (a prefix-bidirectional prompt): the package's `*_visible` methods then run without
+    /// one. A single decode step always sees its whole past.
+    fn prompt_bias(&self, t: i64) -> Option<Tensor> {
+        match self.manifest.mask {
+            MaskConvention::PrefixBidirectional => None,
+            // Query i may not see keys after itself.
+            MaskConvention::Causal => {
+                let blocked = Tensor::ones([t, t], (Kind::Float, self.device)).triu(1) * BLOCKED;
+                Some(blocked.view([1, 1, t, t]))
+            }
         }
     }
 
@@ -181,10 +182,13 @@ impl TorchVcot {
 
     /// One decoder call through `next_token`: the greedy token comes back as an id (the package
     /// screens the fp32 head exactly), so no 257216-float logits vector crosses the boundary.
-    fn decoder_step(&self, embeds: Tensor, pos: Tensor, bias: Tensor, k: Tensor, v: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
+    fn decoder_step(&self, embeds: Tensor, pos: Tensor, bias: Option<Tensor>, k: Tensor, v: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
         let t = Instant::now();
-        let args = [embeds, pos, bias, k, v].map(IValue::Tensor);
-        let out = self.decoder.method_is("next_token", &args).map_err(torch_err)?;
+        let out = match bias {
+            Some(bias) => self.decoder.method_is("next_token", &[embeds, pos, bias, k, v].map(IValue::Tensor)),
+            None => self.decoder.method_is("next_token_visible", &[embeds, pos, k, v].map(IValue::Tensor)),
+        }
+        .map_err(torch_err)?;
         let IValue::Tuple(mut parts) = out else {
             return Err(ModelError::BadOutput("decoder.next_token did not return a tuple".into()));
         };
@@ -217,14 +221,13 @@ impl TorchVcot {
         let l = ids.len() as i64;
         let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
         let embeds = self.embed(ids, Some(features))?;
-        let (mut tok, mut k, mut v) = self.decoder_step(embeds, self.positions(1, l), self.bias(l, 0, true), empty.shallow_clone(), empty)?;
+        let (mut tok, mut k, mut v) = self.decoder_step(embeds, self.positions(1, l), self.prompt_bias(l), empty.shallow_clone(), empty)?;
         let mut out = vec![tok];
         while out.len() < n && tok != m.token_ids.eos {
-            let past = k.size()[3];
             let e = self.embed(&[tok], None)?;
             // PaliGemma positions are 1-based: the first fed-back token is at L + 1.
             let pos = self.positions(l + out.len() as i64, 1);
-            (tok, k, v) = self.decoder_step(e, pos, self.bias(1, past, false), k, v)?;
+            (tok, k, v) = self.decoder_step(e, pos, None, k, v)?;
             out.push(tok);
         }
         Ok(out)
@@ -236,9 +239,13 @@ impl TorchVcot {
             ids.iter().enumerate().filter(|(_, &id)| id == self.manifest.token_ids.action).map(|(i, _)| i as i64).collect();
         let embeds = self.embed(ids, Some(features))?;
         let index = Tensor::from_slice(&action_pos).to_device(self.device);
-        let args = [embeds, self.positions(1, l), self.bias(l, 0, true), index].map(IValue::Tensor);
-        let a = match self.decoder.method_is("grasp", &args).map_err(|e| {
-            ModelError::Package(format!("decoder.pt has no usable `grasp` method (MLP head): {e}"))
+        let pos = self.positions(1, l);
+        let out = match self.prompt_bias(l) {
+            Some(bias) => self.decoder.method_is("grasp", &[embeds, pos, bias, index].map(IValue::Tensor)),
+            None => self.decoder.method_is("grasp_visible", &[embeds, pos, index].map(IValue::Tensor)),
+        };
+        let a = match out.map_err(|e| {
+            ModelError::Package(format!("decoder.pt has no usable `grasp`/`grasp_visible` method (MLP head): {e}"))
         })? {
             IValue::Tensor(t) => t,
             other => return Err(ModelError::BadOutput(format!("decoder.grasp returned {other:?}"))),
