@@ -29,6 +29,9 @@ fn compile_torch_shims(libtorch_lib: &std::path::Path) {
         .files(SRC)
         // The kernels are the point of the file: vectorized even in debug builds (tests, dry-run).
         .opt_level(3)
+        // No fused multiply-adds: every ISA clone of a kernel rounds alike (ISO C++ modes default
+        // to this already; GNU modes do not).
+        .flag_if_supported("-ffp-contract=off")
         .debug(false)
         .warnings(false)
         .compile("graspd_torch_shims");

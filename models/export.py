@@ -26,7 +26,8 @@ Package interface (what the Rust runtime is written against; all boundaries floa
   manifest.json     dims, token ids, mask convention, soft-caps, dtype, quantization, source hash.
 
 The modules are torch.jit.trace'd wrappers that call transformers' own Gemma2/SigLIP submodules, so
-the arithmetic is HF's; only the layer loop (with an explicit stacked KV cache) is ours, and
+the arithmetic is HF's (the tanh-GELU goes through graspd::gelu_tanh, ATen's op in Python, graspd's
+own kernel in the runtime: `custom_ops` in the manifest); only the layer loop (with an explicit stacked KV cache) is ours, and
 `--verify` (on by default) checks it against reference.py's HF forward on one query.
 """
 

@@ -44,7 +44,7 @@ pub fn use_fast_kernels(on: bool) {
     unsafe { graspd_use_fast_kernels(on as i32) }
 }
 
-/// Every operator of graspd's own the package calls must be registered in this process.
+/// Every graspd operator the package calls (`custom_ops`) must be registered in this process.
 fn check_custom_ops(manifest: &Manifest) -> Result<(), ModelError> {
     for op in &manifest.custom_ops {
         let name = std::ffi::CString::new(op.as_str())
