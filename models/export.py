@@ -54,7 +54,7 @@ from transformers.integrations.sdpa_attention import sdpa_attention_forward  # n
 from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, rotate_half  # noqa: E402
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
-    ATTENTION_MODES, CUSTOM_OPS, GraspdGeluTanh, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
+    ATTENTION_MODES, GraspdGeluTanh, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
     load_checkpoint, log, resolve_attention,
 )
 
@@ -428,9 +428,7 @@ class Decoder(nn.Module):
         """next_token where every query sees every key (decode steps; a prefix-bidirectional
         prompt): no bias at all. SDPA without a mask is bit-identical to an all-zero one and
         skips reading it (0.8 of 5.0 ms per layer of the 539-token turn 2)."""
-        h, ks, vs = self.core.run(inputs_embeds, position_ids, None, past_k, past_v)
-        tok = self.greedy_head(self.core.norm(h[:, -1]))
-        return tok, torch.stack(ks).float(), torch.stack(vs).float()
+        return self.next_token(inputs_embeds, position_ids, None, past_k, past_v)
 
 
 class Grasp(nn.Module):
@@ -445,8 +443,7 @@ class Grasp(nn.Module):
         return self.head(self.core.norm(h[0])).float()
 
     def visible(self, inputs_embeds, position_ids, action_index):
-        h, _, _ = self.core.run(inputs_embeds, position_ids, None, None, None, keep=action_index)
-        return self.head(self.core.norm(h[0])).float()
+        return self.forward(inputs_embeds, position_ids, None, action_index)
 
 
 class DecoderWithGrasp(nn.Module):
@@ -614,7 +611,7 @@ def use_graspd_ops(m: VCoTModel) -> list[str]:
                 if type(getattr(sub, attr, None)).__name__ in ("GELUTanh", "PytorchGELUTanh"):
                     setattr(sub, attr, GraspdGeluTanh())
                     swapped += 1
-    return ["graspd::gelu_tanh"] if swapped else []
+    return [GraspdGeluTanh.OP] if swapped else []
 
 
 def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out: Path, device: str) -> str:
@@ -665,7 +662,6 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         if mod is not None:
             mod.to(device)
     custom_ops = use_graspd_ops(m)
-    assert set(custom_ops) <= set(CUSTOM_OPS)
 
     D, NL, Hkv, hd = tc.hidden_size, tc.num_hidden_layers, tc.num_key_value_heads, tc.head_dim
     dev = torch.device(device)

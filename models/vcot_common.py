@@ -31,7 +31,6 @@ from transformers.models.gemma2.modeling_gemma2 import Gemma2RotaryEmbedding
 # Exported packages may call these; the graspd runtime registers fast CPU kernels for them
 # (src/model/kernels.cpp) under the same schema. Here they are ATen's own ops, so Python drives a
 # package with HF's arithmetic bit for bit, and tracing records the graspd op by name.
-CUSTOM_OPS = ("graspd::gelu_tanh",)
 if not hasattr(torch.ops.graspd, "gelu_tanh"):  # once per process (the module may be re-imported)
     _GRASPD_LIB = torch.library.Library("graspd", "DEF")
     _GRASPD_LIB.define("gelu_tanh(Tensor self) -> Tensor")
@@ -40,6 +39,8 @@ if not hasattr(torch.ops.graspd, "gelu_tanh"):  # once per process (the module m
 
 class GraspdGeluTanh(nn.Module):
     """HF's gelu_pytorch_tanh activation (GELUTanh) as graspd::gelu_tanh."""
+
+    OP = "graspd::gelu_tanh"  # as the manifest's custom_ops name it
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.ops.graspd.gelu_tanh(x)
