@@ -3,6 +3,7 @@
 # generated checkpoint (default the "small" preset: 68.9 M parameters, real 257216-entry
 # vocabulary), fp32 and int8, THREADS (default 1) libtorch threads for both, same machine, same run. Prints ratios.
 #   N=9 [BURST=1] [THREADS=1] [PRESET=small|layer3b|depth4] scripts/bench-vcot.sh
+# Then models/int8_ceiling.py: the most an int8 package can gain over fp32 on this CPU.
 # BURST=K: K back-to-back queries per run and iteration, the median one kept (K=3: warm process).
 # PRESET=layer3b: the released model's layer shapes, one layer each; depth4: four of each
 # (see models/make_checkpoint.py).
@@ -24,3 +25,7 @@ if [ "$P" = small ]; then  # layer3b/depth4: one 5-6 GB Python process beside th
          --python "ts-fp32=--package $b-fp32" --python "ts-int8=--package $b-int8")
 fi
 cargo bench --bench vcot -- "$b-fp32" "$b-int8" --iters "$N" --burst "${BURST:-1}" --threads "$T" "${runs[@]}" 2>/dev/null
+# What int8 can gain here at most: the Linear layers' share of the fp32 query, and int8 over fp32
+# at their shapes on this CPU (see models/int8_ceiling.py).
+echo
+.venv/bin/python models/int8_ceiling.py --package "$b-fp32" --threads "$T" 2>/dev/null

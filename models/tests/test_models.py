@@ -451,3 +451,19 @@ def test_int8_engine_is_onednn_only_with_vnni_or_amx(tmp_path, monkeypatch):
     want = "onednn" if "onednn" in torch.backends.quantized.supported_engines else "x86"
     assert export_mod.resolve_quant_engine(None, "int8") == want
     assert export_mod.resolve_quant_engine(None, None) == "x86"  # fp32: the screen packs for fbgemm
+
+
+def test_int8_ceiling_profiles_the_packages_linear_layers(work):
+    """models/int8_ceiling.py finds the package's own Linear shapes (tiny: vision 32/64, text
+    64/128 over 2 KV heads of 16) and gives a bound no larger than free Linear layers allow."""
+    from int8_ceiling import measure
+
+    d, scene = work
+    pkg = d / "pkg-ceiling"
+    export(_ckpt(work, "mlp", 0), pkg, head="mlp")
+    res = measure(pkg, Image.open(scene), "cup", queries=1, iters=2)
+    kn = {(s["k"], s["n"]) for s in res["shapes"]}
+    assert {(32, 32), (32, 64), (64, 32), (64, 64), (64, 128), (128, 64)} <= kn, kn
+    assert all(s["m"] in (1, 22, 256) or s["m"] > 256 for s in res["shapes"]), res["shapes"]
+    assert 0.0 < res["linear_share"] < 1.0 and res["int8_linear_speedup"] > 0.0
+    assert res["bound"] <= res["bound_free_linear"] and res["engine"] in torch.backends.quantized.supported_engines
