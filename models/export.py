@@ -54,7 +54,7 @@ from transformers.integrations.sdpa_attention import sdpa_attention_forward  # n
 from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, rotate_half  # noqa: E402
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
-    ATTENTION_MODES, GraspdGeluTanh, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
+    ATTENTION_MODES, GraspdGeluTanh, GraspdRMSNorm, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
     load_checkpoint, log, resolve_attention,
 )
 
@@ -601,17 +601,22 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
 
 
 def use_graspd_ops(m: VCoTModel) -> list[str]:
-    """Swap HF's tanh-GELU (SigLIP's and Gemma2's MLPs) for graspd::gelu_tanh, which the graspd
-    runtime runs with its own kernel (~3.5x ATen's on CPU); in Python it is ATen's op, so the
+    """Swap HF's tanh-GELU (SigLIP's and Gemma2's MLPs) for graspd::gelu_tanh, and Gemma2's
+    RMSNorms for graspd::rms_norm, which the graspd runtime runs with its own CPU kernels (GELU
+    ~3.5x ATen's; the norm one pass instead of 7 ops). In Python they are ATen's ops, so the
     package's Python-side arithmetic is unchanged. Returns the graspd ops the modules now call."""
-    swapped = 0
+    used: list[str] = []
     for mod in (m.vision, m.lm):
-        for sub in mod.modules():
-            for attr in ("activation_fn", "act_fn"):  # SiglipMLP, Gemma2MLP
-                if type(getattr(sub, attr, None)).__name__ in ("GELUTanh", "PytorchGELUTanh"):
+        for sub in list(mod.modules()):
+            for attr, child in list(sub.named_children()):
+                kind = type(child).__name__
+                if kind in ("GELUTanh", "PytorchGELUTanh"):  # SiglipMLP.activation_fn, Gemma2MLP.act_fn
                     setattr(sub, attr, GraspdGeluTanh())
-                    swapped += 1
-    return [GraspdGeluTanh.OP] if swapped else []
+                    used.append(GraspdGeluTanh.OP)
+                elif kind == "Gemma2RMSNorm":  # the 4 per layer and the final norm
+                    setattr(sub, attr, GraspdRMSNorm(child))
+                    used.append(GraspdRMSNorm.OP)
+    return sorted(set(used))
 
 
 def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out: Path, device: str) -> str:

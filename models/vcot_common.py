@@ -31,10 +31,19 @@ from transformers.models.gemma2.modeling_gemma2 import Gemma2RotaryEmbedding
 # Exported packages may call these; the graspd runtime registers fast CPU kernels for them
 # (src/model/kernels.cpp) under the same schema. Here they are ATen's own ops, so Python drives a
 # package with HF's arithmetic bit for bit, and tracing records the graspd op by name.
+def _rms_norm_aten(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.Tensor:
+    """transformers' Gemma2RMSNorm.forward, op for op (the runtime's fallback is the same in C++)."""
+    xf = x.float()
+    out = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + eps)
+    return (out * (1.0 + weight.float())).type_as(x)
+
+
 if not hasattr(torch.ops.graspd, "gelu_tanh"):  # once per process (the module may be re-imported)
     _GRASPD_LIB = torch.library.Library("graspd", "DEF")
     _GRASPD_LIB.define("gelu_tanh(Tensor self) -> Tensor")
     _GRASPD_LIB.impl("gelu_tanh", lambda x: nn.functional.gelu(x, approximate="tanh"), "CompositeExplicitAutograd")
+    _GRASPD_LIB.define("rms_norm(Tensor self, Tensor weight, float eps) -> Tensor")
+    _GRASPD_LIB.impl("rms_norm", _rms_norm_aten, "CompositeExplicitAutograd")
 
 
 class GraspdGeluTanh(nn.Module):
@@ -44,6 +53,20 @@ class GraspdGeluTanh(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.ops.graspd.gelu_tanh(x)
+
+
+class GraspdRMSNorm(nn.Module):
+    """HF's Gemma2RMSNorm (same weight tensor, same eps) as graspd::rms_norm."""
+
+    OP = "graspd::rms_norm"
+
+    def __init__(self, norm: nn.Module) -> None:
+        super().__init__()
+        self.weight = norm.weight
+        self.eps = float(norm.eps)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.graspd.rms_norm(x, self.weight, self.eps)
 
 
 # --- Constants of the VCoT inference flow (spec §1-§4). ---------------------------------------

@@ -9,7 +9,13 @@
 // function as x * sigmoid(2z), z = sqrt(2/pi) (x + 0.044715 x^3), which is 0.5 x (1 + tanh z)
 // without the cancellation of 1 + tanh z at negative x; max abs error 5.2e-7 over [-20, 20]
 // against an f64 evaluation (ATen's: 4.3e-7), checked in src/model/torch.rs's tests.
+//
+// graspd::rms_norm: Gemma's RMSNorm, x / sqrt(mean(x^2) + eps) * (1 + w) over the last dim, in
+// float, as transformers' Gemma2RMSNorm computes it. TorchScript runs HF's form as 7 ATen ops
+// (pow, mean, add, rsqrt, mul, add, mul), each a pass and an allocation: 56 us for one 128-wide
+// row here, 150 for 539. One pass per row instead; only the order of the mean's sum differs.
 #include <atomic>
+#include <cmath>
 #include <cstddef>
 #include <cstdint>
 #include <cstdlib>
@@ -28,6 +34,11 @@ std::atomic<bool> use_fast{[] {
   const char* v = std::getenv("GRASPD_KERNELS");
   return !(v && std::strcmp(v, "aten") == 0);
 }()};
+
+// Calls that ran graspd's own kernel, per op: tests/model_kernels.rs checks that a package's
+// query reaches each of them (one relaxed increment per call).
+std::atomic<uint64_t> gelu_fast_calls{0};
+std::atomic<uint64_t> rms_norm_fast_calls{0};
 
 inline float gelu_tanh_one(float x) {
   const float k2b = 1.5957691216057308f;  // 2 sqrt(2/pi)
@@ -68,6 +79,7 @@ at::Tensor gelu_tanh_cpu(const at::Tensor& x) {
   if (x.scalar_type() != at::kFloat || !use_fast.load(std::memory_order_relaxed)) {
     return gelu_tanh_aten(x);  // bf16 packages: ATen's
   }
+  gelu_fast_calls.fetch_add(1, std::memory_order_relaxed);
   at::Tensor in = x.contiguous();
   at::Tensor out = at::empty_like(in);
   const float* src = in.const_data_ptr<float>();
@@ -79,12 +91,73 @@ at::Tensor gelu_tanh_cpu(const at::Tensor& x) {
   return out;
 }
 
+// One row of the RMSNorm. The sum of squares runs in 16 fixed lanes, folded pairwise: GCC
+// vectorizes it without reassociating, so every ISA clone sums in the same order. x * x and
+// 1 / sqrt are ATen's pow(2) and rsqrt exactly.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#endif
+void rms_norm_row(const float* __restrict x, const float* __restrict w, float* __restrict out, std::size_t d,
+                  float eps) {
+  constexpr std::size_t kLanes = 16;
+  float acc[kLanes] = {};
+  std::size_t i = 0;
+  for (; i + kLanes <= d; i += kLanes) {
+    for (std::size_t j = 0; j < kLanes; ++j) acc[j] += x[i + j] * x[i + j];
+  }
+  for (std::size_t j = 0; i < d; ++i, ++j) acc[j] += x[i] * x[i];
+  for (std::size_t width = kLanes / 2; width > 0; width /= 2) {
+    for (std::size_t j = 0; j < width; ++j) acc[j] += acc[j + width];
+  }
+  const float r = 1.0f / std::sqrt(acc[0] / static_cast<float>(d) + eps);
+  for (std::size_t k = 0; k < d; ++k) out[k] = (x[k] * r) * (1.0f + w[k]);
+}
+
+// HF's Gemma2RMSNorm.forward op for op (models/vcot_common.py registers the same for Python).
+at::Tensor rms_norm_aten(const at::Tensor& x, const at::Tensor& weight, double eps) {
+  at::Tensor xf = x.to(at::kFloat);
+  at::Tensor out = xf * at::rsqrt(xf.pow(2).mean(-1, /*keepdim=*/true) + eps);
+  return (out * (weight.to(at::kFloat) + 1.0)).to(x.scalar_type());
+}
+
+at::Tensor rms_norm_cpu(const at::Tensor& x, const at::Tensor& weight, double eps) {
+  TORCH_CHECK(x.dim() >= 1 && weight.dim() == 1 && x.size(-1) == weight.size(0),
+              "graspd::rms_norm: weight ", weight.sizes(), " does not match the last dim of ", x.sizes());
+  if (x.scalar_type() != at::kFloat || weight.scalar_type() != at::kFloat ||
+      !use_fast.load(std::memory_order_relaxed)) {
+    return rms_norm_aten(x, weight, eps);  // bf16 packages: ATen's
+  }
+  rms_norm_fast_calls.fetch_add(1, std::memory_order_relaxed);
+  at::Tensor in = x.contiguous();
+  at::Tensor w = weight.contiguous();
+  at::Tensor out = at::empty_like(in);
+  const auto d = static_cast<std::size_t>(in.size(-1));
+  const int64_t rows = d == 0 ? 0 : in.numel() / static_cast<int64_t>(d);
+  const float* src = in.const_data_ptr<float>();
+  const float* wp = w.const_data_ptr<float>();
+  float* dst = out.mutable_data_ptr<float>();
+  const auto e = static_cast<float>(eps);
+  at::parallel_for(0, rows, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) rms_norm_row(src + row * d, wp, dst + row * d, d, e);
+  });
+  return out;
+}
+
 }  // namespace
 
-TORCH_LIBRARY(graspd, m) { m.def("gelu_tanh(Tensor self) -> Tensor"); }
-// Every other device (CUDA): ATen's kernel.
-TORCH_LIBRARY_IMPL(graspd, CompositeExplicitAutograd, m) { m.impl("gelu_tanh", gelu_tanh_aten); }
-TORCH_LIBRARY_IMPL(graspd, CPU, m) { m.impl("gelu_tanh", gelu_tanh_cpu); }
+TORCH_LIBRARY(graspd, m) {
+  m.def("gelu_tanh(Tensor self) -> Tensor");
+  m.def("rms_norm(Tensor self, Tensor weight, float eps) -> Tensor");
+}
+// Every other device (CUDA): ATen's kernels.
+TORCH_LIBRARY_IMPL(graspd, CompositeExplicitAutograd, m) {
+  m.impl("gelu_tanh", gelu_tanh_aten);
+  m.impl("rms_norm", rms_norm_aten);
+}
+TORCH_LIBRARY_IMPL(graspd, CPU, m) {
+  m.impl("gelu_tanh", gelu_tanh_cpu);
+  m.impl("rms_norm", rms_norm_cpu);
+}
 
 // 1 when an operator of this name ("graspd::gelu_tanh") is registered in this process.
 // TorchVcot::load calls it for the manifest's custom_ops, which also keeps this object file,
@@ -99,5 +172,27 @@ extern "C" int graspd_has_op(const char* name) {
 
 extern "C" void graspd_use_fast_kernels(int on) { use_fast.store(on != 0); }
 
-// The CPU kernel on a plain buffer, for the tests.
+// How many calls of this op ran graspd's kernel so far; -1 for a name that has none.
+extern "C" int64_t graspd_fast_kernel_calls(const char* name) {
+  if (std::strcmp(name, "graspd::gelu_tanh") == 0) return static_cast<int64_t>(gelu_fast_calls.load());
+  if (std::strcmp(name, "graspd::rms_norm") == 0) return static_cast<int64_t>(rms_norm_fast_calls.load());
+  return -1;
+}
+
+// The CPU kernels on plain buffers, for the tests.
 extern "C" void graspd_gelu_tanh_f32(const float* in, float* out, std::size_t n) { gelu_tanh_span(in, out, n); }
+// graspd::rms_norm through the dispatcher (the registration and the row loop), on plain buffers.
+extern "C" void graspd_rms_norm_op_f32(const float* x, int64_t rows, int64_t d, const float* w, float* out,
+                                       double eps) {
+  const auto opts = at::TensorOptions().dtype(at::kFloat);
+  at::Tensor xt = at::from_blob(const_cast<float*>(x), {rows, d}, opts);
+  at::Tensor wt = at::from_blob(const_cast<float*>(w), {d}, opts);
+  static const auto op = c10::Dispatcher::singleton()
+                             .findSchemaOrThrow("graspd::rms_norm", "")
+                             .typed<at::Tensor(const at::Tensor&, const at::Tensor&, double)>();
+  at::Tensor y = op.call(xt, wt, eps);
+  std::memcpy(out, y.const_data_ptr<float>(), sizeof(float) * static_cast<std::size_t>(rows * d));
+}
+extern "C" void graspd_rms_norm_row_f32(const float* x, const float* w, float* out, std::size_t d, float eps) {
+  rms_norm_row(x, w, out, d, eps);
+}

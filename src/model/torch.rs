@@ -35,6 +35,7 @@ extern "C" {
     /// src/model/kernels.cpp: 1 when the operator ("graspd::gelu_tanh") is registered.
     fn graspd_has_op(name: *const std::ffi::c_char) -> i32;
     fn graspd_use_fast_kernels(on: i32);
+    fn graspd_fast_kernel_calls(name: *const std::ffi::c_char) -> i64;
 }
 
 /// Whether graspd's operators run graspd's kernels (the default) or ATen's (also set by
@@ -42,6 +43,14 @@ extern "C" {
 pub fn use_fast_kernels(on: bool) {
     // SAFETY: stores a flag.
     unsafe { graspd_use_fast_kernels(on as i32) }
+}
+
+/// How many calls of graspd operator `op` ("graspd::rms_norm") ran graspd's own kernel in this
+/// process so far (not ATen's fallback); None for an op without one.
+pub fn fast_kernel_calls(op: &str) -> Option<u64> {
+    let name = std::ffi::CString::new(op).ok()?;
+    // SAFETY: a NUL-terminated string that outlives the call; the function reads two atomics.
+    u64::try_from(unsafe { graspd_fast_kernel_calls(name.as_ptr()) }).ok()
 }
 
 /// Every graspd operator the package calls (`custom_ops`) must be registered in this process.
@@ -325,6 +334,19 @@ mod tests {
 
     extern "C" {
         fn graspd_gelu_tanh_f32(input: *const f32, output: *mut f32, n: usize);
+        fn graspd_rms_norm_row_f32(x: *const f32, w: *const f32, out: *mut f32, d: usize, eps: f32);
+        fn graspd_rms_norm_op_f32(x: *const f32, rows: i64, d: i64, w: *const f32, out: *mut f32, eps: f64);
+    }
+
+    /// graspd::rms_norm called through libtorch's dispatcher, as a package calls it.
+    fn call_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Tensor {
+        let d = w.size1().unwrap();
+        let xs = Vec::<f32>::try_from(x.contiguous().view([-1])).unwrap();
+        let ws = Vec::<f32>::try_from(w).unwrap();
+        let mut y = vec![0f32; xs.len()];
+        // SAFETY: x and y hold rows * d floats, w holds d.
+        unsafe { graspd_rms_norm_op_f32(xs.as_ptr(), xs.len() as i64 / d, d, ws.as_ptr(), y.as_mut_ptr(), eps) };
+        Tensor::from_slice(&y).view(x.size().as_slice())
     }
 
     fn fast_gelu(x: &[f32]) -> Vec<f32> {
@@ -363,6 +385,45 @@ mod tests {
         assert!(bad[0].is_nan() && bad[1].is_nan() && bad[2] == f32::INFINITY, "{bad:?}");
     }
 
+    /// HF's Gemma2RMSNorm op for op in ATen: what graspd::rms_norm's CPU kernel replaces.
+    fn aten_rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Tensor {
+        x * (x.pow_tensor_scalar(2).mean_dim(-1, true, Kind::Float) + eps).rsqrt() * (w + 1.0)
+    }
+
+    /// graspd::rms_norm against HF's form in ATen and an f64 evaluation, at the widths the
+    /// packages use (tiny 64, small 128, the 3B model's 2304) and at ones off the 16-lane
+    /// loop (tails), through the registered op (rows in parallel) and the bare row kernel.
+    #[test]
+    fn rms_norm_kernel_matches_aten_and_f64() {
+        tch::manual_seed(5);
+        for d in [1i64, 7, 16, 64, 100, 128, 2304] {
+            let x = Tensor::randn([3, 37, d], (Kind::Float, Device::Cpu)) * 4.0;
+            let w = Tensor::randn([d], (Kind::Float, Device::Cpu)) * 0.1;
+            let want = aten_rms_norm(&x, &w, 1e-6);
+            let op = call_rms_norm(&x, &w, 1e-6);
+            let diff = f64::try_from((&op - &want).abs().max()).unwrap();
+            let scale = f64::try_from(want.abs().max()).unwrap();
+            assert!(diff <= 4.0 * f32::EPSILON as f64 * scale, "d={d}: max diff to ATen {diff:e} (|y| <= {scale})");
+            // One row through the bare kernel against f64.
+            let xs = Vec::<f32>::try_from(x.get(1).get(5)).unwrap();
+            let ws = Vec::<f32>::try_from(&w).unwrap();
+            let mut y = vec![0f32; xs.len()];
+            // SAFETY: x, w and y hold d floats each.
+            unsafe { graspd_rms_norm_row_f32(xs.as_ptr(), ws.as_ptr(), y.as_mut_ptr(), xs.len(), 1e-6) };
+            let ms = xs.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>() / xs.len() as f64;
+            for k in 0..xs.len() {
+                let exact = xs[k] as f64 / (ms + 1e-6).sqrt() * (1.0 + ws[k] as f64);
+                assert!((y[k] as f64 - exact).abs() <= 4e-7 * exact.abs().max(1.0), "d={d} k={k}: {} vs {exact}", y[k]);
+            }
+            assert_eq!(y, Vec::<f32>::try_from(op.get(1).get(5)).unwrap(), "d={d}: the op is the row kernel");
+        }
+        // A zero row is eps-guarded (x * 1/sqrt(eps) = 0); NaN propagates, as in ATen.
+        let z = call_rms_norm(&Tensor::zeros([1, 8], (Kind::Float, Device::Cpu)), &Tensor::zeros([8], (Kind::Float, Device::Cpu)), 1e-6);
+        assert_eq!(f64::try_from(z.abs().sum(Kind::Double)).unwrap(), 0.0);
+        let n = Tensor::from_slice(&[1f32, f32::NAN, 2.0]).view([1, 3]);
+        assert!(bool::try_from(call_rms_norm(&n, &Tensor::zeros([3], (Kind::Float, Device::Cpu)), 1e-6).isnan().all()).unwrap());
+    }
+
     #[test]
     fn custom_ops_are_registered_and_unknown_ones_refused() {
         let mut m: Manifest = serde_json::from_value(serde_json::json!({
@@ -372,7 +433,7 @@ mod tests {
             "token_ids": {"pad": 0, "eos": 1, "bos": 2, "newline": 3, "image": 4, "action": 5, "loc0": 10, "loc_count": 1024},
             "mask": "prefix_bidirectional", "attn_softcap": null, "final_softcap": null, "dtype": "fp32",
             "quantization": null, "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
-            "custom_ops": ["graspd::gelu_tanh"]
+            "custom_ops": ["graspd::gelu_tanh", "graspd::rms_norm"]
         }))
         .unwrap();
         check_custom_ops(&m).unwrap();
