@@ -51,10 +51,10 @@ from reference import (  # noqa: E402
     MASK_MODES, HFRunner, QueryResult, run_query, attn_bias,
 )
 from transformers.integrations.sdpa_attention import sdpa_attention_forward  # noqa: E402
-from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, rotate_half  # noqa: E402
+from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward  # noqa: E402
 from vcot_common import (  # noqa: E402
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
-    ATTENTION_MODES, GraspdGeluTanh, GraspdRMSNorm, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
+    ATTENTION_MODES, ROPE_OP, GraspdGeluTanh, GraspdRMSNorm, TokenIds, VCoTModel, checkpoint_sha256, dtype_from_name,
     load_checkpoint, log, resolve_attention,
 )
 
@@ -85,9 +85,9 @@ class EmbedTokens(nn.Module):
 
 
 def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """HF's apply_rotary_pos_emb for one tensor, op for op (queries and keys may keep different rows)."""
-    cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
-    return (x * cos) + (rotate_half(x) * sin)
+    """HF's apply_rotary_pos_emb for one tensor as graspd::rope (ATen's ops in Python; one pass,
+    bit-identical, in the runtime)."""
+    return torch.ops.graspd.rope(x, cos, sin)
 
 
 class _Layers(nn.Module):
@@ -666,7 +666,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     for mod in (m.vision, m.projector, m.lm, m.action_head):
         if mod is not None:
             mod.to(device)
-    custom_ops = use_graspd_ops(m)
+    custom_ops = sorted({*use_graspd_ops(m), ROPE_OP})  # every decoder layer calls _rope
 
     D, NL, Hkv, hd = tc.hidden_size, tc.num_hidden_layers, tc.num_key_value_heads, tc.head_dim
     dev = torch.device(device)

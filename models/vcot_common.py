@@ -25,7 +25,7 @@ import torch.nn as nn
 from safetensors import safe_open
 from tokenizers import Tokenizer
 from transformers import Gemma2Config, Gemma2ForCausalLM, SiglipVisionConfig, SiglipVisionModel
-from transformers.models.gemma2.modeling_gemma2 import Gemma2RotaryEmbedding
+from transformers.models.gemma2.modeling_gemma2 import Gemma2RotaryEmbedding, rotate_half
 
 # --- graspd's own operators --------------------------------------------------------------------
 # Exported packages may call these; the graspd runtime registers fast CPU kernels for them
@@ -38,12 +38,22 @@ def _rms_norm_aten(x: torch.Tensor, weight: torch.Tensor, eps: float) -> torch.T
     return (out * (1.0 + weight.float())).type_as(x)
 
 
+def _rope_aten(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """transformers' apply_rotary_pos_emb for one tensor, op for op (queries and keys may keep
+    different rows); x [B, H, T, D], cos and sin [B, T, D]."""
+    cos, sin = cos.unsqueeze(1), sin.unsqueeze(1)
+    return (x * cos) + (rotate_half(x) * sin)
+
+
 if not hasattr(torch.ops.graspd, "gelu_tanh"):  # once per process (the module may be re-imported)
     _GRASPD_LIB = torch.library.Library("graspd", "DEF")
     _GRASPD_LIB.define("gelu_tanh(Tensor self) -> Tensor")
     _GRASPD_LIB.impl("gelu_tanh", lambda x: nn.functional.gelu(x, approximate="tanh"), "CompositeExplicitAutograd")
     _GRASPD_LIB.define("rms_norm(Tensor self, Tensor weight, float eps) -> Tensor")
     _GRASPD_LIB.impl("rms_norm", _rms_norm_aten, "CompositeExplicitAutograd")
+    _GRASPD_LIB.define("rope(Tensor self, Tensor cos, Tensor sin) -> Tensor")
+    _GRASPD_LIB.impl("rope", _rope_aten, "CompositeExplicitAutograd")
+ROPE_OP = "graspd::rope"  # the decoder's rotary step (export.py's _Layers calls it directly)
 
 
 class GraspdGeluTanh(nn.Module):

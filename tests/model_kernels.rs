@@ -1,5 +1,5 @@
 //! graspd's own operator kernels (src/model/kernels.cpp) in a real package query: the same
-//! query with graspd's tanh-GELU and RMSNorm and with ATen's gives the same tokens, box and
+//! query with graspd's tanh-GELU, RMSNorm and rotary step and with ATen's gives the same tokens, box and
 //! grasp, and actions that differ only by rounding. Each kernel's call count shows the
 //! package's calls reach it. Its own process: the kernel switch is process-wide.
 #![cfg(feature = "libtorch")]
@@ -14,7 +14,7 @@ fn fixtures() -> PathBuf {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures"))
 }
 
-const OPS: [&str; 2] = ["graspd::gelu_tanh", "graspd::rms_norm"];
+const OPS: [&str; 3] = ["graspd::gelu_tanh", "graspd::rms_norm", "graspd::rope"];
 
 fn calls() -> Vec<u64> {
     OPS.iter().map(|op| model::fast_kernel_calls(op).expect("graspd has a kernel for it")).collect()
@@ -32,7 +32,8 @@ fn graspd_kernels_run_in_the_query_and_change_only_rounding() {
     assert_eq!(calls(), before, "ATen's kernels were asked for");
     model::use_fast_kernels(true);
     let ours = m.query(&working, "cup").unwrap();
-    // tiny: 2 SigLIP layers x 2 images of GELU; 4 norms x 2 layers + the final, per decoder call.
+    // tiny: 2 SigLIP layers x 2 images of GELU; per decoder call, 4 norms per layer + the
+    // final one, and the rotary step of the queries and the keys in each of the 2 layers.
     for ((op, b), a) in OPS.iter().zip(before).zip(calls()) {
         assert!(a >= b + 4, "{op}: {} calls of graspd's kernel in a query", a - b);
     }

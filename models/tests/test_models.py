@@ -147,16 +147,17 @@ def test_export_parity_token_for_token(work, head, seed):
         dec, D, L = torch.jit.load(str(pkg / "decoder.pt")), manifest["hidden_size"], 9
         e, pos, where = torch.randn(1, L, D) * 0.1, torch.arange(1, L + 1)[None], torch.tensor([3, 5, 8])
         assert torch.equal(dec.grasp_visible(e, pos, where), dec.grasp(e, pos, torch.zeros(1, 1, L, L), where))
-    # Every tanh-GELU and every RMSNorm is graspd's op (the runtime's own kernels), none is left
+    # Every tanh-GELU, RMSNorm and rotary step is graspd's op (the runtime's own kernels), none is left
     # to ATen.
-    assert manifest["custom_ops"] == ["graspd::gelu_tanh", "graspd::rms_norm"]
+    assert manifest["custom_ops"] == ["graspd::gelu_tanh", "graspd::rms_norm", "graspd::rope"]
     for name in ("encode_images.pt", "decoder.pt"):
         mod = torch.jit.load(str(pkg / name))
         methods = ("forward", "next_token", "next_token_visible", "grasp", "grasp_visible")
         code = "".join(getattr(mod, m).code for m in methods if hasattr(mod, m))
         # (the action head's exact erf GELU is not the tanh one, and stays ATen's)
         assert "ops.graspd.gelu_tanh" in code and 'approximate="tanh"' not in code, name
-        assert ("ops.graspd.rms_norm" in code) == (name == "decoder.pt") and "rsqrt" not in code, name
+        for op, aten in (("rms_norm", "rsqrt"), ("rope", "torch.neg")):  # SigLIP has neither
+            assert (f"ops.graspd.{op}" in code) == (name == "decoder.pt") and aten not in code, (name, op)
     ref = HFRunner(load_checkpoint(ck), "prefix_bidirectional")
     ts = TorchScriptRunner(pkg)
     for obj in _objects():

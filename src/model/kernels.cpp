@@ -14,6 +14,11 @@
 // float, as transformers' Gemma2RMSNorm computes it. TorchScript runs HF's form as 7 ATen ops
 // (pow, mean, add, rsqrt, mul, add, mul), each a pass and an allocation: 56 us for one 128-wide
 // row here, 150 for 539. One pass per row instead; only the order of the mean's sum differs.
+//
+// graspd::rope: the rotary position embedding of one query or key tensor, (x * cos) +
+// (rotate_half(x) * sin), HF's apply_rotary_pos_emb. As ATen ops that is 8 (two slices, neg,
+// cat, two muls, add, plus the unsqueezes) per tensor per layer; here one pass with the same
+// multiplies and add per element, so the result is ATen's bit for bit.
 #include <atomic>
 #include <cmath>
 #include <cstddef>
@@ -39,6 +44,7 @@ std::atomic<bool> use_fast{[] {
 // query reaches each of them (one relaxed increment per call).
 std::atomic<uint64_t> gelu_fast_calls{0};
 std::atomic<uint64_t> rms_norm_fast_calls{0};
+std::atomic<uint64_t> rope_fast_calls{0};
 
 inline float gelu_tanh_one(float x) {
   const float k2b = 1.5957691216057308f;  // 2 sqrt(2/pi)
@@ -143,20 +149,72 @@ at::Tensor rms_norm_cpu(const at::Tensor& x, const at::Tensor& weight, double ep
   return out;
 }
 
+// HF's form (export.py's _rope), op for op.
+at::Tensor rope_aten(const at::Tensor& x, const at::Tensor& cos, const at::Tensor& sin) {
+  const int64_t half = x.size(-1) / 2;
+  at::Tensor c = cos.unsqueeze(1);
+  at::Tensor s = sin.unsqueeze(1);
+  at::Tensor rotated = at::cat({-x.slice(-1, half), x.slice(-1, 0, half)}, -1);
+  return (x * c) + (rotated * s);
+}
+
+// x [B, H, T, D] with unit stride along D (a transposed projection, as the layers give it);
+// cos, sin [B, T, D]. One (b, h, t) row: out = x * cos + rotate_half(x) * sin.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#endif
+void rope_row(const float* __restrict x, const float* __restrict c, const float* __restrict s, float* __restrict out,
+              std::size_t d) {
+  const std::size_t half = d / 2;
+  for (std::size_t i = 0; i < half; ++i) out[i] = (x[i] * c[i]) + (-x[i + half] * s[i]);
+  for (std::size_t i = half; i < d; ++i) out[i] = (x[i] * c[i]) + (x[i - half] * s[i]);
+}
+
+at::Tensor rope_cpu(const at::Tensor& x, const at::Tensor& cos, const at::Tensor& sin) {
+  const bool fits = x.dim() == 4 && cos.dim() == 3 && sin.sizes() == cos.sizes() && x.size(0) == cos.size(0) &&
+                    x.size(2) == cos.size(1) && x.size(3) == cos.size(2) && x.size(3) % 2 == 0 && x.stride(3) == 1;
+  if (!fits || x.scalar_type() != at::kFloat || cos.scalar_type() != at::kFloat ||
+      sin.scalar_type() != at::kFloat || !use_fast.load(std::memory_order_relaxed)) {
+    return rope_aten(x, cos, sin);  // other layouts and dtypes: ATen's
+  }
+  rope_fast_calls.fetch_add(1, std::memory_order_relaxed);
+  at::Tensor c = cos.contiguous();
+  at::Tensor s = sin.contiguous();
+  // ATen's elementwise ops give a transposed input's layout to their output; so does this.
+  at::Tensor out = at::empty_like(x);
+  const int64_t B = x.size(0), H = x.size(1), T = x.size(2), D = x.size(3);
+  const float* xp = x.const_data_ptr<float>();
+  const float* cp = c.const_data_ptr<float>();
+  const float* sp = s.const_data_ptr<float>();
+  float* op = out.mutable_data_ptr<float>();
+  at::parallel_for(0, B * H * T, 256, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t b = r / (H * T), h = (r / T) % H, t = r % T;
+      const int64_t cs = (b * T + t) * D;
+      rope_row(xp + b * x.stride(0) + h * x.stride(1) + t * x.stride(2), cp + cs, sp + cs,
+               op + b * out.stride(0) + h * out.stride(1) + t * out.stride(2), static_cast<std::size_t>(D));
+    }
+  });
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(graspd, m) {
   m.def("gelu_tanh(Tensor self) -> Tensor");
   m.def("rms_norm(Tensor self, Tensor weight, float eps) -> Tensor");
+  m.def("rope(Tensor self, Tensor cos, Tensor sin) -> Tensor");
 }
 // Every other device (CUDA): ATen's kernels.
 TORCH_LIBRARY_IMPL(graspd, CompositeExplicitAutograd, m) {
   m.impl("gelu_tanh", gelu_tanh_aten);
   m.impl("rms_norm", rms_norm_aten);
+  m.impl("rope", rope_aten);
 }
 TORCH_LIBRARY_IMPL(graspd, CPU, m) {
   m.impl("gelu_tanh", gelu_tanh_cpu);
   m.impl("rms_norm", rms_norm_cpu);
+  m.impl("rope", rope_cpu);
 }
 
 // 1 when an operator of this name ("graspd::gelu_tanh") is registered in this process.
@@ -176,6 +234,7 @@ extern "C" void graspd_use_fast_kernels(int on) { use_fast.store(on != 0); }
 extern "C" int64_t graspd_fast_kernel_calls(const char* name) {
   if (std::strcmp(name, "graspd::gelu_tanh") == 0) return static_cast<int64_t>(gelu_fast_calls.load());
   if (std::strcmp(name, "graspd::rms_norm") == 0) return static_cast<int64_t>(rms_norm_fast_calls.load());
+  if (std::strcmp(name, "graspd::rope") == 0) return static_cast<int64_t>(rope_fast_calls.load());
   return -1;
 }
 
@@ -192,6 +251,21 @@ extern "C" void graspd_rms_norm_op_f32(const float* x, int64_t rows, int64_t d, 
                              .typed<at::Tensor(const at::Tensor&, const at::Tensor&, double)>();
   at::Tensor y = op.call(xt, wt, eps);
   std::memcpy(out, y.const_data_ptr<float>(), sizeof(float) * static_cast<std::size_t>(rows * d));
+}
+// graspd::rope through the dispatcher on x laid out [B, T, H, D] (a projection's output), viewed
+// as [B, H, T, D] as the layers call it; cos, sin [B, T, D]; out [B, H, T, D] contiguous.
+extern "C" void graspd_rope_op_f32(const float* x, int64_t b, int64_t h, int64_t t, int64_t d, const float* cos,
+                                   const float* sin, float* out) {
+  const auto opts = at::TensorOptions().dtype(at::kFloat);
+  at::Tensor xt = at::from_blob(const_cast<float*>(x), {b, t, h, d}, opts).transpose(1, 2);
+  at::Tensor ct = at::from_blob(const_cast<float*>(cos), {b, t, d}, opts);
+  at::Tensor st = at::from_blob(const_cast<float*>(sin), {b, t, d}, opts);
+  static const auto op =
+      c10::Dispatcher::singleton()
+          .findSchemaOrThrow("graspd::rope", "")
+          .typed<at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&)>();
+  at::Tensor y = op.call(xt, ct, st).contiguous();
+  std::memcpy(out, y.const_data_ptr<float>(), sizeof(float) * static_cast<std::size_t>(b * h * t * d));
 }
 extern "C" void graspd_rms_norm_row_f32(const float* x, const float* w, float* out, std::size_t d, float eps) {
   rms_norm_row(x, w, out, d, eps);

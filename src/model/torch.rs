@@ -336,6 +336,7 @@ mod tests {
         fn graspd_gelu_tanh_f32(input: *const f32, output: *mut f32, n: usize);
         fn graspd_rms_norm_row_f32(x: *const f32, w: *const f32, out: *mut f32, d: usize, eps: f32);
         fn graspd_rms_norm_op_f32(x: *const f32, rows: i64, d: i64, w: *const f32, out: *mut f32, eps: f64);
+        fn graspd_rope_op_f32(x: *const f32, b: i64, h: i64, t: i64, d: i64, cos: *const f32, sin: *const f32, out: *mut f32);
     }
 
     /// graspd::rms_norm called through libtorch's dispatcher, as a package calls it.
@@ -424,6 +425,29 @@ mod tests {
         assert!(bool::try_from(call_rms_norm(&n, &Tensor::zeros([3], (Kind::Float, Device::Cpu)), 1e-6).isnan().all()).unwrap());
     }
 
+    /// graspd::rope is HF's apply_rotary_pos_emb bit for bit (same multiplies and add per
+    /// element) on the transposed projections the layers give it: decode steps (T = 1),
+    /// prompts, one and several heads, the head dims of tiny (16), small (32) and the 3B (256).
+    #[test]
+    fn rope_kernel_is_atens_bit_for_bit() {
+        tch::manual_seed(9);
+        let f = (Kind::Float, Device::Cpu);
+        for (h, t, d) in [(1i64, 1i64, 16i64), (4, 1, 32), (4, 37, 32), (2, 260, 16), (8, 5, 256)] {
+            let x = Tensor::randn([1, t, h, d], f);
+            let (cos, sin) = (Tensor::randn([1, t, d], f), Tensor::randn([1, t, d], f));
+            // HF: q * cos + rotate_half(q) * sin, rotate_half(q) = cat(-q2, q1).
+            let xt = x.transpose(1, 2);
+            let rotated = Tensor::cat(&[-xt.narrow(-1, d / 2, d / 2), xt.narrow(-1, 0, d / 2)], -1);
+            let want = &xt * cos.unsqueeze(1) + rotated * sin.unsqueeze(1);
+            let xs = Vec::<f32>::try_from(x.view([-1])).unwrap();
+            let (cs, ss) = (Vec::<f32>::try_from(cos.view([-1])).unwrap(), Vec::<f32>::try_from(sin.view([-1])).unwrap());
+            let mut y = vec![0f32; xs.len()];
+            // SAFETY: x and y hold h t d floats, cos and sin t d.
+            unsafe { graspd_rope_op_f32(xs.as_ptr(), 1, h, t, d, cs.as_ptr(), ss.as_ptr(), y.as_mut_ptr()) };
+            assert_eq!(y, Vec::<f32>::try_from(want.contiguous().view([-1])).unwrap(), "h={h} t={t} d={d}");
+        }
+    }
+
     #[test]
     fn custom_ops_are_registered_and_unknown_ones_refused() {
         let mut m: Manifest = serde_json::from_value(serde_json::json!({
@@ -433,7 +457,7 @@ mod tests {
             "token_ids": {"pad": 0, "eos": 1, "bos": 2, "newline": 3, "image": 4, "action": 5, "loc0": 10, "loc_count": 1024},
             "mask": "prefix_bidirectional", "attn_softcap": null, "final_softcap": null, "dtype": "fp32",
             "quantization": null, "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
-            "custom_ops": ["graspd::gelu_tanh", "graspd::rms_norm"]
+            "custom_ops": ["graspd::gelu_tanh", "graspd::rms_norm", "graspd::rope"]
         }))
         .unwrap();
         check_custom_ops(&m).unwrap();
