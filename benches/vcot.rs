@@ -71,7 +71,7 @@ fn main() {
     tch::set_num_threads(threads as i32);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     // PACKAGE@aten: that package again with ATen's kernels for graspd's operators
-    // (graspd::gelu_tanh), to measure what graspd's own kernels gain in the same timeline.
+    // (graspd::gelu_tanh, rms_norm, rope), to measure what graspd's own kernels gain in the same timeline.
     let aten: Vec<bool> = args.iter().map(|a| a.ends_with("@aten")).collect();
     let args: Vec<String> = args.iter().map(|a| a.trim_end_matches("@aten").to_string()).collect();
     let packages: Vec<PathBuf> = if args.is_empty() {

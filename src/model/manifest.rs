@@ -59,8 +59,9 @@ pub struct Manifest {
     pub image_std: [f32; 3],
     #[serde(default)]
     pub source_checkpoint_sha256: Option<String>,
-    /// graspd operators the TorchScript modules call ("graspd::gelu_tanh"): the runtime
-    /// must have each registered (src/model/kernels.cpp) before it loads them.
+    /// graspd operators the TorchScript modules call ("graspd::gelu_tanh", "graspd::rms_norm",
+    /// "graspd::rope"): the runtime must have each registered (src/model/kernels.cpp) before it
+    /// loads them.
     #[serde(default)]
     pub custom_ops: Vec<String>,
 }

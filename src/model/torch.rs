@@ -32,7 +32,7 @@ pub struct TorchVcot {
 extern "C" {
     /// src/model/qengine.cpp: 0 ok, 1 engine not supported by this libtorch, 2 exception.
     fn graspd_set_qengine(id: i32) -> i32;
-    /// src/model/kernels.cpp: 1 when the operator ("graspd::gelu_tanh") is registered.
+    /// src/model/kernels.cpp: 1 when the operator ("graspd::rms_norm") is registered.
     fn graspd_has_op(name: *const std::ffi::c_char) -> i32;
     fn graspd_use_fast_kernels(on: i32);
     fn graspd_fast_kernel_calls(name: *const std::ffi::c_char) -> i64;
