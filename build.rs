@@ -1,7 +1,7 @@
 //! Build script: compiles the Kortex .proto files and, with libtorch, sets an
 //! rpath so that binaries and tests find libtorch without LD_LIBRARY_PATH
 //! (cargo overwrites LD_LIBRARY_PATH for the processes it spawns) and compiles
-//! the C++ shims src/model/qengine.cpp and src/model/kernels.cpp against libtorch's headers.
+//! the C++ shims src/model/{qengine,kernels,profiler}.cpp against libtorch's headers.
 fn main() {
     if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
@@ -14,9 +14,10 @@ fn main() {
 
 /// qengine.cpp: `at::globalContext().setQEngine(..)` for any engine (tch's `QEngine` stops at
 /// QNNPACK; onednn runs int8 Linear layers on AMX/VNNI, 3-4x faster than fbgemm there).
-/// kernels.cpp: graspd's own operators (`graspd::gelu_tanh`), registered at start-up.
+/// kernels.cpp: graspd's own operators (`graspd::gelu_tanh`, ...), registered at start-up.
+/// profiler.cpp: libtorch's CPU profiler around Rust code (the vcot bench's `--profile`).
 fn compile_torch_shims(libtorch_lib: &std::path::Path) {
-    const SRC: [&str; 2] = ["src/model/qengine.cpp", "src/model/kernels.cpp"];
+    const SRC: [&str; 3] = ["src/model/qengine.cpp", "src/model/kernels.cpp", "src/model/profiler.cpp"];
     for f in SRC {
         println!("cargo:rerun-if-changed={f}");
     }

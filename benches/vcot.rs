@@ -17,6 +17,10 @@
 //! the one with the median total: K = 1 starts every query with caches the other runs have just
 //! filled (a command now and then), K = 3 measures a process that is already warm (back-to-back
 //! commands). Each side times its own query; the pipe between them is outside both.
+//! `--profile Q` then profiles Q more queries of each package with libtorch's profiler and
+//! prints where their time goes: the ops with the most inclusive time, and the Linear layers'
+//! share of the query (`aten::linear` over the unprofiled query time), which bounds what an int8
+//! package can gain (models/int8_ceiling.py takes it as `--linear-share`).
 //! `scripts/bench-vcot.sh` passes the packages of one preset and its Python runs: HF with SDPA
 //! (the reference) and, for `small`, HF eager and TorchScript fp32 and int8.
 
@@ -66,6 +70,7 @@ fn main() {
         }
     };
     let iters = take("--iters", 20);
+    let profile_queries = take("--profile", 0);
     let burst = take("--burst", 1).max(1);
     let threads = take("--threads", 1);
     tch::set_num_threads(threads as i32);
@@ -226,6 +231,32 @@ fn main() {
             let [lo, mid, hi] = paired(&rust_ms[i], &rust_ms[base]).map(|r| 1.0 / r);
             println!("{label:<52} = {mid:.2}x [{hi:.2}-{lo:.2}] ({:.2}x)", 1.0 / of_medians(&rust_ms[i], &rust_ms[base]));
         }
+    }
+
+    if profile_queries == 0 {
+        return;
+    }
+    for &i in &ok {
+        let (m, working) = &mut models[i];
+        graspd::model::use_fast_kernels(!aten(i));
+        // Unprofiled first: the profiler's own cost per op falls mostly outside the Linear layers
+        // (fewer, larger ops), so Linear time over the unprofiled query over-estimates the share.
+        let query_ms = median((0..profile_queries).map(|_| ms(m.query(working, "cup").unwrap().timings.total)).collect());
+        let (_, ops) = graspd::model::profile(|| {
+            for _ in 0..profile_queries {
+                m.query(working, "cup").unwrap();
+            }
+        })
+        .expect("libtorch profile");
+        let per_query = |o: &graspd::model::OpTime| ms(o.total) / profile_queries as f64;
+        let mut top: Vec<_> = ops.iter().filter(|o| o.name.contains("::")).collect();
+        top.sort_by(|a, b| b.total.cmp(&a.total));
+        println!("\nprofile of rust {} ({profile_queries} queries; ms per query, inclusive of the ops each calls)", names[i]);
+        for o in top.iter().take(12) {
+            println!("  {:<50} {:>6} calls {:>8.2} ms", o.name, o.calls / profile_queries as u64, per_query(o));
+        }
+        let linear = ops.iter().find(|o| o.name == "aten::linear").map_or(0.0, per_query);
+        println!("linear_share rust {} = {:.3} ({linear:.1} ms of aten::linear in a {query_ms:.1} ms query)", names[i], linear / query_ms);
     }
 }
 

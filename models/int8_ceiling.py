@@ -15,11 +15,13 @@ Also timed, to show what the CPU itself allows: a compute-bound shape (1024 x 23
 released model's prefill) and a memory-bound one (one token through a 2304 -> 9216 MLP
 projection, a decode step), where int8 reads a quarter of the bytes.
 
-    models/int8_ceiling.py --package target/bench/small-mlp-fp32 [--json]
+    models/int8_ceiling.py --package target/bench/small-mlp-fp32 [--linear-share F] [--json]
 
-Python drives the package here, and its `graspd::gelu_tanh` is ATen's kernel (the Rust binary's
-own is ~9 ms a query faster on `small`), so f is a little lower than the Rust runtime's; the line
-"if int8 Linear layers were free" bounds both.
+Python drives the package here, and its graspd operators (GELU, RMSNorm, rope) are ATen's
+arithmetic, slower than the Rust binary's own kernels: the Rust query spends less time outside
+the Linear layers, so its f is higher. `--linear-share F` takes the Rust runtime's f, as
+`cargo bench --bench vcot -- PKG --profile N` measures it (libtorch's profiler around the Rust
+query; scripts/bench-vcot.sh passes it), and bounds the Rust query with it too.
 """
 
 from __future__ import annotations
@@ -105,7 +107,12 @@ def profile_query(package: Path, image: Image.Image, obj: str, queries: int):
     return total, dict(by_shape)
 
 
-def measure(package: Path, image: Image.Image, obj: str, queries: int = 5, iters: int = 30) -> dict:
+def amdahl(f: float, r: float) -> float:
+    return 1.0 / ((1.0 - f) + f / r)
+
+
+def measure(package: Path, image: Image.Image, obj: str, queries: int = 5, iters: int = 30,
+            rust_share: float | None = None) -> dict:
     query_s, by_shape = profile_query(package, image, obj, queries)
     linear_s = sum(by_shape.values())
     f = min(1.0, linear_s / query_s)
@@ -124,8 +131,11 @@ def measure(package: Path, image: Image.Image, obj: str, queries: int = 5, iters
                                     "memory_bound_1x2304x9216": (1, 2304, 9216)}.items()}
     return {"cpu": cpu_summary(), "engine": engine, "threads": torch.get_num_threads(),
             "query_ms": query_s * 1e3, "linear_ms": linear_s * 1e3, "linear_share": f,
-            "int8_linear_speedup": r, "bound": 1.0 / ((1.0 - f) + f / r),
+            "int8_linear_speedup": r, "bound": amdahl(f, r),
             "bound_free_linear": 1.0 / (1.0 - f) if f < 1.0 else float("inf"),
+            "rust_linear_share": rust_share,
+            "rust_bound": None if rust_share is None else amdahl(rust_share, r),
+            "rust_bound_free_linear": None if rust_share is None else (1.0 / (1.0 - rust_share) if rust_share < 1.0 else float("inf")),
             "reference_shapes_int8_speedup": refs, "shapes": shapes}
 
 
@@ -137,12 +147,15 @@ def main() -> None:
     ap.add_argument("--queries", type=int, default=5, help="timed, then profiled queries")
     ap.add_argument("--iters", type=int, default=30, help="timed calls per Linear shape (median)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--linear-share", type=float, help="the Rust runtime's f (the vcot bench's --profile line)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.linear_share is not None and not 0.0 <= args.linear_share < 1.0:
+        ap.error(f"--linear-share {args.linear_share}: a share of the query, in [0, 1)")
     torch.set_num_threads(args.threads)
     image = Image.open(args.image)
     image.load()
-    res = measure(args.package, image, args.object, args.queries, args.iters)
+    res = measure(args.package, image, args.object, args.queries, args.iters, args.linear_share)
     if args.json:
         print(json.dumps(res))
         return
@@ -156,8 +169,11 @@ def main() -> None:
     print(f"int8 Linear over fp32 at these shapes, time-weighted: r = {res['int8_linear_speedup']:.2f}x")
     print(f"  compute-bound 1024 x 2304 -> 2304: {refs['compute_bound_1024x2304x2304']:.2f}x; "
           f"memory-bound 1 x 2304 -> 9216: {refs['memory_bound_1x2304x9216']:.2f}x")
-    print(f"bound on the int8 package's speed-up over fp32: {res['bound']:.2f}x "
+    print(f"bound on the int8 package's speed-up over fp32 (Python driving it): {res['bound']:.2f}x "
           f"(if int8 Linear layers were free: {res['bound_free_linear']:.2f}x)")
+    if res["rust_linear_share"] is not None:
+        print(f"bound for the Rust runtime, f = {res['rust_linear_share']:.2f}: {res['rust_bound']:.2f}x "
+              f"(if int8 Linear layers were free: {res['rust_bound_free_linear']:.2f}x)")
 
 
 if __name__ == "__main__":

@@ -24,8 +24,11 @@ if [ "$P" = small ]; then  # layer3b/depth4: one 5-6 GB Python process beside th
   runs+=(--python "hf-eager=--checkpoint $b --attention eager"
          --python "ts-fp32=--package $b-fp32" --python "ts-int8=--package $b-int8")
 fi
-cargo bench --bench vcot -- "$b-fp32" "$b-int8" --iters "$N" --burst "${BURST:-1}" --threads "$T" "${runs[@]}" 2>/dev/null
-# What int8 can gain here at most: the Linear layers' share of the fp32 query, and int8 over fp32
-# at their shapes on this CPU (see models/int8_ceiling.py).
+out=$(mktemp)
+trap 'rm -f "$out"' EXIT
+cargo bench --bench vcot -- "$b-fp32" "$b-int8" --iters "$N" --burst "${BURST:-1}" --threads "$T" --profile 5 "${runs[@]}" 2>/dev/null | tee "$out"
+# What int8 can gain here at most: the Linear layers' share of the fp32 query (the Rust one, from
+# the profile above), and int8 over fp32 at their shapes on this CPU (see models/int8_ceiling.py).
+share=$(sed -n "s/^linear_share rust $P-mlp-fp32 = \([0-9.]*\).*/\1/p" "$out")
 echo
-.venv/bin/python models/int8_ceiling.py --package "$b-fp32" --threads "$T" 2>/dev/null
+.venv/bin/python models/int8_ceiling.py --package "$b-fp32" --threads "$T" ${share:+--linear-share "$share"} 2>/dev/null

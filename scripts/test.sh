@@ -9,7 +9,7 @@ export OMP_NUM_THREADS=1
 echo "== cargo test (default features: libtorch)"
 cargo test --locked
 echo "== the VCoT bench, one iteration on the tiny packages (a smoke run: debug-build timings mean nothing)"
-cargo test --locked --bench vcot -- --iters 1 --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
+cargo test --locked --bench vcot -- --iters 1 --profile 1 --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
 echo "== cargo test --no-default-features (no libtorch; includes the QEMU V4L2 capture test)"
 cargo test --locked --no-default-features
 echo "== python: generator, reference, exporter"

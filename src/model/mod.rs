@@ -159,7 +159,7 @@ pub trait GraspModel: Send {
 }
 
 #[cfg(feature = "libtorch")]
-pub use torch::{fast_kernel_calls, use_fast_kernels};
+pub use torch::{fast_kernel_calls, profile, use_fast_kernels, OpTime};
 
 /// Loads a model package with libtorch.
 #[cfg(feature = "libtorch")]
