@@ -26,9 +26,10 @@ Package interface (what the Rust runtime is written against; all boundaries floa
   manifest.json     dims, token ids, mask convention, soft-caps, dtype, quantization, source hash.
 
 The modules are torch.jit.trace'd wrappers that call transformers' own Gemma2/SigLIP submodules, so
-the arithmetic is HF's (the tanh-GELU goes through graspd::gelu_tanh, ATen's op in Python, graspd's
-own kernel in the runtime: `custom_ops` in the manifest); only the layer loop (with an explicit stacked KV cache) is ours, and
-`--verify` (on by default) checks it against reference.py's HF forward on one query.
+the arithmetic is HF's. The tanh-GELU, the RMSNorms and the rotary step go through graspd's own
+operators (graspd::gelu_tanh, rms_norm, rope; `custom_ops` in the manifest): ATen's arithmetic in
+Python, graspd's kernels in the runtime. Only the layer loop (with an explicit stacked KV cache) is
+ours, and `--verify` (on by default) checks it against reference.py's HF forward on one query.
 """
 
 from __future__ import annotations
@@ -550,13 +551,16 @@ class TorchScriptRunner:
 
 
 # --- Export --------------------------------------------------------------------------------------
+INT8_DOT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")  # one instruction per 4 int8 products
+
+
 def cpu_has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """Whether this CPU has int8 dot-product instructions (VNNI or AMX), from /proc/cpuinfo."""
     try:
         flags = cpuinfo.read_text().split()
     except OSError:
         return False
-    return any(f in flags for f in ("avx512_vnni", "avx_vnni", "amx_int8"))
+    return any(f in flags for f in INT8_DOT_FLAGS)
 
 
 def resolve_quant_engine(engine: str | None, quantize: str | None) -> str:

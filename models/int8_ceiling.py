@@ -38,11 +38,8 @@ import torch
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from export import TorchScriptRunner, resolve_quant_engine, set_quant_engine  # noqa: E402
+from export import INT8_DOT_FLAGS, TorchScriptRunner, resolve_quant_engine, set_quant_engine  # noqa: E402
 from reference import run_query  # noqa: E402
-
-INT8_DOT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")  # one instruction per 4 int8 products
-
 
 def cpu_summary(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
     model, flags = "unknown", set()
@@ -108,7 +105,9 @@ def profile_query(package: Path, image: Image.Image, obj: str, queries: int):
 
 
 def amdahl(f: float, r: float) -> float:
-    return 1.0 / ((1.0 - f) + f / r)
+    """The whole query's speed-up when a share f of it runs r times faster (r = inf: free)."""
+    rest = (1.0 - f) + f / r
+    return 1.0 / rest if rest > 0.0 else float("inf")
 
 
 def measure(package: Path, image: Image.Image, obj: str, queries: int = 5, iters: int = 30,
@@ -126,16 +125,18 @@ def measure(package: Path, image: Image.Image, obj: str, queries: int = 5, iters
         int8_s += share_s * b / a
         shapes.append({"m": m, "k": k, "n": n, "query_ms": share_s * 1e3, "int8_speedup": a / b})
     r = fp32_s / int8_s
-    refs = {name: (lambda ab: ab[0] / ab[1])(linear_pair(m, k, n, engine, max(3, iters // 6)))
-            for name, (m, k, n) in {"compute_bound_1024x2304x2304": (1024, 2304, 2304),
-                                    "memory_bound_1x2304x9216": (1, 2304, 9216)}.items()}
+    refs = {}
+    for name, (m, k, n) in {"compute_bound_1024x2304x2304": (1024, 2304, 2304),
+                            "memory_bound_1x2304x9216": (1, 2304, 9216)}.items():
+        a, b = linear_pair(m, k, n, engine, max(3, iters // 6))
+        refs[name] = a / b
+    free = float("inf")
     return {"cpu": cpu_summary(), "engine": engine, "threads": torch.get_num_threads(),
             "query_ms": query_s * 1e3, "linear_ms": linear_s * 1e3, "linear_share": f,
-            "int8_linear_speedup": r, "bound": amdahl(f, r),
-            "bound_free_linear": 1.0 / (1.0 - f) if f < 1.0 else float("inf"),
+            "int8_linear_speedup": r, "bound": amdahl(f, r), "bound_free_linear": amdahl(f, free),
             "rust_linear_share": rust_share,
             "rust_bound": None if rust_share is None else amdahl(rust_share, r),
-            "rust_bound_free_linear": None if rust_share is None else (1.0 / (1.0 - rust_share) if rust_share < 1.0 else float("inf")),
+            "rust_bound_free_linear": None if rust_share is None else amdahl(rust_share, free),
             "reference_shapes_int8_speedup": refs, "shapes": shapes}
 
 

@@ -92,7 +92,7 @@ pub fn use_fast_kernels(on: bool) {
 /// process so far (not ATen's fallback); None for an op without one.
 pub fn fast_kernel_calls(op: &str) -> Option<u64> {
     let name = std::ffi::CString::new(op).ok()?;
-    // SAFETY: a NUL-terminated string that outlives the call; the function reads two atomics.
+    // SAFETY: a NUL-terminated string that outlives the call; the function reads one atomic.
     u64::try_from(unsafe { graspd_fast_kernel_calls(name.as_ptr()) }).ok()
 }
 
