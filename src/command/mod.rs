@@ -10,6 +10,7 @@
 //! * [`ptt`]: the push-to-talk loop joining button, microphone, recogniser and parser.
 //! * [`utterance`]: "please grab a tennis ball" → `Command::Grasp { object: "tennis ball" }`.
 pub mod button;
+pub mod guard;
 pub mod protocol;
 pub mod ptt;
 pub mod settings;

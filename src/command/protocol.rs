@@ -59,18 +59,11 @@ impl WireRequest {
         }
     }
 
-    /// What `graspd grasp TEXT` sends: a sentence with a verb ("pick up the banana")
-    /// as an utterance, a bare name ("red cup") as an object.
+    /// What `graspd grasp TEXT` sends: always an utterance, so the daemon's parser
+    /// (its guard, grammar and vocabulary) decides what the text is. A bare object
+    /// name ("red cup") is an utterance the vocabulary accepts.
     pub fn from_cli_text(text: &str, wait: bool) -> Self {
-        let looks_like_sentence = matches!(
-            UtteranceParser::default().parse(text),
-            Ok(_) | Err(CommandError::UnknownObject { .. })
-        );
-        if looks_like_sentence {
-            Self::grasp_utterance(text, wait)
-        } else {
-            Self::grasp_object(text, wait)
-        }
+        Self::grasp_utterance(text, wait)
     }
 
     /// Parses one request line.
@@ -356,20 +349,39 @@ mod tests {
         }
     }
 
+    /// The CLI used to send text it could not parse as `object`, past the utterance
+    /// checks ("STOP STOP" became a grasp of "stop stop"). Now the daemon parses it
+    /// (this assertion replaces one that encoded the bug: "red cup" sent as `object`).
     #[test]
-    fn cli_text_chooses_object_or_utterance() {
+    fn cli_text_goes_through_the_daemons_utterance_checks() {
+        let through = |text: &str| {
+            let line = serde_json::to_string(&WireRequest::from_cli_text(text, false)).unwrap();
+            req(&line).map(|r| r.command)
+        };
+        let w = WireRequest::from_cli_text("red cup", false);
+        assert_eq!((w.object, w.utterance.as_deref()), (None, Some("red cup")));
         assert_eq!(
-            WireRequest::from_cli_text("red cup", false)
-                .object
-                .as_deref(),
-            Some("red cup")
+            through("red cup").unwrap(),
+            Command::Grasp {
+                object: "red cup".into()
+            }
         );
         assert_eq!(
-            WireRequest::from_cli_text("pick up the banana", true)
-                .utterance
-                .as_deref(),
-            Some("pick up the banana")
+            through("pick up the banana").unwrap(),
+            Command::Grasp {
+                object: "banana".into()
+            }
         );
+        assert_eq!(through("STOP STOP").unwrap(), Command::Stop);
+        for text in ["do not stop", "grasp stop", "no", "wait", "purple elephant"] {
+            assert!(through(text).is_err(), "{text:?}");
+        }
+        // The `object` field is guarded too.
+        assert_eq!(
+            req(r#"{"cmd":"grasp","object":"STOP STOP"}"#).unwrap().command,
+            Command::Stop
+        );
+        assert!(req(r#"{"cmd":"grasp","object":"don't stop"}"#).is_err());
     }
 
     #[test]

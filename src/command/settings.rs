@@ -130,12 +130,27 @@ pub struct CommandSettings {
     pub tcp_token_file: Option<PathBuf>,
     pub busy_policy: BusyPolicy,
     /// Object names to correct toward ("red cup", "banana"); also the voice grammar.
+    /// With `strict_objects`, the only objects that can be grasped. Defaults to
+    /// [`DEFAULT_OBJECTS`].
     pub objects: Vec<String>,
-    /// Refuse objects not close to any vocabulary entry.
+    /// Refuse objects not close to any vocabulary entry (with no vocabulary: every
+    /// object). On by default: unknown words are not objects.
     pub strict_objects: bool,
     pub button: ButtonSettings,
     pub voice: VoiceSettings,
 }
+
+/// The known vocabulary when `objects` is not configured: the shipped cell's objects.
+pub const DEFAULT_OBJECTS: &[&str] = &[
+    "red cup",
+    "cup",
+    "blue box",
+    "green ball",
+    "banana",
+    "tennis ball",
+    "apple",
+    "cutting board",
+];
 
 impl Default for CommandSettings {
     fn default() -> Self {
@@ -146,8 +161,8 @@ impl Default for CommandSettings {
             tcp_listen: None,
             tcp_token_file: None,
             busy_policy: BusyPolicy::Reject,
-            objects: Vec::new(),
-            strict_objects: false,
+            objects: DEFAULT_OBJECTS.iter().map(|o| o.to_string()).collect(),
+            strict_objects: true,
             button: ButtonSettings::default(),
             voice: VoiceSettings::default(),
         }
@@ -238,8 +253,14 @@ impl CommandSettings {
             (None, None) => {}
         }
         for (i, o) in self.objects.iter().enumerate() {
-            if super::utterance::normalize(o).is_empty() {
+            let words = super::utterance::normalize(o);
+            if words.is_empty() {
                 err(&format!("objects[{i}]"), format!("{o:?} has no words"));
+            } else if super::guard::judge(&words) != super::guard::Verdict::Pass {
+                err(
+                    &format!("objects[{i}]"),
+                    format!("{o:?} holds a stop word, a negation or \"wait\": it can never be grasped"),
+                );
             }
         }
         if self.strict_objects && self.objects.is_empty() {
@@ -398,6 +419,7 @@ mod tests {
         let mut s = CommandSettings {
             socket_mode: 0o666,
             tcp_listen: Some("localhost".into()),
+            objects: vec![],
             ..Default::default()
         };
         s.button.kind = ButtonKind::Gpio;
@@ -419,8 +441,14 @@ mod tests {
         let s = CommandSettings {
             socket_path: "rel.sock".into(),
             strict_objects: true,
+            objects: vec![],
             ..Default::default()
         };
         assert_eq!(keys(&s), vec!["socket_path", "strict_objects"]);
+        let s = CommandSettings {
+            objects: vec!["cup".into(), "no-stop cup".into()],
+            ..Default::default()
+        };
+        assert_eq!(keys(&s), vec!["objects[1]"]);
     }
 }

@@ -5,9 +5,15 @@
 //! and the object name, which is what the model's prompt needs ("red cup"). Anything
 //! else is refused with a reason rather than guessed at, because the result moves an arm.
 //!
+//! Every text first goes through [`super::guard`]: stop words make a stop, a
+//! negation, a "wait" or a stop word mixed with other words are refused.
+//!
 //! With a configured object vocabulary the object is corrected toward the nearest
 //! entry (edit distance per word), which fixes typos ("red cpu") and near-misses of a
-//! recogniser; in strict mode an object with no close entry is refused.
+//! recogniser. In strict mode (the default) an object with no close entry is refused,
+//! and with no vocabulary at all every object is: unknown words are not objects. A
+//! bare object name without a verb ("red cup") is accepted when it is in the vocabulary.
+use super::guard::{self, Verdict};
 use super::CommandError;
 use serde::Serialize;
 
@@ -149,6 +155,14 @@ fn is_phrase(words: &[String], phrases: &[&[&str]]) -> bool {
     phrases
         .iter()
         .any(|p| p.len() == words.len() && starts_with(words, p))
+}
+
+/// Drops one leading article ("the red cup" → "red cup").
+fn strip_article(words: &[String]) -> &[String] {
+    match words.first() {
+        Some(first) if ARTICLES.contains(&first.as_str()) => &words[1..],
+        _ => words,
+    }
 }
 
 /// Strips filler words from both ends until none is left.
@@ -309,11 +323,33 @@ pub fn word_distance(reference: &[String], hypothesis: &[String]) -> usize {
 }
 
 /// Parses utterances and object names, correcting toward a vocabulary.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct UtteranceParser {
     vocabulary: Vocabulary,
-    /// Refuse objects with no close vocabulary entry (only with a vocabulary).
+    /// Refuse objects with no close vocabulary entry (all objects when there is none).
     strict: bool,
+}
+
+impl Default for UtteranceParser {
+    /// No vocabulary, strict: refuses every object (only stop, status and last pass).
+    fn default() -> Self {
+        Self::new(Vocabulary::default(), true)
+    }
+}
+
+/// Applies the guard: `Some` when it decided (a stop or a refusal).
+fn guarded(text: &str, words: &[String]) -> Option<Result<ParsedUtterance, CommandError>> {
+    match guard::judge(words) {
+        Verdict::Stop => Some(Ok(ParsedUtterance {
+            command: Command::Stop,
+            corrected_from: None,
+        })),
+        Verdict::Refuse(reason) => Some(Err(CommandError::Unrecognized {
+            text: text.to_string(),
+            reason,
+        })),
+        Verdict::Pass => None,
+    }
 }
 
 impl UtteranceParser {
@@ -340,6 +376,9 @@ impl UtteranceParser {
         if all.is_empty() {
             return Err(refuse("it is empty"));
         }
+        if let Some(decided) = guarded(text, &all) {
+            return decided;
+        }
         let words = strip_fillers(&all);
         let simple = |command| {
             Ok(ParsedUtterance {
@@ -360,6 +399,11 @@ impl UtteranceParser {
             return simple(Command::Last);
         }
         let Some(verb) = GRASP_VERBS.iter().find(|v| starts_with(words, v)) else {
+            // A bare object name ("red cup") only when the vocabulary knows it.
+            let bare = strip_article(words);
+            if !bare.is_empty() && matches!(self.vocabulary.nearest(bare), Ok(Some(_))) {
+                return self.resolve(text, bare);
+            }
             return Err(refuse(
                 "expected a grasp verb (grasp, grab, pick up, take, get, fetch, hold) and an object, or stop, status, last",
             ));
@@ -369,12 +413,7 @@ impl UtteranceParser {
         if verb == &["pick"] && object.last().map(String::as_str) == Some("up") {
             object = &object[..object.len() - 1];
         }
-        object = strip_fillers(object);
-        if let Some(first) = object.first() {
-            if ARTICLES.contains(&first.as_str()) {
-                object = &object[1..];
-            }
-        }
+        object = strip_article(strip_fillers(object));
         if object.is_empty() {
             return Err(refuse("it names no object after the verb"));
         }
@@ -384,12 +423,10 @@ impl UtteranceParser {
     /// Checks and corrects a bare object name ("red cup"), as sent by `graspd grasp "red cup"`.
     pub fn parse_object(&self, object: &str) -> Result<ParsedUtterance, CommandError> {
         let words = normalize(object);
-        let mut w: &[String] = &words;
-        if let Some(first) = w.first() {
-            if ARTICLES.contains(&first.as_str()) {
-                w = &w[1..];
-            }
+        if let Some(decided) = guarded(object, &words) {
+            return decided;
         }
+        let w = strip_article(&words);
         if w.is_empty() {
             return Err(CommandError::Unrecognized {
                 text: object.to_string(),
@@ -413,6 +450,14 @@ impl UtteranceParser {
             return Err(CommandError::Unrecognized {
                 text: text.to_string(),
                 reason: "the object is only a number".into(),
+            });
+        }
+        if self.vocabulary.is_empty() && self.strict {
+            return Err(CommandError::UnknownObject {
+                object: heard,
+                reason: "no object vocabulary is configured (commands.objects), and unknown words \
+                         are not objects (commands.strict_objects = false allows any name)"
+                    .into(),
             });
         }
         if self.vocabulary.is_empty() {
@@ -464,8 +509,11 @@ mod tests {
         }
     }
 
+    /// Free object names (`strict_objects = false`, no vocabulary): the grammar alone.
     fn parse(text: &str) -> Result<Command, CommandError> {
-        UtteranceParser::default().parse(text).map(|p| p.command)
+        UtteranceParser::new(Vocabulary::default(), false)
+            .parse(text)
+            .map(|p| p.command)
     }
 
     #[test]
