@@ -275,10 +275,27 @@ fn arm_cli_against_the_fake_arm_process() {
         let (ok, out) = arm(args);
         assert!(ok, "{args:?}: {out}");
         assert!(out.trim_start().starts_with('{'), "{args:?}: not JSON: {out}");
+        // A normal exit closes the session; that is not a lost connection.
+        assert!(!out.contains("lost"), "{args:?} logged a loss on a normal exit: {out}");
     }
     // Outside the workspace: refused before anything is sent.
     let (ok, out) = arm(&["move", "--pose", "1.5,0,0.3,180,0,90"]);
     assert!(!ok && out.contains("workspace"), "{out}");
+    let _ = fake.kill();
+    let _ = fake.wait();
+
+    // A move the arm aborts: one "move failed" line with the reason once, no grasp step.
+    let mut fake = graspd().args(["fake-arm", "--listen", &listen, "--fault", "abort:56"]).stderr(Stdio::null()).spawn().unwrap();
+    let t = Instant::now();
+    while std::net::TcpStream::connect(&listen).is_err() {
+        assert!(t.elapsed() < Duration::from_secs(10), "fake-arm did not listen");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (ok, out) = arm(&["move", "--pose", "0.45,0.05,0.30,180,0,90"]);
+    assert!(!ok, "{out}");
+    assert!(out.contains("move failed") && out.contains("stop sent"), "{out}");
+    assert!(!out.contains("grasp step"), "a single move is not a grasp step: {out}");
+    assert_eq!(out.matches("CONTROL_OUTSIDE_WORKSPACE").count(), 1, "the reason printed once: {out}");
     let _ = fake.kill();
     let _ = fake.wait();
 }

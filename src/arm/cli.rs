@@ -214,10 +214,9 @@ fn run_on(
                 Ok(v) => out.gripper = Some(v),
                 Err(e) => {
                     let stop_outcome = stop_after_failure(arm);
-                    return Err(ArmError::StepFailed {
-                        step: 1,
-                        description: name.into(),
-                        source: Box::new(e),
+                    return Err(ArmError::CommandFailed {
+                        command: name.into(),
+                        cause: Box::new(e),
                         stop_outcome,
                     });
                 }

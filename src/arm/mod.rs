@@ -184,6 +184,14 @@ pub enum ArmError {
         /// "sent" or why Stop could not be sent.
         stop_outcome: String,
     },
+    /// A single `graspd arm` command (move, home, gripper) failed and Stop was tried.
+    /// The cause is in the message, not chained as a source, so it prints once.
+    #[error("{command} failed: {cause}; stop {stop_outcome}")]
+    CommandFailed {
+        command: String,
+        cause: Box<ArmError>,
+        stop_outcome: String,
+    },
 }
 
 /// The hardware boundary: one Gen3 arm with its gripper.

@@ -212,10 +212,9 @@ pub fn move_checked(
     arm.move_to_pose(target, &settings.speed(), settings.move_timeout())
         .map_err(|e| {
             let stop_outcome = stop_after_failure(arm);
-            ArmError::StepFailed {
-                step: 1,
-                description: "move".into(),
-                source: Box::new(e),
+            ArmError::CommandFailed {
+                command: "move".into(),
+                cause: Box::new(e),
                 stop_outcome,
             }
         })
@@ -226,10 +225,9 @@ pub fn home_checked(arm: &mut dyn Arm, settings: &ArmSettings) -> Result<(), Arm
     arm.home(&settings.home_action_name, settings.move_timeout())
         .map_err(|e| {
             let stop_outcome = stop_after_failure(arm);
-            ArmError::StepFailed {
-                step: 1,
-                description: "home".into(),
-                source: Box::new(e),
+            ArmError::CommandFailed {
+                command: "home".into(),
+                cause: Box::new(e),
                 stop_outcome,
             }
         })

@@ -225,12 +225,22 @@ impl Connection {
 
     /// Marks the connection dead and wakes every waiter and subscriber.
     fn kill(&self, reason: &str) {
+        self.end(reason, true);
+    }
+
+    /// Ends the connection; `lost` says whether that is a fault (logged as a
+    /// warning) or our own close (not a loss, logged at debug).
+    fn end(&self, reason: &str, lost: bool) {
         {
             let mut r = lock(&self.routes);
             if r.alive {
                 r.alive = false;
                 r.dead_reason = reason.to_owned();
-                log::warn!("Kortex connection {} lost: {reason}", self.generation);
+                if lost {
+                    log::warn!("Kortex connection {} lost: {reason}", self.generation);
+                } else {
+                    log::debug!("Kortex connection {} closed: {reason}", self.generation);
+                }
             }
             r.pending.clear();
             r.action_subs.clear();
@@ -764,7 +774,7 @@ impl KortexClient {
                     log::debug!("CloseSession: {e}");
                 }
             }
-            c.kill("client closed");
+            c.end("client closed", false);
         }
         let threads: Vec<_> = lock(&self.inner.threads).drain(..).collect();
         for t in threads {
