@@ -264,15 +264,8 @@ fn dry_run(config: PathBuf, object: String, frames: Option<PathBuf>, model: Opti
         println!("{}", serde_json::to_string_pretty(&rec)?);
     } else {
         println!("{}", rec.summary());
-        use graspd::arm::PlannedMotion;
         for m in &rec.motions {
-            let what = match m {
-                PlannedMotion::MoveTo { target, speed } => format!("move to {target} at {:.2} m/s", speed.linear_mps),
-                PlannedMotion::Home { action_name } => format!("run action \"{action_name}\""),
-                PlannedMotion::Gripper { position } => format!("gripper to {position:.3} (0 open, 1 closed)"),
-                PlannedMotion::Stop => "stop".to_string(),
-            };
-            println!("  planned, not sent: {what}");
+            println!("  planned, not sent: {}", m.motion);
         }
         for p in &written {
             println!("  wrote {}", p.display());

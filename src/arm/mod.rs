@@ -17,6 +17,8 @@ pub mod motion;
 pub mod safety;
 pub mod settings;
 
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use thiserror::Error;
@@ -24,6 +26,26 @@ use thiserror::Error;
 pub use kortex::client::{KortexClient, KortexConfig, KortexError};
 pub use safety::{SafetyEnvelope, SafetyViolation};
 pub use settings::{ArmCredentials, ArmSettings, PlacePose, WorkspaceBox};
+
+/// Interrupts every wait of one arm link at once (a move's ACTION_END, a reply,
+/// the gripper settling), from any thread: `stop` and SIGTERM raise it while the
+/// arm thread is blocked in a motion. Until cleared, the link refuses new calls
+/// (Stop excepted) with [`KortexError::Interrupted`].
+#[derive(Debug, Clone, Default)]
+pub struct Interrupt(Arc<AtomicBool>);
+
+impl Interrupt {
+    pub fn raise(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+    /// Re-arms the link for the next command.
+    pub fn clear(&self) {
+        self.0.store(false, Ordering::SeqCst);
+    }
+    pub fn is_raised(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
 
 /// A tool pose in the arm's base frame: position in metres, orientation as
 /// extrinsic X-Y-Z Euler angles in radians (R = Rz(θz)·Ry(θy)·Rx(θx), the
@@ -171,6 +193,8 @@ pub enum ArmError {
     },
     #[error("{what} did not finish within {timeout_s:.1} s")]
     MotionTimeout { what: String, timeout_s: f64 },
+    #[error("{what} was interrupted by stop")]
+    Interrupted { what: String },
     #[error("invalid request: {0}")]
     InvalidInput(String),
     #[error("the arm reports no gripper finger")]
@@ -220,6 +244,15 @@ pub trait Arm {
     /// Measured gripper position 0..1, `None` if no gripper is reported.
     fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError>;
     fn arm_state(&mut self) -> Result<ArmState, ArmError>;
+    /// A motion sequence starts: from now on a lost link must end it, not be
+    /// replaced by a new session (only Stop may reconnect).
+    fn begin_sequence(&mut self) {}
+    /// The sequence is over (either way): reconnecting is allowed again.
+    fn end_sequence(&mut self) {}
+    /// Motion frames written to the arm so far; `None` for a link that sends none.
+    fn motion_frames_sent(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// One motion command as recorded by [`DryRunArm`].
@@ -354,6 +387,15 @@ impl<A: Arm + ?Sized> Arm for &mut A {
     }
     fn arm_state(&mut self) -> Result<ArmState, ArmError> {
         (**self).arm_state()
+    }
+    fn begin_sequence(&mut self) {
+        (**self).begin_sequence()
+    }
+    fn end_sequence(&mut self) {
+        (**self).end_sequence()
+    }
+    fn motion_frames_sent(&self) -> Option<u64> {
+        (**self).motion_frames_sent()
     }
 }
 

@@ -156,12 +156,36 @@ pub fn execute_plan(
     steps: &[Step],
     settings: &ArmSettings,
 ) -> Result<GraspReport, ArmError> {
-    let env = SafetyEnvelope::from_settings(settings);
-    let speed = settings.speed();
     let mut report = GraspReport {
         steps_done: 0,
         closed_position: None,
     };
+    execute_plan_into(arm, steps, settings, &mut report).map(|()| report)
+}
+
+/// [`execute_plan`] that fills `report` as it goes, so the steps that ran are
+/// known on failure too.
+pub fn execute_plan_into(
+    arm: &mut dyn Arm,
+    steps: &[Step],
+    settings: &ArmSettings,
+    report: &mut GraspReport,
+) -> Result<(), ArmError> {
+    let env = SafetyEnvelope::from_settings(settings);
+    arm.begin_sequence();
+    let result = run_steps(arm, steps, settings, &env, report);
+    arm.end_sequence();
+    result
+}
+
+fn run_steps(
+    arm: &mut dyn Arm,
+    steps: &[Step],
+    settings: &ArmSettings,
+    env: &SafetyEnvelope,
+    report: &mut GraspReport,
+) -> Result<(), ArmError> {
+    let speed = settings.speed();
     for (i, step) in steps.iter().enumerate() {
         log::info!("grasp step {}: {}", i + 1, step.label);
         let result = match &step.kind {
@@ -189,7 +213,7 @@ pub fn execute_plan(
         }
         report.steps_done = i + 1;
     }
-    Ok(report)
+    Ok(())
 }
 
 /// Plans, checks and runs a grasp.

@@ -8,6 +8,7 @@
 pub mod annotate;
 pub mod doctor;
 pub mod pipeline;
+pub mod record;
 pub mod service;
 
 use std::path::{Path, PathBuf};

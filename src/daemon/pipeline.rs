@@ -8,131 +8,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use image::RgbImage;
-use serde::Serialize;
 
 use crate::arm::motion::{self, GraspReport, GraspTarget};
 use crate::arm::{Arm, ArmError, ArmPose, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
-use crate::camera::{monotonic_now, Frame, FrameSource, PixelFormat};
+use crate::camera::{monotonic_now, Frame, FrameSource};
 use crate::geometry::{Base, Geometry, GraspPx, KortexPose, Pose, Tool};
-use crate::model::{preprocess, CropRegion, GraspModel, PixelBox, PixelGrasp, QueryTimings};
+use crate::model::{preprocess, GraspModel};
 
-/// Where a command ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Stage {
-    Camera,
-    Model,
-    Geometry,
-    Safety,
-    Arm,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Outcome {
-    /// The grasp sequence ran to the end (or, in dry-run, was planned and checked).
-    Succeeded,
-    /// Refused before any motion: bad model output, unreachable pose, outside the envelope.
-    Refused,
-    /// A stage failed at run time (camera, arm); the arm was sent Stop if it had moved.
-    Failed,
-    /// The operator stopped it.
-    Stopped,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct FrameInfo {
-    pub index: u64,
-    pub sequence: u32,
-    pub width: u32,
-    pub height: u32,
-    pub pixel_format: PixelFormat,
-    /// Capture-to-use delay, when the frame's clock is this machine's monotonic clock.
-    pub age_ms: Option<f64>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct PoseInfo {
-    pub position_base_m: [f64; 3],
-    pub yaw_deg: f64,
-    pub width_m: f64,
-    pub kortex_pose: KortexPose,
-}
-
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct StageTimings {
-    pub frame_ms: f64,
-    /// The model's own stages, in milliseconds.
-    pub model: Option<QueryTimings>,
-    pub model_ms: f64,
-    pub geometry_ms: f64,
-    pub arm_ms: f64,
-    pub total_ms: f64,
-}
-
-/// Everything one command did, for the operator, the logs and `last`.
-#[derive(Debug, Clone, Serialize)]
-pub struct GraspRecord {
-    pub id: u64,
-    pub object: String,
-    pub dry_run: bool,
-    pub frame: Option<FrameInfo>,
-    pub bbox: Option<PixelBox>,
-    pub crop: Option<CropRegion>,
-    /// In working-image pixels.
-    pub grasp_working: Option<PixelGrasp>,
-    /// The same grasp in camera pixels.
-    pub grasp_camera: Option<GraspPx>,
-    pub pose: Option<PoseInfo>,
-    /// Motion commands: sent (live) or recorded (dry-run).
-    pub motions: Vec<PlannedMotion>,
-    pub steps_done: usize,
-    pub outcome: Outcome,
-    pub stage: Option<Stage>,
-    pub reason: Option<String>,
-    pub timings: StageTimings,
-}
-
-impl GraspRecord {
-    pub fn new(id: u64, object: &str, dry_run: bool) -> GraspRecord {
-        GraspRecord {
-            id,
-            object: object.to_string(),
-            dry_run,
-            frame: None,
-            bbox: None,
-            crop: None,
-            grasp_working: None,
-            grasp_camera: None,
-            pose: None,
-            motions: Vec::new(),
-            steps_done: 0,
-            outcome: Outcome::Refused,
-            stage: None,
-            reason: None,
-            timings: StageTimings::default(),
-        }
-    }
-
-    fn end(&mut self, outcome: Outcome, stage: Stage, reason: impl ToString) {
-        self.outcome = outcome;
-        self.stage = Some(stage);
-        self.reason = Some(reason.to_string());
-    }
-
-    /// One line for logs and the CLI.
-    pub fn summary(&self) -> String {
-        let mut s = format!("#{} {:?} \"{}\"", self.id, self.outcome, self.object);
-        if let Some(p) = &self.pose {
-            let [x, y, z] = p.position_base_m;
-            s += &format!(" at ({x:.3}, {y:.3}, {z:.3}) m yaw {:.1}° width {:.1} mm", p.yaw_deg, p.width_m * 1e3);
-        }
-        if let (Some(stage), Some(r)) = (self.stage, &self.reason) {
-            s += &format!(" [{stage:?}: {r}]");
-        }
-        s
-    }
-}
+pub use super::record::{FrameInfo, GraspRecord, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose};
 
 /// The arm pose at capture time, which an eye-in-hand camera needs.
 pub enum CapturePose {
@@ -261,7 +144,7 @@ impl Perception {
             position_base_m: [tool.x, tool.y, tool.z],
             yaw_deg: pose.opening_yaw_rad.to_degrees(),
             width_m: pose.width_m,
-            kortex_pose: pose.kortex(),
+            tool_pose: (&pose.kortex()).into(),
         });
         // The arm adds its configured finger-axis offset to the opening direction.
         let target = GraspTarget { position: [tool.x, tool.y, tool.z], yaw: pose.opening_yaw_rad, opening: pose.width_m };
@@ -289,12 +172,13 @@ impl ArmLink {
 }
 
 /// Refuses every motion command once the operator has said stop, so a grasp
-/// sequence cannot carry on to its next step after a Stop raced it.
+/// sequence cannot carry on to its next step after a Stop raced it; and records
+/// each motion command with whether its frame reached the arm.
 pub struct Interlock<'a> {
     pub arm: &'a mut dyn Arm,
     pub stopped: &'a AtomicBool,
-    /// Motion commands that went through, in order (the record of a live grasp).
-    pub sent: Vec<PlannedMotion>,
+    /// Motion commands in order, `sent` when the link wrote a motion frame for it.
+    pub sent: Vec<MotionRecord>,
 }
 
 impl Interlock<'_> {
@@ -305,23 +189,28 @@ impl Interlock<'_> {
             Ok(())
         }
     }
+
+    /// Runs one motion command and records it; `sent` from the link's frame count.
+    fn record<T>(&mut self, motion: PlannedMotion, f: impl FnOnce(&mut dyn Arm) -> Result<T, ArmError>) -> Result<T, ArmError> {
+        self.check()?;
+        let before = self.arm.motion_frames_sent();
+        let result = f(&mut *self.arm);
+        let after = self.arm.motion_frames_sent();
+        let sent = matches!((before, after), (Some(b), Some(a)) if a > b);
+        self.sent.push(MotionRecord { motion: (&motion).into(), sent });
+        result
+    }
 }
 
 impl Arm for Interlock<'_> {
     fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
-        self.check()?;
-        self.sent.push(PlannedMotion::MoveTo { target: *target, speed: *speed });
-        self.arm.move_to_pose(target, speed, timeout)
+        self.record(PlannedMotion::MoveTo { target: *target, speed: *speed }, |a| a.move_to_pose(target, speed, timeout))
     }
     fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError> {
-        self.check()?;
-        self.sent.push(PlannedMotion::Home { action_name: action_name.to_string() });
-        self.arm.home(action_name, timeout)
+        self.record(PlannedMotion::Home { action_name: action_name.to_string() }, |a| a.home(action_name, timeout))
     }
     fn set_gripper(&mut self, position: f64, timeout: Duration) -> Result<f64, ArmError> {
-        self.check()?;
-        self.sent.push(PlannedMotion::Gripper { position });
-        self.arm.set_gripper(position, timeout)
+        self.record(PlannedMotion::Gripper { position }, |a| a.set_gripper(position, timeout))
     }
     fn stop(&mut self) -> Result<(), ArmError> {
         self.arm.stop()
@@ -341,6 +230,15 @@ impl Arm for Interlock<'_> {
     fn arm_state(&mut self) -> Result<ArmState, ArmError> {
         self.arm.arm_state()
     }
+    fn begin_sequence(&mut self) {
+        self.arm.begin_sequence()
+    }
+    fn end_sequence(&mut self) {
+        self.arm.end_sequence()
+    }
+    fn motion_frames_sent(&self) -> Option<u64> {
+        self.arm.motion_frames_sent()
+    }
 }
 
 /// Runs the checked grasp sequence for a perceived target and completes `rec`.
@@ -348,18 +246,18 @@ pub fn execute(link: &mut ArmLink, target: &GraspTarget, settings: &ArmSettings,
     let t = Instant::now();
     let dry = link.is_dry_run();
     let mut lock = Interlock { arm: link.arm(), stopped, sent: Vec::new() };
-    let result: Result<GraspReport, ArmError> = motion::run_grasp(&mut lock, target, settings);
+    let mut report = GraspReport { steps_done: 0, closed_position: None };
+    let result = motion::plan_grasp(target, settings).and_then(|plan| motion::execute_plan_into(&mut lock, &plan, settings, &mut report));
     let sent = std::mem::take(&mut lock.sent);
     rec.timings.arm_ms = t.elapsed().as_secs_f64() * 1e3;
+    rec.steps_done = report.steps_done;
     rec.motions = match link {
-        ArmLink::DryRun(d) => d.take_plan(),
+        // Planned, never sent.
+        ArmLink::DryRun(d) => d.take_plan().iter().map(|m| MotionRecord { motion: m.into(), sent: false }).collect(),
         ArmLink::Live(_) => sent,
     };
     match result {
-        Ok(report) => {
-            rec.steps_done = report.steps_done;
-            rec.outcome = Outcome::Succeeded;
-        }
+        Ok(()) => rec.outcome = Outcome::Succeeded,
         Err(e) if stopped.load(Ordering::SeqCst) => rec.end(Outcome::Stopped, Stage::Arm, e),
         // Refusals before anything moved: the plan failed the envelope.
         Err(e @ (ArmError::Safety(_) | ArmError::InvalidInput(_))) => rec.end(Outcome::Refused, Stage::Safety, e),

@@ -11,9 +11,10 @@
 //! - the **arm thread** owns the motion link and runs one checked grasp sequence
 //!   at a time, then hands the record back;
 //! - **stop** never queues: it marks the running command cancelled (the arm
-//!   interlock refuses its next motion), drops queued ones and sends Kortex Stop
-//!   on a second session of its own, so it goes through while the motion session
-//!   waits on an action.
+//!   interlock refuses its next motion), interrupts whatever wait the motion link
+//!   is in (ACTION_END, a reply, the gripper), drops queued ones and sends Kortex
+//!   Stop on a second session of its own, so it goes through while the motion
+//!   session waits on an action, or on a link that has stalled.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -27,13 +28,16 @@ use serde::Serialize;
 use super::pipeline::{self, ArmLink, GraspRecord, Outcome, Perception};
 use super::DaemonError;
 use crate::arm::motion::GraspTarget;
-use crate::arm::{ArmSettings, KortexClient};
+use crate::arm::{ArmSettings, Interrupt, KortexClient};
 use crate::command::{BusyPolicy, Command, CommandHandler, Request, Response};
 
 /// Grasp commands that may wait behind the running one (`busy_policy = "queue"`).
 pub const QUEUE_CAPACITY: usize = 8;
 /// Finished records kept for `wait` replies.
 const KEEP_FINISHED: usize = 32;
+/// How long `stop` waits for the arm to acknowledge Stop. The frame is on the
+/// wire before this starts; a stalled arm must not hold up `stop` or shutdown.
+pub const STOP_REPLY_TIMEOUT: Duration = Duration::from_millis(1000);
 
 struct Job {
     id: u64,
@@ -72,6 +76,8 @@ struct Shared {
     dry_run: bool,
     /// A separate Kortex session used only for Stop (and capture-pose reads).
     stop_link: Option<Arc<KortexClient>>,
+    /// Interrupts the motion link's waits (live arm only).
+    interrupt: Option<Interrupt>,
     out_dir: Option<std::path::PathBuf>,
 }
 
@@ -81,8 +87,16 @@ fn lock(s: &Shared) -> MutexGuard<'_, State> {
 }
 
 impl Shared {
-    fn finish(&self, rec: GraspRecord) {
+    /// Ends a command: its record becomes `last` and answers `wait`, and its
+    /// files are (re)written now, with the final outcome.
+    fn finish(&self, mut rec: GraspRecord, started: Instant, working: Option<&image::RgbImage>) {
+        rec.timings.total_ms = started.elapsed().as_secs_f64() * 1e3;
         log::info!("{}", rec.summary());
+        if let Some(out) = &self.out_dir {
+            if let Err(e) = super::write_outputs(out, &rec, working) {
+                log::warn!("{e}");
+            }
+        }
         let mut st = lock(self);
         if st.running.as_ref().is_some_and(|r| r.id == rec.id) {
             st.running = None;
@@ -161,12 +175,22 @@ impl DaemonHandle {
             if let Some(r) = &st.running {
                 r.cancel.store(true, Ordering::SeqCst);
             }
+            // Under the state lock, so the arm thread cannot re-arm the link
+            // between the cancel and the interrupt.
+            if let Some(i) = &s.interrupt {
+                i.raise();
+            }
             (st.running.as_ref().map(|r| r.id), st.queued.iter().filter(|q| Some(**q) != st.running.as_ref().map(|r| r.id)).count())
         };
         let mut resp = Response::ok(running).with("dropped_queued", dropped);
         match &s.stop_link {
-            Some(link) => match link.stop() {
+            Some(link) => match link.stop_within(STOP_REPLY_TIMEOUT) {
                 Ok(()) => resp = resp.with("arm", "Stop sent"),
+                Err(e @ crate::arm::KortexError::Timeout { .. }) => {
+                    log::error!("stop: the arm did not acknowledge Stop: {e}");
+                    resp = Response::error(format!("Kortex Stop sent, but the arm did not acknowledge it: {e}"))
+                        .with("cancelled_id", running);
+                }
                 Err(e) => {
                     log::error!("stop: Kortex Stop failed: {e}");
                     resp = Response::error(format!("Kortex Stop failed: {e}")).with("cancelled_id", running);
@@ -237,6 +261,9 @@ struct ArmJob {
     rec: GraspRecord,
     target: GraspTarget,
     cancel: Arc<AtomicBool>,
+    /// When the command left the queue: `total_ms` counts from here.
+    started: Instant,
+    working: Option<image::RgbImage>,
     done: Sender<()>,
 }
 
@@ -252,7 +279,12 @@ impl Pipeline {
     ) -> Result<Pipeline, DaemonError> {
         let (jobs_tx, jobs_rx): (Sender<Job>, Receiver<Job>) = bounded(QUEUE_CAPACITY);
         let dry_run = link.is_dry_run();
+        let interrupt = match &link {
+            ArmLink::Live(c) => Some(c.interrupt_handle()),
+            ArmLink::DryRun(_) => None,
+        };
         let shared = Arc::new(Shared {
+            interrupt,
             state: Mutex::new(State { jobs: Some(jobs_tx), ..State::default() }),
             changed: Condvar::new(),
             stop_epoch: AtomicU64::new(0),
@@ -270,6 +302,7 @@ impl Pipeline {
             .name("graspd-infer".into())
             .spawn(move || {
                 for job in jobs_rx.iter() {
+                    let started = Instant::now();
                     let cancel = Arc::new(AtomicBool::new(false));
                     let mut rec = GraspRecord::new(job.id, &job.object, dry_run);
                     {
@@ -279,23 +312,17 @@ impl Pipeline {
                             drop(st);
                             rec.outcome = Outcome::Stopped;
                             rec.reason = Some("stopped before it started".into());
-                            s.finish(rec);
+                            s.finish(rec, started, None);
                             continue;
                         }
                         st.running = Some(Running { id: job.id, object: job.object.clone(), stage: "perception", cancel: cancel.clone() });
                     }
-                    let t = Instant::now();
                     let (target, working) = perception.perceive(&mut rec);
-                    if let (Some(out), Some(w)) = (&s.out_dir, working.as_ref()) {
-                        if let Err(e) = super::write_outputs(out, &rec, Some(w)) {
-                            log::warn!("{e}");
-                        }
-                    }
                     match target {
                         Some(target) if !cancel.load(Ordering::SeqCst) => {
                             s.set_stage(job.id, "arm");
                             let (done_tx, done_rx) = bounded(1);
-                            if arm_tx.send(ArmJob { rec, target, cancel, done: done_tx }).is_err() {
+                            if arm_tx.send(ArmJob { rec, target, cancel, started, working, done: done_tx }).is_err() {
                                 log::error!("arm thread is gone");
                                 break;
                             }
@@ -304,13 +331,9 @@ impl Pipeline {
                         Some(_) => {
                             rec.outcome = Outcome::Stopped;
                             rec.reason = Some("stopped before the arm moved".into());
-                            rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
-                            s.finish(rec);
+                            s.finish(rec, started, working.as_ref());
                         }
-                        None => {
-                            rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
-                            s.finish(rec);
-                        }
+                        None => s.finish(rec, started, working.as_ref()),
                     }
                 }
             })
@@ -321,10 +344,16 @@ impl Pipeline {
             .name("graspd-arm".into())
             .spawn(move || {
                 for mut job in arm_rx.iter() {
-                    let t = Instant::now();
+                    // Re-arm the motion link for this command, unless a stop has
+                    // already cancelled it (stop sets both under the state lock).
+                    if let Some(i) = &s.interrupt {
+                        let _st = lock(&s);
+                        if !job.cancel.load(Ordering::SeqCst) {
+                            i.clear();
+                        }
+                    }
                     pipeline::execute(&mut link, &job.target, &arm_settings, &job.cancel, &mut job.rec);
-                    job.rec.timings.total_ms += t.elapsed().as_secs_f64() * 1e3;
-                    s.finish(job.rec);
+                    s.finish(job.rec, job.started, job.working.as_ref());
                     let _ = job.done.send(());
                 }
             })
@@ -335,8 +364,9 @@ impl Pipeline {
 
     /// Stops the arm, lets the running command end, and joins the threads.
     pub fn shutdown(self) {
-        self.handle.stop();
+        // Close the queue first, so no grasp slips in after the stop.
         lock(&self.handle.shared).jobs = None;
+        self.handle.stop();
         for t in self.threads {
             let _ = t.join();
         }
@@ -409,12 +439,13 @@ pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
     }
     log::info!("graspd ready{}", if dry_run { " (dry-run: no motion is sent)" } else { "" });
     while !SIGNALLED.load(Ordering::SeqCst) {
-        std::thread::sleep(Duration::from_millis(100));
+        std::thread::sleep(Duration::from_millis(20));
     }
-    log::info!("shutting down: refusing new commands, stopping the arm");
+    log::info!("shutting down: stopping the arm, refusing new commands");
+    // Stop first: a wait in progress must not hold Stop up behind the socket's shutdown.
+    pipeline.shutdown();
     ptt_shutdown.store(true, Ordering::SeqCst);
     server.shutdown();
-    pipeline.shutdown();
     if let Some(t) = ptt {
         let _ = t.join();
     }

@@ -45,6 +45,11 @@ fn wait_for_action_end(
                 // START, FEEDBACK, PREPROCESS_* …: not the end of the action.
                 other => log::debug!("{what}: action event {other:?}"),
             },
+            Err(KortexError::Interrupted { .. }) => {
+                return Err(ArmError::Interrupted {
+                    what: what.to_owned(),
+                })
+            }
             Err(KortexError::Timeout { .. }) => {
                 return Err(ArmError::MotionTimeout {
                     what: what.to_owned(),
@@ -68,7 +73,11 @@ impl KortexClient {
         let result = start(self)
             .map_err(ArmError::from)
             .and_then(|()| wait_for_action_end(&sub, what, timeout));
-        if let Err(e) = self.unsubscribe(&sub) {
+        if self.interrupt_handle().is_raised() {
+            // Stopped: do not wait on the link for an Unsubscribe reply; the
+            // handle ends with the session, and its notifications are ignored.
+            log::debug!("{what}: interrupted; Unsubscribe skipped");
+        } else if let Err(e) = self.unsubscribe(&sub) {
             log::warn!("{what}: Unsubscribe failed: {e}");
         }
         result
@@ -125,6 +134,11 @@ impl Arm for KortexClient {
                     return Ok(v);
                 }
             }
+            if self.interrupt_handle().is_raised() {
+                return Err(ArmError::Interrupted {
+                    what: format!("gripper to {position:.3} (at {v:.3})"),
+                });
+            }
             if start.elapsed() >= timeout {
                 return Err(ArmError::MotionTimeout {
                     what: format!("gripper to {position:.3} (at {v:.3})"),
@@ -157,5 +171,17 @@ impl Arm for KortexClient {
 
     fn arm_state(&mut self) -> Result<ArmState, ArmError> {
         Ok(ArmState::from_kortex(self.get_arm_state()?.active_state))
+    }
+
+    fn begin_sequence(&mut self) {
+        KortexClient::begin_sequence(self)
+    }
+
+    fn motion_frames_sent(&self) -> Option<u64> {
+        Some(KortexClient::motion_frames_sent(self))
+    }
+
+    fn end_sequence(&mut self) {
+        KortexClient::end_sequence(self)
     }
 }

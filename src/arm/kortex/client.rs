@@ -26,6 +26,7 @@ use thiserror::Error;
 use super::codec::{read_frame, CodecError, FrameType, KortexFrame};
 use super::proto::{base, common, session, ErrorCodes, ErrorMsg, SubErrorCodes};
 use super::uids;
+use crate::arm::Interrupt;
 
 /// Idle time after which a KeepAlive is sent (the official client's 150 ms).
 pub const KEEP_ALIVE_IDLE: Duration = Duration::from_millis(150);
@@ -33,6 +34,11 @@ pub const KEEP_ALIVE_IDLE: Duration = Duration::from_millis(150);
 const KEEP_ALIVE_TIMEOUT: Duration = Duration::from_millis(120);
 const KEEP_ALIVE_TICK: Duration = Duration::from_millis(10);
 const CLOSE_SESSION_TIMEOUT: Duration = Duration::from_millis(1000);
+/// Waits look at the interrupt this often.
+const WAIT_SLICE: Duration = Duration::from_millis(5);
+/// How long Stop waits for its reply once the interrupt is raised: the stop
+/// session has already sent its own Stop, this one is a second try.
+const INTERRUPTED_STOP_TIMEOUT: Duration = Duration::from_millis(300);
 
 /// Connection parameters. Credentials come from the caller; this module reads no files.
 #[derive(Clone)]
@@ -128,6 +134,8 @@ pub enum KortexError {
     InvalidArgument(String),
     #[error("notification subscription {handle} was ended by Unsubscribe")]
     SubscriptionEnded { handle: u32 },
+    #[error("{call}: interrupted by stop")]
+    Interrupted { call: &'static str },
 }
 
 impl KortexError {
@@ -185,6 +193,9 @@ struct Routes {
 
 struct Connection {
     generation: u64,
+    interrupt: Interrupt,
+    /// The client's count of motion frames written to the arm (all connections).
+    motion_sent: Arc<AtomicU64>,
     writer: Mutex<TcpStream>,
     session_id: AtomicU16,
     routes: Mutex<Routes>,
@@ -199,9 +210,16 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 impl Connection {
     /// A live connection with no session yet and nothing in flight.
-    fn new(generation: u64, stream: TcpStream) -> Connection {
+    fn new(
+        generation: u64,
+        stream: TcpStream,
+        interrupt: Interrupt,
+        motion_sent: Arc<AtomicU64>,
+    ) -> Connection {
         Connection {
             generation,
+            interrupt,
+            motion_sent,
             writer: Mutex::new(stream),
             session_id: AtomicU16::new(0),
             routes: Mutex::new(Routes {
@@ -276,9 +294,18 @@ impl Connection {
         lock(&self.routes).pending.remove(&id);
     }
 
-    /// Sends one request and waits for its reply payload.
+    /// Sends one request and waits for its reply payload. Once the interrupt is
+    /// raised, calls other than Stop and the session's own upkeep are refused
+    /// unsent, and a wait in progress ends at once.
     fn call(&self, uid: u32, payload: Vec<u8>, timeout: Duration) -> Result<Vec<u8>, KortexError> {
         let name = uids::uid_name(uid);
+        let interruptible = !matches!(
+            uid,
+            uids::STOP | uids::APPLY_EMERGENCY_STOP | uids::CLOSE_SESSION | uids::KEEP_ALIVE
+        );
+        if interruptible && self.interrupt.is_raised() {
+            return Err(KortexError::Interrupted { call: name });
+        }
         let (tx, rx) = bounded(1);
         let id = self.register(name, tx)?;
         let frame = KortexFrame::request(self.session(), id, uid, payload);
@@ -301,25 +328,39 @@ impl Connection {
                 });
             }
             *lock(&self.last_sent) = Instant::now();
+            if uids::is_motion_uid(uid) {
+                self.motion_sent.fetch_add(1, Ordering::SeqCst);
+            }
         }
         log::trace!(
             "sent {name} (msg {id}, session {})",
             frame.message_info.session_id
         );
-        match rx.recv_timeout(timeout) {
-            Ok(resp) if resp.is_error() => Err(KortexError::from_error_frame(name, &resp)),
-            Ok(resp) => Ok(resp.payload),
-            Err(RecvTimeoutError::Timeout) => {
-                self.unregister(id);
-                Err(KortexError::Timeout {
-                    call: name,
-                    timeout_ms: timeout.as_millis(),
-                })
+        let deadline = Instant::now() + timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match rx.recv_timeout(left.min(WAIT_SLICE)) {
+                Ok(resp) if resp.is_error() => return Err(KortexError::from_error_frame(name, &resp)),
+                Ok(resp) => return Ok(resp.payload),
+                Err(RecvTimeoutError::Timeout) if interruptible && self.interrupt.is_raised() => {
+                    self.unregister(id);
+                    return Err(KortexError::Interrupted { call: name });
+                }
+                Err(RecvTimeoutError::Timeout) if left.is_zero() => {
+                    self.unregister(id);
+                    return Err(KortexError::Timeout {
+                        call: name,
+                        timeout_ms: timeout.as_millis(),
+                    });
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => {
+                    return Err(KortexError::ConnectionLost {
+                        call: name,
+                        reason: self.dead_reason(),
+                    })
+                }
             }
-            Err(RecvTimeoutError::Disconnected) => Err(KortexError::ConnectionLost {
-                call: name,
-                reason: self.dead_reason(),
-            }),
         }
     }
 
@@ -386,9 +427,23 @@ impl ActionSubscription {
         self.handle
     }
 
-    /// Next notification, or `ConnectionLost` if the connection died, or `Timeout`.
+    /// Next notification, or `ConnectionLost` if the connection died, `Timeout`,
+    /// or `Interrupted` as soon as the client's interrupt is raised.
     pub fn recv_timeout(&self, timeout: Duration) -> Result<base::ActionNotification, KortexError> {
-        match self.rx.recv_timeout(timeout) {
+        let deadline = Instant::now() + timeout;
+        let got = loop {
+            if self.conn.interrupt.is_raised() {
+                return Err(KortexError::Interrupted {
+                    call: "ActionTopic notification",
+                });
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.rx.recv_timeout(left.min(WAIT_SLICE)) {
+                Err(RecvTimeoutError::Timeout) if !left.is_zero() => continue,
+                other => break other,
+            }
+        };
+        match got {
             Ok(n) => Ok(n),
             Err(RecvTimeoutError::Timeout) => Err(KortexError::Timeout {
                 call: "ActionTopic notification",
@@ -410,6 +465,11 @@ impl ActionSubscription {
 struct ClientInner {
     cfg: KortexConfig,
     conn: Mutex<Option<Arc<Connection>>>,
+    interrupt: Interrupt,
+    motion_sent: Arc<AtomicU64>,
+    /// Generation of the connection a motion sequence runs on: while set, a lost
+    /// connection is not replaced (except to send Stop).
+    pinned: Mutex<Option<u64>>,
     generation: AtomicU64,
     closed: AtomicBool,
     threads: Mutex<Vec<JoinHandle<()>>>,
@@ -428,6 +488,9 @@ impl KortexClient {
             inner: Arc::new(ClientInner {
                 cfg,
                 conn: Mutex::new(None),
+                interrupt: Interrupt::default(),
+                motion_sent: Arc::new(AtomicU64::new(0)),
+                pinned: Mutex::new(None),
                 generation: AtomicU64::new(0),
                 closed: AtomicBool::new(false),
                 threads: Mutex::new(Vec::new()),
@@ -454,16 +517,59 @@ impl KortexClient {
         self.inner.generation.load(Ordering::SeqCst)
     }
 
-    /// The live connection, or a fresh one with a new session.
-    fn connection(&self) -> Result<Arc<Connection>, KortexError> {
+    /// Motion frames (ExecuteAction, gripper commands…) written to the arm so far:
+    /// what the record may call "sent".
+    pub fn motion_frames_sent(&self) -> u64 {
+        self.inner.motion_sent.load(Ordering::SeqCst)
+    }
+
+    /// The handle that interrupts this client's waits from another thread.
+    pub fn interrupt_handle(&self) -> Interrupt {
+        self.inner.interrupt.clone()
+    }
+
+    /// Pins the current connection for a motion sequence (see [`crate::arm::Arm::begin_sequence`]).
+    pub fn begin_sequence(&self) {
+        let current = lock(&self.inner.conn)
+            .as_ref()
+            .filter(|c| c.is_alive())
+            .map(|c| c.generation);
+        // No live connection: pin one that cannot exist, so nothing reconnects.
+        *lock(&self.inner.pinned) = Some(current.unwrap_or(u64::MAX));
+    }
+
+    pub fn end_sequence(&self) {
+        *lock(&self.inner.pinned) = None;
+    }
+
+    /// The live connection, or a fresh one with a new session. Inside a motion
+    /// sequence only `may_reconnect_mid_sequence` calls (Stop) get a new one.
+    fn connection_for(&self, uid: u32) -> Result<Arc<Connection>, KortexError> {
         if self.inner.closed.load(Ordering::SeqCst) {
             return Err(KortexError::Closed);
         }
+        let pinned = *lock(&self.inner.pinned);
         let mut slot = lock(&self.inner.conn);
         if let Some(c) = slot.as_ref() {
-            if c.is_alive() {
+            if c.is_alive() && pinned.is_none_or(|g| g == c.generation) {
                 return Ok(c.clone());
             }
+        }
+        let stop = matches!(uid, uids::STOP | uids::APPLY_EMERGENCY_STOP);
+        if pinned.is_some() && !stop {
+            return Err(KortexError::ConnectionLost {
+                call: uids::uid_name(uid),
+                reason: "the link dropped during the motion sequence, which does not go on on a new session"
+                    .into(),
+            });
+        }
+        if stop && self.inner.interrupt.is_raised() {
+            // The stop session has sent Stop already; do not spend seconds reconnecting.
+            return Err(KortexError::Interrupted {
+                call: uids::uid_name(uid),
+            });
+        }
+        if let Some(c) = slot.as_ref().filter(|c| !c.is_alive()) {
             log::info!(
                 "Kortex connection {} is down; reconnecting with a new session",
                 c.generation
@@ -472,6 +578,11 @@ impl KortexClient {
         let conn = self.open()?;
         *slot = Some(conn.clone());
         Ok(conn)
+    }
+
+    /// The live connection, or a fresh one (outside a motion sequence).
+    fn connection(&self) -> Result<Arc<Connection>, KortexError> {
+        self.connection_for(0)
     }
 
     fn open(&self) -> Result<Arc<Connection>, KortexError> {
@@ -518,7 +629,12 @@ impl KortexClient {
             .map_err(io_err)?;
         let reader = stream.try_clone().map_err(io_err)?;
         let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
-        let conn = Arc::new(Connection::new(generation, stream));
+        let conn = Arc::new(Connection::new(
+            generation,
+            stream,
+            self.inner.interrupt.clone(),
+            self.inner.motion_sent.clone(),
+        ));
         let reader_thread = {
             let conn = conn.clone();
             thread::Builder::new()
@@ -567,7 +683,12 @@ impl KortexClient {
         timeout: Duration,
     ) -> Result<Vec<u8>, KortexError> {
         let retry = is_retry_safe(uid).then(|| payload.clone());
-        match (self.connection()?.call(uid, payload, timeout), retry) {
+        let timeout = if uid == uids::STOP && self.inner.interrupt.is_raised() {
+            timeout.min(INTERRUPTED_STOP_TIMEOUT)
+        } else {
+            timeout
+        };
+        match (self.connection_for(uid)?.call(uid, payload, timeout), retry) {
             (
                 Err(e @ (KortexError::ConnectionLost { .. } | KortexError::Send { .. })),
                 Some(payload),
@@ -576,7 +697,7 @@ impl KortexClient {
                     "{}: {e}; retrying once on a new session",
                     uids::uid_name(uid)
                 );
-                self.connection()?.call(uid, payload, timeout)
+                self.connection_for(uid)?.call(uid, payload, timeout)
             }
             (result, _) => result,
         }
@@ -603,7 +724,7 @@ impl KortexClient {
 
     /// Subscribes to ActionTopic (empty NotificationOptions, as the examples).
     pub fn subscribe_action_topic(&self) -> Result<ActionSubscription, KortexError> {
-        let conn = self.connection()?;
+        let conn = self.connection_for(uids::ON_NOTIFICATION_ACTION_TOPIC)?;
         let reply = conn.call(
             uids::ON_NOTIFICATION_ACTION_TOPIC,
             common::NotificationOptions::default().encode_to_vec(),
@@ -754,6 +875,12 @@ impl KortexClient {
         self.call_empty(uids::STOP, &common::Empty {})
     }
 
+    /// Stop, waiting at most `timeout` for the arm's reply (the frame is on the
+    /// wire either way, unless the link is down and cannot be reopened).
+    pub fn stop_within(&self, timeout: Duration) -> Result<(), KortexError> {
+        self.call_raw(uids::STOP, Vec::new(), timeout).map(|_| ())
+    }
+
     pub fn apply_emergency_stop(&self) -> Result<(), KortexError> {
         self.call_empty(uids::APPLY_EMERGENCY_STOP, &common::Empty {})
     }
@@ -856,7 +983,7 @@ mod tests {
         let l = TcpListener::bind("127.0.0.1:0").unwrap();
         let a = TcpStream::connect(l.local_addr().unwrap()).unwrap();
         let (b, _) = l.accept().unwrap();
-        let conn = Connection::new(1, a);
+        let conn = Connection::new(1, a, Interrupt::default(), Arc::default());
         (conn, b)
     }
 

@@ -87,6 +87,10 @@ pub enum FakeFault {
     DropConnectionOnNextMove,
     /// The next move sends START and never ends (for client timeouts).
     StallNextMove,
+    /// The next move is accepted and sends START; then the whole arm goes silent:
+    /// every later request on every connection is recorded and never answered, and
+    /// no notification comes (a hung controller or a half-dead link).
+    StallLinkOnNextMove,
     /// The next call of `uid` gets this error reply.
     ErrorReply {
         uid: u32,
@@ -106,7 +110,7 @@ impl std::str::FromStr for FakeFault {
     type Err = FakeError;
 
     /// Flag syntax for `graspd fake-arm --fault …` (uids in hex, 0x optional):
-    /// `abort[:SUB]`, `drop`, `stall`, `error:UID:CODE:SUB[:TEXT]`,
+    /// `abort[:SUB]`, `drop`, `stall`, `stall-link`, `error:UID:CODE:SUB[:TEXT]`,
     /// `no-reply:UID`, `delay:UID:MS`, `malformed:UID`.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let bad = |reason: &str| FakeError::BadFault {
@@ -138,6 +142,7 @@ impl std::str::FromStr for FakeFault {
             },
             "drop" => FakeFault::DropConnectionOnNextMove,
             "stall" => FakeFault::StallNextMove,
+            "stall-link" => FakeFault::StallLinkOnNextMove,
             "error" => FakeFault::ErrorReply {
                 uid: uid(1)?,
                 code: ErrorCodes::try_from(num(2, "error code")? as i32)
@@ -153,7 +158,7 @@ impl std::str::FromStr for FakeFault {
             "malformed" => FakeFault::MalformedReply { uid: uid(1)? },
             _ => {
                 return Err(bad(
-                    "unknown fault kind (abort, drop, stall, error, no-reply, delay, malformed)",
+                    "unknown fault kind (abort, drop, stall, stall-link, error, no-reply, delay, malformed)",
                 ))
             }
         })
@@ -273,6 +278,8 @@ struct Shared {
     next_handle: AtomicU32,
     sessions_created: AtomicU64,
     shutdown: AtomicBool,
+    /// Set by [`FakeFault::StallLinkOnNextMove`]: nothing is answered any more.
+    silent: AtomicBool,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -347,6 +354,7 @@ impl FakeKortexServer {
             next_handle: AtomicU32::new(0),
             sessions_created: AtomicU64::new(0),
             shutdown: AtomicBool::new(false),
+            silent: AtomicBool::new(false),
         });
         let accept = {
             let shared = shared.clone();
@@ -527,6 +535,10 @@ enum Reply {
 
 fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>) {
     let uid = req.uid();
+    if shared.silent.load(Ordering::SeqCst) {
+        log::debug!("fake arm: stalled, not answering {}", uids::uid_name(uid));
+        return;
+    }
     if take_fault(
         shared,
         |f| matches!(f, FakeFault::NoReply { uid: u } if *u == uid),
@@ -972,6 +984,7 @@ fn start_motion(
             FakeFault::AbortNextMove { .. }
                 | FakeFault::DropConnectionOnNextMove
                 | FakeFault::StallNextMove
+                | FakeFault::StallLinkOnNextMove
         )
     });
     let id = {
@@ -1021,6 +1034,11 @@ fn start_motion(
                         return;
                     }
                     Some(FakeFault::StallNextMove) => return,
+                    Some(FakeFault::StallLinkOnNextMove) => {
+                        log::info!("fake arm: the link stalls (injected)");
+                        shared.silent.store(true, Ordering::SeqCst);
+                        return;
+                    }
                     _ => {}
                 }
                 thread::sleep(duration);
