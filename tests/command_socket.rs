@@ -74,6 +74,7 @@ fn start(
         socket_group: Some(group_name_of_self()),
         socket_mode: 0o660,
         tcp: tcp.map(|t| ("127.0.0.1:0".parse().unwrap(), t)),
+        limits: Default::default(),
     };
     let parser = UtteranceParser::new(
         Vocabulary::new(&["red cup", "banana", "tennis ball"]),
@@ -299,6 +300,7 @@ fn stale_socket_is_replaced_but_a_live_one_is_not() {
         socket_group: None,
         socket_mode: 0o600,
         tcp: None,
+        limits: Default::default(),
     };
     let e = ControlServer::start(config.clone(), UtteranceParser::default(), Daemon::new())
         .err()
@@ -322,6 +324,7 @@ fn stale_socket_is_replaced_but_a_live_one_is_not() {
         socket_group: None,
         socket_mode: 0o600,
         tcp: None,
+        limits: Default::default(),
     };
     let e = ControlServer::start(config, UtteranceParser::default(), Daemon::new())
         .err()
@@ -339,6 +342,7 @@ fn unknown_group_is_refused() {
         socket_group: Some("no-such-group-graspd".into()),
         socket_mode: 0o660,
         tcp: None,
+        limits: Default::default(),
     };
     let e = ControlServer::start(config, UtteranceParser::default(), Daemon::new())
         .err()

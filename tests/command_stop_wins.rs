@@ -1,7 +1,11 @@
 //! Stop always wins at the command layer: hostile phrases never become grasps (real
 //! socket, the CLI function and the `graspd grasp` binary, with the shipped config's
 //! vocabulary), and a crowd of idle or slow clients cannot lock `stop` out.
-use graspd::command::socket::{grasp_cli, send, ControlServer, ServerConfig};
+use graspd::command::socket::{grasp_cli, send, ControlServer, Limits, ServerConfig, MAX_CONNECTIONS};
+use graspd::command::stop_socket;
+use std::io::{Read, Write};
+use std::os::unix::net::UnixStream;
+use std::time::{Duration, Instant};
 use graspd::command::utterance::{Command, UtteranceParser};
 use graspd::command::{CommandHandler, Request, Response, WireRequest};
 use std::path::Path;
@@ -33,11 +37,16 @@ fn shipped_parser() -> UtteranceParser {
 }
 
 fn server(dir: &Path, handler: Arc<dyn CommandHandler>) -> ControlServer {
+    server_with(dir, handler, Limits::default())
+}
+
+fn server_with(dir: &Path, handler: Arc<dyn CommandHandler>, limits: Limits) -> ControlServer {
     let config = ServerConfig {
         socket_path: dir.join("control.sock"),
         socket_group: None,
         socket_mode: 0o600,
         tcp: None,
+        limits,
     };
     ControlServer::start(config, shipped_parser(), handler).unwrap()
 }
@@ -126,4 +135,76 @@ fn hostile_phrases_never_become_grasps_on_any_path() {
         assert!(ok, "{text:?}");
     }
     srv.shutdown();
+}
+
+/// Regression (issue 15.2): 32 idle connections locked everyone out, `stop` included
+/// ("too many connections" or a broken pipe). Now idle and slow clients are cut,
+/// one peer cannot take every slot, and stop has a socket no connection can block.
+#[test]
+fn a_crowd_of_idle_and_slow_clients_cannot_keep_stop_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = Arc::new(Recorder::default());
+    let limits = Limits {
+        idle_timeout: Duration::from_millis(1500),
+        line_timeout: Duration::from_millis(1500),
+        ..Limits::default()
+    };
+    let srv = server_with(dir.path(), rec.clone(), limits);
+    let path = srv.socket_path().to_path_buf();
+    // The cap's worth of idle connections, and slow-loris ones trickling a request.
+    let idle: Vec<UnixStream> = (0..MAX_CONNECTIONS).map(|_| UnixStream::connect(&path).unwrap()).collect();
+    let slow: Vec<UnixStream> = (0..4)
+        .map(|_| {
+            let mut s = UnixStream::connect(&path).unwrap();
+            let _ = s.write_all(b"{\"cmd\":");
+            s
+        })
+        .collect();
+    let trickle = {
+        let mut s = slow[0].try_clone().unwrap();
+        std::thread::spawn(move || {
+            for _ in 0..40 {
+                if s.write_all(b" ").is_err() {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        })
+    };
+    std::thread::sleep(Duration::from_millis(300));
+    // This peer holds its share: a plain request is refused, saying where stop goes.
+    let r = send(&path, &WireRequest::simple("status")).unwrap();
+    assert!(!r.ok && r.error.as_deref().unwrap().contains("stop socket"), "{r:?}");
+
+    // Stop still goes through at once: the CLI path, and the stop socket directly.
+    let t = Instant::now();
+    let (out, ok) = grasp_cli(&path, "stop", false, true).unwrap();
+    let took = t.elapsed();
+    assert!(ok, "{out}");
+    assert!(took < Duration::from_millis(500), "stop took {took:?}");
+    let r = stop_socket::send_stop(&path, &WireRequest::simple("stop")).unwrap().unwrap();
+    assert!(r.ok, "{r:?}");
+    // The stop socket serves nothing else.
+    let r = stop_socket::send_stop(&path, &WireRequest::grasp_utterance("grasp the cup", false)).unwrap().unwrap();
+    assert!(!r.ok && r.error.as_deref().unwrap().contains("only stop"), "{r:?}");
+    assert_eq!(rec.seen.lock().unwrap().clone(), vec![Command::Stop, Command::Stop]);
+
+    // Idle and slow clients are cut after their timeouts (an error line, then EOF).
+    let t = Instant::now();
+    for mut s in idle.into_iter().chain(slow) {
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut got = String::new();
+        match s.read_to_string(&mut got) {
+            // Closed with our unread bytes still queued: the kernel says reset.
+            Ok(_) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => {}
+            Err(e) => panic!("not closed by the server: {e}"),
+        }
+    }
+    assert!(t.elapsed() < Duration::from_secs(4), "clients cut after {:?}", t.elapsed());
+    trickle.join().unwrap();
+    // And the control socket serves again.
+    assert!(send(&path, &WireRequest::simple("status")).unwrap().ok);
+    srv.shutdown();
+    assert!(!stop_socket::path_for(&path).exists(), "stop socket removed at shutdown");
 }

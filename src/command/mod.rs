@@ -10,11 +10,13 @@
 //! * [`ptt`]: the push-to-talk loop joining button, microphone, recogniser and parser.
 //! * [`utterance`]: "please grab a tennis ball" → `Command::Grasp { object: "tennis ball" }`.
 pub mod button;
+pub mod client;
 pub mod guard;
 pub mod protocol;
 pub mod ptt;
 pub mod settings;
 pub mod socket;
+pub mod stop_socket;
 pub mod utterance;
 pub mod voice;
 

@@ -197,11 +197,11 @@ impl CommandSettings {
                 format!("{} must be an absolute path", self.socket_path.display()),
             );
         }
-        // sun_path is 108 bytes including the NUL.
-        if self.socket_path.as_os_str().len() > 107 {
+        // sun_path is 108 bytes including the NUL; the stop socket adds ".stop".
+        if self.socket_path.as_os_str().len() > 102 {
             err(
                 "socket_path",
-                "longer than the 107 bytes a Unix socket path may have".into(),
+                "longer than 102 bytes: with \".stop\" (the stop socket beside it) it would pass the 107 a Unix socket path may have".into(),
             );
         }
         if self.socket_mode > 0o777 {

@@ -4,6 +4,12 @@
 //! group can command the arm) and, only when configured, a TCP listener whose
 //! requests must carry a token. One thread accepts per listener, one thread serves
 //! each connection; a malformed line gets an error reply and the connection stays up.
+//!
+//! Nobody can lock the others out, and nothing can lock out stop: connections are
+//! capped in all and per peer (uid on the Unix socket, address over TCP), an idle
+//! connection is closed after [`Limits::idle_timeout`], a request line must be
+//! finished within [`Limits::line_timeout`] of its first byte, and stop has its own
+//! datagram socket ([`super::stop_socket`]) that takes no connection at all.
 use super::protocol::{CommandHandler, Origin, Request, Response, WireRequest};
 use super::settings::CommandSettings;
 use super::utterance::UtteranceParser;
@@ -16,14 +22,42 @@ use std::os::unix::io::{AsRawFd, RawFd};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+pub use super::client::{grasp_cli, send, send_tcp};
 
 /// Longest request line accepted; a client sending more is cut off.
 pub const MAX_LINE: usize = 64 * 1024;
 /// Connections served at once; more are answered with an error and closed.
 pub const MAX_CONNECTIONS: usize = 32;
+/// Connections one peer (a uid, or a TCP address) may hold at once.
+pub const MAX_PER_PEER: usize = 8;
+
+/// What one client may hold, and for how long.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    pub max_connections: usize,
+    pub max_per_peer: usize,
+    /// A connection with no request in progress is closed after this long
+    /// (a `wait` that is being answered is not idle).
+    pub idle_timeout: Duration,
+    /// A request line must be complete this long after its first byte (slow clients).
+    pub line_timeout: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_connections: MAX_CONNECTIONS,
+            max_per_peer: MAX_PER_PEER,
+            idle_timeout: Duration::from_secs(60),
+            line_timeout: Duration::from_secs(10),
+        }
+    }
+}
 /// How often blocked threads look at the shutdown flag.
 const POLL_INTERVAL: Duration = Duration::from_millis(200);
 
@@ -35,6 +69,7 @@ pub struct ServerConfig {
     pub socket_mode: u32,
     /// TCP address and the token every TCP request must carry.
     pub tcp: Option<(SocketAddr, String)>,
+    pub limits: Limits,
 }
 
 impl ServerConfig {
@@ -60,6 +95,7 @@ impl ServerConfig {
             socket_group: s.socket_group.clone(),
             socket_mode: s.socket_mode,
             tcp,
+            limits: Limits::default(),
         })
     }
 }
@@ -123,6 +159,9 @@ struct Shared {
     handler: Arc<dyn CommandHandler>,
     shutdown: Arc<AtomicBool>,
     connections: AtomicUsize,
+    limits: Limits,
+    /// Open connections per peer key.
+    peers: Mutex<HashMap<String, usize>>,
 }
 
 impl ControlServer {
@@ -146,6 +185,9 @@ impl ControlServer {
         handler: Arc<dyn CommandHandler>,
     ) -> Result<Self, CommandError> {
         let unix = bind_unix(&config)?;
+        let stop_path = super::stop_socket::path_for(&config.socket_path);
+        let stop_sock = super::stop_socket::bind(&stop_path)?;
+        secure(&stop_path, &config)?;
         let tcp = match &config.tcp {
             Some((addr, token)) => {
                 let l = TcpListener::bind(addr).map_err(|e| CommandError::Socket {
@@ -169,8 +211,23 @@ impl ControlServer {
             handler,
             shutdown: shutdown.clone(),
             connections: AtomicUsize::new(0),
+            limits: config.limits,
+            peers: Mutex::new(HashMap::new()),
         });
         let mut accept_threads = Vec::new();
+        accept_threads.push(
+            super::stop_socket::spawn(
+                stop_sock,
+                shared.parser.clone(),
+                shared.handler.clone(),
+                shutdown.clone(),
+            )
+            .map_err(|e| CommandError::Socket {
+                path: stop_path.display().to_string(),
+                what: "spawn thread".into(),
+                source: e,
+            })?,
+        );
         {
             let shared = shared.clone();
             let path = config.socket_path.clone();
@@ -215,6 +272,7 @@ impl ControlServer {
             let _ = t.join();
         }
         let _ = std::fs::remove_file(&self.socket_path);
+        let _ = std::fs::remove_file(super::stop_socket::path_for(&self.socket_path));
     }
 }
 
@@ -273,6 +331,20 @@ fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
         Err(_) => {}
     }
     let listener = UnixListener::bind(path).map_err(|e| err("bind", e))?;
+    secure(path, config)?;
+    listener
+        .set_nonblocking(true)
+        .map_err(|e| err("set non-blocking", e))?;
+    Ok(listener)
+}
+
+/// Gives a socket file the configured mode and group.
+fn secure(path: &Path, config: &ServerConfig) -> Result<(), CommandError> {
+    let err = |what: &str, e: std::io::Error| CommandError::Socket {
+        path: path.display().to_string(),
+        what: what.into(),
+        source: e,
+    };
     std::fs::set_permissions(path, std::fs::Permissions::from_mode(config.socket_mode))
         .map_err(|e| err("chmod", e))?;
     if let Some(group) = &config.socket_group {
@@ -288,10 +360,7 @@ fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
             ));
         }
     }
-    listener
-        .set_nonblocking(true)
-        .map_err(|e| err("set non-blocking", e))?;
-    Ok(listener)
+    Ok(())
 }
 
 /// The connecting process's uid and pid (SO_PEERCRED), for logs and the record.
@@ -337,13 +406,15 @@ fn accept_unix(listener: UnixListener, shared: Arc<Shared>, path: PathBuf) {
         }
         match listener.accept() {
             Ok((stream, _)) => {
-                if !admit(&shared) {
+                let (uid, pid) = peer_credentials(&stream);
+                let peer = format!("uid {}", uid.map_or("?".into(), |u| u.to_string()));
+                if let Err(why) = admit(&shared, &peer) {
                     let _ = stream.set_nonblocking(false);
-                    refuse_full(&stream);
+                    refuse(&stream, &why);
                     continue;
                 }
                 let shared2 = shared.clone();
-                start_connection(&shared, move || {
+                start_connection(&shared, peer, move || {
                     let shared = shared2;
                     // Blocking reads with a timeout, so the thread notices shutdown.
                     if let Err(e) = stream
@@ -354,10 +425,7 @@ fn accept_unix(listener: UnixListener, shared: Arc<Shared>, path: PathBuf) {
                         return;
                     }
                     match stream.try_clone() {
-                        Ok(w) => {
-                            let (uid, pid) = peer_credentials(&stream);
-                            serve(stream, w, &shared, Origin::Socket { uid, pid }, None)
-                        }
+                        Ok(w) => serve(stream, w, &shared, Origin::Socket { uid, pid }, None),
                         Err(e) => log::warn!("control: clone stream: {e}"),
                     }
                 });
@@ -380,14 +448,15 @@ fn accept_tcp(listener: TcpListener, shared: Arc<Shared>, token: String) {
         }
         match listener.accept() {
             Ok((stream, peer)) => {
-                if !admit(&shared) {
+                let key = peer.ip().to_string();
+                if let Err(why) = admit(&shared, &key) {
                     let _ = stream.set_nonblocking(false);
-                    refuse_full(&stream);
+                    refuse(&stream, &why);
                     continue;
                 }
                 let shared2 = shared.clone();
                 let token = token.clone();
-                start_connection(&shared, move || {
+                start_connection(&shared, key, move || {
                     let shared = shared2;
                     let _ = stream.set_nonblocking(false);
                     let _ = stream.set_read_timeout(Some(POLL_INTERVAL));
@@ -415,37 +484,54 @@ fn accept_tcp(listener: TcpListener, shared: Arc<Shared>, token: String) {
     }
 }
 
-/// Counts a new connection in; false (and the caller refuses it) when full.
-fn admit(shared: &Shared) -> bool {
-    if shared.connections.fetch_add(1, Ordering::SeqCst) >= MAX_CONNECTIONS {
-        shared.connections.fetch_sub(1, Ordering::SeqCst);
-        log::warn!("control: {MAX_CONNECTIONS} connections open; refusing another");
-        return false;
-    }
-    true
+/// Counts a new connection in, or says why it is refused (full, or this peer
+/// holds its share).
+fn admit(shared: &Shared, peer: &str) -> Result<(), String> {
+    let l = &shared.limits;
+    let mut peers = shared.peers.lock().unwrap_or_else(|p| p.into_inner());
+    let mine = peers.get(peer).copied().unwrap_or(0);
+    let why = if shared.connections.load(Ordering::SeqCst) >= l.max_connections {
+        format!("too many connections (at most {})", l.max_connections)
+    } else if mine >= l.max_per_peer {
+        format!("too many connections from {peer} (at most {} each)", l.max_per_peer)
+    } else {
+        shared.connections.fetch_add(1, Ordering::SeqCst);
+        peers.insert(peer.to_string(), mine + 1);
+        return Ok(());
+    };
+    log::warn!("control: refusing a connection: {why}");
+    Err(format!("{why}; stop still goes through the stop socket"))
 }
 
-/// Runs `serve` on its own thread; the connection was admitted.
-fn start_connection(shared: &Arc<Shared>, serve: impl FnOnce() + Send + 'static) {
+fn release(shared: &Shared, peer: &str) {
+    shared.connections.fetch_sub(1, Ordering::SeqCst);
+    let mut peers = shared.peers.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(n) = peers.get_mut(peer) {
+        *n -= 1;
+        if *n == 0 {
+            peers.remove(peer);
+        }
+    }
+}
+
+/// Runs `serve` on its own thread; the connection was admitted for `peer`.
+fn start_connection(shared: &Arc<Shared>, peer: String, serve: impl FnOnce() + Send + 'static) {
     let s = shared.clone();
+    let p = peer.clone();
     let spawned = std::thread::Builder::new()
         .name("graspd-ctl-conn".into())
         .spawn(move || {
             serve();
-            s.connections.fetch_sub(1, Ordering::SeqCst);
+            release(&s, &p);
         });
     if let Err(e) = spawned {
-        shared.connections.fetch_sub(1, Ordering::SeqCst);
+        release(shared, &peer);
         log::warn!("control: cannot start a connection thread: {e}");
     }
 }
 
-fn refuse_full(mut w: impl Write) {
-    let _ = w.write_all(
-        Response::error(format!("too many connections (at most {MAX_CONNECTIONS})"))
-            .to_line()
-            .as_bytes(),
-    );
+fn refuse(mut w: impl Write, why: &str) {
+    let _ = w.write_all(Response::error(why).to_line().as_bytes());
 }
 
 /// A stream whose reads time out, so the serving thread sees shutdown.
@@ -464,9 +550,32 @@ fn serve<R: TimedRead, W: Write>(
     let fd = reader.as_raw_fd();
     let mut reader = BufReader::new(reader);
     let mut line = Vec::new();
+    let limits = shared.limits;
+    // Since the last answer (idle) / since the first byte of the line in progress.
+    let mut idle_since = Instant::now();
+    let mut line_started: Option<Instant> = None;
     loop {
         if shared.shutdown.load(Ordering::SeqCst) {
             return;
+        }
+        let cut = match line_started {
+            Some(t) if t.elapsed() >= limits.line_timeout => Some(format!(
+                "request not finished within {:.1} s; closing",
+                limits.line_timeout.as_secs_f64()
+            )),
+            None if idle_since.elapsed() >= limits.idle_timeout => Some(format!(
+                "idle for {:.1} s; closing",
+                limits.idle_timeout.as_secs_f64()
+            )),
+            _ => None,
+        };
+        if let Some(why) = cut {
+            log::debug!("control: {origin:?}: {why}");
+            let _ = writer.write_all(Response::error(why).to_line().as_bytes());
+            return;
+        }
+        if !line.is_empty() && line_started.is_none() {
+            line_started = Some(Instant::now());
         }
         // Wait with a timeout rather than block, so shutdown is noticed.
         if reader.buffer().is_empty() && !readable(fd, POLL_INTERVAL) {
@@ -503,6 +612,8 @@ fn serve<R: TimedRead, W: Write>(
         }
         let response = answer(&line, shared, &origin, token);
         line.clear();
+        line_started = None;
+        idle_since = Instant::now();
         if writer
             .write_all(response.to_line().as_bytes())
             .and_then(|_| writer.flush())
@@ -555,97 +666,6 @@ fn answer(line: &[u8], shared: &Shared, origin: &Origin, token: Option<&str>) ->
             Response::error(e.to_string())
         }
     }
-}
-
-/// Sends one request to the daemon's Unix socket and returns its reply. Without
-/// `wait` the reply must come within 30 s; with it, there is no limit.
-pub fn send(socket_path: &Path, request: &WireRequest) -> Result<Response, CommandError> {
-    let target = socket_path.display().to_string();
-    let cerr = |what: &str, e| CommandError::Client {
-        target: target.clone(),
-        what: what.into(),
-        source: e,
-    };
-    let stream = UnixStream::connect(socket_path)
-        .map_err(|e| cerr("connect (is graspd running, and are you in its group?)", e))?;
-    let timeout = if request.wait {
-        None
-    } else {
-        Some(Duration::from_secs(30))
-    };
-    stream
-        .set_read_timeout(timeout)
-        .map_err(|e| cerr("set timeout", e))?;
-    exchange(&stream, &stream, request, &target)
-}
-
-/// Like [`send`], over the TCP listener (the request must carry the token).
-pub fn send_tcp(addr: SocketAddr, request: &WireRequest) -> Result<Response, CommandError> {
-    let target = addr.to_string();
-    let stream = TcpStream::connect_timeout(&addr, Duration::from_secs(5)).map_err(|e| {
-        CommandError::Client {
-            target: target.clone(),
-            what: "connect".into(),
-            source: e,
-        }
-    })?;
-    let timeout = if request.wait {
-        None
-    } else {
-        Some(Duration::from_secs(30))
-    };
-    let _ = stream.set_read_timeout(timeout);
-    exchange(&stream, &stream, request, &target)
-}
-
-fn exchange<R: Read, W: Write>(
-    r: R,
-    mut w: W,
-    request: &WireRequest,
-    target: &str,
-) -> Result<Response, CommandError> {
-    let cerr = |what: &str, e| CommandError::Client {
-        target: target.into(),
-        what: what.into(),
-        source: e,
-    };
-    let mut line =
-        serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
-    line.push('\n');
-    w.write_all(line.as_bytes())
-        .and_then(|_| w.flush())
-        .map_err(|e| cerr("send", e))?;
-    let mut reply = String::new();
-    BufReader::new(r.take(MAX_LINE as u64 * 16))
-        .read_line(&mut reply)
-        .map_err(|e| cerr("read the reply", e))?;
-    if reply.is_empty() {
-        return Err(CommandError::BadResponse {
-            target: target.into(),
-            reason: "connection closed without a reply".into(),
-        });
-    }
-    serde_json::from_str(&reply).map_err(|e| CommandError::BadResponse {
-        target: target.into(),
-        reason: format!("{e}: {reply:?}"),
-    })
-}
-
-/// What `graspd grasp TEXT [--json] [--wait]` does: sends the grasp and returns the
-/// text to print and whether the daemon accepted it (for the exit code).
-pub fn grasp_cli(
-    socket_path: &Path,
-    text: &str,
-    wait: bool,
-    json: bool,
-) -> Result<(String, bool), CommandError> {
-    let response = send(socket_path, &WireRequest::from_cli_text(text, wait))?;
-    let out = if json {
-        response.to_line().trim_end().to_string()
-    } else {
-        response.to_human()
-    };
-    Ok((out, response.ok))
 }
 
 #[cfg(test)]
