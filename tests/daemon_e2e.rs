@@ -299,3 +299,69 @@ fn arm_cli_against_the_fake_arm_process() {
     let _ = fake.kill();
     let _ = fake.wait();
 }
+
+/// Issue 15.3 as the operator meets it: `graspd run` with the arm link stalled
+/// mid-move. `stop` and SIGTERM each put Stop on the wire at once, and the
+/// daemon exits well inside the unit's TimeoutStopSec=10 (it took 26.8 s).
+#[cfg(feature = "libtorch")]
+#[test]
+fn stop_and_sigterm_beat_a_stalled_link() {
+    fn stall(server: &FakeKortexServer, socket: &Path) -> Instant {
+        server.inject(FakeFault::StallLinkOnNextMove);
+        let r = client(socket, "grasp the cup", false);
+        assert_eq!(r["ok"], true, "{r}");
+        let t = Instant::now();
+        while !server.frames().iter().any(|f| f.uid() == uids::EXECUTE_ACTION) {
+            assert!(t.elapsed() < Duration::from_secs(30), "no move started");
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        Instant::now()
+    }
+    fn stop_frame_after(server: &FakeKortexServer, t0: Instant) -> Option<Duration> {
+        server.frames().iter().find(|f| f.uid() == uids::STOP && f.at >= t0).map(|f| f.at.duration_since(t0))
+    }
+
+    // `stop` over the control socket, as `graspd grasp stop` sends it.
+    let server = fake_arm();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cell_config(dir.path(), server.addr().port(), false);
+    let socket = dir.path().join("control.sock");
+    let daemon = Daemon::start(&cfg, &socket);
+    let _ = stall(&server, &socket);
+    let t0 = Instant::now();
+    let (out, _) = graspd::command::socket::grasp_cli(&socket, "stop", false, true).unwrap();
+    let answered = t0.elapsed();
+    let to_wire = stop_frame_after(&server, t0).expect("no Stop on the wire after stop");
+    let last = client(&socket, "last", false);
+    eprintln!("stalled link, graspd run: stop -> Stop frame {:.1} ms (answered in {:.0} ms: {out})", to_wire.as_secs_f64() * 1e3, answered.as_secs_f64() * 1e3);
+    assert!(to_wire < Duration::from_millis(500), "{to_wire:?}");
+    assert!(answered < Duration::from_millis(1500), "{answered:?}");
+    assert_eq!(last["result"]["outcome"], "stopped", "{last}");
+    drop(daemon);
+
+    // SIGTERM while the link is stalled.
+    let server = fake_arm();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cell_config(dir.path(), server.addr().port(), false);
+    let socket = dir.path().join("control.sock");
+    let mut daemon = Daemon::start(&cfg, &socket);
+    let _ = stall(&server, &socket);
+    let t0 = Instant::now();
+    unsafe { libc::kill(daemon.0.id() as i32, libc::SIGTERM) };
+    let status = loop {
+        if let Some(st) = daemon.0.try_wait().unwrap() {
+            break st;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "graspd run still up 10 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let exited = t0.elapsed();
+    let to_wire = stop_frame_after(&server, t0).expect("no Stop on the wire after SIGTERM");
+    eprintln!("stalled link, graspd run: SIGTERM -> Stop frame {:.1} ms, exit after {:.0} ms", to_wire.as_secs_f64() * 1e3, exited.as_secs_f64() * 1e3);
+    assert!(status.success(), "{status:?}");
+    assert!(to_wire < Duration::from_millis(500), "{to_wire:?}");
+    assert!(exited < Duration::from_secs(5), "{exited:?}: TimeoutStopSec=10 must be met comfortably");
+    let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/grasp-1.json")).unwrap()).unwrap();
+    assert_eq!(rec["outcome"], "stopped", "{rec}");
+}

@@ -15,7 +15,7 @@ use crate::camera::{monotonic_now, Frame, FrameSource};
 use crate::geometry::{Base, Geometry, GraspPx, KortexPose, Pose, Tool};
 use crate::model::{preprocess, GraspModel};
 
-pub use super::record::{FrameInfo, GraspRecord, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose};
+pub use super::record::{FrameInfo, GraspRecord, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose};
 
 /// The arm pose at capture time, which an eye-in-hand camera needs.
 pub enum CapturePose {
@@ -124,7 +124,7 @@ impl Perception {
         rec.bbox = Some(out.bbox);
         rec.crop = Some(out.crop);
         rec.grasp_working = Some(out.grasp);
-        rec.timings.model = Some(out.timings.clone());
+        rec.timings.model = Some((&out.timings).into());
 
         let t = Instant::now();
         let g = out.grasp;

@@ -177,11 +177,36 @@ impl std::fmt::Display for MotionKind {
     }
 }
 
+/// The model's own stages, milliseconds.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct ModelTimings {
+    pub preprocess_ms: f64,
+    pub encode_image_ms: f64,
+    pub detect_ms: f64,
+    pub encode_crop_ms: f64,
+    pub grasp_ms: f64,
+    pub total_ms: f64,
+}
+
+impl From<&QueryTimings> for ModelTimings {
+    fn from(t: &QueryTimings) -> Self {
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        ModelTimings {
+            preprocess_ms: ms(t.preprocess),
+            encode_image_ms: ms(t.encode_image),
+            detect_ms: ms(t.detect),
+            encode_crop_ms: ms(t.encode_crop),
+            grasp_ms: ms(t.grasp),
+            total_ms: ms(t.total),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct StageTimings {
     pub frame_ms: f64,
-    /// The model's own stages, in milliseconds.
-    pub model: Option<QueryTimings>,
+    /// The model's own stages.
+    pub model: Option<ModelTimings>,
     pub model_ms: f64,
     pub geometry_ms: f64,
     pub arm_ms: f64,
@@ -287,6 +312,14 @@ mod tests {
         })
         .unwrap();
         assert_eq!((g["kind"].as_str(), g["closed_fraction"].as_f64()), (Some("gripper"), Some(0.4)));
+        // The model's stage times carry their unit too (they were bare "detect", "total").
+        let t = QueryTimings {
+            detect: std::time::Duration::from_millis(12),
+            ..QueryTimings::default()
+        };
+        let t = serde_json::to_value(ModelTimings::from(&t)).unwrap();
+        assert_eq!(t["detect_ms"], 12.0);
+        assert!(t.as_object().unwrap().keys().all(|k| k.ends_with("_ms")), "{t}");
         // No bare angle field anywhere in a record's motion or pose.
         let text = v.to_string();
         for bare in ["\"theta_x\"", "\"x\"", "\"angular_radps\""] {
