@@ -111,4 +111,3 @@ pub fn grasp_cli(
     };
     Ok((out, response.ok))
 }
-

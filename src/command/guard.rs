@@ -82,11 +82,10 @@ pub fn is_stop_like(word: &str) -> bool {
     {
         return true;
     }
-    // Fuzzy only from 4 letters on: "top" and "shop"-like 3-letter words stay words.
-    w.chars().count() >= 4
-        && (levenshtein(&w, "stop") <= 1
-            || levenshtein(&w, "halt") <= 1 && w != "half" && w != "hall"
-            || levenshtein(&w, "estop") <= 1)
+    // One typo of "stop" ("stopp", "sotp", also "shop": refused rather than risked),
+    // from 4 letters on so that "top" stays a word. "halt" only exactly: its
+    // neighbours ("salt", "half") are objects.
+    w.chars().count() >= 4 && (levenshtein(&w, "stop") <= 1 || levenshtein(&w, "estop") <= 1)
 }
 
 fn is_negation(word: &str) -> bool {
@@ -211,6 +210,7 @@ mod tests {
             "hold the tennis ball",
             "grab the top box",
             "grab half the apple",
+            "pick up the salt",
         ] {
             assert_eq!(v(t), Verdict::Pass, "{t:?}");
         }

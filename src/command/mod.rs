@@ -4,11 +4,13 @@
 //! typed [`Command`], handed to the daemon through the [`CommandHandler`] trait:
 //!
 //! * [`socket`]: the control socket (Unix, optionally token-guarded TCP) speaking the
-//!   line-delimited JSON of [`protocol`]; [`socket::send`] is the `graspd grasp` client.
+//!   line-delimited JSON of [`protocol`]; [`client::send`] is the `graspd grasp` client.
 //! * [`button`]: push-to-talk from an evdev key or a GPIO line, debounced.
 //! * [`voice`]: ALSA capture and offline speech-to-text (PocketSphinx, grammar mode).
 //! * [`ptt`]: the push-to-talk loop joining button, microphone, recogniser and parser.
 //! * [`utterance`]: "please grab a tennis ball" → `Command::Grasp { object: "tennis ball" }`.
+//! * [`guard`]: stop words, negations and "wait", judged before any grammar: a stop or a refusal.
+//! * [`stop_socket`]: the datagram socket that serves only stop; [`client`]: `graspd grasp`'s side.
 pub mod button;
 pub mod client;
 pub mod guard;

@@ -156,7 +156,8 @@ pub fn send_stop(control: &Path, request: &WireRequest) -> Option<Result<Respons
         let sock = UnixDatagram::bind_addr(&me).map_err(|e| cerr("bind", e))?;
         sock.set_read_timeout(Some(REPLY_TIMEOUT))
             .map_err(|e| cerr("set timeout", e))?;
-        let line = serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
+        let line =
+            serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
         sock.send_to(line.as_bytes(), &path)
             .map_err(|e| cerr("send (are you in graspd's group?)", e))?;
         let mut buf = vec![0u8; MAX_DATAGRAM * 16];

@@ -311,7 +311,10 @@ mod tests {
             sent: false,
         })
         .unwrap();
-        assert_eq!((g["kind"].as_str(), g["closed_fraction"].as_f64()), (Some("gripper"), Some(0.4)));
+        assert_eq!(
+            (g["kind"].as_str(), g["closed_fraction"].as_f64()),
+            (Some("gripper"), Some(0.4))
+        );
         // The model's stage times carry their unit too (they were bare "detect", "total").
         let t = QueryTimings {
             detect: std::time::Duration::from_millis(12),
@@ -319,7 +322,10 @@ mod tests {
         };
         let t = serde_json::to_value(ModelTimings::from(&t)).unwrap();
         assert_eq!(t["detect_ms"], 12.0);
-        assert!(t.as_object().unwrap().keys().all(|k| k.ends_with("_ms")), "{t}");
+        assert!(
+            t.as_object().unwrap().keys().all(|k| k.ends_with("_ms")),
+            "{t}"
+        );
         // No bare angle field anywhere in a record's motion or pose.
         let text = v.to_string();
         for bare in ["\"theta_x\"", "\"x\"", "\"angular_radps\""] {
