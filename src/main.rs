@@ -336,6 +336,7 @@ fn arm(action: String, value: Option<String>, pose: Option<String>, config: Path
     }
     let password = cfg.credentials.resolve()?;
     let mut client = connect(&cfg.arm, &cfg.arm.credentials(password))?;
+    graspd::arm::cli::interrupt_on_signal(client.interrupt_handle())?;
     let out = run_arm_command(&mut client, &cmd, &cfg.arm)?;
     print(&out, json)
 }

@@ -365,3 +365,45 @@ fn stop_and_sigterm_beat_a_stalled_link() {
     let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/grasp-1.json")).unwrap()).unwrap();
     assert_eq!(rec["outcome"], "stopped", "{rec}");
 }
+
+/// The same class of wait in `graspd arm move`: Ctrl-C on a stalled link used to
+/// leave the process waiting out its 20 s move timeout (or, killed, the arm moving).
+/// Now the signal interrupts the wait and Stop goes out at once.
+#[test]
+fn ctrl_c_during_graspd_arm_move_stops_at_once() {
+    let server = fake_arm();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = cell_config(dir.path(), server.addr().port(), false);
+    server.inject(FakeFault::StallLinkOnNextMove);
+    let mut child = graspd()
+        .args(["arm", "move", "--pose", "0.45,0.05,0.30,180,0,90", "--config"])
+        .arg(&cfg)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t = Instant::now();
+    while !server.frames().iter().any(|f| f.uid() == uids::EXECUTE_ACTION) {
+        assert!(t.elapsed() < Duration::from_secs(20), "no move started");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let t0 = Instant::now();
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "graspd arm move ignored SIGINT");
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    let exited = t0.elapsed();
+    let mut log = String::new();
+    use std::io::Read;
+    child.stderr.take().unwrap().read_to_string(&mut log).unwrap();
+    let stop = server.frames().iter().find(|f| f.uid() == uids::STOP && f.at >= t0).map(|f| f.at.duration_since(t0));
+    eprintln!("stalled link, graspd arm move: SIGINT -> Stop frame {stop:?}, exit after {exited:?}");
+    assert!(!status.success(), "{log}");
+    assert!(stop.expect("no Stop after SIGINT") < Duration::from_millis(500), "{log}");
+    assert!(exited < Duration::from_secs(3), "{exited:?}: {log}");
+    assert!(log.contains("interrupted"), "{log}");
+}
