@@ -162,6 +162,8 @@ fn run_takes_text_commands_end_to_end() {
     let (status, log) = daemon.terminate();
     assert!(status.success(), "{log}");
     assert!(log.contains("shutting down"), "{log}");
+    // A normal shutdown loses no connection and cancels nothing (issue 15.17).
+    assert!(!log.contains(" lost") && !log.contains("stop: cancelled"), "{log}");
     assert!(!socket.exists(), "socket left behind");
     // CloseSession on the way out.
     assert!(server.frames().iter().any(|f| f.uid() == uids::CLOSE_SESSION));

@@ -198,7 +198,13 @@ impl DaemonHandle {
             },
             None => resp = resp.with("arm", if s.dry_run { "dry-run: nothing moving" } else { "no arm link" }),
         }
-        log::warn!("stop: cancelled {:?}, dropped {dropped} queued", running);
+        // A stop that cancelled something is worth a warning; an idle one (every
+        // shutdown sends one) is not.
+        if running.is_some() || dropped > 0 {
+            log::warn!("stop: cancelled {running:?}, dropped {dropped} queued");
+        } else {
+            log::info!("stop: nothing was running");
+        }
         resp
     }
 
