@@ -179,3 +179,18 @@ fn a_command_that_never_left_is_not_recorded_as_sent() {
     assert!(!lock.sent[0].sent, "{:?}", lock.sent);
     assert!(server.motion_frames().is_empty());
 }
+
+/// The other side of 15.4: a link that dropped while the daemon was idle is reopened
+/// before the next grasp's first step, and that grasp runs.
+#[test]
+fn a_link_lost_between_commands_is_reopened_before_the_next_sequence() {
+    let server = fake(1.5);
+    let p = pipeline(&server, 1, None);
+    server.drop_all_connections();
+    std::thread::sleep(Duration::from_millis(300));
+    let id = common::grasp(&p.handle, "cup", false).id.unwrap();
+    let rec = p.handle.wait_for(id, Duration::from_secs(30)).unwrap();
+    assert_eq!(rec.outcome, Outcome::Succeeded, "{:?}", rec.reason);
+    assert_eq!(rec.steps_done, 6);
+    p.shutdown();
+}

@@ -529,12 +529,16 @@ impl KortexClient {
     }
 
     /// Pins the current connection for a motion sequence (see [`crate::arm::Arm::begin_sequence`]).
+    /// A link that dropped between commands is reopened here, before the first step.
     pub fn begin_sequence(&self) {
-        let current = lock(&self.inner.conn)
-            .as_ref()
-            .filter(|c| c.is_alive())
-            .map(|c| c.generation);
-        // No live connection: pin one that cannot exist, so nothing reconnects.
+        let current = match self.connection() {
+            Ok(c) => Some(c.generation),
+            Err(e) => {
+                log::warn!("motion sequence: no arm connection: {e}");
+                None
+            }
+        };
+        // No connection: pin one that cannot exist, so the first step fails with the reason.
         *lock(&self.inner.pinned) = Some(current.unwrap_or(u64::MAX));
     }
 
@@ -543,19 +547,19 @@ impl KortexClient {
     }
 
     /// The live connection, or a fresh one with a new session. Inside a motion
-    /// sequence only `may_reconnect_mid_sequence` calls (Stop) get a new one.
+    /// sequence only Stop (and emergency stop) may use or open another one.
     fn connection_for(&self, uid: u32) -> Result<Arc<Connection>, KortexError> {
         if self.inner.closed.load(Ordering::SeqCst) {
             return Err(KortexError::Closed);
         }
+        let stop = matches!(uid, uids::STOP | uids::APPLY_EMERGENCY_STOP);
         let pinned = *lock(&self.inner.pinned);
         let mut slot = lock(&self.inner.conn);
         if let Some(c) = slot.as_ref() {
-            if c.is_alive() && pinned.is_none_or(|g| g == c.generation) {
+            if c.is_alive() && (stop || pinned.is_none_or(|g| g == c.generation)) {
                 return Ok(c.clone());
             }
         }
-        let stop = matches!(uid, uids::STOP | uids::APPLY_EMERGENCY_STOP);
         if pinned.is_some() && !stop {
             return Err(KortexError::ConnectionLost {
                 call: uids::uid_name(uid),
