@@ -67,13 +67,17 @@ fn exchange<R: Read, W: Write>(
     let mut line =
         serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
     line.push('\n');
-    w.write_all(line.as_bytes())
-        .and_then(|_| w.flush())
-        .map_err(|e| cerr("send", e))?;
+    // A server that refuses the connection (too many) answers and closes before
+    // reading: the send then fails, but its answer is there to read.
+    let sent = w.write_all(line.as_bytes()).and_then(|_| w.flush());
     let mut reply = String::new();
-    BufReader::new(r.take(MAX_LINE as u64 * 16))
-        .read_line(&mut reply)
-        .map_err(|e| cerr("read the reply", e))?;
+    let read = BufReader::new(r.take(MAX_LINE as u64 * 16)).read_line(&mut reply);
+    match (sent, read) {
+        (_, Ok(_)) if !reply.is_empty() => {}
+        (Err(e), _) => return Err(cerr("send", e)),
+        (Ok(()), Err(e)) => return Err(cerr("read the reply", e)),
+        (Ok(()), Ok(_)) => {}
+    }
     if reply.is_empty() {
         return Err(CommandError::BadResponse {
             target: target.into(),
