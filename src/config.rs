@@ -221,6 +221,26 @@ impl Default for RuntimeSettings {
     }
 }
 
+/// More libtorch threads than this is a typo, not a machine: each is an OS thread of the
+/// daemon's unit (a huge count exhausted the host's PIDs).
+pub const MAX_INFERENCE_THREADS: usize = 256;
+
+impl RuntimeSettings {
+    fn validate(&self) -> Vec<(String, String)> {
+        let mut errs = Vec::new();
+        if self.inference_threads > MAX_INFERENCE_THREADS {
+            errs.push((
+                "inference_threads".into(),
+                format!(
+                    "{} threads is more than any CPU this daemon runs on (0 = one per core, at most {MAX_INFERENCE_THREADS})",
+                    self.inference_threads
+                ),
+            ));
+        }
+        errs
+    }
+}
+
 impl Config {
     /// Reads, parses and validates a config file. Relative paths inside it are
     /// resolved against the file's directory, so a config can be moved with its
@@ -269,6 +289,7 @@ impl Config {
         section("credentials", config.credentials.validate());
         section("commands", config.commands.validate());
         section("calibrate.collect", config.calibrate.collect.validate());
+        section("runtime", config.runtime.validate());
         // Both stages describe the same table; one number must not drift from the other.
         if config.geometry.table_z_m != config.arm.table_z_m {
             section(

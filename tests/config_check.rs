@@ -144,3 +144,29 @@ fn systemd_credential_is_read_from_credentials_directory() {
     unsafe { std::env::remove_var("CREDENTIALS_DIRECTORY") };
     assert!(c.credentials.resolve().unwrap_err().to_string().contains("CREDENTIALS_DIRECTORY"));
 }
+
+/// Issue 15 item 9: counts and durations have upper bounds, each refused at its key and line
+/// (100000 inference threads exhausted the host's PIDs; a 1e300 s move timeout panicked in
+/// `Duration::from_secs_f64`).
+#[test]
+fn counts_and_durations_are_bounded() {
+    for (from, to, key) in [
+        ("inference_threads", "inference_threads = 100000", "runtime.inference_threads"),
+        ("move_timeout_s", "move_timeout_s = 1e300", "arm.move_timeout_s"),
+        ("gripper_timeout_s", "gripper_timeout_s = 1e9", "arm.gripper_timeout_s"),
+        ("call_timeout_ms", "call_timeout_ms = 9223372036854775807", "arm.call_timeout_ms"),
+        ("connect_timeout_ms", "connect_timeout_ms = 99999999", "arm.connect_timeout_ms"),
+        ("working_size = 416", "working_size = 1000000000", "geometry.working_size"),
+        ("undistort_max_iter", "undistort_max_iter = 4000000000", "geometry.undistort_max_iter"),
+        ("long_press_ms", "long_press_ms = 99999999999", "commands.button.long_press_ms"),
+    ] {
+        let text = edit(&shipped(), from, to);
+        let errs = errors_of(&text);
+        let e = errs.iter().find(|e| e.key == key).unwrap_or_else(|| panic!("{key} not refused: {errs:?}"));
+        assert_eq!(e.line_col.unwrap().0, line_of(&text, to), "{e}");
+        assert!(e.to_string().starts_with("cell.toml:"), "{e}");
+    }
+    // The bound is not a typo trap for real machines.
+    let ok = edit(&shipped(), "inference_threads", "inference_threads = 64");
+    Config::from_str_at(&ok, &shipped_path()).expect("64 threads is a valid count");
+}

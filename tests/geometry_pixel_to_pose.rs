@@ -61,7 +61,8 @@ fn check_recovery(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, cur_yaw: f
     let opts = PixelToPoseOptions { table_z_m: table_z, ..Default::default() };
     let mut worst_pos: f64 = 0.0;
     let mut worst_w: f64 = 0.0;
-    for _ in 0..40 {
+    let mut checked = 0;
+    while checked < 40 {
         let truth = Truth {
             centre: Vector3::new(rng.range(0.35, 0.65), rng.range(-0.15, 0.15), table_z),
             yaw: rng.range(-PI, PI),
@@ -69,6 +70,11 @@ fn check_recovery(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, cur_yaw: f
             finger: rng.range(0.01, 0.03),
         };
         let g = observe(intr, base_t_cam, &truth);
+        // Only grasps the camera sees: pixel_to_pose refuses a centre outside the image.
+        if !(-0.5..=intr.width as f64 - 0.5).contains(&g.x) || !(-0.5..=intr.height as f64 - 0.5).contains(&g.y) {
+            continue;
+        }
+        checked += 1;
         let r = pixel_to_pose(intr, base_t_cam, &g, &opts, cur_yaw).unwrap_or_else(|e| panic!("{label}: {e}"));
         // Width and yaw come from the two end-points, which the rectangle reproduces exactly.
         assert!((r.width_m - truth.width).abs() < 1e-7, "{label}: width {} vs {}", r.width_m, truth.width);
@@ -248,6 +254,39 @@ fn cli_eye_in_hand_needs_and_uses_the_arm_pose() {
     }
     assert!((r.width_m - 0.053).abs() < 1e-12, "{}", r.width_m);
     assert!(r.yaw_deg.abs() < 1e-9);
+}
+
+/// Issue 15 item 12: `graspd pixel-to-pose` (the CLI function) and the daemon's path
+/// (`Geometry::grasp_from_working`) refuse a grasp outside the camera image.
+#[test]
+fn grasps_outside_the_image_are_refused_on_both_paths() {
+    let e = pixel_to_pose_cli(
+        &fixture("opencv_pinhole_1280x720.yaml"),
+        &fixture("extrinsics_eye_to_hand_topdown.yaml"),
+        0.1,
+        None,
+        (-100.0, 360.0, 90.0, 45.0, 30.0),
+    )
+    .unwrap_err();
+    assert!(matches!(e, GeometryError::GraspOutsideImage { .. }), "{e}");
+    let settings = GeometrySettings { mode: HandEyeSetup::EyeToHand, ..Default::default() };
+    let geo = Geometry::load_from(
+        &settings,
+        &fixture("opencv_pinhole_1280x720.yaml"),
+        &fixture("extrinsics_eye_to_hand_topdown.yaml"),
+        1280,
+        720,
+    )
+    .unwrap();
+    // Top-left ROI: the working image is the left 720×720 square; x = 500 of 416 is past
+    // the right edge of the square but inside the frame, x = 1000 maps past the frame's edge.
+    let inside = GraspPx { x: 500.0, y: 200.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
+    geo.grasp_from_working(&inside, None, None).unwrap();
+    let outside = GraspPx { x: 1000.0, y: 200.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
+    let e = geo.grasp_from_working(&outside, None, None).unwrap_err();
+    assert!(matches!(e, GeometryError::GraspOutsideImage { width: 1280, height: 720, .. }), "{e}");
+    let below = GraspPx { x: 100.0, y: -30.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
+    assert!(matches!(geo.grasp_from_working(&below, None, None), Err(GeometryError::GraspOutsideImage { .. })));
 }
 
 #[test]

@@ -181,6 +181,23 @@ impl ArmSettings {
                 err(k, "must be > 0".into());
             }
         }
+        // Upper bounds: a timeout becomes an `Instant + Duration` (a huge one overflows and
+        // panics) and is how long a stalled link keeps a grasp waiting.
+        for (k, v, max) in [
+            ("connect_timeout_ms", self.connect_timeout_ms, 60_000),
+            ("call_timeout_ms", self.call_timeout_ms, 60_000),
+            ("connection_inactivity_timeout_ms", u64::from(self.connection_inactivity_timeout_ms), 60_000),
+            ("session_inactivity_timeout_ms", u64::from(self.session_inactivity_timeout_ms), 86_400_000),
+        ] {
+            if v > max {
+                err(k, format!("{v} ms is above the {max} ms this setting allows"));
+            }
+        }
+        for (k, v, max) in [("move_timeout_s", self.move_timeout_s, 600.0), ("gripper_timeout_s", self.gripper_timeout_s, 120.0)] {
+            if v > max {
+                err(k, format!("{v} s is above the {max} s this setting allows"));
+            }
+        }
         if self.connection_inactivity_timeout_ms < 300 {
             err(
                 "connection_inactivity_timeout_ms",

@@ -332,6 +332,15 @@ impl CommandSettings {
                 format!("{} is outside 0..1", v.min_confidence),
             );
         }
+        // Counts and durations: each is a sleep, a timer or a buffer size at run time.
+        for (k, val, max) in [
+            ("button.long_press_ms", b.long_press_ms, 10_000),
+            ("button.min_press_ms", b.min_press_ms, 5_000),
+        ] {
+            if val > max {
+                err(k, format!("{val} ms is above the {max} ms this setting allows"));
+            }
+        }
         if v.arecord_device.is_empty() {
             err(
                 "voice.arecord_device",

@@ -169,6 +169,9 @@ impl CollectSettings {
         if !pos(self.max_capture_motion_deg) {
             push("max_capture_motion_deg", format!("{} must be > 0", self.max_capture_motion_deg));
         }
+        if !(1..=10_000).contains(&self.max_stale_frames) {
+            push("max_stale_frames", format!("{} must be in 1..=10000", self.max_stale_frames));
+        }
         let a = &self.auto;
         if a.centre_m.iter().any(|v| !v.is_finite()) {
             push("auto.centre_m", "must be finite".into());

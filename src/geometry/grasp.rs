@@ -142,6 +142,12 @@ pub fn pixel_to_pose(
             "grasp {g:?}: x, y, w, h, θ must be finite with w > 0 and h ≥ 0"
         )));
     }
+    // Pixel centres are integers, so the image covers [−0.5, width − 0.5]. Outside it the
+    // pose would come from extrapolating the lens model onto a table nobody has seen.
+    let inside = |v: f64, n: u32| (-0.5..=f64::from(n) - 0.5).contains(&v);
+    if !inside(g.x, intr.width) || !inside(g.y, intr.height) {
+        return Err(GeometryError::GraspOutsideImage { x: g.x, y: g.y, width: intr.width, height: intr.height });
+    }
     let surface_z = opts.table_z_m + opts.object_height_m;
     let grasp_z = surface_z - opts.grasp_depth_m;
     if grasp_z < opts.table_z_m - 1e-9 {
@@ -249,6 +255,22 @@ mod tests {
     /// Camera 1 m above the origin looking straight down, image x along base x.
     fn straight_down() -> Pose<Base, Camera> {
         Pose::from_parts(rot_x(PI), Vector3::new(0.0, 0.0, 1.0))
+    }
+
+    /// Issue 15 item 12: a grasp centre outside the image is refused, not extrapolated.
+    #[test]
+    fn grasp_outside_the_image_is_refused() {
+        for (x, y) in [(-100.0, 240.0), (640.0, 240.0), (320.0, -0.6), (320.0, 1e9)] {
+            let g = GraspPx { x, y, w: 60.0, h: 30.0, theta_deg: 0.0 };
+            let e = pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
+            assert!(matches!(e, GeometryError::GraspOutsideImage { width: 640, height: 480, .. }), "{e}");
+            assert!(e.to_string().contains("outside the 640×480 camera image"), "{e}");
+        }
+        // The corners' pixel centres are inside.
+        for (x, y) in [(0.0, 0.0), (639.0, 479.0), (-0.5, 479.5)] {
+            let g = GraspPx { x, y, w: 6.0, h: 3.0, theta_deg: 0.0 };
+            pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap();
+        }
     }
 
     #[test]

@@ -79,6 +79,10 @@ pub enum GeometryError {
     ModeMismatch { file: HandEyeSetup, settings: HandEyeSetup },
     #[error("hand-eye calibration: {0}")]
     HandEyeDegenerate(String),
+    #[error(
+        "grasp centre ({x:.1}, {y:.1}) lies outside the {width}×{height} camera image: the camera never saw it"
+    )]
+    GraspOutsideImage { x: f64, y: f64, width: u32, height: u32 },
 }
 
 /// `[geometry]` settings.
@@ -165,14 +169,20 @@ impl GeometrySettings {
         if let RoiSpec::Explicit { side: 0, .. } = self.roi {
             push("roi.explicit.side", "must be > 0".into());
         }
-        if self.working_size == 0 {
-            push("working_size", "must be > 0".into());
+        // The working image is allocated at this size for every frame.
+        if !(1..=8192).contains(&self.working_size) {
+            push("working_size", format!("{} must be in 1..=8192", self.working_size));
+        }
+        if let RoiSpec::Explicit { side, .. } = self.roi {
+            if side > 8192 {
+                push("roi.explicit.side", format!("{side} must be at most 8192 (the largest camera width)"));
+            }
         }
         if !finite(self.min_ray_elevation_deg) || !(0.0..90.0).contains(&self.min_ray_elevation_deg) || self.min_ray_elevation_deg == 0.0 {
             push("min_ray_elevation_deg", format!("{}° must be in (0, 90)", self.min_ray_elevation_deg));
         }
-        if self.undistort_max_iter == 0 {
-            push("undistort_max_iter", "must be ≥ 1".into());
+        if !(1..=10_000).contains(&self.undistort_max_iter) {
+            push("undistort_max_iter", format!("{} must be in 1..=10000 (it runs per pixel)", self.undistort_max_iter));
         }
         if !finite(self.undistort_tol_px) || self.undistort_tol_px <= 0.0 || self.undistort_tol_px > 0.1 {
             push("undistort_tol_px", format!("{} px must be in (0, 0.1]", self.undistort_tol_px));
