@@ -174,12 +174,24 @@ enum Cmd {
         json: bool,
     },
     /// Serve a fake Kortex arm on loopback, for tests and demos.
+    #[command(after_help = graspd::arm::kortex::fake::fault_help())]
     FakeArm {
         #[arg(long, default_value = "127.0.0.1:10000")]
         listen: String,
-        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID.
+        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID (below).
         #[arg(long = "fault")]
         faults: Vec<String>,
+        /// Tool pose at start-up and after Home: x,y,z (m), theta_x,theta_y,theta_z (deg).
+        /// The default is the Gen3's Home, which looks sideways; a wrist camera needs a pose
+        /// looking down at the table, e.g. 0.45,0,0.22,180,0,90.
+        #[arg(long, allow_hyphen_values = true)]
+        home_pose: Option<String>,
+        /// Multiplies every simulated duration (0.1: ten times faster than a real arm).
+        #[arg(long, default_value_t = 1.0)]
+        time_scale: f64,
+        /// Open connections served at once; more are closed when accepted.
+        #[arg(long, default_value_t = 16)]
+        max_connections: usize,
     },
     /// Check the cell: config, camera (a test frame), calibration, model (a warm-up
     /// query), arm (session, state, faults), control socket. Nothing moves.
@@ -421,10 +433,31 @@ fn main() -> ExitCode {
             eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
-        Cmd::FakeArm { listen, faults } => (|| {
+        Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections } => (|| {
             let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
                 faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
-            graspd::arm::cli::run_fake_arm(&listen, Default::default(), &faults)?;
+            let mut cfg = graspd::arm::kortex::fake::FakeArmConfig::default();
+            if let Some(p) = home_pose {
+                let k = graspd::geometry::KortexPose::parse_csv(&p).context("--home-pose")?;
+                k.to_pose().context("--home-pose")?;
+                cfg.home_pose = graspd::arm::kortex::proto::base::Pose {
+                    x: k.x as f32,
+                    y: k.y as f32,
+                    z: k.z as f32,
+                    theta_x: k.theta_x as f32,
+                    theta_y: k.theta_y as f32,
+                    theta_z: k.theta_z as f32,
+                };
+            }
+            if !(time_scale.is_finite() && time_scale > 0.0 && time_scale <= 100.0) {
+                anyhow::bail!("--time-scale {time_scale}: expected a number in (0, 100]");
+            }
+            cfg.time_scale = time_scale;
+            if !(1..=1024).contains(&max_connections) {
+                anyhow::bail!("--max-connections {max_connections}: expected 1..=1024");
+            }
+            cfg.max_connections = max_connections;
+            graspd::arm::cli::run_fake_arm(&listen, cfg, &faults)?;
             Ok(true)
         })(),
         Cmd::Doctor { config, device } => (|| {

@@ -33,6 +33,8 @@ pub enum CodecError {
     EmptyFrame,
     #[error("frame length {len} exceeds the {MAX_FRAME_LEN}-byte limit")]
     FrameTooLarge { len: usize },
+    #[error("frame length {len} exceeds this reader's {limit}-byte limit")]
+    FrameOverLimit { len: usize, limit: usize },
     #[error("payload of {len} bytes does not fit the 24-bit payload_info field")]
     PayloadTooLarge { len: usize },
     #[error("frame is not valid protobuf: {0}")]
@@ -369,17 +371,29 @@ fn read_full<R: Read>(r: &mut R, buf: &mut [u8]) -> Result<bool, CodecError> {
 /// Reads one frame from a blocking stream. A clean end of stream between
 /// frames is `CodecError::Closed`.
 pub fn read_frame<R: Read>(r: &mut R) -> Result<KortexFrame, CodecError> {
+    read_frame_limited(r, MAX_FRAME_LEN)
+}
+
+/// Bytes of a frame body allocated before any of them has arrived.
+const BODY_PREALLOC: usize = 64 * 1024;
+
+/// [`read_frame`] refusing frames longer than `limit` (at most [`MAX_FRAME_LEN`]) before
+/// reading their body. The body buffer grows with the bytes that actually arrive, so a
+/// prefix that claims 16 MB and sends nothing costs 64 KiB, not 16 MB.
+pub fn read_frame_limited<R: Read>(r: &mut R, limit: usize) -> Result<KortexFrame, CodecError> {
     let mut prefix = [0u8; PREFIX_LEN];
     if !read_full(r, &mut prefix)? {
         return Err(CodecError::Closed);
     }
     let len = parse_prefix(&prefix)?;
-    let mut body = vec![0u8; len];
-    if !read_full(r, &mut body)? {
-        return Err(CodecError::Truncated {
-            expected: len,
-            got: 0,
-        });
+    if len > limit {
+        return Err(CodecError::FrameOverLimit { len, limit });
+    }
+    let mut body = Vec::with_capacity(len.min(BODY_PREALLOC));
+    // read_to_end retries EINTR itself.
+    r.by_ref().take(len as u64).read_to_end(&mut body)?;
+    if body.len() < len {
+        return Err(CodecError::Truncated { expected: len, got: body.len() });
     }
     KortexFrame::decode_body(&body)
 }
@@ -712,6 +726,28 @@ mod tests {
             read_frame(&mut &wire[..0]),
             Err(CodecError::Closed)
         ));
+    }
+
+    /// Issue 15 item 13: a prefix claiming a 16 MB frame is refused by a limited reader
+    /// before any body byte is read, and an unlimited one allocates as bytes arrive.
+    #[test]
+    fn frame_length_limits_are_checked_before_the_body() {
+        let mut claim = MAGIC.to_vec();
+        claim.extend((MAX_FRAME_LEN as u32).to_be_bytes());
+        let mut r = std::io::Cursor::new(claim.clone());
+        assert!(matches!(
+            read_frame_limited(&mut r, 1 << 20),
+            Err(CodecError::FrameOverLimit { len: MAX_FRAME_LEN, limit: 1_048_576 })
+        ));
+        assert_eq!(r.position(), PREFIX_LEN as u64, "the body must not be read");
+        claim.extend([0u8; 100]);
+        assert!(matches!(
+            read_frame(&mut &claim[..]),
+            Err(CodecError::Truncated { expected: MAX_FRAME_LEN, got: 100 })
+        ));
+        // Within the limit, frames decode as before.
+        let wire = KortexFrame::request(7, 4, uids::KEEP_ALIVE, vec![9; 300]).encode().unwrap();
+        assert_eq!(read_frame_limited(&mut &wire[..], wire.len() - PREFIX_LEN).unwrap().payload, vec![9; 300]);
     }
 
     #[test]

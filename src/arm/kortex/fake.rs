@@ -9,7 +9,7 @@
 use std::collections::VecDeque;
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU32, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -17,7 +17,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use prost::Message;
 use thiserror::Error;
 
-use super::codec::{read_frame, FrameType, KortexFrame};
+use super::codec::{read_frame_limited, FrameType, KortexFrame};
 use super::proto::{base, common, session, ErrorCodes, SubErrorCodes};
 use super::uids;
 
@@ -54,7 +54,14 @@ pub struct FakeArmConfig {
     pub gripper_speed_per_s: f32,
     /// If set, closing stops at this position (an object between the fingers).
     pub gripper_object_at: Option<f32>,
+    /// Open connections served at once; one more is closed as soon as it is accepted
+    /// (each connection is a thread).
+    pub max_connections: usize,
 }
+
+/// The longest frame the fake reads: graspd's requests are under a kilobyte, and a
+/// hostile prefix may claim the protocol's 16 MB.
+pub const FAKE_MAX_FRAME_LEN: usize = 1 << 20;
 
 impl Default for FakeArmConfig {
     fn default() -> Self {
@@ -74,6 +81,7 @@ impl Default for FakeArmConfig {
             home_duration: Duration::from_secs(3),
             gripper_speed_per_s: 1.5,
             gripper_object_at: None,
+            max_connections: 16,
         }
     }
 }
@@ -158,6 +166,38 @@ impl std::str::FromStr for FakeFault {
             }
         })
     }
+}
+
+/// The `--fault` kinds and the ids they take, for `graspd fake-arm --help`.
+pub fn fault_help() -> String {
+    let mut out = String::from(
+        "Faults (--fault, repeatable; each is used once, by the first call it applies to):\n\
+         \x20 abort[:SUB]               the next move sends START, then ABORT with sub-error SUB (default 55, CONTROL_MANUAL_STOP)\n\
+         \x20 drop                      the next move sends START, then the connection is dropped\n\
+         \x20 stall                     the next move sends START and never ends\n\
+         \x20 error:UID:CODE:SUB[:TEXT] the next call of UID gets an error reply\n\
+         \x20 no-reply:UID              the next call of UID is never answered\n\
+         \x20 delay:UID:MS              the next call of UID is answered MS milliseconds late\n\
+         \x20 malformed:UID             the next reply to UID is garbage (bad magic)\n\
+         \nFunction uids (hex, 0x optional):\n",
+    );
+    for uid in uids::ALL {
+        out.push_str(&format!("  {uid:#07x}  {}\n", uids::uid_name(*uid)));
+    }
+    out.push_str("\nError codes (CODE):");
+    for code in 0..=4 {
+        if let Ok(c) = ErrorCodes::try_from(code) {
+            out.push_str(&format!(" {code} {}", c.as_str_name()));
+        }
+    }
+    out.push_str("\nSub-error codes (SUB):\n");
+    let subs: Vec<String> = (0..200)
+        .filter_map(|v| SubErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name())))
+        .collect();
+    for row in subs.chunks(4) {
+        out.push_str(&format!("  {}\n", row.join(", ")));
+    }
+    out
 }
 
 /// One frame the fake received, with the index of its TCP connection (0-based, in accept order).
@@ -268,7 +308,10 @@ struct Shared {
     sim: Mutex<ArmSim>,
     frames: Mutex<Vec<RecordedFrame>>,
     faults: Mutex<VecDeque<FakeFault>>,
+    /// The open connections (a closed one leaves when its thread ends).
     conns: Mutex<Vec<Arc<FakeConn>>>,
+    /// Connections accepted so far, open or not: the next one's index.
+    accepted: AtomicUsize,
     next_session: AtomicU16,
     next_handle: AtomicU32,
     sessions_created: AtomicU64,
@@ -343,6 +386,7 @@ impl FakeKortexServer {
             frames: Mutex::new(Vec::new()),
             faults: Mutex::new(VecDeque::new()),
             conns: Mutex::new(Vec::new()),
+            accepted: AtomicUsize::new(0),
             next_session: AtomicU16::new(0),
             next_handle: AtomicU32::new(0),
             sessions_created: AtomicU64::new(0),
@@ -463,8 +507,17 @@ fn accept_loop(listener: &TcpListener, shared: &Arc<Shared>) {
         };
         let conn = {
             let mut conns = lock(&shared.conns);
+            if conns.len() >= shared.cfg.max_connections {
+                log::warn!(
+                    "fake arm: refusing a connection from {:?}: {} are open (the cap)",
+                    stream.peer_addr().ok(),
+                    conns.len()
+                );
+                let _ = stream.shutdown(Shutdown::Both);
+                continue;
+            }
             let c = Arc::new(FakeConn {
-                index: conns.len(),
+                index: shared.accepted.fetch_add(1, Ordering::SeqCst),
                 writer: Mutex::new(stream),
                 session: AtomicU16::new(0),
                 action_handles: Mutex::new(Vec::new()),
@@ -472,16 +525,24 @@ fn accept_loop(listener: &TcpListener, shared: &Arc<Shared>) {
             conns.push(c.clone());
             c
         };
-        let shared = shared.clone();
-        let _ = thread::Builder::new()
+        let thread_shared = shared.clone();
+        let thread_conn = conn.clone();
+        let spawned = thread::Builder::new()
             .name(format!("fake-arm-conn-{}", conn.index))
-            .spawn(move || connection_loop(reader, &conn, &shared));
+            .spawn(move || {
+                connection_loop(reader, &thread_conn, &thread_shared);
+                lock(&thread_shared.conns).retain(|c| !Arc::ptr_eq(c, &thread_conn));
+            });
+        if spawned.is_err() {
+            conn.drop_connection();
+            lock(&shared.conns).retain(|c| !Arc::ptr_eq(c, &conn));
+        }
     }
 }
 
 fn connection_loop(mut reader: TcpStream, conn: &Arc<FakeConn>, shared: &Arc<Shared>) {
     loop {
-        let frame = match read_frame(&mut reader) {
+        let frame = match read_frame_limited(&mut reader, FAKE_MAX_FRAME_LEN) {
             Ok(f) => f,
             Err(e) => {
                 log::debug!("fake arm: connection {} ends: {e}", conn.index);

@@ -27,6 +27,31 @@ pub const CLEAR_FAULTS: u32 = 0x20092;
 pub const GET_ARM_STATE: u32 = 0x200af;
 pub const EXECUTE_WAYPOINT_TRAJECTORY: u32 = 0x200e2;
 
+/// Every uid above, in numeric order (for `graspd fake-arm --help`).
+pub const ALL: &[u32] = &[
+    CREATE_SESSION,
+    CLOSE_SESSION,
+    KEEP_ALIVE,
+    READ_ALL_ACTIONS,
+    EXECUTE_ACTION_FROM_REFERENCE,
+    EXECUTE_ACTION,
+    STOP_ACTION,
+    UNSUBSCRIBE,
+    ON_NOTIFICATION_ACTION_TOPIC,
+    PLAY_CARTESIAN_TRAJECTORY,
+    STOP,
+    GET_MEASURED_CARTESIAN_POSE,
+    SEND_TWIST_COMMAND,
+    PLAY_JOINT_TRAJECTORY,
+    SEND_JOINT_SPEEDS_COMMAND,
+    SEND_GRIPPER_COMMAND,
+    GET_MEASURED_GRIPPER_MOVEMENT,
+    APPLY_EMERGENCY_STOP,
+    CLEAR_FAULTS,
+    GET_ARM_STATE,
+    EXECUTE_WAYPOINT_TRAJECTORY,
+];
+
 /// Service id part of a function uid.
 pub fn service_of(uid: u32) -> u16 {
     ((uid >> 16) & 0x0FFF) as u16
@@ -89,6 +114,12 @@ mod tests {
         assert_eq!(service_of(CREATE_SESSION), SERVICE_SESSION);
         assert_eq!(service_of(EXECUTE_ACTION), SERVICE_BASE);
         assert_eq!(service_of(0x170001), 23);
+    }
+
+    #[test]
+    fn all_lists_every_named_uid_in_order() {
+        assert!(ALL.windows(2).all(|w| w[0] < w[1]));
+        assert!(ALL.iter().all(|u| uid_name(*u) != "unknown"));
     }
 
     #[test]
