@@ -258,3 +258,23 @@ fn solve_from_files_writes_a_loadable_extrinsics_file() {
     let e = solve_from_files(&samples_path, HandEyeSetup::EyeToHand, HandEyeMethod::Tsai, &out).unwrap_err();
     assert!(e.to_string().contains("samples.jsonl") && e.to_string().contains("line 1"), "{e}");
 }
+
+/// Solve time against the sample count (issue 15 item 11): `GRASPD_HANDEYE_SCALING=100,300,1000
+/// cargo test --release --no-default-features --test geometry_handeye -- --ignored --nocapture scaling`.
+/// Timings are printed, never asserted.
+#[test]
+#[ignore]
+fn solve_time_scaling() {
+    let counts = std::env::var("GRASPD_HANDEYE_SCALING").unwrap_or_else(|_| "100,300,1000".into());
+    for n in counts.split(',').map(|c| c.trim().parse::<usize>().expect("a sample count")) {
+        let mut rng = Rng::new(40 + n as u64);
+        let scene = eye_in_hand_scene(&mut rng, n);
+        let s = samples(&scene, &mut rng, 0.002, 0.0005);
+        for m in [HandEyeMethod::Tsai, HandEyeMethod::Refined] {
+            let t = std::time::Instant::now();
+            let sol = solve_hand_eye(&s, scene.setup, m).unwrap();
+            let (dr, dt) = pose_error(&solved_x(&s, scene.setup, m), &scene.x);
+            eprintln!("hand-eye scaling: {n} samples, {m}: {:.2} s (error {dr:.3}° {dt:.2} mm, rms {:.2} mm)", t.elapsed().as_secs_f64(), sol.rms_mm);
+        }
+    }
+}

@@ -90,7 +90,7 @@ fn preprocessing_matches_pillow_and_siglip() {
 fn prompts_match_reference_tokenization() {
     for pkg in packages() {
         let m = Manifest::load(&pkg).unwrap();
-        let p = Prompter::load(&pkg, &m).unwrap();
+        let p = Prompter::load(&m.file(&pkg, "tokenizer").unwrap(), &m).unwrap();
         for (case, _, object) in cases() {
             let exp: Value = serde_json::from_str(&std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap()).unwrap();
             assert_eq!(p.detect(&object).unwrap(), ids(&exp["turn1_prompt_ids"]), "{} {case}", pkg.display());

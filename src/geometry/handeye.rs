@@ -167,16 +167,47 @@ fn check_plausible_units(samples: &[HandEyeSample]) -> Result<(), GeometryError>
 }
 
 
+/// The most motions the classical solvers take: all pairs of up to 100 samples. Every
+/// solver is linear in the motions, and all pairs of n samples are n²/2 of them.
+const MAX_MOTIONS: usize = 4950;
+
+/// Relative motions between samples: every pair while that is at most [`MAX_MOTIONS`];
+/// beyond, each sample with the next m samples (cyclically), so that every sample is in 2m
+/// motions and the total stays near the cap. The refinement still uses every sample.
 fn motions(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>]) -> (Motions, Motions) {
-    let mut a = Vec::new();
-    let mut b = Vec::new();
-    for i in 0..hg.len() {
-        for j in (i + 1)..hg.len() {
-            a.push(hg[j].inverse() * hg[i]);
-            b.push(hc[j] * hc[i].inverse());
+    let n = hg.len();
+    let pairs: Vec<(usize, usize)> = if n * n.saturating_sub(1) / 2 <= MAX_MOTIONS {
+        (0..n).flat_map(|i| ((i + 1)..n).map(move |j| (i, j))).collect()
+    } else {
+        let m = (MAX_MOTIONS / n).max(1);
+        (0..n).flat_map(|i| (1..=m).map(move |k| (i, (i + k) % n))).collect()
+    };
+    pairs.iter().map(|&(i, j)| (hg[j].inverse() * hg[i], hc[j] * hc[i].inverse())).unzip()
+}
+
+/// Largest angle between two of the lines `axes` (unit vectors, sign ignored), or at
+/// least `threshold_deg` when some pair reaches it. A double sweep (the line farthest from
+/// the first, then the one farthest from that) settles every well-spread set in two linear
+/// passes; only sets that fail it are compared pair by pair.
+fn axis_spread_deg(axes: &[Vector3<f64>], threshold_deg: f64) -> f64 {
+    let angle = |u: &Vector3<f64>, v: &Vector3<f64>| u.dot(v).abs().min(1.0).acos().to_degrees();
+    // Index of the axis farthest from axes[from], and its angle.
+    let farthest = |from: usize| (0..axes.len()).map(|i| (angle(&axes[from], &axes[i]), i)).fold((0.0, from), |b, x| if x.0 > b.0 { x } else { b });
+    if axes.is_empty() {
+        return 0.0;
+    }
+    let (_, far) = farthest(0);
+    let (sweep, _) = farthest(far);
+    if sweep >= threshold_deg {
+        return sweep;
+    }
+    let mut spread: f64 = sweep;
+    for i in 0..axes.len() {
+        for j in (i + 1)..axes.len() {
+            spread = spread.max(angle(&axes[i], &axes[j]));
         }
     }
-    (a, b)
+    spread
 }
 
 fn check_degenerate(a: &[Isometry3<f64>]) -> Result<(), GeometryError> {
@@ -191,13 +222,7 @@ fn check_degenerate(a: &[Isometry3<f64>]) -> Result<(), GeometryError> {
             "the gripper rotates less than {MIN_MOTION_DEG}° between (almost) all samples; rotation cannot be observed"
         )));
     }
-    let mut spread: f64 = 0.0;
-    for i in 0..axes.len() {
-        for j in (i + 1)..axes.len() {
-            let c = axes[i].dot(&axes[j]).abs().min(1.0);
-            spread = spread.max(c.acos().to_degrees());
-        }
-    }
+    let spread = axis_spread_deg(&axes, MIN_AXIS_SPREAD_DEG);
     if spread < MIN_AXIS_SPREAD_DEG {
         return Err(GeometryError::HandEyeDegenerate(format!(
             "all motions rotate about nearly the same axis (spread {spread:.2}° < {MIN_AXIS_SPREAD_DEG}°); \
@@ -734,9 +759,11 @@ struct SamplesDoc {
 /// Parses a samples file: a JSON document `{"samples": [record, …]}` or JSON Lines (one
 /// record per line; blank lines skipped).
 pub fn parse_samples(text: &str) -> Result<Vec<HandEyeSample>, String> {
-    let trimmed = text.trim_start();
-    let records: Vec<(usize, SampleRecord)> = if trimmed.starts_with('{') && serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| v.get("samples").is_some()) {
-        let doc: SamplesDoc = serde_json::from_str(text).map_err(|e| e.to_string())?;
+    // The form is told by the first key, not by whether the whole text parses: a document
+    // with one bad value must be reported as that value, not as a JSON Lines record with an
+    // unknown field `samples`.
+    let records: Vec<(usize, SampleRecord)> = if is_samples_doc(text) {
+        let doc: SamplesDoc = parse_json(text, 0)?;
         doc.samples.into_iter().enumerate().collect()
     } else {
         let mut out = Vec::new();
@@ -744,8 +771,7 @@ pub fn parse_samples(text: &str) -> Result<Vec<HandEyeSample>, String> {
             if line.trim().is_empty() {
                 continue;
             }
-            let r: SampleRecord = serde_json::from_str(line).map_err(|e| format!("line {}: {e}", ln + 1))?;
-            out.push((ln, r));
+            out.push((ln, parse_json(line, ln)?));
         }
         out
     };
@@ -754,6 +780,31 @@ pub fn parse_samples(text: &str) -> Result<Vec<HandEyeSample>, String> {
         .enumerate()
         .map(|(k, (ln, r))| r.to_sample().map_err(|e| format!("sample {k} (line/index {}): {e}", ln + 1)))
         .collect()
+}
+
+/// Whether `text` is the `{"samples": [...]}` document form (its first key is `samples`).
+fn is_samples_doc(text: &str) -> bool {
+    text.trim_start().strip_prefix('{').is_some_and(|rest| rest.trim_start().starts_with("\"samples\""))
+}
+
+/// Parses JSON whose first line is line `first_line + 1` of the file; an error names the
+/// line, the column, the field (`samples[3].cam_T_target[0][2]`) and, for the non-finite
+/// literals JSON does not have (`NaN`, `Infinity`), what is wrong with them.
+fn parse_json<T: serde::de::DeserializeOwned>(text: &str, first_line: usize) -> Result<T, String> {
+    let mut de = serde_json::Deserializer::from_str(text);
+    let value = serde_path_to_error::deserialize(&mut de)
+        .map_err(|e| (e.path().to_string(), e.into_inner()))
+        .and_then(|v| de.end().map(|_| v).map_err(|e| (String::new(), e)));
+    value.map_err(|(path, inner)| {
+        let (line, col) = (inner.line() + first_line, inner.column());
+        let at = text.lines().nth(inner.line().saturating_sub(1)).map(|l| l.chars().skip(col.saturating_sub(1)).collect::<String>()).unwrap_or_default();
+        let field = if path.is_empty() || path == "." { String::new() } else { format!(" `{path}`") };
+        let literal = ["NaN", "-NaN", "Infinity", "-Infinity", "inf", "-inf", "nan"].into_iter().find(|l| at.starts_with(l));
+        match literal {
+            Some(l) => format!("line {line} column {col}:{field} is `{l}`: every value of a sample must be a finite number (JSON has no NaN or Infinity)"),
+            None => format!("line {line} column {col}:{field} {inner}"),
+        }
+    })
 }
 
 /// What `graspd calibrate solve --json` prints.
@@ -893,6 +944,58 @@ mod tests {
         assert!(e.contains("cam_T_target"), "{e}");
         let e = parse_samples("{\"bogus\":1}\n").unwrap_err();
         assert!(e.contains("line 1"), "{e}");
+    }
+
+    /// The double sweep agrees with the pairwise maximum, above and below the threshold.
+    #[test]
+    fn axis_spread_matches_the_pairwise_maximum() {
+        let ax = |deg: f64, tilt: f64| Vector3::new(deg.to_radians().cos() * tilt.to_radians().cos(), deg.to_radians().sin() * tilt.to_radians().cos(), tilt.to_radians().sin());
+        let pairwise = |a: &[Vector3<f64>]| {
+            let mut m: f64 = 0.0;
+            for i in 0..a.len() {
+                for j in (i + 1)..a.len() {
+                    m = m.max(a[i].dot(&a[j]).abs().min(1.0).acos().to_degrees());
+                }
+            }
+            m
+        };
+        // Narrow cone (below the threshold): the exact value.
+        let narrow: Vec<_> = (0..40).map(|k| ax((k % 7) as f64 * 0.5, (k % 5) as f64 * 0.4)).collect();
+        assert!((axis_spread_deg(&narrow, 5.0) - pairwise(&narrow)).abs() < 1e-9);
+        // Antiparallel axes are the same line.
+        let flipped: Vec<_> = narrow.iter().enumerate().map(|(k, a)| if k % 2 == 0 { -a } else { *a }).collect();
+        assert!((axis_spread_deg(&flipped, 5.0) - pairwise(&narrow)).abs() < 1e-9);
+        // Wide sets pass at or above the threshold, and 100 000 axes take two linear passes.
+        let wide: Vec<_> = (0..100_000).map(|k| ax((k % 90) as f64, (k % 13) as f64)).collect();
+        assert!(axis_spread_deg(&wide, 5.0) >= 5.0);
+        assert_eq!(axis_spread_deg(&[], 5.0), 0.0);
+    }
+
+    /// More samples than all pairs allow: each sample still appears in the motions, whose
+    /// count stays at the cap, and small sets keep every pair.
+    #[test]
+    fn motions_are_capped_and_cover_every_sample() {
+        let hs: Vec<Isometry3<f64>> = (0..1000).map(|k| Isometry3::translation(k as f64 * 1e-3, 0.0, 0.0)).collect();
+        let (a, b) = motions(&hs, &hs);
+        assert!(a.len() <= MAX_MOTIONS && a.len() == b.len() && a.len() >= MAX_MOTIONS - 1000, "{}", a.len());
+        let (a, _) = motions(&hs[..100], &hs[..100]);
+        assert_eq!(a.len(), 4950);
+    }
+
+    /// Issue 15 item 11: a `NaN` literal is reported as what it is, where it is, in both
+    /// forms (the document form used to say "unknown field `samples`").
+    #[test]
+    fn non_finite_literals_are_named_with_field_and_line() {
+        let doc = "{\"samples\":[{\"base_T_gripper\":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],\"cam_T_target\":[[1,0,0,NaN],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]]}]}";
+        let e = parse_samples(doc).unwrap_err();
+        assert!(!e.contains("unknown field"), "{e}");
+        assert!(e.contains("line 1") && e.contains("`NaN`") && e.contains("samples[0].cam_T_target[0][3]"), "{e}");
+        let pretty = "{\n  \"samples\": [\n    {\"robot_pose\": {\"x\": Infinity, \"y\": 0, \"z\": 0, \"theta_x\": 0, \"theta_y\": 0, \"theta_z\": 0}}\n  ]\n}\n";
+        let e = parse_samples(pretty).unwrap_err();
+        assert!(e.contains("line 3") && e.contains("`Infinity`") && e.contains("samples[0].robot_pose.x"), "{e}");
+        let jsonl = "\n{\"robot_pose\":{\"x\":0.4,\"y\":NaN,\"z\":0.3,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90},\"target_rvec\":[0,0,0.1],\"target_tvec_m\":[0,0,0.4]}\n";
+        let e = parse_samples(jsonl).unwrap_err();
+        assert!(e.contains("line 2") && e.contains("`NaN`") && e.contains("robot_pose.y"), "{e}");
     }
 
     #[test]

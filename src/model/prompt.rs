@@ -15,9 +15,9 @@ pub struct Prompter {
 }
 
 impl Prompter {
-    pub fn load(package: &Path, manifest: &Manifest) -> Result<Prompter, ModelError> {
-        let path = package.join("tokenizer.json");
-        let tokenizer = tokenizers::Tokenizer::from_file(&path)
+    /// `path`: the package's tokenizer file (`Manifest::file(package, "tokenizer")`).
+    pub fn load(path: &Path, manifest: &Manifest) -> Result<Prompter, ModelError> {
+        let tokenizer = tokenizers::Tokenizer::from_file(path)
             .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))?;
         Ok(Prompter {
             tokenizer,

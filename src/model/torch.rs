@@ -15,7 +15,34 @@ use super::{preprocess, GraspModel, Head, Manifest, MaskConvention, ModelError, 
 const BLOCKED: f64 = -1e30;
 
 fn torch_err(e: tch::TchError) -> ModelError {
-    ModelError::Torch(e.to_string())
+    ModelError::Torch(libtorch_message(&e.to_string()))
+}
+
+/// libtorch's error text as one line: its own message without the C++ backtrace it
+/// appends ("Exception raised from … frame #0 …", whatever RUST_BACKTRACE says) and, for a
+/// TorchScript failure, the error the interpreter re-raised rather than its traceback.
+pub(crate) fn libtorch_message(text: &str) -> String {
+    let mut t = text;
+    for cut in ["Exception raised from", "\nframe #"] {
+        if let Some(i) = t.find(cut) {
+            t = &t[..i];
+        }
+    }
+    if t.contains("Traceback of TorchScript") {
+        if let Some(i) = t.rfind("RuntimeError: ") {
+            t = &t[i + "RuntimeError: ".len()..];
+        }
+    }
+    let t = t.trim().trim_start_matches("Internal torch error:").trim();
+    let mut line = t.split_whitespace().collect::<Vec<_>>().join(" ");
+    if line.chars().count() > 400 {
+        line = line.chars().take(400).collect::<String>() + "…";
+    }
+    if line.is_empty() {
+        "libtorch gave no message".into()
+    } else {
+        line
+    }
 }
 
 pub struct TorchVcot {
@@ -148,7 +175,7 @@ fn parse_device(d: &str) -> Result<Device, ModelError> {
 impl TorchVcot {
     pub fn load(package: &Path, device: &str) -> Result<TorchVcot, ModelError> {
         let manifest = Manifest::load(package)?;
-        let prompter = Prompter::load(package, &manifest)?;
+        let prompter = Prompter::load(&manifest.file(package, "tokenizer")?, &manifest)?;
         let device = parse_device(device)?;
         // The profiling executor makes the first calls take seconds for no
         // steady-state gain on these graphs (measured in libtorch.md).
@@ -161,21 +188,72 @@ impl TorchVcot {
             set_quant_engine(engine)?;
         }
         check_custom_ops(&manifest)?;
-        let load = |name: &str| -> Result<CModule, ModelError> {
-            let path = package.join(name);
-            let mut m = CModule::load_on_device(&path, device)
-                .map_err(|e| ModelError::Package(format!("cannot load {}: {e}", path.display())))?;
+        let load = |role: &str| -> Result<CModule, ModelError> {
+            let path = manifest.file(package, role)?;
+            let mut m = CModule::load_on_device(&path, device).map_err(|e| {
+                ModelError::Package(format!("cannot load {} ({role}): {}", path.display(), libtorch_message(&e.to_string())))
+            })?;
             m.set_eval();
             Ok(m)
         };
-        Ok(TorchVcot {
-            encode_images: load("encode_images.pt")?,
-            embed_tokens: load("embed_tokens.pt")?,
-            decoder: load("decoder.pt")?,
+        let model = TorchVcot {
+            encode_images: load("encode_images")?,
+            embed_tokens: load("embed_tokens")?,
+            decoder: load("decoder")?,
             manifest,
             prompter,
             device,
-        })
+        };
+        model.probe()?;
+        Ok(model)
+    }
+
+    /// Checks the manifest against what the modules themselves say, with one token through
+    /// the embedding and one decoder step (milliseconds, even for the 3B model), so that a
+    /// manifest that disagrees with its modules is refused at load time, naming the field,
+    /// instead of failing inside every query.
+    fn probe(&self) -> Result<(), ModelError> {
+        let _guard = tch::no_grad_guard();
+        let m = &self.manifest;
+        let bad = |msg: String| ModelError::Package(format!("manifest.json disagrees with the package's modules: {msg}"));
+        let last = m.vocab_size as i64 - 1;
+        let e = self
+            .embed_tokens
+            .forward_ts(&[Tensor::from_slice(&[m.token_ids.bos, last]).view([1, 2]).to_device(self.device)])
+            .map_err(|e| bad(format!("vocab_size = {}: embed_tokens.pt cannot embed token {last} ({})", m.vocab_size, libtorch_message(&e.to_string()))))?;
+        if e.size() != [1, 2, m.hidden_size as i64] {
+            return Err(bad(format!("hidden_size = {}: embed_tokens.pt gives embeddings of shape {:?}", m.hidden_size, e.size())));
+        }
+        let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
+        let one = e.narrow(1, 0, 1);
+        // The token itself is not judged here (a model may be refused per query for its
+        // output); only the shapes of what the decoder takes and returns.
+        let out = self
+            .decoder
+            .method_is("next_token_visible", &[one, self.positions(1, 1), empty.shallow_clone(), empty].map(IValue::Tensor))
+            .map_err(|e| {
+                bad(format!(
+                    "num_layers = {}, num_kv_heads = {}, head_dim = {} (the KV cache decoder.pt takes): {}",
+                    m.num_layers,
+                    m.num_kv_heads,
+                    m.head_dim,
+                    libtorch_message(&e.to_string())
+                ))
+            })?;
+        let k = match out {
+            IValue::Tuple(parts) if parts.len() == 3 => match &parts[1] {
+                IValue::Tensor(k) => k.shallow_clone(),
+                _ => return Err(bad("decoder.next_token_visible returns no KV tensor".into())),
+            },
+            _ => return Err(bad("decoder.next_token_visible does not return (token, keys, values)".into())),
+        };
+        let want = [m.num_layers as i64, 1, m.num_kv_heads as i64, 1, m.head_dim as i64];
+        if k.size() != want {
+            let names = ["num_layers", "batch", "num_kv_heads", "tokens", "head_dim"];
+            let field = names.iter().zip(k.size().iter().zip(want)).find(|(_, (a, b))| **a != *b).map_or("KV cache", |(n, _)| *n);
+            return Err(bad(format!("{field}: decoder.pt returns a KV cache of shape {:?}, the manifest says {want:?}", k.size())));
+        }
+        Ok(())
     }
 
     /// SigLIP features of the given images, `[n·image_tokens, D]`.
@@ -521,7 +599,8 @@ mod tests {
             "token_ids": {"pad": 0, "eos": 1, "bos": 2, "newline": 3, "image": 4, "action": 5, "loc0": 10, "loc_count": 1024},
             "mask": "prefix_bidirectional", "attn_softcap": null, "final_softcap": null, "dtype": "fp32",
             "quantization": null, "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
-            "custom_ops": ["graspd::gelu_tanh", "graspd::rms_norm", "graspd::rope"]
+            "custom_ops": ["graspd::gelu_tanh", "graspd::rms_norm", "graspd::rope"],
+            "files": {"encode_images": "e.pt", "embed_tokens": "t.pt", "decoder": "d.pt", "tokenizer": "t.json"}
         }))
         .unwrap();
         check_custom_ops(&m).unwrap();
