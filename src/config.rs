@@ -15,6 +15,8 @@ use serde::Deserialize;
 
 use crate::{arm, camera, command, geometry, model};
 
+mod files;
+
 /// One problem in a configuration file, located as precisely as the parser allows.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FieldError {
@@ -324,6 +326,22 @@ impl Config {
         fix(&mut self.dry_run.out_dir);
         if let Some(p) = self.credentials.password_file.as_mut() {
             fix(p);
+        }
+        if let Some(p) = self.commands.tcp_token_file.as_mut() {
+            fix(p);
+        }
+        fix(&mut self.commands.voice.model_path);
+    }
+
+    /// [`Config::load`], then [`Config::check_files`]: what `graspd check-config` runs.
+    pub fn load_and_check_files(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let config = Self::from_str_at(&text, path)?;
+        let errors = config.check_files(&text, path);
+        if errors.is_empty() {
+            Ok(config)
+        } else {
+            Err(ConfigError::Invalid(errors))
         }
     }
 }

@@ -211,7 +211,8 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Validate a configuration file and print the typed result.
+    /// Validate a configuration file and every file it names (model package, calibration,
+    /// recorded frames, password, voice model), and print the typed result.
     CheckConfig { file: PathBuf },
 }
 
@@ -363,7 +364,13 @@ fn main() -> ExitCode {
     graspd::logging::init();
     let cli = Cli::parse();
     let result: anyhow::Result<bool> = match cli.cmd {
-        Cmd::CheckConfig { file } => match load_config(&file) {
+        Cmd::CheckConfig { file } => match Config::load_and_check_files(&file).map_err(|e| {
+            eprintln!("{e}");
+            match e {
+                ConfigError::Invalid(_) => ExitCode::from(3),
+                _ => ExitCode::from(1),
+            }
+        }) {
             Ok(c) => {
                 println!("{c:#?}");
                 println!("{}: OK", file.display());

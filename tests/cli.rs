@@ -23,6 +23,25 @@ fn check_config_accepts_the_shipped_file_and_exits_3_on_errors() {
     assert!(err.contains("bad.toml:") && err.contains("arm.workspace.x_mx"), "{err}");
 }
 
+/// Issue 15 item 10: a config whose files are missing fails check-config (exit 3) naming
+/// the key and its line, so the unit's ExecStartPre= refuses to start the daemon.
+#[test]
+fn check_config_exits_3_naming_a_missing_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("cell.toml");
+    let text = std::fs::read_to_string("firmware_config/graspd.toml")
+        .unwrap()
+        .replace("intrinsics_path = \"intrinsics.yaml\"", "intrinsics_path = \"/nonexistent/intrinsics.yaml\"");
+    std::fs::write(&bad, &text).unwrap();
+    let out = graspd().arg("check-config").arg(&bad).output().unwrap();
+    assert_eq!(out.status.code(), Some(3));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let line = text.lines().position(|l| l.starts_with("intrinsics_path")).unwrap() + 1;
+    assert!(err.contains(&format!("cell.toml:{line}:")) && err.contains("geometry.intrinsics_path") && err.contains("/nonexistent/intrinsics.yaml"), "{err}");
+    // Exactly one error: the rest of the cell is fine.
+    assert_eq!(err.lines().count(), 1, "{err}");
+}
+
 #[test]
 fn usage_errors_exit_2() {
     let out = graspd().arg("no-such-command").output().unwrap();

@@ -170,3 +170,99 @@ fn counts_and_durations_are_bounded() {
     let ok = edit(&shipped(), "inference_threads", "inference_threads = 64");
     Config::from_str_at(&ok, &shipped_path()).expect("64 threads is a valid count");
 }
+
+/// A copy of the shipped config in `dir` whose path keys all point at `dir` (relative where
+/// `relative`), with a password file there.
+fn config_in(dir: &Path) -> String {
+    let fc = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config");
+    for f in ["intrinsics.yaml", "extrinsics.yaml"] {
+        std::fs::copy(fc.join(f), dir.join(f)).unwrap();
+    }
+    std::fs::create_dir_all(dir.join("frames")).unwrap();
+    std::fs::copy(fc.join("recorded/frame_000.png"), dir.join("frames/frame_000.png")).unwrap();
+    std::fs::write(dir.join("pw"), "admin\n").unwrap();
+    let pkg = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/packages/tiny-mlp-fp32");
+    let text = edit(&shipped(), "package =", &format!("package = {:?}", pkg.display().to_string()));
+    let text = edit(&text, "systemd_credential", "password_file = \"pw\"");
+    let text = edit(&text, "recorded_dir", "recorded_dir = \"frames\"");
+    edit(&text, "frames = \"recorded\"", "frames = \"frames\"")
+}
+
+/// Issue 15 item 10: check-config (`Config::load_and_check_files`) checks every file the
+/// config names, and refuses a missing or unparsable one at its key and line.
+#[test]
+fn every_named_file_is_checked_at_its_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("cell.toml");
+    let good = config_in(dir.path());
+    std::fs::write(&path, &good).unwrap();
+    Config::load_and_check_files(&path).expect("every file is there");
+    let cases = [
+        ("package =", "package = \"no-such-package\"", "model.package"),
+        ("intrinsics_path", "intrinsics_path = \"missing.yaml\"", "geometry.intrinsics_path"),
+        ("extrinsics_path", "extrinsics_path = \"intrinsics.yaml\"", "geometry.extrinsics_path"),
+        ("frames = \"frames\"", "frames = \"nothing-here\"", "dry_run.frames"),
+        ("password_file", "password_file = \"no-pw\"", "credentials.password_file"),
+        ("model_path", "model_path = \"/nonexistent/pocketsphinx\"", "commands.voice.model_path"),
+    ];
+    for (from, to, key) in cases {
+        let text = edit(&good, from, to);
+        std::fs::write(&path, &text).unwrap();
+        let errs = match Config::load_and_check_files(&path) {
+            Err(ConfigError::Invalid(v)) => v,
+            other => panic!("{key}: {other:?}"),
+        };
+        let e = errs.iter().find(|e| e.key == key).unwrap_or_else(|| panic!("{key} not named: {errs:?}"));
+        assert_eq!(e.line_col.unwrap().0, line_of(&text, to), "{e}");
+        assert!(e.to_string().starts_with(&path.display().to_string()), "{e}");
+    }
+    // A recorded camera source checks its folder; a v4l2 one does not.
+    let text = edit(&edit(&good, "source = \"v4l2\"", "source = \"recorded\""), "recorded_dir", "recorded_dir = \"empty\"");
+    std::fs::create_dir_all(dir.path().join("empty")).unwrap();
+    std::fs::write(&path, &text).unwrap();
+    let errs = Config::load_and_check_files(&path).unwrap_err();
+    assert!(errs.field_errors().iter().any(|e| e.key == "camera.recorded_dir"), "{errs}");
+    // An unreadable manifest inside an existing package folder.
+    let pkg = dir.path().join("pkg");
+    std::fs::create_dir_all(&pkg).unwrap();
+    std::fs::write(pkg.join("manifest.json"), "{\"format_version\": 3").unwrap();
+    std::fs::write(&path, edit(&good, "package =", "package = \"pkg\"")).unwrap();
+    let errs = Config::load_and_check_files(&path).unwrap_err();
+    let e = errs.field_errors().iter().find(|e| e.key == "model.package").expect("model.package");
+    assert!(e.message.contains("manifest.json"), "{e}");
+}
+
+/// Issue 15 item 15: every path key, written relative, resolves against the config file's
+/// folder (wherever the process runs).
+#[test]
+fn every_relative_path_resolves_against_the_config_folder() {
+    let base = Path::new("/etc/graspd-test");
+    let text = edit(&shipped(), "package =", "package = \"models/pkg\"");
+    let text = edit(&text, "systemd_credential", "password_file = \"secrets/pw\"");
+    let text = edit(&text, "model_path", "model_path = \"voice/en-us\"");
+    let text = insert_after(&text, "busy_policy", "tcp_listen = \"127.0.0.1:7010\"\ntcp_token_file = \"secrets/token\"");
+    let c = Config::from_str_at(&text, &base.join("graspd.toml")).unwrap();
+    assert_eq!(c.model.package, base.join("models/pkg"));
+    assert_eq!(c.geometry.intrinsics_path, base.join("intrinsics.yaml"));
+    assert_eq!(c.geometry.extrinsics_path, base.join("extrinsics.yaml"));
+    assert_eq!(c.camera.recorded_dir, base.join("recorded"));
+    assert_eq!(c.dry_run.frames, base.join("recorded"));
+    assert_eq!(c.dry_run.out_dir, PathBuf::from("/etc/out"));
+    assert_eq!(c.credentials.password_file.as_deref(), Some(base.join("secrets/pw").as_path()));
+    assert_eq!(c.commands.tcp_token_file.as_deref(), Some(base.join("secrets/token").as_path()));
+    assert_eq!(c.commands.voice.model_path, base.join("voice/en-us"));
+}
+
+/// The shipped demo configuration is valid and names only files that ship or that set-up
+/// generates, and nothing a fresh machine lacks (no credential directory, group or device).
+#[test]
+fn demo_config_needs_nothing_a_fresh_machine_lacks() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/demo-fake-arm.toml");
+    let c = Config::load_and_check_files(&path).unwrap_or_else(|e| panic!("{e}"));
+    assert!(c.credentials.systemd_credential.is_none() && c.credentials.password_file.is_some());
+    assert!(c.commands.socket_group.is_none());
+    assert_eq!(c.commands.button.kind, graspd::command::ButtonKind::None);
+    assert_eq!(c.camera.source, graspd::camera::SourceKind::Recorded);
+    assert_eq!(c.arm.address, "127.0.0.1");
+    assert!(!c.dry_run.enabled);
+}
