@@ -38,8 +38,10 @@ fn check_config_exits_3_naming_a_missing_file() {
     let err = String::from_utf8_lossy(&out.stderr);
     let line = text.lines().position(|l| l.starts_with("intrinsics_path")).unwrap() + 1;
     assert!(err.contains(&format!("cell.toml:{line}:")) && err.contains("geometry.intrinsics_path") && err.contains("/nonexistent/intrinsics.yaml"), "{err}");
-    // Exactly one error: the rest of the cell is fine.
-    assert_eq!(err.lines().count(), 1, "{err}");
+    // The copy's relative paths now point into the temporary folder: each is named too.
+    for key in ["model.package", "geometry.extrinsics_path", "dry_run.frames"] {
+        assert!(err.contains(&format!("`{key}`")), "{key}: {err}");
+    }
 }
 
 #[test]
