@@ -9,6 +9,13 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::rc::Rc;
+
+/// Most elements one tensor may have (a Grasp-Anything label file holds a few hundred):
+/// beyond, a size tuple is corrupt, and would be an allocation of its product.
+pub const MAX_ELEMENTS: usize = 1 << 24;
+/// Most tensors one pickle may rebuild (each rebuild reads its whole storage).
+const MAX_REBUILDS: usize = 64;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TorchFileError {
@@ -71,17 +78,20 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, &[u8]>, String> {
     Ok(out)
 }
 
+/// A pickle value. Shared (`Rc`), so that memo references (`h`, `j`) copy a pointer: a
+/// pickle that nests memoised tuples doubles their size per reference, and deep copies
+/// would grow without bound.
 #[derive(Debug, Clone)]
 enum Val {
     None,
     Int(i64),
-    Str(String),
-    Global(String),
-    Tuple(Vec<Val>),
+    Str(Rc<str>),
+    Global(Rc<str>),
+    Tuple(Rc<Vec<Val>>),
     Mark,
     /// A storage reference: (dtype name, key).
-    Storage(String, String),
-    Tensor(Tensor),
+    Storage(Rc<str>, Rc<str>),
+    Tensor(Rc<Tensor>),
     Other,
 }
 
@@ -121,12 +131,23 @@ fn rebuild(args: &[Val], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, Strin
     if shape.len() != stride.len() {
         return Err("size and stride differ in rank".into());
     }
+    let offset = usize::try_from(*offset).map_err(|_| format!("storage offset {offset} is negative"))?;
+    let numel = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).filter(|&n| n <= MAX_ELEMENTS);
+    let Some(numel) = numel else {
+        return Err(format!("tensor size {shape:?} has more than {MAX_ELEMENTS} elements"));
+    };
     let values = storages(dtype, key)?;
-    let numel: usize = shape.iter().product();
+    // The farthest element the view reads, checked before any is: no stride can then overflow.
+    if numel > 0 {
+        let last = shape.iter().zip(&stride).try_fold(offset, |at, (&d, &s)| (d - 1).checked_mul(s).and_then(|x| at.checked_add(x)));
+        if last.is_none_or(|l| l >= values.len()) {
+            return Err("tensor view past the end of its storage".into());
+        }
+    }
     let mut data = Vec::with_capacity(numel);
     let mut idx = vec![0usize; shape.len()];
     for _ in 0..numel {
-        let at = *offset as usize + idx.iter().zip(&stride).map(|(i, s)| i * s).sum::<usize>();
+        let at = offset + idx.iter().zip(&stride).map(|(i, s)| i * s).sum::<usize>();
         data.push(*values.get(at).ok_or("tensor view past the end of its storage")?);
         for d in (0..shape.len()).rev() {
             idx[d] += 1;
@@ -143,6 +164,7 @@ fn rebuild(args: &[Val], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, Strin
 fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>) -> Result<Tensor, String> {
     let mut stack: Vec<Val> = Vec::new();
     let mut memo: HashMap<usize, Val> = HashMap::new();
+    let mut rebuilds = 0usize;
     let mut i = 0usize;
     let take = |i: &mut usize, n: usize| -> Result<&[u8], String> {
         let s = p.get(*i..*i + n).ok_or("truncated pickle")?;
@@ -162,7 +184,7 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
             0x80 => i += 1,                  // PROTO
             0x95 => i += 8,                  // FRAME
             b'(' => stack.push(Val::Mark),   // MARK
-            b')' => stack.push(Val::Tuple(vec![])),
+            b')' => stack.push(Val::Tuple(Rc::new(Vec::new()))),
             b'N' => stack.push(Val::None),
             0x88 | 0x89 => stack.push(Val::Other), // NEWTRUE / NEWFALSE (requires_grad)
             b'}' | b']' => stack.push(Val::Other), // EMPTY_DICT / EMPTY_LIST: contents unused here
@@ -191,7 +213,7 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
                     b'X' | b'T' => u32::from_le_bytes(take(&mut i, 4)?.try_into().unwrap()) as usize,
                     _ => take(&mut i, 1)?[0] as usize,
                 };
-                stack.push(Val::Str(String::from_utf8_lossy(take(&mut i, n)?).to_string()));
+                stack.push(Val::Str(String::from_utf8_lossy(take(&mut i, n)?).into()));
             }
             b'c' => {
                 let mut line = || -> Result<String, String> {
@@ -201,7 +223,7 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
                     Ok(s)
                 };
                 let (module, name) = (line()?, line()?);
-                stack.push(Val::Global(format!("{module}.{name}")));
+                stack.push(Val::Global(format!("{module}.{name}").into()));
             }
             b'q' => {
                 let k = take(&mut i, 1)?[0] as usize;
@@ -225,7 +247,7 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
             }
             b't' => {
                 let items = pop_mark(&mut stack)?;
-                stack.push(Val::Tuple(items));
+                stack.push(Val::Tuple(Rc::new(items)));
             }
             0x85..=0x87 => {
                 let n = (op - 0x84) as usize;
@@ -233,15 +255,15 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
                     return Err("stack underflow".into());
                 }
                 let items = stack.split_off(stack.len() - n);
-                stack.push(Val::Tuple(items));
+                stack.push(Val::Tuple(Rc::new(items)));
             }
             b'Q' => {
                 // BINPERSID: ('storage', torch.<Type>Storage, key, location, numel)
                 let pid = stack.pop().ok_or("empty stack")?;
                 let Val::Tuple(t) = pid else { return Err("persistent id is not a tuple".into()) };
                 match (t.first(), t.get(1), t.get(2)) {
-                    (Some(Val::Str(s)), Some(Val::Global(g)), Some(Val::Str(key))) if s == "storage" => {
-                        let dtype = g.rsplit('.').next().unwrap_or("").to_string();
+                    (Some(Val::Str(s)), Some(Val::Global(g)), Some(Val::Str(key))) if &**s == "storage" => {
+                        let dtype = g.rsplit('.').next().unwrap_or("").into();
                         stack.push(Val::Storage(dtype, key.clone()));
                     }
                     _ => return Err("unsupported persistent id".into()),
@@ -252,8 +274,12 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
                 let func = stack.pop().ok_or("empty stack")?;
                 let Val::Tuple(args) = args else { return Err("REDUCE args are not a tuple".into()) };
                 match func {
-                    Val::Global(g) if g == "torch._utils._rebuild_tensor_v2" => {
-                        stack.push(Val::Tensor(rebuild(&args, storages)?))
+                    Val::Global(g) if &*g == "torch._utils._rebuild_tensor_v2" => {
+                        rebuilds += 1;
+                        if rebuilds > MAX_REBUILDS {
+                            return Err(format!("the pickle rebuilds more than {MAX_REBUILDS} tensors"));
+                        }
+                        stack.push(Val::Tensor(Rc::new(rebuild(&args, storages)?)))
                     }
                     _ => stack.push(Val::Other),
                 }
@@ -276,7 +302,7 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
             } // BUILD: state of an object we do not model
             b'.' => {
                 return match stack.pop() {
-                    Some(Val::Tensor(t)) => Ok(t),
+                    Some(Val::Tensor(t)) => Ok(Rc::unwrap_or_clone(t)),
                     _ => Err("the pickle does not hold a single tensor".into()),
                 };
             }
@@ -289,8 +315,14 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
 pub fn load(path: &Path) -> Result<Tensor, TorchFileError> {
     let p = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|source| TorchFileError::Io { path: p.clone(), source })?;
+    parse(&bytes, &p)
+}
+
+/// The tensor of a `torch.save` file's bytes; `name` names it in errors.
+pub fn parse(bytes: &[u8], name: &str) -> Result<Tensor, TorchFileError> {
+    let p = name.to_string();
     let bad = |msg: String| TorchFileError::Bad { path: p.clone(), msg };
-    let entries = zip_entries(&bytes).map_err(bad)?;
+    let entries = zip_entries(bytes).map_err(bad)?;
     let pkl_name = entries.keys().find(|k| k.ends_with("/data.pkl")).cloned().ok_or_else(|| bad("no data.pkl in archive".into()))?;
     let prefix = pkl_name.trim_end_matches("data.pkl").to_string();
     let storages = |dtype: &str, key: &str| -> Result<Vec<f64>, String> {
