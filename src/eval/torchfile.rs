@@ -374,4 +374,65 @@ mod tests {
         std::fs::write(&p, &bytes).unwrap();
         assert!(load(&p).is_err());
     }
+
+    fn binunicode(s: &str) -> Vec<u8> {
+        let mut v = vec![b'X'];
+        v.extend((s.len() as u32).to_le_bytes());
+        v.extend(s.as_bytes());
+        v
+    }
+
+    /// A pickle calling `_rebuild_tensor_v2` on a 16-float storage with this size tuple.
+    fn rebuild_pickle(size: &[u32]) -> Vec<u8> {
+        let mut p = b"ctorch._utils\n_rebuild_tensor_v2\n(".to_vec();
+        p.push(b'(');
+        p.extend(binunicode("storage"));
+        p.extend(b"ctorch\nFloatStorage\n");
+        p.extend(binunicode("0"));
+        p.extend(binunicode("cpu"));
+        p.extend([b'K', 16, b't', b'Q', b'K', 0]);
+        // Row-major strides.
+        let strides: Vec<u32> = (0..size.len()).map(|i| size[i + 1..].iter().fold(1u32, |a, &d| a.wrapping_mul(d))).collect();
+        for dims in [size.to_vec(), strides] {
+            p.push(b'(');
+            for d in dims {
+                p.push(b'J');
+                p.extend(d.to_le_bytes());
+            }
+            p.push(b't');
+        }
+        p.extend(b"tR.");
+        p
+    }
+
+    fn floats(_: &str, _: &str) -> Result<Vec<f64>, String> {
+        Ok(vec![1.0; 16])
+    }
+
+    /// Found while fuzzing: a size tuple whose product overflows (a panic in debug, a
+    /// capacity-overflow abort in release) or exceeds memory is refused before allocating.
+    #[test]
+    fn huge_sizes_are_refused_before_allocating() {
+        assert_eq!(unpickle(&rebuild_pickle(&[4, 4]), &floats).unwrap().data.len(), 16);
+        for size in [vec![0x7fff_ffff; 3], vec![1 << 30], vec![1 << 20, 1 << 20]] {
+            let e = unpickle(&rebuild_pickle(&size), &floats).unwrap_err();
+            assert!(e.contains("elements"), "{size:?}: {e}");
+        }
+        // Within the element bound but past the storage: refused before reading.
+        let e = unpickle(&rebuild_pickle(&[4, 5]), &floats).unwrap_err();
+        assert!(e.contains("past the end"), "{e}");
+    }
+
+    /// Memo references share their value: 64 doublings of a memoised tuple (2^64 leaves as
+    /// copies) parse at once to "not a tensor".
+    #[test]
+    fn memo_references_do_not_copy_trees() {
+        let mut p = vec![b'K', 1, b'q', 0];
+        for _ in 0..64 {
+            p.extend([b'h', 0, b'h', 0, 0x86, b'q', 0]);
+        }
+        p.push(b'.');
+        let e = unpickle(&p, &floats).unwrap_err();
+        assert!(e.contains("single tensor"), "{e}");
+    }
 }

@@ -322,7 +322,8 @@ fn numbers(v: &Value) -> Result<Vec<f64>, String> {
             let s = data.as_sequence().ok_or("`data` is not a list")?;
             let dim = |k: &str| m.get(k).and_then(Value::as_u64);
             if let (Some(r), Some(c)) = (dim("rows"), dim("cols")) {
-                if (r * c) as usize != s.len() {
+                // Checked: rows and cols come from the file (the fuzzer found the overflow).
+                if r.checked_mul(c) != Some(s.len() as u64) {
                     return Err(format!("rows × cols = {r} × {c} but data has {} entries", s.len()));
                 }
             }
@@ -433,5 +434,13 @@ mod tests {
         assert!(c.check_size(1280, 720).is_ok());
         let e = c.check_size(640, 480).unwrap_err();
         assert!(e.to_string().contains("1280×720") && e.to_string().contains("640×480"), "{e}");
+    }
+
+    /// Found by tests/fuzz.rs: rows × cols of a matrix overflowed (a panic in debug builds).
+    #[test]
+    fn huge_matrix_dimensions_are_an_error_not_an_overflow() {
+        let text = "image_width: 640\nimage_height: 480\ncamera_matrix:\n  rows: 18446744073709551615\n  cols: 3\n  data: [600, 0, 320, 0, 600, 240, 0, 0, 1]\n";
+        let e = Intrinsics::parse(text).unwrap_err().to_string();
+        assert!(e.contains("rows × cols"), "{e}");
     }
 }
