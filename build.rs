@@ -1,7 +1,8 @@
 //! Build script: compiles the Kortex .proto files and, with libtorch, sets an
 //! rpath so that binaries and tests find libtorch without LD_LIBRARY_PATH
 //! (cargo overwrites LD_LIBRARY_PATH for the processes it spawns) and compiles
-//! the C++ shims src/model/{qengine,kernels,profiler}.cpp against libtorch's headers.
+//! the C++ shims src/model/{qengine,kernels,profiler}.cpp against libtorch's headers, and
+//! compiles src/camera/jpeg_turbo.c against libjpeg-turbo.
 fn main() {
     if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
@@ -10,6 +11,16 @@ fn main() {
         }
     }
     compile_kortex_protos();
+    compile_jpeg_shim();
+}
+
+/// jpeg_turbo.c: Pillow's JPEG decode (libjpeg-turbo's libjpeg API, islow IDCT, fancy
+/// upsampling) against Debian's libjpeg62-turbo-dev, the library Pillow's wheels bundle.
+fn compile_jpeg_shim() {
+    const SRC: &str = "src/camera/jpeg_turbo.c";
+    println!("cargo:rerun-if-changed={SRC}");
+    cc::Build::new().file(SRC).opt_level(2).warnings(true).compile("graspd_jpeg");
+    println!("cargo:rustc-link-lib=jpeg");
 }
 
 /// qengine.cpp: `at::globalContext().setQEngine(..)` for any engine (tch's `QEngine` stops at

@@ -11,6 +11,7 @@ Layout written under OUT (default <repo>/target/fixtures, git-ignored):
       expected/<case>.json              the HF reference's result (ids, box, crop, actions, grasp)
       expected/<case>.safetensors       its intermediate tensors (pixel values, features, logits, ids)
       expected/parity.json              reference vs this package through TorchScript, per case
+  jpeg/                                 JPEGs + Pillow's decode of each (make_jpeg_cases.py)
   dataset/                            synthetic Grasp-Anything-layout set (make_dataset.py, 8 scenes)
                                         + dataset/labels.jsonl (convert_dataset.py) for `graspd eval`
   int8_vs_fp32.json                     how far each int8 package is from its fp32 twin
@@ -171,6 +172,9 @@ def main() -> None:
     t = time.perf_counter()
     scenes = make_scenes(out / "scenes")
     timings["scenes"] = time.perf_counter() - t
+    from make_jpeg_cases import write_cases as write_jpeg_cases
+
+    write_jpeg_cases(out / "jpeg")
     t = time.perf_counter()
     ds = out / "dataset"
     if ds.exists():

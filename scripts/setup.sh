@@ -19,11 +19,12 @@ fi
 
 # protoc for the Kortex .proto files; libclang for the v4l2 bindings; QEMU and friends for
 # the real-kernel V4L2 capture test (tests/camera/); PocketSphinx, ALSA, espeak-ng and sox
-# for voice commands and their tests; AprilTag for hand-eye sample collection.
+# for voice commands and their tests; AprilTag for hand-eye sample collection; libjpeg-turbo
+# for Pillow-exact JPEG decoding (src/camera/jpeg_turbo.c).
 APT_PKGS=(protobuf-compiler libclang-dev pkg-config
           qemu-system-x86 cpio kmod bc make binutils
           libpocketsphinx3 libsphinxbase3 pocketsphinx-en-us alsa-utils espeak-ng sox
-          libapriltag-dev)
+          libapriltag-dev libjpeg62-turbo-dev)
 missing=()
 for p in "${APT_PKGS[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if [ ${#missing[@]} -gt 0 ]; then

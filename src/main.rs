@@ -215,7 +215,8 @@ fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
 
 fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: bool, annotate: Option<PathBuf>) -> anyhow::Result<()> {
     let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
-    let img = image::open(&image).with_context(|| format!("reading {}", image.display()))?.to_rgb8();
+    // JPEG through libjpeg-turbo as PIL decodes it (the official code's pixels).
+    let img = graspd::camera::jpeg::open_rgb(&image).map_err(|e| anyhow::anyhow!("reading {e}"))?;
     let working = graspd::model::preprocess::working_image(&img, m.working_size());
     let result = m.query(&working, &object);
     if let (Some(path), Ok(out)) = (&annotate, &result) {

@@ -1,13 +1,10 @@
 //! Raw camera buffers → RGB.
 //!
 //! Output goes into the caller's `RgbImage`, which is only reallocated when the frame size
-//! changes, so steady-state capture does not allocate frame buffers. (zune-jpeg still keeps
-//! small per-decode tables of its own; those are not frame-sized.)
+//! changes, so steady-state capture does not allocate frame buffers. (libjpeg still allocates
+//! its working buffers per decode: MCU rows, or the coefficients of a progressive file.)
 
 use image::RgbImage;
-use zune_core::bytestream::ZCursor;
-use zune_core::colorspace::ColorSpace;
-use zune_core::options::DecoderOptions;
 
 use super::{CameraError, Frame, PixelFormat, StreamFormat};
 
@@ -124,27 +121,11 @@ fn clamp8(v: i32) -> u8 {
     v.clamp(0, 255) as u8
 }
 
-/// Decode one JPEG into `out`. With `expected` set, a JPEG of another size is corrupt
-/// (a camera must not change size behind our back).
+/// Decode one JPEG into `out` with libjpeg-turbo as Pillow runs it (see `jpeg.rs`). With
+/// `expected` set, a JPEG of another size is corrupt (a camera must not change size behind our back).
 pub fn jpeg_to_rgb(buf: &[u8], expected: Option<(u32, u32)>, out: &mut RgbImage) -> Result<(), CameraError> {
     let jpeg = jpeg_payload(buf)?;
-    let options = DecoderOptions::default()
-        .set_strict_mode(false)
-        .jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut dec = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
-    dec.decode_headers().map_err(|e| corrupt(format!("JPEG header: {e:?}")))?;
-    let (w, h) = dec.dimensions().ok_or_else(|| corrupt("JPEG without dimensions"))?;
-    let (w, h) = (w as u32, h as u32);
-    if let Some((ew, eh)) = expected {
-        if (w, h) != (ew, eh) {
-            return Err(corrupt(format!("JPEG is {w}x{h}, the stream was negotiated at {ew}x{eh}")));
-        }
-    }
-    if dec.output_colorspace() != Some(ColorSpace::RGB) {
-        return Err(corrupt(format!("JPEG colour space {:?} cannot be converted to RGB", dec.input_colorspace())));
-    }
-    ensure_size(out, w, h);
-    dec.decode_into(out.as_mut()).map_err(|e| corrupt(format!("JPEG data: {e:?}")))
+    super::jpeg::decode_into(jpeg, expected, out).map_err(|e| corrupt(e.to_string()))
 }
 
 /// Decodes raw buffers of one negotiated stream into a reused [`Frame`].
@@ -285,6 +266,59 @@ pub(crate) mod tests {
         }
         // right JPEG, wrong size for the negotiated stream
         assert!(jpeg_to_rgb(&good, Some((64, 32)), &mut out).unwrap_err().to_string().contains("negotiated at 64x32"));
+    }
+
+    /// target/fixtures/jpeg (models/make_jpeg_cases.py, run by make_fixtures.sh): JPEGs that
+    /// Pillow encoded at 4:4:4, 4:2:2, 4:2:0 and grayscale, several qualities, odd sizes and
+    /// progressive, each with Pillow's own decode as PNG.
+    fn pillow_cases() -> (std::path::PathBuf, Vec<serde_json::Value>) {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/jpeg");
+        let text = std::fs::read_to_string(dir.join("cases.json"))
+            .unwrap_or_else(|e| panic!("{}/cases.json: {e} (run models/make_fixtures.sh)", dir.display()));
+        (dir, serde_json::from_str(&text).unwrap())
+    }
+
+    #[test]
+    fn jpeg_decode_is_pillows_pixel_for_pixel() {
+        let (dir, cases) = pillow_cases();
+        let subs: std::collections::BTreeSet<&str> = cases.iter().map(|c| c["subsampling"].as_str().unwrap()).collect();
+        assert_eq!(subs.into_iter().collect::<Vec<_>>(), ["420", "422", "444", "gray"]);
+        let mut out = RgbImage::new(0, 0);
+        let mut image_crate_differs = 0;
+        for c in &cases {
+            let name = c["case"].as_str().unwrap();
+            let jpg = std::fs::read(dir.join(c["jpg"].as_str().unwrap())).unwrap();
+            let want = image::open(dir.join(c["png"].as_str().unwrap())).unwrap().to_rgb8();
+            jpeg_to_rgb(&jpg, None, &mut out).unwrap();
+            assert_eq!(out.dimensions(), want.dimensions(), "{name}");
+            let diff = out.as_raw().iter().zip(want.as_raw()).filter(|(a, b)| a != b).count();
+            assert_eq!(diff, 0, "{name}: {diff} of {} values differ from Pillow's decode", want.as_raw().len());
+            // The path files take (infer, eval) is the same decoder.
+            let tmp = tempfile::NamedTempFile::new().unwrap();
+            std::fs::write(tmp.path(), &jpg).unwrap();
+            assert!(super::super::jpeg::open_rgb(tmp.path()).unwrap() == want, "{name}: open_rgb");
+            let other = image::load_from_memory(&jpg).unwrap().to_rgb8();
+            image_crate_differs += usize::from(other != want);
+        }
+        // The test can fail: the `image` crate's decoder (zune-jpeg, graspd's decoder before)
+        // does not give Pillow's pixels on these files.
+        assert!(image_crate_differs > cases.len() / 2, "{image_crate_differs} of {} differ with zune-jpeg", cases.len());
+    }
+
+    #[test]
+    fn cmyk_and_truncated_jpegs_are_refused_with_a_reason() {
+        let good = jpeg_of(&pattern(64, 48), 90);
+        let mut out = RgbImage::new(0, 0);
+        // Cut inside the entropy-coded data and close with an EOI: libjpeg would pad with grey.
+        let mut cut = good[..good.len() * 2 / 3].to_vec();
+        cut.extend([0xFF, 0xD9]);
+        let e = jpeg_to_rgb(&cut, None, &mut out).unwrap_err().to_string();
+        assert!(e.contains("truncated") || e.contains("JPEG"), "{e}");
+        assert!(jpeg_to_rgb(&cut, None, &mut out).unwrap_err().is_corrupt());
+        let (dir, _) = pillow_cases();
+        let cmyk = std::fs::read(dir.join("cmyk.jpg")).unwrap();
+        let e = jpeg_to_rgb(&cmyk, None, &mut out).unwrap_err().to_string();
+        assert!(e.contains("CMYK"), "{e}");
     }
 
     #[test]

@@ -6,6 +6,7 @@
 //! dry-run, and both decode through the same [`decode`] code.
 
 pub mod decode;
+pub mod jpeg;
 mod fake;
 mod recorded;
 mod settings;

@@ -212,7 +212,7 @@ pub fn run(
                 Some(i) => i,
                 None => {
                     let path = dataset.image_path(s);
-                    let i = image::open(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?.to_rgb8();
+                    let i = crate::camera::jpeg::open_rgb(&path).map_err(EvalError::Io)?;
                     image.insert(preprocess::working_image(&i, model.working_size()))
                 }
             };
