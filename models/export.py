@@ -494,7 +494,9 @@ class TorchScriptRunner:
         self.decoder = torch.jit.load(str(pkg / files["decoder"]))
         self.tokenizer = Tokenizer.from_file(str(pkg / files["tokenizer"]))
         t = mf["token_ids"]
-        self.ids = TokenIds(t["pad"], t["eos"], t["bos"], t["newline"], t["image"], t["action"], t["loc0"], t["loc_count"])
+        self.ids = TokenIds(t["pad"], t["eos"], t["bos"], t["newline"], t["image"], t["action"], t["loc0"], t["loc_count"],
+                            t.get("grasp0"))
+        self.dtype = dtype_from_name(mf["dtype"])
         self.head, self.mask = mf["head"], mf["mask"]
         self.shape = (mf["num_layers"], 1, mf["num_kv_heads"], 0, mf["head_dim"])
 
@@ -546,8 +548,11 @@ class TorchScriptRunner:
         where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
         e, pos = self._embeds(ids, feats), torch.arange(1, L + 1)[None]
         if self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
-            return self.decoder.grasp_visible(e, pos, where)
-        return self.decoder.grasp(e, pos, attn_bias(L, 0, L, self.mask, torch.float32), where)
+            a = self.decoder.grasp_visible(e, pos, where)
+        else:
+            a = self.decoder.grasp(e, pos, attn_bias(L, 0, L, self.mask, torch.float32), where)
+        # The boundary is f32; a bf16 package's values are bf16 (exact), and decoding multiplies in bf16.
+        return a.to(self.dtype)
 
 
 # --- Export --------------------------------------------------------------------------------------
@@ -584,11 +589,13 @@ def set_quant_engine(engine: str) -> None:
 
 def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: float | None,
                   quantize: str | None, progress: bool = False, attention: str | None = None,
-                  quant_engine: str | None = None) -> VCoTModel:
+                  quant_engine: str | None = None, tokenizer: Path | None = None,
+                  adapter: Path | None = None) -> VCoTModel:
     """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to every nn.Linear
     (vision, projector, decoder, LM head, action head). The embedding table stays float: it is a
     lookup, and the real 257216-row table is handled by dtype, not by quantization."""
-    m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention)
+    m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention,
+                        tokenizer_dir=tokenizer, adapter_dir=adapter)
     # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy.
     set_quant_engine(resolve_quant_engine(quant_engine, quantize))
     if quantize:
@@ -646,7 +653,9 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
 
 def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None = None, device: str = "cpu",
            head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None,
-           attention: str | None = None, quant_engine: str | None = None) -> dict:
+           attention: str | None = None, quant_engine: str | None = None, tokenizer: Path | None = None,
+           adapter: Path | None = None) -> dict:
+    """Checkpoint folder (+ PaliGemma2 tokenizer folder, + LoRA adapter) -> model package in `out`."""
     quant_engine = resolve_quant_engine(quant_engine, quantize)  # recorded in the manifest
     set_quant_engine(quant_engine)  # an engine this libtorch lacks fails here, before the slow load
     if quantize and dtype_name != "fp32":
@@ -663,7 +672,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     out.mkdir(parents=True, exist_ok=True)
     log(f"[load] {ckpt} as {dtype_name}")
     m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention,
-                      quant_engine=quant_engine)
+                      quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter)
     tc = m.lm.config
     log(f"[load] head={m.head} D={tc.hidden_size} layers={tc.num_hidden_layers} vocab={tc.vocab_size} "
         f"tied_head={m.tied_head} ({time.perf_counter() - t0:.1f} s)")
@@ -697,7 +706,8 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     else:
         files["decoder"] = _trace("decoder", Decoder(m, attention),
                                   {"forward": ex, "next_token": ex, "next_token_visible": ex_v}, out, device)
-    shutil.copyfile(ckpt / "tokenizer.json", out / "tokenizer.json")
+    # The tokenizer as loaded: the checkpoint's own, or PaliGemma2's with <action> (and <pos>) added.
+    m.tokenizer.save(str(out / "tokenizer.json"))
     files["tokenizer"] = "tokenizer.json"
     log("[hash] source checkpoint sha256")
     manifest = {
@@ -723,7 +733,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "quant_engine": quant_engine,
         "image_mean": list(IMAGE_MEAN),
         "image_std": list(IMAGE_STD),
-        "source_checkpoint_sha256": checkpoint_sha256(ckpt),
+        "source_checkpoint_sha256": checkpoint_sha256(ckpt, m.adapter.files if m.adapter else []),
         "custom_ops": custom_ops,
         "files": files,
     }
@@ -758,14 +768,14 @@ def compare(ref: QueryResult, got: QueryResult) -> dict:
 
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
            attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
-           quant_engine: str | None = None) -> dict:
+           quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None) -> dict:
     """Reload the package's TorchScript modules and compare one query with the HF reference.
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
     model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
-                          quant_engine=quant_engine)
+                          quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter)
     ref = run_query(HFRunner(model, mask), image, obj)
     got = run_query(TorchScriptRunner(pkg), image, obj)
     rep = compare(ref, got)
@@ -775,12 +785,19 @@ def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--checkpoint", type=Path, required=True,
+                    help="checkpoint folder as the official save_pretrained writes it (or graspd's older layout)")
+    ap.add_argument("--tokenizer", type=Path,
+                    help="PaliGemma2's tokenizer folder (google/paligemma2-3b-mix-224); required when the "
+                         "checkpoint has no tokenizer.json, as official ones do not. <action> (and the <pos> "
+                         "tokens for LM_new) are added as the official processor adds them")
+    ap.add_argument("--adapter", type=Path, help="PEFT LoRA adapter folder, merged into the checkpoint's weights")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32")
     ap.add_argument("--quantize", choices=["int8"])
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    ap.add_argument("--head", choices=["mlp", "lm"])
+    ap.add_argument("--head", choices=["mlp", "lm", "lm_new"],
+                    help="override arch_config.action_head (MLP, LM_pretrained, LM_new)")
     ap.add_argument("--mask", choices=MASK_MODES, default="prefix_bidirectional",
                     help="recorded in the manifest; the runtime builds attn_bias accordingly (spec §6.4)")
     ap.add_argument("--attn-softcap", type=float, default=None,
@@ -798,8 +815,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask, args.attn_softcap,
-           args.attention, args.quant_engine)
+    try:
+        export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask,
+               args.attn_softcap, args.attention, args.quant_engine, args.tokenizer, args.adapter)
+    except (ValueError, FileNotFoundError) as e:
+        sys.exit(f"export: {e}")
     if args.no_verify:
         return
     if args.device != "cpu":
@@ -814,7 +834,7 @@ def main() -> None:
         image = Path(tempfile.mkdtemp()) / "verify_scene.png"  # not inside the package
         tabletop_scene(seed=0).save(image)
     rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
-                 args.attn_softcap, args.quantize, args.attention, args.quant_engine)
+                 args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer, args.adapter)
     if not all(v for k, v in rep.items() if k.endswith("_equal")):
         (args.out / "manifest.json").unlink()  # an unverified package must not load
         sys.exit("[verify] PARITY FAILURE: the package does not reproduce the reference (see above)")

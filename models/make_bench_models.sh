@@ -21,8 +21,9 @@ ckpt="$out/$preset-mlp"
 seed=0
 while :; do
   if [ ! -f "$ckpt/model.safetensors" ]; then
+    # The official layout (tokenizer beside the folder), with a separate head so that queries decode.
     "$py" "$here/make_checkpoint.py" --preset "$preset" --head mlp --seed "$seed" --out "$ckpt" \
-      --require-valid "$frame" cup
+      --untied-head --require-valid "$frame" cup
   fi
   for q in fp32 int8; do
     pkg="$ckpt-$q"
@@ -34,6 +35,7 @@ while :; do
       continue
     fi
     extra=(); [ "$q" = int8 ] && extra=(--quantize int8)
+    [ -d "$ckpt-tokenizer" ] && extra+=(--tokenizer "$ckpt-tokenizer")  # older bench folders hold their own
     start=$(date +%s)
     "$py" "$here/export.py" --checkpoint "$ckpt" --out "$pkg" "${extra[@]}" \
       --verify-image "$frame" --verify-object cup

@@ -99,7 +99,7 @@ def search_checkpoint(out: Path, head: str, scenes: dict[str, Path], start: int,
     succeeds differently (we want both outcomes covered is not guaranteed; we take the first seed
     where the demo is valid and at least 2 of the cases decode)."""
     for seed in range(start, start + tries):
-        write_checkpoint(out, "tiny", head, seed, demo=True)
+        write_checkpoint(out, "tiny", head, seed, demo=True, layout="graspd")
         runner = HFRunner(load_checkpoint(out), "prefix_bidirectional")
         results = [run_query(runner, scenes[s], o) for _, s, o in CASES]
         n_ok = sum(valid(r) for r in results)
@@ -211,7 +211,7 @@ def main() -> None:
     for head, seed in (("mlp", 11), ("lm", 111)):
         t = time.perf_counter()
         ckpt = out / "checkpoints" / f"tiny-{head}-seed{seed}"
-        write_checkpoint(ckpt, "tiny", head, seed, demo=True)
+        write_checkpoint(ckpt, "tiny", head, seed, demo=True, layout="graspd")
         timings[f"checkpoint_{head}_seed{seed}"] = time.perf_counter() - t
         package(f"tiny-{head}-seed{seed}-fp32", ckpt, head, None)
     # The causal mask convention (how FA2 training ran): the runtime's prompts then carry a

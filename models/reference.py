@@ -178,8 +178,10 @@ class ReferenceOptions:
     mask: str = "prefix_bidirectional"  # §6.4 default: what the reference eval ran
     attn_softcap: float | None = None  # SDPA skipped it in the reference eval (§6.4)
     dtype: str = "fp32"
-    head: str | None = None  # override config's arch_config.action_head
+    head: str | None = None  # override config's arch_config.action_head (mlp | lm | lm_new)
     attention: str | None = None  # None: SDPA (the released model's inference, §6.4), eager with a soft-cap
+    tokenizer: Path | None = None  # PaliGemma2's tokenizer folder, for checkpoints without one
+    adapter: Path | None = None  # PEFT LoRA adapter folder, merged on load
 
 
 class HFRunner:
@@ -287,11 +289,14 @@ class QueryResult:
 
 
 def decode_grasp_mlp(a: torch.Tensor) -> dict:
-    """§4.3: x,y,w,h = trunc(a_i * 416) with the product in float32; theta = 10 * argmax(a[4:22])."""
-    a = a.float()
-    px = [int(v) for v in (a[:4] * WORKING_SIZE).tolist()]
-    j = int(torch.argmax(a[4:4 + ANGLE_BINS]))
-    return {"x": px[0], "y": px[1], "w": px[2], "h": px[3], "theta_deg": float(j * 180 // ANGLE_BINS)}
+    """§4.3 as the official `generate_postprocess` computes it, in the actions' own dtype:
+    `actions[4] = argmax(actions[4:])`, then `int(g * 416)` per 0-d tensor (the product rounded to
+    the dtype, then truncated) and `float(actions[4] * 180 / 18)` (two dtype roundings). In bf16
+    this differs from an f64 product by a pixel on a large share of values."""
+    t = a.clone()
+    t[4] = torch.argmax(t[4:4 + ANGLE_BINS])
+    px = [int(v * WORKING_SIZE) for v in t[:4]]
+    return {"x": px[0], "y": px[1], "w": px[2], "h": px[3], "theta_deg": float(t[4] * 180 / ANGLE_BINS)}
 
 
 def decode_grasp_lm(nums: list[int]) -> dict:
@@ -367,7 +372,8 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
 
 
 def load_reference(ckpt: Path, opts: ReferenceOptions) -> HFRunner:
-    model = load_checkpoint(ckpt, dtype_from_name(opts.dtype), opts.head, opts.attn_softcap, attention=opts.attention)
+    model = load_checkpoint(ckpt, dtype_from_name(opts.dtype), opts.head, opts.attn_softcap, attention=opts.attention,
+                            tokenizer_dir=opts.tokenizer, adapter_dir=opts.adapter)
     return HFRunner(model, opts.mask)
 
 
@@ -400,7 +406,9 @@ def main() -> None:
     ap.add_argument("--mask", choices=MASK_MODES, default="prefix_bidirectional")
     ap.add_argument("--attn-softcap", type=float, default=None, help="e.g. 50 (eager/FA2 training); default off")
     ap.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32")
-    ap.add_argument("--head", choices=["mlp", "lm"])
+    ap.add_argument("--head", choices=["mlp", "lm", "lm_new"])
+    ap.add_argument("--tokenizer", type=Path, help="PaliGemma2's tokenizer folder (checkpoints without tokenizer.json)")
+    ap.add_argument("--adapter", type=Path, help="PEFT LoRA adapter folder, merged on load")
     ap.add_argument("--attention", choices=ATTENTION_MODES, default=None,
                     help="HF attention backend (sdpa: the released model's inference; eager: needed for --attn-softcap)")
     ap.add_argument("--threads", type=int, default=1)
@@ -416,7 +424,8 @@ def main() -> None:
 
         runner = TorchScriptRunner(args.package, keep_logits=args.dump is not None)
     else:
-        opts = ReferenceOptions(args.mask, args.attn_softcap, args.dtype, args.head, args.attention)
+        opts = ReferenceOptions(args.mask, args.attn_softcap, args.dtype, args.head, args.attention, args.tokenizer,
+                                args.adapter)
         runner = load_reference(args.checkpoint, opts)
     load_ms = (time.perf_counter() - t) * 1e3
     image = Image.open(args.image)

@@ -5,7 +5,12 @@ reads the *released* VCoT checkpoint layout (config.json + model.safetensors or 
 model-*.safetensors with an index, key prefixes `image_encoder.vision_model.`, `image_projector.linear.`,
 `language_model.model.`, `language_model.lm_head.` (optional: tied when absent), `action_head.model.`),
 so the same code path serves the random checkpoints written by make_checkpoint.py and the real
-3B checkpoint.
+3B checkpoint. Two config layouts are read: the official one that `save_pretrained` writes
+(`model_type` `vcot_grasp`, or `graspllm` in older code, nested `arch_config`, no tokenizer in
+the folder: PaliGemma2's tokenizer comes from a separate folder and `<action>` (and `<posNNNN>`
+for `LM_new`) is added as the official processor adds it), and graspd's own older one
+(`model_type` `paligemma`, `tokenizer.json` in the folder). A PEFT LoRA adapter can be merged on
+load (`adapter_dir`).
 
 The model itself is built from transformers' own modules (SiglipVisionModel, Gemma2ForCausalLM),
 so the reference pipeline checks our TorchScript export against code we did not write.
@@ -23,7 +28,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 from safetensors import safe_open
-from tokenizers import Tokenizer
+from tokenizers import AddedToken, Tokenizer
 from transformers import Gemma2Config, Gemma2ForCausalLM, SiglipVisionConfig, SiglipVisionModel
 from transformers.models.gemma2.modeling_gemma2 import Gemma2RotaryEmbedding, rotate_half
 
@@ -86,6 +91,14 @@ NUM_IMAGE_TOKENS = 256  # (224/14)^2 patches per image
 NUM_ACTION_TOKENS = 22  # turn-2 `<action>` placeholders for the MLP head (spec §4.1)
 ANGLE_BINS = 18  # a[4..21] are logits of 10-degree bins (spec §4.2)
 LOC_COUNT = 1024  # `<loc0000>`..`<loc1023>`
+POS_COUNT = 1024  # `<pos0000>`..`<pos1023>`: the LM_new head's own grasp tokens (spec §4.4)
+ACTION_TOKEN = "<action>"
+POS_TOKENS = [f"<pos{i:04d}>" for i in range(POS_COUNT)]
+# config.json model_type: the official save_pretrained's (current and pre-cfa3b96 code) and graspd's.
+OFFICIAL_MODEL_TYPES = ("vcot_grasp", "graspllm")
+CHECKPOINT_MODEL_TYPES = (*OFFICIAL_MODEL_TYPES, "paligemma")
+# arch_config.action_head (the official names) -> (graspd head, grasp token set)
+OFFICIAL_HEADS = {"MLP": ("mlp", None), "LM_pretrained": ("lm", "loc"), "LM_new": ("lm", "pos")}
 TURN1_NEW_TOKENS = 4  # y1 x1 y2 x2 (spec §2.3)
 LM_HEAD_NEW_TOKENS = 5  # x y w h theta for the LM_pretrained head (spec §4.4)
 IMAGE_MEAN = (0.5, 0.5, 0.5)
@@ -162,9 +175,10 @@ class TokenIds:
     action: int
     loc0: int
     loc_count: int = LOC_COUNT
+    grasp0: int | None = None  # first grasp token of an LM head: <loc0000>, or <pos0000> for LM_new
 
     @staticmethod
-    def from_tokenizer(tok: Tokenizer) -> "TokenIds":
+    def from_tokenizer(tok: Tokenizer, grasp_tokens: str | None = None) -> "TokenIds":
         def need(text: str) -> int:
             tid = tok.token_to_id(text)
             if tid is None:
@@ -176,31 +190,56 @@ class TokenIds:
         last = need("<loc1023>")
         if last != ids.loc0 + LOC_COUNT - 1:
             raise ValueError(f"<loc> ids are not contiguous: <loc0000>={ids.loc0}, <loc1023>={last}")
+        if grasp_tokens == "loc":
+            ids.grasp0 = ids.loc0
+        elif grasp_tokens == "pos":
+            ids.grasp0 = need("<pos0000>")
+            if need("<pos1023>") != ids.grasp0 + POS_COUNT - 1:
+                raise ValueError("<pos> ids are not contiguous")
         return ids
 
     def as_manifest(self) -> dict[str, int]:
-        return {"pad": self.pad, "eos": self.eos, "bos": self.bos, "newline": self.newline,
-                "image": self.image, "action": self.action, "loc0": self.loc0, "loc_count": self.loc_count}
+        out = {"pad": self.pad, "eos": self.eos, "bos": self.bos, "newline": self.newline,
+               "image": self.image, "action": self.action, "loc0": self.loc0, "loc_count": self.loc_count}
+        if self.grasp0 is not None and self.grasp0 != self.loc0:
+            out["grasp0"] = self.grasp0  # LM_new only: the runtime reads <loc> grasps otherwise
+        return out
+
+
+def official_head(config: dict) -> str | None:
+    """arch_config.action_head as the official code names it, refusing what graspd cannot run."""
+    name = (config.get("arch_config") or {}).get("action_head")
+    if name is None or name in OFFICIAL_HEADS:
+        return name
+    if name == "Diffusion":
+        raise ValueError("arch_config.action_head='Diffusion': this head samples its grasp by DDIM from random "
+                         "noise (10 steps, a DiT-S head), so it is not deterministic and has no graspd export; "
+                         "graspd runs the MLP, LM_pretrained and LM_new heads")
+    raise ValueError(f"arch_config.action_head={name!r} is not a head the official code defines "
+                     f"(MLP, LM_pretrained, LM_new, Diffusion)")
 
 
 def resolve_head(config: dict, weight_keys: set[str], override: str | None) -> str:
-    """mlp | lm. The CLI wins; then config's arch_config.action_head; then the presence of head weights.
-
-    The released checkpoint's own config may omit the head type (spec §11), hence the fallbacks.
-    """
+    """mlp | lm. The CLI wins (`lm_new` counts as lm); then config's arch_config.action_head; then
+    the presence of head weights (a base checkpoint plus adapter may have no arch_config)."""
     if override:
-        return override
-    name = (config.get("arch_config") or {}).get("action_head")
-    if name == "MLP":
-        return "mlp"
-    if name in ("LM_pretrained",):
-        return "lm"
+        return "lm" if override == "lm_new" else override
+    name = official_head(config)
     if name is not None:
-        raise ValueError(f"arch_config.action_head={name!r} is not supported (only MLP and LM_pretrained)")
+        return OFFICIAL_HEADS[name][0]
     if any(k.startswith(PREFIX_HEAD) for k in weight_keys):
         return "mlp"
     raise ValueError("cannot tell the head type: config.json has no arch_config.action_head and the "
-                     "weights have no action_head.*; pass --head mlp|lm")
+                     "weights have no action_head.*; pass --head mlp|lm|lm_new")
+
+
+def grasp_token_set(config: dict, head: str, override: str | None) -> str | None:
+    """None (MLP) | loc (LM_pretrained) | pos (LM_new)."""
+    if head != "lm":
+        return None
+    if override == "lm_new" or (override is None and official_head(config) == "LM_new"):
+        return "pos"
+    return "loc"
 
 
 def _safetensors_files(ckpt: Path) -> list[Path]:
@@ -214,10 +253,11 @@ def _safetensors_files(ckpt: Path) -> list[Path]:
     raise FileNotFoundError(f"{ckpt}: neither model.safetensors nor model.safetensors.index.json")
 
 
-def checkpoint_sha256(ckpt: Path) -> str:
-    """Hash of config.json + every weight file, in order: identifies the export's source."""
+def checkpoint_sha256(ckpt: Path, extra: list[Path] = ()) -> str:
+    """Hash of config.json + every weight file (+ `extra`: adapter files), in order: identifies the
+    export's source."""
     h = hashlib.sha256()
-    for f in [ckpt / "config.json", *_safetensors_files(ckpt)]:
+    for f in [ckpt / "config.json", *_safetensors_files(ckpt), *extra]:
         with open(f, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 24), b""):
                 h.update(chunk)
@@ -282,6 +322,7 @@ class VCoTModel:
     attn_softcap: float | None
     final_softcap: float | None
     tied_head: bool
+    adapter: "LoraAdapter | None" = None
 
     @property
     def hidden_size(self) -> int:
@@ -300,12 +341,13 @@ def _fix_meta_buffers(vision: SiglipVisionModel, lm: Gemma2ForCausalLM) -> None:
     lm.model.embed_tokens.embed_scale = torch.tensor(lm.config.hidden_size ** 0.5)
 
 
-def _head_geometry(files: list[Path], key_set: set[str]) -> tuple[int, int]:
+def _head_geometry(files: list[Path], key_set: set[str], adapter: "LoraAdapter | None" = None) -> tuple[int, int]:
     """(hidden width, residual blocks) of the action head, read from the weight shapes."""
     key = PREFIX_HEAD + "model.fc1.weight"
     if key not in key_set:
         raise ValueError(f"MLP head requested but the checkpoint has no {key}")
-    for f in files:
+    hidden = adapter.full[key].shape[0] if adapter is not None and key in adapter.full else None
+    for f in files if hidden is None else []:
         with safe_open(str(f), framework="pt") as st:
             if key in st.keys():
                 hidden = st.get_slice(key).get_shape()[0]
@@ -313,29 +355,186 @@ def _head_geometry(files: list[Path], key_set: set[str]) -> tuple[int, int]:
     return hidden, len(blocks)
 
 
+# Key prefixes of PaliGemma's own checkpoints (the LoRA base the official inference.py builds on):
+# transformers 4.4x names, then the 4.52+ names. Mapped onto the VCoT names above.
+PALIGEMMA_PREFIXES = (
+    ("vision_tower.vision_model.", PREFIX_VISION), ("multi_modal_projector.linear.", PREFIX_PROJECTOR),
+    ("model.vision_tower.vision_model.", PREFIX_VISION), ("model.multi_modal_projector.linear.", PREFIX_PROJECTOR),
+    ("model.language_model.", PREFIX_LM + "model."), ("lm_head.", PREFIX_LM + "lm_head."),
+)
+
+
+def vcot_key(key: str) -> str:
+    for old, new in PALIGEMMA_PREFIXES:
+        if key.startswith(old):
+            return new + key[len(old):]
+    return key
+
+
+def official_tokenizer(tok_dir: Path, grasp_tokens: str | None) -> Tokenizer:
+    """PaliGemma2's tokenizer plus what the official VCoTGraspProcessor adds at run time:
+    `tokenizer.add_special_tokens({"additional_special_tokens": [AddedToken("<action>",
+    normalized=False, special=True)]})`, then for LM_new `tokenizer.add_tokens(POS_TOKENS)` (plain
+    strings: normalized, not special). transformers' fast tokenizer hands both straight to
+    `tokenizers`, so the same two calls here give the same ids (a token already present keeps its id)."""
+    path = tok_dir / "tokenizer.json" if tok_dir.is_dir() else tok_dir
+    if not path.exists():
+        raise FileNotFoundError(f"{path} missing: --tokenizer takes PaliGemma2's tokenizer folder "
+                                "(google/paligemma2-3b-mix-224, the one the official processor loads)")
+    tok = Tokenizer.from_file(str(path))
+    tok.add_special_tokens([AddedToken(ACTION_TOKEN, normalized=False, special=True)])
+    if grasp_tokens == "pos":
+        tok.add_tokens(POS_TOKENS)
+    return tok
+
+
+def _check_ids(ckpt: Path, config: dict, tok: Tokenizer, ids: TokenIds, rows: int, source: str) -> None:
+    """The tokenizer's ids must be the ones the checkpoint was trained with."""
+    for key, got in (("image_token_index", ids.image), ("dummy_action_token_index", ids.action),
+                     ("bos_token_id", ids.bos), ("pad_token_id", ids.pad)):
+        if key in config and config[key] != got:
+            raise ValueError(f"{ckpt}/config.json {key}={config[key]} but {source} gives {got}: "
+                             "not the tokenizer this checkpoint was trained with")
+    n = tok.get_vocab_size(with_added_tokens=True)
+    if n > rows:
+        raise ValueError(f"{source} has {n} ids but the checkpoint's embedding has {rows} rows "
+                         "(ids past the table have no embedding; a LM_new checkpoint needs its <pos> rows)")
+
+
+@dataclass
+class LoraAdapter:
+    """A PEFT LoRA adapter (adapter_config.json + adapter_model.safetensors|.bin) in VCoT key names."""
+
+    scale: float
+    pairs: dict[str, tuple[torch.Tensor, torch.Tensor, str]]  # base weight key -> (A, B, linear|embedding)
+    full: dict[str, torch.Tensor]  # modules_to_save / trained biases: replace the base's tensors
+    files: list[Path]
+
+
+PEFT_PREFIX = "base_model.model."
+
+
+def load_adapter(d: Path) -> LoraAdapter:
+    """Read PEFT's saved layout: keys `base_model.model.<module>.lora_A.weight` / `.lora_B.weight`
+    (`lora_embedding_A` / `_B` for embeddings), and `base_model.model.<key>` for modules_to_save."""
+    cfg_path = d / "adapter_config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{cfg_path} missing: --adapter takes a PEFT adapter folder")
+    cfg = json.loads(cfg_path.read_text())
+
+    def refuse(why: str) -> None:
+        raise ValueError(f"{cfg_path}: {why}")
+
+    if cfg.get("peft_type") != "LORA":
+        refuse(f"peft_type is {cfg.get('peft_type')!r}; only LORA adapters can be merged")
+    if cfg.get("use_dora"):
+        refuse("use_dora: DoRA adapters are not supported")
+    if cfg.get("fan_in_fan_out"):
+        refuse("fan_in_fan_out is for GPT-2 style Conv1D layers; VCoT has none")
+    if cfg.get("rank_pattern") or cfg.get("alpha_pattern"):
+        refuse("per-module rank_pattern/alpha_pattern are not supported")
+    r, alpha = int(cfg["r"]), float(cfg["lora_alpha"])
+    scale = alpha / (math.sqrt(r) if cfg.get("use_rslora") else r)
+    st_path, bin_path = d / "adapter_model.safetensors", d / "adapter_model.bin"
+    if st_path.exists():
+        from safetensors.torch import load_file
+
+        sd, files = load_file(str(st_path)), [cfg_path, st_path]
+    elif bin_path.exists():
+        sd, files = torch.load(bin_path, map_location="cpu", weights_only=True), [cfg_path, bin_path]
+    else:
+        raise FileNotFoundError(f"{d}: neither adapter_model.safetensors nor adapter_model.bin")
+    parts: dict[str, dict[str, torch.Tensor]] = {}
+    full: dict[str, torch.Tensor] = {}
+    for k, t in sd.items():
+        if not k.startswith(PEFT_PREFIX):
+            raise ValueError(f"{d}: adapter key {k!r} does not start with {PEFT_PREFIX!r}")
+        k = vcot_key(k[len(PEFT_PREFIX):])
+        for tag, kind in ((".lora_A.weight", "A"), (".lora_B.weight", "B"),
+                          (".lora_embedding_A", "eA"), (".lora_embedding_B", "eB")):
+            if k.endswith(tag):
+                parts.setdefault(k[:-len(tag)] + ".weight", {})[kind] = t
+                break
+        else:
+            if "lora_" in k:
+                raise ValueError(f"{d}: adapter key {k!r} is no LoRA A/B matrix this merge knows")
+            full[k] = t
+    pairs = {}
+    for key, p in parts.items():
+        kind = "embedding" if "eA" in p or "eB" in p else "linear"
+        a, b = (p.get("eA"), p.get("eB")) if kind == "embedding" else (p.get("A"), p.get("B"))
+        if a is None or b is None or a.shape[0] != r or b.shape[-1] != r:
+            raise ValueError(f"{d}: {key}: LoRA pair incomplete or not of rank r={r}")
+        pairs[key] = (a, b, kind)
+    return LoraAdapter(scale=scale, pairs=pairs, full=full, files=files)
+
+
+def _merge_lora(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor, kind: str, scale: float, key: str) -> torch.Tensor:
+    """W + scale * B @ A (embeddings: + scale * (B @ A)^T), as PEFT's merge, computed in float32.
+    (The official LoRA inference runs unmerged in bf16; the merged sum rounds once instead.)"""
+    delta = b.float() @ a.float()
+    if kind == "embedding":
+        delta = delta.T
+    if tuple(delta.shape) != tuple(w.shape):
+        raise ValueError(f"adapter for {key}: delta {tuple(delta.shape)} does not fit the weight {tuple(w.shape)}")
+    return (w.float() + scale * delta).to(w.dtype)
+
+
 def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_override: str | None = None,
                     attn_softcap: float | None = None, progress: bool = False,
-                    attention: str | None = None) -> VCoTModel:
-    """Load a VCoT checkpoint folder (released layout) into transformers modules.
+                    attention: str | None = None, tokenizer_dir: Path | None = None,
+                    adapter_dir: Path | None = None) -> VCoTModel:
+    """Load a VCoT checkpoint folder (official or graspd layout) into transformers modules.
 
-    Modules are built on the meta device and the tensors assigned as loaded, so a 3B checkpoint
-    costs its own size in memory once, not a random init plus a copy.
+    Modules are built on the meta device and the tensors assigned as loaded (shard by shard,
+    tensor by tensor, cast to `dtype` as read), so a 3B checkpoint costs its own size in memory
+    once, not a random init plus a copy. `tokenizer_dir`: PaliGemma2's tokenizer (required when the
+    folder has none, as official checkpoints do not). `adapter_dir`: a PEFT LoRA adapter merged in.
     """
     ckpt = Path(ckpt)
     config = json.loads((ckpt / "config.json").read_text())
-    if config.get("model_type") != "paligemma":
-        raise ValueError(f"{ckpt}/config.json: model_type is {config.get('model_type')!r}, expected 'paligemma'")
+    if config.get("model_type") not in CHECKPOINT_MODEL_TYPES:
+        raise ValueError(f"{ckpt}/config.json: model_type is {config.get('model_type')!r}, expected one of "
+                         f"{CHECKPOINT_MODEL_TYPES} (official save_pretrained: vcot_grasp, older code: graspllm)")
+    for sub in ("text_config", "vision_config"):
+        if not isinstance(config.get(sub), dict):
+            raise ValueError(f"{ckpt}/config.json: no {sub} object")
     attention = resolve_attention(attention, attn_softcap)
     tcfg = text_config_from(config, attn_softcap)
     vcfg = vision_config_from(config, attention)
     files = _safetensors_files(ckpt)
+    adapter = load_adapter(Path(adapter_dir)) if adapter_dir is not None else None
 
-    keys: list[tuple[Path, str]] = []
+    keys: list[tuple[Path, str, str]] = []  # (file, key in file, VCoT key)
     for f in files:
         with safe_open(str(f), framework="pt") as st:
-            keys.extend((f, k) for k in st.keys())
-    key_set = {k for _, k in keys}
+            keys.extend((f, k, vcot_key(k)) for k in st.keys())
+    key_set = {v for _, _, v in keys}
+    if adapter is not None:
+        missing_base = sorted(k for k in adapter.pairs if k not in key_set)
+        if missing_base:
+            raise ValueError(f"{adapter_dir}: LoRA targets with no base weight in {ckpt}, e.g. {missing_base[:3]}")
+        key_set |= set(adapter.full)
     head = resolve_head(config, key_set, head_override)
+    grasp_tokens = grasp_token_set(config, head, head_override)
+    # The tokenizer before the weights: a missing or mismatched one fails in seconds, not after a 3B load.
+    if tokenizer_dir is not None:
+        tokenizer = official_tokenizer(Path(tokenizer_dir), grasp_tokens)
+        source = f"the tokenizer from {tokenizer_dir} (+ <action>{' + <pos> tokens' if grasp_tokens == 'pos' else ''})"
+    else:
+        tok_path = ckpt / "tokenizer.json"
+        if not tok_path.exists():
+            raise FileNotFoundError(
+                f"{ckpt} has no tokenizer.json (official checkpoints do not ship one): pass --tokenizer DIR "
+                "with PaliGemma2's tokenizer (google/paligemma2-3b-mix-224), to which <action> is added "
+                "as the official processor does")
+        tokenizer = Tokenizer.from_file(str(tok_path))
+        source = str(tok_path)
+    try:
+        ids = TokenIds.from_tokenizer(tokenizer, grasp_tokens)
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+    _check_ids(ckpt, config, tokenizer, ids, tcfg.vocab_size, source)  # the weights' rows = vocab_size
 
     with torch.device("meta"):
         vision = SiglipVisionModel(vcfg)
@@ -344,7 +543,7 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
         lm.config._attn_implementation = attention  # see text_config_from
         action_head = None
         if head == "mlp":
-            action_head = ActionHead(tcfg.hidden_size, *_head_geometry(files, key_set))
+            action_head = ActionHead(tcfg.hidden_size, *_head_geometry(files, key_set, adapter))
 
     groups: dict[str, tuple[nn.Module, dict[str, torch.Tensor]]] = {
         PREFIX_VISION: (vision, {}), PREFIX_PROJECTOR: (projector, {}), PREFIX_LM: (lm, {}),
@@ -352,26 +551,39 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
     if action_head is not None:
         groups[PREFIX_HEAD] = (action_head, {})
     unexpected: list[str] = []
-    n = len(keys)
+    full = dict(adapter.full) if adapter is not None else {}
+    in_files = {v for _, _, v in keys}
+    sources: list[tuple[Path | None, str, str]] = keys + [(None, k, k) for k in full if k not in in_files]
+    n = len(sources)
     seen_layers: set[str] = set()
-    for i, (f, k) in enumerate(keys):
-        if progress and k.startswith(PREFIX_LM + "model.layers."):
-            layer = k.split(".")[3]
+    for i, (f, k, vk) in enumerate(sources):
+        if progress and vk.startswith(PREFIX_LM + "model.layers."):
+            layer = vk.split(".")[3]
             if layer not in seen_layers:
                 seen_layers.add(layer)
                 log(f"  decoder layer {len(seen_layers)}/{tcfg.num_hidden_layers}")
-        prefix = next((p for p in groups if k.startswith(p)), None)
+        prefix = next((p for p in groups if vk.startswith(p)), None)
         if prefix is None:
-            if k.startswith(PREFIX_HEAD) and head == "lm":
+            if vk.startswith(PREFIX_HEAD) and head == "lm":
                 continue  # an MLP head's weights are ignored when the LM head is asked for
             unexpected.append(k)
             continue
-        with safe_open(str(f), framework="pt") as st:
-            groups[prefix][1][k[len(prefix):]] = st.get_tensor(k).to(dtype)
+        if vk in full:
+            t = full[vk].to(dtype)
+        else:
+            with safe_open(str(f), framework="pt") as st:
+                t = st.get_tensor(k).to(dtype)
+        if adapter is not None and vk in adapter.pairs:
+            a, b, kind = adapter.pairs[vk]
+            t = _merge_lora(t, a, b, kind, adapter.scale, vk)
+        groups[prefix][1][vk[len(prefix):]] = t
         if progress and (i % 100 == 0 or i == n - 1):
             log(f"  loading tensors {i + 1}/{n}")
     if unexpected:
         raise ValueError(f"{ckpt}: {len(unexpected)} weight keys match no VCoT module, e.g. {unexpected[:5]}")
+    if adapter is not None and progress:
+        log(f"  merged LoRA adapter {adapter_dir}: {len(adapter.pairs)} matrices (scale {adapter.scale:g}), "
+            f"{len(adapter.full)} tensors replaced")
 
     lm_sd = groups[PREFIX_LM][1]
     tied = "lm_head.weight" not in lm_sd
@@ -393,18 +605,10 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
         if m is not None:
             m.eval().requires_grad_(False)
 
-    tok_path = ckpt / "tokenizer.json"
-    if not tok_path.exists():
-        raise FileNotFoundError(f"{tok_path} missing: the (gated) PaliGemma tokenizer must ship with the weights")
-    tokenizer = Tokenizer.from_file(str(tok_path))
-    ids = TokenIds.from_tokenizer(tokenizer)
-    for key, got in (("image_token_index", ids.image), ("dummy_action_token_index", ids.action),
-                     ("bos_token_id", ids.bos), ("pad_token_id", ids.pad)):
-        if key in config and config[key] != got:
-            raise ValueError(f"config.json {key}={config[key]} but tokenizer.json says {got}")
     return VCoTModel(config=config, head=head, vision=vision, projector=projector, lm=lm,
                      action_head=action_head, tokenizer=tokenizer, ids=ids, dtype=dtype,
-                     attn_softcap=attn_softcap, final_softcap=tcfg.final_logit_softcapping, tied_head=tied)
+                     attn_softcap=attn_softcap, final_softcap=tcfg.final_logit_softcapping, tied_head=tied,
+                     adapter=adapter)
 
 
 def dtype_from_name(name: str) -> torch.dtype:

@@ -126,7 +126,7 @@ def _ckpt(work, head, seed):
     d, _ = work
     out = d / f"ck-{head}-{seed}"
     if not out.exists():
-        write_checkpoint(out, "tiny", head, seed, demo=True)
+        write_checkpoint(out, "tiny", head, seed, demo=True, layout="graspd")
     return out
 
 
