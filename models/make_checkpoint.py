@@ -196,10 +196,11 @@ HEAD_NAMES = {"mlp": "MLP", "lm": "LM_pretrained", "lm_new": "LM_new"}  # graspd
 
 
 def _vocab_rows(n_ids: int, head: str, pad_multiple: int) -> int:
-    """Embedding rows: the tokenizer's ids padded; LM_new resizes to ids + 1024 <pos>, padded to 8
-    (the official `resize_token_embeddings(257154 + 1024, pad_to_multiple_of=8)`)."""
+    """Embedding rows: the tokenizer's ids padded. LM_new's tokenizer ends with the 1024 <pos>
+    tokens, and the official code resizes to exactly that many rows, padded to a multiple of 8
+    (`resize_token_embeddings(257154 + 1024, pad_to_multiple_of=8)`)."""
     if head == "lm_new":
-        return -(-(n_ids + POS_COUNT) // 8) * 8
+        return -(-n_ids // 8) * 8
     return -(-n_ids // pad_multiple) * pad_multiple
 
 
@@ -209,6 +210,8 @@ def make_config(p: Preset, head: str, tok: Tokenizer, seed: int, demo: bool, pre
     tid = tok.token_to_id
     n_tok = tok.get_vocab_size()
     vocab_rows = _vocab_rows(n_tok, head, p.vocab_pad_multiple)
+    if head == "lm_new":
+        n_tok -= POS_COUNT  # `_vocab_size` counts the ids before the <pos> tokens
     torch_dtype = {"fp32": "float32", "bf16": "bfloat16"}[dtype]
     text = {
         "model_type": "gemma2", "hidden_size": p.text_hidden, "intermediate_size": p.text_inter,
