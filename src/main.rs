@@ -149,6 +149,10 @@ enum Cmd {
         /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
         #[arg(long, default_value = "vcot")]
         rule: String,
+        /// How generated tokens are read: strict (only <loc> tokens, what the robot runs) or
+        /// official (every digit run of the decoded text, as the official eval's parse_token_str).
+        #[arg(long, default_value = "strict")]
+        decode: String,
         #[arg(long)]
         json: bool,
         /// Per-sample predictions (JSONL) and annotated failures.
@@ -288,6 +292,7 @@ fn eval(
     split: PathBuf,
     limit: Option<usize>,
     rule: String,
+    decode: String,
     json: bool,
     out: Option<PathBuf>,
     resume: bool,
@@ -303,6 +308,7 @@ fn eval(
         "classic" => SuccessRule::ClassicModPi,
         other => anyhow::bail!("--rule {other}: expected vcot or classic"),
     };
+    let decode: graspd::model::decode::DecodeRule = decode.parse().map_err(|e| anyhow::anyhow!("--decode: {e}"))?;
     if resume && out.is_none() {
         anyhow::bail!("--resume needs --out (where the predictions are)");
     }
@@ -315,7 +321,7 @@ fn eval(
     }
     // SAFETY: the handler only stores to an atomic.
     unsafe { libc::signal(libc::SIGINT, on_int as *const () as libc::sighandler_t) };
-    let opts = run::EvalOptions { limit, rule, out, resume, stop: &STOP, progress: !json };
+    let opts = run::EvalOptions { limit, rule, decode, out, resume, stop: &STOP, progress: !json };
     let report = run::run(&mut loaded, &ds, &samples, &opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -418,8 +424,8 @@ fn main() -> ExitCode {
             print(&report, json)?;
             Ok(report.enough_for_solve)
         })(),
-        Cmd::Eval { models, dataset, split, limit, rule, json, out, resume, device } => {
-            eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
+        Cmd::Eval { models, dataset, split, limit, rule, decode, json, out, resume, device } => {
+            eval(models, dataset, split, limit, rule, decode, json, out, resume, device).map(|_| true)
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
         Cmd::FakeArm { listen, faults } => (|| {

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{Dataset, DatasetError, SampleRef};
 use super::metric::{self, GraspRect, SuccessRule};
+use crate::model::decode::DecodeRule;
 use crate::model::{preprocess, GraspModel, ModelError, PixelGrasp};
 
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +37,9 @@ pub struct Prediction {
     pub grasp: Option<[f64; 5]>,
     pub best_iou: f64,
     pub latency_ms: f64,
+    /// Under `--decode official`, for an answer: whether graspd's strict rule reads its tokens too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strict_reads: Option<bool>,
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -45,6 +49,11 @@ pub struct ModelReport {
     pub successes: usize,
     pub success_rate: f64,
     pub box_decode_failures: usize,
+    /// Queries that gave a grasp under the run's decoding rule.
+    pub answers: usize,
+    /// Under `--decode official`: how many of those answers graspd's strict rule accepts.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub answers_strict: Option<usize>,
     pub per_object: BTreeMap<String, (usize, usize)>,
     pub latency_ms_p50: f64,
     pub latency_ms_p90: f64,
@@ -54,6 +63,8 @@ pub struct ModelReport {
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct EvalReport {
     pub rule: String,
+    /// How generated tokens were read: strict (graspd's) or official (`parse_token_str`).
+    pub decode: DecodeRule,
     pub interrupted: bool,
     pub models: Vec<ModelReport>,
     /// Sample ids where the models' success flags differ (comparison mode).
@@ -66,6 +77,7 @@ pub struct EvalReport {
 pub struct EvalOptions {
     pub limit: Option<usize>,
     pub rule: SuccessRule,
+    pub decode: DecodeRule,
     pub out: Option<PathBuf>,
     pub resume: bool,
     /// Checked between samples: set by the Ctrl-C handler.
@@ -105,6 +117,12 @@ fn report_of(model: &str, preds: &[Prediction]) -> ModelReport {
         }
         if !p.box_decoded {
             r.box_decode_failures += 1;
+        }
+        if p.grasp.is_some() {
+            r.answers += 1;
+        }
+        if let Some(strict) = p.strict_reads {
+            *r.answers_strict.get_or_insert(0) += usize::from(strict);
         }
         lat.push(p.latency_ms);
     }
@@ -177,6 +195,9 @@ pub fn run(
     if let Some(out) = &opts.out {
         std::fs::create_dir_all(out.join("failures")).map_err(|e| EvalError::Io(format!("{}: {e}", out.display())))?;
     }
+    for (_, model) in models.iter_mut() {
+        model.set_decode_rule(opts.decode);
+    }
     for (name, _) in models.iter() {
         let mut preds = Vec::new();
         if let Some(out) = &opts.out {
@@ -236,6 +257,7 @@ pub fn run(
                         grasp: Some([g.x, g.y, g.w, g.h, g.theta_deg]),
                         best_iou,
                         latency_ms,
+                        strict_reads: (opts.decode == DecodeRule::Official).then(|| model.strict_reads(o)),
                     }
                 }
                 Err(e @ (ModelError::BoxDecode(_) | ModelError::BadOutput(_))) => Prediction {
@@ -247,6 +269,7 @@ pub fn run(
                     grasp: None,
                     best_iou: 0.0,
                     latency_ms,
+                    strict_reads: None,
                 },
                 Err(e) => return Err(EvalError::Model(name.clone(), clone_err(e))),
             };
@@ -279,7 +302,7 @@ pub fn run(
     let ids: Vec<&str> = samples.iter().map(|s| s.id.as_str()).collect();
     let done: HashSet<&str> =
         ids.iter().copied().filter(|id| all.iter().all(|preds| preds.iter().any(|p| p.id == *id))).collect();
-    let mut report = EvalReport { rule: format!("{:?}", opts.rule), interrupted, ..Default::default() };
+    let mut report = EvalReport { rule: format!("{:?}", opts.rule), decode: opts.decode, interrupted, ..Default::default() };
     for ((name, _), preds) in models.iter().zip(&all) {
         let kept: Vec<Prediction> = preds.iter().filter(|p| done.contains(p.id.as_str())).cloned().collect();
         report.models.push(report_of(name, &kept));
@@ -326,6 +349,12 @@ impl EvalReport {
                 m.latency_ms_p90,
                 m.latency_ms_p99
             );
+            match m.answers_strict {
+                Some(strict) => {
+                    s += &format!("    answers: {} under the official decoding rule, {strict} of them under graspd's strict rule\n", m.answers)
+                }
+                None => s += &format!("    answers: {} ({:?} decoding rule)\n", m.answers, self.decode),
+            }
             for (obj, (ok, n)) in &m.per_object {
                 s += &format!("    {obj:<24} {ok}/{n}\n");
             }
@@ -376,6 +405,7 @@ mod tests {
             grasp: None,
             best_iou: 0.0,
             latency_ms: ms,
+            strict_reads: None,
         };
         let r = report_of("m", &[p("a_0", "cup", true, true, 10.0), p("b_0", "cup", false, false, 30.0), p("c_0", "pen", false, true, 20.0)]);
         assert_eq!((r.samples, r.successes, r.box_decode_failures), (3, 1, 1));

@@ -53,6 +53,10 @@ pub struct TokenIds {
     pub action: i64,
     pub loc0: i64,
     pub loc_count: i64,
+    /// First grasp token of an LM head when it is not `<loc0000>`: the `LM_new` head's
+    /// `<pos0000>` (its 1024 tokens follow `<action>`). Absent: the grasp is `<loc>` tokens.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grasp0: Option<i64>,
 }
 
 /// `[model]` in graspd.toml.
@@ -156,6 +160,14 @@ pub trait GraspModel: Send {
     fn working_size(&self) -> u32;
     fn head(&self) -> Head;
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError>;
+    /// How generated tokens are read: `graspd eval --decode official` sets the official rule;
+    /// the daemon keeps the default strict one.
+    fn set_decode_rule(&mut self, _rule: decode::DecodeRule) {}
+    /// Whether the strict rule reads this answer's tokens too (an answer the official rule
+    /// accepted may hold non-`<loc>` tokens). Models without tokens: yes.
+    fn strict_reads(&self, _out: &QueryOutput) -> bool {
+        true
+    }
 }
 
 #[cfg(feature = "libtorch")]

@@ -42,6 +42,13 @@ impl Prompter {
         Ok(ids)
     }
 
+    /// The text of generated ids, special tokens kept (the official `decode(..,
+    /// skip_special_tokens=False)`), for the official decoding rule.
+    pub fn decode(&self, ids: &[i64]) -> Result<String, ModelError> {
+        let ids: Vec<u32> = ids.iter().map(|&i| u32::try_from(i).unwrap_or(u32::MAX)).collect();
+        self.tokenizer.decode(&ids, false).map_err(|e| ModelError::Tokenizer(e.to_string()))
+    }
+
     /// Turn 1: one image, `detect {object}`.
     pub fn detect(&self, object: &str) -> Result<Vec<i64>, ModelError> {
         self.build(1, &format!("detect {object}"), 0)

@@ -7,7 +7,7 @@ use std::time::Instant;
 use image::RgbImage;
 use tch::{CModule, Device, IValue, Kind, Tensor};
 
-use super::decode::{self, PixelBox};
+use super::decode::{self, ActionDtype, DecodeRule, PixelBox};
 use super::prompt::{self, Prompter};
 use super::{preprocess, GraspModel, Head, Manifest, MaskConvention, ModelError, QueryOutput, QueryTimings};
 
@@ -27,6 +27,9 @@ pub struct TorchVcot {
     /// `forward`: prefill / cached step; MLP packages add a `grasp` method (turn 2
     /// with the action head) over the same weights.
     decoder: CModule,
+    decode_rule: DecodeRule,
+    /// The package's dtype: the official decoding multiplies the actions in it.
+    action_dtype: ActionDtype,
 }
 
 extern "C" {
@@ -169,6 +172,8 @@ impl TorchVcot {
             Ok(m)
         };
         Ok(TorchVcot {
+            decode_rule: DecodeRule::Strict,
+            action_dtype: ActionDtype::from_manifest(&manifest.dtype)?,
             encode_images: load("encode_images.pt")?,
             embed_tokens: load("embed_tokens.pt")?,
             decoder: load("decoder.pt")?,
@@ -316,6 +321,16 @@ impl GraspModel for TorchVcot {
         self.manifest.head
     }
 
+    fn set_decode_rule(&mut self, rule: DecodeRule) {
+        self.decode_rule = rule;
+    }
+
+    fn strict_reads(&self, out: &QueryOutput) -> bool {
+        let t = &self.manifest.token_ids;
+        let grasp0 = t.grasp0.unwrap_or(t.loc0);
+        decode::strict_reads(&out.detect_ids, t.loc0, t.loc_count) && decode::strict_reads(&out.grasp_ids, grasp0, t.loc_count)
+    }
+
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
         let _guard = tch::no_grad_guard();
         let t0 = Instant::now();
@@ -336,7 +351,11 @@ impl GraspModel for TorchVcot {
         let t = Instant::now();
         let detect_ids = self.greedy(&ids1, &feat_w, 4)?;
         timings.detect = t.elapsed();
-        let bbox: PixelBox = decode::decode_box(&detect_ids, &self.manifest.token_ids, size)?;
+        let tok = &self.manifest.token_ids;
+        let bbox: PixelBox = match self.decode_rule {
+            DecodeRule::Strict => decode::decode_box(&detect_ids, tok, size)?,
+            DecodeRule::Official => decode::decode_box_official(&self.prompter.decode(&detect_ids)?, tok, size)?,
+        };
         let crop = decode::crop_region(bbox, size as i64, size as i64);
 
         let t = Instant::now();
@@ -356,12 +375,15 @@ impl GraspModel for TorchVcot {
         let (actions, grasp_ids, grasp) = match self.manifest.head {
             Head::Mlp => {
                 let a = self.mlp_actions(&ids2, &features)?;
-                let g = decode::decode_mlp(&a, size, self.manifest.angle_bins)?;
+                let g = decode::decode_mlp(&a, size, self.manifest.angle_bins, self.action_dtype)?;
                 (a, Vec::new(), g)
             }
             Head::Lm => {
                 let ids = self.greedy(&ids2, &features, 5)?;
-                let g = decode::decode_lm(&ids, &self.manifest.token_ids, size)?;
+                let g = match self.decode_rule {
+                    DecodeRule::Strict => decode::decode_lm(&ids, tok, size)?,
+                    DecodeRule::Official => decode::decode_lm_official(&self.prompter.decode(&ids)?, tok, size)?,
+                };
                 (Vec::new(), ids, g)
             }
         };
