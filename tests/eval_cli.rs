@@ -94,3 +94,43 @@ fn eval_compares_fp32_and_int8_and_resumes() {
     let successes: u64 = all["models"].as_array().unwrap().iter().map(|m| m["successes"].as_u64().unwrap()).sum();
     assert_eq!(failures as u64, 2 * n as u64 - successes);
 }
+
+/// `--decode official` reads every digit run of the decoded text (the official
+/// `parse_token_str`) and reports how many answers graspd's strict rule also accepts: exactly
+/// the answers of a `--decode strict` run, since both rules agree wherever every token is a
+/// `<loc>` token.
+#[cfg(feature = "libtorch")]
+#[test]
+fn eval_decode_official_counts_answers_under_both_rules() {
+    let pk = fixtures().join("packages");
+    let ds = fixtures().join("dataset");
+    let run = |pkg: &str, decode: &str| {
+        Command::new(env!("CARGO_BIN_EXE_graspd"))
+            .env("OMP_NUM_THREADS", "1")
+            .args(["eval", "--json", "--limit", "6", "--decode", decode, "--model"])
+            .arg(pk.join(pkg))
+            .arg("--dataset")
+            .arg(&ds)
+            .arg("--split")
+            .arg(ds.join("split/test.csv"))
+            .output()
+            .unwrap()
+    };
+    for pkg in ["tiny-lm-fp32", "tiny-mlp-fp32"] {
+        let json = |o: std::process::Output| {
+            assert!(o.status.success(), "{pkg}: {}", String::from_utf8_lossy(&o.stderr));
+            serde_json::from_slice::<serde_json::Value>(&o.stdout).unwrap()
+        };
+        let strict = json(run(pkg, "strict"));
+        let official = json(run(pkg, "official"));
+        assert_eq!((strict["decode"].as_str(), official["decode"].as_str()), (Some("strict"), Some("official")));
+        let (s, o) = (&strict["models"][0], &official["models"][0]);
+        assert!(s.get("answers_strict").is_none(), "{pkg}: {s}");
+        let (answers, answers_strict) = (o["answers"].as_u64().unwrap(), o["answers_strict"].as_u64().unwrap());
+        assert_eq!(answers_strict, s["answers"].as_u64().unwrap(), "{pkg}: strict answers differ between runs");
+        assert!(answers >= answers_strict && answers <= 6, "{pkg}: {o}");
+        assert!(o["successes"].as_u64() >= s["successes"].as_u64(), "{pkg}");
+    }
+    let bad = run("tiny-mlp-fp32", "loose");
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected strict or official"));
+}

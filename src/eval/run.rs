@@ -105,8 +105,11 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
-fn report_of(model: &str, preds: &[Prediction]) -> ModelReport {
+fn report_of(model: &str, preds: &[Prediction], decode: DecodeRule) -> ModelReport {
     let mut r = ModelReport { model: model.to_string(), samples: preds.len(), ..Default::default() };
+    if decode == DecodeRule::Official {
+        r.answers_strict = Some(0);
+    }
     let mut lat: Vec<f64> = Vec::new();
     for p in preds {
         let e = r.per_object.entry(p.object.clone()).or_default();
@@ -305,7 +308,7 @@ pub fn run(
     let mut report = EvalReport { rule: format!("{:?}", opts.rule), decode: opts.decode, interrupted, ..Default::default() };
     for ((name, _), preds) in models.iter().zip(&all) {
         let kept: Vec<Prediction> = preds.iter().filter(|p| done.contains(p.id.as_str())).cloned().collect();
-        report.models.push(report_of(name, &kept));
+        report.models.push(report_of(name, &kept, opts.decode));
     }
     if all.len() > 1 {
         for id in ids.iter().filter(|id| done.contains(**id)) {
@@ -407,7 +410,7 @@ mod tests {
             latency_ms: ms,
             strict_reads: None,
         };
-        let r = report_of("m", &[p("a_0", "cup", true, true, 10.0), p("b_0", "cup", false, false, 30.0), p("c_0", "pen", false, true, 20.0)]);
+        let r = report_of("m", &[p("a_0", "cup", true, true, 10.0), p("b_0", "cup", false, false, 30.0), p("c_0", "pen", false, true, 20.0)], DecodeRule::Strict);
         assert_eq!((r.samples, r.successes, r.box_decode_failures), (3, 1, 1));
         assert!((r.success_rate - 1.0 / 3.0).abs() < 1e-12);
         assert_eq!(r.per_object["cup"], (1, 2));

@@ -77,3 +77,20 @@ pub fn check_object(object: &str) -> Result<&str, ModelError> {
     }
     Ok(o)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Decided (issue 16): leading and trailing spaces are trimmed. The official prompt keeps
+    /// them, which adds a `▁` token no training prompt had (names come from clean CSV fields);
+    /// for spoken or typed commands they are noise. Inner spaces stay (`cutting board`).
+    #[test]
+    fn object_names_are_trimmed_not_changed_inside() {
+        assert_eq!(check_object("  cup ").unwrap(), "cup");
+        assert_eq!(check_object("\tcutting board\u{a0}").unwrap(), "cutting board");
+        assert_eq!(check_object("red  cup").unwrap(), "red  cup");
+        assert!(check_object("   ").is_err());
+        assert!(check_object("cup\nmug").is_err());
+    }
+}
