@@ -188,3 +188,38 @@ def test_mlp_pixels_follow_the_dtype_as_the_official_code():
         g16 = decode_grasp_mlp(acts.to(torch.bfloat16))
         assert g16["x"] == int(x * 416) and g16["theta_deg"] == 170.0
         assert decode_grasp_mlp(acts)["x"] == int(x.float() * 416)
+
+
+def test_lora_over_a_paligemma_base_as_the_official_inference(work):
+    """inference.py --use-lora builds the model from PaliGemma2's weights and loads the adapter
+    (with the action head as modules_to_save) over it: a PaliGemma-named base without action head
+    or arch_config, plus the adapter, loads as the same merged model."""
+    from safetensors.torch import save_file
+
+    d, _ = work
+    lora = d / "lora"
+    ck, tok = _official(work, "mlp", 0, lora_out=lora)
+    w = load_file(str(ck / "model.safetensors"))
+    rename = {"image_encoder.vision_model.": "model.vision_tower.vision_model.",
+              "image_projector.linear.": "model.multi_modal_projector.linear.",
+              "language_model.model.": "model.language_model."}
+    base = d / "paligemma-base"
+    base.mkdir(exist_ok=True)
+    out = {}
+    for k, t in w.items():
+        for old, new in rename.items():
+            if k.startswith(old):
+                out[new + k[len(old):]] = t
+    assert not any(k.startswith("action_head.") for k in out)
+    save_file(out, str(base / "model.safetensors"))
+    cfg = json.loads((ck / "config.json").read_text())
+    cfg = {k: v for k, v in cfg.items() if k != "arch_config"} | {"model_type": "paligemma"}
+    (base / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="cannot tell the head type"):
+        load_checkpoint(base, tokenizer_dir=tok)
+    got = load_checkpoint(base, tokenizer_dir=tok, adapter_dir=lora)
+    want = load_checkpoint(ck, tokenizer_dir=tok, adapter_dir=lora)
+    assert got.head == "mlp" and got.tied_head
+    for a, b in ((got.lm.model.layers[0].self_attn.q_proj.weight, want.lm.model.layers[0].self_attn.q_proj.weight),
+                 (got.projector.weight, want.projector.weight), (got.action_head.model.fc2.weight, want.action_head.model.fc2.weight)):
+        assert torch.equal(a, b)
