@@ -223,3 +223,41 @@ def test_lora_over_a_paligemma_base_as_the_official_inference(work):
     for a, b in ((got.lm.model.layers[0].self_attn.q_proj.weight, want.lm.model.layers[0].self_attn.q_proj.weight),
                  (got.projector.weight, want.projector.weight), (got.action_head.model.fc2.weight, want.action_head.model.fc2.weight)):
         assert torch.equal(a, b)
+
+
+def test_adapter_saved_by_peft_merges_as_peft_merges(work):
+    """Opt-in (needs `peft`, which the venv does not carry: PYTHONPATH=DIR with
+    `pip install --target DIR --no-deps peft accelerate psutil`): an adapter that PEFT itself
+    saves over the VCoT module tree (vision q/k/v too, the action head as modules_to_save) loads
+    through --adapter exactly as PEFT's merge_and_unload merges it."""
+    peft = pytest.importorskip("peft")
+    import torch.nn as nn
+
+    d, _ = work
+    ck, tok = _official(work, "mlp", 0)
+    m = load_checkpoint(ck, tokenizer_dir=tok)
+
+    class Wrap(nn.Module):  # the official module names: image_encoder.vision_model, image_projector.linear
+        def __init__(self, **mods):
+            super().__init__()
+            for k, v in mods.items():
+                setattr(self, k, v)
+
+    tree = Wrap(image_encoder=Wrap(vision_model=m.vision), image_projector=Wrap(linear=m.projector),
+                language_model=m.lm, action_head=m.action_head)
+    pm = peft.get_peft_model(tree, peft.LoraConfig(r=4, lora_alpha=8, lora_dropout=0.0, modules_to_save=["action_head"],
+                                                   target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "down_proj"]))
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for n, p in pm.named_parameters():
+            if "lora_B" in n or "modules_to_save" in n:
+                p.add_(torch.randn(p.shape, generator=g) * 0.05)
+    out = d / "peft-adapter"
+    pm.save_pretrained(str(out))
+    want = {k: v.detach().clone() for k, v in pm.merge_and_unload().state_dict().items()}
+    got = load_checkpoint(ck, tokenizer_dir=tok, adapter_dir=out)
+    mods = {"image_encoder.vision_model.": got.vision, "image_projector.linear.": got.projector,
+            "language_model.": got.lm, "action_head.": got.action_head}
+    mine = {p + k: v for p, mod in mods.items() for k, v in mod.state_dict().items()}
+    assert set(want) <= set(mine)
+    assert max((mine[k] - want[k]).abs().max().item() for k in want) < 1e-6
