@@ -149,6 +149,10 @@ enum Cmd {
         /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
         #[arg(long, default_value = "vcot")]
         rule: String,
+        /// How generated tokens are read: strict (only <loc> tokens, what the robot runs) or
+        /// official (every digit run of the decoded text, as the official eval's parse_token_str).
+        #[arg(long, default_value = "strict")]
+        decode: String,
         #[arg(long)]
         json: bool,
         /// Per-sample predictions (JSONL) and annotated failures.
@@ -228,7 +232,8 @@ fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
 
 fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: bool, annotate: Option<PathBuf>) -> anyhow::Result<()> {
     let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
-    let img = image::open(&image).with_context(|| format!("reading {}", image.display()))?.to_rgb8();
+    // JPEG through libjpeg-turbo as PIL decodes it (the official code's pixels).
+    let img = graspd::camera::jpeg::open_rgb(&image).map_err(|e| anyhow::anyhow!("reading {e}"))?;
     let working = graspd::model::preprocess::working_image(&img, m.working_size());
     let result = m.query(&working, &object);
     if let (Some(path), Ok(out)) = (&annotate, &result) {
@@ -293,6 +298,7 @@ fn eval(
     split: PathBuf,
     limit: Option<usize>,
     rule: String,
+    decode: String,
     json: bool,
     out: Option<PathBuf>,
     resume: bool,
@@ -308,6 +314,7 @@ fn eval(
         "classic" => SuccessRule::ClassicModPi,
         other => anyhow::bail!("--rule {other}: expected vcot or classic"),
     };
+    let decode: graspd::model::decode::DecodeRule = decode.parse().map_err(|e| anyhow::anyhow!("--decode: {e}"))?;
     if resume && out.is_none() {
         anyhow::bail!("--resume needs --out (where the predictions are)");
     }
@@ -320,7 +327,7 @@ fn eval(
     }
     // SAFETY: the handler only stores to an atomic.
     unsafe { libc::signal(libc::SIGINT, on_int as *const () as libc::sighandler_t) };
-    let opts = run::EvalOptions { limit, rule, out, resume, stop: &STOP, progress: !json };
+    let opts = run::EvalOptions { limit, rule, decode, out, resume, stop: &STOP, progress: !json };
     let report = run::run(&mut loaded, &ds, &samples, &opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -430,8 +437,8 @@ fn main() -> ExitCode {
             print(&report, json)?;
             Ok(report.enough_for_solve)
         })(),
-        Cmd::Eval { models, dataset, split, limit, rule, json, out, resume, device } => {
-            eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
+        Cmd::Eval { models, dataset, split, limit, rule, decode, json, out, resume, device } => {
+            eval(models, dataset, split, limit, rule, decode, json, out, resume, device).map(|_| true)
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
         Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections } => (|| {
