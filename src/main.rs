@@ -149,6 +149,10 @@ enum Cmd {
         /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
         #[arg(long, default_value = "vcot")]
         rule: String,
+        /// How generated tokens are read: strict (only <loc> tokens, what the robot runs) or
+        /// official (every digit run of the decoded text, as the official eval's parse_token_str).
+        #[arg(long, default_value = "strict")]
+        decode: String,
         #[arg(long)]
         json: bool,
         /// Per-sample predictions (JSONL) and annotated failures.
@@ -174,12 +178,24 @@ enum Cmd {
         json: bool,
     },
     /// Serve a fake Kortex arm on loopback, for tests and demos.
+    #[command(after_help = graspd::arm::kortex::fake::fault_help())]
     FakeArm {
         #[arg(long, default_value = "127.0.0.1:10000")]
         listen: String,
-        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID.
+        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID (below).
         #[arg(long = "fault")]
         faults: Vec<String>,
+        /// Tool pose at start-up and after Home: x,y,z (m), theta_x,theta_y,theta_z (deg).
+        /// The default is the Gen3's Home, which looks sideways; a wrist camera needs a pose
+        /// looking down at the table, e.g. 0.45,0,0.22,180,0,90.
+        #[arg(long, allow_hyphen_values = true)]
+        home_pose: Option<String>,
+        /// Multiplies every simulated duration (0.1: ten times faster than a real arm).
+        #[arg(long, default_value_t = 1.0)]
+        time_scale: f64,
+        /// Open connections served at once; more are closed when accepted.
+        #[arg(long, default_value_t = 16)]
+        max_connections: usize,
     },
     /// Check the cell: config, camera (a test frame), calibration, model (a warm-up
     /// query), arm (session, state, faults), control socket. Nothing moves.
@@ -199,7 +215,8 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Validate a configuration file and print the typed result.
+    /// Validate a configuration file and every file it names (model package, calibration,
+    /// recorded frames, password, voice model), and print the typed result.
     CheckConfig { file: PathBuf },
 }
 
@@ -215,7 +232,8 @@ fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
 
 fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: bool, annotate: Option<PathBuf>) -> anyhow::Result<()> {
     let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
-    let img = image::open(&image).with_context(|| format!("reading {}", image.display()))?.to_rgb8();
+    // JPEG through libjpeg-turbo as PIL decodes it (the official code's pixels).
+    let img = graspd::camera::jpeg::open_rgb(&image).map_err(|e| anyhow::anyhow!("reading {e}"))?;
     let working = graspd::model::preprocess::working_image(&img, m.working_size());
     let result = m.query(&working, &object);
     if let (Some(path), Ok(out)) = (&annotate, &result) {
@@ -280,6 +298,7 @@ fn eval(
     split: PathBuf,
     limit: Option<usize>,
     rule: String,
+    decode: String,
     json: bool,
     out: Option<PathBuf>,
     resume: bool,
@@ -295,6 +314,7 @@ fn eval(
         "classic" => SuccessRule::ClassicModPi,
         other => anyhow::bail!("--rule {other}: expected vcot or classic"),
     };
+    let decode: graspd::model::decode::DecodeRule = decode.parse().map_err(|e| anyhow::anyhow!("--decode: {e}"))?;
     if resume && out.is_none() {
         anyhow::bail!("--resume needs --out (where the predictions are)");
     }
@@ -307,7 +327,7 @@ fn eval(
     }
     // SAFETY: the handler only stores to an atomic.
     unsafe { libc::signal(libc::SIGINT, on_int as *const () as libc::sighandler_t) };
-    let opts = run::EvalOptions { limit, rule, out, resume, stop: &STOP, progress: !json };
+    let opts = run::EvalOptions { limit, rule, decode, out, resume, stop: &STOP, progress: !json };
     let report = run::run(&mut loaded, &ds, &samples, &opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -345,7 +365,13 @@ fn main() -> ExitCode {
     graspd::logging::init();
     let cli = Cli::parse();
     let result: anyhow::Result<bool> = match cli.cmd {
-        Cmd::CheckConfig { file } => match load_config(&file) {
+        Cmd::CheckConfig { file } => match Config::load_and_check_files(&file).map_err(|e| {
+            eprintln!("{e}");
+            match e {
+                ConfigError::Invalid(_) => ExitCode::from(3),
+                _ => ExitCode::from(1),
+            }
+        }) {
             Ok(c) => {
                 println!("{c:#?}");
                 println!("{}: OK", file.display());
@@ -411,14 +437,35 @@ fn main() -> ExitCode {
             print(&report, json)?;
             Ok(report.enough_for_solve)
         })(),
-        Cmd::Eval { models, dataset, split, limit, rule, json, out, resume, device } => {
-            eval(models, dataset, split, limit, rule, json, out, resume, device).map(|_| true)
+        Cmd::Eval { models, dataset, split, limit, rule, decode, json, out, resume, device } => {
+            eval(models, dataset, split, limit, rule, decode, json, out, resume, device).map(|_| true)
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
-        Cmd::FakeArm { listen, faults } => (|| {
+        Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections } => (|| {
             let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
                 faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
-            graspd::arm::cli::run_fake_arm(&listen, Default::default(), &faults)?;
+            let mut cfg = graspd::arm::kortex::fake::FakeArmConfig::default();
+            if let Some(p) = home_pose {
+                let k = graspd::geometry::KortexPose::parse_csv(&p).context("--home-pose")?;
+                k.to_pose().context("--home-pose")?;
+                cfg.home_pose = graspd::arm::kortex::proto::base::Pose {
+                    x: k.x as f32,
+                    y: k.y as f32,
+                    z: k.z as f32,
+                    theta_x: k.theta_x as f32,
+                    theta_y: k.theta_y as f32,
+                    theta_z: k.theta_z as f32,
+                };
+            }
+            if !(time_scale.is_finite() && time_scale > 0.0 && time_scale <= 100.0) {
+                anyhow::bail!("--time-scale {time_scale}: expected a number in (0, 100]");
+            }
+            cfg.time_scale = time_scale;
+            if !(1..=1024).contains(&max_connections) {
+                anyhow::bail!("--max-connections {max_connections}: expected 1..=1024");
+            }
+            cfg.max_connections = max_connections;
+            graspd::arm::cli::run_fake_arm(&listen, cfg, &faults)?;
             Ok(true)
         })(),
         Cmd::Doctor { config, device } => (|| {
