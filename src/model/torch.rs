@@ -590,6 +590,26 @@ mod tests {
         assert!(ops.iter().any(|o| o.name == "aten::matmul" && o.total > std::time::Duration::ZERO), "{ops:?}");
     }
 
+    /// libtorch's texts, as tch returns them: one line, no C++ frames, the re-raised error
+    /// of a TorchScript failure.
+    #[test]
+    fn libtorch_messages_become_one_line() {
+        let load = "Internal torch error:\n PytorchStreamReader failed reading zip archive: failed finding central directory\n\
+                    Exception raised from valid at /pytorch/caffe2/serialize/inline_container.cc:236 (most recent call first):\n\
+                    frame #0: c10::Error::Error(c10::SourceLocation, std::string) + 0x98 (0x7f in libc10.so)\n\
+                    frame #1: c10::detail::torchCheckFail(char const*, char const*, unsigned int, std::string const&) + 0x6a";
+        assert_eq!(libtorch_message(load), "PytorchStreamReader failed reading zip archive: failed finding central directory");
+        let script = "The following operation failed in the TorchScript interpreter.\nTraceback of TorchScript, serialized code (most recent call last):\n  \
+                      File \"code/__torch__/export.py\", line 40, in next_token_visible\n    _0 = torch.cat([k, k1], -2)\n         ~~~~~~~~~ <--- HERE\n\
+                      RuntimeError: Sizes of tensors must match except in dimension 2. Expected size 2 but got size 1 for tensor number 1 in the list.\n";
+        assert_eq!(
+            libtorch_message(script),
+            "Sizes of tensors must match except in dimension 2. Expected size 2 but got size 1 for tensor number 1 in the list."
+        );
+        assert_eq!(libtorch_message("  \n"), "libtorch gave no message");
+        assert!(libtorch_message(&"x".repeat(5000)).chars().count() <= 401);
+    }
+
     #[test]
     fn custom_ops_are_registered_and_unknown_ones_refused() {
         let mut m: Manifest = serde_json::from_value(serde_json::json!({

@@ -184,12 +184,8 @@ pub fn fault_help() -> String {
     for uid in uids::ALL {
         out.push_str(&format!("  {uid:#07x}  {}\n", uids::uid_name(*uid)));
     }
-    out.push_str("\nError codes (CODE):");
-    for code in 0..=4 {
-        if let Ok(c) = ErrorCodes::try_from(code) {
-            out.push_str(&format!(" {code} {}", c.as_str_name()));
-        }
-    }
+    let codes: Vec<String> = (0..=4).filter_map(|v| ErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name()))).collect();
+    out.push_str(&format!("\nError codes (CODE): {}", codes.join(", ")));
     out.push_str("\nSub-error codes (SUB):\n");
     let subs: Vec<String> = (0..200)
         .filter_map(|v| SubErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name())))
