@@ -11,6 +11,7 @@ Layout written under OUT (default <repo>/target/fixtures, git-ignored):
       expected/<case>.json              the HF reference's result (ids, box, crop, actions, grasp)
       expected/<case>.safetensors       its intermediate tensors (pixel values, features, logits, ids)
       expected/parity.json              reference vs this package through TorchScript, per case
+  jpeg/                                 JPEGs + Pillow's decode of each (make_jpeg_cases.py)
   dataset/                            synthetic Grasp-Anything-layout set (make_dataset.py, 8 scenes)
                                         + dataset/labels.jsonl (convert_dataset.py) for `graspd eval`
   int8_vs_fp32.json                     how far each int8 package is from its fp32 twin
@@ -98,7 +99,7 @@ def search_checkpoint(out: Path, head: str, scenes: dict[str, Path], start: int,
     succeeds differently (we want both outcomes covered is not guaranteed; we take the first seed
     where the demo is valid and at least 2 of the cases decode)."""
     for seed in range(start, start + tries):
-        write_checkpoint(out, "tiny", head, seed, demo=True)
+        write_checkpoint(out, "tiny", head, seed, demo=True, layout="graspd")
         runner = HFRunner(load_checkpoint(out), "prefix_bidirectional")
         results = [run_query(runner, scenes[s], o) for _, s, o in CASES]
         n_ok = sum(valid(r) for r in results)
@@ -171,6 +172,9 @@ def main() -> None:
     t = time.perf_counter()
     scenes = make_scenes(out / "scenes")
     timings["scenes"] = time.perf_counter() - t
+    from make_jpeg_cases import write_cases as write_jpeg_cases
+
+    write_jpeg_cases(out / "jpeg")
     t = time.perf_counter()
     ds = out / "dataset"
     if ds.exists():
@@ -207,7 +211,7 @@ def main() -> None:
     for head, seed in (("mlp", 11), ("lm", 111)):
         t = time.perf_counter()
         ckpt = out / "checkpoints" / f"tiny-{head}-seed{seed}"
-        write_checkpoint(ckpt, "tiny", head, seed, demo=True)
+        write_checkpoint(ckpt, "tiny", head, seed, demo=True, layout="graspd")
         timings[f"checkpoint_{head}_seed{seed}"] = time.perf_counter() - t
         package(f"tiny-{head}-seed{seed}-fp32", ckpt, head, None)
     # The causal mask convention (how FA2 training ran): the runtime's prompts then carry a

@@ -42,6 +42,13 @@ impl Prompter {
         Ok(ids)
     }
 
+    /// The text of generated ids, special tokens kept (the official `decode(..,
+    /// skip_special_tokens=False)`), for the official decoding rule.
+    pub fn decode(&self, ids: &[i64]) -> Result<String, ModelError> {
+        let ids: Vec<u32> = ids.iter().map(|&i| u32::try_from(i).unwrap_or(u32::MAX)).collect();
+        self.tokenizer.decode(&ids, false).map_err(|e| ModelError::Tokenizer(e.to_string()))
+    }
+
     /// Turn 1: one image, `detect {object}`.
     pub fn detect(&self, object: &str) -> Result<Vec<i64>, ModelError> {
         self.build(1, &format!("detect {object}"), 0)
@@ -69,4 +76,21 @@ pub fn check_object(object: &str) -> Result<&str, ModelError> {
         return Err(ModelError::BadInput(format!("object name is {} characters long (max 64)", o.chars().count())));
     }
     Ok(o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Decided (issue 16): leading and trailing spaces are trimmed. The official prompt keeps
+    /// them, which adds a `▁` token no training prompt had (names come from clean CSV fields);
+    /// for spoken or typed commands they are noise. Inner spaces stay (`cutting board`).
+    #[test]
+    fn object_names_are_trimmed_not_changed_inside() {
+        assert_eq!(check_object("  cup ").unwrap(), "cup");
+        assert_eq!(check_object("\tcutting board\u{a0}").unwrap(), "cutting board");
+        assert_eq!(check_object("red  cup").unwrap(), "red  cup");
+        assert!(check_object("   ").is_err());
+        assert!(check_object("cup\nmug").is_err());
+    }
 }
