@@ -4,7 +4,7 @@
 #![cfg_attr(not(feature = "libtorch"), allow(dead_code))]
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 const SECTION: &str = "### The daemon against the fake arm: three commands";
@@ -101,7 +101,7 @@ fn the_readme_demo_grasps_the_cup() {
     let cmds = readme_commands();
     let bg = |line: &str| -> Background {
         let line = line.strip_suffix('&').unwrap().trim_end();
-        Background(command(line).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap())
+        Background(command(line).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap())
     };
     let mut arm = bg(&cmds[0]);
     let t = Instant::now();

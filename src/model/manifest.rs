@@ -184,8 +184,8 @@ impl Manifest {
                 }
             }
         }
-        if !matches!(self.dtype.as_str(), "fp32" | "bf16" | "fp16") {
-            return Err(format!("dtype `{}` is not fp32, bf16 or fp16", self.dtype));
+        if !matches!(self.dtype.as_str(), "fp32" | "bf16") {
+            return Err(format!("dtype `{}` is not fp32 or bf16", self.dtype));
         }
         if let Some(q) = &self.quantization {
             if q != "dynamic_int8" {
@@ -226,6 +226,11 @@ impl Manifest {
         }
         if t.loc0 < 0 || t.loc0 > vocab || t.loc0 + t.loc_count > vocab {
             return Err(format!("token_ids.loc0..+loc_count ({}..{}) is outside the vocabulary", t.loc0, t.loc0.saturating_add(t.loc_count)));
+        }
+        if let Some(g) = t.grasp0 {
+            if g < 0 || g > vocab || g + t.loc_count > vocab {
+                return Err(format!("token_ids.grasp0..+loc_count ({g}..{}) is outside the vocabulary", g.saturating_add(t.loc_count)));
+            }
         }
         for (name, id) in [("pad", t.pad)] {
             if !(0..vocab).contains(&id) {
