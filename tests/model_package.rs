@@ -79,7 +79,7 @@ fn absurd_sizes_are_refused_naming_the_field() {
 
 #[test]
 fn dims_that_disagree_with_the_modules_are_refused_at_load() {
-    for (field, value) in [("num_layers", 3), ("num_kv_heads", 1), ("head_dim", 8), ("hidden_size", 32), ("vocab_size", 100_000)] {
+    for (field, value) in [("num_layers", 3), ("num_kv_heads", 1), ("head_dim", 8), ("hidden_size", 32), ("vocab_size", 100_000), ("image_tokens", 128), ("image_size", 112)] {
         let dir = package_with(|m, _| m[field] = value.into());
         let e = load_error(dir.path());
         assert!(e.contains("disagrees with the package's modules") && e.contains(field), "{field} = {value}: {e}");

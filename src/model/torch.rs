@@ -214,7 +214,8 @@ impl TorchVcot {
     }
 
     /// Checks the manifest against what the modules themselves say, with one token through
-    /// the embedding and one decoder step (milliseconds, even for the 3B model), so that a
+    /// the embedding, one grey image through the vision tower and one decoder step (a
+    /// fraction of a query), so that a
     /// manifest that disagrees with its modules is refused at load time, naming the field,
     /// instead of failing inside every query.
     fn probe(&self) -> Result<(), ModelError> {
@@ -229,6 +230,20 @@ impl TorchVcot {
         if e.size() != [1, 2, m.hidden_size as i64] {
             return Err(bad(format!("hidden_size = {}: embed_tokens.pt gives embeddings of shape {:?}", m.hidden_size, e.size())));
         }
+        // One image through the vision tower: image_size in, image_tokens × hidden_size out.
+        let grey = RgbImage::from_pixel(m.image_size, m.image_size, image::Rgb([128, 128, 128]));
+        let _features = self.encode(&[&grey]).map_err(|e| {
+            bad(format!(
+                "image_size = {}, image_tokens = {}, hidden_size = {}: {}",
+                m.image_size,
+                m.image_tokens,
+                m.hidden_size,
+                match e {
+                    ModelError::Torch(t) | ModelError::BadOutput(t) => t,
+                    other => other.to_string(),
+                }
+            ))
+        })?;
         let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
         let one = e.narrow(1, 0, 1);
         // The token itself is not judged here (a model may be refused per query for its
