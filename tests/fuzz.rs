@@ -67,10 +67,30 @@ impl Rng {
     }
 }
 
-const INTERESTING_BYTES: &[u8] = &[0, 1, 0x7f, 0x80, 0xff, b'\n', b'"', b'{', b'}', b'[', b']', b'.', b'-', b'\\'];
+const INTERESTING_BYTES: &[u8] = &[
+    0, 1, 0x7f, 0x80, 0xff, b'\n', b'"', b'{', b'}', b'[', b']', b'.', b'-', b'\\',
+];
 const INTERESTING_TEXT: &[&str] = &[
-    "0", "-1", "4294967295", "18446744073709551615", "9223372036854775807", "1e308", "1e309", "NaN", "-inf", "null", "\"\"",
-    "[]", "{}", "..", "/etc/passwd", "../../x", "\u{0}", "\u{feff}", "true", "1000000000000",
+    "0",
+    "-1",
+    "4294967295",
+    "18446744073709551615",
+    "9223372036854775807",
+    "1e308",
+    "1e309",
+    "NaN",
+    "-inf",
+    "null",
+    "\"\"",
+    "[]",
+    "{}",
+    "..",
+    "/etc/passwd",
+    "../../x",
+    "\u{0}",
+    "\u{feff}",
+    "true",
+    "1000000000000",
 ];
 
 /// One mutation of `input`, sometimes with a piece of `other` spliced in.
@@ -94,8 +114,12 @@ fn mutate(rng: &mut Rng, input: &[u8], other: &[u8]) -> Vec<u8> {
             3 if !v.is_empty() => {
                 // Replace a run of digits (a number in text) with an interesting one.
                 let t = INTERESTING_TEXT[rng.below(6)].as_bytes();
-                let start = (at..v.len()).find(|&i| v[i].is_ascii_digit()).unwrap_or(at.min(v.len()));
-                let end = (start..v.len()).find(|&i| !v[i].is_ascii_digit()).unwrap_or(v.len());
+                let start = (at..v.len())
+                    .find(|&i| v[i].is_ascii_digit())
+                    .unwrap_or(at.min(v.len()));
+                let end = (start..v.len())
+                    .find(|&i| !v[i].is_ascii_digit())
+                    .unwrap_or(v.len());
                 v.splice(start..end, t.iter().copied());
             }
             4 if !v.is_empty() => {
@@ -126,19 +150,28 @@ fn mutate(rng: &mut Rng, input: &[u8], other: &[u8]) -> Vec<u8> {
 }
 
 fn budget() -> Duration {
-    let secs = std::env::var("GRASPD_FUZZ_SECS").ok().and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.3);
+    let secs = std::env::var("GRASPD_FUZZ_SECS")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .unwrap_or(0.3);
     Duration::from_secs_f64(secs.max(0.0))
 }
 
 fn seed() -> u64 {
-    std::env::var("GRASPD_FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0x9e37_79b9_7f4a_7c15)
+    std::env::var("GRASPD_FUZZ_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0x9e37_79b9_7f4a_7c15)
 }
 
 /// Runs `target` on the corpus and on mutations of it for the time budget. `target` returns
 /// whether the input was accepted (for the statistics only).
 fn fuzz(name: &str, corpus: Vec<Vec<u8>>, target: impl Fn(&[u8]) -> bool) {
     assert!(!corpus.is_empty());
-    let mut rng = Rng(seed() ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)));
+    let mut rng = Rng(seed()
+        ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+        }));
     let deadline = Instant::now() + budget();
     let (mut runs, mut accepted) = (0usize, 0usize);
     let mut pool = corpus.clone();
@@ -156,7 +189,13 @@ fn fuzz(name: &str, corpus: Vec<Vec<u8>>, target: impl Fn(&[u8]) -> bool) {
         let took = t.elapsed();
         let largest = LARGEST.load(Ordering::Relaxed);
         let failure = match &result {
-            Err(p) => Some(format!("panicked: {}", p.downcast_ref::<String>().cloned().or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default())),
+            Err(p) => Some(format!(
+                "panicked: {}",
+                p.downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_default()
+            )),
             Ok(_) if took > MAX_INPUT_TIME => Some(format!("took {took:?}")),
             Ok(_) if largest > MAX_ALLOCATION => Some(format!("allocated {largest} bytes at once")),
             Ok(_) => None,
@@ -180,7 +219,10 @@ fn fuzz(name: &str, corpus: Vec<Vec<u8>>, target: impl Fn(&[u8]) -> bool) {
             break;
         }
     }
-    eprintln!("fuzz {name}: {runs} inputs, {accepted} accepted, in {:.1?}", budget());
+    eprintln!(
+        "fuzz {name}: {runs} inputs, {accepted} accepted, in {:.1?}",
+        budget()
+    );
 }
 
 fn root() -> &'static Path {
@@ -197,12 +239,29 @@ fn kortex_frame_decoder() {
     use graspd::arm::kortex::proto::{base, session};
     use graspd::arm::kortex::uids;
     use prost::Message;
-    let session = session::CreateSessionInfo { username: "admin".into(), password: "admin".into(), session_inactivity_timeout: 60000, connection_inactivity_timeout: 2000 };
-    let pose = base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
+    let session = session::CreateSessionInfo {
+        username: "admin".into(),
+        password: "admin".into(),
+        session_inactivity_timeout: 60000,
+        connection_inactivity_timeout: 2000,
+    };
+    let pose = base::Pose {
+        x: 0.45,
+        y: 0.0,
+        z: 0.22,
+        theta_x: 180.0,
+        theta_y: 0.0,
+        theta_z: 90.0,
+    };
     let corpus: Vec<Vec<u8>> = [
         KortexFrame::request(0, 1, uids::CREATE_SESSION, session.encode_to_vec()),
         KortexFrame::request(7, 2, uids::KEEP_ALIVE, vec![]),
-        KortexFrame::request(7, 3, uids::GET_MEASURED_CARTESIAN_POSE, pose.encode_to_vec()),
+        KortexFrame::request(
+            7,
+            3,
+            uids::GET_MEASURED_CARTESIAN_POSE,
+            pose.encode_to_vec(),
+        ),
         KortexFrame::request(7, 4, uids::STOP, vec![]),
     ]
     .iter()
@@ -241,12 +300,25 @@ fn control_socket_requests() {
     .iter()
     .map(|s| s.as_bytes().to_vec())
     .collect();
-    let objects: Vec<String> = ["red cup", "cup", "banana", "tennis ball"].iter().map(|s| s.to_string()).collect();
+    let objects: Vec<String> = ["red cup", "cup", "banana", "tennis ball"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     let parser = UtteranceParser::new(Vocabulary::new(&objects), false);
     fuzz("control_request", corpus, |bytes| {
-        let Ok(line) = std::str::from_utf8(bytes) else { return false };
+        let Ok(line) = std::str::from_utf8(bytes) else {
+            return false;
+        };
         match WireRequest::from_line(line) {
-            Ok(w) => Request::from_wire(&w, &parser, Origin::Socket { uid: None, pid: None }).is_ok(),
+            Ok(w) => Request::from_wire(
+                &w,
+                &parser,
+                Origin::Socket {
+                    uid: None,
+                    pid: None,
+                },
+            )
+            .is_ok(),
             Err(_) => false,
         }
     });
@@ -254,10 +326,15 @@ fn control_socket_requests() {
 
 #[test]
 fn model_manifest() {
-    let corpus = vec![read("target/fixtures/packages/tiny-mlp-fp32/manifest.json"), read("target/fixtures/packages/tiny-lm-int8/manifest.json")];
+    let corpus = vec![
+        read("target/fixtures/packages/tiny-mlp-fp32/manifest.json"),
+        read("target/fixtures/packages/tiny-lm-int8/manifest.json"),
+    ];
     let pkg = root().join("target/fixtures/packages/tiny-mlp-fp32");
     fuzz("manifest", corpus, |bytes| {
-        let Ok(text) = std::str::from_utf8(bytes) else { return false };
+        let Ok(text) = std::str::from_utf8(bytes) else {
+            return false;
+        };
         match graspd::model::Manifest::parse(text, Path::new("manifest.json")) {
             Ok(m) => {
                 let _ = m.working_memory_bytes();
@@ -273,10 +350,15 @@ fn model_manifest() {
 
 #[test]
 fn config_file() {
-    let corpus = vec![read("firmware_config/graspd.toml"), read("firmware_config/demo-fake-arm.toml")];
+    let corpus = vec![
+        read("firmware_config/graspd.toml"),
+        read("firmware_config/demo-fake-arm.toml"),
+    ];
     let path = root().join("firmware_config/fuzzed.toml");
     fuzz("config", corpus, |bytes| {
-        let Ok(text) = std::str::from_utf8(bytes) else { return false };
+        let Ok(text) = std::str::from_utf8(bytes) else {
+            return false;
+        };
         match graspd::config::Config::from_str_at(text, &path) {
             Ok(c) => {
                 let _ = c.arm.kortex_config(&c.arm.credentials("x".into()));
@@ -293,8 +375,18 @@ fn config_file() {
 
 #[test]
 fn torch_file_reader() {
-    let corpus: Vec<Vec<u8>> = ["labels_f32.pt", "labels_f64.pt", "labels_i64.pt", "labels_transposed.pt"].iter().map(|f| read(&format!("tests/eval/{f}"))).collect();
-    fuzz("torchfile", corpus, |bytes| graspd::eval::torchfile::parse(bytes, "fuzzed.pt").is_ok());
+    let corpus: Vec<Vec<u8>> = [
+        "labels_f32.pt",
+        "labels_f64.pt",
+        "labels_i64.pt",
+        "labels_transposed.pt",
+    ]
+    .iter()
+    .map(|f| read(&format!("tests/eval/{f}")))
+    .collect();
+    fuzz("torchfile", corpus, |bytes| {
+        graspd::eval::torchfile::parse(bytes, "fuzzed.pt").is_ok()
+    });
 }
 
 #[test]
@@ -302,16 +394,23 @@ fn hand_eye_samples_file() {
     let doc = r#"{"samples":[{"base_T_gripper":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],"cam_T_target":[[1,0,0,0],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]]}]}"#;
     let jsonl = "{\"robot_pose\":{\"x\":0.4,\"y\":0.0,\"z\":0.3,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90},\"target_rvec\":[0,0,0.1],\"target_tvec_m\":[0,0,0.4]}\n";
     fuzz("handeye_samples", vec![doc.into(), jsonl.into()], |bytes| {
-        let Ok(text) = std::str::from_utf8(bytes) else { return false };
+        let Ok(text) = std::str::from_utf8(bytes) else {
+            return false;
+        };
         graspd::geometry::handeye::parse_samples(text).is_ok()
     });
 }
 
 #[test]
 fn intrinsics_yaml() {
-    let corpus = vec![read("firmware_config/intrinsics.yaml"), read("tests/geometry/opencv_calib_1280x720.yaml")];
+    let corpus = vec![
+        read("firmware_config/intrinsics.yaml"),
+        read("tests/geometry/opencv_calib_1280x720.yaml"),
+    ];
     fuzz("intrinsics", corpus, |bytes| {
-        let Ok(text) = std::str::from_utf8(bytes) else { return false };
+        let Ok(text) = std::str::from_utf8(bytes) else {
+            return false;
+        };
         graspd::geometry::Intrinsics::parse(text).is_ok()
     });
 }

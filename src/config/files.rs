@@ -43,7 +43,9 @@ impl Config {
                 }
             }
         }
-        if let Err(e) = crate::geometry::intrinsics::Intrinsics::load(&self.geometry.intrinsics_path) {
+        if let Err(e) =
+            crate::geometry::intrinsics::Intrinsics::load(&self.geometry.intrinsics_path)
+        {
             fail("geometry.intrinsics_path", e.to_string());
         } else if let Err(why) = readable(&self.geometry.intrinsics_path, Some(MAX_TEXT_FILE)) {
             fail("geometry.intrinsics_path", why);
@@ -66,7 +68,10 @@ impl Config {
         }
         // Under systemd (ExecStartPre= gets the unit's credentials) the credential is checked;
         // elsewhere it cannot be, and `graspd run` will say so.
-        if let (Some(name), Some(dir)) = (&self.credentials.systemd_credential, std::env::var_os("CREDENTIALS_DIRECTORY")) {
+        if let (Some(name), Some(dir)) = (
+            &self.credentials.systemd_credential,
+            std::env::var_os("CREDENTIALS_DIRECTORY"),
+        ) {
             if let Err(why) = readable(&Path::new(&dir).join(name), Some(MAX_TEXT_FILE)) {
                 fail("credentials.systemd_credential", why);
             }
@@ -78,8 +83,13 @@ impl Config {
         }
         // The voice model is only opened when a button records speech.
         let voice = &self.commands.voice;
-        if voice.engine == VoiceEngine::Pocketsphinx && self.commands.button.kind != ButtonKind::None {
-            for f in [voice.model_path.join("en-us").join("mdef"), voice.model_path.join("cmudict-en-us.dict")] {
+        if voice.engine == VoiceEngine::Pocketsphinx
+            && self.commands.button.kind != ButtonKind::None
+        {
+            for f in [
+                voice.model_path.join("en-us").join("mdef"),
+                voice.model_path.join("cmudict-en-us.dict"),
+            ] {
                 if let Err(why) = readable(&f, None) {
                     fail("commands.voice.model_path", format!("{why} (the PocketSphinx en-us model: tests/command/setup-voice.sh installs it)"));
                 }
@@ -97,8 +107,14 @@ fn readable(path: &Path, max: Option<u64>) -> Result<(), String> {
     }
     if let Some(max) = max {
         if meta.len() > max {
-            return Err(format!("{} is {} bytes, more than a file of this kind can be ({max})", path.display(), meta.len()));
+            return Err(format!(
+                "{} is {} bytes, more than a file of this kind can be ({max})",
+                path.display(),
+                meta.len()
+            ));
         }
     }
-    std::fs::File::open(path).map(|_| ()).map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::File::open(path)
+        .map(|_| ())
+        .map_err(|e| format!("{}: {e}", path.display()))
 }
