@@ -214,7 +214,8 @@ impl TorchVcot {
     }
 
     /// Checks the manifest against what the modules themselves say, with one token through
-    /// the embedding and one decoder step (milliseconds, even for the 3B model), so that a
+    /// the embedding, one grey image through the vision tower and one decoder step (a
+    /// fraction of a query), so that a
     /// manifest that disagrees with its modules is refused at load time, naming the field,
     /// instead of failing inside every query.
     fn probe(&self) -> Result<(), ModelError> {
@@ -229,6 +230,20 @@ impl TorchVcot {
         if e.size() != [1, 2, m.hidden_size as i64] {
             return Err(bad(format!("hidden_size = {}: embed_tokens.pt gives embeddings of shape {:?}", m.hidden_size, e.size())));
         }
+        // One image through the vision tower: image_size in, image_tokens × hidden_size out.
+        let grey = RgbImage::from_pixel(m.image_size, m.image_size, image::Rgb([128, 128, 128]));
+        let _features = self.encode(&[&grey]).map_err(|e| {
+            bad(format!(
+                "image_size = {}, image_tokens = {}, hidden_size = {}: {}",
+                m.image_size,
+                m.image_tokens,
+                m.hidden_size,
+                match e {
+                    ModelError::Torch(t) | ModelError::BadOutput(t) => t,
+                    other => other.to_string(),
+                }
+            ))
+        })?;
         let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
         let one = e.narrow(1, 0, 1);
         // The token itself is not judged here (a model may be refused per query for its
@@ -610,6 +625,26 @@ mod tests {
         assert_eq!(calls("aten::tanh"), Some(3), "{ops:?}");
         assert!(ops.iter().all(|o| o.calls > 0), "{ops:?}");
         assert!(ops.iter().any(|o| o.name == "aten::matmul" && o.total > std::time::Duration::ZERO), "{ops:?}");
+    }
+
+    /// libtorch's texts, as tch returns them: one line, no C++ frames, the re-raised error
+    /// of a TorchScript failure.
+    #[test]
+    fn libtorch_messages_become_one_line() {
+        let load = "Internal torch error:\n PytorchStreamReader failed reading zip archive: failed finding central directory\n\
+                    Exception raised from valid at /pytorch/caffe2/serialize/inline_container.cc:236 (most recent call first):\n\
+                    frame #0: c10::Error::Error(c10::SourceLocation, std::string) + 0x98 (0x7f in libc10.so)\n\
+                    frame #1: c10::detail::torchCheckFail(char const*, char const*, unsigned int, std::string const&) + 0x6a";
+        assert_eq!(libtorch_message(load), "PytorchStreamReader failed reading zip archive: failed finding central directory");
+        let script = "The following operation failed in the TorchScript interpreter.\nTraceback of TorchScript, serialized code (most recent call last):\n  \
+                      File \"code/__torch__/export.py\", line 40, in next_token_visible\n    _0 = torch.cat([k, k1], -2)\n         ~~~~~~~~~ <--- HERE\n\
+                      RuntimeError: Sizes of tensors must match except in dimension 2. Expected size 2 but got size 1 for tensor number 1 in the list.\n";
+        assert_eq!(
+            libtorch_message(script),
+            "Sizes of tensors must match except in dimension 2. Expected size 2 but got size 1 for tensor number 1 in the list."
+        );
+        assert_eq!(libtorch_message("  \n"), "libtorch gave no message");
+        assert!(libtorch_message(&"x".repeat(5000)).chars().count() <= 401);
     }
 
     #[test]
