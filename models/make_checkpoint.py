@@ -245,10 +245,18 @@ def make_config(p: Preset, head: str, tok: Tokenizer, seed: int, demo: bool, pre
                 "torch_dtype": torch_dtype,
                 "arch_config": {"use_bbox": True, "action_head": HEAD_NAMES[head]},
                 "text_config": text, "vision_config": vision, **note}
-    # What VCoTGraspConfig.to_dict() gives under transformers 4.48.3 (the official pin), key order
-    # aside: the nested arch_config is a sub-config with its own model_type.
+    # What save_pretrained writes under transformers 4.48.3 (the official pin), key order aside:
+    # the nested arch_config is a sub-config with its own model_type, and the sub-configs are
+    # diff dicts, without the values that equal both the class default and the parent's default
+    # sub-config (so the loader must fill them from the defaults, as from_pretrained does).
     text["torch_dtype"] = torch_dtype
     vision["torch_dtype"] = torch_dtype
+    for sub, defaults in ((text, {"rms_norm_eps": 1e-6, "rope_theta": 10000.0, "max_position_embeddings": 8192,
+                                  "head_dim": 256}),
+                          (vision, {"image_size": 224, "layer_norm_eps": 1e-6, "hidden_act": "gelu_pytorch_tanh"})):
+        for k, v in defaults.items():
+            if sub.get(k) == v:
+                del sub[k]
     return {"_vocab_size": n_tok, "architectures": ["VCoTGraspForConditionalGeneration"],
             "arch_config": {"action_head": HEAD_NAMES[head], "model_type": "vcot_grasp_architecture",
                             "use_bbox": True},
