@@ -15,6 +15,8 @@ use serde::Deserialize;
 
 use crate::{arm, camera, command, geometry, model};
 
+mod files;
+
 /// One problem in a configuration file, located as precisely as the parser allows.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FieldError {
@@ -221,6 +223,26 @@ impl Default for RuntimeSettings {
     }
 }
 
+/// More libtorch threads than this is a typo, not a machine: each is an OS thread of the
+/// daemon's unit (a huge count exhausted the host's PIDs).
+pub const MAX_INFERENCE_THREADS: usize = 256;
+
+impl RuntimeSettings {
+    fn validate(&self) -> Vec<(String, String)> {
+        let mut errs = Vec::new();
+        if self.inference_threads > MAX_INFERENCE_THREADS {
+            errs.push((
+                "inference_threads".into(),
+                format!(
+                    "{} threads is more than any CPU this daemon runs on (0 = one per core, at most {MAX_INFERENCE_THREADS})",
+                    self.inference_threads
+                ),
+            ));
+        }
+        errs
+    }
+}
+
 impl Config {
     /// Reads, parses and validates a config file. Relative paths inside it are
     /// resolved against the file's directory, so a config can be moved with its
@@ -269,6 +291,7 @@ impl Config {
         section("credentials", config.credentials.validate());
         section("commands", config.commands.validate());
         section("calibrate.collect", config.calibrate.collect.validate());
+        section("runtime", config.runtime.validate());
         // Both stages describe the same table; one number must not drift from the other.
         if config.geometry.table_z_m != config.arm.table_z_m {
             section(
@@ -303,6 +326,22 @@ impl Config {
         fix(&mut self.dry_run.out_dir);
         if let Some(p) = self.credentials.password_file.as_mut() {
             fix(p);
+        }
+        if let Some(p) = self.commands.tcp_token_file.as_mut() {
+            fix(p);
+        }
+        fix(&mut self.commands.voice.model_path);
+    }
+
+    /// [`Config::load`], then [`Config::check_files`]: what `graspd check-config` runs.
+    pub fn load_and_check_files(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let config = Self::from_str_at(&text, path)?;
+        let errors = config.check_files(&text, path);
+        if errors.is_empty() {
+            Ok(config)
+        } else {
+            Err(ConfigError::Invalid(errors))
         }
     }
 }

@@ -178,12 +178,24 @@ enum Cmd {
         json: bool,
     },
     /// Serve a fake Kortex arm on loopback, for tests and demos.
+    #[command(after_help = graspd::arm::kortex::fake::fault_help())]
     FakeArm {
         #[arg(long, default_value = "127.0.0.1:10000")]
         listen: String,
-        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID.
+        /// Inject a fault: abort[:SUB], drop, stall, error:UID:CODE:SUB[:TEXT], no-reply:UID, delay:UID:MS, malformed:UID (below).
         #[arg(long = "fault")]
         faults: Vec<String>,
+        /// Tool pose at start-up and after Home: x,y,z (m), theta_x,theta_y,theta_z (deg).
+        /// The default is the Gen3's Home, which looks sideways; a wrist camera needs a pose
+        /// looking down at the table, e.g. 0.45,0,0.22,180,0,90.
+        #[arg(long, allow_hyphen_values = true)]
+        home_pose: Option<String>,
+        /// Multiplies every simulated duration (0.1: ten times faster than a real arm).
+        #[arg(long, default_value_t = 1.0)]
+        time_scale: f64,
+        /// Open connections served at once; more are closed when accepted.
+        #[arg(long, default_value_t = 16)]
+        max_connections: usize,
     },
     /// Check the cell: config, camera (a test frame), calibration, model (a warm-up
     /// query), arm (session, state, faults), control socket. Nothing moves.
@@ -203,7 +215,8 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Validate a configuration file and print the typed result.
+    /// Validate a configuration file and every file it names (model package, calibration,
+    /// recorded frames, password, voice model), and print the typed result.
     CheckConfig { file: PathBuf },
 }
 
@@ -269,15 +282,8 @@ fn dry_run(config: PathBuf, object: String, frames: Option<PathBuf>, model: Opti
         println!("{}", serde_json::to_string_pretty(&rec)?);
     } else {
         println!("{}", rec.summary());
-        use graspd::arm::PlannedMotion;
         for m in &rec.motions {
-            let what = match m {
-                PlannedMotion::MoveTo { target, speed } => format!("move to {target} at {:.2} m/s", speed.linear_mps),
-                PlannedMotion::Home { action_name } => format!("run action \"{action_name}\""),
-                PlannedMotion::Gripper { position } => format!("gripper to {position:.3} (0 open, 1 closed)"),
-                PlannedMotion::Stop => "stop".to_string(),
-            };
-            println!("  planned, not sent: {what}");
+            println!("  planned, not sent: {}", m.motion);
         }
         for p in &written {
             println!("  wrote {}", p.display());
@@ -350,6 +356,7 @@ fn arm(action: String, value: Option<String>, pose: Option<String>, config: Path
     }
     let password = cfg.credentials.resolve()?;
     let mut client = connect(&cfg.arm, &cfg.arm.credentials(password))?;
+    graspd::arm::cli::interrupt_on_signal(client.interrupt_handle())?;
     let out = run_arm_command(&mut client, &cmd, &cfg.arm)?;
     print(&out, json)
 }
@@ -358,7 +365,13 @@ fn main() -> ExitCode {
     graspd::logging::init();
     let cli = Cli::parse();
     let result: anyhow::Result<bool> = match cli.cmd {
-        Cmd::CheckConfig { file } => match load_config(&file) {
+        Cmd::CheckConfig { file } => match Config::load_and_check_files(&file).map_err(|e| {
+            eprintln!("{e}");
+            match e {
+                ConfigError::Invalid(_) => ExitCode::from(3),
+                _ => ExitCode::from(1),
+            }
+        }) {
             Ok(c) => {
                 println!("{c:#?}");
                 println!("{}: OK", file.display());
@@ -428,10 +441,31 @@ fn main() -> ExitCode {
             eval(models, dataset, split, limit, rule, decode, json, out, resume, device).map(|_| true)
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
-        Cmd::FakeArm { listen, faults } => (|| {
+        Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections } => (|| {
             let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
                 faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
-            graspd::arm::cli::run_fake_arm(&listen, Default::default(), &faults)?;
+            let mut cfg = graspd::arm::kortex::fake::FakeArmConfig::default();
+            if let Some(p) = home_pose {
+                let k = graspd::geometry::KortexPose::parse_csv(&p).context("--home-pose")?;
+                k.to_pose().context("--home-pose")?;
+                cfg.home_pose = graspd::arm::kortex::proto::base::Pose {
+                    x: k.x as f32,
+                    y: k.y as f32,
+                    z: k.z as f32,
+                    theta_x: k.theta_x as f32,
+                    theta_y: k.theta_y as f32,
+                    theta_z: k.theta_z as f32,
+                };
+            }
+            if !(time_scale.is_finite() && time_scale > 0.0 && time_scale <= 100.0) {
+                anyhow::bail!("--time-scale {time_scale}: expected a number in (0, 100]");
+            }
+            cfg.time_scale = time_scale;
+            if !(1..=1024).contains(&max_connections) {
+                anyhow::bail!("--max-connections {max_connections}: expected 1..=1024");
+            }
+            cfg.max_connections = max_connections;
+            graspd::arm::cli::run_fake_arm(&listen, cfg, &faults)?;
             Ok(true)
         })(),
         Cmd::Doctor { config, device } => (|| {
