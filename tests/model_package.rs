@@ -70,6 +70,9 @@ fn absurd_sizes_are_refused_naming_the_field() {
         let e = load_error(dir.path());
         assert!(e.contains(&format!("token_ids.{key}")) || e.contains("token_ids.loc0"), "{key}: {e}");
     }
+    // LM_new's grasp0: not on an MLP package.
+    let dir = package_with(|m, _| m["token_ids"]["grasp0"] = 5.into());
+    assert!(load_error(dir.path()).contains("head is mlp"));
     for (field, value) in [("image_std", serde_json::json!([0.5, 0.0, 0.5])), ("final_softcap", serde_json::json!(-1.0)), ("dtype", serde_json::json!("int4"))] {
         let dir = package_with(|m, _| m[field] = value.clone());
         let e = load_error(dir.path());
@@ -146,5 +149,24 @@ fn a_corrupt_module_file_is_one_line_naming_it() {
         let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty() && !l.contains(" INFO ")).collect();
         assert_eq!(lines.len(), 1, "{what}: expected one line:\n{stderr}");
         assert!(lines[0].contains("decoder.pt"), "{what}: {stderr}");
+    }
+}
+
+/// An LM package's `token_ids.grasp0` (LM_new's `<pos>` tokens) is bounded like `loc0`, and
+/// its range may not overlap `<loc>`, `<image>` or `<action>`.
+#[test]
+fn lm_new_grasp_token_range_is_checked() {
+    let lm = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/packages/tiny-lm-fp32");
+    for (value, want) in [(i64::MAX, "outside the vocabulary"), (-3, "outside the vocabulary"), (1024 + 5, "must not overlap")] {
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["encode_images.pt", "embed_tokens.pt", "decoder.pt", "tokenizer.json", "manifest.json"] {
+            std::fs::copy(lm.join(f), dir.path().join(f)).unwrap();
+        }
+        let mut m: Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();
+        assert_eq!(m["token_ids"]["loc0"], 1024, "the tiny tokenizer's <loc0000>");
+        m["token_ids"]["grasp0"] = value.into();
+        std::fs::write(dir.path().join("manifest.json"), m.to_string()).unwrap();
+        let e = load_error(dir.path());
+        assert!(e.contains("token_ids.grasp0") && e.contains(want), "grasp0 = {value}: {e}");
     }
 }

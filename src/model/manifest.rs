@@ -235,6 +235,19 @@ impl Manifest {
         if t.image == t.action || (t.loc0..t.loc0 + t.loc_count).contains(&t.image) || (t.loc0..t.loc0 + t.loc_count).contains(&t.action) {
             return Err("token_ids.image, token_ids.action and the <loc> range must be distinct tokens".into());
         }
+        // LM_new's grasp tokens: as many as <loc>, inside the vocabulary, clear of the others.
+        if let Some(g) = t.grasp0 {
+            if self.head != Head::Lm {
+                return Err("token_ids.grasp0 is for an LM head's grasp tokens, and this package's head is mlp".into());
+            }
+            if g < 0 || g > vocab || g + t.loc_count > vocab {
+                return Err(format!("token_ids.grasp0..+loc_count ({g}..{}) is outside the vocabulary", g.saturating_add(t.loc_count)));
+            }
+            let r = g..g + t.loc_count;
+            if r.contains(&t.image) || r.contains(&t.action) || (g < t.loc0 + t.loc_count && t.loc0 < g + t.loc_count) {
+                return Err("token_ids.grasp0's range must not overlap <image>, <action> or the <loc> range".into());
+            }
+        }
         Ok(())
     }
 }
