@@ -11,3 +11,4 @@ pub mod eval;
 pub mod geometry;
 pub mod logging;
 pub mod model;
+pub mod sim;

@@ -59,6 +59,29 @@ enum CalibrateCmd {
 }
 
 #[derive(Subcommand)]
+enum SimCmd {
+    /// Write synthetic scenes as a dataset: images/<scene>.png (416² working images) + labels.jsonl.
+    Dataset {
+        /// seen, unseen-colour, unseen-background or unseen-clutter.
+        #[arg(long)]
+        split: String,
+        #[arg(long)]
+        scenes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        /// Worker threads (the output does not depend on it).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum Cmd {
     /// Run the daemon (the systemd service).
     Run {
@@ -134,16 +157,18 @@ enum Cmd {
     /// Hand-eye calibration.
     #[command(subcommand)]
     Calibrate(CalibrateCmd),
-    /// Score model packages on a Grasp-Anything-layout dataset with VCoT's metric.
+    /// Score model packages with VCoT's metric on a Grasp-Anything-layout dataset or on
+    /// graspd's own (a folder with labels.jsonl, as `graspd sim dataset` writes).
     Eval {
         /// Model package; repeat to compare packages on the same samples.
         #[arg(long = "model", required = true)]
         models: Vec<PathBuf>,
         #[arg(long)]
         dataset: PathBuf,
-        /// Split CSV (`<scene>_<k>,object,description`).
+        /// Grasp-Anything layout: the split CSV (`<scene>_<k>,object,description`), required.
+        /// labels.jsonl layout: optional, keeps only that split (e.g. `seen`).
         #[arg(long)]
-        split: PathBuf,
+        split: Option<PathBuf>,
         #[arg(long)]
         limit: Option<usize>,
         /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
@@ -199,6 +224,9 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The simulated cell: synthetic datasets, scene renders and closed-loop trials.
+    #[command(subcommand)]
+    Sim(SimCmd),
     /// Validate a configuration file and print the typed result.
     CheckConfig { file: PathBuf },
 }
@@ -284,7 +312,7 @@ fn dry_run(config: PathBuf, object: String, frames: Option<PathBuf>, model: Opti
 fn eval(
     models: Vec<PathBuf>,
     dataset: PathBuf,
-    split: PathBuf,
+    split: Option<PathBuf>,
     limit: Option<usize>,
     rule: String,
     json: bool,
@@ -306,7 +334,17 @@ fn eval(
         anyhow::bail!("--resume needs --out (where the predictions are)");
     }
     let ds = Dataset::open(&dataset)?;
-    let samples = graspd::eval::dataset::read_split(&split)?;
+    let samples = if ds.has_labels_jsonl() {
+        let name = split.as_ref().map(|s| s.to_string_lossy().to_string());
+        let s = ds.jsonl_samples(name.as_deref());
+        if s.is_empty() {
+            anyhow::bail!("{}: no samples{}", dataset.join("labels.jsonl").display(), name.map(|n| format!(" of split `{n}`")).unwrap_or_default());
+        }
+        s
+    } else {
+        let split = split.context("--split: the Grasp-Anything layout needs its split CSV")?;
+        graspd::eval::dataset::read_split(&split)?
+    };
     let mut loaded = Vec::new();
     for m in &models {
         let name = m.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| m.display().to_string());
@@ -435,6 +473,22 @@ fn main() -> ExitCode {
             let checks = graspd::daemon::doctor::run(&config);
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
+        })(),
+        Cmd::Sim(SimCmd::Dataset { split, scenes, seed, out, config, jobs, json }) => (|| {
+            use graspd::sim::{cell::CellViews, dataset, Split};
+            let cfg = Config::load(&config)?;
+            let cell = CellViews::from_config(&cfg)?;
+            let opts = dataset::DatasetOptions { split: Split::parse(&split)?, scenes, seed, out: out.clone(), jobs, progress: !json };
+            let r = dataset::write_dataset(&cell, &opts)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} scenes ({} eye-in-hand), {} labels of split {} in {:.1} s: wrote {}",
+                    r.scenes, r.eye_in_hand_scenes, r.labels, r.split, r.seconds, out.display()
+                );
+            }
+            Ok(true)
         })(),
         Cmd::Record { config, frames, out } => (|| {
             let cfg = Config::load(&config)?;

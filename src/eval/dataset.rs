@@ -2,6 +2,10 @@
 //! `image/<scene>.jpg`, `grasp_label_positive/<scene>_<k>.pt` (N×6 tensors:
 //! quality, x, y, w, h, θ°), `mask/<scene>_<k>.npy`, and split CSVs with rows
 //! `<scene>_<k>,object,description` (no header).
+//!
+//! Also graspd's own layout (`graspd sim dataset`, docs/sim-dataset.md): `labels.jsonl`
+//! beside `images/`, one line per object with its image, name, box and grasps. A folder
+//! with a `labels.jsonl` is read that way.
 
 use std::path::{Path, PathBuf};
 
@@ -91,22 +95,96 @@ pub fn read_split(path: &Path) -> Result<Vec<SampleRef>, DatasetError> {
 
 pub struct Dataset {
     pub root: PathBuf,
+    /// The `labels.jsonl` layout's rows, in file order.
+    jsonl: Option<Vec<JsonlRow>>,
+    /// id → row of `jsonl`.
+    index: std::collections::HashMap<String, usize>,
+}
+
+/// The fields of a `labels.jsonl` line that scoring needs (others are ignored).
+#[derive(Debug, Clone, serde::Deserialize)]
+struct JsonlRow {
+    id: String,
+    image: String,
+    object: String,
+    #[serde(default)]
+    split: String,
+    #[serde(rename = "box")]
+    bbox: [u32; 4],
+    grasps: Vec<[f64; 5]>,
+}
+
+/// Name of the label file of graspd's own layout.
+pub const LABELS_JSONL: &str = "labels.jsonl";
+
+fn read_labels_jsonl(path: &Path) -> Result<Vec<JsonlRow>, DatasetError> {
+    let p = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::Io(format!("{p}: {e}")))?;
+    let mut rows: Vec<JsonlRow> = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let err = |msg: String| DatasetError::Split { path: p.clone(), line: i + 1, msg };
+        let row: JsonlRow = serde_json::from_str(line).map_err(|e| err(e.to_string()))?;
+        if row.object.trim().is_empty() {
+            return Err(err(format!("sample `{}` has no object name", row.id)));
+        }
+        if row.grasps.is_empty() {
+            return Err(err(format!("sample `{}` has no grasps", row.id)));
+        }
+        if !seen.insert(row.id.clone()) {
+            return Err(err(format!("sample id `{}` appears twice", row.id)));
+        }
+        rows.push(row);
+    }
+    Ok(rows)
 }
 
 impl Dataset {
     pub fn open(root: &Path) -> Result<Dataset, DatasetError> {
+        let labels = root.join(LABELS_JSONL);
+        if labels.is_file() {
+            let rows = read_labels_jsonl(&labels)?;
+            let index = rows.iter().enumerate().map(|(i, r)| (r.id.clone(), i)).collect();
+            return Ok(Dataset { root: root.to_path_buf(), jsonl: Some(rows), index });
+        }
         for sub in ["image", "grasp_label_positive"] {
             if !root.join(sub).is_dir() {
                 return Err(DatasetError::Io(format!(
-                    "{}: no `{sub}/` folder (expected the Grasp-Anything layout)",
+                    "{}: no `{sub}/` folder (expected the Grasp-Anything layout) and no `{LABELS_JSONL}` (graspd's layout)",
                     root.display()
                 )));
             }
         }
-        Ok(Dataset { root: root.to_path_buf() })
+        Ok(Dataset { root: root.to_path_buf(), jsonl: None, index: Default::default() })
+    }
+
+    /// True for graspd's `labels.jsonl` layout.
+    pub fn has_labels_jsonl(&self) -> bool {
+        self.jsonl.is_some()
+    }
+
+    /// The samples of the `labels.jsonl` layout, optionally of one split (its `split`
+    /// field); empty for the Grasp-Anything layout (its split CSVs say which).
+    pub fn jsonl_samples(&self, split: Option<&str>) -> Vec<SampleRef> {
+        self.jsonl
+            .iter()
+            .flatten()
+            .filter(|r| split.is_none_or(|s| r.split == s))
+            .map(|r| SampleRef { id: r.id.clone(), scene: r.image.clone(), object: r.object.clone(), description: String::new() })
+            .collect()
+    }
+
+    fn row(&self, s: &SampleRef) -> Option<&JsonlRow> {
+        self.jsonl.as_ref()?.get(*self.index.get(&s.id)?)
     }
 
     pub fn image_path(&self, s: &SampleRef) -> PathBuf {
+        if let Some(r) = self.row(s) {
+            return self.root.join(&r.image);
+        }
         let jpg = self.root.join("image").join(format!("{}.jpg", s.scene));
         if jpg.exists() {
             jpg
@@ -117,6 +195,10 @@ impl Dataset {
 
     /// All positive grasps of a sample (VCoT scores against every row).
     pub fn grasps(&self, s: &SampleRef) -> Result<Vec<GtGrasp>, DatasetError> {
+        if self.jsonl.is_some() {
+            let r = self.row(s).ok_or_else(|| DatasetError::Bad { path: LABELS_JSONL.into(), msg: format!("no sample `{}`", s.id) })?;
+            return Ok(r.grasps.iter().map(|g| GtGrasp { quality: 1.0, x: g[0], y: g[1], w: g[2], h: g[3], theta_deg: g[4] }).collect());
+        }
         let path = self.root.join("grasp_label_positive").join(format!("{}.pt", s.id));
         let t = torchfile::load(&path)?;
         if t.shape.len() != 2 || t.shape[1] != 6 {
@@ -127,6 +209,9 @@ impl Dataset {
 
     /// The object's box from its mask (inclusive pixel extent), when the mask exists.
     pub fn mask_box(&self, s: &SampleRef) -> Result<Option<(usize, usize, usize, usize)>, DatasetError> {
+        if self.jsonl.is_some() {
+            return Ok(self.row(s).map(|r| (r.bbox[0] as usize, r.bbox[1] as usize, r.bbox[2] as usize, r.bbox[3] as usize)));
+        }
         let path = self.root.join("mask").join(format!("{}.npy", s.id));
         if !path.exists() {
             return Ok(None);
