@@ -5,7 +5,8 @@
 //!
 //! Also graspd's own layout (`graspd sim dataset`, docs/sim-dataset.md): `labels.jsonl`
 //! beside `images/`, one line per object with its image, name, box and grasps. A folder
-//! with a `labels.jsonl` is read that way.
+//! with a `labels.jsonl` and without Grasp-Anything's `image/` and `grasp_label_positive/`
+//! is read that way.
 
 use std::path::{Path, PathBuf};
 
@@ -144,8 +145,11 @@ fn read_labels_jsonl(path: &Path) -> Result<Vec<JsonlRow>, DatasetError> {
 
 impl Dataset {
     pub fn open(root: &Path) -> Result<Dataset, DatasetError> {
+        // A Grasp-Anything folder may hold a `labels.jsonl` of its own (models/convert_dataset.py
+        // writes one, in another schema): its folders decide.
+        let grasp_anything = root.join("image").is_dir() && root.join("grasp_label_positive").is_dir();
         let labels = root.join(LABELS_JSONL);
-        if labels.is_file() {
+        if !grasp_anything && labels.is_file() {
             let rows = read_labels_jsonl(&labels)?;
             let index = rows.iter().enumerate().map(|(i, r)| (r.id.clone(), i)).collect();
             return Ok(Dataset { root: root.to_path_buf(), jsonl: Some(rows), index });
@@ -283,5 +287,27 @@ mod tests {
         let s = read_split(&p).unwrap();
         assert_eq!(s.len(), 2);
         assert_eq!((s[1].scene.as_str(), s[1].object.as_str()), ("abc", "cutting board"));
+    }
+
+    #[test]
+    fn labels_jsonl_layout_is_detected_unless_the_folder_is_grasp_anything() {
+        let dir = tempfile::tempdir().unwrap();
+        let line = r#"{"id":"a_0","image":"images/a.png","object":"red cup","kind":"cup","colour":"red","split":"seen","box":[1,2,30,40],"grasps":[[10,20,30,8,45]],"frame_size":[640,480]}"#;
+        std::fs::write(dir.path().join(LABELS_JSONL), format!("{line}\n")).unwrap();
+        let ds = Dataset::open(dir.path()).unwrap();
+        assert!(ds.has_labels_jsonl());
+        let s = ds.jsonl_samples(None);
+        assert_eq!((s.len(), s[0].object.as_str()), (1, "red cup"));
+        assert_eq!(ds.image_path(&s[0]), dir.path().join("images/a.png"));
+        assert_eq!(ds.grasps(&s[0]).unwrap()[0].theta_deg, 45.0);
+        assert_eq!(ds.mask_box(&s[0]).unwrap(), Some((1, 2, 30, 40)));
+        // A bad line is named by file and line.
+        std::fs::write(dir.path().join(LABELS_JSONL), format!("{line}\n{{\"id\": 3}}\n")).unwrap();
+        let e = Dataset::open(dir.path()).err().unwrap().to_string();
+        assert!(e.contains("labels.jsonl:2:"), "{e}");
+        // models/convert_dataset.py's labels.jsonl inside a Grasp-Anything folder: the folder wins.
+        std::fs::create_dir(dir.path().join("image")).unwrap();
+        std::fs::create_dir(dir.path().join("grasp_label_positive")).unwrap();
+        assert!(!Dataset::open(dir.path()).unwrap().has_labels_jsonl());
     }
 }
