@@ -14,7 +14,7 @@ use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use super::cell::{CellViews, SampledView};
-use super::labels::{grasp_rect, working_box};
+use super::labels::{grasp_rect, working_boxes};
 use super::scene::{generate, Scene, Split};
 use super::{Rng, SimError};
 use crate::geometry::HandEyeSetup;
@@ -92,11 +92,12 @@ pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64) -> Sam
         let out = cell.renderer.render(&scene, &view.view, Some((m.x0, m.y0, m.side, m.side)));
         let working = preprocess::working_image_from(&out.rgb, m.x0, m.y0, m.side, m.working);
         let mut labels = Vec::new();
+        let boxes = working_boxes(&out, &m, scene.objects.len());
         for (k, o) in scene.objects.iter().enumerate() {
             if !o.kind.is_target() || out.visible_fraction(k) < MIN_VISIBLE_FRACTION {
                 continue;
             }
-            let Some((bbox, n)) = working_box(&out, &m, k) else { continue };
+            let Some((bbox, n)) = boxes[k] else { continue };
             if n < MIN_MASK_PX {
                 continue;
             }

@@ -13,27 +13,32 @@ use super::render::{RenderOutput, Renderer, View};
 use super::scene::GraspSpec;
 use crate::geometry::{GraspPx, WorkingImageMap};
 
-/// The inclusive working-pixel extent (x1, y1, x2, y2) of object k, as VCoT takes a box from
-/// a mask, and the mask's pixel count. A working pixel belongs to the object when the
-/// camera pixel at its centre does.
-pub fn working_box(out: &RenderOutput, map: &WorkingImageMap, k: usize) -> Option<([u32; 4], u32)> {
-    let id = k as u8 + 1;
+/// For every scene object: the inclusive working-pixel extent (x1, y1, x2, y2) of what is
+/// visible of it, as VCoT takes a box from a mask, and the mask's pixel count. A working
+/// pixel belongs to the object when the camera pixel at its centre does.
+pub fn working_boxes(out: &RenderOutput, map: &WorkingImageMap, n_objects: usize) -> Vec<Option<([u32; 4], u32)>> {
     let (w, h) = (out.rgb.width(), out.rgb.height());
-    let (mut x1, mut y1, mut x2, mut y2, mut n) = (u32::MAX, u32::MAX, 0, 0, 0u32);
+    let mut acc = vec![(u32::MAX, u32::MAX, 0u32, 0u32, 0u32); n_objects];
     for j in 0..map.working {
+        let (_, v) = map.working_to_camera(0.0, j as f64);
+        let v = (v + 0.5).floor().clamp(0.0, (h - 1) as f64) as u32;
         for i in 0..map.working {
-            let (u, v) = map.working_to_camera(i as f64, j as f64);
-            let (u, v) = ((u + 0.5).floor().clamp(0.0, (w - 1) as f64) as u32, (v + 0.5).floor().clamp(0.0, (h - 1) as f64) as u32);
-            if out.id_at(u, v) == id {
-                x1 = x1.min(i);
-                y1 = y1.min(j);
-                x2 = x2.max(i);
-                y2 = y2.max(j);
-                n += 1;
+            let (u, _) = map.working_to_camera(i as f64, 0.0);
+            let u = (u + 0.5).floor().clamp(0.0, (w - 1) as f64) as u32;
+            let id = out.id_at(u, v) as usize;
+            if id == 0 || id > n_objects {
+                continue;
             }
+            let a = &mut acc[id - 1];
+            *a = (a.0.min(i), a.1.min(j), a.2.max(i), a.3.max(j), a.4 + 1);
         }
     }
-    (n > 0).then_some(([x1, y1, x2, y2], n))
+    acc.into_iter().map(|(x1, y1, x2, y2, n)| (n > 0).then_some(([x1, y1, x2, y2], n))).collect()
+}
+
+/// [`working_boxes`] of one object.
+pub fn working_box(out: &RenderOutput, map: &WorkingImageMap, k: usize) -> Option<([u32; 4], u32)> {
+    working_boxes(out, map, k + 1)[k]
 }
 
 /// A base-frame grasp → its rectangle in working-image pixels (θ in [0, 180)), projected
@@ -91,7 +96,7 @@ pub(crate) mod tests {
             table: TableStyle::default(),
             light: Light::default(),
             noise_seed: 0,
-            objects: vec![SceneObject { kind, colour: "red".into(), rgb: None, x, y, yaw_deg, size_m }],
+            objects: vec![SceneObject { kind, colour: "red".into(), rgb: None, x, y, yaw_deg, size_m, lift_m: 0.0 }],
         }
     }
 
@@ -146,7 +151,7 @@ pub(crate) mod tests {
         // A low box, and a tall pillar between it and the tilted camera.
         let mut scene = one_object(Kind::Box, 0.46, 0.0, 0.0, [0.06, 0.05, 0.03]);
         let view = View { base_t_camera: Pose::from_parts(rot_x(std::f64::consts::PI - 0.5), Vector3::new(0.46, 0.2, 0.35)) };
-        scene.objects.push(SceneObject { kind: Kind::Pillar, colour: "grey".into(), rgb: None, x: 0.46, y: 0.05, yaw_deg: 0.0, size_m: [0.04, 0.04, 0.12] });
+        scene.objects.push(SceneObject { kind: Kind::Pillar, colour: "grey".into(), rgb: None, x: 0.46, y: 0.05, yaw_deg: 0.0, size_m: [0.04, 0.04, 0.12], lift_m: 0.0 });
         let out = r.render(&scene, &view, None);
         let f = out.visible_fraction(0);
         assert!(f > 0.0 && f < 0.95, "visible fraction {f}");

@@ -18,6 +18,7 @@ pub mod labels;
 pub mod render;
 pub mod scene;
 mod solids;
+pub mod world;
 
 pub use render::{RenderOutput, Renderer, View};
 pub use scene::{Colour, Kind, Scene, SceneObject, Split, TableStyle};

@@ -156,6 +156,13 @@ pub struct SceneObject {
     pub yaw_deg: f64,
     /// `[length, width, height]`, metres.
     pub size_m: [f64; 3],
+    /// Height of the object's bottom above the table (when carried by the gripper), metres.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub lift_m: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// How a solid is coloured: the object's albedo times a factor, or a fixed colour
@@ -227,7 +234,7 @@ impl SceneObject {
     /// The solids that draw the object, each with its paint.
     pub fn solids(&self, table_z: f64) -> Vec<(Solid, Paint)> {
         let [l, w, h] = self.size_m;
-        let (x, y, yaw, z) = (self.x, self.y, self.yaw(), table_z);
+        let (x, y, yaw, z) = (self.x, self.y, self.yaw(), table_z + self.lift_m);
         let v = Vector3::new;
         match self.kind {
             Kind::Cup => vec![(Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: l / 2.0 - 0.004, floor: 0.006 }, Paint::Albedo(1.0))],
@@ -626,8 +633,7 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement) 
                 x: rng.range(place.x.0, place.x.1),
                 y: rng.range(place.y.0, place.y.1),
                 yaw_deg,
-                size_m,
-            };
+                size_m, lift_m: 0.0 };
             if objects.iter().any(|p| footprints_overlap(p, &o, 0.006)) || !(place.fits)(&o) {
                 continue;
             }
@@ -653,20 +659,20 @@ mod tests {
             for _ in 0..50 {
                 let s = k.random_size(&mut rng);
                 assert!(s[0].min(s[1]) <= 0.085, "{k:?} {s:?}");
-                let o = SceneObject { kind: k, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: s };
+                let o = SceneObject { kind: k, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: s, lift_m: 0.0 };
                 let g = o.grasps();
                 assert!(g.len() >= 3, "{k:?}");
                 assert!(g.iter().all(|g| g.width_m <= 0.085 && g.width_m > 0.0));
             }
         }
         // An elongated box: opening across its width (perpendicular to its yaw).
-        let b = SceneObject { kind: Kind::Box, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: [0.1, 0.05, 0.05] };
+        let b = SceneObject { kind: Kind::Box, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: [0.1, 0.05, 0.05], lift_m: 0.0 };
         assert!(b.grasps().iter().all(|g| ((g.yaw - b.yaw()).abs() - PI / 2.0).abs() < 1e-12 && g.width_m == 0.05));
     }
 
     #[test]
     fn footprint_overlap() {
-        let a = SceneObject { kind: Kind::Box, colour: "red".into(), rgb: None, x: 0.0, y: 0.0, yaw_deg: 0.0, size_m: [0.1, 0.02, 0.05] };
+        let a = SceneObject { kind: Kind::Box, colour: "red".into(), rgb: None, x: 0.0, y: 0.0, yaw_deg: 0.0, size_m: [0.1, 0.02, 0.05], lift_m: 0.0 };
         let mut b = a.clone();
         b.y = 0.03;
         assert!(!footprints_overlap(&a, &b, 0.0));
@@ -704,7 +710,7 @@ mod tests {
 
     #[test]
     fn prompt_names_disambiguate_and_find_resolves() {
-        let o = |k, c: &str, x| SceneObject { kind: k, colour: c.into(), rgb: None, x, y: 0.0, yaw_deg: 0.0, size_m: [0.07, 0.07, 0.09] };
+        let o = |k, c: &str, x| SceneObject { kind: k, colour: c.into(), rgb: None, x, y: 0.0, yaw_deg: 0.0, size_m: [0.07, 0.07, 0.09], lift_m: 0.0 };
         let s = Scene { table_z_m: 0.0, table: TableStyle::default(), light: Light::default(), noise_seed: 0, objects: vec![o(Kind::Cup, "red", 0.3), o(Kind::Cup, "blue", 0.4), o(Kind::Ball, "green", 0.5)] };
         assert_eq!(s.prompt_name(0, false), "red cup");
         assert_eq!(s.prompt_name(2, false), "ball");

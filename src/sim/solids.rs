@@ -80,6 +80,32 @@ impl Solid {
         }
     }
 
+    /// The point lies inside the material (a cup's or bowl's cavity is free space).
+    pub fn contains(&self, p: &V3) -> bool {
+        match self {
+            Solid::Sphere { c, r } => (p - c).norm_squared() < r * r,
+            Solid::Cylinder { x, y, r, z0, z1, inner, floor } => {
+                let rr = (p.x - x).powi(2) + (p.y - y).powi(2);
+                if rr >= r * r || p.z <= *z0 || p.z >= *z1 {
+                    return false;
+                }
+                !(rr < inner * inner && p.z > z0 + floor)
+            }
+            Solid::Cuboid { c, half, yaw } => {
+                let l = rotate_z(&(p - c), -yaw);
+                l.x.abs() < half.x && l.y.abs() < half.y && l.z.abs() < half.z
+            }
+            Solid::Capsule { a, b, r } => {
+                let ba = b - a;
+                let s = ((p - a).dot(&ba) / ba.norm_squared()).clamp(0.0, 1.0);
+                (p - (a + ba * s)).norm_squared() < r * r
+            }
+            Solid::Ellipsoid { c, radii, yaw } => rotate_z(&(p - c), -yaw).component_div(radii).norm_squared() < 1.0,
+            // A 3 mm wall.
+            Solid::Bowl { c, r, rim_z } => p.z <= *rim_z && ((p - c).norm() - r).abs() < 0.003,
+        }
+    }
+
     /// The first hit with t in (EPS, t_max) of the ray o + t·d.
     pub fn hit(&self, o: &V3, d: &V3, t_max: f64) -> Option<Hit> {
         let h = match self {
