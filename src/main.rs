@@ -60,6 +60,23 @@ enum CalibrateCmd {
 
 #[derive(Subcommand)]
 enum SimCmd {
+    /// Render a scene file as the configured camera sees it: a camera frame (PNG), usable as a recorded frame.
+    Render {
+        /// Scene file (TOML or JSON), e.g. firmware_config/scenes/demo.toml.
+        #[arg(long)]
+        scene: PathBuf,
+        /// The camera frame (PNG).
+        #[arg(long)]
+        out: PathBuf,
+        /// eye-in-hand (at the observe pose) or eye-to-hand; default: the configured geometry.mode.
+        #[arg(long)]
+        view: Option<String>,
+        /// Also write the 416² working image.
+        #[arg(long)]
+        working: Option<PathBuf>,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+    },
     /// Write synthetic scenes as a dataset: images/<scene>.png (416² working images) + labels.jsonl.
     Dataset {
         /// seen, unseen-colour, unseen-background or unseen-clutter.
@@ -473,6 +490,33 @@ fn main() -> ExitCode {
             let checks = graspd::daemon::doctor::run(&config);
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
+        })(),
+        Cmd::Sim(SimCmd::Render { scene, out, view, working, config }) => (|| {
+            use graspd::sim::{cell::CellViews, dataset::write_png, Scene};
+            let cfg = Config::load(&config)?;
+            let cell = CellViews::from_config(&cfg)?;
+            let setup = match view {
+                Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
+                None => cfg.geometry.mode,
+            };
+            let scene = Scene::load(&scene)?;
+            let v = cell.nominal_view(setup);
+            let frame = cell.renderer.render(&scene, &v.view, None);
+            write_png(&out, &frame.rgb)?;
+            println!("wrote {} ({}×{}, {:?})", out.display(), frame.rgb.width(), frame.rgb.height(), setup);
+            if let Some(w) = working {
+                let m = cell.map;
+                write_png(&w, &graspd::model::preprocess::working_image_from(&frame.rgb, m.x0, m.y0, m.side, m.working))?;
+                println!("wrote {}", w.display());
+            }
+            let ((x0, x1), (y0, y1)) = cell.table_region(&v.view);
+            println!("the working image sees the table over x {x0:.3}..{x1:.3} m, y {y0:.3}..{y1:.3} m (base frame, within the workspace)");
+            for (k, o) in scene.objects.iter().enumerate() {
+                if !cell.fits(&v.view, o) {
+                    println!("note: object {k} ({}) is not wholly inside the working image or the workspace", o.full_name());
+                }
+            }
+            Ok(true)
         })(),
         Cmd::Sim(SimCmd::Dataset { split, scenes, seed, out, config, jobs, json }) => (|| {
             use graspd::sim::{cell::CellViews, dataset, Split};

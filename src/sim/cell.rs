@@ -110,6 +110,14 @@ impl CellViews {
         View { base_t_camera: camera_pose(&ext, Some(tool)).expect("eye-in-hand with a pose") }
     }
 
+    /// One of the two nominal viewpoints, exactly.
+    pub fn nominal_view(&self, setup: HandEyeSetup) -> SampledView {
+        match setup {
+            HandEyeSetup::EyeInHand => SampledView { setup, view: self.wrist_view(&self.observe), tool: Some(self.observe) },
+            HandEyeSetup::EyeToHand => SampledView { setup, view: View { base_t_camera: self.base_t_camera }, tool: None },
+        }
+    }
+
     /// A camera pose near one of the two nominal viewpoints (small random variation, so
     /// that a model trained on them works from either).
     pub fn sample_view(&self, rng: &mut Rng, setup: HandEyeSetup) -> SampledView {

@@ -440,6 +440,11 @@ impl Scene {
             if o.rgb.is_none() && colour_by_name(&o.colour).is_none() {
                 return Err(format!("{at}: unknown colour {:?} (give rgb = [r, g, b] for a new one)", o.colour));
             }
+            for (j, p) in self.objects.iter().enumerate().take(i) {
+                if o.lift_m == 0.0 && p.lift_m == 0.0 && footprints_overlap(p, o, 0.0) {
+                    return Err(format!("{at} and objects[{j}] ({}) overlap on the table", p.kind.name()));
+                }
+            }
         }
         Ok(())
     }

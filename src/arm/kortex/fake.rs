@@ -54,6 +54,9 @@ pub struct FakeArmConfig {
     pub gripper_speed_per_s: f32,
     /// If set, closing stops at this position (an object between the fingers).
     pub gripper_object_at: Option<f32>,
+    /// The simulated cell (`graspd sim`): the gripper closes on the scene's objects and
+    /// carries them, and a finger driven into an object or the table faults the arm.
+    pub world: Option<Arc<Mutex<crate::sim::world::World>>>,
 }
 
 impl Default for FakeArmConfig {
@@ -74,6 +77,7 @@ impl Default for FakeArmConfig {
             home_duration: Duration::from_secs(3),
             gripper_speed_per_s: 1.5,
             gripper_object_at: None,
+            world: None,
         }
     }
 }
@@ -887,6 +891,10 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
             to = obj;
         }
     }
+    if let Some(world) = &shared.cfg.world {
+        let tool = tool_pose(&current_pose(&sim, now));
+        to = lock(world).on_gripper(&tool, f64::from(from), f64::from(to)) as f32;
+    }
     let speed = shared.cfg.gripper_speed_per_s / shared.cfg.time_scale.max(1e-6) as f32;
     sim.gripper = GripperMotion {
         from,
@@ -895,6 +903,19 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
         speed,
     };
     Ok(Vec::new())
+}
+
+/// A Kortex pose as a typed tool pose (the fake's poses are always finite).
+fn tool_pose(p: &base::Pose) -> crate::geometry::Pose<crate::geometry::Base, crate::geometry::Tool> {
+    let k = crate::geometry::KortexPose {
+        x: p.x.into(),
+        y: p.y.into(),
+        z: p.z.into(),
+        theta_x: p.theta_x.into(),
+        theta_y: p.theta_y.into(),
+        theta_z: p.theta_z.into(),
+    };
+    k.to_pose().unwrap_or_else(|_| crate::geometry::Pose::identity())
 }
 
 fn notify_all(
@@ -974,12 +995,26 @@ fn start_motion(
                 | FakeFault::StallNextMove
         )
     });
+    let mut target = target;
+    let mut duration = duration;
+    let mut collision = None;
     let id = {
         let mut sim = lock(&shared.sim);
         let now = Instant::now();
         let id = sim.next_motion_id;
         sim.next_motion_id += 1;
         let from = current_pose(&sim, now);
+        if let Some(world) = &shared.cfg.world {
+            let mut w = lock(world);
+            let opening = w.gripper.opening_at(f64::from(sim.gripper.at(now)));
+            // The move ends where a finger meets something, and the arm faults there.
+            if let Some((f, what)) = w.on_move(&tool_pose(&from), &tool_pose(&target), opening) {
+                log::warn!("fake arm: collision with {what} at {:.0}% of the move", f * 100.0);
+                target = lerp_pose(&from, &target, f as f32);
+                duration = duration.mul_f64(f);
+                collision = Some(what);
+            }
+        }
         sim.motion = Some(Motion {
             id,
             from,
@@ -1022,6 +1057,12 @@ fn start_motion(
                     }
                     Some(FakeFault::StallNextMove) => return,
                     _ => {}
+                }
+                if collision.is_some() {
+                    thread::sleep(duration);
+                    abort_motion(&shared, SubErrorCodes::RobotInFault);
+                    lock(&shared.sim).state = common::ArmState::ArmstateInFault as i32;
+                    return;
                 }
                 thread::sleep(duration);
                 let finished = {
