@@ -60,6 +60,33 @@ enum CalibrateCmd {
 
 #[derive(Subcommand)]
 enum SimCmd {
+    /// Closed-loop trials: graspd's pipeline against the simulated cell (fake arm holding the scene, simulated camera).
+    Trial {
+        #[arg(long, default_value_t = 20)]
+        trials: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// eye-in-hand or eye-to-hand (default: the configured geometry.mode).
+        #[arg(long)]
+        setup: Option<String>,
+        /// Perception: `oracle` (the true box and grasp) or a model package folder.
+        #[arg(long, default_value = "oracle")]
+        model: String,
+        #[arg(long, default_value = "seen")]
+        split: String,
+        /// Annotated PNG per trial (true boxes beside the model's) and trials.jsonl.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The fake arm's time scale (1 = real time).
+        #[arg(long, default_value_t = 0.01)]
+        time_scale: f64,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Render a scene file as the configured camera sees it: a camera frame (PNG), usable as a recorded frame.
     Render {
         /// Scene file (TOML or JSON), e.g. firmware_config/scenes/demo.toml.
@@ -490,6 +517,26 @@ fn main() -> ExitCode {
             let checks = graspd::daemon::doctor::run(&config);
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
+        })(),
+        Cmd::Sim(SimCmd::Trial { trials, seed, setup, model, split, out, time_scale, device, config, json }) => (|| {
+            use graspd::sim::{trial, Split};
+            let cfg = Config::load(&config)?;
+            let setup = match setup {
+                Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
+                None => cfg.geometry.mode,
+            };
+            let model = match model.as_str() {
+                "oracle" => None,
+                path => Some((path.to_string(), graspd::model::load(std::path::Path::new(path), &device).with_context(|| format!("loading {path}"))?)),
+            };
+            let opts = trial::TrialOptions { trials, seed, setup, split: Split::parse(&split)?, out, time_scale, progress: !json };
+            let r = trial::run_trials(&cfg, &opts, model)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{}", r.text());
+            }
+            Ok(r.success_rate > 0.0 || r.trials == 0)
         })(),
         Cmd::Sim(SimCmd::Render { scene, out, view, working, config }) => (|| {
             use graspd::sim::{cell::CellViews, dataset::write_png, Scene};

@@ -6,3 +6,5 @@ mod sim {
 }
 #[path = "sim/dataset.rs"]
 mod dataset;
+#[path = "sim/trial.rs"]
+mod trial;

@@ -139,6 +139,33 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     Ok(steps)
 }
 
+/// After closing: `Some(why)` when the fingers closed on nothing, or stopped outside
+/// `expected_opening ± missed_grasp_tolerance_m` (on something else, or not across the
+/// object). `closed_position` is the measured gripper position (0 open … 1 closed).
+pub fn grasp_missed(closed_position: f64, expected_opening: f64, settings: &ArmSettings) -> Option<String> {
+    let (lo, hi) = (settings.gripper_min_opening_m, settings.gripper_max_opening_m);
+    let opening = hi - closed_position.clamp(0.0, 1.0) * (hi - lo);
+    let tol = settings.missed_grasp_tolerance_m;
+    if closed_position >= 0.995 || opening <= lo + 1e-3 {
+        Some(format!("the gripper closed fully ({:.1} mm): nothing between the fingers", opening * 1e3))
+    } else if (opening - expected_opening).abs() > tol {
+        Some(format!(
+            "the gripper stopped at {:.1} mm, expected {:.1} ± {:.1} mm: not the object that was aimed at",
+            opening * 1e3,
+            expected_opening * 1e3,
+            tol * 1e3
+        ))
+    } else {
+        None
+    }
+}
+
+/// The measured opening of a gripper position, metres.
+pub fn opening_of(position: f64, settings: &ArmSettings) -> f64 {
+    let (lo, hi) = (settings.gripper_min_opening_m, settings.gripper_max_opening_m);
+    hi - position.clamp(0.0, 1.0) * (hi - lo)
+}
+
 /// Sends Stop after a failure and says how that went.
 pub(crate) fn stop_after_failure(arm: &mut dyn Arm) -> String {
     match arm.stop() {
@@ -246,6 +273,18 @@ mod tests {
             yaw: 2.0,
             opening: 0.04,
         }
+    }
+
+    #[test]
+    fn a_gripper_closed_fully_or_off_the_expected_width_is_a_miss() {
+        let s = ArmSettings::default();
+        // 40 mm object: 0.085 m stroke, position (85 − 40) / 85.
+        let on = (0.085 - 0.04) / 0.085;
+        assert_eq!(grasp_missed(on, 0.04, &s), None);
+        assert_eq!(grasp_missed(on, 0.05, &s), None, "within 15 mm");
+        assert!(grasp_missed(1.0, 0.04, &s).unwrap().contains("closed fully"));
+        assert!(grasp_missed(on, 0.07, &s).unwrap().contains("expected 70.0"));
+        assert!((opening_of(on, &s) - 0.04).abs() < 1e-12);
     }
 
     #[test]

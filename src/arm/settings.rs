@@ -76,6 +76,16 @@ impl std::fmt::Debug for ArmCredentials {
     }
 }
 
+/// `[arm] missed_grasp`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissedGraspPolicy {
+    /// The command ends `missed`.
+    Report,
+    /// One more try with the next frame; then `missed`.
+    Retry,
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ArmSettings {
@@ -103,6 +113,11 @@ pub struct ArmSettings {
     pub lift_height_m: f64,
     /// Extra opening beyond the predicted grasp width.
     pub gripper_margin_m: f64,
+    /// After closing, a measured opening further than this from the predicted width (or a
+    /// gripper closed fully) makes the command `missed`.
+    pub missed_grasp_tolerance_m: f64,
+    /// What the daemon does with a missed grasp: report it, or retry once with the next frame.
+    pub missed_grasp: MissedGraspPolicy,
     /// Angle of the fingers' opening direction in the tool x-y plane (0 = along tool x).
     pub tool_yaw_offset_deg: f64,
     pub workspace: WorkspaceBox,
@@ -141,6 +156,8 @@ impl Default for ArmSettings {
             approach_clearance_m: 0.10,
             lift_height_m: 0.15,
             gripper_margin_m: 0.01,
+            missed_grasp_tolerance_m: 0.015,
+            missed_grasp: MissedGraspPolicy::Report,
             tool_yaw_offset_deg: 0.0,
             workspace: WorkspaceBox::default(),
             table_z_m: 0.0,
@@ -220,6 +237,9 @@ impl ArmSettings {
                 "angular_speed_dps",
                 format!("{} deg/s exceeds 100 deg/s", self.angular_speed_dps),
             );
+        }
+        if !(self.missed_grasp_tolerance_m.is_finite() && self.missed_grasp_tolerance_m > 0.0) {
+            err("missed_grasp_tolerance_m", format!("must be > 0, got {}", self.missed_grasp_tolerance_m));
         }
         let non_negative = [
             ("approach_clearance_m", self.approach_clearance_m),

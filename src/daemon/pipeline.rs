@@ -38,6 +38,9 @@ pub enum Outcome {
     Failed,
     /// The operator stopped it.
     Stopped,
+    /// The sequence ran, but the gripper closed on nothing (or stopped at another width
+    /// than the predicted one): `gripper_opening_m` says where.
+    Missed,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -87,6 +90,8 @@ pub struct GraspRecord {
     /// Motion commands: sent (live) or recorded (dry-run).
     pub motions: Vec<PlannedMotion>,
     pub steps_done: usize,
+    /// Measured opening after closing (live arm), metres.
+    pub gripper_opening_m: Option<f64>,
     pub outcome: Outcome,
     pub stage: Option<Stage>,
     pub reason: Option<String>,
@@ -107,6 +112,7 @@ impl GraspRecord {
             pose: None,
             motions: Vec::new(),
             steps_done: 0,
+            gripper_opening_m: None,
             outcome: Outcome::Refused,
             stage: None,
             reason: None,
@@ -359,6 +365,13 @@ pub fn execute(link: &mut ArmLink, target: &GraspTarget, settings: &ArmSettings,
         Ok(report) => {
             rec.steps_done = report.steps_done;
             rec.outcome = Outcome::Succeeded;
+            // A dry run measures nothing; a live one checks what the fingers closed on.
+            if let (false, Some(p)) = (dry, report.closed_position) {
+                rec.gripper_opening_m = Some(motion::opening_of(p, settings));
+                if let Some(why) = motion::grasp_missed(p, target.opening, settings) {
+                    rec.end(Outcome::Missed, Stage::Arm, why);
+                }
+            }
         }
         Err(e) if stopped.load(Ordering::SeqCst) => rec.end(Outcome::Stopped, Stage::Arm, e),
         // Refusals before anything moved: the plan failed the envelope.

@@ -27,7 +27,7 @@ use serde::Serialize;
 use super::pipeline::{self, ArmLink, GraspRecord, Outcome, Perception};
 use super::DaemonError;
 use crate::arm::motion::GraspTarget;
-use crate::arm::{ArmSettings, KortexClient};
+use crate::arm::{ArmSettings, KortexClient, settings::MissedGraspPolicy};
 use crate::command::{BusyPolicy, Command, CommandHandler, Request, Response};
 
 /// Grasp commands that may wait behind the running one (`busy_policy = "queue"`).
@@ -237,7 +237,10 @@ struct ArmJob {
     rec: GraspRecord,
     target: GraspTarget,
     cancel: Arc<AtomicBool>,
-    done: Sender<()>,
+    /// Answered with the record when the arm thread hands it back for a retry (a missed
+    /// grasp under `missed_grasp = "retry"`), else with `None` once it is finished.
+    done: Sender<Option<GraspRecord>>,
+    retry: bool,
 }
 
 impl Pipeline {
@@ -252,6 +255,7 @@ impl Pipeline {
     ) -> Result<Pipeline, DaemonError> {
         let (jobs_tx, jobs_rx): (Sender<Job>, Receiver<Job>) = bounded(QUEUE_CAPACITY);
         let dry_run = link.is_dry_run();
+        let missed_policy = arm_settings.missed_grasp;
         let shared = Arc::new(Shared {
             state: Mutex::new(State { jobs: Some(jobs_tx), ..State::default() }),
             changed: Condvar::new(),
@@ -285,32 +289,46 @@ impl Pipeline {
                         st.running = Some(Running { id: job.id, object: job.object.clone(), stage: "perception", cancel: cancel.clone() });
                     }
                     let t = Instant::now();
-                    let (target, working) = perception.perceive(&mut rec);
-                    if let (Some(out), Some(w)) = (&s.out_dir, working.as_ref()) {
-                        if let Err(e) = super::write_outputs(out, &rec, Some(w)) {
-                            log::warn!("{e}");
-                        }
-                    }
-                    match target {
-                        Some(target) if !cancel.load(Ordering::SeqCst) => {
-                            s.set_stage(job.id, "arm");
-                            let (done_tx, done_rx) = bounded(1);
-                            if arm_tx.send(ArmJob { rec, target, cancel, done: done_tx }).is_err() {
-                                log::error!("arm thread is gone");
-                                break;
+                    let mut attempt = 0;
+                    loop {
+                        attempt += 1;
+                        let (target, working) = perception.perceive(&mut rec);
+                        if let (Some(out), Some(w)) = (&s.out_dir, working.as_ref()) {
+                            if let Err(e) = super::write_outputs(out, &rec, Some(w)) {
+                                log::warn!("{e}");
                             }
-                            let _ = done_rx.recv();
                         }
-                        Some(_) => {
-                            rec.outcome = Outcome::Stopped;
-                            rec.reason = Some("stopped before the arm moved".into());
-                            rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
-                            s.finish(rec);
+                        match target {
+                            Some(target) if !cancel.load(Ordering::SeqCst) => {
+                                s.set_stage(job.id, "arm");
+                                let (done_tx, done_rx) = bounded(1);
+                                let retry = attempt == 1 && missed_policy == MissedGraspPolicy::Retry;
+                                if arm_tx.send(ArmJob { rec, target, cancel: cancel.clone(), done: done_tx, retry }).is_err() {
+                                    log::error!("arm thread is gone");
+                                    return;
+                                }
+                                match done_rx.recv() {
+                                    Ok(Some(missed)) => {
+                                        log::warn!("#{}: missed ({}); retrying once with the next frame", job.id, missed.reason.as_deref().unwrap_or(""));
+                                        rec = GraspRecord::new(job.id, &job.object, dry_run);
+                                        rec.reason = missed.reason.map(|r| format!("retried once after a missed grasp ({r})"));
+                                        continue;
+                                    }
+                                    _ => break,
+                                }
+                            }
+                            Some(_) => {
+                                rec.outcome = Outcome::Stopped;
+                                rec.reason = Some("stopped before the arm moved".into());
+                                rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
+                                s.finish(rec);
+                            }
+                            None => {
+                                rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
+                                s.finish(rec);
+                            }
                         }
-                        None => {
-                            rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
-                            s.finish(rec);
-                        }
+                        break;
                     }
                 }
             })
@@ -324,8 +342,12 @@ impl Pipeline {
                     let t = Instant::now();
                     pipeline::execute(&mut link, &job.target, &arm_settings, &job.cancel, &mut job.rec);
                     job.rec.timings.total_ms += t.elapsed().as_secs_f64() * 1e3;
+                    if job.retry && job.rec.outcome == Outcome::Missed {
+                        let _ = job.done.send(Some(job.rec));
+                        continue;
+                    }
                     s.finish(job.rec);
-                    let _ = job.done.send(());
+                    let _ = job.done.send(None);
                 }
             })
             .map_err(|e| DaemonError::Setup(format!("cannot start the arm thread: {e}")))?;

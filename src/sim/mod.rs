@@ -12,12 +12,14 @@
 
 use std::path::PathBuf;
 
+pub mod camera;
 pub mod cell;
 pub mod dataset;
 pub mod labels;
 pub mod render;
 pub mod scene;
 mod solids;
+pub mod trial;
 pub mod world;
 
 pub use render::{RenderOutput, Renderer, View};

@@ -411,6 +411,13 @@ impl FakeKortexServer {
         current_pose(&sim, Instant::now())
     }
 
+    /// A handle that reads the tool pose now, usable after the server moved (the
+    /// simulated camera looks from it).
+    pub fn pose_probe(&self) -> impl Fn() -> base::Pose + Send + Sync + 'static {
+        let shared = self.shared.clone();
+        move || current_pose(&lock(&shared.sim), Instant::now())
+    }
+
     pub fn gripper_position(&self) -> f32 {
         lock(&self.shared.sim).gripper.at(Instant::now())
     }

@@ -1,0 +1,129 @@
+//! The simulated camera (a [`FrameSource`]) and the oracle perception.
+//!
+//! [`SimCamera`] renders the world as it is now: eye-to-hand from the fixed camera,
+//! eye-in-hand from the arm's current tool pose (read from the fake arm), the same
+//! [`Frame`] type as V4L2 with CLOCK_MONOTONIC timestamps. [`OracleModel`] is a
+//! [`GraspModel`] that answers from the truth of the last rendered frame: the named
+//! object's visible box and its first grasp rectangle, projected from the scene. It
+//! separates the geometry and arm loop from perception.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use image::RgbImage;
+
+use super::cell::CellViews;
+use super::dataset::JAW_M;
+use super::labels::{grasp_rect, working_boxes};
+use super::render::View;
+use super::scene::Scene;
+use super::world::World;
+use crate::camera::{monotonic_now, CameraError, Frame, FrameSource, FrameStats, PixelFormat, StreamFormat};
+use crate::geometry::{Base, HandEyeSetup, Pose, Tool};
+use crate::model::decode::crop_region;
+use crate::model::{GraspModel, Head, ModelError, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
+
+/// What the camera last drew: the truth the oracle and the annotated images use.
+#[derive(Clone)]
+pub struct Truth {
+    pub view: View,
+    pub scene: Scene,
+    /// Per object: the visible box in working pixels.
+    pub boxes: Vec<Option<[u32; 4]>>,
+}
+
+/// Reads the arm's tool pose now (the fake arm's measured pose).
+pub type ToolProbe = Box<dyn Fn() -> Pose<Base, Tool> + Send>;
+
+pub struct SimCamera {
+    cell: Arc<CellViews>,
+    world: Arc<Mutex<World>>,
+    setup: HandEyeSetup,
+    tool: ToolProbe,
+    pub truth: Arc<Mutex<Option<Truth>>>,
+    frame: Frame,
+    stats: FrameStats,
+}
+
+impl SimCamera {
+    pub fn new(cell: Arc<CellViews>, world: Arc<Mutex<World>>, setup: HandEyeSetup, tool: ToolProbe) -> SimCamera {
+        SimCamera { cell, world, setup, tool, truth: Arc::new(Mutex::new(None)), frame: Frame::empty(), stats: FrameStats::default() }
+    }
+}
+
+impl FrameSource for SimCamera {
+    fn latest(&mut self, _timeout: Duration) -> Result<&Frame, CameraError> {
+        let tool = (self.tool)();
+        let view = match self.setup {
+            HandEyeSetup::EyeInHand => self.cell.wrist_view(&tool),
+            HandEyeSetup::EyeToHand => View { base_t_camera: self.cell.base_t_camera },
+        };
+        let scene = self.world.lock().unwrap_or_else(|p| p.into_inner()).scene_at(&tool);
+        let out = self.cell.renderer.render(&scene, &view, None);
+        let boxes = working_boxes(&out, &self.cell.map, scene.objects.len()).into_iter().map(|b| b.map(|(b, _)| b)).collect();
+        *self.truth.lock().unwrap_or_else(|p| p.into_inner()) = Some(Truth { view, scene, boxes });
+        self.stats.captured += 1;
+        self.stats.delivered += 1;
+        let (w, h) = (out.rgb.width(), out.rgb.height());
+        self.frame = Frame {
+            rgb: out.rgb,
+            width: w,
+            height: h,
+            timestamp: monotonic_now(),
+            sequence: self.stats.captured as u32 - 1,
+            index: self.stats.captured,
+            pixel_format: PixelFormat::Rgb24,
+        };
+        Ok(&self.frame)
+    }
+
+    fn stats(&self) -> FrameStats {
+        self.stats.clone()
+    }
+
+    fn format(&self) -> StreamFormat {
+        StreamFormat { pixel_format: PixelFormat::Rgb24, width: self.cell.renderer.width(), height: self.cell.renderer.height(), stride: 0, fps: 0.0 }
+    }
+
+    fn describe(&self) -> String {
+        format!("simulated camera ({:?})", self.setup)
+    }
+}
+
+/// Perception from the truth: the named object's visible box and first grasp.
+pub struct OracleModel {
+    pub cell: Arc<CellViews>,
+    pub truth: Arc<Mutex<Option<Truth>>>,
+}
+
+impl GraspModel for OracleModel {
+    fn working_size(&self) -> u32 {
+        self.cell.map.working
+    }
+
+    fn head(&self) -> Head {
+        Head::Mlp
+    }
+
+    fn query(&mut self, _working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
+        let t = Instant::now();
+        let truth = self.truth.lock().unwrap_or_else(|p| p.into_inner()).clone().ok_or_else(|| ModelError::BadOutput("the oracle has seen no frame".into()))?;
+        let k = truth.scene.find(object).ok_or_else(|| ModelError::BoxDecode(format!("no single \"{object}\" in the scene")))?;
+        let b = truth.boxes[k].ok_or_else(|| ModelError::BoxDecode(format!("the {object} is not in view")))?;
+        let spec = *truth.scene.objects[k].grasps().first().ok_or_else(|| ModelError::BadOutput(format!("{object}: no grasp")))?;
+        let g = grasp_rect(&self.cell.renderer, &truth.view, &self.cell.map, &spec, self.cell.grasp_plane_z_m, JAW_M)
+            .ok_or_else(|| ModelError::BadOutput("grasp behind the camera".into()))?;
+        let bbox = PixelBox { x1: b[0] as i64, y1: b[1] as i64, x2: b[2] as i64, y2: b[3] as i64 };
+        let n = self.cell.map.working as i64;
+        Ok(QueryOutput {
+            object: object.to_string(),
+            detect_ids: Vec::new(),
+            bbox,
+            crop: crop_region(bbox, n, n),
+            actions: Vec::new(),
+            grasp_ids: Vec::new(),
+            grasp: PixelGrasp { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg },
+            timings: QueryTimings { grasp: t.elapsed(), ..Default::default() },
+        })
+    }
+}

@@ -1,0 +1,39 @@
+//! `graspd sim trial` with the oracle perception: the geometry and arm loop on its own,
+//! eye-to-hand and eye-in-hand, through a lens with distortion.
+
+use graspd::config::Config;
+use graspd::geometry::HandEyeSetup;
+use graspd::sim::trial::{run_trials, TrialOptions};
+use graspd::sim::Split;
+
+use crate::sim::common::small_cell_config;
+
+fn oracle(setup: HandEyeSetup, trials: usize) -> graspd::sim::trial::TrialReport {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
+    let out = dir.path().join("out");
+    let opts = TrialOptions { trials, seed: 11, setup, split: Split::Seen, out: Some(out.clone()), time_scale: 0.005, progress: false };
+    let r = run_trials(&cfg, &opts, None).unwrap();
+    // One annotated image per trial, and the results file.
+    assert_eq!(std::fs::read_dir(&out).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png")).count(), trials);
+    assert_eq!(std::fs::read_to_string(out.join("trials.jsonl")).unwrap().lines().count(), trials);
+    r
+}
+
+fn check(r: &graspd::sim::trial::TrialReport) {
+    let text = r.text();
+    assert!(r.success_rate >= 0.95, "{text}\n{:#?}", r.results);
+    assert_eq!(r.wrong_object_rate, 0.0, "{text}");
+    assert!(r.position_error_mm_p90.unwrap() <= 2.0, "{text}");
+    assert!(r.yaw_error_deg_p90.unwrap() <= 2.0, "{text}");
+}
+
+#[test]
+fn the_oracle_grasps_the_named_object_eye_to_hand() {
+    check(&oracle(HandEyeSetup::EyeToHand, 10));
+}
+
+#[test]
+fn the_oracle_grasps_the_named_object_eye_in_hand() {
+    check(&oracle(HandEyeSetup::EyeInHand, 10));
+}
