@@ -36,7 +36,7 @@ fn root() -> PathBuf {
 /// On a real Gen3 that is a stored "Observe" action named in `arm.home_action_name`.
 fn fake_arm() -> FakeKortexServer {
     let home_pose = graspd::arm::kortex::proto::base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
-    FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, ..Default::default() }).unwrap()
+    FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap()
 }
 
 fn graspd() -> Command {
@@ -60,6 +60,8 @@ fn cell_config(dir: &Path, port: u16, dry_run: bool) -> PathBuf {
     set(&mut t, "geometry", "extrinsics_path", abs("extrinsics.yaml"));
     set(&mut t, "arm", "address", "127.0.0.1".into());
     set(&mut t, "arm", "port", (port as i64).into());
+    // The fake's fingers stop at a fixed position whatever the model predicted.
+    set(&mut t, "arm", "missed_grasp_tolerance_m", 0.085.into());
     std::fs::write(dir.join("pw"), "admin\n").unwrap();
     let mut cred = toml::Table::new();
     cred.insert("password_file".into(), dir.join("pw").display().to_string().into());
@@ -234,7 +236,7 @@ fn every_arm_fault_is_a_failed_result_with_its_reason_and_stops_the_arm() {
 
 #[test]
 fn voice_command_runs_a_grasp() {
-    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, ..Default::default() }).unwrap();
+    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap();
     let p = pipeline(&server, 1, 5.0);
     let dir = tempfile::tempdir().unwrap();
     let speech = read_wav(&speech::synthesize(dir.path(), "cmd", "pick up the red cup", "en-us", 160)).unwrap().0;

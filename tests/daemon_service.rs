@@ -19,7 +19,36 @@ use graspd::model::ModelError;
 use common::{answer, client, config, grasp, perception, request};
 
 fn fake_arm(time_scale: f64) -> FakeKortexServer {
-    FakeKortexServer::start_local(FakeArmConfig { time_scale, ..Default::default() }).unwrap()
+    FakeKortexServer::start_local(FakeArmConfig { time_scale, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap()
+}
+
+#[test]
+fn a_gripper_that_closes_on_nothing_is_a_missed_grasp_and_retry_tries_once_more() {
+    for (policy, queries) in [(graspd::arm::settings::MissedGraspPolicy::Report, 1), (graspd::arm::settings::MissedGraspPolicy::Retry, 2)] {
+        let cfg = config();
+        // No object between the fingers: they close fully.
+        let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, ..Default::default() }).unwrap();
+        let mut arm = cfg.arm.clone();
+        arm.missed_grasp = policy;
+        let p = Pipeline::start(
+            perception(&cfg, vec![answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 40.0)]),
+            ArmLink::Live(client(&cfg, &server)),
+            arm,
+            None,
+            BusyPolicy::Reject,
+            None,
+        )
+        .unwrap();
+        let r = grasp(&p.handle, "cup", true);
+        let rec = &r.fields["result"];
+        assert_eq!(rec["outcome"], "missed", "{policy:?}: {}", r.to_human());
+        assert!(rec["gripper_opening_m"].as_f64().unwrap() < 0.001, "{rec}");
+        assert!(rec["reason"].as_str().unwrap().contains("closed fully"), "{rec}");
+        // Report: one close; retry: a second perception and grasp.
+        let closes = server.frames().iter().filter(|f| f.uid() == uids::SEND_GRIPPER_COMMAND).count();
+        assert_eq!(closes, 2 * queries, "{policy:?}: open + close per try");
+        p.shutdown();
+    }
 }
 
 fn plain(h: &DaemonHandle, command: graspd::command::Command) -> graspd::command::Response {

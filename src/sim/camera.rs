@@ -17,7 +17,9 @@ use super::dataset::JAW_M;
 use super::labels::{grasp_rect, working_boxes};
 use super::render::View;
 use super::scene::Scene;
-use super::world::World;
+use super::world::{GripperModel, World};
+use crate::geometry::frames::{rot_x, rot_z};
+use nalgebra::Vector3;
 use crate::camera::{monotonic_now, CameraError, Frame, FrameSource, FrameStats, PixelFormat, StreamFormat};
 use crate::geometry::{Base, HandEyeSetup, Pose, Tool};
 use crate::model::decode::crop_region;
@@ -90,10 +92,27 @@ impl FrameSource for SimCamera {
     }
 }
 
-/// Perception from the truth: the named object's visible box and first grasp.
+/// Perception from the truth: the named object's visible box and its first grasp whose
+/// fingers come down clear of the other objects (as a good grasp detector would pick).
 pub struct OracleModel {
     pub cell: Arc<CellViews>,
     pub truth: Arc<Mutex<Option<Truth>>>,
+    pub gripper: GripperModel,
+    /// Fingertip height at the grasp, the pre-grasp clearance above it and the extra
+    /// opening, metres (from the configuration).
+    pub grasp_z_m: f64,
+    pub approach_m: f64,
+    pub margin_m: f64,
+}
+
+impl OracleModel {
+    fn clear(&self, scene: &Scene, g: &super::scene::GraspSpec) -> bool {
+        let w = World::new(scene.clone(), self.gripper);
+        let yaw = g.yaw + self.gripper.finger_axis_rad;
+        let at = |z: f64| Pose::<Base, Tool>::from_parts(rot_z(yaw) * rot_x(std::f64::consts::PI), Vector3::new(g.x, g.y, z + self.gripper.tcp_offset_m));
+        let opening = (g.width_m + self.margin_m).min(self.gripper.max_opening_m);
+        w.check_move(&at(self.grasp_z_m + self.approach_m), &at(self.grasp_z_m), opening).is_none()
+    }
 }
 
 impl GraspModel for OracleModel {
@@ -110,7 +129,8 @@ impl GraspModel for OracleModel {
         let truth = self.truth.lock().unwrap_or_else(|p| p.into_inner()).clone().ok_or_else(|| ModelError::BadOutput("the oracle has seen no frame".into()))?;
         let k = truth.scene.find(object).ok_or_else(|| ModelError::BoxDecode(format!("no single \"{object}\" in the scene")))?;
         let b = truth.boxes[k].ok_or_else(|| ModelError::BoxDecode(format!("the {object} is not in view")))?;
-        let spec = *truth.scene.objects[k].grasps().first().ok_or_else(|| ModelError::BadOutput(format!("{object}: no grasp")))?;
+        let specs = truth.scene.objects[k].grasps();
+        let spec = *specs.iter().find(|g| self.clear(&truth.scene, g)).or(specs.first()).ok_or_else(|| ModelError::BadOutput(format!("{object}: no grasp")))?;
         let g = grasp_rect(&self.cell.renderer, &truth.view, &self.cell.map, &spec, self.cell.grasp_plane_z_m, JAW_M)
             .ok_or_else(|| ModelError::BadOutput("grasp behind the camera".into()))?;
         let bbox = PixelBox { x1: b[0] as i64, y1: b[1] as i64, x2: b[2] as i64, y2: b[3] as i64 };

@@ -202,7 +202,18 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
     let truth = camera.truth.clone();
     let (name, model) = match model {
         Some(m) => m,
-        None => ("oracle".to_string(), Box::new(OracleModel { cell: cell.clone(), truth: truth.clone() }) as Box<dyn GraspModel>),
+        None => {
+            let g = &cfg.geometry;
+            let oracle = OracleModel {
+                cell: cell.clone(),
+                truth: truth.clone(),
+                gripper,
+                grasp_z_m: g.table_z_m + g.object_height_m - g.grasp_depth_m,
+                approach_m: settings.approach_clearance_m,
+                margin_m: settings.gripper_margin_m,
+            };
+            ("oracle".to_string(), Box::new(oracle) as Box<dyn GraspModel>)
+        }
     };
     let (extrinsics, capture) = match opts.setup {
         HandEyeSetup::EyeInHand => (Extrinsics::EyeInHand { tool_t_camera: cell.tool_t_camera }, CapturePose::Measured(Arc::new(connect()?))),
@@ -244,7 +255,17 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
                 break;
             }
         }
-        let held = world.lock().unwrap_or_else(|p| p.into_inner()).held_index();
+        let (held, collision) = {
+            let w = world.lock().unwrap_or_else(|p| p.into_inner());
+            let c = w.events.iter().find_map(|e| match e {
+                super::world::WorldEvent::Collision { what } => Some(what.clone()),
+                _ => None,
+            });
+            (w.held_index(), c)
+        };
+        if let (Some(what), Some(r)) = (&collision, rec.reason.as_mut()) {
+            *r = format!("{r} (a finger hit {what})");
+        }
         let specs = scene.objects[k].grasps();
         let (position_error_mm, yaw_error_deg) = match &rec.pose {
             Some(p) => {

@@ -14,9 +14,16 @@ use graspd::daemon::pipeline::{CapturePose, Perception};
 use graspd::geometry::Geometry;
 use graspd::model::{CropRegion, FakeModel, ModelError, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
 
+/// The firmware config. The fake arms of these tests stop the fingers at a fixed
+/// position (an object of some width), so any opening short of fully closed is a hit.
 pub fn config() -> Config {
-    Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/graspd.toml")).unwrap()
+    let mut cfg = Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/graspd.toml")).unwrap();
+    cfg.arm.missed_grasp_tolerance_m = 0.085;
+    cfg
 }
+
+/// Where the test fakes' fingers stop when closing (an object ~34 mm wide).
+pub const OBJECT_AT: f32 = 0.6;
 
 /// A model answer: a grasp at working pixel (x, y), opening w.
 pub fn answer(x: f64, y: f64, w: f64) -> Result<QueryOutput, ModelError> {
