@@ -2,7 +2,8 @@
 //!
 //! Objects stand on the table plane at a base-frame pose (x, y, yaw about z). Sizes are
 //! `[length, width, height]` in metres in the object's own frame (x along its long axis).
-//! Every graspable kind is at most 85 mm across its narrow side (a Robotiq 2F-85's stroke).
+//! Every graspable kind is at most 75 mm across its narrow side, so that the gripper can
+//! open 10 mm wider within a Robotiq 2F-85's 85 mm stroke.
 
 use std::f64::consts::PI;
 use std::path::Path;
@@ -73,13 +74,13 @@ impl Kind {
     /// Size ranges `[length, width, height]` (min, max) in metres.
     fn size_ranges(self) -> [(f64, f64); 3] {
         match self {
-            Kind::Cup => [(0.065, 0.085), (0.0, 0.0), (0.07, 0.10)],
+            Kind::Cup => [(0.06, 0.075), (0.0, 0.0), (0.07, 0.10)],
             Kind::Can => [(0.055, 0.068), (0.0, 0.0), (0.09, 0.12)],
             Kind::Bottle => [(0.055, 0.075), (0.0, 0.0), (0.10, 0.13)],
-            Kind::Ball => [(0.05, 0.08), (0.0, 0.0), (0.0, 0.0)],
+            Kind::Ball => [(0.05, 0.075), (0.0, 0.0), (0.0, 0.0)],
             Kind::Box => [(0.06, 0.12), (0.04, 0.07), (0.04, 0.07)],
             Kind::Banana => [(0.13, 0.17), (0.03, 0.04), (0.0, 0.0)],
-            Kind::Bowl => [(0.07, 0.085), (0.0, 0.0), (0.0, 0.0)],
+            Kind::Bowl => [(0.06, 0.075), (0.0, 0.0), (0.0, 0.0)],
             Kind::Marker => [(0.11, 0.14), (0.026, 0.03), (0.0, 0.0)],
             Kind::Plate => [(0.10, 0.14), (0.0, 0.0), (0.010, 0.016)],
             Kind::Book => [(0.12, 0.16), (0.08, 0.10), (0.015, 0.03)],
@@ -663,7 +664,7 @@ mod tests {
         for k in TARGET_KINDS {
             for _ in 0..50 {
                 let s = k.random_size(&mut rng);
-                assert!(s[0].min(s[1]) <= 0.085, "{k:?} {s:?}");
+                assert!(s[0].min(s[1]) <= 0.075, "{k:?} {s:?}");
                 let o = SceneObject { kind: k, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: s, lift_m: 0.0 };
                 let g = o.grasps();
                 assert!(g.len() >= 3, "{k:?}");
