@@ -59,6 +59,73 @@ enum CalibrateCmd {
 }
 
 #[derive(Subcommand)]
+enum SimCmd {
+    /// Closed-loop trials: graspd's pipeline against the simulated cell (fake arm holding the scene, simulated camera).
+    Trial {
+        #[arg(long, default_value_t = 20)]
+        trials: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// eye-in-hand or eye-to-hand (default: the configured geometry.mode).
+        #[arg(long)]
+        setup: Option<String>,
+        /// Perception: `oracle` (the true box and grasp) or a model package folder.
+        #[arg(long, default_value = "oracle")]
+        model: String,
+        #[arg(long, default_value = "seen")]
+        split: String,
+        /// Annotated PNG per trial (true boxes beside the model's) and trials.jsonl.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// The fake arm's time scale (1 = real time).
+        #[arg(long, default_value_t = 0.01)]
+        time_scale: f64,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Render a scene file as the configured camera sees it: a camera frame (PNG), usable as a recorded frame.
+    Render {
+        /// Scene file (TOML or JSON), e.g. firmware_config/scenes/demo.toml.
+        #[arg(long)]
+        scene: PathBuf,
+        /// The camera frame (PNG).
+        #[arg(long)]
+        out: PathBuf,
+        /// eye-in-hand (at the observe pose) or eye-to-hand; default: the configured geometry.mode.
+        #[arg(long)]
+        view: Option<String>,
+        /// Also write the 416² working image.
+        #[arg(long)]
+        working: Option<PathBuf>,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+    },
+    /// Write synthetic scenes as a dataset: images/<scene>.png (416² working images) + labels.jsonl.
+    Dataset {
+        /// seen, unseen-colour, unseen-background or unseen-clutter.
+        #[arg(long)]
+        split: String,
+        #[arg(long)]
+        scenes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        /// Worker threads (the output does not depend on it).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand)]
 enum Cmd {
     /// Run the daemon (the systemd service).
     Run {
@@ -134,16 +201,18 @@ enum Cmd {
     /// Hand-eye calibration.
     #[command(subcommand)]
     Calibrate(CalibrateCmd),
-    /// Score model packages on a Grasp-Anything-layout dataset with VCoT's metric.
+    /// Score model packages with VCoT's metric on a Grasp-Anything-layout dataset or on
+    /// graspd's own (a folder with labels.jsonl, as `graspd sim dataset` writes).
     Eval {
         /// Model package; repeat to compare packages on the same samples.
         #[arg(long = "model", required = true)]
         models: Vec<PathBuf>,
         #[arg(long)]
         dataset: PathBuf,
-        /// Split CSV (`<scene>_<k>,object,description`).
+        /// Grasp-Anything layout: the split CSV (`<scene>_<k>,object,description`), required.
+        /// labels.jsonl layout: optional, keeps only that split (e.g. `seen`).
         #[arg(long)]
-        split: PathBuf,
+        split: Option<PathBuf>,
         #[arg(long)]
         limit: Option<usize>,
         /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
@@ -215,6 +284,9 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The simulated cell: synthetic datasets, scene renders and closed-loop trials.
+    #[command(subcommand)]
+    Sim(SimCmd),
     /// Validate a configuration file and every file it names (model package, calibration,
     /// recorded frames, password, voice model), and print the typed result.
     CheckConfig { file: PathBuf },
@@ -295,7 +367,7 @@ fn dry_run(config: PathBuf, object: String, frames: Option<PathBuf>, model: Opti
 fn eval(
     models: Vec<PathBuf>,
     dataset: PathBuf,
-    split: PathBuf,
+    split: Option<PathBuf>,
     limit: Option<usize>,
     rule: String,
     decode: String,
@@ -319,7 +391,17 @@ fn eval(
         anyhow::bail!("--resume needs --out (where the predictions are)");
     }
     let ds = Dataset::open(&dataset)?;
-    let samples = graspd::eval::dataset::read_split(&split)?;
+    let samples = if ds.has_labels_jsonl() {
+        let name = split.as_ref().map(|s| s.to_string_lossy().to_string());
+        let s = ds.jsonl_samples(name.as_deref());
+        if s.is_empty() {
+            anyhow::bail!("{}: no samples{}", dataset.join("labels.jsonl").display(), name.map(|n| format!(" of split `{n}`")).unwrap_or_default());
+        }
+        s
+    } else {
+        let split = split.context("--split: the Grasp-Anything layout needs its split CSV")?;
+        graspd::eval::dataset::read_split(&split)?
+    };
     let mut loaded = Vec::new();
     for m in &models {
         let name = m.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| m.display().to_string());
@@ -476,6 +558,69 @@ fn main() -> ExitCode {
             let checks = graspd::daemon::doctor::run(&config);
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
+        })(),
+        Cmd::Sim(SimCmd::Trial { trials, seed, setup, model, split, out, time_scale, device, config, json }) => (|| {
+            use graspd::sim::{trial, Split};
+            let cfg = Config::load(&config)?;
+            let setup = match setup {
+                Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
+                None => cfg.geometry.mode,
+            };
+            let model = match model.as_str() {
+                "oracle" => None,
+                path => Some((path.to_string(), graspd::model::load(std::path::Path::new(path), &device).with_context(|| format!("loading {path}"))?)),
+            };
+            let opts = trial::TrialOptions { trials, seed, setup, split: Split::parse(&split)?, out, time_scale, progress: !json };
+            let r = trial::run_trials(&cfg, &opts, model)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{}", r.text());
+            }
+            Ok(r.success_rate > 0.0 || r.trials == 0)
+        })(),
+        Cmd::Sim(SimCmd::Render { scene, out, view, working, config }) => (|| {
+            use graspd::sim::{cell::CellViews, dataset::write_png, Scene};
+            let cfg = Config::load(&config)?;
+            let cell = CellViews::from_config(&cfg)?;
+            let setup = match view {
+                Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
+                None => cfg.geometry.mode,
+            };
+            let scene = Scene::load(&scene)?;
+            let v = cell.nominal_view(setup);
+            let frame = cell.renderer.render(&scene, &v.view, None);
+            write_png(&out, &frame.rgb)?;
+            println!("wrote {} ({}×{}, {:?})", out.display(), frame.rgb.width(), frame.rgb.height(), setup);
+            if let Some(w) = working {
+                let m = cell.map;
+                write_png(&w, &graspd::model::preprocess::working_image_from(&frame.rgb, m.x0, m.y0, m.side, m.working))?;
+                println!("wrote {}", w.display());
+            }
+            let ((x0, x1), (y0, y1)) = cell.table_region(&v.view);
+            println!("the working image sees the table over x {x0:.3}..{x1:.3} m, y {y0:.3}..{y1:.3} m (base frame, within the workspace)");
+            for (k, o) in scene.objects.iter().enumerate() {
+                if !cell.fits(&v.view, o) {
+                    println!("note: object {k} ({}) is not wholly inside the working image or the workspace", o.full_name());
+                }
+            }
+            Ok(true)
+        })(),
+        Cmd::Sim(SimCmd::Dataset { split, scenes, seed, out, config, jobs, json }) => (|| {
+            use graspd::sim::{cell::CellViews, dataset, Split};
+            let cfg = Config::load(&config)?;
+            let cell = CellViews::from_config(&cfg)?;
+            let opts = dataset::DatasetOptions { split: Split::parse(&split)?, scenes, seed, out: out.clone(), jobs, progress: !json };
+            let r = dataset::write_dataset(&cell, &opts)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "{} scenes ({} eye-in-hand), {} labels of split {} in {:.1} s: wrote {}",
+                    r.scenes, r.eye_in_hand_scenes, r.labels, r.split, r.seconds, out.display()
+                );
+            }
+            Ok(true)
         })(),
         Cmd::Record { config, frames, out } => (|| {
             let cfg = Config::load(&config)?;

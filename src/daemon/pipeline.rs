@@ -257,7 +257,16 @@ pub fn execute(link: &mut ArmLink, target: &GraspTarget, settings: &ArmSettings,
         ArmLink::Live(_) => sent,
     };
     match result {
-        Ok(()) => rec.outcome = Outcome::Succeeded,
+        Ok(()) => {
+            rec.outcome = Outcome::Succeeded;
+            // A dry run measures nothing; a live one checks what the fingers closed on.
+            if let (false, Some(p)) = (dry, report.closed_position) {
+                rec.gripper_opening_m = Some(motion::opening_of(p, settings));
+                if let Some(why) = motion::grasp_missed(p, target.opening, settings) {
+                    rec.end(Outcome::Missed, Stage::Arm, why);
+                }
+            }
+        }
         Err(e) if stopped.load(Ordering::SeqCst) => rec.end(Outcome::Stopped, Stage::Arm, e),
         // Refusals before anything moved: the plan failed the envelope.
         Err(e @ (ArmError::Safety(_) | ArmError::InvalidInput(_))) => rec.end(Outcome::Refused, Stage::Safety, e),

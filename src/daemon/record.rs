@@ -37,6 +37,9 @@ pub enum Outcome {
     Failed,
     /// The operator stopped it (or the daemon shut down).
     Stopped,
+    /// The sequence ran, but the gripper closed on nothing (or stopped at another width
+    /// than the predicted one): `gripper_opening_m` says where.
+    Missed,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -232,6 +235,8 @@ pub struct GraspRecord {
     pub motions: Vec<MotionRecord>,
     /// Grasp steps that completed, on failure too.
     pub steps_done: usize,
+    /// Measured opening after closing (live arm), metres.
+    pub gripper_opening_m: Option<f64>,
     pub outcome: Outcome,
     pub stage: Option<Stage>,
     pub reason: Option<String>,
@@ -252,6 +257,7 @@ impl GraspRecord {
             pose: None,
             motions: Vec::new(),
             steps_done: 0,
+            gripper_opening_m: None,
             outcome: Outcome::Refused,
             stage: None,
             reason: None,

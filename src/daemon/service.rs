@@ -28,7 +28,7 @@ use serde::Serialize;
 use super::pipeline::{self, ArmLink, GraspRecord, Outcome, Perception};
 use super::DaemonError;
 use crate::arm::motion::GraspTarget;
-use crate::arm::{ArmSettings, Interrupt, KortexClient};
+use crate::arm::{settings::MissedGraspPolicy, ArmSettings, Interrupt, KortexClient};
 use crate::command::{BusyPolicy, Command, CommandHandler, Request, Response};
 
 /// Grasp commands that may wait behind the running one (`busy_policy = "queue"`).
@@ -270,7 +270,10 @@ struct ArmJob {
     /// When the command left the queue: `total_ms` counts from here.
     started: Instant,
     working: Option<image::RgbImage>,
-    done: Sender<()>,
+    /// Answered with the record when the arm thread hands it back for a retry (a missed
+    /// grasp under `missed_grasp = "retry"`), else with `None` once it is finished.
+    done: Sender<Option<GraspRecord>>,
+    retry: bool,
 }
 
 impl Pipeline {
@@ -289,6 +292,7 @@ impl Pipeline {
             ArmLink::Live(c) => Some(c.interrupt_handle()),
             ArmLink::DryRun(_) => None,
         };
+        let missed_policy = arm_settings.missed_grasp;
         let shared = Arc::new(Shared {
             interrupt,
             state: Mutex::new(State { jobs: Some(jobs_tx), ..State::default() }),
@@ -323,23 +327,42 @@ impl Pipeline {
                         }
                         st.running = Some(Running { id: job.id, object: job.object.clone(), stage: "perception", cancel: cancel.clone() });
                     }
-                    let (target, working) = perception.perceive(&mut rec);
-                    match target {
-                        Some(target) if !cancel.load(Ordering::SeqCst) => {
-                            s.set_stage(job.id, "arm");
-                            let (done_tx, done_rx) = bounded(1);
-                            if arm_tx.send(ArmJob { rec, target, cancel, started, working, done: done_tx }).is_err() {
-                                log::error!("arm thread is gone");
-                                break;
+                    let mut attempt = 0;
+                    loop {
+                        attempt += 1;
+                        let (target, working) = perception.perceive(&mut rec);
+                        match target {
+                            Some(target) if !cancel.load(Ordering::SeqCst) => {
+                                s.set_stage(job.id, "arm");
+                                let (done_tx, done_rx) = bounded(1);
+                                let retry = attempt == 1 && missed_policy == MissedGraspPolicy::Retry;
+                                let job_out = ArmJob { rec, target, cancel: cancel.clone(), started, working, done: done_tx, retry };
+                                if arm_tx.send(job_out).is_err() {
+                                    log::error!("arm thread is gone");
+                                    return;
+                                }
+                                match done_rx.recv() {
+                                    Ok(Some(missed)) => {
+                                        log::warn!(
+                                            "#{}: missed ({}); retrying once with the next frame",
+                                            job.id,
+                                            missed.reason.as_deref().unwrap_or("")
+                                        );
+                                        rec = GraspRecord::new(job.id, &job.object, dry_run);
+                                        rec.reason = missed.reason.map(|r| format!("retried once after a missed grasp ({r})"));
+                                        continue;
+                                    }
+                                    _ => break,
+                                }
                             }
-                            let _ = done_rx.recv();
+                            Some(_) => {
+                                rec.outcome = Outcome::Stopped;
+                                rec.reason = Some("stopped before the arm moved".into());
+                                s.finish(rec, started, working.as_ref());
+                            }
+                            None => s.finish(rec, started, working.as_ref()),
                         }
-                        Some(_) => {
-                            rec.outcome = Outcome::Stopped;
-                            rec.reason = Some("stopped before the arm moved".into());
-                            s.finish(rec, started, working.as_ref());
-                        }
-                        None => s.finish(rec, started, working.as_ref()),
+                        break;
                     }
                 }
             })
@@ -359,8 +382,12 @@ impl Pipeline {
                         }
                     }
                     pipeline::execute(&mut link, &job.target, &arm_settings, &job.cancel, &mut job.rec);
+                    if job.retry && job.rec.outcome == Outcome::Missed {
+                        let _ = job.done.send(Some(job.rec));
+                        continue;
+                    }
                     s.finish(job.rec, job.started, job.working.as_ref());
-                    let _ = job.done.send(());
+                    let _ = job.done.send(None);
                 }
             })
             .map_err(|e| DaemonError::Setup(format!("cannot start the arm thread: {e}")))?;

@@ -57,6 +57,9 @@ pub struct FakeArmConfig {
     /// Open connections served at once; one more is closed as soon as it is accepted
     /// (each connection is a thread).
     pub max_connections: usize,
+    /// The simulated cell (`graspd sim`): the gripper closes on the scene's objects and
+    /// carries them, and a finger driven into an object or the table faults the arm.
+    pub world: Option<Arc<Mutex<crate::sim::world::World>>>,
 }
 
 /// The longest frame the fake reads: graspd's requests are under a kilobyte, and a
@@ -82,6 +85,7 @@ impl Default for FakeArmConfig {
             gripper_speed_per_s: 1.5,
             gripper_object_at: None,
             max_connections: 16,
+            world: None,
         }
     }
 }
@@ -453,6 +457,13 @@ impl FakeKortexServer {
     pub fn pose(&self) -> base::Pose {
         let sim = lock(&self.shared.sim);
         current_pose(&sim, Instant::now())
+    }
+
+    /// A handle that reads the tool pose now, usable after the server moved (the
+    /// simulated camera looks from it).
+    pub fn pose_probe(&self) -> impl Fn() -> base::Pose + Send + Sync + 'static {
+        let shared = self.shared.clone();
+        move || current_pose(&lock(&shared.sim), Instant::now())
     }
 
     pub fn gripper_position(&self) -> f32 {
@@ -956,6 +967,10 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
             to = obj;
         }
     }
+    if let Some(world) = &shared.cfg.world {
+        let tool = tool_pose(&current_pose(&sim, now));
+        to = lock(world).on_gripper(&tool, f64::from(from), f64::from(to)) as f32;
+    }
     let speed = shared.cfg.gripper_speed_per_s / shared.cfg.time_scale.max(1e-6) as f32;
     sim.gripper = GripperMotion {
         from,
@@ -964,6 +979,19 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
         speed,
     };
     Ok(Vec::new())
+}
+
+/// A Kortex pose as a typed tool pose (the fake's poses are always finite).
+fn tool_pose(p: &base::Pose) -> crate::geometry::Pose<crate::geometry::Base, crate::geometry::Tool> {
+    let k = crate::geometry::KortexPose {
+        x: p.x.into(),
+        y: p.y.into(),
+        z: p.z.into(),
+        theta_x: p.theta_x.into(),
+        theta_y: p.theta_y.into(),
+        theta_z: p.theta_z.into(),
+    };
+    k.to_pose().unwrap_or_else(|_| crate::geometry::Pose::identity())
 }
 
 fn notify_all(
@@ -1044,12 +1072,26 @@ fn start_motion(
                 | FakeFault::StallLinkOnNextMove
         )
     });
+    let mut target = target;
+    let mut duration = duration;
+    let mut collision = None;
     let id = {
         let mut sim = lock(&shared.sim);
         let now = Instant::now();
         let id = sim.next_motion_id;
         sim.next_motion_id += 1;
         let from = current_pose(&sim, now);
+        if let Some(world) = &shared.cfg.world {
+            let mut w = lock(world);
+            let opening = w.gripper.opening_at(f64::from(sim.gripper.at(now)));
+            // The move ends where a finger meets something, and the arm faults there.
+            if let Some((f, what)) = w.on_move(&tool_pose(&from), &tool_pose(&target), opening) {
+                log::warn!("fake arm: collision with {what} at {:.0}% of the move", f * 100.0);
+                target = lerp_pose(&from, &target, f as f32);
+                duration = duration.mul_f64(f);
+                collision = Some(what);
+            }
+        }
         sim.motion = Some(Motion {
             id,
             from,
@@ -1097,6 +1139,12 @@ fn start_motion(
                         return;
                     }
                     _ => {}
+                }
+                if collision.is_some() {
+                    thread::sleep(duration);
+                    abort_motion(&shared, SubErrorCodes::RobotInFault);
+                    lock(&shared.sim).state = common::ArmState::ArmstateInFault as i32;
+                    return;
                 }
                 thread::sleep(duration);
                 let finished = {
