@@ -781,8 +781,10 @@ def main() -> None:
     ap.add_argument("--quantize", choices=["int8"])
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--head", choices=["mlp", "lm"])
-    ap.add_argument("--mask", choices=MASK_MODES, default="prefix_bidirectional",
-                    help="recorded in the manifest; the runtime builds attn_bias accordingly (spec §6.4)")
+    ap.add_argument("--mask", choices=MASK_MODES, default=None,
+                    help="recorded in the manifest; the runtime builds attn_bias accordingly (spec §6.4). "
+                         "Default: the mask the checkpoint was trained with (config.json graspd_training.mask, "
+                         "written by train.py), else prefix_bidirectional")
     ap.add_argument("--attn-softcap", type=float, default=None,
                     help="bake in Gemma2's attention soft-cap (e.g. 50); default off like the reference eval")
     ap.add_argument("--attention", choices=ATTENTION_MODES,
@@ -798,6 +800,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.mask is None:
+        trained = json.loads((args.checkpoint / "config.json").read_text()).get("graspd_training") or {}
+        args.mask = trained.get("mask", "prefix_bidirectional")
     export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask, args.attn_softcap,
            args.attention, args.quant_engine)
     if args.no_verify:

@@ -1,0 +1,263 @@
+"""Tests of models/train.py and its data readers (tiny presets, CPU, seconds each).
+
+Run: .venv/bin/python -m pytest models/tests/test_train.py -q
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from PIL import Image, ImageDraw
+from safetensors.torch import load_file
+
+HERE = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(HERE))
+torch.set_num_threads(1)
+
+import train  # noqa: E402
+from make_checkpoint import write_checkpoint  # noqa: E402
+from reference import crop_region, load_reference, ReferenceOptions, run_query  # noqa: E402
+from train_data import (  # noqa: E402
+    IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
+)
+from vcot_common import load_checkpoint  # noqa: E402
+
+
+def _scene(path: Path, size: tuple[int, int], rects: list[tuple[int, int, int, int, tuple]]) -> None:
+    img = Image.new("RGB", size, (120, 110, 100))
+    d = ImageDraw.Draw(img)
+    for x1, y1, x2, y2, colour in rects:
+        d.rectangle((x1, y1, x2, y2), fill=colour)
+    img.save(path)
+
+
+@pytest.fixture(scope="module")
+def jsonl_data(tmp_path_factory) -> Path:
+    """A labels.jsonl folder (graspd's dataset layout): 12 working images, one or two objects each."""
+    root = tmp_path_factory.mktemp("jsonl")
+    (root / "images").mkdir()
+    lines = []
+    for i in range(12):
+        x, y = 40 + 25 * i, 60 + 20 * (i % 7)
+        rects = [(x, y, x + 60, y + 40, (200, 30, 30)), (300 - 20 * (i % 5), 300, 340 - 20 * (i % 5), 380, (30, 40, 200))]
+        _scene(root / "images" / f"{i:03d}.png", (416, 416), rects)
+        lines.append({"id": f"{i:03d}_0", "image": f"images/{i:03d}.png", "object": "red box", "kind": "box",
+                      "colour": "red", "split": "seen", "box": [x, y, x + 60, y + 40],
+                      "grasps": [[x + 30, y + 20, 56, 14, 90.0], [x + 15, y + 20, 56, 14, 90.0]], "frame_size": [640, 480]})
+        a = 300 - 20 * (i % 5)
+        lines.append({"id": f"{i:03d}_1", "image": f"images/{i:03d}.png", "object": "blue box", "box": [a, 300, a + 40, 380],
+                      "grasps": [[a + 20, 340, 56, 14, 0.0]]})
+    (root / "labels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ck") / "tiny"
+    write_checkpoint(out, "tiny", "mlp", 0, demo=False)
+    return out
+
+
+def run_train(*args: str) -> Path:
+    train.main(["--no-progress", "--threads", "1", *args])
+    return Path(args[list(args).index("--out") + 1])
+
+
+def log_of(ck: Path) -> list[dict]:
+    return [json.loads(x) for x in (ck / "train_log.jsonl").read_text().splitlines()]
+
+
+# --- readers -----------------------------------------------------------------------------------
+def test_labels_jsonl_reader_and_its_errors(jsonl_data, tmp_path):
+    t = read_labels_jsonl(jsonl_data)
+    assert len(t) == 24 and t[0].object == "red box" and t[0].grasps[0] == (70.0, 80.0, 56.0, 14.0, 90.0)
+    bad = tmp_path / "labels.jsonl"
+    bad.write_text('{"image": "a.png", "object": "cup", "box": [10, 10, 5, 20], "grasps": [[1,2,3,4,5]]}\n')
+    with pytest.raises(LabelError, match=r"labels.jsonl:1: field 'box'"):
+        read_labels_jsonl(tmp_path)
+    bad.write_text('\n{"image": "a.png", "object": "cup", "box": [1, 1, 5, 20]}\n')
+    with pytest.raises(LabelError, match=r"labels.jsonl:2: missing field 'grasps'"):
+        read_labels_jsonl(tmp_path)
+
+
+CVAT = """<?xml version="1.0" encoding="utf-8"?>
+<annotations>
+  <version>1.1</version>
+  <image id="0" name="0000.png" width="640" height="480">
+    <box label="cup" occluded="0" xtl="48.0" ytl="96.0" xbr="144.0" ybr="192.0"/>
+    <polygon label="cup" points="60,100;120,100;120,180" grasp_label="96 144 72 24 350"/>
+    <box label="banana" xtl="240.0" ytl="240.0" xbr="336.0" ybr="288.0"/>
+    <box label="banana" xtl="258.0" ytl="252.0" xbr="318.0" ybr="276.0" rotation="30.0"/>
+    <box label="grasp" xtl="276.0" ytl="252.0" xbr="300.0" ybr="276.0">
+      <attribute name="object">banana</attribute>
+    </box>
+  </image>
+  <image id="1" name="0001.png" width="480" height="480">
+    <box label="cup" xtl="0" ytl="0" xbr="240" ybr="480"/>
+    <box label="cup" xtl="60" ytl="60" xbr="180" ybr="120" rotation="90"/>
+  </image>
+</annotations>
+"""
+
+
+def test_cvat_reader_maps_frames_like_inference(tmp_path):
+    (tmp_path / "cvat.xml").write_text(CVAT)
+    t = {(x.image.name, x.object): x for x in read_cvat(tmp_path / "cvat.xml")}
+    s = 416 / 480  # 640x480 frame: top-left 480 square -> 416
+    cup = t[("0000.png", "cup")]
+    assert cup.roi == (0, 0, 480)
+    assert cup.box == pytest.approx((48 * s, 96 * s, 144 * s, 192 * s))
+    assert cup.grasps == [pytest.approx((96 * s, 144 * s, 72 * s, 24 * s, 170.0))]  # 350 deg = 170 mod 180
+    ban = t[("0000.png", "banana")]
+    assert ban.grasps[0] == pytest.approx((288 * s, 264 * s, 60 * s, 24 * s, 30.0))  # CVAT 1.1 rotated box
+    assert ban.grasps[1] == pytest.approx((288 * s, 264 * s, 24 * s, 24 * s, 0.0))  # `grasp` label + object attr
+    square = t[("0001.png", "cup")]  # a 480x480 image: the same scale, no offset
+    assert square.grasps[0] == pytest.approx((120 * s, 90 * s, 120 * s, 60 * s, 90.0))
+    # an explicit ROI (working.rs's x,y,side) shifts and scales the same way
+    one = CVAT[:CVAT.index('  <image id="1"')] + "</annotations>\n"
+    (tmp_path / "one.xml").write_text(one)
+    e = {(x.image.name, x.object): x for x in read_cvat(tmp_path / "one.xml", roi="40,0,400")}
+    assert e[("0000.png", "cup")].box == pytest.approx(((48 - 40) * 416 / 400, 96 * 416 / 400, 104 * 416 / 400, 192 * 416 / 400))
+
+
+def test_cvat_reader_refuses_boxes_outside_the_roi_and_bad_grasps(tmp_path):
+    (tmp_path / "a.xml").write_text(CVAT)
+    with pytest.raises(LabelError, match="leaves the working ROI x=80"):
+        read_cvat(tmp_path / "a.xml", roi="centred")  # the cup at x=48 is left of the centred square
+    (tmp_path / "b.xml").write_text(CVAT.replace("96 144 72 24 350", "96 144 72"))
+    with pytest.raises(LabelError, match=r"b.xml: image 0 <polygon label='cup'>: grasp_label must be"):
+        read_cvat(tmp_path / "b.xml")
+
+
+def test_working_image_of_a_cvat_frame_is_the_roi_resized(tmp_path):
+    _scene(tmp_path / "0000.png", (640, 480), [(48, 96, 144, 192, (250, 0, 0)), (500, 0, 639, 479, (0, 250, 0))])
+    (tmp_path / "cvat.xml").write_text(CVAT)
+    cup = next(x for x in read_cvat(tmp_path / "cvat.xml") if x.object == "cup" and x.image.name == "0000.png")
+    W = cup.working()
+    assert W.size == (416, 416)
+    assert W.getpixel((int(96 * 416 / 480), int(144 * 416 / 480))) == (250, 0, 0)  # the cup is where its label says
+    assert W.getpixel((415, 10))[1] < 200  # the green bar at x >= 500 is outside the top-left square
+
+
+# --- samples and batches -----------------------------------------------------------------------
+def test_samples_follow_the_official_layout(jsonl_data, tiny_ckpt):
+    m = load_checkpoint(tiny_ckpt)
+    t = read_labels_jsonl(jsonl_data)[0]  # box (40, 60, 100, 100)
+    d = build_sample(t, "detect", m.tokenizer, m.ids, "mlp")
+    assert d.ids[-5:] == [m.ids.loc0 + int(v / 416 * 1023) for v in (60, 40, 100, 100)] + [m.ids.eos]
+    assert d.labels[:d.prefix_len] == [IGNORE] * d.prefix_len and d.labels[d.prefix_len:] == d.ids[d.prefix_len:]
+    assert d.ids[d.prefix_len - 1] == m.ids.newline and len(d.images) == 1
+    g = build_sample(t, "grasp", m.tokenizer, m.ids, "mlp")
+    assert g.ids.count(m.ids.action) == 22 and g.ids.count(m.ids.image) == 512
+    assert g.labels[-1] == m.ids.eos and sum(x != IGNORE for x in g.labels) == 1  # token loss on <eos> alone
+    assert g.action == pytest.approx([70 / 416, 80 / 416, 56 / 416, 14 / 416, 9.0])  # row 0, bin floor(90/10)
+    from reference import siglip_pixels
+    W = t.working()
+    assert torch.equal(g.images[1], siglip_pixels(W.crop(crop_region((40, 60, 100, 100)))))  # GT-box crop, §3
+    lm = build_sample(t, "grasp", m.tokenizer, m.ids, "lm")
+    assert lm.ids[-6:-1] == [m.ids.loc0 + int(v * 1023) for v in (70 / 416, 80 / 416, 56 / 416, 14 / 416, 0.5)]
+
+
+def test_collate_builds_the_prefix_lm_mask(jsonl_data, tiny_ckpt):
+    m = load_checkpoint(tiny_ckpt)
+    t = read_labels_jsonl(jsonl_data)[0]
+    d, g = build_sample(t, "detect", m.tokenizer, m.ids, "mlp"), build_sample(t, "grasp", m.tokenizer, m.ids, "mlp")
+    b = collate([d, g], m.ids.pad)
+    vis = b["bias"][:, 0] == 0
+    n, p = len(d.ids), d.prefix_len
+    assert vis[0, 0, p - 1] and vis[0, 0, 10]  # prefix: both ways
+    assert not vis[0, p, p + 1] and vis[0, p + 1, p]  # suffix: causal
+    assert not vis[0, 3, n] and vis[0, n + 5, n - 1] and not vis[0, n + 5, n]  # padding keys never visible
+    assert vis[1][:, :-1].all() and vis[1][-1].all()  # the grasp prompt (actions incl.) both ways; <eos> sees all
+    assert not vis[1][0, -1]  # ... but no prompt token sees the suffix
+    assert b["pixels"].shape[0] == 3 and b["actions"].shape == (1, 5)
+    assert b["positions"][0, 0] == 1  # 1-based positions
+
+
+# --- training ----------------------------------------------------------------------------------
+def test_short_run_loss_falls_and_writes_the_released_layout(jsonl_data, tmp_path):
+    ck = run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"), "--train", "all",
+                   "--steps", "40", "--batch", "4", "--lr", "3e-3", "--eval-every", "20", "--log-every", "1",
+                   "--val-fraction", "0.2", "--seed", "3")
+    log = log_of(ck)
+    first = sum(r["loss"] for r in log[:5]) / 5
+    last = sum(r["loss"] for r in log[-5:]) / 5
+    assert last < 0.6 * first, (first, last)
+    vals = [r["val_loss"] for r in log if "val_loss" in r]
+    assert len(vals) == 2 and vals[1] < vals[0]
+    cfg = json.loads((ck / "config.json").read_text())
+    assert cfg["graspd_training"]["mask"] == "prefix_bidirectional" and "graspd_random_checkpoint" not in cfg
+    assert cfg["graspd_training"]["trained_parts"] == list(train.PARTS)
+    ref = load_reference(ck, ReferenceOptions())  # loads in the layout reference.py/export.py read
+    res = run_query(ref, read_labels_jsonl(jsonl_data)[0].image, "red box")
+    assert res.detect_token_ids  # it ran; whether the box is valid after 40 steps is not the point
+
+
+def test_training_is_deterministic_and_resumes_bit_for_bit(jsonl_data, tmp_path):
+    common = ["--init", "preset:tiny", "--data", str(jsonl_data), "--train", "all", "--batch", "3", "--lr", "1e-3",
+              "--steps", "4", "--eval-every", "100", "--seed", "5"]
+    a = run_train(*common, "--out", str(tmp_path / "a"), "--save-every", "2")
+    b = run_train(*common, "--out", str(tmp_path / "b"))
+    c = run_train(*common, "--out", str(tmp_path / "c"), "--resume", str(tmp_path / "a" / "checkpoint-2"))
+    wa, wb, wc = (load_file(str(x / "model.safetensors")) for x in (a, b, c))
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), "same seed, different weights"
+    assert all(torch.equal(wa[k], wc[k]) for k in wa), "a resumed run differs from the uninterrupted one"
+    w0 = load_file(str(a / "checkpoint-2" / "model.safetensors"))
+    assert any(not torch.equal(w0[k], wa[k]) for k in wa)
+    d = run_train(*[x if x != "5" else "6" for x in common], "--out", str(tmp_path / "d"))
+    wd = load_file(str(d / "model.safetensors"))
+    assert any(not torch.equal(wa[k], wd[k]) for k in wa), "the seed changes nothing"
+
+
+def test_finetune_from_cvat_labels_keeps_siglip_frozen(tiny_ckpt, tmp_path):
+    """The cell's path: recorded frames + CVAT XML -> train.py (official parts: SigLIP frozen)."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    _scene(frames / "0000.png", (640, 480), [(48, 96, 144, 192, (220, 30, 30)), (240, 240, 336, 288, (230, 200, 40))])
+    _scene(frames / "0001.png", (480, 480), [(0, 0, 240, 480, (220, 30, 30))])
+    (tmp_path / "cvat.xml").write_text(CVAT)
+    ck = run_train("--init", str(tiny_ckpt), "--data", str(tmp_path / "cvat.xml"), "--images", str(frames),
+                   "--out", str(tmp_path / "ft"), "--steps", "12", "--batch", "2", "--lr", "1e-3",
+                   "--val-fraction", "0", "--log-every", "1")
+    before, after = load_file(str(tiny_ckpt / "model.safetensors")), load_file(str(ck / "model.safetensors"))
+    vis = [k for k in before if k.startswith("image_encoder.")]
+    assert vis and all(torch.equal(before[k], after[k]) for k in vis)
+    for prefix in ("image_projector.", "language_model.model.layers.", "language_model.model.embed_tokens",
+                   "action_head."):
+        assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith(prefix)), prefix
+    log = log_of(ck)
+    assert log[-1]["loss"] < log[0]["loss"]
+    assert json.loads((ck / "config.json").read_text())["graspd_training"]["trained_parts"] == list(train.OFFICIAL_PARTS)
+
+
+def test_3b_options_lora_checkpointing_bf16_on_the_tiny_preset(jsonl_data, tiny_ckpt, tmp_path):
+    """The options the 3B uses on one GPU (LoRA, gradient checkpointing, bf16 autocast), here on CPU."""
+    ck = run_train("--init", str(tiny_ckpt), "--data", str(jsonl_data), "--out", str(tmp_path / "lora"),
+                   "--lora", "4", "--grad-checkpointing", "--bf16", "--steps", "3", "--batch", "2", "--lr", "1e-2",
+                   "--val-fraction", "0", "--save-every", "2")
+    before, after = load_file(str(tiny_ckpt / "model.safetensors")), load_file(str(ck / "model.safetensors"))
+    assert set(after) == set(before)  # adapters merged: the released key names only
+    q = "language_model.model.layers.0.self_attn.q_proj.weight"
+    assert not torch.equal(before[q], after[q])
+    assert not torch.equal(before["language_model.model.embed_tokens.weight"], after["language_model.model.embed_tokens.weight"])
+    vis = [k for k in before if k.startswith("image_encoder.")]
+    assert all(torch.equal(before[k], after[k]) for k in vis)
+    st = torch.load(ck / "checkpoint-2" / "trainer_state.pt", weights_only=False)
+    assert any("lora_" in k for k in st["trainable"]) and not any(k.startswith("vision.") for k in st["trainable"])
+    # resuming a LoRA run restarts from the init checkpoint + the saved adapters, to the same weights
+    again = run_train("--init", str(tiny_ckpt), "--data", str(jsonl_data), "--out", str(tmp_path / "lora2"),
+                      "--lora", "4", "--grad-checkpointing", "--bf16", "--steps", "3", "--batch", "2", "--lr", "1e-2",
+                      "--val-fraction", "0", "--resume", str(ck / "checkpoint-2"))
+    w2 = load_file(str(again / "model.safetensors"))
+    assert all(torch.equal(after[k], w2[k]) for k in after)
+
+
+def test_bad_options_are_refused(jsonl_data, tmp_path):
+    with pytest.raises(SystemExit, match="unknown part"):
+        run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "x"), "--train", "eyes")
+    with pytest.raises(LabelError, match="neither labels.jsonl"):
+        read_any(str(tmp_path))
