@@ -264,8 +264,8 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
     return loss, parts
 
 
-def lr_at(step: int, total: int, base: float, warmup: float, schedule: str) -> float:
-    w = max(1, int(round(total * warmup)))
+def lr_at(step: int, total: int, base: float, warmup: float, schedule: str, warmup_steps: int | None = None) -> float:
+    w = max(1, warmup_steps if warmup_steps is not None else int(round(total * warmup)))
     if step < w:
         return base * (step + 1) / w
     if schedule == "constant":
@@ -332,6 +332,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lr", type=float, default=2e-5)
     ap.add_argument("--schedule", choices=["cosine", "constant"], default="cosine")
     ap.add_argument("--warmup", type=float, default=0.03)
+    ap.add_argument("--warmup-steps", type=int, help="warm-up length in steps (overrides --warmup); with "
+                    "--schedule constant, checkpoint-N of a longer run is then exactly a run of --steps N")
     ap.add_argument("--weight-decay", type=float, default=0.0)
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: off)")
     ap.add_argument("--bbox-ratio", type=float, default=0.5)
@@ -451,7 +453,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         "recipe": "VCoT-Grasp official: detect+grasp single-turn samples, token CE + L1(xywh) + 0.1 CE(18 bins)",
         "init": args.init, "data": args.data, "trained_parts": list(parts), "lora_rank": args.lora,
         "steps": args.steps, "batch": args.batch, "grad_accum": args.grad_accum, "lr": args.lr,
-        "schedule": args.schedule, "warmup": args.warmup, "bbox_ratio": args.bbox_ratio, "seed": args.seed,
+        "schedule": args.schedule, "warmup": args.warmup, "warmup_steps": args.warmup_steps, "bbox_ratio": args.bbox_ratio, "seed": args.seed,
         "grasp_target": args.grasp_target, "loc_sigma": args.loc_sigma,
         "threads": args.threads, "device": args.device, "bf16": autocast,
         "command": "models/train.py " + " ".join(argv),
@@ -468,7 +470,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         from tqdm import tqdm
         bar = tqdm(total=args.steps, initial=step, dynamic_ncols=True, file=sys.stderr)
     while step < args.steps:
-        lr = lr_at(step, args.steps, args.lr, args.warmup, args.schedule)
+        lr = lr_at(step, args.steps, args.lr, args.warmup, args.schedule, args.warmup_steps)
         for gp in opt.param_groups:
             gp["lr"] = lr
         opt.zero_grad(set_to_none=True)

@@ -396,3 +396,41 @@ def rotated_rect(x: float, y: float, w: float, h: float, theta_deg: float) -> li
     c, s = math.cos(math.radians(theta_deg)), math.sin(math.radians(theta_deg))
     return [(x + c * dx - s * dy, y + s * dx + c * dy) for dx, dy in
             ((-w / 2, -h / 2), (w / 2, -h / 2), (w / 2, h / 2), (-w / 2, h / 2))]
+
+
+def write_labels_jsonl(targets: list[Target], out: Path) -> int:
+    """Targets -> graspd's dataset layout (out/images/<n>.png working images + out/labels.jsonl),
+    e.g. held-out CVAT-labelled cell frames for `graspd eval`. Returns the number of labels."""
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    names: dict[tuple, str] = {}
+    lines = []
+    for t in targets:
+        key = (str(t.image), t.roi)
+        if key not in names:
+            names[key] = f"{len(names):06d}"
+            t.working().save(out / "images" / f"{names[key]}.png")
+        k = sum(1 for x in lines if x["image"] == f"images/{names[key]}.png")
+        lines.append({"id": f"{names[key]}_{k}", "image": f"images/{names[key]}.png", "object": t.object,
+                      "box": [round(v, 3) for v in t.box], "grasps": [[round(v, 3) for v in g] for g in t.grasps],
+                      "source": str(t.image)})
+    (out / "labels.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    return len(lines)
+
+
+def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser(description="labels (CVAT XML, Grasp-Anything, labels.jsonl) -> graspd's "
+                                             "labels.jsonl layout with working images, for `graspd eval`")
+    ap.add_argument("--data", required=True, help="as train.py --data")
+    ap.add_argument("--images", type=Path)
+    ap.add_argument("--roi", default="top_left")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    n = write_labels_jsonl(read_any(args.data, args.roi, args.images), args.out)
+    print(f"{args.out}: {n} labels")
+
+
+if __name__ == "__main__":
+    main()

@@ -49,5 +49,8 @@ ln -sfn "$(cd .venv && ls -d lib/python3*/site-packages/torch)" .venv/libtorch
 step "generated models and fixtures (target/fixtures)"
 bash models/make_fixtures.sh target/fixtures
 
+step "the trained default model's packages (target/packages/vcot-learn-{fp32,int8})"
+bash models/export_trained.sh target/packages
+
 step "cargo build"
 cargo build --locked 2>&1 | tail -n 3
