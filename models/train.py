@@ -109,15 +109,20 @@ def _sincos(n: int, dim: int, pos: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def reinit(m: VCoTModel, seed: int) -> None:
-    """Training init for a from-scratch preset: N(0, 0.02) linears (make_checkpoint's random weights
-    are shaped for parity tests: sharpened q/k, offset norms), unit norms, 2-D sin-cos position
+    """Training init for a from-scratch preset: fan-in-scaled linears (make_checkpoint's random
+    weights are shaped for parity tests: sharpened q/k, offset norms), unit norms, 2-D sin-cos position
     embeddings for the ViT, and ordinal `<loc>` rows (sin-cos of the bin index) in the embedding
     and the LM head, so neighbouring bins start with neighbouring logits. All stay trainable."""
     g = torch.Generator().manual_seed(seed)
     for mod in [m.vision, m.projector, m.lm, m.action_head]:
-        for sub in mod.modules():
+        for name, sub in mod.named_modules():
             if isinstance(sub, (nn.Linear, nn.Conv2d)):
-                sub.weight.copy_(torch.randn(sub.weight.shape, generator=g) * 0.02)
+                fan_in = sub.weight[0].numel()
+                # unit-variance inputs to each projection, so attention scores start O(1) and the
+                # rotary positions already tell the 22 <action> slots apart; residual-branch
+                # outputs start small so the stream stays stable
+                std = fan_in ** -0.5 * (0.3 if name.endswith(("o_proj", "out_proj", "down_proj", "fc2")) else 1.0)
+                sub.weight.copy_(torch.randn(sub.weight.shape, generator=g) * std)
                 if sub.bias is not None:
                     sub.bias.zero_()
             elif isinstance(sub, nn.LayerNorm):

@@ -412,7 +412,7 @@ def write_labels_jsonl(targets: list[Target], out: Path) -> int:
             t.working().save(out / "images" / f"{names[key]}.png")
         k = sum(1 for x in lines if x["image"] == f"images/{names[key]}.png")
         lines.append({"id": f"{names[key]}_{k}", "image": f"images/{names[key]}.png", "object": t.object,
-                      "box": [round(v, 3) for v in t.box], "grasps": [[round(v, 3) for v in g] for g in t.grasps],
+                      "box": [int(v) for v in t.box],  # inclusive pixel indices (graspd's layout) "grasps": [[round(v, 3) for v in g] for g in t.grasps],
                       "source": str(t.image)})
     (out / "labels.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     return len(lines)

@@ -185,6 +185,12 @@ impl Dataset {
         self.jsonl.as_ref()?.get(*self.index.get(&s.id)?)
     }
 
+    /// The ground-truth box `[x_min, y_min, x_max, y_max]` (inclusive working pixels) of a
+    /// `labels.jsonl` sample; None for the Grasp-Anything layout.
+    pub fn gt_box(&self, s: &SampleRef) -> Option<[u32; 4]> {
+        self.row(s).map(|r| r.bbox)
+    }
+
     pub fn image_path(&self, s: &SampleRef) -> PathBuf {
         if let Some(r) = self.row(s) {
             return self.root.join(&r.image);

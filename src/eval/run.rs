@@ -36,6 +36,9 @@ pub struct Prediction {
     pub grasp: Option<[f64; 5]>,
     pub best_iou: f64,
     pub latency_ms: f64,
+    /// IoU of the decoded box with the ground-truth box, where the dataset has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub box_iou: Option<f64>,
 }
 
 #[derive(Debug, Clone, Default, Serialize)]
@@ -45,6 +48,8 @@ pub struct ModelReport {
     pub successes: usize,
     pub success_rate: f64,
     pub box_decode_failures: usize,
+    /// Samples whose decoded box has IoU >= 0.5 with the ground truth, of those with one.
+    pub box_iou_050: Option<(usize, usize)>,
     pub per_object: BTreeMap<String, (usize, usize)>,
     pub latency_ms_p50: f64,
     pub latency_ms_p90: f64,
@@ -86,6 +91,16 @@ pub fn score(grasp: &PixelGrasp, gts: &[super::dataset::GtGrasp], rule: SuccessR
     (ok, best)
 }
 
+/// IoU of a decoded box with a ground-truth box, both as inclusive pixel extents.
+pub fn box_iou(b: &crate::model::decode::PixelBox, gt: [u32; 4]) -> f64 {
+    let area = |x1: f64, y1: f64, x2: f64, y2: f64| (x2 - x1 + 1.0).max(0.0) * (y2 - y1 + 1.0).max(0.0);
+    let (px1, py1, px2, py2) = (b.x1 as f64, b.y1 as f64, b.x2 as f64, b.y2 as f64);
+    let [gx1, gy1, gx2, gy2] = gt.map(f64::from);
+    let inter = area(px1.max(gx1), py1.max(gy1), px2.min(gx2), py2.min(gy2));
+    let union = area(px1, py1, px2, py2) + area(gx1, gy1, gx2, gy2) - inter;
+    if union > 0.0 { inter / union } else { 0.0 }
+}
+
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
@@ -105,6 +120,11 @@ fn report_of(model: &str, preds: &[Prediction]) -> ModelReport {
         }
         if !p.box_decoded {
             r.box_decode_failures += 1;
+        }
+        if let Some(iou) = p.box_iou {
+            let b = r.box_iou_050.get_or_insert((0, 0));
+            b.1 += 1;
+            b.0 += usize::from(iou >= 0.5);
         }
         lat.push(p.latency_ms);
     }
@@ -236,6 +256,7 @@ pub fn run(
                         grasp: Some([g.x, g.y, g.w, g.h, g.theta_deg]),
                         best_iou,
                         latency_ms,
+                        box_iou: dataset.gt_box(s).map(|b| box_iou(&o.bbox, b)),
                     }
                 }
                 Err(e @ (ModelError::BoxDecode(_) | ModelError::BadOutput(_))) => Prediction {
@@ -247,6 +268,7 @@ pub fn run(
                     grasp: None,
                     best_iou: 0.0,
                     latency_ms,
+                    box_iou: dataset.gt_box(s).map(|_| 0.0),
                 },
                 Err(e) => return Err(EvalError::Model(name.clone(), clone_err(e))),
             };
@@ -326,6 +348,9 @@ impl EvalReport {
                 m.latency_ms_p90,
                 m.latency_ms_p99
             );
+            if let Some((ok, n)) = m.box_iou_050 {
+                s += &format!("    box IoU >= 0.5: {ok}/{n} = {:.2}%\n", 100.0 * ok as f64 / n.max(1) as f64);
+            }
             for (obj, (ok, n)) in &m.per_object {
                 s += &format!("    {obj:<24} {ok}/{n}\n");
             }
@@ -366,6 +391,15 @@ mod tests {
     }
 
     #[test]
+    fn box_iou_of_inclusive_extents() {
+        use crate::model::decode::PixelBox;
+        let b = PixelBox { x1: 10, y1: 10, x2: 19, y2: 19 }; // 10 x 10 px
+        assert_eq!(box_iou(&b, [10, 10, 19, 19]), 1.0);
+        assert!((box_iou(&b, [15, 10, 24, 19]) - 50.0 / 150.0).abs() < 1e-12);
+        assert_eq!(box_iou(&b, [30, 30, 40, 40]), 0.0);
+    }
+
+    #[test]
     fn report_counts_objects_failures_and_percentiles() {
         let p = |id: &str, obj: &str, success: bool, decoded: bool, ms: f64| Prediction {
             id: id.into(),
@@ -376,9 +410,11 @@ mod tests {
             grasp: None,
             best_iou: 0.0,
             latency_ms: ms,
+            box_iou: Some(if success { 0.7 } else { 0.2 }),
         };
         let r = report_of("m", &[p("a_0", "cup", true, true, 10.0), p("b_0", "cup", false, false, 30.0), p("c_0", "pen", false, true, 20.0)]);
         assert_eq!((r.samples, r.successes, r.box_decode_failures), (3, 1, 1));
+        assert_eq!(r.box_iou_050, Some((1, 3)));
         assert!((r.success_rate - 1.0 / 3.0).abs() < 1e-12);
         assert_eq!(r.per_object["cup"], (1, 2));
         assert_eq!(r.latency_ms_p50, 20.0);
