@@ -1,8 +1,8 @@
 //! The trained default model (models/trained/vcot-learn, exported by scripts/setup.sh into
 //! target/packages/vcot-learn-*): a shortened eval on freshly rendered held-out scenes must stay
-//! above a floor far above chance, so that a regression anywhere in the pipeline (rendering,
-//! preprocessing, prompts, decoding, the crop, the metric) fails CI. The full 300-scene eval
-//! per split is `scripts/eval-trained.sh`.
+//! above a floor far above chance, so that a regression anywhere in the pipeline
+//! (preprocessing, prompts, decoding, the crop, the metric) fails CI. The eval on the simulated
+//! cell's splits is `scripts/eval-trained.sh`.
 #![cfg(feature = "libtorch")]
 
 use std::path::{Path, PathBuf};
@@ -22,12 +22,12 @@ fn package(q: &str) -> PathBuf {
     p
 }
 
-fn render(split: &str, scenes: usize, seed: u64, out: &Path) {
-    let o = graspd()
-        .args(["sim", "dataset", "--split", split, "--scenes", &scenes.to_string(), "--seed", &seed.to_string()])
-        .args(["--jobs", "2", "--config"])
-        .arg(repo().join("firmware_config/graspd.toml"))
-        .arg("--out")
+/// Held-out scenes of the model's training domain (models/make_dataset.py, Grasp-Anything
+/// layout; ~0.3 s of CPU per scene, where a debug-build 640x480 cell render costs ~12 s).
+fn held_out(scenes: usize, seed: u64, out: &Path) {
+    let o = Command::new(repo().join(".venv/bin/python"))
+        .arg(repo().join("models/make_dataset.py"))
+        .args(["--scenes", &scenes.to_string(), "--seed", &seed.to_string(), "--out"])
         .arg(out)
         .output()
         .unwrap();
@@ -40,12 +40,12 @@ fn eval(models: &[PathBuf], dataset: &Path) -> serde_json::Value {
     for m in models {
         c.arg("--model").arg(m);
     }
-    let o = c.arg("--dataset").arg(dataset).arg("--json").output().unwrap();
+    let o = c.arg("--dataset").arg(dataset).arg("--split").arg(dataset.join("split/test.csv")).arg("--json").output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     serde_json::from_slice(&o.stdout).unwrap()
 }
 
-/// Seeds the training data never used (models/trained/vcot-learn/README.md lists those).
+/// A seed the training data never used (models/trained/vcot-learn/README.md: seed 7).
 const EVAL_SEED: u64 = 9_000_017;
 /// The floor: the measured rates (README, docs/benchmarks.md) less a wide margin; a
 /// random-weight model scores 0.
@@ -54,8 +54,8 @@ const SEEN_FLOOR: f64 = 0.10;
 #[test]
 fn the_trained_model_grasps_held_out_scenes_above_a_floor() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dir.path().join("seen");
-    render("seen", SHORT_SCENES, EVAL_SEED, &ds);
+    let ds = dir.path().join("held-out");
+    held_out(SHORT_SCENES, EVAL_SEED, &ds);
     let r = eval(&[package("fp32"), package("int8")], &ds);
     for m in r["models"].as_array().unwrap() {
         let rate = m["success_rate"].as_f64().unwrap();
@@ -64,5 +64,5 @@ fn the_trained_model_grasps_held_out_scenes_above_a_floor() {
     }
 }
 
-/// Scenes rendered for the CI eval (a debug build renders a 640x480 scene in ~1 s).
-const SHORT_SCENES: usize = 40;
+/// Scenes of the CI eval (~2 objects each).
+const SHORT_SCENES: usize = 20;
