@@ -11,8 +11,9 @@ Readers (each returns `Target`s: one labelled object in one image, in working-im
 * `read_cvat(XML, images)`: CVAT XML as the official real-world set has it (training doc §5):
   `<box label xtl ytl xbr ybr>` per object, grasps as a `grasp_label="x y w h θ"` attribute (or a
   CVAT 1.1 `<attribute name="grasp_label">` child) on `box`/`polygon` elements, and CVAT 1.1 rotated
-  boxes (`<box ... rotation="θ" label="grasp">`, or any box whose label is in `grasp_labels`) read
-  as grasp rectangles (w = the box's x side = the gripper opening). Coordinates are the recorded
+  boxes read as grasp rectangles (w = the box's x side = the gripper opening, θ = `rotation`): any
+  box with a `rotation` attribute, labelled with its object's name, or a box labelled `grasp` with an
+  `<attribute name="object">` child. Coordinates are the recorded
   frame's; they are mapped into the working image exactly as graspd's inference maps a frame
   (src/geometry/working.rs: the configured square ROI, then a scale of 416/side).
 
