@@ -58,7 +58,7 @@ def jsonl_data(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ck") / "tiny"
-    write_checkpoint(out, "tiny", "mlp", 0, demo=False)
+    write_checkpoint(out, "tiny", "mlp", 0, demo=False, layout="graspd")
     return out
 
 
