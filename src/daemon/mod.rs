@@ -4,11 +4,13 @@
 //! * [`service`]: `graspd run`: the threads, the command policy and the control socket;
 //! * [`annotate`]: what the model saw and decided, drawn on the working image;
 //! * [`doctor`]: every stage of the cell checked before the first grasp.
+//! * [`notify`]: the sd_notify protocol (READY, STATUS, WATCHDOG, STOPPING) for systemd.
 
 pub mod annotate;
 pub mod doctor;
 pub mod pipeline;
 pub mod record;
+pub mod notify;
 pub mod service;
 
 use std::path::{Path, PathBuf};

@@ -15,6 +15,10 @@
 //!   is in (ACTION_END, a reply, the gripper), drops queued ones and sends Kortex
 //!   Stop on a second session of its own, so it goes through while the motion
 //!   session waits on an action, or on a link that has stalled.
+//!
+//! Both worker threads beat a [`Pulse`] while idle (every [`IDLE_BEAT`]) and at
+//! each job's start and end; [`Pipeline::check_alive`] reads them for systemd's
+//! watchdog, so a thread that hangs (or dies) stops the `WATCHDOG=1` pings.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -22,10 +26,11 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{bounded, Receiver, Sender};
+use crossbeam_channel::{bounded, Receiver, RecvTimeoutError, Sender};
 use serde::Serialize;
 
 use super::pipeline::{self, ArmLink, GraspRecord, Outcome, Perception};
+use super::notify::Notifier;
 use super::DaemonError;
 use crate::arm::motion::GraspTarget;
 use crate::arm::{ArmSettings, Interrupt, KortexClient};
@@ -38,6 +43,63 @@ const KEEP_FINISHED: usize = 32;
 /// How long `stop` waits for the arm to acknowledge Stop. The frame is on the
 /// wire before this starts; a stalled arm must not hold up `stop` or shutdown.
 pub const STOP_REPLY_TIMEOUT: Duration = Duration::from_millis(1000);
+/// How often an idle worker thread shows it still runs its loop.
+pub const IDLE_BEAT: Duration = Duration::from_millis(200);
+
+/// What a worker thread last showed of itself: when, and whether it was inside a job.
+#[derive(Clone, Copy)]
+struct Beat {
+    at: Instant,
+    busy: Option<&'static str>,
+}
+
+/// One worker thread's heartbeat, read by the watchdog check.
+struct Pulse(Mutex<Beat>);
+
+impl Pulse {
+    fn new() -> Pulse {
+        Pulse(Mutex::new(Beat { at: Instant::now(), busy: None }))
+    }
+    fn beat(&self, busy: Option<&'static str>) {
+        *self.0.lock().unwrap_or_else(|p| p.into_inner()) = Beat { at: Instant::now(), busy };
+    }
+    fn read(&self) -> Beat {
+        *self.0.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// How long a worker thread may go without a beat before the watchdog calls it hung.
+#[derive(Debug, Clone, Copy)]
+pub struct Liveness {
+    /// Idle, it beats every [`IDLE_BEAT`]: a longer silence means its loop is stuck.
+    pub idle: Duration,
+    /// One perception (frame wait, model query, geometry).
+    pub perception: Duration,
+    /// One grasp sequence on the arm.
+    pub arm: Duration,
+}
+
+impl Liveness {
+    /// Bounds for the daemon: a perception well beyond any measured CPU query, and the
+    /// arm's own per-motion timeouts summed over a grasp sequence (six motions, two
+    /// gripper moves), plus slack. Past these, the motion link's own timeouts have
+    /// failed too, and a restart is what is left.
+    pub fn for_arm(arm: &ArmSettings) -> Liveness {
+        let sequence = 6.0 * arm.move_timeout_s + 2.0 * arm.gripper_timeout_s;
+        Liveness { idle: Duration::from_secs(5), perception: Duration::from_secs(120), arm: Duration::from_secs_f64(sequence + 30.0) }
+    }
+}
+
+/// Why [`Pipeline::check_alive`] failed: systemd is not told the daemon works.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Unresponsive {
+    #[error("the {thread} thread has exited")]
+    Exited { thread: &'static str },
+    #[error("the {thread} thread has been in {stage} for {secs:.0} s (limit {limit_s:.0} s)")]
+    Stuck { thread: &'static str, stage: &'static str, secs: f64, limit_s: f64 },
+    #[error("the idle {thread} thread has not run its loop for {secs:.1} s")]
+    Silent { thread: &'static str, secs: f64 },
+}
 
 struct Job {
     id: u64,
@@ -79,6 +141,11 @@ struct Shared {
     /// Interrupts the motion link's waits (live arm only).
     interrupt: Option<Interrupt>,
     out_dir: Option<std::path::PathBuf>,
+    /// Heartbeats of the inference and the arm thread.
+    infer_pulse: Pulse,
+    arm_pulse: Pulse,
+    /// Where state changes go as `STATUS=` lines (set by `graspd run`).
+    notifier: std::sync::OnceLock<Arc<Notifier>>,
 }
 
 fn lock(s: &Shared) -> MutexGuard<'_, State> {
@@ -109,14 +176,23 @@ impl Shared {
             }
         }
         st.finished.insert(rec.id, rec.clone());
+        let queued = st.queued.len();
+        let line = format!("ready: #{} \"{}\" {}, {queued} queued", rec.id, rec.object, format!("{:?}", rec.outcome).to_lowercase());
         st.last = Some(rec);
         drop(st);
         self.changed.notify_all();
+        self.report(|| line);
     }
 
     fn set_stage(&self, id: u64, stage: &'static str) {
         if let Some(r) = lock(self).running.as_mut().filter(|r| r.id == id) {
             r.stage = stage;
+        }
+    }
+
+    fn report(&self, status: impl FnOnce() -> String) {
+        if let Some(n) = self.notifier.get() {
+            n.status(&status());
         }
     }
 }
@@ -298,6 +374,9 @@ impl Pipeline {
             dry_run,
             stop_link,
             out_dir,
+            infer_pulse: Pulse::new(),
+            arm_pulse: Pulse::new(),
+            notifier: std::sync::OnceLock::new(),
         });
         // One grasp in flight: the next perception waits until the arm is done (an
         // eye-in-hand camera must not look while the arm moves).
@@ -307,7 +386,16 @@ impl Pipeline {
         let inference = std::thread::Builder::new()
             .name("graspd-infer".into())
             .spawn(move || {
-                for job in jobs_rx.iter() {
+                loop {
+                    let job = match jobs_rx.recv_timeout(IDLE_BEAT) {
+                        Ok(job) => job,
+                        Err(RecvTimeoutError::Timeout) => {
+                            s.infer_pulse.beat(None);
+                            continue;
+                        }
+                        Err(RecvTimeoutError::Disconnected) => break,
+                    };
+                    s.infer_pulse.beat(Some("perception"));
                     let started = Instant::now();
                     let cancel = Arc::new(AtomicBool::new(false));
                     let mut rec = GraspRecord::new(job.id, &job.object, dry_run);
@@ -323,16 +411,23 @@ impl Pipeline {
                         }
                         st.running = Some(Running { id: job.id, object: job.object.clone(), stage: "perception", cancel: cancel.clone() });
                     }
+                    s.report(|| format!("grasping \"{}\" (#{}): perception", job.object, job.id));
                     let (target, working) = perception.perceive(&mut rec);
+                    s.infer_pulse.beat(None);
                     match target {
                         Some(target) if !cancel.load(Ordering::SeqCst) => {
                             s.set_stage(job.id, "arm");
+                            s.report(|| format!("grasping \"{}\" (#{}): moving the arm", job.object, job.id));
                             let (done_tx, done_rx) = bounded(1);
                             if arm_tx.send(ArmJob { rec, target, cancel, started, working, done: done_tx }).is_err() {
                                 log::error!("arm thread is gone");
                                 break;
                             }
-                            let _ = done_rx.recv();
+                            // Waiting on the arm is not a hang of this thread (the arm
+                            // thread's own pulse covers the motion): keep beating.
+                            while let Err(RecvTimeoutError::Timeout) = done_rx.recv_timeout(IDLE_BEAT) {
+                                s.infer_pulse.beat(None);
+                            }
                         }
                         Some(_) => {
                             rec.outcome = Outcome::Stopped;
@@ -349,7 +444,16 @@ impl Pipeline {
         let arm = std::thread::Builder::new()
             .name("graspd-arm".into())
             .spawn(move || {
-                for mut job in arm_rx.iter() {
+                loop {
+                    let mut job = match arm_rx.recv_timeout(IDLE_BEAT) {
+                        Ok(job) => job,
+                        Err(RecvTimeoutError::Timeout) => {
+                            s.arm_pulse.beat(None);
+                            continue;
+                        }
+                        Err(RecvTimeoutError::Disconnected) => break,
+                    };
+                    s.arm_pulse.beat(Some("a grasp sequence"));
                     // Re-arm the motion link for this command, unless a stop has
                     // already cancelled it (stop sets both under the state lock).
                     if let Some(i) = &s.interrupt {
@@ -359,6 +463,7 @@ impl Pipeline {
                         }
                     }
                     pipeline::execute(&mut link, &job.target, &arm_settings, &job.cancel, &mut job.rec);
+                    s.arm_pulse.beat(None);
                     s.finish(job.rec, job.started, job.working.as_ref());
                     let _ = job.done.send(());
                 }
@@ -366,6 +471,68 @@ impl Pipeline {
             .map_err(|e| DaemonError::Setup(format!("cannot start the arm thread: {e}")))?;
 
         Ok(Pipeline { handle: DaemonHandle { shared }, threads: vec![inference, arm] })
+    }
+
+    /// Sends the pipeline's state changes (a grasp starts, moves the arm, ends) to
+    /// `notifier` as `STATUS=` lines. Set once; later calls are ignored.
+    pub fn report_to(&self, notifier: Arc<Notifier>) {
+        let _ = self.handle.shared.notifier.set(notifier);
+    }
+
+    /// Whether the inference and the arm thread are running and not stuck: each must
+    /// have beaten within `limits` for what it is doing.
+    pub fn check_alive(&self, limits: &Liveness) -> Result<(), Unresponsive> {
+        let s = &self.handle.shared;
+        for ((thread, pulse), handle) in [("inference", &s.infer_pulse), ("arm", &s.arm_pulse)].into_iter().zip(&self.threads) {
+            if handle.is_finished() {
+                return Err(Unresponsive::Exited { thread });
+            }
+            let beat = pulse.read();
+            let secs = beat.at.elapsed().as_secs_f64();
+            match beat.busy {
+                None if beat.at.elapsed() > limits.idle => return Err(Unresponsive::Silent { thread, secs }),
+                Some(stage) => {
+                    let limit = if thread == "arm" { limits.arm } else { limits.perception };
+                    if beat.at.elapsed() > limit {
+                        return Err(Unresponsive::Stuck { thread, stage, secs, limit_s: limit.as_secs_f64() });
+                    }
+                }
+                None => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Pings systemd's watchdog at half its timeout while [`Pipeline::check_alive`]
+    /// passes, until `until` is set. A failed check sends no ping (systemd then
+    /// restarts the service) and says why in `STATUS=` and the log. Without a
+    /// watchdog it only waits for `until`.
+    pub fn supervise(&self, notifier: &Notifier, limits: &Liveness, until: &AtomicBool) {
+        let every = notifier.watchdog_timeout().map(|t| t / 2);
+        let mut next = Instant::now();
+        let mut failing = false;
+        while !until.load(Ordering::SeqCst) {
+            if let Some(every) = every.filter(|_| Instant::now() >= next) {
+                next += every;
+                match self.check_alive(limits) {
+                    Ok(()) => {
+                        if failing {
+                            log::warn!("watchdog: the pipeline responds again");
+                            failing = false;
+                        }
+                        notifier.watchdog();
+                    }
+                    Err(e) => {
+                        if !failing {
+                            log::error!("watchdog: {e}; not telling systemd the daemon works");
+                            notifier.status(&format!("unresponsive: {e}"));
+                            failing = true;
+                        }
+                    }
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
     /// Stops the arm, lets the running command end, and joins the threads.
@@ -390,14 +557,71 @@ extern "C" fn on_signal(_: libc::c_int) {
 }
 
 /// `graspd run`: builds every stage from the config, serves commands until
-/// SIGTERM/SIGINT, then stops the arm and closes its sessions.
+/// SIGTERM/SIGINT, then stops the arm and closes its sessions. Under systemd
+/// (`NOTIFY_SOCKET`), it says `READY=1` once every stage is up and the model has
+/// answered a warm-up query, keeps `STATUS=` current, pings the watchdog while the
+/// worker threads respond, and says `STOPPING=1` on the way out.
 pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
+    let notifier = Arc::new(match Notifier::from_env() {
+        Ok(n) => n,
+        Err(e) => {
+            log::warn!("not notifying systemd: {e}");
+            Notifier::disabled()
+        }
+    });
+    let result = serve(cfg, &notifier);
+    if let Err(e) = &result {
+        notifier.status(&format!("failed: {e}"));
+    }
+    result
+}
+
+/// Pings systemd's watchdog while start-up runs (loading a model can take longer
+/// than the watchdog timeout; TimeoutStartSec= bounds start-up itself). Stops when dropped.
+struct StartupPings(Option<(Arc<AtomicBool>, JoinHandle<()>)>);
+
+impl Drop for StartupPings {
+    fn drop(&mut self) {
+        if let Some((done, t)) = self.0.take() {
+            done.store(true, Ordering::SeqCst);
+            let _ = t.join();
+        }
+    }
+}
+
+fn ping_while_starting(notifier: &Arc<Notifier>) -> StartupPings {
+    StartupPings(spawn_startup_pings(notifier))
+}
+
+fn spawn_startup_pings(notifier: &Arc<Notifier>) -> Option<(Arc<AtomicBool>, JoinHandle<()>)> {
+    let every = notifier.watchdog_timeout()? / 2;
+    let done = Arc::new(AtomicBool::new(false));
+    let (n, d) = (notifier.clone(), done.clone());
+    let t = std::thread::Builder::new()
+        .name("graspd-startping".into())
+        .spawn(move || {
+            let mut next = Instant::now();
+            while !d.load(Ordering::SeqCst) {
+                if Instant::now() >= next {
+                    n.watchdog();
+                    next += every;
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        })
+        .ok()?;
+    Some((done, t))
+}
+
+fn serve(cfg: &crate::config::Config, notifier: &Arc<Notifier>) -> Result<(), DaemonError> {
     use crate::arm::DryRunArm;
     use crate::geometry::HandEyeSetup;
     use pipeline::CapturePose;
 
+    let starting = ping_while_starting(notifier);
     super::set_inference_threads(cfg.runtime.inference_threads);
     let dry_run = cfg.dry_run.enabled || cfg.arm.dry_run;
+    notifier.status(&format!("starting: connecting to the arm at {}", cfg.arm.address));
     let connect = || -> Result<KortexClient, DaemonError> {
         let password = cfg.credentials.resolve()?;
         Ok(crate::arm::cli::connect(&cfg.arm, &cfg.arm.credentials(password))?)
@@ -420,18 +644,25 @@ pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
             None => return Err(DaemonError::Setup("eye-in-hand needs the arm's pose, and no arm is connected".into())),
         },
     };
+    notifier.status("starting: opening the camera");
     let camera = crate::camera::open_source(&cfg.camera)?;
     log::info!("camera: {}", camera.describe());
+    notifier.status(&format!("starting: loading model {}", cfg.model.package.display()));
     let mut perception = super::build_perception(cfg, camera, capture)?;
+    notifier.status("starting: model warm-up query");
     // One warm-up query, so the first operator command does not pay libtorch's
     // first-call costs (allocator, kernel selection).
     let t = Instant::now();
     let blank = image::RgbImage::from_pixel(perception.model.working_size(), perception.model.working_size(), image::Rgb([128, 128, 128]));
+    // A blank image holds no cup: an error answer is expected; the query ran.
     let _ = perception.model.query(&blank, "cup");
-    log::info!("model warm-up query in {:.0?}", t.elapsed());
+    let warm_up = t.elapsed();
+    log::info!("model warm-up query in {warm_up:.0?}");
     let mut arm_settings = cfg.arm.clone();
     arm_settings.dry_run = dry_run;
+    let limits = Liveness::for_arm(&arm_settings);
     let pipeline = Pipeline::start(perception, link, arm_settings, stop_link, cfg.commands.busy_policy, Some(cfg.dry_run.out_dir.clone()))?;
+    pipeline.report_to(notifier.clone());
     let handler: Arc<dyn CommandHandler> = Arc::new(pipeline.handle.clone());
     let server = crate::command::socket::ControlServer::from_settings(&cfg.commands, handler.clone())?;
     log::info!("control socket at {}", server.socket_path().display());
@@ -443,11 +674,13 @@ pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
         libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
         libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
     }
-    log::info!("graspd ready{}", if dry_run { " (dry-run: no motion is sent)" } else { "" });
-    while !SIGNALLED.load(Ordering::SeqCst) {
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mode = if dry_run { " (dry-run: no motion is sent)" } else { "" };
+    log::info!("graspd ready{mode}");
+    drop(starting);
+    notifier.ready(&format!("ready{mode}: model warm-up query took {:.0} ms", warm_up.as_secs_f64() * 1e3));
+    pipeline.supervise(notifier, &limits, &SIGNALLED);
     log::info!("shutting down: stopping the arm, refusing new commands");
+    notifier.stopping("stopping: sending Stop to the arm, refusing new commands");
     // Stop first: a wait in progress must not hold Stop up behind the socket's shutdown.
     pipeline.shutdown();
     ptt_shutdown.store(true, Ordering::SeqCst);
