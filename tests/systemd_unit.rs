@@ -33,3 +33,22 @@ fn unit_exposure_is_low() {
     eprintln!("{overall}");
     assert!(out.status.success(), "exposure above 2.0:\n{text}");
 }
+
+/// Issue 19.4: systemd hears from graspd when it is ready and while it works, so the
+/// unit must listen (notify, main process only) and arm a watchdog.
+#[test]
+fn unit_is_notify_with_a_watchdog() {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/graspd.service")).unwrap();
+    let value = |key: &str| {
+        let found: Vec<&str> = text.lines().filter_map(|l| l.trim().strip_prefix(key)?.strip_prefix('=')).collect();
+        assert_eq!(found.len(), 1, "{key}= set {} times", found.len());
+        found[0].trim().to_string()
+    };
+    assert_eq!(value("Type"), "notify");
+    assert_eq!(value("NotifyAccess"), "main");
+    // graspd pings at half the timeout from its main thread; under 10 s a busy machine
+    // could miss one, over a minute a hang goes unnoticed too long.
+    let secs: u64 = value("WatchdogSec").trim_end_matches('s').parse().expect("WatchdogSec in seconds");
+    assert!((10..=60).contains(&secs), "WatchdogSec={secs}");
+    assert_eq!(value("Restart"), "on-failure", "a watchdog kill must restart the service");
+}
