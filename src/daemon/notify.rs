@@ -13,6 +13,9 @@ use std::os::unix::ffi::OsStrExt;
 use std::os::unix::net::{SocketAddr, UnixDatagram};
 use std::time::Duration;
 
+/// How long a send may wait for room in systemd's queue before the message is dropped.
+const SEND_TIMEOUT: Duration = Duration::from_millis(500);
+
 #[derive(Debug, thiserror::Error)]
 pub enum NotifyError {
     #[error("NOTIFY_SOCKET={0:?}: not an absolute path or an @abstract name")]
@@ -75,9 +78,9 @@ impl Notifier {
             _ => return Err(NotifyError::BadAddress(shown)),
         };
         let sock = UnixDatagram::unbound().map_err(sock_err)?;
-        // A listener that does not read must not stall the daemon (a state line is
-        // sent from the worker threads): a full queue drops the message instead.
-        sock.set_nonblocking(true).map_err(sock_err)?;
+        // Blocking, as libsystemd sends, so a busy systemd does not lose READY=1; but
+        // bounded, since worker threads send state lines and must not stall for long.
+        sock.set_write_timeout(Some(SEND_TIMEOUT)).map_err(sock_err)?;
         Ok(Notifier { link: Some((sock, target, shown)), watchdog: None })
     }
 

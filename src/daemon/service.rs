@@ -513,7 +513,7 @@ impl Pipeline {
         let mut failing = false;
         while !until.load(Ordering::SeqCst) {
             if let Some(every) = every.filter(|_| Instant::now() >= next) {
-                next += every;
+                next = Instant::now() + every;
                 match self.check_alive(limits) {
                     Ok(()) => {
                         if failing {

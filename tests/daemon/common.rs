@@ -2,7 +2,7 @@
 //! perception stage around recorded frames, a Kortex client to a fake arm.
 #![allow(dead_code)]
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use graspd::arm::kortex::fake::FakeKortexServer;
@@ -58,4 +58,33 @@ pub fn request(h: &dyn CommandHandler, command: Command, wait: bool) -> Response
 
 pub fn grasp(h: &dyn CommandHandler, object: &str, wait: bool) -> Response {
     request(h, Command::Grasp { object: object.into() }, wait)
+}
+
+/// The shipped cell's config, pointed at loopback, a temp socket and recorded frames.
+pub fn cell_config(dir: &Path, port: u16, dry_run: bool) -> PathBuf {
+    let fc = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config");
+    let mut t: toml::Table = std::fs::read_to_string(fc.join("graspd.toml")).unwrap().parse().unwrap();
+    let abs = |p: &str| toml::Value::String(fc.join(p).display().to_string());
+    let set = |t: &mut toml::Table, section: &str, key: &str, v: toml::Value| {
+        t[section].as_table_mut().unwrap().insert(key.into(), v);
+    };
+    set(&mut t, "camera", "source", "recorded".into());
+    set(&mut t, "camera", "recorded_dir", abs("recorded"));
+    set(&mut t, "model", "package", abs("../target/fixtures/packages/tiny-mlp-fp32"));
+    set(&mut t, "geometry", "intrinsics_path", abs("intrinsics.yaml"));
+    set(&mut t, "geometry", "extrinsics_path", abs("extrinsics.yaml"));
+    set(&mut t, "arm", "address", "127.0.0.1".into());
+    set(&mut t, "arm", "port", (port as i64).into());
+    std::fs::write(dir.join("pw"), "admin\n").unwrap();
+    let mut cred = toml::Table::new();
+    cred.insert("password_file".into(), dir.join("pw").display().to_string().into());
+    t.insert("credentials".into(), cred.into());
+    set(&mut t, "commands", "socket_path", dir.join("control.sock").display().to_string().into());
+    t["commands"].as_table_mut().unwrap().remove("socket_group");
+    t["commands"]["button"].as_table_mut().unwrap().insert("kind".into(), "none".into());
+    set(&mut t, "dry_run", "enabled", dry_run.into());
+    set(&mut t, "dry_run", "out_dir", dir.join("out").display().to_string().into());
+    let path = dir.join("graspd.toml");
+    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
+    path
 }
