@@ -8,10 +8,11 @@
 #[path = "daemon/common.rs"]
 mod common;
 
+#[cfg(feature = "libtorch")]
 use std::os::linux::net::SocketAddrExt;
 use std::os::unix::net::{SocketAddr, UnixDatagram};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use graspd::arm::{DryRunArm, KortexClient};
@@ -118,7 +119,18 @@ fn gated_pipeline(panic_instead: bool) -> (Pipeline, crossbeam_channel::Sender<(
     (p, open, systemd, n, dir)
 }
 
-const LIMITS: Liveness = Liveness { idle: Duration::from_secs(2), perception: Duration::from_millis(400), arm: Duration::from_secs(5) };
+/// Ends `supervise` when the test body ends, also when it panics (else the scope hangs).
+struct Done<'a>(&'a AtomicBool);
+
+impl Drop for Done<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+}
+
+/// A perception is hung after 1 s here (a debug build's preprocessing on a busy
+/// machine takes a few hundred ms of it).
+const LIMITS: Liveness = Liveness { idle: Duration::from_secs(2), perception: Duration::from_secs(1), arm: Duration::from_secs(5) };
 
 #[test]
 fn a_hung_inference_stops_the_watchdog_pings() {
@@ -126,13 +138,14 @@ fn a_hung_inference_stops_the_watchdog_pings() {
     let done = AtomicBool::new(false);
     std::thread::scope(|sc| {
         sc.spawn(|| p.supervise(&n, &LIMITS, &done));
+        let _done = Done(&done);
         // Idle: both threads beat, a ping every 100 ms (half the 200 ms timeout).
         let idle = systemd.collect(Duration::from_millis(600));
         assert!(pings(&idle) >= 4, "idle: {idle:?}");
         assert_eq!(p.check_alive(&LIMITS), Ok(()));
 
         let id = common::grasp(&p.handle, "cup", false).id.unwrap();
-        let got = systemd.until(Duration::from_secs(3), |m| m.starts_with("STATUS=unresponsive"));
+        let got = systemd.until(Duration::from_secs(10), |m| m.starts_with("STATUS=unresponsive"));
         assert!(got.iter().any(|m| m.1 == format!("STATUS=grasping \"cup\" (#{id}): perception")), "{got:?}");
         let why = &got.last().unwrap().1;
         assert!(why.contains("the inference thread has been in perception"), "{why}");
@@ -148,7 +161,6 @@ fn a_hung_inference_stops_the_watchdog_pings() {
         let after = systemd.collect(Duration::from_millis(500));
         assert!(pings(&after) >= 2, "after: {after:?}");
         assert!(after.iter().any(|m| m.1 == format!("STATUS=ready: #{id} \"cup\" succeeded, 0 queued")), "{after:?}");
-        done.store(true, Ordering::SeqCst);
     });
     p.shutdown();
 }
@@ -156,17 +168,19 @@ fn a_hung_inference_stops_the_watchdog_pings() {
 #[test]
 fn a_dead_inference_thread_stops_the_watchdog_pings() {
     let (p, _open, systemd, n, _dir) = gated_pipeline(true);
+    // Only the exit can fail the check here, however slow the preprocessing.
+    let limits = Liveness { perception: Duration::from_secs(60), ..LIMITS };
     let done = AtomicBool::new(false);
     std::thread::scope(|sc| {
-        sc.spawn(|| p.supervise(&n, &LIMITS, &done));
+        sc.spawn(|| p.supervise(&n, &limits, &done));
+        let _done = Done(&done);
         assert!(pings(&systemd.collect(Duration::from_millis(400))) >= 2);
         common::grasp(&p.handle, "cup", false);
-        let got = systemd.until(Duration::from_secs(3), |m| m.starts_with("STATUS=unresponsive"));
+        let got = systemd.until(Duration::from_secs(10), |m| m.starts_with("STATUS=unresponsive"));
         assert!(got.last().unwrap().1.contains("the inference thread has exited"), "{got:?}");
-        assert_eq!(p.check_alive(&LIMITS), Err(Unresponsive::Exited { thread: "inference" }));
+        assert_eq!(p.check_alive(&limits), Err(Unresponsive::Exited { thread: "inference" }));
         let dead = systemd.collect(Duration::from_millis(500));
         assert_eq!(pings(&dead), 0, "{dead:?}");
-        done.store(true, Ordering::SeqCst);
     });
     p.shutdown();
 }
@@ -197,7 +211,7 @@ fn run_notifies_ready_after_warm_up_then_status_watchdog_and_stopping() {
         .spawn()
         .unwrap();
     let stderr = child.stderr.take().unwrap();
-    let log = Arc::new(Mutex::new(String::new()));
+    let log = Arc::new(std::sync::Mutex::new(String::new()));
     let l = log.clone();
     let reader = std::thread::spawn(move || {
         use std::io::BufRead;

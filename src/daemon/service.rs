@@ -95,7 +95,7 @@ impl Liveness {
 pub enum Unresponsive {
     #[error("the {thread} thread has exited")]
     Exited { thread: &'static str },
-    #[error("the {thread} thread has been in {stage} for {secs:.0} s (limit {limit_s:.0} s)")]
+    #[error("the {thread} thread has been in {stage} for {secs:.1} s (limit {limit_s:.1} s)")]
     Stuck { thread: &'static str, stage: &'static str, secs: f64, limit_s: f64 },
     #[error("the idle {thread} thread has not run its loop for {secs:.1} s")]
     Silent { thread: &'static str, secs: f64 },
