@@ -8,6 +8,7 @@
 
 pub mod annotate;
 pub mod doctor;
+pub mod liveness;
 pub mod pipeline;
 pub mod record;
 pub mod notify;
