@@ -379,6 +379,7 @@ impl EvalReport {
                     s += &format!("    answers: {} under the official decoding rule, {strict} of them under graspd's strict rule\n", m.answers)
                 }
                 None => s += &format!("    answers: {} ({:?} decoding rule)\n", m.answers, self.decode),
+            }
             if let Some((ok, n)) = m.box_iou_050 {
                 s += &format!("    box IoU >= 0.5: {ok}/{n} = {:.2}%\n", 100.0 * ok as f64 / n.max(1) as f64);
             }
