@@ -265,6 +265,11 @@ enum Cmd {
         /// Open connections served at once; more are closed when accepted.
         #[arg(long, default_value_t = 16)]
         max_connections: usize,
+        /// An object this wide (m) is between the fingers at every close: the 2F-85 stops
+        /// on it and its feedback reads that opening. Without it the fingers close fully,
+        /// which graspd reports as a missed grasp.
+        #[arg(long)]
+        object_width_m: Option<f64>,
     },
     /// Check the cell: config, camera (a test frame), calibration, model (a warm-up
     /// query), arm (session, state, faults), control socket. Nothing moves.
@@ -523,7 +528,7 @@ fn main() -> ExitCode {
             eval(models, dataset, split, limit, rule, decode, json, out, resume, device).map(|_| true)
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
-        Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections } => (|| {
+        Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections, object_width_m } => (|| {
             let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
                 faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
             let mut cfg = graspd::arm::kortex::fake::FakeArmConfig::default();
@@ -547,6 +552,14 @@ fn main() -> ExitCode {
                 anyhow::bail!("--max-connections {max_connections}: expected 1..=1024");
             }
             cfg.max_connections = max_connections;
+            if let Some(w) = object_width_m {
+                // The Robotiq 2F-85's stroke: position 0 is 85 mm open, 1 is closed.
+                const STROKE_M: f64 = 0.085;
+                if !(w.is_finite() && w > 0.0 && w < STROKE_M) {
+                    anyhow::bail!("--object-width-m {w}: expected a width in (0, {STROKE_M}) m");
+                }
+                cfg.gripper_object_at = Some(((STROKE_M - w) / STROKE_M) as f32);
+            }
             graspd::arm::cli::run_fake_arm(&listen, cfg, &faults)?;
             Ok(true)
         })(),

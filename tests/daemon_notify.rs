@@ -194,7 +194,7 @@ fn run_notifies_ready_after_warm_up_then_status_watchdog_and_stopping() {
 
     // Resting at the cell's observe pose, where the recorded frames were taken (as in daemon_e2e).
     let home_pose = graspd::arm::kortex::proto::base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
-    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, ..Default::default() }).unwrap();
+    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let cfg = common::cell_config(dir.path(), server.addr().port(), false);
     // The abstract-namespace form, as systemd itself passes it.

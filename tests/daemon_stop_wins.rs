@@ -20,7 +20,14 @@ use graspd::daemon::pipeline::{ArmLink, Interlock, MotionKind, Outcome, Stage};
 use graspd::daemon::service::Pipeline;
 
 fn fake(gripper_speed_per_s: f32) -> FakeKortexServer {
-    FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, gripper_speed_per_s, ..Default::default() }).unwrap()
+    // An object between the fingers: a gripper that closes on nothing is a missed grasp.
+    FakeKortexServer::start_local(FakeArmConfig {
+        time_scale: 0.02,
+        gripper_speed_per_s,
+        gripper_object_at: Some(common::OBJECT_AT),
+        ..Default::default()
+    })
+    .unwrap()
 }
 
 /// A live pipeline: motion session + stop session on `server`, writing to `out`.
