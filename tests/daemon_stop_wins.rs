@@ -19,12 +19,13 @@ use graspd::command::{BusyPolicy, Command};
 use graspd::daemon::pipeline::{ArmLink, Interlock, MotionKind, Outcome, Stage};
 use graspd::daemon::service::Pipeline;
 
-fn fake(gripper_speed_per_s: f32) -> FakeKortexServer {
-    // An object between the fingers: a gripper that closes on nothing is a missed grasp.
+/// A fake arm; `holding`: an object between the fingers (a gripper that closes on nothing
+/// is a missed grasp).
+fn fake(gripper_speed_per_s: f32, holding: bool) -> FakeKortexServer {
     FakeKortexServer::start_local(FakeArmConfig {
         time_scale: 0.02,
         gripper_speed_per_s,
-        gripper_object_at: Some(common::OBJECT_AT),
+        gripper_object_at: holding.then_some(common::OBJECT_AT),
         ..Default::default()
     })
     .unwrap()
@@ -55,7 +56,7 @@ fn first_after(frames: &[RecordedFrame], uid: u32, t0: Instant) -> Option<&Recor
 /// timeout, then 3 s for Unsubscribe and 3 s for Stop; `stop` and shutdown waited too.
 #[test]
 fn stop_and_shutdown_interrupt_a_stalled_link_at_once() {
-    let server = fake(1.5);
+    let server = fake(1.5, true);
     let p = pipeline(&server, 1, None);
     server.inject(FakeFault::StallLinkOnNextMove);
     let id = common::grasp(&p.handle, "cup", false).id.unwrap();
@@ -92,7 +93,7 @@ fn stop_and_shutdown_interrupt_a_stalled_link_at_once() {
 /// the client re-read the gripper on a new session and the grasp went on ("succeeded").
 #[test]
 fn a_connection_lost_mid_sequence_fails_the_grasp_and_nothing_moves_on_a_new_session() {
-    let server = Arc::new(fake(0.01)); // the close takes ~1.2 s
+    let server = Arc::new(fake(0.01, false)); // the close takes ~2 s; the link drops during it
     let p = pipeline(&server, 1, None);
     let watcher = {
         let server = server.clone();
@@ -129,7 +130,7 @@ fn a_connection_lost_mid_sequence_fails_the_grasp_and_nothing_moves_on_a_new_ses
 /// 0 after a failure; total_ms left out the frame and model time.
 #[test]
 fn the_json_record_is_the_final_one() {
-    let server = fake(1.5);
+    let server = fake(1.5, true);
     let dir = tempfile::tempdir().unwrap();
     let p = pipeline(&server, 2, Some(dir.path().to_path_buf()));
     let read = |id: u64| -> serde_json::Value {
@@ -172,7 +173,7 @@ fn the_json_record_is_the_final_one() {
 /// A motion command that never reached the arm is recorded, but not as sent.
 #[test]
 fn a_command_that_never_left_is_not_recorded_as_sent() {
-    let server = fake(1.5);
+    let server = fake(1.5, true);
     let cfg = common::config();
     let mut client = common::client(&cfg, &server);
     client.begin_sequence();
@@ -191,7 +192,7 @@ fn a_command_that_never_left_is_not_recorded_as_sent() {
 /// before the next grasp's first step, and that grasp runs.
 #[test]
 fn a_link_lost_between_commands_is_reopened_before_the_next_sequence() {
-    let server = fake(1.5);
+    let server = fake(1.5, true);
     let p = pipeline(&server, 1, None);
     server.drop_all_connections();
     std::thread::sleep(Duration::from_millis(300));
