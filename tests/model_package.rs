@@ -1,6 +1,8 @@
 //! Corrupt and hostile model packages (issue 15 items 7 and 8): every manifest value is
 //! bounded and checked against the package's own modules, the `files` map is used and
 //! confined to the package folder, and a broken TorchScript file gives one clear line.
+// Loading a package needs the model backend.
+#![cfg(feature = "libtorch")]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -111,6 +111,8 @@ fn eval_reads_the_layout_and_scores_a_ground_truth_grasp_as_a_success() {
     }
 }
 
+// `graspd eval` runs the tiny model package: it needs the model backend.
+#[cfg(feature = "libtorch")]
 #[test]
 fn graspd_eval_runs_on_the_layout_without_a_split_file() {
     let dir = tempfile::tempdir().unwrap();
