@@ -143,8 +143,8 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
 /// `expected_opening ± missed_grasp_tolerance_m` (on something else, or not across the
 /// object). `closed_position` is the measured gripper position (0 open … 1 closed).
 pub fn grasp_missed(closed_position: f64, expected_opening: f64, settings: &ArmSettings) -> Option<String> {
-    let (lo, hi) = (settings.gripper_min_opening_m, settings.gripper_max_opening_m);
-    let opening = hi - closed_position.clamp(0.0, 1.0) * (hi - lo);
+    let lo = settings.gripper_min_opening_m;
+    let opening = opening_of(closed_position, settings);
     let tol = settings.missed_grasp_tolerance_m;
     if closed_position >= 0.995 || opening <= lo + 1e-3 {
         Some(format!("the gripper closed fully ({:.1} mm): nothing between the fingers", opening * 1e3))
