@@ -6,18 +6,22 @@ cd "$(dirname "$0")/.."
 ./scripts/setup.sh
 # One libtorch thread per test process: the suite runs tests in parallel on 2 cores.
 export OMP_NUM_THREADS=1
+# The no-libtorch run goes first: cargo copies a binary to target/debug/graspd only when it
+# builds it, so the build that runs last owns that path, and the README's main job needs
+# the libtorch one. (Both builds share target/: a second target dir would rebuild every
+# dependency, minutes of CI.)
+echo "== cargo test --no-default-features (no libtorch; includes the QEMU V4L2 capture test)"
+cargo test --locked --no-default-features
 echo "== cargo test (default features: libtorch)"
 cargo test --locked
 echo "== the VCoT bench, one iteration on the tiny packages (a smoke run: debug-build timings mean nothing)"
 cargo test --locked --bench vcot -- --iters 1 --profile 1 --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
-echo "== cargo test --no-default-features (no libtorch; includes the QEMU V4L2 capture test)"
-cargo test --locked --no-default-features
-# That run left its no-libtorch binary at target/debug/graspd, and the README's main job
-# needs the libtorch one. Both builds share target/ (a second target dir would rebuild every
-# dependency: minutes of CI); `cargo build` relinks nothing, it copies the up-to-date
-# libtorch binary back (under a second).
-echo "== target/debug/graspd: the libtorch build again"
-cargo build --locked
+echo "== target/debug/graspd is the libtorch build"
+if ! ldd target/debug/graspd | grep -q libtorch; then
+    # A target/ where the libtorch binary was already built (not a fresh clone): relink it.
+    touch src/main.rs
+    cargo build --locked
+fi
 if ! ldd target/debug/graspd | grep -q libtorch; then
     echo "target/debug/graspd is not the libtorch build" >&2
     exit 1
