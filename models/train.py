@@ -57,6 +57,11 @@ LEARN_PRESETS = {
     "learn": Preset(base_vocab=1024, newline_id=None, vision_hidden=64, vision_inter=128, vision_layers=2,
                     vision_heads=2, text_hidden=96, text_inter=192, text_layers=2, text_heads=4,
                     text_kv_heads=2, head_dim=24, vocab_pad_multiple=64, head_hidden=64),
+    # graspd's default trained model (firmware_config/models/sees): a wider, deeper ViT (grounding
+    # a colour word in clutter is the hard part) and a wider decoder; still ~2 MB of weights.
+    "sees": Preset(base_vocab=1024, newline_id=None, vision_hidden=96, vision_inter=192, vision_layers=3,
+                   vision_heads=3, text_hidden=128, text_inter=256, text_layers=2, text_heads=4,
+                   text_kv_heads=2, head_dim=32, vocab_pad_multiple=64, head_hidden=128),
 }
 PARTS = ("vision", "projector", "embeddings", "lm", "head")
 OFFICIAL_PARTS = ("projector", "embeddings", "lm", "head")  # SigLIP frozen (training doc §3)
@@ -101,18 +106,25 @@ def init_from_preset(name: str, head: str, seed: int, workdir: Path) -> Path:
     return workdir
 
 
-def _sincos(n: int, dim: int, pos: torch.Tensor) -> torch.Tensor:
-    freqs = torch.exp(torch.arange(0, dim, 2, dtype=torch.float64) * (-math.log(10000.0) / dim))
-    ang = pos[:, None].double() * freqs[None] * (n / 1.0)
-    return torch.cat([ang.sin(), ang.cos()], 1)[:, :dim].float()
+def fourier_code(p: torch.Tensor, dim: int) -> torch.Tensor:
+    """[sin | cos] of positions p (in ViT patch units) at wavelengths 64 * 2^(-j/4) patches,
+    j < dim // 2: the one code shared by the ViT's position embeddings (integer patch
+    centres, the longer wavelengths) and the `<loc>` rows (any coordinate, more frequencies),
+    so reading an object's patch position out as `<loc>` logits is linear from the start."""
+    j = torch.arange(dim // 2, dtype=torch.float64)
+    ang = p[:, None].double() * (2 * math.pi / (64.0 * 2.0 ** (-j / 4)))[None]
+    out = torch.zeros(len(p), dim, dtype=torch.float64)
+    out[:, :2 * len(j)] = torch.cat([ang.sin(), ang.cos()], 1)
+    return out.float()
 
 
 @torch.no_grad()
 def reinit(m: VCoTModel, seed: int) -> None:
     """Training init for a from-scratch preset: fan-in-scaled linears (make_checkpoint's random
     weights are shaped for parity tests: sharpened q/k, offset norms), unit norms, 2-D sin-cos position
-    embeddings for the ViT, and ordinal `<loc>` rows (sin-cos of the bin index) in the embedding
-    and the LM head, so neighbouring bins start with neighbouring logits. All stay trainable."""
+    embeddings for the ViT, and `<loc>` rows in the embedding and the LM head that hold the same
+    Fourier code of the bin's coordinate (fourier_code), so neighbouring bins start with
+    neighbouring logits and a patch's position maps linearly onto them. All stay trainable."""
     g = torch.Generator().manual_seed(seed)
     for mod in [m.vision, m.projector, m.lm, m.action_head]:
         for name, sub in mod.named_modules():
@@ -133,16 +145,19 @@ def reinit(m: VCoTModel, seed: int) -> None:
     D = m.hidden_size
     emb = m.lm.model.embed_tokens.weight
     emb.copy_(torch.randn(emb.shape, generator=g) * D ** -0.5)
-    loc = torch.arange(LOC_COUNT, dtype=torch.float64) / (LOC_COUNT - 1) * 1000.0
-    rows = _sincos(1, D, loc) * (D ** -0.5) * 2
-    emb[m.ids.loc0:m.ids.loc0 + LOC_COUNT] = rows
-    if not m.tied_head:
-        m.lm.lm_head.weight.copy_(emb)
     pe = m.vision.embeddings.position_embedding.weight
     side = int(round(math.sqrt(pe.shape[0])))
     yy, xx = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
     half = pe.shape[1] // 2
-    pe.copy_(torch.cat([_sincos(1, half, yy.flatten()), _sincos(1, pe.shape[1] - half, xx.flatten())], 1))
+    pe.copy_(torch.cat([fourier_code(yy.flatten() + 0.5, half), fourier_code(xx.flatten() + 0.5, pe.shape[1] - half)], 1))
+    # <loc> bin v covers [v, v+1) / 1024 of the image side: its centre in patch units. y and x
+    # share the tokens, so a row holds the code twice (a linear map reads either ViT half).
+    loc = (torch.arange(LOC_COUNT, dtype=torch.float64) + 0.5) / LOC_COUNT * side
+    code = fourier_code(loc, D // 2)
+    rows = torch.cat([code, fourier_code(loc, D - D // 2)], 1) * (D ** -0.5) * 2
+    emb[m.ids.loc0:m.ids.loc0 + LOC_COUNT] = rows
+    if not m.tied_head:
+        m.lm.lm_head.weight.copy_(emb)
 
 
 # --- LoRA ------------------------------------------------------------------------------------
@@ -253,7 +268,7 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
         logits = torch.tanh(logits / m.final_softcap) * m.final_softcap
     tgt_ids = labels[:, 1:][sel]
     tok = F.cross_entropy(logits, tgt_ids)
-    parts = {"tok": float(tok)}
+    parts = {"tok": float(tok.detach())}
     soft = soft_loc_targets(m, tgt_ids, logits.shape[-1], loc_sigma)
     if soft is not None:  # trained on the smoothed target; "tok" still reports the one-hot CE
         tok = F.cross_entropy(logits, soft)
@@ -264,8 +279,8 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
         l1 = F.l1_loss(a[:, :4], tgt[:, :4])
         ang = F.cross_entropy(a[:, 4:4 + ANGLE_BINS], tgt[:, 4].long())
         loss = loss + l1 + 0.1 * ang
-        parts.update(l1=float(l1), ang=float(ang))
-    parts["loss"] = float(loss)
+        parts.update(l1=float(l1.detach()), ang=float(ang.detach()))
+    parts["loss"] = float(loss.detach())
     return loss, parts
 
 
@@ -282,6 +297,20 @@ def order(n: int, seed: int, epoch: int) -> list[int]:
     idx = list(range(n))
     random.Random(seed * 1000003 + epoch).shuffle(idx)
     return idx
+
+
+def batches_by_kind(kinds: list[str], batch: int, seed: int, epoch: int) -> list[list[int]]:
+    """--batch-by-kind: the epoch's shuffled order cut into batches of one sample kind, the batches
+    then shuffled. A detect sample (one image, ~270 tokens) padded beside a grasp sample (two
+    images, ~540) costs as much as a grasp sample; alone they cost about a quarter (attention is
+    quadratic). Every sample still appears once per epoch (a kind's last partial batch included)."""
+    idx = order(len(kinds), seed, epoch)
+    out: list[list[int]] = []
+    for kind in sorted(set(kinds)):
+        mine = [i for i in idx if kinds[i] == kind]
+        out += [mine[j:j + batch] for j in range(0, len(mine), batch)]
+    random.Random(seed * 1000003 + epoch + 7919).shuffle(out)
+    return out
 
 
 @torch.no_grad()
@@ -342,6 +371,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--weight-decay", type=float, default=0.0)
     ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip (0: off)")
     ap.add_argument("--bbox-ratio", type=float, default=0.5)
+    ap.add_argument("--batch-by-kind", action="store_true",
+                    help="batches of one sample kind (detect or grasp): the same samples, less padding")
     ap.add_argument("--grasp-target", choices=["first", "central"], default="first",
                     help="which labelled grasp is the regression target: row 0 (official) or the one nearest the box centre")
     ap.add_argument("--loc-sigma", type=float, default=0.0,
@@ -352,6 +383,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--grad-checkpointing", action="store_true")
     ap.add_argument("--lora", type=int, default=0, metavar="R", help="train rank-R LoRA adapters instead of the whole LM")
     ap.add_argument("--lora-alpha", type=float, default=16.0)
+    ap.add_argument("--image-cache", type=int, default=4096,
+                    help="working images kept decoded in memory (about 1.1 MB each)")
     ap.add_argument("--seed", type=int, default=42)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--eval-every", type=int, default=200)
@@ -440,6 +473,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         train_t, val_t = split_by_image(targets, args.val_fraction, args.seed)
     train = SampleSet.make(train_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed, args.grasp_target)
     val = SampleSet.make(val_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed + 1, args.grasp_target) if val_t else None
+    train.cache_limit = args.image_cache
     log(f"data: {len(train_t)} objects -> {len(train)} samples; held out: {len(val_t)} objects")
 
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.999), eps=1e-8)
@@ -458,7 +492,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         "recipe": "VCoT-Grasp official: detect+grasp single-turn samples, token CE + L1(xywh) + 0.1 CE(18 bins)",
         "init": args.init, "data": args.data, "trained_parts": list(parts), "lora_rank": args.lora,
         "steps": args.steps, "batch": args.batch, "grad_accum": args.grad_accum, "lr": args.lr,
-        "schedule": args.schedule, "warmup": args.warmup, "warmup_steps": args.warmup_steps, "bbox_ratio": args.bbox_ratio, "seed": args.seed,
+        "schedule": args.schedule, "warmup": args.warmup, "warmup_steps": args.warmup_steps, "bbox_ratio": args.bbox_ratio, "batch_by_kind": args.batch_by_kind, "seed": args.seed,
         "grasp_target": args.grasp_target, "loc_sigma": args.loc_sigma,
         "threads": args.threads, "device": args.device, "bf16": autocast,
         "command": "models/train.py " + " ".join(argv),
@@ -468,6 +502,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         log("note: --mask causal trains causally over the whole sequence (the official FA2 run)")
 
     per_epoch = max(1, len(train) // args.batch)
+    kinds = [kind for _, kind in train.items]
+    epoch_batches: dict[int, list[list[int]]] = {}
+    if args.batch_by_kind:
+        per_epoch = len(batches_by_kind(kinds, args.batch, args.seed, 0))
     ema: dict[str, float] = {}
     t0 = time.time()
     bar = None
@@ -483,7 +521,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         for micro in range(args.grad_accum):
             k = step * args.grad_accum + micro
             epoch, pos = divmod(k, per_epoch)
-            idx = order(len(train), args.seed, epoch)[pos * args.batch:(pos + 1) * args.batch]
+            if args.batch_by_kind:
+                if epoch not in epoch_batches:
+                    epoch_batches.clear()
+                    epoch_batches[epoch] = batches_by_kind(kinds, args.batch, args.seed, epoch)
+                idx = epoch_batches[epoch][pos]
+            else:
+                idx = order(len(train), args.seed, epoch)[pos * args.batch:(pos + 1) * args.batch]
             samples = [train.get(i) for i in idx]
             if args.mask == "causal":
                 for s in samples:

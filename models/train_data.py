@@ -334,11 +334,13 @@ class SampleSet:
     def make(targets: list[Target], tok, ids: TokenIds, head: str, bbox_ratio: float, seed: int,
              target_rule: str = "first") -> "SampleSet":
         rng = random.Random(seed)
+        # --bbox-ratio keeps this fraction of detect samples; above 1, each object's detect
+        # sample comes int(ratio) times (and once more for the fraction)
+        whole, frac = (int(bbox_ratio), bbox_ratio - int(bbox_ratio)) if bbox_ratio > 1 else (0, bbox_ratio)
         items = []
         for i in range(len(targets)):
             items.append((i, "grasp"))
-            if rng.random() < bbox_ratio:  # --bbox-ratio keeps this fraction of detect samples
-                items.append((i, "detect"))
+            items += [(i, "detect")] * (whole + (1 if rng.random() < frac else 0))
         return SampleSet(targets, items, tok, ids, head, target_rule)
 
     def __len__(self) -> int:
@@ -413,7 +415,8 @@ def write_labels_jsonl(targets: list[Target], out: Path) -> int:
             t.working().save(out / "images" / f"{names[key]}.png")
         k = sum(1 for x in lines if x["image"] == f"images/{names[key]}.png")
         lines.append({"id": f"{names[key]}_{k}", "image": f"images/{names[key]}.png", "object": t.object,
-                      "box": [int(v) for v in t.box],  # inclusive pixel indices (graspd's layout) "grasps": [[round(v, 3) for v in g] for g in t.grasps],
+                      "box": [int(v) for v in t.box],  # inclusive pixel indices (graspd's layout)
+                      "grasps": [[round(v, 3) for v in g] for g in t.grasps],
                       "source": str(t.image)})
     (out / "labels.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
     return len(lines)

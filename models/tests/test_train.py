@@ -23,6 +23,7 @@ from make_checkpoint import write_checkpoint  # noqa: E402
 from reference import crop_region, load_reference, ReferenceOptions, run_query  # noqa: E402
 from train_data import (  # noqa: E402
     IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
+    write_labels_jsonl,
 )
 from vcot_common import load_checkpoint  # noqa: E402
 
@@ -102,6 +103,24 @@ CVAT = """<?xml version="1.0" encoding="utf-8"?>
   </image>
 </annotations>
 """
+
+
+def test_written_labels_read_back_whole(jsonl_data, tmp_path):
+    """write_labels_jsonl (CVAT frames -> graspd eval's layout) keeps every field, grasps included."""
+    targets = read_labels_jsonl(jsonl_data)
+    assert write_labels_jsonl(targets, tmp_path / "out") == len(targets)
+    back = read_labels_jsonl(tmp_path / "out")
+    assert [(t.object, t.grasps) for t in back] == [(t.object, t.grasps) for t in targets]
+    assert [t.box for t in back] == [tuple(float(int(v)) for v in t.box) for t in targets]
+
+
+def test_batches_by_kind_cover_the_epoch_once_each_of_one_kind():
+    kinds = ["grasp", "detect", "grasp", "grasp", "detect", "grasp", "grasp"]
+    got = train.batches_by_kind(kinds, 2, seed=3, epoch=0)
+    assert sorted(i for b in got for i in b) == list(range(len(kinds)))
+    assert all(len({kinds[i] for i in b}) == 1 and len(b) <= 2 for b in got)
+    assert got == train.batches_by_kind(kinds, 2, seed=3, epoch=0)
+    assert got != train.batches_by_kind(kinds, 2, seed=3, epoch=1)
 
 
 def test_cvat_reader_maps_frames_like_inference(tmp_path):
