@@ -106,6 +106,9 @@ def init_from_preset(name: str, head: str, seed: int, workdir: Path) -> Path:
     return workdir
 
 
+PE_SCALE = 0.1
+
+
 def fourier_code(p: torch.Tensor, dim: int) -> torch.Tensor:
     """[sin | cos] of positions p (in ViT patch units) at wavelengths 64 * 2^(-j/4) patches,
     j < dim // 2: the one code shared by the ViT's position embeddings (integer patch
@@ -149,7 +152,10 @@ def reinit(m: VCoTModel, seed: int) -> None:
     side = int(round(math.sqrt(pe.shape[0])))
     yy, xx = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
     half = pe.shape[1] // 2
-    pe.copy_(torch.cat([fourier_code(yy.flatten() + 0.5, half), fourier_code(xx.flatten() + 0.5, pe.shape[1] - half)], 1))
+    # small beside the patch content (a ViT's learned position embeddings start at std 0.02):
+    # at full scale the code swamps the pixels, and every image looks alike to the decoder
+    pe.copy_(torch.cat([fourier_code(yy.flatten() + 0.5, half), fourier_code(xx.flatten() + 0.5, pe.shape[1] - half)], 1)
+             * PE_SCALE)
     # <loc> bin v covers [v, v+1) / 1024 of the image side: its centre in patch units. y and x
     # share the tokens, so a row holds the code twice (a linear map reads either ViT half).
     loc = (torch.arange(LOC_COUNT, dtype=torch.float64) + 0.5) / LOC_COUNT * side
@@ -244,8 +250,28 @@ def soft_loc_targets(m: VCoTModel, target: torch.Tensor, n_classes: int, sigma: 
     return dist
 
 
+class ObjectnessProbe(nn.Module):
+    """--aux-objectness: a training-only linear probe on the decoder's output at W's image
+    tokens, trained to say which patches hold the named object (BCE). Not the official recipe
+    and not saved: the released model's image tokens already see the prompt (prefix-LM mask),
+    and a from-scratch model learns to mark the named object's patches far sooner with this
+    dense signal than from the 4 `<loc>` tokens alone (which first settle on the box prior)."""
+
+    def __init__(self, hidden: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(hidden, 1)
+
+    def loss(self, m: VCoTModel, hidden: torch.Tensor, ids: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        slots = ids == m.ids.image
+        # only each sample's first NUM_IMAGE_TOKENS image slots (W; a grasp sample's crop follows)
+        first = slots & (slots.long().cumsum(1) <= NUM_IMAGE_TOKENS)
+        logit = self.linear(hidden[first].float()).squeeze(-1)
+        return F.binary_cross_entropy_with_logits(logit, target.to(logit.device))
+
+
 def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.device, train_vision: bool,
-                 autocast: bool, loc_sigma: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+                 autocast: bool, loc_sigma: float = 0.0, probe: ObjectnessProbe | None = None,
+                 aux_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     b = {k: v.to(device) for k, v in batch.items()}
     ids = b["ids"]
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
@@ -280,6 +306,10 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
         ang = F.cross_entropy(a[:, 4:4 + ANGLE_BINS], tgt[:, 4].long())
         loss = loss + l1 + 0.1 * ang
         parts.update(l1=float(l1.detach()), ang=float(ang.detach()))
+    if probe is not None and aux_weight > 0:
+        obj = probe.loss(m, hidden, ids, b["objectness"])
+        loss = loss + aux_weight * obj
+        parts["obj"] = float(obj.detach())
     parts["loss"] = float(loss.detach())
     return loss, parts
 
@@ -377,6 +407,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="which labelled grasp is the regression target: row 0 (official) or the one nearest the box centre")
     ap.add_argument("--loc-sigma", type=float, default=0.0,
                     help="Gaussian-smoothed <loc> targets, in bins (0: one-hot, the official recipe)")
+    ap.add_argument("--aux-objectness", type=float, default=0.0, metavar="W",
+                    help="weight of a training-only objectness loss on W's image tokens (0: off, the "
+                         "official recipe; see ObjectnessProbe)")
     ap.add_argument("--mask", choices=["prefix_bidirectional", "causal"], default="prefix_bidirectional")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast (default: on CUDA)")
@@ -476,6 +509,16 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     train.cache_limit = args.image_cache
     log(f"data: {len(train_t)} objects -> {len(train)} samples; held out: {len(val_t)} objects")
 
+    probe = None
+    if args.aux_objectness > 0:
+        probe = ObjectnessProbe(m.hidden_size).to(device)
+        g = torch.Generator().manual_seed(args.seed + 2)
+        with torch.no_grad():
+            probe.linear.weight.copy_(torch.randn(probe.linear.weight.shape, generator=g) * m.hidden_size ** -0.5)
+            probe.linear.bias.zero_()
+        if state is not None and state.get("probe") is not None:
+            probe.load_state_dict(state["probe"])
+        params = params + list(probe.parameters())
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay, betas=(0.9, 0.999), eps=1e-8)
     step = 0
     log_path = args.out / "train_log.jsonl"
@@ -493,7 +536,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         "init": args.init, "data": args.data, "trained_parts": list(parts), "lora_rank": args.lora,
         "steps": args.steps, "batch": args.batch, "grad_accum": args.grad_accum, "lr": args.lr,
         "schedule": args.schedule, "warmup": args.warmup, "warmup_steps": args.warmup_steps, "bbox_ratio": args.bbox_ratio, "batch_by_kind": args.batch_by_kind, "seed": args.seed,
-        "grasp_target": args.grasp_target, "loc_sigma": args.loc_sigma,
+        "grasp_target": args.grasp_target, "loc_sigma": args.loc_sigma, "aux_objectness": args.aux_objectness,
         "threads": args.threads, "device": args.device, "bf16": autocast,
         "command": "models/train.py " + " ".join(argv),
     }
@@ -532,7 +575,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             if args.mask == "causal":
                 for s in samples:
                     s.prefix_len = 0
-            loss, p = forward_loss(m, collate(samples, m.ids.pad), device, train_vision, autocast, args.loc_sigma)
+            loss, p = forward_loss(m, collate(samples, m.ids.pad), device, train_vision, autocast, args.loc_sigma,
+                                   probe, args.aux_objectness)
             (loss / args.grad_accum).backward()
             for kk, v in p.items():
                 agg[kk] = agg.get(kk, 0.0) + v / args.grad_accum
@@ -562,6 +606,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
             save(m, ck, config, tok_json, {**meta, "completed_steps": step}, bool(args.lora))
             shutil.copyfile(log_path, ck / "train_log.jsonl")
             torch.save({"step": step, "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+                        "probe": probe.state_dict() if probe is not None else None,
                         "init": str(Path(args.init).resolve()) if not scratch else args.init, "scratch": scratch,
                         "trainable": {n: p.detach().cpu().clone() for n, p in named_params(m).items()
                                       if p.requires_grad} if args.lora else {}},

@@ -263,6 +263,7 @@ class Sample:
     images: list[torch.Tensor]  # f32[3,224,224] each, in `<image>` slot order
     action: list[float] | None = None  # MLP grasp: [x/416, y/416, w/416, h/416, bin]
     kind: str = "detect"
+    objectness: list[float] | None = None  # per patch of W (16 x 16, row-major): inside the box?
 
 
 def _loc(v: float) -> int:
@@ -292,6 +293,21 @@ def grasp_target(t: Target, rule: str) -> tuple[float, float, float, float, floa
     return min(t.grasps, key=lambda g: (g[0] - cx) ** 2 + (g[1] - cy) ** 2)
 
 
+def patch_objectness(box: tuple[float, float, float, float]) -> list[float]:
+    """1 for each of W's 16 x 16 ViT patches whose centre lies in the box, else 0; an object
+    smaller than a patch marks the patch under its centre (train.py --aux-objectness)."""
+    side = int(round(math.sqrt(NUM_IMAGE_TOKENS)))
+    step = WORKING_SIZE / side
+    x1, y1, x2, y2 = box
+    out = [1.0 if x1 <= (c + 0.5) * step <= x2 + 1 and y1 <= (r + 0.5) * step <= y2 + 1 else 0.0
+           for r in range(side) for c in range(side)]
+    if not any(out):
+        r = min(int((y1 + y2 + 1) / 2 / step), side - 1)
+        c = min(int((x1 + x2 + 1) / 2 / step), side - 1)
+        out[r * side + c] = 1.0
+    return out
+
+
 def build_sample(t: Target, kind: str, tok, ids: TokenIds, head: str, W: Image.Image | None = None,
                  pix_w: torch.Tensor | None = None, target_rule: str = "first") -> Sample:
     """kind: detect | grasp. The grasp target is row 0 of the object's grasps (the official rule)
@@ -301,7 +317,8 @@ def build_sample(t: Target, kind: str, tok, ids: TokenIds, head: str, W: Image.I
     if kind == "detect":
         prompt = [ids.image] * NUM_IMAGE_TOKENS + [ids.bos] + encode_text(tok, f"detect {t.object}") + [ids.newline]
         suffix = [ids.loc0 + n for n in box_locs(t.box)] + [ids.eos]
-        return Sample(prompt + suffix, [IGNORE] * len(prompt) + suffix, len(prompt), [pix_w], kind="detect")
+        return Sample(prompt + suffix, [IGNORE] * len(prompt) + suffix, len(prompt), [pix_w], kind="detect",
+                      objectness=patch_objectness(t.box))
     crop = siglip_pixels(W.crop(crop_region(int_box(t.box), W.width, W.height)))
     x, y, w, h, th = grasp_target(t, target_rule)
     base = [ids.image] * (2 * NUM_IMAGE_TOKENS) + [ids.bos] + encode_text(tok, f"grasp the {t.object}")
@@ -314,7 +331,8 @@ def build_sample(t: Target, kind: str, tok, ids: TokenIds, head: str, W: Image.I
         vals = [x / WORKING_SIZE, y / WORKING_SIZE, w / WORKING_SIZE, h / WORKING_SIZE, _norm_theta(th) / 180]
         suffix = [ids.loc0 + _loc(v) for v in vals] + [ids.eos]
         action = None
-    return Sample(prompt + suffix, [IGNORE] * len(prompt) + suffix, len(prompt), [pix_w, crop], action, kind="grasp")
+    return Sample(prompt + suffix, [IGNORE] * len(prompt) + suffix, len(prompt), [pix_w, crop], action, kind="grasp",
+                  objectness=patch_objectness(t.box))
 
 
 @dataclass
@@ -391,6 +409,8 @@ def collate(samples: list[Sample], pad_id: int) -> dict[str, torch.Tensor]:
         "positions": torch.arange(1, T + 1).expand(B, T),  # 1-based, as PaliGemma (§6.2 step 5)
         "pixels": torch.stack([p for s in samples for p in s.images]),
         "actions": torch.tensor(acts, dtype=torch.float32) if acts else torch.zeros(0, 5),
+        # W's patches of every sample (its first NUM_IMAGE_TOKENS image slots), in slot order
+        "objectness": torch.tensor([v for s in samples for v in (s.objectness or [0.0] * NUM_IMAGE_TOKENS)]),
     }
 
 

@@ -78,9 +78,9 @@ fn dry_run_on_the_shipped_frame_plans_a_grasp_and_writes_the_annotated_image() {
 #[test]
 fn dry_run_refusal_is_reported_with_its_stage() {
     let out_dir = tempfile::tempdir().unwrap();
-    // The random-weight tiny model decodes no valid box for this prompt.
+    // A package whose output is not finite (NaN in the final norm): the model stage refuses it.
     let out = graspd()
-        .args(["dry-run", "--object", "green ball", "--json", "--out"])
+        .args(["dry-run", "--object", "cup", "--json", "--model", "target/fixtures/packages-broken/tiny-mlp-nan-fp32", "--out"])
         .arg(out_dir.path())
         .output()
         .unwrap();
@@ -105,8 +105,9 @@ fn dry_run_without_libtorch_says_so() {
 fn infer_json_has_exactly_the_documented_keys() {
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("a.png");
-    // Prompts for which the random-weight packages decode a box (see tests/model_parity.rs).
-    for (head, extra, object) in [("mlp", "actions", "cup"), ("lm", "grasp_token_ids", "blue box")] {
+    // The demo prompt: make_fixtures chose each random-weight package's seed so that it decodes
+    // a box and a grasp there.
+    for (head, extra, object) in [("mlp", "actions", "cup"), ("lm", "grasp_token_ids", "cup")] {
         let out = graspd()
             .args(["infer", "--json", "--object", object, "--image", "firmware_config/recorded/frame_000.png", "--model"])
             .arg(format!("target/fixtures/packages/tiny-{head}-fp32"))

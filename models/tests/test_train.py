@@ -23,7 +23,7 @@ from make_checkpoint import write_checkpoint  # noqa: E402
 from reference import crop_region, load_reference, ReferenceOptions, run_query  # noqa: E402
 from train_data import (  # noqa: E402
     IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
-    write_labels_jsonl,
+    patch_objectness, write_labels_jsonl,
 )
 from vcot_common import load_checkpoint  # noqa: E402
 
@@ -121,6 +121,26 @@ def test_batches_by_kind_cover_the_epoch_once_each_of_one_kind():
     assert all(len({kinds[i] for i in b}) == 1 and len(b) <= 2 for b in got)
     assert got == train.batches_by_kind(kinds, 2, seed=3, epoch=0)
     assert got != train.batches_by_kind(kinds, 2, seed=3, epoch=1)
+
+
+def test_patch_objectness_marks_the_patches_under_the_box():
+    # W is 416 px over 16 patches of 26 px: centres at 13, 39, 65, ...
+    m = patch_objectness((0, 0, 51, 25))  # centres x 13, 39 (<= 52) and y 13 (<= 26)
+    assert len(m) == 256 and sum(m) == 2 and m[0] == m[1] == 1.0
+    tiny = patch_objectness((100, 200, 105, 204))  # between centres: the patch under its centre
+    assert sum(tiny) == 1 and tiny[(202 // 26) * 16 + 102 // 26] == 1.0
+
+
+def test_aux_objectness_trains_and_is_not_saved(jsonl_data, tmp_path):
+    ck = run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"), "--train", "all",
+                   "--steps", "3", "--batch", "4", "--lr", "1e-3", "--eval-every", "100", "--log-every", "1",
+                   "--aux-objectness", "1.0", "--batch-by-kind", "--bbox-ratio", "2")
+    log = log_of(ck)
+    assert all("obj" in r for r in log)
+    keys = set(load_file(str(ck / "model.safetensors")))
+    plain = run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "plain"),
+                      "--train", "all", "--steps", "1", "--batch", "4", "--eval-every", "100")
+    assert keys == set(load_file(str(plain / "model.safetensors")))
 
 
 def test_cvat_reader_maps_frames_like_inference(tmp_path):

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The trained default model's figures (docs/trained-model.md), reproducibly:
+#   1. 300 held-out scenes of each split (seed 1001; the training set is seed 1), scored with
+#      VCoT's metric for the fp32 and int8 packages side by side (per-object tables, failure images);
+#   2. the simulated cell: N commands per camera set-up, closed loop, with the fp32 package.
+# Usage: scripts/eval-trained.sh [OUT] (default out/eval-trained); SCENES=300 TRIALS=50 by default;
+# FP32 / INT8: the two packages (default target/models/sees-{fp32,int8}, export.py's output for
+# docs/trained-model.md's checkpoint). Needs a release build (cargo build --release).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out="${1:-out/eval-trained}"
+scenes="${SCENES:-300}"
+trials="${TRIALS:-50}"
+bin=target/release/graspd
+fp32="${FP32:-target/models/sees-fp32}"
+int8="${INT8:-target/models/sees-int8}"
+mkdir -p "$out"
+for split in seen unseen-colour unseen-background unseen-clutter; do
+  ds="data/eval-$split-$scenes"
+  [ -e "$ds/labels.jsonl" ] || "$bin" sim dataset --split "$split" --scenes "$scenes" --seed 1001 --out "$ds" --jobs 2
+  "$bin" eval --model "$fp32" --model "$int8" --dataset "$ds" \
+    --out "$out/$split" --json > "$out/eval-$split.json"
+  "$bin" eval --model "$fp32" --model "$int8" --dataset "$ds" \
+    --out "$out/$split" --resume > "$out/eval-$split.txt" 2>/dev/null
+done
+for setup in eye-to-hand eye-in-hand; do
+  "$bin" sim trial --model "$fp32" --setup "$setup" --trials "$trials" --seed 1001 \
+    --out "$out/trial-$setup" --json > "$out/trial-$setup.json"
+done
+python3 - "$out" <<'PY'
+import json, sys, pathlib
+out = pathlib.Path(sys.argv[1])
+print("| split | fp32 success | int8 success | fp32 box IoU >= 0.5 | samples |")
+print("|---|---|---|---|---|")
+for split in ("seen", "unseen-colour", "unseen-background", "unseen-clutter"):
+    r = json.loads((out / f"eval-{split}.json").read_text())
+    a, b = r["models"]
+    print(f"| {split} | {a['success_rate']:.1%} | {b['success_rate']:.1%} | "
+          f"{a['box_iou_050'][0] / a['box_iou_050'][1]:.1%} | {a['samples']} |")
+print()
+print("| set-up | success | wrong object | position error median / p90 (mm) | yaw error median / p90 (deg) |")
+print("|---|---|---|---|---|")
+for setup in ("eye-to-hand", "eye-in-hand"):
+    t = json.loads((out / f"trial-{setup}.json").read_text())
+    f = lambda v: "-" if v is None else f"{v:.1f}"
+    print(f"| {setup} | {t['success_rate']:.0%} of {t['trials']} | {t['wrong_object_rate']:.0%} | "
+          f"{f(t['position_error_mm_median'])} / {f(t['position_error_mm_p90'])} | "
+          f"{f(t['yaw_error_deg_median'])} / {f(t['yaw_error_deg_p90'])} |")
+PY
