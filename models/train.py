@@ -18,6 +18,9 @@
 * AdamW, cosine schedule with warm-up (3 %), weight decay 0, gradient clipping; `--device cuda`
   runs bf16 autocast; `--grad-checkpointing`; `--lora R` trains rank-R adapters on the decoder's
   projections (merged into the weights on save, so the layout stays the released one).
+* From scratch (not the official recipe, each off by default): `--aux-objectness W`, a
+  training-only BCE on which of W's patches hold the named object (ObjectnessProbe, not saved);
+  `--loc-sigma`; `--bbox-ratio` above 1 (repeated detect samples); `--batch-by-kind`.
 * Deterministic on CPU for a given seed and thread count (sample order, detect subset and
   initialisation all come from --seed; deterministic kernels). `--resume CKPT/checkpoint-N`
   continues a run bit for bit.
