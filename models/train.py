@@ -162,8 +162,7 @@ def reinit(m: VCoTModel, seed: int) -> None:
     # <loc> bin v covers [v, v+1) / 1024 of the image side: its centre in patch units. y and x
     # share the tokens, so a row holds the code twice (a linear map reads either ViT half).
     loc = (torch.arange(LOC_COUNT, dtype=torch.float64) + 0.5) / LOC_COUNT * side
-    code = fourier_code(loc, D // 2)
-    rows = torch.cat([code, fourier_code(loc, D - D // 2)], 1) * (D ** -0.5) * 2
+    rows = torch.cat([fourier_code(loc, D // 2), fourier_code(loc, D - D // 2)], 1) * (D ** -0.5) * 2
     emb[m.ids.loc0:m.ids.loc0 + LOC_COUNT] = rows
     if not m.tied_head:
         m.lm.lm_head.weight.copy_(emb)
@@ -330,6 +329,15 @@ def order(n: int, seed: int, epoch: int) -> list[int]:
     idx = list(range(n))
     random.Random(seed * 1000003 + epoch).shuffle(idx)
     return idx
+
+
+def epoch_batches(kinds: list[str], batch: int, seed: int, epoch: int, by_kind: bool) -> list[list[int]]:
+    """One epoch's batches of sample indices: the seeded order cut into full batches, or with
+    --batch-by-kind, batches_by_kind."""
+    if by_kind:
+        return batches_by_kind(kinds, batch, seed, epoch)
+    idx = order(len(kinds), seed, epoch)
+    return [idx[j * batch:(j + 1) * batch] for j in range(max(1, len(kinds) // batch))]
 
 
 def batches_by_kind(kinds: list[str], batch: int, seed: int, epoch: int) -> list[list[int]]:
@@ -547,11 +555,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         # the batch builder always makes the prefix-LM mask; causal = a prefix of length 0
         log("note: --mask causal trains causally over the whole sequence (the official FA2 run)")
 
-    per_epoch = max(1, len(train) // args.batch)
     kinds = [kind for _, kind in train.items]
-    epoch_batches: dict[int, list[list[int]]] = {}
-    if args.batch_by_kind:
-        per_epoch = len(batches_by_kind(kinds, args.batch, args.seed, 0))
+    # the current epoch's batches, made once per epoch (every epoch has as many)
+    batches = (0, epoch_batches(kinds, args.batch, args.seed, 0, args.batch_by_kind))
+    per_epoch = len(batches[1])
     ema: dict[str, float] = {}
     t0 = time.time()
     bar = None
@@ -567,13 +574,9 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         for micro in range(args.grad_accum):
             k = step * args.grad_accum + micro
             epoch, pos = divmod(k, per_epoch)
-            if args.batch_by_kind:
-                if epoch not in epoch_batches:
-                    epoch_batches.clear()
-                    epoch_batches[epoch] = batches_by_kind(kinds, args.batch, args.seed, epoch)
-                idx = epoch_batches[epoch][pos]
-            else:
-                idx = order(len(train), args.seed, epoch)[pos * args.batch:(pos + 1) * args.batch]
+            if batches[0] != epoch:
+                batches = (epoch, epoch_batches(kinds, args.batch, args.seed, epoch, args.batch_by_kind))
+            idx = batches[1][pos]
             samples = [train.get(i) for i in idx]
             if args.mask == "causal":
                 for s in samples:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The trained default model's figures (docs/trained-model.md), reproducibly:
+# A trained model's figures (docs/trained-model.md), reproducibly:
 #   1. 300 held-out scenes of each split (seed 1001; the training set is seed 1), scored with
 #      VCoT's metric for the fp32 and int8 packages side by side (per-object tables, failure images);
 #   2. the simulated cell: N commands per camera set-up, closed loop, with the fp32 package.

@@ -50,6 +50,5 @@ ln -sfn "$(cd .venv && ls -d lib/python3*/site-packages/torch)" .venv/libtorch
 step "generated models and fixtures (target/fixtures)"
 bash models/make_fixtures.sh target/fixtures
 
-
 step "cargo build"
 cargo build --locked 2>&1 | tail -n 3
