@@ -20,7 +20,8 @@
   projections (merged into the weights on save, so the layout stays the released one).
 * From scratch (not the official recipe, each off by default): `--aux-objectness W`, a
   training-only BCE on which of W's patches hold the named object (ObjectnessProbe, not saved);
-  `--loc-sigma`; `--bbox-ratio` above 1 (repeated detect samples); `--batch-by-kind`.
+  `--aux-grasp-loc W`, a training-only `<loc>` CE on the grasp tokens (grasp_loc_loss, not saved);
+  `--angle-weight` (official 0.1); `--loc-sigma`; `--bbox-ratio` above 1 (repeated detect samples); `--batch-by-kind`.
 * Deterministic on CPU for a given seed and thread count (sample order, detect subset and
   initialisation all come from --seed; deterministic kernels). `--resume CKPT/checkpoint-N`
   continues a run bit for bit.
@@ -50,7 +51,7 @@ import make_checkpoint  # noqa: E402
 from make_checkpoint import PRESETS, Preset  # noqa: E402
 from train_data import IGNORE, SampleSet, collate, read_any, split_by_image  # noqa: E402
 from vcot_common import (  # noqa: E402
-    ANGLE_BINS, LOC_COUNT, NUM_IMAGE_TOKENS, VCoTModel, load_checkpoint, log,
+    ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, VCoTModel, load_checkpoint, log,
 )
 
 # The from-scratch preset of graspd's default trained model: small enough to learn on a 2-core
@@ -271,9 +272,30 @@ class ObjectnessProbe(nn.Module):
         return F.binary_cross_entropy_with_logits(logit, target.to(logit.device))
 
 
+def grasp_loc_loss(m: VCoTModel, action_hidden: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
+    """--aux-grasp-loc: a training-only CE that reads the first four `<action>` tokens' hidden
+    states through the tied `<loc>` rows, against the grasp's x, y, w, h as `<loc>` bins. Not
+    the official recipe and not saved. A from-scratch model learns to point `<loc>` tokens at
+    the named object (detect) long before its MLP head learns to regress W-frame coordinates
+    from the same attention; this lends the grasp tokens detect's read-out, and the MLP head
+    then only has to turn a position code into a number."""
+    h = action_hidden.reshape(target.shape[0], NUM_ACTION_TOKENS, -1)[:, :4]
+    rows = m.lm.lm_head.weight[m.ids.loc0:m.ids.loc0 + LOC_COUNT]
+    logits = (h.float() @ rows.float().T).reshape(-1, LOC_COUNT)
+    if m.final_softcap:
+        logits = torch.tanh(logits / m.final_softcap) * m.final_softcap
+    bins = (target[:, :4].clamp(0, 1) * (LOC_COUNT - 1)).long().reshape(-1)
+    if sigma <= 0:
+        return F.cross_entropy(logits, bins)
+    grid = torch.arange(LOC_COUNT, device=logits.device, dtype=torch.float32)
+    g = torch.exp(-0.5 * ((grid[None] - bins[:, None].float()) / sigma) ** 2)
+    return F.cross_entropy(logits, g / g.sum(1, keepdim=True))
+
+
 def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.device, train_vision: bool,
                  autocast: bool, loc_sigma: float = 0.0, probe: ObjectnessProbe | None = None,
-                 aux_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+                 aux_weight: float = 0.0, grasp_loc_weight: float = 0.0,
+                 angle_weight: float = 0.1) -> tuple[torch.Tensor, dict[str, float]]:
     b = {k: v.to(device) for k, v in batch.items()}
     ids = b["ids"]
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
@@ -302,12 +324,17 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
         tok = F.cross_entropy(logits, soft)
     loss = tok
     if m.action_head is not None and b["actions"].shape[0]:
-        a = m.action_head(hidden[ids == m.ids.action].float()).reshape(b["actions"].shape[0], -1)
+        act_hidden = hidden[ids == m.ids.action]
+        a = m.action_head(act_hidden.float()).reshape(b["actions"].shape[0], -1)
         tgt = b["actions"]
         l1 = F.l1_loss(a[:, :4], tgt[:, :4])
         ang = F.cross_entropy(a[:, 4:4 + ANGLE_BINS], tgt[:, 4].long())
-        loss = loss + l1 + 0.1 * ang
+        loss = loss + l1 + angle_weight * ang
         parts.update(l1=float(l1.detach()), ang=float(ang.detach()))
+        if grasp_loc_weight > 0:
+            gl = grasp_loc_loss(m, act_hidden, tgt, loc_sigma)
+            loss = loss + grasp_loc_weight * gl
+            parts["gloc"] = float(gl.detach())
     if probe is not None and aux_weight > 0:
         obj = probe.loss(m, hidden, ids, b["objectness"])
         loss = loss + aux_weight * obj
@@ -356,12 +383,13 @@ def batches_by_kind(kinds: list[str], batch: int, seed: int, epoch: int) -> list
 
 @torch.no_grad()
 def held_out_loss(m: VCoTModel, val: SampleSet, batch: int, device, train_vision: bool, autocast: bool,
-                  loc_sigma: float = 0.0) -> dict:
+                  loc_sigma: float = 0.0, grasp_loc_weight: float = 0.0) -> dict:
     tot: dict[str, float] = {}
     n = 0
     for i in range(0, len(val), batch):
         samples = [val.get(k) for k in range(i, min(len(val), i + batch))]
-        _, p = forward_loss(m, collate(samples, m.ids.pad), device, False, autocast, loc_sigma)
+        _, p = forward_loss(m, collate(samples, m.ids.pad), device, False, autocast, loc_sigma,
+                            grasp_loc_weight=grasp_loc_weight)
         for k, v in p.items():
             tot[k] = tot.get(k, 0.0) + v * len(samples)
         n += len(samples)
@@ -421,6 +449,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--aux-objectness", type=float, default=0.0, metavar="W",
                     help="weight of a training-only objectness loss on W's image tokens (0: off, the "
                          "official recipe; see ObjectnessProbe)")
+    ap.add_argument("--aux-grasp-loc", type=float, default=0.0, metavar="W",
+                    help="weight of a training-only <loc> CE on the grasp tokens' x, y, w, h (0: off, the "
+                         "official recipe; see grasp_loc_loss)")
+    ap.add_argument("--angle-weight", type=float, default=0.1,
+                    help="weight of the 18-bin angle CE (0.1: the official recipe)")
     ap.add_argument("--mask", choices=["prefix_bidirectional", "causal"], default="prefix_bidirectional")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast (default: on CUDA)")
@@ -548,6 +581,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         "steps": args.steps, "batch": args.batch, "grad_accum": args.grad_accum, "lr": args.lr,
         "schedule": args.schedule, "warmup": args.warmup, "warmup_steps": args.warmup_steps, "bbox_ratio": args.bbox_ratio, "batch_by_kind": args.batch_by_kind, "seed": args.seed,
         "grasp_target": args.grasp_target, "loc_sigma": args.loc_sigma, "aux_objectness": args.aux_objectness,
+        "aux_grasp_loc": args.aux_grasp_loc, "angle_weight": args.angle_weight,
         "threads": args.threads, "device": args.device, "bf16": autocast,
         "command": "models/train.py " + " ".join(argv),
     }
@@ -582,7 +616,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
                 for s in samples:
                     s.prefix_len = 0
             loss, p = forward_loss(m, collate(samples, m.ids.pad), device, train_vision, autocast, args.loc_sigma,
-                                   probe, args.aux_objectness)
+                                   probe, args.aux_objectness, args.aux_grasp_loc, args.angle_weight)
             (loss / args.grad_accum).backward()
             for kk, v in p.items():
                 agg[kk] = agg.get(kk, 0.0) + v / args.grad_accum
@@ -596,7 +630,8 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         if val is not None and (step % args.eval_every == 0 or step == args.steps):
             for mod in (m.vision, m.lm, m.action_head):
                 mod.eval()
-            rec.update({k: round(v, 5) for k, v in held_out_loss(m, val, args.batch, device, train_vision, autocast, args.loc_sigma).items()})
+            rec.update({k: round(v, 5) for k, v in held_out_loss(m, val, args.batch, device, train_vision, autocast, args.loc_sigma,
+                                                             args.aux_grasp_loc).items()})
             for mod in (m.vision, m.lm, m.action_head):
                 mod.train()
             log(f"step {step}: held-out " + " ".join(f"{k[4:]}={v:.4f}" for k, v in rec.items() if k.startswith("val_")))

@@ -19,13 +19,14 @@ sys.path.insert(0, str(HERE))
 torch.set_num_threads(1)
 
 import train  # noqa: E402
+from train import grasp_loc_loss  # noqa: E402
 from make_checkpoint import write_checkpoint  # noqa: E402
 from reference import crop_region, load_reference, ReferenceOptions, run_query  # noqa: E402
 from train_data import (  # noqa: E402
     IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
     patch_objectness, write_labels_jsonl,
 )
-from vcot_common import load_checkpoint  # noqa: E402
+from vcot_common import LOC_COUNT, NUM_ACTION_TOKENS, load_checkpoint  # noqa: E402
 
 
 def _scene(path: Path, size: tuple[int, int], rects: list[tuple[int, int, int, int, tuple]]) -> None:
@@ -141,6 +142,29 @@ def test_aux_objectness_trains_and_is_not_saved(jsonl_data, tmp_path):
     plain = run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "plain"),
                       "--train", "all", "--steps", "1", "--batch", "4", "--eval-every", "100")
     assert keys == set(load_file(str(plain / "model.safetensors")))
+
+
+def test_aux_grasp_loc_reads_the_grasp_through_the_loc_rows(jsonl_data, tiny_ckpt):
+    m = load_checkpoint(tiny_ckpt, torch.float32, "mlp", None, attention="sdpa")
+    rows = m.lm.lm_head.weight[m.ids.loc0:m.ids.loc0 + LOC_COUNT]
+    tgt = torch.tensor([[0.25, 0.5, 0.1, 0.9, 3.0]])
+    want = (tgt[0, :4] * (LOC_COUNT - 1)).long()
+    hid = torch.zeros(NUM_ACTION_TOKENS, rows.shape[1])
+    hid[:4] = rows[want].detach() * 50  # hidden states that point at the right <loc> rows
+    right = float(grasp_loc_loss(m, hid, tgt, 0.0))
+    hid[:4] = rows[(want + 300) % LOC_COUNT].detach() * 50
+    assert right < float(grasp_loc_loss(m, hid, tgt, 0.0))
+
+
+def test_aux_grasp_loc_and_angle_weight_train_and_are_logged(jsonl_data, tmp_path):
+    ck = run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"), "--train", "all",
+                   "--steps", "4", "--batch", "4", "--lr", "1e-3", "--eval-every", "100", "--log-every", "1",
+                   "--aux-grasp-loc", "1.0", "--angle-weight", "1.0", "--loc-sigma", "4", "--batch-by-kind")
+    log = log_of(ck)
+    assert any("gloc" in r for r in log) and all(r["gloc"] > 0 for r in log if "gloc" in r)
+    cfg = json.loads((ck / "config.json").read_text())
+    meta = json.dumps(cfg)
+    assert '"aux_grasp_loc": 1.0' in meta and '"angle_weight": 1.0' in meta
 
 
 def test_cvat_reader_maps_frames_like_inference(tmp_path):
