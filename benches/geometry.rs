@@ -5,12 +5,12 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use graspd::eval::metric::{iou, GraspRect};
+use graspd::eval::metric::iou;
+use graspd::grasp::GraspRect;
 use graspd::geometry::frames::{rot_x, rot_z, Base, Camera, Pose, Target, Tool};
 use graspd::geometry::grasp::{pixel_to_pose, PixelToPoseOptions};
 use graspd::geometry::handeye::{solve_hand_eye, HandEyeMethod, HandEyeSample};
 use graspd::geometry::intrinsics::{Distortion, Intrinsics, UndistortCriteria};
-use graspd::geometry::working::GraspPx;
 use graspd::geometry::HandEyeSetup;
 use nalgebra::{Vector2, Vector3};
 
@@ -44,7 +44,7 @@ fn main() {
     let distorted = Intrinsics { dist: Distortion { k1: 0.1283, k2: -0.2641, p1: 0.00071, p2: -0.00042, k3: 0.1017 }, ..pinhole.clone() };
     let strong = Intrinsics { dist: Distortion { k1: -0.35, k2: 0.12, p1: 0.001, p2: 0.0005, k3: -0.02 }, ..pinhole.clone() };
     let cam = Pose::<Base, Camera>::from_parts(rot_z(0.1) * rot_x(std::f64::consts::PI - 0.6), Vector3::new(0.5, -0.45, 0.7));
-    let g = GraspPx { x: 900.0, y: 500.0, w: 80.0, h: 25.0, theta_deg: 35.0 };
+    let g = GraspRect { x: 900.0, y: 500.0, w: 80.0, h: 25.0, theta_deg: 35.0 };
     let opts = PixelToPoseOptions::default();
     pixel_to_pose(&pinhole, &cam, &g, &opts, 0.0).expect("bench grasp must be valid");
 

@@ -9,6 +9,7 @@ pub mod config;
 pub mod daemon;
 pub mod eval;
 pub mod geometry;
+pub mod grasp;
 pub mod logging;
 pub mod model;
 pub mod sim;

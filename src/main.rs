@@ -483,7 +483,7 @@ fn main() -> ExitCode {
         })(),
         Cmd::PixelToPose { intrinsics, extrinsics, table_z, arm_pose, grasp, json } => (|| {
             let arm_pose = arm_pose.map(|p| graspd::geometry::KortexPose::parse_csv(&p)).transpose()?;
-            let g = graspd::geometry::GraspPx::parse_csv(&grasp)?;
+            let g = graspd::geometry::parse_grasp_csv(&grasp)?;
             let r = graspd::geometry::pixel_to_pose_cli(&intrinsics, &extrinsics, table_z, arm_pose, (g.x, g.y, g.w, g.h, g.theta_deg))?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);

@@ -28,7 +28,7 @@ fn labels_read_from_pt_match_the_python_conversion() {
         assert_eq!(ours.len(), theirs.len(), "{id}");
         for (a, b) in ours.iter().zip(theirs) {
             let b: Vec<f64> = b.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-            let a = [a.quality, a.x, a.y, a.w, a.h, a.theta_deg];
+            let a = [a.quality, a.rect.x, a.rect.y, a.rect.w, a.rect.h, a.rect.theta_deg];
             for (x, y) in a.iter().zip(&b) {
                 assert!((x - y).abs() < 1e-4, "{id}: {a:?} vs {b:?}");
             }

@@ -6,7 +6,8 @@
 mod common;
 
 use common::Rng;
-use graspd::eval::metric::{iou, success, GraspRect, SuccessRule};
+use graspd::eval::metric::{iou, success, SuccessRule};
+use graspd::grasp::GraspRect;
 
 /// Point-in-convex-polygon (either orientation), boundary counted inside.
 fn inside(poly: &[[f64; 2]; 4], x: f64, y: f64) -> bool {

@@ -10,7 +10,8 @@ use common::{fixture, look_at, Rng};
 use graspd::geometry::frames::{rot_x, rot_z, Base, Camera, KortexPose, Pose, Tool};
 use graspd::geometry::grasp::{pixel_ray_to_plane, pixel_to_pose, pixel_to_pose_cli, PixelToPoseOptions};
 use graspd::geometry::intrinsics::{Distortion, Intrinsics};
-use graspd::geometry::working::{GraspPx, RoiSpec, WorkingImageMap};
+use graspd::geometry::working::{RoiSpec, WorkingImageMap};
+use graspd::grasp::GraspRect;
 use graspd::geometry::{Extrinsics, ExtrinsicsFile, Geometry, GeometryError, GeometrySettings, HandEyeSetup};
 use nalgebra::{Point3, Vector2, Vector3};
 
@@ -36,7 +37,7 @@ struct Truth {
 
 /// The pixel grasp the camera sees: the two opening end-points projected with the forward
 /// (distorting) model, the rectangle centred between them; h from the jaw end-points.
-fn observe(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, t: &Truth) -> GraspPx {
+fn observe(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, t: &Truth) -> GraspRect {
     let cam_t_base = base_t_cam.inverse();
     let proj = |p: Vector3<f64>| -> Vector2<f64> {
         let pc = cam_t_base.isometry().transform_point(&Point3::from(p));
@@ -48,7 +49,7 @@ fn observe(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, t: &Truth) -> Gra
     let (fp, fm) = (proj(t.centre + v * (t.finger / 2.0)), proj(t.centre - v * (t.finger / 2.0)));
     let mid = (ep + em) / 2.0;
     let a = ep - em;
-    GraspPx { x: mid.x, y: mid.y, w: a.norm(), h: (fp - fm).norm(), theta_deg: a.y.atan2(a.x).to_degrees() }
+    GraspRect { x: mid.x, y: mid.y, w: a.norm(), h: (fp - fm).norm(), theta_deg: a.y.atan2(a.x).to_degrees() }
 }
 
 /// Yaw difference modulo 180°, degrees.
@@ -152,7 +153,7 @@ fn rays_nearly_parallel_to_the_table_are_refused() {
     // Camera 5 cm above the table looking almost horizontally.
     let cam = look_at(Vector3::new(0.0, 0.0, 0.05), Vector3::new(1.0, 0.0, 0.05), Vector3::new(0.0, -1.0, 0.0));
     let intr = d435(Distortion::none());
-    let g = GraspPx { x: 641.82, y: 500.0, w: 30.0, h: 10.0, theta_deg: 0.0 };
+    let g = GraspRect { x: 641.82, y: 500.0, w: 30.0, h: 10.0, theta_deg: 0.0 };
     let e = pixel_to_pose(&intr, &cam, &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
     match e {
         GeometryError::RayNearlyParallel { elevation_deg, min_deg, .. } => assert!(elevation_deg < min_deg && elevation_deg > 0.0),
@@ -162,7 +163,7 @@ fn rays_nearly_parallel_to_the_table_are_refused() {
     let opts = PixelToPoseOptions { min_ray_elevation_rad: 5f64.to_radians(), ..Default::default() };
     assert!(pixel_to_pose(&intr, &cam, &g, &opts, 0.0).is_ok());
     // Pixels above the horizon never reach the table.
-    let up = GraspPx { y: 100.0, ..g };
+    let up = GraspRect { y: 100.0, ..g };
     assert!(pixel_to_pose(&intr, &cam, &up, &opts, 0.0).is_err());
 }
 
@@ -280,12 +281,12 @@ fn grasps_outside_the_image_are_refused_on_both_paths() {
     .unwrap();
     // Top-left ROI: the working image is the left 720×720 square; x = 500 of 416 is past
     // the right edge of the square but inside the frame, x = 1000 maps past the frame's edge.
-    let inside = GraspPx { x: 500.0, y: 200.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
+    let inside = GraspRect { x: 500.0, y: 200.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
     geo.grasp_from_working(&inside, None, None).unwrap();
-    let outside = GraspPx { x: 1000.0, y: 200.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
+    let outside = GraspRect { x: 1000.0, y: 200.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
     let e = geo.grasp_from_working(&outside, None, None).unwrap_err();
     assert!(matches!(e, GeometryError::GraspOutsideImage { width: 1280, height: 720, .. }), "{e}");
-    let below = GraspPx { x: 100.0, y: -30.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
+    let below = GraspRect { x: 100.0, y: -30.0, w: 40.0, h: 10.0, theta_deg: 0.0 };
     assert!(matches!(geo.grasp_from_working(&below, None, None), Err(GeometryError::GraspOutsideImage { .. })));
 }
 
@@ -351,7 +352,7 @@ fn pixel_to_pose_inverts_the_forward_model() {
             let intr = d435(dist);
             let mut worst: f64 = 0.0;
             for _ in 0..30 {
-                let g = GraspPx { x: rng.range(300.0, 980.0), y: rng.range(150.0, 570.0), w: rng.range(30.0, 150.0), h: rng.range(10.0, 40.0), theta_deg: rng.range(0.0, 180.0) };
+                let g = GraspRect { x: rng.range(300.0, 980.0), y: rng.range(150.0, 570.0), w: rng.range(30.0, 150.0), h: rng.range(10.0, 40.0), theta_deg: rng.range(0.0, 180.0) };
                 let th = g.theta_deg.to_radians();
                 let c = Vector2::new(g.x, g.y);
                 let along = Vector2::new(th.cos(), th.sin()) * (g.w / 2.0);

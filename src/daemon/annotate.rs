@@ -4,8 +4,8 @@
 
 use image::{Rgb, RgbImage};
 
-use crate::eval::metric::GraspRect;
-use crate::model::{CropRegion, PixelBox, PixelGrasp};
+use crate::grasp::GraspRect;
+use crate::model::{CropRegion, PixelBox};
 
 const YELLOW: Rgb<u8> = Rgb([255, 220, 0]);
 const BLUE: Rgb<u8> = Rgb([40, 120, 255]);
@@ -41,19 +41,19 @@ fn rect(img: &mut RgbImage, l: i64, t: i64, r: i64, b: i64, c: Rgb<u8>) {
 
 /// Corners of the grasp rectangle, in the metric's (cv2.boxPoints) order: the
 /// jaw sides are 0–1 and 2–3, the opening sides 1–2 and 3–0.
-pub fn grasp_corners(g: &PixelGrasp) -> [(f64, f64); 4] {
-    GraspRect::new(g.x, g.y, g.w, g.h, g.theta_deg).corners().map(|[x, y]| (x, y))
+pub fn grasp_corners(g: &GraspRect) -> [(f64, f64); 4] {
+    g.corners().map(|[x, y]| (x, y))
 }
 
 /// A grasp rectangle's outline in one colour (ground truth in eval images).
-pub fn draw_outline(img: &mut RgbImage, g: &PixelGrasp, c: Rgb<u8>) {
+pub fn draw_outline(img: &mut RgbImage, g: &GraspRect, c: Rgb<u8>) {
     let k = grasp_corners(g);
     for i in 0..4 {
         line(img, k[i], k[(i + 1) % 4], c, 1);
     }
 }
 
-pub fn draw_grasp(img: &mut RgbImage, g: &PixelGrasp) {
+pub fn draw_grasp(img: &mut RgbImage, g: &GraspRect) {
     let k = grasp_corners(g);
     // Sides along the opening thin, jaw sides thick.
     line(img, k[1], k[2], GREEN, 1);
@@ -65,7 +65,7 @@ pub fn draw_grasp(img: &mut RgbImage, g: &PixelGrasp) {
 }
 
 /// Draws whatever stages produced a result.
-pub fn annotate(working: &RgbImage, bbox: Option<&PixelBox>, crop: Option<&CropRegion>, grasp: Option<&PixelGrasp>) -> RgbImage {
+pub fn annotate(working: &RgbImage, bbox: Option<&PixelBox>, crop: Option<&CropRegion>, grasp: Option<&GraspRect>) -> RgbImage {
     let mut img = working.clone();
     if let Some(c) = crop {
         rect(&mut img, c.left, c.top, c.right, c.bottom, BLUE);
@@ -86,7 +86,7 @@ mod tests {
     #[test]
     fn corners_follow_cv2_box_points() {
         // θ = 90°: the opening (w) runs along +y on screen.
-        let g = PixelGrasp { x: 100.0, y: 100.0, w: 40.0, h: 10.0, theta_deg: 90.0 };
+        let g = GraspRect { x: 100.0, y: 100.0, w: 40.0, h: 10.0, theta_deg: 90.0 };
         let k = grasp_corners(&g);
         let ys: Vec<f64> = k.iter().map(|p| p.1).collect();
         let xs: Vec<f64> = k.iter().map(|p| p.0).collect();
@@ -97,7 +97,7 @@ mod tests {
     #[test]
     fn drawing_changes_pixels_and_clips() {
         let base = RgbImage::new(64, 64);
-        let g = PixelGrasp { x: 60.0, y: 60.0, w: 50.0, h: 10.0, theta_deg: 30.0 };
+        let g = GraspRect { x: 60.0, y: 60.0, w: 50.0, h: 10.0, theta_deg: 30.0 };
         let out = annotate(&base, Some(&PixelBox { x1: 5, y1: 5, x2: 20, y2: 20 }), None, Some(&g));
         assert_eq!(*out.get_pixel(5, 5), YELLOW);
         assert_eq!(*out.get_pixel(60, 60), RED);

@@ -12,7 +12,7 @@ use image::RgbImage;
 use crate::arm::motion::{self, GraspReport, GraspTarget};
 use crate::arm::{Arm, ArmError, ArmPose, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
 use crate::camera::{monotonic_now, Frame, FrameSource};
-use crate::geometry::{Base, Geometry, GraspPx, KortexPose, Pose, Tool};
+use crate::geometry::{Base, Geometry, KortexPose, Pose, Tool};
 use crate::model::{preprocess, GraspModel};
 
 pub use super::record::{FrameInfo, GraspRecord, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose};
@@ -127,8 +127,7 @@ impl Perception {
         rec.timings.model = Some((&out.timings).into());
 
         let t = Instant::now();
-        let g = out.grasp;
-        let gw = GraspPx { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg };
+        let gw = out.grasp;
         rec.grasp_camera = Some(map.grasp_to_camera(&gw));
         let pose = self.geometry.grasp_from_working(&gw, capture.as_ref(), capture.as_ref());
         rec.timings.geometry_ms = t.elapsed().as_secs_f64() * 1e3;

@@ -10,8 +10,9 @@ use serde::Serialize;
 
 use crate::arm::{ArmPose, CartesianSpeed, PlannedMotion};
 use crate::camera::PixelFormat;
-use crate::geometry::{GraspPx, KortexPose};
-use crate::model::{CropRegion, PixelBox, PixelGrasp, QueryTimings};
+use crate::geometry::KortexPose;
+use crate::grasp::GraspRect;
+use crate::model::{CropRegion, PixelBox, QueryTimings};
 
 /// Where a command ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -227,9 +228,9 @@ pub struct GraspRecord {
     pub bbox: Option<PixelBox>,
     pub crop: Option<CropRegion>,
     /// In working-image pixels.
-    pub grasp_working: Option<PixelGrasp>,
+    pub grasp_working: Option<GraspRect>,
     /// The same grasp in camera pixels.
-    pub grasp_camera: Option<GraspPx>,
+    pub grasp_camera: Option<GraspRect>,
     pub pose: Option<PoseInfo>,
     /// Motion commands in order: sent (live) or planned (dry-run, `sent: false`).
     pub motions: Vec<MotionRecord>,

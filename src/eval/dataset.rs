@@ -11,6 +11,7 @@
 use std::path::{Path, PathBuf};
 
 use super::torchfile;
+use crate::grasp::GraspRect;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -34,15 +35,11 @@ pub struct SampleRef {
     pub description: String,
 }
 
-/// A ground-truth grasp in the 416-px image: centre, opening w, jaw h, θ degrees.
+/// A ground-truth grasp in the 416-px image and its dataset quality score.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GtGrasp {
     pub quality: f64,
-    pub x: f64,
-    pub y: f64,
-    pub w: f64,
-    pub h: f64,
-    pub theta_deg: f64,
+    pub rect: GraspRect,
 }
 
 /// Splits one CSV line, honouring double quotes (descriptions contain commas).
@@ -207,14 +204,14 @@ impl Dataset {
     pub fn grasps(&self, s: &SampleRef) -> Result<Vec<GtGrasp>, DatasetError> {
         if self.jsonl.is_some() {
             let r = self.row(s).ok_or_else(|| DatasetError::Bad { path: LABELS_JSONL.into(), msg: format!("no sample `{}`", s.id) })?;
-            return Ok(r.grasps.iter().map(|g| GtGrasp { quality: 1.0, x: g[0], y: g[1], w: g[2], h: g[3], theta_deg: g[4] }).collect());
+            return Ok(r.grasps.iter().map(|g| GtGrasp { quality: 1.0, rect: GraspRect::new(g[0], g[1], g[2], g[3], g[4]) }).collect());
         }
         let path = self.root.join("grasp_label_positive").join(format!("{}.pt", s.id));
         let t = torchfile::load(&path)?;
         if t.shape.len() != 2 || t.shape[1] != 6 {
             return Err(DatasetError::Bad { path: path.display().to_string(), msg: format!("labels have shape {:?}, expected N×6", t.shape) });
         }
-        Ok(t.rows().map(|r| GtGrasp { quality: r[0], x: r[1], y: r[2], w: r[3], h: r[4], theta_deg: r[5] }).collect())
+        Ok(t.rows().map(|r| GtGrasp { quality: r[0], rect: GraspRect::new(r[1], r[2], r[3], r[4], r[5]) }).collect())
     }
 
     /// The object's box from its mask (inclusive pixel extent), when the mask exists.
@@ -305,7 +302,7 @@ mod tests {
         let s = ds.jsonl_samples(None);
         assert_eq!((s.len(), s[0].object.as_str()), (1, "red cup"));
         assert_eq!(ds.image_path(&s[0]), dir.path().join("images/a.png"));
-        assert_eq!(ds.grasps(&s[0]).unwrap()[0].theta_deg, 45.0);
+        assert_eq!(ds.grasps(&s[0]).unwrap()[0].rect.theta_deg, 45.0);
         assert_eq!(ds.mask_box(&s[0]).unwrap(), Some((1, 2, 30, 40)));
         // A bad line is named by file and line.
         std::fs::write(dir.path().join(LABELS_JSONL), format!("{line}\n{{\"id\": 3}}\n")).unwrap();

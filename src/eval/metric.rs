@@ -7,42 +7,8 @@
 //! with `cv2.intersectConvexConvex`; nothing is rasterised. (cv2 works in float32, this
 //! in f64, so values agree to ~1e-6.)
 
+use crate::grasp::GraspRect;
 use serde::{Deserialize, Serialize};
-
-/// A planar grasp rectangle in pixels, θ in degrees.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GraspRect {
-    pub x: f64,
-    pub y: f64,
-    pub w: f64,
-    pub h: f64,
-    pub theta_deg: f64,
-}
-
-impl GraspRect {
-    pub fn new(x: f64, y: f64, w: f64, h: f64, theta_deg: f64) -> Self {
-        GraspRect { x, y, w, h, theta_deg }
-    }
-
-    /// Corners in `cv2.boxPoints` order: centre + R(θ)·(∓w/2, ±h/2) as
-    /// (−w/2, +h/2), (−w/2, −h/2), (+w/2, −h/2), (+w/2, +h/2).
-    pub fn corners(&self) -> [[f64; 2]; 4] {
-        let t = self.theta_deg.to_radians();
-        let (s, c) = t.sin_cos();
-        let p = |dx: f64, dy: f64| [self.x + c * dx - s * dy, self.y + s * dx + c * dy];
-        let (hw, hh) = (self.w / 2.0, self.h / 2.0);
-        [p(-hw, hh), p(-hw, -hh), p(hw, -hh), p(hw, hh)]
-    }
-
-    /// |w·h|, the rectangle's area.
-    pub fn area(&self) -> f64 {
-        (self.w * self.h).abs()
-    }
-
-    fn is_finite(&self) -> bool {
-        [self.x, self.y, self.w, self.h, self.theta_deg].iter().all(|v| v.is_finite())
-    }
-}
 
 /// Signed shoelace area (positive for counter-clockwise in x-right/y-up terms).
 pub fn signed_area(poly: &[[f64; 2]]) -> f64 {

@@ -11,9 +11,10 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::dataset::{Dataset, DatasetError, SampleRef};
-use super::metric::{self, GraspRect, SuccessRule};
+use super::metric::{self, SuccessRule};
 use crate::model::decode::DecodeRule;
-use crate::model::{preprocess, GraspModel, ModelError, PixelGrasp};
+use crate::grasp::GraspRect;
+use crate::model::{preprocess, GraspModel, ModelError};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -91,12 +92,12 @@ pub struct EvalOptions {
 }
 
 /// Scores one prediction against all ground-truth grasps of its sample.
-pub fn score(grasp: &PixelGrasp, gts: &[super::dataset::GtGrasp], rule: SuccessRule) -> (bool, f64) {
-    let pred = GraspRect::new(grasp.x, grasp.y, grasp.w, grasp.h, grasp.theta_deg);
+pub fn score(grasp: &GraspRect, gts: &[super::dataset::GtGrasp], rule: SuccessRule) -> (bool, f64) {
+    let pred = *grasp;
     let mut best = 0.0f64;
     let mut ok = false;
     for g in gts {
-        let gt = GraspRect::new(g.x, g.y, g.w, g.h, g.theta_deg);
+        let gt = g.rect;
         best = best.max(metric::iou(&pred, &gt));
         ok |= metric::success(&pred, &gt, rule);
     }
@@ -305,7 +306,7 @@ pub fn run(
                 };
                 let mut a = crate::daemon::annotate::annotate(img, bbox, crop, grasp);
                 for g in gts.iter() {
-                    let gt = PixelGrasp { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg };
+                    let gt = g.rect;
                     crate::daemon::annotate::draw_outline(&mut a, &gt, image::Rgb([255, 0, 255]));
                 }
                 let path = out.join("failures").join(format!("{}-{}.png", s.id, sanitize(name)));
@@ -404,12 +405,12 @@ mod tests {
     use crate::eval::dataset::GtGrasp;
 
     fn gt(x: f64, y: f64, theta_deg: f64) -> GtGrasp {
-        GtGrasp { quality: 1.0, x, y, w: 60.0, h: 20.0, theta_deg }
+        GtGrasp { quality: 1.0, rect: GraspRect::new(x, y, 60.0, 20.0, theta_deg) }
     }
 
     #[test]
     fn a_prediction_matching_any_ground_truth_succeeds() {
-        let pred = PixelGrasp { x: 100.0, y: 100.0, w: 60.0, h: 20.0, theta_deg: 10.0 };
+        let pred = GraspRect { x: 100.0, y: 100.0, w: 60.0, h: 20.0, theta_deg: 10.0 };
         let gts = [gt(300.0, 300.0, 10.0), gt(100.0, 100.0, 10.0)];
         let (ok, iou) = score(&pred, &gts, SuccessRule::Vcot);
         assert!(ok && (iou - 1.0).abs() < 1e-9);
@@ -417,7 +418,7 @@ mod tests {
         let (ok, _) = score(&pred, &[gt(100.0, 100.0, 50.0)], SuccessRule::Vcot);
         assert!(!ok);
         // 175° vs 5° is a 10° difference for a parallel gripper.
-        let p = PixelGrasp { theta_deg: 175.0, ..pred };
+        let p = GraspRect { theta_deg: 175.0, ..pred };
         assert!(score(&p, &[gt(100.0, 100.0, 5.0)], SuccessRule::Vcot).0);
         assert!(!score(&pred, &[], SuccessRule::Vcot).0);
     }

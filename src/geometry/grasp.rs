@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use super::frames::{rot_x, rot_z, wrap_pi, Base, Camera, KortexPose, Point, Pose, Tool};
 use super::intrinsics::{Intrinsics, UndistortCriteria};
-use super::working::GraspPx;
+use crate::grasp::GraspRect;
 use super::extrinsics::Extrinsics;
 use super::GeometryError;
 
@@ -132,7 +132,7 @@ pub fn pixel_ray_to_plane(
 pub fn pixel_to_pose(
     intr: &Intrinsics,
     base_t_cam: &Pose<Base, Camera>,
-    grasp: &GraspPx,
+    grasp: &GraspRect,
     opts: &PixelToPoseOptions,
     current_tool_yaw_rad: f64,
 ) -> Result<GraspPose, GeometryError> {
@@ -239,7 +239,7 @@ pub fn pixel_to_pose_cli(
     let opts = PixelToPoseOptions { table_z_m: table_z, ..Default::default() };
     let (x, y, w, h, theta_deg) = grasp_px;
     let cur = arm.as_ref().map(tool_yaw).unwrap_or(0.0);
-    let g = pixel_to_pose(&intr, &base_t_cam, &GraspPx { x, y, w, h, theta_deg }, &opts, cur)?;
+    let g = pixel_to_pose(&intr, &base_t_cam, &GraspRect { x, y, w, h, theta_deg }, &opts, cur)?;
     Ok(PixelToPoseReport::from_grasp(&g))
 }
 
@@ -261,14 +261,14 @@ mod tests {
     #[test]
     fn grasp_outside_the_image_is_refused() {
         for (x, y) in [(-100.0, 240.0), (640.0, 240.0), (320.0, -0.6), (320.0, 1e9)] {
-            let g = GraspPx { x, y, w: 60.0, h: 30.0, theta_deg: 0.0 };
+            let g = GraspRect { x, y, w: 60.0, h: 30.0, theta_deg: 0.0 };
             let e = pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
             assert!(matches!(e, GeometryError::GraspOutsideImage { width: 640, height: 480, .. }), "{e}");
             assert!(e.to_string().contains("outside the 640×480 camera image"), "{e}");
         }
         // The corners' pixel centres are inside.
         for (x, y) in [(0.0, 0.0), (639.0, 479.0), (-0.5, 479.5)] {
-            let g = GraspPx { x, y, w: 6.0, h: 3.0, theta_deg: 0.0 };
+            let g = GraspRect { x, y, w: 6.0, h: 3.0, theta_deg: 0.0 };
             pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap();
         }
     }
@@ -276,13 +276,13 @@ mod tests {
     #[test]
     fn hand_computed_straight_down() {
         // Camera x = base x, camera y = −base y. Pixel (380, 240) is 60 px right → 0.1 m at 1 m.
-        let g = GraspPx { x: 380.0, y: 240.0, w: 60.0, h: 30.0, theta_deg: 0.0 };
+        let g = GraspRect { x: 380.0, y: 240.0, w: 60.0, h: 30.0, theta_deg: 0.0 };
         let r = pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap();
         assert!((r.position.p - nalgebra::Point3::new(0.1, 0.0, 0.0)).norm() < 1e-12);
         assert!((r.width_m - 0.1).abs() < 1e-12 && (r.finger_m - 0.05).abs() < 1e-12);
         assert!(r.tool_yaw_rad.abs() < 1e-12);
         // θ = 30° clockwise on screen: image y down = base −y, so yaw = −30° (α − θ with α = 0).
-        let g = GraspPx { theta_deg: 30.0, ..g };
+        let g = GraspRect { theta_deg: 30.0, ..g };
         let r = pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap();
         assert!((r.opening_yaw_rad.to_degrees() + 30.0).abs() < 1e-9, "{}", r.opening_yaw_rad.to_degrees());
     }
@@ -292,7 +292,7 @@ mod tests {
         assert!((fold_half_turn(100f64.to_radians(), 0.0).to_degrees() + 80.0).abs() < 1e-9);
         assert!((fold_half_turn(100f64.to_radians(), 150f64.to_radians()).to_degrees() - 100.0).abs() < 1e-9);
         assert!((fold_half_turn(-10f64.to_radians(), 170f64.to_radians()).to_degrees() - 170.0).abs() < 1e-9);
-        let g = GraspPx { x: 320.0, y: 240.0, w: 60.0, h: 0.0, theta_deg: 80.0 };
+        let g = GraspRect { x: 320.0, y: 240.0, w: 60.0, h: 0.0, theta_deg: 80.0 };
         // Opening yaw −80°; wrist currently at +90° → send +100°, not −80°.
         let r = pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), FRAC_PI_2).unwrap();
         assert!((r.tool_yaw_rad.to_degrees() - 100.0).abs() < 1e-9, "{}", r.tool_yaw_rad.to_degrees());
@@ -309,7 +309,7 @@ mod tests {
             finger_axis_rad: FRAC_PI_2,
             ..Default::default()
         };
-        let g = GraspPx { x: 320.0, y: 240.0, w: 60.0, h: 10.0, theta_deg: 0.0 };
+        let g = GraspRect { x: 320.0, y: 240.0, w: 60.0, h: 10.0, theta_deg: 0.0 };
         let r = pixel_to_pose(&cam(), &straight_down(), &g, &opts, 0.0).unwrap();
         assert!((r.surface_point.p.z + 0.05).abs() < 1e-12);
         assert!((r.position.p.z + 0.07).abs() < 1e-12);
@@ -325,14 +325,14 @@ mod tests {
     fn degenerate_rays_are_refused() {
         // Camera looking horizontally along base x: the principal ray never meets the table.
         let horizontal = Pose::<Base, Camera>::from_parts(rot_z(-FRAC_PI_2) * rot_x(-FRAC_PI_2), Vector3::new(0.0, 0.0, 0.5));
-        let g = GraspPx { x: 320.0, y: 240.0, w: 20.0, h: 0.0, theta_deg: 0.0 };
+        let g = GraspRect { x: 320.0, y: 240.0, w: 20.0, h: 0.0, theta_deg: 0.0 };
         let e = pixel_to_pose(&cam(), &horizontal, &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
         assert!(matches!(e, GeometryError::RayNearlyParallel { .. }), "{e}");
         // Camera below the table looking down: the plane is behind it.
         let under = Pose::<Base, Camera>::from_parts(rot_x(PI), Vector3::new(0.0, 0.0, -0.5));
         let e = pixel_to_pose(&cam(), &under, &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
         assert!(matches!(e, GeometryError::PlaneBehindCamera { .. }), "{e}");
-        let e = pixel_to_pose(&cam(), &straight_down(), &GraspPx { w: 0.0, ..g }, &PixelToPoseOptions::default(), 0.0).unwrap_err();
+        let e = pixel_to_pose(&cam(), &straight_down(), &GraspRect { w: 0.0, ..g }, &PixelToPoseOptions::default(), 0.0).unwrap_err();
         assert!(matches!(e, GeometryError::BadArgument(_)));
     }
 
@@ -344,7 +344,7 @@ mod tests {
 
     #[test]
     fn report_serialises_to_the_documented_keys() {
-        let g = GraspPx { x: 380.0, y: 240.0, w: 60.0, h: 30.0, theta_deg: 0.0 };
+        let g = GraspRect { x: 380.0, y: 240.0, w: 60.0, h: 30.0, theta_deg: 0.0 };
         let r = pixel_to_pose(&cam(), &straight_down(), &g, &PixelToPoseOptions::default(), 0.0).unwrap();
         let v: serde_json::Value = serde_json::to_value(PixelToPoseReport::from_grasp(&r)).unwrap();
         let keys: Vec<&String> = v.as_object().unwrap().keys().collect();

@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::grasp::GraspRect;
+
 pub mod collect;
 pub mod extrinsics;
 pub mod frames;
@@ -27,7 +29,7 @@ pub use frames::{Base, Camera, Frame, Gripper, KortexPose, Point, Pose, Table, T
 pub use grasp::{camera_pose, pixel_to_pose, pixel_to_pose_cli, GraspPose, PixelToPoseOptions, PixelToPoseReport};
 pub use handeye::{solve_from_files, solve_hand_eye, HandEyeMethod, HandEyeReport, HandEyeSample, HandEyeSolution};
 pub use intrinsics::{Distortion, Intrinsics, IntrinsicsFormat, UndistortCriteria};
-pub use working::{GraspPx, RoiSpec, WorkingImageMap, WORKING_SIZE};
+pub use working::{parse_grasp_csv, RoiSpec, WorkingImageMap, WORKING_SIZE};
 
 /// Everything that can go wrong in this module.
 #[derive(Debug, thiserror::Error)]
@@ -237,7 +239,7 @@ impl Geometry {
     /// picks the nearer of the two equivalent wrist yaws (defaults to `arm_at_capture`).
     pub fn grasp_from_working(
         &self,
-        grasp_working: &GraspPx,
+        grasp_working: &GraspRect,
         arm_at_capture: Option<&Pose<Base, Tool>>,
         current_tool: Option<&Pose<Base, Tool>>,
     ) -> Result<GraspPose, GeometryError> {

@@ -9,6 +9,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::GeometryError;
+use crate::grasp::GraspRect;
 
 /// Side of the VCoT-Grasp working image.
 pub const WORKING_SIZE: u32 = 416;
@@ -26,23 +27,10 @@ pub enum RoiSpec {
     Explicit { x: u32, y: u32, side: u32 },
 }
 
-/// A grasp rectangle in some image: centre (x, y), opening w along (cos θ, sin θ) in
-/// y-down image coordinates, jaw size h, θ in degrees (VCoT / cv2.boxPoints convention).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GraspPx {
-    pub x: f64,
-    pub y: f64,
-    pub w: f64,
-    pub h: f64,
-    pub theta_deg: f64,
-}
-
-impl GraspPx {
-    /// Parses `x,y,w,h,theta_deg` (the CLI form).
-    pub fn parse_csv(s: &str) -> Result<Self, GeometryError> {
-        let v = super::frames::parse_floats(s, 5, "grasp x,y,w,h,theta (px, deg)")?;
-        Ok(GraspPx { x: v[0], y: v[1], w: v[2], h: v[3], theta_deg: v[4] })
-    }
+/// Parses `x,y,w,h,theta_deg` (the CLI form of a grasp rectangle, px and degrees).
+pub fn parse_grasp_csv(s: &str) -> Result<GraspRect, GeometryError> {
+    let v = super::frames::parse_floats(s, 5, "grasp x,y,w,h,theta (px, deg)")?;
+    Ok(GraspRect::new(v[0], v[1], v[2], v[3], v[4]))
 }
 
 /// The mapping between a camera frame and the square working image.
@@ -96,17 +84,17 @@ impl WorkingImageMap {
 
     /// A working-image grasp → the same grasp in camera pixels. The scale is isotropic,
     /// so θ is unchanged and lengths scale by 1/s.
-    pub fn grasp_to_camera(&self, g: &GraspPx) -> GraspPx {
+    pub fn grasp_to_camera(&self, g: &GraspRect) -> GraspRect {
         let (x, y) = self.working_to_camera(g.x, g.y);
         let s = self.scale();
-        GraspPx { x, y, w: g.w / s, h: g.h / s, theta_deg: g.theta_deg }
+        GraspRect { x, y, w: g.w / s, h: g.h / s, theta_deg: g.theta_deg }
     }
 
     /// A camera-pixel grasp → working-image pixels.
-    pub fn grasp_to_working(&self, g: &GraspPx) -> GraspPx {
+    pub fn grasp_to_working(&self, g: &GraspRect) -> GraspRect {
         let (x, y) = self.camera_to_working(g.x, g.y);
         let s = self.scale();
-        GraspPx { x, y, w: g.w * s, h: g.h * s, theta_deg: g.theta_deg }
+        GraspRect { x, y, w: g.w * s, h: g.h * s, theta_deg: g.theta_deg }
     }
 }
 
@@ -139,7 +127,7 @@ mod tests {
             let (u2, v2) = m.working_to_camera(x, y);
             assert!((u - u2).abs() < 1e-12 && (v - v2).abs() < 1e-12);
         }
-        let g = GraspPx { x: 208.0, y: 100.0, w: 40.0, h: 12.0, theta_deg: 30.0 };
+        let g = GraspRect { x: 208.0, y: 100.0, w: 40.0, h: 12.0, theta_deg: 30.0 };
         let back = m.grasp_to_working(&m.grasp_to_camera(&g));
         assert!((back.x - g.x).abs() < 1e-12 && (back.w - g.w).abs() < 1e-12 && back.theta_deg == 30.0);
     }

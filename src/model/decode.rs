@@ -13,6 +13,7 @@
 use serde::Serialize;
 
 use super::{ModelError, TokenIds};
+use crate::grasp::GraspRect;
 
 /// An axis-aligned box in working-image pixels, PIL style: (x1, y1) inclusive.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -30,17 +31,6 @@ pub struct CropRegion {
     pub top: i64,
     pub right: i64,
     pub bottom: i64,
-}
-
-/// A planar grasp in working-image pixels: centre (x, y), opening `w`, jaw size
-/// `h`, angle θ in degrees (the `w` side runs along (cos θ, sin θ), y down).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct PixelGrasp {
-    pub x: f64,
-    pub y: f64,
-    pub w: f64,
-    pub h: f64,
-    pub theta_deg: f64,
 }
 
 /// How generated tokens become numbers (see the module comment).
@@ -224,7 +214,7 @@ pub fn bf16_round(v: f32) -> f32 {
 /// `int(a_i * size)` with the product rounded to `dtype` (f32 products of bf16 values are exact,
 /// then rounded to bf16), truncated, not clamped; θ = `argmax * 180 / bins` with each step rounded
 /// to `dtype` (the bin's lower edge).
-pub fn decode_mlp(actions: &[f32], size: u32, bins: usize, dtype: ActionDtype) -> Result<PixelGrasp, ModelError> {
+pub fn decode_mlp(actions: &[f32], size: u32, bins: usize, dtype: ActionDtype) -> Result<GraspRect, ModelError> {
     if actions.len() != 4 + bins {
         return Err(ModelError::BadOutput(format!("action head gave {} values, expected {}", actions.len(), 4 + bins)));
     }
@@ -238,13 +228,13 @@ pub fn decode_mlp(actions: &[f32], size: u32, bins: usize, dtype: ActionDtype) -
         .enumerate()
         .fold((0, f32::NEG_INFINITY), |(bi, bv), (i, &v)| if v > bv { (i, v) } else { (bi, bv) });
     let theta = dtype.round(dtype.round(best as f32 * 180.0) / bins as f32);
-    Ok(PixelGrasp { x: px(actions[0]), y: px(actions[1]), w: px(actions[2]), h: px(actions[3]), theta_deg: theta as f64 })
+    Ok(GraspRect { x: px(actions[0]), y: px(actions[1]), w: px(actions[2]), h: px(actions[3]), theta_deg: theta as f64 })
 }
 
 /// LM head: 5 grasp tokens, order x, y, w, h, θ; x..h = int(n/1023·size), θ = n/1023 · 180
 /// degrees (Python floats, f64). `LM_pretrained` writes them as `<loc>` tokens, `LM_new` as its
 /// own `<pos>` tokens (`TokenIds::grasp0`).
-pub fn decode_lm(ids: &[i64], tok: &TokenIds, size: u32) -> Result<PixelGrasp, ModelError> {
+pub fn decode_lm(ids: &[i64], tok: &TokenIds, size: u32) -> Result<GraspRect, ModelError> {
     let (first, what) = match tok.grasp0 {
         Some(g) => (g, "<pos>"),
         None => (tok.loc0, "<loc>"),
@@ -254,7 +244,7 @@ pub fn decode_lm(ids: &[i64], tok: &TokenIds, size: u32) -> Result<PixelGrasp, M
 }
 
 /// The official rule on the LM head's turn 2: exactly 5 digit runs in the decoded text.
-pub fn decode_lm_official(text: &str, tok: &TokenIds, size: u32) -> Result<PixelGrasp, ModelError> {
+pub fn decode_lm_official(text: &str, tok: &TokenIds, size: u32) -> Result<GraspRect, ModelError> {
     let n = digit_runs(text);
     if n.len() != 5 {
         return Err(ModelError::BadOutput(format!("official rule: {} numbers in the grasp text {text:?}, expected 5", n.len())));
@@ -262,10 +252,10 @@ pub fn decode_lm_official(text: &str, tok: &TokenIds, size: u32) -> Result<Pixel
     Ok(lm_grasp_of(&n, tok, size))
 }
 
-fn lm_grasp_of(n: &[i64], tok: &TokenIds, size: u32) -> PixelGrasp {
+fn lm_grasp_of(n: &[i64], tok: &TokenIds, size: u32) -> GraspRect {
     let bins = (tok.loc_count - 1) as f64;
     let px = |v: i64| ((v as f64 / bins) * size as f64).trunc();
-    PixelGrasp { x: px(n[0]), y: px(n[1]), w: px(n[2]), h: px(n[3]), theta_deg: n[4] as f64 / bins * 180.0 }
+    GraspRect { x: px(n[0]), y: px(n[1]), w: px(n[2]), h: px(n[3]), theta_deg: n[4] as f64 / bins * 180.0 }
 }
 
 #[cfg(test)]

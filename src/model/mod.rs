@@ -19,7 +19,9 @@ use std::time::Duration;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-pub use decode::{CropRegion, PixelBox, PixelGrasp};
+use crate::grasp::GraspRect;
+
+pub use decode::{CropRegion, PixelBox};
 pub use manifest::{Head, Manifest, MaskConvention};
 
 #[derive(Debug, thiserror::Error)]
@@ -123,7 +125,7 @@ pub struct QueryOutput {
     /// LM head: the 5 generated ids; MLP head: empty.
     pub grasp_ids: Vec<i64>,
     /// In working-image pixels (working_size²).
-    pub grasp: PixelGrasp,
+    pub grasp: GraspRect,
     pub timings: QueryTimings,
 }
 

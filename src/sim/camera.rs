@@ -23,7 +23,7 @@ use nalgebra::Vector3;
 use crate::camera::{monotonic_now, CameraError, Frame, FrameSource, FrameStats, PixelFormat, StreamFormat};
 use crate::geometry::{Base, HandEyeSetup, Pose, Tool};
 use crate::model::decode::crop_region;
-use crate::model::{GraspModel, Head, ModelError, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
+use crate::model::{GraspModel, Head, ModelError, PixelBox, QueryOutput, QueryTimings};
 
 /// What the camera last drew: the truth the oracle and the annotated images use.
 #[derive(Clone)]
@@ -142,7 +142,7 @@ impl GraspModel for OracleModel {
             crop: crop_region(bbox, n, n),
             actions: Vec::new(),
             grasp_ids: Vec::new(),
-            grasp: PixelGrasp { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg },
+            grasp: g,
             timings: QueryTimings { grasp: t.elapsed(), ..Default::default() },
         })
     }

@@ -11,7 +11,8 @@ use nalgebra::Vector3;
 
 use super::render::{RenderOutput, Renderer, View};
 use super::scene::GraspSpec;
-use crate::geometry::{GraspPx, WorkingImageMap};
+use crate::geometry::WorkingImageMap;
+use crate::grasp::GraspRect;
 
 /// For every scene object: the inclusive working-pixel extent (x1, y1, x2, y2) of what is
 /// visible of it, as VCoT takes a box from a mask, and the mask's pixel count. A working
@@ -43,7 +44,7 @@ pub fn working_box(out: &RenderOutput, map: &WorkingImageMap, k: usize) -> Optio
 
 /// A base-frame grasp → its rectangle in working-image pixels (θ in [0, 180)), projected
 /// from the plane z = `plane_z`; `jaw_m` is the finger pad size (the rectangle's h).
-pub fn grasp_rect(renderer: &Renderer, view: &View, map: &WorkingImageMap, g: &GraspSpec, plane_z: f64, jaw_m: f64) -> Option<GraspPx> {
+pub fn grasp_rect(renderer: &Renderer, view: &View, map: &WorkingImageMap, g: &GraspSpec, plane_z: f64, jaw_m: f64) -> Option<GraspRect> {
     let (s, c) = g.yaw.sin_cos();
     let px = |dx: f64, dy: f64| {
         let p = renderer.project(view, &Vector3::new(g.x + dx, g.y + dy, plane_z))?;
@@ -55,7 +56,7 @@ pub fn grasp_rect(renderer: &Renderer, view: &View, map: &WorkingImageMap, g: &G
     let (ja, jb) = (px(-s * hj, c * hj)?, px(s * hj, -c * hj)?);
     let (dx, dy) = (a.0 - b.0, a.1 - b.1);
     let theta = dy.atan2(dx).to_degrees().rem_euclid(180.0);
-    Some(GraspPx {
+    Some(GraspRect {
         x: centre.0,
         y: centre.1,
         w: dx.hypot(dy),

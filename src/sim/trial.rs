@@ -27,7 +27,7 @@ use crate::daemon::annotate;
 use crate::daemon::pipeline::{self, ArmLink, CapturePose, GraspRecord, Outcome, Perception};
 use crate::geometry::grasp::fold_half_turn;
 use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, KortexPose, Pose};
-use crate::model::{GraspModel, PixelGrasp};
+use crate::model::GraspModel;
 
 pub struct TrialOptions {
     pub trials: usize,
@@ -154,7 +154,7 @@ fn annotated(working: &image::RgbImage, rec: &GraspRecord, truth: Option<&Truth>
         }
         if let Some(spec) = t.scene.objects[target].grasps().first() {
             if let Some(g) = grasp_rect(&cell.renderer, &t.view, &cell.map, spec, cell.grasp_plane_z_m, JAW_M) {
-                annotate::draw_outline(&mut img, &PixelGrasp { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg }, Rgb([255, 230, 0]));
+                annotate::draw_outline(&mut img, &g, Rgb([255, 230, 0]));
             }
         }
     }

@@ -12,7 +12,8 @@ use graspd::command::{Command, CommandHandler, Origin, Request, Response};
 use graspd::config::Config;
 use graspd::daemon::pipeline::{CapturePose, Perception};
 use graspd::geometry::Geometry;
-use graspd::model::{CropRegion, FakeModel, ModelError, PixelBox, PixelGrasp, QueryOutput, QueryTimings};
+use graspd::grasp::GraspRect;
+use graspd::model::{CropRegion, FakeModel, ModelError, PixelBox, QueryOutput, QueryTimings};
 
 /// The firmware config. The fake arms of these tests stop the fingers at a fixed
 /// position (an object of some width), so any opening short of fully closed is a hit.
@@ -34,7 +35,7 @@ pub fn answer(x: f64, y: f64, w: f64) -> Result<QueryOutput, ModelError> {
         crop: CropRegion { left: 135, top: 135, right: 275, bottom: 275 },
         actions: vec![],
         grasp_ids: vec![],
-        grasp: PixelGrasp { x, y, w, h: 20.0, theta_deg: 30.0 },
+        grasp: GraspRect { x, y, w, h: 20.0, theta_deg: 30.0 },
         timings: QueryTimings::default(),
     })
 }

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use graspd::eval::dataset::Dataset;
-use graspd::model::PixelGrasp;
+use graspd::grasp::GraspRect;
 
 use crate::sim::common::{graspd, small_cell_config};
 
@@ -102,10 +102,9 @@ fn eval_reads_the_layout_and_scores_a_ground_truth_grasp_as_a_success() {
     for s in &samples {
         assert!(ds.image_path(s).is_file());
         let gts = ds.grasps(s).unwrap();
-        let g = gts[0];
-        let hit = PixelGrasp { x: g.x, y: g.y, w: g.w, h: g.h, theta_deg: g.theta_deg };
+        let hit = gts[0].rect;
         assert!(graspd::eval::run::score(&hit, &gts, graspd::eval::metric::SuccessRule::Vcot).0);
-        let miss = PixelGrasp { x: g.x + 60.0, ..hit };
+        let miss = GraspRect { x: hit.x + 60.0, ..hit };
         assert!(!graspd::eval::run::score(&miss, &gts, graspd::eval::metric::SuccessRule::Vcot).0);
         assert!(ds.mask_box(s).unwrap().is_some());
     }
