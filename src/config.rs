@@ -168,7 +168,7 @@ impl CredentialSource {
 #[serde(deny_unknown_fields)]
 pub struct CalibrateSettings {
     #[serde(default)]
-    pub collect: crate::geometry::collect::CollectSettings,
+    pub collect: crate::calibrate::CollectSettings,
 }
 
 /// Offline mode: recorded frames in, motion plan recorded, no motion frame out.

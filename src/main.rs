@@ -314,7 +314,7 @@ fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: b
     let working = graspd::model::preprocess::working_image(&img, m.working_size());
     let result = m.query(&working, &object);
     if let (Some(path), Ok(out)) = (&annotate, &result) {
-        graspd::daemon::annotate::annotate(&working, Some(&out.bbox), Some(&out.crop), Some(&out.grasp))
+        graspd::annotate::annotate(&working, Some(&out.bbox), Some(&out.crop), Some(&out.grasp))
             .save(path)
             .with_context(|| format!("writing {}", path.display()))?;
     } else if let Some(path) = &annotate {
@@ -425,7 +425,8 @@ fn eval(
 }
 
 fn arm(action: String, value: Option<String>, pose: Option<String>, config: PathBuf, json: bool) -> anyhow::Result<()> {
-    use graspd::arm::cli::{connect, parse_pose_arg, run_arm_command, ArmCommand};
+    use graspd::arm::cli::{parse_pose_arg, run_arm_command, ArmCommand};
+    use graspd::arm::connect;
     let cfg = Config::load(&config)?;
     let cmd = match (action.as_str(), value) {
         ("status", None) => ArmCommand::Status,
@@ -511,7 +512,7 @@ fn main() -> ExitCode {
             Ok(true)
         })(),
         Cmd::Calibrate(CalibrateCmd::Collect { config, poses, auto, out, json }) => (|| {
-            use graspd::geometry::collect::{run_collect, PoseSource};
+            use graspd::calibrate::{run_collect, PoseSource};
             let cfg = Config::load(&config)?;
             let source = match (poses, auto) {
                 (Some(f), None) => PoseSource::File(f),

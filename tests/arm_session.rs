@@ -165,7 +165,7 @@ fn fake_arm_entry_point_serves_and_applies_flag_faults() {
     let mut arm = (0..50)
         .find_map(|_| {
             std::thread::sleep(Duration::from_millis(20));
-            graspd::arm::cli::connect(&settings, &creds()).ok()
+            graspd::arm::connect(&settings, &creds()).ok()
         })
         .expect("fake-arm entry point accepts a session");
     let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);

@@ -2,6 +2,7 @@
 //! models/make_dataset.py generates (scripts/setup.sh → target/fixtures/dataset).
 
 use std::path::{Path, PathBuf};
+#[cfg(feature = "libtorch")]
 use std::process::Command;
 
 use graspd::eval::dataset::{read_split, Dataset};

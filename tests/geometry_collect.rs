@@ -11,8 +11,8 @@ use std::sync::Arc;
 
 use graspd::arm::kortex::fake::FakeKortexServer;
 use graspd::arm::{ArmPose, ArmSettings};
-use graspd::geometry::collect::render::{render_tag, FakeTagCamera, TagScene};
-use graspd::geometry::collect::{
+use graspd::calibrate::render::{render_tag, FakeTagCamera, TagScene};
+use graspd::calibrate::{
     auto_poses, collect, solve_planar_pnp, tag_corners, AprilTagConfig, AprilTagDetector, AutoPosesSettings, CollectError, CollectSettings, FakeTargetDetector,
     TagDetection,
 };
@@ -118,7 +118,7 @@ fn settings_for(fake: &FakeKortexServer) -> ArmSettings {
 fn collect_with_the_fake_arm_then_solve_recovers_the_hand_eye_transform() {
     let fake = Arc::new(common::fast_fake());
     let arm_settings = settings_for(&fake);
-    let mut arm = graspd::arm::cli::connect(&arm_settings, &common::creds()).unwrap();
+    let mut arm = graspd::arm::connect(&arm_settings, &common::creds()).unwrap();
     let mut det = detector();
     let cs = CollectSettings { tag_id: Some(TAG_ID), settle_s: 0.01, ..CollectSettings::default() };
     let auto = AutoPosesSettings { centre_m: [0.5, 0.02, 0.0], ..cs.auto.clone() };
@@ -168,7 +168,7 @@ fn collect_with_the_fake_arm_then_solve_recovers_the_hand_eye_transform() {
 fn a_pose_outside_the_envelope_is_refused_before_anything_moves() {
     let fake = Arc::new(common::fast_fake());
     let arm_settings = settings_for(&fake);
-    let mut arm = graspd::arm::cli::connect(&arm_settings, &common::creds()).unwrap();
+    let mut arm = graspd::arm::connect(&arm_settings, &common::creds()).unwrap();
     let mut det = FakeTargetDetector::new([]);
     let mut cam = camera_on(&fake, &detector(), [0.5, 0.0, 0.0]);
     let mut poses = auto_poses(6, &AutoPosesSettings::default()).unwrap();
@@ -186,7 +186,7 @@ fn a_pose_outside_the_envelope_is_refused_before_anything_moves() {
 fn scripted_detector_views_are_skipped_with_reasons() {
     let fake = Arc::new(common::fast_fake());
     let arm_settings = settings_for(&fake);
-    let mut arm = graspd::arm::cli::connect(&arm_settings, &common::creds()).unwrap();
+    let mut arm = graspd::arm::connect(&arm_settings, &common::creds()).unwrap();
     let poses = auto_poses(4, &AutoPosesSettings::default()).unwrap();
     let d = |id: u32, margin: f32| TagDetection { id, hamming: 0, decision_margin: margin, center_px: [0.0; 2], corners_px: [[0.0; 2]; 4] };
     let mut det = FakeTargetDetector::new([vec![], vec![d(1, 90.0), d(2, 90.0)], vec![d(3, 5.0)], vec![d(4, 90.0)]]);
@@ -213,7 +213,7 @@ fn frames_exposed_before_the_arrival_are_not_used() {
     use graspd::camera::{FakeCamera, PixelFormat, StreamFormat};
     let fake = Arc::new(common::fast_fake());
     let arm_settings = settings_for(&fake);
-    let mut arm = graspd::arm::cli::connect(&arm_settings, &common::creds()).unwrap();
+    let mut arm = graspd::arm::connect(&arm_settings, &common::creds()).unwrap();
     // FakeCamera stamps frames from t = 0, long before CLOCK_MONOTONIC's now.
     let fmt = StreamFormat { pixel_format: PixelFormat::Yuyv, width: 1280, height: 720, stride: 2560, fps: 30.0 };
     let mut cam = FakeCamera::new(fmt, (0..3).map(|_| vec![128u8; 1280 * 720 * 2]));
@@ -228,7 +228,7 @@ fn frames_exposed_before_the_arrival_are_not_used() {
 
 #[test]
 fn run_collect_refuses_bad_pose_files_and_dry_run_before_connecting() {
-    use graspd::geometry::collect::{run_collect, PoseSource};
+    use graspd::calibrate::{run_collect, PoseSource};
     let dir = tempfile::tempdir().unwrap();
     let poses = dir.path().join("poses.jsonl");
     // Port 9 on loopback: nothing listens, so any connection attempt would fail loudly.
@@ -265,7 +265,7 @@ fn lens_distortion_and_other_families() {
     assert!(mm < 1.0 && deg < 0.2, "{mm:.3} mm / {deg:.4}°");
 
     // tag25h9 through the same code path.
-    let cfg = AprilTagConfig { family: graspd::geometry::collect::TagFamily::Tag25h9, ..AprilTagConfig::default() };
+    let cfg = AprilTagConfig { family: graspd::calibrate::TagFamily::Tag25h9, ..AprilTagConfig::default() };
     let mut det25 = AprilTagDetector::new(&cfg).unwrap();
     let bits = det25.tag_bits(3).unwrap();
     assert_eq!((bits.total_width, bits.width_at_border), (9, 7));

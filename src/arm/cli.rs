@@ -15,9 +15,8 @@ use std::convert::Infallible;
 use serde::Serialize;
 
 use super::kortex::fake::{FakeArmConfig, FakeError, FakeFault, FakeKortexServer};
-use super::kortex::KortexClient;
 use super::motion::{home_checked, move_checked, stop_after_failure};
-use super::settings::{ArmCredentials, ArmSettings};
+use super::settings::ArmSettings;
 use super::{Arm, ArmError, ArmPose, ArmState, DryRunArm};
 
 /// `graspd fake-arm --listen 127.0.0.1:PORT [--fault SPEC]…`: serves until
@@ -64,14 +63,6 @@ pub fn interrupt_on_signal(interrupt: super::Interrupt) -> std::io::Result<()> {
             interrupt.raise();
         })
         .map(|_| ())
-}
-
-/// Connects and opens a session (settings must have passed `validate`).
-pub fn connect(
-    settings: &ArmSettings,
-    credentials: &ArmCredentials,
-) -> Result<KortexClient, ArmError> {
-    Ok(KortexClient::connect(settings.kortex_config(credentials))?)
 }
 
 #[derive(Debug, Clone, PartialEq)]

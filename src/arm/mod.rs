@@ -399,6 +399,12 @@ impl<A: Arm + ?Sized> Arm for &mut A {
     }
 }
 
+/// Connects to the arm and opens a session (`settings` must have passed `validate`): the one
+/// place the daemon, `graspd arm`, `graspd doctor` and calibration open a link.
+pub fn connect(settings: &ArmSettings, credentials: &ArmCredentials) -> Result<KortexClient, ArmError> {
+    Ok(KortexClient::connect(settings.kortex_config(credentials))?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -24,15 +24,6 @@ pub use recorded::{record, Recording, RecordedFrame, RecordedSource, RECORDING_F
 pub use settings::{CameraSettings, ControlValue, SourceKind};
 pub use v4l2::{doctor, ControlReport, V4l2Source};
 
-/// CLOCK_MONOTONIC now: the clock V4L2 (UVC, vivid) stamps frames with, and so the
-/// one graspd compares frame, button and arm times on.
-pub fn monotonic_now() -> Duration {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
-}
-
 /// Pixel format delivered by the source, before decoding to RGB.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -45,7 +45,7 @@ pub trait ButtonSource: Send {
     fn describe(&self) -> String;
 }
 
-use crate::camera::monotonic_now;
+use crate::clock::monotonic_now;
 
 /// Opens the configured button, or `None` for `kind = "none"`.
 pub fn open(settings: &ButtonSettings) -> Result<Option<Box<dyn ButtonSource>>, CommandError> {

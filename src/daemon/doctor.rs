@@ -91,7 +91,7 @@ pub fn run(config_path: &Path) -> Vec<Check> {
     // Arm: a session, its state and faults. Read-only.
     let arm = (|| -> Result<String, String> {
         let password = cfg.credentials.resolve().map_err(|e| e.to_string())?;
-        let client = crate::arm::cli::connect(&cfg.arm, &cfg.arm.credentials(password)).map_err(|e| e.to_string())?;
+        let client = crate::arm::connect(&cfg.arm, &cfg.arm.credentials(password)).map_err(|e| e.to_string())?;
         let state = client.get_arm_state().map_err(|e| e.to_string())?;
         let pose = client.get_measured_cartesian_pose().map_err(|e| e.to_string())?;
         let st = crate::arm::ArmState::from_kortex(state.active_state);

@@ -2,11 +2,9 @@
 //!
 //! * [`pipeline`]: one command, stage by stage, into a [`pipeline::GraspRecord`];
 //! * [`service`]: `graspd run`: the threads, the command policy and the control socket;
-//! * [`annotate`]: what the model saw and decided, drawn on the working image;
 //! * [`doctor`]: every stage of the cell checked before the first grasp.
 //! * [`notify`]: the sd_notify protocol (READY, STATUS, WATCHDOG, STOPPING) for systemd.
 
-pub mod annotate;
 pub mod doctor;
 pub mod liveness;
 pub mod pipeline;
@@ -79,7 +77,7 @@ pub fn write_outputs(out: &Path, rec: &GraspRecord, working: Option<&image::RgbI
     std::fs::create_dir_all(out).map_err(|e| err(out, &e))?;
     let mut written = Vec::new();
     if let Some(w) = working {
-        let img = annotate::annotate(w, rec.bbox.as_ref(), rec.crop.as_ref(), rec.grasp_working.as_ref());
+        let img = crate::annotate::annotate(w, rec.bbox.as_ref(), rec.crop.as_ref(), rec.grasp_working.as_ref());
         let p = out.join(format!("grasp-{}.png", rec.id));
         img.save(&p).map_err(|e| err(&p, &e))?;
         written.push(p);

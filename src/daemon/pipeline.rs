@@ -11,7 +11,8 @@ use image::RgbImage;
 
 use crate::arm::motion::{self, GraspReport, GraspTarget};
 use crate::arm::{Arm, ArmError, ArmPose, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
-use crate::camera::{monotonic_now, Frame, FrameSource};
+use crate::camera::{Frame, FrameSource};
+use crate::clock::monotonic_now;
 use crate::geometry::{Base, Geometry, KortexPose, Pose, Tool};
 use crate::model::{preprocess, GraspModel};
 

@@ -597,7 +597,7 @@ fn serve(cfg: &crate::config::Config, notifier: &Arc<Notifier>) -> Result<(), Da
     notifier.status(&format!("starting: connecting to the arm at {}", cfg.arm.address));
     let connect = || -> Result<KortexClient, DaemonError> {
         let password = cfg.credentials.resolve()?;
-        Ok(crate::arm::cli::connect(&cfg.arm, &cfg.arm.credentials(password))?)
+        Ok(crate::arm::connect(&cfg.arm, &cfg.arm.credentials(password))?)
     };
     // The stop/pose session first: without a way to stop, nothing may move.
     let stop_link = match connect() {

@@ -304,10 +304,10 @@ pub fn run(
                     Ok(o) => (Some(&o.bbox), Some(&o.crop), Some(&o.grasp)),
                     Err(_) => (None, None, None),
                 };
-                let mut a = crate::daemon::annotate::annotate(img, bbox, crop, grasp);
+                let mut a = crate::annotate::annotate(img, bbox, crop, grasp);
                 for g in gts.iter() {
                     let gt = g.rect;
-                    crate::daemon::annotate::draw_outline(&mut a, &gt, image::Rgb([255, 0, 255]));
+                    crate::annotate::draw_outline(&mut a, &gt, image::Rgb([255, 0, 255]));
                 }
                 let path = out.join("failures").join(format!("{}-{}.png", s.id, sanitize(name)));
                 a.save(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;

@@ -16,7 +16,6 @@ use serde::Deserialize;
 
 use crate::grasp::GraspRect;
 
-pub mod collect;
 pub mod extrinsics;
 pub mod frames;
 pub mod grasp;

@@ -23,7 +23,7 @@ use crate::arm::kortex::proto::base;
 use crate::arm::settings::MissedGraspPolicy;
 use crate::arm::{ArmCredentials, KortexClient};
 use crate::config::Config;
-use crate::daemon::annotate;
+use crate::annotate;
 use crate::daemon::pipeline::{self, ArmLink, CapturePose, GraspRecord, Outcome, Perception};
 use crate::geometry::grasp::fold_half_turn;
 use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, KortexPose, Pose};

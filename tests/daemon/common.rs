@@ -56,7 +56,7 @@ pub fn client(cfg: &Config, server: &FakeKortexServer) -> KortexClient {
     let mut arm = cfg.arm.clone();
     arm.address = "127.0.0.1".into();
     arm.port = server.addr().port();
-    graspd::arm::cli::connect(&arm, &arm.credentials("admin".into())).unwrap()
+    graspd::arm::connect(&arm, &arm.credentials("admin".into())).unwrap()
 }
 
 /// A command as the button path would send it.

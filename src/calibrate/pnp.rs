@@ -256,12 +256,12 @@ mod tests {
         let s = solve_planar_pnp(&i, &obj, &px, &UndistortCriteria::default()).unwrap();
         let alt = s.alternative_rms_px.expect("a distinct mirrored minimum");
         assert!(s.rms_px < 1e-6 && alt < 0.2, "{} vs {alt}", s.rms_px);
-        let opts = crate::geometry::collect::CollectSettings::default().options(None);
-        assert!(crate::geometry::collect::ambiguity(&s, &opts).unwrap().contains("ambiguous"));
+        let opts = crate::calibrate::CollectSettings::default().options(None);
+        assert!(crate::calibrate::ambiguity(&s, &opts).unwrap().contains("ambiguous"));
         // The same tag close and strongly tilted is unambiguous.
         let near = Pose::<Camera, Target>::from_parts(rot_x(35f64.to_radians()), Vector3::new(0.0, 0.0, 0.4));
         let s = solve_planar_pnp(&i, &tag_corners(0.08), &project_all(&i, &near, &tag_corners(0.08)), &UndistortCriteria::default()).unwrap();
-        assert!(crate::geometry::collect::ambiguity(&s, &opts).is_none(), "{:?}", s.alternative_rms_px);
+        assert!(crate::calibrate::ambiguity(&s, &opts).is_none(), "{:?}", s.alternative_rms_px);
     }
 
     #[test]

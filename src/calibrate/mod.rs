@@ -16,7 +16,7 @@
 //!     println!("{}", if json { serde_json::to_string(&report)? } else { report.to_string() });
 //! ```
 //!
-//! [`parse_samples`]: super::handeye::parse_samples
+//! [`parse_samples`]: crate::geometry::handeye::parse_samples
 
 pub mod apriltag;
 pub mod pnp;
@@ -34,10 +34,10 @@ use serde::{Deserialize, Serialize};
 pub use apriltag::{AprilTagConfig, AprilTagDetector, TagBits, TagDetection, TagFamily, LIBAPRILTAG};
 pub use pnp::{solve_planar_pnp, tag_corners, PnpSolution};
 
-use super::frames::{Base, KortexPose, Pose, Tool};
-use super::handeye::SampleRecord;
-use super::intrinsics::{Intrinsics, UndistortCriteria};
-use super::GeometryError;
+use crate::geometry::frames::{Base, KortexPose, Pose, Tool};
+use crate::geometry::handeye::SampleRecord;
+use crate::geometry::intrinsics::{Intrinsics, UndistortCriteria};
+use crate::geometry::GeometryError;
 use crate::arm::motion::move_checked;
 use crate::arm::{Arm, ArmCredentials, ArmError, ArmPose, ArmSettings, SafetyEnvelope};
 use crate::camera::{CameraError, CameraSettings, FrameSource};
@@ -485,7 +485,7 @@ impl fmt::Display for CollectReport {
     }
 }
 
-/// Writes `{"samples": [...]}` (what [`super::handeye::parse_samples`] reads), atomically.
+/// Writes `{"samples": [...]}` (what [`crate::geometry::handeye::parse_samples`] reads), atomically.
 pub fn write_samples(path: &Path, records: &[SampleRecord]) -> Result<(), CollectError> {
     #[derive(Serialize)]
     struct Doc<'a> {
@@ -521,7 +521,7 @@ pub fn collect(
         let arm_err = |source| CollectError::Arm { index, collected, source };
         log::info!("calibration pose {}/{}: {target}", index + 1, poses.len());
         move_checked(arm, target, settings).map_err(arm_err)?;
-        let arrival = crate::camera::monotonic_now();
+        let arrival = crate::clock::monotonic_now();
         std::thread::sleep(opts.settle);
         let ready = arrival + opts.settle;
         let before = arm.measured_pose().map_err(arm_err)?;
@@ -708,7 +708,7 @@ pub fn run_collect(
     let mut cam = crate::camera::open_source(camera).map_err(|source| CollectError::Camera { index: 0, collected: 0, source })?;
     let fmt = cam.format();
     intr.check_size(fmt.width, fmt.height)?;
-    let mut client = crate::arm::cli::connect(arm, credentials).map_err(|source| CollectError::Arm { index: 0, collected: 0, source })?;
+    let mut client = crate::arm::connect(arm, credentials).map_err(|source| CollectError::Arm { index: 0, collected: 0, source })?;
     collect(&mut client, cam.as_mut(), &mut detector, &intr, &poses, arm, &settings.options(Some(out.to_owned())))
 }
 

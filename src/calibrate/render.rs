@@ -155,7 +155,7 @@ impl FakeTagCamera {
     }
 }
 
-use crate::camera::monotonic_now;
+use crate::clock::monotonic_now;
 
 impl FrameSource for FakeTagCamera {
     fn latest(&mut self, _timeout: Duration) -> Result<&Frame, CameraError> {
