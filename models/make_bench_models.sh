@@ -28,9 +28,9 @@ while :; do
   for q in fp32 int8; do
     pkg="$ckpt-$q"
     # Re-export when the exporter changed since (its format version, or just its code).
-    want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/export.py")
+    want=$(sed -n 's/^FORMAT_VERSION = \([0-9]*\).*/\1/p' "$here/vcot/export.py")
     if [ -f "$pkg/manifest.json" ] && grep -q "\"format_version\": $want," "$pkg/manifest.json" &&
-       [ "$pkg/manifest.json" -nt "$here/export.py" ] && [ "$pkg/manifest.json" -nt "$here/vcot_common.py" ] &&
+       [ "$pkg/manifest.json" -nt "$here/vcot/export.py" ] && [ "$pkg/manifest.json" -nt "$here/vcot/common.py" ] &&
        [ "$pkg/manifest.json" -nt "$ckpt/model.safetensors" ]; then
       continue
     fi

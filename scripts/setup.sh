@@ -45,6 +45,15 @@ if [ ! -e .venv/.graspd-ok ]; then
     --excludes models/requirements-exclude.txt -r models/requirements.txt
   touch .venv/.graspd-ok
 fi
+# The Python code is one package, models/vcot (models/README.md), installed in editable mode so that
+# `import vcot` works from any folder. Offline: the venv's setuptools builds it. Skipped when the
+# venv already imports this checkout's (also a venv made before the package existed gets it).
+repo=$(pwd -P)
+vcot_at=$(cd / && "$repo/.venv/bin/python" -c 'import vcot; print(vcot.__path__[0])' 2>/dev/null || true)
+if [ "$vcot_at" != "$repo/models/vcot" ]; then
+  step "python package vcot (pip install -e models)"
+  .venv/bin/uv pip install --python .venv/bin/python -q --no-cache --no-deps --no-build-isolation -e models
+fi
 ln -sfn "$(cd .venv && ls -d lib/python3*/site-packages/torch)" .venv/libtorch
 
 step "generated models and fixtures (target/fixtures)"

@@ -16,21 +16,19 @@ import torch
 from PIL import Image
 from safetensors.torch import load_file, save_file
 
-HERE = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(HERE))
-torch.set_num_threads(1)
-
-from convert_dataset import convert  # noqa: E402
-import export as export_mod  # noqa: E402
-from export import TorchScriptRunner, compare, export, prepare_model  # noqa: E402
-from make_checkpoint import PRESETS, build_tokenizer, write_checkpoint  # noqa: E402
-from make_dataset import generate  # noqa: E402
-from make_scene import tabletop_scene  # noqa: E402
-from reference import (  # noqa: E402
-    HFRunner, attn_bias, box_from_locs, crop_region, decode_grasp_mlp, decode_locs, run_query, siglip_pixels,
-    working_image,
+from vcot import common
+from vcot.checkpoint import PRESETS, build_tokenizer, write_checkpoint
+from vcot.common import attn_bias, load_checkpoint
+from vcot.convert_dataset import convert
+from vcot.dataset import generate
+from vcot.export import compare, export, prepare_model
+from vcot.reference import (
+    HFRunner, box_from_locs, crop_region, decode_grasp_mlp, decode_locs, run_query, siglip_pixels, working_image,
 )
-from vcot_common import load_checkpoint  # noqa: E402
+from vcot.runner import TorchScriptRunner
+from vcot.scene import tabletop_scene
+
+torch.set_num_threads(1)
 
 
 # --- spec rules ---------------------------------------------------------------------------------
@@ -290,7 +288,7 @@ def test_real_config_builds_the_3b_shapes_and_key_names(work):
     import torch.nn as nn
     from transformers import Gemma2ForCausalLM, SiglipVisionModel
 
-    from vcot_common import ActionHead, text_config_from, vision_config_from
+    from vcot.common import ActionHead, text_config_from, vision_config_from
 
     tc, vc = text_config_from(REAL_CONFIG, None), vision_config_from(REAL_CONFIG)
     assert (tc.head_dim, tc.rms_norm_eps, tc.attn_logit_softcapping, vc.image_size) == (256, 1e-6, None, 224)
@@ -317,7 +315,7 @@ def _capped_argmax(h, w, cap):
 def test_screen_threshold_rows_are_nonzeros_rows(V):
     """The screen's block-wise row selection is nonzero(approx >= t), for any threshold and for
     vocabularies that are or are not a whole number of 64-row blocks."""
-    from export import ScreenedGreedyHead
+    from vcot.export import ScreenedGreedyHead
 
     g = torch.Generator().manual_seed(V)
     lin = torch.nn.Linear(8, V, bias=False).requires_grad_(False)
@@ -336,7 +334,7 @@ def test_screened_head_is_the_exact_argmax(V, D):
     states at many scales, near-ties below int8 resolution, exact ties (first index wins), a
     saturated soft-cap, non-finite and all-zero input; and its error bound must hold row by row
     (D = 2304, the 3B model's width, takes the int32 sums past 2^24, where f32 conversion rounds)."""
-    from export import ScreenedGreedyHead
+    from vcot.export import ScreenedGreedyHead
 
     g = torch.Generator().manual_seed(3)
     cap = 30.0
@@ -373,7 +371,7 @@ def test_screened_head_is_the_exact_argmax(V, D):
 def test_soft_capped_argmax_is_the_capped_argmax():
     """_soft_capped_argmax (the greedy heads' last step) against argmax over every capped logit:
     spreads from tiny to saturated, ties within fp32 rounding of the top, exact ties, no cap."""
-    from export import _soft_cap, _soft_capped_argmax
+    from vcot.export import _soft_cap, _soft_capped_argmax
 
     g = torch.Generator().manual_seed(9)
     for i in range(400):
@@ -441,25 +439,25 @@ def test_reference_serve_answers_one_query_per_line(work):
 def test_int8_engine_is_onednn_only_with_vnni_or_amx(tmp_path, monkeypatch):
     info = tmp_path / "cpuinfo"
     info.write_text("flags\t\t: fpu sse2 avx2 avx512f avx512bw\n")
-    assert not export_mod.cpu_has_int8_dot(info)
+    assert not common.cpu_has_int8_dot(info)
     for flag in ("avx512_vnni", "avx_vnni", "amx_int8"):
         info.write_text(f"flags\t\t: fpu avx2 {flag} avx512f\n")
-        assert export_mod.cpu_has_int8_dot(info), flag
-    assert not export_mod.cpu_has_int8_dot(tmp_path / "missing")
+        assert common.cpu_has_int8_dot(info), flag
+    assert not common.cpu_has_int8_dot(tmp_path / "missing")
 
-    monkeypatch.setattr(export_mod, "cpu_has_int8_dot", lambda: False)
-    assert export_mod.resolve_quant_engine(None, "int8") == "x86"
-    assert export_mod.resolve_quant_engine("onednn", "int8") == "onednn"  # asked for: kept
-    monkeypatch.setattr(export_mod, "cpu_has_int8_dot", lambda: True)
+    monkeypatch.setattr(common, "cpu_has_int8_dot", lambda: False)
+    assert common.resolve_quant_engine(None, "int8") == "x86"
+    assert common.resolve_quant_engine("onednn", "int8") == "onednn"  # asked for: kept
+    monkeypatch.setattr(common, "cpu_has_int8_dot", lambda: True)
     want = "onednn" if "onednn" in torch.backends.quantized.supported_engines else "x86"
-    assert export_mod.resolve_quant_engine(None, "int8") == want
-    assert export_mod.resolve_quant_engine(None, None) == "x86"  # fp32: the screen packs for fbgemm
+    assert common.resolve_quant_engine(None, "int8") == want
+    assert common.resolve_quant_engine(None, None) == "x86"  # fp32: the screen packs for fbgemm
 
 
 def test_int8_ceiling_profiles_the_packages_linear_layers(work):
     """models/int8_ceiling.py finds the package's own Linear shapes (tiny: vision 32/64, text
     64/128 over 2 KV heads of 16) and gives a bound no larger than free Linear layers allow."""
-    from int8_ceiling import measure
+    from vcot.int8_ceiling import measure
 
     d, scene = work
     pkg = d / "pkg-ceiling"

@@ -9,22 +9,19 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
-HERE = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(HERE))
-torch.set_num_threads(1)
+from vcot.checkpoint import write_checkpoint
+from vcot.common import load_checkpoint
+from vcot.export import compare, export
+from vcot.reference import HFRunner, decode_grasp_mlp, run_query
+from vcot.runner import TorchScriptRunner
+from vcot.scene import tabletop_scene
 
-from export import TorchScriptRunner, compare, export  # noqa: E402
-from make_checkpoint import write_checkpoint  # noqa: E402
-from make_scene import tabletop_scene  # noqa: E402
-from reference import HFRunner, decode_grasp_mlp, run_query  # noqa: E402
-from vcot_common import load_checkpoint  # noqa: E402
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")

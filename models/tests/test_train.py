@@ -6,7 +6,6 @@ Run: .venv/bin/python -m pytest models/tests/test_train.py -q
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
@@ -14,19 +13,17 @@ import torch
 from PIL import Image, ImageDraw
 from safetensors.torch import load_file
 
-HERE = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(HERE))
-torch.set_num_threads(1)
-
-import train  # noqa: E402
-from train import grasp_loc_loss  # noqa: E402
-from make_checkpoint import write_checkpoint  # noqa: E402
-from reference import crop_region, load_reference, ReferenceOptions, run_query  # noqa: E402
-from train_data import (  # noqa: E402
+from vcot import train
+from vcot.checkpoint import write_checkpoint
+from vcot.common import LOC_COUNT, NUM_ACTION_TOKENS, load_checkpoint
+from vcot.reference import ReferenceOptions, crop_region, load_reference, run_query
+from vcot.train import grasp_loc_loss
+from vcot.train_data import (
     IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
     patch_objectness, write_labels_jsonl,
 )
-from vcot_common import LOC_COUNT, NUM_ACTION_TOKENS, load_checkpoint  # noqa: E402
+
+torch.set_num_threads(1)
 
 
 def _scene(path: Path, size: tuple[int, int], rects: list[tuple[int, int, int, int, tuple]]) -> None:
@@ -218,7 +215,7 @@ def test_samples_follow_the_official_layout(jsonl_data, tiny_ckpt):
     assert g.ids.count(m.ids.action) == 22 and g.ids.count(m.ids.image) == 512
     assert g.labels[-1] == m.ids.eos and sum(x != IGNORE for x in g.labels) == 1  # token loss on <eos> alone
     assert g.action == pytest.approx([70 / 416, 80 / 416, 56 / 416, 14 / 416, 9.0])  # row 0, bin floor(90/10)
-    from reference import siglip_pixels
+    from vcot.reference import siglip_pixels
     W = t.working()
     assert torch.equal(g.images[1], siglip_pixels(W.crop(crop_region((40, 60, 100, 100)))))  # GT-box crop, §3
     lm = build_sample(t, "grasp", m.tokenizer, m.ids, "lm")

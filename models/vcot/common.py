@@ -1,10 +1,11 @@
-"""Shared pieces of the VCoT-Grasp Python tooling: constants, checkpoint loading, the action head.
+"""Shared pieces of the VCoT-Grasp Python tooling: constants, checkpoint loading, the action head,
+the attention bias (`attn_bias`), libtorch's quantized engine.
 
 Everything here follows the project's VCoT fact sheet (../shared/docs/vcot-inference.md beside the checkout) ("the spec"). The checkpoint loader
 reads the *released* VCoT checkpoint layout (config.json + model.safetensors or a sharded
 model-*.safetensors with an index, key prefixes `image_encoder.vision_model.`, `image_projector.linear.`,
 `language_model.model.`, `language_model.lm_head.` (optional: tied when absent), `action_head.model.`),
-so the same code path serves the random checkpoints written by make_checkpoint.py and the real
+so the same code path serves the random checkpoints written by checkpoint.py and the real
 3B checkpoint. Two config layouts are read: the official one that `save_pretrained` writes
 (`model_type` `vcot_grasp`, or `graspllm` in older code, nested `arch_config`, no tokenizer in
 the folder: PaliGemma2's tokenizer comes from a separate folder and `<action>` (and `<posNNNN>`
@@ -617,3 +618,58 @@ def dtype_from_name(name: str) -> torch.dtype:
 
 def sqrt_hidden(d: int) -> float:
     return math.sqrt(d)
+
+
+# --- The attention bias (spec §6.3-6.4): the reference's, TorchScriptRunner's, the runtime's ------
+MASK_MODES = ("prefix_bidirectional", "causal")
+
+
+def attn_bias(q_len: int, past: int, prefix_len: int, mode: str, dtype: torch.dtype) -> torch.Tensor:
+    """Additive mask [1,1,q_len,past+q_len]: 0 visible, finfo.min blocked.
+
+    Query i sits at absolute index past+i. prefix_bidirectional: every key < prefix_len is visible
+    to every query, later keys causally (PaliGemma prefix-LM, what VCoT's SDPA eval ran). causal:
+    key j visible iff j <= query index (what FA2 training ran). §6.3-6.4.
+    """
+    q = torch.arange(past, past + q_len)[:, None]
+    k = torch.arange(past + q_len)[None, :]
+    visible = k <= q
+    if mode == "prefix_bidirectional":
+        visible = visible | (k < prefix_len)
+    elif mode != "causal":
+        raise ValueError(f"mask mode {mode!r} not in {MASK_MODES}")
+    bias = torch.zeros(q_len, past + q_len, dtype=dtype)
+    bias.masked_fill_(~visible, torch.finfo(dtype).min)
+    return bias[None, None]
+
+
+# --- libtorch's quantized engine (int8 packages, the screened head's int8 copy) ------------------
+INT8_DOT_FLAGS = ("avx512_vnni", "avx_vnni", "amx_int8")  # one instruction per 4 int8 products
+
+
+def cpu_has_int8_dot(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
+    """Whether this CPU has int8 dot-product instructions (VNNI or AMX), from /proc/cpuinfo."""
+    try:
+        flags = cpuinfo.read_text().split()
+    except OSError:
+        return False
+    return any(f in flags for f in INT8_DOT_FLAGS)
+
+
+def resolve_quant_engine(engine: str | None, quantize: str | None) -> str:
+    """The engine asked for, else: int8 packages onednn where libtorch has it and the CPU has
+    VNNI/AMX (int8 Linear there: 3-4x fbgemm's speed on prefill shapes), else x86 (fbgemm).
+    Without VNNI oneDNN's int8 is the slower one (an AVX-512 Xeon: turn 1 of the small model
+    102 ms against fbgemm's 74 ms). fp32 packages' screened head packs its int8 copy for fbgemm
+    (faster for one row: 1.8 against oneDNN's 3.1 ms)."""
+    if engine:
+        return engine
+    onednn = "onednn" in torch.backends.quantized.supported_engines
+    return "onednn" if quantize and onednn and cpu_has_int8_dot() else "x86"
+
+
+def set_quant_engine(engine: str) -> None:
+    """int8 weights are packed for the engine current when they are quantized or loaded."""
+    if engine not in torch.backends.quantized.supported_engines:
+        raise SystemExit(f"quantized engine {engine!r} not in {torch.backends.quantized.supported_engines}")
+    torch.backends.quantized.engine = engine

@@ -1,0 +1,96 @@
+"""Driving an exported model package (the Rust runtime's algorithm, in Python).
+
+`TorchScriptRunner` runs a package exactly through its TorchScript interface (export.py's
+docstring), as src/model/ does. It is a `reference.Runner`: `reference.run_query` drives it, and
+so `reference.py --package`, export.py's `--verify` and the fixtures compare it with `HFRunner`.
+It depends only on common.py (the attention bias, the quantized engine, graspd's operators, which
+must be registered before `torch.jit.load` of a package).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from .common import TokenIds, attn_bias, dtype_from_name, set_quant_engine
+
+
+class TorchScriptRunner:
+    """Runs a model package exactly through its TorchScript interface (mirror of the Rust runtime)."""
+
+    def __init__(self, pkg: Path, keep_logits: bool = True) -> None:
+        """keep_logits: also run the full LM head each step (for parity checks; the runtime does not)."""
+        from tokenizers import Tokenizer
+
+        self.keep_logits = keep_logits
+        self.manifest = json.loads((pkg / "manifest.json").read_text())
+        mf = self.manifest
+        files = mf["files"]
+        if mf.get("quant_engine"):
+            set_quant_engine(mf["quant_engine"])  # before loading: int8 weights pack for it
+        self.encode = torch.jit.load(str(pkg / files["encode_images"]))
+        self.embed = torch.jit.load(str(pkg / files["embed_tokens"]))
+        self.decoder = torch.jit.load(str(pkg / files["decoder"]))
+        self.tokenizer = Tokenizer.from_file(str(pkg / files["tokenizer"]))
+        t = mf["token_ids"]
+        self.ids = TokenIds(t["pad"], t["eos"], t["bos"], t["newline"], t["image"], t["action"], t["loc0"], t["loc_count"],
+                            t.get("grasp0"))
+        self.dtype = dtype_from_name(mf["dtype"])
+        self.head, self.mask = mf["head"], mf["mask"]
+        self.shape = (mf["num_layers"], 1, mf["num_kv_heads"], 0, mf["head_dim"])
+
+    @torch.no_grad()
+    def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        return self.encode(pixel_values)
+
+    def _embeds(self, ids: list[int], feats: torch.Tensor) -> torch.Tensor:
+        t = torch.tensor([ids])
+        e = self.embed(t)
+        slots = (t[0] == self.ids.image).nonzero().squeeze(1)
+        e[0, slots] = feats.reshape(-1, feats.shape[-1])
+        return e
+
+    @torch.no_grad()
+    def greedy(self, ids: list[int], feats: torch.Tensor, n_new: int):
+        L = len(ids)
+        e = self._embeds(ids, feats)
+        pos = torch.arange(1, L + 1)[None]
+        bias = attn_bias(L, 0, L, self.mask, torch.float32)
+        pk = pv = torch.zeros(self.shape)
+        out, logits_all = [], []
+        for step in range(n_new):
+            if step > 0 or self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
+                tok, nk, nv = self.decoder.next_token_visible(e, pos, pk, pv)
+            else:
+                tok, nk, nv = self.decoder.next_token(e, pos, bias, pk, pv)
+            nxt = int(tok[0])
+            if nxt < 0:
+                raise ValueError("the decoder produced non-finite values")
+            if self.keep_logits:  # the full head too: its argmax must be next_token's token
+                logits, _, _ = self.decoder(e, pos, bias, pk, pv)
+                if int(torch.argmax(logits[0])) != nxt:
+                    raise AssertionError(f"next_token gave {nxt}, the full head's argmax is {int(torch.argmax(logits[0]))}")
+                logits_all.append(logits[0])
+            pk, pv = nk, nv
+            out.append(nxt)
+            if nxt == self.ids.eos:
+                break
+            P = L + step
+            e = self.embed(torch.tensor([[nxt]]))
+            pos = torch.tensor([[P + 1]])
+            bias = attn_bias(1, P, L, self.mask, torch.float32)
+        return out, logits_all
+
+    @torch.no_grad()
+    def actions(self, ids: list[int], feats: torch.Tensor) -> torch.Tensor:
+        L = len(ids)
+        where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
+        e, pos = self._embeds(ids, feats), torch.arange(1, L + 1)[None]
+        if self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
+            a = self.decoder.grasp_visible(e, pos, where)
+        else:
+            a = self.decoder.grasp(e, pos, attn_bias(L, 0, L, self.mask, torch.float32), where)
+        # The boundary is f32; a bf16 package's values are bf16 (exact), and decoding multiplies in bf16.
+        return a.to(self.dtype)
