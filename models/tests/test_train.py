@@ -294,6 +294,13 @@ def test_finetune_from_cvat_labels_keeps_siglip_frozen(tiny_ckpt, tmp_path):
     assert json.loads((ck / "config.json").read_text())["graspd_training"]["trained_parts"] == list(train.OFFICIAL_PARTS)
 
 
+def test_lm_head_variant_trains_and_evaluates(jsonl_data, tmp_path):
+    # the LM head variant has no action head: the held-out pass used to call None.eval()
+    ck = run_train("--init", "preset:tiny", "--head", "lm", "--data", str(jsonl_data), "--out", str(tmp_path / "lm"),
+                   "--train", "all", "--steps", "2", "--batch", "4", "--eval-every", "1", "--log-every", "1")
+    assert all("val_tok" in r for r in log_of(ck))
+
+
 def test_3b_options_lora_checkpointing_bf16_on_the_tiny_preset(jsonl_data, tiny_ckpt, tmp_path):
     """The options the 3B uses on one GPU (LoRA, gradient checkpointing, bf16 autocast), here on CPU."""
     ck = run_train("--init", str(tiny_ckpt), "--data", str(jsonl_data), "--out", str(tmp_path / "lora"),

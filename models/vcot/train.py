@@ -131,6 +131,8 @@ def reinit(m: VCoTModel, seed: int) -> None:
     neighbouring logits and a patch's position maps linearly onto them. All stay trainable."""
     g = torch.Generator().manual_seed(seed)
     for mod in [m.vision, m.projector, m.lm, m.action_head]:
+        if mod is None:  # the LM head variant
+            continue
         for name, sub in mod.named_modules():
             if isinstance(sub, (nn.Linear, nn.Conv2d)):
                 fan_in = sub.weight[0].numel()
@@ -626,11 +628,13 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         rec = {"step": step, "lr": lr, **{k: round(v, 5) for k, v in agg.items()}}
         if val is not None and (step % args.eval_every == 0 or step == args.steps):
             for mod in (m.vision, m.lm, m.action_head):
-                mod.eval()
+                if mod is not None:  # the LM head variant has no action head
+                    mod.eval()
             rec.update({k: round(v, 5) for k, v in held_out_loss(m, val, args.batch, device, train_vision, autocast, args.loc_sigma,
                                                              args.aux_grasp_loc).items()})
             for mod in (m.vision, m.lm, m.action_head):
-                mod.train()
+                if mod is not None:
+                    mod.train()
             log(f"step {step}: held-out " + " ".join(f"{k[4:]}={v:.4f}" for k, v in rec.items() if k.startswith("val_")))
         rec["elapsed_s"] = round(time.time() - t0, 1)
         if step % args.log_every == 0 or "val_loss" in rec or step == args.steps:
