@@ -267,6 +267,19 @@ impl Config {
             fe.message = e.message().to_string();
             ConfigError::Invalid(vec![fe])
         })?;
+        // Before the typed parse, whose "unknown field" would not say where the setting went.
+        let removed: Vec<FieldError> = REMOVED_KEYS
+            .iter()
+            .filter_map(|r| {
+                let span = exact_key_span(text, r.key)?;
+                let mut fe = locate(r.key, Some(span));
+                fe.message = format!("was removed: {}; set `{}` instead and delete this line", r.why, r.replacement);
+                Some(fe)
+            })
+            .collect();
+        if !removed.is_empty() {
+            return Err(ConfigError::Invalid(removed));
+        }
         let mut config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
             let key = clean_path(&e.path().to_string());
             let inner = e.into_inner();
@@ -382,6 +395,40 @@ fn line_col(text: &str, offset: usize) -> (usize, usize) {
     (line, col)
 }
 
+/// A key graspd no longer reads, and the one that took its place.
+struct RemovedKey {
+    key: &'static str,
+    replacement: &'static str,
+    why: &'static str,
+}
+
+/// Refused with a pointer to the replacement, rather than as a bare unknown field.
+const REMOVED_KEYS: &[RemovedKey] = &[RemovedKey {
+    key: "arm.tool_yaw_offset_deg",
+    replacement: "geometry.finger_axis_deg",
+    why: "the fingers' opening direction in the tool x–y plane (degrees, 0 = tool x) is set once, \
+          by geometry, which computes the whole tool pose the arm is sent",
+}];
+
+/// Span of `path` when that exact key is in the document.
+fn exact_key_span(text: &str, path: &str) -> Option<Range<usize>> {
+    use toml::de::{DeTable, DeValue};
+    let doc = DeTable::parse(text).ok()?;
+    let mut table = doc.get_ref();
+    let mut parts = path.split('.').peekable();
+    while let Some(part) = parts.next() {
+        let (key, value) = table.iter().find(|(k, _)| k.get_ref().as_ref() == part)?;
+        if parts.peek().is_none() {
+            return Some(key.span());
+        }
+        match value.get_ref() {
+            DeValue::Table(t) => table = t,
+            _ => return None,
+        }
+    }
+    None
+}
+
 /// Span of the deepest key of `path` that exists in the document: a missing
 /// key is reported at its parent table, which is where it has to be added.
 fn key_span(text: &str, path: &str) -> Option<Range<usize>> {
@@ -430,6 +477,25 @@ mod tests {
         assert_eq!(lexical_join(Path::new("/etc/graspd"), Path::new("intrinsics.yaml")), PathBuf::from("/etc/graspd/intrinsics.yaml"));
         assert_eq!(lexical_join(Path::new("a"), Path::new("../../b")), PathBuf::from("../b"));
         assert_eq!(lexical_join(Path::new("a"), Path::new("..")), PathBuf::from("."));
+    }
+
+    #[test]
+    fn a_removed_key_names_the_file_the_key_its_line_and_the_replacement() {
+        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/graspd.toml")).unwrap();
+        let at = text.find("\n[arm]\n").expect("an [arm] section") + "\n[arm]\n".len();
+        let text = format!("{}tool_yaw_offset_deg = 90.0\n{}", &text[..at], &text[at..]);
+        let line = text[..at].matches('\n').count() + 1;
+        let err = Config::from_str_at(&text, Path::new("cell.toml")).unwrap_err();
+        let errs = err.field_errors();
+        assert_eq!(errs.len(), 1, "{err}");
+        assert_eq!((errs[0].key.as_str(), errs[0].line_col), ("arm.tool_yaw_offset_deg", Some((line, 1))));
+        let msg = err.to_string();
+        assert!(msg.starts_with(&format!("cell.toml:{line}:1: `arm.tool_yaw_offset_deg`: was removed: ")), "{msg}");
+        assert!(msg.contains("set `geometry.finger_axis_deg` instead"), "{msg}");
+        // Dotted keys and inline tables are found too; the same name in another section is not this key.
+        assert!(exact_key_span("arm.tool_yaw_offset_deg = 1\n", "arm.tool_yaw_offset_deg").is_some());
+        assert_eq!(exact_key_span("[geometry]\ntool_yaw_offset_deg = 1\n", "arm.tool_yaw_offset_deg"), None);
+        assert!(exact_key_span("arm = { tool_yaw_offset_deg = 1 }\n", "arm.tool_yaw_offset_deg").is_some());
     }
 
     #[test]

@@ -535,15 +535,7 @@ fn main() -> ExitCode {
             let mut cfg = graspd::arm::kortex::fake::FakeArmConfig::default();
             if let Some(p) = home_pose {
                 let k = graspd::geometry::KortexPose::parse_csv(&p).context("--home-pose")?;
-                k.to_pose().context("--home-pose")?;
-                cfg.home_pose = graspd::arm::kortex::proto::base::Pose {
-                    x: k.x as f32,
-                    y: k.y as f32,
-                    z: k.z as f32,
-                    theta_x: k.theta_x as f32,
-                    theta_y: k.theta_y as f32,
-                    theta_z: k.theta_z as f32,
-                };
+                cfg.home_pose = graspd::arm::kortex::pose::to_wire(&k.to_pose().context("--home-pose")?);
             }
             if !(time_scale.is_finite() && time_scale > 0.0 && time_scale <= 100.0) {
                 anyhow::bail!("--time-scale {time_scale}: expected a number in (0, 100]");

@@ -10,13 +10,13 @@ use graspd::arm::kortex::fake::FakeFault;
 use graspd::arm::kortex::proto::{ErrorCodes, SubErrorCodes};
 use graspd::arm::kortex::uids;
 use graspd::arm::motion::{run_grasp, GraspTarget};
-use graspd::arm::{Arm, ArmError, ArmPose, ArmSettings, ArmState, KortexClient, KortexError};
+use graspd::arm::{Arm, ArmError, ArmSettings, ArmState, KortexClient, KortexError};
+use graspd::geometry::{Base, Pose, Tool};
 
 fn grasp() -> GraspTarget {
     GraspTarget {
-        position: [0.5, 0.0, 0.05],
-        yaw: 0.3,
-        opening: 0.03,
+        tool_pose: Pose::top_down(0.5, 0.0, 0.05, 0.3),
+        opening_m: 0.03,
     }
 }
 
@@ -211,7 +211,7 @@ fn emergency_stop_faults_the_arm_until_cleared() {
     let mut arm = client(&fake);
     arm.emergency_stop().unwrap();
     assert_eq!(arm.arm_state().unwrap(), ArmState::InFault);
-    let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);
+    let target = Pose::<Base, Tool>::top_down(0.5, 0.0, 0.3, 0.0);
     let err = arm
         .move_to_pose(&target, &settings.speed(), settings.move_timeout())
         .unwrap_err();
@@ -399,7 +399,7 @@ fn idle_drop_reads_recover_and_motion_is_never_sent_twice() {
     // A move right after a drop either fails (nothing re-sent) or runs once on
     // the new session; it is never sent twice.
     fake.drop_all_connections();
-    let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);
+    let target = Pose::<Base, Tool>::top_down(0.5, 0.0, 0.3, 0.0);
     let _ = arm.move_to_pose(&target, &settings.speed(), settings.move_timeout());
     assert!(count_uid(&fake.frames(), uids::EXECUTE_ACTION) <= 1);
 }

@@ -9,16 +9,21 @@ use graspd::arm::kortex::fake::FakeArmConfig;
 use graspd::arm::kortex::proto::base;
 use graspd::arm::kortex::uids;
 use graspd::arm::motion::{move_checked, plan_grasp, run_grasp, GraspTarget};
-use graspd::arm::{ArmError, ArmPose, DryRunArm, KortexClient, PlannedMotion};
+use graspd::arm::{ArmError, DryRunArm, KortexClient, PlannedMotion};
+use graspd::geometry::{Base, Pose, Tool};
 use prost::Message;
 
-fn grasp() -> GraspTarget {
-    // Yaw 120° folds to −60°.
+/// A top-down grasp at (x, y, z) with geometry's wrist yaw −60° (an opening direction of
+/// 120°, folded), 40 mm wide.
+fn grasp_at(x: f64, y: f64, z: f64) -> GraspTarget {
     GraspTarget {
-        position: [0.5, 0.1, 0.03],
-        yaw: 120f64.to_radians(),
-        opening: 0.04,
+        tool_pose: Pose::top_down(x, y, z, (-60f64).to_radians()),
+        opening_m: 0.04,
     }
+}
+
+fn grasp() -> GraspTarget {
+    grasp_at(0.5, 0.1, 0.03)
 }
 
 fn reach_pose_of(f: &graspd::arm::kortex::RecordedFrame) -> (base::Pose, base::CartesianSpeed) {
@@ -87,7 +92,7 @@ fn full_grasp_sends_the_exact_frame_sequence() {
     assert_ne!(session, 0);
     assert!(frames.iter().skip(1).all(|f| f.session_id() == session));
 
-    // Poses: metres, degrees, top-down (180, 0, folded yaw), configured speeds.
+    // Poses: metres, degrees, top-down (180, 0, geometry's yaw), configured speeds.
     let moves: Vec<_> = frames
         .iter()
         .filter(|f| f.uid() == uids::EXECUTE_ACTION)
@@ -170,7 +175,7 @@ fn dry_run_sends_no_motion_frame() {
     let mut real = dry.into_inner().unwrap();
     let out = run_arm_command(
         &mut real,
-        &ArmCommand::Move(ArmPose::top_down(0.5, 0.0, 0.2, 0.0)),
+        &ArmCommand::Move(Pose::<Base, Tool>::top_down(0.5, 0.0, 0.2, 0.0)),
         &dry_settings,
     )
     .unwrap();
@@ -198,29 +203,24 @@ fn envelope_refusals_send_nothing() {
     let mut arm = client(&fake);
     fake.clear_frames();
     let cases = [
+        grasp_at(1.2, 0.0, 0.1), // outside the box
+        grasp_at(0.5, 0.0, -0.02), // below the table
         GraspTarget {
-            position: [1.2, 0.0, 0.1],
-            ..grasp()
-        }, // outside the box
-        GraspTarget {
-            position: [0.5, 0.0, -0.02],
-            ..grasp()
-        }, // below the table
-        GraspTarget {
-            opening: 0.2,
+            opening_m: 0.2,
             ..grasp()
         }, // wider than the gripper
+        grasp_at(0.5, 0.0, 0.62), // pre-grasp above z_max
         GraspTarget {
-            position: [0.5, 0.0, 0.62],
+            tool_pose: graspd::geometry::KortexPose { x: 0.5, y: 0.1, z: 0.03, theta_x: 150.0, theta_y: 0.0, theta_z: 0.0 }.to_pose().unwrap(),
             ..grasp()
-        }, // pre-grasp above z_max
+        }, // not top-down
     ];
     for g in cases {
         let err = run_grasp(&mut arm, &g, &settings).unwrap_err();
         assert!(matches!(err, ArmError::Safety(_)), "{err}");
     }
     let err =
-        move_checked(&mut arm, &ArmPose::top_down(0.5, 0.0, 0.0, 0.0), &settings).unwrap_err();
+        move_checked(&mut arm, &Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0), &settings).unwrap_err();
     assert!(err.to_string().contains("below the table"), "{err}");
     let err = run_arm_command(&mut arm, &ArmCommand::Gripper(1.5), &settings).unwrap_err();
     assert!(matches!(err, ArmError::InvalidInput(_)), "{err}");
@@ -291,7 +291,7 @@ fn arm_commands_work_against_the_fake() {
     assert!(out.gripper.unwrap() < 0.02);
     run_arm_command(
         &mut arm,
-        &ArmCommand::Move(ArmPose::top_down(0.5, 0.0, 0.25, 0.0)),
+        &ArmCommand::Move(Pose::<Base, Tool>::top_down(0.5, 0.0, 0.25, 0.0)),
         &settings,
     )
     .unwrap();

@@ -142,7 +142,8 @@ use prost::Message;
 fn fake_arm_entry_point_serves_and_applies_flag_faults() {
     use graspd::arm::cli::run_fake_arm;
     use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault};
-    use graspd::arm::{Arm, ArmError, ArmPose};
+    use graspd::arm::{Arm, ArmError};
+    use graspd::geometry::{Base, Pose, Tool};
     // Find a free loopback port, then serve on it from a thread (it never returns).
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -168,7 +169,7 @@ fn fake_arm_entry_point_serves_and_applies_flag_faults() {
             graspd::arm::connect(&settings, &creds()).ok()
         })
         .expect("fake-arm entry point accepts a session");
-    let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);
+    let target = Pose::<Base, Tool>::top_down(0.5, 0.0, 0.3, 0.0);
     let err = arm
         .move_to_pose(&target, &settings.speed(), Duration::from_secs(5))
         .unwrap_err();

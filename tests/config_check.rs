@@ -77,6 +77,22 @@ fn unknown_key_is_named_with_its_line() {
 }
 
 #[test]
+fn the_removed_arm_yaw_offset_points_to_the_geometry_finger_axis() {
+    let text = insert_after(&shipped(), "gripper_max_opening_m", "tool_yaw_offset_deg = 90.0");
+    let errs = errors_of(&text);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    let e = &errs[0];
+    assert_eq!(e.key, "arm.tool_yaw_offset_deg");
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "tool_yaw_offset_deg"));
+    let msg = e.to_string();
+    assert!(msg.starts_with("cell.toml:"), "{msg}");
+    assert!(msg.contains("`arm.tool_yaw_offset_deg`: was removed") && msg.contains("`geometry.finger_axis_deg`"), "{msg}");
+    // The demo config does not set it either.
+    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/demo-fake-arm.toml");
+    assert!(!std::fs::read_to_string(demo).unwrap().lines().any(|l| l.trim_start().starts_with("tool_yaw_offset_deg")));
+}
+
+#[test]
 fn unknown_section_is_refused() {
     let text = format!("{}\n[gripperz]\nx = 1\n", shipped());
     let e = &errors_of(&text)[0];

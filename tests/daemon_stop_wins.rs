@@ -14,7 +14,8 @@ use std::time::{Duration, Instant};
 
 use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault, FakeKortexServer, RecordedFrame};
 use graspd::arm::kortex::uids;
-use graspd::arm::{Arm, ArmPose};
+use graspd::arm::Arm;
+use graspd::geometry::{Base, Pose, Tool};
 use graspd::command::{BusyPolicy, Command};
 use graspd::daemon::pipeline::{ArmLink, Interlock, MotionKind, Outcome, Stage};
 use graspd::daemon::service::Pipeline;
@@ -148,6 +149,12 @@ fn the_json_record_is_the_final_one() {
     assert!(motions.iter().all(|m| m["sent"] == true), "{motions:?}");
     assert!((motions[1]["target"]["theta_x_deg"].as_f64().unwrap().abs() - 180.0).abs() < 1e-6, "degrees: {}", motions[1]);
     assert!(v["pose"]["tool_pose"]["theta_x_deg"].is_number() && v["pose"]["kortex_pose"].is_null());
+    // The descend goes to the tool pose geometry computed, wrist yaw included (the arm no
+    // longer re-derives the yaw from the opening direction).
+    for k in ["x_m", "y_m", "z_m", "theta_x_deg", "theta_y_deg", "theta_z_deg"] {
+        let (sent, planned) = (motions[2]["target"][k].as_f64().unwrap(), v["pose"]["tool_pose"][k].as_f64().unwrap());
+        assert!((sent - planned).abs() < 1e-9, "{k}: descend {} vs geometry {}", motions[2], v["pose"]["tool_pose"]);
+    }
     let t = &v["timings"];
     let parts: f64 = ["frame_ms", "model_ms", "geometry_ms", "arm_ms"].iter().map(|k| t[k].as_f64().unwrap()).sum();
     assert!(t["total_ms"].as_f64().unwrap() >= parts, "total {} < its parts {parts}", t["total_ms"]);
@@ -181,7 +188,7 @@ fn a_command_that_never_left_is_not_recorded_as_sent() {
     wait_until("the client to see the loss", Duration::from_secs(5), || client.session_id().is_none());
     let stopped = AtomicBool::new(false);
     let mut lock = Interlock { arm: &mut client, stopped: &stopped, sent: Vec::new() };
-    let target = ArmPose::top_down(0.5, 0.0, 0.3, 0.0);
+    let target = Pose::<Base, Tool>::top_down(0.5, 0.0, 0.3, 0.0);
     assert!(lock.move_to_pose(&target, &cfg.arm.speed(), Duration::from_secs(1)).is_err());
     assert_eq!(lock.sent.len(), 1);
     assert!(!lock.sent[0].sent, "{:?}", lock.sent);

@@ -10,7 +10,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use graspd::arm::kortex::fake::FakeKortexServer;
-use graspd::arm::{ArmPose, ArmSettings};
+use graspd::arm::ArmSettings;
 use graspd::calibrate::render::{render_tag, FakeTagCamera, TagScene};
 use graspd::calibrate::{
     auto_poses, collect, solve_planar_pnp, tag_corners, AprilTagConfig, AprilTagDetector, AutoPosesSettings, CollectError, CollectSettings, FakeTargetDetector,
@@ -103,9 +103,7 @@ fn camera_on(fake: &Arc<FakeKortexServer>, det: &AprilTagDetector, centre: [f64;
     let srv = fake.clone();
     let tool_pose = Box::new(move || {
         let p = srv.pose();
-        KortexPose { x: p.x.into(), y: p.y.into(), z: p.z.into(), theta_x: p.theta_x.into(), theta_y: p.theta_y.into(), theta_z: p.theta_z.into() }
-            .to_pose()
-            .map_err(|e| e.to_string())
+        graspd::arm::kortex::pose::from_wire(&p).map_err(|e| e.to_string())
     });
     FakeTagCamera::new(intrinsics(), scene(det), base_t_target(centre), tool_t_camera(), tool_pose)
 }
@@ -124,7 +122,7 @@ fn collect_with_the_fake_arm_then_solve_recovers_the_hand_eye_transform() {
     let auto = AutoPosesSettings { centre_m: [0.5, 0.02, 0.0], ..cs.auto.clone() };
     let mut poses = auto_poses(12, &auto).unwrap();
     // One pose from which the camera sees only table: skipped, with the reason.
-    let away = ArmPose { theta_x: 140f64.to_radians(), ..poses[0] }.with_position(0.3, -0.35, 0.45);
+    let away = KortexPose { theta_x: 140.0, ..KortexPose::from_pose(&poses[0]) }.to_pose().unwrap().with_translation(Vector3::new(0.3, -0.35, 0.45));
     poses.insert(4, away);
     let mut cam = camera_on(&fake, &det, auto.centre_m);
     cam.blank_frames = vec![9]; // and one frame arrives without the tag at all
@@ -172,7 +170,7 @@ fn a_pose_outside_the_envelope_is_refused_before_anything_moves() {
     let mut det = FakeTargetDetector::new([]);
     let mut cam = camera_on(&fake, &detector(), [0.5, 0.0, 0.0]);
     let mut poses = auto_poses(6, &AutoPosesSettings::default()).unwrap();
-    poses[5] = poses[5].with_position(0.5, 0.0, -0.2); // below the table
+    poses[5] = poses[5].with_translation(Vector3::new(0.5, 0.0, -0.2)); // below the table
     let start = fake.pose();
     let err = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &CollectSettings::default().options(None)).unwrap_err();
     assert!(matches!(err, CollectError::OutsideEnvelope { index: 5, .. }), "{err}");
@@ -204,7 +202,7 @@ fn scripted_detector_views_are_skipped_with_reasons() {
     // The arm did visit every pose.
     assert_eq!(det.calls, 4);
     let last = fake.pose();
-    let want = poses[3].to_kortex();
+    let want = graspd::arm::kortex::pose::to_wire(&poses[3]);
     assert!((last.x - want.x).abs() < 1e-4 && (last.z - want.z).abs() < 1e-4);
 }
 
@@ -219,7 +217,7 @@ fn frames_exposed_before_the_arrival_are_not_used() {
     let mut cam = FakeCamera::new(fmt, (0..3).map(|_| vec![128u8; 1280 * 720 * 2]));
     let mut det = FakeTargetDetector::new([]);
     let cs = CollectSettings { settle_s: 0.0, max_stale_frames: 2, ..CollectSettings::default() };
-    let poses = [ArmPose::top_down(0.5, 0.0, 0.35, 0.0)];
+    let poses = [Pose::<Base, Tool>::top_down(0.5, 0.0, 0.35, 0.0)];
     let report = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(None)).unwrap();
     assert_eq!(report.samples.len(), 0);
     assert!(report.skipped[0].reason.contains("no frame exposed after the arm settled"), "{report}");

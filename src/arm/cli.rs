@@ -17,7 +17,8 @@ use serde::Serialize;
 use super::kortex::fake::{FakeArmConfig, FakeError, FakeFault, FakeKortexServer};
 use super::motion::{home_checked, move_checked, stop_after_failure};
 use super::settings::ArmSettings;
-use super::{Arm, ArmError, ArmPose, ArmState, DryRunArm};
+use super::{Arm, ArmError, ArmState, DryRunArm};
+use crate::geometry::{Base, KortexPose, Pose, Tool};
 
 /// `graspd fake-arm --listen 127.0.0.1:PORT [--fault SPEC]…`: serves until
 /// the process is killed. Fault specs: see `FakeFault::from_str`.
@@ -74,37 +75,15 @@ pub enum ArmCommand {
     Close,
     /// Gripper position 0 (open) … 1 (closed).
     Gripper(f64),
-    Move(ArmPose),
+    Move(Pose<Base, Tool>),
     ClearFaults,
 }
 
 /// Parses `x,y,z,theta_x,theta_y,theta_z` in metres and degrees (Kortex units).
-pub fn parse_pose_arg(s: &str) -> Result<ArmPose, ArmError> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| {
-            ArmError::InvalidInput(format!("pose {s:?}: {e}; expected x,y,z,tx,ty,tz (m, deg)"))
-        })?;
-    if v.len() != 6 {
-        return Err(ArmError::InvalidInput(format!(
-            "pose {s:?} has {} values; expected x,y,z,tx,ty,tz (m, deg)",
-            v.len()
-        )));
-    }
-    let p = ArmPose {
-        x: v[0],
-        y: v[1],
-        z: v[2],
-        theta_x: v[3].to_radians(),
-        theta_y: v[4].to_radians(),
-        theta_z: v[5].to_radians(),
-    };
-    if !p.is_finite() {
-        return Err(ArmError::InvalidInput(format!("pose {s:?} is not finite")));
-    }
-    Ok(p)
+pub fn parse_pose_arg(s: &str) -> Result<Pose<Base, Tool>, ArmError> {
+    KortexPose::parse_csv(s)
+        .and_then(|k| k.to_pose())
+        .map_err(|e| ArmError::InvalidInput(format!("pose {s:?}: {e}")))
 }
 
 /// Printable outcome of one command (`--json` prints `serde_json` of it).
@@ -148,15 +127,9 @@ impl std::fmt::Display for ArmCommandOutput {
     }
 }
 
-fn pose_array(p: &ArmPose) -> [f64; 6] {
-    [
-        p.x,
-        p.y,
-        p.z,
-        p.theta_x.to_degrees(),
-        p.theta_y.to_degrees(),
-        p.theta_z.to_degrees(),
-    ]
+fn pose_array(p: &Pose<Base, Tool>) -> [f64; 6] {
+    let k = KortexPose::from_pose(p);
+    [k.x, k.y, k.z, k.theta_x, k.theta_y, k.theta_z]
 }
 
 fn state_name(s: ArmState) -> String {
@@ -260,9 +233,11 @@ mod tests {
     #[test]
     fn pose_argument_is_metres_and_degrees() {
         let p = parse_pose_arg("0.5, 0.1,0.2,180,0,45").unwrap();
-        assert_eq!((p.x, p.y, p.z), (0.5, 0.1, 0.2));
-        assert!((p.theta_x - std::f64::consts::PI).abs() < 1e-12);
-        assert!((p.theta_z - std::f64::consts::FRAC_PI_4).abs() < 1e-12);
+        let want = Pose::<Base, Tool>::top_down(0.5, 0.1, 0.2, std::f64::consts::FRAC_PI_4);
+        assert_eq!(p.translation(), want.translation());
+        assert!((p.inverse() * want).isometry().rotation.angle() < 1e-12);
+        let a = pose_array(&p);
+        assert!((a[3] - 180.0).abs() < 1e-9 && a[4].abs() < 1e-9 && (a[5] - 45.0).abs() < 1e-9, "{a:?}");
         assert!(parse_pose_arg("1,2,3").is_err());
         assert!(parse_pose_arg("1,2,3,4,5,x").is_err());
         assert!(parse_pose_arg("1,2,3,4,5,inf").is_err());

@@ -8,8 +8,9 @@
 //! - [`motion`]: the grasp sequence built on `Arm`;
 //! - [`cli`]: what `graspd arm …` and `graspd fake-arm` call.
 //!
-//! Units inside graspd: metres and radians. Degrees only appear in Kortex
-//! messages, converted in [`ArmPose::to_kortex`] / [`ArmPose::from_kortex`].
+//! Tool poses are `Pose<Base, Tool>` (geometry's typed frames) everywhere here: in the
+//! [`Arm`] trait, the plan, the envelope. Degrees only appear in Kortex messages, converted
+//! in [`kortex::pose`].
 
 pub mod cli;
 pub mod kortex;
@@ -22,6 +23,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use thiserror::Error;
+
+use crate::geometry::{Base, Pose, Tool};
 
 pub use kortex::client::{KortexClient, KortexConfig, KortexError};
 pub use safety::{SafetyEnvelope, SafetyViolation};
@@ -44,94 +47,6 @@ impl Interrupt {
     }
     pub fn is_raised(&self) -> bool {
         self.0.load(Ordering::SeqCst)
-    }
-}
-
-/// A tool pose in the arm's base frame: position in metres, orientation as
-/// extrinsic X-Y-Z Euler angles in radians (R = Rz(θz)·Ry(θy)·Rx(θx), the
-/// Kortex convention, see shared/docs/handeye.md A5).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct ArmPose {
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-    pub theta_x: f64,
-    pub theta_y: f64,
-    pub theta_z: f64,
-}
-
-impl ArmPose {
-    /// Tool z pointing straight down (−z_base), rotated `yaw` about base z:
-    /// R = Rz(yaw)·Rx(180°), i.e. Kortex (180°, 0, yaw).
-    pub fn top_down(x: f64, y: f64, z: f64, yaw: f64) -> Self {
-        Self {
-            x,
-            y,
-            z,
-            theta_x: std::f64::consts::PI,
-            theta_y: 0.0,
-            theta_z: yaw,
-        }
-    }
-
-    /// Same orientation, different position.
-    pub fn with_position(self, x: f64, y: f64, z: f64) -> Self {
-        Self { x, y, z, ..self }
-    }
-
-    pub fn position(&self) -> [f64; 3] {
-        [self.x, self.y, self.z]
-    }
-
-    /// Kortex `Pose`: metres and degrees, as f32.
-    pub fn to_kortex(&self) -> kortex::proto::base::Pose {
-        kortex::proto::base::Pose {
-            x: self.x as f32,
-            y: self.y as f32,
-            z: self.z as f32,
-            theta_x: self.theta_x.to_degrees() as f32,
-            theta_y: self.theta_y.to_degrees() as f32,
-            theta_z: self.theta_z.to_degrees() as f32,
-        }
-    }
-
-    pub fn from_kortex(p: &kortex::proto::base::Pose) -> Self {
-        Self {
-            x: f64::from(p.x),
-            y: f64::from(p.y),
-            z: f64::from(p.z),
-            theta_x: f64::from(p.theta_x).to_radians(),
-            theta_y: f64::from(p.theta_y).to_radians(),
-            theta_z: f64::from(p.theta_z).to_radians(),
-        }
-    }
-
-    pub fn is_finite(&self) -> bool {
-        [
-            self.x,
-            self.y,
-            self.z,
-            self.theta_x,
-            self.theta_y,
-            self.theta_z,
-        ]
-        .iter()
-        .all(|v| v.is_finite())
-    }
-}
-
-impl std::fmt::Display for ArmPose {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "({:.4}, {:.4}, {:.4}) m, ({:.2}, {:.2}, {:.2})°",
-            self.x,
-            self.y,
-            self.z,
-            self.theta_x.to_degrees(),
-            self.theta_y.to_degrees(),
-            self.theta_z.to_degrees()
-        )
     }
 }
 
@@ -199,6 +114,8 @@ pub enum ArmError {
     InvalidInput(String),
     #[error("the arm reports no gripper finger")]
     NoGripper,
+    #[error("the arm reported an unusable tool pose: {0}")]
+    MeasuredPose(String),
     #[error("grasp step {step} ({description}) failed: {source}; stop {stop_outcome}")]
     StepFailed {
         step: usize,
@@ -227,7 +144,7 @@ pub trait Arm {
     /// Moves the tool to `target` at `speed`; waits for ACTION_END.
     fn move_to_pose(
         &mut self,
-        target: &ArmPose,
+        target: &Pose<Base, Tool>,
         speed: &CartesianSpeed,
         timeout: Duration,
     ) -> Result<(), ArmError>;
@@ -240,7 +157,7 @@ pub trait Arm {
     fn stop(&mut self) -> Result<(), ArmError>;
     fn emergency_stop(&mut self) -> Result<(), ArmError>;
     fn clear_faults(&mut self) -> Result<(), ArmError>;
-    fn measured_pose(&mut self) -> Result<ArmPose, ArmError>;
+    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError>;
     /// Measured gripper position 0..1, `None` if no gripper is reported.
     fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError>;
     fn arm_state(&mut self) -> Result<ArmState, ArmError>;
@@ -255,12 +172,11 @@ pub trait Arm {
     }
 }
 
-/// One motion command as recorded by [`DryRunArm`].
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
+/// One motion command as recorded by [`DryRunArm`] (records show it as `daemon::record::MotionKind`).
+#[derive(Debug, Clone, PartialEq)]
 pub enum PlannedMotion {
     MoveTo {
-        target: ArmPose,
+        target: Pose<Base, Tool>,
         speed: CartesianSpeed,
     },
     Home {
@@ -310,7 +226,7 @@ impl<A: Arm> DryRunArm<A> {
 impl<A: Arm> Arm for DryRunArm<A> {
     fn move_to_pose(
         &mut self,
-        target: &ArmPose,
+        target: &Pose<Base, Tool>,
         speed: &CartesianSpeed,
         _timeout: Duration,
     ) -> Result<(), ArmError> {
@@ -344,7 +260,7 @@ impl<A: Arm> Arm for DryRunArm<A> {
     fn clear_faults(&mut self) -> Result<(), ArmError> {
         self.read(|a| a.clear_faults())
     }
-    fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
         self.read(|a| a.measured_pose())
     }
     fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
@@ -358,7 +274,7 @@ impl<A: Arm> Arm for DryRunArm<A> {
 impl<A: Arm + ?Sized> Arm for &mut A {
     fn move_to_pose(
         &mut self,
-        target: &ArmPose,
+        target: &Pose<Base, Tool>,
         speed: &CartesianSpeed,
         timeout: Duration,
     ) -> Result<(), ArmError> {
@@ -379,7 +295,7 @@ impl<A: Arm + ?Sized> Arm for &mut A {
     fn clear_faults(&mut self) -> Result<(), ArmError> {
         (**self).clear_faults()
     }
-    fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
         (**self).measured_pose()
     }
     fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
@@ -410,26 +326,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn kortex_pose_is_metres_and_degrees() {
-        let p = ArmPose::top_down(0.5, -0.1, 0.2, std::f64::consts::FRAC_PI_4);
-        let k = p.to_kortex();
-        assert_eq!((k.x, k.y, k.z), (0.5, -0.1, 0.2));
-        assert!((k.theta_x - 180.0).abs() < 1e-4);
-        assert_eq!(k.theta_y, 0.0);
-        assert!((k.theta_z - 45.0).abs() < 1e-4);
-        let back = ArmPose::from_kortex(&k);
-        assert!((back.theta_z - p.theta_z).abs() < 1e-6);
-        assert!((back.x - p.x).abs() < 1e-6);
-    }
-
-    #[test]
     fn dry_run_records_motion_and_fails_reads_without_an_arm() {
         let mut dry: DryRunArm<NeverArm> = DryRunArm::new(None);
         let speed = CartesianSpeed {
             linear_mps: 0.1,
             angular_radps: 0.5,
         };
-        let pose = ArmPose::top_down(0.4, 0.0, 0.3, 0.0);
+        let pose = Pose::<Base, Tool>::top_down(0.4, 0.0, 0.3, 0.0);
         dry.move_to_pose(&pose, &speed, Duration::from_secs(1))
             .unwrap();
         dry.set_gripper(0.2, Duration::from_secs(1)).unwrap();
@@ -455,7 +358,7 @@ mod tests {
     impl Arm for NeverArm {
         fn move_to_pose(
             &mut self,
-            _: &ArmPose,
+            _: &Pose<Base, Tool>,
             _: &CartesianSpeed,
             _: Duration,
         ) -> Result<(), ArmError> {
@@ -476,7 +379,7 @@ mod tests {
         fn clear_faults(&mut self) -> Result<(), ArmError> {
             match *self {}
         }
-        fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+        fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
             match *self {}
         }
         fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {

@@ -5,23 +5,23 @@
 //! execution, any failure (abort, timeout, lost connection, server error)
 //! sends Stop and leaves the arm stopped.
 
-use std::f64::consts::{FRAC_PI_2, PI};
-
+use nalgebra::Vector3;
 use serde::Serialize;
 
 use super::safety::SafetyEnvelope;
 use super::settings::ArmSettings;
-use super::{Arm, ArmError, ArmPose};
+use super::{Arm, ArmError};
+use crate::geometry::{Base, Pose, Tool};
 
-/// A grasp in the arm's base frame, from the vision stage.
+/// A grasp in the arm's base frame, as the geometry stage computed it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GraspTarget {
-    /// Grasp point (between the finger tips), metres.
-    pub position: [f64; 3],
-    /// Direction of the opening axis about base z, radians (mod π).
-    pub yaw: f64,
+    /// The commanded tool pose at the grasp: top-down, the wrist yaw already chosen
+    /// (opening direction + `geometry.finger_axis_deg`, the half-turn nearer the current
+    /// wrist), the TCP offset included. The sequence moves to it unchanged.
+    pub tool_pose: Pose<Base, Tool>,
     /// Object width across the fingers, metres.
-    pub opening: f64,
+    pub opening_m: f64,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -30,7 +30,7 @@ pub enum StepKind {
     Gripper {
         position: f64,
     },
-    MoveTo(ArmPose),
+    MoveTo(Pose<Base, Tool>),
     /// Run the stored joint action of this name.
     Home(String),
 }
@@ -49,34 +49,23 @@ pub struct GraspReport {
     pub closed_position: Option<f64>,
 }
 
-/// Folds a parallel-jaw yaw into (−π/2, π/2]: the gripper is symmetric under π.
-pub fn fold_yaw(yaw: f64) -> f64 {
-    let a = yaw.rem_euclid(PI);
-    if a > FRAC_PI_2 {
-        a - PI
-    } else {
-        a
-    }
-}
-
 /// Builds the grasp plan and checks every target; nothing is sent.
 pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Step>, ArmError> {
     let env = SafetyEnvelope::from_settings(settings);
-    if !grasp.yaw.is_finite() {
+    if !grasp.tool_pose.is_finite() {
         return Err(ArmError::InvalidInput(format!(
-            "grasp yaw {} is not a number",
-            grasp.yaw
+            "grasp tool pose {:?} is not finite",
+            grasp.tool_pose
         )));
     }
-    env.check_opening(grasp.opening)?;
+    env.check_opening(grasp.opening_m)?;
     // Open wider than the object by the margin, as far as the stroke allows.
-    let open_width = (grasp.opening + settings.gripper_margin_m).min(env.max_opening);
+    let open_width = (grasp.opening_m + settings.gripper_margin_m).min(env.max_opening);
     let open_position = env.opening_to_position(open_width)?;
-    let yaw = fold_yaw(grasp.yaw + settings.tool_yaw_offset_deg.to_radians());
-    let [x, y, z] = grasp.position;
-    let at = ArmPose::top_down(x, y, z, yaw);
-    let pre = at.with_position(x, y, z + settings.approach_clearance_m);
-    let lift = at.with_position(x, y, z + settings.lift_height_m);
+    let at = grasp.tool_pose;
+    let raised = |p: &Pose<Base, Tool>, dz: f64| p.with_translation(p.translation() + Vector3::new(0.0, 0.0, dz));
+    let pre = raised(&at, settings.approach_clearance_m);
+    let lift = raised(&at, settings.lift_height_m);
 
     let mut steps = vec![
         Step {
@@ -104,7 +93,7 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     ];
     if let Some(place) = &settings.place {
         let p = place.to_pose();
-        let above = p.with_position(p.x, p.y, p.z + settings.approach_clearance_m);
+        let above = raised(&p, settings.approach_clearance_m);
         steps.extend([
             Step {
                 label: "above place",
@@ -133,7 +122,7 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     }
     for s in &steps {
         if let StepKind::MoveTo(p) = &s.kind {
-            env.check_pose(p)?;
+            env.check_grasp_pose(p)?;
         }
     }
     Ok(steps)
@@ -217,7 +206,7 @@ fn run_steps(
         log::info!("grasp step {}: {}", i + 1, step.label);
         let result = match &step.kind {
             StepKind::MoveTo(p) => env
-                .check_pose(p)
+                .check_grasp_pose(p)
                 .map_err(ArmError::from)
                 .and_then(|()| arm.move_to_pose(p, &speed, settings.move_timeout())),
             StepKind::Gripper { position } => arm
@@ -256,7 +245,7 @@ pub fn run_grasp(
 /// One checked move (for `graspd arm move`): envelope first, Stop on failure.
 pub fn move_checked(
     arm: &mut dyn Arm,
-    target: &ArmPose,
+    target: &Pose<Base, Tool>,
     settings: &ArmSettings,
 ) -> Result<(), ArmError> {
     SafetyEnvelope::from_settings(settings).check_pose(target)?;
@@ -288,13 +277,18 @@ pub fn home_checked(arm: &mut dyn Arm, settings: &ArmSettings) -> Result<(), Arm
 mod tests {
     use super::*;
     use crate::arm::settings::PlacePose;
+    use crate::geometry::KortexPose;
+    use std::f64::consts::PI;
+
+    fn at(x: f64, y: f64, z: f64) -> GraspTarget {
+        GraspTarget {
+            tool_pose: Pose::top_down(x, y, z, 2.0 - PI),
+            opening_m: 0.04,
+        }
+    }
 
     fn grasp() -> GraspTarget {
-        GraspTarget {
-            position: [0.5, 0.1, 0.03],
-            yaw: 2.0,
-            opening: 0.04,
-        }
+        at(0.5, 0.1, 0.03)
     }
 
     #[test]
@@ -307,26 +301,6 @@ mod tests {
         assert!(grasp_missed(1.0, 0.04, &s).unwrap().contains("closed fully"));
         assert!(grasp_missed(on, 0.07, &s).unwrap().contains("expected 70.0"));
         assert!((opening_of(on, &s) - 0.04).abs() < 1e-12);
-    }
-
-    #[test]
-    fn yaw_folds_into_the_symmetric_range() {
-        for (input, want) in [
-            (0.0, 0.0),
-            (FRAC_PI_2, FRAC_PI_2),
-            (-FRAC_PI_2, FRAC_PI_2),
-            (PI, 0.0),
-            (2.0, 2.0 - PI),
-            (-2.0, PI - 2.0),
-            (7.0 * PI + 0.1, 0.1),
-        ] {
-            let got = fold_yaw(input);
-            assert!(
-                (got - want).abs() < 1e-9,
-                "fold({input}) = {got}, want {want}"
-            );
-            assert!(got > -FRAC_PI_2 && got <= FRAC_PI_2 + 1e-12);
-        }
     }
 
     #[test]
@@ -359,14 +333,18 @@ mod tests {
         let StepKind::MoveTo(lift) = plan[4].kind else {
             panic!()
         };
+        let (pre, at, lift) = (pre.translation(), KortexPose::from_pose(&at), lift.translation());
         assert!(
             (pre.z - 0.13).abs() < 1e-12
                 && (at.z - 0.03).abs() < 1e-12
                 && (lift.z - 0.18).abs() < 1e-12
         );
         assert_eq!((pre.x, pre.y), (at.x, at.y), "descent is straight down");
-        assert!((at.theta_x - PI).abs() < 1e-12 && at.theta_y == 0.0);
-        assert!((at.theta_z - (2.0 - PI)).abs() < 1e-12, "yaw folded");
+        assert!(at.theta_x == 180.0 && at.theta_y == 0.0, "{at:?}");
+        assert!((at.theta_z - (2.0 - PI).to_degrees()).abs() < 1e-9, "geometry's yaw, unchanged: {at:?}");
+        // Every move keeps geometry's orientation.
+        let StepKind::MoveTo(descend) = plan[2].kind else { panic!() };
+        assert_eq!(descend, grasp().tool_pose);
     }
 
     #[test]
@@ -405,31 +383,34 @@ mod tests {
     fn plan_refuses_before_anything_is_sent() {
         let s = ArmSettings::default();
         let too_wide = GraspTarget {
-            opening: 0.1,
+            opening_m: 0.1,
             ..grasp()
         };
         assert!(matches!(
             plan_grasp(&too_wide, &s),
             Err(ArmError::Safety(_))
         ));
-        let outside = GraspTarget {
-            position: [1.5, 0.0, 0.1],
-            ..grasp()
-        };
+        let outside = at(1.5, 0.0, 0.1);
         assert!(matches!(plan_grasp(&outside, &s), Err(ArmError::Safety(_))));
         // The pre-grasp is above z_max although the grasp point is fine.
-        let high = GraspTarget {
-            position: [0.5, 0.0, 0.65],
-            ..grasp()
-        };
+        let high = at(0.5, 0.0, 0.65);
         assert!(matches!(plan_grasp(&high, &s), Err(ArmError::Safety(_))));
         let nan = GraspTarget {
-            yaw: f64::NAN,
+            tool_pose: Pose::top_down(0.5, 0.1, 0.03, f64::NAN),
             ..grasp()
         };
         assert!(matches!(
             plan_grasp(&nan, &s),
             Err(ArmError::InvalidInput(_))
+        ));
+        // A tool pose that does not point down is refused: the sequence descends along base z.
+        let tilted = GraspTarget {
+            tool_pose: KortexPose { x: 0.5, y: 0.1, z: 0.03, theta_x: 160.0, theta_y: 0.0, theta_z: 0.0 }.to_pose().unwrap(),
+            ..grasp()
+        };
+        assert!(matches!(
+            plan_grasp(&tilted, &s),
+            Err(ArmError::Safety(crate::arm::SafetyViolation::NotTopDown { .. }))
         ));
     }
 }

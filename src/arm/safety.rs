@@ -3,13 +3,22 @@
 
 use thiserror::Error;
 
+use nalgebra::Vector3;
+
 use super::settings::{ArmSettings, WorkspaceBox};
-use super::ArmPose;
+use crate::geometry::{Base, Pose, Tool};
+
+/// A grasp step's tool z may be this far from straight down (−z base), degrees. The
+/// sequence descends and lifts along base z, which is only the approach axis for a
+/// top-down tool.
+pub const TOP_DOWN_TOLERANCE_DEG: f64 = 1.0;
 
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum SafetyViolation {
     #[error("pose {0:?} has a non-finite coordinate")]
-    NotFinite(ArmPose),
+    NotFinite(Pose<Base, Tool>),
+    #[error("grasp pose {pose} is not top-down: tool z is {tilt_deg:.2}° from straight down (at most {max_deg}°)")]
+    NotTopDown { pose: Pose<Base, Tool>, tilt_deg: f64, max_deg: f64 },
     #[error("({x:.3}, {y:.3}, {z:.3}) m is outside the workspace box {bounds:?}")]
     OutsideWorkspace {
         x: f64,
@@ -54,11 +63,12 @@ impl SafetyEnvelope {
     }
 
     /// Accepts a tool target or says why not.
-    pub fn check_pose(&self, p: &ArmPose) -> Result<(), SafetyViolation> {
+    pub fn check_pose(&self, p: &Pose<Base, Tool>) -> Result<(), SafetyViolation> {
         if !p.is_finite() {
             return Err(SafetyViolation::NotFinite(*p));
         }
-        let (x, y, z) = (p.x, p.y, p.z);
+        let t = p.translation();
+        let (x, y, z) = (t.x, t.y, t.z);
         if z < self.floor_z {
             return Err(SafetyViolation::BelowTable {
                 z,
@@ -82,6 +92,18 @@ impl SafetyEnvelope {
                 distance,
                 reach: self.reach_radius,
             });
+        }
+        Ok(())
+    }
+
+    /// [`Self::check_pose`], and the tool points straight down (within
+    /// [`TOP_DOWN_TOLERANCE_DEG`]): every move of a grasp sequence.
+    pub fn check_grasp_pose(&self, p: &Pose<Base, Tool>) -> Result<(), SafetyViolation> {
+        self.check_pose(p)?;
+        let down = p.transform_vector(&Vector3::z()).dot(&-Vector3::z()).clamp(-1.0, 1.0);
+        let tilt_deg = down.acos().to_degrees();
+        if tilt_deg > TOP_DOWN_TOLERANCE_DEG {
+            return Err(SafetyViolation::NotTopDown { pose: *p, tilt_deg, max_deg: TOP_DOWN_TOLERANCE_DEG });
         }
         Ok(())
     }
@@ -116,7 +138,7 @@ mod tests {
     #[test]
     fn accepts_a_pose_inside_everything() {
         assert_eq!(
-            env().check_pose(&ArmPose::top_down(0.5, 0.0, 0.2, 0.3)),
+            env().check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.2, 0.3)),
             Ok(())
         );
     }
@@ -125,20 +147,20 @@ mod tests {
     fn refuses_each_violation_with_its_reason() {
         let e = env();
         assert!(matches!(
-            e.check_pose(&ArmPose::top_down(0.5, 0.0, 0.005, 0.0)),
+            e.check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.005, 0.0)),
             Err(SafetyViolation::BelowTable { .. })
         ));
         assert!(matches!(
-            e.check_pose(&ArmPose::top_down(0.1, 0.0, 0.2, 0.0)),
+            e.check_pose(&Pose::<Base, Tool>::top_down(0.1, 0.0, 0.2, 0.0)),
             Err(SafetyViolation::OutsideWorkspace { .. })
         ));
         assert!(matches!(
-            e.check_pose(&ArmPose::top_down(0.5, 0.0, f64::NAN, 0.0)),
+            e.check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, f64::NAN, 0.0)),
             Err(SafetyViolation::NotFinite(_))
         ));
         // Inside the box corner but beyond the reach sphere.
         assert!(matches!(
-            e.check_pose(&ArmPose::top_down(0.8, 0.45, 0.6, 0.0)),
+            e.check_pose(&Pose::<Base, Tool>::top_down(0.8, 0.45, 0.6, 0.0)),
             Err(SafetyViolation::OutOfReach { .. })
         ));
         assert!(matches!(
@@ -150,10 +172,23 @@ mod tests {
             Err(SafetyViolation::OpeningOutOfRange { .. })
         ));
         let msg = e
-            .check_pose(&ArmPose::top_down(0.5, 0.0, 0.0, 0.0))
+            .check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0))
             .unwrap_err()
             .to_string();
         assert!(msg.contains("below the table"), "{msg}");
+    }
+
+    #[test]
+    fn grasp_poses_must_point_down() {
+        let e = env();
+        assert_eq!(e.check_grasp_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.2, 2.5)), Ok(()));
+        let tilted = crate::geometry::KortexPose { x: 0.5, y: 0.0, z: 0.2, theta_x: 170.0, theta_y: 0.0, theta_z: 30.0 }.to_pose().unwrap();
+        assert_eq!(e.check_pose(&tilted), Ok(()), "a tilted pose is fine for a plain move");
+        let err = e.check_grasp_pose(&tilted).unwrap_err();
+        assert!(matches!(err, SafetyViolation::NotTopDown { tilt_deg, .. } if (tilt_deg - 10.0).abs() < 1e-9), "{err}");
+        assert!(err.to_string().contains("not top-down"), "{err}");
+        // The position checks still come first.
+        assert!(matches!(e.check_grasp_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0)), Err(SafetyViolation::BelowTable { .. })));
     }
 
     #[test]

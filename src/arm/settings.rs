@@ -6,7 +6,8 @@ use std::time::Duration;
 use serde::Deserialize;
 
 use super::kortex::client::KortexConfig;
-use super::{ArmPose, CartesianSpeed};
+use super::CartesianSpeed;
+use crate::geometry::{Base, Pose, Tool};
 
 /// Axis-aligned workspace box in the base frame, metres.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -54,8 +55,9 @@ pub struct PlacePose {
 }
 
 impl PlacePose {
-    pub fn to_pose(&self) -> ArmPose {
-        ArmPose::top_down(self.x, self.y, self.z, self.yaw_deg.to_radians())
+    /// The top-down tool pose at the place position.
+    pub fn to_pose(&self) -> Pose<Base, Tool> {
+        Pose::top_down(self.x, self.y, self.z, self.yaw_deg.to_radians())
     }
 }
 
@@ -86,6 +88,9 @@ pub enum MissedGraspPolicy {
     Retry,
 }
 
+/// `[arm]`. The grasp's tool pose, wrist yaw included, comes from geometry
+/// (`geometry.finger_axis_deg` sets the fingers' opening direction; the removed
+/// `arm.tool_yaw_offset_deg` is refused by `Config::load` with a pointer there).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ArmSettings {
@@ -118,8 +123,6 @@ pub struct ArmSettings {
     pub missed_grasp_tolerance_m: f64,
     /// What the daemon does with a missed grasp: report it, or retry once with the next frame.
     pub missed_grasp: MissedGraspPolicy,
-    /// Angle of the fingers' opening direction in the tool x-y plane (0 = along tool x).
-    pub tool_yaw_offset_deg: f64,
     pub workspace: WorkspaceBox,
     /// Table plane height in the base frame.
     pub table_z_m: f64,
@@ -158,7 +161,6 @@ impl Default for ArmSettings {
             gripper_margin_m: 0.01,
             missed_grasp_tolerance_m: 0.015,
             missed_grasp: MissedGraspPolicy::Report,
-            tool_yaw_offset_deg: 0.0,
             workspace: WorkspaceBox::default(),
             table_z_m: 0.0,
             min_height_m: 0.01,
@@ -272,9 +274,6 @@ impl ArmSettings {
         }
         if !self.table_z_m.is_finite() {
             err("table_z_m", "must be a number".into());
-        }
-        if !self.tool_yaw_offset_deg.is_finite() {
-            err("tool_yaw_offset_deg", "must be a number".into());
         }
         if !(self.gripper_max_opening_m.is_finite()
             && self.gripper_max_opening_m > self.gripper_min_opening_m)

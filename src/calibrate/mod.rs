@@ -39,7 +39,7 @@ use crate::geometry::handeye::SampleRecord;
 use crate::geometry::intrinsics::{Intrinsics, UndistortCriteria};
 use crate::geometry::GeometryError;
 use crate::arm::motion::move_checked;
-use crate::arm::{Arm, ArmCredentials, ArmError, ArmPose, ArmSettings, SafetyEnvelope};
+use crate::arm::{Arm, ArmCredentials, ArmError, ArmSettings, SafetyEnvelope};
 use crate::camera::{CameraError, CameraSettings, FrameSource};
 
 /// Errors of `calibrate collect`. A view without a tag is not an error (it is skipped).
@@ -52,7 +52,7 @@ pub enum CollectError {
     #[error("poses file {path}: {message}")]
     PosesFile { path: PathBuf, message: String },
     #[error("calibration pose {index} ({pose}) is refused by the safety envelope: {reason}; nothing was moved")]
-    OutsideEnvelope { index: usize, pose: ArmPose, reason: String },
+    OutsideEnvelope { index: usize, pose: Pose<Base, Tool>, reason: String },
     #[error("calibration poses: {0}")]
     BadPoses(String),
     #[error("arm at pose {index} ({collected} samples kept): {source}")]
@@ -281,24 +281,9 @@ pub enum PoseSource {
     Auto(usize),
 }
 
-/// Kortex units (m, deg) → [`ArmPose`] (m, rad); the same Euler convention.
-pub fn arm_pose_from_kortex(k: &KortexPose) -> ArmPose {
-    ArmPose { x: k.x, y: k.y, z: k.z, theta_x: k.theta_x.to_radians(), theta_y: k.theta_y.to_radians(), theta_z: k.theta_z.to_radians() }
-}
-
-/// [`ArmPose`] → Kortex units.
-pub fn kortex_from_arm_pose(p: &ArmPose) -> KortexPose {
-    KortexPose { x: p.x, y: p.y, z: p.z, theta_x: p.theta_x.to_degrees(), theta_y: p.theta_y.to_degrees(), theta_z: p.theta_z.to_degrees() }
-}
-
-/// base_T_tool of an [`ArmPose`].
-pub fn arm_pose_to_pose(p: &ArmPose) -> Result<Pose<Base, Tool>, GeometryError> {
-    kortex_from_arm_pose(p).to_pose()
-}
-
 /// Parses a poses file: JSON Lines of Kortex poses `{"x":…,"y":…,"z":…,"theta_x":…,
 /// "theta_y":…,"theta_z":…}` (m, deg), a JSON array of them, or `{"poses": [...]}`.
-pub fn parse_poses(text: &str) -> Result<Vec<ArmPose>, String> {
+pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, String> {
     #[derive(Deserialize)]
     #[serde(deny_unknown_fields)]
     struct Doc {
@@ -325,18 +310,11 @@ pub fn parse_poses(text: &str) -> Result<Vec<ArmPose>, String> {
     }
     list.iter()
         .enumerate()
-        .map(|(i, k)| {
-            let p = arm_pose_from_kortex(k);
-            if p.is_finite() {
-                Ok(p)
-            } else {
-                Err(format!("pose {i} has a non-finite value"))
-            }
-        })
+        .map(|(i, k)| k.to_pose().map_err(|_| format!("pose {i} has a non-finite value")))
         .collect()
 }
 
-pub fn load_poses(path: &Path) -> Result<Vec<ArmPose>, CollectError> {
+pub fn load_poses(path: &Path) -> Result<Vec<Pose<Base, Tool>>, CollectError> {
     let text = std::fs::read_to_string(path).map_err(|e| CollectError::PosesFile { path: path.to_owned(), message: e.to_string() })?;
     parse_poses(&text).map_err(|message| CollectError::PosesFile { path: path.to_owned(), message })
 }
@@ -345,7 +323,7 @@ pub fn load_poses(path: &Path) -> Result<Vec<ArmPose>, CollectError> {
 /// centre. Tilts spread area-uniformly over [min_tilt, cap], azimuths by the golden
 /// angle and rolls cycle −roll, 0, +roll, so that the motions between poses turn about
 /// many different axes (the solver refuses near-parallel ones).
-pub fn auto_poses(n: usize, auto: &AutoPosesSettings) -> Result<Vec<ArmPose>, CollectError> {
+pub fn auto_poses(n: usize, auto: &AutoPosesSettings) -> Result<Vec<Pose<Base, Tool>>, CollectError> {
     if n < 3 {
         return Err(CollectError::BadPoses(format!("--auto {n}: hand-eye calibration needs at least 3 poses (10–15 recommended)")));
     }
@@ -370,14 +348,13 @@ pub fn auto_poses(n: usize, auto: &AutoPosesSettings) -> Result<Vec<ArmPose>, Co
         let x = Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(z), roll) * x0;
         let y = z.cross(&x);
         let r = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[x, y, z]));
-        let k_pose = KortexPose::from_pose(&Pose::<Base, Tool>::from_parts(r, p));
-        out.push(arm_pose_from_kortex(&k_pose));
+        out.push(Pose::<Base, Tool>::from_parts(r, p));
     }
     Ok(out)
 }
 
 /// Every pose against the envelope and the rotation-diversity rule, before anything moves.
-pub fn check_poses(poses: &[ArmPose], settings: &ArmSettings) -> Result<(), CollectError> {
+pub fn check_poses(poses: &[Pose<Base, Tool>], settings: &ArmSettings) -> Result<(), CollectError> {
     if poses.is_empty() {
         return Err(CollectError::BadPoses("no poses".into()));
     }
@@ -386,7 +363,7 @@ pub fn check_poses(poses: &[ArmPose], settings: &ArmSettings) -> Result<(), Coll
         env.check_pose(p).map_err(|v| CollectError::OutsideEnvelope { index, pose: *p, reason: v.to_string() })?;
     }
     if poses.len() >= 3 {
-        let rots: Vec<Rotation3<f64>> = poses.iter().map(|p| arm_pose_to_pose(p).map(|q| q.rotation())).collect::<Result<_, _>>()?;
+        let rots: Vec<Rotation3<f64>> = poses.iter().map(|p| p.rotation()).collect();
         let mut axes = Vec::new();
         for i in 0..rots.len() {
             for j in (i + 1)..rots.len() {
@@ -505,7 +482,7 @@ pub fn collect(
     camera: &mut dyn FrameSource,
     detector: &mut dyn TargetDetector,
     intrinsics: &Intrinsics,
-    poses: &[ArmPose],
+    poses: &[Pose<Base, Tool>],
     settings: &ArmSettings,
     opts: &CollectOptions,
 ) -> Result<CollectReport, CollectError> {
@@ -530,7 +507,7 @@ pub fn collect(
             CaptureError::Other(e) => e,
         })?;
         let after = arm.measured_pose().map_err(arm_err)?;
-        let commanded = kortex_from_arm_pose(target);
+        let commanded = KortexPose::from_pose(target);
         let skip = |report: &mut CollectReport, reason: String| {
             log::warn!("calibration pose {index} skipped: {reason}");
             report.skipped.push(SkippedPose { index, commanded, reason });
@@ -542,12 +519,12 @@ pub fn collect(
                 continue;
             }
         };
-        let (mm, deg) = pose_change(&before, &after)?;
+        let (mm, deg) = pose_change(&before, &after);
         if mm > opts.max_capture_motion_mm || deg > opts.max_capture_motion_deg {
             skip(&mut report, format!("the arm moved {mm:.2} mm / {deg:.3}° during the capture; increase settle_s"));
             continue;
         }
-        let measured = kortex_from_arm_pose(&before);
+        let measured = KortexPose::from_pose(&before);
         let record = SampleRecord {
             base_t_gripper: None,
             robot_pose: Some(measured),
@@ -663,11 +640,10 @@ pub fn select(dets: &[TagDetection], opts: &CollectOptions) -> Result<TagDetecti
 }
 
 /// Change between two measured poses: (mm, degrees).
-fn pose_change(a: &ArmPose, b: &ArmPose) -> Result<(f64, f64), GeometryError> {
-    let (pa, pb) = (arm_pose_to_pose(a)?, arm_pose_to_pose(b)?);
-    let d = pa.inverse() * pb;
+fn pose_change(a: &Pose<Base, Tool>, b: &Pose<Base, Tool>) -> (f64, f64) {
+    let d = a.inverse() * *b;
     // The quaternion's angle: Rotation3::angle is NaN within round-off of the identity.
-    Ok((d.translation().norm() * 1000.0, d.isometry().rotation.angle().to_degrees()))
+    (d.translation().norm() * 1000.0, d.isometry().rotation.angle().to_degrees())
 }
 
 // ------------------------------------------------------------------------ CLI
@@ -732,7 +708,7 @@ mod tests {
         let jsonl = "{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90}\n\n# comment\n{\"x\":0.4,\"y\":0.1,\"z\":0.3,\"theta_x\":170,\"theta_y\":10,\"theta_z\":0}\n";
         let a = parse_poses(jsonl).unwrap();
         assert_eq!(a.len(), 2);
-        assert!((a[0].theta_z - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+        assert!((KortexPose::from_pose(&a[0]).theta_z - 90.0).abs() < 1e-9);
         let arr = "[{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90}]";
         assert_eq!(parse_poses(arr).unwrap().len(), 1);
         let doc = "{\"poses\":[{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90}]}";
@@ -750,7 +726,7 @@ mod tests {
         check_poses(&poses, &ArmSettings::default()).unwrap();
         let c = Vector3::from(auto.centre_m);
         for p in &poses {
-            let q = arm_pose_to_pose(p).unwrap();
+            let q = p;
             let to_c = (c - q.translation()).normalize();
             let z = q.rotation() * Vector3::z();
             assert!(z.dot(&to_c) > 1.0 - 1e-9, "tool z must point at the centre");
@@ -765,13 +741,13 @@ mod tests {
     fn envelope_and_diversity_are_checked_before_anything() {
         let s = ArmSettings::default();
         let mut poses = auto_poses(5, &AutoPosesSettings::default()).unwrap();
-        poses[3].z = 2.0;
+        poses[3] = poses[3].with_translation(Vector3::new(0.5, 0.0, 2.0));
         match check_poses(&poses, &s) {
             Err(CollectError::OutsideEnvelope { index: 3, .. }) => {}
             other => panic!("{other:?}"),
         }
         // Pure yaw changes: one rotation axis.
-        let same_axis: Vec<ArmPose> = (0..5).map(|k| ArmPose::top_down(0.5, 0.0, 0.3, 0.3 * k as f64)).collect();
+        let same_axis: Vec<Pose<Base, Tool>> = (0..5).map(|k| Pose::top_down(0.5, 0.0, 0.3, 0.3 * k as f64)).collect();
         assert!(matches!(check_poses(&same_axis, &s), Err(CollectError::BadPoses(_))));
     }
 

@@ -10,10 +10,10 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 
 use crate::arm::motion::{self, GraspReport, GraspTarget};
-use crate::arm::{Arm, ArmError, ArmPose, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
+use crate::arm::{Arm, ArmError, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
 use crate::camera::{Frame, FrameSource};
 use crate::clock::monotonic_now;
-use crate::geometry::{Base, Geometry, KortexPose, Pose, Tool};
+use crate::geometry::{Base, Geometry, Pose, Tool};
 use crate::model::{preprocess, GraspModel};
 
 pub use super::record::{FrameInfo, GraspRecord, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose};
@@ -26,19 +26,6 @@ pub enum CapturePose {
     Fixed(Pose<Base, Tool>),
     /// Live: read from the arm right after the frame.
     Measured(Arc<KortexClient>),
-}
-
-/// ArmPose (radians) → the geometry stage's typed pose, through the one Kortex-units conversion.
-pub fn arm_pose_to_geometry(p: &ArmPose) -> Result<Pose<Base, Tool>, crate::geometry::GeometryError> {
-    KortexPose {
-        x: p.x,
-        y: p.y,
-        z: p.z,
-        theta_x: p.theta_x.to_degrees(),
-        theta_y: p.theta_y.to_degrees(),
-        theta_z: p.theta_z.to_degrees(),
-    }
-    .to_pose()
 }
 
 /// The perception half of the pipeline (camera, model, geometry): runs on the
@@ -74,9 +61,11 @@ impl Perception {
             CapturePose::NotNeeded => None,
             CapturePose::Fixed(p) => Some(*p),
             CapturePose::Measured(client) => {
-                match client.get_measured_cartesian_pose().map_err(|e| e.to_string()).and_then(|p| {
-                    arm_pose_to_geometry(&ArmPose::from_kortex(&p)).map_err(|e| e.to_string())
-                }) {
+                match client
+                    .get_measured_cartesian_pose()
+                    .map_err(|e| e.to_string())
+                    .and_then(|p| crate::arm::kortex::pose::from_wire(&p).map_err(|e| e.to_string()))
+                {
                     Ok(p) => Some(p),
                     Err(e) => {
                         rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
@@ -144,10 +133,11 @@ impl Perception {
             position_base_m: [tool.x, tool.y, tool.z],
             yaw_deg: pose.opening_yaw_rad.to_degrees(),
             width_m: pose.width_m,
-            tool_pose: (&pose.kortex()).into(),
+            tool_pose: (&pose.tool_pose).into(),
         });
-        // The arm adds its configured finger-axis offset to the opening direction.
-        let target = GraspTarget { position: [tool.x, tool.y, tool.z], yaw: pose.opening_yaw_rad, opening: pose.width_m };
+        // Geometry chose the wrist yaw (finger axis, nearer half-turn); the arm moves to
+        // exactly this pose after its envelope checks.
+        let target = GraspTarget { tool_pose: pose.tool_pose, opening_m: pose.width_m };
         (Some(target), Some(working))
     }
 }
@@ -203,7 +193,7 @@ impl Interlock<'_> {
 }
 
 impl Arm for Interlock<'_> {
-    fn move_to_pose(&mut self, target: &ArmPose, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
+    fn move_to_pose(&mut self, target: &Pose<Base, Tool>, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
         self.record(PlannedMotion::MoveTo { target: *target, speed: *speed }, |a| a.move_to_pose(target, speed, timeout))
     }
     fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError> {
@@ -221,7 +211,7 @@ impl Arm for Interlock<'_> {
     fn clear_faults(&mut self) -> Result<(), ArmError> {
         self.arm.clear_faults()
     }
-    fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
+    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
         self.arm.measured_pose()
     }
     fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
@@ -262,7 +252,7 @@ pub fn execute(link: &mut ArmLink, target: &GraspTarget, settings: &ArmSettings,
             // A dry run measures nothing; a live one checks what the fingers closed on.
             if let (false, Some(p)) = (dry, report.closed_position) {
                 rec.gripper_opening_m = Some(motion::opening_of(p, settings));
-                if let Some(why) = motion::grasp_missed(p, target.opening, settings) {
+                if let Some(why) = motion::grasp_missed(p, target.opening_m, settings) {
                     rec.end(Outcome::Missed, Stage::Arm, why);
                 }
             }

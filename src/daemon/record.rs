@@ -8,9 +8,9 @@
 
 use serde::Serialize;
 
-use crate::arm::{ArmPose, CartesianSpeed, PlannedMotion};
+use crate::arm::{CartesianSpeed, PlannedMotion};
 use crate::camera::PixelFormat;
-use crate::geometry::KortexPose;
+use crate::geometry::{Base, KortexPose, Pose, Tool};
 use crate::grasp::GraspRect;
 use crate::model::{CropRegion, PixelBox, QueryTimings};
 
@@ -66,16 +66,9 @@ pub struct ToolPose {
     pub theta_z_deg: f64,
 }
 
-impl From<&ArmPose> for ToolPose {
-    fn from(p: &ArmPose) -> Self {
-        ToolPose {
-            x_m: p.x,
-            y_m: p.y,
-            z_m: p.z,
-            theta_x_deg: p.theta_x.to_degrees(),
-            theta_y_deg: p.theta_y.to_degrees(),
-            theta_z_deg: p.theta_z.to_degrees(),
-        }
+impl From<&Pose<Base, Tool>> for ToolPose {
+    fn from(p: &Pose<Base, Tool>) -> Self {
+        (&KortexPose::from_pose(p)).into()
     }
 }
 
@@ -141,7 +134,7 @@ impl From<&PlannedMotion> for MotionKind {
 }
 
 impl MotionKind {
-    pub fn move_to(target: &ArmPose, speed: &CartesianSpeed) -> Self {
+    pub fn move_to(target: &Pose<Base, Tool>, speed: &CartesianSpeed) -> Self {
         (&PlannedMotion::MoveTo {
             target: *target,
             speed: *speed,
@@ -297,7 +290,7 @@ mod tests {
     /// Regression: `motions[].target` was radians beside `pose.kortex_pose` in degrees.
     #[test]
     fn record_angles_are_degrees_with_units_in_the_names() {
-        let pose = ArmPose::top_down(0.5, 0.1, 0.2, std::f64::consts::FRAC_PI_2);
+        let pose = Pose::<Base, Tool>::top_down(0.5, 0.1, 0.2, std::f64::consts::FRAC_PI_2);
         let speed = CartesianSpeed {
             linear_mps: 0.1,
             angular_radps: std::f64::consts::FRAC_PI_6,

@@ -22,9 +22,12 @@
 //! let _ = base_t_tool * cam_t_target; // Tool ≠ Camera
 //! ```
 //!
-//! Inside graspd everything is metres and radians. Kortex speaks metres and *degrees*
-//! with extrinsic X-Y-Z Euler angles (R = Rz(θz)·Ry(θy)·Rx(θx)); [`KortexPose`] and its
-//! two conversion functions are the only place where that convention lives.
+//! Inside graspd every tool pose is a `Pose<Base, Tool>` (metres, a rotation; no Euler
+//! angles). Kortex speaks metres and *degrees* with extrinsic X-Y-Z Euler angles
+//! (R = Rz(θz)·Ry(θy)·Rx(θx)). That convention is implemented once, by
+//! [`KortexPose::to_pose`] and [`KortexPose::from_pose`]: [`KortexPose`] is the user-facing
+//! form of a tool pose in config, record, sample and CLI files, and the wire conversion
+//! (`arm::kortex::pose`, f32 `Base.Pose` messages) goes through the same two functions.
 
 use std::fmt;
 use std::marker::PhantomData;
@@ -220,6 +223,38 @@ impl<To, From> Pose<To, From> {
     pub fn transform_vector(&self, v: &Vector3<f64>) -> Vector3<f64> {
         self.iso.rotation.transform_vector(v)
     }
+
+    /// The same rotation with another translation (metres).
+    pub fn with_translation(&self, translation_m: Vector3<f64>) -> Self {
+        Self::from_isometry(Isometry3::from_parts(Translation3::from(translation_m), self.iso.rotation))
+    }
+
+    /// Every number of the transform is finite.
+    pub fn is_finite(&self) -> bool {
+        self.iso.translation.vector.iter().chain(self.iso.rotation.coords.iter()).all(|v| v.is_finite())
+    }
+}
+
+impl Pose<Base, Tool> {
+    /// A top-down tool pose: tool z pointing straight down (−z base), turned `yaw_rad`
+    /// about base z, at (x, y, z) metres. R = Rz(yaw)·Rx(180°), Kortex (180°, 0, yaw).
+    ///
+    /// Built from its quaternion (0, cos(yaw/2), sin(yaw/2), 0) rather than from the
+    /// matrix product, so that the tilt terms are exactly zero and the wire reads
+    /// θx = 180, θy = 0 exactly, as a hand-typed top-down pose would.
+    pub fn top_down(x: f64, y: f64, z: f64, yaw_rad: f64) -> Self {
+        let (s, c) = (yaw_rad / 2.0).sin_cos();
+        let q = UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(0.0, c, s, 0.0));
+        Self::from_isometry(Isometry3::from_parts(Translation3::new(x, y, z), q))
+    }
+}
+
+/// Kortex units, `(x, y, z) m, (θx, θy, θz)°`, as the arm's web app shows a tool pose.
+impl fmt::Display for Pose<Base, Tool> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let k = KortexPose::from_pose(self);
+        write!(f, "({:.4}, {:.4}, {:.4}) m, ({:.2}, {:.2}, {:.2})°", k.x, k.y, k.z, k.theta_x, k.theta_y, k.theta_z)
+    }
 }
 
 impl<A, B, C> Mul<Pose<B, C>> for Pose<A, B> {
@@ -282,9 +317,16 @@ pub fn rot_z(a: f64) -> Rotation3<f64> {
     Rotation3::from_axis_angle(&Vector3::z_axis(), a)
 }
 
-/// A Kortex `Base.Pose` message: position in metres, orientation as extrinsic X-Y-Z
-/// Tait-Bryan angles in **degrees** (rotate about fixed x, then fixed y, then fixed z,
-/// so R = Rz(θz)·Ry(θy)·Rx(θx)). The tool frame's pose in the base frame.
+/// A tool pose in Kortex units, the form people and files use: position in metres,
+/// orientation as extrinsic X-Y-Z Tait-Bryan angles in **degrees** (rotate about fixed x,
+/// then fixed y, then fixed z, so R = Rz(θz)·Ry(θy)·Rx(θx)), as the Kortex Web App shows
+/// it. The tool frame's pose in the base frame.
+///
+/// This is a units type for serde (config `capture_pose`, poses files, hand-eye samples,
+/// records, `--arm-pose` / `--home-pose`), not a second pose type: code works with
+/// `Pose<Base, Tool>` and converts at the edge with [`KortexPose::to_pose`] /
+/// [`KortexPose::from_pose`], the one implementation of the Euler convention (the f32 wire
+/// messages of `arm::kortex::pose` go through them too).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct KortexPose {
@@ -309,7 +351,7 @@ impl KortexPose {
         Ok(KortexPose { x: v[0], y: v[1], z: v[2], theta_x: v[3], theta_y: v[4], theta_z: v[5] })
     }
 
-    /// Converts to `base_T_tool` (metres, radians). The one place Kortex angles are read.
+    /// Converts to `base_T_tool`: the one implementation of Kortex angles → rotation.
     pub fn to_pose(&self) -> Result<Pose<Base, Tool>, GeometryError> {
         let vals = [self.x, self.y, self.z, self.theta_x, self.theta_y, self.theta_z];
         if vals.iter().any(|v| !v.is_finite()) {
@@ -319,7 +361,7 @@ impl KortexPose {
         Ok(Pose::from_parts(r, Vector3::new(self.x, self.y, self.z)))
     }
 
-    /// Converts `base_T_tool` to Kortex units. The one place Kortex angles are written.
+    /// Converts `base_T_tool` to Kortex units: the one implementation of rotation → Kortex angles.
     ///
     /// θy is taken in [−90°, 90°]; at gimbal lock (|θy| = 90°) θx is set to 0. A θx of
     /// −180° is reported as +180° (the same rotation) so that top-down poses read
@@ -445,6 +487,26 @@ mod tests {
         let p = Pose::<Base, Tool>::from_parts(rot_z(psi.to_radians()) * rot_x(std::f64::consts::PI), Vector3::zeros());
         let k = KortexPose::from_pose(&p);
         assert!((k.theta_x - 180.0).abs() < 1e-9 && k.theta_y.abs() < 1e-9 && (k.theta_z - psi).abs() < 1e-9, "{k:?}");
+    }
+
+    #[test]
+    fn top_down_is_rz_times_rx_180_with_exact_zero_tilt() {
+        for yaw_deg in [0.0f64, 90.0, -90.0, 179.0, -33.0] {
+            let yaw = yaw_deg.to_radians();
+            let p = Pose::<Base, Tool>::top_down(0.4, -0.2, 0.1, yaw);
+            let want = Pose::<Base, Tool>::from_parts(rot_z(yaw) * rot_x(std::f64::consts::PI), Vector3::new(0.4, -0.2, 0.1));
+            assert!(close(&p.to_matrix(), &want.to_matrix(), 1e-15), "{p:?} vs {want:?}");
+            let r = p.rotation().into_inner();
+            assert_eq!((r[(2, 0)], r[(2, 1)]), (0.0, 0.0), "tilt terms of yaw {yaw_deg}");
+            let k = KortexPose::from_pose(&p);
+            assert!(k.theta_x == 180.0 && k.theta_y == 0.0 && (k.theta_z - yaw_deg).abs() < 1e-12, "{k:?}");
+        }
+        let p = Pose::<Base, Tool>::top_down(0.4, -0.2, 0.1, 0.7);
+        let q = p.with_translation(Vector3::new(0.5, 0.0, 0.3));
+        assert_eq!(q.rotation(), p.rotation());
+        assert_eq!(q.translation(), Vector3::new(0.5, 0.0, 0.3));
+        assert!(p.is_finite() && !Pose::<Base, Tool>::top_down(0.4, f64::NAN, 0.1, 0.0).is_finite());
+        assert_eq!(Pose::<Base, Tool>::top_down(0.5, -0.1, 0.2, std::f64::consts::FRAC_PI_4).to_string(), "(0.5000, -0.1000, 0.2000) m, (180.00, 0.00, 45.00)°");
     }
 
     #[test]

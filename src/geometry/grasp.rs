@@ -11,7 +11,7 @@ use std::f64::consts::{FRAC_PI_2, PI};
 use nalgebra::{Vector2, Vector3};
 use serde::Serialize;
 
-use super::frames::{rot_x, rot_z, wrap_pi, Base, Camera, KortexPose, Point, Pose, Tool};
+use super::frames::{wrap_pi, Base, Camera, KortexPose, Point, Pose, Tool};
 use super::intrinsics::{Intrinsics, UndistortCriteria};
 use crate::grasp::GraspRect;
 use super::extrinsics::Extrinsics;
@@ -69,6 +69,7 @@ pub struct GraspPose {
     /// Jaw size from h, metres.
     pub finger_m: f64,
     /// The commanded tool pose: Rz(tool yaw)·Rx(180°) at the grasp point + TCP offset.
+    /// The daemon hands it to the arm as is (`arm::motion::GraspTarget`).
     pub tool_pose: Pose<Base, Tool>,
 }
 
@@ -171,10 +172,7 @@ pub fn pixel_to_pose(
 
     let position = Point::<Base>::xyz(centre.p.x, centre.p.y, grasp_z);
     // Tool z points down (−z base): the commanded frame sits tcp_offset above the grasp point.
-    let tool_pose = Pose::<Base, Tool>::from_parts(
-        rot_z(tool_yaw_rad) * rot_x(PI),
-        Vector3::new(position.p.x, position.p.y, grasp_z + opts.tcp_offset_m),
-    );
+    let tool_pose = Pose::<Base, Tool>::top_down(position.p.x, position.p.y, grasp_z + opts.tcp_offset_m, tool_yaw_rad);
     log::debug!(
         "pixel grasp {g:?} -> base ({:.4}, {:.4}, {:.4}) m, tool yaw {:.2}°, width {:.4} m",
         position.p.x,
@@ -246,6 +244,7 @@ pub fn pixel_to_pose_cli(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::frames::{rot_x, rot_z};
     use crate::geometry::intrinsics::Distortion;
 
     fn cam() -> Intrinsics {

@@ -104,7 +104,9 @@ pub struct GeometrySettings {
     pub grasp_depth_m: f64,
     /// Commanded tool frame → grasp point between the fingertips, along tool z, metres.
     pub tcp_offset_m: f64,
-    /// Opening direction of the fingers in the tool x–y plane, degrees (0: tool x).
+    /// Opening direction of the fingers in the tool x–y plane, degrees (0: tool x). The
+    /// one finger-axis setting: it goes into the wrist yaw of the tool pose the arm is
+    /// sent (it replaced `arm.tool_yaw_offset_deg`).
     pub finger_axis_deg: f64,
     /// Which square of the camera frame is the working image.
     pub roi: RoiSpec,

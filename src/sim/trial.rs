@@ -19,14 +19,13 @@ use super::scene::{generate, Scene, Split};
 use super::world::{GripperModel, World};
 use super::{Rng, SimError};
 use crate::arm::kortex::fake::{FakeArmConfig, FakeKortexServer};
-use crate::arm::kortex::proto::base;
 use crate::arm::settings::MissedGraspPolicy;
 use crate::arm::{ArmCredentials, KortexClient};
 use crate::config::Config;
 use crate::annotate;
 use crate::daemon::pipeline::{self, ArmLink, CapturePose, GraspRecord, Outcome, Perception};
 use crate::geometry::grasp::fold_half_turn;
-use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, KortexPose, Pose};
+use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, Pose};
 use crate::model::GraspModel;
 
 pub struct TrialOptions {
@@ -113,11 +112,6 @@ fn io(e: impl std::fmt::Display) -> SimError {
     SimError::BadArgument(e.to_string())
 }
 
-fn kortex_pose(p: &Pose<crate::geometry::Base, crate::geometry::Tool>) -> base::Pose {
-    let k = KortexPose::from_pose(p);
-    base::Pose { x: k.x as f32, y: k.y as f32, z: k.z as f32, theta_x: k.theta_x as f32, theta_y: k.theta_y as f32, theta_z: k.theta_z as f32 }
-}
-
 /// A scene for trial `i` with one named, well-visible graspable object.
 fn trial_scene(cell: &CellViews, setup: HandEyeSetup, split: Split, seed: u64, i: usize) -> (Scene, usize, String) {
     let mut rng = Rng::derive(seed, &format!("trial-{setup:?}"), i as u64);
@@ -176,7 +170,7 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
     let observe = cell.observe;
     let fake = FakeKortexServer::start_local(FakeArmConfig {
         time_scale: opts.time_scale,
-        home_pose: kortex_pose(&observe),
+        home_pose: crate::arm::kortex::pose::to_wire(&observe),
         home_duration: Duration::from_secs(2),
         world: Some(world.clone()),
         ..FakeArmConfig::default()
@@ -194,9 +188,7 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
     let mut link = ArmLink::Live(connect()?);
     let probe = fake.pose_probe();
     let tool = move || {
-        let p = probe();
-        let k = KortexPose { x: p.x.into(), y: p.y.into(), z: p.z.into(), theta_x: p.theta_x.into(), theta_y: p.theta_y.into(), theta_z: p.theta_z.into() };
-        k.to_pose().unwrap_or_else(|_| Pose::identity())
+        crate::arm::kortex::pose::from_wire(&probe()).unwrap_or_else(|_| Pose::identity())
     };
     let camera = SimCamera::new(cell.clone(), world.clone(), opts.setup, Box::new(tool));
     let truth = camera.truth.clone();

@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use super::client::{sub_error_name, ActionSubscription, KortexClient, KortexError};
 use super::proto::base;
-use crate::arm::{Arm, ArmError, ArmPose, ArmState, CartesianSpeed};
+use crate::arm::{Arm, ArmError, ArmState, CartesianSpeed};
+use crate::geometry::{Base, Pose, Tool};
 
 const GRIPPER_POLL: Duration = Duration::from_millis(20);
 /// Close enough to the commanded gripper position (0..1 scale).
@@ -87,7 +88,7 @@ impl KortexClient {
 impl Arm for KortexClient {
     fn move_to_pose(
         &mut self,
-        target: &ArmPose,
+        target: &Pose<Base, Tool>,
         speed: &CartesianSpeed,
         timeout: Duration,
     ) -> Result<(), ArmError> {
@@ -96,7 +97,7 @@ impl Arm for KortexClient {
                 "target pose {target:?} is not finite"
             )));
         }
-        let pose = target.to_kortex();
+        let pose = super::pose::to_wire(target);
         let speed = base::CartesianSpeed {
             translation: speed.linear_mps as f32,
             orientation: speed.angular_radps.to_degrees() as f32,
@@ -161,8 +162,9 @@ impl Arm for KortexClient {
         Ok(KortexClient::clear_faults(self)?)
     }
 
-    fn measured_pose(&mut self) -> Result<ArmPose, ArmError> {
-        Ok(ArmPose::from_kortex(&self.get_measured_cartesian_pose()?))
+    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
+        let p = self.get_measured_cartesian_pose()?;
+        super::pose::from_wire(&p).map_err(|e| ArmError::MeasuredPose(format!("{p:?}: {e}")))
     }
 
     fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {

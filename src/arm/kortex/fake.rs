@@ -983,15 +983,7 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
 
 /// A Kortex pose as a typed tool pose (the fake's poses are always finite).
 fn tool_pose(p: &base::Pose) -> crate::geometry::Pose<crate::geometry::Base, crate::geometry::Tool> {
-    let k = crate::geometry::KortexPose {
-        x: p.x.into(),
-        y: p.y.into(),
-        z: p.z.into(),
-        theta_x: p.theta_x.into(),
-        theta_y: p.theta_y.into(),
-        theta_z: p.theta_z.into(),
-    };
-    k.to_pose().unwrap_or_else(|_| crate::geometry::Pose::identity())
+    super::pose::from_wire(p).unwrap_or_else(|_| crate::geometry::Pose::identity())
 }
 
 fn notify_all(
