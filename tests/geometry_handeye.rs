@@ -102,7 +102,7 @@ fn noise_free_recovery_is_exact_for_both_setups() {
 #[test]
 fn swapped_inputs_show_up_in_the_residuals() {
     // Passing target_T_cam instead of cam_T_target gives a "solution" whose implied fixed
-    // transform scatters by centimetres (handeye.md A6).
+    // transform scatters by centimetres (the residual in physical units).
     let mut rng = Rng::new(12);
     let scene = eye_in_hand_scene(&mut rng, 12);
     let mut s = samples(&scene, &mut rng, 0.0, 0.0);
@@ -178,7 +178,7 @@ fn check_monte_carlo(trials: usize, slack: f64) {
             let res = monte_carlo(setup, n, trials, 100 + n as u64);
             print_table(setup, n, trials, &res);
             for (m, st) in &res {
-                // OpenCV's pass bars for noisy data (handeye.md A4): ‖Δr‖ < 2e-2 rad, ‖Δt‖ < 50 mm,
+                // OpenCV's pass bars for noisy data (test_calibration_hand_eye.cpp): ‖Δr‖ < 2e-2 rad, ‖Δt‖ < 50 mm,
                 // set for 2.5–5× the noise used here; every method must clear them in every trial.
                 let worst_r = st.rot_deg.iter().cloned().fold(0.0, f64::max);
                 let worst_t = st.t_mm.iter().cloned().fold(0.0, f64::max);

@@ -1,7 +1,7 @@
 """Shared pieces of the VCoT-Grasp Python tooling: constants, checkpoint loading, the action head,
 the attention bias (`attn_bias`), libtorch's quantized engine.
 
-Everything here follows the project's VCoT fact sheet (../shared/docs/vcot-inference.md beside the checkout) ("the spec"). The checkpoint loader
+Everything here follows the project's VCoT reference note (docs/spec/vcot-inference.md, "the spec"). The checkpoint loader
 reads the *released* VCoT checkpoint layout (config.json + model.safetensors or a sharded
 model-*.safetensors with an index, key prefixes `image_encoder.vision_model.`, `image_projector.linear.`,
 `language_model.model.`, `language_model.lm_head.` (optional: tied when absent), `action_head.model.`),

@@ -95,7 +95,7 @@ class _Layers(nn.Module):
     def __init__(self, m: VCoTModel, attention: str) -> None:
         super().__init__()
         lm = m.lm.model
-        # sdpa: HF's own SDPA path, the kernel the released model's inference runs (fact sheet §6.4);
+        # sdpa: HF's own SDPA path, the kernel the released model's inference runs (docs/spec/vcot-inference.md §6.4);
         # it has no attention soft-cap, so a baked-in soft-cap needs eager.
         self.attention = eager_attention_forward if attention == "eager" else sdpa_attention_forward
         self.layers, self.norm, self.rotary = lm.layers, lm.norm, lm.rotary_emb

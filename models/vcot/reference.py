@@ -2,7 +2,7 @@
 """Reference VCoT-Grasp query in Python, on transformers' own SigLIP and Gemma2 modules.
 
 This is the ground truth the Rust runtime and the TorchScript export are compared against. It
-follows the VCoT fact sheet (../shared/docs/vcot-inference.md) step by step:
+follows the VCoT reference note (docs/spec/vcot-inference.md) step by step:
 
   0. working image W: top-left square crop, PIL BICUBIC resize to 416 (§1 step 0)
   1. turn 1: `<image>`x256 `<bos>` "detect {obj}" "\\n", greedy exactly 4 tokens with a KV cache,

@@ -19,7 +19,7 @@ pub const LIBAPRILTAG: &str = "libapriltag.so.3";
 /// libapriltag 3.3 puts pixel centres at +0.5 (pixel i covers [i, i+1]); OpenCV and
 /// [`Intrinsics`](crate::geometry::Intrinsics) at integers. Measured on rendered tags:
 /// the corners sit 0.50 ± 0.07 px right of and below the true projection.
-/// Left uncorrected this is a 0.3 mm bias at 0.5 m with f = 900 px (handeye.md C6.5).
+/// Left uncorrected this is a 0.3 mm bias at 0.5 m with f = 900 px (0.5 px × 0.5 m / 900 px ≈ 0.28 mm).
 pub const PIXEL_CENTRE_OFFSET: f64 = 0.5;
 
 /// Tag families with a plain (non-reversed) border, for which the tag size is the side

@@ -608,7 +608,8 @@ fn capture(
 }
 
 /// Why a planar pose cannot be trusted: the mirrored tilt explains the corners almost
-/// as well (handeye.md A3: a marker seen square-on flips between two solutions).
+/// as well (planar PnP's two-solution ambiguity: a marker seen square-on flips between them;
+/// docs/sources.md).
 pub fn ambiguity(sol: &PnpSolution, opts: &CollectOptions) -> Option<String> {
     let alt = sol.alternative_rms_px?;
     (alt < opts.min_flip_ratio * sol.rms_px || alt < sol.rms_px + 0.2).then(|| {

@@ -3,8 +3,8 @@
 //! Undistort the corners (converged, [`Intrinsics::undistort`]), fit the homography
 //! plane → normalised image by DLT, decompose it into R, t, then minimise the pixel
 //! reprojection error (through the full distortion model) with Levenberg–Marquardt.
-//! A planar target seen nearly square-on has a second, mirrored minimum (handeye.md A3,
-//! easy_handeye's "flip"); both are refined and the better one is kept, with the other's
+//! A planar target seen nearly square-on has a second, mirrored minimum (Schweighofer & Pinz
+//! 2006, docs/sources.md; easy_handeye's "flip"); both are refined and the better one is kept, with the other's
 //! error reported so that a caller can refuse ambiguous views.
 
 use nalgebra::{DMatrix, Matrix3, Rotation3, SMatrix, SVector, Unit, UnitQuaternion, Vector2, Vector3};

@@ -3,8 +3,8 @@
 //! The engine is PocketSphinx from Debian (`libpocketsphinx3` + `pocketsphinx-en-us`),
 //! run in JSGF grammar mode: the recogniser can only hear sentences of the grasp
 //! grammar built from the configured object vocabulary, which is what makes it
-//! usable at all (shared/docs/voice.md measured 1/96 right with the general language
-//! model, 83/96 with a grammar and a small dictionary). The library is loaded at run
+//! usable at all (measured on 96 synthetic espeak-ng commands: 1/96 right with the
+//! general language model, 83/96 with a grammar and a small dictionary). The library is loaded at run
 //! time with dlopen, so graspd builds and runs without it when voice is off.
 //!
 //! Audio comes from ALSA through an `arecord` subprocess ([`Arecord`]) or, in tests,

@@ -1,4 +1,5 @@
-//! The grasp-rectangle metric (vcot-inference.md §7).
+//! The grasp-rectangle metric, as VCoT-Grasp's `inference.py` / `eval_cli.py` score it
+//! (docs/sources.md).
 //!
 //! A grasp (x, y, w, h, θ°) in image coordinates (x right, y down) is the rectangle
 //! `cv2.boxPoints(((x, y), (w, h), θ))`: the w side (gripper opening) runs along

@@ -74,7 +74,7 @@ impl Extrinsics {
     }
 }
 
-/// One sample's residual in the implied fixed transform (see handeye.md A6).
+/// One sample's residual in the implied fixed transform (see `handeye::fixed_and_residuals`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SampleResidual {

@@ -1,5 +1,6 @@
 //! Pixel grasp (x, y, w, h, θ) in camera pixels → a top-down grasp pose in the base frame
-//! (handeye.md part C).
+//! (undistort, back-project, meet the table plane; the image angle becomes a base yaw and the
+//! pixel width metres at the grasp depth).
 //!
 //! Every point of interest (the centre, both ends of the opening, both ends of the jaw)
 //! is undistorted, back-projected and intersected with the horizontal plane the camera
@@ -125,7 +126,8 @@ pub fn pixel_ray_to_plane(
     Ok(Point::new((o + d * s).into()))
 }
 
-/// The pixel → pose step (handeye.md C3–C6).
+/// The pixel → pose step: undistort the centre and the jaw ends, intersect their rays with the
+/// grasp plane, and read yaw and opening from the jaw ends' base-frame points.
 ///
 /// `grasp` is in camera pixels (map working-image grasps with
 /// [`super::working::WorkingImageMap::grasp_to_camera`] first); `current_tool_yaw_rad`

@@ -1,4 +1,5 @@
-//! Hand-eye calibration, AX = XB (handeye.md A1, A3, A6).
+//! Hand-eye calibration, AX = XB (OpenCV's calibrateHandEye methods and Tsai & Lenz 1989;
+//! docs/sources.md).
 //!
 //! Samples pair the arm's measured pose base_T_gripper with the target pose cam_T_target
 //! from a chessboard/ArUco/AprilTag detector (the detector itself is not in this module).
@@ -29,7 +30,7 @@ const MIN_MOTION_DEG: f64 = 2.0;
 /// The rotation axes of the motions must spread at least this much (OpenCV: "2 motions
 /// with non parallel rotation axes").
 const MIN_AXIS_SPREAD_DEG: f64 = 5.0;
-/// Translations above this look like millimetres, not metres (handeye.md A6).
+/// Translations above this look like millimetres, not metres (no arm's reach is 5 m).
 const MAX_PLAUSIBLE_TRANSLATION_M: f64 = 5.0;
 
 /// A list of rigid transforms (measurements or pairwise motions).
@@ -453,7 +454,7 @@ fn mean_isometry(ms: &[Isometry3<f64>]) -> Isometry3<f64> {
 }
 
 /// The implied fixed transform Y_i = Hg_i·X·Hc_i, its mean, and each sample's deviation
-/// from it (handeye.md A6: a physical-units residual that also exposes swapped inputs).
+/// from it: a residual in physical units (mm, degrees) that also exposes swapped inputs.
 fn fixed_and_residuals(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x: &Isometry3<f64>) -> (Isometry3<f64>, Vec<SampleResidual>) {
     let ys: Vec<Isometry3<f64>> = hg.iter().zip(hc).map(|(g, c)| g * x * c).collect();
     let mean = mean_isometry(&ys);

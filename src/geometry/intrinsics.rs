@@ -362,7 +362,7 @@ mod tests {
 
     #[test]
     fn undistort_strong_barrel_near_edge() {
-        // k1 = −0.35, the wide-angle case of handeye.md example 5.
+        // k1 = −0.35: a strong wide-angle barrel, near the image edge.
         let c = cam(Distortion { k1: -0.35, k2: 0.1, ..Default::default() });
         let px = Vector2::new(1250.0, 700.0);
         let n = c.undistort(px, &UndistortCriteria::default()).unwrap();

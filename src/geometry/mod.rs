@@ -7,7 +7,7 @@
 //! * [`extrinsics`]: the hand-eye result file.
 //! * [`handeye`]: AX = XB solvers and the `calibrate solve` command.
 //!
-//! Conventions follow `docs/handeye.md`: `A_T_B` maps B coordinates into A; metres and
+//! Conventions (OpenCV's, docs/sources.md): `A_T_B` maps B coordinates into A; metres and
 //! radians inside, degrees only in [`KortexPose`].
 
 use std::path::{Path, PathBuf};

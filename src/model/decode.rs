@@ -1,7 +1,7 @@
 //! The model's outputs turned into boxes and grasps, exactly as VCoT-Grasp's
 //! reference code does it (truncations, orderings and the dtype of each product
 //! included), plus the zoom-in crop rule. Pure functions: all of them are
-//! unit-tested against the worked examples of the VCoT fact sheet.
+//! unit-tested against the worked examples of docs/spec/vcot-inference.md.
 //!
 //! Two rules read the generated tokens. [`DecodeRule::Strict`] (the robot's, and
 //! the default) takes only `<loc>` tokens (`<pos>` for an `LM_new` grasp) and
@@ -268,7 +268,7 @@ mod tests {
 
     #[test]
     fn box_worked_example() {
-        // Fact sheet §2.4: locs (300, 200, 700, 650) → box (81, 121, 264, 284).
+        // docs/spec/vcot-inference.md §2.4: locs (300, 200, 700, 650) → box (81, 121, 264, 284).
         let ids: Vec<i64> = [300, 200, 700, 650].iter().map(|n| 256000 + n).collect();
         let b = decode_box(&ids, &tok(), 416).unwrap();
         assert_eq!(b, PixelBox { x1: 81, y1: 121, x2: 264, y2: 284 });
@@ -287,7 +287,7 @@ mod tests {
 
     #[test]
     fn crop_worked_examples() {
-        // Fact sheet §3 table.
+        // docs/spec/vcot-inference.md §3 table.
         let cases = [
             ((100, 120, 180, 200), (85, 105, 195, 215)),
             ((5, 400, 25, 414), (0, 316, 100, 416)),

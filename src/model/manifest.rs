@@ -22,7 +22,7 @@ pub enum Head {
     Lm,
 }
 
-/// Attention mask the export was traced with (VCoT fact sheet §6.4).
+/// Attention mask the export was traced with (docs/spec/vcot-inference.md §6.4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MaskConvention {

@@ -1,4 +1,4 @@
-//! Prompt token sequences for both turns (VCoT fact sheet §2.2, §4.1):
+//! Prompt token sequences for both turns (docs/spec/vcot-inference.md §2.2, §4.1):
 //! `<image>`×n · `<bos>` · text · [`<action>`×22] · `\n`. The tokenizer adds no
 //! special tokens of its own; `<bos>` and `\n` are placed here.
 

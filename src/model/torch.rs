@@ -181,7 +181,7 @@ impl TorchVcot {
         let prompter = Prompter::load(&manifest.file(package, "tokenizer")?, &manifest)?;
         let device = parse_device(device)?;
         // The profiling executor makes the first calls take seconds for no
-        // steady-state gain on these graphs (measured in libtorch.md).
+        // steady-state gain on these graphs (measured: docs/benchmarks.md).
         tch::jit::set_graph_executor_optimize(false);
         // The engine is process-wide: a package loading on another thread must not switch it
         // between this one's selection and its weights being packed.

@@ -1,5 +1,5 @@
 #!/bin/bash
-# Real-kernel V4L2 capture test for graspd's camera module (see shared/docs/v4l2-vm-test.md).
+# Real-kernel V4L2 capture test for graspd's camera module (see docs/spec/v4l2-vm-test.md).
 #
 # Boots Debian's stock kernel in QEMU (KVM when it works, else TCG), loads vivid (YUYV at
 # many sizes, fault injection) and v4l2loopback (MJPEG at any size), and runs the static
