@@ -74,6 +74,8 @@ impl ConfigError {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
+    /// Facts of the cell more than one stage reads (the table plane).
+    pub cell: CellSettings,
     pub camera: camera::CameraSettings,
     pub model: model::ModelSettings,
     pub geometry: geometry::GeometrySettings,
@@ -86,6 +88,41 @@ pub struct Config {
     pub dry_run: DryRunSettings,
     #[serde(default)]
     pub runtime: RuntimeSettings,
+}
+
+/// `[cell]`: facts of the physical cell that more than one stage reads, each set once here
+/// and handed to every stage by [`Config::load`] (the stages' copies are not keys of their
+/// sections; a file that still sets one is refused with a pointer here).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CellSettings {
+    /// Table plane height in the base frame, metres. Geometry intersects camera rays with
+    /// the plane `table_z_m + geometry.object_height_m`; the arm's safety envelope refuses
+    /// any tool target below `table_z_m + arm.min_height_m`; the simulated cell puts its
+    /// table here. Required: no stage guesses where the table is.
+    pub table_z_m: f64,
+}
+
+/// Largest plausible |table height| in the base frame, metres.
+pub const MAX_TABLE_Z_M: f64 = 2.0;
+
+impl CellSettings {
+    fn validate(&self) -> Vec<(String, String)> {
+        let mut errs = Vec::new();
+        if !self.table_z_m.is_finite() || self.table_z_m.abs() > MAX_TABLE_Z_M {
+            errs.push((
+                "table_z_m".into(),
+                format!("{} m is not a plausible table height in the base frame (|z| ≤ {MAX_TABLE_Z_M} m)", self.table_z_m),
+            ));
+        }
+        errs
+    }
+
+    /// Copies the cell's facts into the stages' settings, which each read their own struct.
+    fn hand_to_stages(&self, geometry: &mut geometry::GeometrySettings, arm: &mut arm::ArmSettings) {
+        geometry.table_z_m = self.table_z_m;
+        arm.table_z_m = self.table_z_m;
+    }
 }
 
 /// Where the Kortex password comes from. Never inline by default: a file, or a
@@ -175,7 +212,9 @@ pub struct CalibrateSettings {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DryRunSettings {
-    /// When true, `graspd run` itself never sends a motion frame.
+    /// The one dry-run switch. When true, `graspd run` plans and checks every motion but
+    /// sends none, and `graspd arm` only reads status or stops. [`Config::load`] hands it
+    /// to the arm stage (`ArmSettings::dry_run`, not a key of `[arm]`).
     #[serde(default)]
     pub enabled: bool,
     /// Recorded frames `graspd dry-run` replays (a folder of images or a graspd recording).
@@ -288,6 +327,11 @@ impl Config {
             ConfigError::Invalid(vec![fe])
         })?;
 
+        // Each fact set once, read by every stage that needs it: before validation, which
+        // checks e.g. the arm's floor (table + min_height) against its workspace.
+        config.cell.hand_to_stages(&mut config.geometry, &mut config.arm);
+        config.arm.dry_run = config.dry_run.enabled;
+
         let mut errors = Vec::new();
         let mut section = |name: &str, errs: Vec<(String, String)>| {
             for (k, msg) in errs {
@@ -297,6 +341,7 @@ impl Config {
                 errors.push(fe);
             }
         };
+        section("cell", config.cell.validate());
         section("camera", config.camera.validate());
         section("model", config.model.validate());
         section("geometry", config.geometry.validate());
@@ -305,23 +350,11 @@ impl Config {
         section("commands", config.commands.validate());
         section("calibrate.collect", config.calibrate.collect.validate());
         section("runtime", config.runtime.validate());
-        // Both stages describe the same table; one number must not drift from the other.
-        if config.geometry.table_z_m != config.arm.table_z_m {
-            section(
-                "geometry",
-                vec![(
-                    "table_z_m".into(),
-                    format!("{} differs from arm.table_z_m ({}): both describe the same table", config.geometry.table_z_m, config.arm.table_z_m),
-                )],
-            );
-        }
         if !errors.is_empty() {
             return Err(ConfigError::Invalid(errors));
         }
         let base = path.parent().unwrap_or(Path::new("."));
         config.resolve_paths(base);
-        // One switch for dry-run: the arm stage obeys the top-level section.
-        config.arm.dry_run |= config.dry_run.enabled;
         Ok(config)
     }
 
@@ -344,6 +377,17 @@ impl Config {
             fix(p);
         }
         fix(&mut self.commands.voice.model_path);
+    }
+
+    /// The facts set once and read by several stages, as `graspd check-config` prints them.
+    pub fn shared_facts(&self) -> String {
+        format!(
+            "cell.table_z_m = {} m: geometry's grasp plane at {} m, the arm's floor at {} m; dry_run.enabled = {}",
+            self.cell.table_z_m,
+            self.geometry.options().table_z_m + self.geometry.object_height_m,
+            crate::arm::SafetyEnvelope::from_settings(&self.arm).floor_z,
+            self.dry_run.enabled,
+        )
     }
 
     /// [`Config::load`], then [`Config::check_files`]: what `graspd check-config` runs.
@@ -403,12 +447,31 @@ struct RemovedKey {
 }
 
 /// Refused with a pointer to the replacement, rather than as a bare unknown field.
-const REMOVED_KEYS: &[RemovedKey] = &[RemovedKey {
-    key: "arm.tool_yaw_offset_deg",
-    replacement: "geometry.finger_axis_deg",
-    why: "the fingers' opening direction in the tool x–y plane (degrees, 0 = tool x) is set once, \
-          by geometry, which computes the whole tool pose the arm is sent",
-}];
+const REMOVED_KEYS: &[RemovedKey] = &[
+    RemovedKey {
+        key: "arm.tool_yaw_offset_deg",
+        replacement: "geometry.finger_axis_deg",
+        why: "the fingers' opening direction in the tool x–y plane (degrees, 0 = tool x) is set once, \
+              by geometry, which computes the whole tool pose the arm is sent",
+    },
+    RemovedKey {
+        key: "geometry.table_z_m",
+        replacement: "cell.table_z_m",
+        why: "the table plane is set once, in [cell], and read by geometry (the grasp plane), the arm's \
+              safety envelope (the floor) and the simulated cell",
+    },
+    RemovedKey {
+        key: "arm.table_z_m",
+        replacement: "cell.table_z_m",
+        why: "the table plane is set once, in [cell], and read by geometry (the grasp plane), the arm's \
+              safety envelope (the floor) and the simulated cell",
+    },
+    RemovedKey {
+        key: "arm.dry_run",
+        replacement: "dry_run.enabled",
+        why: "dry-run has one switch, [dry_run] enabled, which the daemon, the arm stage and `graspd arm` obey",
+    },
+];
 
 /// Span of `path` when that exact key is in the document.
 fn exact_key_span(text: &str, path: &str) -> Option<Range<usize>> {
@@ -496,6 +559,30 @@ mod tests {
         assert!(exact_key_span("arm.tool_yaw_offset_deg = 1\n", "arm.tool_yaw_offset_deg").is_some());
         assert_eq!(exact_key_span("[geometry]\ntool_yaw_offset_deg = 1\n", "arm.tool_yaw_offset_deg"), None);
         assert!(exact_key_span("arm = { tool_yaw_offset_deg = 1 }\n", "arm.tool_yaw_offset_deg").is_some());
+    }
+
+    #[test]
+    fn each_moved_cell_key_names_its_line_and_replacement() {
+        let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/graspd.toml")).unwrap();
+        for (section, line_text, key, replacement) in [
+            ("geometry", "table_z_m = 0.0", "geometry.table_z_m", "cell.table_z_m"),
+            ("arm", "table_z_m = 0.0", "arm.table_z_m", "cell.table_z_m"),
+            ("arm", "dry_run = true", "arm.dry_run", "dry_run.enabled"),
+        ] {
+            let header = format!("\n[{section}]\n");
+            let at = shipped.find(&header).expect("the section") + header.len();
+            let text = format!("{}{line_text}\n{}", &shipped[..at], &shipped[at..]);
+            let line = text[..at].matches('\n').count() + 1;
+            let err = Config::from_str_at(&text, Path::new("cell.toml")).unwrap_err();
+            let errs = err.field_errors();
+            assert_eq!(errs.len(), 1, "{err}");
+            assert_eq!((errs[0].key.as_str(), errs[0].line_col), (key, Some((line, 1))));
+            let msg = err.to_string();
+            assert!(msg.starts_with(&format!("cell.toml:{line}:1: `{key}`: was removed: ")), "{msg}");
+            assert!(msg.contains(&format!("set `{replacement}` instead")), "{msg}");
+        }
+        // [cell] table_z_m itself is not a removed key.
+        assert_eq!(exact_key_span("[cell]\ntable_z_m = 0\n", "arm.table_z_m"), None);
     }
 
     #[test]

@@ -462,6 +462,7 @@ fn main() -> ExitCode {
         }) {
             Ok(c) => {
                 println!("{c:#?}");
+                println!("{}", c.shared_facts());
                 println!("{}: OK", file.display());
                 Ok(true)
             }

@@ -92,6 +92,105 @@ fn the_removed_arm_yaw_offset_points_to_the_geometry_finger_axis() {
     assert!(!std::fs::read_to_string(demo).unwrap().lines().any(|l| l.trim_start().starts_with("tool_yaw_offset_deg")));
 }
 
+/// Issue "One pose, one grasp, one wiring", item 1: the table plane and the dry-run switch
+/// are set once (`[cell] table_z_m`, `[dry_run] enabled`). A file that still sets an old key
+/// is refused at that key's line, naming the file, the old key and the new one.
+#[test]
+fn the_removed_table_and_dry_run_keys_point_to_the_one_setting() {
+    for (after, line, key, replacement) in [
+        ("mode = \"eye_in_hand\"", "table_z_m = 0.0", "geometry.table_z_m", "cell.table_z_m"),
+        ("min_height_m", "table_z_m = 0.0", "arm.table_z_m", "cell.table_z_m"),
+        ("home_after_grasp", "dry_run = true", "arm.dry_run", "dry_run.enabled"),
+    ] {
+        let text = insert_after(&shipped(), after, line);
+        let errs = errors_of(&text);
+        assert_eq!(errs.len(), 1, "{key}: {errs:?}");
+        let e = &errs[0];
+        assert_eq!(e.key, key);
+        // The inserted line, not [cell]'s own table_z_m (line_of finds the first).
+        let at = text.lines().position(|l| l.starts_with(after)).unwrap() + 2;
+        assert_eq!(e.line_col, Some((at, 1)), "{e}");
+        let msg = e.to_string();
+        assert!(msg.starts_with(&format!("cell.toml:{at}:1: `{key}`: was removed: ")), "{msg}");
+        assert!(msg.contains(&format!("set `{replacement}` instead and delete this line")), "{msg}");
+    }
+    // Both old table keys at once: both named.
+    let text = insert_after(&insert_after(&shipped(), "mode = \"eye_in_hand\"", "table_z_m = 0.0"), "min_height_m", "table_z_m = 0.0");
+    let keys: Vec<String> = errors_of(&text).into_iter().map(|e| e.key).collect();
+    assert_eq!(keys, ["geometry.table_z_m", "arm.table_z_m"]);
+    // No shipped config sets them.
+    for f in ["graspd.toml", "demo-fake-arm.toml"] {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config").join(f);
+        let c = Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(c.geometry.table_z_m, c.cell.table_z_m, "{f}");
+        assert_eq!(c.arm.table_z_m, c.cell.table_z_m, "{f}");
+        assert_eq!(c.arm.dry_run, c.dry_run.enabled, "{f}");
+    }
+}
+
+/// The table height is required and checked where it is set.
+#[test]
+fn the_cell_table_is_required_and_plausible() {
+    let text = shipped().replace("[cell]\n", "[cell_gone]\n");
+    assert!(errors_of(&text)[0].to_string().contains("cell"));
+    let text = edit(&shipped(), "table_z_m = 0.0", "table_z_m = 5.0");
+    let e = &errors_of(&text)[0];
+    assert_eq!(e.key, "cell.table_z_m");
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "table_z_m = 5.0"));
+    // The arm's floor is checked against its workspace with the cell's table.
+    let text = edit(&shipped(), "table_z_m = 0.0", "table_z_m = 0.75");
+    let errs = errors_of(&text);
+    assert!(errs.iter().any(|e| e.key == "arm.min_height_m" && e.message.contains("cell.table_z_m (0.75)")), "{errs:?}");
+}
+
+fn cell_with_table(z: f64) -> Config {
+    let text = edit(&shipped(), "table_z_m = 0.0", &format!("table_z_m = {z:?}"));
+    Config::from_str_at(&text, &shipped_path()).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The one `[cell] table_z_m` reaches geometry (the grasp plane rays meet), the arm (the
+/// safety floor every grasp is planned against) and the simulated cell: each stage is
+/// checked by what it computes, so a stage reading any other number fails here.
+#[test]
+fn the_one_table_height_reaches_geometry_the_arm_safety_check_and_sim() {
+    use graspd::arm::motion::{plan_grasp, GraspTarget};
+    use graspd::arm::{ArmError, SafetyViolation};
+    use graspd::geometry::Geometry;
+    use graspd::grasp::GraspRect;
+
+    let low = cell_with_table(0.0);
+    let high = cell_with_table(0.05);
+    assert_eq!(high.cell.table_z_m, 0.05);
+    let grasp = |c: &Config| {
+        let geo = Geometry::load(&c.geometry, c.camera.width, c.camera.height).unwrap();
+        let capture = c.dry_run.capture_pose.unwrap().to_pose().unwrap();
+        geo.grasp_from_working(&GraspRect::new(208.0, 208.0, 60.0, 20.0, 0.0), Some(&capture), None).unwrap()
+    };
+    let (g_low, g_high) = (grasp(&low), grasp(&high));
+    // Geometry: the ray meets the top-surface plane table + object height.
+    let surface = |c: &Config| c.cell.table_z_m + c.geometry.object_height_m;
+    assert!((g_high.surface_point.p.z - surface(&high)).abs() < 1e-9, "{:?}", g_high.surface_point);
+    assert!((g_low.surface_point.p.z - surface(&low)).abs() < 1e-9, "{:?}", g_low.surface_point);
+    assert!((g_high.tool_pose.translation().z - g_low.tool_pose.translation().z - 0.05).abs() < 1e-9);
+
+    // Arm: the floor is table + min_height.
+    let floor = high.cell.table_z_m + high.arm.min_height_m;
+    assert!((graspd::arm::SafetyEnvelope::from_settings(&high.arm).floor_z - floor).abs() < 1e-12);
+    let target = |g: &graspd::geometry::GraspPose| GraspTarget { tool_pose: g.tool_pose, opening_m: 0.03 };
+    plan_grasp(&target(&g_high), &high.arm).expect("geometry's grasp on the 5 cm table is above its floor");
+    plan_grasp(&target(&g_low), &low.arm).expect("geometry's grasp on the 0 cm table is above its floor");
+    // The grasp for a table at 0 is 2 cm above it: below the floor of the cell whose table is at 5 cm.
+    match plan_grasp(&target(&g_low), &high.arm) {
+        Err(ArmError::Safety(SafetyViolation::BelowTable { floor: f, .. })) => assert!((f - floor).abs() < 1e-12, "{f}"),
+        other => panic!("the arm did not use the cell's table: {other:?}"),
+    }
+
+    // Sim: the simulated table is the cell's.
+    let views = graspd::sim::cell::CellViews::from_config(&high).unwrap();
+    assert_eq!(views.table_z_m, 0.05);
+    assert!((views.grasp_plane_z_m - surface(&high)).abs() < 1e-12);
+}
+
 #[test]
 fn unknown_section_is_refused() {
     let text = format!("{}\n[gripperz]\nx = 1\n", shipped());

@@ -124,7 +124,9 @@ pub struct ArmSettings {
     /// What the daemon does with a missed grasp: report it, or retry once with the next frame.
     pub missed_grasp: MissedGraspPolicy,
     pub workspace: WorkspaceBox,
-    /// Table plane height in the base frame.
+    /// Table plane height in the base frame: `[cell] table_z_m`, handed over by
+    /// `Config::load` (not a key of `[arm]`; `arm.table_z_m` is refused with a pointer there).
+    #[serde(skip)]
     pub table_z_m: f64,
     /// Minimum tool height above the table plane.
     pub min_height_m: f64,
@@ -138,7 +140,10 @@ pub struct ArmSettings {
     /// Go Home after a grasp without a place pose.
     pub home_after_grasp: bool,
     pub place: Option<PlacePose>,
-    /// Plan and check, but send no motion command.
+    /// Plan and check, but send no motion command: `[dry_run] enabled`, handed over by
+    /// `Config::load` (not a key of `[arm]`; `arm.dry_run` is refused with a pointer there).
+    /// `graspd dry-run` sets it for its own run.
+    #[serde(skip)]
     pub dry_run: bool,
 }
 
@@ -272,9 +277,6 @@ impl ArmSettings {
                 err(k, format!("must be ≥ 0, got {v}"));
             }
         }
-        if !self.table_z_m.is_finite() {
-            err("table_z_m", "must be a number".into());
-        }
         if !(self.gripper_max_opening_m.is_finite()
             && self.gripper_max_opening_m > self.gripper_min_opening_m)
         {
@@ -311,7 +313,10 @@ impl ArmSettings {
         if self.table_z_m + self.min_height_m > w.z_max {
             err(
                 "min_height_m",
-                "table_z_m + min_height_m is above workspace.z_max: nothing is reachable".into(),
+                format!(
+                    "cell.table_z_m ({}) + min_height_m ({}) is above workspace.z_max ({}): nothing is reachable",
+                    self.table_z_m, self.min_height_m, w.z_max
+                ),
             );
         }
         if self.home_action_name.trim().is_empty() {
@@ -328,7 +333,7 @@ impl ArmSettings {
             } else if p.z < self.table_z_m + self.min_height_m {
                 err(
                     "place.z",
-                    format!("{} m is below table_z_m + min_height_m", p.z),
+                    format!("{} m is below cell.table_z_m + min_height_m ({} m)", p.z, self.table_z_m + self.min_height_m),
                 );
             }
         }
@@ -418,6 +423,9 @@ mod tests {
         assert_eq!(s.port, 10000);
         assert_eq!(s.place.unwrap().yaw_deg, 0.0);
         assert!(toml::from_str::<ArmSettings>("adress = 'x'").is_err());
+        // Set once elsewhere ([cell] table_z_m, [dry_run] enabled): not keys of [arm].
+        assert!(toml::from_str::<ArmSettings>("table_z_m = 0.0").is_err());
+        assert!(toml::from_str::<ArmSettings>("dry_run = true").is_err());
     }
 
     #[test]

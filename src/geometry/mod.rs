@@ -96,7 +96,10 @@ pub struct GeometrySettings {
     pub extrinsics_path: PathBuf,
     /// Must match the extrinsics file's `setup`.
     pub mode: HandEyeSetup,
-    /// Table plane height in the base frame, metres.
+    /// Table plane height in the base frame, metres: `[cell] table_z_m`, handed over by
+    /// `Config::load` (not a key of `[geometry]`; `geometry.table_z_m` is refused with a
+    /// pointer there). The grasp plane is `table_z_m + object_height_m`.
+    #[serde(skip)]
     pub table_z_m: f64,
     /// Assumed object top-surface height above the table, metres.
     pub object_height_m: f64,
@@ -149,9 +152,6 @@ impl GeometrySettings {
             }
         }
         let finite = |v: f64| v.is_finite();
-        if !finite(self.table_z_m) || self.table_z_m.abs() > 2.0 {
-            push("table_z_m", format!("{} m is not a plausible table height in the base frame (|z| ≤ 2 m)", self.table_z_m));
-        }
         if !finite(self.object_height_m) || !(0.0..=1.0).contains(&self.object_height_m) {
             push("object_height_m", format!("{} m must be in [0, 1]", self.object_height_m));
         }
@@ -263,20 +263,19 @@ mod tests {
     #[test]
     fn bad_values_are_named() {
         let s = GeometrySettings {
-            table_z_m: f64::NAN,
             grasp_depth_m: 0.02,
             min_ray_elevation_deg: 0.0,
             roi: RoiSpec::Explicit { x: 0, y: 0, side: 0 },
             ..Default::default()
         };
         let keys: Vec<String> = s.validate().into_iter().map(|(k, _)| k).collect();
-        assert_eq!(keys, ["table_z_m", "grasp_depth_m", "roi.explicit.side", "min_ray_elevation_deg"]);
+        assert_eq!(keys, ["grasp_depth_m", "roi.explicit.side", "min_ray_elevation_deg"]);
     }
 
     #[test]
     fn settings_from_toml() {
         let s: GeometrySettings = toml::from_str(
-            "mode = \"eye_in_hand\"\ntable_z_m = -0.02\nroi = { explicit = { x = 10, y = 0, side = 700 } }\n",
+            "mode = \"eye_in_hand\"\nroi = { explicit = { x = 10, y = 0, side = 700 } }\n",
         )
         .unwrap();
         assert_eq!(s.mode, HandEyeSetup::EyeInHand);
@@ -284,5 +283,7 @@ mod tests {
         let s: GeometrySettings = toml::from_str("roi = \"centred\"\n").unwrap();
         assert_eq!(s.roi, RoiSpec::Centred);
         assert!(toml::from_str::<GeometrySettings>("table_z = 0.0\n").is_err());
+        // The table plane is [cell] table_z_m, not a key of [geometry].
+        assert!(toml::from_str::<GeometrySettings>("table_z_m = 0.0\n").is_err());
     }
 }

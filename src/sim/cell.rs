@@ -69,7 +69,9 @@ impl CellViews {
             Extrinsics::EyeInHand { tool_t_camera } => *tool_t_camera,
             Extrinsics::EyeToHand { .. } => Pose::from_parts(Rotation3::identity(), Vector3::new(0.0, 0.06, -0.03)),
         };
-        let grasp_plane_z_m = g.table_z_m + g.object_height_m;
+        // The cell's one table plane ([cell] table_z_m), the one geometry and the arm read.
+        let table_z_m = cfg.cell.table_z_m;
+        let grasp_plane_z_m = table_z_m + g.object_height_m;
         let base_t_camera = match ext {
             Extrinsics::EyeToHand { base_t_camera } => *base_t_camera,
             Extrinsics::EyeInHand { .. } => {
@@ -80,7 +82,7 @@ impl CellViews {
                 let ray_cam = Vector3::new(n.x, n.y, 1.0).normalize();
                 let d = wrist.base_t_camera.rotation() * ray_cam;
                 let o = wrist.base_t_camera.translation();
-                let target = o + d * ((g.table_z_m - o.z) / d.z);
+                let target = o + d * ((table_z_m - o.z) / d.z);
                 let eye = target + Vector3::new(0.20, 0.0, 0.50);
                 let z = (target - eye).normalize();
                 // Image x along base −y, so the picture is upright for someone at the arm's base.
@@ -99,7 +101,7 @@ impl CellViews {
             base_t_camera,
             configured: ext.setup(),
             workspace: cfg.arm.workspace,
-            table_z_m: g.table_z_m,
+            table_z_m,
             grasp_plane_z_m,
         })
     }

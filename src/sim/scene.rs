@@ -389,7 +389,8 @@ impl Default for Light {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Scene {
-    /// Table plane height in the base frame (the cell's `geometry.table_z_m`).
+    /// Table plane height in the base frame. Generated scenes (trials, datasets) take the
+    /// cell's `[cell] table_z_m`; a scene file sets its own (default 0).
     #[serde(default)]
     pub table_z_m: f64,
     #[serde(default)]

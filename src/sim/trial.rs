@@ -200,7 +200,7 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
                 cell: cell.clone(),
                 truth: truth.clone(),
                 gripper,
-                grasp_z_m: g.table_z_m + g.object_height_m - g.grasp_depth_m,
+                grasp_z_m: cfg.cell.table_z_m + g.object_height_m - g.grasp_depth_m,
                 approach_m: settings.approach_clearance_m,
                 margin_m: settings.gripper_margin_m,
             };
