@@ -471,7 +471,7 @@ fn main() -> ExitCode {
         Cmd::Infer { model, image, object, device, json, annotate } => infer(model, image, object, device, json, annotate).map(|_| true),
         Cmd::DryRun { config, object, frames, model, out, json } => dry_run(config, object, frames, model, out, json),
         Cmd::Run { config } => match load_config(&config) {
-            Ok(cfg) => graspd::daemon::service::run(&cfg).map(|_| true).map_err(Into::into),
+            Ok(cfg) => graspd::daemon::service::run_from_config(&cfg).map(|_| true).map_err(Into::into),
             Err(code) => return code,
         },
         Cmd::Grasp { what, config, socket, json, wait } => (|| {

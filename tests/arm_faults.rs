@@ -10,7 +10,7 @@ use graspd::arm::kortex::fake::FakeFault;
 use graspd::arm::kortex::proto::{ErrorCodes, SubErrorCodes};
 use graspd::arm::kortex::uids;
 use graspd::arm::motion::{run_grasp, GraspTarget};
-use graspd::arm::{Arm, ArmError, ArmSettings, ArmState, KortexClient, KortexError};
+use graspd::arm::{ArmControl, ArmError, ArmMotion, ArmSettings, ArmState, KortexClient, KortexError};
 use graspd::geometry::{Base, Pose, Tool};
 
 fn grasp() -> GraspTarget {
@@ -219,7 +219,7 @@ fn emergency_stop_faults_the_arm_until_cleared() {
         matches!(&err, ArmError::Kortex(e) if e.is_sub_code(SubErrorCodes::RobotInFault)),
         "{err}"
     );
-    Arm::clear_faults(&mut arm).unwrap();
+    ArmControl::clear_faults(&arm).unwrap();
     assert_eq!(arm.arm_state().unwrap(), ArmState::ServoingReady);
     arm.move_to_pose(&target, &settings.speed(), settings.move_timeout())
         .unwrap();

@@ -142,7 +142,7 @@ use prost::Message;
 fn fake_arm_entry_point_serves_and_applies_flag_faults() {
     use graspd::arm::cli::run_fake_arm;
     use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault};
-    use graspd::arm::{Arm, ArmError};
+    use graspd::arm::{ArmError, ArmMotion};
     use graspd::geometry::{Base, Pose, Tool};
     // Find a free loopback port, then serve on it from a thread (it never returns).
     let port = std::net::TcpListener::bind("127.0.0.1:0")

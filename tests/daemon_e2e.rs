@@ -26,7 +26,7 @@ use graspd::command::button::{FakeButton, Key};
 use graspd::command::ptt::PushToTalkLoop;
 use graspd::command::voice::{read_wav, FakeRecorder, PocketSphinx};
 use graspd::command::{BusyPolicy, ButtonSettings, UtteranceParser, Vocabulary};
-use graspd::daemon::pipeline::{ArmLink, Outcome, Stage};
+use graspd::daemon::pipeline::{Outcome, Stage};
 use graspd::daemon::service::Pipeline;
 
 fn root() -> PathBuf {
@@ -167,7 +167,7 @@ fn pipeline(server: &FakeKortexServer, n: usize, move_timeout_s: f64) -> Pipelin
     let mut cfg = common::config();
     cfg.arm.move_timeout_s = move_timeout_s;
     let perception = common::perception(&cfg, (0..n).map(|_| common::answer(208.0, 208.0, 40.0)).collect());
-    let link = ArmLink::Live(common::client(&cfg, server));
+    let link = Box::new(common::client(&cfg, server));
     Pipeline::start(perception, link, cfg.arm.clone(), Some(Arc::new(common::client(&cfg, server))), BusyPolicy::Reject, None).unwrap()
 }
 

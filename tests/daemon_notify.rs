@@ -18,7 +18,6 @@ use std::time::{Duration, Instant};
 use graspd::arm::{DryRunArm, KortexClient};
 use graspd::command::BusyPolicy;
 use graspd::daemon::notify::Notifier;
-use graspd::daemon::pipeline::ArmLink;
 use graspd::daemon::service::{Liveness, Pipeline, Unresponsive};
 use graspd::model::{GraspModel, Head, ModelError, QueryOutput};
 use image::RgbImage;
@@ -109,7 +108,7 @@ fn gated_pipeline(panic_instead: bool) -> (Pipeline, crossbeam_channel::Sender<(
     let (open, gate) = crossbeam_channel::unbounded();
     let mut perception = common::perception(&cfg, vec![]);
     perception.model = Box::new(GatedModel { gate, panic_instead });
-    let p = Pipeline::start(perception, ArmLink::DryRun(DryRunArm::<KortexClient>::new(None)), cfg.arm.clone(), None, BusyPolicy::Reject, None)
+    let p = Pipeline::start(perception, Box::new(DryRunArm::<KortexClient>::new(None)), cfg.arm.clone(), None, BusyPolicy::Reject, None)
         .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("notify");

@@ -12,7 +12,7 @@ use graspd::arm::kortex::fake::{FakeArmConfig, FakeKortexServer};
 use graspd::arm::kortex::uids;
 use graspd::arm::{DryRunArm, KortexClient};
 use graspd::command::{BusyPolicy, CommandHandler, CommandSettings};
-use graspd::daemon::pipeline::{ArmLink, Outcome, Stage};
+use graspd::daemon::pipeline::{Outcome, Stage};
 use graspd::daemon::service::{DaemonHandle, Pipeline};
 use graspd::model::ModelError;
 
@@ -32,7 +32,7 @@ fn a_gripper_that_closes_on_nothing_is_a_missed_grasp_and_retry_tries_once_more(
         arm.missed_grasp = policy;
         let p = Pipeline::start(
             perception(&cfg, vec![answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 40.0)]),
-            ArmLink::Live(client(&cfg, &server)),
+            Box::new(client(&cfg, &server)),
             arm,
             None,
             BusyPolicy::Reject,
@@ -61,7 +61,7 @@ fn live_grasp_runs_the_checked_sequence_on_the_arm() {
     let server = fake_arm(0.02);
     let p = Pipeline::start(
         perception(&cfg, vec![answer(208.0, 208.0, 40.0)]),
-        ArmLink::Live(client(&cfg, &server)),
+        Box::new(client(&cfg, &server)),
         cfg.arm.clone(),
         Some(Arc::new(client(&cfg, &server))),
         BusyPolicy::Reject,
@@ -90,7 +90,7 @@ fn bad_model_output_and_unreachable_poses_never_move_the_arm() {
     cfg.arm.workspace.x_max = 0.25;
     let p = Pipeline::start(
         perception(&cfg, vec![Err(ModelError::BoxDecode("degenerate box".into())), answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 400.0)]),
-        ArmLink::Live(client(&cfg, &server)),
+        Box::new(client(&cfg, &server)),
         cfg.arm.clone(),
         None,
         BusyPolicy::Queue,
@@ -114,7 +114,7 @@ fn busy_is_refused_with_the_running_id_and_stop_stops_at_once() {
     let server = fake_arm(1.0); // real-time moves: the grasp takes seconds
     let p = Pipeline::start(
         perception(&cfg, vec![answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 40.0)]),
-        ArmLink::Live(client(&cfg, &server)),
+        Box::new(client(&cfg, &server)),
         cfg.arm.clone(),
         Some(Arc::new(client(&cfg, &server))),
         BusyPolicy::Reject,
@@ -151,7 +151,7 @@ fn dry_run_link_sends_no_motion_frame() {
     let server = fake_arm(0.02);
     let p = Pipeline::start(
         perception(&cfg, vec![answer(208.0, 208.0, 40.0)]),
-        ArmLink::DryRun(DryRunArm::new(Some(client(&cfg, &server)))),
+        Box::new(DryRunArm::new(Some(client(&cfg, &server)))),
         cfg.arm.clone(),
         None,
         BusyPolicy::Reject,
@@ -171,7 +171,7 @@ fn control_socket_reaches_the_daemon() {
     let cfg = config();
     let p = Pipeline::start(
         perception(&cfg, vec![answer(208.0, 208.0, 40.0)]),
-        ArmLink::DryRun(DryRunArm::<KortexClient>::new(None)),
+        Box::new(DryRunArm::<KortexClient>::new(None)),
         cfg.arm.clone(),
         None,
         BusyPolicy::Reject,
@@ -190,4 +190,148 @@ fn control_socket_reaches_the_daemon() {
     assert!(status.contains("idle"), "{status}");
     server.shutdown();
     p.shutdown();
+}
+
+/// `service::run` over stages built from fakes in one call (recorded frames, the scripted
+/// model, the fake arm's motion and control sessions, the control socket), driven as an
+/// operator would: a grasp, a stop while the arm moves, then the shutdown signal (no
+/// process signal). The stop reaches the arm on the control session, the daemon returns
+/// cleanly, READY comes before STOPPING, and the sessions and the socket are closed.
+#[test]
+fn run_serves_a_grasp_and_a_stop_and_returns_on_the_shutdown_signal() {
+    use graspd::daemon::notify::Notifier;
+    use graspd::daemon::service::{run, CommandSource, Shutdown, Stages};
+    use std::os::unix::net::UnixDatagram;
+
+    let cfg = config();
+    let server = fake_arm(1.0); // real-time moves: the stop lands mid-grasp
+    let dir = tempfile::tempdir().unwrap();
+    let systemd = UnixDatagram::bind(dir.path().join("notify")).unwrap();
+    let settings = CommandSettings { socket_path: dir.path().join("control.sock"), objects: cfg.commands.objects.clone(), ..Default::default() };
+    let socket = settings.socket_path.clone();
+    let stages = Stages {
+        // The first answer goes to run's warm-up query.
+        perception: perception(&cfg, vec![answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 40.0)]),
+        motion: Box::new(client(&cfg, &server)),
+        control: Some(Arc::new(client(&cfg, &server))),
+        arm: cfg.arm.clone(),
+        busy_policy: BusyPolicy::Reject,
+        records: Some(dir.path().join("out")),
+        commands: vec![CommandSource::control_socket(settings)],
+        notifier: Arc::new(Notifier::to_socket(dir.path().join("notify").as_os_str()).unwrap()),
+    };
+    let shutdown = Shutdown::new();
+    let daemon = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || run(stages, &shutdown))
+    };
+    let t = Instant::now();
+    while !socket.exists() {
+        assert!(t.elapsed() < Duration::from_secs(20) && !daemon.is_finished(), "run did not open its socket");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let cli = |text: &str| -> serde_json::Value {
+        let (out, _) = graspd::command::socket::grasp_cli(&socket, text, false, true).unwrap();
+        serde_json::from_str(&out).unwrap()
+    };
+
+    let r = cli("pick up the cup");
+    assert_eq!(r["ok"], true, "{r}");
+    let id = r["id"].as_u64().unwrap();
+    let t = Instant::now();
+    while !server.is_moving() {
+        assert!(t.elapsed() < Duration::from_secs(20), "the arm never started moving: {}", cli("last"));
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let t0 = Instant::now();
+    let stop = cli("stop");
+    assert_eq!((stop["ok"].as_bool(), stop["arm"].as_str()), (Some(true), Some("Stop sent")), "{stop}");
+    let stops = server.frames().iter().filter(|f| f.uid() == uids::STOP && f.at >= t0).count();
+    assert!(stops >= 1, "no Stop reached the arm");
+    assert!(!server.is_moving(), "the arm still moves after stop");
+    let t = Instant::now();
+    let last = loop {
+        let last = cli("last");
+        if last["id"] == id {
+            break last;
+        }
+        assert!(t.elapsed() < Duration::from_secs(10), "the grasp did not end after stop: {last}");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(last["result"]["outcome"], "stopped", "{last}");
+    let moves = server.motion_frames().len();
+
+    let t = Instant::now();
+    shutdown.trigger();
+    daemon.join().unwrap().expect("run returned an error");
+    eprintln!("run: returned {:.0} ms after the shutdown signal", t.elapsed().as_secs_f64() * 1e3);
+    assert!(t.elapsed() < Duration::from_secs(4), "shutdown took {:?}", t.elapsed());
+    assert_eq!(server.motion_frames().len(), moves, "motion after the stop");
+    assert!(!socket.exists(), "socket left behind");
+    // Both sessions (motion and control) closed on the way out.
+    assert_eq!(server.sessions_created(), 2);
+    assert_eq!(server.frames().iter().filter(|f| f.uid() == uids::CLOSE_SESSION).count(), 2);
+    let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(format!("out/grasp-{id}.json"))).unwrap()).unwrap();
+    assert_eq!(rec["outcome"], "stopped", "{rec}");
+
+    systemd.set_nonblocking(true).unwrap();
+    let mut said = Vec::new();
+    let mut buf = [0u8; 4096];
+    while let Ok(n) = systemd.recv(&mut buf) {
+        said.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+    }
+    let at = |prefix: &str| said.iter().position(|m| m.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix} in {said:?}"));
+    assert!(at("STATUS=starting: model warm-up query") < at("READY=1"), "{said:?}");
+    assert!(at("READY=1") < at(&format!("STATUS=grasping \"cup\" (#{id})")), "{said:?}");
+    assert!(at(&format!("STATUS=ready: #{id} \"cup\" stopped")) < at("STOPPING=1"), "{said:?}");
+}
+
+/// The stop path holds any [`graspd::arm::ArmControl`]: a dry-run motion link with a fake
+/// control link still gets its Stop, from `stop` and again from the shutdown.
+#[test]
+fn stop_and_shutdown_go_to_the_control_link() {
+    use graspd::arm::{ArmControl, ArmError, ArmState};
+    use graspd::geometry::{Base, Pose, Tool};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[derive(Default)]
+    struct Counting(AtomicUsize);
+    impl ArmControl for Counting {
+        fn stop_now(&self, _: Duration) -> Result<(), ArmError> {
+            self.0.fetch_add(1, Ordering::SeqCst);
+            Ok(())
+        }
+        fn emergency_stop(&self) -> Result<(), ArmError> {
+            Ok(())
+        }
+        fn clear_faults(&self) -> Result<(), ArmError> {
+            Ok(())
+        }
+        fn measured_pose(&self) -> Result<Pose<Base, Tool>, ArmError> {
+            Ok(Pose::top_down(0.45, 0.0, 0.22, 0.0))
+        }
+        fn measured_gripper(&self) -> Result<Option<f64>, ArmError> {
+            Ok(None)
+        }
+        fn arm_state(&self) -> Result<ArmState, ArmError> {
+            Ok(ArmState::ServoingReady)
+        }
+    }
+
+    let cfg = config();
+    let control = Arc::new(Counting::default());
+    let p = Pipeline::start(
+        perception(&cfg, vec![]),
+        Box::new(DryRunArm::<KortexClient>::new(None)),
+        cfg.arm.clone(),
+        Some(control.clone()),
+        BusyPolicy::Reject,
+        None,
+    )
+    .unwrap();
+    let r = plain(&p.handle, graspd::command::Command::Stop);
+    assert_eq!((r.ok, r.fields["arm"].as_str()), (true, Some("Stop sent")), "{}", r.to_human());
+    assert_eq!(control.0.load(Ordering::SeqCst), 1);
+    p.shutdown();
+    assert_eq!(control.0.load(Ordering::SeqCst), 2, "shutdown sends Stop too");
 }

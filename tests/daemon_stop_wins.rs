@@ -14,10 +14,10 @@ use std::time::{Duration, Instant};
 
 use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault, FakeKortexServer, RecordedFrame};
 use graspd::arm::kortex::uids;
-use graspd::arm::Arm;
+use graspd::arm::ArmMotion;
 use graspd::geometry::{Base, Pose, Tool};
 use graspd::command::{BusyPolicy, Command};
-use graspd::daemon::pipeline::{ArmLink, Interlock, MotionKind, Outcome, Stage};
+use graspd::daemon::pipeline::{Interlock, MotionKind, Outcome, Stage};
 use graspd::daemon::service::Pipeline;
 
 /// A fake arm; `holding`: an object between the fingers (a gripper that closes on nothing
@@ -36,7 +36,7 @@ fn fake(gripper_speed_per_s: f32, holding: bool) -> FakeKortexServer {
 fn pipeline(server: &FakeKortexServer, n: usize, out: Option<std::path::PathBuf>) -> Pipeline {
     let cfg = common::config();
     let perception = common::perception(&cfg, (0..n).map(|_| common::answer(208.0, 208.0, 40.0)).collect());
-    let link = ArmLink::Live(common::client(&cfg, server));
+    let link = Box::new(common::client(&cfg, server));
     let stop_link = Arc::new(common::client(&cfg, server));
     Pipeline::start(perception, link, cfg.arm.clone(), Some(stop_link), BusyPolicy::Reject, out).unwrap()
 }

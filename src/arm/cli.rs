@@ -35,33 +35,23 @@ pub fn run_fake_arm(
     server.serve_forever()
 }
 
-static SIGNALLED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    // A second signal exits at once (the operator means it).
-    if SIGNALLED.swap(true, std::sync::atomic::Ordering::SeqCst) {
-        // SAFETY: _exit is async-signal-safe.
-        unsafe { libc::_exit(130) };
-    }
-}
-
 /// Ctrl-C / SIGTERM during `graspd arm …`: interrupts the wait in progress, so the
 /// command fails at once and sends Stop, instead of the process dying mid-move (or
-/// waiting out a stalled link) with the arm still moving.
+/// waiting out a stalled link) with the arm still moving. A second signal exits at once
+/// with status 130 (the operator means it).
 pub fn interrupt_on_signal(interrupt: super::Interrupt) -> std::io::Result<()> {
-    // SAFETY: the handler only touches an atomic (and _exit), both async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])?;
     std::thread::Builder::new()
         .name("graspd-arm-signal".into())
         .spawn(move || {
-            while !SIGNALLED.load(std::sync::atomic::Ordering::SeqCst) {
-                std::thread::sleep(std::time::Duration::from_millis(5));
+            for (n, signal) in signals.forever().enumerate() {
+                if n > 0 {
+                    signal_hook::low_level::exit(130);
+                }
+                log::warn!("signal {signal}: stopping the arm");
+                interrupt.raise();
             }
-            log::warn!("signal: stopping the arm");
-            interrupt.raise();
         })
         .map(|_| ())
 }

@@ -2,14 +2,17 @@
 //!
 //! Layers, bottom up:
 //! - [`kortex`]: the wire protocol (codec, client, fake arm server);
-//! - [`Arm`]: the hardware boundary trait, implemented by [`kortex::KortexClient`]
-//!   and by [`DryRunArm`] (records the plan, sends no motion);
+//! - the hardware boundary, in two halves: [`ArmMotion`] (`&mut self`: move, gripper,
+//!   Home; one owner) and [`ArmControl`] (`&self`, `Send + Sync`: stop, measured pose,
+//!   fault state; the stop path's, from any thread); [`Arm`] is both on one link. Both
+//!   are implemented by [`kortex::KortexClient`] and by [`DryRunArm`] (records the plan,
+//!   sends no motion);
 //! - [`safety`]: the envelope every target is checked against before it is sent;
 //! - [`motion`]: the grasp sequence built on `Arm`;
 //! - [`cli`]: what `graspd arm …` and `graspd fake-arm` call.
 //!
 //! Tool poses are `Pose<Base, Tool>` (geometry's typed frames) everywhere here: in the
-//! [`Arm`] trait, the plan, the envelope. Degrees only appear in Kortex messages, converted
+//! arm traits, the plan, the envelope. Degrees only appear in Kortex messages, converted
 //! in [`kortex::pose`].
 
 pub mod cli;
@@ -135,12 +138,14 @@ pub enum ArmError {
     },
 }
 
-/// The hardware boundary: one Gen3 arm with its gripper.
+/// The motion half of the hardware boundary: one link that moves the arm and its gripper,
+/// owned by one thread (`&mut self`: a grasp sequence, `graspd arm`, calibration).
 ///
 /// Motion calls block until the arm reports the end of the motion (or fail);
 /// they never check the safety envelope themselves — [`motion`] and [`cli`]
-/// do that before calling.
-pub trait Arm {
+/// do that before calling. While a call blocks, [`ArmControl`] (another link, or the
+/// same client from another thread) stops the arm and [`ArmMotion::interrupt`] ends the wait.
+pub trait ArmMotion {
     /// Moves the tool to `target` at `speed`; waits for ACTION_END.
     fn move_to_pose(
         &mut self,
@@ -153,14 +158,9 @@ pub trait Arm {
     /// Gripper position, 0 = fully open, 1 = fully closed; waits until the
     /// fingers stop moving and returns the measured position.
     fn set_gripper(&mut self, position: f64, timeout: Duration) -> Result<f64, ArmError>;
-    /// Stops any arm motion now.
+    /// Stops the motion this link started, on this link: what a failed step (or
+    /// `graspd arm stop`) sends. The operator's stop goes through [`ArmControl::stop_now`].
     fn stop(&mut self) -> Result<(), ArmError>;
-    fn emergency_stop(&mut self) -> Result<(), ArmError>;
-    fn clear_faults(&mut self) -> Result<(), ArmError>;
-    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError>;
-    /// Measured gripper position 0..1, `None` if no gripper is reported.
-    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError>;
-    fn arm_state(&mut self) -> Result<ArmState, ArmError>;
     /// A motion sequence starts: from now on a lost link must end it, not be
     /// replaced by a new session (only Stop may reconnect).
     fn begin_sequence(&mut self) {}
@@ -170,7 +170,41 @@ pub trait Arm {
     fn motion_frames_sent(&self) -> Option<u64> {
         None
     }
+    /// What ends this link's waits from another thread (the stop path raises it);
+    /// `None` for a link that never waits on an arm.
+    fn interrupt(&self) -> Option<Interrupt> {
+        None
+    }
+    /// True for a link that records motions instead of sending them ([`DryRunArm`]).
+    fn is_dry_run(&self) -> bool {
+        false
+    }
+    /// A dry run's motions planned since the last call; `None` for a link that sends.
+    fn take_plan(&mut self) -> Option<Vec<PlannedMotion>> {
+        None
+    }
 }
+
+/// The control half: stop, measurements and fault state. `&self` and `Send + Sync`, so the
+/// stop path (the operator's stop, the stop datagram, SIGTERM) and capture-time pose reads
+/// use it from any thread while a motion call blocks on the [`ArmMotion`] link.
+pub trait ArmControl: Send + Sync {
+    /// Sends Stop now, waiting at most `reply_within` for the arm's acknowledgement (the
+    /// frame is on the wire before the wait starts). Never refused by an interrupt.
+    fn stop_now(&self, reply_within: Duration) -> Result<(), ArmError>;
+    fn emergency_stop(&self) -> Result<(), ArmError>;
+    fn clear_faults(&self) -> Result<(), ArmError>;
+    fn measured_pose(&self) -> Result<Pose<Base, Tool>, ArmError>;
+    /// Measured gripper position 0..1, `None` if no gripper is reported.
+    fn measured_gripper(&self) -> Result<Option<f64>, ArmError>;
+    fn arm_state(&self) -> Result<ArmState, ArmError>;
+}
+
+/// Both halves on one link, for the single-threaded tools (`graspd arm`, calibration, the
+/// simulated cell): anything that is [`ArmMotion`] and [`ArmControl`].
+pub trait Arm: ArmMotion + ArmControl {}
+
+impl<T: ArmMotion + ArmControl + ?Sized> Arm for T {}
 
 /// One motion command as recorded by [`DryRunArm`] (records show it as `daemon::record::MotionKind`).
 #[derive(Debug, Clone, PartialEq)]
@@ -188,15 +222,16 @@ pub enum PlannedMotion {
     Stop,
 }
 
-/// Dry run: records every motion command and sends none. Reads (pose, state,
-/// gripper) go to `inner` when one is given, so a dry run against a real arm
-/// still sees real measurements; without one they fail.
-pub struct DryRunArm<A: Arm> {
+/// Dry run: records every motion command and sends none. Control calls (reads, Stop,
+/// emergency stop, clearing faults: none of them motion) go to `inner` when one is given,
+/// so a dry run against a real arm still sees real measurements; without one reads fail
+/// and Stop has nothing to stop.
+pub struct DryRunArm<A> {
     inner: Option<A>,
     plan: Vec<PlannedMotion>,
 }
 
-impl<A: Arm> DryRunArm<A> {
+impl<A> DryRunArm<A> {
     pub fn new(inner: Option<A>) -> Self {
         Self {
             inner,
@@ -213,8 +248,8 @@ impl<A: Arm> DryRunArm<A> {
     pub fn into_inner(self) -> Option<A> {
         self.inner
     }
-    fn read<T>(&mut self, f: impl FnOnce(&mut A) -> Result<T, ArmError>) -> Result<T, ArmError> {
-        match self.inner.as_mut() {
+    fn read<T>(&self, f: impl FnOnce(&A) -> Result<T, ArmError>) -> Result<T, ArmError> {
+        match self.inner.as_ref() {
             Some(a) => f(a),
             None => Err(ArmError::InvalidInput(
                 "dry run without an arm connection has no measurements".into(),
@@ -223,7 +258,7 @@ impl<A: Arm> DryRunArm<A> {
     }
 }
 
-impl<A: Arm> Arm for DryRunArm<A> {
+impl<A> ArmMotion for DryRunArm<A> {
     fn move_to_pose(
         &mut self,
         target: &Pose<Base, Tool>,
@@ -254,24 +289,39 @@ impl<A: Arm> Arm for DryRunArm<A> {
         self.plan.push(PlannedMotion::Stop);
         Ok(())
     }
-    fn emergency_stop(&mut self) -> Result<(), ArmError> {
+    fn is_dry_run(&self) -> bool {
+        true
+    }
+    fn take_plan(&mut self) -> Option<Vec<PlannedMotion>> {
+        Some(DryRunArm::take_plan(self))
+    }
+}
+
+impl<A: ArmControl> ArmControl for DryRunArm<A> {
+    fn stop_now(&self, reply_within: Duration) -> Result<(), ArmError> {
+        match &self.inner {
+            Some(a) => a.stop_now(reply_within),
+            None => Ok(()),
+        }
+    }
+    fn emergency_stop(&self) -> Result<(), ArmError> {
         self.read(|a| a.emergency_stop())
     }
-    fn clear_faults(&mut self) -> Result<(), ArmError> {
+    fn clear_faults(&self) -> Result<(), ArmError> {
         self.read(|a| a.clear_faults())
     }
-    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
+    fn measured_pose(&self) -> Result<Pose<Base, Tool>, ArmError> {
         self.read(|a| a.measured_pose())
     }
-    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
+    fn measured_gripper(&self) -> Result<Option<f64>, ArmError> {
         self.read(|a| a.measured_gripper())
     }
-    fn arm_state(&mut self) -> Result<ArmState, ArmError> {
+    fn arm_state(&self) -> Result<ArmState, ArmError> {
         self.read(|a| a.arm_state())
     }
 }
 
-impl<A: Arm + ?Sized> Arm for &mut A {
+impl<A: ArmMotion + ?Sized> ArmMotion for &mut A {
     fn move_to_pose(
         &mut self,
         target: &Pose<Base, Tool>,
@@ -289,21 +339,6 @@ impl<A: Arm + ?Sized> Arm for &mut A {
     fn stop(&mut self) -> Result<(), ArmError> {
         (**self).stop()
     }
-    fn emergency_stop(&mut self) -> Result<(), ArmError> {
-        (**self).emergency_stop()
-    }
-    fn clear_faults(&mut self) -> Result<(), ArmError> {
-        (**self).clear_faults()
-    }
-    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
-        (**self).measured_pose()
-    }
-    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
-        (**self).measured_gripper()
-    }
-    fn arm_state(&mut self) -> Result<ArmState, ArmError> {
-        (**self).arm_state()
-    }
     fn begin_sequence(&mut self) {
         (**self).begin_sequence()
     }
@@ -312,6 +347,36 @@ impl<A: Arm + ?Sized> Arm for &mut A {
     }
     fn motion_frames_sent(&self) -> Option<u64> {
         (**self).motion_frames_sent()
+    }
+    fn interrupt(&self) -> Option<Interrupt> {
+        (**self).interrupt()
+    }
+    fn is_dry_run(&self) -> bool {
+        (**self).is_dry_run()
+    }
+    fn take_plan(&mut self) -> Option<Vec<PlannedMotion>> {
+        (**self).take_plan()
+    }
+}
+
+impl<A: ArmControl + ?Sized> ArmControl for &mut A {
+    fn stop_now(&self, reply_within: Duration) -> Result<(), ArmError> {
+        (**self).stop_now(reply_within)
+    }
+    fn emergency_stop(&self) -> Result<(), ArmError> {
+        (**self).emergency_stop()
+    }
+    fn clear_faults(&self) -> Result<(), ArmError> {
+        (**self).clear_faults()
+    }
+    fn measured_pose(&self) -> Result<Pose<Base, Tool>, ArmError> {
+        (**self).measured_pose()
+    }
+    fn measured_gripper(&self) -> Result<Option<f64>, ArmError> {
+        (**self).measured_gripper()
+    }
+    fn arm_state(&self) -> Result<ArmState, ArmError> {
+        (**self).arm_state()
     }
 }
 
@@ -327,7 +392,8 @@ mod tests {
 
     #[test]
     fn dry_run_records_motion_and_fails_reads_without_an_arm() {
-        let mut dry: DryRunArm<NeverArm> = DryRunArm::new(None);
+        let mut dry: DryRunArm<KortexClient> = DryRunArm::new(None);
+        assert!(dry.is_dry_run() && dry.interrupt().is_none());
         let speed = CartesianSpeed {
             linear_mps: 0.1,
             angular_radps: 0.5,
@@ -351,42 +417,16 @@ mod tests {
             ]
         );
         assert!(dry.measured_pose().is_err());
+        // Stop without an arm has nothing to stop; it is not an error.
+        assert!(dry.stop_now(Duration::from_millis(10)).is_ok());
+        assert_eq!(ArmMotion::take_plan(&mut dry).map(|p| p.len()), Some(3));
+        assert!(dry.plan().is_empty());
     }
 
-    /// An arm type that is never constructed; only used as a type parameter.
-    enum NeverArm {}
-    impl Arm for NeverArm {
-        fn move_to_pose(
-            &mut self,
-            _: &Pose<Base, Tool>,
-            _: &CartesianSpeed,
-            _: Duration,
-        ) -> Result<(), ArmError> {
-            match *self {}
-        }
-        fn home(&mut self, _: &str, _: Duration) -> Result<(), ArmError> {
-            match *self {}
-        }
-        fn set_gripper(&mut self, _: f64, _: Duration) -> Result<f64, ArmError> {
-            match *self {}
-        }
-        fn stop(&mut self) -> Result<(), ArmError> {
-            match *self {}
-        }
-        fn emergency_stop(&mut self) -> Result<(), ArmError> {
-            match *self {}
-        }
-        fn clear_faults(&mut self) -> Result<(), ArmError> {
-            match *self {}
-        }
-        fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
-            match *self {}
-        }
-        fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
-            match *self {}
-        }
-        fn arm_state(&mut self) -> Result<ArmState, ArmError> {
-            match *self {}
-        }
+    /// The stop path holds the control half as a shared trait object.
+    #[test]
+    fn control_is_a_shared_trait_object() {
+        fn shared(_: std::sync::Arc<dyn ArmControl>) {}
+        shared(std::sync::Arc::new(DryRunArm::<KortexClient>::new(None)));
     }
 }

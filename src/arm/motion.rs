@@ -10,7 +10,7 @@ use serde::Serialize;
 
 use super::safety::SafetyEnvelope;
 use super::settings::ArmSettings;
-use super::{Arm, ArmError};
+use super::{ArmError, ArmMotion};
 use crate::geometry::{Base, Pose, Tool};
 
 /// A grasp in the arm's base frame, as the geometry stage computed it.
@@ -156,7 +156,7 @@ pub fn opening_of(position: f64, settings: &ArmSettings) -> f64 {
 }
 
 /// Sends Stop after a failure and says how that went.
-pub(crate) fn stop_after_failure(arm: &mut dyn Arm) -> String {
+pub(crate) fn stop_after_failure<A: ArmMotion + ?Sized>(arm: &mut A) -> String {
     match arm.stop() {
         Ok(()) => "sent".into(),
         Err(e) => {
@@ -167,8 +167,8 @@ pub(crate) fn stop_after_failure(arm: &mut dyn Arm) -> String {
 }
 
 /// Runs a checked plan step by step. Each target is re-checked right before it is sent.
-pub fn execute_plan(
-    arm: &mut dyn Arm,
+pub fn execute_plan<A: ArmMotion + ?Sized>(
+    arm: &mut A,
     steps: &[Step],
     settings: &ArmSettings,
 ) -> Result<GraspReport, ArmError> {
@@ -181,8 +181,8 @@ pub fn execute_plan(
 
 /// [`execute_plan`] that fills `report` as it goes, so the steps that ran are
 /// known on failure too.
-pub fn execute_plan_into(
-    arm: &mut dyn Arm,
+pub fn execute_plan_into<A: ArmMotion + ?Sized>(
+    arm: &mut A,
     steps: &[Step],
     settings: &ArmSettings,
     report: &mut GraspReport,
@@ -194,8 +194,8 @@ pub fn execute_plan_into(
     result
 }
 
-fn run_steps(
-    arm: &mut dyn Arm,
+fn run_steps<A: ArmMotion + ?Sized>(
+    arm: &mut A,
     steps: &[Step],
     settings: &ArmSettings,
     env: &SafetyEnvelope,
@@ -233,8 +233,8 @@ fn run_steps(
 }
 
 /// Plans, checks and runs a grasp.
-pub fn run_grasp(
-    arm: &mut dyn Arm,
+pub fn run_grasp<A: ArmMotion + ?Sized>(
+    arm: &mut A,
     grasp: &GraspTarget,
     settings: &ArmSettings,
 ) -> Result<GraspReport, ArmError> {
@@ -243,8 +243,8 @@ pub fn run_grasp(
 }
 
 /// One checked move (for `graspd arm move`): envelope first, Stop on failure.
-pub fn move_checked(
-    arm: &mut dyn Arm,
+pub fn move_checked<A: ArmMotion + ?Sized>(
+    arm: &mut A,
     target: &Pose<Base, Tool>,
     settings: &ArmSettings,
 ) -> Result<(), ArmError> {
@@ -261,7 +261,7 @@ pub fn move_checked(
 }
 
 /// Runs the Home action, Stop on failure.
-pub fn home_checked(arm: &mut dyn Arm, settings: &ArmSettings) -> Result<(), ArmError> {
+pub fn home_checked<A: ArmMotion + ?Sized>(arm: &mut A, settings: &ArmSettings) -> Result<(), ArmError> {
     arm.home(&settings.home_action_name, settings.move_timeout())
         .map_err(|e| {
             let stop_outcome = stop_after_failure(arm);

@@ -1,7 +1,8 @@
 //! The pipeline that joins the stages: threads, channels, per-command results.
 //!
 //! * [`pipeline`]: one command, stage by stage, into a [`pipeline::GraspRecord`];
-//! * [`service`]: `graspd run`: the threads, the command policy and the control socket;
+//! * [`service`]: `graspd run`: the threads, the command policy, the command sources and
+//!   the shutdown signal ([`service::run`] over built [`service::Stages`]);
 //! * [`doctor`]: every stage of the cell checked before the first grasp.
 //! * [`notify`]: the sd_notify protocol (READY, STATUS, WATCHDOG, STOPPING) for systemd.
 
@@ -18,7 +19,7 @@ use std::time::Duration;
 use crate::arm::{DryRunArm, KortexClient};
 use crate::config::Config;
 use crate::geometry::{Geometry, HandEyeSetup};
-use pipeline::{ArmLink, CapturePose, GraspRecord, Perception};
+use pipeline::{CapturePose, GraspRecord, Perception};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DaemonError {
@@ -112,7 +113,7 @@ pub fn dry_run(cfg: &Config, text: &str) -> Result<(GraspRecord, Vec<PathBuf>), 
     };
     set_inference_threads(cfg.runtime.inference_threads);
     let mut perception = build_perception(cfg, Box::new(camera), capture)?;
-    let mut link = ArmLink::DryRun(DryRunArm::<KortexClient>::new(None));
+    let mut link = DryRunArm::<KortexClient>::new(None);
     let stopped = std::sync::atomic::AtomicBool::new(false);
     let mut arm_settings = cfg.arm.clone();
     arm_settings.dry_run = true;

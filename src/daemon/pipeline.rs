@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use image::RgbImage;
 
 use crate::arm::motion::{self, GraspReport, GraspTarget};
-use crate::arm::{Arm, ArmError, ArmSettings, ArmState, CartesianSpeed, DryRunArm, KortexClient, PlannedMotion};
+use crate::arm::{ArmControl, ArmError, ArmMotion, ArmSettings, CartesianSpeed, Interrupt, PlannedMotion};
 use crate::camera::{Frame, FrameSource};
 use crate::clock::monotonic_now;
 use crate::geometry::{Base, Geometry, Pose, Tool};
@@ -24,8 +24,8 @@ pub enum CapturePose {
     NotNeeded,
     /// Recorded frames: the pose they were taken at.
     Fixed(Pose<Base, Tool>),
-    /// Live: read from the arm right after the frame.
-    Measured(Arc<KortexClient>),
+    /// Live: read from the arm right after the frame, on the control link.
+    Measured(Arc<dyn ArmControl>),
 }
 
 /// The perception half of the pipeline (camera, model, geometry): runs on the
@@ -60,12 +60,8 @@ impl Perception {
         let capture = match &self.capture {
             CapturePose::NotNeeded => None,
             CapturePose::Fixed(p) => Some(*p),
-            CapturePose::Measured(client) => {
-                match client
-                    .get_measured_cartesian_pose()
-                    .map_err(|e| e.to_string())
-                    .and_then(|p| crate::arm::kortex::pose::from_wire(&p).map_err(|e| e.to_string()))
-                {
+            CapturePose::Measured(control) => {
+                match control.measured_pose() {
                     Ok(p) => Some(p),
                     Err(e) => {
                         rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
@@ -142,30 +138,11 @@ impl Perception {
     }
 }
 
-/// The arm half: a live Kortex link or a dry run that records the motions.
-pub enum ArmLink {
-    Live(KortexClient),
-    DryRun(DryRunArm<KortexClient>),
-}
-
-impl ArmLink {
-    pub fn is_dry_run(&self) -> bool {
-        matches!(self, ArmLink::DryRun(_))
-    }
-
-    fn arm(&mut self) -> &mut dyn Arm {
-        match self {
-            ArmLink::Live(c) => c,
-            ArmLink::DryRun(d) => d,
-        }
-    }
-}
-
 /// Refuses every motion command once the operator has said stop, so a grasp
 /// sequence cannot carry on to its next step after a Stop raced it; and records
 /// each motion command with whether its frame reached the arm.
 pub struct Interlock<'a> {
-    pub arm: &'a mut dyn Arm,
+    pub arm: &'a mut dyn ArmMotion,
     pub stopped: &'a AtomicBool,
     /// Motion commands in order, `sent` when the link wrote a motion frame for it.
     pub sent: Vec<MotionRecord>,
@@ -181,7 +158,7 @@ impl Interlock<'_> {
     }
 
     /// Runs one motion command and records it; `sent` from the link's frame count.
-    fn record<T>(&mut self, motion: PlannedMotion, f: impl FnOnce(&mut dyn Arm) -> Result<T, ArmError>) -> Result<T, ArmError> {
+    fn record<T>(&mut self, motion: PlannedMotion, f: impl FnOnce(&mut dyn ArmMotion) -> Result<T, ArmError>) -> Result<T, ArmError> {
         self.check()?;
         let before = self.arm.motion_frames_sent();
         let result = f(&mut *self.arm);
@@ -192,7 +169,7 @@ impl Interlock<'_> {
     }
 }
 
-impl Arm for Interlock<'_> {
+impl ArmMotion for Interlock<'_> {
     fn move_to_pose(&mut self, target: &Pose<Base, Tool>, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
         self.record(PlannedMotion::MoveTo { target: *target, speed: *speed }, |a| a.move_to_pose(target, speed, timeout))
     }
@@ -205,21 +182,6 @@ impl Arm for Interlock<'_> {
     fn stop(&mut self) -> Result<(), ArmError> {
         self.arm.stop()
     }
-    fn emergency_stop(&mut self) -> Result<(), ArmError> {
-        self.arm.emergency_stop()
-    }
-    fn clear_faults(&mut self) -> Result<(), ArmError> {
-        self.arm.clear_faults()
-    }
-    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
-        self.arm.measured_pose()
-    }
-    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
-        self.arm.measured_gripper()
-    }
-    fn arm_state(&mut self) -> Result<ArmState, ArmError> {
-        self.arm.arm_state()
-    }
     fn begin_sequence(&mut self) {
         self.arm.begin_sequence()
     }
@@ -229,22 +191,32 @@ impl Arm for Interlock<'_> {
     fn motion_frames_sent(&self) -> Option<u64> {
         self.arm.motion_frames_sent()
     }
+    fn interrupt(&self) -> Option<Interrupt> {
+        self.arm.interrupt()
+    }
+    fn is_dry_run(&self) -> bool {
+        self.arm.is_dry_run()
+    }
+    fn take_plan(&mut self) -> Option<Vec<PlannedMotion>> {
+        self.arm.take_plan()
+    }
 }
 
-/// Runs the checked grasp sequence for a perceived target and completes `rec`.
-pub fn execute(link: &mut ArmLink, target: &GraspTarget, settings: &ArmSettings, stopped: &AtomicBool, rec: &mut GraspRecord) {
+/// Runs the checked grasp sequence for a perceived target on the motion link (a live one
+/// or a dry run that records the motions) and completes `rec`.
+pub fn execute(link: &mut dyn ArmMotion, target: &GraspTarget, settings: &ArmSettings, stopped: &AtomicBool, rec: &mut GraspRecord) {
     let t = Instant::now();
     let dry = link.is_dry_run();
-    let mut lock = Interlock { arm: link.arm(), stopped, sent: Vec::new() };
+    let mut lock = Interlock { arm: &mut *link, stopped, sent: Vec::new() };
     let mut report = GraspReport { steps_done: 0, closed_position: None };
     let result = motion::plan_grasp(target, settings).and_then(|plan| motion::execute_plan_into(&mut lock, &plan, settings, &mut report));
     let sent = std::mem::take(&mut lock.sent);
     rec.timings.arm_ms = t.elapsed().as_secs_f64() * 1e3;
     rec.steps_done = report.steps_done;
-    rec.motions = match link {
+    rec.motions = match link.take_plan() {
         // Planned, never sent.
-        ArmLink::DryRun(d) => d.take_plan().iter().map(|m| MotionRecord { motion: m.into(), sent: false }).collect(),
-        ArmLink::Live(_) => sent,
+        Some(plan) => plan.iter().map(|m| MotionRecord { motion: m.into(), sent: false }).collect(),
+        None => sent,
     };
     match result {
         Ok(()) => {

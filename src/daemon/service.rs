@@ -12,9 +12,13 @@
 //!   at a time, then hands the record back;
 //! - **stop** never queues: it marks the running command cancelled (the arm
 //!   interlock refuses its next motion), interrupts whatever wait the motion link
-//!   is in (ACTION_END, a reply, the gripper), drops queued ones and sends Kortex
-//!   Stop on a second session of its own, so it goes through while the motion
-//!   session waits on an action, or on a link that has stalled.
+//!   is in (ACTION_END, a reply, the gripper), drops queued ones and sends Stop on
+//!   the control link ([`ArmControl`], a second Kortex session of its own), so it goes
+//!   through while the motion session waits on an action, or on a link that has stalled.
+//!
+//! [`run`] takes the built parts ([`Stages`]) and a [`Shutdown`] signal and serves until
+//! the signal is raised; [`run_from_config`] builds the stages from the config
+//! ([`build`]) and raises the signal on SIGTERM/SIGINT.
 //!
 //! Both worker threads beat a [`Pulse`] while idle (every [`IDLE_BEAT`]) and at
 //! each job's start and end; [`Pipeline::check_alive`] reads them for systemd's
@@ -29,14 +33,14 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{bounded, Receiver, RecvTimeoutError, Sender};
 use serde::Serialize;
 
-use super::pipeline::{self, ArmLink, GraspRecord, Outcome, Perception};
+use super::pipeline::{self, GraspRecord, Outcome, Perception};
 use super::liveness::{Pulse, IDLE_BEAT};
 pub use super::liveness::{Liveness, Unresponsive};
 use super::notify::Notifier;
 use super::DaemonError;
 use crate::arm::motion::GraspTarget;
-use crate::arm::{settings::MissedGraspPolicy, ArmSettings, Interrupt, KortexClient};
-use crate::command::{BusyPolicy, Command, CommandHandler, Request, Response};
+use crate::arm::{settings::MissedGraspPolicy, ArmControl, ArmError, ArmMotion, ArmSettings, Interrupt, KortexError};
+use crate::command::{BusyPolicy, Command, CommandHandler, CommandSettings, Request, Response};
 
 /// Grasp commands that may wait behind the running one (`busy_policy = "queue"`).
 pub const QUEUE_CAPACITY: usize = 8;
@@ -80,8 +84,8 @@ struct Shared {
     stop_epoch: AtomicU64,
     policy: BusyPolicy,
     dry_run: bool,
-    /// A separate Kortex session used only for Stop (and capture-pose reads).
-    stop_link: Option<Arc<KortexClient>>,
+    /// The control link: a separate session used only for Stop (and capture-pose reads).
+    control: Option<Arc<dyn ArmControl>>,
     /// Interrupts the motion link's waits (live arm only).
     interrupt: Option<Interrupt>,
     out_dir: Option<std::path::PathBuf>,
@@ -203,10 +207,10 @@ impl DaemonHandle {
             (st.running.as_ref().map(|r| r.id), st.queued.iter().filter(|q| Some(**q) != st.running.as_ref().map(|r| r.id)).count())
         };
         let mut resp = Response::ok(running).with("dropped_queued", dropped);
-        match &s.stop_link {
-            Some(link) => match link.stop_within(STOP_REPLY_TIMEOUT) {
+        match &s.control {
+            Some(control) => match control.stop_now(STOP_REPLY_TIMEOUT) {
                 Ok(()) => resp = resp.with("arm", "Stop sent"),
-                Err(e @ crate::arm::KortexError::Timeout { .. }) => {
+                Err(e @ ArmError::Kortex(KortexError::Timeout { .. })) => {
                     log::error!("stop: the arm did not acknowledge Stop: {e}");
                     resp = Response::error(format!("Kortex Stop sent, but the arm did not acknowledge it: {e}"))
                         .with("cancelled_id", running);
@@ -297,21 +301,20 @@ struct ArmJob {
 }
 
 impl Pipeline {
-    /// Starts the inference and arm threads around built stages.
+    /// Starts the inference and arm threads around built stages: `motion` moves the arm
+    /// (a live link, or a dry run that only records), `control` is the stop path's link
+    /// (`None`: nothing to stop, a dry run without an arm).
     pub fn start(
         mut perception: Perception,
-        mut link: ArmLink,
+        mut motion: Box<dyn ArmMotion + Send>,
         arm_settings: ArmSettings,
-        stop_link: Option<Arc<KortexClient>>,
+        control: Option<Arc<dyn ArmControl>>,
         policy: BusyPolicy,
         out_dir: Option<std::path::PathBuf>,
     ) -> Result<Pipeline, DaemonError> {
         let (jobs_tx, jobs_rx): (Sender<Job>, Receiver<Job>) = bounded(QUEUE_CAPACITY);
-        let dry_run = link.is_dry_run();
-        let interrupt = match &link {
-            ArmLink::Live(c) => Some(c.interrupt_handle()),
-            ArmLink::DryRun(_) => None,
-        };
+        let dry_run = motion.is_dry_run();
+        let interrupt = motion.interrupt();
         let missed_policy = arm_settings.missed_grasp;
         let shared = Arc::new(Shared {
             interrupt,
@@ -320,7 +323,7 @@ impl Pipeline {
             stop_epoch: AtomicU64::new(0),
             policy,
             dry_run,
-            stop_link,
+            control,
             out_dir,
             infer_pulse: Pulse::new(),
             arm_pulse: Pulse::new(),
@@ -431,7 +434,7 @@ impl Pipeline {
                             i.clear();
                         }
                     }
-                    pipeline::execute(&mut link, &job.target, &arm_settings, &job.cancel, &mut job.rec);
+                    pipeline::execute(&mut *motion, &job.target, &arm_settings, &job.cancel, &mut job.rec);
                     s.arm_pulse.beat(None);
                     if job.retry && job.rec.outcome == Outcome::Missed {
                         let _ = job.done.send(Some(job.rec));
@@ -519,22 +522,114 @@ impl Pipeline {
     }
 }
 
-static SIGNALLED: AtomicBool = AtomicBool::new(false);
 
-extern "C" fn on_signal(_: libc::c_int) {
-    // A second signal while shutting down exits at once (the operator means it).
-    if SIGNALLED.swap(true, Ordering::SeqCst) {
-        // SAFETY: _exit is async-signal-safe.
-        unsafe { libc::_exit(130) };
+/// Tells [`run`] to stop serving. A flag, set from any thread by [`Shutdown::trigger`] or
+/// by SIGTERM/SIGINT once [`Shutdown::on_signals`] has installed the handlers.
+#[derive(Debug, Clone, Default)]
+pub struct Shutdown(Arc<AtomicBool>);
+
+impl Shutdown {
+    pub fn new() -> Shutdown {
+        Shutdown::default()
+    }
+
+    pub fn trigger(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_triggered(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+
+    /// SIGTERM and SIGINT trigger this shutdown; a second one while it is under way exits
+    /// at once with status 130 (the operator means it). The handlers only store to the flag
+    /// (signal-hook's, async-signal-safe).
+    pub fn on_signals(&self) -> std::io::Result<()> {
+        use signal_hook::consts::{SIGINT, SIGTERM};
+        for signal in [SIGTERM, SIGINT] {
+            // The exit first: it sees the flag as the previous signal left it.
+            signal_hook::flag::register_conditional_shutdown(signal, 130, self.0.clone())?;
+            signal_hook::flag::register(signal, self.0.clone())?;
+        }
+        Ok(())
     }
 }
 
-/// `graspd run`: builds every stage from the config, serves commands until
-/// SIGTERM/SIGINT, then stops the arm and closes its sessions. Under systemd
-/// (`NOTIFY_SOCKET`), it says `READY=1` once every stage is up and the model has
-/// answered a warm-up query, keeps `STATUS=` current, pings the watchdog while the
-/// worker threads respond, and says `STOPPING=1` on the way out.
-pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
+/// What a started command source leaves behind: called once, at shutdown, after the
+/// pipeline has stopped the arm.
+pub type StopSource = Box<dyn FnOnce() + Send>;
+
+/// One input of commands (the control socket, push-to-talk…), started by [`run`] with the
+/// daemon's handler once the pipeline threads run, before READY.
+pub struct CommandSource {
+    start: Box<dyn FnOnce(Arc<dyn CommandHandler>) -> Result<StopSource, DaemonError> + Send>,
+}
+
+impl CommandSource {
+    /// A source from its start function, which returns how to stop it.
+    pub fn new(start: impl FnOnce(Arc<dyn CommandHandler>) -> Result<StopSource, DaemonError> + Send + 'static) -> CommandSource {
+        CommandSource { start: Box::new(start) }
+    }
+
+    /// The control socket (and its stop datagram socket) at `settings.socket_path`.
+    pub fn control_socket(settings: CommandSettings) -> CommandSource {
+        CommandSource::new(move |handler| {
+            let server = crate::command::socket::ControlServer::from_settings(&settings, handler)?;
+            log::info!("control socket at {}", server.socket_path().display());
+            Ok(Box::new(move || server.shutdown()))
+        })
+    }
+
+    /// Push-to-talk as `settings.button` describes it (nothing when there is no button).
+    pub fn push_to_talk(settings: CommandSettings) -> CommandSource {
+        CommandSource::new(move |handler| {
+            let done = Arc::new(AtomicBool::new(false));
+            let thread = crate::command::ptt::spawn_push_to_talk(&settings, handler, done.clone())?;
+            Ok(Box::new(move || {
+                done.store(true, Ordering::SeqCst);
+                if let Some(t) = thread {
+                    let _ = t.join();
+                }
+            }))
+        })
+    }
+}
+
+/// Every part of `graspd run`, built: by [`build`] from the config, or by a test from fakes.
+pub struct Stages {
+    /// Camera, model (loaded, not yet warmed up: [`run`] does that), geometry, capture pose.
+    pub perception: Perception,
+    /// The motion link: a Kortex session, or a dry run that records and sends nothing.
+    pub motion: Box<dyn ArmMotion + Send>,
+    /// The stop path's link (stop, capture-pose reads); `None` only for a dry run without an arm.
+    pub control: Option<Arc<dyn ArmControl>>,
+    pub arm: ArmSettings,
+    pub busy_policy: BusyPolicy,
+    /// Where each command's record goes (`grasp-N.json` and the annotated image); `None`: nowhere.
+    pub records: Option<std::path::PathBuf>,
+    /// Started in order before READY, stopped in order after the arm is stopped.
+    pub commands: Vec<CommandSource>,
+    /// systemd's notify socket ([`Notifier::disabled`] outside systemd).
+    pub notifier: Arc<Notifier>,
+}
+
+/// Serves commands with built `stages` until `shutdown` is triggered, then stops the arm,
+/// lets the running command end, stops the command sources and returns. Under systemd it
+/// says `READY=1` once the model has answered a warm-up query and every command source is
+/// up, keeps `STATUS=` current, pings the watchdog while the worker threads respond, and
+/// says `STOPPING=1` on the way out.
+pub fn run(stages: Stages, shutdown: &Shutdown) -> Result<(), DaemonError> {
+    let notifier = stages.notifier.clone();
+    let result = serve(stages, shutdown);
+    if let Err(e) = &result {
+        notifier.status(&format!("failed: {e}"));
+    }
+    result
+}
+
+/// `graspd run`: builds the stages from the config, raises the shutdown on SIGTERM/SIGINT,
+/// and [`run`]s them.
+pub fn run_from_config(cfg: &crate::config::Config) -> Result<(), DaemonError> {
     let notifier = Arc::new(match Notifier::from_env() {
         Ok(n) => n,
         Err(e) => {
@@ -542,11 +637,20 @@ pub fn run(cfg: &crate::config::Config) -> Result<(), DaemonError> {
             Notifier::disabled()
         }
     });
-    let result = serve(cfg, &notifier);
-    if let Err(e) = &result {
+    let stages = match build(cfg, notifier.clone()) {
+        Ok(s) => s,
+        Err(e) => {
+            notifier.status(&format!("failed: {e}"));
+            return Err(e);
+        }
+    };
+    let shutdown = Shutdown::new();
+    if let Err(e) = shutdown.on_signals() {
+        let e = DaemonError::Setup(format!("cannot install the SIGTERM/SIGINT handlers: {e}"));
         notifier.status(&format!("failed: {e}"));
+        return Err(e);
     }
-    result
+    run(stages, &shutdown)
 }
 
 /// Pings systemd's watchdog while start-up runs (loading a model can take longer
@@ -586,21 +690,24 @@ fn spawn_startup_pings(notifier: &Arc<Notifier>) -> Option<(Arc<AtomicBool>, Joi
     Some((done, t))
 }
 
-fn serve(cfg: &crate::config::Config, notifier: &Arc<Notifier>) -> Result<(), DaemonError> {
-    use crate::arm::DryRunArm;
+/// Every stage from the config: the control (stop) session first, then the motion session
+/// (or a dry run), the camera and the model. Reports each step as `STATUS=starting: …`.
+pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Stages, DaemonError> {
+    use crate::arm::{DryRunArm, KortexClient};
     use crate::geometry::HandEyeSetup;
     use pipeline::CapturePose;
 
-    let starting = ping_while_starting(notifier);
+    let _starting = ping_while_starting(&notifier);
     super::set_inference_threads(cfg.runtime.inference_threads);
-    let dry_run = cfg.dry_run.enabled || cfg.arm.dry_run;
+    // The one dry-run switch (Config::load copies it into arm.dry_run).
+    let dry_run = cfg.dry_run.enabled;
     notifier.status(&format!("starting: connecting to the arm at {}", cfg.arm.address));
     let connect = || -> Result<KortexClient, DaemonError> {
         let password = cfg.credentials.resolve()?;
         Ok(crate::arm::connect(&cfg.arm, &cfg.arm.credentials(password))?)
     };
     // The stop/pose session first: without a way to stop, nothing may move.
-    let stop_link = match connect() {
+    let control: Option<Arc<dyn ArmControl>> = match connect() {
         Ok(c) => Some(Arc::new(c)),
         Err(e) if dry_run => {
             log::warn!("dry-run without an arm connection: {e}");
@@ -608,8 +715,8 @@ fn serve(cfg: &crate::config::Config, notifier: &Arc<Notifier>) -> Result<(), Da
         }
         Err(e) => return Err(e),
     };
-    let link = if dry_run { ArmLink::DryRun(DryRunArm::new(None)) } else { ArmLink::Live(connect()?) };
-    let capture = match (cfg.geometry.mode, &stop_link) {
+    let motion: Box<dyn ArmMotion + Send> = if dry_run { Box::new(DryRunArm::<KortexClient>::new(None)) } else { Box::new(connect()?) };
+    let capture = match (cfg.geometry.mode, &control) {
         (HandEyeSetup::EyeToHand, _) => CapturePose::NotNeeded,
         (HandEyeSetup::EyeInHand, Some(c)) => CapturePose::Measured(c.clone()),
         (HandEyeSetup::EyeInHand, None) => match &cfg.dry_run.capture_pose {
@@ -621,45 +728,59 @@ fn serve(cfg: &crate::config::Config, notifier: &Arc<Notifier>) -> Result<(), Da
     let camera = crate::camera::open_source(&cfg.camera)?;
     log::info!("camera: {}", camera.describe());
     notifier.status(&format!("starting: loading model {}", cfg.model.package.display()));
-    let mut perception = super::build_perception(cfg, camera, capture)?;
+    let perception = super::build_perception(cfg, camera, capture)?;
+    let mut arm = cfg.arm.clone();
+    arm.dry_run = dry_run;
+    Ok(Stages {
+        perception,
+        motion,
+        control,
+        arm,
+        busy_policy: cfg.commands.busy_policy,
+        records: Some(cfg.dry_run.out_dir.clone()),
+        commands: vec![CommandSource::control_socket(cfg.commands.clone()), CommandSource::push_to_talk(cfg.commands.clone())],
+        notifier,
+    })
+}
+
+fn serve(stages: Stages, shutdown: &Shutdown) -> Result<(), DaemonError> {
+    let Stages { mut perception, motion, control, arm, busy_policy, records, commands, notifier } = stages;
+    let starting = ping_while_starting(&notifier);
     notifier.status("starting: model warm-up query");
     // One warm-up query, so the first operator command does not pay libtorch's
     // first-call costs (allocator, kernel selection).
     let t = Instant::now();
-    let blank = image::RgbImage::from_pixel(perception.model.working_size(), perception.model.working_size(), image::Rgb([128, 128, 128]));
+    let side = perception.model.working_size();
+    let blank = image::RgbImage::from_pixel(side, side, image::Rgb([128, 128, 128]));
     // A blank image holds no cup: an error answer is expected; the query ran.
     let _ = perception.model.query(&blank, "cup");
     let warm_up = t.elapsed();
     log::info!("model warm-up query in {warm_up:.0?}");
-    let mut arm_settings = cfg.arm.clone();
-    arm_settings.dry_run = dry_run;
-    let limits = Liveness::for_arm(&arm_settings);
-    let pipeline = Pipeline::start(perception, link, arm_settings, stop_link, cfg.commands.busy_policy, Some(cfg.dry_run.out_dir.clone()))?;
+    let dry_run = motion.is_dry_run();
+    let limits = Liveness::for_arm(&arm);
+    let pipeline = Pipeline::start(perception, motion, arm, control, busy_policy, records)?;
     pipeline.report_to(notifier.clone());
     let handler: Arc<dyn CommandHandler> = Arc::new(pipeline.handle.clone());
-    let server = crate::command::socket::ControlServer::from_settings(&cfg.commands, handler.clone())?;
-    log::info!("control socket at {}", server.socket_path().display());
-    let ptt_shutdown = Arc::new(AtomicBool::new(false));
-    let ptt = crate::command::ptt::spawn_push_to_talk(&cfg.commands, handler, ptt_shutdown.clone())?;
-
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-    unsafe {
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+    let mut sources: Vec<StopSource> = Vec::new();
+    for source in commands {
+        match (source.start)(handler.clone()) {
+            Ok(stop) => sources.push(stop),
+            Err(e) => {
+                pipeline.shutdown();
+                sources.into_iter().for_each(|stop| stop());
+                return Err(e);
+            }
+        }
     }
     let mode = if dry_run { " (dry-run: no motion is sent)" } else { "" };
     log::info!("graspd ready{mode}");
     drop(starting);
     notifier.ready(&format!("ready{mode}: model warm-up query took {:.0} ms", warm_up.as_secs_f64() * 1e3));
-    pipeline.supervise(notifier, &limits, &SIGNALLED);
+    pipeline.supervise(&notifier, &limits, &shutdown.0);
     log::info!("shutting down: stopping the arm, refusing new commands");
     notifier.stopping("stopping: sending Stop to the arm, refusing new commands");
-    // Stop first: a wait in progress must not hold Stop up behind the socket's shutdown.
+    // Stop first: a wait in progress must not hold Stop up behind the sources' shutdown.
     pipeline.shutdown();
-    ptt_shutdown.store(true, Ordering::SeqCst);
-    server.shutdown();
-    if let Some(t) = ptt {
-        let _ = t.join();
-    }
+    sources.into_iter().for_each(|stop| stop());
     Ok(())
 }

@@ -23,7 +23,7 @@ use crate::arm::settings::MissedGraspPolicy;
 use crate::arm::{ArmCredentials, KortexClient};
 use crate::config::Config;
 use crate::annotate;
-use crate::daemon::pipeline::{self, ArmLink, CapturePose, GraspRecord, Outcome, Perception};
+use crate::daemon::pipeline::{self, CapturePose, GraspRecord, Outcome, Perception};
 use crate::geometry::grasp::fold_half_turn;
 use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, Pose};
 use crate::model::GraspModel;
@@ -185,7 +185,7 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
     settings.place = None;
     let creds = ArmCredentials { username: "admin".into(), password: "admin".into() };
     let connect = || KortexClient::connect(settings.kortex_config(&creds)).map_err(io);
-    let mut link = ArmLink::Live(connect()?);
+    let mut link = connect()?;
     let probe = fake.pose_probe();
     let tool = move || {
         crate::arm::kortex::pose::from_wire(&probe()).unwrap_or_else(|_| Pose::identity())
@@ -225,11 +225,11 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
             let mut w = world.lock().unwrap_or_else(|p| p.into_inner());
             *w = World::new(empty.clone(), gripper);
         }
-        if let ArmLink::Live(c) = &mut link {
-            use crate::arm::Arm;
-            c.clear_faults().map_err(io)?;
-            c.set_gripper(0.0, settings.gripper_timeout()).map_err(io)?;
-            crate::arm::motion::home_checked(c, &settings).map_err(io)?;
+        {
+            use crate::arm::{ArmControl, ArmMotion};
+            ArmControl::clear_faults(&link).map_err(io)?;
+            link.set_gripper(0.0, settings.gripper_timeout()).map_err(io)?;
+            crate::arm::motion::home_checked(&mut link, &settings).map_err(io)?;
         }
         world.lock().unwrap_or_else(|p| p.into_inner()).scene = scene.clone();
         let mut rec = GraspRecord::new(i as u64, &object, false);

@@ -1,4 +1,4 @@
-//! [`Arm`] for the real Kortex client: the official move-and-wait pattern
+//! [`ArmMotion`] and [`ArmControl`] for the real Kortex client: the official move-and-wait pattern
 //! (kortex-wire.md §6.2): subscribe to ActionTopic, start the action, wait
 //! for ACTION_END / ACTION_ABORT, unsubscribe whatever happened.
 
@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use super::client::{sub_error_name, ActionSubscription, KortexClient, KortexError};
 use super::proto::base;
-use crate::arm::{Arm, ArmError, ArmState, CartesianSpeed};
+use crate::arm::{ArmControl, ArmError, ArmMotion, ArmState, CartesianSpeed, Interrupt};
 use crate::geometry::{Base, Pose, Tool};
 
 const GRIPPER_POLL: Duration = Duration::from_millis(20);
@@ -85,7 +85,7 @@ impl KortexClient {
     }
 }
 
-impl Arm for KortexClient {
+impl ArmMotion for KortexClient {
     fn move_to_pose(
         &mut self,
         target: &Pose<Base, Tool>,
@@ -154,36 +154,49 @@ impl Arm for KortexClient {
         Ok(KortexClient::stop(self)?)
     }
 
-    fn emergency_stop(&mut self) -> Result<(), ArmError> {
-        Ok(self.apply_emergency_stop()?)
-    }
-
-    fn clear_faults(&mut self) -> Result<(), ArmError> {
-        Ok(KortexClient::clear_faults(self)?)
-    }
-
-    fn measured_pose(&mut self) -> Result<Pose<Base, Tool>, ArmError> {
-        let p = self.get_measured_cartesian_pose()?;
-        super::pose::from_wire(&p).map_err(|e| ArmError::MeasuredPose(format!("{p:?}: {e}")))
-    }
-
-    fn measured_gripper(&mut self) -> Result<Option<f64>, ArmError> {
-        Ok(self.get_measured_gripper_position()?.map(f64::from))
-    }
-
-    fn arm_state(&mut self) -> Result<ArmState, ArmError> {
-        Ok(ArmState::from_kortex(self.get_arm_state()?.active_state))
-    }
-
     fn begin_sequence(&mut self) {
         KortexClient::begin_sequence(self)
+    }
+
+    fn end_sequence(&mut self) {
+        KortexClient::end_sequence(self)
     }
 
     fn motion_frames_sent(&self) -> Option<u64> {
         Some(KortexClient::motion_frames_sent(self))
     }
 
-    fn end_sequence(&mut self) {
-        KortexClient::end_sequence(self)
+    fn interrupt(&self) -> Option<Interrupt> {
+        Some(self.interrupt_handle())
+    }
+}
+
+/// Every call here takes `&self` on a client that may be shared between threads. Stop is
+/// never refused by the client's interrupt, and is re-sent once on a new session if the
+/// connection turns out to be dead (it is retry-safe, a motion is not).
+impl ArmControl for KortexClient {
+    fn stop_now(&self, reply_within: Duration) -> Result<(), ArmError> {
+        Ok(self.stop_within(reply_within)?)
+    }
+
+    fn emergency_stop(&self) -> Result<(), ArmError> {
+        Ok(self.apply_emergency_stop()?)
+    }
+
+    fn clear_faults(&self) -> Result<(), ArmError> {
+        Ok(KortexClient::clear_faults(self)?)
+    }
+
+    fn measured_pose(&self) -> Result<Pose<Base, Tool>, ArmError> {
+        let p = self.get_measured_cartesian_pose()?;
+        super::pose::from_wire(&p).map_err(|e| ArmError::MeasuredPose(format!("{p:?}: {e}")))
+    }
+
+    fn measured_gripper(&self) -> Result<Option<f64>, ArmError> {
+        Ok(self.get_measured_gripper_position()?.map(f64::from))
+    }
+
+    fn arm_state(&self) -> Result<ArmState, ArmError> {
+        Ok(ArmState::from_kortex(self.get_arm_state()?.active_state))
     }
 }

@@ -528,7 +528,7 @@ impl KortexClient {
         self.inner.interrupt.clone()
     }
 
-    /// Pins the current connection for a motion sequence (see [`crate::arm::Arm::begin_sequence`]).
+    /// Pins the current connection for a motion sequence (see [`crate::arm::ArmMotion::begin_sequence`]).
     /// A link that dropped between commands is reopened here, before the first step.
     pub fn begin_sequence(&self) {
         let current = match self.connection() {
