@@ -382,10 +382,6 @@ fn eval(
     device: String,
 ) -> anyhow::Result<()> {
     use graspd::eval::{dataset::Dataset, metric::SuccessRule, run};
-    static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-    extern "C" fn on_int(_: libc::c_int) {
-        STOP.store(true, std::sync::atomic::Ordering::SeqCst);
-    }
     let rule = match rule.as_str() {
         "vcot" => SuccessRule::Vcot,
         "classic" => SuccessRule::ClassicModPi,
@@ -412,9 +408,10 @@ fn eval(
         let name = m.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| m.display().to_string());
         loaded.push((name, graspd::model::load(m, &device).with_context(|| format!("loading {}", m.display()))?));
     }
-    // SAFETY: the handler only stores to an atomic.
-    unsafe { libc::signal(libc::SIGINT, on_int as *const () as libc::sighandler_t) };
-    let opts = run::EvalOptions { limit, rule, decode, out, resume, stop: &STOP, progress: !json };
+    // Ctrl-C ends the run after the current sample; what was scored is kept (--resume goes on).
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone())?;
+    let opts = run::EvalOptions { limit, rule, decode, out, resume, stop, progress: !json };
     let report = run::run(&mut loaded, &ds, &samples, &opts)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -13,7 +13,7 @@ mod common;
 
 use common::cell_config;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -28,10 +28,6 @@ use graspd::command::voice::{read_wav, FakeRecorder, PocketSphinx};
 use graspd::command::{BusyPolicy, ButtonSettings, UtteranceParser, Vocabulary};
 use graspd::daemon::pipeline::{Outcome, Stage};
 use graspd::daemon::service::Pipeline;
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()
-}
 
 /// The fake arm, resting (and returning Home) at the cell's observe pose: top-down,
 /// 22 cm above the table, where the wrist camera's calibration and frames were made.

@@ -87,7 +87,7 @@ pub struct EvalOptions {
     pub out: Option<PathBuf>,
     pub resume: bool,
     /// Checked between samples: set by the Ctrl-C handler.
-    pub stop: &'static AtomicBool,
+    pub stop: std::sync::Arc<AtomicBool>,
     pub progress: bool,
 }
 
