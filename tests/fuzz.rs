@@ -7,7 +7,7 @@
 //! time limit, and without any single allocation above a limit (an allocator hook counts).
 //!
 //! Each target runs `GRASPD_FUZZ_SECS` seconds (default 0.3: about 2 s for all in
-//! `cargo test`); `GRASPD_FUZZ_SECS=60 cargo test --release --test fuzz -- --nocapture`
+//! `cargo test`); `GRASPD_FUZZ_SECS=60 cargo test --release --test config fuzz:: -- --nocapture`
 //! for a longer run, `GRASPD_FUZZ_SEED` to change the seed. A failing input is written
 //! to `target/fuzz-failures/<target>-<n>.bin` and its name printed.
 

@@ -207,7 +207,7 @@ fn noisy_monte_carlo_error_statistics() {
     check_monte_carlo(20, 0.10);
 }
 
-/// The full comparison: `cargo test --release --no-default-features --test geometry_handeye -- --ignored --nocapture`.
+/// The full comparison: `cargo test --release --no-default-features --test geometry geometry_handeye:: -- --ignored --nocapture`.
 #[test]
 #[ignore]
 fn noisy_monte_carlo_full() {
@@ -260,7 +260,7 @@ fn solve_from_files_writes_a_loadable_extrinsics_file() {
 }
 
 /// Solve time against the sample count (issue 15 item 11): `GRASPD_HANDEYE_SCALING=100,300,1000
-/// cargo test --release --no-default-features --test geometry_handeye -- --ignored --nocapture scaling`.
+/// cargo test --release --no-default-features --test geometry geometry_handeye:: -- --ignored --nocapture scaling`.
 /// Timings are printed, never asserted.
 #[test]
 #[ignore]
