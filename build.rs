@@ -53,18 +53,12 @@ fn compile_torch_shims(libtorch_lib: &std::path::Path) {
 /// `protoc` from PATH or $PROTOC (Debian `protobuf-compiler`); nothing is downloaded.
 fn compile_kortex_protos() {
     const DIR: &str = "src/arm/kortex/proto";
-    const FILES: [&str; 5] = [
-        "errors.proto",
-        "frame.proto",
-        "common.proto",
-        "session.proto",
-        "base.proto",
-    ];
+    const FILES: [&str; 5] = ["errors.proto", "frame.proto", "common.proto", "session.proto", "base.proto"];
     let paths: Vec<String> = FILES.iter().map(|f| format!("{DIR}/{f}")).collect();
     for p in &paths {
         println!("cargo:rerun-if-changed={p}");
     }
-    prost_build::Config::new()
-        .compile_protos(&paths, &[DIR])
-        .unwrap_or_else(|e| panic!("compiling Kortex protos in {DIR} failed (is protoc installed? apt-get install protobuf-compiler): {e}"));
+    prost_build::Config::new().compile_protos(&paths, &[DIR]).unwrap_or_else(|e| {
+        panic!("compiling Kortex protos in {DIR} failed (is protoc installed? apt-get install protobuf-compiler): {e}")
+    });
 }

@@ -31,22 +31,9 @@ fn time_ns(mut f: impl FnMut()) -> f64 {
 }
 
 fn main() {
-    let pose = base::Pose {
-        x: 0.5,
-        y: 0.1,
-        z: 0.13,
-        theta_x: 180.0,
-        theta_y: 0.0,
-        theta_z: -60.0,
-    };
-    let payload = reach_pose_action(
-        &pose,
-        Some(base::CartesianSpeed {
-            translation: 0.1,
-            orientation: 30.0,
-        }),
-    )
-    .encode_to_vec();
+    let pose = base::Pose { x: 0.5, y: 0.1, z: 0.13, theta_x: 180.0, theta_y: 0.0, theta_z: -60.0 };
+    let payload =
+        reach_pose_action(&pose, Some(base::CartesianSpeed { translation: 0.1, orientation: 30.0 })).encode_to_vec();
     let frame = KortexFrame::request(7, 3, uids::EXECUTE_ACTION, payload.clone());
     let msg = FrameMsg {
         header: Some(HeaderMsg {

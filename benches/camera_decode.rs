@@ -25,7 +25,11 @@ fn yuyv_of(img: &RgbImage) -> Vec<u8> {
         for pair in px.chunks(2) {
             let yuv = |p: &Rgb<u8>| {
                 let (r, g, b) = (p[0] as f64, p[1] as f64, p[2] as f64);
-                (16.0 + (65.738 * r + 129.057 * g + 25.064 * b) / 256.0, 128.0 + (-37.945 * r - 74.494 * g + 112.439 * b) / 256.0, 128.0 + (112.439 * r - 94.154 * g - 18.285 * b) / 256.0)
+                (
+                    16.0 + (65.738 * r + 129.057 * g + 25.064 * b) / 256.0,
+                    128.0 + (-37.945 * r - 74.494 * g + 112.439 * b) / 256.0,
+                    128.0 + (112.439 * r - 94.154 * g - 18.285 * b) / 256.0,
+                )
             };
             let (y0, u, v) = yuv(pair[0]);
             let (y1, _, _) = yuv(pair[1]);
@@ -41,7 +45,11 @@ fn baseline_yuyv(src: &[u8], w: u32, h: u32) -> RgbImage {
         let (u, v) = (px[1] as f32 - 128.0, px[3] as f32 - 128.0);
         for k in 0..2 {
             let c = 1.164 * (px[k * 2] as f32 - 16.0);
-            let p = Rgb([(c + 1.596 * v).clamp(0.0, 255.0) as u8, (c - 0.392 * u - 0.813 * v).clamp(0.0, 255.0) as u8, (c + 2.017 * u).clamp(0.0, 255.0) as u8]);
+            let p = Rgb([
+                (c + 1.596 * v).clamp(0.0, 255.0) as u8,
+                (c - 0.392 * u - 0.813 * v).clamp(0.0, 255.0) as u8,
+                (c + 2.017 * u).clamp(0.0, 255.0) as u8,
+            ]);
             let n = (i * 2 + k) as u32;
             img.put_pixel(n % w, n / w, p);
         }
@@ -67,11 +75,27 @@ fn main() {
         let mut out = RgbImage::new(0, 0);
         let ours = time_ms(iters, || yuyv_to_rgb(black_box(&yuyv), w, h, w * 2, &mut out).unwrap());
         let base = time_ms(iters, || drop(black_box(baseline_yuyv(black_box(&yuyv), w, h))));
-        println!("{:<22} {:>10.2} {:>9.1} {:>14.2} {:>7.2}x", format!("YUYV {w}x{h}"), ours, 1000.0 / ours, base, base / ours);
+        println!(
+            "{:<22} {:>10.2} {:>9.1} {:>14.2} {:>7.2}x",
+            format!("YUYV {w}x{h}"),
+            ours,
+            1000.0 / ours,
+            base,
+            base / ours
+        );
         let mut jpeg = Vec::new();
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 85).encode_image(&img).unwrap();
         let ours = time_ms(iters, || jpeg_to_rgb(black_box(&jpeg), Some((w, h)), &mut out).unwrap());
-        let base = time_ms(iters, || drop(black_box(image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap().to_rgb8())));
-        println!("{:<22} {:>10.2} {:>9.1} {:>14.2} {:>7.2}x", format!("MJPEG {w}x{h} ({} KB)", jpeg.len() / 1024), ours, 1000.0 / ours, base, base / ours);
+        let base = time_ms(iters, || {
+            drop(black_box(image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap().to_rgb8()))
+        });
+        println!(
+            "{:<22} {:>10.2} {:>9.1} {:>14.2} {:>7.2}x",
+            format!("MJPEG {w}x{h} ({} KB)", jpeg.len() / 1024),
+            ours,
+            1000.0 / ours,
+            base,
+            base / ours
+        );
     }
 }

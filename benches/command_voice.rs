@@ -23,29 +23,18 @@ fn expected(s: &str) -> Command {
 }
 
 fn main() {
-    let min_conf: f32 = std::env::var("MIN_CONFIDENCE")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(0.5);
+    let min_conf: f32 = std::env::var("MIN_CONFIDENCE").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
     let dir = tempfile::tempdir().unwrap();
     let vocab = Vocabulary::new(speech::OBJECTS);
     let t = Instant::now();
-    let reject = std::env::var("REJECT_OTHER")
-        .map(|v| v == "1")
-        .unwrap_or(false);
+    let reject = std::env::var("REJECT_OTHER").map(|v| v == "1").unwrap_or(false);
     println!("background-word loop in the grammar: {reject}");
-    let mut stt = PocketSphinx::new(
-        Path::new("/usr/share/pocketsphinx/model/en-us"),
-        &vocab,
-        16000,
-        reject,
-    )
-    .expect("engine");
+    let mut stt =
+        PocketSphinx::new(Path::new("/usr/share/pocketsphinx/model/en-us"), &vocab, 16000, reject).expect("engine");
     let init = t.elapsed();
     let parser = UtteranceParser::new(vocab, true);
 
-    let (mut words, mut word_errs, mut n, mut exact, mut accepted_right, mut accepted_wrong) =
-        (0, 0, 0, 0, 0, 0);
+    let (mut words, mut word_errs, mut n, mut exact, mut accepted_right, mut accepted_wrong) = (0, 0, 0, 0, 0, 0);
     let mut lat = Vec::new();
     let mut rtf = Vec::new();
     let mut confs_right = Vec::new();
@@ -53,13 +42,7 @@ fn main() {
     for voice in ["en-us", "en+f3", "en+m3", "en-gb"] {
         for speed in [140, 175, 210] {
             for (i, (text, want)) in speech::COMMANDS.iter().enumerate() {
-                let wav = speech::synthesize(
-                    dir.path(),
-                    &format!("{voice}-{speed}-{i}"),
-                    text,
-                    voice,
-                    speed,
-                );
+                let wav = speech::synthesize(dir.path(), &format!("{voice}-{speed}-{i}"), text, voice, speed);
                 let (pcm, _) = read_wav(&wav).unwrap();
                 let tr = stt.transcribe(&pcm).unwrap();
                 let reference = normalize(text);
@@ -73,7 +56,10 @@ fn main() {
                     exact += 1;
                     confs_right.push(tr.confidence);
                     if tr.confidence < min_conf {
-                        println!("  unsure-but-right {voice:6} {speed} {text:?} (conf {:.2}, score/frame {:.1})", tr.confidence, tr.score_per_frame);
+                        println!(
+                            "  unsure-but-right {voice:6} {speed} {text:?} (conf {:.2}, score/frame {:.1})",
+                            tr.confidence, tr.score_per_frame
+                        );
                     }
                 } else {
                     confs_wrong.push(tr.confidence);
@@ -103,54 +89,30 @@ fn main() {
     );
     println!("command right (parse of transcript): {exact}/{n}");
     println!("at min_confidence {min_conf}: accepted right {accepted_right}/{n}, accepted wrong {accepted_wrong}/{n}, refused {}", n - accepted_right - accepted_wrong);
+    println!("decode latency ms: mean {mean:.1}, median {:.1}, max {:.1}", lat[lat.len() / 2], lat[lat.len() - 1]);
     println!(
-        "decode latency ms: mean {mean:.1}, median {:.1}, max {:.1}",
-        lat[lat.len() / 2],
-        lat[lat.len() - 1]
+        "real-time factor (decode/audio, baseline 1.0): mean {mean_rtf:.3} → {:.0}x faster than real time",
+        1.0 / mean_rtf
     );
-    println!("real-time factor (decode/audio, baseline 1.0): mean {mean_rtf:.3} → {:.0}x faster than real time", 1.0 / mean_rtf);
     let stats = |v: &[f32]| {
         if v.is_empty() {
             "-".to_string()
         } else {
-            format!(
-                "min {:.2} max {:.2}",
-                v.iter().cloned().fold(1.0, f32::min),
-                v.iter().cloned().fold(0.0, f32::max)
-            )
+            format!("min {:.2} max {:.2}", v.iter().cloned().fold(1.0, f32::min), v.iter().cloned().fold(0.0, f32::max))
         }
     };
-    println!(
-        "confidence of right results: {}; of wrong results: {}",
-        stats(&confs_right),
-        stats(&confs_wrong)
-    );
+    println!("confidence of right results: {}; of wrong results: {}", stats(&confs_right), stats(&confs_wrong));
 
     println!("out-of-grammar inputs:");
     let mut others = vec![
-        (
-            "silence".to_string(),
-            speech::synth_other(dir.path(), "silence", 2.0),
-        ),
-        (
-            "white noise".to_string(),
-            speech::synth_other(dir.path(), "noise", 2.0),
-        ),
+        ("silence".to_string(), speech::synth_other(dir.path(), "silence", 2.0)),
+        ("white noise".to_string(), speech::synth_other(dir.path(), "noise", 2.0)),
     ];
-    for (i, t) in [
-        "hello how are you",
-        "grasp the purple elephant",
-        "banana",
-        "what time is it",
-        "throw the cup away",
-    ]
-    .iter()
-    .enumerate()
+    for (i, t) in ["hello how are you", "grasp the purple elephant", "banana", "what time is it", "throw the cup away"]
+        .iter()
+        .enumerate()
     {
-        others.push((
-            t.to_string(),
-            speech::synthesize(dir.path(), &format!("oog{i}"), t, "en-us", 160),
-        ));
+        others.push((t.to_string(), speech::synthesize(dir.path(), &format!("oog{i}"), t, "en-us", 160)));
     }
     for (name, wav) in others {
         let (pcm, _) = read_wav(&wav).unwrap();

@@ -6,12 +6,12 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use graspd::eval::metric::iou;
-use graspd::grasp::GraspRect;
 use graspd::geometry::frames::{rot_x, rot_z, Base, Camera, Pose, Target, Tool};
 use graspd::geometry::grasp::{pixel_to_pose, PixelToPoseOptions};
 use graspd::geometry::handeye::{solve_hand_eye, HandEyeMethod, HandEyeSample};
 use graspd::geometry::intrinsics::{Distortion, Intrinsics, UndistortCriteria};
 use graspd::geometry::HandEyeSetup;
+use graspd::grasp::GraspRect;
 use nalgebra::{Vector2, Vector3};
 
 /// Runs `f` for about `budget_ms`, returns ns per call (best of 5 rounds).
@@ -40,10 +40,24 @@ fn time_ns<F: FnMut()>(budget_ms: u64, mut f: F) -> f64 {
 }
 
 fn main() {
-    let pinhole = Intrinsics { width: 1280, height: 720, fx: 912.35, fy: 911.27, cx: 641.82, cy: 363.44, skew: 0.0, dist: Distortion::none() };
-    let distorted = Intrinsics { dist: Distortion { k1: 0.1283, k2: -0.2641, p1: 0.00071, p2: -0.00042, k3: 0.1017 }, ..pinhole.clone() };
-    let strong = Intrinsics { dist: Distortion { k1: -0.35, k2: 0.12, p1: 0.001, p2: 0.0005, k3: -0.02 }, ..pinhole.clone() };
-    let cam = Pose::<Base, Camera>::from_parts(rot_z(0.1) * rot_x(std::f64::consts::PI - 0.6), Vector3::new(0.5, -0.45, 0.7));
+    let pinhole = Intrinsics {
+        width: 1280,
+        height: 720,
+        fx: 912.35,
+        fy: 911.27,
+        cx: 641.82,
+        cy: 363.44,
+        skew: 0.0,
+        dist: Distortion::none(),
+    };
+    let distorted = Intrinsics {
+        dist: Distortion { k1: 0.1283, k2: -0.2641, p1: 0.00071, p2: -0.00042, k3: 0.1017 },
+        ..pinhole.clone()
+    };
+    let strong =
+        Intrinsics { dist: Distortion { k1: -0.35, k2: 0.12, p1: 0.001, p2: 0.0005, k3: -0.02 }, ..pinhole.clone() };
+    let cam =
+        Pose::<Base, Camera>::from_parts(rot_z(0.1) * rot_x(std::f64::consts::PI - 0.6), Vector3::new(0.5, -0.45, 0.7));
     let g = GraspRect { x: 900.0, y: 500.0, w: 80.0, h: 25.0, theta_deg: 35.0 };
     let opts = PixelToPoseOptions::default();
     pixel_to_pose(&pinhole, &cam, &g, &opts, 0.0).expect("bench grasp must be valid");
@@ -91,9 +105,16 @@ fn main() {
         let samples: Vec<HandEyeSample> = (0..n)
             .map(|k| {
                 let a = k as f64;
-                let r = rot_z(0.7 * a) * rot_x(0.5 * (1.3 * a).sin()) * nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.5 * (0.7 * a).cos()) * rot_x(std::f64::consts::PI);
-                let base_t_cam = Pose::<Base, Camera>::from_parts(r, Vector3::new(0.6 + 0.05 * a.sin(), 0.05 * a.cos(), 0.4));
-                HandEyeSample { base_t_gripper: base_t_cam * x.inverse(), cam_t_target: base_t_cam.inverse() * base_t_target }
+                let r = rot_z(0.7 * a)
+                    * rot_x(0.5 * (1.3 * a).sin())
+                    * nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.5 * (0.7 * a).cos())
+                    * rot_x(std::f64::consts::PI);
+                let base_t_cam =
+                    Pose::<Base, Camera>::from_parts(r, Vector3::new(0.6 + 0.05 * a.sin(), 0.05 * a.cos(), 0.4));
+                HandEyeSample {
+                    base_t_gripper: base_t_cam * x.inverse(),
+                    cam_t_target: base_t_cam.inverse() * base_t_target,
+                }
             })
             .collect();
         let mut line = format!("hand-eye solve, {n:2} samples:");

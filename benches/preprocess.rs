@@ -40,8 +40,11 @@ fn main() {
     let square = imageops::crop_imm(&frame, 0, 0, 480, 480).to_image();
     let working = resize_bicubic(&square, 416, 416);
     let crop = imageops::crop_imm(&working, 100, 80, 190, 190).to_image();
-    let cases: [(&str, &RgbImage, u32); 3] =
-        [("frame 480² -> working 416²", &square, 416), ("working 416² -> 224²", &working, 224), ("crop 190² -> 224²", &crop, 224)];
+    let cases: [(&str, &RgbImage, u32); 3] = [
+        ("frame 480² -> working 416²", &square, 416),
+        ("working 416² -> 224²", &working, 224),
+        ("crop 190² -> 224²", &crop, 224),
+    ];
     println!("{:<28} {:>12} {:>14} {:>9}", "resize", "graspd ms", "image crate ms", "speed-up");
     let (mut ours_total, mut base_total) = (0.0, 0.0);
     for (name, img, size) in cases {

@@ -188,7 +188,8 @@ fn main() {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let stage_medians = |runs: &[[f64; 5]]| -> [f64; 5] { std::array::from_fn(|s| median(runs.iter().map(|r| r[s]).collect())) };
+    let stage_medians =
+        |runs: &[[f64; 5]]| -> [f64; 5] { std::array::from_fn(|s| median(runs.iter().map(|r| r[s]).collect())) };
     let names: Vec<String> = packages
         .iter()
         .enumerate()
@@ -229,7 +230,10 @@ fn main() {
         for &i in rest {
             let label = format!("speed-up of rust {} over rust {}", names[i], names[base]);
             let [lo, mid, hi] = paired(&rust_ms[i], &rust_ms[base]).map(|r| 1.0 / r);
-            println!("{label:<52} = {mid:.2}x [{hi:.2}-{lo:.2}] ({:.2}x)", 1.0 / of_medians(&rust_ms[i], &rust_ms[base]));
+            println!(
+                "{label:<52} = {mid:.2}x [{hi:.2}-{lo:.2}] ({:.2}x)",
+                1.0 / of_medians(&rust_ms[i], &rust_ms[base])
+            );
         }
     }
 
@@ -241,7 +245,8 @@ fn main() {
         graspd::model::use_fast_kernels(!aten(i));
         // Unprofiled first: the profiler's own cost per op falls mostly outside the Linear layers
         // (fewer, larger ops), so Linear time over the unprofiled query over-estimates the share.
-        let query_ms = median((0..profile_queries).map(|_| ms(m.query(working, "cup").unwrap().timings.total)).collect());
+        let query_ms =
+            median((0..profile_queries).map(|_| ms(m.query(working, "cup").unwrap().timings.total)).collect());
         let (_, ops) = graspd::model::profile(|| {
             for _ in 0..profile_queries {
                 m.query(working, "cup").unwrap();
@@ -251,12 +256,19 @@ fn main() {
         let per_query = |o: &graspd::model::OpTime| ms(o.total) / profile_queries as f64;
         let mut top: Vec<_> = ops.iter().filter(|o| o.name.contains("::")).collect();
         top.sort_by(|a, b| b.total.cmp(&a.total));
-        println!("\nprofile of rust {} ({profile_queries} queries; ms per query, inclusive of the ops each calls)", names[i]);
+        println!(
+            "\nprofile of rust {} ({profile_queries} queries; ms per query, inclusive of the ops each calls)",
+            names[i]
+        );
         for o in top.iter().take(12) {
             println!("  {:<50} {:>6} calls {:>8.2} ms", o.name, o.calls / profile_queries as u64, per_query(o));
         }
         let linear = ops.iter().find(|o| o.name == "aten::linear").map_or(0.0, per_query);
-        println!("linear_share rust {} = {:.3} ({linear:.1} ms of aten::linear in a {query_ms:.1} ms query)", names[i], linear / query_ms);
+        println!(
+            "linear_share rust {} = {:.3} ({linear:.1} ms of aten::linear in a {query_ms:.1} ms query)",
+            names[i],
+            linear / query_ms
+        );
     }
 }
 

@@ -65,7 +65,12 @@ pub fn draw_grasp(img: &mut RgbImage, g: &GraspRect) {
 }
 
 /// Draws whatever stages produced a result.
-pub fn annotate(working: &RgbImage, bbox: Option<&PixelBox>, crop: Option<&CropRegion>, grasp: Option<&GraspRect>) -> RgbImage {
+pub fn annotate(
+    working: &RgbImage,
+    bbox: Option<&PixelBox>,
+    crop: Option<&CropRegion>,
+    grasp: Option<&GraspRect>,
+) -> RgbImage {
     let mut img = working.clone();
     if let Some(c) = crop {
         rect(&mut img, c.left, c.top, c.right, c.bottom, BLUE);

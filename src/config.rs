@@ -112,7 +112,10 @@ impl CellSettings {
         if !self.table_z_m.is_finite() || self.table_z_m.abs() > MAX_TABLE_Z_M {
             errs.push((
                 "table_z_m".into(),
-                format!("{} m is not a plausible table height in the base frame (|z| ≤ {MAX_TABLE_Z_M} m)", self.table_z_m),
+                format!(
+                    "{} m is not a plausible table height in the base frame (|z| ≤ {MAX_TABLE_Z_M} m)",
+                    self.table_z_m
+                ),
             ));
         }
         errs
@@ -146,20 +149,14 @@ pub struct CredentialSource {
 impl CredentialSource {
     fn validate(&self) -> Vec<(String, String)> {
         let mut errs = Vec::new();
-        let sources = [
-            self.password_file.is_some(),
-            self.systemd_credential.is_some(),
-            self.password.is_some(),
-        ]
-        .iter()
-        .filter(|b| **b)
-        .count();
+        let sources = [self.password_file.is_some(), self.systemd_credential.is_some(), self.password.is_some()]
+            .iter()
+            .filter(|b| **b)
+            .count();
         if sources != 1 {
             errs.push((
                 "password_file".into(),
-                format!(
-                    "exactly one of password_file, systemd_credential, password must be set ({sources} are)"
-                ),
+                format!("exactly one of password_file, systemd_credential, password must be set ({sources} are)"),
             ));
         }
         if self.password.is_some() && !self.allow_inline_password {
@@ -287,8 +284,8 @@ impl Config {
     /// resolved against the file's directory, so a config can be moved with its
     /// calibration files.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
         Self::from_str_at(&text, path)
     }
 
@@ -392,7 +389,8 @@ impl Config {
 
     /// [`Config::load`], then [`Config::check_files`]: what `graspd check-config` runs.
     pub fn load_and_check_files(path: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: path.to_path_buf(), source })?;
         let config = Self::from_str_at(&text, path)?;
         let errors = config.check_files(&text, path);
         if errors.is_empty() {
@@ -537,14 +535,18 @@ mod tests {
     #[test]
     fn relative_paths_fold_parent_dirs() {
         assert_eq!(lexical_join(Path::new("firmware_config"), Path::new("../out")), PathBuf::from("out"));
-        assert_eq!(lexical_join(Path::new("/etc/graspd"), Path::new("intrinsics.yaml")), PathBuf::from("/etc/graspd/intrinsics.yaml"));
+        assert_eq!(
+            lexical_join(Path::new("/etc/graspd"), Path::new("intrinsics.yaml")),
+            PathBuf::from("/etc/graspd/intrinsics.yaml")
+        );
         assert_eq!(lexical_join(Path::new("a"), Path::new("../../b")), PathBuf::from("../b"));
         assert_eq!(lexical_join(Path::new("a"), Path::new("..")), PathBuf::from("."));
     }
 
     #[test]
     fn a_removed_key_names_the_file_the_key_its_line_and_the_replacement() {
-        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/graspd.toml")).unwrap();
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/graspd.toml")).unwrap();
         let at = text.find("\n[arm]\n").expect("an [arm] section") + "\n[arm]\n".len();
         let text = format!("{}tool_yaw_offset_deg = 90.0\n{}", &text[..at], &text[at..]);
         let line = text[..at].matches('\n').count() + 1;
@@ -563,7 +565,8 @@ mod tests {
 
     #[test]
     fn each_moved_cell_key_names_its_line_and_replacement() {
-        let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/graspd.toml")).unwrap();
+        let shipped =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/graspd.toml")).unwrap();
         for (section, line_text, key, replacement) in [
             ("geometry", "table_z_m = 0.0", "geometry.table_z_m", "cell.table_z_m"),
             ("arm", "table_z_m = 0.0", "arm.table_z_m", "cell.table_z_m"),

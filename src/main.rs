@@ -307,7 +307,14 @@ fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
     })
 }
 
-fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: bool, annotate: Option<PathBuf>) -> anyhow::Result<()> {
+fn infer(
+    model: PathBuf,
+    image: PathBuf,
+    object: String,
+    device: String,
+    json: bool,
+    annotate: Option<PathBuf>,
+) -> anyhow::Result<()> {
     let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
     // JPEG through libjpeg-turbo as PIL decodes it (the official code's pixels).
     let img = graspd::camera::jpeg::open_rgb(&image).map_err(|e| anyhow::anyhow!("reading {e}"))?;
@@ -327,8 +334,20 @@ fn infer(model: PathBuf, image: PathBuf, object: String, device: String, json: b
         let g = out.grasp;
         println!(
             "box ({}, {}, {}, {})  crop ({}, {}, {}, {})  grasp x={} y={} w={} h={} θ={}°  in {:.0?}",
-            out.bbox.x1, out.bbox.y1, out.bbox.x2, out.bbox.y2, out.crop.left, out.crop.top, out.crop.right,
-            out.crop.bottom, g.x, g.y, g.w, g.h, g.theta_deg, out.timings.total
+            out.bbox.x1,
+            out.bbox.y1,
+            out.bbox.x2,
+            out.bbox.y2,
+            out.crop.left,
+            out.crop.top,
+            out.crop.right,
+            out.crop.bottom,
+            g.x,
+            g.y,
+            g.w,
+            g.h,
+            g.theta_deg,
+            out.timings.total
         );
     }
     Ok(())
@@ -343,7 +362,14 @@ fn print<T: serde::Serialize + std::fmt::Display>(v: &T, json: bool) -> anyhow::
     Ok(())
 }
 
-fn dry_run(config: PathBuf, object: String, frames: Option<PathBuf>, model: Option<PathBuf>, out: Option<PathBuf>, json: bool) -> anyhow::Result<bool> {
+fn dry_run(
+    config: PathBuf,
+    object: String,
+    frames: Option<PathBuf>,
+    model: Option<PathBuf>,
+    out: Option<PathBuf>,
+    json: bool,
+) -> anyhow::Result<bool> {
     let mut cfg = Config::load(&config)?;
     if let Some(f) = frames {
         cfg.dry_run.frames = f;
@@ -396,7 +422,11 @@ fn eval(
         let name = split.as_ref().map(|s| s.to_string_lossy().to_string());
         let s = ds.jsonl_samples(name.as_deref());
         if s.is_empty() {
-            anyhow::bail!("{}: no samples{}", dataset.join("labels.jsonl").display(), name.map(|n| format!(" of split `{n}`")).unwrap_or_default());
+            anyhow::bail!(
+                "{}: no samples{}",
+                dataset.join("labels.jsonl").display(),
+                name.map(|n| format!(" of split `{n}`")).unwrap_or_default()
+            );
         }
         s
     } else {
@@ -433,8 +463,13 @@ fn arm(action: String, value: Option<String>, pose: Option<String>, config: Path
         ("close", None) => ArmCommand::Close,
         ("clear-faults", None) => ArmCommand::ClearFaults,
         ("gripper", Some(v)) => ArmCommand::Gripper(v.parse().context("gripper position 0..1")?),
-        ("move", None) => ArmCommand::Move(parse_pose_arg(&pose.context("move needs --pose x,y,z,theta_x,theta_y,theta_z")?)?),
-        (a, v) => anyhow::bail!("arm {a} {}: expected status|home|stop|open|close|clear-faults|gripper P|move X,Y,Z,TX,TY,TZ", v.unwrap_or_default()),
+        ("move", None) => {
+            ArmCommand::Move(parse_pose_arg(&pose.context("move needs --pose x,y,z,theta_x,theta_y,theta_z")?)?)
+        }
+        (a, v) => anyhow::bail!(
+            "arm {a} {}: expected status|home|stop|open|close|clear-faults|gripper P|move X,Y,Z,TX,TY,TZ",
+            v.unwrap_or_default()
+        ),
     };
     if cfg.dry_run.enabled && !matches!(cmd, ArmCommand::Status | ArmCommand::Stop) {
         anyhow::bail!("dry_run.enabled is set: graspd arm only reads status or stops");
@@ -465,7 +500,9 @@ fn main() -> ExitCode {
             }
             Err(code) => return code,
         },
-        Cmd::Infer { model, image, object, device, json, annotate } => infer(model, image, object, device, json, annotate).map(|_| true),
+        Cmd::Infer { model, image, object, device, json, annotate } => {
+            infer(model, image, object, device, json, annotate).map(|_| true)
+        }
         Cmd::DryRun { config, object, frames, model, out, json } => dry_run(config, object, frames, model, out, json),
         Cmd::Run { config } => match load_config(&config) {
             Ok(cfg) => graspd::daemon::service::run_from_config(&cfg).map(|_| true).map_err(Into::into),
@@ -483,7 +520,13 @@ fn main() -> ExitCode {
         Cmd::PixelToPose { intrinsics, extrinsics, table_z, arm_pose, grasp, json } => (|| {
             let arm_pose = arm_pose.map(|p| graspd::geometry::KortexPose::parse_csv(&p)).transpose()?;
             let g = graspd::geometry::parse_grasp_csv(&grasp)?;
-            let r = graspd::geometry::pixel_to_pose_cli(&intrinsics, &extrinsics, table_z, arm_pose, (g.x, g.y, g.w, g.h, g.theta_deg))?;
+            let r = graspd::geometry::pixel_to_pose_cli(
+                &intrinsics,
+                &extrinsics,
+                table_z,
+                arm_pose,
+                (g.x, g.y, g.w, g.h, g.theta_deg),
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&r)?);
             } else {
@@ -519,7 +562,15 @@ fn main() -> ExitCode {
             };
             let password = cfg.credentials.resolve()?;
             let creds = cfg.arm.credentials(password);
-            let report = run_collect(&cfg.arm, &creds, &cfg.camera, &cfg.geometry.intrinsics_path, &cfg.calibrate.collect, &source, &out)?;
+            let report = run_collect(
+                &cfg.arm,
+                &creds,
+                &cfg.camera,
+                &cfg.geometry.intrinsics_path,
+                &cfg.calibrate.collect,
+                &source,
+                &out,
+            )?;
             print(&report, json)?;
             Ok(report.enough_for_solve)
         })(),
@@ -528,8 +579,11 @@ fn main() -> ExitCode {
         }
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
         Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections, object_width_m } => (|| {
-            let faults: Vec<graspd::arm::kortex::fake::FakeFault> =
-                faults.iter().map(|f| f.parse()).collect::<Result<_, _>>().map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
+            let faults: Vec<graspd::arm::kortex::fake::FakeFault> = faults
+                .iter()
+                .map(|f| f.parse())
+                .collect::<Result<_, _>>()
+                .map_err(|e| anyhow::anyhow!("--fault: {e}"))?;
             let mut cfg = graspd::arm::kortex::fake::FakeArmConfig::default();
             if let Some(p) = home_pose {
                 let k = graspd::geometry::KortexPose::parse_csv(&p).context("--home-pose")?;
@@ -563,26 +617,40 @@ fn main() -> ExitCode {
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
         })(),
-        Cmd::Sim(SimCmd::Trial { trials, seed, setup, model, split, out, time_scale, device, config, json }) => (|| {
-            use graspd::sim::{trial, Split};
-            let cfg = Config::load(&config)?;
-            let setup = match setup {
-                Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
-                None => cfg.geometry.mode,
-            };
-            let model = match model.as_str() {
-                "oracle" => None,
-                path => Some((path.to_string(), graspd::model::load(std::path::Path::new(path), &device).with_context(|| format!("loading {path}"))?)),
-            };
-            let opts = trial::TrialOptions { trials, seed, setup, split: Split::parse(&split)?, out, time_scale, progress: !json };
-            let r = trial::run_trials(&cfg, &opts, model)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!("{}", r.text());
-            }
-            Ok(r.success_rate > 0.0 || r.trials == 0)
-        })(),
+        Cmd::Sim(SimCmd::Trial { trials, seed, setup, model, split, out, time_scale, device, config, json }) => {
+            (|| {
+                use graspd::sim::{trial, Split};
+                let cfg = Config::load(&config)?;
+                let setup = match setup {
+                    Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
+                    None => cfg.geometry.mode,
+                };
+                let model = match model.as_str() {
+                    "oracle" => None,
+                    path => Some((
+                        path.to_string(),
+                        graspd::model::load(std::path::Path::new(path), &device)
+                            .with_context(|| format!("loading {path}"))?,
+                    )),
+                };
+                let opts = trial::TrialOptions {
+                    trials,
+                    seed,
+                    setup,
+                    split: Split::parse(&split)?,
+                    out,
+                    time_scale,
+                    progress: !json,
+                };
+                let r = trial::run_trials(&cfg, &opts, model)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    println!("{}", r.text());
+                }
+                Ok(r.success_rate > 0.0 || r.trials == 0)
+            })()
+        }
         Cmd::Sim(SimCmd::Render { scene, out, view, working, config }) => (|| {
             use graspd::sim::{cell::CellViews, dataset::write_png, Scene};
             let cfg = Config::load(&config)?;
@@ -598,14 +666,20 @@ fn main() -> ExitCode {
             println!("wrote {} ({}×{}, {:?})", out.display(), frame.rgb.width(), frame.rgb.height(), setup);
             if let Some(w) = working {
                 let m = cell.map;
-                write_png(&w, &graspd::model::preprocess::working_image_from(&frame.rgb, m.x0, m.y0, m.side, m.working))?;
+                write_png(
+                    &w,
+                    &graspd::model::preprocess::working_image_from(&frame.rgb, m.x0, m.y0, m.side, m.working),
+                )?;
                 println!("wrote {}", w.display());
             }
             let ((x0, x1), (y0, y1)) = cell.table_region(&v.view);
             println!("the working image sees the table over x {x0:.3}..{x1:.3} m, y {y0:.3}..{y1:.3} m (base frame, within the workspace)");
             for (k, o) in scene.objects.iter().enumerate() {
                 if !cell.fits(&v.view, o) {
-                    println!("note: object {k} ({}) is not wholly inside the working image or the workspace", o.full_name());
+                    println!(
+                        "note: object {k} ({}) is not wholly inside the working image or the workspace",
+                        o.full_name()
+                    );
                 }
             }
             Ok(true)
@@ -614,14 +688,26 @@ fn main() -> ExitCode {
             use graspd::sim::{cell::CellViews, dataset, Split};
             let cfg = Config::load(&config)?;
             let cell = CellViews::from_config(&cfg)?;
-            let opts = dataset::DatasetOptions { split: Split::parse(&split)?, scenes, seed, out: out.clone(), jobs, progress: !json };
+            let opts = dataset::DatasetOptions {
+                split: Split::parse(&split)?,
+                scenes,
+                seed,
+                out: out.clone(),
+                jobs,
+                progress: !json,
+            };
             let r = dataset::write_dataset(&cell, &opts)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&r)?);
             } else {
                 println!(
                     "{} scenes ({} eye-in-hand), {} labels of split {} in {:.1} s: wrote {}",
-                    r.scenes, r.eye_in_hand_scenes, r.labels, r.split, r.seconds, out.display()
+                    r.scenes,
+                    r.eye_in_hand_scenes,
+                    r.labels,
+                    r.split,
+                    r.seconds,
+                    out.display()
                 );
             }
             Ok(true)

@@ -20,7 +20,8 @@ use std::time::{Duration, Instant};
 fn camera_capture_in_vm_with_vivid_and_v4l2loopback() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let script = repo.join("tests/camera/vm-capture-test.sh");
-    let limit = Duration::from_secs(std::env::var("CAMERA_VM_TEST_TIMEOUT").ok().and_then(|s| s.parse().ok()).unwrap_or(1500));
+    let limit =
+        Duration::from_secs(std::env::var("CAMERA_VM_TEST_TIMEOUT").ok().and_then(|s| s.parse().ok()).unwrap_or(1500));
     let t0 = Instant::now();
     let mut child = Command::new("bash")
         .arg(&script)
@@ -54,10 +55,16 @@ fn camera_capture_in_vm_with_vivid_and_v4l2loopback() {
         panic!("VM capture test did not finish within {limit:?}");
     };
     if status.code() == Some(77) {
-        println!("SKIPPED camera VM test: {}", out.lines().find(|l| l.starts_with("SKIP")).unwrap_or("qemu cannot run here"));
+        println!(
+            "SKIPPED camera VM test: {}",
+            out.lines().find(|l| l.starts_with("SKIP")).unwrap_or("qemu cannot run here")
+        );
         return;
     }
     assert!(status.success(), "VM capture test failed ({status}):\n{out}");
     // the script's verdict lines, so a silently empty run cannot pass
-    assert!(out.contains("ok   yuyv_1920x1080") && out.contains("ok   disconnect_reconnect"), "unexpected script output:\n{out}");
+    assert!(
+        out.contains("ok   yuyv_1920x1080") && out.contains("ok   disconnect_reconnect"),
+        "unexpected script output:\n{out}"
+    );
 }

@@ -15,7 +15,9 @@ fn check_config_accepts_the_shipped_file_and_exits_3_on_errors() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");
-    let text = std::fs::read_to_string("firmware_config/graspd.toml").unwrap().replace("[arm.workspace]", "[arm.workspace]\nx_mx = 1.0");
+    let text = std::fs::read_to_string("firmware_config/graspd.toml")
+        .unwrap()
+        .replace("[arm.workspace]", "[arm.workspace]\nx_mx = 1.0");
     std::fs::write(&bad, text).unwrap();
     let out = graspd().arg("check-config").arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(3));
@@ -37,7 +39,12 @@ fn check_config_exits_3_naming_a_missing_file() {
     assert_eq!(out.status.code(), Some(3));
     let err = String::from_utf8_lossy(&out.stderr);
     let line = text.lines().position(|l| l.starts_with("intrinsics_path")).unwrap() + 1;
-    assert!(err.contains(&format!("cell.toml:{line}:")) && err.contains("geometry.intrinsics_path") && err.contains("/nonexistent/intrinsics.yaml"), "{err}");
+    assert!(
+        err.contains(&format!("cell.toml:{line}:"))
+            && err.contains("geometry.intrinsics_path")
+            && err.contains("/nonexistent/intrinsics.yaml"),
+        "{err}"
+    );
     // The copy's relative paths now point into the temporary folder: each is named too.
     for key in ["model.package", "geometry.extrinsics_path", "dry_run.frames"] {
         assert!(err.contains(&format!("`{key}`")), "{key}: {err}");
@@ -80,7 +87,15 @@ fn dry_run_refusal_is_reported_with_its_stage() {
     let out_dir = tempfile::tempdir().unwrap();
     // A package whose output is not finite (NaN in the final norm): the model stage refuses it.
     let out = graspd()
-        .args(["dry-run", "--object", "cup", "--json", "--model", "target/fixtures/packages-broken/tiny-mlp-nan-fp32", "--out"])
+        .args([
+            "dry-run",
+            "--object",
+            "cup",
+            "--json",
+            "--model",
+            "target/fixtures/packages-broken/tiny-mlp-nan-fp32",
+            "--out",
+        ])
         .arg(out_dir.path())
         .output()
         .unwrap();
@@ -109,7 +124,15 @@ fn infer_json_has_exactly_the_documented_keys() {
     // a box and a grasp there.
     for (head, extra, object) in [("mlp", "actions", "cup"), ("lm", "grasp_token_ids", "cup")] {
         let out = graspd()
-            .args(["infer", "--json", "--object", object, "--image", "firmware_config/recorded/frame_000.png", "--model"])
+            .args([
+                "infer",
+                "--json",
+                "--object",
+                object,
+                "--image",
+                "firmware_config/recorded/frame_000.png",
+                "--model",
+            ])
             .arg(format!("target/fixtures/packages/tiny-{head}-fp32"))
             .arg("--annotate")
             .arg(&png)
@@ -165,13 +188,17 @@ fn calibrate_solve_recovers_a_known_mount() {
         (0..4).map(|r| (0..4).map(|c| h[(r, c)]).collect()).collect()
     };
     // Ground truth: camera 6 cm along tool y, 3 cm back, tilted 5° about x.
-    let x = Isometry3::from_parts(Translation3::new(0.0, 0.06, -0.03), UnitQuaternion::from_euler_angles(0.087, 0.0, 0.0));
+    let x =
+        Isometry3::from_parts(Translation3::new(0.0, 0.06, -0.03), UnitQuaternion::from_euler_angles(0.087, 0.0, 0.0));
     let base_t_target = Isometry3::from_parts(Translation3::new(0.5, 0.05, 0.0), UnitQuaternion::identity());
     let mut samples = Vec::new();
     for i in 0..8 {
         let a = i as f64;
-        let rot = UnitQuaternion::from_scaled_axis(Vector3::new(0.3 * (a * 1.3).sin(), 0.3 * (a * 0.7).cos(), 0.5 * (a * 0.9).sin()))
-            * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let rot = UnitQuaternion::from_scaled_axis(Vector3::new(
+            0.3 * (a * 1.3).sin(),
+            0.3 * (a * 0.7).cos(),
+            0.5 * (a * 0.9).sin(),
+        )) * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
         let g = Isometry3::from_parts(Translation3::new(0.45 + 0.05 * a.cos(), 0.05 * a.sin(), 0.35 + 0.02 * a), rot);
         let c = (g * x).inverse() * base_t_target;
         samples.push(serde_json::json!({"base_T_gripper": rows(&g), "cam_T_target": rows(&c)}));

@@ -1,9 +1,7 @@
 //! Stop always wins at the command layer: hostile phrases never become grasps (real
 //! socket, the CLI function and the `graspd grasp` binary, with the shipped config's
 //! vocabulary), and a crowd of idle or slow clients cannot lock `stop` out.
-use graspd::command::socket::{
-    grasp_cli, send, ControlServer, Limits, ServerConfig, MAX_CONNECTIONS,
-};
+use graspd::command::socket::{grasp_cli, send, ControlServer, Limits, ServerConfig, MAX_CONNECTIONS};
 use graspd::command::stop_socket;
 use graspd::command::utterance::{Command, UtteranceParser};
 use graspd::command::{CommandHandler, Request, Response, WireRequest};
@@ -31,10 +29,8 @@ impl CommandHandler for Recorder {
 }
 
 fn shipped_parser() -> UtteranceParser {
-    let cfg = graspd::config::Config::load(
-        &Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/graspd.toml"),
-    )
-    .unwrap();
+    let cfg = graspd::config::Config::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/graspd.toml"))
+        .unwrap();
     UtteranceParser::from_settings(&cfg.commands)
 }
 
@@ -73,10 +69,7 @@ const HOSTILE: &[(&str, Option<&str>)] = &[
     ("wait", Some("not a command")),
     ("hold on", Some("not a command")),
     ("purple elephant", Some("expected a grasp verb")),
-    (
-        "grasp the purple elephant",
-        Some("not in the configured vocabulary"),
-    ),
+    ("grasp the purple elephant", Some("not in the configured vocabulary")),
 ];
 
 fn check(text: &str, ok: bool, error: Option<&str>, want: Option<&str>, how: &str) {
@@ -85,10 +78,7 @@ fn check(text: &str, ok: bool, error: Option<&str>, want: Option<&str>, how: &st
         Some(why) => {
             assert!(!ok, "{how} {text:?} was accepted");
             let e = error.unwrap_or_default();
-            assert!(
-                e.contains(why),
-                "{how} {text:?}: {e:?} does not say {why:?}"
-            );
+            assert!(e.contains(why), "{how} {text:?}: {e:?} does not say {why:?}");
         }
     }
 }
@@ -127,27 +117,13 @@ fn hostile_phrases_never_become_grasps_on_any_path() {
             .arg(text)
             .output()
             .unwrap();
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-            panic!("{text:?}: {e}: {:?}", String::from_utf8_lossy(&out.stderr))
-        });
-        check(
-            text,
-            out.status.success(),
-            v["error"].as_str(),
-            *want,
-            "graspd grasp",
-        );
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout)
+            .unwrap_or_else(|e| panic!("{text:?}: {e}: {:?}", String::from_utf8_lossy(&out.stderr)));
+        check(text, out.status.success(), v["error"].as_str(), *want, "graspd grasp");
     }
     let seen = rec.seen.lock().unwrap().clone();
-    assert!(
-        seen.iter().all(|c| *c == Command::Stop),
-        "a hostile phrase reached the daemon as {seen:?}"
-    );
-    assert_eq!(
-        seen.len(),
-        stops * 3 + 1,
-        "each stop phrase stopped on each path"
-    );
+    assert!(seen.iter().all(|c| *c == Command::Stop), "a hostile phrase reached the daemon as {seen:?}");
+    assert_eq!(seen.len(), stops * 3 + 1, "each stop phrase stopped on each path");
     // And the vocabulary still works from the CLI, bare or in a sentence.
     for text in ["red cup", "grasp the red cpu", "please pick up the banana"] {
         let (_, ok) = grasp_cli(&path, text, false, true).unwrap();
@@ -171,9 +147,7 @@ fn a_crowd_of_idle_and_slow_clients_cannot_keep_stop_out() {
     let srv = server_with(dir.path(), rec.clone(), limits);
     let path = srv.socket_path().to_path_buf();
     // The cap's worth of idle connections, and slow-loris ones trickling a request.
-    let idle: Vec<UnixStream> = (0..MAX_CONNECTIONS)
-        .map(|_| UnixStream::connect(&path).unwrap())
-        .collect();
+    let idle: Vec<UnixStream> = (0..MAX_CONNECTIONS).map(|_| UnixStream::connect(&path).unwrap()).collect();
     let slow: Vec<UnixStream> = (0..4)
         .map(|_| {
             let mut s = UnixStream::connect(&path).unwrap();
@@ -195,10 +169,7 @@ fn a_crowd_of_idle_and_slow_clients_cannot_keep_stop_out() {
     std::thread::sleep(Duration::from_millis(300));
     // This peer holds its share: a plain request is refused, saying where stop goes.
     let r = send(&path, &WireRequest::simple("status")).unwrap();
-    assert!(
-        !r.ok && r.error.as_deref().unwrap().contains("stop socket"),
-        "{r:?}"
-    );
+    assert!(!r.ok && r.error.as_deref().unwrap().contains("stop socket"), "{r:?}");
 
     // Stop still goes through at once: the CLI path, and the stop socket directly.
     let t = Instant::now();
@@ -206,22 +177,12 @@ fn a_crowd_of_idle_and_slow_clients_cannot_keep_stop_out() {
     let took = t.elapsed();
     assert!(ok, "{out}");
     assert!(took < Duration::from_millis(500), "stop took {took:?}");
-    let r = stop_socket::send_stop(&path, &WireRequest::simple("stop"))
-        .unwrap()
-        .unwrap();
+    let r = stop_socket::send_stop(&path, &WireRequest::simple("stop")).unwrap().unwrap();
     assert!(r.ok, "{r:?}");
     // The stop socket serves nothing else.
-    let r = stop_socket::send_stop(&path, &WireRequest::grasp_utterance("grasp the cup", false))
-        .unwrap()
-        .unwrap();
-    assert!(
-        !r.ok && r.error.as_deref().unwrap().contains("only stop"),
-        "{r:?}"
-    );
-    assert_eq!(
-        rec.seen.lock().unwrap().clone(),
-        vec![Command::Stop, Command::Stop]
-    );
+    let r = stop_socket::send_stop(&path, &WireRequest::grasp_utterance("grasp the cup", false)).unwrap().unwrap();
+    assert!(!r.ok && r.error.as_deref().unwrap().contains("only stop"), "{r:?}");
+    assert_eq!(rec.seen.lock().unwrap().clone(), vec![Command::Stop, Command::Stop]);
 
     // Idle and slow clients are cut after their timeouts (an error line, then EOF).
     let t = Instant::now();
@@ -235,17 +196,10 @@ fn a_crowd_of_idle_and_slow_clients_cannot_keep_stop_out() {
             Err(e) => panic!("not closed by the server: {e}"),
         }
     }
-    assert!(
-        t.elapsed() < Duration::from_secs(4),
-        "clients cut after {:?}",
-        t.elapsed()
-    );
+    assert!(t.elapsed() < Duration::from_secs(4), "clients cut after {:?}", t.elapsed());
     trickle.join().unwrap();
     // And the control socket serves again.
     assert!(send(&path, &WireRequest::simple("status")).unwrap().ok);
     srv.shutdown();
-    assert!(
-        !stop_socket::path_for(&path).exists(),
-        "stop socket removed at shutdown"
-    );
+    assert!(!stop_socket::path_for(&path).exists(), "stop socket removed at shutdown");
 }

@@ -6,9 +6,7 @@ mod speech;
 use graspd::command::button::{FakeButton, Key};
 use graspd::command::ptt::{PttOutcome, PushToTalkLoop};
 use graspd::command::utterance::{Command, UtteranceParser, Vocabulary};
-use graspd::command::voice::{
-    read_wav, understand, Arecord, AudioRecorder, FakeRecorder, PocketSphinx, SpeechToText,
-};
+use graspd::command::voice::{read_wav, understand, Arecord, AudioRecorder, FakeRecorder, PocketSphinx, SpeechToText};
 use graspd::command::{ButtonSettings, CommandHandler, CommandSettings, Request, Response};
 use std::path::Path;
 use std::sync::atomic::AtomicBool;
@@ -18,13 +16,8 @@ use std::time::Duration;
 const MODEL: &str = "/usr/share/pocketsphinx/model/en-us";
 
 fn engine() -> PocketSphinx {
-    PocketSphinx::new(
-        Path::new(MODEL),
-        &Vocabulary::new(speech::OBJECTS),
-        16000,
-        false,
-    )
-    .unwrap_or_else(|e| panic!("{e} — run tests/command/setup-voice.sh"))
+    PocketSphinx::new(Path::new(MODEL), &Vocabulary::new(speech::OBJECTS), 16000, false)
+        .unwrap_or_else(|e| panic!("{e} — run tests/command/setup-voice.sh"))
 }
 
 fn parser() -> UtteranceParser {
@@ -58,10 +51,8 @@ fn synthesized_commands_are_understood() {
             match r {
                 Ok(p) if p.command == expected(want) => {}
                 other => {
-                    let line = format!(
-                        "{text:?} at {speed}: heard {:?} (conf {:.2}) → {other:?}",
-                        t.text, t.confidence
-                    );
+                    let line =
+                        format!("{text:?} at {speed}: heard {:?} (conf {:.2}) → {other:?}", t.text, t.confidence);
                     if matches!(other, Ok(ref p) if matches!(p.command, Command::Grasp { .. })) {
                         wrong_object.push(line.clone());
                     }
@@ -75,17 +66,8 @@ fn synthesized_commands_are_understood() {
     // repeatable: 32/33 right at the time of writing ("grasp the screwdriver" at
     // speed 210 is heard as "status"). A grasp of the wrong object is the dangerous
     // error and must not happen at all.
-    assert!(
-        wrong_object.is_empty(),
-        "grasps of the wrong object:\n{}",
-        wrong_object.join("\n")
-    );
-    assert!(
-        failures.len() <= 2,
-        "{} of {n} wrong:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
+    assert!(wrong_object.is_empty(), "grasps of the wrong object:\n{}", wrong_object.join("\n"));
+    assert!(failures.len() <= 2, "{} of {n} wrong:\n{}", failures.len(), failures.join("\n"));
 }
 
 #[test]
@@ -103,20 +85,12 @@ fn silence_and_noise_are_refused_with_please_repeat() {
 
 #[test]
 fn engine_refuses_words_it_cannot_pronounce() {
-    let e = PocketSphinx::new(
-        Path::new(MODEL),
-        &Vocabulary::new(&["red cup", "zyxqv widget"]),
-        16000,
-        false,
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let e = PocketSphinx::new(Path::new(MODEL), &Vocabulary::new(&["red cup", "zyxqv widget"]), 16000, false)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("no pronunciation for zyxqv"), "{e}");
-    let s = CommandSettings {
-        objects: vec!["banana".into()],
-        ..Default::default()
-    };
+    let s = CommandSettings { objects: vec!["banana".into()], ..Default::default() };
     let mut stt = graspd::command::voice::open_engine(&s).unwrap().unwrap();
     assert_eq!(stt.sample_rate(), 16000);
     assert_eq!(stt.transcribe(&[0; 1600]).unwrap().text, "");
@@ -130,14 +104,7 @@ fn engine_refuses_words_it_cannot_pronounce() {
 #[test]
 fn engines_on_parallel_threads_do_not_interfere() {
     let dir = tempfile::tempdir().unwrap();
-    let (pcm, _) = read_wav(&speech::synthesize(
-        dir.path(),
-        "par",
-        "grasp the red cup",
-        "en-us",
-        160,
-    ))
-    .unwrap();
+    let (pcm, _) = read_wav(&speech::synthesize(dir.path(), "par", "grasp the red cup", "en-us", 160)).unwrap();
     let heard: Vec<Vec<String>> = std::thread::scope(|s| {
         let threads: Vec<_> = (0..4)
             .map(|_| {
@@ -170,13 +137,7 @@ fn arecord_captures_through_alsa_and_decodes() {
     let wav = speech::synthesize(dir.path(), "mic", "grasp the red cup", "en-us", 160);
     let (pcm, _) = read_wav(&wav).unwrap();
     let raw = dir.path().join("mic.raw");
-    std::fs::write(
-        &raw,
-        pcm.iter()
-            .flat_map(|s| s.to_le_bytes())
-            .collect::<Vec<u8>>(),
-    )
-    .unwrap();
+    std::fs::write(&raw, pcm.iter().flat_map(|s| s.to_le_bytes()).collect::<Vec<u8>>()).unwrap();
     let conf = dir.path().join("asound.conf");
     std::fs::write(
         &conf,
@@ -187,30 +148,16 @@ fn arecord_captures_through_alsa_and_decodes() {
     )
     .unwrap();
     // The file device is not paced in real time, so the cap (4 s) ends the capture.
-    let mut mic = Arecord::new("filemic", 16000, Duration::from_secs(4))
-        .with_env("ALSA_CONFIG_PATH", conf.to_str().unwrap());
+    let mut mic =
+        Arecord::new("filemic", 16000, Duration::from_secs(4)).with_env("ALSA_CONFIG_PATH", conf.to_str().unwrap());
     mic.start().unwrap();
     std::thread::sleep(Duration::from_millis(300));
     let got = mic.stop().unwrap();
-    assert!(
-        got.len() >= pcm.len(),
-        "captured {} samples, fixture has {}",
-        got.len(),
-        pcm.len()
-    );
-    assert_eq!(
-        &got[..pcm.len()],
-        &pcm[..],
-        "capture returns the fixture sample for sample"
-    );
+    assert!(got.len() >= pcm.len(), "captured {} samples, fixture has {}", got.len(), pcm.len());
+    assert_eq!(&got[..pcm.len()], &pcm[..], "capture returns the fixture sample for sample");
     let (t, r) = understand(&mut engine(), &got, &parser(), 0.5);
     assert_eq!(t.unwrap().text, "grasp the red cup");
-    assert_eq!(
-        r.unwrap().command,
-        Command::Grasp {
-            object: "red cup".into()
-        }
-    );
+    assert_eq!(r.unwrap().command, Command::Grasp { object: "red cup".into() });
 
     let mut bad = Arecord::new("no-such-device", 16000, Duration::from_secs(1))
         .with_env("ALSA_CONFIG_PATH", conf.to_str().unwrap());
@@ -233,17 +180,11 @@ impl CommandHandler for Daemon {
 #[test]
 fn push_to_talk_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
-    let clip = |name: &str, text: &str| {
-        read_wav(&speech::synthesize(dir.path(), name, text, "en-us", 160))
-            .unwrap()
-            .0
-    };
+    let clip = |name: &str, text: &str| read_wav(&speech::synthesize(dir.path(), name, text, "en-us", 160)).unwrap().0;
     let mut mic = FakeRecorder::new(vec![
         clip("a", "please grab a tennis ball"),
         clip("b", "stop"),
-        read_wav(&speech::synth_other(dir.path(), "silence", 1.5))
-            .unwrap()
-            .0,
+        read_wav(&speech::synth_other(dir.path(), "silence", 1.5)).unwrap().0,
     ]);
     let mut button = FakeButton::new(
         &[
@@ -264,41 +205,21 @@ fn push_to_talk_end_to_end() {
     let daemon = Daemon::default();
     let parser = parser();
     let mut refusals = Vec::new();
-    let settings = ButtonSettings {
-        long_press_ms: 0,
-        ..Default::default()
-    };
-    let end = PushToTalkLoop {
-        recorder: &mut mic,
-        stt: &mut stt,
-        parser: &parser,
-        handler: &daemon,
-        min_confidence: 0.5,
-    }
-    .run(&mut button, &settings, &AtomicBool::new(false), |o| {
-        if let PttOutcome::Refused { error, .. } = o {
-            refusals.push(error)
-        }
-    })
-    .unwrap_err();
+    let settings = ButtonSettings { long_press_ms: 0, ..Default::default() };
+    let end =
+        PushToTalkLoop { recorder: &mut mic, stt: &mut stt, parser: &parser, handler: &daemon, min_confidence: 0.5 }
+            .run(&mut button, &settings, &AtomicBool::new(false), |o| {
+                if let PttOutcome::Refused { error, .. } = o {
+                    refusals.push(error)
+                }
+            })
+            .unwrap_err();
     assert!(end.to_string().contains("device closed"));
     let seen = daemon.0.lock().unwrap();
     let cmds: Vec<&Command> = seen.iter().map(|r| &r.command).collect();
-    assert_eq!(
-        cmds,
-        vec![
-            &Command::Grasp {
-                object: "tennis ball".into()
-            },
-            &Command::Stop,
-            &Command::Stop
-        ]
-    );
+    assert_eq!(cmds, vec![&Command::Grasp { object: "tennis ball".into() }, &Command::Stop, &Command::Stop]);
     match &seen[0].origin {
-        graspd::command::Origin::Voice {
-            transcript,
-            confidence,
-        } => {
+        graspd::command::Origin::Voice { transcript, confidence } => {
             assert_eq!(transcript, "please grab a tennis ball");
             assert!(*confidence >= 0.5);
         }
@@ -309,11 +230,7 @@ fn push_to_talk_end_to_end() {
         "the spoken stop: {:?}",
         seen[1].origin
     );
-    assert_eq!(
-        seen[2].origin,
-        graspd::command::Origin::Button,
-        "the stop key"
-    );
+    assert_eq!(seen[2].origin, graspd::command::Origin::Button, "the stop key");
     assert_eq!(refusals.len(), 1, "{refusals:?}");
     assert!(refusals[0].starts_with("please repeat"), "{refusals:?}");
 }

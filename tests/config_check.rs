@@ -86,7 +86,10 @@ fn the_removed_arm_yaw_offset_points_to_the_geometry_finger_axis() {
     assert_eq!(e.line_col.unwrap().0, line_of(&text, "tool_yaw_offset_deg"));
     let msg = e.to_string();
     assert!(msg.starts_with("cell.toml:"), "{msg}");
-    assert!(msg.contains("`arm.tool_yaw_offset_deg`: was removed") && msg.contains("`geometry.finger_axis_deg`"), "{msg}");
+    assert!(
+        msg.contains("`arm.tool_yaw_offset_deg`: was removed") && msg.contains("`geometry.finger_axis_deg`"),
+        "{msg}"
+    );
     // The demo config does not set it either.
     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config/demo-fake-arm.toml");
     assert!(!std::fs::read_to_string(demo).unwrap().lines().any(|l| l.trim_start().starts_with("tool_yaw_offset_deg")));
@@ -115,7 +118,11 @@ fn the_removed_table_and_dry_run_keys_point_to_the_one_setting() {
         assert!(msg.contains(&format!("set `{replacement}` instead and delete this line")), "{msg}");
     }
     // Both old table keys at once: both named.
-    let text = insert_after(&insert_after(&shipped(), "mode = \"eye_in_hand\"", "table_z_m = 0.0"), "min_height_m", "table_z_m = 0.0");
+    let text = insert_after(
+        &insert_after(&shipped(), "mode = \"eye_in_hand\"", "table_z_m = 0.0"),
+        "min_height_m",
+        "table_z_m = 0.0",
+    );
     let keys: Vec<String> = errors_of(&text).into_iter().map(|e| e.key).collect();
     assert_eq!(keys, ["geometry.table_z_m", "arm.table_z_m"]);
     // No shipped config sets them.
@@ -140,7 +147,10 @@ fn the_cell_table_is_required_and_plausible() {
     // The arm's floor is checked against its workspace with the cell's table.
     let text = edit(&shipped(), "table_z_m = 0.0", "table_z_m = 0.75");
     let errs = errors_of(&text);
-    assert!(errs.iter().any(|e| e.key == "arm.min_height_m" && e.message.contains("cell.table_z_m (0.75)")), "{errs:?}");
+    assert!(
+        errs.iter().any(|e| e.key == "arm.min_height_m" && e.message.contains("cell.table_z_m (0.75)")),
+        "{errs:?}"
+    );
 }
 
 fn cell_with_table(z: f64) -> Config {
@@ -181,7 +191,9 @@ fn the_one_table_height_reaches_geometry_the_arm_safety_check_and_sim() {
     plan_grasp(&target(&g_low), &low.arm).expect("geometry's grasp on the 0 cm table is above its floor");
     // The grasp for a table at 0 is 2 cm above it: below the floor of the cell whose table is at 5 cm.
     match plan_grasp(&target(&g_low), &high.arm) {
-        Err(ArmError::Safety(SafetyViolation::BelowTable { floor: f, .. })) => assert!((f - floor).abs() < 1e-12, "{f}"),
+        Err(ArmError::Safety(SafetyViolation::BelowTable { floor: f, .. })) => {
+            assert!((f - floor).abs() < 1e-12, "{f}")
+        }
         other => panic!("the arm did not use the cell's table: {other:?}"),
     }
 
@@ -332,7 +344,8 @@ fn every_named_file_is_checked_at_its_key() {
         assert!(e.to_string().starts_with(&path.display().to_string()), "{e}");
     }
     // A recorded camera source checks its folder; a v4l2 one does not.
-    let text = edit(&edit(&good, "source = \"v4l2\"", "source = \"recorded\""), "recorded_dir", "recorded_dir = \"empty\"");
+    let text =
+        edit(&edit(&good, "source = \"v4l2\"", "source = \"recorded\""), "recorded_dir", "recorded_dir = \"empty\"");
     std::fs::create_dir_all(dir.path().join("empty")).unwrap();
     std::fs::write(&path, &text).unwrap();
     let errs = Config::load_and_check_files(&path).unwrap_err();
@@ -355,7 +368,8 @@ fn every_relative_path_resolves_against_the_config_folder() {
     let text = edit(&shipped(), "package =", "package = \"models/pkg\"");
     let text = edit(&text, "systemd_credential", "password_file = \"secrets/pw\"");
     let text = edit(&text, "model_path", "model_path = \"voice/en-us\"");
-    let text = insert_after(&text, "busy_policy", "tcp_listen = \"127.0.0.1:7010\"\ntcp_token_file = \"secrets/token\"");
+    let text =
+        insert_after(&text, "busy_policy", "tcp_listen = \"127.0.0.1:7010\"\ntcp_token_file = \"secrets/token\"");
     let c = Config::from_str_at(&text, &base.join("graspd.toml")).unwrap();
     assert_eq!(c.model.package, base.join("models/pkg"));
     assert_eq!(c.geometry.intrinsics_path, base.join("intrinsics.yaml"));

@@ -6,10 +6,10 @@
 // The process-level tests need the real model; without libtorch their helpers idle.
 #![cfg_attr(not(feature = "libtorch"), allow(dead_code))]
 
-#[path = "command/speech.rs"]
-mod speech;
 #[path = "daemon/common.rs"]
 mod common;
+#[path = "command/speech.rs"]
+mod speech;
 
 use common::cell_config;
 
@@ -33,8 +33,21 @@ use graspd::daemon::service::Pipeline;
 /// 22 cm above the table, where the wrist camera's calibration and frames were made.
 /// On a real Gen3 that is a stored "Observe" action named in `arm.home_action_name`.
 fn fake_arm() -> FakeKortexServer {
-    let home_pose = graspd::arm::kortex::proto::base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
-    FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap()
+    let home_pose = graspd::arm::kortex::proto::base::Pose {
+        x: 0.45,
+        y: 0.0,
+        z: 0.22,
+        theta_x: 180.0,
+        theta_y: 0.0,
+        theta_z: 90.0,
+    };
+    FakeKortexServer::start_local(FakeArmConfig {
+        time_scale: 0.02,
+        home_pose,
+        gripper_object_at: Some(common::OBJECT_AT),
+        ..Default::default()
+    })
+    .unwrap()
 }
 
 fn graspd() -> Command {
@@ -164,7 +177,15 @@ fn pipeline(server: &FakeKortexServer, n: usize, move_timeout_s: f64) -> Pipelin
     cfg.arm.move_timeout_s = move_timeout_s;
     let perception = common::perception(&cfg, (0..n).map(|_| common::answer(208.0, 208.0, 40.0)).collect());
     let link = Box::new(common::client(&cfg, server));
-    Pipeline::start(perception, link, cfg.arm.clone(), Some(Arc::new(common::client(&cfg, server))), BusyPolicy::Reject, None).unwrap()
+    Pipeline::start(
+        perception,
+        link,
+        cfg.arm.clone(),
+        Some(Arc::new(common::client(&cfg, server))),
+        BusyPolicy::Reject,
+        None,
+    )
+    .unwrap()
 }
 
 fn grasp(p: &Pipeline, object: &str) -> u64 {
@@ -205,7 +226,12 @@ fn every_arm_fault_is_a_failed_result_with_its_reason_and_stops_the_arm() {
 
 #[test]
 fn voice_command_runs_a_grasp() {
-    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap();
+    let server = FakeKortexServer::start_local(FakeArmConfig {
+        time_scale: 0.02,
+        gripper_object_at: Some(common::OBJECT_AT),
+        ..Default::default()
+    })
+    .unwrap();
     let p = pipeline(&server, 1, 5.0);
     let dir = tempfile::tempdir().unwrap();
     let speech = read_wav(&speech::synthesize(dir.path(), "cmd", "pick up the red cup", "en-us", 160)).unwrap().0;
@@ -215,8 +241,14 @@ fn voice_command_runs_a_grasp() {
     let mut stt = PocketSphinx::new(Path::new("/usr/share/pocketsphinx/model/en-us"), &vocab, 16000, false)
         .unwrap_or_else(|e| panic!("{e} — run scripts/setup.sh"));
     let parser = UtteranceParser::new(vocab, true);
-    let _ = PushToTalkLoop { recorder: &mut mic, stt: &mut stt, parser: &parser, handler: &p.handle, min_confidence: 0.5 }
-        .run(&mut button, &ButtonSettings { long_press_ms: 0, ..Default::default() }, &AtomicBool::new(false), |_| {});
+    let _ =
+        PushToTalkLoop { recorder: &mut mic, stt: &mut stt, parser: &parser, handler: &p.handle, min_confidence: 0.5 }
+            .run(
+                &mut button,
+                &ButtonSettings { long_press_ms: 0, ..Default::default() },
+                &AtomicBool::new(false),
+                |_| {},
+            );
     let rec = p.handle.wait_for(1, Duration::from_secs(20)).expect("the spoken command never reached the pipeline");
     assert_eq!(rec.object, "red cup");
     assert_eq!(rec.outcome, Outcome::Succeeded, "{:?}", rec.reason);
@@ -242,7 +274,14 @@ fn arm_cli_against_the_fake_arm_process() {
         let out = graspd().arg("arm").args(args).arg("--json").arg("--config").arg(&cfg).output().unwrap();
         (out.status.success(), String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr))
     };
-    for args in [&["status"][..], &["gripper", "0.5"], &["move", "--pose", "0.45,0.05,0.30,180,0,90"], &["home"], &["stop"], &["clear-faults"]] {
+    for args in [
+        &["status"][..],
+        &["gripper", "0.5"],
+        &["move", "--pose", "0.45,0.05,0.30,180,0,90"],
+        &["home"],
+        &["stop"],
+        &["clear-faults"],
+    ] {
         let (ok, out) = arm(args);
         assert!(ok, "{args:?}: {out}");
         assert!(out.trim_start().starts_with('{'), "{args:?}: not JSON: {out}");
@@ -256,7 +295,8 @@ fn arm_cli_against_the_fake_arm_process() {
     let _ = fake.wait();
 
     // A move the arm aborts: one "move failed" line with the reason once, no grasp step.
-    let mut fake = graspd().args(["fake-arm", "--listen", &listen, "--fault", "abort:56"]).stderr(Stdio::null()).spawn().unwrap();
+    let mut fake =
+        graspd().args(["fake-arm", "--listen", &listen, "--fault", "abort:56"]).stderr(Stdio::null()).spawn().unwrap();
     let t = Instant::now();
     while std::net::TcpStream::connect(&listen).is_err() {
         assert!(t.elapsed() < Duration::from_secs(10), "fake-arm did not listen");
@@ -305,7 +345,11 @@ fn stop_and_sigterm_beat_a_stalled_link() {
     let answered = t0.elapsed();
     let to_wire = stop_frame_after(&server, t0).expect("no Stop on the wire after stop");
     let last = client(&socket, "last", false);
-    eprintln!("stalled link, graspd run: stop -> Stop frame {:.1} ms (answered in {:.0} ms: {out})", to_wire.as_secs_f64() * 1e3, answered.as_secs_f64() * 1e3);
+    eprintln!(
+        "stalled link, graspd run: stop -> Stop frame {:.1} ms (answered in {:.0} ms: {out})",
+        to_wire.as_secs_f64() * 1e3,
+        answered.as_secs_f64() * 1e3
+    );
     assert!(to_wire < Duration::from_millis(500), "{to_wire:?}");
     assert!(answered < Duration::from_millis(1500), "{answered:?}");
     assert_eq!(last["result"]["outcome"], "stopped", "{last}");
@@ -329,11 +373,16 @@ fn stop_and_sigterm_beat_a_stalled_link() {
     };
     let exited = t0.elapsed();
     let to_wire = stop_frame_after(&server, t0).expect("no Stop on the wire after SIGTERM");
-    eprintln!("stalled link, graspd run: SIGTERM -> Stop frame {:.1} ms, exit after {:.0} ms", to_wire.as_secs_f64() * 1e3, exited.as_secs_f64() * 1e3);
+    eprintln!(
+        "stalled link, graspd run: SIGTERM -> Stop frame {:.1} ms, exit after {:.0} ms",
+        to_wire.as_secs_f64() * 1e3,
+        exited.as_secs_f64() * 1e3
+    );
     assert!(status.success(), "{status:?}");
     assert!(to_wire < Duration::from_millis(500), "{to_wire:?}");
     assert!(exited < Duration::from_secs(5), "{exited:?}: TimeoutStopSec=10 must be met comfortably");
-    let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/grasp-1.json")).unwrap()).unwrap();
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("out/grasp-1.json")).unwrap()).unwrap();
     assert_eq!(rec["outcome"], "stopped", "{rec}");
 }
 

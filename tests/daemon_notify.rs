@@ -103,13 +103,22 @@ impl GraspModel for GatedModel {
 }
 
 /// A dry-run pipeline around the gated model, reporting to a fresh fake systemd.
-fn gated_pipeline(panic_instead: bool) -> (Pipeline, crossbeam_channel::Sender<()>, FakeSystemd, Arc<Notifier>, tempfile::TempDir) {
+fn gated_pipeline(
+    panic_instead: bool,
+) -> (Pipeline, crossbeam_channel::Sender<()>, FakeSystemd, Arc<Notifier>, tempfile::TempDir) {
     let cfg = common::config();
     let (open, gate) = crossbeam_channel::unbounded();
     let mut perception = common::perception(&cfg, vec![]);
     perception.model = Box::new(GatedModel { gate, panic_instead });
-    let p = Pipeline::start(perception, Box::new(DryRunArm::<KortexClient>::new(None)), cfg.arm.clone(), None, BusyPolicy::Reject, None)
-        .unwrap();
+    let p = Pipeline::start(
+        perception,
+        Box::new(DryRunArm::<KortexClient>::new(None)),
+        cfg.arm.clone(),
+        None,
+        BusyPolicy::Reject,
+        None,
+    )
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("notify");
     let systemd = FakeSystemd::bind(&SocketAddr::from_pathname(&path).unwrap());
@@ -129,7 +138,8 @@ impl Drop for Done<'_> {
 
 /// A perception is hung after 1 s here (a debug build's preprocessing on a busy
 /// machine takes a few hundred ms of it).
-const LIMITS: Liveness = Liveness { idle: Duration::from_secs(2), perception: Duration::from_secs(1), arm: Duration::from_secs(5) };
+const LIMITS: Liveness =
+    Liveness { idle: Duration::from_secs(2), perception: Duration::from_secs(1), arm: Duration::from_secs(5) };
 
 #[test]
 fn a_hung_inference_stops_the_watchdog_pings() {
@@ -192,8 +202,21 @@ fn run_notifies_ready_after_warm_up_then_status_watchdog_and_stopping() {
     use std::process::{Command, Stdio};
 
     // Resting at the cell's observe pose, where the recorded frames were taken (as in daemon_e2e).
-    let home_pose = graspd::arm::kortex::proto::base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
-    let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, home_pose, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap();
+    let home_pose = graspd::arm::kortex::proto::base::Pose {
+        x: 0.45,
+        y: 0.0,
+        z: 0.22,
+        theta_x: 180.0,
+        theta_y: 0.0,
+        theta_z: 90.0,
+    };
+    let server = FakeKortexServer::start_local(FakeArmConfig {
+        time_scale: 0.02,
+        home_pose,
+        gripper_object_at: Some(common::OBJECT_AT),
+        ..Default::default()
+    })
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let cfg = common::cell_config(dir.path(), server.addr().port(), false);
     // The abstract-namespace form, as systemd itself passes it.
@@ -229,10 +252,18 @@ fn run_notifies_ready_after_warm_up_then_status_watchdog_and_stopping() {
     assert!(socket.exists(), "READY before the control socket");
     assert_eq!(sessions_at_ready, 2, "READY before the stop and motion sessions were open");
     let statuses: Vec<&str> = start.iter().filter_map(|m| m.1.strip_prefix("STATUS=")).collect();
-    let order = ["starting: connecting to the arm", "starting: opening the camera", "starting: loading model", "starting: model warm-up query"];
+    let order = [
+        "starting: connecting to the arm",
+        "starting: opening the camera",
+        "starting: loading model",
+        "starting: model warm-up query",
+    ];
     let mut at = 0;
     for want in order {
-        at += statuses[at..].iter().position(|s| s.starts_with(want)).unwrap_or_else(|| panic!("no \"{want}\" (in order) in {statuses:?}"));
+        at += statuses[at..]
+            .iter()
+            .position(|s| s.starts_with(want))
+            .unwrap_or_else(|| panic!("no \"{want}\" (in order) in {statuses:?}"));
     }
     let ready = &start.last().unwrap().1;
     assert!(ready.starts_with("READY=1\nSTATUS=ready: model warm-up query took "), "{ready}");

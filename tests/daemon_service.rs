@@ -19,12 +19,19 @@ use graspd::model::ModelError;
 use common::{answer, client, config, grasp, perception, request};
 
 fn fake_arm(time_scale: f64) -> FakeKortexServer {
-    FakeKortexServer::start_local(FakeArmConfig { time_scale, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() }).unwrap()
+    FakeKortexServer::start_local(FakeArmConfig {
+        time_scale,
+        gripper_object_at: Some(common::OBJECT_AT),
+        ..Default::default()
+    })
+    .unwrap()
 }
 
 #[test]
 fn a_gripper_that_closes_on_nothing_is_a_missed_grasp_and_retry_tries_once_more() {
-    for (policy, queries) in [(graspd::arm::settings::MissedGraspPolicy::Report, 1), (graspd::arm::settings::MissedGraspPolicy::Retry, 2)] {
+    for (policy, queries) in
+        [(graspd::arm::settings::MissedGraspPolicy::Report, 1), (graspd::arm::settings::MissedGraspPolicy::Retry, 2)]
+    {
         let cfg = config();
         // No object between the fingers: they close fully.
         let server = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, ..Default::default() }).unwrap();
@@ -89,7 +96,14 @@ fn bad_model_output_and_unreachable_poses_never_move_the_arm() {
     // A workspace that excludes everything the camera sees.
     cfg.arm.workspace.x_max = 0.25;
     let p = Pipeline::start(
-        perception(&cfg, vec![Err(ModelError::BoxDecode("degenerate box".into())), answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 400.0)]),
+        perception(
+            &cfg,
+            vec![
+                Err(ModelError::BoxDecode("degenerate box".into())),
+                answer(208.0, 208.0, 40.0),
+                answer(208.0, 208.0, 400.0),
+            ],
+        ),
         Box::new(client(&cfg, &server)),
         cfg.arm.clone(),
         None,
@@ -179,7 +193,11 @@ fn control_socket_reaches_the_daemon() {
     )
     .unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let settings = CommandSettings { socket_path: dir.path().join("control.sock"), objects: cfg.commands.objects.clone(), ..Default::default() };
+    let settings = CommandSettings {
+        socket_path: dir.path().join("control.sock"),
+        objects: cfg.commands.objects.clone(),
+        ..Default::default()
+    };
     let handler: Arc<dyn CommandHandler> = Arc::new(p.handle.clone());
     let server = graspd::command::socket::ControlServer::from_settings(&settings, handler).unwrap();
     let (text, ok) = graspd::command::socket::grasp_cli(&settings.socket_path, "pick up the cup", true, true).unwrap();
@@ -207,7 +225,11 @@ fn run_serves_a_grasp_and_a_stop_and_returns_on_the_shutdown_signal() {
     let server = fake_arm(1.0); // real-time moves: the stop lands mid-grasp
     let dir = tempfile::tempdir().unwrap();
     let systemd = UnixDatagram::bind(dir.path().join("notify")).unwrap();
-    let settings = CommandSettings { socket_path: dir.path().join("control.sock"), objects: cfg.commands.objects.clone(), ..Default::default() };
+    let settings = CommandSettings {
+        socket_path: dir.path().join("control.sock"),
+        objects: cfg.commands.objects.clone(),
+        ..Default::default()
+    };
     let socket = settings.socket_path.clone();
     let stages = Stages {
         // The first answer goes to run's warm-up query.
@@ -271,7 +293,9 @@ fn run_serves_a_grasp_and_a_stop_and_returns_on_the_shutdown_signal() {
     // Both sessions (motion and control) closed on the way out.
     assert_eq!(server.sessions_created(), 2);
     assert_eq!(server.frames().iter().filter(|f| f.uid() == uids::CLOSE_SESSION).count(), 2);
-    let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(format!("out/grasp-{id}.json"))).unwrap()).unwrap();
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join(format!("out/grasp-{id}.json"))).unwrap())
+            .unwrap();
     assert_eq!(rec["outcome"], "stopped", "{rec}");
 
     systemd.set_nonblocking(true).unwrap();
@@ -280,7 +304,9 @@ fn run_serves_a_grasp_and_a_stop_and_returns_on_the_shutdown_signal() {
     while let Ok(n) = systemd.recv(&mut buf) {
         said.push(String::from_utf8_lossy(&buf[..n]).into_owned());
     }
-    let at = |prefix: &str| said.iter().position(|m| m.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix} in {said:?}"));
+    let at = |prefix: &str| {
+        said.iter().position(|m| m.starts_with(prefix)).unwrap_or_else(|| panic!("no {prefix} in {said:?}"))
+    };
     assert!(at("STATUS=starting: model warm-up query") < at("READY=1"), "{said:?}");
     assert!(at("READY=1") < at(&format!("STATUS=grasping \"cup\" (#{id})")), "{said:?}");
     assert!(at(&format!("STATUS=ready: #{id} \"cup\" stopped")) < at("STOPPING=1"), "{said:?}");

@@ -15,10 +15,10 @@ use std::time::{Duration, Instant};
 use graspd::arm::kortex::fake::{FakeArmConfig, FakeFault, FakeKortexServer, RecordedFrame};
 use graspd::arm::kortex::uids;
 use graspd::arm::ArmMotion;
-use graspd::geometry::{Base, Pose, Tool};
 use graspd::command::{BusyPolicy, Command};
 use graspd::daemon::pipeline::{Interlock, MotionKind, Outcome, Stage};
 use graspd::daemon::service::Pipeline;
+use graspd::geometry::{Base, Pose, Tool};
 
 /// A fake arm; `holding`: an object between the fingers (a gripper that closes on nothing
 /// is a missed grasp).
@@ -61,7 +61,9 @@ fn stop_and_shutdown_interrupt_a_stalled_link_at_once() {
     let p = pipeline(&server, 1, None);
     server.inject(FakeFault::StallLinkOnNextMove);
     let id = common::grasp(&p.handle, "cup", false).id.unwrap();
-    wait_until("the stalled move", Duration::from_secs(10), || server.frames().iter().any(|f| f.uid() == uids::EXECUTE_ACTION));
+    wait_until("the stalled move", Duration::from_secs(10), || {
+        server.frames().iter().any(|f| f.uid() == uids::EXECUTE_ACTION)
+    });
     std::thread::sleep(Duration::from_millis(100));
 
     let t0 = Instant::now();
@@ -72,7 +74,12 @@ fn stop_and_shutdown_interrupt_a_stalled_link_at_once() {
     let frames = server.frames();
     let stop = first_after(&frames, uids::STOP, t0).expect("no Stop on the wire");
     let to_wire = stop.at.duration_since(t0);
-    eprintln!("stalled link: stop -> Stop frame {:.1} ms, reply {:.0} ms, grasp ended {:.0} ms", to_wire.as_secs_f64() * 1e3, replied.as_secs_f64() * 1e3, ended.as_secs_f64() * 1e3);
+    eprintln!(
+        "stalled link: stop -> Stop frame {:.1} ms, reply {:.0} ms, grasp ended {:.0} ms",
+        to_wire.as_secs_f64() * 1e3,
+        replied.as_secs_f64() * 1e3,
+        ended.as_secs_f64() * 1e3
+    );
     assert!(to_wire < Duration::from_millis(500), "Stop reached the wire after {to_wire:?}");
     // The stalled arm never acknowledges; `stop` says so instead of hanging.
     assert!(!r.ok && r.error.as_deref().unwrap().contains("did not acknowledge"), "{}", r.to_human());
@@ -118,9 +125,16 @@ fn a_connection_lost_mid_sequence_fails_the_grasp_and_nothing_moves_on_a_new_ses
     assert_eq!(rec.steps_done, 3, "open, pre-grasp and descend ran");
     let kinds: Vec<_> = rec.motions.iter().map(|m| (&m.motion, m.sent)).collect();
     assert_eq!(kinds.len(), 4, "{kinds:?}");
-    assert!(matches!(kinds[3], (MotionKind::Gripper { closed_fraction }, true) if *closed_fraction == 1.0), "{kinds:?}");
+    assert!(
+        matches!(kinds[3], (MotionKind::Gripper { closed_fraction }, true) if *closed_fraction == 1.0),
+        "{kinds:?}"
+    );
     let frames = server.frames();
-    let after: Vec<_> = frames.iter().filter(|f| f.at > dropped_at && uids::is_motion_uid(f.uid())).map(|f| uids::uid_name(f.uid())).collect();
+    let after: Vec<_> = frames
+        .iter()
+        .filter(|f| f.at > dropped_at && uids::is_motion_uid(f.uid()))
+        .map(|f| uids::uid_name(f.uid()))
+        .collect();
     assert!(after.is_empty(), "motion after the loss: {after:?}");
     assert!(first_after(&frames, uids::STOP, dropped_at).is_some(), "no Stop after the loss");
     p.shutdown();
@@ -147,7 +161,11 @@ fn the_json_record_is_the_final_one() {
     let motions = v["motions"].as_array().unwrap();
     assert_eq!(motions.len(), 6);
     assert!(motions.iter().all(|m| m["sent"] == true), "{motions:?}");
-    assert!((motions[1]["target"]["theta_x_deg"].as_f64().unwrap().abs() - 180.0).abs() < 1e-6, "degrees: {}", motions[1]);
+    assert!(
+        (motions[1]["target"]["theta_x_deg"].as_f64().unwrap().abs() - 180.0).abs() < 1e-6,
+        "degrees: {}",
+        motions[1]
+    );
     assert!(v["pose"]["tool_pose"]["theta_x_deg"].is_number() && v["pose"]["kortex_pose"].is_null());
     // The descend goes to the tool pose geometry computed, wrist yaw included (the arm no
     // longer re-derives the yaw from the opening direction).
@@ -161,7 +179,9 @@ fn the_json_record_is_the_final_one() {
     assert!(t["arm_ms"].as_f64().unwrap() > 0.0);
 
     // A failure after steps ran: the pre-grasp is aborted; the gripper had opened.
-    server.inject(FakeFault::AbortNextMove { sub_code: graspd::arm::kortex::proto::SubErrorCodes::ControlOutsideWorkspace });
+    server.inject(FakeFault::AbortNextMove {
+        sub_code: graspd::arm::kortex::proto::SubErrorCodes::ControlOutsideWorkspace,
+    });
     let id = common::grasp(&p.handle, "cup", false).id.unwrap();
     p.handle.wait_for(id, Duration::from_secs(30)).unwrap();
     let v = read(id);

@@ -24,11 +24,7 @@ impl Drop for Killed {
 }
 
 fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// Starts `graspd fake-arm` with `args` and waits until it accepts connections.
@@ -45,10 +41,7 @@ fn start_fake(args: &[&str]) -> (Killed, SocketAddr) {
     let child = Killed(child);
     let start = Instant::now();
     while TcpStream::connect(addr).is_err() {
-        assert!(
-            start.elapsed() < Duration::from_secs(20),
-            "fake-arm did not start"
-        );
+        assert!(start.elapsed() < Duration::from_secs(20), "fake-arm did not start");
         std::thread::sleep(Duration::from_millis(50));
     }
     (child, addr)
@@ -65,19 +58,11 @@ fn threads_and_rss(pid: u32) -> (u64, u64) {
 }
 
 fn settings(addr: SocketAddr) -> ArmSettings {
-    ArmSettings {
-        address: "127.0.0.1".into(),
-        port: addr.port(),
-        call_timeout_ms: 3000,
-        ..ArmSettings::default()
-    }
+    ArmSettings { address: "127.0.0.1".into(), port: addr.port(), call_timeout_ms: 3000, ..ArmSettings::default() }
 }
 
 fn creds() -> ArmCredentials {
-    ArmCredentials {
-        username: "admin".into(),
-        password: "admin".into(),
-    }
+    ArmCredentials { username: "admin".into(), password: "admin".into() }
 }
 
 #[test]
@@ -102,18 +87,10 @@ fn help_lists_every_fault_kind_and_function_uid() {
         "--time-scale",
         "--max-connections",
     ] {
-        assert!(
-            text.contains(want),
-            "`{want}` missing from fake-arm --help:\n{text}"
-        );
+        assert!(text.contains(want), "`{want}` missing from fake-arm --help:\n{text}");
     }
     // What the help lists parses.
-    for spec in [
-        "no-reply:0x20070",
-        "delay:20073:500",
-        "error:20088:3:55:busy",
-        "abort:55",
-    ] {
+    for spec in ["no-reply:0x20070", "delay:20073:500", "error:20088:3:55:busy", "abort:55"] {
         spec.parse::<graspd::arm::kortex::FakeFault>().unwrap();
     }
 }
@@ -150,9 +127,7 @@ fn many_connections_claiming_16_mb_frames_stay_bounded() {
     assert!(rss <= rss0 + 64 * 1024, "{rss0} -> {rss} kB");
     // The 16 MB claims were refused: those connections are closed by the fake.
     let mut buf = [0u8; 1];
-    held[0]
-        .set_read_timeout(Some(Duration::from_secs(5)))
-        .unwrap();
+    held[0].set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     assert!(matches!(held[0].read(&mut buf), Ok(0) | Err(_)));
     // Once the hostile clients leave, a real client is served again.
     drop(held);
@@ -161,18 +136,12 @@ fn many_connections_claiming_16_mb_frames_stay_bounded() {
         match KortexClient::connect(settings(addr).kortex_config(&creds())) {
             Ok(c) => break c,
             Err(e) => {
-                assert!(
-                    start.elapsed() < Duration::from_secs(10),
-                    "no session after the flood: {e}"
-                );
+                assert!(start.elapsed() < Duration::from_secs(10), "no session after the flood: {e}");
                 std::thread::sleep(Duration::from_millis(100));
             }
         }
     };
     client.get_arm_state().unwrap();
     let (threads, _) = threads_and_rss(pid);
-    assert!(
-        threads <= threads0 + 8,
-        "threads not released: {threads0} -> {threads}"
-    );
+    assert!(threads <= threads0 + 8, "threads not released: {threads0} -> {threads}");
 }

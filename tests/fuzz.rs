@@ -67,9 +67,7 @@ impl Rng {
     }
 }
 
-const INTERESTING_BYTES: &[u8] = &[
-    0, 1, 0x7f, 0x80, 0xff, b'\n', b'"', b'{', b'}', b'[', b']', b'.', b'-', b'\\',
-];
+const INTERESTING_BYTES: &[u8] = &[0, 1, 0x7f, 0x80, 0xff, b'\n', b'"', b'{', b'}', b'[', b']', b'.', b'-', b'\\'];
 const INTERESTING_TEXT: &[&str] = &[
     "0",
     "-1",
@@ -114,12 +112,8 @@ fn mutate(rng: &mut Rng, input: &[u8], other: &[u8]) -> Vec<u8> {
             3 if !v.is_empty() => {
                 // Replace a run of digits (a number in text) with an interesting one.
                 let t = INTERESTING_TEXT[rng.below(6)].as_bytes();
-                let start = (at..v.len())
-                    .find(|&i| v[i].is_ascii_digit())
-                    .unwrap_or(at.min(v.len()));
-                let end = (start..v.len())
-                    .find(|&i| !v[i].is_ascii_digit())
-                    .unwrap_or(v.len());
+                let start = (at..v.len()).find(|&i| v[i].is_ascii_digit()).unwrap_or(at.min(v.len()));
+                let end = (start..v.len()).find(|&i| !v[i].is_ascii_digit()).unwrap_or(v.len());
                 v.splice(start..end, t.iter().copied());
             }
             4 if !v.is_empty() => {
@@ -150,28 +144,20 @@ fn mutate(rng: &mut Rng, input: &[u8], other: &[u8]) -> Vec<u8> {
 }
 
 fn budget() -> Duration {
-    let secs = std::env::var("GRASPD_FUZZ_SECS")
-        .ok()
-        .and_then(|s| s.parse::<f64>().ok())
-        .unwrap_or(0.3);
+    let secs = std::env::var("GRASPD_FUZZ_SECS").ok().and_then(|s| s.parse::<f64>().ok()).unwrap_or(0.3);
     Duration::from_secs_f64(secs.max(0.0))
 }
 
 fn seed() -> u64 {
-    std::env::var("GRASPD_FUZZ_SEED")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(0x9e37_79b9_7f4a_7c15)
+    std::env::var("GRASPD_FUZZ_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0x9e37_79b9_7f4a_7c15)
 }
 
 /// Runs `target` on the corpus and on mutations of it for the time budget. `target` returns
 /// whether the input was accepted (for the statistics only).
 fn fuzz(name: &str, corpus: Vec<Vec<u8>>, target: impl Fn(&[u8]) -> bool) {
     assert!(!corpus.is_empty());
-    let mut rng = Rng(seed()
-        ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-            (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-        }));
+    let mut rng =
+        Rng(seed() ^ name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)));
     let deadline = Instant::now() + budget();
     let (mut runs, mut accepted) = (0usize, 0usize);
     let mut pool = corpus.clone();
@@ -219,10 +205,7 @@ fn fuzz(name: &str, corpus: Vec<Vec<u8>>, target: impl Fn(&[u8]) -> bool) {
             break;
         }
     }
-    eprintln!(
-        "fuzz {name}: {runs} inputs, {accepted} accepted, in {:.1?}",
-        budget()
-    );
+    eprintln!("fuzz {name}: {runs} inputs, {accepted} accepted, in {:.1?}", budget());
 }
 
 fn root() -> &'static Path {
@@ -245,23 +228,11 @@ fn kortex_frame_decoder() {
         session_inactivity_timeout: 60000,
         connection_inactivity_timeout: 2000,
     };
-    let pose = base::Pose {
-        x: 0.45,
-        y: 0.0,
-        z: 0.22,
-        theta_x: 180.0,
-        theta_y: 0.0,
-        theta_z: 90.0,
-    };
+    let pose = base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
     let corpus: Vec<Vec<u8>> = [
         KortexFrame::request(0, 1, uids::CREATE_SESSION, session.encode_to_vec()),
         KortexFrame::request(7, 2, uids::KEEP_ALIVE, vec![]),
-        KortexFrame::request(
-            7,
-            3,
-            uids::GET_MEASURED_CARTESIAN_POSE,
-            pose.encode_to_vec(),
-        ),
+        KortexFrame::request(7, 3, uids::GET_MEASURED_CARTESIAN_POSE, pose.encode_to_vec()),
         KortexFrame::request(7, 4, uids::STOP, vec![]),
     ]
     .iter()
@@ -300,25 +271,14 @@ fn control_socket_requests() {
     .iter()
     .map(|s| s.as_bytes().to_vec())
     .collect();
-    let objects: Vec<String> = ["red cup", "cup", "banana", "tennis ball"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let objects: Vec<String> = ["red cup", "cup", "banana", "tennis ball"].iter().map(|s| s.to_string()).collect();
     let parser = UtteranceParser::new(Vocabulary::new(&objects), false);
     fuzz("control_request", corpus, |bytes| {
         let Ok(line) = std::str::from_utf8(bytes) else {
             return false;
         };
         match WireRequest::from_line(line) {
-            Ok(w) => Request::from_wire(
-                &w,
-                &parser,
-                Origin::Socket {
-                    uid: None,
-                    pid: None,
-                },
-            )
-            .is_ok(),
+            Ok(w) => Request::from_wire(&w, &parser, Origin::Socket { uid: None, pid: None }).is_ok(),
             Err(_) => false,
         }
     });
@@ -350,10 +310,7 @@ fn model_manifest() {
 
 #[test]
 fn config_file() {
-    let corpus = vec![
-        read("firmware_config/graspd.toml"),
-        read("firmware_config/demo-fake-arm.toml"),
-    ];
+    let corpus = vec![read("firmware_config/graspd.toml"), read("firmware_config/demo-fake-arm.toml")];
     let path = root().join("firmware_config/fuzzed.toml");
     fuzz("config", corpus, |bytes| {
         let Ok(text) = std::str::from_utf8(bytes) else {
@@ -375,18 +332,11 @@ fn config_file() {
 
 #[test]
 fn torch_file_reader() {
-    let corpus: Vec<Vec<u8>> = [
-        "labels_f32.pt",
-        "labels_f64.pt",
-        "labels_i64.pt",
-        "labels_transposed.pt",
-    ]
-    .iter()
-    .map(|f| read(&format!("tests/eval/{f}")))
-    .collect();
-    fuzz("torchfile", corpus, |bytes| {
-        graspd::eval::torchfile::parse(bytes, "fuzzed.pt").is_ok()
-    });
+    let corpus: Vec<Vec<u8>> = ["labels_f32.pt", "labels_f64.pt", "labels_i64.pt", "labels_transposed.pt"]
+        .iter()
+        .map(|f| read(&format!("tests/eval/{f}")))
+        .collect();
+    fuzz("torchfile", corpus, |bytes| graspd::eval::torchfile::parse(bytes, "fuzzed.pt").is_ok());
 }
 
 #[test]
@@ -403,10 +353,7 @@ fn hand_eye_samples_file() {
 
 #[test]
 fn intrinsics_yaml() {
-    let corpus = vec![
-        read("firmware_config/intrinsics.yaml"),
-        read("tests/geometry/opencv_calib_1280x720.yaml"),
-    ];
+    let corpus = vec![read("firmware_config/intrinsics.yaml"), read("tests/geometry/opencv_calib_1280x720.yaml")];
     fuzz("intrinsics", corpus, |bytes| {
         let Ok(text) = std::str::from_utf8(bytes) else {
             return false;

@@ -13,8 +13,8 @@ use graspd::arm::kortex::fake::FakeKortexServer;
 use graspd::arm::ArmSettings;
 use graspd::calibrate::render::{render_tag, FakeTagCamera, TagScene};
 use graspd::calibrate::{
-    auto_poses, collect, solve_planar_pnp, tag_corners, AprilTagConfig, AprilTagDetector, AutoPosesSettings, CollectError, CollectSettings, FakeTargetDetector,
-    TagDetection,
+    auto_poses, collect, solve_planar_pnp, tag_corners, AprilTagConfig, AprilTagDetector, AutoPosesSettings,
+    CollectError, CollectSettings, FakeTargetDetector, TagDetection,
 };
 use graspd::geometry::frames::{rot_x, rot_y, rot_z, Base, Camera, KortexPose, Pose, Target, Tool};
 use graspd::geometry::handeye::{parse_samples, pose_error, solve_from_files};
@@ -25,7 +25,16 @@ const TAG_ID: u32 = 7;
 const TAG_SIZE: f64 = 0.08;
 
 fn intrinsics() -> Intrinsics {
-    Intrinsics { width: 1280, height: 720, fx: 910.0, fy: 910.0, cx: 639.5, cy: 359.5, skew: 0.0, dist: graspd::geometry::Distortion::none() }
+    Intrinsics {
+        width: 1280,
+        height: 720,
+        fx: 910.0,
+        fy: 910.0,
+        cx: 639.5,
+        cy: 359.5,
+        skew: 0.0,
+        dist: graspd::geometry::Distortion::none(),
+    }
 }
 
 fn scene(det: &AprilTagDetector) -> TagScene {
@@ -35,7 +44,8 @@ fn scene(det: &AprilTagDetector) -> TagScene {
 }
 
 fn detector() -> AprilTagDetector {
-    AprilTagDetector::new(&AprilTagConfig::default()).expect("libapriltag3 must be installed (apt-get install libapriltag3)")
+    AprilTagDetector::new(&AprilTagConfig::default())
+        .expect("libapriltag3 must be installed (apt-get install libapriltag3)")
 }
 
 #[test]
@@ -91,7 +101,10 @@ fn image_without_a_tag_has_no_detection() {
 
 /// The true hand-eye transform of the simulated wrist camera.
 fn tool_t_camera() -> Pose<Tool, Camera> {
-    Pose::from_parts(rot_z(std::f64::consts::FRAC_PI_2) * rot_x(0.035) * rot_y(-0.026), Vector3::new(0.004, 0.056, -0.11))
+    Pose::from_parts(
+        rot_z(std::f64::consts::FRAC_PI_2) * rot_x(0.035) * rot_y(-0.026),
+        Vector3::new(0.004, 0.056, -0.11),
+    )
 }
 
 fn base_t_target(centre: [f64; 3]) -> Pose<Base, Target> {
@@ -122,13 +135,18 @@ fn collect_with_the_fake_arm_then_solve_recovers_the_hand_eye_transform() {
     let auto = AutoPosesSettings { centre_m: [0.5, 0.02, 0.0], ..cs.auto.clone() };
     let mut poses = auto_poses(12, &auto).unwrap();
     // One pose from which the camera sees only table: skipped, with the reason.
-    let away = KortexPose { theta_x: 140.0, ..KortexPose::from_pose(&poses[0]) }.to_pose().unwrap().with_translation(Vector3::new(0.3, -0.35, 0.45));
+    let away = KortexPose { theta_x: 140.0, ..KortexPose::from_pose(&poses[0]) }
+        .to_pose()
+        .unwrap()
+        .with_translation(Vector3::new(0.3, -0.35, 0.45));
     poses.insert(4, away);
     let mut cam = camera_on(&fake, &det, auto.centre_m);
     cam.blank_frames = vec![9]; // and one frame arrives without the tag at all
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("samples.json");
-    let report = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(Some(out.clone()))).unwrap();
+    let report =
+        collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(Some(out.clone())))
+            .unwrap();
     println!("{report}");
     assert_eq!(report.poses, 13);
     assert_eq!(report.samples.len(), 11, "{report}");
@@ -158,7 +176,10 @@ fn collect_with_the_fake_arm_then_solve_recovers_the_hand_eye_transform() {
     let solved = solve_from_files(&out, HandEyeSetup::EyeInHand, HandEyeMethod::Refined, &ext).unwrap();
     let est = Pose::<Tool, Camera>::from_rows(&solved.transform).unwrap();
     let (deg, mm) = pose_error(est.isometry(), tool_t_camera().isometry());
-    println!("hand-eye from {} rendered views: {mm:.3} mm / {deg:.4}° (residual rms {:.3} mm / {:.4}°)", solved.samples, solved.residual_rms_mm, solved.residual_rms_deg);
+    println!(
+        "hand-eye from {} rendered views: {mm:.3} mm / {deg:.4}° (residual rms {:.3} mm / {:.4}°)",
+        solved.samples, solved.residual_rms_mm, solved.residual_rms_deg
+    );
     assert!(mm < 3.0 && deg < 0.3, "tool_T_camera off by {mm:.3} mm / {deg:.4}°");
 }
 
@@ -172,7 +193,16 @@ fn a_pose_outside_the_envelope_is_refused_before_anything_moves() {
     let mut poses = auto_poses(6, &AutoPosesSettings::default()).unwrap();
     poses[5] = poses[5].with_translation(Vector3::new(0.5, 0.0, -0.2)); // below the table
     let start = fake.pose();
-    let err = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &CollectSettings::default().options(None)).unwrap_err();
+    let err = collect(
+        &mut arm,
+        &mut cam,
+        &mut det,
+        &intrinsics(),
+        &poses,
+        &arm_settings,
+        &CollectSettings::default().options(None),
+    )
+    .unwrap_err();
     assert!(matches!(err, CollectError::OutsideEnvelope { index: 5, .. }), "{err}");
     assert!(err.to_string().contains("nothing was moved"));
     assert!(fake.motion_frames().is_empty(), "a motion command was sent");
@@ -186,11 +216,18 @@ fn scripted_detector_views_are_skipped_with_reasons() {
     let arm_settings = settings_for(&fake);
     let mut arm = graspd::arm::connect(&arm_settings, &common::creds()).unwrap();
     let poses = auto_poses(4, &AutoPosesSettings::default()).unwrap();
-    let d = |id: u32, margin: f32| TagDetection { id, hamming: 0, decision_margin: margin, center_px: [0.0; 2], corners_px: [[0.0; 2]; 4] };
+    let d = |id: u32, margin: f32| TagDetection {
+        id,
+        hamming: 0,
+        decision_margin: margin,
+        center_px: [0.0; 2],
+        corners_px: [[0.0; 2]; 4],
+    };
     let mut det = FakeTargetDetector::new([vec![], vec![d(1, 90.0), d(2, 90.0)], vec![d(3, 5.0)], vec![d(4, 90.0)]]);
     let mut cam = camera_on(&fake, &detector(), [0.5, 0.0, 0.0]);
     let cs = CollectSettings { settle_s: 0.0, ..CollectSettings::default() };
-    let report = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(None)).unwrap();
+    let report =
+        collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(None)).unwrap();
     let reasons: Vec<&str> = report.skipped.iter().map(|s| s.reason.as_str()).collect();
     assert_eq!(report.samples.len(), 0);
     assert_eq!(reasons[0], "no tag detected");
@@ -218,7 +255,8 @@ fn frames_exposed_before_the_arrival_are_not_used() {
     let mut det = FakeTargetDetector::new([]);
     let cs = CollectSettings { settle_s: 0.0, max_stale_frames: 2, ..CollectSettings::default() };
     let poses = [Pose::<Base, Tool>::top_down(0.5, 0.0, 0.35, 0.0)];
-    let report = collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(None)).unwrap();
+    let report =
+        collect(&mut arm, &mut cam, &mut det, &intrinsics(), &poses, &arm_settings, &cs.options(None)).unwrap();
     assert_eq!(report.samples.len(), 0);
     assert!(report.skipped[0].reason.contains("no frame exposed after the arm settled"), "{report}");
     assert_eq!(det.calls, 0, "a stale frame reached the detector");
@@ -236,13 +274,17 @@ fn run_collect_refuses_bad_pose_files_and_dry_run_before_connecting() {
     let cs = CollectSettings::default();
     let out = dir.path().join("samples.json");
     std::fs::write(&poses, "{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":0}\n{\"x\":1.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":0}\n").unwrap();
-    let e = run_collect(&arm, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::File(poses.clone()), &out).unwrap_err();
+    let e =
+        run_collect(&arm, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::File(poses.clone()), &out)
+            .unwrap_err();
     assert!(matches!(e, CollectError::OutsideEnvelope { index: 1, .. }), "{e}");
     std::fs::write(&poses, "{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0}\n").unwrap();
-    let e = run_collect(&arm, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::File(poses), &out).unwrap_err();
+    let e = run_collect(&arm, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::File(poses), &out)
+        .unwrap_err();
     assert!(e.to_string().contains("theta_z"), "{e}");
     let dry = ArmSettings { dry_run: true, ..arm.clone() };
-    let e = run_collect(&dry, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::Auto(8), &out).unwrap_err();
+    let e =
+        run_collect(&dry, &creds, &cam, Path::new("/nonexistent.yaml"), &cs, &PoseSource::Auto(8), &out).unwrap_err();
     assert!(matches!(e, CollectError::DryRun(8)), "{e}");
     assert!(!out.exists());
 }
@@ -250,16 +292,24 @@ fn run_collect_refuses_bad_pose_files_and_dry_run_before_connecting() {
 #[test]
 fn lens_distortion_and_other_families() {
     // Barrel distortion in the image, undone on the corners before PnP.
-    let intr = Intrinsics { dist: graspd::geometry::Distortion { k1: -0.12, k2: 0.04, p1: 0.0005, p2: -0.0003, k3: 0.0 }, ..intrinsics() };
+    let intr = Intrinsics {
+        dist: graspd::geometry::Distortion { k1: -0.12, k2: 0.04, p1: 0.0005, p2: -0.0003, k3: 0.0 },
+        ..intrinsics()
+    };
     let mut det = detector();
     let sc = scene(&det);
-    let truth = Pose::<Camera, Target>::from_parts(rot_x(0.4) * rot_y(-0.25) * rot_z(0.8), Vector3::new(0.12, -0.07, 0.42));
+    let truth =
+        Pose::<Camera, Target>::from_parts(rot_x(0.4) * rot_y(-0.25) * rot_z(0.8), Vector3::new(0.12, -0.07, 0.42));
     let found = det.detect_grey(&render_tag(&intr, &truth, &sc)).unwrap();
     assert_eq!(found.len(), 1);
     let px: Vec<Vector2<f64>> = found[0].corners_px.iter().map(|c| Vector2::new(c[0], c[1])).collect();
     let sol = solve_planar_pnp(&intr, &tag_corners(TAG_SIZE), &px, &UndistortCriteria::default()).unwrap();
     let (deg, mm) = pose_error(sol.cam_t_target.isometry(), truth.isometry());
-    println!("distorted view at {:.2} m: PnP error {mm:.3} mm / {deg:.4}°, reprojection {:.3} px", truth.translation().norm(), sol.rms_px);
+    println!(
+        "distorted view at {:.2} m: PnP error {mm:.3} mm / {deg:.4}°, reprojection {:.3} px",
+        truth.translation().norm(),
+        sol.rms_px
+    );
     assert!(mm < 1.0 && deg < 0.2, "{mm:.3} mm / {deg:.4}°");
 
     // tag25h9 through the same code path.

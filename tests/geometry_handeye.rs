@@ -8,7 +8,9 @@ mod common;
 
 use common::{iso, noise, Rng};
 use graspd::geometry::frames::{rot_x, rot_y, rot_z, KortexPose, Pose};
-use graspd::geometry::handeye::{pose_error, solve_from_files, solve_hand_eye, HandEyeMethod, HandEyeSample, SampleRecord};
+use graspd::geometry::handeye::{
+    pose_error, solve_from_files, solve_hand_eye, HandEyeMethod, HandEyeSample, SampleRecord,
+};
 use graspd::geometry::{load_extrinsics, Extrinsics, HandEyeSetup};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Vector3};
 
@@ -137,7 +139,8 @@ impl Stats {
 /// both the robot pose and the target pose. Returns per-method statistics.
 fn monte_carlo(setup: HandEyeSetup, n: usize, trials: usize, seed: u64) -> Vec<(HandEyeMethod, Stats)> {
     let mut rng = Rng::new(seed);
-    let mut out: Vec<(HandEyeMethod, Stats)> = HandEyeMethod::ALL.iter().map(|m| (*m, Stats { rot_deg: vec![], t_mm: vec![] })).collect();
+    let mut out: Vec<(HandEyeMethod, Stats)> =
+        HandEyeMethod::ALL.iter().map(|m| (*m, Stats { rot_deg: vec![], t_mm: vec![] })).collect();
     for _ in 0..trials {
         let scene = match setup {
             HandEyeSetup::EyeInHand => eye_in_hand_scene(&mut rng, n),
@@ -155,7 +158,10 @@ fn monte_carlo(setup: HandEyeSetup, n: usize, trials: usize, seed: u64) -> Vec<(
 
 fn print_table(setup: HandEyeSetup, n: usize, trials: usize, res: &[(HandEyeMethod, Stats)]) {
     eprintln!("\n{setup:?}, {n} samples, {trials} trials, noise 0.5 mm + 0.05° per axis on robot and target poses");
-    eprintln!("{:<11} {:>11} {:>10} {:>10} {:>10} {:>10} {:>10}", "method", "rot mean °", "rot p95 °", "rot max °", "t mean mm", "t p95 mm", "t max mm");
+    eprintln!(
+        "{:<11} {:>11} {:>10} {:>10} {:>10} {:>10} {:>10}",
+        "method", "rot mean °", "rot p95 °", "rot max °", "t mean mm", "t p95 mm", "t max mm"
+    );
     for (m, st) in res {
         eprintln!(
             "{:<11} {:>11.4} {:>10.4} {:>10.4} {:>10.3} {:>10.3} {:>10.3}",
@@ -189,12 +195,19 @@ fn check_monte_carlo(trials: usize, slack: f64) {
                 assert!(worst_r < 0.6 && worst_t < 10.0, "{m}: outlier trial {worst_r}° {worst_t} mm");
             }
             let best = |f: &dyn Fn(&Stats) -> f64| {
-                res.iter().filter(|(m, _)| *m != HandEyeMethod::Refined).map(|(_, s)| f(s)).fold(f64::INFINITY, f64::min)
+                res.iter()
+                    .filter(|(m, _)| *m != HandEyeMethod::Refined)
+                    .map(|(_, s)| f(s))
+                    .fold(f64::INFINITY, f64::min)
             };
             let refined = &res.iter().find(|(m, _)| *m == HandEyeMethod::Refined).unwrap().1;
             let (br, bt) = (best(&|s| Stats::mean(&s.rot_deg)), best(&|s| Stats::mean(&s.t_mm)));
             let (rr, rt) = (Stats::mean(&refined.rot_deg), Stats::mean(&refined.t_mm));
-            eprintln!("refined vs best classical: rotation {:+.1} %, translation {:+.1} %", (rr / br - 1.0) * 100.0, (rt / bt - 1.0) * 100.0);
+            eprintln!(
+                "refined vs best classical: rotation {:+.1} %, translation {:+.1} %",
+                (rr / br - 1.0) * 100.0,
+                (rt / bt - 1.0) * 100.0
+            );
             assert!(rr <= br * (1.0 + slack), "refined rotation {rr} vs best {br}");
             assert!(rt <= bt * (1.0 + slack), "refined translation {rt} vs best {bt}");
         }
@@ -244,7 +257,10 @@ fn solve_from_files_writes_a_loadable_extrinsics_file() {
     let (dr, dt) = pose_error(base_t_camera.isometry(), &scene.x);
     assert!(dr < 1e-7 && dt < 1e-6, "{dr}° {dt} mm");
     let yaml = std::fs::read_to_string(&out).unwrap();
-    assert!(yaml.contains("setup: eye_to_hand") && yaml.contains("base_T_camera") && yaml.contains("method: refined"), "{yaml}");
+    assert!(
+        yaml.contains("setup: eye_to_hand") && yaml.contains("base_T_camera") && yaml.contains("method: refined"),
+        "{yaml}"
+    );
     let json = serde_json::to_value(&report).unwrap();
     assert_eq!(json["transform"].as_array().unwrap().len(), 4);
 
@@ -274,7 +290,11 @@ fn solve_time_scaling() {
             let t = std::time::Instant::now();
             let sol = solve_hand_eye(&s, scene.setup, m).unwrap();
             let (dr, dt) = pose_error(&solved_x(&s, scene.setup, m), &scene.x);
-            eprintln!("hand-eye scaling: {n} samples, {m}: {:.2} s (error {dr:.3}° {dt:.2} mm, rms {:.2} mm)", t.elapsed().as_secs_f64(), sol.rms_mm);
+            eprintln!(
+                "hand-eye scaling: {n} samples, {m}: {:.2} s (error {dr:.3}° {dt:.2} mm, rms {:.2} mm)",
+                t.elapsed().as_secs_f64(),
+                sol.rms_mm
+            );
         }
     }
 }

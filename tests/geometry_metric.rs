@@ -33,7 +33,9 @@ fn raster_iou(a: &GraspRect, b: &GraspRect, step: f64) -> f64 {
     // Only the bounding box of both rectangles can contain set pixels.
     let all: Vec<[f64; 2]> = pa.iter().chain(pb.iter()).copied().collect();
     let lo = |k: usize| (all.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min) / step).floor().max(0.0) as usize;
-    let hi = |k: usize| ((all.iter().map(|p| p[k]).fold(f64::NEG_INFINITY, f64::max) / step).ceil().min(416.0 / step)) as usize;
+    let hi = |k: usize| {
+        ((all.iter().map(|p| p[k]).fold(f64::NEG_INFINITY, f64::max) / step).ceil().min(416.0 / step)) as usize
+    };
     for i in lo(1)..hi(1) {
         let y = (i as f64 + 0.5) * step;
         for j in lo(0)..hi(0) {
@@ -43,11 +45,21 @@ fn raster_iou(a: &GraspRect, b: &GraspRect, step: f64) -> f64 {
             union += (ia || ib) as u64;
         }
     }
-    if union == 0 { 0.0 } else { inter as f64 / union as f64 }
+    if union == 0 {
+        0.0
+    } else {
+        inter as f64 / union as f64
+    }
 }
 
 fn random_rect(rng: &mut Rng) -> GraspRect {
-    GraspRect::new(rng.range(150.0, 266.0), rng.range(150.0, 266.0), rng.range(20.0, 120.0), rng.range(10.0, 60.0), rng.range(0.0, 180.0))
+    GraspRect::new(
+        rng.range(150.0, 266.0),
+        rng.range(150.0, 266.0),
+        rng.range(20.0, 120.0),
+        rng.range(10.0, 60.0),
+        rng.range(0.0, 180.0),
+    )
 }
 
 #[test]
@@ -58,7 +70,13 @@ fn exact_iou_agrees_with_rasterised_iou() {
         let a = random_rect(&mut rng);
         // Often a perturbed copy so that IoU spans the whole range.
         let b = if rng.uniform() < 0.7 {
-            GraspRect::new(a.x + rng.range(-30.0, 30.0), a.y + rng.range(-30.0, 30.0), a.w * rng.range(0.6, 1.4), a.h * rng.range(0.6, 1.4), a.theta_deg + rng.range(-40.0, 40.0))
+            GraspRect::new(
+                a.x + rng.range(-30.0, 30.0),
+                a.y + rng.range(-30.0, 30.0),
+                a.w * rng.range(0.6, 1.4),
+                a.h * rng.range(0.6, 1.4),
+                a.theta_deg + rng.range(-40.0, 40.0),
+            )
         } else {
             random_rect(&mut rng)
         };

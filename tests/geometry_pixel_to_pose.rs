@@ -11,8 +11,8 @@ use graspd::geometry::frames::{rot_x, rot_z, Base, Camera, KortexPose, Pose, Too
 use graspd::geometry::grasp::{pixel_ray_to_plane, pixel_to_pose, pixel_to_pose_cli, PixelToPoseOptions};
 use graspd::geometry::intrinsics::{Distortion, Intrinsics};
 use graspd::geometry::working::{RoiSpec, WorkingImageMap};
-use graspd::grasp::GraspRect;
 use graspd::geometry::{Extrinsics, ExtrinsicsFile, Geometry, GeometryError, GeometrySettings, HandEyeSetup};
+use graspd::grasp::GraspRect;
 use nalgebra::{Point3, Vector2, Vector3};
 
 fn d435(dist: Distortion) -> Intrinsics {
@@ -58,7 +58,14 @@ fn yaw_err_deg(a: f64, b: f64) -> f64 {
     d.min(180.0 - d)
 }
 
-fn check_recovery(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, cur_yaw: f64, rng: &mut Rng, table_z: f64, label: &str) -> (f64, f64) {
+fn check_recovery(
+    intr: &Intrinsics,
+    base_t_cam: &Pose<Base, Camera>,
+    cur_yaw: f64,
+    rng: &mut Rng,
+    table_z: f64,
+    label: &str,
+) -> (f64, f64) {
     let opts = PixelToPoseOptions { table_z_m: table_z, ..Default::default() };
     let mut worst_pos: f64 = 0.0;
     let mut worst_w: f64 = 0.0;
@@ -79,7 +86,12 @@ fn check_recovery(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, cur_yaw: f
         let r = pixel_to_pose(intr, base_t_cam, &g, &opts, cur_yaw).unwrap_or_else(|e| panic!("{label}: {e}"));
         // Width and yaw come from the two end-points, which the rectangle reproduces exactly.
         assert!((r.width_m - truth.width).abs() < 1e-7, "{label}: width {} vs {}", r.width_m, truth.width);
-        assert!(yaw_err_deg(r.opening_yaw_rad, truth.yaw) < 1e-5, "{label}: yaw {} vs {}", r.opening_yaw_rad, truth.yaw);
+        assert!(
+            yaw_err_deg(r.opening_yaw_rad, truth.yaw) < 1e-5,
+            "{label}: yaw {} vs {}",
+            r.opening_yaw_rad,
+            truth.yaw
+        );
         // The centre pixel is the midpoint of the projected ends, which under tilt and
         // distortion is not quite the projection of the 3-D midpoint (a perspective effect
         // of the ≤ 8 cm segment, ~1 mm at 40° tilt), and exactly 0 for a top-down pinhole.
@@ -88,7 +100,12 @@ fn check_recovery(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, cur_yaw: f
         assert!(pos < 2e-3, "{label}: position error {} mm", pos * 1e3);
         // h is measured perpendicular in the image, which under tilt is not the projection
         // of the 3-D perpendicular: the jaw size is approximate by construction.
-        assert!((r.finger_m - truth.finger).abs() < 0.2 * truth.finger, "{label}: finger {} vs {}", r.finger_m, truth.finger);
+        assert!(
+            (r.finger_m - truth.finger).abs() < 0.2 * truth.finger,
+            "{label}: finger {} vs {}",
+            r.finger_m,
+            truth.finger
+        );
         // Folding: the tool yaw is within 90° of the current wrist yaw.
         assert!(yaw_err_deg(r.tool_yaw_rad, truth.yaw) < 1e-5);
         let turn = (r.tool_yaw_rad - cur_yaw + PI).rem_euclid(2.0 * PI) - PI;
@@ -156,7 +173,9 @@ fn rays_nearly_parallel_to_the_table_are_refused() {
     let g = GraspRect { x: 641.82, y: 500.0, w: 30.0, h: 10.0, theta_deg: 0.0 };
     let e = pixel_to_pose(&intr, &cam, &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
     match e {
-        GeometryError::RayNearlyParallel { elevation_deg, min_deg, .. } => assert!(elevation_deg < min_deg && elevation_deg > 0.0),
+        GeometryError::RayNearlyParallel { elevation_deg, min_deg, .. } => {
+            assert!(elevation_deg < min_deg && elevation_deg > 0.0)
+        }
         other => panic!("{other}"),
     }
     // The same pixel is accepted when the threshold is lowered below its elevation (~8.5°).
@@ -185,7 +204,10 @@ fn size_mismatch_is_a_clear_error() {
         ..Default::default()
     };
     let e = Geometry::load(&settings, 640, 480).unwrap_err();
-    assert!(matches!(e, GeometryError::SizeMismatch { file_width: 1280, file_height: 720, cam_width: 640, cam_height: 480 }));
+    assert!(matches!(
+        e,
+        GeometryError::SizeMismatch { file_width: 1280, file_height: 720, cam_width: 640, cam_height: 480 }
+    ));
     let msg = e.to_string();
     assert!(msg.contains("1280×720") && msg.contains("640×480") && msg.contains("recalibrate"), "{msg}");
     assert!(Geometry::load(&settings, 1280, 720).is_ok());
@@ -299,7 +321,8 @@ fn working_image_grasps_map_back_through_the_roi() {
     ExtrinsicsFile::new(&Extrinsics::EyeToHand { base_t_camera: cam }).save(&ext_path).unwrap();
     for roi in [RoiSpec::TopLeft, RoiSpec::Centred, RoiSpec::Explicit { x: 200, y: 20, side: 640 }] {
         let settings = GeometrySettings { mode: HandEyeSetup::EyeToHand, roi, ..Default::default() };
-        let geo = Geometry::load_from(&settings, &fixture("ros_camera_info_1280x720.yaml"), &ext_path, 1280, 720).unwrap();
+        let geo =
+            Geometry::load_from(&settings, &fixture("ros_camera_info_1280x720.yaml"), &ext_path, 1280, 720).unwrap();
         let truth = Truth { centre: Vector3::new(0.45, -0.02, 0.0), yaw: 0.4, width: 0.05, finger: 0.02 };
         let g_cam = observe(&intr, &cam, &truth);
         let map = WorkingImageMap::new(roi, 1280, 720, 416).unwrap();
@@ -313,7 +336,13 @@ fn working_image_grasps_map_back_through_the_roi() {
 /// The base-frame point on the plane z = `z` that the forward model images at `px`, found
 /// by Newton iterations on `Intrinsics::project` alone (independent of the undistortion
 /// code under test).
-fn seen_at(intr: &Intrinsics, base_t_cam: &Pose<Base, Camera>, px: Vector2<f64>, z: f64, start: Vector3<f64>) -> Vector3<f64> {
+fn seen_at(
+    intr: &Intrinsics,
+    base_t_cam: &Pose<Base, Camera>,
+    px: Vector2<f64>,
+    z: f64,
+    start: Vector3<f64>,
+) -> Vector3<f64> {
     let cam_t_base = base_t_cam.inverse();
     let f = |xy: Vector2<f64>| -> Vector2<f64> {
         let pc = cam_t_base.isometry().transform_point(&Point3::new(xy.x, xy.y, z));
@@ -352,7 +381,13 @@ fn pixel_to_pose_inverts_the_forward_model() {
             let intr = d435(dist);
             let mut worst: f64 = 0.0;
             for _ in 0..30 {
-                let g = GraspRect { x: rng.range(300.0, 980.0), y: rng.range(150.0, 570.0), w: rng.range(30.0, 150.0), h: rng.range(10.0, 40.0), theta_deg: rng.range(0.0, 180.0) };
+                let g = GraspRect {
+                    x: rng.range(300.0, 980.0),
+                    y: rng.range(150.0, 570.0),
+                    w: rng.range(30.0, 150.0),
+                    h: rng.range(10.0, 40.0),
+                    theta_deg: rng.range(0.0, 180.0),
+                };
                 let th = g.theta_deg.to_radians();
                 let c = Vector2::new(g.x, g.y);
                 let along = Vector2::new(th.cos(), th.sin()) * (g.w / 2.0);
@@ -360,7 +395,8 @@ fn pixel_to_pose_inverts_the_forward_model() {
                 let guess = Vector3::new(0.5, 0.0, z);
                 let centre = seen_at(&intr, &cam, c, z, guess);
                 let (ep, em) = (seen_at(&intr, &cam, c + along, z, centre), seen_at(&intr, &cam, c - along, z, centre));
-                let (fp, fm) = (seen_at(&intr, &cam, c + across, z, centre), seen_at(&intr, &cam, c - across, z, centre));
+                let (fp, fm) =
+                    (seen_at(&intr, &cam, c + across, z, centre), seen_at(&intr, &cam, c - across, z, centre));
                 let r = pixel_to_pose(&intr, &cam, &g, &opts, 0.0).unwrap();
                 let a = ep - em;
                 let err = [

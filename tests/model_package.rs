@@ -17,18 +17,11 @@ fn tiny() -> PathBuf {
 /// A copy of the tiny package in a temporary folder, its manifest edited by `edit`.
 fn package_with(edit: impl FnOnce(&mut Value, &Path)) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    for f in [
-        "encode_images.pt",
-        "embed_tokens.pt",
-        "decoder.pt",
-        "tokenizer.json",
-        "manifest.json",
-    ] {
+    for f in ["encode_images.pt", "embed_tokens.pt", "decoder.pt", "tokenizer.json", "manifest.json"] {
         std::fs::copy(tiny().join(f), dir.path().join(f)).unwrap();
     }
     let mut m: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();
     edit(&mut m, dir.path());
     std::fs::write(dir.path().join("manifest.json"), m.to_string()).unwrap();
     dir
@@ -63,10 +56,7 @@ fn absurd_sizes_are_refused_naming_the_field() {
     ] {
         let dir = package_with(|m, _| m[field] = value.clone());
         let e = load_error(dir.path());
-        assert!(
-            e.contains(field) && e.contains("manifest.json"),
-            "{field} = {value}: {e}"
-        );
+        assert!(e.contains(field) && e.contains("manifest.json"), "{field} = {value}: {e}");
     }
     // What the machine can hold: layers × heads × head_dim within their own bounds, but a
     // KV cache larger than this machine's memory.
@@ -78,16 +68,10 @@ fn absurd_sizes_are_refused_naming_the_field() {
     });
     let e = load_error(dir.path());
     assert!(e.contains("MiB per query"), "{e}");
-    for (key, value) in [
-        ("loc_count", serde_json::json!(i64::MAX)),
-        ("loc0", serde_json::json!(i64::MAX)),
-    ] {
+    for (key, value) in [("loc_count", serde_json::json!(i64::MAX)), ("loc0", serde_json::json!(i64::MAX))] {
         let dir = package_with(|m, _| m["token_ids"][key] = value.clone());
         let e = load_error(dir.path());
-        assert!(
-            e.contains(&format!("token_ids.{key}")) || e.contains("token_ids.loc0"),
-            "{key}: {e}"
-        );
+        assert!(e.contains(&format!("token_ids.{key}")) || e.contains("token_ids.loc0"), "{key}: {e}");
     }
     // LM_new's grasp0: not on an MLP package.
     let dir = package_with(|m, _| m["token_ids"]["grasp0"] = 5.into());
@@ -116,14 +100,8 @@ fn dims_that_disagree_with_the_modules_are_refused_at_load() {
     ] {
         let dir = package_with(|m, _| m[field] = value.into());
         let e = load_error(dir.path());
-        assert!(
-            e.contains("disagrees with the package's modules") && e.contains(field),
-            "{field} = {value}: {e}"
-        );
-        assert!(
-            !e.contains('\n') && !e.contains("Traceback") && !e.contains("frame #"),
-            "{field}: not one line: {e}"
-        );
+        assert!(e.contains("disagrees with the package's modules") && e.contains(field), "{field} = {value}: {e}");
+        assert!(!e.contains('\n') && !e.contains("Traceback") && !e.contains("frame #"), "{field}: not one line: {e}");
     }
 }
 
@@ -137,40 +115,21 @@ fn the_files_map_is_used_and_confined_to_the_package() {
     model::load(dir.path(), "cpu").unwrap();
     let dir = package_with(|m, _| m["files"]["decoder"] = "missing.pt".into());
     let e = load_error(dir.path());
-    assert!(
-        e.contains("files.decoder") && e.contains("missing.pt"),
-        "{e}"
-    );
+    assert!(e.contains("files.decoder") && e.contains("missing.pt"), "{e}");
     // Confined: no `..`, no absolute path, no symlink out of the folder.
-    for bad in [
-        "../../../etc/passwd",
-        "/etc/passwd",
-        "sub/../../decoder.pt",
-        "",
-    ] {
+    for bad in ["../../../etc/passwd", "/etc/passwd", "sub/../../decoder.pt", ""] {
         let dir = package_with(|m, _| m["files"]["decoder"] = bad.into());
         let e = load_error(dir.path());
         assert!(e.contains("files.decoder"), "{bad:?}: {e}");
     }
     let outside = tempfile::tempdir().unwrap();
-    std::fs::copy(
-        tiny().join("tokenizer.json"),
-        outside.path().join("tokenizer.json"),
-    )
-    .unwrap();
+    std::fs::copy(tiny().join("tokenizer.json"), outside.path().join("tokenizer.json")).unwrap();
     let dir = package_with(|m, p| {
-        std::os::unix::fs::symlink(
-            outside.path().join("tokenizer.json"),
-            p.join("tok-link.json"),
-        )
-        .unwrap();
+        std::os::unix::fs::symlink(outside.path().join("tokenizer.json"), p.join("tok-link.json")).unwrap();
         m["files"]["tokenizer"] = "tok-link.json".into();
     });
     let e = load_error(dir.path());
-    assert!(
-        e.contains("files.tokenizer") && e.contains("outside the package folder"),
-        "{e}"
-    );
+    assert!(e.contains("files.tokenizer") && e.contains("outside the package folder"), "{e}");
     let dir = package_with(|m, _| {
         m["files"].as_object_mut().unwrap().remove("embed_tokens");
     });
@@ -188,27 +147,17 @@ fn a_corrupt_module_file_is_one_line_naming_it() {
         x = x.wrapping_mul(1_103_515_245).wrapping_add(12345);
         *b = (x >> 16) as u8;
     }
-    for (what, bytes) in [
-        ("truncated", full[..full.len() / 3].to_vec()),
-        ("random", random),
-        ("empty", Vec::new()),
-    ] {
+    for (what, bytes) in [("truncated", full[..full.len() / 3].to_vec()), ("random", random), ("empty", Vec::new())] {
         let dir = package_with(|_, p| std::fs::write(p.join("decoder.pt"), &bytes).unwrap());
         let e = load_error(dir.path());
         assert!(e.contains("decoder.pt"), "{what}: {e}");
-        assert!(
-            !e.contains('\n') && !e.contains("frame #") && !e.contains("Exception raised from"),
-            "{what}: {e}"
-        );
+        assert!(!e.contains('\n') && !e.contains("frame #") && !e.contains("Exception raised from"), "{what}: {e}");
         let out = Command::new(env!("CARGO_BIN_EXE_graspd"))
             .args(["infer", "--model"])
             .arg(dir.path())
             .args([
                 "--image",
-                concat!(
-                    env!("CARGO_MANIFEST_DIR"),
-                    "/firmware_config/recorded/frame_000.png"
-                ),
+                concat!(env!("CARGO_MANIFEST_DIR"), "/firmware_config/recorded/frame_000.png"),
                 "--object",
                 "cup",
             ])
@@ -217,10 +166,7 @@ fn a_corrupt_module_file_is_one_line_naming_it() {
             .unwrap();
         assert_eq!(out.status.code(), Some(1), "{what}");
         let stderr = String::from_utf8_lossy(&out.stderr);
-        let lines: Vec<&str> = stderr
-            .lines()
-            .filter(|l| !l.trim().is_empty() && !l.contains(" INFO "))
-            .collect();
+        let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty() && !l.contains(" INFO ")).collect();
         assert_eq!(lines.len(), 1, "{what}: expected one line:\n{stderr}");
         assert!(lines[0].contains("decoder.pt"), "{what}: {stderr}");
     }
@@ -231,12 +177,15 @@ fn a_corrupt_module_file_is_one_line_naming_it() {
 #[test]
 fn lm_new_grasp_token_range_is_checked() {
     let lm = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/packages/tiny-lm-fp32");
-    for (value, want) in [(i64::MAX, "outside the vocabulary"), (-3, "outside the vocabulary"), (1024 + 5, "must not overlap")] {
+    for (value, want) in
+        [(i64::MAX, "outside the vocabulary"), (-3, "outside the vocabulary"), (1024 + 5, "must not overlap")]
+    {
         let dir = tempfile::tempdir().unwrap();
         for f in ["encode_images.pt", "embed_tokens.pt", "decoder.pt", "tokenizer.json", "manifest.json"] {
             std::fs::copy(lm.join(f), dir.path().join(f)).unwrap();
         }
-        let mut m: Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();
+        let mut m: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("manifest.json")).unwrap()).unwrap();
         assert_eq!(m["token_ids"]["loc0"], 1024, "the tiny tokenizer's <loc0000>");
         m["token_ids"]["grasp0"] = value.into();
         std::fs::write(dir.path().join("manifest.json"), m.to_string()).unwrap();

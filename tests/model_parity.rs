@@ -92,7 +92,10 @@ fn prompts_match_reference_tokenization() {
         let m = Manifest::load(&pkg).unwrap();
         let p = Prompter::load(&m.file(&pkg, "tokenizer").unwrap(), &m).unwrap();
         for (case, _, object) in cases() {
-            let exp: Value = serde_json::from_str(&std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap()).unwrap();
+            let exp: Value = serde_json::from_str(
+                &std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap(),
+            )
+            .unwrap();
             assert_eq!(p.detect(&object).unwrap(), ids(&exp["turn1_prompt_ids"]), "{} {case}", pkg.display());
             if !exp["turn2_prompt_ids"].is_null() {
                 assert_eq!(p.grasp(&object).unwrap(), ids(&exp["turn2_prompt_ids"]), "{} {case}", pkg.display());
@@ -110,13 +113,17 @@ fn queries_match_reference() {
         let mut vcot = model::load(&pkg, "cpu").unwrap();
         let int8 = pkg.to_string_lossy().contains("int8");
         for (case, image, object) in cases() {
-            let exp: Value = serde_json::from_str(&std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap()).unwrap();
+            let exp: Value = serde_json::from_str(
+                &std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap(),
+            )
+            .unwrap();
             let img = image::open(&image).unwrap().to_rgb8();
             let w = preprocess::working_image(&img, vcot.working_size());
             let got = vcot.query(&w, &object);
             let tag = format!("{} {case}", pkg.file_name().unwrap().to_string_lossy());
             if exp["ok"] == Value::Bool(false) {
-                let err = got.expect_err(&format!("{tag}: reference failed ({}) but the runtime did not", exp["error"]));
+                let err =
+                    got.expect_err(&format!("{tag}: reference failed ({}) but the runtime did not", exp["error"]));
                 assert!(matches!(err, ModelError::BoxDecode(_) | ModelError::BadOutput(_)), "{tag}: {err}");
                 checked_fail += 1;
                 continue;
@@ -137,7 +144,12 @@ fn queries_match_reference() {
                 assert_eq!(got.grasp_ids, ids(&exp["grasp_token_ids"]), "{tag}: grasp tokens");
             }
             let g = &exp["grasp"];
-            let want = [g["x"].as_f64().unwrap(), g["y"].as_f64().unwrap(), g["w"].as_f64().unwrap(), g["h"].as_f64().unwrap()];
+            let want = [
+                g["x"].as_f64().unwrap(),
+                g["y"].as_f64().unwrap(),
+                g["w"].as_f64().unwrap(),
+                g["h"].as_f64().unwrap(),
+            ];
             assert_eq!([got.grasp.x, got.grasp.y, got.grasp.w, got.grasp.h], want, "{tag}: grasp");
             assert!((got.grasp.theta_deg - g["theta_deg"].as_f64().unwrap()).abs() < 1e-9, "{tag}: angle");
             checked_ok += 1;
@@ -156,7 +168,8 @@ fn package_errors_are_clear() {
     assert!(e.contains("manifest.json"), "{e}");
     // A manifest from a future exporter is refused, not misread.
     let pkg = &packages()[0];
-    let mut manifest: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pkg.join("manifest.json")).unwrap()).unwrap();
+    let mut manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(pkg.join("manifest.json")).unwrap()).unwrap();
     manifest["format_version"] = 99.into();
     std::fs::write(dir.path().join("manifest.json"), manifest.to_string()).unwrap();
     let e = model::load(dir.path(), "cpu").err().unwrap().to_string();

@@ -16,21 +16,9 @@ fn root() -> PathBuf {
 /// The command lines of the first `sh` block after the section heading.
 fn readme_commands() -> Vec<String> {
     let readme = std::fs::read_to_string(root().join("README.md")).unwrap();
-    let section = &readme[readme
-        .find(SECTION)
-        .expect("the README has the demo section")..];
-    let block = section
-        .split("```sh\n")
-        .nth(1)
-        .expect("a sh block")
-        .split("```")
-        .next()
-        .unwrap();
-    block
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(str::to_string)
-        .collect()
+    let section = &readme[readme.find(SECTION).expect("the README has the demo section")..];
+    let block = section.split("```sh\n").nth(1).expect("a sh block").split("```").next().unwrap();
+    block.lines().filter(|l| !l.trim().is_empty()).map(str::to_string).collect()
 }
 
 /// Shell words of a simple command line: spaces split, double quotes group.
@@ -57,15 +45,9 @@ fn words(line: &str) -> Vec<String> {
 
 fn command(line: &str) -> Command {
     let w = words(line);
-    assert_eq!(
-        w[0], "target/debug/graspd",
-        "the README's commands run the built binary: {line}"
-    );
+    assert_eq!(w[0], "target/debug/graspd", "the README's commands run the built binary: {line}");
     let mut c = Command::new(env!("CARGO_BIN_EXE_graspd"));
-    c.args(&w[1..])
-        .current_dir(root())
-        .env("OMP_NUM_THREADS", "1")
-        .env("RUST_LOG", "info");
+    c.args(&w[1..]).current_dir(root()).env("OMP_NUM_THREADS", "1").env("RUST_LOG", "info");
     c
 }
 
@@ -112,21 +94,9 @@ impl MachineLock {
 fn the_readme_lists_three_commands_two_in_the_background() {
     let cmds = readme_commands();
     assert_eq!(cmds.len(), 3, "{cmds:?}");
-    assert!(
-        cmds[0].contains(" fake-arm ") && cmds[0].ends_with(" &"),
-        "{}",
-        cmds[0]
-    );
-    assert!(
-        cmds[1].contains(" run ") && cmds[1].ends_with(" &"),
-        "{}",
-        cmds[1]
-    );
-    assert!(
-        cmds[2].contains(" grasp \"grasp the cup\" --wait"),
-        "{}",
-        cmds[2]
-    );
+    assert!(cmds[0].contains(" fake-arm ") && cmds[0].ends_with(" &"), "{}", cmds[0]);
+    assert!(cmds[1].contains(" run ") && cmds[1].ends_with(" &"), "{}", cmds[1]);
+    assert!(cmds[2].contains(" grasp \"grasp the cup\" --wait"), "{}", cmds[2]);
 }
 
 #[cfg(feature = "libtorch")]
@@ -137,24 +107,14 @@ fn the_readme_demo_grasps_the_cup() {
     let bg = |line: &str| -> Background {
         let line = line.strip_suffix('&').unwrap().trim_end();
         Background(
-            command(line)
-                .stdout(std::process::Stdio::null())
-                .stderr(std::process::Stdio::null())
-                .spawn()
-                .unwrap(),
+            command(line).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap(),
         )
     };
     let mut arm = bg(&cmds[0]);
     let t = Instant::now();
     while std::net::TcpStream::connect("127.0.0.1:10000").is_err() {
-        assert!(
-            arm.0.try_wait().unwrap().is_none(),
-            "fake-arm exited (is TCP 10000 in use?)"
-        );
-        assert!(
-            t.elapsed() < Duration::from_secs(20),
-            "the fake arm did not listen on 10000"
-        );
+        assert!(arm.0.try_wait().unwrap().is_none(), "fake-arm exited (is TCP 10000 in use?)");
+        assert!(t.elapsed() < Duration::from_secs(20), "the fake arm did not listen on 10000");
         std::thread::sleep(Duration::from_millis(50));
     }
     let socket = Path::new("/tmp/graspd-demo/control.sock");
@@ -162,30 +122,19 @@ fn the_readme_demo_grasps_the_cup() {
     let mut daemon = bg(&cmds[1]);
     let t = Instant::now();
     while !socket.exists() {
-        assert!(
-            daemon.0.try_wait().unwrap().is_none(),
-            "graspd run exited before opening its socket"
-        );
-        assert!(
-            t.elapsed() < Duration::from_secs(60),
-            "graspd run did not open its socket"
-        );
+        assert!(daemon.0.try_wait().unwrap().is_none(), "graspd run exited before opening its socket");
+        assert!(t.elapsed() < Duration::from_secs(60), "graspd run did not open its socket");
         std::thread::sleep(Duration::from_millis(50));
     }
     let out = command(&cmds[2]).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{}\n{stdout}\n{}",
-        cmds[2],
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}\n{stdout}\n{}", cmds[2], String::from_utf8_lossy(&out.stderr));
     assert!(stdout.contains("succeeded"), "{stdout}");
     // And the record says the same, with the arm's motions in it.
     let mut json = command(&cmds[2].replace("--wait", "--wait --json"));
     let out = json.output().unwrap();
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout)
-        .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
+    let v: serde_json::Value =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stdout)));
     assert_eq!(v["result"]["outcome"], "succeeded", "{v}");
     drop(daemon);
     drop(arm);

@@ -22,11 +22,7 @@ use crate::geometry::{Base, KortexPose, Pose, Tool};
 
 /// `graspd fake-arm --listen 127.0.0.1:PORT [--fault SPEC]…`: serves until
 /// the process is killed. Fault specs: see `FakeFault::from_str`.
-pub fn run_fake_arm(
-    listen: &str,
-    cfg: FakeArmConfig,
-    faults: &[FakeFault],
-) -> Result<Infallible, FakeError> {
+pub fn run_fake_arm(listen: &str, cfg: FakeArmConfig, faults: &[FakeFault]) -> Result<Infallible, FakeError> {
     let server = FakeKortexServer::start(listen, cfg)?;
     for f in faults {
         server.inject(f.clone());
@@ -71,9 +67,7 @@ pub enum ArmCommand {
 
 /// Parses `x,y,z,theta_x,theta_y,theta_z` in metres and degrees (Kortex units).
 pub fn parse_pose_arg(s: &str) -> Result<Pose<Base, Tool>, ArmError> {
-    KortexPose::parse_csv(s)
-        .and_then(|k| k.to_pose())
-        .map_err(|e| ArmError::InvalidInput(format!("pose {s:?}: {e}")))
+    KortexPose::parse_csv(s).and_then(|k| k.to_pose()).map_err(|e| ArmError::InvalidInput(format!("pose {s:?}: {e}")))
 }
 
 /// Printable outcome of one command (`--json` prints `serde_json` of it).
@@ -90,16 +84,7 @@ pub struct ArmCommandOutput {
 
 impl std::fmt::Display for ArmCommandOutput {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{}: ok{}",
-            self.command,
-            if self.dry_run {
-                " (dry run, nothing sent)"
-            } else {
-                ""
-            }
-        )?;
+        write!(f, "{}: ok{}", self.command, if self.dry_run { " (dry run, nothing sent)" } else { "" })?;
         if let Some(s) = &self.state {
             write!(f, "\n  state:   {s}")?;
         }
@@ -142,19 +127,9 @@ pub fn run_arm_command(
     run_on(arm, cmd, settings)
 }
 
-fn run_on(
-    arm: &mut dyn Arm,
-    cmd: &ArmCommand,
-    settings: &ArmSettings,
-) -> Result<ArmCommandOutput, ArmError> {
-    let mut out = ArmCommandOutput {
-        command: String::new(),
-        ok: true,
-        dry_run: false,
-        state: None,
-        pose: None,
-        gripper: None,
-    };
+fn run_on(arm: &mut dyn Arm, cmd: &ArmCommand, settings: &ArmSettings) -> Result<ArmCommandOutput, ArmError> {
+    let mut out =
+        ArmCommandOutput { command: String::new(), ok: true, dry_run: false, state: None, pose: None, gripper: None };
     match cmd {
         ArmCommand::Status => {
             out.command = "status".into();
@@ -176,34 +151,24 @@ fn run_on(
             out.state = Some(state_name(arm.arm_state()?));
         }
         ArmCommand::Open => {
-            return run_on(arm, &ArmCommand::Gripper(0.0), settings).map(|o| ArmCommandOutput {
-                command: "open".into(),
-                ..o
-            })
+            return run_on(arm, &ArmCommand::Gripper(0.0), settings)
+                .map(|o| ArmCommandOutput { command: "open".into(), ..o })
         }
         ArmCommand::Close => {
-            return run_on(arm, &ArmCommand::Gripper(1.0), settings).map(|o| ArmCommandOutput {
-                command: "close".into(),
-                ..o
-            })
+            return run_on(arm, &ArmCommand::Gripper(1.0), settings)
+                .map(|o| ArmCommandOutput { command: "close".into(), ..o })
         }
         ArmCommand::Gripper(p) => {
             let (name, position) = ("gripper", *p);
             out.command = name.into();
             if !(position.is_finite() && (0.0..=1.0).contains(&position)) {
-                return Err(ArmError::InvalidInput(format!(
-                    "gripper position {position} is outside 0..1"
-                )));
+                return Err(ArmError::InvalidInput(format!("gripper position {position} is outside 0..1")));
             }
             match arm.set_gripper(position, settings.gripper_timeout()) {
                 Ok(v) => out.gripper = Some(v),
                 Err(e) => {
                     let stop_outcome = stop_after_failure(arm);
-                    return Err(ArmError::CommandFailed {
-                        command: name.into(),
-                        cause: Box::new(e),
-                        stop_outcome,
-                    });
+                    return Err(ArmError::CommandFailed { command: name.into(), cause: Box::new(e), stop_outcome });
                 }
             }
         }

@@ -104,11 +104,7 @@ pub enum ArmError {
     #[error("target refused by the safety envelope: {0}")]
     Safety(#[from] SafetyViolation),
     #[error("{what} was aborted by the arm: {reason} (sub-code {sub_code})")]
-    Aborted {
-        what: String,
-        sub_code: u32,
-        reason: String,
-    },
+    Aborted { what: String, sub_code: u32, reason: String },
     #[error("{what} did not finish within {timeout_s:.1} s")]
     MotionTimeout { what: String, timeout_s: f64 },
     #[error("{what} was interrupted by stop")]
@@ -131,11 +127,7 @@ pub enum ArmError {
     /// A single `graspd arm` command (move, home, gripper) failed and Stop was tried.
     /// The cause is in the message, not chained as a source, so it prints once.
     #[error("{command} failed: {cause}; stop {stop_outcome}")]
-    CommandFailed {
-        command: String,
-        cause: Box<ArmError>,
-        stop_outcome: String,
-    },
+    CommandFailed { command: String, cause: Box<ArmError>, stop_outcome: String },
 }
 
 /// The motion half of the hardware boundary: one link that moves the arm and its gripper,
@@ -209,16 +201,9 @@ impl<T: ArmMotion + ArmControl + ?Sized> Arm for T {}
 /// One motion command as recorded by [`DryRunArm`] (records show it as `daemon::record::MotionKind`).
 #[derive(Debug, Clone, PartialEq)]
 pub enum PlannedMotion {
-    MoveTo {
-        target: Pose<Base, Tool>,
-        speed: CartesianSpeed,
-    },
-    Home {
-        action_name: String,
-    },
-    Gripper {
-        position: f64,
-    },
+    MoveTo { target: Pose<Base, Tool>, speed: CartesianSpeed },
+    Home { action_name: String },
+    Gripper { position: f64 },
     Stop,
 }
 
@@ -233,10 +218,7 @@ pub struct DryRunArm<A> {
 
 impl<A> DryRunArm<A> {
     pub fn new(inner: Option<A>) -> Self {
-        Self {
-            inner,
-            plan: Vec::new(),
-        }
+        Self { inner, plan: Vec::new() }
     }
     pub fn plan(&self) -> &[PlannedMotion] {
         &self.plan
@@ -251,9 +233,7 @@ impl<A> DryRunArm<A> {
     fn read<T>(&self, f: impl FnOnce(&A) -> Result<T, ArmError>) -> Result<T, ArmError> {
         match self.inner.as_ref() {
             Some(a) => f(a),
-            None => Err(ArmError::InvalidInput(
-                "dry run without an arm connection has no measurements".into(),
-            )),
+            None => Err(ArmError::InvalidInput("dry run without an arm connection has no measurements".into())),
         }
     }
 }
@@ -266,17 +246,12 @@ impl<A> ArmMotion for DryRunArm<A> {
         _timeout: Duration,
     ) -> Result<(), ArmError> {
         log::info!("dry run: would move to {target}");
-        self.plan.push(PlannedMotion::MoveTo {
-            target: *target,
-            speed: *speed,
-        });
+        self.plan.push(PlannedMotion::MoveTo { target: *target, speed: *speed });
         Ok(())
     }
     fn home(&mut self, action_name: &str, _timeout: Duration) -> Result<(), ArmError> {
         log::info!("dry run: would run action {action_name:?}");
-        self.plan.push(PlannedMotion::Home {
-            action_name: action_name.to_owned(),
-        });
+        self.plan.push(PlannedMotion::Home { action_name: action_name.to_owned() });
         Ok(())
     }
     fn set_gripper(&mut self, position: f64, _timeout: Duration) -> Result<f64, ArmError> {
@@ -394,26 +369,17 @@ mod tests {
     fn dry_run_records_motion_and_fails_reads_without_an_arm() {
         let mut dry: DryRunArm<KortexClient> = DryRunArm::new(None);
         assert!(dry.is_dry_run() && dry.interrupt().is_none());
-        let speed = CartesianSpeed {
-            linear_mps: 0.1,
-            angular_radps: 0.5,
-        };
+        let speed = CartesianSpeed { linear_mps: 0.1, angular_radps: 0.5 };
         let pose = Pose::<Base, Tool>::top_down(0.4, 0.0, 0.3, 0.0);
-        dry.move_to_pose(&pose, &speed, Duration::from_secs(1))
-            .unwrap();
+        dry.move_to_pose(&pose, &speed, Duration::from_secs(1)).unwrap();
         dry.set_gripper(0.2, Duration::from_secs(1)).unwrap();
         dry.home("Home", Duration::from_secs(1)).unwrap();
         assert_eq!(
             dry.plan(),
             &[
-                PlannedMotion::MoveTo {
-                    target: pose,
-                    speed
-                },
+                PlannedMotion::MoveTo { target: pose, speed },
                 PlannedMotion::Gripper { position: 0.2 },
-                PlannedMotion::Home {
-                    action_name: "Home".into()
-                }
+                PlannedMotion::Home { action_name: "Home".into() }
             ]
         );
         assert!(dry.measured_pose().is_err());

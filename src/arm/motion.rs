@@ -53,10 +53,7 @@ pub struct GraspReport {
 pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Step>, ArmError> {
     let env = SafetyEnvelope::from_settings(settings);
     if !grasp.tool_pose.is_finite() {
-        return Err(ArmError::InvalidInput(format!(
-            "grasp tool pose {:?} is not finite",
-            grasp.tool_pose
-        )));
+        return Err(ArmError::InvalidInput(format!("grasp tool pose {:?} is not finite", grasp.tool_pose)));
     }
     env.check_opening(grasp.opening_m)?;
     // Open wider than the object by the margin, as far as the stroke allows.
@@ -68,57 +65,23 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     let lift = raised(&at, settings.lift_height_m);
 
     let mut steps = vec![
-        Step {
-            label: "open gripper",
-            kind: StepKind::Gripper {
-                position: open_position,
-            },
-        },
-        Step {
-            label: "pre-grasp",
-            kind: StepKind::MoveTo(pre),
-        },
-        Step {
-            label: "descend",
-            kind: StepKind::MoveTo(at),
-        },
-        Step {
-            label: "close gripper",
-            kind: StepKind::Gripper { position: 1.0 },
-        },
-        Step {
-            label: "lift",
-            kind: StepKind::MoveTo(lift),
-        },
+        Step { label: "open gripper", kind: StepKind::Gripper { position: open_position } },
+        Step { label: "pre-grasp", kind: StepKind::MoveTo(pre) },
+        Step { label: "descend", kind: StepKind::MoveTo(at) },
+        Step { label: "close gripper", kind: StepKind::Gripper { position: 1.0 } },
+        Step { label: "lift", kind: StepKind::MoveTo(lift) },
     ];
     if let Some(place) = &settings.place {
         let p = place.to_pose();
         let above = raised(&p, settings.approach_clearance_m);
         steps.extend([
-            Step {
-                label: "above place",
-                kind: StepKind::MoveTo(above),
-            },
-            Step {
-                label: "place",
-                kind: StepKind::MoveTo(p),
-            },
-            Step {
-                label: "release",
-                kind: StepKind::Gripper {
-                    position: open_position,
-                },
-            },
-            Step {
-                label: "retreat",
-                kind: StepKind::MoveTo(above),
-            },
+            Step { label: "above place", kind: StepKind::MoveTo(above) },
+            Step { label: "place", kind: StepKind::MoveTo(p) },
+            Step { label: "release", kind: StepKind::Gripper { position: open_position } },
+            Step { label: "retreat", kind: StepKind::MoveTo(above) },
         ]);
     } else if settings.home_after_grasp {
-        steps.push(Step {
-            label: "home",
-            kind: StepKind::Home(settings.home_action_name.clone()),
-        });
+        steps.push(Step { label: "home", kind: StepKind::Home(settings.home_action_name.clone()) });
     }
     for s in &steps {
         if let StepKind::MoveTo(p) = &s.kind {
@@ -172,10 +135,7 @@ pub fn execute_plan<A: ArmMotion + ?Sized>(
     steps: &[Step],
     settings: &ArmSettings,
 ) -> Result<GraspReport, ArmError> {
-    let mut report = GraspReport {
-        steps_done: 0,
-        closed_position: None,
-    };
+    let mut report = GraspReport { steps_done: 0, closed_position: None };
     execute_plan_into(arm, steps, settings, &mut report).map(|()| report)
 }
 
@@ -209,13 +169,11 @@ fn run_steps<A: ArmMotion + ?Sized>(
                 .check_grasp_pose(p)
                 .map_err(ArmError::from)
                 .and_then(|()| arm.move_to_pose(p, &speed, settings.move_timeout())),
-            StepKind::Gripper { position } => arm
-                .set_gripper(*position, settings.gripper_timeout())
-                .map(|measured| {
-                    if *position >= 1.0 {
-                        report.closed_position = Some(measured);
-                    }
-                }),
+            StepKind::Gripper { position } => arm.set_gripper(*position, settings.gripper_timeout()).map(|measured| {
+                if *position >= 1.0 {
+                    report.closed_position = Some(measured);
+                }
+            }),
             StepKind::Home(name) => arm.home(name, settings.move_timeout()),
         };
         if let Err(e) = result {
@@ -249,28 +207,18 @@ pub fn move_checked<A: ArmMotion + ?Sized>(
     settings: &ArmSettings,
 ) -> Result<(), ArmError> {
     SafetyEnvelope::from_settings(settings).check_pose(target)?;
-    arm.move_to_pose(target, &settings.speed(), settings.move_timeout())
-        .map_err(|e| {
-            let stop_outcome = stop_after_failure(arm);
-            ArmError::CommandFailed {
-                command: "move".into(),
-                cause: Box::new(e),
-                stop_outcome,
-            }
-        })
+    arm.move_to_pose(target, &settings.speed(), settings.move_timeout()).map_err(|e| {
+        let stop_outcome = stop_after_failure(arm);
+        ArmError::CommandFailed { command: "move".into(), cause: Box::new(e), stop_outcome }
+    })
 }
 
 /// Runs the Home action, Stop on failure.
 pub fn home_checked<A: ArmMotion + ?Sized>(arm: &mut A, settings: &ArmSettings) -> Result<(), ArmError> {
-    arm.home(&settings.home_action_name, settings.move_timeout())
-        .map_err(|e| {
-            let stop_outcome = stop_after_failure(arm);
-            ArmError::CommandFailed {
-                command: "home".into(),
-                cause: Box::new(e),
-                stop_outcome,
-            }
-        })
+    arm.home(&settings.home_action_name, settings.move_timeout()).map_err(|e| {
+        let stop_outcome = stop_after_failure(arm);
+        ArmError::CommandFailed { command: "home".into(), cause: Box::new(e), stop_outcome }
+    })
 }
 
 #[cfg(test)]
@@ -281,10 +229,7 @@ mod tests {
     use std::f64::consts::PI;
 
     fn at(x: f64, y: f64, z: f64) -> GraspTarget {
-        GraspTarget {
-            tool_pose: Pose::top_down(x, y, z, 2.0 - PI),
-            opening_m: 0.04,
-        }
+        GraspTarget { tool_pose: Pose::top_down(x, y, z, 2.0 - PI), opening_m: 0.04 }
     }
 
     fn grasp() -> GraspTarget {
@@ -308,37 +253,17 @@ mod tests {
         let s = ArmSettings::default();
         let plan = plan_grasp(&grasp(), &s).unwrap();
         let labels: Vec<_> = plan.iter().map(|s| s.label).collect();
-        assert_eq!(
-            labels,
-            [
-                "open gripper",
-                "pre-grasp",
-                "descend",
-                "close gripper",
-                "lift",
-                "home"
-            ]
-        );
+        assert_eq!(labels, ["open gripper", "pre-grasp", "descend", "close gripper", "lift", "home"]);
         // Opening 0.04 + margin 0.01 = 0.05 of 0.085 → position (0.085-0.05)/0.085.
         match plan[0].kind {
             StepKind::Gripper { position } => assert!((position - 0.035 / 0.085).abs() < 1e-12),
             ref k => panic!("{k:?}"),
         }
-        let StepKind::MoveTo(pre) = plan[1].kind else {
-            panic!()
-        };
-        let StepKind::MoveTo(at) = plan[2].kind else {
-            panic!()
-        };
-        let StepKind::MoveTo(lift) = plan[4].kind else {
-            panic!()
-        };
+        let StepKind::MoveTo(pre) = plan[1].kind else { panic!() };
+        let StepKind::MoveTo(at) = plan[2].kind else { panic!() };
+        let StepKind::MoveTo(lift) = plan[4].kind else { panic!() };
         let (pre, at, lift) = (pre.translation(), KortexPose::from_pose(&at), lift.translation());
-        assert!(
-            (pre.z - 0.13).abs() < 1e-12
-                && (at.z - 0.03).abs() < 1e-12
-                && (lift.z - 0.18).abs() < 1e-12
-        );
+        assert!((pre.z - 0.13).abs() < 1e-12 && (at.z - 0.03).abs() < 1e-12 && (lift.z - 0.18).abs() < 1e-12);
         assert_eq!((pre.x, pre.y), (at.x, at.y), "descent is straight down");
         assert!(at.theta_x == 180.0 && at.theta_y == 0.0, "{at:?}");
         assert!((at.theta_z - (2.0 - PI).to_degrees()).abs() < 1e-9, "geometry's yaw, unchanged: {at:?}");
@@ -350,19 +275,10 @@ mod tests {
     #[test]
     fn plan_with_place_releases_and_retreats() {
         let s = ArmSettings {
-            place: Some(PlacePose {
-                x: 0.4,
-                y: -0.3,
-                z: 0.05,
-                yaw_deg: 90.0,
-            }),
+            place: Some(PlacePose { x: 0.4, y: -0.3, z: 0.05, yaw_deg: 90.0 }),
             ..ArmSettings::default()
         };
-        let labels: Vec<_> = plan_grasp(&grasp(), &s)
-            .unwrap()
-            .iter()
-            .map(|s| s.label)
-            .collect();
+        let labels: Vec<_> = plan_grasp(&grasp(), &s).unwrap().iter().map(|s| s.label).collect();
         assert_eq!(
             labels,
             [
@@ -382,30 +298,20 @@ mod tests {
     #[test]
     fn plan_refuses_before_anything_is_sent() {
         let s = ArmSettings::default();
-        let too_wide = GraspTarget {
-            opening_m: 0.1,
-            ..grasp()
-        };
-        assert!(matches!(
-            plan_grasp(&too_wide, &s),
-            Err(ArmError::Safety(_))
-        ));
+        let too_wide = GraspTarget { opening_m: 0.1, ..grasp() };
+        assert!(matches!(plan_grasp(&too_wide, &s), Err(ArmError::Safety(_))));
         let outside = at(1.5, 0.0, 0.1);
         assert!(matches!(plan_grasp(&outside, &s), Err(ArmError::Safety(_))));
         // The pre-grasp is above z_max although the grasp point is fine.
         let high = at(0.5, 0.0, 0.65);
         assert!(matches!(plan_grasp(&high, &s), Err(ArmError::Safety(_))));
-        let nan = GraspTarget {
-            tool_pose: Pose::top_down(0.5, 0.1, 0.03, f64::NAN),
-            ..grasp()
-        };
-        assert!(matches!(
-            plan_grasp(&nan, &s),
-            Err(ArmError::InvalidInput(_))
-        ));
+        let nan = GraspTarget { tool_pose: Pose::top_down(0.5, 0.1, 0.03, f64::NAN), ..grasp() };
+        assert!(matches!(plan_grasp(&nan, &s), Err(ArmError::InvalidInput(_))));
         // A tool pose that does not point down is refused: the sequence descends along base z.
         let tilted = GraspTarget {
-            tool_pose: KortexPose { x: 0.5, y: 0.1, z: 0.03, theta_x: 160.0, theta_y: 0.0, theta_z: 0.0 }.to_pose().unwrap(),
+            tool_pose: KortexPose { x: 0.5, y: 0.1, z: 0.03, theta_x: 160.0, theta_y: 0.0, theta_z: 0.0 }
+                .to_pose()
+                .unwrap(),
             ..grasp()
         };
         assert!(matches!(

@@ -20,22 +20,11 @@ pub enum SafetyViolation {
     #[error("grasp pose {pose} is not top-down: tool z is {tilt_deg:.2}° from straight down (at most {max_deg}°)")]
     NotTopDown { pose: Pose<Base, Tool>, tilt_deg: f64, max_deg: f64 },
     #[error("({x:.3}, {y:.3}, {z:.3}) m is outside the workspace box {bounds:?}")]
-    OutsideWorkspace {
-        x: f64,
-        y: f64,
-        z: f64,
-        bounds: WorkspaceBox,
-    },
+    OutsideWorkspace { x: f64, y: f64, z: f64, bounds: WorkspaceBox },
     #[error("z = {z:.3} m is below the table plane + minimum height ({floor:.3} m)")]
     BelowTable { z: f64, floor: f64 },
     #[error("({x:.3}, {y:.3}, {z:.3}) m is {distance:.3} m from the base, beyond the {reach:.3} m reach")]
-    OutOfReach {
-        x: f64,
-        y: f64,
-        z: f64,
-        distance: f64,
-        reach: f64,
-    },
+    OutOfReach { x: f64, y: f64, z: f64, distance: f64, reach: f64 },
     #[error("gripper opening {opening:.4} m is outside the gripper's {min:.4}..{max:.4} m")]
     OpeningOutOfRange { opening: f64, min: f64, max: f64 },
 }
@@ -70,28 +59,14 @@ impl SafetyEnvelope {
         let t = p.translation();
         let (x, y, z) = (t.x, t.y, t.z);
         if z < self.floor_z {
-            return Err(SafetyViolation::BelowTable {
-                z,
-                floor: self.floor_z,
-            });
+            return Err(SafetyViolation::BelowTable { z, floor: self.floor_z });
         }
         if !self.workspace.contains([x, y, z]) {
-            return Err(SafetyViolation::OutsideWorkspace {
-                x,
-                y,
-                z,
-                bounds: self.workspace,
-            });
+            return Err(SafetyViolation::OutsideWorkspace { x, y, z, bounds: self.workspace });
         }
         let distance = (x * x + y * y + z * z).sqrt();
         if distance > self.reach_radius {
-            return Err(SafetyViolation::OutOfReach {
-                x,
-                y,
-                z,
-                distance,
-                reach: self.reach_radius,
-            });
+            return Err(SafetyViolation::OutOfReach { x, y, z, distance, reach: self.reach_radius });
         }
         Ok(())
     }
@@ -111,11 +86,7 @@ impl SafetyEnvelope {
     /// Accepts a gripper opening (metres) or says why not.
     pub fn check_opening(&self, opening: f64) -> Result<(), SafetyViolation> {
         if !(opening.is_finite() && opening >= self.min_opening && opening <= self.max_opening) {
-            return Err(SafetyViolation::OpeningOutOfRange {
-                opening,
-                min: self.min_opening,
-                max: self.max_opening,
-            });
+            return Err(SafetyViolation::OpeningOutOfRange { opening, min: self.min_opening, max: self.max_opening });
         }
         Ok(())
     }
@@ -137,10 +108,7 @@ mod tests {
 
     #[test]
     fn accepts_a_pose_inside_everything() {
-        assert_eq!(
-            env().check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.2, 0.3)),
-            Ok(())
-        );
+        assert_eq!(env().check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.2, 0.3)), Ok(()));
     }
 
     #[test]
@@ -163,18 +131,9 @@ mod tests {
             e.check_pose(&Pose::<Base, Tool>::top_down(0.8, 0.45, 0.6, 0.0)),
             Err(SafetyViolation::OutOfReach { .. })
         ));
-        assert!(matches!(
-            e.check_opening(0.09),
-            Err(SafetyViolation::OpeningOutOfRange { .. })
-        ));
-        assert!(matches!(
-            e.check_opening(-0.001),
-            Err(SafetyViolation::OpeningOutOfRange { .. })
-        ));
-        let msg = e
-            .check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0))
-            .unwrap_err()
-            .to_string();
+        assert!(matches!(e.check_opening(0.09), Err(SafetyViolation::OpeningOutOfRange { .. })));
+        assert!(matches!(e.check_opening(-0.001), Err(SafetyViolation::OpeningOutOfRange { .. })));
+        let msg = e.check_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0)).unwrap_err().to_string();
         assert!(msg.contains("below the table"), "{msg}");
     }
 
@@ -182,13 +141,19 @@ mod tests {
     fn grasp_poses_must_point_down() {
         let e = env();
         assert_eq!(e.check_grasp_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.2, 2.5)), Ok(()));
-        let tilted = crate::geometry::KortexPose { x: 0.5, y: 0.0, z: 0.2, theta_x: 170.0, theta_y: 0.0, theta_z: 30.0 }.to_pose().unwrap();
+        let tilted =
+            crate::geometry::KortexPose { x: 0.5, y: 0.0, z: 0.2, theta_x: 170.0, theta_y: 0.0, theta_z: 30.0 }
+                .to_pose()
+                .unwrap();
         assert_eq!(e.check_pose(&tilted), Ok(()), "a tilted pose is fine for a plain move");
         let err = e.check_grasp_pose(&tilted).unwrap_err();
         assert!(matches!(err, SafetyViolation::NotTopDown { tilt_deg, .. } if (tilt_deg - 10.0).abs() < 1e-9), "{err}");
         assert!(err.to_string().contains("not top-down"), "{err}");
         // The position checks still come first.
-        assert!(matches!(e.check_grasp_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0)), Err(SafetyViolation::BelowTable { .. })));
+        assert!(matches!(
+            e.check_grasp_pose(&Pose::<Base, Tool>::top_down(0.5, 0.0, 0.0, 0.0)),
+            Err(SafetyViolation::BelowTable { .. })
+        ));
     }
 
     #[test]

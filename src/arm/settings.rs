@@ -24,14 +24,7 @@ pub struct WorkspaceBox {
 impl Default for WorkspaceBox {
     /// A table-top region in front of a Gen3 mounted at the table edge.
     fn default() -> Self {
-        Self {
-            x_min: 0.20,
-            x_max: 0.80,
-            y_min: -0.45,
-            y_max: 0.45,
-            z_min: -0.05,
-            z_max: 0.70,
-        }
+        Self { x_min: 0.20, x_max: 0.80, y_min: -0.45, y_max: 0.45, z_min: -0.05, z_max: 0.70 }
     }
 }
 
@@ -71,10 +64,7 @@ pub struct ArmCredentials {
 
 impl std::fmt::Debug for ArmCredentials {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ArmCredentials")
-            .field("username", &self.username)
-            .field("password", &"<redacted>")
-            .finish()
+        f.debug_struct("ArmCredentials").field("username", &self.username).field("password", &"<redacted>").finish()
     }
 }
 
@@ -192,15 +182,9 @@ impl ArmSettings {
             err("username", "must not be empty".into());
         }
         if self.port == 0 {
-            err(
-                "port",
-                "must not be 0 (the Kortex TCP port is 10000)".into(),
-            );
+            err("port", "must not be 0 (the Kortex TCP port is 10000)".into());
         }
-        for (k, v) in [
-            ("connect_timeout_ms", self.connect_timeout_ms),
-            ("call_timeout_ms", self.call_timeout_ms),
-        ] {
+        for (k, v) in [("connect_timeout_ms", self.connect_timeout_ms), ("call_timeout_ms", self.call_timeout_ms)] {
             if v == 0 {
                 err(k, "must be > 0".into());
             }
@@ -217,7 +201,9 @@ impl ArmSettings {
                 err(k, format!("{v} ms is above the {max} ms this setting allows"));
             }
         }
-        for (k, v, max) in [("move_timeout_s", self.move_timeout_s, 600.0), ("gripper_timeout_s", self.gripper_timeout_s, 120.0)] {
+        for (k, v, max) in
+            [("move_timeout_s", self.move_timeout_s, 600.0), ("gripper_timeout_s", self.gripper_timeout_s, 120.0)]
+        {
             if v > max {
                 err(k, format!("{v} s is above the {max} s this setting allows"));
             }
@@ -232,10 +218,7 @@ impl ArmSettings {
             );
         }
         if u64::from(self.session_inactivity_timeout_ms) < self.call_timeout_ms {
-            err(
-                "session_inactivity_timeout_ms",
-                "must be at least call_timeout_ms".into(),
-            );
+            err("session_inactivity_timeout_ms", "must be at least call_timeout_ms".into());
         }
         let positive = [
             ("move_timeout_s", self.move_timeout_s),
@@ -251,16 +234,10 @@ impl ArmSettings {
         }
         // Gen3 limits: 0.5 m/s Cartesian, ~100 deg/s orientation (Kinova user guide).
         if self.linear_speed_mps > 0.5 {
-            err(
-                "linear_speed_mps",
-                format!("{} m/s exceeds the Gen3's 0.5 m/s", self.linear_speed_mps),
-            );
+            err("linear_speed_mps", format!("{} m/s exceeds the Gen3's 0.5 m/s", self.linear_speed_mps));
         }
         if self.angular_speed_dps > 100.0 {
-            err(
-                "angular_speed_dps",
-                format!("{} deg/s exceeds 100 deg/s", self.angular_speed_dps),
-            );
+            err("angular_speed_dps", format!("{} deg/s exceeds 100 deg/s", self.angular_speed_dps));
         }
         if !(self.missed_grasp_tolerance_m.is_finite() && self.missed_grasp_tolerance_m > 0.0) {
             err("missed_grasp_tolerance_m", format!("must be > 0, got {}", self.missed_grasp_tolerance_m));
@@ -277,37 +254,19 @@ impl ArmSettings {
                 err(k, format!("must be ≥ 0, got {v}"));
             }
         }
-        if !(self.gripper_max_opening_m.is_finite()
-            && self.gripper_max_opening_m > self.gripper_min_opening_m)
-        {
-            err(
-                "gripper_max_opening_m",
-                format!(
-                    "must exceed gripper_min_opening_m ({})",
-                    self.gripper_min_opening_m
-                ),
-            );
+        if !(self.gripper_max_opening_m.is_finite() && self.gripper_max_opening_m > self.gripper_min_opening_m) {
+            err("gripper_max_opening_m", format!("must exceed gripper_min_opening_m ({})", self.gripper_min_opening_m));
         }
         if self.gripper_max_opening_m > 0.2 {
             err(
                 "gripper_max_opening_m",
-                format!(
-                    "{} m is not a parallel gripper stroke (2F-85: 0.085)",
-                    self.gripper_max_opening_m
-                ),
+                format!("{} m is not a parallel gripper stroke (2F-85: 0.085)", self.gripper_max_opening_m),
             );
         }
         let w = &self.workspace;
-        for (axis, lo, hi) in [
-            ("x", w.x_min, w.x_max),
-            ("y", w.y_min, w.y_max),
-            ("z", w.z_min, w.z_max),
-        ] {
+        for (axis, lo, hi) in [("x", w.x_min, w.x_max), ("y", w.y_min, w.y_max), ("z", w.z_min, w.z_max)] {
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-                err(
-                    &format!("workspace.{axis}_max"),
-                    format!("{axis}_min ({lo}) must be below {axis}_max ({hi})"),
-                );
+                err(&format!("workspace.{axis}_max"), format!("{axis}_min ({lo}) must be below {axis}_max ({hi})"));
             }
         }
         if self.table_z_m + self.min_height_m > w.z_max {
@@ -326,14 +285,15 @@ impl ArmSettings {
             if ![p.x, p.y, p.z, p.yaw_deg].iter().all(|v| v.is_finite()) {
                 err("place", "all coordinates must be numbers".into());
             } else if !w.contains([p.x, p.y, p.z]) {
-                err(
-                    "place",
-                    format!("({}, {}, {}) is outside the workspace box", p.x, p.y, p.z),
-                );
+                err("place", format!("({}, {}, {}) is outside the workspace box", p.x, p.y, p.z));
             } else if p.z < self.table_z_m + self.min_height_m {
                 err(
                     "place.z",
-                    format!("{} m is below cell.table_z_m + min_height_m ({} m)", p.z, self.table_z_m + self.min_height_m),
+                    format!(
+                        "{} m is below cell.table_z_m + min_height_m ({} m)",
+                        p.z,
+                        self.table_z_m + self.min_height_m
+                    ),
                 );
             }
         }
@@ -349,18 +309,12 @@ impl ArmSettings {
     }
 
     pub fn speed(&self) -> CartesianSpeed {
-        CartesianSpeed {
-            linear_mps: self.linear_speed_mps,
-            angular_radps: self.angular_speed_dps.to_radians(),
-        }
+        CartesianSpeed { linear_mps: self.linear_speed_mps, angular_radps: self.angular_speed_dps.to_radians() }
     }
 
     /// The login for `username` with a password from the caller's credential source.
     pub fn credentials(&self, password: String) -> ArmCredentials {
-        ArmCredentials {
-            username: self.username.clone(),
-            password,
-        }
+        ArmCredentials { username: self.username.clone(), password }
     }
 
     /// Client parameters for these settings and the given login.
@@ -386,33 +340,19 @@ mod tests {
     fn defaults_are_valid() {
         assert_eq!(ArmSettings::default().validate(), vec![]);
         assert_eq!(ArmSettings::default().port, 10000);
-        assert_eq!(
-            ArmSettings::default().move_timeout(),
-            Duration::from_secs(20)
-        );
+        assert_eq!(ArmSettings::default().move_timeout(), Duration::from_secs(20));
     }
 
     #[test]
     fn bad_values_are_reported_with_their_key() {
-        let mut s = ArmSettings {
-            linear_speed_mps: 0.0,
-            ..ArmSettings::default()
-        };
+        let mut s = ArmSettings { linear_speed_mps: 0.0, ..ArmSettings::default() };
         s.workspace.x_min = 1.0;
         s.gripper_max_opening_m = 0.0;
-        s.place = Some(PlacePose {
-            x: 5.0,
-            y: 0.0,
-            z: 0.2,
-            yaw_deg: 0.0,
-        });
+        s.place = Some(PlacePose { x: 5.0, y: 0.0, z: 0.2, yaw_deg: 0.0 });
         let keys: Vec<String> = s.validate().into_iter().map(|(k, _)| k).collect();
         assert!(keys.contains(&"linear_speed_mps".to_string()), "{keys:?}");
         assert!(keys.contains(&"workspace.x_max".to_string()), "{keys:?}");
-        assert!(
-            keys.contains(&"gripper_max_opening_m".to_string()),
-            "{keys:?}"
-        );
+        assert!(keys.contains(&"gripper_max_opening_m".to_string()), "{keys:?}");
         assert!(keys.contains(&"place".to_string()), "{keys:?}");
     }
 

@@ -138,15 +138,17 @@ struct Api {
 impl Api {
     fn load(family: TagFamily) -> Result<Api, CollectError> {
         // SAFETY: libapriltag's initialisers have no preconditions.
-        let lib = unsafe { libloading::Library::new(LIBAPRILTAG) }
-            .map_err(|e| CollectError::AprilTag(format!("{e} (install Debian's libapriltag3: apt-get install libapriltag3)")))?;
+        let lib = unsafe { libloading::Library::new(LIBAPRILTAG) }.map_err(|e| {
+            CollectError::AprilTag(format!("{e} (install Debian's libapriltag3: apt-get install libapriltag3)"))
+        })?;
         macro_rules! sym {
             ($name:expr) => {{
                 let name: &str = $name;
                 let mut z = name.as_bytes().to_vec();
                 z.push(0);
                 // SAFETY: the symbol has the declared signature in apriltag 3.3's headers.
-                *unsafe { lib.get(&z) }.map_err(|e| CollectError::AprilTag(format!("{LIBAPRILTAG} lacks {name}: {e}")))?
+                *unsafe { lib.get(&z) }
+                    .map_err(|e| CollectError::AprilTag(format!("{LIBAPRILTAG} lacks {name}: {e}")))?
             }};
         }
         let fam = family.name();
@@ -182,7 +184,14 @@ pub struct AprilTagConfig {
 
 impl Default for AprilTagConfig {
     fn default() -> Self {
-        AprilTagConfig { family: TagFamily::Tag36h11, max_hamming: 1, quad_decimate: 1.0, quad_sigma: 0.0, decode_sharpening: 0.25, nthreads: 1 }
+        AprilTagConfig {
+            family: TagFamily::Tag36h11,
+            max_hamming: 1,
+            quad_decimate: 1.0,
+            quad_sigma: 0.0,
+            decode_sharpening: 0.25,
+            nthreads: 1,
+        }
     }
 }
 
@@ -190,7 +199,10 @@ impl AprilTagConfig {
     pub fn validate(&self) -> Vec<(String, String)> {
         let mut e = Vec::new();
         if self.max_hamming > 3 {
-            e.push(("max_hamming".into(), format!("{} must be ≤ 3 (more corrected bits accept false detections)", self.max_hamming)));
+            e.push((
+                "max_hamming".into(),
+                format!("{} must be ≤ 3 (more corrected bits accept false detections)", self.max_hamming),
+            ));
         }
         if !(self.quad_decimate.is_finite() && (1.0..=8.0).contains(&self.quad_decimate)) {
             e.push(("quad_decimate".into(), format!("{} must be in [1, 8]", self.quad_decimate)));
@@ -322,7 +334,11 @@ impl AprilTagDetector {
     pub fn tag_bits(&self, id: u32) -> Result<TagBits, CollectError> {
         if id >= self.ncodes() {
             // apriltag_to_image asserts (aborts) on an out-of-range id.
-            return Err(CollectError::AprilTag(format!("{} has ids 0..{}, not {id}", self.cfg.family.name(), self.ncodes())));
+            return Err(CollectError::AprilTag(format!(
+                "{} has ids 0..{}, not {id}",
+                self.cfg.family.name(),
+                self.ncodes()
+            )));
         }
         // SAFETY: id is in range; the returned image was malloc'ed by libapriltag's
         // image_u8_create (buffer and struct), which libapriltag.so does not export a

@@ -34,13 +34,13 @@ use serde::{Deserialize, Serialize};
 pub use apriltag::{AprilTagConfig, AprilTagDetector, TagBits, TagDetection, TagFamily, LIBAPRILTAG};
 pub use pnp::{solve_planar_pnp, tag_corners, PnpSolution};
 
+use crate::arm::motion::move_checked;
+use crate::arm::{Arm, ArmCredentials, ArmError, ArmSettings, SafetyEnvelope};
+use crate::camera::{CameraError, CameraSettings, FrameSource};
 use crate::geometry::frames::{Base, KortexPose, Pose, Tool};
 use crate::geometry::handeye::SampleRecord;
 use crate::geometry::intrinsics::{Intrinsics, UndistortCriteria};
 use crate::geometry::GeometryError;
-use crate::arm::motion::move_checked;
-use crate::arm::{Arm, ArmCredentials, ArmError, ArmSettings, SafetyEnvelope};
-use crate::camera::{CameraError, CameraSettings, FrameSource};
 
 /// Errors of `calibrate collect`. A view without a tag is not an error (it is skipped).
 #[derive(Debug, thiserror::Error)]
@@ -90,7 +90,14 @@ pub struct AutoPosesSettings {
 
 impl Default for AutoPosesSettings {
     fn default() -> Self {
-        AutoPosesSettings { centre_m: [0.5, 0.0, 0.0], distance_m: 0.4, cap_deg: 30.0, min_tilt_deg: 10.0, roll_deg: 35.0, yaw_deg: 0.0 }
+        AutoPosesSettings {
+            centre_m: [0.5, 0.0, 0.0],
+            distance_m: 0.4,
+            cap_deg: 30.0,
+            min_tilt_deg: 10.0,
+            roll_deg: 35.0,
+            yaw_deg: 0.0,
+        }
     }
 }
 
@@ -142,7 +149,8 @@ impl Default for CollectSettings {
 impl CollectSettings {
     /// (key path relative to the section, message) for every invalid field.
     pub fn validate(&self) -> Vec<(String, String)> {
-        let mut e: Vec<(String, String)> = self.apriltag.validate().into_iter().map(|(k, m)| (format!("apriltag.{k}"), m)).collect();
+        let mut e: Vec<(String, String)> =
+            self.apriltag.validate().into_iter().map(|(k, m)| (format!("apriltag.{k}"), m)).collect();
         let mut push = |k: &str, m: String| e.push((k.to_owned(), m));
         let pos = |v: f64| v.is_finite() && v > 0.0;
         if !pos(self.tag_size_m) || self.tag_size_m > 1.0 {
@@ -265,7 +273,9 @@ impl FakeTargetDetector {
 impl TargetDetector for FakeTargetDetector {
     fn detect(&mut self, _grey: &GrayImage) -> Result<Vec<TagDetection>, CollectError> {
         self.calls += 1;
-        self.script.pop_front().ok_or_else(|| CollectError::AprilTag(format!("fake detector: script exhausted at call {}", self.calls)))
+        self.script
+            .pop_front()
+            .ok_or_else(|| CollectError::AprilTag(format!("fake detector: script exhausted at call {}", self.calls)))
     }
     fn describe(&self) -> String {
         "fake detector".into()
@@ -292,7 +302,9 @@ pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, String> {
     let t = text.trim_start();
     let list: Vec<KortexPose> = if t.starts_with('[') {
         serde_json::from_str(text).map_err(|e| e.to_string())?
-    } else if t.starts_with('{') && serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| v.get("poses").is_some()) {
+    } else if t.starts_with('{')
+        && serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| v.get("poses").is_some())
+    {
         serde_json::from_str::<Doc>(text).map_err(|e| e.to_string())?.poses
     } else {
         let mut out = Vec::new();
@@ -308,14 +320,12 @@ pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, String> {
     if list.is_empty() {
         return Err("no poses".into());
     }
-    list.iter()
-        .enumerate()
-        .map(|(i, k)| k.to_pose().map_err(|_| format!("pose {i} has a non-finite value")))
-        .collect()
+    list.iter().enumerate().map(|(i, k)| k.to_pose().map_err(|_| format!("pose {i} has a non-finite value"))).collect()
 }
 
 pub fn load_poses(path: &Path) -> Result<Vec<Pose<Base, Tool>>, CollectError> {
-    let text = std::fs::read_to_string(path).map_err(|e| CollectError::PosesFile { path: path.to_owned(), message: e.to_string() })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| CollectError::PosesFile { path: path.to_owned(), message: e.to_string() })?;
     parse_poses(&text).map_err(|message| CollectError::PosesFile { path: path.to_owned(), message })
 }
 
@@ -325,7 +335,9 @@ pub fn load_poses(path: &Path) -> Result<Vec<Pose<Base, Tool>>, CollectError> {
 /// many different axes (the solver refuses near-parallel ones).
 pub fn auto_poses(n: usize, auto: &AutoPosesSettings) -> Result<Vec<Pose<Base, Tool>>, CollectError> {
     if n < 3 {
-        return Err(CollectError::BadPoses(format!("--auto {n}: hand-eye calibration needs at least 3 poses (10–15 recommended)")));
+        return Err(CollectError::BadPoses(format!(
+            "--auto {n}: hand-eye calibration needs at least 3 poses (10–15 recommended)"
+        )));
     }
     let c = Vector3::from(auto.centre_m);
     let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
@@ -340,7 +352,7 @@ pub fn auto_poses(n: usize, auto: &AutoPosesSettings) -> Result<Vec<Pose<Base, T
         let dir = Vector3::new(tilt.sin() * az.cos(), tilt.sin() * az.sin(), tilt.cos());
         let p = c + dir * auto.distance_m;
         let z = -dir; // tool z looks at the centre
-        // Keep tool x close to the yawed base x so the wrist turns little between poses.
+                      // Keep tool x close to the yawed base x so the wrist turns little between poses.
         let yaw = auto.yaw_deg.to_radians();
         let xref = Vector3::new(yaw.cos(), yaw.sin(), 0.0);
         let x0 = (xref - z * z.dot(&xref)).normalize();
@@ -488,7 +500,13 @@ pub fn collect(
 ) -> Result<CollectReport, CollectError> {
     intrinsics.validate()?;
     check_poses(poses, settings)?;
-    let mut report = CollectReport { poses: poses.len(), samples: Vec::new(), skipped: Vec::new(), out: opts.out.as_ref().map(|p| p.display().to_string()), enough_for_solve: false };
+    let mut report = CollectReport {
+        poses: poses.len(),
+        samples: Vec::new(),
+        skipped: Vec::new(),
+        out: opts.out.as_ref().map(|p| p.display().to_string()),
+        enough_for_solve: false,
+    };
     if let Some(out) = &opts.out {
         write_samples(out, &[])?; // fail on an unwritable path before moving
     }
@@ -531,7 +549,10 @@ pub fn collect(
             cam_t_target: Some(sol.cam_t_target.to_rows()),
             target_rvec: None,
             target_tvec_m: None,
-            note: Some(format!("pose {index}: tag {} margin {:.1} reprojection {:.3} px frame {seq}", det.id, det.decision_margin, sol.rms_px)),
+            note: Some(format!(
+                "pose {index}: tag {} margin {:.1} reprojection {:.3} px frame {seq}",
+                det.id, det.decision_margin, sol.rms_px
+            )),
         };
         report.samples.push(CollectedSample {
             index,
@@ -584,7 +605,15 @@ fn capture(
         }
     };
     if (frame.width, frame.height) != (intr.width, intr.height) {
-        return Err(CaptureError::Other(GeometryError::SizeMismatch { file_width: intr.width, file_height: intr.height, cam_width: frame.width, cam_height: frame.height }.into()));
+        return Err(CaptureError::Other(
+            GeometryError::SizeMismatch {
+                file_width: intr.width,
+                file_height: intr.height,
+                cam_width: frame.width,
+                cam_height: frame.height,
+            }
+            .into(),
+        ));
     }
     let seq = frame.sequence;
     let grey = image::imageops::grayscale(&frame.rgb);
@@ -599,7 +628,10 @@ fn capture(
         Err(e) => return Ok(Err(format!("tag {}: pose estimation failed: {e}", det.id))),
     };
     if sol.rms_px > opts.max_reprojection_px {
-        return Ok(Err(format!("tag {}: corners reproject with {:.3} px RMS (max {} px): blurred, occluded or wrong intrinsics", det.id, sol.rms_px, opts.max_reprojection_px)));
+        return Ok(Err(format!(
+            "tag {}: corners reproject with {:.3} px RMS (max {} px): blurred, occluded or wrong intrinsics",
+            det.id, sol.rms_px, opts.max_reprojection_px
+        )));
     }
     if let Some(reason) = ambiguity(&sol, opts) {
         return Ok(Err(format!("tag {}: {reason}", det.id)));
@@ -629,13 +661,18 @@ pub fn select(dets: &[TagDetection], opts: &CollectOptions) -> Result<TagDetecti
         ([], Some(id)) => return Err(format!("tag {id} not detected (seen: {ids:?})")),
         ([one], _) => **one,
         (_, None) => return Err(format!("several tags in view ({ids:?}) and no tag_id configured")),
-        (many, Some(id)) => return Err(format!("tag {id} detected {} times; the id must be unique in view", many.len())),
+        (many, Some(id)) => {
+            return Err(format!("tag {id} detected {} times; the id must be unique in view", many.len()))
+        }
     };
     if d.hamming > opts.max_hamming {
         return Err(format!("tag {}: {} corrected bits (max {})", d.id, d.hamming, opts.max_hamming));
     }
     if d.decision_margin < opts.min_decision_margin {
-        return Err(format!("tag {}: decision margin {:.1} below {:.1} (poor contrast or blur)", d.id, d.decision_margin, opts.min_decision_margin));
+        return Err(format!(
+            "tag {}: decision margin {:.1} below {:.1} (poor contrast or blur)",
+            d.id, d.decision_margin, opts.min_decision_margin
+        ));
     }
     Ok(d)
 }
@@ -680,12 +717,17 @@ pub fn run_collect(
     let (intr, _) = Intrinsics::load(intrinsics_path)?;
     let mut detector = AprilTagDetector::new(&settings.apriltag)?;
     if let Some(id) = settings.tag_id.filter(|id| *id >= detector.ncodes()) {
-        return Err(CollectError::Settings(vec![("tag_id".into(), format!("{} has ids 0..{}, not {id}", settings.apriltag.family.name(), detector.ncodes()))]));
+        return Err(CollectError::Settings(vec![(
+            "tag_id".into(),
+            format!("{} has ids 0..{}, not {id}", settings.apriltag.family.name(), detector.ncodes()),
+        )]));
     }
-    let mut cam = crate::camera::open_source(camera).map_err(|source| CollectError::Camera { index: 0, collected: 0, source })?;
+    let mut cam =
+        crate::camera::open_source(camera).map_err(|source| CollectError::Camera { index: 0, collected: 0, source })?;
     let fmt = cam.format();
     intr.check_size(fmt.width, fmt.height)?;
-    let mut client = crate::arm::connect(arm, credentials).map_err(|source| CollectError::Arm { index: 0, collected: 0, source })?;
+    let mut client =
+        crate::arm::connect(arm, credentials).map_err(|source| CollectError::Arm { index: 0, collected: 0, source })?;
     collect(&mut client, cam.as_mut(), &mut detector, &intr, &poses, arm, &settings.options(Some(out.to_owned())))
 }
 
@@ -696,10 +738,17 @@ mod tests {
     #[test]
     fn defaults_validate_and_bad_values_are_named() {
         assert!(CollectSettings::default().validate().is_empty());
-        let s = CollectSettings { tag_size_m: 80.0, settle_s: -1.0, apriltag: AprilTagConfig { quad_decimate: 0.5, ..Default::default() }, ..Default::default() };
+        let s = CollectSettings {
+            tag_size_m: 80.0,
+            settle_s: -1.0,
+            apriltag: AprilTagConfig { quad_decimate: 0.5, ..Default::default() },
+            ..Default::default()
+        };
         let keys: Vec<String> = s.validate().into_iter().map(|(k, _)| k).collect();
         assert_eq!(keys, ["apriltag.quad_decimate", "tag_size_m", "settle_s"]);
-        let t: CollectSettings = toml::from_str("tag_size_m = 0.05\ntag_id = 3\n[apriltag]\nfamily = \"tag25h9\"\n[auto]\ncap_deg = 40\n").unwrap();
+        let t: CollectSettings =
+            toml::from_str("tag_size_m = 0.05\ntag_id = 3\n[apriltag]\nfamily = \"tag25h9\"\n[auto]\ncap_deg = 40\n")
+                .unwrap();
         assert_eq!((t.tag_id, t.apriltag.family, t.auto.cap_deg), (Some(3), TagFamily::Tag25h9, 40.0));
         assert!(toml::from_str::<CollectSettings>("tag_size = 1\n").is_err());
     }
@@ -716,7 +765,9 @@ mod tests {
         assert_eq!(parse_poses(doc).unwrap().len(), 1);
         assert!(parse_poses("{\"x\":0.5}").unwrap_err().contains("line 1"));
         assert!(parse_poses("").is_err());
-        assert!(parse_poses("{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90,\"w\":1}").is_err());
+        assert!(
+            parse_poses("{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90,\"w\":1}").is_err()
+        );
     }
 
     #[test]

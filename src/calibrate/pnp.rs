@@ -36,9 +36,18 @@ pub fn tag_corners(size_m: f64) -> [Vector2<f64>; 4] {
 }
 
 /// Solves for cam_T_target from ≥ 4 points on the target's z = 0 plane and their pixels.
-pub fn solve_planar_pnp(intr: &Intrinsics, object: &[Vector2<f64>], pixels: &[Vector2<f64>], crit: &UndistortCriteria) -> Result<PnpSolution, GeometryError> {
+pub fn solve_planar_pnp(
+    intr: &Intrinsics,
+    object: &[Vector2<f64>],
+    pixels: &[Vector2<f64>],
+    crit: &UndistortCriteria,
+) -> Result<PnpSolution, GeometryError> {
     if object.len() != pixels.len() || object.len() < 4 {
-        return Err(GeometryError::BadArgument(format!("planar PnP needs ≥ 4 point pairs, got {} object / {} image points", object.len(), pixels.len())));
+        return Err(GeometryError::BadArgument(format!(
+            "planar PnP needs ≥ 4 point pairs, got {} object / {} image points",
+            object.len(),
+            pixels.len()
+        )));
     }
     if object.iter().chain(pixels).any(|p| !p.x.is_finite() || !p.y.is_finite()) {
         return Err(GeometryError::BadArgument("planar PnP: a point is not finite".into()));
@@ -52,7 +61,9 @@ pub fn solve_planar_pnp(intr: &Intrinsics, object: &[Vector2<f64>], pixels: &[Ve
     let n = r1 * Vector3::z();
     let v = t1.normalize();
     let n2 = v * (2.0 * v.dot(&n)) - n;
-    let flip = Rotation3::rotation_between(&n, &n2).unwrap_or_else(|| Rotation3::from_axis_angle(&Unit::new_normalize(v.cross(&Vector3::x()).normalize()), std::f64::consts::PI));
+    let flip = Rotation3::rotation_between(&n, &n2).unwrap_or_else(|| {
+        Rotation3::from_axis_angle(&Unit::new_normalize(v.cross(&Vector3::x()).normalize()), std::f64::consts::PI)
+    });
     let second = refine(intr, object, pixels, flip * r1, t1);
     // Within half a degree and a millimetre it is the same answer, however flat the valley.
     let same = quat_angle(&(first.0.inverse() * second.0)) < 0.5f64.to_radians() && (first.1 - second.1).norm() < 1e-3;
@@ -91,7 +102,11 @@ fn homography(object: &[Vector2<f64>], img: &[Vector2<f64>]) -> Result<Matrix3<f
     }
     let svd = a.svd(false, true);
     let vt = svd.v_t.ok_or_else(|| GeometryError::BadArgument("planar PnP: SVD failed".into()))?;
-    let (k, _) = svd.singular_values.iter().enumerate().fold((0, f64::INFINITY), |acc, (i, s)| if *s < acc.1 { (i, *s) } else { acc });
+    let (k, _) =
+        svd.singular_values
+            .iter()
+            .enumerate()
+            .fold((0, f64::INFINITY), |acc, (i, s)| if *s < acc.1 { (i, *s) } else { acc });
     let hv = vt.row(k);
     let mut h = Matrix3::new(hv[0], hv[1], hv[2], hv[3], hv[4], hv[5], hv[6], hv[7], hv[8]);
     // Undo the object scaling: H · diag(1/s, 1/s, 1).
@@ -124,7 +139,13 @@ fn decompose(h: &Matrix3<f64>) -> Result<(Rotation3<f64>, Vector3<f64>), Geometr
     Ok((Rotation3::from_matrix_unchecked(r), h3 * lambda))
 }
 
-fn residuals(intr: &Intrinsics, object: &[Vector2<f64>], pixels: &[Vector2<f64>], r: &Rotation3<f64>, t: &Vector3<f64>) -> Option<Vec<f64>> {
+fn residuals(
+    intr: &Intrinsics,
+    object: &[Vector2<f64>],
+    pixels: &[Vector2<f64>],
+    r: &Rotation3<f64>,
+    t: &Vector3<f64>,
+) -> Option<Vec<f64>> {
     let mut out = Vec::with_capacity(2 * object.len());
     for (o, px) in object.iter().zip(pixels) {
         let pc = r * Vector3::new(o.x, o.y, 0.0) + t;
@@ -141,7 +162,13 @@ fn rms(res: &[f64]) -> f64 {
 
 /// Levenberg–Marquardt on (δω, δt): R = exp(δω)·R, t = t + δt. Numerical Jacobian
 /// (central differences): 6 unknowns, 8 residuals for a tag, so cost does not matter.
-fn refine(intr: &Intrinsics, object: &[Vector2<f64>], pixels: &[Vector2<f64>], r0: Rotation3<f64>, t0: Vector3<f64>) -> (Rotation3<f64>, Vector3<f64>, f64) {
+fn refine(
+    intr: &Intrinsics,
+    object: &[Vector2<f64>],
+    pixels: &[Vector2<f64>],
+    r0: Rotation3<f64>,
+    t0: Vector3<f64>,
+) -> (Rotation3<f64>, Vector3<f64>, f64) {
     let apply = |r: &Rotation3<f64>, t: &Vector3<f64>, d: &SVector<f64, 6>| -> (Rotation3<f64>, Vector3<f64>) {
         (Rotation3::from_scaled_axis(Vector3::new(d[0], d[1], d[2])) * r, t + Vector3::new(d[3], d[4], d[5]))
     };
@@ -222,7 +249,9 @@ mod tests {
     }
 
     fn project_all(i: &Intrinsics, pose: &Pose<Camera, Target>, obj: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
-        obj.iter().map(|o| i.project(&(pose.rotation() * Vector3::new(o.x, o.y, 0.0) + pose.translation())).unwrap()).collect()
+        obj.iter()
+            .map(|o| i.project(&(pose.rotation() * Vector3::new(o.x, o.y, 0.0) + pose.translation())).unwrap())
+            .collect()
     }
 
     #[test]
@@ -241,7 +270,11 @@ mod tests {
             let px = project_all(&i, &truth, &obj);
             let s = solve_planar_pnp(&i, &obj, &px, &UndistortCriteria::default()).unwrap();
             let d = truth.isometry().inverse() * s.cam_t_target.isometry();
-            assert!(d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9, "case {k}: {:?} vs {truth:?}", s.cam_t_target);
+            assert!(
+                d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9,
+                "case {k}: {:?} vs {truth:?}",
+                s.cam_t_target
+            );
             assert!(s.rms_px < 1e-7 && s.alternative_rms_px.is_none_or(|a| a > 1.0), "{:?}", s.alternative_rms_px);
         }
     }
@@ -251,7 +284,8 @@ mod tests {
         // Weak perspective: ±10° tilts project almost alike.
         let i = intr(Distortion::none());
         let obj = tag_corners(0.03);
-        let truth = Pose::<Camera, Target>::from_parts(rot_x(10f64.to_radians()) * rot_z(0.3), Vector3::new(0.0, 0.0, 1.5));
+        let truth =
+            Pose::<Camera, Target>::from_parts(rot_x(10f64.to_radians()) * rot_z(0.3), Vector3::new(0.0, 0.0, 1.5));
         let px = project_all(&i, &truth, &obj);
         let s = solve_planar_pnp(&i, &obj, &px, &UndistortCriteria::default()).unwrap();
         let alt = s.alternative_rms_px.expect("a distinct mirrored minimum");
@@ -260,7 +294,13 @@ mod tests {
         assert!(crate::calibrate::ambiguity(&s, &opts).unwrap().contains("ambiguous"));
         // The same tag close and strongly tilted is unambiguous.
         let near = Pose::<Camera, Target>::from_parts(rot_x(35f64.to_radians()), Vector3::new(0.0, 0.0, 0.4));
-        let s = solve_planar_pnp(&i, &tag_corners(0.08), &project_all(&i, &near, &tag_corners(0.08)), &UndistortCriteria::default()).unwrap();
+        let s = solve_planar_pnp(
+            &i,
+            &tag_corners(0.08),
+            &project_all(&i, &near, &tag_corners(0.08)),
+            &UndistortCriteria::default(),
+        )
+        .unwrap();
         assert!(crate::calibrate::ambiguity(&s, &opts).is_none(), "{:?}", s.alternative_rms_px);
     }
 

@@ -36,7 +36,15 @@ pub struct TagScene {
 
 impl TagScene {
     pub fn new(bits: TagBits, tag_size_m: f64) -> Self {
-        TagScene { bits, tag_size_m, quiet_zone_modules: 2.0, background: 90, supersample: 4, noise_sigma: 0.0, seed: 1 }
+        TagScene {
+            bits,
+            tag_size_m,
+            quiet_zone_modules: 2.0,
+            background: 90,
+            supersample: 4,
+            noise_sigma: 0.0,
+            seed: 1,
+        }
     }
 
     /// Grey level at (X, Y) on the target plane (metres), or None off the card.
@@ -149,9 +157,32 @@ pub struct FakeTagCamera {
 }
 
 impl FakeTagCamera {
-    pub fn new(intr: Intrinsics, scene: TagScene, base_t_target: Pose<Base, Target>, tool_t_camera: Pose<Tool, Camera>, tool_pose: ToolPoseFn) -> Self {
-        let frame = Frame { rgb: image::RgbImage::new(0, 0), width: 0, height: 0, timestamp: Duration::ZERO, sequence: 0, index: 0, pixel_format: PixelFormat::Rgb24 };
-        FakeTagCamera { intr, scene, base_t_target, tool_t_camera, tool_pose, blank_frames: Vec::new(), frame, stats: FrameStats::default() }
+    pub fn new(
+        intr: Intrinsics,
+        scene: TagScene,
+        base_t_target: Pose<Base, Target>,
+        tool_t_camera: Pose<Tool, Camera>,
+        tool_pose: ToolPoseFn,
+    ) -> Self {
+        let frame = Frame {
+            rgb: image::RgbImage::new(0, 0),
+            width: 0,
+            height: 0,
+            timestamp: Duration::ZERO,
+            sequence: 0,
+            index: 0,
+            pixel_format: PixelFormat::Rgb24,
+        };
+        FakeTagCamera {
+            intr,
+            scene,
+            base_t_target,
+            tool_t_camera,
+            tool_pose,
+            blank_frames: Vec::new(),
+            frame,
+            stats: FrameStats::default(),
+        }
     }
 }
 
@@ -161,7 +192,8 @@ impl FrameSource for FakeTagCamera {
     fn latest(&mut self, _timeout: Duration) -> Result<&Frame, CameraError> {
         let n = self.stats.captured;
         self.stats.captured += 1;
-        let base_t_tool = (self.tool_pose)().map_err(|reason| CameraError::Stopped { device: "fake:tag".into(), reason })?;
+        let base_t_tool =
+            (self.tool_pose)().map_err(|reason| CameraError::Stopped { device: "fake:tag".into(), reason })?;
         let cam_t_target = (base_t_tool * self.tool_t_camera).inverse() * self.base_t_target;
         let grey = if self.blank_frames.contains(&n) {
             GrayImage::from_pixel(self.intr.width, self.intr.height, Luma([self.scene.background]))
@@ -188,7 +220,13 @@ impl FrameSource for FakeTagCamera {
         self.stats
     }
     fn format(&self) -> StreamFormat {
-        StreamFormat { pixel_format: PixelFormat::Rgb24, width: self.intr.width, height: self.intr.height, stride: 0, fps: 30.0 }
+        StreamFormat {
+            pixel_format: PixelFormat::Rgb24,
+            width: self.intr.width,
+            height: self.intr.height,
+            stride: 0,
+            fps: 30.0,
+        }
     }
     fn describe(&self) -> String {
         "fake:tag-camera".into()

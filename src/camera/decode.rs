@@ -174,7 +174,9 @@ pub(crate) mod tests {
 
     /// A test picture with structure in both axes, so that scaling or swaps show.
     pub(crate) fn pattern(w: u32, h: u32) -> RgbImage {
-        RgbImage::from_fn(w, h, |x, y| Rgb([(x * 255 / w.max(1)) as u8, (y * 255 / h.max(1)) as u8, ((x ^ y) & 0xFF) as u8]))
+        RgbImage::from_fn(w, h, |x, y| {
+            Rgb([(x * 255 / w.max(1)) as u8, (y * 255 / h.max(1)) as u8, ((x ^ y) & 0xFF) as u8])
+        })
     }
 
     pub(crate) fn jpeg_of(img: &RgbImage, quality: u8) -> Vec<u8> {
@@ -210,7 +212,11 @@ pub(crate) mod tests {
             for x in [2 * i as u32, 2 * i as u32 + 1] {
                 let p = out.get_pixel(x, 1).0;
                 for (got, want) in p.iter().zip([r, g, b]) {
-                    assert!((*got as i32 - want as i32).abs() <= 2, "colour {i} x {x}: got {p:?}, want {:?}", (r, g, b));
+                    assert!(
+                        (*got as i32 - want as i32).abs() <= 2,
+                        "colour {i} x {x}: got {p:?}, want {:?}",
+                        (r, g, b)
+                    );
                 }
             }
         }
@@ -245,8 +251,9 @@ pub(crate) mod tests {
         assert_eq!(jpeg_payload(&buf).unwrap().len(), jpeg_len);
         let mut out = RgbImage::new(0, 0);
         jpeg_to_rgb(&buf, Some((96, 64)), &mut out).unwrap();
-        let mean_err: f64 = img.as_raw().iter().zip(out.as_raw()).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>()
-            / img.as_raw().len() as f64;
+        let mean_err: f64 =
+            img.as_raw().iter().zip(out.as_raw()).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>()
+                / img.as_raw().len() as f64;
         assert!(mean_err < 6.0, "mean abs error {mean_err}");
     }
 
@@ -260,7 +267,9 @@ pub(crate) mod tests {
         let mut bad_len = good.clone();
         bad_len[4] = 0xFF; // first segment length → far beyond the buffer
         bad_len[5] = 0xFF;
-        for (name, b) in [("truncated", truncated), ("no SOI", &no_soi[..]), ("bad length", &bad_len[..]), ("empty", &[][..])] {
+        for (name, b) in
+            [("truncated", truncated), ("no SOI", &no_soi[..]), ("bad length", &bad_len[..]), ("empty", &[][..])]
+        {
             let e = jpeg_to_rgb(b, None, &mut out).unwrap_err();
             assert!(e.is_corrupt(), "{name}: {e}");
         }
@@ -302,7 +311,11 @@ pub(crate) mod tests {
         }
         // The test can fail: the `image` crate's decoder (zune-jpeg, graspd's decoder before)
         // does not give Pillow's pixels on these files.
-        assert!(image_crate_differs > cases.len() / 2, "{image_crate_differs} of {} differ with zune-jpeg", cases.len());
+        assert!(
+            image_crate_differs > cases.len() / 2,
+            "{image_crate_differs} of {} differ with zune-jpeg",
+            cases.len()
+        );
     }
 
     #[test]

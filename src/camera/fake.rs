@@ -37,7 +37,11 @@ impl FrameSource for FakeCamera {
     fn latest(&mut self, timeout: Duration) -> Result<&Frame, CameraError> {
         loop {
             let Some(raw) = self.buffers.pop_front() else {
-                return Err(CameraError::Timeout { device: "fake".into(), waited: timeout, state: "no more fake buffers".into() });
+                return Err(CameraError::Timeout {
+                    device: "fake".into(),
+                    waited: timeout,
+                    state: "no more fake buffers".into(),
+                });
             };
             let seq = self.sequence;
             self.sequence += 1;

@@ -67,7 +67,17 @@ fn call(jpeg: &[u8], out: Option<&mut [u8]>) -> Result<(u32, u32), JpegError> {
     // SAFETY: `jpeg` and `out` are valid for the lengths given; the C side writes at most `cap`
     // bytes to `ptr` (it checks width*height*3 against cap first) and at most `msg.len()` to msg.
     let rc = unsafe {
-        graspd_jpeg_decode(jpeg.as_ptr(), jpeg.len() as c_ulong, ptr, cap, &mut w, &mut h, &mut c, msg.as_mut_ptr().cast(), msg.len())
+        graspd_jpeg_decode(
+            jpeg.as_ptr(),
+            jpeg.len() as c_ulong,
+            ptr,
+            cap,
+            &mut w,
+            &mut h,
+            &mut c,
+            msg.as_mut_ptr().cast(),
+            msg.len(),
+        )
     };
     let text = || {
         let end = msg.iter().position(|&b| b == 0).unwrap_or(msg.len());

@@ -6,8 +6,8 @@
 //! dry-run, and both decode through the same [`decode`] code.
 
 pub mod decode;
-pub mod jpeg;
 mod fake;
+pub mod jpeg;
 mod recorded;
 mod settings;
 pub mod v4l2;
@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 pub use decode::{jpeg_payload, jpeg_to_rgb, yuyv_to_rgb, FrameDecoder};
 pub use fake::FakeCamera;
-pub use recorded::{record, Recording, RecordedFrame, RecordedSource, RECORDING_FILE};
+pub use recorded::{record, RecordedFrame, RecordedSource, Recording, RECORDING_FILE};
 pub use settings::{CameraSettings, ControlValue, SourceKind};
 pub use v4l2::{doctor, ControlReport, V4l2Source};
 
@@ -149,9 +149,7 @@ pub fn open_source(settings: &CameraSettings) -> Result<Box<dyn FrameSource>, Ca
     }
     Ok(match settings.source {
         SourceKind::V4l2 => Box::new(V4l2Source::open(settings)?),
-        SourceKind::Recorded => {
-            Box::new(RecordedSource::open(&settings.recorded_dir, settings.loop_recording)?)
-        }
+        SourceKind::Recorded => Box::new(RecordedSource::open(&settings.recorded_dir, settings.loop_recording)?),
     })
 }
 
@@ -207,7 +205,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let img = image::RgbImage::from_pixel(8, 6, image::Rgb([1, 2, 3]));
         img.save(dir.path().join("0001.png")).unwrap();
-        let s = CameraSettings { source: SourceKind::Recorded, recorded_dir: dir.path().into(), loop_recording: true, ..Default::default() };
+        let s = CameraSettings {
+            source: SourceKind::Recorded,
+            recorded_dir: dir.path().into(),
+            loop_recording: true,
+            ..Default::default()
+        };
         let mut src = open_source(&s).unwrap();
         for _ in 0..3 {
             assert_eq!(src.latest(Duration::ZERO).unwrap().rgb, img); // loops over the one frame

@@ -60,21 +60,34 @@ pub fn record(source: &mut dyn FrameSource, frames: usize, out_dir: &Path) -> Re
     }
     let index_path = out_dir.join(RECORDING_FILE);
     if index_path.exists() {
-        return Err(CameraError::Recording { path: index_path, reason: "already exists; choose an empty folder".into() });
+        return Err(CameraError::Recording {
+            path: index_path,
+            reason: "already exists; choose an empty folder".into(),
+        });
     }
     fs::create_dir_all(out_dir).map_err(io_err(out_dir))?;
-    let mut rec = Recording { version: RECORDING_VERSION, source: source.describe(), format: source.format(), frames: Vec::with_capacity(frames), dropped: 0, corrupt: 0 };
+    let mut rec = Recording {
+        version: RECORDING_VERSION,
+        source: source.describe(),
+        format: source.format(),
+        frames: Vec::with_capacity(frames),
+        dropped: 0,
+        corrupt: 0,
+    };
     for i in 0..frames {
         let f = source.latest(RECORD_FRAME_TIMEOUT)?;
         let file = format!("frame_{i:06}.png");
         let path = out_dir.join(&file);
-        f.rgb.save_with_format(&path, image::ImageFormat::Png).map_err(|source| CameraError::Image { path: path.clone(), source })?;
+        f.rgb
+            .save_with_format(&path, image::ImageFormat::Png)
+            .map_err(|source| CameraError::Image { path: path.clone(), source })?;
         rec.frames.push(RecordedFrame { file, timestamp_us: f.timestamp.as_micros() as u64, sequence: f.sequence });
     }
     let st = source.stats();
     rec.dropped = st.dropped;
     rec.corrupt = st.corrupt;
-    let json = serde_json::to_string_pretty(&rec).map_err(|e| CameraError::Recording { path: index_path.clone(), reason: e.to_string() })?;
+    let json = serde_json::to_string_pretty(&rec)
+        .map_err(|e| CameraError::Recording { path: index_path.clone(), reason: e.to_string() })?;
     // write-then-rename: a half-written index never looks like a recording
     let tmp = out_dir.join(".recording.json.tmp");
     fs::write(&tmp, json).map_err(io_err(&tmp))?;
@@ -108,13 +121,20 @@ impl RecordedSource {
         let from_index = index.exists();
         let rec = if from_index {
             let text = fs::read_to_string(&index).map_err(|source| CameraError::Io { path: index.clone(), source })?;
-            let rec: Recording = serde_json::from_str(&text).map_err(|e| CameraError::Recording { path: index.clone(), reason: e.to_string() })?;
+            let rec: Recording = serde_json::from_str(&text)
+                .map_err(|e| CameraError::Recording { path: index.clone(), reason: e.to_string() })?;
             if rec.version != RECORDING_VERSION {
-                return Err(CameraError::Recording { path: index, reason: format!("version {} (this graspd reads {RECORDING_VERSION})", rec.version) });
+                return Err(CameraError::Recording {
+                    path: index,
+                    reason: format!("version {} (this graspd reads {RECORDING_VERSION})", rec.version),
+                });
             }
             for f in &rec.frames {
                 if f.file.contains('/') || f.file.contains("..") {
-                    return Err(CameraError::Recording { path: index, reason: format!("frame file {:?} is not a plain name in the folder", f.file) });
+                    return Err(CameraError::Recording {
+                        path: index,
+                        reason: format!("frame file {:?} is not a plain name in the folder", f.file),
+                    });
                 }
             }
             rec
@@ -122,14 +142,29 @@ impl RecordedSource {
             folder_recording(dir)?
         };
         if rec.frames.is_empty() {
-            return Err(CameraError::Recording { path: dir.into(), reason: "contains no frames (no recording.json entries or .png/.jpg files)".into() });
+            return Err(CameraError::Recording {
+                path: dir.into(),
+                reason: "contains no frames (no recording.json entries or .png/.jpg files)".into(),
+            });
         }
         let first = rec.frames[0].timestamp_us;
         let last = rec.frames[rec.frames.len() - 1].timestamp_us;
         let n = rec.frames.len() as u64;
-        let step = if n > 1 { (last.saturating_sub(first)) / (n - 1) } else { FOLDER_FRAME_INTERVAL.as_micros() as u64 };
+        let step =
+            if n > 1 { (last.saturating_sub(first)) / (n - 1) } else { FOLDER_FRAME_INTERVAL.as_micros() as u64 };
         let pass_len = Duration::from_micros(last.saturating_sub(first) + step.max(1));
-        Ok(RecordedSource { dir: dir.into(), rec, looping, from_index, next: 0, pass: 0, pass_len, frame: Frame::empty(), bytes: Vec::new(), stats: FrameStats::default() })
+        Ok(RecordedSource {
+            dir: dir.into(),
+            rec,
+            looping,
+            from_index,
+            next: 0,
+            pass: 0,
+            pass_len,
+            frame: Frame::empty(),
+            bytes: Vec::new(),
+            stats: FrameStats::default(),
+        })
     }
 
     pub fn recording(&self) -> &Recording {
@@ -141,8 +176,11 @@ impl RecordedSource {
         let lower = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
         if lower == "jpg" || lower == "jpeg" {
             self.bytes.clear();
-            fs::File::open(&path).and_then(|mut f| f.read_to_end(&mut self.bytes)).map_err(|source| CameraError::Io { path: path.clone(), source })?;
-            jpeg_to_rgb(&self.bytes, None, &mut self.frame.rgb).map_err(|e| CameraError::Recording { path: path.clone(), reason: e.to_string() })?;
+            fs::File::open(&path)
+                .and_then(|mut f| f.read_to_end(&mut self.bytes))
+                .map_err(|source| CameraError::Io { path: path.clone(), source })?;
+            jpeg_to_rgb(&self.bytes, None, &mut self.frame.rgb)
+                .map_err(|e| CameraError::Recording { path: path.clone(), reason: e.to_string() })?;
         } else {
             let img_err = |source| CameraError::Image { path: path.clone(), source };
             let file = fs::File::open(&path).map_err(|source| CameraError::Io { path: path.clone(), source })?;
@@ -184,10 +222,27 @@ fn folder_recording(dir: &Path) -> Result<Recording, CameraError> {
     let frames = files
         .into_iter()
         .enumerate()
-        .map(|(i, file)| RecordedFrame { file, timestamp_us: i as u64 * FOLDER_FRAME_INTERVAL.as_micros() as u64, sequence: i as u32 })
+        .map(|(i, file)| RecordedFrame {
+            file,
+            timestamp_us: i as u64 * FOLDER_FRAME_INTERVAL.as_micros() as u64,
+            sequence: i as u32,
+        })
         .collect();
-    let format = StreamFormat { pixel_format: if mjpeg { PixelFormat::Mjpeg } else { PixelFormat::Rgb24 }, width, height, stride: 0, fps: 1e6 / FOLDER_FRAME_INTERVAL.as_micros() as f64 };
-    Ok(Recording { version: RECORDING_VERSION, source: format!("folder:{}", dir.display()), format, frames, dropped: 0, corrupt: 0 })
+    let format = StreamFormat {
+        pixel_format: if mjpeg { PixelFormat::Mjpeg } else { PixelFormat::Rgb24 },
+        width,
+        height,
+        stride: 0,
+        fps: 1e6 / FOLDER_FRAME_INTERVAL.as_micros() as f64,
+    };
+    Ok(Recording {
+        version: RECORDING_VERSION,
+        source: format!("folder:{}", dir.display()),
+        format,
+        frames,
+        dropped: 0,
+        corrupt: 0,
+    })
 }
 
 impl FrameSource for RecordedSource {
@@ -213,7 +268,10 @@ impl FrameSource for RecordedSource {
                     skipped += 1;
                     log::warn!("skipping recorded frame: {e}");
                     if skipped >= n {
-                        return Err(CameraError::Recording { path: self.dir.clone(), reason: format!("none of its {n} frames can be read (last: {e})") });
+                        return Err(CameraError::Recording {
+                            path: self.dir.clone(),
+                            reason: format!("none of its {n} frames can be read (last: {e})"),
+                        });
                     }
                 }
             }
@@ -260,7 +318,11 @@ mod tests {
 
     impl FrameSource for FakeSource {
         fn latest(&mut self, timeout: Duration) -> Result<&Frame, CameraError> {
-            let img = self.frames.get(self.i).ok_or(CameraError::Timeout { device: "fake".into(), waited: timeout, state: "exhausted".into() })?;
+            let img = self.frames.get(self.i).ok_or(CameraError::Timeout {
+                device: "fake".into(),
+                waited: timeout,
+                state: "exhausted".into(),
+            })?;
             self.frame.rgb = img.clone();
             (self.frame.width, self.frame.height) = img.dimensions();
             self.frame.timestamp = Duration::from_millis(1000 + 40 * self.i as u64);
@@ -282,7 +344,9 @@ mod tests {
     }
 
     fn fake(n: usize) -> FakeSource {
-        let frames = (0..n).map(|k| image::RgbImage::from_fn(40, 30, |x, y| image::Rgb([k as u8 * 40, x as u8, y as u8]))).collect();
+        let frames = (0..n)
+            .map(|k| image::RgbImage::from_fn(40, 30, |x, y| image::Rgb([k as u8 * 40, x as u8, y as u8])))
+            .collect();
         FakeSource { frames, i: 0, frame: Frame::empty() }
     }
 
@@ -313,7 +377,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         record(&mut fake(2), 2, dir.path()).unwrap();
         let mut rep = RecordedSource::open(dir.path(), true).unwrap();
-        let ts: Vec<(Duration, u32)> = (0..5).map(|_| rep.latest(Duration::ZERO).map(|f| (f.timestamp, f.sequence)).unwrap()).collect();
+        let ts: Vec<(Duration, u32)> =
+            (0..5).map(|_| rep.latest(Duration::ZERO).map(|f| (f.timestamp, f.sequence)).unwrap()).collect();
         assert_eq!(ts.iter().map(|t| t.1).collect::<Vec<_>>(), [10, 12, 10, 12, 10]);
         assert!(ts.windows(2).all(|w| w[1].0 > w[0].0), "{ts:?}");
         assert_eq!(ts[2].0 - ts[0].0, Duration::from_millis(80)); // 40 ms span + one 40 ms interval

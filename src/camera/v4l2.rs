@@ -119,7 +119,8 @@ pub fn list_controls(dev: &Device) -> io::Result<Vec<ControlInfo>> {
         let mut q: v4l2_query_ext_ctrl = unsafe { std::mem::zeroed() };
         q.id = id | V4L2_CTRL_FLAG_NEXT_CTRL | V4L2_CTRL_FLAG_NEXT_COMPOUND;
         // SAFETY: the ioctl writes at most size_of::<v4l2_query_ext_ctrl>() into `q`.
-        let r = unsafe { v4l::v4l2::ioctl(fd, v4l::v4l2::vidioc::VIDIOC_QUERY_EXT_CTRL, &mut q as *mut _ as *mut c_void) };
+        let r =
+            unsafe { v4l::v4l2::ioctl(fd, v4l::v4l2::vidioc::VIDIOC_QUERY_EXT_CTRL, &mut q as *mut _ as *mut c_void) };
         match r {
             Ok(()) => {}
             Err(e) if e.raw_os_error() == Some(libc::EINVAL) => break, // end of list
@@ -132,21 +133,31 @@ pub fn list_controls(dev: &Device) -> io::Result<Vec<ControlInfo>> {
         // SAFETY: the kernel NUL-terminates `name` within its 32 bytes.
         let name = unsafe { std::ffi::CStr::from_ptr(q.name.as_ptr()) }.to_string_lossy().into_owned();
         let mut menu = Vec::new();
-        if (q.type_ == CTRL_TYPE_MENU || q.type_ == CTRL_TYPE_INTEGER_MENU) && q.maximum >= q.minimum && q.maximum - q.minimum < 256 {
+        if (q.type_ == CTRL_TYPE_MENU || q.type_ == CTRL_TYPE_INTEGER_MENU)
+            && q.maximum >= q.minimum
+            && q.maximum - q.minimum < 256
+        {
             for index in q.minimum..=q.maximum {
                 // SAFETY: as above.
                 let mut m: v4l2_querymenu = unsafe { std::mem::zeroed() };
                 m.id = q.id;
                 m.index = index as u32;
                 // SAFETY: the ioctl fills `m`; drivers return EINVAL for holes in the menu.
-                let ok = unsafe { v4l::v4l2::ioctl(fd, v4l::v4l2::vidioc::VIDIOC_QUERYMENU, &mut m as *mut _ as *mut c_void) };
+                let ok = unsafe {
+                    v4l::v4l2::ioctl(fd, v4l::v4l2::vidioc::VIDIOC_QUERYMENU, &mut m as *mut _ as *mut c_void)
+                };
                 if ok.is_ok() {
                     // SAFETY: union member chosen by the control type.
                     let label = unsafe {
                         if q.type_ == CTRL_TYPE_MENU {
-                            std::ffi::CStr::from_ptr(m.__bindgen_anon_1.name.as_ptr() as *const _).to_string_lossy().into_owned()
+                            std::ffi::CStr::from_ptr(m.__bindgen_anon_1.name.as_ptr() as *const _)
+                                .to_string_lossy()
+                                .into_owned()
                         } else {
-                            { let v = m.__bindgen_anon_1.value; v.to_string() }
+                            {
+                                let v = m.__bindgen_anon_1.value;
+                                v.to_string()
+                            }
                         }
                     };
                     menu.push((index as u32, label));
@@ -196,18 +207,28 @@ pub struct ControlReport {
 /// Set controls by their normalized name. Buttons are pressed for any value. Unknown names
 /// and refused values are reported (and logged), not fatal: a camera without auto-focus
 /// still captures.
-pub fn apply_controls<'a>(dev: &Device, device: &str, wanted: impl IntoIterator<Item = (&'a str, i64)>) -> Result<ControlReport, CameraError> {
+pub fn apply_controls<'a>(
+    dev: &Device,
+    device: &str,
+    wanted: impl IntoIterator<Item = (&'a str, i64)>,
+) -> Result<ControlReport, CameraError> {
     let controls = list_controls(dev).map_err(ioctl_err(device, "VIDIOC_QUERY_EXT_CTRL"))?;
     let mut report = ControlReport::default();
     for (key, value) in wanted {
         let Some(c) = controls.iter().find(|c| c.key == key) else {
-            log::warn!("{device}: no control named {key:?}; it has: {}", controls.iter().map(|c| c.key.as_str()).collect::<Vec<_>>().join(", "));
+            log::warn!(
+                "{device}: no control named {key:?}; it has: {}",
+                controls.iter().map(|c| c.key.as_str()).collect::<Vec<_>>().join(", ")
+            );
             report.unknown.push(key.to_string());
             continue;
         };
         let why = if c.flags & (CTRL_FLAG_READ_ONLY | CTRL_FLAG_DISABLED) != 0 {
             Some("is read-only or disabled".to_string())
-        } else if !matches!(c.kind, CTRL_TYPE_INTEGER | CTRL_TYPE_BOOLEAN | CTRL_TYPE_MENU | CTRL_TYPE_BUTTON | CTRL_TYPE_INTEGER_MENU) {
+        } else if !matches!(
+            c.kind,
+            CTRL_TYPE_INTEGER | CTRL_TYPE_BOOLEAN | CTRL_TYPE_MENU | CTRL_TYPE_BUTTON | CTRL_TYPE_INTEGER_MENU
+        ) {
             Some(format!("has type {} which settings cannot set", kind_name(c.kind)))
         } else if c.kind != CTRL_TYPE_BUTTON && (value < c.minimum || value > c.maximum) {
             Some(format!("value {value} is outside {}..={}", c.minimum, c.maximum))
@@ -255,10 +276,11 @@ pub fn control_value(device: &str, key: &str) -> Result<i64, CameraError> {
     let path = resolve_device(device);
     let dev = Device::with_path(&path).map_err(|source| CameraError::Open { device: device.into(), source })?;
     let controls = list_controls(&dev).map_err(ioctl_err(device, "VIDIOC_QUERY_EXT_CTRL"))?;
-    let c = controls
-        .iter()
-        .find(|c| c.key == key)
-        .ok_or_else(|| CameraError::Control { device: device.into(), name: key.into(), reason: "no such control".into() })?;
+    let c = controls.iter().find(|c| c.key == key).ok_or_else(|| CameraError::Control {
+        device: device.into(),
+        name: key.into(),
+        reason: "no such control".into(),
+    })?;
     get_control(&dev, c.id).map(i64::from).map_err(ioctl_err(device, "VIDIOC_G_CTRL"))
 }
 
@@ -272,7 +294,11 @@ pub fn doctor(device: &str) -> Result<String, CameraError> {
     let mut s = String::new();
     let real = std::fs::canonicalize(&path).unwrap_or(path.clone());
     let _ = writeln!(s, "device {device} ({})", real.display());
-    let _ = writeln!(s, "  driver {} card {:?} bus {} version {}.{}.{}", caps.driver, caps.card, caps.bus, caps.version.0, caps.version.1, caps.version.2);
+    let _ = writeln!(
+        s,
+        "  driver {} card {:?} bus {} version {}.{}.{}",
+        caps.driver, caps.card, caps.bus, caps.version.0, caps.version.1, caps.version.2
+    );
     let _ = writeln!(s, "  capabilities {}", caps.capabilities);
     for (i, name) in list_inputs(&dev).into_iter().enumerate() {
         let _ = writeln!(s, "  input {i}: {name}");
@@ -280,7 +306,13 @@ pub fn doctor(device: &str) -> Result<String, CameraError> {
     let formats = dev.enum_formats().map_err(ioctl_err(device, "VIDIOC_ENUM_FMT"))?;
     let _ = writeln!(s, "formats ({}):", formats.len());
     for f in &formats {
-        let _ = writeln!(s, "  {} {:?}{}", fourcc_str(f.fourcc), f.description, if PixelFormat::from_fourcc(f.fourcc.repr).is_some() { "  [graspd can use]" } else { "" });
+        let _ = writeln!(
+            s,
+            "  {} {:?}{}",
+            fourcc_str(f.fourcc),
+            f.description,
+            if PixelFormat::from_fourcc(f.fourcc.repr).is_some() { "  [graspd can use]" } else { "" }
+        );
         for size in dev.enum_framesizes(f.fourcc).unwrap_or_default() {
             match size.size {
                 v4l::framesize::FrameSizeEnum::Discrete(d) => {
@@ -289,16 +321,26 @@ pub fn doctor(device: &str) -> Result<String, CameraError> {
                         .unwrap_or_default()
                         .iter()
                         .map(|iv| match &iv.interval {
-                            v4l::frameinterval::FrameIntervalEnum::Discrete(fr) => fps_str(fr.numerator, fr.denominator),
+                            v4l::frameinterval::FrameIntervalEnum::Discrete(fr) => {
+                                fps_str(fr.numerator, fr.denominator)
+                            }
                             v4l::frameinterval::FrameIntervalEnum::Stepwise(sw) => {
-                                format!("{}..{}", fps_str(sw.max.numerator, sw.max.denominator), fps_str(sw.min.numerator, sw.min.denominator))
+                                format!(
+                                    "{}..{}",
+                                    fps_str(sw.max.numerator, sw.max.denominator),
+                                    fps_str(sw.min.numerator, sw.min.denominator)
+                                )
                             }
                         })
                         .collect();
                     let _ = writeln!(s, "    {}x{} fps {}", d.width, d.height, rates.join(" "));
                 }
                 v4l::framesize::FrameSizeEnum::Stepwise(sw) => {
-                    let _ = writeln!(s, "    {}x{} .. {}x{} step {}x{}", sw.min_width, sw.min_height, sw.max_width, sw.max_height, sw.step_width, sw.step_height);
+                    let _ = writeln!(
+                        s,
+                        "    {}x{} .. {}x{} step {}x{}",
+                        sw.min_width, sw.min_height, sw.max_width, sw.max_height, sw.step_width, sw.step_height
+                    );
                 }
             }
         }
@@ -311,7 +353,18 @@ pub fn doctor(device: &str) -> Result<String, CameraError> {
         } else {
             "-".into()
         };
-        let _ = write!(s, "  {} ({}) {} min={} max={} step={} default={} value={}", c.key, c.name, kind_name(c.kind), c.minimum, c.maximum, c.step, c.default, cur);
+        let _ = write!(
+            s,
+            "  {} ({}) {} min={} max={} step={} default={} value={}",
+            c.key,
+            c.name,
+            kind_name(c.kind),
+            c.minimum,
+            c.maximum,
+            c.step,
+            c.default,
+            cur
+        );
         if c.flags & CTRL_FLAG_INACTIVE != 0 {
             s.push_str(" inactive");
         }
@@ -331,7 +384,11 @@ fn fps_str(num: u32, den: u32) -> String {
         return "?".into();
     }
     let f = den as f64 / num as f64;
-    if (f - f.round()).abs() < 0.005 { format!("{}", f.round()) } else { format!("{f:.2}") }
+    if (f - f.round()).abs() < 0.005 {
+        format!("{}", f.round())
+    } else {
+        format!("{f:.2}")
+    }
 }
 
 fn list_inputs(dev: &Device) -> Vec<String> {
@@ -341,7 +398,11 @@ fn list_inputs(dev: &Device) -> Vec<String> {
         let mut inp: v4l::v4l_sys::v4l2_input = unsafe { std::mem::zeroed() };
         inp.index = index;
         // SAFETY: VIDIOC_ENUMINPUT fills one v4l2_input.
-        if unsafe { v4l::v4l2::ioctl(dev.handle().fd(), v4l::v4l2::vidioc::VIDIOC_ENUMINPUT, &mut inp as *mut _ as *mut c_void) }.is_err() {
+        if unsafe {
+            v4l::v4l2::ioctl(dev.handle().fd(), v4l::v4l2::vidioc::VIDIOC_ENUMINPUT, &mut inp as *mut _ as *mut c_void)
+        }
+        .is_err()
+        {
             break;
         }
         // SAFETY: NUL-terminated by the kernel.
@@ -365,7 +426,9 @@ pub fn list_modes(device: &str, format: PixelFormat) -> Result<Vec<(u32, u32, Ve
                 .unwrap_or_default()
                 .iter()
                 .filter_map(|iv| match &iv.interval {
-                    v4l::frameinterval::FrameIntervalEnum::Discrete(fr) if fr.numerator > 0 => Some(fr.denominator as f64 / fr.numerator as f64),
+                    v4l::frameinterval::FrameIntervalEnum::Discrete(fr) if fr.numerator > 0 => {
+                        Some(fr.denominator as f64 / fr.numerator as f64)
+                    }
                     _ => None,
                 })
                 .collect();
@@ -396,15 +459,17 @@ fn open_and_negotiate(settings: &CameraSettings) -> Result<Opened, CameraError> 
     if let Some(input) = settings.input {
         let mut i = input as i32;
         // SAFETY: VIDIOC_S_INPUT takes a pointer to one int.
-        unsafe { v4l::v4l2::ioctl(dev.handle().fd(), v4l::v4l2::vidioc::VIDIOC_S_INPUT, &mut i as *mut _ as *mut c_void) }
-            .map_err(ioctl_err(device, "VIDIOC_S_INPUT"))?;
+        unsafe {
+            v4l::v4l2::ioctl(dev.handle().fd(), v4l::v4l2::vidioc::VIDIOC_S_INPUT, &mut i as *mut _ as *mut c_void)
+        }
+        .map_err(ioctl_err(device, "VIDIOC_S_INPUT"))?;
     }
     let offered = dev.enum_formats().map_err(ioctl_err(device, "VIDIOC_ENUM_FMT"))?;
-    let pick = settings
-        .pixel_formats
-        .iter()
-        .copied()
-        .find(|pf| pf.fourcc().is_some_and(|c| offered.iter().any(|o| o.fourcc.repr == c || (pf == &PixelFormat::Mjpeg && &o.fourcc.repr == b"JPEG"))));
+    let pick = settings.pixel_formats.iter().copied().find(|pf| {
+        pf.fourcc().is_some_and(|c| {
+            offered.iter().any(|o| o.fourcc.repr == c || (pf == &PixelFormat::Mjpeg && &o.fourcc.repr == b"JPEG"))
+        })
+    });
     let Some(pixel_format) = pick else {
         return Err(CameraError::FormatUnavailable {
             device: device.into(),
@@ -425,7 +490,11 @@ fn open_and_negotiate(settings: &CameraSettings) -> Result<Opened, CameraError> 
         return Err(CameraError::FormatMismatch { device: device.into(), asked, got: gotstr });
     }
     if pixel_format == PixelFormat::Yuyv && got.stride < settings.width * 2 {
-        return Err(CameraError::FormatMismatch { device: device.into(), asked, got: format!("{gotstr} with stride {} < 2×width", got.stride) });
+        return Err(CameraError::FormatMismatch {
+            device: device.into(),
+            asked,
+            got: format!("{gotstr} with stride {} < 2×width", got.stride),
+        });
     }
     let mut fps = 0.0;
     if settings.fps > 0 {
@@ -450,7 +519,8 @@ fn open_and_negotiate(settings: &CameraSettings) -> Result<Opened, CameraError> 
         }
     }
     let controls = apply_controls(&dev, device, settings.controls.iter().map(|(k, v)| (k.as_str(), v.as_i64())))?;
-    let mut stream = MmapStream::with_buffers(&dev, BufType::VideoCapture, settings.buffer_count).map_err(ioctl_err(device, "VIDIOC_REQBUFS/mmap"))?;
+    let mut stream = MmapStream::with_buffers(&dev, BufType::VideoCapture, settings.buffer_count)
+        .map_err(ioctl_err(device, "VIDIOC_REQBUFS/mmap"))?;
     stream.set_timeout(settings.read_timeout());
     let format = StreamFormat {
         pixel_format,
@@ -573,7 +643,11 @@ impl FrameSource for V4l2Source {
                     }
                     let now = Instant::now();
                     if now >= deadline {
-                        return Err(CameraError::Timeout { device: self.device.clone(), waited: timeout, state: slot.state.clone() });
+                        return Err(CameraError::Timeout {
+                            device: self.device.clone(),
+                            waited: timeout,
+                            state: slot.state.clone(),
+                        });
                     }
                     slot = self.shared.cond.wait_timeout(slot, deadline - now).unwrap_or_else(|p| p.into_inner()).0;
                 }
@@ -637,7 +711,11 @@ fn capture_thread(settings: CameraSettings, first: Opened, shared: Arc<Shared>) 
         let o = match opened.take() {
             Some(o) => o,
             None => match open_and_negotiate(&settings) {
-                Ok(o) if o.format.pixel_format == format.pixel_format && o.format.width == format.width && o.format.height == format.height => {
+                Ok(o)
+                    if o.format.pixel_format == format.pixel_format
+                        && o.format.width == format.width
+                        && o.format.height == format.height =>
+                {
                     shared.reconnects.fetch_add(1, Ordering::Relaxed);
                     log::info!("{device}: reconnected");
                     backoff = Duration::from_millis(settings.reconnect_backoff_min_ms);
@@ -722,7 +800,11 @@ fn stream_loop(
 ) -> (StreamEnd, MmapStream<'static>) {
     let mut last_seq: Option<u32> = None;
     let mut timeouts_in_row = 0;
-    let yuyv_min = if format.pixel_format == PixelFormat::Yuyv { (format.stride * (format.height - 1) + format.width * 2) as usize } else { 0 };
+    let yuyv_min = if format.pixel_format == PixelFormat::Yuyv {
+        (format.stride * (format.height - 1) + format.width * 2) as usize
+    } else {
+        0
+    };
     loop {
         if shared.stop.load(Ordering::SeqCst) {
             return (StreamEnd::Stop, stream);
@@ -738,7 +820,9 @@ fn stream_loop(
                 }
                 continue;
             }
-            Err(e) if e.raw_os_error() == Some(ENODEV) => return (StreamEnd::Lost("device disconnected (ENODEV)".into()), stream),
+            Err(e) if e.raw_os_error() == Some(ENODEV) => {
+                return (StreamEnd::Lost("device disconnected (ENODEV)".into()), stream)
+            }
             Err(e) => return (StreamEnd::Lost(format!("capture failed: {e}")), stream),
         };
         if timeouts_in_row > 0 {
@@ -761,7 +845,10 @@ fn stream_loop(
         } else {
             match format.pixel_format {
                 PixelFormat::Mjpeg => jpeg_payload(data),
-                _ if used < yuyv_min => Err(CameraError::Corrupt(format!("{used} bytes, a {}x{} frame needs {yuyv_min}", format.width, format.height))),
+                _ if used < yuyv_min => Err(CameraError::Corrupt(format!(
+                    "{used} bytes, a {}x{} frame needs {yuyv_min}",
+                    format.width, format.height
+                ))),
                 _ => Ok(data),
             }
         };
@@ -775,7 +862,8 @@ fn stream_loop(
         };
         spare.data.clear();
         spare.data.extend_from_slice(payload); // keeps its capacity: no allocation once warm
-        spare.timestamp = Duration::new(meta.timestamp.sec.max(0) as u64, (meta.timestamp.usec.clamp(0, 999_999) as u32) * 1000);
+        spare.timestamp =
+            Duration::new(meta.timestamp.sec.max(0) as u64, (meta.timestamp.usec.clamp(0, 999_999) as u32) * 1000);
         spare.sequence = meta.sequence;
         {
             let mut slot = shared.lock();
@@ -805,7 +893,10 @@ mod tests {
     #[test]
     fn by_id_names_resolve_under_dev_v4l() {
         assert_eq!(resolve_device("/dev/video2"), PathBuf::from("/dev/video2"));
-        assert_eq!(resolve_device("usb-OmniVision_OV5640-video-index0"), PathBuf::from("/dev/v4l/by-id/usb-OmniVision_OV5640-video-index0"));
+        assert_eq!(
+            resolve_device("usb-OmniVision_OV5640-video-index0"),
+            PathBuf::from("/dev/v4l/by-id/usb-OmniVision_OV5640-video-index0")
+        );
     }
 
     #[test]

@@ -77,30 +77,16 @@ const EVIOCGRAB: libc::c_ulong = 0x4004_4590;
 const EVIOCSCLOCKID: libc::c_ulong = 0x4004_45a0;
 
 /// Encodes a `struct input_event` in the kernel's byte layout (for tests and tools).
-pub fn encode_input_event(
-    at: Duration,
-    type_: u16,
-    code: u16,
-    value: i32,
-) -> [u8; INPUT_EVENT_SIZE] {
+pub fn encode_input_event(at: Duration, type_: u16, code: u16, value: i32) -> [u8; INPUT_EVENT_SIZE] {
     let ev = libc::input_event {
-        time: libc::timeval {
-            tv_sec: at.as_secs() as libc::time_t,
-            tv_usec: at.subsec_micros() as libc::suseconds_t,
-        },
+        time: libc::timeval { tv_sec: at.as_secs() as libc::time_t, tv_usec: at.subsec_micros() as libc::suseconds_t },
         type_,
         code,
         value,
     };
     let mut out = [0u8; INPUT_EVENT_SIZE];
     // SAFETY: input_event is plain old data of exactly INPUT_EVENT_SIZE bytes.
-    unsafe {
-        std::ptr::copy_nonoverlapping(
-            &ev as *const _ as *const u8,
-            out.as_mut_ptr(),
-            INPUT_EVENT_SIZE,
-        )
-    };
+    unsafe { std::ptr::copy_nonoverlapping(&ev as *const _ as *const u8, out.as_mut_ptr(), INPUT_EVENT_SIZE) };
     out
 }
 
@@ -120,86 +106,52 @@ pub struct EvdevButton {
 impl EvdevButton {
     /// Opens /dev/input/eventN, asks for CLOCK_MONOTONIC timestamps, and grabs the
     /// device when `grab` (so the pedal's key does not also type into a console).
-    pub fn open(
-        path: &Path,
-        talk_code: u32,
-        stop_code: Option<u32>,
-        grab: bool,
-    ) -> Result<Self, CommandError> {
+    pub fn open(path: &Path, talk_code: u32, stop_code: Option<u32>, grab: bool) -> Result<Self, CommandError> {
         let name = path.display().to_string();
-        let err = |what: &str, reason: String| CommandError::Button {
-            device: name.clone(),
-            what: what.into(),
-            reason,
-        };
-        let file = File::open(path)
-            .map_err(|e| err("open", format!("{e} (is the daemon in the input group?)")))?;
+        let err = |what: &str, reason: String| CommandError::Button { device: name.clone(), what: what.into(), reason };
+        let file = File::open(path).map_err(|e| err("open", format!("{e} (is the daemon in the input group?)")))?;
         let fd = file.as_raw_fd();
         let clock: libc::c_int = libc::CLOCK_MONOTONIC;
         // SAFETY: ioctl with a pointer to an int, as EVIOCSCLOCKID expects.
         if unsafe { libc::ioctl(fd, EVIOCSCLOCKID, &clock) } != 0 {
-            return Err(err(
-                "EVIOCSCLOCKID",
-                format!("{} (not an evdev device?)", std::io::Error::last_os_error()),
-            ));
+            return Err(err("EVIOCSCLOCKID", format!("{} (not an evdev device?)", std::io::Error::last_os_error())));
         }
         if grab {
             // SAFETY: EVIOCGRAB takes an int by value.
             if unsafe { libc::ioctl(fd, EVIOCGRAB, 1 as libc::c_int) } != 0 {
                 return Err(err(
                     "EVIOCGRAB",
-                    format!(
-                        "{} (another program holds it?)",
-                        std::io::Error::last_os_error()
-                    ),
+                    format!("{} (another program holds it?)", std::io::Error::last_os_error()),
                 ));
             }
         }
-        let code = |c: u32| {
-            u16::try_from(c).map_err(|_| err("key code", format!("{c} does not fit an evdev code")))
-        };
-        Ok(EvdevButton {
-            file,
-            talk_code: code(talk_code)?,
-            stop_code: stop_code.map(code).transpose()?,
-            name,
-        })
+        let code = |c: u32| u16::try_from(c).map_err(|_| err("key code", format!("{c} does not fit an evdev code")));
+        Ok(EvdevButton { file, talk_code: code(talk_code)?, stop_code: stop_code.map(code).transpose()?, name })
     }
 
     /// Reads events from any file already open (a pipe in tests). Timestamps must
     /// be on CLOCK_MONOTONIC.
     pub fn from_file(file: File, name: &str, talk_code: u16, stop_code: Option<u16>) -> Self {
-        EvdevButton {
-            file,
-            name: name.into(),
-            talk_code,
-            stop_code,
-        }
+        EvdevButton { file, name: name.into(), talk_code, stop_code }
     }
 
     fn read_event(&mut self) -> Result<libc::input_event, CommandError> {
         let mut b = [0u8; INPUT_EVENT_SIZE];
-        self.file
-            .read_exact(&mut b)
-            .map_err(|e| CommandError::Button {
-                device: self.name.clone(),
-                what: "read".into(),
-                reason: if e.kind() == std::io::ErrorKind::UnexpectedEof {
-                    "device closed".into()
-                } else {
-                    format!("{e} (unplugged?)")
-                },
-            })?;
+        self.file.read_exact(&mut b).map_err(|e| CommandError::Button {
+            device: self.name.clone(),
+            what: "read".into(),
+            reason: if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                "device closed".into()
+            } else {
+                format!("{e} (unplugged?)")
+            },
+        })?;
         Ok(decode_input_event(&b))
     }
 }
 
 fn wait_readable(fd: RawFd, timeout: Duration) -> bool {
-    let mut p = libc::pollfd {
-        fd,
-        events: libc::POLLIN,
-        revents: 0,
-    };
+    let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
     let ms = timeout.as_millis().min(i32::MAX as u128) as libc::c_int;
     // SAFETY: one valid pollfd.
     unsafe { libc::poll(&mut p, 1, ms) > 0 }
@@ -225,15 +177,8 @@ impl ButtonSource for EvdevButton {
             } else {
                 continue;
             };
-            let at = Duration::new(
-                ev.time.tv_sec as u64,
-                (ev.time.tv_usec as u32).saturating_mul(1000),
-            );
-            return Ok(Some(Edge {
-                at,
-                key,
-                pressed: ev.value == 1,
-            }));
+            let at = Duration::new(ev.time.tv_sec as u64, (ev.time.tv_usec as u32).saturating_mul(1000));
+            return Ok(Some(Edge { at, key, pressed: ev.value == 1 }));
         }
     }
 
@@ -242,10 +187,7 @@ impl ButtonSource for EvdevButton {
     }
 
     fn describe(&self) -> String {
-        format!(
-            "evdev {} (talk key {}, stop key {:?})",
-            self.name, self.talk_code, self.stop_code
-        )
+        format!("evdev {} (talk key {}, stop key {:?})", self.name, self.talk_code, self.stop_code)
     }
 }
 
@@ -262,12 +204,7 @@ pub struct GpioButton {
 impl GpioButton {
     /// Requests the line(s) as inputs with both-edge detection. `active_low`: the
     /// button pulls the line to ground, so the internal pull-up is enabled.
-    pub fn open(
-        chip: &Path,
-        talk: u32,
-        stop: Option<u32>,
-        active_low: bool,
-    ) -> Result<Self, CommandError> {
+    pub fn open(chip: &Path, talk: u32, stop: Option<u32>, active_low: bool) -> Result<Self, CommandError> {
         let mut lines = vec![talk];
         lines.extend(stop);
         let mut b = gpiocdev::Request::builder();
@@ -285,12 +222,7 @@ impl GpioButton {
             what: format!("request lines {lines:?}"),
             reason: e.to_string(),
         })?;
-        Ok(GpioButton {
-            request,
-            name: chip.display().to_string(),
-            talk,
-            stop,
-        })
+        Ok(GpioButton { request, name: chip.display().to_string(), talk, stop })
     }
 }
 
@@ -301,11 +233,7 @@ impl ButtonSource for GpioButton {
             what: what.into(),
             reason: e.to_string(),
         };
-        if !self
-            .request
-            .wait_edge_event(timeout)
-            .map_err(|e| err("wait", e))?
-        {
+        if !self.request.wait_edge_event(timeout).map_err(|e| err("wait", e))? {
             return Ok(None);
         }
         let ev = self.request.read_edge_event().map_err(|e| err("read", e))?;
@@ -328,10 +256,7 @@ impl ButtonSource for GpioButton {
     }
 
     fn describe(&self) -> String {
-        format!(
-            "gpio {} (talk line {}, stop line {:?})",
-            self.name, self.talk, self.stop
-        )
+        format!("gpio {} (talk line {}, stop line {:?})", self.name, self.talk, self.stop)
     }
 }
 
@@ -349,20 +274,10 @@ pub struct FakeButton {
 impl FakeButton {
     /// `edges` as (milliseconds, key, pressed); they must be in time order.
     pub fn new(edges: &[(u64, Key, bool)], tail: Duration) -> Self {
-        let script: std::collections::VecDeque<Edge> = edges
-            .iter()
-            .map(|&(ms, key, pressed)| Edge {
-                at: Duration::from_millis(ms),
-                key,
-                pressed,
-            })
-            .collect();
+        let script: std::collections::VecDeque<Edge> =
+            edges.iter().map(|&(ms, key, pressed)| Edge { at: Duration::from_millis(ms), key, pressed }).collect();
         let end = script.back().map(|e| e.at).unwrap_or_default() + tail;
-        FakeButton {
-            script,
-            now: Duration::ZERO,
-            end,
-        }
+        FakeButton { script, now: Duration::ZERO, end }
     }
 }
 
@@ -415,11 +330,7 @@ pub struct Debouncer {
 
 impl Debouncer {
     pub fn new(period: Duration) -> Self {
-        Debouncer {
-            period,
-            talk: LineState::default(),
-            stop: LineState::default(),
-        }
+        Debouncer { period, talk: LineState::default(), stop: LineState::default() }
     }
 
     fn line(&mut self, key: Key) -> &mut LineState {
@@ -449,11 +360,7 @@ impl Debouncer {
             let l = self.line(key);
             if l.raw != l.stable && now.saturating_sub(l.last_change) >= period {
                 l.stable = l.raw;
-                out.push(Edge {
-                    at: l.last_change,
-                    key,
-                    pressed: l.raw,
-                });
+                out.push(Edge { at: l.last_change, key, pressed: l.raw });
             }
         }
         out.sort_by_key(|e| e.at);
@@ -462,11 +369,7 @@ impl Debouncer {
 
     /// When a pending change will settle, if one is pending.
     pub fn next_deadline(&self) -> Option<Duration> {
-        [self.talk, self.stop]
-            .iter()
-            .filter(|l| l.raw != l.stable)
-            .map(|l| l.last_change + self.period)
-            .min()
+        [self.talk, self.stop].iter().filter(|l| l.raw != l.stable).map(|l| l.last_change + self.period).min()
     }
 }
 
@@ -509,8 +412,7 @@ impl PushToTalk {
         PushToTalk {
             state: PttState::Idle,
             min_press: Duration::from_millis(settings.min_press_ms),
-            long_press: (settings.long_press_ms > 0)
-                .then(|| Duration::from_millis(settings.long_press_ms)),
+            long_press: (settings.long_press_ms > 0).then(|| Duration::from_millis(settings.long_press_ms)),
             max_record: Duration::from_millis(settings.max_record_ms),
         }
     }
@@ -574,9 +476,7 @@ impl PushToTalk {
         let PttState::Recording { since } = self.state else {
             return None;
         };
-        let limit = self
-            .long_press
-            .map_or(self.max_record, |l| l.min(self.max_record));
+        let limit = self.long_press.map_or(self.max_record, |l| l.min(self.max_record));
         Some(since + limit)
     }
 }
@@ -609,10 +509,7 @@ pub fn step(
     max_wait: Duration,
 ) -> Result<Vec<(Duration, PttAction)>, CommandError> {
     let now = source.now();
-    let deadline = [deb.next_deadline(), ptt.next_deadline()]
-        .into_iter()
-        .flatten()
-        .min();
+    let deadline = [deb.next_deadline(), ptt.next_deadline()].into_iter().flatten().min();
     let timeout = deadline.map_or(max_wait, |d| d.saturating_sub(now).min(max_wait));
     let mut out = Vec::new();
     let mut events = match source.next_edge(timeout)? {
@@ -653,10 +550,7 @@ mod tests {
         let mut src = FakeButton::new(edges, ms(10_000));
         let (actions, end) = drive(&mut src, s, ms(100));
         assert!(end.to_string().contains("device closed"), "{end}");
-        actions
-            .into_iter()
-            .map(|(t, a)| (t.as_millis() as u64, a))
-            .collect()
+        actions.into_iter().map(|(t, a)| (t.as_millis() as u64, a)).collect()
     }
 
     #[test]
@@ -676,17 +570,10 @@ mod tests {
             (909, true),
             (909, false),
         ] {
-            out.extend(d.feed(Edge {
-                at: ms(t),
-                key: Key::Talk,
-                pressed: p,
-            }));
+            out.extend(d.feed(Edge { at: ms(t), key: Key::Talk, pressed: p }));
         }
         out.extend(d.settle(ms(2000)));
-        let got: Vec<(u64, bool)> = out
-            .iter()
-            .map(|e| (e.at.as_millis() as u64, e.pressed))
-            .collect();
+        let got: Vec<(u64, bool)> = out.iter().map(|e| (e.at.as_millis() as u64, e.pressed)).collect();
         assert_eq!(got, vec![(106, true), (909, false)]);
         assert_eq!(d.next_deadline(), None);
     }
@@ -694,34 +581,14 @@ mod tests {
     #[test]
     fn debouncer_ignores_glitches_shorter_than_the_period() {
         let mut d = Debouncer::new(ms(20));
-        let mut out = d.feed(Edge {
-            at: ms(50),
-            key: Key::Talk,
-            pressed: true,
-        });
-        out.extend(d.feed(Edge {
-            at: ms(65),
-            key: Key::Talk,
-            pressed: false,
-        })); // 15 ms spike
-        assert_eq!(
-            d.next_deadline(),
-            None,
-            "back at the stable state: nothing pending"
-        );
+        let mut out = d.feed(Edge { at: ms(50), key: Key::Talk, pressed: true });
+        out.extend(d.feed(Edge { at: ms(65), key: Key::Talk, pressed: false })); // 15 ms spike
+        assert_eq!(d.next_deadline(), None, "back at the stable state: nothing pending");
         out.extend(d.settle(ms(500)));
         assert!(out.is_empty(), "{out:?}");
         // Zero period passes every change straight through.
         let mut d = Debouncer::new(Duration::ZERO);
-        assert_eq!(
-            d.feed(Edge {
-                at: ms(1),
-                key: Key::Stop,
-                pressed: true
-            })
-            .len(),
-            1
-        );
+        assert_eq!(d.feed(Edge { at: ms(1), key: Key::Stop, pressed: true }).len(), 1);
     }
 
     #[test]
@@ -734,13 +601,7 @@ mod tests {
             (2502, Key::Talk, true),
             (2507, Key::Talk, false),
         ];
-        assert_eq!(
-            run(&edges, &settings()),
-            vec![
-                (1005, StartRecording),
-                (2507, FinishRecording { held: ms(1502) })
-            ]
-        );
+        assert_eq!(run(&edges, &settings()), vec![(1005, StartRecording), (2507, FinishRecording { held: ms(1502) })]);
     }
 
     #[test]
@@ -772,26 +633,15 @@ mod tests {
 
     #[test]
     fn long_press_means_stop_and_recording_is_capped() {
-        let s = ButtonSettings {
-            long_press_ms: 2000,
-            ..settings()
-        };
+        let s = ButtonSettings { long_press_ms: 2000, ..settings() };
         assert_eq!(
             run(&[(0, Key::Talk, true), (3000, Key::Talk, false)], &s),
             vec![(0, StartRecording), (2000, CancelRecording), (2000, Stop)]
         );
-        let s = ButtonSettings {
-            max_record_ms: 1000,
-            ..settings()
-        };
+        let s = ButtonSettings { max_record_ms: 1000, ..settings() };
         assert_eq!(
             run(
-                &[
-                    (0, Key::Talk, true),
-                    (4000, Key::Talk, false),
-                    (5000, Key::Talk, true),
-                    (5400, Key::Talk, false)
-                ],
+                &[(0, Key::Talk, true), (4000, Key::Talk, false), (5000, Key::Talk, true), (5400, Key::Talk, false)],
                 &s
             ),
             vec![
@@ -805,14 +655,7 @@ mod tests {
 
     #[test]
     fn input_event_layout_matches_the_kernel() {
-        assert_eq!(
-            INPUT_EVENT_SIZE,
-            if cfg!(target_pointer_width = "64") {
-                24
-            } else {
-                16
-            }
-        );
+        assert_eq!(INPUT_EVENT_SIZE, if cfg!(target_pointer_width = "64") { 24 } else { 16 });
         let b = encode_input_event(Duration::new(5, 250_000_000), EV_KEY, 183, 1);
         if cfg!(all(target_pointer_width = "64", target_endian = "little")) {
             assert_eq!(&b[0..8], &5u64.to_le_bytes());
@@ -852,14 +695,7 @@ mod tests {
         while let Some(e) = btn.next_edge(ms(50)).unwrap() {
             got.push(((e.at - t0).as_millis() as u64, e.key, e.pressed));
         }
-        assert_eq!(
-            got,
-            vec![
-                (2, Key::Talk, true),
-                (900, Key::Talk, false),
-                (950, Key::Stop, true)
-            ]
-        );
+        assert_eq!(got, vec![(2, Key::Talk, true), (900, Key::Talk, false), (950, Key::Stop, true)]);
         // A truncated event and then EOF is an error, not a hang or a panic.
         w.write_all(&bytes[..10]).unwrap();
         drop(w);
@@ -870,24 +706,15 @@ mod tests {
     #[test]
     fn evdev_open_rejects_a_non_input_file() {
         let f = tempfile::NamedTempFile::new().unwrap();
-        let e = EvdevButton::open(f.path(), 183, None, false)
-            .err()
-            .unwrap()
-            .to_string();
+        let e = EvdevButton::open(f.path(), 183, None, false).err().unwrap().to_string();
         assert!(e.contains("EVIOCSCLOCKID"), "{e}");
-        let e = EvdevButton::open(Path::new("/dev/input/does-not-exist"), 183, None, false)
-            .err()
-            .unwrap()
-            .to_string();
+        let e = EvdevButton::open(Path::new("/dev/input/does-not-exist"), 183, None, false).err().unwrap().to_string();
         assert!(e.contains("open"), "{e}");
     }
 
     #[test]
     fn gpio_open_reports_a_missing_chip() {
-        let e = GpioButton::open(Path::new("/dev/gpiochip-none"), 4, None, true)
-            .err()
-            .unwrap()
-            .to_string();
+        let e = GpioButton::open(Path::new("/dev/gpiochip-none"), 4, None, true).err().unwrap().to_string();
         assert!(e.contains("/dev/gpiochip-none"), "{e}");
     }
 }

@@ -19,15 +19,7 @@ pub enum Verdict {
 }
 
 /// Exact stop words ("e-stop" is normalised to "estop" before the lookup).
-const STOP_WORDS: &[&str] = &[
-    "stop",
-    "halt",
-    "estop",
-    "abort",
-    "freeze",
-    "cancel",
-    "emergency",
-];
+const STOP_WORDS: &[&str] = &["stop", "halt", "estop", "abort", "freeze", "cancel", "emergency"];
 /// Words that may stand beside a stop word without changing what it means.
 const STOP_COMPANY: &[&str] = &[
     "the",
@@ -50,10 +42,8 @@ const STOP_COMPANY: &[&str] = &[
     "okay",
 ];
 /// Negations: a command containing one is refused, whatever else it says.
-const NEGATIONS: &[&str] = &[
-    "no", "not", "never", "dont", "don't", "nothing", "none", "nope", "cannot", "nor", "neither",
-    "without",
-];
+const NEGATIONS: &[&str] =
+    &["no", "not", "never", "dont", "don't", "nothing", "none", "nope", "cannot", "nor", "neither", "without"];
 /// "Wait" is not a command graspd can carry out safely (it is not a stop).
 const WAIT_PHRASES: &[&[&str]] = &[
     &["wait"],
@@ -76,10 +66,7 @@ pub fn is_stop_like(word: &str) -> bool {
     if STOP_WORDS.contains(&w.as_str()) {
         return true;
     }
-    if ["stop", "halt", "estop", "abort"]
-        .iter()
-        .any(|s| w.starts_with(s))
-    {
+    if ["stop", "halt", "estop", "abort"].iter().any(|s| w.starts_with(s)) {
         return true;
     }
     // One typo of "stop" ("stopp", "sotp", also "shop": refused rather than risked),
@@ -93,9 +80,7 @@ fn is_negation(word: &str) -> bool {
 }
 
 fn contains_phrase(words: &[String], phrase: &[&str]) -> bool {
-    words
-        .windows(phrase.len())
-        .any(|w| w.iter().zip(phrase).all(|(a, b)| a == b))
+    words.windows(phrase.len()).any(|w| w.iter().zip(phrase).all(|(a, b)| a == b))
 }
 
 /// Judges normalised words (see [`super::utterance::normalize`]). Hyphenated words
@@ -108,10 +93,7 @@ pub fn judge(words: &[String]) -> Verdict {
             if is_stop_like(w) || !w.contains('-') {
                 vec![w.clone()]
             } else {
-                w.split('-')
-                    .filter(|p| !p.is_empty())
-                    .map(str::to_string)
-                    .collect()
+                w.split('-').filter(|p| !p.is_empty()).map(str::to_string).collect()
             }
         })
         .collect();
@@ -126,9 +108,7 @@ fn judge_words(words: &[String]) -> Verdict {
         ));
     }
     if let Some(s) = words.iter().find(|w| is_stop_like(w)) {
-        let only_stop = words
-            .iter()
-            .all(|w| is_stop_like(w) || STOP_COMPANY.contains(&w.as_str()));
+        let only_stop = words.iter().all(|w| is_stop_like(w) || STOP_COMPANY.contains(&w.as_str()));
         return if only_stop {
             Verdict::Stop
         } else {

@@ -22,12 +22,8 @@ pub mod stop_socket;
 pub mod utterance;
 pub mod voice;
 
-pub use protocol::{
-    ChannelHandler, CommandHandler, Envelope, Origin, Request, Response, WireRequest,
-};
-pub use settings::{
-    BusyPolicy, ButtonKind, ButtonSettings, CommandSettings, VoiceEngine, VoiceSettings,
-};
+pub use protocol::{ChannelHandler, CommandHandler, Envelope, Origin, Request, Response, WireRequest};
+pub use settings::{BusyPolicy, ButtonKind, ButtonSettings, CommandSettings, VoiceEngine, VoiceSettings};
 pub use utterance::{Command, ParsedUtterance, UtteranceParser, Vocabulary};
 
 use std::path::PathBuf;
@@ -83,11 +79,7 @@ pub enum CommandError {
 
     /// A button device failed.
     #[error("button device {device}: {what}: {reason}")]
-    Button {
-        device: String,
-        what: String,
-        reason: String,
-    },
+    Button { device: String, what: String, reason: String },
 
     /// Audio capture or WAV reading failed.
     #[error("audio {source_name}: {reason}")]

@@ -35,28 +35,15 @@ pub struct WireRequest {
 
 impl WireRequest {
     pub fn simple(cmd: &str) -> Self {
-        WireRequest {
-            cmd: cmd.into(),
-            ..Default::default()
-        }
+        WireRequest { cmd: cmd.into(), ..Default::default() }
     }
 
     pub fn grasp_object(object: &str, wait: bool) -> Self {
-        WireRequest {
-            cmd: "grasp".into(),
-            object: Some(object.into()),
-            wait,
-            ..Default::default()
-        }
+        WireRequest { cmd: "grasp".into(), object: Some(object.into()), wait, ..Default::default() }
     }
 
     pub fn grasp_utterance(utterance: &str, wait: bool) -> Self {
-        WireRequest {
-            cmd: "grasp".into(),
-            utterance: Some(utterance.into()),
-            wait,
-            ..Default::default()
-        }
+        WireRequest { cmd: "grasp".into(), utterance: Some(utterance.into()), wait, ..Default::default() }
     }
 
     /// What `graspd grasp TEXT` sends: always an utterance, so the daemon's parser
@@ -68,8 +55,7 @@ impl WireRequest {
 
     /// Parses one request line.
     pub fn from_line(line: &str) -> Result<Self, CommandError> {
-        serde_json::from_str(line)
-            .map_err(|e| CommandError::BadRequest(format!("not a request object: {e}")))
+        serde_json::from_str(line).map_err(|e| CommandError::BadRequest(format!("not a request object: {e}")))
     }
 }
 
@@ -104,25 +90,12 @@ impl Request {
     /// Turns a wire request into a typed one. `grasp` needs exactly one of `object`
     /// and `utterance`; an utterance decides the command itself (so "stop" spoken or
     /// typed into a grasp request still stops).
-    pub fn from_wire(
-        w: &WireRequest,
-        parser: &UtteranceParser,
-        origin: Origin,
-    ) -> Result<Request, CommandError> {
+    pub fn from_wire(w: &WireRequest, parser: &UtteranceParser, origin: Origin) -> Result<Request, CommandError> {
         let plain = |command, w: &WireRequest| -> Result<Request, CommandError> {
             if w.object.is_some() || w.utterance.is_some() {
-                return Err(CommandError::BadRequest(format!(
-                    "{:?} takes no object or utterance",
-                    w.cmd
-                )));
+                return Err(CommandError::BadRequest(format!("{:?} takes no object or utterance", w.cmd)));
             }
-            Ok(Request {
-                command,
-                wait: w.wait,
-                origin: origin.clone(),
-                utterance: None,
-                corrected_from: None,
-            })
+            Ok(Request { command, wait: w.wait, origin: origin.clone(), utterance: None, corrected_from: None })
         };
         match w.cmd.as_str() {
             "stop" => plain(Command::Stop, w),
@@ -138,9 +111,7 @@ impl Request {
                         ))
                     }
                     (None, None) => {
-                        return Err(CommandError::BadRequest(
-                            "grasp needs \"object\" or \"utterance\"".into(),
-                        ))
+                        return Err(CommandError::BadRequest("grasp needs \"object\" or \"utterance\"".into()))
                     }
                 };
                 Ok(Request {
@@ -151,9 +122,9 @@ impl Request {
                     corrected_from: parsed.corrected_from,
                 })
             }
-            other => Err(CommandError::BadRequest(format!(
-                "unknown cmd {other:?}; expected grasp, stop, status or last"
-            ))),
+            other => {
+                Err(CommandError::BadRequest(format!("unknown cmd {other:?}; expected grasp, stop, status or last")))
+            }
         }
     }
 }
@@ -173,27 +144,16 @@ pub struct Response {
 
 impl Response {
     pub fn ok(id: Option<u64>) -> Self {
-        Response {
-            ok: true,
-            id,
-            error: None,
-            fields: Map::new(),
-        }
+        Response { ok: true, id, error: None, fields: Map::new() }
     }
 
     pub fn error(message: impl Into<String>) -> Self {
-        Response {
-            ok: false,
-            id: None,
-            error: Some(message.into()),
-            fields: Map::new(),
-        }
+        Response { ok: false, id: None, error: Some(message.into()), fields: Map::new() }
     }
 
     /// Adds a field (`"state"`, `"result"`, `"running_id"`, ...).
     pub fn with(mut self, key: &str, value: impl Serialize) -> Self {
-        let v = serde_json::to_value(value)
-            .unwrap_or_else(|e| Value::String(format!("unserialisable: {e}")));
+        let v = serde_json::to_value(value).unwrap_or_else(|e| Value::String(format!("unserialisable: {e}")));
         self.fields.insert(key.to_string(), v);
         self
     }
@@ -201,10 +161,7 @@ impl Response {
     /// One line of JSON, newline-terminated.
     pub fn to_line(&self) -> String {
         let mut s = serde_json::to_string(self).unwrap_or_else(|e| {
-            format!(
-                "{{\"ok\":false,\"error\":{}}}",
-                Value::String(format!("response not serialisable: {e}"))
-            )
+            format!("{{\"ok\":false,\"error\":{}}}", Value::String(format!("response not serialisable: {e}")))
         });
         s.push('\n');
         s
@@ -212,11 +169,7 @@ impl Response {
 
     /// Human-readable one-liner for the CLI.
     pub fn to_human(&self) -> String {
-        let mut out = if self.ok {
-            "ok".to_string()
-        } else {
-            "refused".to_string()
-        };
+        let mut out = if self.ok { "ok".to_string() } else { "refused".to_string() };
         if let Some(id) = self.id {
             out.push_str(&format!(" #{id}"));
         }
@@ -267,9 +220,7 @@ impl CommandHandler for ChannelHandler {
         if self.tx.send(Envelope { request, reply }).is_err() {
             return Response::error(CommandError::HandlerGone.to_string());
         }
-        answer
-            .recv()
-            .unwrap_or_else(|_| Response::error("the daemon dropped the request without answering"))
+        answer.recv().unwrap_or_else(|_| Response::error("the daemon dropped the request without answering"))
     }
 }
 
@@ -280,47 +231,22 @@ mod tests {
 
     fn req(line: &str) -> Result<Request, CommandError> {
         let p = UtteranceParser::new(Vocabulary::new(&["red cup", "banana"]), false);
-        Request::from_wire(
-            &WireRequest::from_line(line)?,
-            &p,
-            Origin::Socket {
-                uid: None,
-                pid: None,
-            },
-        )
+        Request::from_wire(&WireRequest::from_line(line)?, &p, Origin::Socket { uid: None, pid: None })
     }
 
     #[test]
     fn requests_parse() {
         let r = req(r#"{"cmd":"grasp","object":"red cpu","wait":true}"#).unwrap();
-        assert_eq!(
-            r.command,
-            Command::Grasp {
-                object: "red cup".into()
-            }
-        );
+        assert_eq!(r.command, Command::Grasp { object: "red cup".into() });
         assert!(r.wait);
         assert_eq!(r.corrected_from.as_deref(), Some("red cpu"));
         let r = req(r#"{"cmd":"grasp","utterance":"please pick up the banana"}"#).unwrap();
-        assert_eq!(
-            r.command,
-            Command::Grasp {
-                object: "banana".into()
-            }
-        );
+        assert_eq!(r.command, Command::Grasp { object: "banana".into() });
         assert_eq!(r.utterance.as_deref(), Some("please pick up the banana"));
-        assert_eq!(
-            req(r#"{"cmd":"grasp","utterance":"stop"}"#)
-                .unwrap()
-                .command,
-            Command::Stop
-        );
+        assert_eq!(req(r#"{"cmd":"grasp","utterance":"stop"}"#).unwrap().command, Command::Stop);
         assert_eq!(req(r#"{"cmd":"stop"}"#).unwrap().command, Command::Stop);
         assert_eq!(req(r#"{"cmd":"status"}"#).unwrap().command, Command::Status);
-        assert_eq!(
-            req(r#"{"cmd":"last","token":"x"}"#).unwrap().command,
-            Command::Last
-        );
+        assert_eq!(req(r#"{"cmd":"last","token":"x"}"#).unwrap().command, Command::Last);
     }
 
     #[test]
@@ -328,20 +254,11 @@ mod tests {
         for (line, why) in [
             ("not json", "not a request object"),
             (r#"{"cmd":"grasp"}"#, "needs \"object\" or \"utterance\""),
-            (
-                r#"{"cmd":"grasp","object":"a","utterance":"b"}"#,
-                "not both",
-            ),
+            (r#"{"cmd":"grasp","object":"a","utterance":"b"}"#, "not both"),
             (r#"{"cmd":"dance"}"#, "unknown cmd"),
             (r#"{"cmd":"stop","object":"cup"}"#, "takes no object"),
-            (
-                r#"{"cmd":"grasp","object":"cup","speed":3}"#,
-                "unknown field",
-            ),
-            (
-                r#"{"cmd":"grasp","utterance":"hello there"}"#,
-                "expected a grasp verb",
-            ),
+            (r#"{"cmd":"grasp","object":"cup","speed":3}"#, "unknown field"),
+            (r#"{"cmd":"grasp","utterance":"hello there"}"#, "expected a grasp verb"),
             (r#"[1,2]"#, "not a request object"),
         ] {
             let e = req(line).unwrap_err().to_string();
@@ -360,27 +277,14 @@ mod tests {
         };
         let w = WireRequest::from_cli_text("red cup", false);
         assert_eq!((w.object, w.utterance.as_deref()), (None, Some("red cup")));
-        assert_eq!(
-            through("red cup").unwrap(),
-            Command::Grasp {
-                object: "red cup".into()
-            }
-        );
-        assert_eq!(
-            through("pick up the banana").unwrap(),
-            Command::Grasp {
-                object: "banana".into()
-            }
-        );
+        assert_eq!(through("red cup").unwrap(), Command::Grasp { object: "red cup".into() });
+        assert_eq!(through("pick up the banana").unwrap(), Command::Grasp { object: "banana".into() });
         assert_eq!(through("STOP STOP").unwrap(), Command::Stop);
         for text in ["do not stop", "grasp stop", "no", "wait", "purple elephant"] {
             assert!(through(text).is_err(), "{text:?}");
         }
         // The `object` field is guarded too.
-        assert_eq!(
-            req(r#"{"cmd":"grasp","object":"STOP STOP"}"#).unwrap().command,
-            Command::Stop
-        );
+        assert_eq!(req(r#"{"cmd":"grasp","object":"STOP STOP"}"#).unwrap().command, Command::Stop);
         assert!(req(r#"{"cmd":"grasp","object":"don't stop"}"#).is_err());
     }
 
@@ -395,9 +299,7 @@ mod tests {
             Response::error("busy").with("running_id", 3).to_line(),
             "{\"ok\":false,\"error\":\"busy\",\"running_id\":3}\n"
         );
-        assert!(Response::error("busy")
-            .to_human()
-            .starts_with("refused: busy"));
+        assert!(Response::error("busy").to_human().starts_with("refused: busy"));
     }
 
     #[test]
@@ -412,10 +314,7 @@ mod tests {
         let stop = Request {
             command: Command::Stop,
             wait: false,
-            origin: Origin::Socket {
-                uid: None,
-                pid: None,
-            },
+            origin: Origin::Socket { uid: None, pid: None },
             utterance: None,
             corrected_from: None,
         };

@@ -15,15 +15,9 @@ use std::time::Duration;
 #[derive(Debug)]
 pub enum PttOutcome {
     /// A command went to the daemon.
-    Sent {
-        request: Request,
-        response: Response,
-    },
+    Sent { request: Request, response: Response },
     /// The recording was not acted on; `error` says why ("please repeat: ...").
-    Refused {
-        transcript: Option<Transcript>,
-        error: String,
-    },
+    Refused { transcript: Option<Transcript>, error: String },
     /// The press was too short or was overtaken by a stop.
     Cancelled,
 }
@@ -76,10 +70,7 @@ impl PushToTalkLoop<'_> {
             PttAction::StartRecording => {
                 if let Err(e) = self.recorder.start() {
                     log::error!("push-to-talk: {e}");
-                    return Some(PttOutcome::Refused {
-                        transcript: None,
-                        error: e.to_string(),
-                    });
+                    return Some(PttOutcome::Refused { transcript: None, error: e.to_string() });
                 }
                 None
             }
@@ -101,30 +92,17 @@ impl PushToTalkLoop<'_> {
             PttAction::FinishRecording { held } => {
                 let pcm = match self.recorder.stop() {
                     Ok(p) => p,
-                    Err(e) => {
-                        return Some(PttOutcome::Refused {
-                            transcript: None,
-                            error: e.to_string(),
-                        })
-                    }
+                    Err(e) => return Some(PttOutcome::Refused { transcript: None, error: e.to_string() }),
                 };
-                log::debug!(
-                    "push-to-talk: held {} ms, {} samples",
-                    held.as_millis(),
-                    pcm.len()
-                );
-                let (transcript, parsed) =
-                    understand(self.stt, &pcm, self.parser, self.min_confidence);
+                log::debug!("push-to-talk: held {} ms, {} samples", held.as_millis(), pcm.len());
+                let (transcript, parsed) = understand(self.stt, &pcm, self.parser, self.min_confidence);
                 match parsed {
                     Ok(p) => {
                         let t = transcript.expect("a parse implies a transcript");
                         let request = Request {
                             command: p.command,
                             wait: false,
-                            origin: Origin::Voice {
-                                transcript: t.text.clone(),
-                                confidence: t.confidence,
-                            },
+                            origin: Origin::Voice { transcript: t.text.clone(), confidence: t.confidence },
                             utterance: Some(t.text),
                             corrected_from: p.corrected_from,
                         };
@@ -133,10 +111,7 @@ impl PushToTalkLoop<'_> {
                     }
                     Err(e) => {
                         log::warn!("push-to-talk: {e}");
-                        Some(PttOutcome::Refused {
-                            transcript,
-                            error: e.to_string(),
-                        })
+                        Some(PttOutcome::Refused { transcript, error: e.to_string() })
                     }
                 }
             }
@@ -157,9 +132,7 @@ pub fn spawn_push_to_talk(
         return Ok(None);
     };
     let Some(mut stt) = super::voice::open_engine(settings)? else {
-        return Err(CommandError::Engine(
-            "a button is configured but voice.engine is \"none\"".into(),
-        ));
+        return Err(CommandError::Engine("a button is configured but voice.engine is \"none\"".into()));
     };
     let mut recorder = super::voice::open_recorder(settings);
     let parser = UtteranceParser::from_settings(settings);
@@ -176,11 +149,9 @@ pub fn spawn_push_to_talk(
                 min_confidence,
             }
             .run(source.as_mut(), &button, &shutdown, |o| match o {
-                PttOutcome::Sent { request, response } => log::info!(
-                    "push-to-talk: {:?} → {}",
-                    request.command,
-                    response.to_line().trim_end()
-                ),
+                PttOutcome::Sent { request, response } => {
+                    log::info!("push-to-talk: {:?} → {}", request.command, response.to_line().trim_end())
+                }
                 PttOutcome::Refused { error, .. } => log::warn!("push-to-talk: {error}"),
                 PttOutcome::Cancelled => log::debug!("push-to-talk: cancelled"),
             })
@@ -211,13 +182,8 @@ mod tests {
         let h: std::sync::Arc<dyn CommandHandler> = std::sync::Arc::new(Recorder::default());
         let stop = std::sync::Arc::new(AtomicBool::new(false));
         let s = crate::command::CommandSettings::default();
-        assert!(spawn_push_to_talk(&s, h.clone(), stop.clone())
-            .unwrap()
-            .is_none());
-        let mut s = crate::command::CommandSettings {
-            objects: vec!["cup".into()],
-            ..Default::default()
-        };
+        assert!(spawn_push_to_talk(&s, h.clone(), stop.clone()).unwrap().is_none());
+        let mut s = crate::command::CommandSettings { objects: vec!["cup".into()], ..Default::default() };
         s.button.kind = crate::command::ButtonKind::Evdev;
         s.button.device = "/dev/input/graspd-missing".into();
         let e = spawn_push_to_talk(&s, h, stop).err().unwrap().to_string();
@@ -226,10 +192,7 @@ mod tests {
 
     #[test]
     fn presses_become_commands_and_refusals() {
-        let settings = ButtonSettings {
-            long_press_ms: 0,
-            ..Default::default()
-        };
+        let settings = ButtonSettings { long_press_ms: 0, ..Default::default() };
         let mut button = FakeButton::new(
             &[
                 (1000, Key::Talk, true),
@@ -246,10 +209,7 @@ mod tests {
             Duration::from_secs(1),
         );
         let mut rec = FakeRecorder::new(vec![vec![1; 24000], vec![2; 16000]]);
-        let mut stt = FakeSpeech::new(&[
-            ("please grab a tennis ball", 0.9),
-            ("grasp the red cup", 0.05),
-        ]);
+        let mut stt = FakeSpeech::new(&[("please grab a tennis ball", 0.9), ("grasp the red cup", 0.05)]);
         let parser = UtteranceParser::new(Vocabulary::new(&["tennis ball", "red cup"]), true);
         let handler = Recorder::default();
         let mut outcomes = Vec::new();
@@ -260,20 +220,10 @@ mod tests {
             handler: &handler,
             min_confidence: 0.3,
         }
-        .run(&mut button, &settings, &AtomicBool::new(false), |o| {
-            outcomes.push(o)
-        })
+        .run(&mut button, &settings, &AtomicBool::new(false), |o| outcomes.push(o))
         .unwrap_err();
         assert!(err.to_string().contains("device closed"));
-        assert_eq!(
-            *handler.0.lock().unwrap(),
-            vec![
-                Command::Grasp {
-                    object: "tennis ball".into()
-                },
-                Command::Stop
-            ]
-        );
+        assert_eq!(*handler.0.lock().unwrap(), vec![Command::Grasp { object: "tennis ball".into() }, Command::Stop]);
         assert_eq!(stt.heard, vec![24000, 16000]);
         assert_eq!((rec.starts, rec.cancels), (4, 2));
         let kinds: Vec<String> = outcomes
@@ -284,15 +234,6 @@ mod tests {
                 PttOutcome::Cancelled => "cancelled".into(),
             })
             .collect();
-        assert_eq!(
-            kinds,
-            [
-                "sent grasp",
-                "cancelled",
-                "refused please repeat",
-                "cancelled",
-                "sent stop"
-            ]
-        );
+        assert_eq!(kinds, ["sent grasp", "cancelled", "refused please repeat", "cancelled", "sent stop"]);
     }
 }

@@ -141,16 +141,8 @@ pub struct CommandSettings {
 }
 
 /// The known vocabulary when `objects` is not configured: the shipped cell's objects.
-pub const DEFAULT_OBJECTS: &[&str] = &[
-    "red cup",
-    "cup",
-    "blue box",
-    "green ball",
-    "banana",
-    "tennis ball",
-    "apple",
-    "cutting board",
-];
+pub const DEFAULT_OBJECTS: &[&str] =
+    &["red cup", "cup", "blue box", "green ball", "banana", "tennis ball", "apple", "cutting board"];
 
 impl Default for CommandSettings {
     fn default() -> Self {
@@ -178,11 +170,8 @@ fn de_mode<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
     }
     match Mode::deserialize(d)? {
         Mode::Int(m) => Ok(m),
-        Mode::Str(s) => u32::from_str_radix(s.trim_start_matches("0o"), 8).map_err(|_| {
-            serde::de::Error::custom(format!(
-                "socket_mode {s:?} is not an octal mode like \"0660\""
-            ))
-        }),
+        Mode::Str(s) => u32::from_str_radix(s.trim_start_matches("0o"), 8)
+            .map_err(|_| serde::de::Error::custom(format!("socket_mode {s:?} is not an octal mode like \"0660\""))),
     }
 }
 
@@ -192,10 +181,7 @@ impl CommandSettings {
         let mut errs = Vec::new();
         let mut err = |k: &str, m: String| errs.push((k.to_string(), m));
         if !self.socket_path.is_absolute() {
-            err(
-                "socket_path",
-                format!("{} must be an absolute path", self.socket_path.display()),
-            );
+            err("socket_path", format!("{} must be an absolute path", self.socket_path.display()));
         }
         // sun_path is 108 bytes including the NUL; the stop socket adds ".stop".
         if self.socket_path.as_os_str().len() > 102 {
@@ -205,28 +191,16 @@ impl CommandSettings {
             );
         }
         if self.socket_mode > 0o777 {
-            err(
-                "socket_mode",
-                format!(
-                    "{:o} is not a permission mode (at most 0777)",
-                    self.socket_mode
-                ),
-            );
+            err("socket_mode", format!("{:o} is not a permission mode (at most 0777)", self.socket_mode));
         } else if self.socket_mode & 0o007 != 0 {
             err(
                 "socket_mode",
-                format!(
-                    "{:04o} lets every local user command the arm; use 0660 or stricter",
-                    self.socket_mode
-                ),
+                format!("{:04o} lets every local user command the arm; use 0660 or stricter", self.socket_mode),
             );
         } else if self.socket_mode & 0o600 != 0o600 {
             err(
                 "socket_mode",
-                format!(
-                    "{:04o} does not let the daemon's own user read and write it",
-                    self.socket_mode
-                ),
+                format!("{:04o} does not let the daemon's own user read and write it", self.socket_mode),
             );
         }
         if let Some(g) = &self.socket_group {
@@ -237,19 +211,19 @@ impl CommandSettings {
         match (&self.tcp_listen, &self.tcp_token_file) {
             (Some(addr), tok) => {
                 if addr.parse::<SocketAddr>().is_err() {
-                    err(
-                        "tcp_listen",
-                        format!("{addr:?} is not an address:port like \"127.0.0.1:7010\""),
-                    );
+                    err("tcp_listen", format!("{addr:?} is not an address:port like \"127.0.0.1:7010\""));
                 }
                 if tok.is_none() {
-                    err("tcp_token_file", "required when tcp_listen is set: the TCP listener only accepts requests carrying the token".into());
+                    err(
+                        "tcp_token_file",
+                        "required when tcp_listen is set: the TCP listener only accepts requests carrying the token"
+                            .into(),
+                    );
                 }
             }
-            (None, Some(_)) => err(
-                "tcp_token_file",
-                "set, but tcp_listen is not: the token would never be used".into(),
-            ),
+            (None, Some(_)) => {
+                err("tcp_token_file", "set, but tcp_listen is not: the token would never be used".into())
+            }
             (None, None) => {}
         }
         for (i, o) in self.objects.iter().enumerate() {
@@ -264,109 +238,69 @@ impl CommandSettings {
             }
         }
         if self.strict_objects && self.objects.is_empty() {
-            err(
-                "strict_objects",
-                "true, but objects is empty: every grasp would be refused".into(),
-            );
+            err("strict_objects", "true, but objects is empty: every grasp would be refused".into());
         }
         let b = &self.button;
         if b.kind != ButtonKind::None {
             if !b.device.is_absolute() {
-                err(
-                    "button.device",
-                    format!("{} must be an absolute path", b.device.display()),
-                );
+                err("button.device", format!("{} must be an absolute path", b.device.display()));
             }
             if b.kind == ButtonKind::Evdev && b.key_code > 0x2ff {
-                err(
-                    "button.key_code",
-                    format!("{} is above KEY_MAX (767)", b.key_code),
-                );
+                err("button.key_code", format!("{} is above KEY_MAX (767)", b.key_code));
             }
             if b.stop_key_code == Some(b.key_code) {
                 err(
                     "button.stop_key_code",
-                    "same as key_code: one button cannot be both talk and stop (use long_press_ms)"
-                        .into(),
+                    "same as key_code: one button cannot be both talk and stop (use long_press_ms)".into(),
                 );
             }
             if b.stop_key_code.is_none() && b.long_press_ms == 0 {
                 err(
                     "button.stop_key_code",
-                    "no stop button and long_press_ms = 0: the button could never stop the arm"
-                        .into(),
+                    "no stop button and long_press_ms = 0: the button could never stop the arm".into(),
                 );
             }
             if b.debounce_ms > 200 {
-                err(
-                    "button.debounce_ms",
-                    format!(
-                        "{} ms would swallow real presses; 5..50 is usual",
-                        b.debounce_ms
-                    ),
-                );
+                err("button.debounce_ms", format!("{} ms would swallow real presses; 5..50 is usual", b.debounce_ms));
             }
             if b.long_press_ms != 0 && b.long_press_ms <= b.min_press_ms {
                 err(
                     "button.long_press_ms",
-                    format!(
-                        "{} must be longer than min_press_ms ({})",
-                        b.long_press_ms, b.min_press_ms
-                    ),
+                    format!("{} must be longer than min_press_ms ({})", b.long_press_ms, b.min_press_ms),
                 );
             }
             if b.max_record_ms < 500 || b.max_record_ms > 30_000 {
-                err(
-                    "button.max_record_ms",
-                    format!("{} is outside 500..30000", b.max_record_ms),
-                );
+                err("button.max_record_ms", format!("{} is outside 500..30000", b.max_record_ms));
             }
             if self.voice.engine == VoiceEngine::None {
                 err(
                     "voice.engine",
-                    "none, but a button is configured: presses would record speech nobody decodes"
-                        .into(),
+                    "none, but a button is configured: presses would record speech nobody decodes".into(),
                 );
             }
         }
         let v = &self.voice;
         if v.engine == VoiceEngine::Pocketsphinx {
             if v.sample_rate != 16000 {
-                err(
-                    "voice.sample_rate",
-                    format!(
-                        "{} Hz: the PocketSphinx en-us model needs 16000",
-                        v.sample_rate
-                    ),
-                );
+                err("voice.sample_rate", format!("{} Hz: the PocketSphinx en-us model needs 16000", v.sample_rate));
             }
             if b.kind != ButtonKind::None && self.objects.is_empty() {
-                err(
-                    "objects",
-                    "empty: the voice grammar needs the object names to listen for".into(),
-                );
+                err("objects", "empty: the voice grammar needs the object names to listen for".into());
             }
         }
         if !(0.0..=1.0).contains(&v.min_confidence) {
-            err(
-                "voice.min_confidence",
-                format!("{} is outside 0..1", v.min_confidence),
-            );
+            err("voice.min_confidence", format!("{} is outside 0..1", v.min_confidence));
         }
         // Counts and durations: each is a sleep, a timer or a buffer size at run time.
-        for (k, val, max) in [
-            ("button.long_press_ms", b.long_press_ms, 10_000),
-            ("button.min_press_ms", b.min_press_ms, 5_000),
-        ] {
+        for (k, val, max) in
+            [("button.long_press_ms", b.long_press_ms, 10_000), ("button.min_press_ms", b.min_press_ms, 5_000)]
+        {
             if val > max {
                 err(k, format!("{val} ms is above the {max} ms this setting allows"));
             }
         }
         if v.arecord_device.is_empty() {
-            err(
-                "voice.arecord_device",
-                "empty; use \"default\" or an ALSA name like \"plughw:1,0\"".into(),
-            );
+            err("voice.arecord_device", "empty; use \"default\" or an ALSA name like \"plughw:1,0\"".into());
         }
         errs
     }
@@ -454,10 +388,7 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(keys(&s), vec!["socket_path", "strict_objects"]);
-        let s = CommandSettings {
-            objects: vec!["cup".into(), "no-stop cup".into()],
-            ..Default::default()
-        };
+        let s = CommandSettings { objects: vec!["cup".into(), "no-stop cup".into()], ..Default::default() };
         assert_eq!(keys(&s), vec!["objects[1]"]);
     }
 }

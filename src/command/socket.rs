@@ -14,6 +14,7 @@ use super::protocol::{CommandHandler, Origin, Request, Response, WireRequest};
 use super::settings::CommandSettings;
 use super::utterance::UtteranceParser;
 use super::CommandError;
+use std::collections::HashMap;
 use std::ffi::CString;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
@@ -22,7 +23,6 @@ use std::os::unix::io::{AsRawFd, RawFd};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -77,9 +77,9 @@ impl ServerConfig {
     pub fn from_settings(s: &CommandSettings) -> Result<Self, CommandError> {
         let tcp = match (&s.tcp_listen, &s.tcp_token_file) {
             (Some(addr), Some(file)) => {
-                let addr: SocketAddr = addr.parse().map_err(|_| {
-                    CommandError::BadRequest(format!("tcp_listen {addr:?} is not address:port"))
-                })?;
+                let addr: SocketAddr = addr
+                    .parse()
+                    .map_err(|_| CommandError::BadRequest(format!("tcp_listen {addr:?} is not address:port")))?;
                 Some((addr, read_token(file)?))
             }
             (Some(_), None) => {
@@ -102,10 +102,8 @@ impl ServerConfig {
 
 /// Reads the TCP token: the file's first line, at least 16 characters.
 pub fn read_token(path: &Path) -> Result<String, CommandError> {
-    let text = std::fs::read_to_string(path).map_err(|e| CommandError::Token {
-        path: path.into(),
-        reason: e.to_string(),
-    })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| CommandError::Token { path: path.into(), reason: e.to_string() })?;
     let token = text.lines().next().unwrap_or("").trim().to_string();
     if token.len() < 16 {
         return Err(CommandError::Token {
@@ -124,15 +122,7 @@ pub fn group_id(name: &str) -> Result<libc::gid_t, CommandError> {
         let mut grp: libc::group = unsafe { std::mem::zeroed() };
         let mut result: *mut libc::group = std::ptr::null_mut();
         // SAFETY: all pointers are valid for the call; buf outlives it.
-        let rc = unsafe {
-            libc::getgrnam_r(
-                cname.as_ptr(),
-                &mut grp,
-                buf.as_mut_ptr(),
-                buf.len(),
-                &mut result,
-            )
-        };
+        let rc = unsafe { libc::getgrnam_r(cname.as_ptr(), &mut grp, buf.as_mut_ptr(), buf.len(), &mut result) };
         if rc == libc::ERANGE && buf.len() < 1 << 20 {
             buf.resize(buf.len() * 2, 0);
             continue;
@@ -167,15 +157,8 @@ struct Shared {
 impl ControlServer {
     /// From the `[command]` settings: socket, group, mode, optional TCP + token,
     /// and the object vocabulary for correction.
-    pub fn from_settings(
-        settings: &CommandSettings,
-        handler: Arc<dyn CommandHandler>,
-    ) -> Result<Self, CommandError> {
-        Self::start(
-            ServerConfig::from_settings(settings)?,
-            UtteranceParser::from_settings(settings),
-            handler,
-        )
+    pub fn from_settings(settings: &CommandSettings, handler: Arc<dyn CommandHandler>) -> Result<Self, CommandError> {
+        Self::start(ServerConfig::from_settings(settings)?, UtteranceParser::from_settings(settings), handler)
     }
 
     /// Binds the Unix socket (and TCP if configured) and starts serving.
@@ -216,40 +199,26 @@ impl ControlServer {
         });
         let mut accept_threads = Vec::new();
         accept_threads.push(
-            super::stop_socket::spawn(
-                stop_sock,
-                shared.parser.clone(),
-                shared.handler.clone(),
-                shutdown.clone(),
-            )
-            .map_err(|e| CommandError::Socket {
-                path: stop_path.display().to_string(),
-                what: "spawn thread".into(),
-                source: e,
-            })?,
+            super::stop_socket::spawn(stop_sock, shared.parser.clone(), shared.handler.clone(), shutdown.clone())
+                .map_err(|e| CommandError::Socket {
+                    path: stop_path.display().to_string(),
+                    what: "spawn thread".into(),
+                    source: e,
+                })?,
         );
         {
             let shared = shared.clone();
             let path = config.socket_path.clone();
-            accept_threads.push(spawn("graspd-ctl-unix", move || {
-                accept_unix(unix, shared, path)
-            })?);
+            accept_threads.push(spawn("graspd-ctl-unix", move || accept_unix(unix, shared, path))?);
         }
         let mut tcp_addr = None;
         if let Some((l, bound, token)) = tcp {
             tcp_addr = Some(bound);
             let shared = shared.clone();
-            accept_threads.push(spawn("graspd-ctl-tcp", move || {
-                accept_tcp(l, shared, token)
-            })?);
+            accept_threads.push(spawn("graspd-ctl-tcp", move || accept_tcp(l, shared, token))?);
         }
         log::info!("control: listening on {}", config.socket_path.display());
-        Ok(ControlServer {
-            shutdown,
-            accept_threads,
-            socket_path: config.socket_path,
-            tcp_addr,
-        })
+        Ok(ControlServer { shutdown, accept_threads, socket_path: config.socket_path, tcp_addr })
     }
 
     pub fn socket_path(&self) -> &Path {
@@ -285,14 +254,11 @@ impl Drop for ControlServer {
 }
 
 fn spawn(name: &str, f: impl FnOnce() + Send + 'static) -> Result<JoinHandle<()>, CommandError> {
-    std::thread::Builder::new()
-        .name(name.into())
-        .spawn(f)
-        .map_err(|e| CommandError::Socket {
-            path: name.into(),
-            what: "spawn thread".into(),
-            source: e,
-        })
+    std::thread::Builder::new().name(name.into()).spawn(f).map_err(|e| CommandError::Socket {
+        path: name.into(),
+        what: "spawn thread".into(),
+        source: e,
+    })
 }
 
 fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
@@ -310,10 +276,7 @@ fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
             if UnixStream::connect(path).is_ok() {
                 return Err(err(
                     "in use",
-                    std::io::Error::new(
-                        std::io::ErrorKind::AddrInUse,
-                        "another graspd is listening on it",
-                    ),
+                    std::io::Error::new(std::io::ErrorKind::AddrInUse, "another graspd is listening on it"),
                 ));
             }
             // Left over from a crash: nobody listens on it.
@@ -322,19 +285,14 @@ fn bind_unix(config: &ServerConfig) -> Result<UnixListener, CommandError> {
         Ok(_) => {
             return Err(err(
                 "exists",
-                std::io::Error::new(
-                    std::io::ErrorKind::AlreadyExists,
-                    "it is not a socket; refusing to replace it",
-                ),
+                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "it is not a socket; refusing to replace it"),
             ))
         }
         Err(_) => {}
     }
     let listener = UnixListener::bind(path).map_err(|e| err("bind", e))?;
     secure(path, config)?;
-    listener
-        .set_nonblocking(true)
-        .map_err(|e| err("set non-blocking", e))?;
+    listener.set_nonblocking(true).map_err(|e| err("set non-blocking", e))?;
     Ok(listener)
 }
 
@@ -345,8 +303,7 @@ fn secure(path: &Path, config: &ServerConfig) -> Result<(), CommandError> {
         what: what.into(),
         source: e,
     };
-    std::fs::set_permissions(path, std::fs::Permissions::from_mode(config.socket_mode))
-        .map_err(|e| err("chmod", e))?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(config.socket_mode)).map_err(|e| err("chmod", e))?;
     if let Some(group) = &config.socket_group {
         let gid = group_id(group)?;
         let cpath = CString::new(path.as_os_str().as_encoded_bytes())
@@ -354,10 +311,7 @@ fn secure(path: &Path, config: &ServerConfig) -> Result<(), CommandError> {
         // uid -1: leave the owner alone, change only the group.
         // SAFETY: cpath is a valid NUL-terminated string.
         if unsafe { libc::chown(cpath.as_ptr(), u32::MAX, gid) } != 0 {
-            return Err(err(
-                &format!("chown to group {group}"),
-                std::io::Error::last_os_error(),
-            ));
+            return Err(err(&format!("chown to group {group}"), std::io::Error::last_os_error()));
         }
     }
     Ok(())
@@ -365,11 +319,7 @@ fn secure(path: &Path, config: &ServerConfig) -> Result<(), CommandError> {
 
 /// The connecting process's uid and pid (SO_PEERCRED), for logs and the record.
 fn peer_credentials(stream: &UnixStream) -> (Option<u32>, Option<i32>) {
-    let mut cred = libc::ucred {
-        pid: 0,
-        uid: 0,
-        gid: 0,
-    };
+    let mut cred = libc::ucred { pid: 0, uid: 0, gid: 0 };
     let mut len = std::mem::size_of::<libc::ucred>() as libc::socklen_t;
     // SAFETY: cred and len are valid for getsockopt to write.
     let rc = unsafe {
@@ -390,11 +340,7 @@ fn peer_credentials(stream: &UnixStream) -> (Option<u32>, Option<i32>) {
 
 /// Waits until `fd` is readable or the poll interval passes.
 fn readable(fd: RawFd, timeout: Duration) -> bool {
-    let mut p = libc::pollfd {
-        fd,
-        events: libc::POLLIN,
-        revents: 0,
-    };
+    let mut p = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
     // SAFETY: one valid pollfd.
     unsafe { libc::poll(&mut p, 1, timeout.as_millis() as libc::c_int) > 0 }
 }
@@ -417,9 +363,8 @@ fn accept_unix(listener: UnixListener, shared: Arc<Shared>, path: PathBuf) {
                 start_connection(&shared, peer, move || {
                     let shared = shared2;
                     // Blocking reads with a timeout, so the thread notices shutdown.
-                    if let Err(e) = stream
-                        .set_nonblocking(false)
-                        .and_then(|_| stream.set_read_timeout(Some(POLL_INTERVAL)))
+                    if let Err(e) =
+                        stream.set_nonblocking(false).and_then(|_| stream.set_read_timeout(Some(POLL_INTERVAL)))
                     {
                         log::warn!("control: {e}");
                         return;
@@ -462,15 +407,7 @@ fn accept_tcp(listener: TcpListener, shared: Arc<Shared>, token: String) {
                     let _ = stream.set_read_timeout(Some(POLL_INTERVAL));
                     let _ = stream.set_nodelay(true);
                     match stream.try_clone() {
-                        Ok(w) => serve(
-                            stream,
-                            w,
-                            &shared,
-                            Origin::Tcp {
-                                peer: peer.to_string(),
-                            },
-                            Some(&token),
-                        ),
+                        Ok(w) => serve(stream, w, &shared, Origin::Tcp { peer: peer.to_string() }, Some(&token)),
                         Err(e) => log::warn!("control: clone stream: {e}"),
                     }
                 });
@@ -518,12 +455,10 @@ fn release(shared: &Shared, peer: &str) {
 fn start_connection(shared: &Arc<Shared>, peer: String, serve: impl FnOnce() + Send + 'static) {
     let s = shared.clone();
     let p = peer.clone();
-    let spawned = std::thread::Builder::new()
-        .name("graspd-ctl-conn".into())
-        .spawn(move || {
-            serve();
-            release(&s, &p);
-        });
+    let spawned = std::thread::Builder::new().name("graspd-ctl-conn".into()).spawn(move || {
+        serve();
+        release(&s, &p);
+    });
     if let Err(e) = spawned {
         release(shared, &peer);
         log::warn!("control: cannot start a connection thread: {e}");
@@ -540,13 +475,7 @@ impl TimedRead for UnixStream {}
 impl TimedRead for TcpStream {}
 
 /// Serves one connection: a reply line for every request line, until EOF.
-fn serve<R: TimedRead, W: Write>(
-    reader: R,
-    mut writer: W,
-    shared: &Shared,
-    origin: Origin,
-    token: Option<&str>,
-) {
+fn serve<R: TimedRead, W: Write>(reader: R, mut writer: W, shared: &Shared, origin: Origin, token: Option<&str>) {
     let fd = reader.as_raw_fd();
     let mut reader = BufReader::new(reader);
     let mut line = Vec::new();
@@ -559,14 +488,12 @@ fn serve<R: TimedRead, W: Write>(
             return;
         }
         let cut = match line_started {
-            Some(t) if t.elapsed() >= limits.line_timeout => Some(format!(
-                "request not finished within {:.1} s; closing",
-                limits.line_timeout.as_secs_f64()
-            )),
-            None if idle_since.elapsed() >= limits.idle_timeout => Some(format!(
-                "idle for {:.1} s; closing",
-                limits.idle_timeout.as_secs_f64()
-            )),
+            Some(t) if t.elapsed() >= limits.line_timeout => {
+                Some(format!("request not finished within {:.1} s; closing", limits.line_timeout.as_secs_f64()))
+            }
+            None if idle_since.elapsed() >= limits.idle_timeout => {
+                Some(format!("idle for {:.1} s; closing", limits.idle_timeout.as_secs_f64()))
+            }
             _ => None,
         };
         if let Some(why) = cut {
@@ -590,9 +517,7 @@ fn serve<R: TimedRead, W: Write>(
             Err(e)
                 if matches!(
                     e.kind(),
-                    std::io::ErrorKind::Interrupted
-                        | std::io::ErrorKind::WouldBlock
-                        | std::io::ErrorKind::TimedOut
+                    std::io::ErrorKind::Interrupted | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
                 ) =>
             {
                 continue
@@ -603,22 +528,15 @@ fn serve<R: TimedRead, W: Write>(
             }
         }
         if line.len() > MAX_LINE {
-            let _ = writer.write_all(
-                Response::error(format!("request longer than {MAX_LINE} bytes"))
-                    .to_line()
-                    .as_bytes(),
-            );
+            let _ =
+                writer.write_all(Response::error(format!("request longer than {MAX_LINE} bytes")).to_line().as_bytes());
             return;
         }
         let response = answer(&line, shared, &origin, token);
         line.clear();
         line_started = None;
         idle_since = Instant::now();
-        if writer
-            .write_all(response.to_line().as_bytes())
-            .and_then(|_| writer.flush())
-            .is_err()
-        {
+        if writer.write_all(response.to_line().as_bytes()).and_then(|_| writer.flush()).is_err() {
             return;
         }
     }
@@ -647,11 +565,7 @@ fn answer(line: &[u8], shared: &Shared, origin: &Origin, token: Option<&str>) ->
         Err(e) => return Response::error(e.to_string()),
     };
     if let Some(expected) = token {
-        if !wire
-            .token
-            .as_deref()
-            .is_some_and(|t| token_matches(t, expected))
-        {
+        if !wire.token.as_deref().is_some_and(|t| token_matches(t, expected)) {
             log::warn!("control: {origin:?}: missing or wrong token");
             return Response::error("missing or wrong token");
         }
@@ -692,10 +606,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let p = d.path().join("t");
         std::fs::write(&p, "short\n").unwrap();
-        assert!(read_token(&p)
-            .unwrap_err()
-            .to_string()
-            .contains("at least 16"));
+        assert!(read_token(&p).unwrap_err().to_string().contains("at least 16"));
         std::fs::write(&p, "0123456789abcdef0123\nignored\n").unwrap();
         assert_eq!(read_token(&p).unwrap(), "0123456789abcdef0123");
         assert!(read_token(&d.path().join("missing")).is_err());

@@ -28,11 +28,7 @@ pub fn path_for(control: &Path) -> PathBuf {
 
 /// Binds the datagram socket (the caller sets its mode and group).
 pub(crate) fn bind(path: &Path) -> Result<UnixDatagram, CommandError> {
-    let err = |what: &str, e| CommandError::Socket {
-        path: path.display().to_string(),
-        what: what.into(),
-        source: e,
-    };
+    let err = |what: &str, e| CommandError::Socket { path: path.display().to_string(), what: what.into(), source: e };
     // A leftover of ours (the control socket beside it was found unused first);
     // anything that is not a socket is left alone.
     use std::os::unix::fs::FileTypeExt;
@@ -43,27 +39,18 @@ pub(crate) fn bind(path: &Path) -> Result<UnixDatagram, CommandError> {
         Ok(_) => {
             return Err(err(
                 "exists",
-                std::io::Error::new(
-                    std::io::ErrorKind::AlreadyExists,
-                    "it is not a socket; refusing to replace it",
-                ),
+                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "it is not a socket; refusing to replace it"),
             ))
         }
         Err(_) => {}
     }
     let sock = UnixDatagram::bind(path).map_err(|e| err("bind", e))?;
-    sock.set_read_timeout(Some(POLL))
-        .map_err(|e| err("set timeout", e))?;
+    sock.set_read_timeout(Some(POLL)).map_err(|e| err("set timeout", e))?;
     Ok(sock)
 }
 
 /// Serves stop datagrams until `shutdown`.
-pub(crate) fn serve(
-    sock: UnixDatagram,
-    parser: &UtteranceParser,
-    handler: &dyn CommandHandler,
-    shutdown: &AtomicBool,
-) {
+pub(crate) fn serve(sock: UnixDatagram, parser: &UtteranceParser, handler: &dyn CommandHandler, shutdown: &AtomicBool) {
     let mut buf = vec![0u8; MAX_DATAGRAM + 1];
     while !shutdown.load(Ordering::SeqCst) {
         let (n, from) = match sock.recv_from(&mut buf) {
@@ -71,9 +58,7 @@ pub(crate) fn serve(
             Err(e)
                 if matches!(
                     e.kind(),
-                    std::io::ErrorKind::WouldBlock
-                        | std::io::ErrorKind::TimedOut
-                        | std::io::ErrorKind::Interrupted
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut | std::io::ErrorKind::Interrupted
                 ) =>
             {
                 continue
@@ -97,16 +82,8 @@ fn answer(bytes: &[u8], parser: &UtteranceParser, handler: &dyn CommandHandler) 
     let Ok(text) = std::str::from_utf8(bytes) else {
         return Response::error("bad request: not UTF-8");
     };
-    let request = WireRequest::from_line(text.trim()).and_then(|w| {
-        Request::from_wire(
-            &w,
-            parser,
-            Origin::Socket {
-                uid: None,
-                pid: None,
-            },
-        )
-    });
+    let request = WireRequest::from_line(text.trim())
+        .and_then(|w| Request::from_wire(&w, parser, Origin::Socket { uid: None, pid: None }));
     match request {
         Ok(r) if r.command == Command::Stop => {
             log::info!("stop socket: stop");
@@ -138,28 +115,17 @@ pub fn send_stop(control: &Path, request: &WireRequest) -> Option<Result<Respons
         return None;
     }
     let target = path.display().to_string();
-    let cerr = |what: &str, e| CommandError::Client {
-        target: target.clone(),
-        what: what.into(),
-        source: e,
-    };
+    let cerr = |what: &str, e| CommandError::Client { target: target.clone(), what: what.into(), source: e };
     Some((|| {
         // An abstract address (Linux): nothing to clean up, unique per call.
         use std::os::linux::net::SocketAddrExt;
         static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-        let name = format!(
-            "graspd-stop-client-{}-{}",
-            std::process::id(),
-            N.fetch_add(1, Ordering::SeqCst)
-        );
+        let name = format!("graspd-stop-client-{}-{}", std::process::id(), N.fetch_add(1, Ordering::SeqCst));
         let me = SocketAddr::from_abstract_name(name.as_bytes()).map_err(|e| cerr("address", e))?;
         let sock = UnixDatagram::bind_addr(&me).map_err(|e| cerr("bind", e))?;
-        sock.set_read_timeout(Some(REPLY_TIMEOUT))
-            .map_err(|e| cerr("set timeout", e))?;
-        let line =
-            serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
-        sock.send_to(line.as_bytes(), &path)
-            .map_err(|e| cerr("send (are you in graspd's group?)", e))?;
+        sock.set_read_timeout(Some(REPLY_TIMEOUT)).map_err(|e| cerr("set timeout", e))?;
+        let line = serde_json::to_string(request).map_err(|e| CommandError::BadRequest(e.to_string()))?;
+        sock.send_to(line.as_bytes(), &path).map_err(|e| cerr("send (are you in graspd's group?)", e))?;
         let mut buf = vec![0u8; MAX_DATAGRAM * 16];
         let n = sock.recv(&mut buf).map_err(|e| cerr("read the reply", e))?;
         serde_json::from_slice(&buf[..n]).map_err(|e| CommandError::BadResponse {

@@ -70,26 +70,11 @@ const FILLER_PREFIX: &[&[&str]] = &[
     &["try", "to"],
 ];
 /// Trailing words that carry no meaning ("for me", "please").
-const FILLER_SUFFIX: &[&[&str]] = &[
-    &["please"],
-    &["for", "me"],
-    &["now"],
-    &["thanks"],
-    &["thank", "you"],
-    &["from", "the", "table"],
-];
+const FILLER_SUFFIX: &[&[&str]] =
+    &[&["please"], &["for", "me"], &["now"], &["thanks"], &["thank", "you"], &["from", "the", "table"]];
 /// Verbs (as word sequences) that mean "grasp".
-const GRASP_VERBS: &[&[&str]] = &[
-    &["pick", "up"],
-    &["grasp"],
-    &["grab"],
-    &["pick"],
-    &["take"],
-    &["get"],
-    &["fetch"],
-    &["hold"],
-    &["grip"],
-];
+const GRASP_VERBS: &[&[&str]] =
+    &[&["pick", "up"], &["grasp"], &["grab"], &["pick"], &["take"], &["get"], &["fetch"], &["hold"], &["grip"]];
 const ARTICLES: &[&str] = &["the", "a", "an", "that", "this", "my", "some", "one"];
 const STOP_PHRASES: &[&[&str]] = &[
     &["stop"],
@@ -103,19 +88,10 @@ const STOP_PHRASES: &[&[&str]] = &[
     &["stop", "moving"],
     &["stop", "now"],
 ];
-const STATUS_PHRASES: &[&[&str]] = &[
-    &["status"],
-    &["what", "is", "your", "status"],
-    &["what", "are", "you", "doing"],
-    &["report"],
-];
-const LAST_PHRASES: &[&[&str]] = &[
-    &["last"],
-    &["last", "result"],
-    &["last", "command"],
-    &["what", "happened"],
-    &["result"],
-];
+const STATUS_PHRASES: &[&[&str]] =
+    &[&["status"], &["what", "is", "your", "status"], &["what", "are", "you", "doing"], &["report"]];
+const LAST_PHRASES: &[&[&str]] =
+    &[&["last"], &["last", "result"], &["last", "command"], &["what", "happened"], &["result"]];
 /// Longest object name accepted, in words: a guard against whole sentences as prompts.
 const MAX_OBJECT_WORDS: usize = 6;
 
@@ -124,13 +100,7 @@ const MAX_OBJECT_WORDS: usize = 6;
 pub fn normalize(text: &str) -> Vec<String> {
     let cleaned: String = text
         .chars()
-        .map(|c| {
-            if c.is_alphanumeric() || c == '-' || c == '\'' {
-                c.to_ascii_lowercase()
-            } else {
-                ' '
-            }
-        })
+        .map(|c| if c.is_alphanumeric() || c == '-' || c == '\'' { c.to_ascii_lowercase() } else { ' ' })
         .collect();
     cleaned
         .split_whitespace()
@@ -144,17 +114,11 @@ fn starts_with(words: &[String], phrase: &[&str]) -> bool {
 }
 
 fn ends_with(words: &[String], phrase: &[&str]) -> bool {
-    words.len() >= phrase.len()
-        && words[words.len() - phrase.len()..]
-            .iter()
-            .zip(phrase)
-            .all(|(w, p)| w == p)
+    words.len() >= phrase.len() && words[words.len() - phrase.len()..].iter().zip(phrase).all(|(w, p)| w == p)
 }
 
 fn is_phrase(words: &[String], phrases: &[&[&str]]) -> bool {
-    phrases
-        .iter()
-        .any(|p| p.len() == words.len() && starts_with(words, p))
+    phrases.iter().any(|p| p.len() == words.len() && starts_with(words, p))
 }
 
 /// Drops one leading article ("the red cup" → "red cup").
@@ -215,11 +179,7 @@ impl Vocabulary {
 
     /// Every distinct word of every entry (for a recogniser's dictionary).
     pub fn words(&self) -> Vec<String> {
-        let mut words: Vec<String> = self
-            .entries
-            .iter()
-            .flat_map(|(w, _)| w.iter().cloned())
-            .collect();
+        let mut words: Vec<String> = self.entries.iter().flat_map(|(w, _)| w.iter().cloned()).collect();
         words.sort();
         words.dedup();
         words
@@ -294,9 +254,7 @@ pub fn levenshtein(a: &str, b: &str) -> usize {
     for i in 1..=a.len() {
         for j in 1..=b.len() {
             let cost = usize::from(a[i - 1] != b[j - 1]);
-            let mut v = (d[i - 1][j - 1] + cost)
-                .min(d[i - 1][j] + 1)
-                .min(d[i][j - 1] + 1);
+            let mut v = (d[i - 1][j - 1] + cost).min(d[i - 1][j] + 1).min(d[i][j - 1] + 1);
             if i > 1 && j > 1 && a[i - 1] == b[j - 2] && a[i - 2] == b[j - 1] {
                 v = v.min(d[i - 2][j - 2] + 1);
             }
@@ -340,14 +298,8 @@ impl Default for UtteranceParser {
 /// Applies the guard: `Some` when it decided (a stop or a refusal).
 fn guarded(text: &str, words: &[String]) -> Option<Result<ParsedUtterance, CommandError>> {
     match guard::judge(words) {
-        Verdict::Stop => Some(Ok(ParsedUtterance {
-            command: Command::Stop,
-            corrected_from: None,
-        })),
-        Verdict::Refuse(reason) => Some(Err(CommandError::Unrecognized {
-            text: text.to_string(),
-            reason,
-        })),
+        Verdict::Stop => Some(Ok(ParsedUtterance { command: Command::Stop, corrected_from: None })),
+        Verdict::Refuse(reason) => Some(Err(CommandError::Unrecognized { text: text.to_string(), reason })),
         Verdict::Pass => None,
     }
 }
@@ -368,10 +320,7 @@ impl UtteranceParser {
 
     /// Parses a whole utterance: "grasp the red cup", "stop", "please grab a tennis ball".
     pub fn parse(&self, text: &str) -> Result<ParsedUtterance, CommandError> {
-        let refuse = |reason: &str| CommandError::Unrecognized {
-            text: text.to_string(),
-            reason: reason.to_string(),
-        };
+        let refuse = |reason: &str| CommandError::Unrecognized { text: text.to_string(), reason: reason.to_string() };
         let all = normalize(text);
         if all.is_empty() {
             return Err(refuse("it is empty"));
@@ -380,12 +329,7 @@ impl UtteranceParser {
             return decided;
         }
         let words = strip_fillers(&all);
-        let simple = |command| {
-            Ok(ParsedUtterance {
-                command,
-                corrected_from: None,
-            })
-        };
+        let simple = |command| Ok(ParsedUtterance { command, corrected_from: None });
         if words.is_empty() {
             return Err(refuse("it has no command, only filler words"));
         }
@@ -461,22 +405,16 @@ impl UtteranceParser {
             });
         }
         if self.vocabulary.is_empty() {
-            return Ok(ParsedUtterance {
-                command: Command::Grasp { object: heard },
-                corrected_from: None,
-            });
+            return Ok(ParsedUtterance { command: Command::Grasp { object: heard }, corrected_from: None });
         }
         match self.vocabulary.nearest(object) {
-            Ok(Some(name)) if name == heard => Ok(ParsedUtterance {
-                command: Command::Grasp { object: heard },
-                corrected_from: None,
-            }),
+            Ok(Some(name)) if name == heard => {
+                Ok(ParsedUtterance { command: Command::Grasp { object: heard }, corrected_from: None })
+            }
             Ok(Some(name)) => {
                 log::info!("object {heard:?} corrected to vocabulary entry {name:?}");
                 Ok(ParsedUtterance {
-                    command: Command::Grasp {
-                        object: name.to_string(),
-                    },
+                    command: Command::Grasp { object: name.to_string() },
                     corrected_from: Some(heard),
                 })
             }
@@ -487,14 +425,8 @@ impl UtteranceParser {
                     self.vocabulary.entries().collect::<Vec<_>>().join(", ")
                 ),
             }),
-            Ok(None) => Ok(ParsedUtterance {
-                command: Command::Grasp { object: heard },
-                corrected_from: None,
-            }),
-            Err(reason) => Err(CommandError::UnknownObject {
-                object: heard,
-                reason,
-            }),
+            Ok(None) => Ok(ParsedUtterance { command: Command::Grasp { object: heard }, corrected_from: None }),
+            Err(reason) => Err(CommandError::UnknownObject { object: heard, reason }),
         }
     }
 }
@@ -504,34 +436,21 @@ mod tests {
     use super::*;
 
     fn grasp(o: &str) -> Command {
-        Command::Grasp {
-            object: o.to_string(),
-        }
+        Command::Grasp { object: o.to_string() }
     }
 
     /// Free object names (`strict_objects = false`, no vocabulary): the grammar alone.
     fn parse(text: &str) -> Result<Command, CommandError> {
-        UtteranceParser::new(Vocabulary::default(), false)
-            .parse(text)
-            .map(|p| p.command)
+        UtteranceParser::new(Vocabulary::default(), false).parse(text).map(|p| p.command)
     }
 
     #[test]
     fn grasp_phrasings() {
         assert_eq!(parse("grasp the red cup").unwrap(), grasp("red cup"));
         assert_eq!(parse("pick up the banana").unwrap(), grasp("banana"));
-        assert_eq!(
-            parse("please grab a tennis ball").unwrap(),
-            grasp("tennis ball")
-        );
-        assert_eq!(
-            parse("Pick the banana up, please!").unwrap(),
-            grasp("banana")
-        );
-        assert_eq!(
-            parse("Could you take the blue bottle for me?").unwrap(),
-            grasp("blue bottle")
-        );
+        assert_eq!(parse("please grab a tennis ball").unwrap(), grasp("tennis ball"));
+        assert_eq!(parse("Pick the banana up, please!").unwrap(), grasp("banana"));
+        assert_eq!(parse("Could you take the blue bottle for me?").unwrap(), grasp("blue bottle"));
         assert_eq!(parse("robot, fetch an apple").unwrap(), grasp("apple"));
         assert_eq!(parse("  GRASP   the Red-Cup ").unwrap(), grasp("red-cup"));
     }
@@ -560,72 +479,36 @@ mod tests {
             ("grasp 42", "only a number"),
         ] {
             let e = parse(text).unwrap_err().to_string();
-            assert!(
-                e.contains(why),
-                "{text:?} gave {e:?}, expected it to mention {why:?}"
-            );
+            assert!(e.contains(why), "{text:?} gave {e:?}, expected it to mention {why:?}");
         }
     }
 
     #[test]
     fn vocabulary_correction() {
-        let v = Vocabulary::new(&[
-            "red cup",
-            "blue cup",
-            "banana",
-            "tennis ball",
-            "Screwdriver",
-        ]);
+        let v = Vocabulary::new(&["red cup", "blue cup", "banana", "tennis ball", "Screwdriver"]);
         let p = UtteranceParser::new(v.clone(), false);
         let r = p.parse("grasp the red cpu").unwrap();
         assert_eq!(r.command, grasp("red cup"));
         assert_eq!(r.corrected_from.as_deref(), Some("red cpu"));
-        assert_eq!(
-            p.parse("grab a tenis bal").unwrap().command,
-            grasp("tennis ball")
-        );
+        assert_eq!(p.parse("grab a tenis bal").unwrap().command, grasp("tennis ball"));
         assert_eq!(
             p.parse("take the screw driver").unwrap().command,
             grasp("screw driver"),
             "2 words ≠ 1 word: passes through"
         );
-        assert_eq!(
-            p.parse("take the scrwdrivr").unwrap().command,
-            grasp("screwdriver")
-        );
+        assert_eq!(p.parse("take the scrwdrivr").unwrap().command, grasp("screwdriver"));
         let exact = p.parse_object("Banana").unwrap();
-        assert_eq!(
-            (exact.command, exact.corrected_from),
-            (grasp("banana"), None)
-        );
+        assert_eq!((exact.command, exact.corrected_from), (grasp("banana"), None));
         // Not close to anything: passes through (non-strict), refused (strict).
-        assert_eq!(
-            p.parse("grasp the purple elephant").unwrap().command,
-            grasp("purple elephant")
-        );
+        assert_eq!(p.parse("grasp the purple elephant").unwrap().command, grasp("purple elephant"));
         let strict = UtteranceParser::new(v, true);
-        let e = strict
-            .parse("grasp the purple elephant")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.contains("not in the configured vocabulary") && e.contains("tennis ball"),
-            "{e}"
-        );
+        let e = strict.parse("grasp the purple elephant").unwrap_err().to_string();
+        assert!(e.contains("not in the configured vocabulary") && e.contains("tennis ball"), "{e}");
         // One edit in a 3-letter word is tolerated; in a 2-letter word it is not.
-        assert_eq!(
-            strict.parse("grasp the red cap").unwrap().command,
-            grasp("red cup")
-        );
-        assert!(
-            strict.parse("grasp the rd cup").is_ok(),
-            "rd→red: 3 letters, one edit"
-        );
+        assert_eq!(strict.parse("grasp the red cap").unwrap().command, grasp("red cup"));
+        assert!(strict.parse("grasp the rd cup").is_ok(), "rd→red: 3 letters, one edit");
         let two = UtteranceParser::new(Vocabulary::new(&["tv remote"]), true);
-        assert!(
-            two.parse("grasp the tx remote").is_err(),
-            "2-letter words must match exactly"
-        );
+        assert!(two.parse("grasp the tx remote").is_err(), "2-letter words must match exactly");
     }
 
     #[test]
@@ -633,10 +516,7 @@ mod tests {
         let p = UtteranceParser::new(Vocabulary::new(&["red cup", "red cap"]), false);
         let e = p.parse("grasp the red cip").unwrap_err().to_string();
         assert!(e.contains("as close to"), "{e}");
-        assert_eq!(
-            p.parse("grasp the red cap").unwrap().command,
-            grasp("red cap")
-        );
+        assert_eq!(p.parse("grasp the red cap").unwrap().command, grasp("red cap"));
     }
 
     #[test]
@@ -645,14 +525,8 @@ mod tests {
         assert_eq!(levenshtein("", "abc"), 3);
         assert_eq!(levenshtein("cup", "cpu"), 1);
         let w = |s: &str| normalize(s);
-        assert_eq!(
-            word_distance(&w("grasp the red cup"), &w("grasp the red cup")),
-            0
-        );
-        assert_eq!(
-            word_distance(&w("grasp the red cup"), &w("grasp red cap")),
-            2
-        );
+        assert_eq!(word_distance(&w("grasp the red cup"), &w("grasp the red cup")), 0);
+        assert_eq!(word_distance(&w("grasp the red cup"), &w("grasp red cap")), 2);
         assert_eq!(word_distance(&w("stop"), &w("")), 1);
     }
 }

@@ -66,9 +66,7 @@ pub fn understand(
         t.decode_time.as_millis()
     );
     let result = if t.text.trim().is_empty() {
-        Err(CommandError::PleaseRepeat {
-            reason: "nothing in the recording matched a command".into(),
-        })
+        Err(CommandError::PleaseRepeat { reason: "nothing in the recording matched a command".into() })
     } else if t.confidence < min_confidence {
         Err(CommandError::PleaseRepeat {
             reason: format!(
@@ -78,9 +76,9 @@ pub fn understand(
         })
     } else {
         parser.parse(&t.text).map_err(|e| match e {
-            CommandError::Unrecognized { .. } => CommandError::PleaseRepeat {
-                reason: format!("heard {:?}, which is not a command", t.text),
-            },
+            CommandError::Unrecognized { .. } => {
+                CommandError::PleaseRepeat { reason: format!("heard {:?}, which is not a command", t.text) }
+            }
             other => other,
         })
     };
@@ -88,20 +86,13 @@ pub fn understand(
 }
 
 /// The configured recogniser, or `None` for `engine = "none"`.
-pub fn open_engine(
-    settings: &super::CommandSettings,
-) -> Result<Option<Box<dyn SpeechToText>>, CommandError> {
+pub fn open_engine(settings: &super::CommandSettings) -> Result<Option<Box<dyn SpeechToText>>, CommandError> {
     let v = &settings.voice;
     match v.engine {
         super::VoiceEngine::None => Ok(None),
         super::VoiceEngine::Pocketsphinx => {
             let vocabulary = Vocabulary::new(&settings.objects);
-            let ps = PocketSphinx::new(
-                &v.model_path,
-                &vocabulary,
-                v.sample_rate,
-                v.reject_other_speech,
-            )?;
+            let ps = PocketSphinx::new(&v.model_path, &vocabulary, v.sample_rate, v.reject_other_speech)?;
             Ok(Some(Box::new(ps)))
         }
     }
@@ -126,32 +117,20 @@ const VOICE_VERBS: &[&str] = &["grasp", "grab", "pick up", "take"];
 /// of those words as one more alternative. Speech that is not a command then finds
 /// its best path through the background words (and is refused by the parser)
 /// instead of being forced onto the nearest command.
-pub fn jsgf_grammar(
-    vocabulary: &Vocabulary,
-    background: &[String],
-) -> Result<String, CommandError> {
+pub fn jsgf_grammar(vocabulary: &Vocabulary, background: &[String]) -> Result<String, CommandError> {
     let objects: Vec<&str> = vocabulary.entries().collect();
     if objects.is_empty() {
-        return Err(CommandError::Engine(
-            "the voice grammar needs at least one object in command.objects".into(),
-        ));
+        return Err(CommandError::Engine("the voice grammar needs at least one object in command.objects".into()));
     }
     for o in &objects {
-        if o.chars()
-            .any(|c| !(c.is_ascii_lowercase() || c == ' ' || c == '\'' || c == '-'))
-        {
-            return Err(CommandError::Engine(format!(
-                "object {o:?}: the recogniser only takes plain English words"
-            )));
+        if o.chars().any(|c| !(c.is_ascii_lowercase() || c == ' ' || c == '\'' || c == '-')) {
+            return Err(CommandError::Engine(format!("object {o:?}: the recogniser only takes plain English words")));
         }
     }
     let (other_alt, other_rule) = if background.is_empty() {
         (String::new(), String::new())
     } else {
-        (
-            " | <other>".to_string(),
-            format!("<other> = <bg>+;\n<bg> = {};\n", background.join(" | ")),
-        )
+        (" | <other>".to_string(), format!("<other> = <bg>+;\n<bg> = {};\n", background.join(" | ")))
     };
     Ok(format!(
         "#JSGF V1.0;\ngrammar graspd;\npublic <command> = <grasp> | <stop> | status{other_alt};\n\
@@ -164,16 +143,8 @@ pub fn jsgf_grammar(
 
 /// Every word the grammar can produce.
 pub fn grammar_words(vocabulary: &Vocabulary) -> Vec<String> {
-    let mut w: Vec<String> = ["please", "the", "a", "stop", "arm", "status"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    w.extend(
-        VOICE_VERBS
-            .iter()
-            .flat_map(|v| v.split(' '))
-            .map(String::from),
-    );
+    let mut w: Vec<String> = ["please", "the", "a", "stop", "arm", "status"].iter().map(|s| s.to_string()).collect();
+    w.extend(VOICE_VERBS.iter().flat_map(|v| v.split(' ')).map(String::from));
     w.extend(vocabulary.words());
     w.sort();
     w.dedup();
@@ -349,15 +320,9 @@ pub fn small_dictionary(full_dict: &Path, words: &[String]) -> Result<String, Co
 }
 
 /// The dictionary lines for `words` and the words it has no line for.
-fn cut_dictionary(
-    full_dict: &Path,
-    words: &[String],
-) -> Result<(String, Vec<String>), CommandError> {
+fn cut_dictionary(full_dict: &Path, words: &[String]) -> Result<(String, Vec<String>), CommandError> {
     let text = std::fs::read_to_string(full_dict).map_err(|e| {
-        CommandError::Engine(format!(
-            "dictionary {}: {e} (run tests/command/setup-voice.sh)",
-            full_dict.display()
-        ))
+        CommandError::Engine(format!("dictionary {}: {e} (run tests/command/setup-voice.sh)", full_dict.display()))
     })?;
     let wanted: std::collections::HashSet<&str> = words.iter().map(String::as_str).collect();
     let mut found: std::collections::HashMap<&str, usize> = Default::default();
@@ -372,11 +337,7 @@ fn cut_dictionary(
             out.push_str(&format!("{head} {}\n", phones.trim()));
         }
     }
-    let missing: Vec<String> = words
-        .iter()
-        .filter(|w| !found.contains_key(w.as_str()))
-        .cloned()
-        .collect();
+    let missing: Vec<String> = words.iter().filter(|w| !found.contains_key(w.as_str())).cloned().collect();
     for (word, phones) in EXTRA_PRONUNCIATIONS {
         if let Some(n) = found.get(word) {
             out.push_str(&format!("{word}({}) {phones}\n", n + 1));
@@ -401,13 +362,7 @@ struct CmdLn {
 struct PsApi {
     _lib: libloading::Library,
     ps_args: unsafe extern "C" fn() -> *const c_void,
-    cmd_ln_parse_r: unsafe extern "C" fn(
-        *mut CmdLn,
-        *const c_void,
-        i32,
-        *const *const c_char,
-        i32,
-    ) -> *mut CmdLn,
+    cmd_ln_parse_r: unsafe extern "C" fn(*mut CmdLn, *const c_void, i32, *const *const c_char, i32) -> *mut CmdLn,
     cmd_ln_free_r: unsafe extern "C" fn(*mut CmdLn) -> c_int,
     ps_init: unsafe extern "C" fn(*mut CmdLn) -> *mut PsDecoder,
     ps_free: unsafe extern "C" fn(*mut PsDecoder) -> c_int,
@@ -459,19 +414,13 @@ impl PsApi {
     fn load() -> Result<PsApi, CommandError> {
         // SAFETY: loading a C library whose initialisers have no preconditions.
         let lib = unsafe { libloading::Library::new(LIBPOCKETSPHINX) }.map_err(|e| {
-            CommandError::Engine(format!(
-                "{e} (install it with tests/command/setup-voice.sh, then restart graspd)"
-            ))
+            CommandError::Engine(format!("{e} (install it with tests/command/setup-voice.sh, then restart graspd)"))
         })?;
         macro_rules! sym {
             ($name:ident) => {
                 // SAFETY: the symbol has the declared signature in libpocketsphinx 5prealpha.
-                *unsafe { lib.get(concat!(stringify!($name), "\0").as_bytes()) }.map_err(|e| {
-                    CommandError::Engine(format!(
-                        "{LIBPOCKETSPHINX} lacks {}: {e}",
-                        stringify!($name)
-                    ))
-                })?
+                *unsafe { lib.get(concat!(stringify!($name), "\0").as_bytes()) }
+                    .map_err(|e| CommandError::Engine(format!("{LIBPOCKETSPHINX} lacks {}: {e}", stringify!($name))))?
             };
         }
         Ok(PsApi {
@@ -524,17 +473,11 @@ impl PocketSphinx {
         let mut dict = small_dictionary(&full, &command_words)?;
         let mut background = Vec::new();
         if reject_other_speech {
-            let candidates: Vec<String> = BACKGROUND_WORDS
-                .iter()
-                .map(|w| w.to_string())
-                .filter(|w| !command_words.contains(w))
-                .collect();
+            let candidates: Vec<String> =
+                BACKGROUND_WORDS.iter().map(|w| w.to_string()).filter(|w| !command_words.contains(w)).collect();
             let (bg_dict, missing) = cut_dictionary(&full, &candidates)?;
             dict.push_str(&bg_dict);
-            background = candidates
-                .into_iter()
-                .filter(|w| !missing.contains(w))
-                .collect();
+            background = candidates.into_iter().filter(|w| !missing.contains(w)).collect();
         }
         let grammar = jsgf_grammar(vocabulary, &background)?;
         Self::with_grammar(&model_dir.join("en-us"), &grammar, &dict, sample_rate)
@@ -542,8 +485,7 @@ impl PocketSphinx {
 
     fn add_search(&mut self, name: &str, jsgf: &str) -> Result<(), CommandError> {
         let n = CString::new(name).expect("static name");
-        let g = CString::new(jsgf)
-            .map_err(|_| CommandError::Engine("grammar with a NUL byte".into()))?;
+        let g = CString::new(jsgf).map_err(|_| CommandError::Engine("grammar with a NUL byte".into()))?;
         let _lock = library_lock();
         // SAFETY: valid decoder and C strings.
         if unsafe { (self.api.ps_set_jsgf_string)(self.ps, n.as_ptr(), g.as_ptr()) } != 0 {
@@ -559,9 +501,7 @@ impl PocketSphinx {
         let _lock = library_lock();
         // SAFETY: valid decoder and C string.
         if unsafe { (self.api.ps_set_search)(self.ps, n.as_ptr()) } != 0 {
-            return Err(CommandError::Engine(format!(
-                "pocketsphinx could not switch to grammar {name}"
-            )));
+            return Err(CommandError::Engine(format!("pocketsphinx could not switch to grammar {name}")));
         }
         Ok(())
     }
@@ -586,23 +526,15 @@ impl PocketSphinx {
             }
             let mut score = 0i32;
             let hyp = (api.ps_get_hyp)(self.ps, &mut score);
-            let text = if hyp.is_null() {
-                String::new()
-            } else {
-                CStr::from_ptr(hyp).to_string_lossy().trim().to_string()
-            };
+            let text =
+                if hyp.is_null() { String::new() } else { CStr::from_ptr(hyp).to_string_lossy().trim().to_string() };
             Ok((text, score, (api.ps_get_n_frames)(self.ps)))
         }
     }
 
     /// Builds a decoder from an acoustic model directory, a JSGF grammar and a
     /// dictionary text.
-    pub fn with_grammar(
-        hmm: &Path,
-        jsgf: &str,
-        dictionary: &str,
-        sample_rate: u32,
-    ) -> Result<Self, CommandError> {
+    pub fn with_grammar(hmm: &Path, jsgf: &str, dictionary: &str, sample_rate: u32) -> Result<Self, CommandError> {
         if !hmm.join("mdef").exists() {
             return Err(CommandError::Engine(format!(
                 "no acoustic model at {} (run tests/command/setup-voice.sh)",
@@ -622,25 +554,15 @@ impl PocketSphinx {
             sample_rate.to_string(),
         ]
         .into_iter()
-        .map(|a| {
-            CString::new(a).map_err(|_| CommandError::Engine("argument with a NUL byte".into()))
-        })
+        .map(|a| CString::new(a).map_err(|_| CommandError::Engine("argument with a NUL byte".into())))
         .collect::<Result<_, _>>()?;
         let argv: Vec<*const c_char> = args.iter().map(|a| a.as_ptr()).collect();
         let guard = library_lock();
         // SAFETY: argv points to live C strings; the decoder copies what it keeps.
         let ps = unsafe {
-            let cfg = (api.cmd_ln_parse_r)(
-                std::ptr::null_mut(),
-                (api.ps_args)(),
-                argv.len() as i32,
-                argv.as_ptr(),
-                1,
-            );
+            let cfg = (api.cmd_ln_parse_r)(std::ptr::null_mut(), (api.ps_args)(), argv.len() as i32, argv.as_ptr(), 1);
             if cfg.is_null() {
-                return Err(CommandError::Engine(
-                    "pocketsphinx rejected its arguments".into(),
-                ));
+                return Err(CommandError::Engine("pocketsphinx rejected its arguments".into()));
             }
             let ps = (api.ps_init)(cfg);
             (api.cmd_ln_free_r)(cfg); // the decoder holds its own reference
@@ -649,16 +571,9 @@ impl PocketSphinx {
         drop(guard);
         drop(dict_file);
         if ps.is_null() {
-            return Err(CommandError::Engine(format!(
-                "pocketsphinx could not load the model at {}",
-                hmm.display()
-            )));
+            return Err(CommandError::Engine(format!("pocketsphinx could not load the model at {}", hmm.display())));
         }
-        let mut me = PocketSphinx {
-            api,
-            ps,
-            sample_rate,
-        };
+        let mut me = PocketSphinx { api, ps, sample_rate };
         me.add_search(COMMAND_SEARCH, jsgf)?;
         me.use_search(COMMAND_SEARCH)?;
         Ok(me)
@@ -677,17 +592,9 @@ impl SpeechToText for PocketSphinx {
     fn transcribe(&mut self, pcm: &[i16]) -> Result<Transcript, CommandError> {
         let start = Instant::now();
         let (text, score, frames) = self.decode(pcm)?;
-        let score_per_frame = if frames > 0 {
-            score as f64 / frames as f64
-        } else {
-            0.0
-        };
+        let score_per_frame = if frames > 0 { score as f64 / frames as f64 } else { 0.0 };
         Ok(Transcript {
-            confidence: if text.is_empty() {
-                0.0
-            } else {
-                score_to_confidence(score_per_frame)
-            },
+            confidence: if text.is_empty() { 0.0 } else { score_to_confidence(score_per_frame) },
             score_per_frame,
             text,
             audio: Duration::from_secs_f64(pcm.len() as f64 / self.sample_rate as f64),
@@ -720,8 +627,7 @@ impl TempFile {
             std::process::id(),
             N.fetch_add(1, Ordering::Relaxed)
         ));
-        std::fs::write(&path, contents)
-            .map_err(|e| CommandError::Engine(format!("write {}: {e}", path.display())))?;
+        std::fs::write(&path, contents).map_err(|e| CommandError::Engine(format!("write {}: {e}", path.display())))?;
         Ok(TempFile(path))
     }
 }
@@ -752,19 +658,14 @@ impl FakeSpeech {
                 decode_time: Duration::ZERO,
             })
             .collect();
-        FakeSpeech {
-            replies,
-            heard: Vec::new(),
-        }
+        FakeSpeech { replies, heard: Vec::new() }
     }
 }
 
 impl SpeechToText for FakeSpeech {
     fn transcribe(&mut self, pcm: &[i16]) -> Result<Transcript, CommandError> {
         self.heard.push(pcm.len());
-        self.replies
-            .pop_front()
-            .ok_or_else(|| CommandError::Engine("fake speech: no more replies".into()))
+        self.replies.pop_front().ok_or_else(|| CommandError::Engine("fake speech: no more replies".into()))
     }
     fn sample_rate(&self) -> u32 {
         16000
@@ -775,25 +676,16 @@ impl SpeechToText for FakeSpeech {
 
 /// Reads a 16-bit mono WAV file; returns samples and sample rate.
 pub fn read_wav(path: &Path) -> Result<(Vec<i16>, u32), CommandError> {
-    let err = |reason: String| CommandError::Audio {
-        source_name: path.display().to_string(),
-        reason,
-    };
+    let err = |reason: String| CommandError::Audio { source_name: path.display().to_string(), reason };
     let mut r = hound::WavReader::open(path).map_err(|e| err(e.to_string()))?;
     let spec = r.spec();
-    if spec.channels != 1
-        || spec.bits_per_sample != 16
-        || spec.sample_format != hound::SampleFormat::Int
-    {
+    if spec.channels != 1 || spec.bits_per_sample != 16 || spec.sample_format != hound::SampleFormat::Int {
         return Err(err(format!(
             "{} channel(s), {}-bit {:?}: need 16-bit integer mono",
             spec.channels, spec.bits_per_sample, spec.sample_format
         )));
     }
-    let samples = r
-        .samples::<i16>()
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| err(e.to_string()))?;
+    let samples = r.samples::<i16>().collect::<Result<Vec<_>, _>>().map_err(|e| err(e.to_string()))?;
     Ok((samples, spec.sample_rate))
 }
 
@@ -837,10 +729,7 @@ impl Arecord {
     }
 
     fn err(&self, reason: String) -> CommandError {
-        CommandError::Audio {
-            source_name: format!("arecord -D {}", self.device),
-            reason,
-        }
+        CommandError::Audio { source_name: format!("arecord -D {}", self.device), reason }
     }
 }
 
@@ -850,28 +739,14 @@ impl AudioRecorder for Arecord {
             self.cancel();
         }
         let mut cmd = Process::new("arecord");
-        cmd.args([
-            "-q",
-            "-D",
-            &self.device,
-            "-t",
-            "raw",
-            "-f",
-            "S16_LE",
-            "-c",
-            "1",
-            "-r",
-            &self.rate.to_string(),
-        ])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
+        cmd.args(["-q", "-D", &self.device, "-t", "raw", "-f", "S16_LE", "-c", "1", "-r", &self.rate.to_string()])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
         for (k, v) in &self.env {
             cmd.env(k, v);
         }
-        let mut child = cmd
-            .spawn()
-            .map_err(|e| self.err(format!("cannot run arecord: {e} (install alsa-utils)")))?;
+        let mut child = cmd.spawn().map_err(|e| self.err(format!("cannot run arecord: {e} (install alsa-utils)")))?;
         let mut out = child.stdout.take().expect("piped");
         let max_bytes = self.max_samples * 2;
         let reader = std::thread::spawn(move || {
@@ -891,9 +766,7 @@ impl AudioRecorder for Arecord {
         // SAFETY: signalling our own child by pid.
         unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
         let status = child.wait().map_err(|e| self.err(format!("wait: {e}")))?;
-        let bytes = reader
-            .join()
-            .map_err(|_| self.err("reader thread panicked".into()))?;
+        let bytes = reader.join().map_err(|_| self.err("reader thread panicked".into()))?;
         if bytes.is_empty() {
             let mut msg = String::new();
             if let Some(mut e) = child.stderr.take() {
@@ -901,10 +774,7 @@ impl AudioRecorder for Arecord {
             }
             return Err(self.err(format!("captured nothing ({status}): {}", msg.trim())));
         }
-        Ok(bytes
-            .chunks_exact(2)
-            .map(|b| i16::from_le_bytes([b[0], b[1]]))
-            .collect())
+        Ok(bytes.chunks_exact(2).map(|b| i16::from_le_bytes([b[0], b[1]])).collect())
     }
 }
 
@@ -927,12 +797,7 @@ pub struct FakeRecorder {
 
 impl FakeRecorder {
     pub fn new(clips: Vec<Vec<i16>>) -> Self {
-        FakeRecorder {
-            clips: clips.into(),
-            recording: false,
-            starts: 0,
-            cancels: 0,
-        }
+        FakeRecorder { clips: clips.into(), recording: false, starts: 0, cancels: 0 }
     }
 }
 
@@ -944,15 +809,11 @@ impl AudioRecorder for FakeRecorder {
     }
     fn stop(&mut self) -> Result<Vec<i16>, CommandError> {
         if !std::mem::replace(&mut self.recording, false) {
-            return Err(CommandError::Audio {
-                source_name: "fake".into(),
-                reason: "stop without start".into(),
-            });
+            return Err(CommandError::Audio { source_name: "fake".into(), reason: "stop without start".into() });
         }
-        self.clips.pop_front().ok_or_else(|| CommandError::Audio {
-            source_name: "fake".into(),
-            reason: "no more clips".into(),
-        })
+        self.clips
+            .pop_front()
+            .ok_or_else(|| CommandError::Audio { source_name: "fake".into(), reason: "no more clips".into() })
     }
     fn cancel(&mut self) {
         self.cancels += 1;
@@ -972,16 +833,11 @@ mod tests {
         assert!(g.contains("<object> = red cup | tennis ball;"), "{g}");
         assert!(!g.contains("<other>"));
         let g = jsgf_grammar(&v, &["hello".into(), "time".into()]).unwrap();
-        assert!(
-            g.contains("| status | <other>;") && g.contains("<bg> = hello | time;"),
-            "{g}"
-        );
+        assert!(g.contains("| status | <other>;") && g.contains("<bg> = hello | time;"), "{g}");
         assert!(jsgf_grammar(&Vocabulary::default(), &[]).is_err());
         assert!(jsgf_grammar(&Vocabulary::new(&["cup2"]), &[]).is_err());
         let w = grammar_words(&v);
-        for word in [
-            "grasp", "pick", "up", "red", "cup", "tennis", "ball", "stop", "arm", "status",
-        ] {
+        for word in ["grasp", "pick", "up", "red", "cup", "tennis", "ball", "stop", "arm", "status"] {
             assert!(w.iter().any(|x| x == word), "{word} missing");
         }
     }
@@ -990,23 +846,11 @@ mod tests {
     fn small_dictionary_cuts_and_reports_missing_words() {
         let d = tempfile::tempdir().unwrap();
         let full = d.path().join("full.dict");
-        std::fs::write(
-            &full,
-            "a AH\na(2) EY\ncup K AH P\ngrasp G R AE S P\nzebra Z IY B R AH\n",
-        )
-        .unwrap();
-        let words: Vec<String> = ["a", "cup", "grasp"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        std::fs::write(&full, "a AH\na(2) EY\ncup K AH P\ngrasp G R AE S P\nzebra Z IY B R AH\n").unwrap();
+        let words: Vec<String> = ["a", "cup", "grasp"].iter().map(|s| s.to_string()).collect();
         let small = small_dictionary(&full, &words).unwrap();
-        assert_eq!(
-            small,
-            "a AH\na(2) EY\ncup K AH P\ngrasp G R AE S P\ngrasp(2) G R AA S P\n"
-        );
-        let e = small_dictionary(&full, &["cup".into(), "xyzzy".into(), "qux".into()])
-            .unwrap_err()
-            .to_string();
+        assert_eq!(small, "a AH\na(2) EY\ncup K AH P\ngrasp G R AE S P\ngrasp(2) G R AA S P\n");
+        let e = small_dictionary(&full, &["cup".into(), "xyzzy".into(), "qux".into()]).unwrap_err().to_string();
         assert!(e.contains("xyzzy, qux"), "{e}");
     }
 
@@ -1022,39 +866,15 @@ mod tests {
     fn understand_refuses_empty_unsure_and_background_speech() {
         let p = UtteranceParser::new(Vocabulary::new(&["red cup"]), false);
         let mut s = FakeSpeech::new(&[("hello how are you", 0.9)]);
-        let e = understand(&mut s, &[0; 10], &p, 0.5)
-            .1
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.starts_with("please repeat") && e.contains("not a command"),
-            "{e}"
-        );
-        let mut s = FakeSpeech::new(&[
-            ("grasp the red cup", 0.9),
-            ("", 0.0),
-            ("grasp the red cup", 0.1),
-        ]);
+        let e = understand(&mut s, &[0; 10], &p, 0.5).1.unwrap_err().to_string();
+        assert!(e.starts_with("please repeat") && e.contains("not a command"), "{e}");
+        let mut s = FakeSpeech::new(&[("grasp the red cup", 0.9), ("", 0.0), ("grasp the red cup", 0.1)]);
         let (t, r) = understand(&mut s, &[0; 10], &p, 0.5);
         assert_eq!(t.unwrap().text, "grasp the red cup");
-        assert_eq!(
-            r.unwrap().command,
-            crate::command::Command::Grasp {
-                object: "red cup".into()
-            }
-        );
-        let e = understand(&mut s, &[0; 10], &p, 0.5)
-            .1
-            .unwrap_err()
-            .to_string();
-        assert!(
-            e.starts_with("please repeat") && e.contains("nothing"),
-            "{e}"
-        );
-        let e = understand(&mut s, &[0; 10], &p, 0.5)
-            .1
-            .unwrap_err()
-            .to_string();
+        assert_eq!(r.unwrap().command, crate::command::Command::Grasp { object: "red cup".into() });
+        let e = understand(&mut s, &[0; 10], &p, 0.5).1.unwrap_err().to_string();
+        assert!(e.starts_with("please repeat") && e.contains("nothing"), "{e}");
+        let e = understand(&mut s, &[0; 10], &p, 0.5).1.unwrap_err().to_string();
         assert!(e.starts_with("please repeat") && e.contains("0.10"), "{e}");
     }
 
@@ -1075,36 +895,21 @@ mod tests {
         w.finalize().unwrap();
         assert_eq!(read_wav(&p).unwrap(), (vec![1, -2, 300], 16000));
         let p2 = d.path().join("b.wav");
-        let mut w = hound::WavWriter::create(
-            &p2,
-            hound::WavSpec {
-                channels: 2,
-                ..spec
-            },
-        )
-        .unwrap();
+        let mut w = hound::WavWriter::create(&p2, hound::WavSpec { channels: 2, ..spec }).unwrap();
         w.write_sample(0i16).unwrap();
         w.write_sample(0i16).unwrap();
         w.finalize().unwrap();
-        assert!(read_wav(&p2)
-            .unwrap_err()
-            .to_string()
-            .contains("need 16-bit integer mono"));
+        assert!(read_wav(&p2).unwrap_err().to_string().contains("need 16-bit integer mono"));
         std::fs::write(d.path().join("c.wav"), b"not a wav").unwrap();
         assert!(read_wav(&d.path().join("c.wav")).is_err());
     }
 
     #[test]
     fn missing_model_is_a_clear_error() {
-        let e = PocketSphinx::new(
-            Path::new("/nonexistent/model"),
-            &Vocabulary::new(&["cup"]),
-            16000,
-            true,
-        )
-        .err()
-        .unwrap()
-        .to_string();
+        let e = PocketSphinx::new(Path::new("/nonexistent/model"), &Vocabulary::new(&["cup"]), 16000, true)
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("/nonexistent/model"), "{e}");
     }
 }

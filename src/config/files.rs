@@ -43,9 +43,7 @@ impl Config {
                 }
             }
         }
-        if let Err(e) =
-            crate::geometry::intrinsics::Intrinsics::load(&self.geometry.intrinsics_path)
-        {
+        if let Err(e) = crate::geometry::intrinsics::Intrinsics::load(&self.geometry.intrinsics_path) {
             fail("geometry.intrinsics_path", e.to_string());
         } else if let Err(why) = readable(&self.geometry.intrinsics_path, Some(MAX_TEXT_FILE)) {
             fail("geometry.intrinsics_path", why);
@@ -68,10 +66,9 @@ impl Config {
         }
         // Under systemd (ExecStartPre= gets the unit's credentials) the credential is checked;
         // elsewhere it cannot be, and `graspd run` will say so.
-        if let (Some(name), Some(dir)) = (
-            &self.credentials.systemd_credential,
-            std::env::var_os("CREDENTIALS_DIRECTORY"),
-        ) {
+        if let (Some(name), Some(dir)) =
+            (&self.credentials.systemd_credential, std::env::var_os("CREDENTIALS_DIRECTORY"))
+        {
             if let Err(why) = readable(&Path::new(&dir).join(name), Some(MAX_TEXT_FILE)) {
                 fail("credentials.systemd_credential", why);
             }
@@ -83,15 +80,13 @@ impl Config {
         }
         // The voice model is only opened when a button records speech.
         let voice = &self.commands.voice;
-        if voice.engine == VoiceEngine::Pocketsphinx
-            && self.commands.button.kind != ButtonKind::None
-        {
-            for f in [
-                voice.model_path.join("en-us").join("mdef"),
-                voice.model_path.join("cmudict-en-us.dict"),
-            ] {
+        if voice.engine == VoiceEngine::Pocketsphinx && self.commands.button.kind != ButtonKind::None {
+            for f in [voice.model_path.join("en-us").join("mdef"), voice.model_path.join("cmudict-en-us.dict")] {
                 if let Err(why) = readable(&f, None) {
-                    fail("commands.voice.model_path", format!("{why} (the PocketSphinx en-us model: tests/command/setup-voice.sh installs it)"));
+                    fail(
+                        "commands.voice.model_path",
+                        format!("{why} (the PocketSphinx en-us model: tests/command/setup-voice.sh installs it)"),
+                    );
                 }
             }
         }
@@ -114,7 +109,5 @@ fn readable(path: &Path, max: Option<u64>) -> Result<(), String> {
             ));
         }
     }
-    std::fs::File::open(path)
-        .map(|_| ())
-        .map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::File::open(path).map(|_| ()).map_err(|e| format!("{}: {e}", path.display()))
 }

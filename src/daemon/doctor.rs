@@ -35,7 +35,8 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         Ok(c) => c,
         Err(e) => return vec![Check { name: "config", status: Status::Fail, detail: e.to_string() }],
     };
-    let mut checks = vec![Check { name: "config", status: Status::Ok, detail: format!("{} is valid", config_path.display()) }];
+    let mut checks =
+        vec![Check { name: "config", status: Status::Ok, detail: format!("{} is valid", config_path.display()) }];
     let dry_run = cfg.dry_run.enabled;
 
     // Camera: open as configured, one frame.
@@ -48,13 +49,25 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         let t = Instant::now();
         let got = source.latest(cfg.camera.read_timeout().max(Duration::from_secs(2))).map_err(|e| e.to_string())?;
         frame = Some(got.rgb.clone());
-        Ok(format!("{}: {}x{} {:?}, first frame in {:.0?}", source.describe(), f.width, f.height, f.pixel_format, t.elapsed()))
+        Ok(format!(
+            "{}: {}x{} {:?}, first frame in {:.0?}",
+            source.describe(),
+            f.width,
+            f.height,
+            f.pixel_format,
+            t.elapsed()
+        ))
     })();
     checks.push(row("camera", cam, false));
     if cfg.camera.source == crate::camera::SourceKind::V4l2 {
         let listing = crate::camera::v4l2::doctor(&cfg.camera.device).map(|s| {
             let formats = s.lines().filter(|l| l.to_ascii_lowercase().contains("format")).count();
-            format!("{} lines of formats/controls ({} format lines); `graspd doctor --device {}` prints them", s.lines().count(), formats, cfg.camera.device)
+            format!(
+                "{} lines of formats/controls ({} format lines); `graspd doctor --device {}` prints them",
+                s.lines().count(),
+                formats,
+                cfg.camera.device
+            )
         });
         checks.push(row("camera modes", listing.map_err(|e| e.to_string()), false));
     }
@@ -62,7 +75,17 @@ pub fn run(config_path: &Path) -> Vec<Check> {
     // Calibration against the negotiated size.
     let (w, h) = size.unwrap_or((cfg.camera.width, cfg.camera.height));
     let geo = crate::geometry::Geometry::load(&cfg.geometry, w, h)
-        .map(|g| format!("{}x{} intrinsics, {:?}, working ROI {}px at ({}, {})", g.intrinsics.width, g.intrinsics.height, g.extrinsics.setup(), g.working.side, g.working.x0, g.working.y0))
+        .map(|g| {
+            format!(
+                "{}x{} intrinsics, {:?}, working ROI {}px at ({}, {})",
+                g.intrinsics.width,
+                g.intrinsics.height,
+                g.extrinsics.setup(),
+                g.working.side,
+                g.working.x0,
+                g.working.y0
+            )
+        })
         .map_err(|e| e.to_string());
     checks.push(row("calibration", geo, false));
 
@@ -81,10 +104,16 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         // A refused answer still proves the package runs; only runtime errors fail here.
         let answer = match m.query(&working, &object) {
             Ok(o) => format!("grasp at ({}, {})", o.grasp.x, o.grasp.y),
-            Err(e @ (crate::model::ModelError::BoxDecode(_) | crate::model::ModelError::BadOutput(_))) => format!("answer refused ({e})"),
+            Err(e @ (crate::model::ModelError::BoxDecode(_) | crate::model::ModelError::BadOutput(_))) => {
+                format!("answer refused ({e})")
+            }
             Err(e) => return Err(e.to_string()),
         };
-        Ok(format!("{}: loaded in {load:.0?}, warm-up \"{object}\" in {:.0?}: {answer}", cfg.model.package.display(), t.elapsed()))
+        Ok(format!(
+            "{}: loaded in {load:.0?}, warm-up \"{object}\" in {:.0?}: {answer}",
+            cfg.model.package.display(),
+            t.elapsed()
+        ))
     })();
     checks.push(row("model", model, false));
 
@@ -116,7 +145,10 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         let c = &cfg.commands;
         let dir = c.socket_path.parent().ok_or("socket_path has no parent folder")?;
         if !dir.is_dir() {
-            return Err(format!("{} does not exist (systemd's RuntimeDirectory=graspd creates /run/graspd)", dir.display()));
+            return Err(format!(
+                "{} does not exist (systemd's RuntimeDirectory=graspd creates /run/graspd)",
+                dir.display()
+            ));
         }
         if let Some(g) = &c.socket_group {
             crate::command::socket::group_id(g).map_err(|e| e.to_string())?;
@@ -124,7 +156,12 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         if c.socket_mode & 0o007 != 0 {
             return Err(format!("mode {:o} lets any local user command the arm", c.socket_mode));
         }
-        Ok(format!("{} mode {:o} group {}", c.socket_path.display(), c.socket_mode, c.socket_group.as_deref().unwrap_or("(daemon's)")))
+        Ok(format!(
+            "{} mode {:o} group {}",
+            c.socket_path.display(),
+            c.socket_mode,
+            c.socket_group.as_deref().unwrap_or("(daemon's)")
+        ))
     })();
     checks.push(row("control socket", sock, false));
     checks

@@ -50,7 +50,11 @@ impl Liveness {
     /// failed too, and a restart is what is left.
     pub fn for_arm(arm: &ArmSettings) -> Liveness {
         let sequence = 6.0 * arm.move_timeout_s + 2.0 * arm.gripper_timeout_s;
-        Liveness { idle: Duration::from_secs(5), perception: Duration::from_secs(120), arm: Duration::from_secs_f64(sequence + 30.0) }
+        Liveness {
+            idle: Duration::from_secs(5),
+            perception: Duration::from_secs(120),
+            arm: Duration::from_secs_f64(sequence + 30.0),
+        }
     }
 }
 

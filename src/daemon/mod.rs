@@ -8,9 +8,9 @@
 
 pub mod doctor;
 pub mod liveness;
+pub mod notify;
 pub mod pipeline;
 pub mod record;
-pub mod notify;
 pub mod service;
 
 use std::path::{Path, PathBuf};
@@ -61,7 +61,13 @@ pub fn build_perception(
             cfg.geometry.working_size
         )));
     }
-    Ok(Perception { camera, model, geometry, capture, frame_timeout: cfg.camera.read_timeout().max(Duration::from_millis(100)) })
+    Ok(Perception {
+        camera,
+        model,
+        geometry,
+        capture,
+        frame_timeout: cfg.camera.read_timeout().max(Duration::from_millis(100)),
+    })
 }
 
 /// Sets libtorch's thread count from `[runtime]` (0 = leave libtorch's default).
@@ -73,8 +79,13 @@ pub fn set_inference_threads(_n: usize) {
 }
 
 /// Writes `<out>/grasp-<id>.png` (annotated working image) and `<out>/grasp-<id>.json`.
-pub fn write_outputs(out: &Path, rec: &GraspRecord, working: Option<&image::RgbImage>) -> Result<Vec<PathBuf>, DaemonError> {
-    let err = |path: &Path, e: &dyn std::fmt::Display| DaemonError::Output { path: path.to_path_buf(), msg: e.to_string() };
+pub fn write_outputs(
+    out: &Path,
+    rec: &GraspRecord,
+    working: Option<&image::RgbImage>,
+) -> Result<Vec<PathBuf>, DaemonError> {
+    let err =
+        |path: &Path, e: &dyn std::fmt::Display| DaemonError::Output { path: path.to_path_buf(), msg: e.to_string() };
     std::fs::create_dir_all(out).map_err(|e| err(out, &e))?;
     let mut written = Vec::new();
     if let Some(w) = working {
@@ -103,12 +114,10 @@ pub fn dry_run(cfg: &Config, text: &str) -> Result<(GraspRecord, Vec<PathBuf>), 
         HandEyeSetup::EyeToHand => CapturePose::NotNeeded,
         HandEyeSetup::EyeInHand => match &cfg.dry_run.capture_pose {
             Some(p) => CapturePose::Fixed(p.to_pose()?),
-            None => {
-                return Err(DaemonError::Setup(
-                    "an eye-in-hand camera needs [dry_run] capture_pose: the tool pose the recorded frames were taken at"
-                        .into(),
-                ))
-            }
+            None => return Err(DaemonError::Setup(
+                "an eye-in-hand camera needs [dry_run] capture_pose: the tool pose the recorded frames were taken at"
+                    .into(),
+            )),
         },
     };
     set_inference_threads(cfg.runtime.inference_threads);

@@ -41,11 +41,19 @@ impl Notifier {
     /// From the environment systemd gives a `Type=notify` service.
     pub fn from_env() -> Result<Notifier, NotifyError> {
         let var = |k: &str| std::env::var_os(k);
-        Notifier::from_vars(var("NOTIFY_SOCKET").as_deref(), var("WATCHDOG_USEC").as_deref(), var("WATCHDOG_PID").as_deref())
+        Notifier::from_vars(
+            var("NOTIFY_SOCKET").as_deref(),
+            var("WATCHDOG_USEC").as_deref(),
+            var("WATCHDOG_PID").as_deref(),
+        )
     }
 
     /// As [`Notifier::from_env`], from given values (tests, and the pure part of it).
-    pub fn from_vars(socket: Option<&OsStr>, usec: Option<&OsStr>, pid: Option<&OsStr>) -> Result<Notifier, NotifyError> {
+    pub fn from_vars(
+        socket: Option<&OsStr>,
+        usec: Option<&OsStr>,
+        pid: Option<&OsStr>,
+    ) -> Result<Notifier, NotifyError> {
         let Some(socket) = socket.filter(|s| !s.is_empty()) else {
             return Ok(Notifier::disabled());
         };

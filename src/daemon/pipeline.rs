@@ -16,7 +16,9 @@ use crate::clock::monotonic_now;
 use crate::geometry::{Base, Geometry, Pose, Tool};
 use crate::model::{preprocess, GraspModel};
 
-pub use super::record::{FrameInfo, GraspRecord, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose};
+pub use super::record::{
+    FrameInfo, GraspRecord, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose,
+};
 
 /// The arm pose at capture time, which an eye-in-hand camera needs.
 pub enum CapturePose {
@@ -60,15 +62,13 @@ impl Perception {
         let capture = match &self.capture {
             CapturePose::NotNeeded => None,
             CapturePose::Fixed(p) => Some(*p),
-            CapturePose::Measured(control) => {
-                match control.measured_pose() {
-                    Ok(p) => Some(p),
-                    Err(e) => {
-                        rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
-                        return (None, None);
-                    }
+            CapturePose::Measured(control) => match control.measured_pose() {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
+                    return (None, None);
                 }
-            }
+            },
         };
         let now = monotonic_now();
         // Recorded frames carry their original timestamps: an age only means something
@@ -158,7 +158,11 @@ impl Interlock<'_> {
     }
 
     /// Runs one motion command and records it; `sent` from the link's frame count.
-    fn record<T>(&mut self, motion: PlannedMotion, f: impl FnOnce(&mut dyn ArmMotion) -> Result<T, ArmError>) -> Result<T, ArmError> {
+    fn record<T>(
+        &mut self,
+        motion: PlannedMotion,
+        f: impl FnOnce(&mut dyn ArmMotion) -> Result<T, ArmError>,
+    ) -> Result<T, ArmError> {
         self.check()?;
         let before = self.arm.motion_frames_sent();
         let result = f(&mut *self.arm);
@@ -170,8 +174,15 @@ impl Interlock<'_> {
 }
 
 impl ArmMotion for Interlock<'_> {
-    fn move_to_pose(&mut self, target: &Pose<Base, Tool>, speed: &CartesianSpeed, timeout: Duration) -> Result<(), ArmError> {
-        self.record(PlannedMotion::MoveTo { target: *target, speed: *speed }, |a| a.move_to_pose(target, speed, timeout))
+    fn move_to_pose(
+        &mut self,
+        target: &Pose<Base, Tool>,
+        speed: &CartesianSpeed,
+        timeout: Duration,
+    ) -> Result<(), ArmError> {
+        self.record(PlannedMotion::MoveTo { target: *target, speed: *speed }, |a| {
+            a.move_to_pose(target, speed, timeout)
+        })
     }
     fn home(&mut self, action_name: &str, timeout: Duration) -> Result<(), ArmError> {
         self.record(PlannedMotion::Home { action_name: action_name.to_string() }, |a| a.home(action_name, timeout))
@@ -204,12 +215,19 @@ impl ArmMotion for Interlock<'_> {
 
 /// Runs the checked grasp sequence for a perceived target on the motion link (a live one
 /// or a dry run that records the motions) and completes `rec`.
-pub fn execute(link: &mut dyn ArmMotion, target: &GraspTarget, settings: &ArmSettings, stopped: &AtomicBool, rec: &mut GraspRecord) {
+pub fn execute(
+    link: &mut dyn ArmMotion,
+    target: &GraspTarget,
+    settings: &ArmSettings,
+    stopped: &AtomicBool,
+    rec: &mut GraspRecord,
+) {
     let t = Instant::now();
     let dry = link.is_dry_run();
     let mut lock = Interlock { arm: &mut *link, stopped, sent: Vec::new() };
     let mut report = GraspReport { steps_done: 0, closed_position: None };
-    let result = motion::plan_grasp(target, settings).and_then(|plan| motion::execute_plan_into(&mut lock, &plan, settings, &mut report));
+    let result = motion::plan_grasp(target, settings)
+        .and_then(|plan| motion::execute_plan_into(&mut lock, &plan, settings, &mut report));
     let sent = std::mem::take(&mut lock.sent);
     rec.timings.arm_ms = t.elapsed().as_secs_f64() * 1e3;
     rec.steps_done = report.steps_done;

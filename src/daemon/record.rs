@@ -122,12 +122,8 @@ impl From<&PlannedMotion> for MotionKind {
                 linear_speed_mps: speed.linear_mps,
                 angular_speed_dps: speed.angular_radps.to_degrees(),
             },
-            PlannedMotion::Home { action_name } => MotionKind::Home {
-                action_name: action_name.clone(),
-            },
-            PlannedMotion::Gripper { position } => MotionKind::Gripper {
-                closed_fraction: *position,
-            },
+            PlannedMotion::Home { action_name } => MotionKind::Home { action_name: action_name.clone() },
+            PlannedMotion::Gripper { position } => MotionKind::Gripper { closed_fraction: *position },
             PlannedMotion::Stop => MotionKind::Stop,
         }
     }
@@ -135,11 +131,7 @@ impl From<&PlannedMotion> for MotionKind {
 
 impl MotionKind {
     pub fn move_to(target: &Pose<Base, Tool>, speed: &CartesianSpeed) -> Self {
-        (&PlannedMotion::MoveTo {
-            target: *target,
-            speed: *speed,
-        })
-            .into()
+        (&PlannedMotion::MoveTo { target: *target, speed: *speed }).into()
     }
 }
 
@@ -156,11 +148,7 @@ pub struct MotionRecord {
 impl std::fmt::Display for MotionKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            MotionKind::MoveTo {
-                target: t,
-                linear_speed_mps,
-                ..
-            } => write!(
+            MotionKind::MoveTo { target: t, linear_speed_mps, .. } => write!(
                 f,
                 "move to ({:.4}, {:.4}, {:.4}) m, ({:.2}, {:.2}, {:.2})° at {linear_speed_mps:.2} m/s",
                 t.x_m, t.y_m, t.z_m, t.theta_x_deg, t.theta_y_deg, t.theta_z_deg
@@ -270,11 +258,7 @@ impl GraspRecord {
         let mut s = format!("#{} {:?} \"{}\"", self.id, self.outcome, self.object);
         if let Some(p) = &self.pose {
             let [x, y, z] = p.position_base_m;
-            s += &format!(
-                " at ({x:.3}, {y:.3}, {z:.3}) m yaw {:.1}° width {:.1} mm",
-                p.yaw_deg,
-                p.width_m * 1e3
-            );
+            s += &format!(" at ({x:.3}, {y:.3}, {z:.3}) m yaw {:.1}° width {:.1} mm", p.yaw_deg, p.width_m * 1e3);
         }
         if let (Some(stage), Some(r)) = (self.stage, &self.reason) {
             s += &format!(" [{stage:?}: {r}]");
@@ -291,14 +275,8 @@ mod tests {
     #[test]
     fn record_angles_are_degrees_with_units_in_the_names() {
         let pose = Pose::<Base, Tool>::top_down(0.5, 0.1, 0.2, std::f64::consts::FRAC_PI_2);
-        let speed = CartesianSpeed {
-            linear_mps: 0.1,
-            angular_radps: std::f64::consts::FRAC_PI_6,
-        };
-        let m = MotionRecord {
-            motion: MotionKind::move_to(&pose, &speed),
-            sent: true,
-        };
+        let speed = CartesianSpeed { linear_mps: 0.1, angular_radps: std::f64::consts::FRAC_PI_6 };
+        let m = MotionRecord { motion: MotionKind::move_to(&pose, &speed), sent: true };
         let v = serde_json::to_value(&m).unwrap();
         assert_eq!(v["kind"], "move_to");
         assert_eq!(v["sent"], true);
@@ -311,21 +289,12 @@ mod tests {
             sent: false,
         })
         .unwrap();
-        assert_eq!(
-            (g["kind"].as_str(), g["closed_fraction"].as_f64()),
-            (Some("gripper"), Some(0.4))
-        );
+        assert_eq!((g["kind"].as_str(), g["closed_fraction"].as_f64()), (Some("gripper"), Some(0.4)));
         // The model's stage times carry their unit too (they were bare "detect", "total").
-        let t = QueryTimings {
-            detect: std::time::Duration::from_millis(12),
-            ..QueryTimings::default()
-        };
+        let t = QueryTimings { detect: std::time::Duration::from_millis(12), ..QueryTimings::default() };
         let t = serde_json::to_value(ModelTimings::from(&t)).unwrap();
         assert_eq!(t["detect_ms"], 12.0);
-        assert!(
-            t.as_object().unwrap().keys().all(|k| k.ends_with("_ms")),
-            "{t}"
-        );
+        assert!(t.as_object().unwrap().keys().all(|k| k.ends_with("_ms")), "{t}");
         // No bare angle field anywhere in a record's motion or pose.
         let text = v.to_string();
         for bare in ["\"theta_x\"", "\"x\"", "\"angular_radps\""] {

@@ -33,10 +33,10 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{bounded, Receiver, RecvTimeoutError, Sender};
 use serde::Serialize;
 
-use super::pipeline::{self, GraspRecord, Outcome, Perception};
-use super::liveness::{Pulse, IDLE_BEAT};
 pub use super::liveness::{Liveness, Unresponsive};
+use super::liveness::{Pulse, IDLE_BEAT};
 use super::notify::Notifier;
+use super::pipeline::{self, GraspRecord, Outcome, Perception};
 use super::DaemonError;
 use crate::arm::motion::GraspTarget;
 use crate::arm::{settings::MissedGraspPolicy, ArmControl, ArmError, ArmMotion, ArmSettings, Interrupt, KortexError};
@@ -125,7 +125,12 @@ impl Shared {
         }
         st.finished.insert(rec.id, rec.clone());
         let queued = st.queued.len();
-        let line = format!("ready: #{} \"{}\" {}, {queued} queued", rec.id, rec.object, format!("{:?}", rec.outcome).to_lowercase());
+        let line = format!(
+            "ready: #{} \"{}\" {}, {queued} queued",
+            rec.id,
+            rec.object,
+            format!("{:?}", rec.outcome).to_lowercase()
+        );
         st.last = Some(rec);
         drop(st);
         self.changed.notify_all();
@@ -204,7 +209,10 @@ impl DaemonHandle {
             if let Some(i) = &s.interrupt {
                 i.raise();
             }
-            (st.running.as_ref().map(|r| r.id), st.queued.iter().filter(|q| Some(**q) != st.running.as_ref().map(|r| r.id)).count())
+            (
+                st.running.as_ref().map(|r| r.id),
+                st.queued.iter().filter(|q| Some(**q) != st.running.as_ref().map(|r| r.id)).count(),
+            )
         };
         let mut resp = Response::ok(running).with("dropped_queued", dropped);
         match &s.control {
@@ -360,7 +368,12 @@ impl Pipeline {
                             s.finish(rec, started, None);
                             continue;
                         }
-                        st.running = Some(Running { id: job.id, object: job.object.clone(), stage: "perception", cancel: cancel.clone() });
+                        st.running = Some(Running {
+                            id: job.id,
+                            object: job.object.clone(),
+                            stage: "perception",
+                            cancel: cancel.clone(),
+                        });
                     }
                     let mut attempt = 0;
                     loop {
@@ -374,7 +387,15 @@ impl Pipeline {
                                 s.report(|| format!("grasping \"{}\" (#{}): moving the arm", job.object, job.id));
                                 let (done_tx, done_rx) = bounded(1);
                                 let retry = attempt == 1 && missed_policy == MissedGraspPolicy::Retry;
-                                let job_out = ArmJob { rec, target, cancel: cancel.clone(), started, working, done: done_tx, retry };
+                                let job_out = ArmJob {
+                                    rec,
+                                    target,
+                                    cancel: cancel.clone(),
+                                    started,
+                                    working,
+                                    done: done_tx,
+                                    retry,
+                                };
                                 if arm_tx.send(job_out).is_err() {
                                     log::error!("arm thread is gone");
                                     return;
@@ -395,7 +416,8 @@ impl Pipeline {
                                         missed.reason.as_deref().unwrap_or("")
                                     );
                                     rec = GraspRecord::new(job.id, &job.object, dry_run);
-                                    rec.reason = missed.reason.map(|r| format!("retried once after a missed grasp ({r})"));
+                                    rec.reason =
+                                        missed.reason.map(|r| format!("retried once after a missed grasp ({r})"));
                                     continue;
                                 }
                             }
@@ -459,7 +481,9 @@ impl Pipeline {
     /// have beaten within `limits` for what it is doing.
     pub fn check_alive(&self, limits: &Liveness) -> Result<(), Unresponsive> {
         let s = &self.handle.shared;
-        for ((thread, pulse), handle) in [("inference", &s.infer_pulse), ("arm", &s.arm_pulse)].into_iter().zip(&self.threads) {
+        for ((thread, pulse), handle) in
+            [("inference", &s.infer_pulse), ("arm", &s.arm_pulse)].into_iter().zip(&self.threads)
+        {
             if handle.is_finished() {
                 return Err(Unresponsive::Exited { thread });
             }
@@ -522,7 +546,6 @@ impl Pipeline {
     }
 }
 
-
 /// Tells [`run`] to stop serving. A flag, set from any thread by [`Shutdown::trigger`] or
 /// by SIGTERM/SIGINT once [`Shutdown::on_signals`] has installed the handlers.
 #[derive(Debug, Clone, Default)]
@@ -567,7 +590,9 @@ pub struct CommandSource {
 
 impl CommandSource {
     /// A source from its start function, which returns how to stop it.
-    pub fn new(start: impl FnOnce(Arc<dyn CommandHandler>) -> Result<StopSource, DaemonError> + Send + 'static) -> CommandSource {
+    pub fn new(
+        start: impl FnOnce(Arc<dyn CommandHandler>) -> Result<StopSource, DaemonError> + Send + 'static,
+    ) -> CommandSource {
         CommandSource { start: Box::new(start) }
     }
 
@@ -715,7 +740,8 @@ pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Sta
         }
         Err(e) => return Err(e),
     };
-    let motion: Box<dyn ArmMotion + Send> = if dry_run { Box::new(DryRunArm::<KortexClient>::new(None)) } else { Box::new(connect()?) };
+    let motion: Box<dyn ArmMotion + Send> =
+        if dry_run { Box::new(DryRunArm::<KortexClient>::new(None)) } else { Box::new(connect()?) };
     let capture = match (cfg.geometry.mode, &control) {
         (HandEyeSetup::EyeToHand, _) => CapturePose::NotNeeded,
         (HandEyeSetup::EyeInHand, Some(c)) => CapturePose::Measured(c.clone()),
@@ -738,7 +764,10 @@ pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Sta
         arm,
         busy_policy: cfg.commands.busy_policy,
         records: Some(cfg.dry_run.out_dir.clone()),
-        commands: vec![CommandSource::control_socket(cfg.commands.clone()), CommandSource::push_to_talk(cfg.commands.clone())],
+        commands: vec![
+            CommandSource::control_socket(cfg.commands.clone()),
+            CommandSource::push_to_talk(cfg.commands.clone()),
+        ],
         notifier,
     })
 }

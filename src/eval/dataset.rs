@@ -86,7 +86,12 @@ pub fn read_split(path: &Path) -> Result<Vec<SampleRef>, DatasetError> {
         if object.is_empty() {
             return Err(err(format!("sample `{id}` has no object name")));
         }
-        out.push(SampleRef { scene: scene.to_string(), id, object, description: f.get(2).cloned().unwrap_or_default() });
+        out.push(SampleRef {
+            scene: scene.to_string(),
+            id,
+            object,
+            description: f.get(2).cloned().unwrap_or_default(),
+        });
     }
     Ok(out)
 }
@@ -174,7 +179,12 @@ impl Dataset {
             .iter()
             .flatten()
             .filter(|r| split.is_none_or(|s| r.split == s))
-            .map(|r| SampleRef { id: r.id.clone(), scene: r.image.clone(), object: r.object.clone(), description: String::new() })
+            .map(|r| SampleRef {
+                id: r.id.clone(),
+                scene: r.image.clone(),
+                object: r.object.clone(),
+                description: String::new(),
+            })
             .collect()
     }
 
@@ -203,13 +213,22 @@ impl Dataset {
     /// All positive grasps of a sample (VCoT scores against every row).
     pub fn grasps(&self, s: &SampleRef) -> Result<Vec<GtGrasp>, DatasetError> {
         if self.jsonl.is_some() {
-            let r = self.row(s).ok_or_else(|| DatasetError::Bad { path: LABELS_JSONL.into(), msg: format!("no sample `{}`", s.id) })?;
-            return Ok(r.grasps.iter().map(|g| GtGrasp { quality: 1.0, rect: GraspRect::new(g[0], g[1], g[2], g[3], g[4]) }).collect());
+            let r = self
+                .row(s)
+                .ok_or_else(|| DatasetError::Bad { path: LABELS_JSONL.into(), msg: format!("no sample `{}`", s.id) })?;
+            return Ok(r
+                .grasps
+                .iter()
+                .map(|g| GtGrasp { quality: 1.0, rect: GraspRect::new(g[0], g[1], g[2], g[3], g[4]) })
+                .collect());
         }
         let path = self.root.join("grasp_label_positive").join(format!("{}.pt", s.id));
         let t = torchfile::load(&path)?;
         if t.shape.len() != 2 || t.shape[1] != 6 {
-            return Err(DatasetError::Bad { path: path.display().to_string(), msg: format!("labels have shape {:?}, expected N×6", t.shape) });
+            return Err(DatasetError::Bad {
+                path: path.display().to_string(),
+                msg: format!("labels have shape {:?}, expected N×6", t.shape),
+            });
         }
         Ok(t.rows().map(|r| GtGrasp { quality: r[0], rect: GraspRect::new(r[1], r[2], r[3], r[4], r[5]) }).collect())
     }
@@ -217,7 +236,9 @@ impl Dataset {
     /// The object's box from its mask (inclusive pixel extent), when the mask exists.
     pub fn mask_box(&self, s: &SampleRef) -> Result<Option<(usize, usize, usize, usize)>, DatasetError> {
         if self.jsonl.is_some() {
-            return Ok(self.row(s).map(|r| (r.bbox[0] as usize, r.bbox[1] as usize, r.bbox[2] as usize, r.bbox[3] as usize)));
+            return Ok(self
+                .row(s)
+                .map(|r| (r.bbox[0] as usize, r.bbox[1] as usize, r.bbox[2] as usize, r.bbox[3] as usize)));
         }
         let path = self.root.join("mask").join(format!("{}.npy", s.id));
         if !path.exists() {
@@ -253,7 +274,8 @@ fn read_npy_bool(path: &Path) -> Result<(Vec<usize>, Vec<bool>), DatasetError> {
     } else {
         (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12)
     };
-    let header = std::str::from_utf8(b.get(start..start + hlen).ok_or_else(|| bad("truncated header"))?).map_err(|_| bad("bad header"))?;
+    let header = std::str::from_utf8(b.get(start..start + hlen).ok_or_else(|| bad("truncated header"))?)
+        .map_err(|_| bad("bad header"))?;
     if !(header.contains("'|b1'") || header.contains("'|u1'")) {
         return Err(bad("mask dtype is not bool/uint8"));
     }
@@ -261,7 +283,8 @@ fn read_npy_bool(path: &Path) -> Result<(Vec<usize>, Vec<bool>), DatasetError> {
         return Err(bad("Fortran-order masks are not supported"));
     }
     let shape_txt = header.split("'shape':").nth(1).and_then(|s| s.split(')').next()).ok_or_else(|| bad("no shape"))?;
-    let shape: Vec<usize> = shape_txt.trim_start_matches([' ', '(']).split(',').filter_map(|s| s.trim().parse().ok()).collect();
+    let shape: Vec<usize> =
+        shape_txt.trim_start_matches([' ', '(']).split(',').filter_map(|s| s.trim().parse().ok()).collect();
     if shape.len() != 2 {
         return Err(bad("mask is not 2-D"));
     }
@@ -275,7 +298,10 @@ mod tests {
 
     #[test]
     fn csv_with_quotes() {
-        assert_eq!(csv_fields(r#"ab_1,red cup,"a cup, on a ""table""""#), vec!["ab_1", "red cup", r#"a cup, on a "table""#]);
+        assert_eq!(
+            csv_fields(r#"ab_1,red cup,"a cup, on a ""table""""#),
+            vec!["ab_1", "red cup", r#"a cup, on a "table""#]
+        );
         assert_eq!(csv_fields("a_0,apple,"), vec!["a_0", "apple", ""]);
     }
 

@@ -17,11 +17,12 @@ pub fn signed_area(poly: &[[f64; 2]]) -> f64 {
     if n < 3 {
         return 0.0;
     }
-    (0..n).map(|i| {
-        let (a, b) = (poly[i], poly[(i + 1) % n]);
-        a[0] * b[1] - b[0] * a[1]
-    })
-    .sum::<f64>()
+    (0..n)
+        .map(|i| {
+            let (a, b) = (poly[i], poly[(i + 1) % n]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum::<f64>()
         / 2.0
 }
 
@@ -157,7 +158,9 @@ mod tests {
         // A square rotated 45° inside itself: overlap is a regular octagon.
         let s = r(0.0, 0.0, 2.0, 2.0, 0.0);
         let octagon = 8.0 * (2f64.sqrt() - 1.0); // side-2 square ∩ its 45° turn
-        assert!((convex_intersection_area(&s.corners(), &r(0.0, 0.0, 2.0, 2.0, 45.0).corners()) - octagon).abs() < 1e-12);
+        assert!(
+            (convex_intersection_area(&s.corners(), &r(0.0, 0.0, 2.0, 2.0, 45.0).corners()) - octagon).abs() < 1e-12
+        );
         // Touching edges: zero area.
         assert_eq!(iou(&a, &r(90.0, 50.0, 40.0, 20.0, 0.0)), 0.0);
         // Degenerate and non-finite rectangles score 0, never NaN.

@@ -12,8 +12,8 @@ use serde::{Deserialize, Serialize};
 
 use super::dataset::{Dataset, DatasetError, SampleRef};
 use super::metric::{self, SuccessRule};
-use crate::model::decode::DecodeRule;
 use crate::grasp::GraspRect;
+use crate::model::decode::DecodeRule;
 use crate::model::{preprocess, GraspModel, ModelError};
 
 #[derive(Debug, thiserror::Error)]
@@ -111,7 +111,11 @@ pub fn box_iou(b: &crate::model::decode::PixelBox, gt: [u32; 4]) -> f64 {
     let [gx1, gy1, gx2, gy2] = gt.map(f64::from);
     let inter = area(px1.max(gx1), py1.max(gy1), px2.min(gx2), py2.min(gy2));
     let union = area(px1, py1, px2, py2) + area(gx1, gy1, gx2, gy2) - inter;
-    if union > 0.0 { inter / union } else { 0.0 }
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
+    }
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -240,7 +244,8 @@ pub fn run(
         all.push(preds);
     }
 
-    let mut progress = Progress { enabled: opts.progress, start: Instant::now(), total: samples.len(), last: Instant::now() };
+    let mut progress =
+        Progress { enabled: opts.progress, start: Instant::now(), total: samples.len(), last: Instant::now() };
     let mut interrupted = false;
     for (n, s) in samples.iter().enumerate() {
         if opts.stop.load(Ordering::Relaxed) {
@@ -328,7 +333,8 @@ pub fn run(
     let ids: Vec<&str> = samples.iter().map(|s| s.id.as_str()).collect();
     let done: HashSet<&str> =
         ids.iter().copied().filter(|id| all.iter().all(|preds| preds.iter().any(|p| p.id == *id))).collect();
-    let mut report = EvalReport { rule: format!("{:?}", opts.rule), decode: opts.decode, interrupted, ..Default::default() };
+    let mut report =
+        EvalReport { rule: format!("{:?}", opts.rule), decode: opts.decode, interrupted, ..Default::default() };
     for ((name, _), preds) in models.iter().zip(&all) {
         let kept: Vec<Prediction> = preds.iter().filter(|p| done.contains(p.id.as_str())).cloned().collect();
         report.models.push(report_of(name, &kept, opts.decode));
@@ -377,7 +383,10 @@ impl EvalReport {
             );
             match m.answers_strict {
                 Some(strict) => {
-                    s += &format!("    answers: {} under the official decoding rule, {strict} of them under graspd's strict rule\n", m.answers)
+                    s += &format!(
+                    "    answers: {} under the official decoding rule, {strict} of them under graspd's strict rule\n",
+                    m.answers
+                )
                 }
                 None => s += &format!("    answers: {} ({:?} decoding rule)\n", m.answers, self.decode),
             }
@@ -389,7 +398,11 @@ impl EvalReport {
             }
         }
         if self.models.len() > 1 {
-            s += &format!("disagreements (success differs): {} samples {:?}\n", self.disagreements.len(), self.disagreements);
+            s += &format!(
+                "disagreements (success differs): {} samples {:?}\n",
+                self.disagreements.len(),
+                self.disagreements
+            );
             s += &format!("different predictions: {} samples\n", self.different_predictions.len());
         }
         if self.interrupted {
@@ -446,7 +459,15 @@ mod tests {
             strict_reads: None,
             box_iou: Some(if success { 0.7 } else { 0.2 }),
         };
-        let r = report_of("m", &[p("a_0", "cup", true, true, 10.0), p("b_0", "cup", false, false, 30.0), p("c_0", "pen", false, true, 20.0)], DecodeRule::Strict);
+        let r = report_of(
+            "m",
+            &[
+                p("a_0", "cup", true, true, 10.0),
+                p("b_0", "cup", false, false, 30.0),
+                p("c_0", "pen", false, true, 20.0),
+            ],
+            DecodeRule::Strict,
+        );
         assert_eq!((r.samples, r.successes, r.box_decode_failures), (3, 1, 1));
         assert_eq!(r.box_iou_050, Some((1, 3)));
         assert!((r.success_rate - 1.0 / 3.0).abs() < 1e-12);

@@ -64,7 +64,11 @@ fn zip_entries(b: &[u8]) -> Result<HashMap<String, &[u8]>, String> {
         }
         let method = u16le(b, at + 10).ok_or("truncated")?;
         let size = u32le(b, at + 20).ok_or("truncated")?;
-        let (n, e, c) = (u16le(b, at + 28).ok_or("truncated")?, u16le(b, at + 30).ok_or("truncated")?, u16le(b, at + 32).ok_or("truncated")?);
+        let (n, e, c) = (
+            u16le(b, at + 28).ok_or("truncated")?,
+            u16le(b, at + 30).ok_or("truncated")?,
+            u16le(b, at + 32).ok_or("truncated")?,
+        );
         let local = u32le(b, at + 42).ok_or("truncated")?;
         let name = String::from_utf8_lossy(b.get(at + 46..at + 46 + n).ok_or("truncated")?).to_string();
         if method != 0 {
@@ -139,7 +143,10 @@ fn rebuild(args: &[Val], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, Strin
     let values = storages(dtype, key)?;
     // The farthest element the view reads, checked before any is: no stride can then overflow.
     if numel > 0 {
-        let last = shape.iter().zip(&stride).try_fold(offset, |at, (&d, &s)| (d - 1).checked_mul(s).and_then(|x| at.checked_add(x)));
+        let last = shape
+            .iter()
+            .zip(&stride)
+            .try_fold(offset, |at, (&d, &s)| (d - 1).checked_mul(s).and_then(|x| at.checked_add(x)));
         if last.is_none_or(|l| l >= values.len()) {
             return Err("tensor view past the end of its storage".into());
         }
@@ -181,9 +188,9 @@ fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>)
         let op = *p.get(i).ok_or("pickle ends without STOP")?;
         i += 1;
         match op {
-            0x80 => i += 1,                  // PROTO
-            0x95 => i += 8,                  // FRAME
-            b'(' => stack.push(Val::Mark),   // MARK
+            0x80 => i += 1,                // PROTO
+            0x95 => i += 8,                // FRAME
+            b'(' => stack.push(Val::Mark), // MARK
             b')' => stack.push(Val::Tuple(Rc::new(Vec::new()))),
             b'N' => stack.push(Val::None),
             0x88 | 0x89 => stack.push(Val::Other), // NEWTRUE / NEWFALSE (requires_grad)
@@ -323,7 +330,11 @@ pub fn parse(bytes: &[u8], name: &str) -> Result<Tensor, TorchFileError> {
     let p = name.to_string();
     let bad = |msg: String| TorchFileError::Bad { path: p.clone(), msg };
     let entries = zip_entries(bytes).map_err(bad)?;
-    let pkl_name = entries.keys().find(|k| k.ends_with("/data.pkl")).cloned().ok_or_else(|| bad("no data.pkl in archive".into()))?;
+    let pkl_name = entries
+        .keys()
+        .find(|k| k.ends_with("/data.pkl"))
+        .cloned()
+        .ok_or_else(|| bad("no data.pkl in archive".into()))?;
     let prefix = pkl_name.trim_end_matches("data.pkl").to_string();
     let storages = |dtype: &str, key: &str| -> Result<Vec<f64>, String> {
         let raw = entries.get(&format!("{prefix}data/{key}")).ok_or(format!("storage {key} missing"))?;
@@ -392,7 +403,8 @@ mod tests {
         p.extend(binunicode("cpu"));
         p.extend([b'K', 16, b't', b'Q', b'K', 0]);
         // Row-major strides.
-        let strides: Vec<u32> = (0..size.len()).map(|i| size[i + 1..].iter().fold(1u32, |a, &d| a.wrapping_mul(d))).collect();
+        let strides: Vec<u32> =
+            (0..size.len()).map(|i| size[i + 1..].iter().fold(1u32, |a, &d| a.wrapping_mul(d))).collect();
         for dims in [size.to_vec(), strides] {
             p.push(b'(');
             for d in dims {

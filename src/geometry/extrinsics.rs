@@ -175,9 +175,11 @@ impl ExtrinsicsFile {
 
     /// Writes the file (YAML).
     pub fn save(&self, path: &Path) -> Result<(), GeometryError> {
-        let text = serde_yaml::to_string(self).map_err(|e| GeometryError::ExtrinsicsFile { path: path.to_owned(), message: e.to_string() })?;
+        let text = serde_yaml::to_string(self)
+            .map_err(|e| GeometryError::ExtrinsicsFile { path: path.to_owned(), message: e.to_string() })?;
         let header = "# graspd hand-eye extrinsics: transforms are 4x4 row-major, metres; A_T_B maps B coords to A.\n";
-        std::fs::write(path, format!("{header}{text}")).map_err(|e| GeometryError::Io { path: path.to_owned(), source: e })
+        std::fs::write(path, format!("{header}{text}"))
+            .map_err(|e| GeometryError::Io { path: path.to_owned(), source: e })
     }
 }
 
@@ -232,7 +234,9 @@ mod tests {
         let text = "setup: eye_to_hand\nbase_T_camera:\n  - [1, 0, 0, 0.5]\n  - [0, -1, 0, 0.0]\n  - [0, 0, -1, 0.8]\n  - [0, 0, 0, 1]\n";
         let f: ExtrinsicsFile = serde_yaml::from_str(text).unwrap();
         match f.extrinsics().unwrap() {
-            Extrinsics::EyeToHand { base_t_camera } => assert_eq!(base_t_camera.translation(), Vector3::new(0.5, 0.0, 0.8)),
+            Extrinsics::EyeToHand { base_t_camera } => {
+                assert_eq!(base_t_camera.translation(), Vector3::new(0.5, 0.0, 0.8))
+            }
             other => panic!("{other:?}"),
         }
     }
@@ -242,7 +246,10 @@ mod tests {
         let text = "setup: eye_in_hand\ngripper_T_camera: {translation_m: [0, 0.05, 0.1], quaternion_xyzw: [0, 0, 0.7071067811865476, 0.7071067811865476]}\n";
         let f: ExtrinsicsFile = serde_yaml::from_str(text).unwrap();
         let Extrinsics::EyeInHand { tool_t_camera } = f.extrinsics().unwrap() else { panic!() };
-        assert!((tool_t_camera.rotation().into_inner() - rot_z(std::f64::consts::FRAC_PI_2).into_inner()).abs().max() < 1e-12);
+        assert!(
+            (tool_t_camera.rotation().into_inner() - rot_z(std::f64::consts::FRAC_PI_2).into_inner()).abs().max()
+                < 1e-12
+        );
     }
 
     #[test]
@@ -267,7 +274,9 @@ mod tests {
         f.save(&p).unwrap();
         let (f2, ext2) = ExtrinsicsFile::load(&p).unwrap();
         assert_eq!(f2.method.as_deref(), Some("park"));
-        let d = (ext.rows().iter().flatten().zip(ext2.rows().iter().flatten())).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        let d = (ext.rows().iter().flatten().zip(ext2.rows().iter().flatten()))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
         assert!(d < 1e-12, "{d}");
     }
 }

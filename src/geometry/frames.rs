@@ -461,7 +461,14 @@ mod tests {
         for tx in (-170..=180).step_by(35) {
             for ty in (-85..=85).step_by(17) {
                 for tz in (-175..=180).step_by(25) {
-                    let k = KortexPose { x: 0.1, y: 0.2, z: 0.3, theta_x: tx as f64, theta_y: ty as f64, theta_z: tz as f64 };
+                    let k = KortexPose {
+                        x: 0.1,
+                        y: 0.2,
+                        z: 0.3,
+                        theta_x: tx as f64,
+                        theta_y: ty as f64,
+                        theta_z: tz as f64,
+                    };
                     let p = k.to_pose().unwrap();
                     let k2 = KortexPose::from_pose(&p);
                     let p2 = k2.to_pose().unwrap();
@@ -494,7 +501,8 @@ mod tests {
         for yaw_deg in [0.0f64, 90.0, -90.0, 179.0, -33.0] {
             let yaw = yaw_deg.to_radians();
             let p = Pose::<Base, Tool>::top_down(0.4, -0.2, 0.1, yaw);
-            let want = Pose::<Base, Tool>::from_parts(rot_z(yaw) * rot_x(std::f64::consts::PI), Vector3::new(0.4, -0.2, 0.1));
+            let want =
+                Pose::<Base, Tool>::from_parts(rot_z(yaw) * rot_x(std::f64::consts::PI), Vector3::new(0.4, -0.2, 0.1));
             assert!(close(&p.to_matrix(), &want.to_matrix(), 1e-15), "{p:?} vs {want:?}");
             let r = p.rotation().into_inner();
             assert_eq!((r[(2, 0)], r[(2, 1)]), (0.0, 0.0), "tilt terms of yaw {yaw_deg}");
@@ -506,7 +514,10 @@ mod tests {
         assert_eq!(q.rotation(), p.rotation());
         assert_eq!(q.translation(), Vector3::new(0.5, 0.0, 0.3));
         assert!(p.is_finite() && !Pose::<Base, Tool>::top_down(0.4, f64::NAN, 0.1, 0.0).is_finite());
-        assert_eq!(Pose::<Base, Tool>::top_down(0.5, -0.1, 0.2, std::f64::consts::FRAC_PI_4).to_string(), "(0.5000, -0.1000, 0.2000) m, (180.00, 0.00, 45.00)°");
+        assert_eq!(
+            Pose::<Base, Tool>::top_down(0.5, -0.1, 0.2, std::f64::consts::FRAC_PI_4).to_string(),
+            "(0.5000, -0.1000, 0.2000) m, (180.00, 0.00, 45.00)°"
+        );
     }
 
     #[test]

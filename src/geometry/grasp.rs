@@ -12,11 +12,11 @@ use std::f64::consts::{FRAC_PI_2, PI};
 use nalgebra::{Vector2, Vector3};
 use serde::Serialize;
 
+use super::extrinsics::Extrinsics;
 use super::frames::{wrap_pi, Base, Camera, KortexPose, Point, Pose, Tool};
 use super::intrinsics::{Intrinsics, UndistortCriteria};
-use crate::grasp::GraspRect;
-use super::extrinsics::Extrinsics;
 use super::GeometryError;
+use crate::grasp::GraspRect;
 
 /// Tunables of the pixel → pose step (from [`super::GeometrySettings`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -89,7 +89,10 @@ pub fn tool_yaw(pose: &Pose<Base, Tool>) -> f64 {
 
 /// base_T_camera at exposure time: the calibration itself (eye-to-hand) or the measured
 /// arm pose at capture times gripper_T_camera (eye-in-hand).
-pub fn camera_pose(ext: &Extrinsics, arm_at_capture: Option<&Pose<Base, Tool>>) -> Result<Pose<Base, Camera>, GeometryError> {
+pub fn camera_pose(
+    ext: &Extrinsics,
+    arm_at_capture: Option<&Pose<Base, Tool>>,
+) -> Result<Pose<Base, Camera>, GeometryError> {
     match ext {
         Extrinsics::EyeToHand { base_t_camera } => Ok(*base_t_camera),
         Extrinsics::EyeInHand { tool_t_camera } => match arm_at_capture {
@@ -154,7 +157,10 @@ pub fn pixel_to_pose(
     let surface_z = opts.table_z_m + opts.object_height_m;
     let grasp_z = surface_z - opts.grasp_depth_m;
     if grasp_z < opts.table_z_m - 1e-9 {
-        return Err(GeometryError::GraspBelowTable { depth_m: opts.grasp_depth_m, object_height_m: opts.object_height_m });
+        return Err(GeometryError::GraspBelowTable {
+            depth_m: opts.grasp_depth_m,
+            object_height_m: opts.object_height_m,
+        });
     }
     let th = g.theta_deg.to_radians();
     let c = Vector2::new(g.x, g.y);
@@ -167,7 +173,8 @@ pub fn pixel_to_pose(
     let e_minus = hit(c - along * (g.w / 2.0))?;
     let a = e_plus.p - e_minus.p;
     let width_m = a.norm();
-    let finger_m = if g.h > 0.0 { (hit(c + across * (g.h / 2.0))?.p - hit(c - across * (g.h / 2.0))?.p).norm() } else { 0.0 };
+    let finger_m =
+        if g.h > 0.0 { (hit(c + across * (g.h / 2.0))?.p - hit(c - across * (g.h / 2.0))?.p).norm() } else { 0.0 };
 
     let opening_yaw_rad = fold_half_turn(a.y.atan2(a.x), 0.0);
     let tool_yaw_rad = wrap_pi(fold_half_turn(opening_yaw_rad + opts.finger_axis_rad, current_tool_yaw_rad));
@@ -250,7 +257,16 @@ mod tests {
     use crate::geometry::intrinsics::Distortion;
 
     fn cam() -> Intrinsics {
-        Intrinsics { width: 640, height: 480, fx: 600.0, fy: 600.0, cx: 320.0, cy: 240.0, skew: 0.0, dist: Distortion::none() }
+        Intrinsics {
+            width: 640,
+            height: 480,
+            fx: 600.0,
+            fy: 600.0,
+            cx: 320.0,
+            cy: 240.0,
+            skew: 0.0,
+            dist: Distortion::none(),
+        }
     }
 
     /// Camera 1 m above the origin looking straight down, image x along base x.
@@ -319,13 +335,17 @@ mod tests {
         // Plane at z = −0.05, camera at 1: depth 1.05, so 60 px → 0.105 m.
         assert!((r.width_m - 0.105).abs() < 1e-12);
         let bad = PixelToPoseOptions { grasp_depth_m: 0.06, ..opts };
-        assert!(matches!(pixel_to_pose(&cam(), &straight_down(), &g, &bad, 0.0), Err(GeometryError::GraspBelowTable { .. })));
+        assert!(matches!(
+            pixel_to_pose(&cam(), &straight_down(), &g, &bad, 0.0),
+            Err(GeometryError::GraspBelowTable { .. })
+        ));
     }
 
     #[test]
     fn degenerate_rays_are_refused() {
         // Camera looking horizontally along base x: the principal ray never meets the table.
-        let horizontal = Pose::<Base, Camera>::from_parts(rot_z(-FRAC_PI_2) * rot_x(-FRAC_PI_2), Vector3::new(0.0, 0.0, 0.5));
+        let horizontal =
+            Pose::<Base, Camera>::from_parts(rot_z(-FRAC_PI_2) * rot_x(-FRAC_PI_2), Vector3::new(0.0, 0.0, 0.5));
         let g = GraspRect { x: 320.0, y: 240.0, w: 20.0, h: 0.0, theta_deg: 0.0 };
         let e = pixel_to_pose(&cam(), &horizontal, &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
         assert!(matches!(e, GeometryError::RayNearlyParallel { .. }), "{e}");
@@ -333,7 +353,9 @@ mod tests {
         let under = Pose::<Base, Camera>::from_parts(rot_x(PI), Vector3::new(0.0, 0.0, -0.5));
         let e = pixel_to_pose(&cam(), &under, &g, &PixelToPoseOptions::default(), 0.0).unwrap_err();
         assert!(matches!(e, GeometryError::PlaneBehindCamera { .. }), "{e}");
-        let e = pixel_to_pose(&cam(), &straight_down(), &GraspRect { w: 0.0, ..g }, &PixelToPoseOptions::default(), 0.0).unwrap_err();
+        let e =
+            pixel_to_pose(&cam(), &straight_down(), &GraspRect { w: 0.0, ..g }, &PixelToPoseOptions::default(), 0.0)
+                .unwrap_err();
         assert!(matches!(e, GeometryError::BadArgument(_)));
     }
 

@@ -18,7 +18,10 @@
 use std::fmt;
 use std::path::Path;
 
-use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Matrix6, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3, Vector4, Vector6};
+use nalgebra::{
+    DMatrix, DVector, Isometry3, Matrix3, Matrix6, Quaternion, Rotation3, Translation3, UnitQuaternion, Vector3,
+    Vector4, Vector6,
+};
 use serde::{Deserialize, Serialize};
 
 use super::extrinsics::{utc_now_iso8601, Extrinsics, ExtrinsicsFile, HandEyeSetup, SampleResidual, TransformRepr};
@@ -49,7 +52,8 @@ pub enum HandEyeMethod {
 }
 
 impl HandEyeMethod {
-    pub const ALL: [HandEyeMethod; 4] = [HandEyeMethod::Tsai, HandEyeMethod::Park, HandEyeMethod::Daniilidis, HandEyeMethod::Refined];
+    pub const ALL: [HandEyeMethod; 4] =
+        [HandEyeMethod::Tsai, HandEyeMethod::Park, HandEyeMethod::Daniilidis, HandEyeMethod::Refined];
 
     /// Parses `tsai`, `park`, `daniilidis` or `refined` (case-insensitive).
     pub fn parse(s: &str) -> Result<Self, GeometryError> {
@@ -58,7 +62,9 @@ impl HandEyeMethod {
             "park" | "park-martin" | "park_martin" => Ok(HandEyeMethod::Park),
             "daniilidis" => Ok(HandEyeMethod::Daniilidis),
             "refined" | "lm" => Ok(HandEyeMethod::Refined),
-            _ => Err(GeometryError::BadArgument(format!("hand-eye method {s:?}: expected tsai, park, daniilidis or refined"))),
+            _ => Err(GeometryError::BadArgument(format!(
+                "hand-eye method {s:?}: expected tsai, park, daniilidis or refined"
+            ))),
         }
     }
     pub fn name(&self) -> &'static str {
@@ -100,7 +106,11 @@ pub struct HandEyeSolution {
 }
 
 /// Solves hand-eye calibration for `setup` with `method`.
-pub fn solve_hand_eye(samples: &[HandEyeSample], setup: HandEyeSetup, method: HandEyeMethod) -> Result<HandEyeSolution, GeometryError> {
+pub fn solve_hand_eye(
+    samples: &[HandEyeSample],
+    setup: HandEyeSetup,
+    method: HandEyeMethod,
+) -> Result<HandEyeSolution, GeometryError> {
     let (hg, hc) = measurements(samples, setup)?;
     check_plausible_units(samples)?;
     let (a, b) = motions(&hg, &hc);
@@ -119,7 +129,8 @@ pub fn solve_hand_eye(samples: &[HandEyeSample], setup: HandEyeSetup, method: Ha
                     best = Some((c, x0));
                 }
             }
-            let (_, x0) = best.ok_or_else(|| GeometryError::HandEyeDegenerate("no classical method produced an estimate".into()))?;
+            let (_, x0) = best
+                .ok_or_else(|| GeometryError::HandEyeDegenerate("no classical method produced an estimate".into()))?;
             refine(setup, &hg, &hc, &x0)
         }
     };
@@ -131,7 +142,10 @@ pub fn solve_hand_eye(samples: &[HandEyeSample], setup: HandEyeSetup, method: Ha
         HandEyeSetup::EyeInHand => Extrinsics::EyeInHand { tool_t_camera: Pose::from_isometry(x) },
         HandEyeSetup::EyeToHand => Extrinsics::EyeToHand { base_t_camera: Pose::from_isometry(x) },
     };
-    log::info!("hand-eye {setup:?} with {method}: {} samples, residual rms {rms_mm:.3} mm / {rms_deg:.4}°", samples.len());
+    log::info!(
+        "hand-eye {setup:?} with {method}: {} samples, residual rms {rms_mm:.3} mm / {rms_deg:.4}°",
+        samples.len()
+    );
     Ok(HandEyeSolution { extrinsics, method, fixed, residuals, rms_mm, rms_deg })
 }
 
@@ -167,7 +181,6 @@ fn check_plausible_units(samples: &[HandEyeSample]) -> Result<(), GeometryError>
     Ok(())
 }
 
-
 /// The most motions the classical solvers take: all pairs of up to 100 samples. Every
 /// solver is linear in the motions, and all pairs of n samples are n²/2 of them.
 const MAX_MOTIONS: usize = 4950;
@@ -193,7 +206,11 @@ fn motions(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>]) -> (Motions, Motions) {
 fn axis_spread_deg(axes: &[Vector3<f64>], threshold_deg: f64) -> f64 {
     let angle = |u: &Vector3<f64>, v: &Vector3<f64>| u.dot(v).abs().min(1.0).acos().to_degrees();
     // Index of the axis farthest from axes[from], and its angle.
-    let farthest = |from: usize| (0..axes.len()).map(|i| (angle(&axes[from], &axes[i]), i)).fold((0.0, from), |b, x| if x.0 > b.0 { x } else { b });
+    let farthest = |from: usize| {
+        (0..axes.len())
+            .map(|i| (angle(&axes[from], &axes[i]), i))
+            .fold((0.0, from), |b, x| if x.0 > b.0 { x } else { b })
+    };
     if axes.is_empty() {
         return 0.0;
     }
@@ -245,7 +262,11 @@ fn lstsq(m: DMatrix<f64>, rhs: DVector<f64>, what: &str) -> Result<DVector<f64>,
 }
 
 /// Translation given the rotation: (R_A − I)·t = R_X·t_B − t_A, stacked.
-fn solve_translation(a: &[Isometry3<f64>], b: &[Isometry3<f64>], rx: &Rotation3<f64>) -> Result<Vector3<f64>, GeometryError> {
+fn solve_translation(
+    a: &[Isometry3<f64>],
+    b: &[Isometry3<f64>],
+    rx: &Rotation3<f64>,
+) -> Result<Vector3<f64>, GeometryError> {
     let k = a.len();
     let mut m = DMatrix::zeros(3 * k, 3);
     let mut rhs = DVector::zeros(3 * k);
@@ -268,7 +289,12 @@ const AMBIGUOUS_ANGLE_DEG: f64 = 170.0;
 /// if fewer than three remain.
 fn unambiguous(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> (Motions, Motions) {
     let lim = AMBIGUOUS_ANGLE_DEG.to_radians();
-    let (fa, fb): (Vec<_>, Vec<_>) = a.iter().zip(b).filter(|(x, y)| x.rotation.angle() < lim && y.rotation.angle() < lim).map(|(x, y)| (*x, *y)).unzip();
+    let (fa, fb): (Vec<_>, Vec<_>) = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x.rotation.angle() < lim && y.rotation.angle() < lim)
+        .map(|(x, y)| (*x, *y))
+        .unzip();
     if fa.len() < 3 {
         (a.to_vec(), b.to_vec())
     } else {
@@ -281,7 +307,8 @@ fn unambiguous(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> (Motions, Motions)
 /// eye-to-hand camera's does. So the second pass solves A′X′ = X′B for the small
 /// correction X′ to the first estimate R1 (A′ = R1ᵀ·A·R1), far from that singularity.
 fn tsai(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, GeometryError> {
-    let rot = |m: &[Isometry3<f64>]| -> Vec<Rotation3<f64>> { m.iter().map(|x| x.rotation.to_rotation_matrix()).collect() };
+    let rot =
+        |m: &[Isometry3<f64>]| -> Vec<Rotation3<f64>> { m.iter().map(|x| x.rotation.to_rotation_matrix()).collect() };
     let (a1, b1) = unambiguous(a, b);
     let r1 = tsai_rotation(&rot(&a1), &rot(&b1), false)?;
     let a2: Vec<Rotation3<f64>> = rot(a).iter().map(|ra| r1.inverse() * ra * r1).collect();
@@ -332,7 +359,11 @@ fn park(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f64>, Ge
     Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&r)))
 }
 
-fn park_rotation(a: &[Isometry3<f64>], b: &[Isometry3<f64>], reference: Option<&Rotation3<f64>>) -> Result<Rotation3<f64>, GeometryError> {
+fn park_rotation(
+    a: &[Isometry3<f64>],
+    b: &[Isometry3<f64>],
+    reference: Option<&Rotation3<f64>>,
+) -> Result<Rotation3<f64>, GeometryError> {
     let mut h = Matrix3::zeros();
     for (ai, bi) in a.iter().zip(b) {
         let alpha = ai.rotation.scaled_axis();
@@ -364,7 +395,11 @@ fn daniilidis(a: &[Isometry3<f64>], b: &[Isometry3<f64>]) -> Result<Isometry3<f6
     daniilidis_solve(a, b, Some(x1.rotation.quaternion()))
 }
 
-fn daniilidis_solve(a: &[Isometry3<f64>], b: &[Isometry3<f64>], reference: Option<&Quaternion<f64>>) -> Result<Isometry3<f64>, GeometryError> {
+fn daniilidis_solve(
+    a: &[Isometry3<f64>],
+    b: &[Isometry3<f64>],
+    reference: Option<&Quaternion<f64>>,
+) -> Result<Isometry3<f64>, GeometryError> {
     // Dual quaternion (real, dual) of an isometry with the real part's sign given.
     let dq = |m: &Isometry3<f64>, r: Quaternion<f64>| -> (Quaternion<f64>, Quaternion<f64>) {
         let t = m.translation.vector;
@@ -455,7 +490,11 @@ fn mean_isometry(ms: &[Isometry3<f64>]) -> Isometry3<f64> {
 
 /// The implied fixed transform Y_i = Hg_i·X·Hc_i, its mean, and each sample's deviation
 /// from it: a residual in physical units (mm, degrees) that also exposes swapped inputs.
-fn fixed_and_residuals(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x: &Isometry3<f64>) -> (Isometry3<f64>, Vec<SampleResidual>) {
+fn fixed_and_residuals(
+    hg: &[Isometry3<f64>],
+    hc: &[Isometry3<f64>],
+    x: &Isometry3<f64>,
+) -> (Isometry3<f64>, Vec<SampleResidual>) {
     let ys: Vec<Isometry3<f64>> = hg.iter().zip(hc).map(|(g, c)| g * x * c).collect();
     let mean = mean_isometry(&ys);
     let res = ys
@@ -488,7 +527,13 @@ fn sample_error(g: &Isometry3<f64>, c: &Isometry3<f64>, x: &Isometry3<f64>, yi: 
 }
 
 /// Whitened residuals W_i·e_i stacked.
-fn residual_vector(hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x: &Isometry3<f64>, y: &Isometry3<f64>, w: &[Matrix6<f64>]) -> DVector<f64> {
+fn residual_vector(
+    hg: &[Isometry3<f64>],
+    hc: &[Isometry3<f64>],
+    x: &Isometry3<f64>,
+    y: &Isometry3<f64>,
+    w: &[Matrix6<f64>],
+) -> DVector<f64> {
     let yi = y.inverse();
     let mut r = DVector::zeros(6 * hg.len());
     for (i, (g, c)) in hg.iter().zip(hc).enumerate() {
@@ -628,7 +673,11 @@ fn refine(setup: HandEyeSetup, hg: &[Isometry3<f64>], hc: &[Isometry3<f64>], x0:
         noise = estimate_noise(noise, &maps, &errs(&x, &y));
         let whiten: Vec<Matrix6<f64>> = covariances(&noise, &maps)
             .iter()
-            .map(|c| c.cholesky().map(|ch| ch.l().try_inverse().unwrap_or_else(Matrix6::identity)).unwrap_or_else(Matrix6::identity))
+            .map(|c| {
+                c.cholesky()
+                    .map(|ch| ch.l().try_inverse().unwrap_or_else(Matrix6::identity))
+                    .unwrap_or_else(Matrix6::identity)
+            })
             .collect();
         (x, y) = levenberg_marquardt(hg, hc, x, y, &whiten);
     }
@@ -825,9 +874,16 @@ pub struct HandEyeReport {
 
 /// `graspd calibrate solve --samples FILE --setup … [--method …] --out FILE`: reads the
 /// samples, solves, writes the extrinsics file and returns the report.
-pub fn solve_from_files(samples_path: &Path, setup: HandEyeSetup, method: HandEyeMethod, out_path: &Path) -> Result<HandEyeReport, GeometryError> {
-    let text = std::fs::read_to_string(samples_path).map_err(|e| GeometryError::Io { path: samples_path.to_owned(), source: e })?;
-    let samples = parse_samples(&text).map_err(|message| GeometryError::SamplesFile { path: samples_path.to_owned(), message })?;
+pub fn solve_from_files(
+    samples_path: &Path,
+    setup: HandEyeSetup,
+    method: HandEyeMethod,
+    out_path: &Path,
+) -> Result<HandEyeReport, GeometryError> {
+    let text = std::fs::read_to_string(samples_path)
+        .map_err(|e| GeometryError::Io { path: samples_path.to_owned(), source: e })?;
+    let samples = parse_samples(&text)
+        .map_err(|message| GeometryError::SamplesFile { path: samples_path.to_owned(), message })?;
     let sol = solve_hand_eye(&samples, setup, method)?;
     let date = utc_now_iso8601();
     let mut file = ExtrinsicsFile::new(&sol.extrinsics);
@@ -837,7 +893,10 @@ pub fn solve_from_files(samples_path: &Path, setup: HandEyeSetup, method: HandEy
     file.residual_rms_mm = Some(sol.rms_mm);
     file.residual_rms_deg = Some(sol.rms_deg);
     file.residuals = sol.residuals.clone();
-    debug_assert!(matches!(file.gripper_t_camera.as_ref().or(file.base_t_camera.as_ref()), Some(TransformRepr::Matrix(_))));
+    debug_assert!(matches!(
+        file.gripper_t_camera.as_ref().or(file.base_t_camera.as_ref()),
+        Some(TransformRepr::Matrix(_))
+    ));
     file.save(out_path)?;
     Ok(HandEyeReport {
         setup,
@@ -874,11 +933,17 @@ mod tests {
         for k in 0..8 {
             let a = k as f64;
             // Camera ~0.4 m above the board, tilted by up to ~35° about varying axes.
-            let r = rot_z(0.7 * a) * rot_x(0.5 * (a * 1.3).sin()) * rot_y(0.5 * (a * 0.7).cos()) * rot_x(std::f64::consts::PI);
+            let r = rot_z(0.7 * a)
+                * rot_x(0.5 * (a * 1.3).sin())
+                * rot_y(0.5 * (a * 0.7).cos())
+                * rot_x(std::f64::consts::PI);
             let base_t_cam = iso(r, [0.6 + 0.05 * (a).sin(), 0.05 * a.cos(), 0.4]);
             let base_t_gripper = base_t_cam * x.inverse();
             let cam_t_target = base_t_cam.inverse() * base_t_target;
-            out.push(HandEyeSample { base_t_gripper: Pose::from_isometry(base_t_gripper), cam_t_target: Pose::from_isometry(cam_t_target) });
+            out.push(HandEyeSample {
+                base_t_gripper: Pose::from_isometry(base_t_gripper),
+                cam_t_target: Pose::from_isometry(cam_t_target),
+            });
         }
         out
     }
@@ -941,7 +1006,8 @@ mod tests {
         assert!((s[0].cam_t_target.translation().z - 0.4).abs() < 1e-15);
         let doc = "{\"samples\":[{\"base_T_gripper\":[[1,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]],\"cam_T_target\":[[1,0,0,0],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]]}]}";
         assert_eq!(parse_samples(doc).unwrap().len(), 1);
-        let e = parse_samples("{\"robot_pose\":{\"x\":0,\"y\":0,\"z\":0,\"theta_x\":0,\"theta_y\":0,\"theta_z\":0}}\n").unwrap_err();
+        let e = parse_samples("{\"robot_pose\":{\"x\":0,\"y\":0,\"z\":0,\"theta_x\":0,\"theta_y\":0,\"theta_z\":0}}\n")
+            .unwrap_err();
         assert!(e.contains("cam_T_target"), "{e}");
         let e = parse_samples("{\"bogus\":1}\n").unwrap_err();
         assert!(e.contains("line 1"), "{e}");
@@ -950,7 +1016,13 @@ mod tests {
     /// The double sweep agrees with the pairwise maximum, above and below the threshold.
     #[test]
     fn axis_spread_matches_the_pairwise_maximum() {
-        let ax = |deg: f64, tilt: f64| Vector3::new(deg.to_radians().cos() * tilt.to_radians().cos(), deg.to_radians().sin() * tilt.to_radians().cos(), tilt.to_radians().sin());
+        let ax = |deg: f64, tilt: f64| {
+            Vector3::new(
+                deg.to_radians().cos() * tilt.to_radians().cos(),
+                deg.to_radians().sin() * tilt.to_radians().cos(),
+                tilt.to_radians().sin(),
+            )
+        };
         let pairwise = |a: &[Vector3<f64>]| {
             let mut m: f64 = 0.0;
             for i in 0..a.len() {

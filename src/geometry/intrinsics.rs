@@ -74,7 +74,18 @@ impl Intrinsics {
         if self.width == 0 || self.height == 0 {
             return bad(format!("image size {}×{} is empty", self.width, self.height));
         }
-        let all = [self.fx, self.fy, self.cx, self.cy, self.skew, self.dist.k1, self.dist.k2, self.dist.p1, self.dist.p2, self.dist.k3];
+        let all = [
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.skew,
+            self.dist.k1,
+            self.dist.k2,
+            self.dist.p1,
+            self.dist.p2,
+            self.dist.k3,
+        ];
         if all.iter().any(|v| !v.is_finite()) {
             return bad("a camera-matrix or distortion value is not finite".into());
         }
@@ -229,7 +240,11 @@ impl Intrinsics {
                     }
                     (s[0] as u32, s[1] as u32)
                 }
-                None => return Err(bad("no image size: expected image_width and image_height (or width/height, image_size)".into())),
+                None => {
+                    return Err(bad(
+                        "no image size: expected image_width and image_height (or width/height, image_size)".into(),
+                    ))
+                }
             },
         };
 
@@ -250,9 +265,17 @@ impl Intrinsics {
                 )));
             }
         }
-        let d = match find_key(map, &["distortion_coefficients", "D", "d", "distCoeffs", "dist_coeffs", "Distortion_Coefficients"]) {
+        let d = match find_key(
+            map,
+            &["distortion_coefficients", "D", "d", "distCoeffs", "dist_coeffs", "Distortion_Coefficients"],
+        ) {
             Some(v) => numbers(v).map_err(|m| bad(format!("distortion coefficients: {m}")))?,
-            None => return Err(bad("no distortion coefficients: expected distortion_coefficients or D (use [0,0,0,0,0] for none)".into())),
+            None => {
+                return Err(bad(
+                    "no distortion coefficients: expected distortion_coefficients or D (use [0,0,0,0,0] for none)"
+                        .into(),
+                ))
+            }
         };
         let dist = match d.len() {
             0 => Distortion::none(),
@@ -372,7 +395,8 @@ mod tests {
     #[test]
     fn undistort_reports_non_convergence() {
         let c = cam(Distortion { k1: -0.35, k2: 0.1, ..Default::default() });
-        let err = c.undistort(Vector2::new(1250.0, 700.0), &UndistortCriteria { max_iter: 1, tol_px: 1e-12 }).unwrap_err();
+        let err =
+            c.undistort(Vector2::new(1250.0, 700.0), &UndistortCriteria { max_iter: 1, tol_px: 1e-12 }).unwrap_err();
         assert!(matches!(err, GeometryError::UndistortNotConverged { .. }), "{err}");
         // A pixel outside the model's invertible range (past the fold of the barrel) never converges.
         let c = cam(Distortion { k1: -1.5, ..Default::default() });
@@ -415,15 +439,24 @@ mod tests {
 
     #[test]
     fn bad_files_say_what_is_wrong() {
-        let e = Intrinsics::parse("image_width: 640\nimage_height: 480\ncamera_matrix: [1,0,0,0,1,0,0,0,1]\n").unwrap_err();
+        let e =
+            Intrinsics::parse("image_width: 640\nimage_height: 480\ncamera_matrix: [1,0,0,0,1,0,0,0,1]\n").unwrap_err();
         assert!(e.to_string().contains("distortion"), "{e}");
-        let e = Intrinsics::parse("image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [1,0,0,0,1,0,0,0]}\nD: []\n").unwrap_err();
+        let e = Intrinsics::parse(
+            "image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [1,0,0,0,1,0,0,0]}\nD: []\n",
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("rows × cols"), "{e}");
-        let e = Intrinsics::parse("image_width: 640\nimage_height: 480\nK: [1,0,0,0,1,0,0,0,1]\nD: [0,0,0,0,0,0.5,0,0]\n").unwrap_err();
+        let e =
+            Intrinsics::parse("image_width: 640\nimage_height: 480\nK: [1,0,0,0,1,0,0,0,1]\nD: [0,0,0,0,0,0.5,0,0]\n")
+                .unwrap_err();
         assert!(e.to_string().contains("beyond k3"), "{e}");
         let e = Intrinsics::parse("image_width: 640\nimage_height: 480\nK: [-1,0,0,0,1,0,0,0,1]\nD: []\n").unwrap_err();
         assert!(e.to_string().contains("positive"), "{e}");
-        let e = Intrinsics::parse("width: 640\nheight: 480\ndistortion_model: equidistant\nK: [1,0,0,0,1,0,0,0,1]\nD: [0,0,0,0]\n").unwrap_err();
+        let e = Intrinsics::parse(
+            "width: 640\nheight: 480\ndistortion_model: equidistant\nK: [1,0,0,0,1,0,0,0,1]\nD: [0,0,0,0]\n",
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("equidistant"), "{e}");
         assert!(Intrinsics::parse(": : :\n  - [").is_err());
     }

@@ -80,9 +80,7 @@ pub enum GeometryError {
     ModeMismatch { file: HandEyeSetup, settings: HandEyeSetup },
     #[error("hand-eye calibration: {0}")]
     HandEyeDegenerate(String),
-    #[error(
-        "grasp centre ({x:.1}, {y:.1}) lies outside the {width}×{height} camera image: the camera never saw it"
-    )]
+    #[error("grasp centre ({x:.1}, {y:.1}) lies outside the {width}×{height} camera image: the camera never saw it")]
     GraspOutsideImage { x: f64, y: f64, width: u32, height: u32 },
 }
 
@@ -160,7 +158,10 @@ impl GeometrySettings {
         } else if self.grasp_depth_m > self.object_height_m {
             push(
                 "grasp_depth_m",
-                format!("{} m is deeper than object_height_m = {} m: the fingertips would hit the table", self.grasp_depth_m, self.object_height_m),
+                format!(
+                    "{} m is deeper than object_height_m = {} m: the fingertips would hit the table",
+                    self.grasp_depth_m, self.object_height_m
+                ),
             );
         }
         if !finite(self.tcp_offset_m) || !(-0.5..=0.5).contains(&self.tcp_offset_m) {
@@ -181,7 +182,10 @@ impl GeometrySettings {
                 push("roi.explicit.side", format!("{side} must be at most 8192 (the largest camera width)"));
             }
         }
-        if !finite(self.min_ray_elevation_deg) || !(0.0..90.0).contains(&self.min_ray_elevation_deg) || self.min_ray_elevation_deg == 0.0 {
+        if !finite(self.min_ray_elevation_deg)
+            || !(0.0..90.0).contains(&self.min_ray_elevation_deg)
+            || self.min_ray_elevation_deg == 0.0
+        {
             push("min_ray_elevation_deg", format!("{}° must be in (0, 90)", self.min_ray_elevation_deg));
         }
         if !(1..=10_000).contains(&self.undistort_max_iter) {
@@ -224,7 +228,13 @@ impl Geometry {
     }
 
     /// Like [`Self::load`] with the paths resolved by the caller (e.g. relative to the config file).
-    pub fn load_from(settings: &GeometrySettings, intrinsics: &Path, extrinsics: &Path, cam_width: u32, cam_height: u32) -> Result<Self, GeometryError> {
+    pub fn load_from(
+        settings: &GeometrySettings,
+        intrinsics: &Path,
+        extrinsics: &Path,
+        cam_width: u32,
+        cam_height: u32,
+    ) -> Result<Self, GeometryError> {
         let (intr, _) = Intrinsics::load(intrinsics)?;
         intr.check_size(cam_width, cam_height)?;
         let ext = load_extrinsics(extrinsics)?;
@@ -274,10 +284,8 @@ mod tests {
 
     #[test]
     fn settings_from_toml() {
-        let s: GeometrySettings = toml::from_str(
-            "mode = \"eye_in_hand\"\nroi = { explicit = { x = 10, y = 0, side = 700 } }\n",
-        )
-        .unwrap();
+        let s: GeometrySettings =
+            toml::from_str("mode = \"eye_in_hand\"\nroi = { explicit = { x = 10, y = 0, side = 700 } }\n").unwrap();
         assert_eq!(s.mode, HandEyeSetup::EyeInHand);
         assert_eq!(s.roi, RoiSpec::Explicit { x: 10, y: 0, side: 700 });
         let s: GeometrySettings = toml::from_str("roi = \"centred\"\n").unwrap();

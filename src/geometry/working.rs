@@ -49,7 +49,9 @@ impl WorkingImageMap {
     /// Builds the map for a camera of `width × height`; errors if the ROI leaves the frame.
     pub fn new(roi: RoiSpec, width: u32, height: u32, working: u32) -> Result<Self, GeometryError> {
         if width == 0 || height == 0 || working == 0 {
-            return Err(GeometryError::BadArgument(format!("empty image size {width}×{height} or working size {working}")));
+            return Err(GeometryError::BadArgument(format!(
+                "empty image size {width}×{height} or working size {working}"
+            )));
         }
         let m = width.min(height);
         let (x0, y0, side) = match roi {

@@ -223,12 +223,19 @@ pub fn decode_mlp(actions: &[f32], size: u32, bins: usize, dtype: ActionDtype) -
     }
     let px = |a: f32| dtype.round(dtype.round(a) * size as f32).trunc() as f64;
     // First maximum wins, like torch.argmax.
-    let (best, _) = actions[4..]
-        .iter()
-        .enumerate()
-        .fold((0, f32::NEG_INFINITY), |(bi, bv), (i, &v)| if v > bv { (i, v) } else { (bi, bv) });
+    let (best, _) =
+        actions[4..]
+            .iter()
+            .enumerate()
+            .fold((0, f32::NEG_INFINITY), |(bi, bv), (i, &v)| if v > bv { (i, v) } else { (bi, bv) });
     let theta = dtype.round(dtype.round(best as f32 * 180.0) / bins as f32);
-    Ok(GraspRect { x: px(actions[0]), y: px(actions[1]), w: px(actions[2]), h: px(actions[3]), theta_deg: theta as f64 })
+    Ok(GraspRect {
+        x: px(actions[0]),
+        y: px(actions[1]),
+        w: px(actions[2]),
+        h: px(actions[3]),
+        theta_deg: theta as f64,
+    })
 }
 
 /// LM head: 5 grasp tokens, order x, y, w, h, θ; x..h = int(n/1023·size), θ = n/1023 · 180
@@ -239,7 +246,8 @@ pub fn decode_lm(ids: &[i64], tok: &TokenIds, size: u32) -> Result<GraspRect, Mo
         Some(g) => (g, "<pos>"),
         None => (tok.loc0, "<loc>"),
     };
-    let n = token_values(ids, first, tok.loc_count, what, 5).map_err(|m| ModelError::BadOutput(format!("grasp tokens: {m}")))?;
+    let n = token_values(ids, first, tok.loc_count, what, 5)
+        .map_err(|m| ModelError::BadOutput(format!("grasp tokens: {m}")))?;
     Ok(lm_grasp_of(&n, tok, size))
 }
 
@@ -247,7 +255,10 @@ pub fn decode_lm(ids: &[i64], tok: &TokenIds, size: u32) -> Result<GraspRect, Mo
 pub fn decode_lm_official(text: &str, tok: &TokenIds, size: u32) -> Result<GraspRect, ModelError> {
     let n = digit_runs(text);
     if n.len() != 5 {
-        return Err(ModelError::BadOutput(format!("official rule: {} numbers in the grasp text {text:?}, expected 5", n.len())));
+        return Err(ModelError::BadOutput(format!(
+            "official rule: {} numbers in the grasp text {text:?}, expected 5",
+            n.len()
+        )));
     }
     Ok(lm_grasp_of(&n, tok, size))
 }
@@ -263,7 +274,17 @@ mod tests {
     use super::*;
 
     fn tok() -> TokenIds {
-        TokenIds { pad: 0, eos: 1, bos: 2, newline: 108, image: 257152, action: 257153, loc0: 256000, loc_count: 1024, grasp0: None }
+        TokenIds {
+            pad: 0,
+            eos: 1,
+            bos: 2,
+            newline: 108,
+            image: 257152,
+            action: 257153,
+            loc0: 256000,
+            loc_count: 1024,
+            grasp0: None,
+        }
     }
 
     #[test]
@@ -358,7 +379,10 @@ mod tests {
         assert_eq!(b, PixelBox { x1: 36, y1: 36, x2: 150, y2: 150 });
         // Same numbers as the strict rule wherever that accepts.
         let locs: Vec<i64> = [300, 200, 700, 650].iter().map(|n| 256000 + n).collect();
-        assert_eq!(decode_box_official("<loc0300><loc0200><loc0700><loc0650>", &t, 416).unwrap(), decode_box(&locs, &t, 416).unwrap());
+        assert_eq!(
+            decode_box_official("<loc0300><loc0200><loc0700><loc0650>", &t, 416).unwrap(),
+            decode_box(&locs, &t, 416).unwrap()
+        );
         assert!(strict_reads(&locs, t.loc0, t.loc_count) && !strict_reads(&ids, t.loc0, t.loc_count));
         assert!(decode_box_official("<loc0300><loc0200><loc0700>", &t, 416).is_err());
         assert!(decode_box_official("<loc0300><loc0200><loc0100><loc0650>", &t, 416).is_err());

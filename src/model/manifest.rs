@@ -95,9 +95,14 @@ impl Manifest {
     pub fn load(dir: &Path) -> Result<Manifest, ModelError> {
         let path = dir.join("manifest.json");
         // A manifest is ~1 kB; refuse to read a huge file into memory.
-        let len = std::fs::metadata(&path).map_err(|e| ModelError::Package(format!("cannot read {}: {e}", path.display())))?.len();
+        let len = std::fs::metadata(&path)
+            .map_err(|e| ModelError::Package(format!("cannot read {}: {e}", path.display())))?
+            .len();
         if len > 1 << 20 {
-            return Err(ModelError::Package(format!("{}: {len} bytes is not a manifest (at most 1 MiB)", path.display())));
+            return Err(ModelError::Package(format!(
+                "{}: {len} bytes is not a manifest (at most 1 MiB)",
+                path.display()
+            )));
         }
         let text = std::fs::read_to_string(&path)
             .map_err(|e| ModelError::Package(format!("cannot read {}: {e}", path.display())))?;
@@ -106,7 +111,8 @@ impl Manifest {
 
     /// Parses and checks a manifest's text (`path` only names it in messages).
     pub fn parse(text: &str, path: &Path) -> Result<Manifest, ModelError> {
-        let m: Manifest = serde_json::from_str(text).map_err(|e| ModelError::Package(format!("{}: {e}", path.display())))?;
+        let m: Manifest =
+            serde_json::from_str(text).map_err(|e| ModelError::Package(format!("{}: {e}", path.display())))?;
         m.check().map_err(|msg| ModelError::Package(format!("{}: {msg}", path.display())))?;
         Ok(m)
     }
@@ -114,15 +120,19 @@ impl Manifest {
     /// The file of `role` inside `package`: relative, without `..`, and (once symlinks are
     /// resolved) still inside the package folder.
     pub fn file(&self, package: &Path, role: &str) -> Result<PathBuf, ModelError> {
-        let bad = |why: String| ModelError::Package(format!("{}: files.{role}: {why}", package.join("manifest.json").display()));
+        let bad = |why: String| {
+            ModelError::Package(format!("{}: files.{role}: {why}", package.join("manifest.json").display()))
+        };
         let rel = self.files.get(role).ok_or_else(|| bad("missing".into()))?;
         check_relative(rel).map_err(bad)?;
         let path = package.join(rel);
         let (real, root) = (path.canonicalize(), package.canonicalize());
         match (real, root) {
-            (Ok(real), Ok(root)) if !real.starts_with(&root) => {
-                Err(bad(format!("`{rel}` resolves to {}, outside the package folder {}", real.display(), root.display())))
-            }
+            (Ok(real), Ok(root)) if !real.starts_with(&root) => Err(bad(format!(
+                "`{rel}` resolves to {}, outside the package folder {}",
+                real.display(),
+                root.display()
+            ))),
             (Err(e), _) => Err(bad(format!("cannot open {}: {e}", path.display()))),
             _ => Ok(path),
         }
@@ -165,7 +175,10 @@ impl Manifest {
             }
         }
         if self.head == Head::Lm && self.num_action_tokens != 0 && self.num_action_tokens != 4 + self.angle_bins {
-            return Err(format!("num_action_tokens {} must be 0 or 4 + angle_bins for an LM head", self.num_action_tokens));
+            return Err(format!(
+                "num_action_tokens {} must be 0 or 4 + angle_bins for an LM head",
+                self.num_action_tokens
+            ));
         }
         let need = self.working_memory_bytes();
         if let Some(total) = physical_memory_bytes() {
@@ -215,7 +228,9 @@ impl Manifest {
         }
         let t = &self.token_ids;
         let vocab = self.vocab_size as i64;
-        for (name, id) in [("bos", t.bos), ("eos", t.eos), ("newline", t.newline), ("image", t.image), ("action", t.action)] {
+        for (name, id) in
+            [("bos", t.bos), ("eos", t.eos), ("newline", t.newline), ("image", t.image), ("action", t.action)]
+        {
             if !(0..vocab).contains(&id) {
                 return Err(format!("token_ids.{name} = {id} is outside the vocabulary ({vocab})"));
             }
@@ -225,11 +240,18 @@ impl Manifest {
             return Err(format!("token_ids.loc_count = {} is outside 2..=65536", t.loc_count));
         }
         if t.loc0 < 0 || t.loc0 > vocab || t.loc0 + t.loc_count > vocab {
-            return Err(format!("token_ids.loc0..+loc_count ({}..{}) is outside the vocabulary", t.loc0, t.loc0.saturating_add(t.loc_count)));
+            return Err(format!(
+                "token_ids.loc0..+loc_count ({}..{}) is outside the vocabulary",
+                t.loc0,
+                t.loc0.saturating_add(t.loc_count)
+            ));
         }
         if let Some(g) = t.grasp0 {
             if g < 0 || g > vocab || g + t.loc_count > vocab {
-                return Err(format!("token_ids.grasp0..+loc_count ({g}..{}) is outside the vocabulary", g.saturating_add(t.loc_count)));
+                return Err(format!(
+                    "token_ids.grasp0..+loc_count ({g}..{}) is outside the vocabulary",
+                    g.saturating_add(t.loc_count)
+                ));
             }
         }
         for (name, id) in [("pad", t.pad)] {
@@ -237,7 +259,10 @@ impl Manifest {
                 return Err(format!("token_ids.{name} = {id} is outside the vocabulary ({vocab})"));
             }
         }
-        if t.image == t.action || (t.loc0..t.loc0 + t.loc_count).contains(&t.image) || (t.loc0..t.loc0 + t.loc_count).contains(&t.action) {
+        if t.image == t.action
+            || (t.loc0..t.loc0 + t.loc_count).contains(&t.image)
+            || (t.loc0..t.loc0 + t.loc_count).contains(&t.action)
+        {
             return Err("token_ids.image, token_ids.action and the <loc> range must be distinct tokens".into());
         }
         // LM_new's grasp tokens: as many as <loc>, inside the vocabulary, clear of the others.
@@ -246,7 +271,10 @@ impl Manifest {
                 return Err("token_ids.grasp0 is for an LM head's grasp tokens, and this package's head is mlp".into());
             }
             if g < 0 || g > vocab || g + t.loc_count > vocab {
-                return Err(format!("token_ids.grasp0..+loc_count ({g}..{}) is outside the vocabulary", g.saturating_add(t.loc_count)));
+                return Err(format!(
+                    "token_ids.grasp0..+loc_count ({g}..{}) is outside the vocabulary",
+                    g.saturating_add(t.loc_count)
+                ));
             }
             let r = g..g + t.loc_count;
             if r.contains(&t.image) || r.contains(&t.action) || (g < t.loc0 + t.loc_count && t.loc0 < g + t.loc_count) {
@@ -263,7 +291,9 @@ fn check_relative(rel: &str) -> Result<(), String> {
     if rel.is_empty() || rel.contains('\0') {
         return Err(format!("{rel:?} is not a file name"));
     }
-    if p.is_absolute() || p.components().any(|c| matches!(c, Component::ParentDir | Component::RootDir | Component::Prefix(_))) {
+    if p.is_absolute()
+        || p.components().any(|c| matches!(c, Component::ParentDir | Component::RootDir | Component::Prefix(_)))
+    {
         return Err(format!("`{rel}` leaves the package folder (paths must be relative, without ..)"));
     }
     Ok(())

@@ -54,7 +54,13 @@ fn coeffs(in_size: usize, out_size: usize) -> Coeffs {
             ww += w;
         }
         for x in 0..ksize {
-            let w = if x < xmax && ww != 0.0 { k[x] / ww } else if x < xmax { k[x] } else { 0.0 };
+            let w = if x < xmax && ww != 0.0 {
+                k[x] / ww
+            } else if x < xmax {
+                k[x]
+            } else {
+                0.0
+            };
             let fixed = w * (1u32 << PRECISION_BITS) as f64;
             weights[xx * ksize + x] = if w < 0.0 { (-0.5 + fixed) as i32 } else { (0.5 + fixed) as i32 };
         }
@@ -207,9 +213,8 @@ pub fn siglip_pixels(img: &RgbImage, size: u32, mean: [f32; 3], std: [f32; 3]) -
         &resized
     };
     // 256 possible values per channel: a table, computed exactly as per pixel before.
-    let lut: [[f32; 256]; 3] = std::array::from_fn(|c| {
-        std::array::from_fn(|v| ((v as f64 * (1.0 / 255.0)) as f32 - mean[c]) / std[c])
-    });
+    let lut: [[f32; 256]; 3] =
+        std::array::from_fn(|c| std::array::from_fn(|v| ((v as f64 * (1.0 / 255.0)) as f32 - mean[c]) / std[c]));
     let plane = (size * size) as usize;
     let mut out = vec![0f32; 3 * plane];
     let (r, rest) = out.split_at_mut(plane);
@@ -265,7 +270,11 @@ mod tests {
                 })
                 .collect();
             let c = coeffs(in_w, out_w);
-            assert_eq!(horizontal_pass(&rows, in_w, h, &c, out_w), horizontal_direct(&rows, in_w, h, &c, out_w), "{in_w}->{out_w}");
+            assert_eq!(
+                horizontal_pass(&rows, in_w, h, &c, out_w),
+                horizontal_direct(&rows, in_w, h, &c, out_w),
+                "{in_w}->{out_w}"
+            );
         }
     }
 

@@ -194,7 +194,11 @@ impl TorchVcot {
         let load = |role: &str| -> Result<CModule, ModelError> {
             let path = manifest.file(package, role)?;
             let mut m = CModule::load_on_device(&path, device).map_err(|e| {
-                ModelError::Package(format!("cannot load {} ({role}): {}", path.display(), libtorch_message(&e.to_string())))
+                ModelError::Package(format!(
+                    "cannot load {} ({role}): {}",
+                    path.display(),
+                    libtorch_message(&e.to_string())
+                ))
             })?;
             m.set_eval();
             Ok(m)
@@ -221,14 +225,25 @@ impl TorchVcot {
     fn probe(&self) -> Result<(), ModelError> {
         let _guard = tch::no_grad_guard();
         let m = &self.manifest;
-        let bad = |msg: String| ModelError::Package(format!("manifest.json disagrees with the package's modules: {msg}"));
+        let bad =
+            |msg: String| ModelError::Package(format!("manifest.json disagrees with the package's modules: {msg}"));
         let last = m.vocab_size as i64 - 1;
         let e = self
             .embed_tokens
             .forward_ts(&[Tensor::from_slice(&[m.token_ids.bos, last]).view([1, 2]).to_device(self.device)])
-            .map_err(|e| bad(format!("vocab_size = {}: embed_tokens.pt cannot embed token {last} ({})", m.vocab_size, libtorch_message(&e.to_string()))))?;
+            .map_err(|e| {
+                bad(format!(
+                    "vocab_size = {}: embed_tokens.pt cannot embed token {last} ({})",
+                    m.vocab_size,
+                    libtorch_message(&e.to_string())
+                ))
+            })?;
         if e.size() != [1, 2, m.hidden_size as i64] {
-            return Err(bad(format!("hidden_size = {}: embed_tokens.pt gives embeddings of shape {:?}", m.hidden_size, e.size())));
+            return Err(bad(format!(
+                "hidden_size = {}: embed_tokens.pt gives embeddings of shape {:?}",
+                m.hidden_size,
+                e.size()
+            )));
         }
         // One image through the vision tower: image_size in, image_tokens × hidden_size out.
         let grey = RgbImage::from_pixel(m.image_size, m.image_size, image::Rgb([128, 128, 128]));
@@ -244,13 +259,19 @@ impl TorchVcot {
                 }
             ))
         })?;
-        let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
+        let empty = Tensor::zeros(
+            [m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64],
+            (Kind::Float, self.device),
+        );
         let one = e.narrow(1, 0, 1);
         // The token itself is not judged here (a model may be refused per query for its
         // output); only the shapes of what the decoder takes and returns.
         let out = self
             .decoder
-            .method_is("next_token_visible", &[one, self.positions(1, 1), empty.shallow_clone(), empty].map(IValue::Tensor))
+            .method_is(
+                "next_token_visible",
+                &[one, self.positions(1, 1), empty.shallow_clone(), empty].map(IValue::Tensor),
+            )
             .map_err(|e| {
                 bad(format!(
                     "num_layers = {}, num_kv_heads = {}, head_dim = {} (the KV cache decoder.pt takes): {}",
@@ -270,8 +291,15 @@ impl TorchVcot {
         let want = [m.num_layers as i64, 1, m.num_kv_heads as i64, 1, m.head_dim as i64];
         if k.size() != want {
             let names = ["num_layers", "batch", "num_kv_heads", "tokens", "head_dim"];
-            let field = names.iter().zip(k.size().iter().zip(want)).find(|(_, (a, b))| **a != *b).map_or("KV cache", |(n, _)| *n);
-            return Err(bad(format!("{field}: decoder.pt returns a KV cache of shape {:?}, the manifest says {want:?}", k.size())));
+            let field = names
+                .iter()
+                .zip(k.size().iter().zip(want))
+                .find(|(_, (a, b))| **a != *b)
+                .map_or("KV cache", |(n, _)| *n);
+            return Err(bad(format!(
+                "{field}: decoder.pt returns a KV cache of shape {:?}, the manifest says {want:?}",
+                k.size()
+            )));
         }
         Ok(())
     }
@@ -296,8 +324,12 @@ impl TorchVcot {
     fn embed(&self, ids: &[i64], features: Option<&Tensor>) -> Result<Tensor, ModelError> {
         let t = Tensor::from_slice(ids).view([1, -1]).to_device(self.device);
         let mut e = self.embed_tokens.forward_ts(&[t]).map_err(torch_err)?;
-        let image_pos: Vec<i64> =
-            ids.iter().enumerate().filter(|(_, &id)| id == self.manifest.token_ids.image).map(|(i, _)| i as i64).collect();
+        let image_pos: Vec<i64> = ids
+            .iter()
+            .enumerate()
+            .filter(|(_, &id)| id == self.manifest.token_ids.image)
+            .map(|(i, _)| i as i64)
+            .collect();
         if let Some(f) = features {
             if f.size()[0] != image_pos.len() as i64 {
                 return Err(ModelError::BadInput(format!(
@@ -332,7 +364,14 @@ impl TorchVcot {
 
     /// One decoder call through `next_token`: the greedy token comes back as an id (the package
     /// screens the fp32 head exactly), so no 257216-float logits vector crosses the boundary.
-    fn decoder_step(&self, embeds: Tensor, pos: Tensor, bias: Option<Tensor>, k: Tensor, v: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
+    fn decoder_step(
+        &self,
+        embeds: Tensor,
+        pos: Tensor,
+        bias: Option<Tensor>,
+        k: Tensor,
+        v: Tensor,
+    ) -> Result<(i64, Tensor, Tensor), ModelError> {
         let t = Instant::now();
         let out = match bias {
             Some(bias) => self.decoder.method_is("next_token", &[embeds, pos, bias, k, v].map(IValue::Tensor)),
@@ -343,14 +382,21 @@ impl TorchVcot {
             return Err(ModelError::BadOutput("decoder.next_token did not return a tuple".into()));
         };
         if parts.len() != 3 {
-            return Err(ModelError::BadOutput(format!("decoder.next_token returned {} values, expected 3", parts.len())));
+            return Err(ModelError::BadOutput(format!(
+                "decoder.next_token returned {} values, expected 3",
+                parts.len()
+            )));
         }
-        let (Some(IValue::Tensor(v)), Some(IValue::Tensor(k)), Some(IValue::Tensor(tok))) = (parts.pop(), parts.pop(), parts.pop())
+        let (Some(IValue::Tensor(v)), Some(IValue::Tensor(k)), Some(IValue::Tensor(tok))) =
+            (parts.pop(), parts.pop(), parts.pop())
         else {
             return Err(ModelError::BadOutput("decoder.next_token returned non-tensors".into()));
         };
         if tok.size() != [2] {
-            return Err(ModelError::BadOutput(format!("decoder.next_token gave a token tensor of shape {:?}", tok.size())));
+            return Err(ModelError::BadOutput(format!(
+                "decoder.next_token gave a token tensor of shape {:?}",
+                tok.size()
+            )));
         }
         let next = tok.int64_value(&[0]);
         log::trace!("next token {next} ({} candidate head rows, {:.2?})", tok.int64_value(&[1]), t.elapsed());
@@ -369,9 +415,13 @@ impl TorchVcot {
     fn greedy(&self, ids: &[i64], features: &Tensor, n: usize) -> Result<Vec<i64>, ModelError> {
         let m = &self.manifest;
         let l = ids.len() as i64;
-        let empty = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], (Kind::Float, self.device));
+        let empty = Tensor::zeros(
+            [m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64],
+            (Kind::Float, self.device),
+        );
         let embeds = self.embed(ids, Some(features))?;
-        let (mut tok, mut k, mut v) = self.decoder_step(embeds, self.positions(1, l), self.prompt_bias(l), empty.shallow_clone(), empty)?;
+        let (mut tok, mut k, mut v) =
+            self.decoder_step(embeds, self.positions(1, l), self.prompt_bias(l), empty.shallow_clone(), empty)?;
         let mut out = vec![tok];
         while out.len() < n && tok != m.token_ids.eos {
             let e = self.embed(&[tok], None)?;
@@ -385,8 +435,12 @@ impl TorchVcot {
 
     fn mlp_actions(&self, ids: &[i64], features: &Tensor) -> Result<Vec<f32>, ModelError> {
         let l = ids.len() as i64;
-        let action_pos: Vec<i64> =
-            ids.iter().enumerate().filter(|(_, &id)| id == self.manifest.token_ids.action).map(|(i, _)| i as i64).collect();
+        let action_pos: Vec<i64> = ids
+            .iter()
+            .enumerate()
+            .filter(|(_, &id)| id == self.manifest.token_ids.action)
+            .map(|(i, _)| i as i64)
+            .collect();
         let embeds = self.embed(ids, Some(features))?;
         let index = Tensor::from_slice(&action_pos).to_device(self.device);
         let pos = self.positions(1, l);
@@ -421,7 +475,8 @@ impl GraspModel for TorchVcot {
     fn strict_reads(&self, out: &QueryOutput) -> bool {
         let t = &self.manifest.token_ids;
         let grasp0 = t.grasp0.unwrap_or(t.loc0);
-        decode::strict_reads(&out.detect_ids, t.loc0, t.loc_count) && decode::strict_reads(&out.grasp_ids, grasp0, t.loc_count)
+        decode::strict_reads(&out.detect_ids, t.loc0, t.loc_count)
+            && decode::strict_reads(&out.grasp_ids, grasp0, t.loc_count)
     }
 
     fn query(&mut self, working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
@@ -430,7 +485,10 @@ impl GraspModel for TorchVcot {
         let object = prompt::check_object(object)?;
         let size = self.manifest.working_size;
         if working.dimensions() != (size, size) {
-            return Err(ModelError::BadInput(format!("working image is {:?}, expected {size}x{size}", working.dimensions())));
+            return Err(ModelError::BadInput(format!(
+                "working image is {:?}, expected {size}x{size}",
+                working.dimensions()
+            )));
         }
         let mut timings = QueryTimings::default();
         let ids1 = self.prompter.detect(object)?;
@@ -494,7 +552,16 @@ mod tests {
         fn graspd_gelu_tanh_f32(input: *const f32, output: *mut f32, n: usize);
         fn graspd_rms_norm_row_f32(x: *const f32, w: *const f32, out: *mut f32, d: usize, eps: f32);
         fn graspd_rms_norm_op_f32(x: *const f32, rows: i64, d: i64, w: *const f32, out: *mut f32, eps: f64);
-        fn graspd_rope_op_f32(x: *const f32, b: i64, h: i64, t: i64, d: i64, cos: *const f32, sin: *const f32, out: *mut f32);
+        fn graspd_rope_op_f32(
+            x: *const f32,
+            b: i64,
+            h: i64,
+            t: i64,
+            d: i64,
+            cos: *const f32,
+            sin: *const f32,
+            out: *mut f32,
+        );
     }
 
     /// graspd::rms_norm called through libtorch's dispatcher, as a package calls it.
@@ -577,10 +644,15 @@ mod tests {
             assert_eq!(y, Vec::<f32>::try_from(op.get(1).get(5)).unwrap(), "d={d}: the op is the row kernel");
         }
         // A zero row is eps-guarded (x * 1/sqrt(eps) = 0); NaN propagates, as in ATen.
-        let z = call_rms_norm(&Tensor::zeros([1, 8], (Kind::Float, Device::Cpu)), &Tensor::zeros([8], (Kind::Float, Device::Cpu)), 1e-6);
+        let z = call_rms_norm(
+            &Tensor::zeros([1, 8], (Kind::Float, Device::Cpu)),
+            &Tensor::zeros([8], (Kind::Float, Device::Cpu)),
+            1e-6,
+        );
         assert_eq!(f64::try_from(z.abs().sum(Kind::Double)).unwrap(), 0.0);
         let n = Tensor::from_slice(&[1f32, f32::NAN, 2.0]).view([1, 3]);
-        assert!(bool::try_from(call_rms_norm(&n, &Tensor::zeros([3], (Kind::Float, Device::Cpu)), 1e-6).isnan().all()).unwrap());
+        assert!(bool::try_from(call_rms_norm(&n, &Tensor::zeros([3], (Kind::Float, Device::Cpu)), 1e-6).isnan().all())
+            .unwrap());
     }
 
     /// graspd::rope is HF's apply_rotary_pos_emb bit for bit (same multiplies and add per
@@ -598,7 +670,8 @@ mod tests {
             let rotated = Tensor::cat(&[-xt.narrow(-1, d / 2, d / 2), xt.narrow(-1, 0, d / 2)], -1);
             let want = &xt * cos.unsqueeze(1) + rotated * sin.unsqueeze(1);
             let xs = Vec::<f32>::try_from(x.view([-1])).unwrap();
-            let (cs, ss) = (Vec::<f32>::try_from(cos.view([-1])).unwrap(), Vec::<f32>::try_from(sin.view([-1])).unwrap());
+            let (cs, ss) =
+                (Vec::<f32>::try_from(cos.view([-1])).unwrap(), Vec::<f32>::try_from(sin.view([-1])).unwrap());
             let mut y = vec![0f32; xs.len()];
             // SAFETY: x and y hold h t d floats, cos and sin t d.
             unsafe { graspd_rope_op_f32(xs.as_ptr(), 1, h, t, d, cs.as_ptr(), ss.as_ptr(), y.as_mut_ptr()) };
@@ -635,7 +708,10 @@ mod tests {
                     Exception raised from valid at /pytorch/caffe2/serialize/inline_container.cc:236 (most recent call first):\n\
                     frame #0: c10::Error::Error(c10::SourceLocation, std::string) + 0x98 (0x7f in libc10.so)\n\
                     frame #1: c10::detail::torchCheckFail(char const*, char const*, unsigned int, std::string const&) + 0x6a";
-        assert_eq!(libtorch_message(load), "PytorchStreamReader failed reading zip archive: failed finding central directory");
+        assert_eq!(
+            libtorch_message(load),
+            "PytorchStreamReader failed reading zip archive: failed finding central directory"
+        );
         let script = "The following operation failed in the TorchScript interpreter.\nTraceback of TorchScript, serialized code (most recent call last):\n  \
                       File \"code/__torch__/export.py\", line 40, in next_token_visible\n    _0 = torch.cat([k, k1], -2)\n         ~~~~~~~~~ <--- HERE\n\
                       RuntimeError: Sizes of tensors must match except in dimension 2. Expected size 2 but got size 1 for tensor number 1 in the list.\n";

@@ -18,13 +18,13 @@ use super::labels::{grasp_rect, working_boxes};
 use super::render::View;
 use super::scene::Scene;
 use super::world::{GripperModel, World};
-use crate::geometry::frames::{rot_x, rot_z};
-use nalgebra::Vector3;
 use crate::camera::{CameraError, Frame, FrameSource, FrameStats, PixelFormat, StreamFormat};
 use crate::clock::monotonic_now;
+use crate::geometry::frames::{rot_x, rot_z};
 use crate::geometry::{Base, HandEyeSetup, Pose, Tool};
 use crate::model::decode::crop_region;
 use crate::model::{GraspModel, Head, ModelError, PixelBox, QueryOutput, QueryTimings};
+use nalgebra::Vector3;
 
 /// What the camera last drew: the truth the oracle and the annotated images use.
 #[derive(Clone)]
@@ -50,7 +50,15 @@ pub struct SimCamera {
 
 impl SimCamera {
     pub fn new(cell: Arc<CellViews>, world: Arc<Mutex<World>>, setup: HandEyeSetup, tool: ToolProbe) -> SimCamera {
-        SimCamera { cell, world, setup, tool, truth: Arc::new(Mutex::new(None)), frame: Frame::empty(), stats: FrameStats::default() }
+        SimCamera {
+            cell,
+            world,
+            setup,
+            tool,
+            truth: Arc::new(Mutex::new(None)),
+            frame: Frame::empty(),
+            stats: FrameStats::default(),
+        }
     }
 }
 
@@ -63,7 +71,8 @@ impl FrameSource for SimCamera {
         };
         let scene = self.world.lock().unwrap_or_else(|p| p.into_inner()).scene_at(&tool);
         let out = self.cell.renderer.render(&scene, &view, None);
-        let boxes = working_boxes(&out, &self.cell.map, scene.objects.len()).into_iter().map(|b| b.map(|(b, _)| b)).collect();
+        let boxes =
+            working_boxes(&out, &self.cell.map, scene.objects.len()).into_iter().map(|b| b.map(|(b, _)| b)).collect();
         *self.truth.lock().unwrap_or_else(|p| p.into_inner()) = Some(Truth { view, scene, boxes });
         self.stats.captured += 1;
         self.stats.delivered += 1;
@@ -85,7 +94,13 @@ impl FrameSource for SimCamera {
     }
 
     fn format(&self) -> StreamFormat {
-        StreamFormat { pixel_format: PixelFormat::Rgb24, width: self.cell.renderer.width(), height: self.cell.renderer.height(), stride: 0, fps: 0.0 }
+        StreamFormat {
+            pixel_format: PixelFormat::Rgb24,
+            width: self.cell.renderer.width(),
+            height: self.cell.renderer.height(),
+            stride: 0,
+            fps: 0.0,
+        }
     }
 
     fn describe(&self) -> String {
@@ -110,7 +125,12 @@ impl OracleModel {
     fn clear(&self, scene: &Scene, g: &super::scene::GraspSpec) -> bool {
         let w = World::new(scene.clone(), self.gripper);
         let yaw = g.yaw + self.gripper.finger_axis_rad;
-        let at = |z: f64| Pose::<Base, Tool>::from_parts(rot_z(yaw) * rot_x(std::f64::consts::PI), Vector3::new(g.x, g.y, z + self.gripper.tcp_offset_m));
+        let at = |z: f64| {
+            Pose::<Base, Tool>::from_parts(
+                rot_z(yaw) * rot_x(std::f64::consts::PI),
+                Vector3::new(g.x, g.y, z + self.gripper.tcp_offset_m),
+            )
+        };
         let opening = (g.width_m + self.margin_m).min(self.gripper.max_opening_m);
         w.check_move(&at(self.grasp_z_m + self.approach_m), &at(self.grasp_z_m), opening).is_none()
     }
@@ -127,11 +147,23 @@ impl GraspModel for OracleModel {
 
     fn query(&mut self, _working: &RgbImage, object: &str) -> Result<QueryOutput, ModelError> {
         let t = Instant::now();
-        let truth = self.truth.lock().unwrap_or_else(|p| p.into_inner()).clone().ok_or_else(|| ModelError::BadOutput("the oracle has seen no frame".into()))?;
-        let k = truth.scene.find(object).ok_or_else(|| ModelError::BoxDecode(format!("no single \"{object}\" in the scene")))?;
+        let truth = self
+            .truth
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+            .ok_or_else(|| ModelError::BadOutput("the oracle has seen no frame".into()))?;
+        let k = truth
+            .scene
+            .find(object)
+            .ok_or_else(|| ModelError::BoxDecode(format!("no single \"{object}\" in the scene")))?;
         let b = truth.boxes[k].ok_or_else(|| ModelError::BoxDecode(format!("the {object} is not in view")))?;
         let specs = truth.scene.objects[k].grasps();
-        let spec = *specs.iter().find(|g| self.clear(&truth.scene, g)).or(specs.first()).ok_or_else(|| ModelError::BadOutput(format!("{object}: no grasp")))?;
+        let spec = *specs
+            .iter()
+            .find(|g| self.clear(&truth.scene, g))
+            .or(specs.first())
+            .ok_or_else(|| ModelError::BadOutput(format!("{object}: no grasp")))?;
         let g = grasp_rect(&self.cell.renderer, &truth.view, &self.cell.map, &spec, self.cell.grasp_plane_z_m, JAW_M)
             .ok_or_else(|| ModelError::BadOutput("grasp behind the camera".into()))?;
         let bbox = PixelBox { x1: b[0] as i64, y1: b[1] as i64, x2: b[2] as i64, y2: b[3] as i64 };

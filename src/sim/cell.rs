@@ -10,10 +10,14 @@ use super::scene::{Placement, SceneObject};
 use super::{Rng, SimError};
 use crate::arm::settings::WorkspaceBox as Workspace;
 use crate::config::Config;
-use crate::geometry::{camera_pose, load_extrinsics, Base, Camera, Extrinsics, HandEyeSetup, Intrinsics, KortexPose, Pose, Tool, WorkingImageMap};
+use crate::geometry::{
+    camera_pose, load_extrinsics, Base, Camera, Extrinsics, HandEyeSetup, Intrinsics, KortexPose, Pose, Tool,
+    WorkingImageMap,
+};
 
 /// The observe pose when `[dry_run] capture_pose` is not set: top-down, 22 cm above the table.
-pub const DEFAULT_OBSERVE: KortexPose = KortexPose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
+pub const DEFAULT_OBSERVE: KortexPose =
+    KortexPose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
 
 /// The two ways a cell's camera can be mounted, with their nominal poses.
 pub struct CellViews {
@@ -77,7 +81,8 @@ impl CellViews {
             Extrinsics::EyeInHand { .. } => {
                 // Aim the ROI's centre pixel at the table point the wrist camera's ROI centre sees.
                 let wrist = View { base_t_camera: observe * tool_t_camera };
-                let (cu, cv) = map.working_to_camera((map.working as f64 - 1.0) / 2.0, (map.working as f64 - 1.0) / 2.0);
+                let (cu, cv) =
+                    map.working_to_camera((map.working as f64 - 1.0) / 2.0, (map.working as f64 - 1.0) / 2.0);
                 let n = intr.undistort(Vector2::new(cu, cv), &crit)?;
                 let ray_cam = Vector3::new(n.x, n.y, 1.0).normalize();
                 let d = wrist.base_t_camera.rotation() * ray_cam;
@@ -115,8 +120,12 @@ impl CellViews {
     /// One of the two nominal viewpoints, exactly.
     pub fn nominal_view(&self, setup: HandEyeSetup) -> SampledView {
         match setup {
-            HandEyeSetup::EyeInHand => SampledView { setup, view: self.wrist_view(&self.observe), tool: Some(self.observe) },
-            HandEyeSetup::EyeToHand => SampledView { setup, view: View { base_t_camera: self.base_t_camera }, tool: None },
+            HandEyeSetup::EyeInHand => {
+                SampledView { setup, view: self.wrist_view(&self.observe), tool: Some(self.observe) }
+            }
+            HandEyeSetup::EyeToHand => {
+                SampledView { setup, view: View { base_t_camera: self.base_t_camera }, tool: None }
+            }
         }
     }
 
@@ -138,7 +147,8 @@ impl CellViews {
                 SampledView { setup, view: self.wrist_view(&tool), tool: Some(tool) }
             }
             HandEyeSetup::EyeToHand => {
-                let t = self.base_t_camera.translation() + Vector3::new(rng.range(-0.015, 0.015), rng.range(-0.015, 0.015), rng.range(-0.015, 0.015));
+                let t = self.base_t_camera.translation()
+                    + Vector3::new(rng.range(-0.015, 0.015), rng.range(-0.015, 0.015), rng.range(-0.015, 0.015));
                 let r = small_rotation(rng, 1.5) * self.base_t_camera.rotation();
                 SampledView { setup, view: View { base_t_camera: Pose::from_parts(r, t) }, tool: None }
             }

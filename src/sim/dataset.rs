@@ -201,7 +201,8 @@ pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetR
                         let mut mine = Vec::new();
                         for i in (done + t..end).step_by(jobs) {
                             let sample = make_sample(cell, opts.split, opts.seed, i as u64);
-                            let r = write_png(&images.join(format!("{}.png", sample.id)), &sample.working).map(|_| sample);
+                            let r =
+                                write_png(&images.join(format!("{}.png", sample.id)), &sample.working).map(|_| sample);
                             mine.push((i, r));
                         }
                         mine
@@ -222,7 +223,12 @@ pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetR
             }
             n_labels += sample.labels.len();
             n_eih += (sample.view.setup == HandEyeSetup::EyeInHand) as usize;
-            let line = SceneLine { scene: sample.id.clone(), view: sample.view.setup, base_t_camera: sample.view.view.base_t_camera.to_rows(), objects: sample.scene };
+            let line = SceneLine {
+                scene: sample.id.clone(),
+                view: sample.view.setup,
+                base_t_camera: sample.view.view.base_t_camera.to_rows(),
+                objects: sample.scene,
+            };
             writeln!(scenes_f, "{}", serde_json::to_string(&line).expect("serialisable")).map_err(io)?;
         }
         done = end;
@@ -255,6 +261,7 @@ pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetR
     let mut manifest = serde_json::to_value(&report).expect("serialisable");
     manifest.as_object_mut().expect("an object").remove("seconds");
     let p = opts.out.join("dataset.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&manifest).expect("serialisable") + "\n").map_err(|e| werr(&p, e))?;
+    std::fs::write(&p, serde_json::to_string_pretty(&manifest).expect("serialisable") + "\n")
+        .map_err(|e| werr(&p, e))?;
     Ok(report)
 }

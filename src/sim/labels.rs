@@ -44,7 +44,14 @@ pub fn working_box(out: &RenderOutput, map: &WorkingImageMap, k: usize) -> Optio
 
 /// A base-frame grasp → its rectangle in working-image pixels (θ in [0, 180)), projected
 /// from the plane z = `plane_z`; `jaw_m` is the finger pad size (the rectangle's h).
-pub fn grasp_rect(renderer: &Renderer, view: &View, map: &WorkingImageMap, g: &GraspSpec, plane_z: f64, jaw_m: f64) -> Option<GraspRect> {
+pub fn grasp_rect(
+    renderer: &Renderer,
+    view: &View,
+    map: &WorkingImageMap,
+    g: &GraspSpec,
+    plane_z: f64,
+    jaw_m: f64,
+) -> Option<GraspRect> {
     let (s, c) = g.yaw.sin_cos();
     let px = |dx: f64, dy: f64| {
         let p = renderer.project(view, &Vector3::new(g.x + dx, g.y + dy, plane_z))?;
@@ -88,7 +95,12 @@ pub(crate) mod tests {
 
     /// Looking down from 40 cm, tilted 15°, at (0.45, 0).
     pub(crate) fn tilted_view() -> View {
-        View { base_t_camera: Pose::from_parts(rot_z(0.3) * rot_x(std::f64::consts::PI - 0.26), Vector3::new(0.40, 0.0, 0.40)) }
+        View {
+            base_t_camera: Pose::from_parts(
+                rot_z(0.3) * rot_x(std::f64::consts::PI - 0.26),
+                Vector3::new(0.40, 0.0, 0.40),
+            ),
+        }
     }
 
     pub(crate) fn one_object(kind: Kind, x: f64, y: f64, yaw_deg: f64, size_m: [f64; 3]) -> Scene {
@@ -108,7 +120,9 @@ pub(crate) mod tests {
         let view = tilted_view();
         let map = WorkingImageMap::new(RoiSpec::TopLeft, 160, 120, 104).unwrap();
         let opts = PixelToPoseOptions { object_height_m: 0.04, grasp_depth_m: 0.02, ..Default::default() };
-        for (kind, size) in [(Kind::Box, [0.1, 0.05, 0.05]), (Kind::Banana, [0.15, 0.035, 0.035]), (Kind::Cup, [0.08, 0.08, 0.09])] {
+        for (kind, size) in
+            [(Kind::Box, [0.1, 0.05, 0.05]), (Kind::Banana, [0.15, 0.035, 0.035]), (Kind::Cup, [0.08, 0.08, 0.09])]
+        {
             let o = one_object(kind, 0.41, -0.03, 35.0, size).objects.remove(0);
             for g in o.grasps() {
                 let px = grasp_rect(&r, &view, &map, &g, 0.04, 0.022).unwrap();
@@ -117,7 +131,12 @@ pub(crate) mod tests {
                 let (e_x, e_y) = (pose.position.p.x - g.x, pose.position.p.y - g.y);
                 assert!(e_x.hypot(e_y) < 1e-6, "{kind:?}: position error {e_x} {e_y}");
                 let dyaw = (pose.opening_yaw_rad - g.yaw).rem_euclid(std::f64::consts::PI);
-                assert!(dyaw.min(std::f64::consts::PI - dyaw) < 1e-3, "{kind:?}: yaw {} vs {}", pose.opening_yaw_rad, g.yaw);
+                assert!(
+                    dyaw.min(std::f64::consts::PI - dyaw) < 1e-3,
+                    "{kind:?}: yaw {} vs {}",
+                    pose.opening_yaw_rad,
+                    g.yaw
+                );
                 // Width: the two ends project from the plane exactly; only the centre's
                 // perspective shift separates them from pixel → pose's end points.
                 assert!((pose.width_m - g.width_m).abs() < 2e-3, "{kind:?}: width {} vs {}", pose.width_m, g.width_m);
@@ -140,7 +159,10 @@ pub(crate) mod tests {
         assert!((out.visible_fraction(0) - 1.0).abs() < 1e-12);
         let (b, n) = working_box(&out, &map, 0).unwrap();
         let (wx, wy) = map.camera_to_working(top.x, top.y);
-        assert!(b[0] as f64 <= wx && wx <= b[2] as f64 && b[1] as f64 <= wy && wy <= b[3] as f64 && n > 50, "{b:?} {wx} {wy}");
+        assert!(
+            b[0] as f64 <= wx && wx <= b[2] as f64 && b[1] as f64 <= wy && wy <= b[3] as f64 && n > 50,
+            "{b:?} {wx} {wy}"
+        );
         // Deterministic to the bit.
         assert_eq!(r.render(&scene, &view, None).rgb.as_raw(), out.rgb.as_raw());
     }
@@ -151,8 +173,18 @@ pub(crate) mod tests {
         let r = Renderer::new(&intr, &Default::default());
         // A low box, and a tall pillar between it and the tilted camera.
         let mut scene = one_object(Kind::Box, 0.46, 0.0, 0.0, [0.06, 0.05, 0.03]);
-        let view = View { base_t_camera: Pose::from_parts(rot_x(std::f64::consts::PI - 0.5), Vector3::new(0.46, 0.2, 0.35)) };
-        scene.objects.push(SceneObject { kind: Kind::Pillar, colour: "grey".into(), rgb: None, x: 0.46, y: 0.05, yaw_deg: 0.0, size_m: [0.04, 0.04, 0.12], lift_m: 0.0 });
+        let view =
+            View { base_t_camera: Pose::from_parts(rot_x(std::f64::consts::PI - 0.5), Vector3::new(0.46, 0.2, 0.35)) };
+        scene.objects.push(SceneObject {
+            kind: Kind::Pillar,
+            colour: "grey".into(),
+            rgb: None,
+            x: 0.46,
+            y: 0.05,
+            yaw_deg: 0.0,
+            size_m: [0.04, 0.04, 0.12],
+            lift_m: 0.0,
+        });
         let out = r.render(&scene, &view, None);
         let f = out.visible_fraction(0);
         assert!(f > 0.0 && f < 0.95, "visible fraction {f}");

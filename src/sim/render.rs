@@ -76,7 +76,9 @@ struct Candidate {
 }
 
 fn hash3(a: u64, b: u64, c: u64) -> u64 {
-    let mut z = a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f) ^ c.wrapping_mul(0x1656_67b1_9e37_79f9);
+    let mut z = a.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ b.wrapping_mul(0xc2b2_ae3d_27d4_eb4f)
+        ^ c.wrapping_mul(0x1656_67b1_9e37_79f9);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
@@ -117,13 +119,20 @@ pub fn table_albedo(t: &TableStyle, x: f64, y: f64) -> V3 {
             let g = ((v + 2.5 * fbm(u * 0.08, v * 0.4, seed)) * PI).sin();
             mix(t.base, t.accent, (0.5 + 0.5 * g).powf(3.0) + 0.15 * vnoise(u * 3.0, v * 0.2, seed + 9))
         }
-        Pattern::Laminate => mix(t.base, t.accent, 0.7 * fbm(u, v, seed) + 0.3 * lattice((u * 4.0) as i64, (v * 4.0) as i64, seed)),
+        Pattern::Laminate => {
+            mix(t.base, t.accent, 0.7 * fbm(u, v, seed) + 0.3 * lattice((u * 4.0) as i64, (v * 4.0) as i64, seed))
+        }
         Pattern::Mat => {
             let (fu, fv) = (u - u.floor(), v - v.floor());
             let line = fu < 0.035 || fv < 0.035;
             mix(t.base, t.accent, if line { 0.8 } else { 0.08 * vnoise(u * 6.0, v * 6.0, seed) })
         }
-        Pattern::Linen => mix(t.base, t.accent, 0.6 * lattice(u as i64, (v * 0.3) as i64, seed) * vnoise(u * 0.5, v * 0.5, seed + 3) + 0.25 * vnoise(u * 0.05, v * 0.05, seed + 4)),
+        Pattern::Linen => mix(
+            t.base,
+            t.accent,
+            0.6 * lattice(u as i64, (v * 0.3) as i64, seed) * vnoise(u * 0.5, v * 0.5, seed + 3)
+                + 0.25 * vnoise(u * 0.05, v * 0.05, seed + 4),
+        ),
         Pattern::Checker => {
             let odd = (u.floor() as i64 + v.floor() as i64).rem_euclid(2) == 1;
             mix(t.base, t.accent, if odd { 0.95 } else { 0.05 } + 0.05 * vnoise(u * 8.0, v * 8.0, seed))
@@ -173,7 +182,11 @@ impl Renderer {
         let full = [f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY];
         let mut rect = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
         for i in 0..8 {
-            let corner = c + V3::new(if i & 1 == 0 { -r } else { r }, if i & 2 == 0 { -r } else { r }, if i & 4 == 0 { -r } else { r });
+            let corner = c + V3::new(
+                if i & 1 == 0 { -r } else { r },
+                if i & 2 == 0 { -r } else { r },
+                if i & 4 == 0 { -r } else { r },
+            );
             let pc = view.to_camera(&corner);
             // Near or behind the lens (or far off-axis, where the radial model folds back):
             // no useful bound.
@@ -267,7 +280,11 @@ impl Renderer {
                         continue;
                     }
                 };
-                let lit = if normal.dot(&light) > 0.0 { self.unshadowed(&cands, &(p + normal * 2e-4), &light) } else { false };
+                let lit = if normal.dot(&light) > 0.0 {
+                    self.unshadowed(&cands, &(p + normal * 2e-4), &light)
+                } else {
+                    false
+                };
                 let lambert = if lit { normal.dot(&light).max(0.0) * l.intensity } else { 0.0 };
                 let half = (light - dn).normalize();
                 let specular = if lit { spec * 255.0 * normal.dot(&half).max(0.0).powi(24) * l.intensity } else { 0.0 };

@@ -37,7 +37,8 @@ pub enum Kind {
     Dome,
 }
 
-pub const TARGET_KINDS: [Kind; 8] = [Kind::Cup, Kind::Can, Kind::Bottle, Kind::Ball, Kind::Box, Kind::Banana, Kind::Bowl, Kind::Marker];
+pub const TARGET_KINDS: [Kind; 8] =
+    [Kind::Cup, Kind::Can, Kind::Bottle, Kind::Ball, Kind::Box, Kind::Banana, Kind::Bowl, Kind::Marker];
 pub const SEEN_DISTRACTORS: [Kind; 3] = [Kind::Plate, Kind::Book, Kind::Pillar];
 pub const UNSEEN_DISTRACTORS: [Kind; 3] = [Kind::Egg, Kind::Cross, Kind::Dome];
 
@@ -131,9 +132,11 @@ pub const SEEN_COLOURS: [Colour; 8] = [
     c("black", 32, 32, 34),
 ];
 /// Only in `unseen-colour`.
-pub const UNSEEN_COLOURS: [Colour; 4] = [c("pink", 245, 140, 185), c("cyan", 40, 200, 215), c("brown", 125, 78, 40), c("lime", 165, 225, 45)];
+pub const UNSEEN_COLOURS: [Colour; 4] =
+    [c("pink", 245, 140, 185), c("cyan", 40, 200, 215), c("brown", 125, 78, 40), c("lime", 165, 225, 45)];
 /// Distractors are neutral in every split, so a split varies only what it names.
-pub const DISTRACTOR_COLOURS: [Colour; 4] = [c("grey", 122, 122, 120), c("beige", 205, 190, 155), c("slate", 78, 88, 100), c("tan", 172, 142, 102)];
+pub const DISTRACTOR_COLOURS: [Colour; 4] =
+    [c("grey", 122, 122, 120), c("beige", 205, 190, 155), c("slate", 78, 88, 100), c("tan", 172, 142, 102)];
 
 pub fn colour_by_name(name: &str) -> Option<Colour> {
     SEEN_COLOURS.iter().chain(&UNSEEN_COLOURS).chain(&DISTRACTOR_COLOURS).find(|c| c.name == name).copied()
@@ -238,19 +241,40 @@ impl SceneObject {
         let (x, y, yaw, z) = (self.x, self.y, self.yaw(), table_z + self.lift_m);
         let v = Vector3::new;
         match self.kind {
-            Kind::Cup => vec![(Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: l / 2.0 - 0.004, floor: 0.006 }, Paint::Albedo(1.0))],
+            Kind::Cup => vec![(
+                Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: l / 2.0 - 0.004, floor: 0.006 },
+                Paint::Albedo(1.0),
+            )],
             Kind::Can => vec![
-                (Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h - 0.004, inner: 0.0, floor: 0.0 }, Paint::Albedo(1.0)),
+                (
+                    Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h - 0.004, inner: 0.0, floor: 0.0 },
+                    Paint::Albedo(1.0),
+                ),
                 // A silver lid.
-                (Solid::Cylinder { x, y, r: l / 2.0 * 0.92, z0: z + h - 0.004, z1: z + h, inner: 0.0, floor: 0.0 }, Paint::Fixed([188, 190, 196])),
+                (
+                    Solid::Cylinder { x, y, r: l / 2.0 * 0.92, z0: z + h - 0.004, z1: z + h, inner: 0.0, floor: 0.0 },
+                    Paint::Fixed([188, 190, 196]),
+                ),
             ],
             Kind::Bottle => vec![
-                (Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + 0.68 * h, inner: 0.0, floor: 0.0 }, Paint::Albedo(1.0)),
-                (Solid::Ellipsoid { c: v(x, y, z + 0.68 * h), radii: v(l / 2.0, l / 2.0, 0.12 * h), yaw: 0.0 }, Paint::Albedo(1.0)),
-                (Solid::Cylinder { x, y, r: l * 0.2, z0: z + 0.68 * h, z1: z + h, inner: 0.0, floor: 0.0 }, Paint::Albedo(0.85)),
+                (
+                    Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + 0.68 * h, inner: 0.0, floor: 0.0 },
+                    Paint::Albedo(1.0),
+                ),
+                (
+                    Solid::Ellipsoid { c: v(x, y, z + 0.68 * h), radii: v(l / 2.0, l / 2.0, 0.12 * h), yaw: 0.0 },
+                    Paint::Albedo(1.0),
+                ),
+                (
+                    Solid::Cylinder { x, y, r: l * 0.2, z0: z + 0.68 * h, z1: z + h, inner: 0.0, floor: 0.0 },
+                    Paint::Albedo(0.85),
+                ),
             ],
             Kind::Ball => vec![(Solid::Sphere { c: v(x, y, z + l / 2.0), r: l / 2.0 }, Paint::Albedo(1.0))],
-            Kind::Box | Kind::Book => vec![(Solid::Cuboid { c: v(x, y, z + h / 2.0), half: v(l / 2.0, w / 2.0, h / 2.0), yaw }, Paint::Albedo(1.0))],
+            Kind::Box | Kind::Book => vec![(
+                Solid::Cuboid { c: v(x, y, z + h / 2.0), half: v(l / 2.0, w / 2.0, h / 2.0), yaw },
+                Paint::Albedo(1.0),
+            )],
             Kind::Banana => {
                 let r = w / 2.0;
                 let p = self.banana_spine();
@@ -261,7 +285,8 @@ impl SceneObject {
                         v(bx, by, z + r)
                     })
                     .collect();
-                let mut s: Vec<(Solid, Paint)> = pts.windows(2).map(|q| (Solid::Capsule { a: q[0], b: q[1], r }, Paint::Albedo(1.0))).collect();
+                let mut s: Vec<(Solid, Paint)> =
+                    pts.windows(2).map(|q| (Solid::Capsule { a: q[0], b: q[1], r }, Paint::Albedo(1.0))).collect();
                 // Dark tips.
                 s.push((Solid::Sphere { c: pts[0], r: r * 1.02 }, Paint::Albedo(0.35)));
                 s
@@ -279,17 +304,37 @@ impl SceneObject {
                 vec![
                     // Body (the named colour) and a white barrel.
                     (Solid::Capsule { a: v(cx, cy, z + r), b: v(bx, by, z + r), r }, Paint::Albedo(1.0)),
-                    (Solid::Capsule { a: v(ax, ay, z + r), b: v(cx, cy, z + r), r: r * 0.97 }, Paint::Fixed([236, 236, 232])),
+                    (
+                        Solid::Capsule { a: v(ax, ay, z + r), b: v(cx, cy, z + r), r: r * 0.97 },
+                        Paint::Fixed([236, 236, 232]),
+                    ),
                 ]
             }
-            Kind::Plate => vec![(Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: 0.0, floor: 0.0 }, Paint::Albedo(1.0))],
-            Kind::Pillar => vec![(Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: 0.0, floor: 0.0 }, Paint::Albedo(1.0))],
-            Kind::Egg => vec![(Solid::Ellipsoid { c: v(x, y, z + h / 2.0), radii: v(l / 2.0, w / 2.0, h / 2.0), yaw }, Paint::Albedo(1.0))],
+            Kind::Plate => vec![(
+                Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: 0.0, floor: 0.0 },
+                Paint::Albedo(1.0),
+            )],
+            Kind::Pillar => vec![(
+                Solid::Cylinder { x, y, r: l / 2.0, z0: z, z1: z + h, inner: 0.0, floor: 0.0 },
+                Paint::Albedo(1.0),
+            )],
+            Kind::Egg => vec![(
+                Solid::Ellipsoid { c: v(x, y, z + h / 2.0), radii: v(l / 2.0, w / 2.0, h / 2.0), yaw },
+                Paint::Albedo(1.0),
+            )],
             Kind::Cross => vec![
-                (Solid::Cuboid { c: v(x, y, z + h / 2.0), half: v(l / 2.0, w / 2.0, h / 2.0), yaw }, Paint::Albedo(1.0)),
-                (Solid::Cuboid { c: v(x, y, z + h / 2.0), half: v(w / 2.0, l / 2.0, h / 2.0), yaw }, Paint::Albedo(0.9)),
+                (
+                    Solid::Cuboid { c: v(x, y, z + h / 2.0), half: v(l / 2.0, w / 2.0, h / 2.0), yaw },
+                    Paint::Albedo(1.0),
+                ),
+                (
+                    Solid::Cuboid { c: v(x, y, z + h / 2.0), half: v(w / 2.0, l / 2.0, h / 2.0), yaw },
+                    Paint::Albedo(0.9),
+                ),
             ],
-            Kind::Dome => vec![(Solid::Ellipsoid { c: v(x, y, z), radii: v(l / 2.0, l / 2.0, h), yaw: 0.0 }, Paint::Albedo(1.0))],
+            Kind::Dome => {
+                vec![(Solid::Ellipsoid { c: v(x, y, z), radii: v(l / 2.0, l / 2.0, h), yaw: 0.0 }, Paint::Albedo(1.0))]
+            }
         }
     }
 
@@ -307,7 +352,8 @@ impl SceneObject {
             Kind::Box => {
                 // Across the width at three points along the length; across the length
                 // too when it also fits the gripper.
-                let mut g: Vec<GraspSpec> = [-0.25, 0.0, 0.25].iter().map(|&f| at(f * l, 0.0, yaw + PI / 2.0, w)).collect();
+                let mut g: Vec<GraspSpec> =
+                    [-0.25, 0.0, 0.25].iter().map(|&f| at(f * l, 0.0, yaw + PI / 2.0, w)).collect();
                 if l <= 0.075 {
                     g.push(at(0.0, 0.0, yaw, l));
                 }
@@ -364,7 +410,13 @@ pub struct TableStyle {
 
 impl Default for TableStyle {
     fn default() -> Self {
-        TableStyle { pattern: Pattern::Wood, base: [186, 150, 110], accent: [150, 112, 76], scale_m: 0.02, angle_deg: 10.0 }
+        TableStyle {
+            pattern: Pattern::Wood,
+            base: [186, 150, 110],
+            accent: [150, 112, 76],
+            scale_m: 0.02,
+            angle_deg: 10.0,
+        }
     }
 }
 
@@ -414,7 +466,10 @@ impl Scene {
             serde_path_to_error::deserialize(de).map_err(|e| err(format!("{}: {}", e.path(), e.inner())))?
         } else {
             toml::from_str(&text).map_err(|e| {
-                let at = e.span().map(|s| format!("line {}: ", text[..s.start].matches('\n').count() + 1)).unwrap_or_default();
+                let at = e
+                    .span()
+                    .map(|s| format!("line {}: ", text[..s.start].matches('\n').count() + 1))
+                    .unwrap_or_default();
                 err(format!("{at}{}", e.message()))
             })?
         };
@@ -430,14 +485,19 @@ impl Scene {
     pub fn validate(&self) -> Result<(), String> {
         for (i, o) in self.objects.iter().enumerate() {
             let at = format!("objects[{i}] ({})", o.kind.name());
-            if o.size_m.iter().chain([o.x, o.y, o.yaw_deg].iter()).any(|v| !v.is_finite()) || o.size_m.iter().any(|&v| v <= 0.0) {
+            if o.size_m.iter().chain([o.x, o.y, o.yaw_deg].iter()).any(|v| !v.is_finite())
+                || o.size_m.iter().any(|&v| v <= 0.0)
+            {
                 return Err(format!("{at}: x, y, yaw_deg must be finite and size_m positive, got {o:?}"));
             }
             if o.size_m.iter().any(|&v| v > 0.5) {
                 return Err(format!("{at}: size_m {:?} is larger than 0.5 m: sizes are in metres", o.size_m));
             }
             if o.kind.is_target() && o.size_m[0].min(o.size_m[1]) > 0.085 {
-                return Err(format!("{at}: {:.3} m across its narrow side does not fit a 2F-85 (85 mm)", o.size_m[0].min(o.size_m[1])));
+                return Err(format!(
+                    "{at}: {:.3} m across its narrow side does not fit a 2F-85 (85 mm)",
+                    o.size_m[0].min(o.size_m[1])
+                ));
             }
             if o.rgb.is_none() && colour_by_name(&o.colour).is_none() {
                 return Err(format!("{at}: unknown colour {:?} (give rgb = [r, g, b] for a new one)", o.colour));
@@ -503,10 +563,11 @@ impl Split {
     }
 
     pub fn parse(s: &str) -> Result<Split, SimError> {
-        Split::ALL
-            .into_iter()
-            .find(|p| p.name() == s || p.name().replace('-', "_") == s)
-            .ok_or_else(|| SimError::BadArgument(format!("split {s:?}: expected one of seen, unseen-colour, unseen-background, unseen-clutter")))
+        Split::ALL.into_iter().find(|p| p.name() == s || p.name().replace('-', "_") == s).ok_or_else(|| {
+            SimError::BadArgument(format!(
+                "split {s:?}: expected one of seen, unseen-colour, unseen-background, unseen-clutter"
+            ))
+        })
     }
 
     fn colours(self) -> &'static [Colour] {
@@ -640,7 +701,9 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement) 
                 x: rng.range(place.x.0, place.x.1),
                 y: rng.range(place.y.0, place.y.1),
                 yaw_deg,
-                size_m, lift_m: 0.0 };
+                size_m,
+                lift_m: 0.0,
+            };
             if objects.iter().any(|p| footprints_overlap(p, &o, 0.006)) || !(place.fits)(&o) {
                 continue;
             }
@@ -666,20 +729,47 @@ mod tests {
             for _ in 0..50 {
                 let s = k.random_size(&mut rng);
                 assert!(s[0].min(s[1]) <= 0.075, "{k:?} {s:?}");
-                let o = SceneObject { kind: k, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: s, lift_m: 0.0 };
+                let o = SceneObject {
+                    kind: k,
+                    colour: "red".into(),
+                    rgb: None,
+                    x: 0.4,
+                    y: 0.0,
+                    yaw_deg: 30.0,
+                    size_m: s,
+                    lift_m: 0.0,
+                };
                 let g = o.grasps();
                 assert!(g.len() >= 3, "{k:?}");
                 assert!(g.iter().all(|g| g.width_m <= 0.085 && g.width_m > 0.0));
             }
         }
         // An elongated box: opening across its width (perpendicular to its yaw).
-        let b = SceneObject { kind: Kind::Box, colour: "red".into(), rgb: None, x: 0.4, y: 0.0, yaw_deg: 30.0, size_m: [0.1, 0.05, 0.05], lift_m: 0.0 };
+        let b = SceneObject {
+            kind: Kind::Box,
+            colour: "red".into(),
+            rgb: None,
+            x: 0.4,
+            y: 0.0,
+            yaw_deg: 30.0,
+            size_m: [0.1, 0.05, 0.05],
+            lift_m: 0.0,
+        };
         assert!(b.grasps().iter().all(|g| ((g.yaw - b.yaw()).abs() - PI / 2.0).abs() < 1e-12 && g.width_m == 0.05));
     }
 
     #[test]
     fn footprint_overlap() {
-        let a = SceneObject { kind: Kind::Box, colour: "red".into(), rgb: None, x: 0.0, y: 0.0, yaw_deg: 0.0, size_m: [0.1, 0.02, 0.05], lift_m: 0.0 };
+        let a = SceneObject {
+            kind: Kind::Box,
+            colour: "red".into(),
+            rgb: None,
+            x: 0.0,
+            y: 0.0,
+            yaw_deg: 0.0,
+            size_m: [0.1, 0.02, 0.05],
+            lift_m: 0.0,
+        };
         let mut b = a.clone();
         b.y = 0.03;
         assert!(!footprints_overlap(&a, &b, 0.0));
@@ -717,8 +807,23 @@ mod tests {
 
     #[test]
     fn prompt_names_disambiguate_and_find_resolves() {
-        let o = |k, c: &str, x| SceneObject { kind: k, colour: c.into(), rgb: None, x, y: 0.0, yaw_deg: 0.0, size_m: [0.07, 0.07, 0.09], lift_m: 0.0 };
-        let s = Scene { table_z_m: 0.0, table: TableStyle::default(), light: Light::default(), noise_seed: 0, objects: vec![o(Kind::Cup, "red", 0.3), o(Kind::Cup, "blue", 0.4), o(Kind::Ball, "green", 0.5)] };
+        let o = |k, c: &str, x| SceneObject {
+            kind: k,
+            colour: c.into(),
+            rgb: None,
+            x,
+            y: 0.0,
+            yaw_deg: 0.0,
+            size_m: [0.07, 0.07, 0.09],
+            lift_m: 0.0,
+        };
+        let s = Scene {
+            table_z_m: 0.0,
+            table: TableStyle::default(),
+            light: Light::default(),
+            noise_seed: 0,
+            objects: vec![o(Kind::Cup, "red", 0.3), o(Kind::Cup, "blue", 0.4), o(Kind::Ball, "green", 0.5)],
+        };
         assert_eq!(s.prompt_name(0, false), "red cup");
         assert_eq!(s.prompt_name(2, false), "ball");
         assert_eq!(s.prompt_name(2, true), "green ball");

@@ -17,18 +17,45 @@ pub struct Hit {
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum Solid {
-    Sphere { c: V3, r: f64 },
+    Sphere {
+        c: V3,
+        r: f64,
+    },
     /// Vertical cylinder (axis along base z) from `z0` to `z1`. `inner` > 0 hollows it from
     /// the top down to `z0 + floor` (a cup).
-    Cylinder { x: f64, y: f64, r: f64, z0: f64, z1: f64, inner: f64, floor: f64 },
+    Cylinder {
+        x: f64,
+        y: f64,
+        r: f64,
+        z0: f64,
+        z1: f64,
+        inner: f64,
+        floor: f64,
+    },
     /// A box of half extents `half` (local x, y, z) turned by `yaw` about base z.
-    Cuboid { c: V3, half: V3, yaw: f64 },
+    Cuboid {
+        c: V3,
+        half: V3,
+        yaw: f64,
+    },
     /// All points within `r` of the segment a–b.
-    Capsule { a: V3, b: V3, r: f64 },
+    Capsule {
+        a: V3,
+        b: V3,
+        r: f64,
+    },
     /// Ellipsoid of semi-axes `radii` (local x, y, z) turned by `yaw` about base z.
-    Ellipsoid { c: V3, radii: V3, yaw: f64 },
+    Ellipsoid {
+        c: V3,
+        radii: V3,
+        yaw: f64,
+    },
     /// A thin spherical bowl: the part of the sphere (c, r) below `rim_z`, open at the top.
-    Bowl { c: V3, r: f64, rim_z: f64 },
+    Bowl {
+        c: V3,
+        r: f64,
+        rim_z: f64,
+    },
 }
 
 fn rotate_z(v: &V3, yaw: f64) -> V3 {
@@ -114,7 +141,9 @@ impl Solid {
                 let t = if t0 > EPS { t0 } else { t1 };
                 (t > EPS).then(|| Hit { t, normal: (o + d * t - c) / *r, inside: false })
             }
-            Solid::Cylinder { x, y, r, z0, z1, inner, floor } => cylinder_hit(o, d, *x, *y, *r, *z0, *z1, *inner, *floor),
+            Solid::Cylinder { x, y, r, z0, z1, inner, floor } => {
+                cylinder_hit(o, d, *x, *y, *r, *z0, *z1, *inner, *floor)
+            }
             Solid::Cuboid { c, half, yaw } => {
                 let lo = rotate_z(&(o - c), -yaw);
                 let ld = rotate_z(d, -yaw);

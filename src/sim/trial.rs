@@ -18,11 +18,11 @@ use super::labels::grasp_rect;
 use super::scene::{generate, Scene, Split};
 use super::world::{GripperModel, World};
 use super::{Rng, SimError};
+use crate::annotate;
 use crate::arm::kortex::fake::{FakeArmConfig, FakeKortexServer};
 use crate::arm::settings::MissedGraspPolicy;
 use crate::arm::{ArmCredentials, KortexClient};
 use crate::config::Config;
-use crate::annotate;
 use crate::daemon::pipeline::{self, CapturePose, GraspRecord, Outcome, Perception};
 use crate::geometry::grasp::fold_half_turn;
 use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, Pose};
@@ -120,7 +120,9 @@ fn trial_scene(cell: &CellViews, setup: HandEyeSetup, split: Split, seed: u64, i
         let fits = |o: &super::SceneObject| cell.fits(&view, o);
         let scene = generate(&mut rng, split, cell.table_z_m, &cell.placement(&view, &fits));
         let out = cell.renderer.render(&scene, &view, Some((cell.map.x0, cell.map.y0, cell.map.side, cell.map.side)));
-        let ok: Vec<usize> = (0..scene.objects.len()).filter(|&k| scene.objects[k].kind.is_target() && out.visible_fraction(k) >= 0.8).collect();
+        let ok: Vec<usize> = (0..scene.objects.len())
+            .filter(|&k| scene.objects[k].kind.is_target() && out.visible_fraction(k) >= 0.8)
+            .collect();
         if ok.is_empty() {
             continue;
         }
@@ -132,7 +134,13 @@ fn trial_scene(cell: &CellViews, setup: HandEyeSetup, split: Split, seed: u64, i
 
 /// Draws the true boxes (target green, others grey) and the target's true grasp (yellow)
 /// over the model's annotated working image.
-fn annotated(working: &image::RgbImage, rec: &GraspRecord, truth: Option<&Truth>, target: usize, cell: &CellViews) -> image::RgbImage {
+fn annotated(
+    working: &image::RgbImage,
+    rec: &GraspRecord,
+    truth: Option<&Truth>,
+    target: usize,
+    cell: &CellViews,
+) -> image::RgbImage {
     let mut img = annotate::annotate(working, rec.bbox.as_ref(), rec.crop.as_ref(), rec.grasp_working.as_ref());
     if let Some(t) = truth {
         for (k, b) in t.boxes.iter().enumerate() {
@@ -156,7 +164,11 @@ fn annotated(working: &image::RgbImage, rec: &GraspRecord, truth: Option<&Truth>
 }
 
 /// Runs the trials with `model` (None: the oracle).
-pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<dyn GraspModel>)>) -> Result<TrialReport, SimError> {
+pub fn run_trials(
+    cfg: &Config,
+    opts: &TrialOptions,
+    model: Option<(String, Box<dyn GraspModel>)>,
+) -> Result<TrialReport, SimError> {
     let start = Instant::now();
     let cell = Arc::new(CellViews::from_config(cfg)?);
     let gripper = GripperModel {
@@ -165,7 +177,11 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
         tcp_offset_m: cfg.geometry.tcp_offset_m,
         ..GripperModel::default()
     };
-    let empty = Scene { objects: Vec::new(), table_z_m: cell.table_z_m, ..trial_scene(&cell, opts.setup, opts.split, opts.seed, 0).0 };
+    let empty = Scene {
+        objects: Vec::new(),
+        table_z_m: cell.table_z_m,
+        ..trial_scene(&cell, opts.setup, opts.split, opts.seed, 0).0
+    };
     let world = Arc::new(Mutex::new(World::new(empty.clone(), gripper)));
     let observe = cell.observe;
     let fake = FakeKortexServer::start_local(FakeArmConfig {
@@ -187,9 +203,7 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
     let connect = || KortexClient::connect(settings.kortex_config(&creds)).map_err(io);
     let mut link = connect()?;
     let probe = fake.pose_probe();
-    let tool = move || {
-        crate::arm::kortex::pose::from_wire(&probe()).unwrap_or_else(|_| Pose::identity())
-    };
+    let tool = move || crate::arm::kortex::pose::from_wire(&probe()).unwrap_or_else(|_| Pose::identity());
     let camera = SimCamera::new(cell.clone(), world.clone(), opts.setup, Box::new(tool));
     let truth = camera.truth.clone();
     let (name, model) = match model {
@@ -208,11 +222,21 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
         }
     };
     let (extrinsics, capture) = match opts.setup {
-        HandEyeSetup::EyeInHand => (Extrinsics::EyeInHand { tool_t_camera: cell.tool_t_camera }, CapturePose::Measured(Arc::new(connect()?))),
-        HandEyeSetup::EyeToHand => (Extrinsics::EyeToHand { base_t_camera: cell.base_t_camera }, CapturePose::NotNeeded),
+        HandEyeSetup::EyeInHand => {
+            (Extrinsics::EyeInHand { tool_t_camera: cell.tool_t_camera }, CapturePose::Measured(Arc::new(connect()?)))
+        }
+        HandEyeSetup::EyeToHand => {
+            (Extrinsics::EyeToHand { base_t_camera: cell.base_t_camera }, CapturePose::NotNeeded)
+        }
     };
-    let geometry = Geometry { intrinsics: cell.renderer.intrinsics.clone(), extrinsics, working: cell.map, options: cfg.geometry.options() };
-    let mut perception = Perception { camera: Box::new(camera), model, geometry, capture, frame_timeout: Duration::from_secs(1) };
+    let geometry = Geometry {
+        intrinsics: cell.renderer.intrinsics.clone(),
+        extrinsics,
+        working: cell.map,
+        options: cfg.geometry.options(),
+    };
+    let mut perception =
+        Perception { camera: Box::new(camera), model, geometry, capture, frame_timeout: Duration::from_secs(1) };
     if let Some(out) = &opts.out {
         std::fs::create_dir_all(out).map_err(io)?;
     }
@@ -292,7 +316,13 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
             let ok = results.iter().filter(|r| r.success).count();
             let width = 30;
             let filled = width * (i + 1) / opts.trials.max(1);
-            eprint!("\r[{}{}] {}/{} trials, {ok} held ", "#".repeat(filled), " ".repeat(width - filled), i + 1, opts.trials);
+            eprint!(
+                "\r[{}{}] {}/{} trials, {ok} held ",
+                "#".repeat(filled),
+                " ".repeat(width - filled),
+                i + 1,
+                opts.trials
+            );
         }
     }
     if opts.progress {
@@ -319,7 +349,8 @@ pub fn run_trials(cfg: &Config, opts: &TrialOptions, model: Option<(String, Box<
         results,
     };
     if let Some(out) = &opts.out {
-        let lines: String = report.results.iter().map(|r| serde_json::to_string(r).expect("serialisable") + "\n").collect();
+        let lines: String =
+            report.results.iter().map(|r| serde_json::to_string(r).expect("serialisable") + "\n").collect();
         std::fs::write(out.join("trials.jsonl"), lines).map_err(io)?;
     }
     Ok(report)

@@ -29,7 +29,14 @@ pub struct GripperModel {
 
 impl Default for GripperModel {
     fn default() -> Self {
-        GripperModel { max_opening_m: 0.085, pad_width_m: 0.022, pad_height_m: 0.03, finger_thickness_m: 0.01, finger_axis_rad: 0.0, tcp_offset_m: 0.0 }
+        GripperModel {
+            max_opening_m: 0.085,
+            pad_width_m: 0.022,
+            pad_height_m: 0.03,
+            finger_thickness_m: 0.01,
+            finger_axis_rad: 0.0,
+            tcp_offset_m: 0.0,
+        }
     }
 }
 
@@ -204,7 +211,12 @@ impl World {
         o.x -= u.x * mid;
         o.y -= u.y * mid;
         let bottom = Point::<Base>::xyz(o.x, o.y, self.scene.table_z_m + o.lift_m);
-        let held = Held { index: k, in_tool: tool.inverse().transform_point(&bottom), yaw_rel: o.yaw() - tool_yaw(tool), width_m: width };
+        let held = Held {
+            index: k,
+            in_tool: tool.inverse().transform_point(&bottom),
+            yaw_rel: o.yaw() - tool_yaw(tool),
+            width_m: width,
+        };
         self.held = Some(held);
         self.events.push(WorldEvent::Grasped { index: k, width_m: width });
         stop
@@ -247,7 +259,10 @@ mod tests {
     use crate::sim::scene::{Kind, Light, SceneObject, TableStyle};
 
     fn world(objects: Vec<SceneObject>) -> World {
-        World::new(Scene { table_z_m: 0.0, table: TableStyle::default(), light: Light::default(), noise_seed: 0, objects }, GripperModel::default())
+        World::new(
+            Scene { table_z_m: 0.0, table: TableStyle::default(), light: Light::default(), noise_seed: 0, objects },
+            GripperModel::default(),
+        )
     }
 
     fn obj(kind: Kind, x: f64, y: f64, yaw_deg: f64, size_m: [f64; 3]) -> SceneObject {
@@ -271,7 +286,11 @@ mod tests {
         // Centred between the fingers, then lifted with the tool.
         let lifted = tool(0.5, 0.003, 0.17, std::f64::consts::FRAC_PI_2);
         let s = w.scene_at(&lifted);
-        assert!((s.objects[0].y - 0.003).abs() < 1e-9 && (s.objects[0].lift_m - 0.15).abs() < 1e-9, "{:?}", s.objects[0]);
+        assert!(
+            (s.objects[0].y - 0.003).abs() < 1e-9 && (s.objects[0].lift_m - 0.15).abs() < 1e-9,
+            "{:?}",
+            s.objects[0]
+        );
         // Opening sets it down where it is.
         w.on_gripper(&lifted, 1.0, open);
         assert_eq!(w.held_index(), None);
@@ -294,7 +313,10 @@ mod tests {
 
     #[test]
     fn descending_onto_an_object_or_below_the_table_is_a_collision() {
-        let w = world(vec![obj(Kind::Box, 0.5, 0.0, 0.0, [0.1, 0.05, 0.05]), obj(Kind::Ball, 0.5, 0.07, 0.0, [0.06, 0.06, 0.06])]);
+        let w = world(vec![
+            obj(Kind::Box, 0.5, 0.0, 0.0, [0.1, 0.05, 0.05]),
+            obj(Kind::Ball, 0.5, 0.07, 0.0, [0.06, 0.06, 0.06]),
+        ]);
         let q = std::f64::consts::FRAC_PI_2;
         // Across the box's width with 1 cm of margin: clear.
         assert_eq!(w.check_move(&tool(0.5, 0.0, 0.12, q), &tool(0.5, 0.0, 0.02, q), 0.06), None);

@@ -7,10 +7,7 @@ use graspd::arm::{ArmCredentials, ArmSettings, KortexClient};
 
 /// A fake arm that runs its simulated motions 50x faster than real time.
 pub fn fast_fake() -> FakeKortexServer {
-    fake_with(FakeArmConfig {
-        time_scale: 0.02,
-        ..FakeArmConfig::default()
-    })
+    fake_with(FakeArmConfig { time_scale: 0.02, ..FakeArmConfig::default() })
 }
 
 pub fn fake_with(cfg: FakeArmConfig) -> FakeKortexServer {
@@ -18,10 +15,7 @@ pub fn fake_with(cfg: FakeArmConfig) -> FakeKortexServer {
 }
 
 pub fn creds() -> ArmCredentials {
-    ArmCredentials {
-        username: "admin".into(),
-        password: "admin".into(),
-    }
+    ArmCredentials { username: "admin".into(), password: "admin".into() }
 }
 
 /// Settings pointing at the fake, with timeouts generous enough for a loaded CI box.
@@ -36,18 +30,14 @@ pub fn settings_for(fake: &FakeKortexServer) -> ArmSettings {
 }
 
 pub fn client(fake: &FakeKortexServer) -> KortexClient {
-    KortexClient::connect(settings_for(fake).kortex_config(&creds()))
-        .expect("client connects to the fake")
+    KortexClient::connect(settings_for(fake).kortex_config(&creds())).expect("client connects to the fake")
 }
 
 /// Request uids of one connection, without KeepAlives, with runs of the same
 /// polling call (GetMeasuredGripperMovement) collapsed into one.
 pub fn call_sequence(frames: &[RecordedFrame], connection: usize) -> Vec<&'static str> {
     let mut out: Vec<&'static str> = Vec::new();
-    for f in frames
-        .iter()
-        .filter(|f| f.connection == connection && f.uid() != uids::KEEP_ALIVE)
-    {
+    for f in frames.iter().filter(|f| f.connection == connection && f.uid() != uids::KEEP_ALIVE) {
         let name = uids::uid_name(f.uid());
         if name == "GetMeasuredGripperMovement" && out.last() == Some(&name) {
             continue;

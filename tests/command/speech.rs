@@ -5,16 +5,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// The object vocabulary the tests configure.
-pub const OBJECTS: &[&str] = &[
-    "red cup",
-    "blue cup",
-    "banana",
-    "tennis ball",
-    "apple",
-    "green bottle",
-    "sponge",
-    "screwdriver",
-];
+pub const OBJECTS: &[&str] =
+    &["red cup", "blue cup", "banana", "tennis ball", "apple", "green bottle", "sponge", "screwdriver"];
 
 /// (spoken text, expected command as `name[:object]`).
 pub const COMMANDS: &[(&str, &str)] = &[
@@ -58,8 +50,7 @@ pub fn synthesize(dir: &Path, name: &str, text: &str, voice: &str, speed: u32) -
 pub fn synth_other(dir: &Path, kind: &str, seconds: f32) -> PathBuf {
     let out = dir.join(format!("{kind}.wav"));
     let mut cmd = Command::new("sox");
-    cmd.args(["-D", "-n", "-r", "16000", "-c", "1", "-b", "16"])
-        .arg(&out);
+    cmd.args(["-D", "-n", "-r", "16000", "-c", "1", "-b", "16"]).arg(&out);
     match kind {
         "silence" => cmd.args(["trim", "0", &seconds.to_string()]),
         _ => cmd.args(["synth", &seconds.to_string(), "whitenoise", "vol", "0.05"]),

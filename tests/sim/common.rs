@@ -18,8 +18,14 @@ pub fn small_cell_config(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
     std::fs::write(dir.join("intrinsics.yaml"), SMALL_INTRINSICS).unwrap();
     let mut text = std::fs::read_to_string(fw.join("graspd.toml")).unwrap();
     text = text
-        .replace("intrinsics_path = \"intrinsics.yaml\"", &format!("intrinsics_path = {:?}", dir.join("intrinsics.yaml")))
-        .replace("extrinsics_path = \"extrinsics.yaml\"", &format!("extrinsics_path = {:?}", fw.join("extrinsics.yaml")))
+        .replace(
+            "intrinsics_path = \"intrinsics.yaml\"",
+            &format!("intrinsics_path = {:?}", dir.join("intrinsics.yaml")),
+        )
+        .replace(
+            "extrinsics_path = \"extrinsics.yaml\"",
+            &format!("extrinsics_path = {:?}", fw.join("extrinsics.yaml")),
+        )
         .replace("working_size = 416", "working_size = 104")
         .replace("width = 640\nheight = 480", "width = 160\nheight = 120")
         .replace("package = \"../target", &format!("package = \"{}/target", repo().display()));

@@ -79,7 +79,13 @@ fn labels_follow_the_contract_and_unseen_colours_are_named_by_kind() {
                 let g: Vec<f64> = g.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
                 assert!((0.0..180.0).contains(&g[4]) && g[2] > 0.0 && g[3] > 0.0, "{g:?}");
                 // The grasp centre lies on (or within a few pixels of) the visible box.
-                assert!(g[0] > b[0] as f64 - 4.0 && g[0] < b[2] as f64 + 4.0 && g[1] > b[1] as f64 - 4.0 && g[1] < b[3] as f64 + 4.0, "{g:?} {b:?}");
+                assert!(
+                    g[0] > b[0] as f64 - 4.0
+                        && g[0] < b[2] as f64 + 4.0
+                        && g[1] > b[1] as f64 - 4.0
+                        && g[1] < b[3] as f64 + 4.0,
+                    "{g:?} {b:?}"
+                );
             }
             if split == "unseen-colour" {
                 assert_eq!(l["object"], l["kind"], "an unseen colour is never named");
@@ -125,6 +131,13 @@ fn graspd_eval_runs_on_the_layout_without_a_split_file() {
     let r: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(r["models"][0]["samples"].as_u64().unwrap() as usize, n);
     // A split that is not in the file is an error, not an empty report.
-    let o = graspd().args(["eval", "--model"]).arg(&pkg).arg("--dataset").arg(&out).args(["--split", "unseen-colour"]).output().unwrap();
+    let o = graspd()
+        .args(["eval", "--model"])
+        .arg(&pkg)
+        .arg("--dataset")
+        .arg(&out)
+        .args(["--split", "unseen-colour"])
+        .output()
+        .unwrap();
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no samples of split `unseen-colour`"));
 }

@@ -12,10 +12,24 @@ fn oracle(setup: HandEyeSetup, trials: usize) -> graspd::sim::trial::TrialReport
     let dir = tempfile::tempdir().unwrap();
     let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
     let out = dir.path().join("out");
-    let opts = TrialOptions { trials, seed: 11, setup, split: Split::Seen, out: Some(out.clone()), time_scale: 0.005, progress: false };
+    let opts = TrialOptions {
+        trials,
+        seed: 11,
+        setup,
+        split: Split::Seen,
+        out: Some(out.clone()),
+        time_scale: 0.005,
+        progress: false,
+    };
     let r = run_trials(&cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.
-    assert_eq!(std::fs::read_dir(&out).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png")).count(), trials);
+    assert_eq!(
+        std::fs::read_dir(&out)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "png"))
+            .count(),
+        trials
+    );
     assert_eq!(std::fs::read_to_string(out.join("trials.jsonl")).unwrap().lines().count(), trials);
     r
 }

@@ -5,11 +5,11 @@
 
 #[path = "../daemon_e2e.rs"]
 mod daemon_e2e;
+#[path = "../daemon_notify.rs"]
+mod daemon_notify;
 #[path = "../daemon_service.rs"]
 mod daemon_service;
 #[path = "../daemon_stop_wins.rs"]
 mod daemon_stop_wins;
-#[path = "../daemon_notify.rs"]
-mod daemon_notify;
 #[path = "../systemd_unit.rs"]
 mod systemd_unit;

@@ -3,11 +3,11 @@
 //! One test binary per area (each links graspd, and with the default feature libtorch);
 //! each module is one file in tests/, named as its tests are (`cargo test --test geometry geometry_pixel_to_pose::`).
 
-#[path = "../geometry_pixel_to_pose.rs"]
-mod geometry_pixel_to_pose;
-#[path = "../geometry_metric.rs"]
-mod geometry_metric;
-#[path = "../geometry_handeye.rs"]
-mod geometry_handeye;
 #[path = "../geometry_collect.rs"]
 mod geometry_collect;
+#[path = "../geometry_handeye.rs"]
+mod geometry_handeye;
+#[path = "../geometry_metric.rs"]
+mod geometry_metric;
+#[path = "../geometry_pixel_to_pose.rs"]
+mod geometry_pixel_to_pose;

@@ -18,19 +18,12 @@ const GRIPPER_TOLERANCE: f64 = 0.01;
 const GRIPPER_STILL: f64 = 0.002;
 const GRIPPER_STABLE_POLLS: usize = 5;
 
-fn wait_for_action_end(
-    sub: &ActionSubscription,
-    what: &str,
-    timeout: Duration,
-) -> Result<(), ArmError> {
+fn wait_for_action_end(sub: &ActionSubscription, what: &str, timeout: Duration) -> Result<(), ArmError> {
     let deadline = Instant::now() + timeout;
     loop {
         let left = deadline.saturating_duration_since(Instant::now());
         if left.is_zero() {
-            return Err(ArmError::MotionTimeout {
-                what: what.to_owned(),
-                timeout_s: timeout.as_secs_f64(),
-            });
+            return Err(ArmError::MotionTimeout { what: what.to_owned(), timeout_s: timeout.as_secs_f64() });
         }
         match sub.recv_timeout(left) {
             Ok(n) => match base::ActionEvent::try_from(n.action_event) {
@@ -46,16 +39,9 @@ fn wait_for_action_end(
                 // START, FEEDBACK, PREPROCESS_* …: not the end of the action.
                 other => log::debug!("{what}: action event {other:?}"),
             },
-            Err(KortexError::Interrupted { .. }) => {
-                return Err(ArmError::Interrupted {
-                    what: what.to_owned(),
-                })
-            }
+            Err(KortexError::Interrupted { .. }) => return Err(ArmError::Interrupted { what: what.to_owned() }),
             Err(KortexError::Timeout { .. }) => {
-                return Err(ArmError::MotionTimeout {
-                    what: what.to_owned(),
-                    timeout_s: timeout.as_secs_f64(),
-                })
+                return Err(ArmError::MotionTimeout { what: what.to_owned(), timeout_s: timeout.as_secs_f64() })
             }
             Err(e) => return Err(e.into()),
         }
@@ -71,9 +57,7 @@ impl KortexClient {
     ) -> Result<(), ArmError> {
         // Subscribe before starting, so the END cannot be missed.
         let sub = self.subscribe_action_topic()?;
-        let result = start(self)
-            .map_err(ArmError::from)
-            .and_then(|()| wait_for_action_end(&sub, what, timeout));
+        let result = start(self).map_err(ArmError::from).and_then(|()| wait_for_action_end(&sub, what, timeout));
         if self.interrupt_handle().is_raised() {
             // Stopped: do not wait on the link for an Unsubscribe reply; the
             // handle ends with the session, and its notifications are ignored.
@@ -93,9 +77,7 @@ impl ArmMotion for KortexClient {
         timeout: Duration,
     ) -> Result<(), ArmError> {
         if !target.is_finite() {
-            return Err(ArmError::InvalidInput(format!(
-                "target pose {target:?} is not finite"
-            )));
+            return Err(ArmError::InvalidInput(format!("target pose {target:?} is not finite")));
         }
         let pose = super::pose::to_wire(target);
         let speed = base::CartesianSpeed {
@@ -128,17 +110,13 @@ impl ArmMotion for KortexClient {
             history.push(v);
             if history.len() > GRIPPER_STABLE_POLLS {
                 let window = &history[history.len() - GRIPPER_STABLE_POLLS - 1..];
-                let (lo, hi) = window
-                    .iter()
-                    .fold((f64::MAX, f64::MIN), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+                let (lo, hi) = window.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &x| (lo.min(x), hi.max(x)));
                 if hi - lo < GRIPPER_STILL {
                     return Ok(v);
                 }
             }
             if self.interrupt_handle().is_raised() {
-                return Err(ArmError::Interrupted {
-                    what: format!("gripper to {position:.3} (at {v:.3})"),
-                });
+                return Err(ArmError::Interrupted { what: format!("gripper to {position:.3} (at {v:.3})") });
             }
             if start.elapsed() >= timeout {
                 return Err(ArmError::MotionTimeout {

@@ -66,14 +66,8 @@ impl std::fmt::Debug for KortexConfig {
             .field("password", &"<redacted>")
             .field("connect_timeout", &self.connect_timeout)
             .field("call_timeout", &self.call_timeout)
-            .field(
-                "session_inactivity_timeout_ms",
-                &self.session_inactivity_timeout_ms,
-            )
-            .field(
-                "connection_inactivity_timeout_ms",
-                &self.connection_inactivity_timeout_ms,
-            )
+            .field("session_inactivity_timeout_ms", &self.session_inactivity_timeout_ms)
+            .field("connection_inactivity_timeout_ms", &self.connection_inactivity_timeout_ms)
             .finish()
     }
 }
@@ -90,19 +84,9 @@ pub enum KortexError {
         source: std::io::Error,
     },
     #[error("{call} refused by the arm: {code_name} ({code}) / {sub_name} ({sub_code}): {text}")]
-    Server {
-        call: &'static str,
-        code: u32,
-        code_name: String,
-        sub_code: u32,
-        sub_name: String,
-        text: String,
-    },
+    Server { call: &'static str, code: u32, code_name: String, sub_code: u32, sub_name: String, text: String },
     #[error("{call}: no reply within {timeout_ms} ms")]
-    Timeout {
-        call: &'static str,
-        timeout_ms: u128,
-    },
+    Timeout { call: &'static str, timeout_ms: u128 },
     #[error("{call}: connection to the arm lost ({reason}); the command was not re-sent")]
     ConnectionLost { call: &'static str, reason: String },
     #[error("{call}: could not send the request: {source}")]
@@ -125,11 +109,7 @@ pub enum KortexError {
     #[error("the client was closed")]
     Closed,
     #[error("no {kind} action named {name:?} on the arm (found: {available:?})")]
-    ActionNotFound {
-        name: String,
-        kind: &'static str,
-        available: Vec<String>,
-    },
+    ActionNotFound { name: String, kind: &'static str, available: Vec<String> },
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
     #[error("notification subscription {handle} was ended by Unsubscribe")]
@@ -143,9 +123,7 @@ impl KortexError {
     /// the `Error` payload, falling back to the header fields.
     fn from_error_frame(call: &'static str, f: &KortexFrame) -> Self {
         let (code, sub_code, text) = match ErrorMsg::decode(&f.payload[..]) {
-            Ok(e) if e.error_code != 0 => {
-                (e.error_code as u32, e.error_sub_code, e.error_sub_string)
-            }
+            Ok(e) if e.error_code != 0 => (e.error_code as u32, e.error_sub_code, e.error_sub_string),
             _ => (
                 u32::from(f.frame_info.error_code),
                 u32::from(f.frame_info.sub_error_code),
@@ -169,9 +147,7 @@ impl KortexError {
 }
 
 pub fn error_code_name(code: u32) -> String {
-    ErrorCodes::try_from(code as i32)
-        .map(|c| c.as_str_name().to_owned())
-        .unwrap_or_else(|_| format!("ERROR_{code}"))
+    ErrorCodes::try_from(code as i32).map(|c| c.as_str_name().to_owned()).unwrap_or_else(|_| format!("ERROR_{code}"))
 }
 
 pub fn sub_error_name(code: u32) -> String {
@@ -210,12 +186,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 impl Connection {
     /// A live connection with no session yet and nothing in flight.
-    fn new(
-        generation: u64,
-        stream: TcpStream,
-        interrupt: Interrupt,
-        motion_sent: Arc<AtomicU64>,
-    ) -> Connection {
+    fn new(generation: u64, stream: TcpStream, interrupt: Interrupt, motion_sent: Arc<AtomicU64>) -> Connection {
         Connection {
             generation,
             interrupt,
@@ -274,10 +245,7 @@ impl Connection {
     fn register(&self, call: &'static str, tx: Sender<KortexFrame>) -> Result<u16, KortexError> {
         let mut r = lock(&self.routes);
         if !r.alive {
-            return Err(KortexError::ConnectionLost {
-                call,
-                reason: r.dead_reason.clone(),
-            });
+            return Err(KortexError::ConnectionLost { call, reason: r.dead_reason.clone() });
         }
         for _ in 0..=u16::MAX as u32 {
             r.next_id = r.next_id.wrapping_add(1);
@@ -299,10 +267,8 @@ impl Connection {
     /// unsent, and a wait in progress ends at once.
     fn call(&self, uid: u32, payload: Vec<u8>, timeout: Duration) -> Result<Vec<u8>, KortexError> {
         let name = uids::uid_name(uid);
-        let interruptible = !matches!(
-            uid,
-            uids::STOP | uids::APPLY_EMERGENCY_STOP | uids::CLOSE_SESSION | uids::KEEP_ALIVE
-        );
+        let interruptible =
+            !matches!(uid, uids::STOP | uids::APPLY_EMERGENCY_STOP | uids::CLOSE_SESSION | uids::KEEP_ALIVE);
         if interruptible && self.interrupt.is_raised() {
             return Err(KortexError::Interrupted { call: name });
         }
@@ -322,20 +288,14 @@ impl Connection {
                 drop(w);
                 self.unregister(id);
                 self.kill(&format!("write failed: {e}"));
-                return Err(KortexError::Send {
-                    call: name,
-                    source: e,
-                });
+                return Err(KortexError::Send { call: name, source: e });
             }
             *lock(&self.last_sent) = Instant::now();
             if uids::is_motion_uid(uid) {
                 self.motion_sent.fetch_add(1, Ordering::SeqCst);
             }
         }
-        log::trace!(
-            "sent {name} (msg {id}, session {})",
-            frame.message_info.session_id
-        );
+        log::trace!("sent {name} (msg {id}, session {})", frame.message_info.session_id);
         let deadline = Instant::now() + timeout;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
@@ -348,17 +308,11 @@ impl Connection {
                 }
                 Err(RecvTimeoutError::Timeout) if left.is_zero() => {
                     self.unregister(id);
-                    return Err(KortexError::Timeout {
-                        call: name,
-                        timeout_ms: timeout.as_millis(),
-                    });
+                    return Err(KortexError::Timeout { call: name, timeout_ms: timeout.as_millis() });
                 }
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => {
-                    return Err(KortexError::ConnectionLost {
-                        call: name,
-                        reason: self.dead_reason(),
-                    })
+                    return Err(KortexError::ConnectionLost { call: name, reason: self.dead_reason() })
                 }
             }
         }
@@ -379,19 +333,13 @@ impl Connection {
                     Some(tx) => {
                         let _ = tx.send(frame);
                     }
-                    None => log::warn!(
-                        "reply to unknown message id {id} ({}) dropped",
-                        uids::uid_name(frame.uid())
-                    ),
+                    None => log::warn!("reply to unknown message id {id} ({}) dropped", uids::uid_name(frame.uid())),
                 }
             }
             Some(FrameType::Notification) => {
                 let handle = frame.message_info.message_id;
                 if frame.service_info.service_id() != uids::SERVICE_BASE {
-                    log::debug!(
-                        "notification from service {} ignored",
-                        frame.service_info.service_id()
-                    );
+                    log::debug!("notification from service {} ignored", frame.service_info.service_id());
                     return;
                 }
                 let tx = lock(&self.routes).action_subs.get(&handle).cloned();
@@ -406,10 +354,7 @@ impl Connection {
                     Err(e) => log::warn!("undecodable ActionNotification on handle {handle}: {e}"),
                 }
             }
-            other => log::warn!(
-                "unsupported frame type {other:?} ({}) dropped",
-                frame.frame_info.frame_type
-            ),
+            other => log::warn!("unsupported frame type {other:?} ({}) dropped", frame.frame_info.frame_type),
         }
     }
 }
@@ -433,9 +378,7 @@ impl ActionSubscription {
         let deadline = Instant::now() + timeout;
         let got = loop {
             if self.conn.interrupt.is_raised() {
-                return Err(KortexError::Interrupted {
-                    call: "ActionTopic notification",
-                });
+                return Err(KortexError::Interrupted { call: "ActionTopic notification" });
             }
             let left = deadline.saturating_duration_since(Instant::now());
             match self.rx.recv_timeout(left.min(WAIT_SLICE)) {
@@ -445,19 +388,15 @@ impl ActionSubscription {
         };
         match got {
             Ok(n) => Ok(n),
-            Err(RecvTimeoutError::Timeout) => Err(KortexError::Timeout {
-                call: "ActionTopic notification",
-                timeout_ms: timeout.as_millis(),
-            }),
-            Err(RecvTimeoutError::Disconnected) if self.conn.is_alive() => {
-                Err(KortexError::SubscriptionEnded {
-                    handle: self.handle,
-                })
+            Err(RecvTimeoutError::Timeout) => {
+                Err(KortexError::Timeout { call: "ActionTopic notification", timeout_ms: timeout.as_millis() })
             }
-            Err(RecvTimeoutError::Disconnected) => Err(KortexError::ConnectionLost {
-                call: "ActionTopic notification",
-                reason: self.conn.dead_reason(),
-            }),
+            Err(RecvTimeoutError::Disconnected) if self.conn.is_alive() => {
+                Err(KortexError::SubscriptionEnded { handle: self.handle })
+            }
+            Err(RecvTimeoutError::Disconnected) => {
+                Err(KortexError::ConnectionLost { call: "ActionTopic notification", reason: self.conn.dead_reason() })
+            }
         }
     }
 }
@@ -506,10 +445,7 @@ impl KortexClient {
 
     /// Session id of the current connection, `None` if it is down.
     pub fn session_id(&self) -> Option<u16> {
-        lock(&self.inner.conn)
-            .as_ref()
-            .filter(|c| c.is_alive())
-            .map(|c| c.session())
+        lock(&self.inner.conn).as_ref().filter(|c| c.is_alive()).map(|c| c.session())
     }
 
     /// How many connections (each with its own session) were opened so far.
@@ -563,21 +499,15 @@ impl KortexClient {
         if pinned.is_some() && !stop {
             return Err(KortexError::ConnectionLost {
                 call: uids::uid_name(uid),
-                reason: "the link dropped during the motion sequence, which does not go on on a new session"
-                    .into(),
+                reason: "the link dropped during the motion sequence, which does not go on on a new session".into(),
             });
         }
         if stop && self.inner.interrupt.is_raised() {
             // The stop session has sent Stop already; do not spend seconds reconnecting.
-            return Err(KortexError::Interrupted {
-                call: uids::uid_name(uid),
-            });
+            return Err(KortexError::Interrupted { call: uids::uid_name(uid) });
         }
         if let Some(c) = slot.as_ref().filter(|c| !c.is_alive()) {
-            log::info!(
-                "Kortex connection {} is down; reconnecting with a new session",
-                c.generation
-            );
+            log::info!("Kortex connection {} is down; reconnecting with a new session", c.generation);
         }
         let conn = self.open()?;
         *slot = Some(conn.clone());
@@ -594,10 +524,7 @@ impl KortexClient {
         let addr_text = format!("{}:{}", cfg.host, cfg.port);
         let addrs: Vec<SocketAddr> = addr_text
             .to_socket_addrs()
-            .map_err(|e| KortexError::Resolve {
-                addr: addr_text.clone(),
-                reason: e.to_string(),
-            })?
+            .map_err(|e| KortexError::Resolve { addr: addr_text.clone(), reason: e.to_string() })?
             .collect();
         let mut last_err = None;
         let mut stream = None;
@@ -613,8 +540,7 @@ impl KortexClient {
         let stream = match stream {
             Some(s) => s,
             None => {
-                let source = last_err
-                    .unwrap_or_else(|| std::io::Error::other("address resolved to nothing"));
+                let source = last_err.unwrap_or_else(|| std::io::Error::other("address resolved to nothing"));
                 return Err(KortexError::Connect {
                     addr: addr_text,
                     timeout_ms: cfg.connect_timeout.as_millis(),
@@ -628,17 +554,11 @@ impl KortexClient {
             source,
         };
         stream.set_nodelay(true).map_err(io_err)?;
-        stream
-            .set_write_timeout(Some(cfg.call_timeout))
-            .map_err(io_err)?;
+        stream.set_write_timeout(Some(cfg.call_timeout)).map_err(io_err)?;
         let reader = stream.try_clone().map_err(io_err)?;
         let generation = self.inner.generation.fetch_add(1, Ordering::SeqCst) + 1;
-        let conn = Arc::new(Connection::new(
-            generation,
-            stream,
-            self.inner.interrupt.clone(),
-            self.inner.motion_sent.clone(),
-        ));
+        let conn =
+            Arc::new(Connection::new(generation, stream, self.inner.interrupt.clone(), self.inner.motion_sent.clone()));
         let reader_thread = {
             let conn = conn.clone();
             thread::Builder::new()
@@ -657,10 +577,7 @@ impl KortexClient {
             let _ = reader_thread.join();
             return Err(e);
         }
-        log::info!(
-            "Kortex session {} open on {addr_text} (connection {generation})",
-            conn.session()
-        );
+        log::info!("Kortex session {} open on {addr_text} (connection {generation})", conn.session());
         let ka_thread = {
             let conn = conn.clone();
             thread::Builder::new()
@@ -680,12 +597,7 @@ impl KortexClient {
     /// If the connection turns out to be dead, an idempotent call (a read,
     /// Stop, ClearFaults…) is sent once more on a fresh session. A motion
     /// command never is: the caller gets `ConnectionLost` and decides.
-    pub fn call_raw(
-        &self,
-        uid: u32,
-        payload: Vec<u8>,
-        timeout: Duration,
-    ) -> Result<Vec<u8>, KortexError> {
+    pub fn call_raw(&self, uid: u32, payload: Vec<u8>, timeout: Duration) -> Result<Vec<u8>, KortexError> {
         let retry = is_retry_safe(uid).then(|| payload.clone());
         let timeout = if uid == uids::STOP && self.inner.interrupt.is_raised() {
             timeout.min(INTERRUPTED_STOP_TIMEOUT)
@@ -693,14 +605,8 @@ impl KortexClient {
             timeout
         };
         match (self.connection_for(uid)?.call(uid, payload, timeout), retry) {
-            (
-                Err(e @ (KortexError::ConnectionLost { .. } | KortexError::Send { .. })),
-                Some(payload),
-            ) => {
-                log::info!(
-                    "{}: {e}; retrying once on a new session",
-                    uids::uid_name(uid)
-                );
+            (Err(e @ (KortexError::ConnectionLost { .. } | KortexError::Send { .. })), Some(payload)) => {
+                log::info!("{}: {e}; retrying once on a new session", uids::uid_name(uid));
                 self.connection_for(uid)?.call(uid, payload, timeout)
             }
             (result, _) => result,
@@ -714,16 +620,11 @@ impl KortexClient {
         expected: &'static str,
     ) -> Result<M, KortexError> {
         let reply = self.call_raw(uid, input.encode_to_vec(), self.inner.cfg.call_timeout)?;
-        M::decode(&reply[..]).map_err(|source| KortexError::BadReply {
-            call: uids::uid_name(uid),
-            expected,
-            source,
-        })
+        M::decode(&reply[..]).map_err(|source| KortexError::BadReply { call: uids::uid_name(uid), expected, source })
     }
 
     fn call_empty(&self, uid: u32, input: &impl Message) -> Result<(), KortexError> {
-        self.call_raw(uid, input.encode_to_vec(), self.inner.cfg.call_timeout)
-            .map(|_| ())
+        self.call_raw(uid, input.encode_to_vec(), self.inner.cfg.call_timeout).map(|_| ())
     }
 
     /// Subscribes to ActionTopic (empty NotificationOptions, as the examples).
@@ -734,12 +635,10 @@ impl KortexClient {
             common::NotificationOptions::default().encode_to_vec(),
             self.inner.cfg.call_timeout,
         )?;
-        let handle = common::NotificationHandle::decode(&reply[..]).map_err(|source| {
-            KortexError::BadReply {
-                call: "OnNotificationActionTopic",
-                expected: "NotificationHandle",
-                source,
-            }
+        let handle = common::NotificationHandle::decode(&reply[..]).map_err(|source| KortexError::BadReply {
+            call: "OnNotificationActionTopic",
+            expected: "NotificationHandle",
+            source,
         })?;
         let (tx, rx) = unbounded();
         {
@@ -749,29 +648,19 @@ impl KortexClient {
                 r.action_subs.insert(handle.identifier as u16, tx);
             }
         }
-        Ok(ActionSubscription {
-            handle: handle.identifier,
-            generation: conn.generation,
-            rx,
-            conn,
-        })
+        Ok(ActionSubscription { handle: handle.identifier, generation: conn.generation, rx, conn })
     }
 
     /// Ends a subscription. A subscription of a connection that has since
     /// died is already gone on the arm's side, so nothing is sent for it.
     pub fn unsubscribe(&self, sub: &ActionSubscription) -> Result<(), KortexError> {
-        lock(&sub.conn.routes)
-            .action_subs
-            .remove(&(sub.handle as u16));
+        lock(&sub.conn.routes).action_subs.remove(&(sub.handle as u16));
         let current = lock(&self.inner.conn).clone();
         match current {
             Some(c) if c.generation == sub.generation && c.is_alive() => c
                 .call(
                     uids::UNSUBSCRIBE,
-                    common::NotificationHandle {
-                        identifier: sub.handle,
-                    }
-                    .encode_to_vec(),
+                    common::NotificationHandle { identifier: sub.handle }.encode_to_vec(),
                     self.inner.cfg.call_timeout,
                 )
                 .map(|_| ()),
@@ -785,23 +674,14 @@ impl KortexClient {
     }
 
     /// Ad-hoc reach_pose action with a Cartesian speed constraint.
-    pub fn reach_pose(
-        &self,
-        target: &base::Pose,
-        speed: Option<base::CartesianSpeed>,
-    ) -> Result<(), KortexError> {
+    pub fn reach_pose(&self, target: &base::Pose, speed: Option<base::CartesianSpeed>) -> Result<(), KortexError> {
         self.execute_action(&reach_pose_action(target, speed))
     }
 
-    pub fn read_all_actions(
-        &self,
-        action_type: base::ActionType,
-    ) -> Result<Vec<base::Action>, KortexError> {
+    pub fn read_all_actions(&self, action_type: base::ActionType) -> Result<Vec<base::Action>, KortexError> {
         let list: base::ActionList = self.call(
             uids::READ_ALL_ACTIONS,
-            &base::RequestedActionType {
-                action_type: action_type as i32,
-            },
+            &base::RequestedActionType { action_type: action_type as i32 },
             "ActionList",
         )?;
         Ok(list.action_list)
@@ -810,11 +690,7 @@ impl KortexClient {
     /// Looks up a stored REACH_JOINT_ANGLES action by name (the examples' way to find "Home").
     pub fn find_joint_action(&self, name: &str) -> Result<base::ActionHandle, KortexError> {
         let actions = self.read_all_actions(base::ActionType::ReachJointAngles)?;
-        match actions
-            .iter()
-            .find(|a| a.name == name)
-            .and_then(|a| a.handle)
-        {
+        match actions.iter().find(|a| a.name == name).and_then(|a| a.handle) {
             Some(h) => Ok(h),
             None => Err(KortexError::ActionNotFound {
                 name: name.to_owned(),
@@ -824,27 +700,19 @@ impl KortexClient {
         }
     }
 
-    pub fn execute_action_from_reference(
-        &self,
-        handle: &base::ActionHandle,
-    ) -> Result<(), KortexError> {
+    pub fn execute_action_from_reference(&self, handle: &base::ActionHandle) -> Result<(), KortexError> {
         self.call_empty(uids::EXECUTE_ACTION_FROM_REFERENCE, handle)
     }
 
     /// Gripper position command, 0 = open … 1 = closed, finger 1 (as the examples).
     pub fn send_gripper_position(&self, position: f64) -> Result<(), KortexError> {
         if !position.is_finite() || !(0.0..=1.0).contains(&position) {
-            return Err(KortexError::InvalidArgument(format!(
-                "gripper position {position} is outside 0..1"
-            )));
+            return Err(KortexError::InvalidArgument(format!("gripper position {position} is outside 0..1")));
         }
         let cmd = base::GripperCommand {
             mode: base::GripperMode::GripperPosition as i32,
             gripper: Some(base::Gripper {
-                finger: vec![base::Finger {
-                    finger_identifier: 1,
-                    value: position as f32,
-                }],
+                finger: vec![base::Finger { finger_identifier: 1, value: position as f32 }],
             }),
             duration: 0,
         };
@@ -859,20 +727,14 @@ impl KortexClient {
     pub fn get_measured_gripper_position(&self) -> Result<Option<f32>, KortexError> {
         let g: base::Gripper = self.call(
             uids::GET_MEASURED_GRIPPER_MOVEMENT,
-            &base::GripperRequest {
-                mode: base::GripperMode::GripperPosition as i32,
-            },
+            &base::GripperRequest { mode: base::GripperMode::GripperPosition as i32 },
             "Gripper",
         )?;
         Ok(g.finger.first().map(|f| f.value))
     }
 
     pub fn get_arm_state(&self) -> Result<base::ArmStateInformation, KortexError> {
-        self.call(
-            uids::GET_ARM_STATE,
-            &common::Empty {},
-            "ArmStateInformation",
-        )
+        self.call(uids::GET_ARM_STATE, &common::Empty {}, "ArmStateInformation")
     }
 
     pub fn stop(&self) -> Result<(), KortexError> {
@@ -938,14 +800,12 @@ fn is_retry_safe(uid: u32) -> bool {
 pub fn reach_pose_action(target: &base::Pose, speed: Option<base::CartesianSpeed>) -> base::Action {
     base::Action {
         name: "graspd reach_pose".into(),
-        action_parameters: Some(base::action::ActionParameters::ReachPose(
-            base::ConstrainedPose {
-                target_pose: Some(*target),
-                constraint: speed.map(|s| base::CartesianTrajectoryConstraint {
-                    r#type: Some(base::cartesian_trajectory_constraint::Type::Speed(s)),
-                }),
-            },
-        )),
+        action_parameters: Some(base::action::ActionParameters::ReachPose(base::ConstrainedPose {
+            target_pose: Some(*target),
+            constraint: speed.map(|s| base::CartesianTrajectoryConstraint {
+                r#type: Some(base::cartesian_trajectory_constraint::Type::Speed(s)),
+            }),
+        })),
         ..Default::default()
     }
 }
@@ -993,13 +853,9 @@ mod tests {
 
     #[test]
     fn only_idempotent_calls_are_retried() {
-        for uid in [
-            uids::GET_ARM_STATE,
-            uids::STOP,
-            uids::CLEAR_FAULTS,
-            uids::APPLY_EMERGENCY_STOP,
-            uids::READ_ALL_ACTIONS,
-        ] {
+        for uid in
+            [uids::GET_ARM_STATE, uids::STOP, uids::CLEAR_FAULTS, uids::APPLY_EMERGENCY_STOP, uids::READ_ALL_ACTIONS]
+        {
             assert!(is_retry_safe(uid), "{}", uids::uid_name(uid));
         }
         for uid in [
@@ -1041,22 +897,9 @@ mod tests {
         let (conn, _peer) = test_conn();
         let (tx, rx) = unbounded();
         lock(&conn.routes).action_subs.insert(3, tx);
-        let n = base::ActionNotification {
-            action_event: base::ActionEvent::ActionEnd as i32,
-            ..Default::default()
-        };
-        conn.dispatch(KortexFrame::notification(
-            7,
-            3,
-            uids::ON_NOTIFICATION_ACTION_TOPIC,
-            n.encode_to_vec(),
-        ));
-        conn.dispatch(KortexFrame::notification(
-            7,
-            9,
-            uids::ON_NOTIFICATION_ACTION_TOPIC,
-            n.encode_to_vec(),
-        ));
+        let n = base::ActionNotification { action_event: base::ActionEvent::ActionEnd as i32, ..Default::default() };
+        conn.dispatch(KortexFrame::notification(7, 3, uids::ON_NOTIFICATION_ACTION_TOPIC, n.encode_to_vec()));
+        conn.dispatch(KortexFrame::notification(7, 9, uids::ON_NOTIFICATION_ACTION_TOPIC, n.encode_to_vec()));
         assert_eq!(rx.try_recv().unwrap(), n);
         assert!(rx.try_recv().is_err(), "handle 9 is not ours");
     }
@@ -1066,14 +909,7 @@ mod tests {
         let req = KortexFrame::request(7, 3, uids::EXECUTE_ACTION, vec![]);
         let f = KortexFrame::error_response_to(&req, 7, 3, 22, "robot in fault");
         match KortexError::from_error_frame("ExecuteAction", &f) {
-            KortexError::Server {
-                code,
-                code_name,
-                sub_code,
-                sub_name,
-                text,
-                ..
-            } => {
+            KortexError::Server { code, code_name, sub_code, sub_name, text, .. } => {
                 assert_eq!((code, sub_code), (3, 22));
                 assert_eq!(code_name, "ERROR_DEVICE");
                 assert_eq!(sub_name, "ROBOT_IN_FAULT");
@@ -1085,9 +921,7 @@ mod tests {
         let mut bare = KortexFrame::response_to(&req, 7, vec![]);
         bare.frame_info.error_code = 1;
         bare.frame_info.sub_error_code = 5;
-        assert!(
-            KortexError::from_error_frame("X", &bare).is_sub_code(SubErrorCodes::UnsupportedMethod)
-        );
+        assert!(KortexError::from_error_frame("X", &bare).is_sub_code(SubErrorCodes::UnsupportedMethod));
     }
 
     /// Bounded property test: arbitrary frames never panic the dispatcher.
@@ -1106,10 +940,8 @@ mod tests {
         for _ in 0..20_000 {
             let mut f = KortexFrame::request(0, 0, 0, vec![]);
             f.frame_info = super::super::codec::FrameInfo::from_word(next() as u32);
-            f.message_info =
-                super::super::codec::MessageInfo::from_word((next() as u32) & 0xFFFF_0003);
-            f.service_info =
-                super::super::codec::ServiceInfo::from_word(next() as u32 & 0xF002_FFFF);
+            f.message_info = super::super::codec::MessageInfo::from_word((next() as u32) & 0xFFFF_0003);
+            f.service_info = super::super::codec::ServiceInfo::from_word(next() as u32 & 0xF002_FFFF);
             f.payload = (0..next() % 24).map(|_| next() as u8).collect();
             conn.dispatch(f);
         }

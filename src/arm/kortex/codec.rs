@@ -25,9 +25,7 @@ pub const SERVICE_VERSION: u8 = 1;
 
 #[derive(Debug, Error)]
 pub enum CodecError {
-    #[error(
-        "bad frame magic {found:02x?}: the stream is out of sync or this is not a Kortex port"
-    )]
+    #[error("bad frame magic {found:02x?}: the stream is out of sync or this is not a Kortex port")]
     BadMagic { found: [u8; 8] },
     #[error("frame length 0 is not valid (a Kortex frame always carries a header)")]
     EmptyFrame,
@@ -91,11 +89,7 @@ pub struct FrameInfo {
 
 impl FrameInfo {
     pub fn new(frame_type: FrameType) -> Self {
-        Self {
-            version: HEADER_VERSION,
-            frame_type: frame_type as u8,
-            ..Self::default()
-        }
+        Self { version: HEADER_VERSION, frame_type: frame_type as u8, ..Self::default() }
     }
     pub fn to_word(self) -> u32 {
         (u32::from(self.version & 0xF) << 28)
@@ -127,10 +121,7 @@ impl MessageInfo {
         (u32::from(self.session_id) << 16) | u32::from(self.message_id)
     }
     pub fn from_word(w: u32) -> Self {
-        Self {
-            session_id: (w >> 16) as u16,
-            message_id: (w & 0xFFFF) as u16,
-        }
+        Self { session_id: (w >> 16) as u16, message_id: (w & 0xFFFF) as u16 }
     }
 }
 
@@ -143,10 +134,7 @@ pub struct ServiceInfo {
 
 impl ServiceInfo {
     pub fn new(uid: u32) -> Self {
-        Self {
-            version: SERVICE_VERSION,
-            uid: uid & 0x0FFF_FFFF,
-        }
+        Self { version: SERVICE_VERSION, uid: uid & 0x0FFF_FFFF }
     }
     pub fn service_id(self) -> u16 {
         ((self.uid >> 16) & 0x0FFF) as u16
@@ -158,10 +146,7 @@ impl ServiceInfo {
         (u32::from(self.version & 0xF) << 28) | (self.uid & 0x0FFF_FFFF)
     }
     pub fn from_word(w: u32) -> Self {
-        Self {
-            version: (w >> 28) as u8,
-            uid: w & 0x0FFF_FFFF,
-        }
+        Self { version: (w >> 28) as u8, uid: w & 0x0FFF_FFFF }
     }
 }
 
@@ -179,10 +164,7 @@ impl KortexFrame {
     pub fn request(session_id: u16, message_id: u16, uid: u32, payload: Vec<u8>) -> Self {
         Self {
             frame_info: FrameInfo::new(FrameType::Request),
-            message_info: MessageInfo {
-                session_id,
-                message_id,
-            },
+            message_info: MessageInfo { session_id, message_id },
             service_info: ServiceInfo::new(uid),
             payload,
         }
@@ -192,23 +174,14 @@ impl KortexFrame {
     pub fn response_to(req: &KortexFrame, session_id: u16, payload: Vec<u8>) -> Self {
         Self {
             frame_info: FrameInfo::new(FrameType::Response),
-            message_info: MessageInfo {
-                session_id,
-                message_id: req.message_info.message_id,
-            },
+            message_info: MessageInfo { session_id, message_id: req.message_info.message_id },
             service_info: req.service_info,
             payload,
         }
     }
 
     /// An error reply (§2.5): type 3, error nibble + sub-code in frame_info and an `Error` payload.
-    pub fn error_response_to(
-        req: &KortexFrame,
-        session_id: u16,
-        code: u8,
-        sub_code: u16,
-        text: &str,
-    ) -> Self {
+    pub fn error_response_to(req: &KortexFrame, session_id: u16, code: u8, sub_code: u16, text: &str) -> Self {
         let err = ErrorMsg {
             error_code: i32::from(code),
             error_sub_code: u32::from(sub_code),
@@ -224,10 +197,7 @@ impl KortexFrame {
     pub fn notification(session_id: u16, handle: u16, topic_uid: u32, payload: Vec<u8>) -> Self {
         Self {
             frame_info: FrameInfo::new(FrameType::Notification),
-            message_info: MessageInfo {
-                session_id,
-                message_id: handle,
-            },
+            message_info: MessageInfo { session_id, message_id: handle },
             service_info: ServiceInfo::new(topic_uid),
             payload,
         }
@@ -257,11 +227,7 @@ impl KortexFrame {
     /// Length of the serialized Frame; same field rules as prost's generated
     /// code (header always present, empty payload elided).
     fn body_len(&self, header: &HeaderMsg) -> usize {
-        let payload = if self.payload.is_empty() {
-            0
-        } else {
-            prost::encoding::bytes::encoded_len(2, &self.payload)
-        };
+        let payload = if self.payload.is_empty() { 0 } else { prost::encoding::bytes::encoded_len(2, &self.payload) };
         prost::encoding::message::encoded_len(1, header) + payload
     }
 
@@ -274,9 +240,7 @@ impl KortexFrame {
 
     fn checked_len(&self, header: &HeaderMsg) -> Result<usize, CodecError> {
         if self.payload.len() > MAX_PAYLOAD_LEN {
-            return Err(CodecError::PayloadTooLarge {
-                len: self.payload.len(),
-            });
+            return Err(CodecError::PayloadTooLarge { len: self.payload.len() });
         }
         let len = self.body_len(header);
         if len > MAX_FRAME_LEN {
@@ -317,10 +281,7 @@ impl KortexFrame {
         }
         let declared = (header.payload_info & 0x00FF_FFFF) as usize;
         if declared != msg.payload.len() {
-            return Err(CodecError::PayloadLengthMismatch {
-                declared,
-                actual: msg.payload.len(),
-            });
+            return Err(CodecError::PayloadLengthMismatch { declared, actual: msg.payload.len() });
         }
         Ok(Self {
             frame_info,
@@ -354,12 +315,7 @@ fn read_full<R: Read>(r: &mut R, buf: &mut [u8]) -> Result<bool, CodecError> {
     while got < buf.len() {
         match r.read(&mut buf[got..]) {
             Ok(0) if got == 0 => return Ok(false),
-            Ok(0) => {
-                return Err(CodecError::Truncated {
-                    expected: buf.len(),
-                    got,
-                })
-            }
+            Ok(0) => return Err(CodecError::Truncated { expected: buf.len(), got }),
             Ok(n) => got += n,
             Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
             Err(e) => return Err(CodecError::Io(e)),
@@ -438,23 +394,14 @@ mod tests {
     use crate::arm::kortex::uids;
 
     fn hex(s: &str) -> Vec<u8> {
-        s.split_whitespace()
-            .map(|b| u8::from_str_radix(b, 16).expect("hex byte"))
-            .collect()
+        s.split_whitespace().map(|b| u8::from_str_radix(b, 16).expect("hex byte")).collect()
     }
 
     fn roundtrip(wire: &[u8]) -> KortexFrame {
         let f = read_frame(&mut &wire[..]).expect("decodes");
-        assert_eq!(
-            f.encode().expect("encodes"),
-            wire,
-            "re-encoding must give the same bytes"
-        );
+        assert_eq!(f.encode().expect("encodes"), wire, "re-encoding must give the same bytes");
         // The hand-rolled field writer agrees with prost's generated encoder.
-        let msg = FrameMsg {
-            header: Some(f.header_msg()),
-            payload: f.payload.clone(),
-        };
+        let msg = FrameMsg { header: Some(f.header_msg()), payload: f.payload.clone() };
         assert_eq!(f.encode_body().unwrap(), msg.encode_to_vec());
         f
     }
@@ -481,10 +428,7 @@ mod tests {
         let f = roundtrip(&wire);
         assert_eq!(f.frame_type(), Some(FrameType::Request));
         assert_eq!(f.uid(), uids::CREATE_SESSION);
-        assert_eq!(
-            session::CreateSessionInfo::decode(&f.payload[..]).unwrap(),
-            info
-        );
+        assert_eq!(session::CreateSessionInfo::decode(&f.payload[..]).unwrap(), info);
     }
 
     // §2.6 B
@@ -492,19 +436,10 @@ mod tests {
     fn example_b_create_session_response() {
         let wire = hex("07 78 45 74 52 6f 4b 07 00 00 00 11 0a 0f 0d 00 00 00 13 15 01 00 07 00 1d 01 00 01 10");
         let req = KortexFrame::request(0, 1, uids::CREATE_SESSION, vec![]);
-        assert_eq!(
-            KortexFrame::response_to(&req, 7, vec![]).encode().unwrap(),
-            wire
-        );
+        assert_eq!(KortexFrame::response_to(&req, 7, vec![]).encode().unwrap(), wire);
         let f = roundtrip(&wire);
         assert_eq!(f.frame_info.to_word(), 0x1300_0000);
-        assert_eq!(
-            f.message_info,
-            MessageInfo {
-                session_id: 7,
-                message_id: 1
-            }
-        );
+        assert_eq!(f.message_info, MessageInfo { session_id: 7, message_id: 1 });
         assert_eq!(f.service_info.to_word(), 0x1001_0001);
         assert!(f.payload.is_empty());
     }
@@ -513,12 +448,7 @@ mod tests {
     #[test]
     fn example_c_keep_alive() {
         let wire = hex("07 78 45 74 52 6f 4b 07 00 00 00 11 0a 0f 0d 00 00 00 11 15 04 00 07 00 1d 03 00 01 10");
-        assert_eq!(
-            KortexFrame::request(7, 4, uids::KEEP_ALIVE, vec![])
-                .encode()
-                .unwrap(),
-            wire
-        );
+        assert_eq!(KortexFrame::request(7, 4, uids::KEEP_ALIVE, vec![]).encode().unwrap(), wire);
         roundtrip(&wire);
     }
 
@@ -537,19 +467,9 @@ mod tests {
         );
         let handle = common::NotificationHandle { identifier: 3 };
         assert_eq!(handle.encode_to_vec(), hex("08 03"));
-        assert_eq!(
-            KortexFrame::response_to(&built, 7, handle.encode_to_vec())
-                .encode()
-                .unwrap(),
-            resp
-        );
+        assert_eq!(KortexFrame::response_to(&built, 7, handle.encode_to_vec()).encode().unwrap(), resp);
         let f = roundtrip(&resp);
-        assert_eq!(
-            common::NotificationHandle::decode(&f.payload[..])
-                .unwrap()
-                .identifier,
-            3
-        );
+        assert_eq!(common::NotificationHandle::decode(&f.payload[..]).unwrap().identifier, 3);
     }
 
     // §2.6 E
@@ -558,30 +478,16 @@ mod tests {
         let payload = hex("12 04 6d 6f 76 65 4a 16 0a 14 0d 00 00 00 3f 1d cd cc cc 3e 25 00 00 b4 42 35 00 00 b4 42");
         let action = base::Action {
             name: "move".into(),
-            action_parameters: Some(base::action::ActionParameters::ReachPose(
-                base::ConstrainedPose {
-                    target_pose: Some(base::Pose {
-                        x: 0.5,
-                        y: 0.0,
-                        z: 0.4,
-                        theta_x: 90.0,
-                        theta_y: 0.0,
-                        theta_z: 90.0,
-                    }),
-                    constraint: None,
-                },
-            )),
+            action_parameters: Some(base::action::ActionParameters::ReachPose(base::ConstrainedPose {
+                target_pose: Some(base::Pose { x: 0.5, y: 0.0, z: 0.4, theta_x: 90.0, theta_y: 0.0, theta_z: 90.0 }),
+                constraint: None,
+            })),
             ..Default::default()
         };
         assert_eq!(action.encode_to_vec(), payload);
         let mut wire = hex("07 78 45 74 52 6f 4b 07 00 00 00 36 0a 14 0d 00 00 00 11 15 03 00 07 00 1d 30 00 02 10 25 1e 00 00 00 12 1e");
         wire.extend_from_slice(&payload);
-        assert_eq!(
-            KortexFrame::request(7, 3, uids::EXECUTE_ACTION, action.encode_to_vec())
-                .encode()
-                .unwrap(),
-            wire
-        );
+        assert_eq!(KortexFrame::request(7, 3, uids::EXECUTE_ACTION, action.encode_to_vec()).encode().unwrap(), wire);
         let f = roundtrip(&wire);
         assert_eq!(base::Action::decode(&f.payload[..]).unwrap(), action);
     }
@@ -589,10 +495,9 @@ mod tests {
     // §2.6 F
     #[test]
     fn example_f_action_end_notification() {
-        let wire = hex(
-            "07 78 45 74 52 6f 4b 07 00 00 00 29 0a 14 0d 00 00 00 15 15 03 00 07 00 1d 6a 00 02 10 25 11 00 00 00
-             12 11 08 01 12 05 08 90 4e 10 06 1a 06 08 80 e2 cf aa 06",
-        );
+        let wire =
+            hex("07 78 45 74 52 6f 4b 07 00 00 00 29 0a 14 0d 00 00 00 15 15 03 00 07 00 1d 6a 00 02 10 25 11 00 00 00
+             12 11 08 01 12 05 08 90 4e 10 06 1a 06 08 80 e2 cf aa 06");
         let note = base::ActionNotification {
             action_event: base::ActionEvent::ActionEnd as i32,
             handle: Some(base::ActionHandle {
@@ -600,36 +505,24 @@ mod tests {
                 action_type: base::ActionType::ReachPose as i32,
                 permission: 0,
             }),
-            timestamp: Some(common::Timestamp {
-                sec: 1_700_000_000,
-                usec: 0,
-            }),
+            timestamp: Some(common::Timestamp { sec: 1_700_000_000, usec: 0 }),
             ..Default::default()
         };
-        let built = KortexFrame::notification(
-            7,
-            3,
-            uids::ON_NOTIFICATION_ACTION_TOPIC,
-            note.encode_to_vec(),
-        );
+        let built = KortexFrame::notification(7, 3, uids::ON_NOTIFICATION_ACTION_TOPIC, note.encode_to_vec());
         assert_eq!(built.encode().unwrap(), wire);
         assert_eq!(built.service_info.to_word(), 0x1002_006a);
         assert_eq!(built.message_info.to_word(), 0x0007_0003);
         let f = roundtrip(&wire);
         assert_eq!(f.frame_type(), Some(FrameType::Notification));
-        assert_eq!(
-            base::ActionNotification::decode(&f.payload[..]).unwrap(),
-            note
-        );
+        assert_eq!(base::ActionNotification::decode(&f.payload[..]).unwrap(), note);
     }
 
     // §2.6 G
     #[test]
     fn example_g_error_response() {
-        let wire = hex(
-            "07 78 45 74 52 6f 4b 07 00 00 00 2c 0a 14 0d 16 30 00 13 15 03 00 07 00 1d 30 00 02 10 25 14 00 00 00
-             12 14 08 03 10 16 1a 0e 72 6f 62 6f 74 20 69 6e 20 66 61 75 6c 74",
-        );
+        let wire =
+            hex("07 78 45 74 52 6f 4b 07 00 00 00 2c 0a 14 0d 16 30 00 13 15 03 00 07 00 1d 30 00 02 10 25 14 00 00 00
+             12 14 08 03 10 16 1a 0e 72 6f 62 6f 74 20 69 6e 20 66 61 75 6c 74");
         let req = KortexFrame::request(7, 3, uids::EXECUTE_ACTION, vec![]);
         let built = KortexFrame::error_response_to(&req, 7, 3, 22, "robot in fault");
         assert_eq!(built.frame_info.to_word(), 0x1300_3016);
@@ -639,33 +532,18 @@ mod tests {
         assert_eq!(f.frame_info.error_code, 3);
         assert_eq!(f.frame_info.sub_error_code, 22);
         let e = ErrorMsg::decode(&f.payload[..]).unwrap();
-        assert_eq!(
-            (e.error_code, e.error_sub_code, e.error_sub_string.as_str()),
-            (3, 22, "robot in fault")
-        );
+        assert_eq!((e.error_code, e.error_sub_code, e.error_sub_string.as_str()), (3, 22, "robot in fault"));
     }
 
     #[test]
     fn bit_layouts_cover_every_field() {
-        let fi = FrameInfo {
-            version: 1,
-            frame_type: 5,
-            device_id: 0xAB,
-            error_code: 0xC,
-            sub_error_code: 0xDEF,
-        };
+        let fi = FrameInfo { version: 1, frame_type: 5, device_id: 0xAB, error_code: 0xC, sub_error_code: 0xDEF };
         assert_eq!(fi.to_word(), 0x15AB_CDEF);
         assert_eq!(FrameInfo::from_word(0x15AB_CDEF), fi);
-        let mi = MessageInfo {
-            session_id: 0x1234,
-            message_id: 0xFFFF,
-        };
+        let mi = MessageInfo { session_id: 0x1234, message_id: 0xFFFF };
         assert_eq!(MessageInfo::from_word(mi.to_word()), mi);
         let si = ServiceInfo::from_word(0x1FFF_0001);
-        assert_eq!(
-            (si.version, si.service_id(), si.function_id()),
-            (1, 0xFFF, 1)
-        );
+        assert_eq!((si.version, si.service_id(), si.function_id()), (1, 0xFFF, 1));
     }
 
     #[test]
@@ -674,28 +552,19 @@ mod tests {
         p[..8].copy_from_slice(&MAGIC);
         assert!(matches!(parse_prefix(&p), Err(CodecError::EmptyFrame)));
         p[8..].copy_from_slice(&((MAX_FRAME_LEN as u32) + 1).to_be_bytes());
-        assert!(matches!(
-            parse_prefix(&p),
-            Err(CodecError::FrameTooLarge { .. })
-        ));
+        assert!(matches!(parse_prefix(&p), Err(CodecError::FrameTooLarge { .. })));
         p[8..].copy_from_slice(&(MAX_FRAME_LEN as u32).to_be_bytes());
         assert_eq!(parse_prefix(&p).unwrap(), MAX_FRAME_LEN);
         p[0] = 0;
         assert!(matches!(parse_prefix(&p), Err(CodecError::BadMagic { .. })));
         let big = KortexFrame::request(1, 1, 0x20030, vec![0; MAX_PAYLOAD_LEN + 1]);
-        assert!(matches!(
-            big.encode(),
-            Err(CodecError::PayloadTooLarge { .. })
-        ));
+        assert!(matches!(big.encode(), Err(CodecError::PayloadTooLarge { .. })));
     }
 
     #[test]
     fn malformed_bodies_are_rejected_not_panicked_on() {
         // No header at all.
-        assert!(matches!(
-            KortexFrame::decode_body(&hex("12 00")),
-            Err(CodecError::MissingHeader)
-        ));
+        assert!(matches!(KortexFrame::decode_body(&hex("12 00")), Err(CodecError::MissingHeader)));
         // Header version 2.
         assert!(matches!(
             KortexFrame::decode_body(&hex("0a 05 0d 00 00 00 21")),
@@ -704,28 +573,14 @@ mod tests {
         // payload_info disagrees with the payload.
         assert!(matches!(
             KortexFrame::decode_body(&hex("0a 0a 0d 00 00 00 13 25 05 00 00 00 12 01 00")),
-            Err(CodecError::PayloadLengthMismatch {
-                declared: 5,
-                actual: 1
-            })
+            Err(CodecError::PayloadLengthMismatch { declared: 5, actual: 1 })
         ));
         // Garbage protobuf.
-        assert!(matches!(
-            KortexFrame::decode_body(&hex("ff ff ff")),
-            Err(CodecError::Protobuf(_))
-        ));
+        assert!(matches!(KortexFrame::decode_body(&hex("ff ff ff")), Err(CodecError::Protobuf(_))));
         // Truncated stream.
-        let wire = KortexFrame::request(7, 4, uids::KEEP_ALIVE, vec![])
-            .encode()
-            .unwrap();
-        assert!(matches!(
-            read_frame(&mut &wire[..20]),
-            Err(CodecError::Truncated { .. })
-        ));
-        assert!(matches!(
-            read_frame(&mut &wire[..0]),
-            Err(CodecError::Closed)
-        ));
+        let wire = KortexFrame::request(7, 4, uids::KEEP_ALIVE, vec![]).encode().unwrap();
+        assert!(matches!(read_frame(&mut &wire[..20]), Err(CodecError::Truncated { .. })));
+        assert!(matches!(read_frame(&mut &wire[..0]), Err(CodecError::Closed)));
     }
 
     /// Issue 15 item 13: a prefix claiming a 16 MB frame is refused by a limited reader
@@ -777,14 +632,9 @@ mod tests {
             seed ^= seed << 17;
             seed
         };
-        let valid = KortexFrame::request(
-            7,
-            3,
-            uids::EXECUTE_ACTION,
-            vec![0x12, 0x04, b'm', b'o', b'v', b'e'],
-        )
-        .encode()
-        .unwrap();
+        let valid = KortexFrame::request(7, 3, uids::EXECUTE_ACTION, vec![0x12, 0x04, b'm', b'o', b'v', b'e'])
+            .encode()
+            .unwrap();
         for i in 0..20_000 {
             let mut input = if i % 2 == 0 {
                 let mut v = valid.clone();
@@ -792,9 +642,7 @@ mod tests {
                     let pos = (next() as usize) % v.len();
                     v[pos] = next() as u8;
                 }
-                v.truncate(
-                    (next() as usize) % (v.len() + 1) + if i % 4 == 0 { v.len() } else { 0 },
-                );
+                v.truncate((next() as usize) % (v.len() + 1) + if i % 4 == 0 { v.len() } else { 0 });
                 v
             } else {
                 let mut v = MAGIC.to_vec();

@@ -71,14 +71,7 @@ impl Default for FakeArmConfig {
         Self {
             username: "admin".into(),
             password: "admin".into(),
-            home_pose: base::Pose {
-                x: 0.457,
-                y: 0.0013,
-                z: 0.434,
-                theta_x: 90.0,
-                theta_y: 0.0,
-                theta_z: 90.0,
-            },
+            home_pose: base::Pose { x: 0.457, y: 0.0013, z: 0.434, theta_x: 90.0, theta_y: 0.0, theta_z: 90.0 },
             default_speed_mps: 0.1,
             time_scale: 1.0,
             home_duration: Duration::from_secs(3),
@@ -104,12 +97,7 @@ pub enum FakeFault {
     /// no notification comes (a hung controller or a half-dead link).
     StallLinkOnNextMove,
     /// The next call of `uid` gets this error reply.
-    ErrorReply {
-        uid: u32,
-        code: ErrorCodes,
-        sub_code: SubErrorCodes,
-        text: String,
-    },
+    ErrorReply { uid: u32, code: ErrorCodes, sub_code: SubErrorCodes, text: String },
     /// The next call of `uid` is recorded and never answered.
     NoReply { uid: u32 },
     /// The next call of `uid` is answered after `delay`.
@@ -125,48 +113,33 @@ impl std::str::FromStr for FakeFault {
     /// `abort[:SUB]`, `drop`, `stall`, `stall-link`, `error:UID:CODE:SUB[:TEXT]`,
     /// `no-reply:UID`, `delay:UID:MS`, `malformed:UID`.
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let bad = |reason: &str| FakeError::BadFault {
-            spec: s.to_owned(),
-            reason: reason.to_owned(),
-        };
+        let bad = |reason: &str| FakeError::BadFault { spec: s.to_owned(), reason: reason.to_owned() };
         let parts: Vec<&str> = s.split(':').collect();
         let uid = |i: usize| -> Result<u32, FakeError> {
             let t = parts.get(i).ok_or_else(|| bad("missing function uid"))?;
-            u32::from_str_radix(t.trim_start_matches("0x"), 16)
-                .map_err(|_| bad("function uid is not hex"))
+            u32::from_str_radix(t.trim_start_matches("0x"), 16).map_err(|_| bad("function uid is not hex"))
         };
         let num = |i: usize, what: &str| -> Result<u32, FakeError> {
-            parts
-                .get(i)
-                .ok_or_else(|| bad(what))?
-                .parse::<u32>()
-                .map_err(|_| bad(what))
+            parts.get(i).ok_or_else(|| bad(what))?.parse::<u32>().map_err(|_| bad(what))
         };
-        let sub =
-            |v: u32| SubErrorCodes::try_from(v as i32).map_err(|_| bad("unknown sub-error code"));
+        let sub = |v: u32| SubErrorCodes::try_from(v as i32).map_err(|_| bad("unknown sub-error code"));
         Ok(match parts[0] {
             "abort" => FakeFault::AbortNextMove {
-                sub_code: if parts.len() > 1 {
-                    sub(num(1, "sub-code")?)?
-                } else {
-                    SubErrorCodes::ControlManualStop
-                },
+                sub_code: if parts.len() > 1 { sub(num(1, "sub-code")?)? } else { SubErrorCodes::ControlManualStop },
             },
             "drop" => FakeFault::DropConnectionOnNextMove,
             "stall" => FakeFault::StallNextMove,
             "stall-link" => FakeFault::StallLinkOnNextMove,
             "error" => FakeFault::ErrorReply {
                 uid: uid(1)?,
-                code: ErrorCodes::try_from(num(2, "error code")? as i32)
-                    .map_err(|_| bad("unknown error code"))?,
+                code: ErrorCodes::try_from(num(2, "error code")? as i32).map_err(|_| bad("unknown error code"))?,
                 sub_code: sub(num(3, "sub-code")?)?,
                 text: parts.get(4..).map(|t| t.join(":")).unwrap_or_default(),
             },
             "no-reply" => FakeFault::NoReply { uid: uid(1)? },
-            "delay" => FakeFault::DelayReply {
-                uid: uid(1)?,
-                delay: Duration::from_millis(u64::from(num(2, "delay in ms")?)),
-            },
+            "delay" => {
+                FakeFault::DelayReply { uid: uid(1)?, delay: Duration::from_millis(u64::from(num(2, "delay in ms")?)) }
+            }
             "malformed" => FakeFault::MalformedReply { uid: uid(1)? },
             _ => {
                 return Err(bad(
@@ -193,12 +166,12 @@ pub fn fault_help() -> String {
     for uid in uids::ALL {
         out.push_str(&format!("  {uid:#07x}  {}\n", uids::uid_name(*uid)));
     }
-    let codes: Vec<String> = (0..=4).filter_map(|v| ErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name()))).collect();
+    let codes: Vec<String> =
+        (0..=4).filter_map(|v| ErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name()))).collect();
     out.push_str(&format!("\nError codes (CODE): {}", codes.join(", ")));
     out.push_str("\nSub-error codes (SUB):\n");
-    let subs: Vec<String> = (0..200)
-        .filter_map(|v| SubErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name())))
-        .collect();
+    let subs: Vec<String> =
+        (0..200).filter_map(|v| SubErrorCodes::try_from(v).ok().map(|c| format!("{v} {}", c.as_str_name()))).collect();
     for row in subs.chunks(4) {
         out.push_str(&format!("  {}\n", row.join(", ")));
     }
@@ -248,8 +221,7 @@ impl Motion {
         let t = if self.duration.is_zero() {
             1.0
         } else {
-            (now.duration_since(self.start).as_secs_f64() / self.duration.as_secs_f64()).min(1.0)
-                as f32
+            (now.duration_since(self.start).as_secs_f64() / self.duration.as_secs_f64()).min(1.0) as f32
         };
         lerp_pose(&self.from, &self.to, t)
     }
@@ -357,35 +329,22 @@ impl FakeKortexServer {
     /// Listens on `addr` (must be loopback; port 0 picks a free one).
     pub fn start(addr: &str, cfg: FakeArmConfig) -> Result<Self, FakeError> {
         // Checked before binding: a fake arm must never be reachable from the network.
-        let wanted: SocketAddr =
-            addr.parse()
-                .map_err(|e: std::net::AddrParseError| FakeError::BadAddress {
-                    addr: addr.to_owned(),
-                    reason: e.to_string(),
-                })?;
+        let wanted: SocketAddr = addr.parse().map_err(|e: std::net::AddrParseError| FakeError::BadAddress {
+            addr: addr.to_owned(),
+            reason: e.to_string(),
+        })?;
         if !wanted.ip().is_loopback() {
             return Err(FakeError::NotLoopback(wanted));
         }
-        let listener = TcpListener::bind(wanted).map_err(|source| FakeError::Bind {
-            addr: addr.to_owned(),
-            source,
-        })?;
-        let local = listener.local_addr().map_err(|source| FakeError::Bind {
-            addr: addr.to_owned(),
-            source,
-        })?;
+        let listener = TcpListener::bind(wanted).map_err(|source| FakeError::Bind { addr: addr.to_owned(), source })?;
+        let local = listener.local_addr().map_err(|source| FakeError::Bind { addr: addr.to_owned(), source })?;
         let now = Instant::now();
         let shared = Arc::new(Shared {
             sim: Mutex::new(ArmSim {
                 pose: cfg.home_pose,
                 motion: None,
                 motion_handle: base::ActionHandle::default(),
-                gripper: GripperMotion {
-                    from: 0.0,
-                    to: 0.0,
-                    start: now,
-                    speed: cfg.gripper_speed_per_s,
-                },
+                gripper: GripperMotion { from: 0.0, to: 0.0, start: now, speed: cfg.gripper_speed_per_s },
                 state: common::ArmState::ArmstateServoingReady as i32,
                 next_motion_id: 1,
             }),
@@ -405,17 +364,10 @@ impl FakeKortexServer {
             thread::Builder::new()
                 .name("fake-arm-accept".into())
                 .spawn(move || accept_loop(&listener, &shared))
-                .map_err(|source| FakeError::Bind {
-                    addr: addr.to_owned(),
-                    source,
-                })?
+                .map_err(|source| FakeError::Bind { addr: addr.to_owned(), source })?
         };
         log::info!("fake Kortex arm listening on {local}");
-        Ok(Self {
-            addr: local,
-            shared,
-            accept: Some(accept),
-        })
+        Ok(Self { addr: local, shared, accept: Some(accept) })
     }
 
     /// Loopback, free port, default behaviour.
@@ -439,10 +391,7 @@ impl FakeKortexServer {
 
     /// The received frames that command motion (see [`uids::is_motion_uid`]).
     pub fn motion_frames(&self) -> Vec<RecordedFrame> {
-        self.frames()
-            .into_iter()
-            .filter(|f| uids::is_motion_uid(f.uid()))
-            .collect()
+        self.frames().into_iter().filter(|f| uids::is_motion_uid(f.uid())).collect()
     }
 
     pub fn clear_frames(&self) {
@@ -542,12 +491,10 @@ fn accept_loop(listener: &TcpListener, shared: &Arc<Shared>) {
         };
         let thread_shared = shared.clone();
         let thread_conn = conn.clone();
-        let spawned = thread::Builder::new()
-            .name(format!("fake-arm-conn-{}", conn.index))
-            .spawn(move || {
-                connection_loop(reader, &thread_conn, &thread_shared);
-                lock(&thread_shared.conns).retain(|c| !Arc::ptr_eq(c, &thread_conn));
-            });
+        let spawned = thread::Builder::new().name(format!("fake-arm-conn-{}", conn.index)).spawn(move || {
+            connection_loop(reader, &thread_conn, &thread_shared);
+            lock(&thread_shared.conns).retain(|c| !Arc::ptr_eq(c, &thread_conn));
+        });
         if spawned.is_err() {
             conn.drop_connection();
             lock(&shared.conns).retain(|c| !Arc::ptr_eq(c, &conn));
@@ -567,22 +514,11 @@ fn connection_loop(mut reader: TcpStream, conn: &Arc<FakeConn>, shared: &Arc<Sha
             }
         };
         if uids::is_motion_uid(frame.uid()) {
-            log::info!(
-                "fake arm: motion command {} on connection {}",
-                uids::uid_name(frame.uid()),
-                conn.index
-            );
+            log::info!("fake arm: motion command {} on connection {}", uids::uid_name(frame.uid()), conn.index);
         }
-        lock(&shared.frames).push(RecordedFrame {
-            connection: conn.index,
-            at: Instant::now(),
-            frame: frame.clone(),
-        });
+        lock(&shared.frames).push(RecordedFrame { connection: conn.index, at: Instant::now(), frame: frame.clone() });
         if frame.frame_type() != Some(FrameType::Request) {
-            log::warn!(
-                "fake arm: ignoring non-request frame type {}",
-                frame.frame_info.frame_type
-            );
+            log::warn!("fake arm: ignoring non-request frame type {}", frame.frame_info.frame_type);
             continue;
         }
         handle_request(&frame, conn, shared);
@@ -607,37 +543,17 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
         log::debug!("fake arm: stalled, not answering {}", uids::uid_name(uid));
         return;
     }
-    if take_fault(
-        shared,
-        |f| matches!(f, FakeFault::NoReply { uid: u } if *u == uid),
-    )
-    .is_some()
-    {
+    if take_fault(shared, |f| matches!(f, FakeFault::NoReply { uid: u } if *u == uid)).is_some() {
         log::info!("fake arm: not answering {} (injected)", uids::uid_name(uid));
         return;
     }
-    let delay = match take_fault(
-        shared,
-        |f| matches!(f, FakeFault::DelayReply { uid: u, .. } if *u == uid),
-    ) {
+    let delay = match take_fault(shared, |f| matches!(f, FakeFault::DelayReply { uid: u, .. } if *u == uid)) {
         Some(FakeFault::DelayReply { delay, .. }) => Some(delay),
         _ => None,
     };
-    let malformed = take_fault(
-        shared,
-        |f| matches!(f, FakeFault::MalformedReply { uid: u } if *u == uid),
-    )
-    .is_some();
-    let injected_error = match take_fault(
-        shared,
-        |f| matches!(f, FakeFault::ErrorReply { uid: u, .. } if *u == uid),
-    ) {
-        Some(FakeFault::ErrorReply {
-            code,
-            sub_code,
-            text,
-            ..
-        }) => Some(Reply::Err(code, sub_code, text)),
+    let malformed = take_fault(shared, |f| matches!(f, FakeFault::MalformedReply { uid: u } if *u == uid)).is_some();
+    let injected_error = match take_fault(shared, |f| matches!(f, FakeFault::ErrorReply { uid: u, .. } if *u == uid)) {
+        Some(FakeFault::ErrorReply { code, sub_code, text, .. }) => Some(Reply::Err(code, sub_code, text)),
         _ => None,
     };
 
@@ -660,9 +576,7 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
     let session = conn.session.load(Ordering::SeqCst);
     let frame = match reply {
         Reply::Ok(payload) => KortexFrame::response_to(req, session, payload),
-        Reply::Err(code, sub, text) => {
-            KortexFrame::error_response_to(req, session, code as u8, sub as u16, &text)
-        }
+        Reply::Err(code, sub, text) => KortexFrame::error_response_to(req, session, code as u8, sub as u16, &text),
     };
     let send = {
         let conn = conn.clone();
@@ -682,12 +596,10 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
     };
     match delay {
         Some(d) => {
-            let _ = thread::Builder::new()
-                .name("fake-arm-delay".into())
-                .spawn(move || {
-                    thread::sleep(d);
-                    send();
-                });
+            let _ = thread::Builder::new().name("fake-arm-delay".into()).spawn(move || {
+                thread::sleep(d);
+                send();
+            });
         }
         None => send(),
     }
@@ -696,13 +608,7 @@ fn handle_request(req: &KortexFrame, conn: &Arc<FakeConn>, shared: &Arc<Shared>)
 fn create_session(req: &KortexFrame, conn: &FakeConn, shared: &Shared) -> Reply {
     let info = match session::CreateSessionInfo::decode(&req.payload[..]) {
         Ok(i) => i,
-        Err(e) => {
-            return Reply::Err(
-                ErrorCodes::ErrorProtocolServer,
-                SubErrorCodes::PayloadDecodingErr,
-                e.to_string(),
-            )
-        }
+        Err(e) => return Reply::Err(ErrorCodes::ErrorProtocolServer, SubErrorCodes::PayloadDecodingErr, e.to_string()),
     };
     if info.username != shared.cfg.username {
         return Reply::Err(
@@ -712,41 +618,22 @@ fn create_session(req: &KortexFrame, conn: &FakeConn, shared: &Shared) -> Reply 
         );
     }
     if info.password != shared.cfg.password {
-        return Reply::Err(
-            ErrorCodes::ErrorDevice,
-            SubErrorCodes::InvalidPassword,
-            "wrong password".into(),
-        );
+        return Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::InvalidPassword, "wrong password".into());
     }
     // Non-zero, increasing session ids; 0 means "no session".
-    let mut id = shared
-        .next_session
-        .fetch_add(1, Ordering::SeqCst)
-        .wrapping_add(1);
+    let mut id = shared.next_session.fetch_add(1, Ordering::SeqCst).wrapping_add(1);
     if id == 0 {
-        id = shared
-            .next_session
-            .fetch_add(1, Ordering::SeqCst)
-            .wrapping_add(1);
+        id = shared.next_session.fetch_add(1, Ordering::SeqCst).wrapping_add(1);
     }
     conn.session.store(id, Ordering::SeqCst);
     shared.sessions_created.fetch_add(1, Ordering::SeqCst);
-    log::info!(
-        "fake arm: session {id} for {:?} on connection {}",
-        info.username,
-        conn.index
-    );
+    log::info!("fake arm: session {id} for {:?} on connection {}", info.username, conn.index);
     Reply::Ok(Vec::new())
 }
 
 fn decode<M: Message + Default>(req: &KortexFrame) -> Result<M, Reply> {
-    M::decode(&req.payload[..]).map_err(|e| {
-        Reply::Err(
-            ErrorCodes::ErrorProtocolServer,
-            SubErrorCodes::PayloadDecodingErr,
-            e.to_string(),
-        )
-    })
+    M::decode(&req.payload[..])
+        .map_err(|e| Reply::Err(ErrorCodes::ErrorProtocolServer, SubErrorCodes::PayloadDecodingErr, e.to_string()))
 }
 
 fn current_pose(sim: &ArmSim, now: Instant) -> base::Pose {
@@ -784,15 +671,10 @@ fn serve(
                 )),
             }
         }),
-        uids::EXECUTE_ACTION => {
-            decode::<base::Action>(req).and_then(|a| execute_action(&a, conn, shared, after))
-        }
+        uids::EXECUTE_ACTION => decode::<base::Action>(req).and_then(|a| execute_action(&a, conn, shared, after)),
         uids::EXECUTE_ACTION_FROM_REFERENCE => decode::<base::ActionHandle>(req).and_then(|h| {
             let stored = stored_actions();
-            let Some(action) = stored
-                .iter()
-                .find(|a| a.handle.map(|x| x.identifier) == Some(h.identifier))
-            else {
+            let Some(action) = stored.iter().find(|a| a.handle.map(|x| x.identifier) == Some(h.identifier)) else {
                 return Err(Reply::Err(
                     ErrorCodes::ErrorDevice,
                     SubErrorCodes::EntityNotFound,
@@ -807,24 +689,14 @@ fn serve(
         uids::READ_ALL_ACTIONS => decode::<base::RequestedActionType>(req).map(|t| {
             let list: Vec<_> = stored_actions()
                 .into_iter()
-                .filter(|a| {
-                    t.action_type == 0 || a.handle.map(|h| h.action_type) == Some(t.action_type)
-                })
+                .filter(|a| t.action_type == 0 || a.handle.map(|h| h.action_type) == Some(t.action_type))
                 .collect();
             base::ActionList { action_list: list }.encode_to_vec()
         }),
-        uids::SEND_GRIPPER_COMMAND => {
-            decode::<base::GripperCommand>(req).and_then(|c| gripper_command(&c, shared))
-        }
+        uids::SEND_GRIPPER_COMMAND => decode::<base::GripperCommand>(req).and_then(|c| gripper_command(&c, shared)),
         uids::GET_MEASURED_GRIPPER_MOVEMENT => {
             let v = lock(&shared.sim).gripper.at(Instant::now());
-            Ok(base::Gripper {
-                finger: vec![base::Finger {
-                    finger_identifier: 1,
-                    value: v,
-                }],
-            }
-            .encode_to_vec())
+            Ok(base::Gripper { finger: vec![base::Finger { finger_identifier: 1, value: v }] }.encode_to_vec())
         }
         uids::GET_MEASURED_CARTESIAN_POSE => {
             let sim = lock(&shared.sim);
@@ -832,11 +704,7 @@ fn serve(
         }
         uids::GET_ARM_STATE => {
             let state = lock(&shared.sim).state;
-            Ok(base::ArmStateInformation {
-                active_state: state,
-                connection: None,
-            }
-            .encode_to_vec())
+            Ok(base::ArmStateInformation { active_state: state, connection: None }.encode_to_vec())
         }
         uids::STOP | uids::STOP_ACTION => {
             abort_motion(shared, SubErrorCodes::ControlManualStop);
@@ -856,11 +724,7 @@ fn serve(
                 uids::SERVICE_SESSION | uids::SERVICE_BASE => SubErrorCodes::UnsupportedMethod,
                 _ => SubErrorCodes::UnsupportedService,
             };
-            Err(Reply::Err(
-                ErrorCodes::ErrorProtocolServer,
-                sub,
-                format!("function uid {uid:#x} is not supported"),
-            ))
+            Err(Reply::Err(ErrorCodes::ErrorProtocolServer, sub, format!("function uid {uid:#x} is not supported")))
         }
     };
     match r {
@@ -889,11 +753,7 @@ fn execute_action(
                 ));
             };
             let speed = match cp.constraint.and_then(|c| c.r#type) {
-                Some(base::cartesian_trajectory_constraint::Type::Speed(s))
-                    if s.translation > 0.0 =>
-                {
-                    s.translation
-                }
+                Some(base::cartesian_trajectory_constraint::Type::Speed(s)) if s.translation > 0.0 => s.translation,
                 Some(base::cartesian_trajectory_constraint::Type::Speed(s)) => {
                     return Err(Reply::Err(
                         ErrorCodes::ErrorDevice,
@@ -908,19 +768,9 @@ fn execute_action(
                 current_pose(&sim, Instant::now())
             };
             let secs = f64::from(distance(&from, &target) / speed) * shared.cfg.time_scale;
-            let handle = base::ActionHandle {
-                identifier: 0,
-                action_type: base::ActionType::ReachPose as i32,
-                permission: 0,
-            };
-            start_motion(
-                target,
-                Duration::from_secs_f64(secs.max(0.0)),
-                handle,
-                conn,
-                shared,
-                after,
-            )
+            let handle =
+                base::ActionHandle { identifier: 0, action_type: base::ActionType::ReachPose as i32, permission: 0 };
+            start_motion(target, Duration::from_secs_f64(secs.max(0.0)), handle, conn, shared, after)
         }
         Some(base::action::ActionParameters::SendGripperCommand(c)) => gripper_command(c, shared),
         _ => Err(Reply::Err(
@@ -939,12 +789,7 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
             "the fake gripper only does position mode".into(),
         ));
     }
-    let Some(value) = c
-        .gripper
-        .as_ref()
-        .and_then(|g| g.finger.first())
-        .map(|f| f.value)
-    else {
+    let Some(value) = c.gripper.as_ref().and_then(|g| g.finger.first()).map(|f| f.value) else {
         return Err(Reply::Err(
             ErrorCodes::ErrorDevice,
             SubErrorCodes::InvalidParam,
@@ -972,12 +817,7 @@ fn gripper_command(c: &base::GripperCommand, shared: &Shared) -> Result<Vec<u8>,
         to = lock(world).on_gripper(&tool, f64::from(from), f64::from(to)) as f32;
     }
     let speed = shared.cfg.gripper_speed_per_s / shared.cfg.time_scale.max(1e-6) as f32;
-    sim.gripper = GripperMotion {
-        from,
-        to,
-        start: now,
-        speed,
-    };
+    sim.gripper = GripperMotion { from, to, start: now, speed };
     Ok(Vec::new())
 }
 
@@ -986,22 +826,12 @@ fn tool_pose(p: &base::Pose) -> crate::geometry::Pose<crate::geometry::Base, cra
     super::pose::from_wire(p).unwrap_or_else(|_| crate::geometry::Pose::identity())
 }
 
-fn notify_all(
-    shared: &Shared,
-    event: base::ActionEvent,
-    handle: base::ActionHandle,
-    abort: SubErrorCodes,
-) {
-    let since = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .unwrap_or_default();
+fn notify_all(shared: &Shared, event: base::ActionEvent, handle: base::ActionHandle, abort: SubErrorCodes) {
+    let since = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
     let note = base::ActionNotification {
         action_event: event as i32,
         handle: Some(handle),
-        timestamp: Some(common::Timestamp {
-            sec: since.as_secs() as u32,
-            usec: since.subsec_micros(),
-        }),
+        timestamp: Some(common::Timestamp { sec: since.as_secs() as u32, usec: since.subsec_micros() }),
         abort_details: abort as i32,
         ..Default::default()
     };
@@ -1011,12 +841,7 @@ fn notify_all(
         let session = c.session.load(Ordering::SeqCst);
         let handles = lock(&c.action_handles).clone();
         for h in handles {
-            c.send(&KortexFrame::notification(
-                session,
-                h,
-                uids::ON_NOTIFICATION_ACTION_TOPIC,
-                payload.clone(),
-            ));
+            c.send(&KortexFrame::notification(session, h, uids::ON_NOTIFICATION_ACTION_TOPIC, payload.clone()));
         }
     }
 }
@@ -1047,11 +872,7 @@ fn start_motion(
     after: &mut Option<Box<dyn FnOnce() + Send>>,
 ) -> Result<Vec<u8>, Reply> {
     if in_fault(shared) {
-        return Err(Reply::Err(
-            ErrorCodes::ErrorDevice,
-            SubErrorCodes::RobotInFault,
-            "robot in fault".into(),
-        ));
+        return Err(Reply::Err(ErrorCodes::ErrorDevice, SubErrorCodes::RobotInFault, "robot in fault".into()));
     }
     // A new action pre-empts the one in progress.
     abort_motion(shared, SubErrorCodes::ControlManualStop);
@@ -1084,13 +905,7 @@ fn start_motion(
                 collision = Some(what);
             }
         }
-        sim.motion = Some(Motion {
-            id,
-            from,
-            to: target,
-            start: now,
-            duration,
-        });
+        sim.motion = Some(Motion { id, from, to: target, start: now, duration });
         sim.motion_handle = handle;
         id
     };
@@ -1098,67 +913,52 @@ fn start_motion(
     let conn = conn.clone();
     // Notifications go out after the reply, from a timer thread.
     *after = Some(Box::new(move || {
-        let _ = thread::Builder::new()
-            .name("fake-arm-motion".into())
-            .spawn(move || {
-                notify_all(
-                    &shared,
-                    base::ActionEvent::ActionStart,
-                    handle,
-                    SubErrorCodes::SubErrorNone,
-                );
-                match fault {
-                    Some(FakeFault::AbortNextMove { sub_code }) => {
-                        thread::sleep(duration / 2);
-                        abort_motion(&shared, sub_code);
-                        return;
-                    }
-                    Some(FakeFault::DropConnectionOnNextMove) => {
-                        thread::sleep(duration / 2);
-                        log::info!(
-                            "fake arm: dropping connection {} mid-move (injected)",
-                            conn.index
-                        );
-                        conn.drop_connection();
-                        // Like the real arm on connection loss, stop the motion.
-                        abort_motion(&shared, SubErrorCodes::DeviceDisconnected);
-                        return;
-                    }
-                    Some(FakeFault::StallNextMove) => return,
-                    Some(FakeFault::StallLinkOnNextMove) => {
-                        log::info!("fake arm: the link stalls (injected)");
-                        shared.silent.store(true, Ordering::SeqCst);
-                        return;
-                    }
-                    _ => {}
-                }
-                if collision.is_some() {
-                    thread::sleep(duration);
-                    abort_motion(&shared, SubErrorCodes::RobotInFault);
-                    lock(&shared.sim).state = common::ArmState::ArmstateInFault as i32;
+        let _ = thread::Builder::new().name("fake-arm-motion".into()).spawn(move || {
+            notify_all(&shared, base::ActionEvent::ActionStart, handle, SubErrorCodes::SubErrorNone);
+            match fault {
+                Some(FakeFault::AbortNextMove { sub_code }) => {
+                    thread::sleep(duration / 2);
+                    abort_motion(&shared, sub_code);
                     return;
                 }
-                thread::sleep(duration);
-                let finished = {
-                    let mut sim = lock(&shared.sim);
-                    match sim.motion {
-                        Some(m) if m.id == id => {
-                            sim.pose = m.to;
-                            sim.motion = None;
-                            true
-                        }
-                        _ => false, // stopped or pre-empted meanwhile
-                    }
-                };
-                if finished {
-                    notify_all(
-                        &shared,
-                        base::ActionEvent::ActionEnd,
-                        handle,
-                        SubErrorCodes::SubErrorNone,
-                    );
+                Some(FakeFault::DropConnectionOnNextMove) => {
+                    thread::sleep(duration / 2);
+                    log::info!("fake arm: dropping connection {} mid-move (injected)", conn.index);
+                    conn.drop_connection();
+                    // Like the real arm on connection loss, stop the motion.
+                    abort_motion(&shared, SubErrorCodes::DeviceDisconnected);
+                    return;
                 }
-            });
+                Some(FakeFault::StallNextMove) => return,
+                Some(FakeFault::StallLinkOnNextMove) => {
+                    log::info!("fake arm: the link stalls (injected)");
+                    shared.silent.store(true, Ordering::SeqCst);
+                    return;
+                }
+                _ => {}
+            }
+            if collision.is_some() {
+                thread::sleep(duration);
+                abort_motion(&shared, SubErrorCodes::RobotInFault);
+                lock(&shared.sim).state = common::ArmState::ArmstateInFault as i32;
+                return;
+            }
+            thread::sleep(duration);
+            let finished = {
+                let mut sim = lock(&shared.sim);
+                match sim.motion {
+                    Some(m) if m.id == id => {
+                        sim.pose = m.to;
+                        sim.motion = None;
+                        true
+                    }
+                    _ => false, // stopped or pre-empted meanwhile
+                }
+            };
+            if finished {
+                notify_all(&shared, base::ActionEvent::ActionEnd, handle, SubErrorCodes::SubErrorNone);
+            }
+        });
     }));
     Ok(Vec::new())
 }
@@ -1168,19 +968,8 @@ mod tests {
     use super::*;
     use crate::arm::kortex::codec::read_frame;
 
-    fn raw_call(
-        s: &mut TcpStream,
-        session: u16,
-        id: u16,
-        uid: u32,
-        payload: Vec<u8>,
-    ) -> KortexFrame {
-        s.write_all(
-            &KortexFrame::request(session, id, uid, payload)
-                .encode()
-                .unwrap(),
-        )
-        .unwrap();
+    fn raw_call(s: &mut TcpStream, session: u16, id: u16, uid: u32, payload: Vec<u8>) -> KortexFrame {
+        s.write_all(&KortexFrame::request(session, id, uid, payload).encode().unwrap()).unwrap();
         read_frame(s).unwrap()
     }
 
@@ -1191,27 +980,15 @@ mod tests {
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
         // A call without a session is refused.
         let r = raw_call(&mut s, 0, 1, uids::GET_ARM_STATE, vec![]);
-        assert_eq!(
-            (r.frame_info.error_code, r.frame_info.sub_error_code),
-            (1, SubErrorCodes::InvalidSession as u16)
-        );
+        assert_eq!((r.frame_info.error_code, r.frame_info.sub_error_code), (1, SubErrorCodes::InvalidSession as u16));
         // Wrong password.
-        let bad = session::CreateSessionInfo {
-            username: "admin".into(),
-            password: "nope".into(),
-            ..Default::default()
-        };
+        let bad =
+            session::CreateSessionInfo { username: "admin".into(), password: "nope".into(), ..Default::default() };
         let r = raw_call(&mut s, 0, 2, uids::CREATE_SESSION, bad.encode_to_vec());
-        assert_eq!(
-            r.frame_info.sub_error_code,
-            SubErrorCodes::InvalidPassword as u16
-        );
+        assert_eq!(r.frame_info.sub_error_code, SubErrorCodes::InvalidPassword as u16);
         // Good session: the id is in the reply's upper message_info bits.
-        let good = session::CreateSessionInfo {
-            username: "admin".into(),
-            password: "admin".into(),
-            ..Default::default()
-        };
+        let good =
+            session::CreateSessionInfo { username: "admin".into(), password: "admin".into(), ..Default::default() };
         let r = raw_call(&mut s, 0, 3, uids::CREATE_SESSION, good.encode_to_vec());
         assert!(!r.is_error());
         let sid = r.message_info.session_id;
@@ -1225,10 +1002,7 @@ mod tests {
             (1, SubErrorCodes::UnsupportedMethod as u16)
         );
         let r = raw_call(&mut s, sid, 5, 0x170001, vec![]);
-        assert_eq!(
-            r.frame_info.sub_error_code,
-            SubErrorCodes::UnsupportedService as u16
-        );
+        assert_eq!(r.frame_info.sub_error_code, SubErrorCodes::UnsupportedService as u16);
         assert_eq!(fake.frames().len(), 5);
         assert_eq!(fake.sessions_created(), 1);
     }
@@ -1239,9 +1013,7 @@ mod tests {
         for junk in [
             &b"hello"[..],
             &[0u8; 64][..],
-            &[
-                0x07, 0x78, 0x45, 0x74, 0x52, 0x6f, 0x4b, 0x07, 0, 0, 0, 3, 0xff, 0xff, 0xff,
-            ][..],
+            &[0x07, 0x78, 0x45, 0x74, 0x52, 0x6f, 0x4b, 0x07, 0, 0, 0, 3, 0xff, 0xff, 0xff][..],
         ] {
             let mut s = TcpStream::connect(fake.addr()).unwrap();
             s.write_all(junk).unwrap();
@@ -1249,30 +1021,20 @@ mod tests {
         }
         let mut s = TcpStream::connect(fake.addr()).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-        let good = session::CreateSessionInfo {
-            username: "admin".into(),
-            password: "admin".into(),
-            ..Default::default()
-        };
+        let good =
+            session::CreateSessionInfo { username: "admin".into(), password: "admin".into(), ..Default::default() };
         assert!(!raw_call(&mut s, 0, 1, uids::CREATE_SESSION, good.encode_to_vec()).is_error());
     }
 
     #[test]
     fn fault_flags_parse() {
-        assert_eq!(
-            "drop".parse::<FakeFault>().unwrap(),
-            FakeFault::DropConnectionOnNextMove
-        );
+        assert_eq!("drop".parse::<FakeFault>().unwrap(), FakeFault::DropConnectionOnNextMove);
         assert_eq!(
             "abort:56".parse::<FakeFault>().unwrap(),
-            FakeFault::AbortNextMove {
-                sub_code: SubErrorCodes::ControlOutsideWorkspace
-            }
+            FakeFault::AbortNextMove { sub_code: SubErrorCodes::ControlOutsideWorkspace }
         );
         assert_eq!(
-            "error:0x20030:3:22:robot in fault"
-                .parse::<FakeFault>()
-                .unwrap(),
+            "error:0x20030:3:22:robot in fault".parse::<FakeFault>().unwrap(),
             FakeFault::ErrorReply {
                 uid: 0x20030,
                 code: ErrorCodes::ErrorDevice,
@@ -1282,10 +1044,7 @@ mod tests {
         );
         assert_eq!(
             "delay:200af:150".parse::<FakeFault>().unwrap(),
-            FakeFault::DelayReply {
-                uid: 0x200af,
-                delay: Duration::from_millis(150)
-            }
+            FakeFault::DelayReply { uid: 0x200af, delay: Duration::from_millis(150) }
         );
         for bad in ["", "explode", "error:zz:3:22", "abort:9999", "delay:200af"] {
             assert!(bad.parse::<FakeFault>().is_err(), "{bad:?}");

@@ -77,7 +77,12 @@ mod tests {
             let k = KortexPose { x: 0.4, y: 0.05, z: 0.3, theta_x: tx, theta_y: ty, theta_z: tz };
             let p = k.to_pose().unwrap();
             let w = to_wire(&p);
-            assert!((f64::from(w.theta_x) - tx).abs() < 1e-4 && (f64::from(w.theta_y) - ty).abs() < 1e-4 && (f64::from(w.theta_z) - tz).abs() < 1e-4, "{k:?} -> {w:?}");
+            assert!(
+                (f64::from(w.theta_x) - tx).abs() < 1e-4
+                    && (f64::from(w.theta_y) - ty).abs() < 1e-4
+                    && (f64::from(w.theta_z) - tz).abs() < 1e-4,
+                "{k:?} -> {w:?}"
+            );
             let (ang, dist) = diff(&p, &from_wire(&w).unwrap());
             assert!(ang < 1e-6 && dist < 1e-7, "{k:?}: {ang} rad, {dist} m");
         }
@@ -86,7 +91,10 @@ mod tests {
     #[test]
     fn gimbal_lock_round_trips_as_a_rotation() {
         // θy = 90°: only θz − θx is defined; the wire carries it all in θz, θx = 0.
-        let p = Pose::<Base, Tool>::from_parts(rot_z(0.2) * rot_y(std::f64::consts::FRAC_PI_2) * rot_x(0.7), Vector3::new(0.5, 0.0, 0.3));
+        let p = Pose::<Base, Tool>::from_parts(
+            rot_z(0.2) * rot_y(std::f64::consts::FRAC_PI_2) * rot_x(0.7),
+            Vector3::new(0.5, 0.0, 0.3),
+        );
         let w = to_wire(&p);
         assert_eq!(w.theta_x, 0.0, "{w:?}");
         assert!((w.theta_y - 90.0).abs() < 1e-4, "{w:?}");

@@ -20,6 +20,5 @@ pub mod kinova {
 
 pub use kinova::api::{base, common, session};
 pub use kinova::api::{
-    Error as ErrorMsg, ErrorCodes, Frame as FrameMsg, FrameTypes, Header as HeaderMsg,
-    SubErrorCodes,
+    Error as ErrorMsg, ErrorCodes, Frame as FrameMsg, FrameTypes, Header as HeaderMsg, SubErrorCodes,
 };
