@@ -255,7 +255,7 @@ fn main() {
         .expect("libtorch profile");
         let per_query = |o: &graspd::model::OpTime| ms(o.total) / profile_queries as f64;
         let mut top: Vec<_> = ops.iter().filter(|o| o.name.contains("::")).collect();
-        top.sort_by(|a, b| b.total.cmp(&a.total));
+        top.sort_by_key(|o| std::cmp::Reverse(o.total));
         println!(
             "\nprofile of rust {} ({profile_queries} queries; ms per query, inclusive of the ops each calls)",
             names[i]

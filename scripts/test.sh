@@ -3,6 +3,13 @@
 # .ci/run calls exactly this.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Formatting first: a second, cheap, and the first thing a reviewer would ask for.
+if cargo fmt --version >/dev/null 2>&1; then
+    echo "== cargo fmt --check"
+    cargo fmt --check
+else
+    echo "== cargo fmt --check: skipped, rustfmt is not installed (rustup component add rustfmt)" >&2
+fi
 ./scripts/setup.sh
 # One libtorch thread per test process: the suite runs tests in parallel on 2 cores.
 export OMP_NUM_THREADS=1
@@ -14,6 +21,12 @@ echo "== cargo test --no-default-features (no libtorch; includes the QEMU V4L2 c
 cargo test --locked --no-default-features
 echo "== cargo test (default features: libtorch)"
 cargo test --locked
+if cargo clippy --version >/dev/null 2>&1; then
+    echo "== cargo clippy (default features, every target; warnings are errors)"
+    cargo clippy --locked --all-targets -- -D warnings
+else
+    echo "== cargo clippy: skipped, clippy is not installed (rustup component add clippy)" >&2
+fi
 echo "== the VCoT bench, one iteration on the tiny packages (a smoke run: debug-build timings mean nothing)"
 cargo test --locked --bench vcot -- --iters 1 --profile 1 --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
 echo "== target/debug/graspd is the libtorch build"

@@ -5,7 +5,7 @@
 //! device, a bad model output); 2 usage error or a subcommand not built yet;
 //! 3 invalid configuration.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -203,36 +203,7 @@ enum Cmd {
     Calibrate(CalibrateCmd),
     /// Score model packages with VCoT's metric on a Grasp-Anything-layout dataset or on
     /// graspd's own (a folder with labels.jsonl, as `graspd sim dataset` writes).
-    Eval {
-        /// Model package; repeat to compare packages on the same samples.
-        #[arg(long = "model", required = true)]
-        models: Vec<PathBuf>,
-        #[arg(long)]
-        dataset: PathBuf,
-        /// Grasp-Anything layout: the split CSV (`<scene>_<k>,object,description`), required.
-        /// labels.jsonl layout: optional, keeps only that split (e.g. `seen`).
-        #[arg(long)]
-        split: Option<PathBuf>,
-        #[arg(long)]
-        limit: Option<usize>,
-        /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
-        #[arg(long, default_value = "vcot")]
-        rule: String,
-        /// How generated tokens are read: strict (only <loc> tokens, what the robot runs) or
-        /// official (every digit run of the decoded text, as the official eval's parse_token_str).
-        #[arg(long, default_value = "strict")]
-        decode: String,
-        #[arg(long)]
-        json: bool,
-        /// Per-sample predictions (JSONL) and annotated failures.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Continue from the JSONL in --out.
-        #[arg(long)]
-        resume: bool,
-        #[arg(long, default_value = "cpu")]
-        device: String,
-    },
+    Eval(EvalArgs),
     /// Talk to the arm directly: status, home, stop, open, close, clear-faults, gripper P, move --pose X,Y,Z,TX,TY,TZ.
     Arm {
         action: String,
@@ -297,7 +268,40 @@ enum Cmd {
     CheckConfig { file: PathBuf },
 }
 
-fn load_config(path: &PathBuf) -> Result<Config, ExitCode> {
+/// `graspd eval`'s options.
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Model package; repeat to compare packages on the same samples.
+    #[arg(long = "model", required = true)]
+    models: Vec<PathBuf>,
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Grasp-Anything layout: the split CSV (`<scene>_<k>,object,description`), required.
+    /// labels.jsonl layout: optional, keeps only that split (e.g. `seen`).
+    #[arg(long)]
+    split: Option<PathBuf>,
+    #[arg(long)]
+    limit: Option<usize>,
+    /// vcot (published numbers) or classic (Cornell/Jacquard modulo-π).
+    #[arg(long, default_value = "vcot")]
+    rule: String,
+    /// How generated tokens are read: strict (only <loc> tokens, what the robot runs) or
+    /// official (every digit run of the decoded text, as the official eval's parse_token_str).
+    #[arg(long, default_value = "strict")]
+    decode: String,
+    #[arg(long)]
+    json: bool,
+    /// Per-sample predictions (JSONL) and annotated failures.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue from the JSONL in --out.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+}
+
+fn load_config(path: &Path) -> Result<Config, ExitCode> {
     Config::load(path).map_err(|e| {
         eprintln!("{e}");
         match e {
@@ -395,18 +399,8 @@ fn dry_run(
     Ok(rec.outcome == graspd::daemon::pipeline::Outcome::Succeeded)
 }
 
-fn eval(
-    models: Vec<PathBuf>,
-    dataset: PathBuf,
-    split: Option<PathBuf>,
-    limit: Option<usize>,
-    rule: String,
-    decode: String,
-    json: bool,
-    out: Option<PathBuf>,
-    resume: bool,
-    device: String,
-) -> anyhow::Result<()> {
+fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let EvalArgs { models, dataset, split, limit, rule, decode, json, out, resume, device } = args;
     use graspd::eval::{dataset::Dataset, metric::SuccessRule, run};
     let rule = match rule.as_str() {
         "vcot" => SuccessRule::Vcot,
@@ -574,9 +568,7 @@ fn main() -> ExitCode {
             print(&report, json)?;
             Ok(report.enough_for_solve)
         })(),
-        Cmd::Eval { models, dataset, split, limit, rule, decode, json, out, resume, device } => {
-            eval(models, dataset, split, limit, rule, decode, json, out, resume, device).map(|_| true)
-        }
+        Cmd::Eval(args) => eval(args).map(|_| true),
         Cmd::Arm { action, value, pose, config, json } => arm(action, value, pose, config, json).map(|_| true),
         Cmd::FakeArm { listen, faults, home_pose, time_scale, max_connections, object_width_m } => (|| {
             let faults: Vec<graspd::arm::kortex::fake::FakeFault> = faults

@@ -1,7 +1,6 @@
 //! Injected faults: what the client and the grasp sequence do on each.
 
-#[path = "arm/common.rs"]
-mod common;
+use super::common;
 
 use std::time::Duration;
 

@@ -1,7 +1,6 @@
 //! Grasp sequence, dry run, envelope and `graspd arm` commands against the fake arm over loopback.
 
-#[path = "arm/common.rs"]
-mod common;
+use super::common;
 
 use common::*;
 use graspd::arm::cli::{run_arm_command, ArmCommand};

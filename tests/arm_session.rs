@@ -1,7 +1,6 @@
 //! Session life cycle, keep-alive and notification dispatch against the fake arm.
 
-#[path = "arm/common.rs"]
-mod common;
+use super::common;
 
 use std::time::Duration;
 

@@ -6,8 +6,7 @@
 // The process-level tests need the real model; without libtorch their helpers idle.
 #![cfg_attr(not(feature = "libtorch"), allow(dead_code))]
 
-#[path = "daemon/common.rs"]
-mod common;
+use super::common;
 #[path = "command/speech.rs"]
 mod speech;
 

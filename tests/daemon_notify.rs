@@ -5,8 +5,7 @@
 //! READY=1 after the arm sessions and the model's warm-up, STATUS= lines through a
 //! grasp, WATCHDOG=1 pings, STOPPING=1 on SIGTERM.
 
-#[path = "daemon/common.rs"]
-mod common;
+use super::common;
 
 #[cfg(feature = "libtorch")]
 use std::os::linux::net::SocketAddrExt;

@@ -2,8 +2,7 @@
 //! frames, a scripted model (so these run without libtorch too), the shipped
 //! cell's geometry and arm settings, the real Kortex client and control socket.
 
-#[path = "daemon/common.rs"]
-mod common;
+use super::common;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};

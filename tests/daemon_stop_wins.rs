@@ -5,8 +5,7 @@
 //!
 //! In-process pipeline: recorded frames, a scripted model, the fake Kortex arm on
 //! loopback (its received frames carry their arrival time).
-#[path = "daemon/common.rs"]
-mod common;
+use super::common;
 
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;

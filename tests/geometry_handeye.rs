@@ -3,8 +3,7 @@
 //!
 //! Run with `--nocapture` to see the error tables.
 
-#[path = "geometry/common.rs"]
-mod common;
+use super::common;
 
 use common::{iso, noise, Rng};
 use graspd::geometry::frames::{rot_x, rot_y, rot_z, KortexPose, Pose};

@@ -2,8 +2,7 @@
 //! random rectangles: they must agree to the raster's resolution, and the success
 //! decisions may differ only near the thresholds.
 
-#[path = "geometry/common.rs"]
-mod common;
+use super::common;
 
 use common::Rng;
 use graspd::eval::metric::{iou, success, SuccessRule};

@@ -1,8 +1,7 @@
 //! Pixel → pose end to end: a synthetic camera projects a known 3-D grasp into pixels with
 //! the forward model, and pixel_to_pose must recover it.
 
-#[path = "geometry/common.rs"]
-mod common;
+use super::common;
 
 use std::f64::consts::PI;
 

@@ -585,8 +585,11 @@ pub type StopSource = Box<dyn FnOnce() + Send>;
 /// One input of commands (the control socket, push-to-talk…), started by [`run`] with the
 /// daemon's handler once the pipeline threads run, before READY.
 pub struct CommandSource {
-    start: Box<dyn FnOnce(Arc<dyn CommandHandler>) -> Result<StopSource, DaemonError> + Send>,
+    start: StartSource,
 }
+
+/// Starts a command source with the daemon's handler; returns how to stop it.
+type StartSource = Box<dyn FnOnce(Arc<dyn CommandHandler>) -> Result<StopSource, DaemonError> + Send>;
 
 impl CommandSource {
     /// A source from its start function, which returns how to stop it.

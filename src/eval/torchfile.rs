@@ -125,9 +125,12 @@ fn storage_values(dtype: &str, raw: &[u8]) -> Result<Vec<f64>, String> {
     })
 }
 
+/// Reads a storage (dtype name, key) of the archive as f64 values.
+type StorageReader<'a> = dyn Fn(&str, &str) -> Result<Vec<f64>, String> + 'a;
+
 /// `_rebuild_tensor_v2(storage, offset, size, stride, ...)`, gathering strided
 /// elements into row-major order.
-fn rebuild(args: &[Val], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>) -> Result<Tensor, String> {
+fn rebuild(args: &[Val], storages: &StorageReader) -> Result<Tensor, String> {
     let [Val::Storage(dtype, key), Val::Int(offset), size, stride, ..] = args else {
         return Err("unexpected _rebuild_tensor_v2 arguments".into());
     };
@@ -168,7 +171,7 @@ fn rebuild(args: &[Val], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, Strin
 }
 
 /// Runs the pickle of a `torch.save`d tensor.
-fn unpickle(p: &[u8], storages: &dyn Fn(&str, &str) -> Result<Vec<f64>, String>) -> Result<Tensor, String> {
+fn unpickle(p: &[u8], storages: &StorageReader) -> Result<Tensor, String> {
     let mut stack: Vec<Val> = Vec::new();
     let mut memo: HashMap<usize, Val> = HashMap::new();
     let mut rebuilds = 0usize;

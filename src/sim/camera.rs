@@ -90,7 +90,7 @@ impl FrameSource for SimCamera {
     }
 
     fn stats(&self) -> FrameStats {
-        self.stats.clone()
+        self.stats
     }
 
     fn format(&self) -> StreamFormat {

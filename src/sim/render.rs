@@ -252,7 +252,7 @@ impl Renderer {
                             seen_here[c.object] = true;
                             silhouette_px[c.object] += 1;
                         }
-                        if hit.t < t_table && best.as_ref().map_or(true, |b| hit.t < b.0) {
+                        if hit.t < t_table && best.as_ref().is_none_or(|b| hit.t < b.0) {
                             best = Some((hit.t, c, hit));
                         }
                     }

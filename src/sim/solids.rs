@@ -204,7 +204,7 @@ fn cylinder_hit(o: &V3, d: &V3, x: f64, y: f64, r: f64, z0: f64, z1: f64, inner:
     let (ox, oy) = (o.x - x, o.y - y);
     let mut best: Option<Hit> = None;
     let mut take = |t: f64, n: V3, inside: bool| {
-        if t > EPS && best.map_or(true, |b| t < b.t) {
+        if t > EPS && best.is_none_or(|b| t < b.t) {
             best = Some(Hit { t, normal: n, inside });
         }
     };
@@ -238,7 +238,7 @@ fn cylinder_hit(o: &V3, d: &V3, x: f64, y: f64, r: f64, z0: f64, z1: f64, inner:
     if inner > 0.0 && d.z < 0.0 {
         let t_top = (z1 - o.z) / d.z;
         let (px, py) = (ox + d.x * t_top, oy + d.y * t_top);
-        if px * px + py * py < inner * inner && best.map_or(true, |b| t_top < b.t) {
+        if px * px + py * py < inner * inner && best.is_none_or(|b| t_top < b.t) {
             let zf = z0 + floor;
             let t_floor = (zf - o.z) / d.z;
             let mut t_hit = t_floor;
@@ -287,7 +287,7 @@ fn capsule_hit(o: &V3, d: &V3, a: &V3, b: &V3, r: f64) -> Option<Hit> {
     }
     for c in [a, b] {
         if let Some((t0, _)) = sphere_roots(o, d, c, r) {
-            if t0 > EPS && best.map_or(true, |bt| t0 < bt) {
+            if t0 > EPS && best.is_none_or(|bt| t0 < bt) {
                 best = Some(t0);
             }
         }

@@ -9,5 +9,8 @@ mod arm_faults;
 mod arm_grasp;
 #[path = "../arm_session.rs"]
 mod arm_session;
+/// Helpers shared by this binary's modules.
+#[path = "../arm/common.rs"]
+mod common;
 #[path = "../fake_arm_cli.rs"]
 mod fake_arm_cli;

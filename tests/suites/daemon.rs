@@ -3,6 +3,9 @@
 //! One test binary per area (each links graspd, and with the default feature libtorch);
 //! each module is one file in tests/, named as its tests are (`cargo test --test daemon daemon_e2e::`).
 
+/// Helpers shared by this binary's modules.
+#[path = "../daemon/common.rs"]
+mod common;
 #[path = "../daemon_e2e.rs"]
 mod daemon_e2e;
 #[path = "../daemon_notify.rs"]
