@@ -51,8 +51,15 @@ pub enum ConfigError {
     },
     #[error("{}", display_all(.0))]
     Invalid(Vec<FieldError>),
+    /// No usable password source: the text says which setting is missing.
     #[error("credentials: {0}")]
     Credentials(String),
+    #[error("credentials: cannot read {path}: {source}")]
+    CredentialsFile {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 fn display_all(errors: &[FieldError]) -> String {
@@ -176,7 +183,7 @@ impl CredentialSource {
         let read = |p: &Path| {
             std::fs::read_to_string(p)
                 .map(|s| s.lines().next().unwrap_or("").to_string())
-                .map_err(|e| ConfigError::Credentials(format!("cannot read {}: {e}", p.display())))
+                .map_err(|source| ConfigError::CredentialsFile { path: p.to_owned(), source })
         };
         let password = if let Some(p) = &self.password_file {
             read(p)?

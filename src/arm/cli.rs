@@ -67,7 +67,9 @@ pub enum ArmCommand {
 
 /// Parses `x,y,z,theta_x,theta_y,theta_z` in metres and degrees (Kortex units).
 pub fn parse_pose_arg(s: &str) -> Result<Pose<Base, Tool>, ArmError> {
-    KortexPose::parse_csv(s).and_then(|k| k.to_pose()).map_err(|e| ArmError::InvalidInput(format!("pose {s:?}: {e}")))
+    KortexPose::parse_csv(s)
+        .and_then(|k| k.to_pose())
+        .map_err(|source| ArmError::BadPose { input: s.to_owned(), source })
 }
 
 /// Printable outcome of one command (`--json` prints `serde_json` of it).

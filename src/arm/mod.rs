@@ -109,12 +109,28 @@ pub enum ArmError {
     MotionTimeout { what: String, timeout_s: f64 },
     #[error("{what} was interrupted by stop")]
     Interrupted { what: String },
+    /// A request refused before anything moved; the text says why (built from the request's values).
     #[error("invalid request: {0}")]
     InvalidInput(String),
+    /// A pose argument (`x,y,z,theta_x,theta_y,theta_z`) that does not parse or is not finite.
+    #[error("invalid request: pose {input:?}: {source}")]
+    BadPose {
+        input: String,
+        #[source]
+        source: crate::geometry::GeometryError,
+    },
+    /// A motion command after the operator said stop (the daemon's interlock).
+    #[error("stopped by the operator")]
+    StoppedByOperator,
     #[error("the arm reports no gripper finger")]
     NoGripper,
-    #[error("the arm reported an unusable tool pose: {0}")]
-    MeasuredPose(String),
+    /// The measured pose as the arm sent it (`Debug` of the wire message), and why it is unusable.
+    #[error("the arm reported an unusable tool pose: {wire}: {source}")]
+    MeasuredPose {
+        wire: String,
+        #[source]
+        source: crate::geometry::GeometryError,
+    },
     #[error("grasp step {step} ({description}) failed: {source}; stop {stop_outcome}")]
     StepFailed {
         step: usize,

@@ -19,6 +19,29 @@ pub enum JpegError {
     Unsupported(String),
 }
 
+/// Why [`open_rgb`] could not read an image file.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenImageError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {source}", path.display())]
+    Jpeg {
+        path: std::path::PathBuf,
+        #[source]
+        source: JpegError,
+    },
+    #[error("{}: {source}", path.display())]
+    Image {
+        path: std::path::PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
+}
+
 extern "C" {
     fn graspd_jpeg_decode(
         data: *const u8,
@@ -98,12 +121,14 @@ pub fn is_jpeg(bytes: &[u8]) -> bool {
 /// Read an image file as RGB the way PIL's `Image.open(path).convert("RGB")` does: JPEG (by its
 /// magic bytes, whatever the extension) through libjpeg-turbo, anything else through `image`
 /// (PNG decoding is lossless, so every decoder agrees).
-pub fn open_rgb(path: &std::path::Path) -> Result<RgbImage, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+pub fn open_rgb(path: &std::path::Path) -> Result<RgbImage, OpenImageError> {
+    let bytes = std::fs::read(path).map_err(|source| OpenImageError::Io { path: path.to_owned(), source })?;
     if is_jpeg(&bytes) {
         let mut out = RgbImage::new(0, 0);
-        decode_into(&bytes, None, &mut out).map_err(|e| format!("{}: {e}", path.display()))?;
+        decode_into(&bytes, None, &mut out).map_err(|source| OpenImageError::Jpeg { path: path.to_owned(), source })?;
         return Ok(out);
     }
-    image::load_from_memory(&bytes).map(|i| i.to_rgb8()).map_err(|e| format!("{}: {e}", path.display()))
+    image::load_from_memory(&bytes)
+        .map(|i| i.to_rgb8())
+        .map_err(|source| OpenImageError::Image { path: path.to_owned(), source })
 }

@@ -35,10 +35,35 @@ pub enum DaemonError {
     Arm(#[from] crate::arm::ArmError),
     #[error(transparent)]
     Command(#[from] crate::command::CommandError),
+    /// A configuration that cannot run (the text says which settings disagree).
     #[error("{0}")]
     Setup(String),
-    #[error("writing {path}: {msg}")]
-    Output { path: PathBuf, msg: String },
+    /// A worker thread could not be spawned.
+    #[error("cannot start the {thread} thread: {source}")]
+    Thread {
+        thread: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot install the SIGTERM/SIGINT handlers: {0}")]
+    Signals(#[source] std::io::Error),
+    #[error("writing {path}: {source}")]
+    Output {
+        path: PathBuf,
+        #[source]
+        source: OutputError,
+    },
+}
+
+/// Why a grasp output file could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error(transparent)]
+    Image(#[from] image::ImageError),
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
 }
 
 /// Camera, model and geometry as the config describes them, around a given frame source.
@@ -84,19 +109,20 @@ pub fn write_outputs(
     rec: &GraspRecord,
     working: Option<&image::RgbImage>,
 ) -> Result<Vec<PathBuf>, DaemonError> {
-    let err =
-        |path: &Path, e: &dyn std::fmt::Display| DaemonError::Output { path: path.to_path_buf(), msg: e.to_string() };
-    std::fs::create_dir_all(out).map_err(|e| err(out, &e))?;
+    fn err<E: Into<OutputError>>(path: &Path) -> impl FnOnce(E) -> DaemonError + '_ {
+        move |e| DaemonError::Output { path: path.to_path_buf(), source: e.into() }
+    }
+    std::fs::create_dir_all(out).map_err(err(out))?;
     let mut written = Vec::new();
     if let Some(w) = working {
         let img = crate::annotate::annotate(w, rec.bbox.as_ref(), rec.crop.as_ref(), rec.grasp_working.as_ref());
         let p = out.join(format!("grasp-{}.png", rec.id));
-        img.save(&p).map_err(|e| err(&p, &e))?;
+        img.save(&p).map_err(err(&p))?;
         written.push(p);
     }
     let p = out.join(format!("grasp-{}.json", rec.id));
-    let json = serde_json::to_string_pretty(rec).map_err(|e| err(&p, &e))?;
-    std::fs::write(&p, json + "\n").map_err(|e| err(&p, &e))?;
+    let json = serde_json::to_string_pretty(rec).map_err(err(&p))?;
+    std::fs::write(&p, json + "\n").map_err(err(&p))?;
     written.push(p);
     Ok(written)
 }

@@ -151,7 +151,7 @@ pub struct Interlock<'a> {
 impl Interlock<'_> {
     fn check(&self) -> Result<(), ArmError> {
         if self.stopped.load(Ordering::SeqCst) {
-            Err(ArmError::InvalidInput("stopped by the operator".into()))
+            Err(ArmError::StoppedByOperator)
         } else {
             Ok(())
         }
@@ -249,7 +249,9 @@ pub fn execute(
         }
         Err(e) if stopped.load(Ordering::SeqCst) => rec.end(Outcome::Stopped, Stage::Arm, e),
         // Refusals before anything moved: the plan failed the envelope.
-        Err(e @ (ArmError::Safety(_) | ArmError::InvalidInput(_))) => rec.end(Outcome::Refused, Stage::Safety, e),
+        Err(e @ (ArmError::Safety(_) | ArmError::InvalidInput(_) | ArmError::BadPose { .. })) => {
+            rec.end(Outcome::Refused, Stage::Safety, e)
+        }
         Err(e) => rec.end(Outcome::Failed, Stage::Arm, e),
     }
     if dry && rec.outcome == Outcome::Succeeded {

@@ -432,7 +432,7 @@ impl Pipeline {
                     }
                 }
             })
-            .map_err(|e| DaemonError::Setup(format!("cannot start the inference thread: {e}")))?;
+            .map_err(|source| DaemonError::Thread { thread: "inference", source })?;
 
         let s = shared.clone();
         let arm = std::thread::Builder::new()
@@ -466,7 +466,7 @@ impl Pipeline {
                     let _ = job.done.send(None);
                 }
             })
-            .map_err(|e| DaemonError::Setup(format!("cannot start the arm thread: {e}")))?;
+            .map_err(|source| DaemonError::Thread { thread: "arm", source })?;
 
         Ok(Pipeline { handle: DaemonHandle { shared }, threads: vec![inference, arm] })
     }
@@ -674,7 +674,7 @@ pub fn run_from_config(cfg: &crate::config::Config) -> Result<(), DaemonError> {
     };
     let shutdown = Shutdown::new();
     if let Err(e) = shutdown.on_signals() {
-        let e = DaemonError::Setup(format!("cannot install the SIGTERM/SIGINT handlers: {e}"));
+        let e = DaemonError::Signals(e);
         notifier.status(&format!("failed: {e}"));
         return Err(e);
     }

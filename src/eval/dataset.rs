@@ -17,8 +17,24 @@ use crate::grasp::GraspRect;
 pub enum DatasetError {
     #[error("{path}:{line}: {msg}")]
     Split { path: String, line: usize, msg: String },
-    #[error("{0}")]
-    Io(String),
+    #[error("{path}:{line}: {source}")]
+    LabelsLine {
+        path: String,
+        line: usize,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "{}: no `{missing}/` folder (expected the Grasp-Anything layout) and no `{LABELS_JSONL}` (graspd's layout)",
+        root.display()
+    )]
+    NotADataset { root: PathBuf, missing: &'static str },
     #[error(transparent)]
     Labels(#[from] torchfile::TorchFileError),
     #[error("{path}: {msg}")]
@@ -63,7 +79,7 @@ fn csv_fields(line: &str) -> Vec<String> {
 
 pub fn read_split(path: &Path) -> Result<Vec<SampleRef>, DatasetError> {
     let p = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::Io(format!("{p}: {e}")))?;
+    let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim_end_matches('\r');
@@ -122,7 +138,7 @@ pub const LABELS_JSONL: &str = "labels.jsonl";
 
 fn read_labels_jsonl(path: &Path) -> Result<Vec<JsonlRow>, DatasetError> {
     let p = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| DatasetError::Io(format!("{p}: {e}")))?;
+    let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
     let mut rows: Vec<JsonlRow> = Vec::new();
     let mut seen = std::collections::HashSet::new();
     for (i, line) in text.lines().enumerate() {
@@ -130,7 +146,11 @@ fn read_labels_jsonl(path: &Path) -> Result<Vec<JsonlRow>, DatasetError> {
             continue;
         }
         let err = |msg: String| DatasetError::Split { path: p.clone(), line: i + 1, msg };
-        let row: JsonlRow = serde_json::from_str(line).map_err(|e| err(e.to_string()))?;
+        let row: JsonlRow = serde_json::from_str(line).map_err(|source| DatasetError::LabelsLine {
+            path: p.clone(),
+            line: i + 1,
+            source,
+        })?;
         if row.object.trim().is_empty() {
             return Err(err(format!("sample `{}` has no object name", row.id)));
         }
@@ -158,10 +178,7 @@ impl Dataset {
         }
         for sub in ["image", "grasp_label_positive"] {
             if !root.join(sub).is_dir() {
-                return Err(DatasetError::Io(format!(
-                    "{}: no `{sub}/` folder (expected the Grasp-Anything layout) and no `{LABELS_JSONL}` (graspd's layout)",
-                    root.display()
-                )));
+                return Err(DatasetError::NotADataset { root: root.to_path_buf(), missing: sub });
             }
         }
         Ok(Dataset { root: root.to_path_buf(), jsonl: None, index: Default::default() })
@@ -265,7 +282,7 @@ impl Dataset {
 fn read_npy_bool(path: &Path) -> Result<(Vec<usize>, Vec<bool>), DatasetError> {
     let p = path.display().to_string();
     let bad = |msg: &str| DatasetError::Bad { path: p.clone(), msg: msg.to_string() };
-    let b = std::fs::read(path).map_err(|e| DatasetError::Io(format!("{p}: {e}")))?;
+    let b = std::fs::read(path).map_err(|source| DatasetError::Io { path: path.to_owned(), source })?;
     if b.len() < 10 || &b[..6] != b"\x93NUMPY" {
         return Err(bad("not a .npy file"));
     }

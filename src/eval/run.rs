@@ -20,8 +20,20 @@ use crate::model::{preprocess, GraspModel, ModelError};
 pub enum EvalError {
     #[error(transparent)]
     Dataset(#[from] DatasetError),
-    #[error("{0}")]
-    Io(String),
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Image(#[from] crate::camera::jpeg::OpenImageError),
+    #[error("{}: {source}", path.display())]
+    Annotation {
+        path: PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
     #[error("model `{0}`: {1}")]
     Model(String, ModelError),
 }
@@ -165,10 +177,11 @@ fn report_of(model: &str, preds: &[Prediction], decode: DecodeRule) -> ModelRepo
 /// The predictions of an earlier run, with their lines as written (kept verbatim:
 /// re-serialising could change a float's last digit).
 fn read_jsonl(path: &Path) -> Result<Vec<(Prediction, String)>, EvalError> {
-    let f = std::fs::File::open(path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+    let io = |source| EvalError::Io { path: path.to_owned(), source };
+    let f = std::fs::File::open(path).map_err(io)?;
     let mut out = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(|e| EvalError::Io(e.to_string()))?;
+        let line = line.map_err(io)?;
         if line.trim().is_empty() {
             continue;
         }
@@ -221,7 +234,8 @@ pub fn run(
     let mut all: Vec<Vec<Prediction>> = Vec::new();
     let mut writers = Vec::new();
     if let Some(out) = &opts.out {
-        std::fs::create_dir_all(out.join("failures")).map_err(|e| EvalError::Io(format!("{}: {e}", out.display())))?;
+        std::fs::create_dir_all(out.join("failures"))
+            .map_err(|source| EvalError::Io { path: out.to_owned(), source })?;
     }
     for (_, model) in models.iter_mut() {
         model.set_decode_rule(opts.decode);
@@ -231,13 +245,14 @@ pub fn run(
         if let Some(out) = &opts.out {
             let path = out.join(format!("predictions-{}.jsonl", sanitize(name)));
             let kept = if opts.resume && path.exists() { read_jsonl(&path)? } else { Vec::new() };
-            let mut f = std::fs::File::create(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+            let io = |source| EvalError::Io { path: path.clone(), source };
+            let mut f = std::fs::File::create(&path).map_err(io)?;
             // Rewrite what was kept so the file holds only whole lines.
             for (p, line) in kept {
-                writeln!(f, "{line}").map_err(|e| EvalError::Io(e.to_string()))?;
+                writeln!(f, "{line}").map_err(io)?;
                 preds.push(p);
             }
-            writers.push(Some(f));
+            writers.push(Some((f, path)));
         } else {
             writers.push(None);
         }
@@ -262,7 +277,7 @@ pub fn run(
                 Some(i) => i,
                 None => {
                     let path = dataset.image_path(s);
-                    let i = crate::camera::jpeg::open_rgb(&path).map_err(EvalError::Io)?;
+                    let i = crate::camera::jpeg::open_rgb(&path)?;
                     image.insert(preprocess::working_image(&i, model.working_size()))
                 }
             };
@@ -315,11 +330,12 @@ pub fn run(
                     crate::annotate::draw_outline(&mut a, &gt, image::Rgb([255, 0, 255]));
                 }
                 let path = out.join("failures").join(format!("{}-{}.png", s.id, sanitize(name)));
-                a.save(&path).map_err(|e| EvalError::Io(format!("{}: {e}", path.display())))?;
+                a.save(&path).map_err(|source| EvalError::Annotation { path, source })?;
             }
-            if let Some(f) = writers[mi].as_mut() {
-                writeln!(f, "{}", serde_json::to_string(&pred).unwrap()).map_err(|e| EvalError::Io(e.to_string()))?;
-                f.flush().map_err(|e| EvalError::Io(e.to_string()))?;
+            if let Some((f, path)) = writers[mi].as_mut() {
+                let io = |source| EvalError::Io { path: path.clone(), source };
+                writeln!(f, "{}", serde_json::to_string(&pred).unwrap()).map_err(io)?;
+                f.flush().map_err(io)?;
             }
             all[mi].push(pred);
         }

@@ -167,7 +167,7 @@ impl ArmControl for KortexClient {
 
     fn measured_pose(&self) -> Result<Pose<Base, Tool>, ArmError> {
         let p = self.get_measured_cartesian_pose()?;
-        super::pose::from_wire(&p).map_err(|e| ArmError::MeasuredPose(format!("{p:?}: {e}")))
+        super::pose::from_wire(&p).map_err(|source| ArmError::MeasuredPose { wire: format!("{p:?}"), source })
     }
 
     fn measured_gripper(&self) -> Result<Option<f64>, ArmError> {
