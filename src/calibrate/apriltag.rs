@@ -138,9 +138,8 @@ struct Api {
 impl Api {
     fn load(family: TagFamily) -> Result<Api, CollectError> {
         // SAFETY: libapriltag's initialisers have no preconditions.
-        let lib = unsafe { libloading::Library::new(LIBAPRILTAG) }.map_err(|e| {
-            CollectError::AprilTag(format!("{e} (install Debian's libapriltag3: apt-get install libapriltag3)"))
-        })?;
+        let lib = unsafe { libloading::Library::new(LIBAPRILTAG) }
+            .map_err(|source| CollectError::AprilTagLoad { symbol: None, source })?;
         macro_rules! sym {
             ($name:expr) => {{
                 let name: &str = $name;
@@ -148,7 +147,7 @@ impl Api {
                 z.push(0);
                 // SAFETY: the symbol has the declared signature in apriltag 3.3's headers.
                 *unsafe { lib.get(&z) }
-                    .map_err(|e| CollectError::AprilTag(format!("{LIBAPRILTAG} lacks {name}: {e}")))?
+                    .map_err(|source| CollectError::AprilTagLoad { symbol: Some(name.to_owned()), source })?
             }};
         }
         let fam = family.name();

@@ -47,10 +47,22 @@ use crate::geometry::GeometryError;
 pub enum CollectError {
     #[error("invalid collect settings: {}", .0.iter().map(|(k, m)| format!("{k}: {m}")).collect::<Vec<_>>().join("; "))]
     Settings(Vec<(String, String)>),
+    /// The detector failed (a NULL from libapriltag, an image it cannot search): the text says which.
     #[error("AprilTag library: {0}")]
     AprilTag(String),
-    #[error("poses file {path}: {message}")]
-    PosesFile { path: PathBuf, message: String },
+    /// libapriltag could not be loaded, or lacks a symbol (`symbol` is `None` for the library itself).
+    #[error("AprilTag library: {}", apriltag_load_message(.symbol.as_deref(), .source))]
+    AprilTagLoad {
+        symbol: Option<String>,
+        #[source]
+        source: libloading::Error,
+    },
+    #[error("poses file {path}: {source}")]
+    PosesFile {
+        path: PathBuf,
+        #[source]
+        source: PosesError,
+    },
     #[error("calibration pose {index} ({pose}) is refused by the safety envelope: {reason}; nothing was moved")]
     OutsideEnvelope { index: usize, pose: Pose<Base, Tool>, reason: String },
     #[error("calibration poses: {0}")]
@@ -65,6 +77,35 @@ pub enum CollectError {
     Geometry(#[from] GeometryError),
     #[error("cannot write {path}: {source}")]
     Write { path: PathBuf, source: std::io::Error },
+}
+
+fn apriltag_load_message(symbol: Option<&str>, e: &libloading::Error) -> String {
+    match symbol {
+        None => format!("{e} (install Debian's libapriltag3: apt-get install libapriltag3)"),
+        Some(name) => format!("{} lacks {name}: {e}", apriltag::LIBAPRILTAG),
+    }
+}
+
+/// Why a poses file (see [`parse_poses`]) was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum PosesError {
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// The whole file as one JSON document (`line` is `None`), or one JSON Lines line.
+    #[error("{}{source}", line.map(|l| format!("line {l}: ")).unwrap_or_default())]
+    Json {
+        line: Option<usize>,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("no poses")]
+    Empty,
+    #[error("pose {index} has a non-finite value")]
+    NonFinite {
+        index: usize,
+        #[source]
+        source: GeometryError,
+    },
 }
 
 // ------------------------------------------------------------------------ settings
@@ -293,7 +334,7 @@ pub enum PoseSource {
 
 /// Parses a poses file: JSON Lines of Kortex poses `{"x":…,"y":…,"z":…,"theta_x":…,
 /// "theta_y":…,"theta_z":…}` (m, deg), a JSON array of them, or `{"poses": [...]}`.
-pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, String> {
+pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, PosesError> {
     #[derive(Deserialize)]
     #[serde(deny_unknown_fields)]
     struct Doc {
@@ -301,11 +342,11 @@ pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, String> {
     }
     let t = text.trim_start();
     let list: Vec<KortexPose> = if t.starts_with('[') {
-        serde_json::from_str(text).map_err(|e| e.to_string())?
+        serde_json::from_str(text).map_err(|source| PosesError::Json { line: None, source })?
     } else if t.starts_with('{')
         && serde_json::from_str::<serde_json::Value>(text).is_ok_and(|v| v.get("poses").is_some())
     {
-        serde_json::from_str::<Doc>(text).map_err(|e| e.to_string())?.poses
+        serde_json::from_str::<Doc>(text).map_err(|source| PosesError::Json { line: None, source })?.poses
     } else {
         let mut out = Vec::new();
         for (ln, line) in text.lines().enumerate() {
@@ -313,20 +354,23 @@ pub fn parse_poses(text: &str) -> Result<Vec<Pose<Base, Tool>>, String> {
             if l.is_empty() || l.starts_with('#') {
                 continue;
             }
-            out.push(serde_json::from_str(l).map_err(|e| format!("line {}: {e}", ln + 1))?);
+            out.push(serde_json::from_str(l).map_err(|source| PosesError::Json { line: Some(ln + 1), source })?);
         }
         out
     };
     if list.is_empty() {
-        return Err("no poses".into());
+        return Err(PosesError::Empty);
     }
-    list.iter().enumerate().map(|(i, k)| k.to_pose().map_err(|_| format!("pose {i} has a non-finite value"))).collect()
+    list.iter()
+        .enumerate()
+        .map(|(index, k)| k.to_pose().map_err(|source| PosesError::NonFinite { index, source }))
+        .collect()
 }
 
 pub fn load_poses(path: &Path) -> Result<Vec<Pose<Base, Tool>>, CollectError> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| CollectError::PosesFile { path: path.to_owned(), message: e.to_string() })?;
-    parse_poses(&text).map_err(|message| CollectError::PosesFile { path: path.to_owned(), message })
+    let file_err = |source| CollectError::PosesFile { path: path.to_owned(), source };
+    let text = std::fs::read_to_string(path).map_err(|e| file_err(PosesError::Io(e)))?;
+    parse_poses(&text).map_err(file_err)
 }
 
 /// `n` tool poses on a spherical cap around `auto.centre_m`, tool z pointing at the
@@ -763,7 +807,7 @@ mod tests {
         assert_eq!(parse_poses(arr).unwrap().len(), 1);
         let doc = "{\"poses\":[{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90}]}";
         assert_eq!(parse_poses(doc).unwrap().len(), 1);
-        assert!(parse_poses("{\"x\":0.5}").unwrap_err().contains("line 1"));
+        assert!(parse_poses("{\"x\":0.5}").unwrap_err().to_string().contains("line 1"));
         assert!(parse_poses("").is_err());
         assert!(
             parse_poses("{\"x\":0.5,\"y\":0,\"z\":0.4,\"theta_x\":180,\"theta_y\":0,\"theta_z\":90,\"w\":1}").is_err()

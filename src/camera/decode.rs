@@ -125,7 +125,7 @@ fn clamp8(v: i32) -> u8 {
 /// `expected` set, a JPEG of another size is corrupt (a camera must not change size behind our back).
 pub fn jpeg_to_rgb(buf: &[u8], expected: Option<(u32, u32)>, out: &mut RgbImage) -> Result<(), CameraError> {
     let jpeg = jpeg_payload(buf)?;
-    super::jpeg::decode_into(jpeg, expected, out).map_err(|e| corrupt(e.to_string()))
+    super::jpeg::decode_into(jpeg, expected, out).map_err(CameraError::CorruptJpeg)
 }
 
 /// Decodes raw buffers of one negotiated stream into a reused [`Frame`].

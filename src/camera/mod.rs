@@ -171,8 +171,12 @@ pub enum CameraError {
     Control { device: String, name: String, reason: String },
     #[error("no frame from {device} within {waited:?} ({state})")]
     Timeout { device: String, waited: Duration, state: String },
+    /// A frame the driver or its size says is bad (the text says how).
     #[error("corrupt frame: {0}")]
     Corrupt(String),
+    /// A frame libjpeg-turbo could not decode.
+    #[error("corrupt frame: {0}")]
+    CorruptJpeg(#[source] jpeg::JpegError),
     #[error("recording {}: {reason}", path.display())]
     Recording { path: PathBuf, reason: String },
     #[error("recording in {} has no more frames (loop = false)", dir.display())]
@@ -188,7 +192,7 @@ pub enum CameraError {
 impl CameraError {
     /// Corruption counts as a skipped frame rather than a failure of the source.
     pub fn is_corrupt(&self) -> bool {
-        matches!(self, CameraError::Corrupt(_))
+        matches!(self, CameraError::Corrupt(_) | CameraError::CorruptJpeg(_))
     }
 }
 

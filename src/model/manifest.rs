@@ -95,24 +95,22 @@ impl Manifest {
     pub fn load(dir: &Path) -> Result<Manifest, ModelError> {
         let path = dir.join("manifest.json");
         // A manifest is ~1 kB; refuse to read a huge file into memory.
-        let len = std::fs::metadata(&path)
-            .map_err(|e| ModelError::Package(format!("cannot read {}: {e}", path.display())))?
-            .len();
+        let io = |source| ModelError::ManifestIo { path: path.clone(), source };
+        let len = std::fs::metadata(&path).map_err(io)?.len();
         if len > 1 << 20 {
             return Err(ModelError::Package(format!(
                 "{}: {len} bytes is not a manifest (at most 1 MiB)",
                 path.display()
             )));
         }
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| ModelError::Package(format!("cannot read {}: {e}", path.display())))?;
+        let text = std::fs::read_to_string(&path).map_err(io)?;
         Self::parse(&text, &path)
     }
 
     /// Parses and checks a manifest's text (`path` only names it in messages).
     pub fn parse(text: &str, path: &Path) -> Result<Manifest, ModelError> {
         let m: Manifest =
-            serde_json::from_str(text).map_err(|e| ModelError::Package(format!("{}: {e}", path.display())))?;
+            serde_json::from_str(text).map_err(|source| ModelError::ManifestJson { path: path.to_owned(), source })?;
         m.check().map_err(|msg| ModelError::Package(format!("{}: {msg}", path.display())))?;
         Ok(m)
     }

@@ -28,10 +28,28 @@ pub use manifest::{Head, Manifest, MaskConvention};
 pub enum ModelError {
     #[error("graspd was built without libtorch (rebuild with the default `libtorch` feature)")]
     NoLibtorch,
+    /// The package's files disagree with its manifest or with graspd (the text says how).
     #[error("model package: {0}")]
     Package(String),
-    #[error("tokenizer: {0}")]
-    Tokenizer(String),
+    #[error("model package: cannot read {}: {source}", path.display())]
+    ManifestIo {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("model package: {}: {source}", path.display())]
+    ManifestJson {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    /// Loading the tokenizer file (`path` set) or encoding/decoding with it.
+    #[error("tokenizer: {}{source}", path.as_ref().map(|p| format!("{}: ", p.display())).unwrap_or_default())]
+    Tokenizer {
+        path: Option<PathBuf>,
+        #[source]
+        source: tokenizers::Error,
+    },
     #[error("bad input: {0}")]
     BadInput(String),
     /// Turn 1 did not produce a valid box: the query fails, nothing moves.

@@ -18,7 +18,7 @@ impl Prompter {
     /// `path`: the package's tokenizer file (`Manifest::file(package, "tokenizer")`).
     pub fn load(path: &Path, manifest: &Manifest) -> Result<Prompter, ModelError> {
         let tokenizer = tokenizers::Tokenizer::from_file(path)
-            .map_err(|e| ModelError::Tokenizer(format!("{}: {e}", path.display())))?;
+            .map_err(|source| ModelError::Tokenizer { path: Some(path.to_owned()), source })?;
         Ok(Prompter {
             tokenizer,
             ids: manifest.token_ids,
@@ -29,7 +29,7 @@ impl Prompter {
     }
 
     fn text(&self, text: &str) -> Result<Vec<i64>, ModelError> {
-        let enc = self.tokenizer.encode(text, false).map_err(|e| ModelError::Tokenizer(e.to_string()))?;
+        let enc = self.tokenizer.encode(text, false).map_err(|source| ModelError::Tokenizer { path: None, source })?;
         Ok(enc.get_ids().iter().map(|&i| i as i64).collect())
     }
 
@@ -46,7 +46,7 @@ impl Prompter {
     /// skip_special_tokens=False)`), for the official decoding rule.
     pub fn decode(&self, ids: &[i64]) -> Result<String, ModelError> {
         let ids: Vec<u32> = ids.iter().map(|&i| u32::try_from(i).unwrap_or(u32::MAX)).collect();
-        self.tokenizer.decode(&ids, false).map_err(|e| ModelError::Tokenizer(e.to_string()))
+        self.tokenizer.decode(&ids, false).map_err(|source| ModelError::Tokenizer { path: None, source })
     }
 
     /// Turn 1: one image, `detect {object}`.
