@@ -252,6 +252,19 @@ impl World {
     }
 }
 
+/// The fake arm's view of the cell: it asks the world where fingers stop and what a move hits.
+impl crate::arm::kortex::fake::FakeWorld for World {
+    fn opening_at(&self, position: f64) -> f64 {
+        self.gripper.opening_at(position)
+    }
+    fn on_move(&mut self, from: &Pose<Base, Tool>, to: &Pose<Base, Tool>, opening_m: f64) -> Option<(f64, String)> {
+        World::on_move(self, from, to, opening_m)
+    }
+    fn on_gripper(&mut self, tool: &Pose<Base, Tool>, from: f64, to: f64) -> f64 {
+        World::on_gripper(self, tool, from, to)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

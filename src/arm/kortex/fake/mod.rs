@@ -33,6 +33,7 @@ use thiserror::Error;
 
 use super::codec::KortexFrame;
 use super::proto::base;
+use crate::geometry::{Base, Pose, Tool};
 
 pub use fault::{fault_help, FakeFault};
 pub use server::FakeKortexServer;
@@ -75,7 +76,20 @@ pub struct FakeArmConfig {
     pub max_connections: usize,
     /// The simulated cell (`graspd sim`): the gripper closes on the scene's objects and
     /// carries them, and a finger driven into an object or the table faults the arm.
-    pub world: Option<Arc<Mutex<crate::sim::world::World>>>,
+    pub world: Option<Arc<Mutex<dyn FakeWorld>>>,
+}
+
+/// What the fake arm's tool meets: the simulated cell (`sim::world::World`) implements it, so
+/// that the fake arm can stop its fingers on an object and fault on a collision without the
+/// arm module depending on the simulator.
+pub trait FakeWorld: Send + std::fmt::Debug {
+    /// The gap between the fingers (m) at gripper position `position` (0 open … 1 closed).
+    fn opening_at(&self, position: f64) -> f64;
+    /// A tool move from `from` to `to` with the fingers `opening_m` apart: where along it
+    /// (0..1) a finger meets something, and what, or `None` for a free move.
+    fn on_move(&mut self, from: &Pose<Base, Tool>, to: &Pose<Base, Tool>, opening_m: f64) -> Option<(f64, String)>;
+    /// The gripper moving from position `from` to `to` at `tool`: where the fingers stop.
+    fn on_gripper(&mut self, tool: &Pose<Base, Tool>, from: f64, to: f64) -> f64;
 }
 
 /// The longest frame the fake reads: graspd's requests are under a kilobyte, and a
@@ -116,7 +130,7 @@ impl RecordedFrame {
     }
 }
 
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+fn lock<T: ?Sized>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 

@@ -138,7 +138,7 @@ pub(super) fn start_motion(
         let from = current_pose(&sim, now);
         if let Some(world) = &shared.cfg.world {
             let mut w = lock(world);
-            let opening = w.gripper.opening_at(f64::from(sim.gripper.at(now)));
+            let opening = w.opening_at(f64::from(sim.gripper.at(now)));
             // The move ends where a finger meets something, and the arm faults there.
             if let Some((f, what)) = w.on_move(&tool_pose(&from), &tool_pose(&target), opening) {
                 log::warn!("fake arm: collision with {what} at {:.0}% of the move", f * 100.0);
