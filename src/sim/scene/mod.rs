@@ -1,0 +1,116 @@
+//! Scene types, the scene file and the seeded generator with its splits.
+//!
+//! Objects stand on the table plane at a base-frame pose (x, y, yaw about z). Sizes are
+//! `[length, width, height]` in metres in the object's own frame (x along its long axis).
+//! Every graspable kind is at most 75 mm across its narrow side, so that the gripper can
+//! open 10 mm wider within a Robotiq 2F-85's 85 mm stroke.
+//!
+//! - `kinds`: what an object is ([`Kind`]), the kind lists and size ranges;
+//! - `colours`: the named colours ([`Colour`]) of each split;
+//! - `object`: one object on the table ([`SceneObject`]), its footprint and solids;
+//! - `grasps`: how an object is taken ([`GraspSpec`]);
+//! - `style`: the table-top pattern ([`TableStyle`]) and the [`Light`];
+//! - `file`: the scene file (load, write, validate);
+//! - `generate`: the seeded generator and its splits ([`Split`], [`generate`]).
+//!
+//! This file: the [`Scene`] and how a prompt names its objects.
+
+mod colours;
+mod file;
+mod generate;
+mod grasps;
+mod kinds;
+mod object;
+mod style;
+
+use serde::{Deserialize, Serialize};
+
+pub use colours::{colour_by_name, Colour, DISTRACTOR_COLOURS, SEEN_COLOURS, UNSEEN_COLOURS};
+pub use generate::{generate, random_table, Placement, Split};
+pub use grasps::GraspSpec;
+pub use kinds::{Kind, SEEN_DISTRACTORS, TARGET_KINDS, UNSEEN_DISTRACTORS};
+pub use object::{footprints_overlap, Paint, SceneObject};
+pub use style::{Light, Pattern, TableStyle, SEEN_PATTERNS, UNSEEN_PATTERNS};
+
+/// A tabletop scene in the base frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scene {
+    /// Table plane height in the base frame. Generated scenes (trials, datasets) take the
+    /// cell's `[cell] table_z_m`; a scene file sets its own (default 0).
+    #[serde(default)]
+    pub table_z_m: f64,
+    #[serde(default)]
+    pub table: TableStyle,
+    #[serde(default)]
+    pub light: Light,
+    /// Seeds the sensor noise (0: none).
+    #[serde(default)]
+    pub noise_seed: u64,
+    #[serde(default)]
+    pub objects: Vec<SceneObject>,
+}
+
+impl Scene {
+    /// Index of the object a prompt names, if exactly one matches ("red cup", or "cup"
+    /// when only one cup is on the table).
+    pub fn find(&self, name: &str) -> Option<usize> {
+        let name = name.trim().to_lowercase();
+        let hits: Vec<usize> = (0..self.objects.len())
+            .filter(|&i| {
+                let o = &self.objects[i];
+                o.kind.is_target() && (o.full_name() == name || o.kind.name() == name)
+            })
+            .collect();
+        match hits.as_slice() {
+            [i] => Some(*i),
+            _ => hits.iter().copied().find(|&i| self.objects[i].full_name() == name),
+        }
+    }
+
+    /// The name a prompt uses for object `i`: "colour kind" when its kind is ambiguous
+    /// here, otherwise "kind" or "colour kind" as `prefer_full` says.
+    pub fn prompt_name(&self, i: usize, prefer_full: bool) -> String {
+        let o = &self.objects[i];
+        let same_kind = self.objects.iter().filter(|p| p.kind == o.kind).count();
+        if same_kind > 1 || prefer_full {
+            o.full_name()
+        } else {
+            o.kind.name().to_string()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prompt_names_disambiguate_and_find_resolves() {
+        let o = |k, c: &str, x| SceneObject {
+            kind: k,
+            colour: c.into(),
+            rgb: None,
+            x,
+            y: 0.0,
+            yaw_deg: 0.0,
+            size_m: [0.07, 0.07, 0.09],
+            lift_m: 0.0,
+        };
+        let s = Scene {
+            table_z_m: 0.0,
+            table: TableStyle::default(),
+            light: Light::default(),
+            noise_seed: 0,
+            objects: vec![o(Kind::Cup, "red", 0.3), o(Kind::Cup, "blue", 0.4), o(Kind::Ball, "green", 0.5)],
+        };
+        assert_eq!(s.prompt_name(0, false), "red cup");
+        assert_eq!(s.prompt_name(2, false), "ball");
+        assert_eq!(s.prompt_name(2, true), "green ball");
+        assert_eq!(s.find("blue cup"), Some(1));
+        assert_eq!(s.find("cup"), None, "ambiguous");
+        assert_eq!(s.find("ball"), Some(2));
+        let back: Scene = toml::from_str(&s.to_toml()).unwrap();
+        assert_eq!(back, s);
+    }
+}
