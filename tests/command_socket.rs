@@ -58,6 +58,14 @@ fn start(dir: &std::path::Path, handler: Arc<dyn CommandHandler>, tcp: Option<St
     ControlServer::start(config, parser, handler).unwrap()
 }
 
+/// A control socket (Unix only) under `dir` serving a fresh fake daemon, and its path.
+fn serve_unix(dir: &std::path::Path) -> (Arc<Daemon>, ControlServer, std::path::PathBuf) {
+    let daemon = Daemon::new();
+    let server = start(dir, daemon.clone(), None);
+    let path = server.socket_path().to_path_buf();
+    (daemon, server, path)
+}
+
 /// The name of this process's group, which it may chown a file to.
 fn group_name_of_self() -> String {
     let gid = unsafe { libc::getegid() };
@@ -83,9 +91,7 @@ fn ask(w: &mut UnixStream, r: &mut BufReader<UnixStream>, line: &[u8]) -> serde_
 #[test]
 fn socket_has_mode_and_group_and_serves_requests() {
     let dir = tempfile::tempdir().unwrap();
-    let daemon = Daemon::new();
-    let server = start(dir.path(), daemon.clone(), None);
-    let path = server.socket_path().to_path_buf();
+    let (daemon, server, path) = serve_unix(dir.path());
     let meta = std::fs::metadata(&path).unwrap();
     assert!(meta.file_type().is_socket());
     assert_eq!(meta.permissions().mode() & 0o777, 0o660);
@@ -170,9 +176,7 @@ fn malformed_lines_get_errors_and_the_connection_survives() {
 #[test]
 fn wait_blocks_that_client_but_stop_goes_through() {
     let dir = tempfile::tempdir().unwrap();
-    let daemon = Daemon::new();
-    let server = start(dir.path(), daemon.clone(), None);
-    let path = server.socket_path().to_path_buf();
+    let (daemon, _server, path) = serve_unix(dir.path());
     let p2 = path.clone();
     let waiter = std::thread::spawn(move || send(&p2, &WireRequest::grasp_object("banana", true)).unwrap());
     // Until the grasp is released the waiter has no answer, yet stop is served.
@@ -221,18 +225,11 @@ fn stale_socket_is_replaced_but_a_live_one_is_not() {
     // Leave a dead socket file behind, as a crash would.
     drop(std::os::unix::net::UnixListener::bind(&path).unwrap());
     assert!(path.exists());
-    let s2 = ControlServer::start(config, UtteranceParser::default(), Daemon::new()).unwrap();
+    let s2 = ControlServer::start(config.clone(), UtteranceParser::default(), Daemon::new()).unwrap();
     assert_eq!(std::fs::metadata(&path).unwrap().permissions().mode() & 0o777, 0o600);
     drop(s2);
     // A regular file in the way is never deleted.
     std::fs::write(&path, "precious").unwrap();
-    let config = ServerConfig {
-        socket_path: path.clone(),
-        socket_group: None,
-        socket_mode: 0o600,
-        tcp: None,
-        limits: Default::default(),
-    };
     let e = ControlServer::start(config, UtteranceParser::default(), Daemon::new()).err().unwrap().to_string();
     assert!(e.contains("not a socket"), "{e}");
     assert_eq!(std::fs::read_to_string(&path).unwrap(), "precious");

@@ -32,14 +32,7 @@ use graspd::daemon::service::Pipeline;
 /// 22 cm above the table, where the wrist camera's calibration and frames were made.
 /// On a real Gen3 that is a stored "Observe" action named in `arm.home_action_name`.
 fn fake_arm() -> FakeKortexServer {
-    let home_pose = graspd::arm::kortex::proto::base::Pose {
-        x: 0.45,
-        y: 0.0,
-        z: 0.22,
-        theta_x: 180.0,
-        theta_y: 0.0,
-        theta_z: 90.0,
-    };
+    let home_pose = common::observe_pose();
     FakeKortexServer::start_local(FakeArmConfig {
         time_scale: 0.02,
         home_pose,

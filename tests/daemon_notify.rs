@@ -14,8 +14,6 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use graspd::arm::{DryRunArm, KortexClient};
-use graspd::command::BusyPolicy;
 use graspd::daemon::notify::Notifier;
 use graspd::daemon::service::{Liveness, Pipeline, Unresponsive};
 use graspd::model::{GraspModel, Head, ModelError, QueryOutput};
@@ -109,15 +107,7 @@ fn gated_pipeline(
     let (open, gate) = crossbeam_channel::unbounded();
     let mut perception = common::perception(&cfg, vec![]);
     perception.model = Box::new(GatedModel { gate, panic_instead });
-    let p = Pipeline::start(
-        perception,
-        Box::new(DryRunArm::<KortexClient>::new(None)),
-        cfg.arm.clone(),
-        None,
-        BusyPolicy::Reject,
-        None,
-    )
-    .unwrap();
+    let p = common::dry_run_pipeline(&cfg, perception);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("notify");
     let systemd = FakeSystemd::bind(&SocketAddr::from_pathname(&path).unwrap());
@@ -201,14 +191,7 @@ fn run_notifies_ready_after_warm_up_then_status_watchdog_and_stopping() {
     use std::process::{Command, Stdio};
 
     // Resting at the cell's observe pose, where the recorded frames were taken (as in daemon_e2e).
-    let home_pose = graspd::arm::kortex::proto::base::Pose {
-        x: 0.45,
-        y: 0.0,
-        z: 0.22,
-        theta_x: 180.0,
-        theta_y: 0.0,
-        theta_z: 90.0,
-    };
+    let home_pose = common::observe_pose();
     let server = FakeKortexServer::start_local(FakeArmConfig {
         time_scale: 0.02,
         home_pose,

@@ -65,15 +65,7 @@ fn plain(h: &DaemonHandle, command: graspd::command::Command) -> graspd::command
 fn live_grasp_runs_the_checked_sequence_on_the_arm() {
     let cfg = config();
     let server = fake_arm(0.02);
-    let p = Pipeline::start(
-        perception(&cfg, vec![answer(208.0, 208.0, 40.0)]),
-        Box::new(client(&cfg, &server)),
-        cfg.arm.clone(),
-        Some(Arc::new(client(&cfg, &server))),
-        BusyPolicy::Reject,
-        None,
-    )
-    .unwrap();
+    let p = common::live_pipeline(&cfg, &server, perception(&cfg, vec![answer(208.0, 208.0, 40.0)]));
     let r = grasp(&p.handle, "cup", true);
     assert!(r.ok, "{}", r.to_human());
     let rec = &r.fields["result"];
@@ -125,15 +117,11 @@ fn bad_model_output_and_unreachable_poses_never_move_the_arm() {
 fn busy_is_refused_with_the_running_id_and_stop_stops_at_once() {
     let cfg = config();
     let server = fake_arm(1.0); // real-time moves: the grasp takes seconds
-    let p = Pipeline::start(
+    let p = common::live_pipeline(
+        &cfg,
+        &server,
         perception(&cfg, vec![answer(208.0, 208.0, 40.0), answer(208.0, 208.0, 40.0)]),
-        Box::new(client(&cfg, &server)),
-        cfg.arm.clone(),
-        Some(Arc::new(client(&cfg, &server))),
-        BusyPolicy::Reject,
-        None,
-    )
-    .unwrap();
+    );
     let first = grasp(&p.handle, "cup", false);
     let id = first.id.unwrap();
     let busy = grasp(&p.handle, "cup", false);
@@ -182,15 +170,7 @@ fn dry_run_link_sends_no_motion_frame() {
 #[test]
 fn control_socket_reaches_the_daemon() {
     let cfg = config();
-    let p = Pipeline::start(
-        perception(&cfg, vec![answer(208.0, 208.0, 40.0)]),
-        Box::new(DryRunArm::<KortexClient>::new(None)),
-        cfg.arm.clone(),
-        None,
-        BusyPolicy::Reject,
-        None,
-    )
-    .unwrap();
+    let p = common::dry_run_pipeline(&cfg, perception(&cfg, vec![answer(208.0, 208.0, 40.0)]));
     let dir = tempfile::tempdir().unwrap();
     let settings = CommandSettings {
         socket_path: dir.path().join("control.sock"),

@@ -13,7 +13,7 @@ use image::{GrayImage, Luma};
 use nalgebra::{Vector2, Vector3};
 
 use super::apriltag::TagBits;
-use crate::camera::{CameraError, Frame, FrameSource, FrameStats, PixelFormat, StreamFormat};
+use crate::camera::{CameraError, Frame, FrameSource, FrameStats, StreamFormat};
 use crate::geometry::frames::{Base, Camera, Pose, Target, Tool};
 use crate::geometry::intrinsics::{Intrinsics, UndistortCriteria};
 
@@ -164,15 +164,7 @@ impl FakeTagCamera {
         tool_t_camera: Pose<Tool, Camera>,
         tool_pose: ToolPoseFn,
     ) -> Self {
-        let frame = Frame {
-            rgb: image::RgbImage::new(0, 0),
-            width: 0,
-            height: 0,
-            timestamp: Duration::ZERO,
-            sequence: 0,
-            index: 0,
-            pixel_format: PixelFormat::Rgb24,
-        };
+        let frame = Frame::empty();
         FakeTagCamera {
             intr,
             scene,
@@ -185,8 +177,6 @@ impl FakeTagCamera {
         }
     }
 }
-
-use crate::clock::monotonic_now;
 
 impl FrameSource for FakeTagCamera {
     fn latest(&mut self, _timeout: Duration) -> Result<&Frame, CameraError> {
@@ -205,28 +195,14 @@ impl FrameSource for FakeTagCamera {
             image::Rgb([g, g, g])
         });
         self.stats.delivered += 1;
-        self.frame = Frame {
-            width: rgb.width(),
-            height: rgb.height(),
-            rgb,
-            timestamp: monotonic_now(),
-            sequence: n as u32,
-            index: self.stats.delivered,
-            pixel_format: PixelFormat::Rgb24,
-        };
+        self.frame = Frame::rendered(rgb, n as u32, self.stats.delivered);
         Ok(&self.frame)
     }
     fn stats(&self) -> FrameStats {
         self.stats
     }
     fn format(&self) -> StreamFormat {
-        StreamFormat {
-            pixel_format: PixelFormat::Rgb24,
-            width: self.intr.width,
-            height: self.intr.height,
-            stride: 0,
-            fps: 30.0,
-        }
+        StreamFormat::rgb(self.intr.width, self.intr.height, 30.0)
     }
     fn describe(&self) -> String {
         "fake:tag-camera".into()

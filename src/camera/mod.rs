@@ -86,7 +86,8 @@ pub struct Frame {
 }
 
 impl Frame {
-    pub(crate) fn empty() -> Frame {
+    /// No picture yet: the slot a source fills on its first `latest`.
+    pub fn empty() -> Frame {
         Frame {
             rgb: image::RgbImage::new(0, 0),
             width: 0,
@@ -96,6 +97,28 @@ impl Frame {
             index: 0,
             pixel_format: PixelFormat::Rgb24,
         }
+    }
+
+    /// A picture a synthetic source (the simulated cell, the tag renderer) made just now:
+    /// RGB, stamped on the same monotonic clock as V4L2 frames.
+    pub fn rendered(rgb: image::RgbImage, sequence: u32, index: u64) -> Frame {
+        let (width, height) = rgb.dimensions();
+        Frame {
+            rgb,
+            width,
+            height,
+            timestamp: crate::clock::monotonic_now(),
+            sequence,
+            index,
+            pixel_format: PixelFormat::Rgb24,
+        }
+    }
+}
+
+impl StreamFormat {
+    /// The format of a synthetic RGB source.
+    pub fn rgb(width: u32, height: u32, fps: f64) -> StreamFormat {
+        StreamFormat { pixel_format: PixelFormat::Rgb24, width, height, stride: 0, fps }
     }
 }
 

@@ -18,8 +18,7 @@ use super::labels::{grasp_rect, working_boxes};
 use super::render::View;
 use super::scene::Scene;
 use super::world::{GripperModel, World};
-use crate::camera::{CameraError, Frame, FrameSource, FrameStats, PixelFormat, StreamFormat};
-use crate::clock::monotonic_now;
+use crate::camera::{CameraError, Frame, FrameSource, FrameStats, StreamFormat};
 use crate::geometry::frames::{rot_x, rot_z};
 use crate::geometry::{Base, HandEyeSetup, Pose, Tool};
 use crate::model::decode::crop_region;
@@ -76,16 +75,7 @@ impl FrameSource for SimCamera {
         *self.truth.lock().unwrap_or_else(|p| p.into_inner()) = Some(Truth { view, scene, boxes });
         self.stats.captured += 1;
         self.stats.delivered += 1;
-        let (w, h) = (out.rgb.width(), out.rgb.height());
-        self.frame = Frame {
-            rgb: out.rgb,
-            width: w,
-            height: h,
-            timestamp: monotonic_now(),
-            sequence: self.stats.captured as u32 - 1,
-            index: self.stats.captured,
-            pixel_format: PixelFormat::Rgb24,
-        };
+        self.frame = Frame::rendered(out.rgb, self.stats.captured as u32 - 1, self.stats.captured);
         Ok(&self.frame)
     }
 
@@ -94,13 +84,7 @@ impl FrameSource for SimCamera {
     }
 
     fn format(&self) -> StreamFormat {
-        StreamFormat {
-            pixel_format: PixelFormat::Rgb24,
-            width: self.cell.renderer.width(),
-            height: self.cell.renderer.height(),
-            stride: 0,
-            fps: 0.0,
-        }
+        StreamFormat::rgb(self.cell.renderer.width(), self.cell.renderer.height(), 0.0)
     }
 
     fn describe(&self) -> String {

@@ -8,9 +8,11 @@ use std::time::Duration;
 use graspd::arm::kortex::fake::FakeKortexServer;
 use graspd::arm::KortexClient;
 use graspd::camera::RecordedSource;
+use graspd::command::BusyPolicy;
 use graspd::command::{Command, CommandHandler, Origin, Request, Response};
 use graspd::config::Config;
 use graspd::daemon::pipeline::{CapturePose, Perception};
+use graspd::daemon::service::Pipeline;
 use graspd::geometry::Geometry;
 use graspd::grasp::GraspRect;
 use graspd::model::{CropRegion, FakeModel, ModelError, PixelBox, QueryOutput, QueryTimings};
@@ -97,4 +99,23 @@ pub fn cell_config(dir: &Path, port: u16, dry_run: bool) -> PathBuf {
     let path = dir.join("graspd.toml");
     std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
     path
+}
+
+/// The cell's observe pose, top-down 22 cm above the table, where the recorded frames were
+/// taken: the fake arm rests (and returns Home) there.
+pub fn observe_pose() -> graspd::arm::kortex::proto::base::Pose {
+    graspd::arm::kortex::proto::base::Pose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 }
+}
+
+/// A pipeline on a live link to `server`: a motion session and a control session.
+pub fn live_pipeline(cfg: &Config, server: &FakeKortexServer, perception: Perception) -> Pipeline {
+    let control: std::sync::Arc<dyn graspd::arm::ArmControl> = std::sync::Arc::new(client(cfg, server));
+    Pipeline::start(perception, Box::new(client(cfg, server)), cfg.arm.clone(), Some(control), BusyPolicy::Reject, None)
+        .unwrap()
+}
+
+/// A dry-run pipeline with no arm at all.
+pub fn dry_run_pipeline(cfg: &Config, perception: Perception) -> Pipeline {
+    let motion = Box::new(graspd::arm::DryRunArm::<KortexClient>::new(None));
+    Pipeline::start(perception, motion, cfg.arm.clone(), None, BusyPolicy::Reject, None).unwrap()
 }
