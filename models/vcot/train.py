@@ -236,6 +236,18 @@ def trainable_parts(m: VCoTModel, parts: tuple[str, ...], lora: bool) -> dict[st
 
 
 # --- The forward pass and the loss (training doc §2) -----------------------------------------
+def loc_gaussian(bins: torch.Tensor, sigma: float) -> torch.Tensor:
+    """A normalised Gaussian over the `<loc>` bins around each of `bins` ([N] -> [N, LOC_COUNT])."""
+    grid = torch.arange(LOC_COUNT, device=bins.device, dtype=torch.float32)
+    g = torch.exp(-0.5 * ((grid[None] - bins[:, None].float()) / sigma) ** 2)
+    return g / g.sum(1, keepdim=True)
+
+
+def softcapped(m: VCoTModel, logits: torch.Tensor) -> torch.Tensor:
+    """Gemma2's final logit soft-cap, where the config has one."""
+    return torch.tanh(logits / m.final_softcap) * m.final_softcap if m.final_softcap else logits
+
+
 def soft_loc_targets(m: VCoTModel, target: torch.Tensor, n_classes: int, sigma: float) -> torch.Tensor | None:
     """--loc-sigma: a Gaussian over neighbouring `<loc>` bins instead of a one-hot target for the
     `<loc>` labels (not the official recipe: it tells a small model from scratch that bin 500 is
@@ -245,9 +257,7 @@ def soft_loc_targets(m: VCoTModel, target: torch.Tensor, n_classes: int, sigma: 
     n = target - m.ids.loc0
     is_loc = (n >= 0) & (n < LOC_COUNT)
     dist = torch.zeros(target.shape[0], n_classes, device=target.device)
-    bins = torch.arange(LOC_COUNT, device=target.device, dtype=torch.float32)
-    g = torch.exp(-0.5 * ((bins[None] - n[:, None].float()) / sigma) ** 2)
-    dist[:, m.ids.loc0:m.ids.loc0 + LOC_COUNT] = g / g.sum(1, keepdim=True)
+    dist[:, m.ids.loc0:m.ids.loc0 + LOC_COUNT] = loc_gaussian(n, sigma)
     dist[~is_loc] = F.one_hot(target[~is_loc], n_classes).float()
     return dist
 
@@ -280,15 +290,9 @@ def grasp_loc_loss(m: VCoTModel, action_hidden: torch.Tensor, target: torch.Tens
     then only has to turn a position code into a number."""
     h = action_hidden.reshape(target.shape[0], NUM_ACTION_TOKENS, -1)[:, :4]
     rows = m.lm.lm_head.weight[m.ids.loc0:m.ids.loc0 + LOC_COUNT]
-    logits = (h.float() @ rows.float().T).reshape(-1, LOC_COUNT)
-    if m.final_softcap:
-        logits = torch.tanh(logits / m.final_softcap) * m.final_softcap
-    bins = (target[:, :4].clamp(0, 1) * (LOC_COUNT - 1)).long().reshape(-1)
-    if sigma <= 0:
-        return F.cross_entropy(logits, bins)
-    grid = torch.arange(LOC_COUNT, device=logits.device, dtype=torch.float32)
-    g = torch.exp(-0.5 * ((grid[None] - bins[:, None].float()) / sigma) ** 2)
-    return F.cross_entropy(logits, g / g.sum(1, keepdim=True))
+    logits = softcapped(m, (h.float() @ rows.float().T).reshape(-1, LOC_COUNT))
+    bins = (target[:, :4].clamp(0, 1) * (LOC_COUNT - 1)).long().reshape(-1)  # train_data._loc's bins
+    return F.cross_entropy(logits, loc_gaussian(bins, sigma) if sigma > 0 else bins)
 
 
 def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.device, train_vision: bool,
@@ -312,9 +316,7 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
                             use_cache=False).last_hidden_state
     labels = b["labels"]
     sel = labels[:, 1:] != IGNORE  # position t predicts label t+1
-    logits = m.lm.lm_head(hidden[:, :-1][sel]).float()
-    if m.final_softcap:
-        logits = torch.tanh(logits / m.final_softcap) * m.final_softcap
+    logits = softcapped(m, m.lm.lm_head(hidden[:, :-1][sel]).float())
     tgt_ids = labels[:, 1:][sel]
     tok = F.cross_entropy(logits, tgt_ids)
     parts = {"tok": float(tok.detach())}
