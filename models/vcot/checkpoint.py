@@ -109,6 +109,12 @@ PRESETS = {
     "depth4": Preset(base_vocab=256000, newline_id=108, vision_hidden=1152, vision_inter=4304, vision_layers=4,
                      vision_heads=16, text_hidden=2304, text_inter=9216, text_layers=4, text_heads=8,
                      text_kv_heads=4, head_dim=256, vocab_pad_multiple=64),
+    # The released PaliGemma2-3B-224's full depth (27 SigLIP + 26 Gemma2 layers of the same shapes):
+    # ~3.0 B parameters (3.6 B with --untied-head), ~6 GB in bf16. For GPU checks (vcot/gpu_check.py);
+    # the fp32 draws alone take 12-15 GB of RAM (--dtype bf16 adds half again) and ~40 s of one core.
+    "full3b": Preset(base_vocab=256000, newline_id=108, vision_hidden=1152, vision_inter=4304, vision_layers=27,
+                     vision_heads=16, text_hidden=2304, text_inter=9216, text_layers=26, text_heads=8,
+                     text_kv_heads=4, head_dim=256, vocab_pad_multiple=64),
 }
 
 

@@ -188,7 +188,8 @@ def _soft_capped_argmax(logits: torch.Tensor, cap: float, top: torch.Tensor) -> 
 
 class PlainGreedyHead(nn.Module):
     """argmax of the soft-capped LM head over the whole vocabulary (int8 and bf16 packages,
-    whose own head is what the reference runs). Returns i64[2] = (token, candidate rows = V)."""
+    whose own head is what the reference runs, and every head on a GPU). Returns i64[2] =
+    (token, candidate rows = V), on the hidden state's device."""
 
     def __init__(self, lm_head: nn.Module, final_softcap: float | None) -> None:
         super().__init__()
@@ -200,8 +201,8 @@ class PlainGreedyHead(nn.Module):
         V = logits.shape[0]
         lo, hi = torch.aminmax(logits)  # one pass; both propagate NaN
         if not bool(torch.isfinite(lo) & torch.isfinite(hi)):
-            return torch.tensor([-1, V])
-        return torch.stack([_soft_capped_argmax(logits, self.softcap, hi), torch.tensor(V)])
+            return torch.tensor([-1, V], device=h.device)
+        return torch.stack([_soft_capped_argmax(logits, self.softcap, hi), torch.tensor(V, device=h.device)])
 
 
 class ScreenedGreedyHead(nn.Module):
@@ -517,6 +518,18 @@ def use_graspd_ops(m: VCoTModel) -> list[str]:
     return sorted(set(used))
 
 
+def _freeze(traced: torch.jit.ScriptModule, methods: list[str], device: str) -> torch.jit.ScriptModule:
+    """torch.jit.freeze on the CPU. Elsewhere freeze's own two steps without its graph passes
+    (run_frozen_optimizations): on CUDA those include FrozenConcatLinear, which merges linears
+    with a bias that share an input (SigLIP's q/k/v) into one GEMM of another shape, and so
+    rounds differently from HF's three (it skips CPU weights: CPU packages are unchanged)."""
+    if torch.device(device).type == "cpu":
+        return torch.jit.freeze(traced, preserved_attrs=methods)
+    frozen = torch.jit.RecursiveScriptModule(torch._C._freeze_module(traced._c, methods))
+    torch.jit.RecursiveScriptModule._finalize_scriptmodule(frozen)
+    return frozen
+
+
 def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out: Path, device: str) -> str:
     """Trace `module` (one example tuple, or {method: example} for several methods) and save it."""
     t = time.perf_counter()
@@ -531,7 +544,7 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
         # values bit for bit; SigLIP 17.5 -> 14.0 ms from Python (profiling executor), about
         # 0.5 ms from Rust, where the graph executor's optimisation is off anyway.
         methods = [k for k in example if k != "forward"] if isinstance(example, dict) else []
-        traced = torch.jit.freeze(traced.eval(), preserved_attrs=methods)
+        traced = _freeze(traced.eval(), methods, device)
     fname = f"{name}.pt"
     traced.save(str(out / fname))
     log(f"[{name}] saved {fname} ({(out / fname).stat().st_size / 1e6:.1f} MB, {time.perf_counter() - t:.1f} s)")

@@ -20,19 +20,23 @@ from .common import TokenIds, attn_bias, dtype_from_name, set_quant_engine
 class TorchScriptRunner:
     """Runs a model package exactly through its TorchScript interface (mirror of the Rust runtime)."""
 
-    def __init__(self, pkg: Path, keep_logits: bool = True) -> None:
-        """keep_logits: also run the full LM head each step (for parity checks; the runtime does not)."""
+    def __init__(self, pkg: Path, keep_logits: bool = True, device: str | torch.device = "cpu") -> None:
+        """keep_logits: also run the full LM head each step (for parity checks; the runtime does not).
+        device: where the modules run and every input is made (a package exported with
+        `--device cuda` traced its graphs there: run it on "cuda"). The outputs stay there."""
         from tokenizers import Tokenizer
 
         self.keep_logits = keep_logits
+        self.device = torch.device(device)
         self.manifest = json.loads((pkg / "manifest.json").read_text())
         mf = self.manifest
         files = mf["files"]
         if mf.get("quant_engine"):
             set_quant_engine(mf["quant_engine"])  # before loading: int8 weights pack for it
-        self.encode = torch.jit.load(str(pkg / files["encode_images"]))
-        self.embed = torch.jit.load(str(pkg / files["embed_tokens"]))
-        self.decoder = torch.jit.load(str(pkg / files["decoder"]))
+        loc = None if self.device.type == "cpu" else self.device  # CPU: loaded exactly as before
+        self.encode = torch.jit.load(str(pkg / files["encode_images"]), map_location=loc)
+        self.embed = torch.jit.load(str(pkg / files["embed_tokens"]), map_location=loc)
+        self.decoder = torch.jit.load(str(pkg / files["decoder"]), map_location=loc)
         self.tokenizer = Tokenizer.from_file(str(pkg / files["tokenizer"]))
         t = mf["token_ids"]
         self.ids = TokenIds(t["pad"], t["eos"], t["bos"], t["newline"], t["image"], t["action"], t["loc0"], t["loc_count"],
@@ -43,10 +47,10 @@ class TorchScriptRunner:
 
     @torch.no_grad()
     def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        return self.encode(pixel_values)
+        return self.encode(pixel_values.to(self.device))
 
     def _embeds(self, ids: list[int], feats: torch.Tensor) -> torch.Tensor:
-        t = torch.tensor([ids])
+        t = torch.tensor([ids], device=self.device)
         e = self.embed(t)
         slots = (t[0] == self.ids.image).nonzero().squeeze(1)
         e[0, slots] = feats.reshape(-1, feats.shape[-1])
@@ -56,9 +60,9 @@ class TorchScriptRunner:
     def greedy(self, ids: list[int], feats: torch.Tensor, n_new: int):
         L = len(ids)
         e = self._embeds(ids, feats)
-        pos = torch.arange(1, L + 1)[None]
-        bias = attn_bias(L, 0, L, self.mask, torch.float32)
-        pk = pv = torch.zeros(self.shape)
+        pos = torch.arange(1, L + 1, device=self.device)[None]
+        bias = attn_bias(L, 0, L, self.mask, torch.float32).to(self.device)
+        pk = pv = torch.zeros(self.shape, device=self.device)
         out, logits_all = [], []
         for step in range(n_new):
             if step > 0 or self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
@@ -78,19 +82,19 @@ class TorchScriptRunner:
             if nxt == self.ids.eos:
                 break
             P = L + step
-            e = self.embed(torch.tensor([[nxt]]))
-            pos = torch.tensor([[P + 1]])
-            bias = attn_bias(1, P, L, self.mask, torch.float32)
+            e = self.embed(torch.tensor([[nxt]], device=self.device))
+            pos = torch.tensor([[P + 1]], device=self.device)
+            bias = attn_bias(1, P, L, self.mask, torch.float32).to(self.device)
         return out, logits_all
 
     @torch.no_grad()
     def actions(self, ids: list[int], feats: torch.Tensor) -> torch.Tensor:
         L = len(ids)
-        where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
-        e, pos = self._embeds(ids, feats), torch.arange(1, L + 1)[None]
+        where = (torch.tensor(ids, device=self.device) == self.ids.action).nonzero().squeeze(1)
+        e, pos = self._embeds(ids, feats), torch.arange(1, L + 1, device=self.device)[None]
         if self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
             a = self.decoder.grasp_visible(e, pos, where)
         else:
-            a = self.decoder.grasp(e, pos, attn_bias(L, 0, L, self.mask, torch.float32), where)
+            a = self.decoder.grasp(e, pos, attn_bias(L, 0, L, self.mask, torch.float32).to(self.device), where)
         # The boundary is f32; a bf16 package's values are bf16 (exact), and decoding multiplies in bf16.
         return a.to(self.dtype)
