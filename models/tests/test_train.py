@@ -5,6 +5,7 @@ Run: .venv/bin/python -m pytest models/tests/test_train.py -q
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -127,6 +128,35 @@ def test_patch_objectness_marks_the_patches_under_the_box():
     assert len(m) == 256 and sum(m) == 2 and m[0] == m[1] == 1.0
     tiny = patch_objectness((100, 200, 105, 204))  # between centres: the patch under its centre
     assert sum(tiny) == 1 and tiny[(202 // 26) * 16 + 102 // 26] == 1.0
+
+
+def test_patch_objectness_follows_the_models_patch_grid():
+    # 8 x 8 patches of 52 px (28-px patches on 224): centres at 26, 78, ...
+    m = patch_objectness((0, 0, 80, 30), 64)
+    assert len(m) == 64 and sum(m) == 2 and m[0] == m[1] == 1.0
+
+
+def test_larger_patches_train_export_and_match_the_reference(jsonl_data, tmp_path, monkeypatch):
+    """A preset with 28-px patches (train.py's sees-fast) has 64 image tokens per image: training,
+    the exported manifest and the runtime's prompts all follow the checkpoint, and the package
+    still equals the HF reference token for token (export's own --verify)."""
+    from vcot.checkpoint import PRESETS
+    from vcot.export import compare, export
+    from vcot.reference import HFRunner
+    from vcot.runner import TorchScriptRunner
+
+    monkeypatch.setitem(train.LEARN_PRESETS, "tiny-p28", dataclasses.replace(PRESETS["tiny"], patch_size=28))
+    ck = run_train("--init", "preset:tiny-p28", "--head", "lm", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"),
+                   "--train", "all", "--steps", "2", "--batch", "4", "--eval-every", "100", "--aux-objectness", "1.0")
+    m = load_checkpoint(ck)
+    assert m.image_tokens == 64 and m.vision.embeddings.position_embedding.weight.shape[0] == 64
+    manifest = export(ck, tmp_path / "pkg", head="lm")
+    assert manifest["image_tokens"] == 64
+    scene = read_labels_jsonl(jsonl_data)[0].image
+    ref, got = run_query(HFRunner(m, "prefix_bidirectional"), scene, "red box"), run_query(TorchScriptRunner(tmp_path / "pkg"), scene, "red box")
+    assert ref.turn1_prompt_ids.count(m.ids.image) == 64 and (ref.turn2_prompt_ids is None or ref.turn2_prompt_ids.count(m.ids.image) == 128)
+    rep = compare(ref, got)
+    assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
 
 
 def test_aux_objectness_trains_and_is_not_saved(jsonl_data, tmp_path):

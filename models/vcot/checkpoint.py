@@ -85,6 +85,11 @@ class Preset:
     head_dim: int
     vocab_pad_multiple: int
     head_hidden: int = 256  # action head width (spec §4.2: 256, as in the real head)
+    patch_size: int = 14  # SigLIP's; a larger patch on the same 224 px gives fewer image tokens
+
+    @property
+    def image_tokens(self) -> int:
+        return (224 // self.patch_size) ** 2
 
 
 PRESETS = {
@@ -226,15 +231,15 @@ def make_config(p: Preset, head: str, tok: Tokenizer, seed: int, demo: bool, pre
         "final_logit_softcapping": 30.0, "hidden_activation": "gelu_pytorch_tanh",
         "sliding_window": 4096, "cache_implementation": "hybrid", "eos_token_id": [tid("<eos>")],
         "bos_token_id": tid("<bos>"), "pad_token_id": tid("<pad>"),
-        "vocab_size": vocab_rows, "num_image_tokens": 256, "rms_norm_eps": 1e-6,
+        "vocab_size": vocab_rows, "num_image_tokens": p.image_tokens, "rms_norm_eps": 1e-6,
         "rope_theta": 10000.0, "max_position_embeddings": 8192,
         "tie_word_embeddings": tied,
     }
     vision = {
         "model_type": "siglip_vision_model", "hidden_size": p.vision_hidden,
         "intermediate_size": p.vision_inter, "num_hidden_layers": p.vision_layers,
-        "num_attention_heads": p.vision_heads, "patch_size": 14, "image_size": 224,
-        "num_positions": 256, "num_image_tokens": 256, "projection_dim": p.text_hidden,
+        "num_attention_heads": p.vision_heads, "patch_size": p.patch_size, "image_size": 224,
+        "num_positions": p.image_tokens, "num_image_tokens": p.image_tokens, "projection_dim": p.text_hidden,
         "vision_use_head": False, "layer_norm_eps": 1e-6, "hidden_act": "gelu_pytorch_tanh",
     }
     ids = {"bos_token_id": tid("<bos>"), "eos_token_id": tid("<eos>"), "pad_token_id": tid("<pad>"),
@@ -289,9 +294,10 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool, ti
     hd, H, Hkv, F = tc["head_dim"], tc["num_attention_heads"], tc["num_key_value_heads"], tc["intermediate_size"]
     w: dict[str, torch.Tensor] = {}
     pv = "image_encoder.vision_model."
-    w[pv + "embeddings.patch_embedding.weight"] = normal(Dv, 3, 14, 14, std=(3 * 14 * 14) ** -0.5)
+    ps = vc.get("patch_size", 14)
+    w[pv + "embeddings.patch_embedding.weight"] = normal(Dv, 3, ps, ps, std=(3 * ps * ps) ** -0.5)
     w[pv + "embeddings.patch_embedding.bias"] = normal(Dv, std=0.02)
-    w[pv + "embeddings.position_embedding.weight"] = normal(256, Dv, std=0.5)
+    w[pv + "embeddings.position_embedding.weight"] = normal((224 // ps) ** 2, Dv, std=0.5)
     for i in range(vc["num_hidden_layers"]):
         pre = f"{pv}encoder.layers.{i}."
         for ln in ("layer_norm1", "layer_norm2"):

@@ -88,7 +88,7 @@ class GraspdRMSNorm(nn.Module):
 # --- Constants of the VCoT inference flow (spec §1-§4). ---------------------------------------
 WORKING_SIZE = 416  # the working image W is 416x416; boxes and grasps are in W pixels (spec §0.5)
 IMAGE_SIZE = 224  # SigLIP input size (spec §5)
-NUM_IMAGE_TOKENS = 256  # (224/14)^2 patches per image
+NUM_IMAGE_TOKENS = 256  # (224/14)^2 patches per image: PaliGemma-224's; a model's own is VCoTModel.image_tokens
 NUM_ACTION_TOKENS = 22  # turn-2 `<action>` placeholders for the MLP head (spec §4.1)
 ANGLE_BINS = 18  # a[4..21] are logits of 10-degree bins (spec §4.2)
 LOC_COUNT = 1024  # `<loc0000>`..`<loc1023>`
@@ -328,6 +328,13 @@ class VCoTModel:
     @property
     def hidden_size(self) -> int:
         return self.lm.config.hidden_size
+
+    @property
+    def image_tokens(self) -> int:
+        """`<image>` slots per image: (image_size / patch_size)², 256 for PaliGemma-224's 14-px
+        patches; a from-scratch preset with larger patches has fewer (train.py LEARN_PRESETS)."""
+        vc = self.vision.config
+        return (vc.image_size // vc.patch_size) ** 2
 
     def normalizer(self) -> torch.Tensor:
         """Gemma's sqrt(D), as a tensor of the model dtype (4.48 multiplied by a bf16 constant)."""

@@ -618,7 +618,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "num_layers": NL,
         "num_kv_heads": Hkv,
         "head_dim": hd,
-        "image_tokens": NUM_IMAGE_TOKENS,
+        "image_tokens": m.image_tokens,
         "image_size": IMAGE_SIZE,
         "working_size": WORKING_SIZE,
         "num_action_tokens": NUM_ACTION_TOKENS,

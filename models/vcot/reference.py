@@ -114,23 +114,24 @@ def encode_text(model_tok, text: str) -> list[int]:
     return model_tok.encode(text, add_special_tokens=False).ids
 
 
-def turn1_ids(tok, ids: TokenIds, obj: str) -> list[int]:
+def turn1_ids(tok, ids: TokenIds, obj: str, n_img: int = NUM_IMAGE_TOKENS) -> list[int]:
     """[image]*256 + [bos] + encode("detect {obj}") + [newline], checked against tokenizing the
-    processor's literal string "<image>"*256 + "<bos>" + "detect {obj}" + "\\n"."""
-    built = [ids.image] * NUM_IMAGE_TOKENS + [ids.bos] + encode_text(tok, f"detect {obj}") + [ids.newline]
-    literal = encode_text(tok, "<image>" * NUM_IMAGE_TOKENS + "<bos>" + f"detect {obj}" + "\n")
+    processor's literal string "<image>"*256 + "<bos>" + "detect {obj}" + "\\n". n_img: the
+    checkpoint's image tokens per image (256 for PaliGemma-224; a small preset may have fewer)."""
+    built = [ids.image] * n_img + [ids.bos] + encode_text(tok, f"detect {obj}") + [ids.newline]
+    literal = encode_text(tok, "<image>" * n_img + "<bos>" + f"detect {obj}" + "\n")
     if built != literal:
-        raise AssertionError(f"turn-1 ids built piecewise differ from the literal prompt: {built[256:]} vs {literal[256:]}")
+        raise AssertionError(f"turn-1 ids built piecewise differ from the literal prompt: {built[n_img:]} vs {literal[n_img:]}")
     return built
 
 
-def turn2_ids(tok, ids: TokenIds, obj: str, head: str) -> list[int]:
+def turn2_ids(tok, ids: TokenIds, obj: str, head: str, n_img: int = NUM_IMAGE_TOKENS) -> list[int]:
     actions = [ids.action] * NUM_ACTION_TOKENS if head == "mlp" else []
-    built = [ids.image] * (2 * NUM_IMAGE_TOKENS) + [ids.bos] + encode_text(tok, f"grasp the {obj}") + actions + [ids.newline]
-    literal = encode_text(tok, "<image>" * (2 * NUM_IMAGE_TOKENS) + "<bos>" + f"grasp the {obj}"
+    built = [ids.image] * (2 * n_img) + [ids.bos] + encode_text(tok, f"grasp the {obj}") + actions + [ids.newline]
+    literal = encode_text(tok, "<image>" * (2 * n_img) + "<bos>" + f"grasp the {obj}"
                           + "<action>" * len(actions) + "\n")
     if built != literal:
-        raise AssertionError(f"turn-2 ids built piecewise differ from the literal prompt: {built[512:]} vs {literal[512:]}")
+        raise AssertionError(f"turn-2 ids built piecewise differ from the literal prompt: {built[2 * n_img:]} vs {literal[2 * n_img:]}")
     return built
 
 
@@ -302,7 +303,7 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
     res.tensors.update(pixel_values_w=pv_w, image_features_w=feats_w)
     t1 = time.perf_counter()
 
-    p1 = turn1_ids(tok, ids, obj)
+    p1 = turn1_ids(tok, ids, obj, feats_w.shape[1])
     res.turn1_prompt_ids = p1
     new1, logits1 = runner.greedy(p1, feats_w, TURN1_NEW_TOKENS)
     res.detect_token_ids = new1
@@ -326,7 +327,7 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
     res.tensors.update(pixel_values_crop=pv_c, image_features_crop=feats_c)
     t3 = time.perf_counter()
 
-    p2 = turn2_ids(tok, ids, obj, runner.head)
+    p2 = turn2_ids(tok, ids, obj, runner.head, feats_w.shape[1])
     res.turn2_prompt_ids = p2
     feats2 = torch.cat([feats_w, feats_c], 0)  # slots 0-255 <- W, 256-511 <- crop (§4.1)
     if runner.head == "mlp":

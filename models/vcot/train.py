@@ -48,7 +48,7 @@ import torch.nn.functional as F
 
 from . import checkpoint as make_checkpoint
 from .checkpoint import PRESETS, Preset
-from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, VCoTModel, load_checkpoint, log
+from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, load_checkpoint, log
 from .train_data import IGNORE, SampleSet, collate, read_any, split_by_image
 
 # The from-scratch preset of graspd's default trained model: small enough to learn on a 2-core
@@ -63,6 +63,13 @@ LEARN_PRESETS = {
     "sees": Preset(base_vocab=1024, newline_id=None, vision_hidden=96, vision_inter=192, vision_layers=3,
                    vision_heads=3, text_hidden=128, text_inter=256, text_layers=2, text_heads=4,
                    text_kv_heads=2, head_dim=32, vocab_pad_multiple=64, head_hidden=128),
+    # 28-px patches: 64 image tokens per image instead of 256, so a grasp query's decoder runs over
+    # ~150 positions instead of ~540 and a training step costs about a quarter; the saved compute
+    # buys a 4-layer decoder (finding the named object's patches and reading their position can
+    # sit in different layers) and several times the steps in the same wall time.
+    "sees-fast": Preset(base_vocab=1024, newline_id=None, vision_hidden=128, vision_inter=256, vision_layers=3,
+                        vision_heads=4, text_hidden=128, text_inter=256, text_layers=4, text_heads=4,
+                        text_kv_heads=2, head_dim=32, vocab_pad_multiple=64, head_hidden=128, patch_size=28),
 }
 PARTS = ("vision", "projector", "embeddings", "lm", "head")
 OFFICIAL_PARTS = ("projector", "embeddings", "lm", "head")  # SigLIP frozen (training doc §3)
@@ -275,8 +282,8 @@ class ObjectnessProbe(nn.Module):
 
     def loss(self, m: VCoTModel, hidden: torch.Tensor, ids: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         slots = ids == m.ids.image
-        # only each sample's first NUM_IMAGE_TOKENS image slots (W; a grasp sample's crop follows)
-        first = slots & (slots.long().cumsum(1) <= NUM_IMAGE_TOKENS)
+        # only each sample's first image's slots (W; a grasp sample's crop follows)
+        first = slots & (slots.long().cumsum(1) <= m.image_tokens)
         logit = self.linear(hidden[first].float()).squeeze(-1)
         return F.binary_cross_entropy_with_logits(logit, target.to(logit.device))
 
@@ -307,7 +314,7 @@ def forward_loss(m: VCoTModel, batch: dict[str, torch.Tensor], device: torch.dev
         feats = m.projector(feats) / (m.hidden_size ** 0.5)  # §6.2 step 2
         emb = F.embedding(ids, m.lm.model.embed_tokens.weight)
         slots = (ids == m.ids.image).unsqueeze(-1)
-        if int(slots.sum()) != feats.shape[0] * NUM_IMAGE_TOKENS:
+        if int(slots.sum()) != feats.shape[0] * m.image_tokens:
             raise ValueError("image slots and image features disagree")
         emb = emb.masked_scatter(slots, feats.to(emb.dtype).reshape(-1, feats.shape[-1]))
         h = emb * (m.hidden_size ** 0.5)
@@ -549,8 +556,10 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         train_t, val_t = targets, [t for spec in args.val_data for t in read_any(spec, args.roi, args.images)]
     else:
         train_t, val_t = split_by_image(targets, args.val_fraction, args.seed)
-    train = SampleSet.make(train_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed, args.grasp_target)
-    val = SampleSet.make(val_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed + 1, args.grasp_target) if val_t else None
+    train = SampleSet.make(train_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed, args.grasp_target,
+                           m.image_tokens)
+    val = SampleSet.make(val_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed + 1,
+                         args.grasp_target, m.image_tokens) if val_t else None
     train.cache_limit = args.image_cache
     log(f"data: {len(train_t)} objects -> {len(train)} samples; held out: {len(val_t)} objects")
 

@@ -293,10 +293,10 @@ def grasp_target(t: Target, rule: str) -> tuple[float, float, float, float, floa
     return min(t.grasps, key=lambda g: (g[0] - cx) ** 2 + (g[1] - cy) ** 2)
 
 
-def patch_objectness(box: tuple[float, float, float, float]) -> list[float]:
-    """1 for each of W's 16 x 16 ViT patches whose centre lies in the box, else 0; an object
-    smaller than a patch marks the patch under its centre (train.py --aux-objectness)."""
-    side = int(round(math.sqrt(NUM_IMAGE_TOKENS)))
+def patch_objectness(box: tuple[float, float, float, float], n_img: int = NUM_IMAGE_TOKENS) -> list[float]:
+    """1 for each of W's 16 x 16 ViT patches (n_img of them) whose centre lies in the box, else 0; an
+    object smaller than a patch marks the patch under its centre (train.py --aux-objectness)."""
+    side = int(round(math.sqrt(n_img)))
     step = WORKING_SIZE / side
     x1, y1, x2, y2 = box
     out = [1.0 if x1 <= (c + 0.5) * step <= x2 + 1 and y1 <= (r + 0.5) * step <= y2 + 1 else 0.0
@@ -309,19 +309,19 @@ def patch_objectness(box: tuple[float, float, float, float]) -> list[float]:
 
 
 def build_sample(t: Target, kind: str, tok, ids: TokenIds, head: str, W: Image.Image | None = None,
-                 pix_w: torch.Tensor | None = None, target_rule: str = "first") -> Sample:
+                 pix_w: torch.Tensor | None = None, target_rule: str = "first", n_img: int = NUM_IMAGE_TOKENS) -> Sample:
     """kind: detect | grasp. The grasp target is row 0 of the object's grasps (the official rule)
-    unless target_rule says otherwise (grasp_target)."""
+    unless target_rule says otherwise (grasp_target). n_img: the model's `<image>` slots per image."""
     W = W if W is not None else t.working()
     pix_w = pix_w if pix_w is not None else siglip_pixels(W)
     if kind == "detect":
-        prompt = [ids.image] * NUM_IMAGE_TOKENS + [ids.bos] + encode_text(tok, f"detect {t.object}") + [ids.newline]
+        prompt = [ids.image] * n_img + [ids.bos] + encode_text(tok, f"detect {t.object}") + [ids.newline]
         suffix = [ids.loc0 + n for n in box_locs(t.box)] + [ids.eos]
         return Sample(prompt + suffix, [IGNORE] * len(prompt) + suffix, len(prompt), [pix_w], kind="detect",
-                      objectness=patch_objectness(t.box))
+                      objectness=patch_objectness(t.box, n_img))
     crop = siglip_pixels(W.crop(crop_region(int_box(t.box), W.width, W.height)))
     x, y, w, h, th = grasp_target(t, target_rule)
-    base = [ids.image] * (2 * NUM_IMAGE_TOKENS) + [ids.bos] + encode_text(tok, f"grasp the {t.object}")
+    base = [ids.image] * (2 * n_img) + [ids.bos] + encode_text(tok, f"grasp the {t.object}")
     if head == "mlp":
         prompt = base + [ids.action] * NUM_ACTION_TOKENS + [ids.newline]
         suffix = [ids.eos]  # the MLP sample's token loss is on <eos> alone (§1)
@@ -332,7 +332,7 @@ def build_sample(t: Target, kind: str, tok, ids: TokenIds, head: str, W: Image.I
         suffix = [ids.loc0 + _loc(v) for v in vals] + [ids.eos]
         action = None
     return Sample(prompt + suffix, [IGNORE] * len(prompt) + suffix, len(prompt), [pix_w, crop], action, kind="grasp",
-                  objectness=patch_objectness(t.box))
+                  objectness=patch_objectness(t.box, n_img))
 
 
 @dataclass
@@ -347,10 +347,11 @@ class SampleSet:
     target_rule: str = "first"
     cache: dict = field(default_factory=dict)
     cache_limit: int = 4096
+    image_tokens: int = NUM_IMAGE_TOKENS
 
     @staticmethod
     def make(targets: list[Target], tok, ids: TokenIds, head: str, bbox_ratio: float, seed: int,
-             target_rule: str = "first") -> "SampleSet":
+             target_rule: str = "first", image_tokens: int = NUM_IMAGE_TOKENS) -> "SampleSet":
         rng = random.Random(seed)
         # --bbox-ratio keeps this fraction of detect samples; above 1, each object's detect
         # sample comes int(ratio) times (and once more for the fraction)
@@ -359,7 +360,7 @@ class SampleSet:
         for i in range(len(targets)):
             items.append((i, "grasp"))
             items += [(i, "detect")] * (whole + (1 if rng.random() < frac else 0))
-        return SampleSet(targets, items, tok, ids, head, target_rule)
+        return SampleSet(targets, items, tok, ids, head, target_rule, image_tokens=image_tokens)
 
     def __len__(self) -> int:
         return len(self.items)
@@ -374,7 +375,8 @@ class SampleSet:
             hit = (W, siglip_pixels(W))
             if len(self.cache) < self.cache_limit:
                 self.cache[key] = hit
-        return build_sample(t, kind, self.tok, self.ids, self.head, *hit, target_rule=self.target_rule)
+        return build_sample(t, kind, self.tok, self.ids, self.head, *hit, target_rule=self.target_rule,
+                            n_img=self.image_tokens)
 
 
 def split_by_image(targets: list[Target], fraction: float, seed: int) -> tuple[list[Target], list[Target]]:
@@ -409,8 +411,8 @@ def collate(samples: list[Sample], pad_id: int) -> dict[str, torch.Tensor]:
         "positions": torch.arange(1, T + 1).expand(B, T),  # 1-based, as PaliGemma (§6.2 step 5)
         "pixels": torch.stack([p for s in samples for p in s.images]),
         "actions": torch.tensor(acts, dtype=torch.float32) if acts else torch.zeros(0, 5),
-        # W's patches of every sample (its first NUM_IMAGE_TOKENS image slots), in slot order
-        "objectness": torch.tensor([v for s in samples for v in (s.objectness or [0.0] * NUM_IMAGE_TOKENS)]),
+        # W's patches of every sample (its first image's slots), in slot order
+        "objectness": torch.tensor([v for s in samples for v in (s.objectness or [0.0] * (s.ids.count(s.ids[0]) // len(s.images)))]),
     }
 
 
