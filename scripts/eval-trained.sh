@@ -4,16 +4,16 @@
 #      VCoT's metric for the fp32 and int8 packages side by side (per-object tables, failure images);
 #   2. the simulated cell: N commands per camera set-up, closed loop, with the fp32 package.
 # Usage: scripts/eval-trained.sh [OUT] (default out/eval-trained); SCENES=300 TRIALS=50 by default;
-# FP32 / INT8: the two packages (default target/models/sees-{fp32,int8}, export.py's output for
-# docs/trained-model.md's checkpoint). Needs a release build (cargo build --release).
+# FP32 / INT8: the two packages (default target/models/sees-fast-{fp32,int8}, which set-up exports from
+# models/trained/sees-fast). Needs a release build (cargo build --release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-out/eval-trained}"
 scenes="${SCENES:-300}"
 trials="${TRIALS:-50}"
 bin=target/release/graspd
-fp32="${FP32:-target/models/sees-fp32}"
-int8="${INT8:-target/models/sees-int8}"
+fp32="${FP32:-target/models/sees-fast-fp32}"
+int8="${INT8:-target/models/sees-fast-int8}"
 mkdir -p "$out"
 for split in seen unseen-colour unseen-background unseen-clutter; do
   ds="data/eval-$split-$scenes"

@@ -59,5 +59,18 @@ ln -sfn "$(cd .venv && ls -d lib/python3*/site-packages/torch)" .venv/libtorch
 step "generated models and fixtures (target/fixtures)"
 bash models/make_fixtures.sh target/fixtures
 
+# The trained default model (docs/trained-model.md): its checkpoint is committed in
+# models/trained/sees-fast/ (with the command that reproduces it); its fp32 and int8 packages
+# are exported from it here, each checked token for token against the Python reference.
+trained=models/trained/sees-fast
+for q in fp32 int8; do
+  pkg="target/models/sees-fast-$q"
+  if [ ! -e "$pkg/manifest.json" ] || [ "$trained/model.safetensors" -nt "$pkg/manifest.json" ]; then
+    step "trained default model: $pkg"
+    quant=(); [ "$q" = int8 ] && quant=(--quantize int8)
+    .venv/bin/python models/export.py --checkpoint "$trained" --out "$pkg" "${quant[@]}" 2>&1 | tail -n 1
+  fi
+done
+
 step "cargo build"
 cargo build --locked 2>&1 | tail -n 3

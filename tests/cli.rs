@@ -72,11 +72,16 @@ fn dry_run_on_the_shipped_frame_plans_a_grasp_and_writes_the_annotated_image() {
     assert_eq!(rec["outcome"], "succeeded");
     assert_eq!(rec["dry_run"], true);
     assert_eq!(rec["motions"].as_array().unwrap().len(), 6, "{rec}");
+    // The shipped frame is firmware_config/scenes/demo.toml seen from the capture pose, and the
+    // shipped model is trained: the grasp lands on the cup (its centre is at x 0.489, y -0.045
+    // in the scene file, 64 mm across), not merely somewhere inside the workspace.
+    let (x, y) = (rec["pose"]["tool_pose"]["x_m"].as_f64().unwrap(), rec["pose"]["tool_pose"]["y_m"].as_f64().unwrap());
+    assert!((x - 0.489).hypot(y + 0.045) < 0.02, "the grasp at ({x:.3}, {y:.3}) m misses the cup: {rec}");
     let png = out_dir.path().join("grasp-1.png");
     let img = image::open(&png).unwrap().to_rgb8();
     assert_eq!(img.dimensions(), (416, 416));
     // The annotation differs from the plain working image.
-    let frame = image::open(std::path::Path::new("firmware_config/recorded/frame_000.png")).unwrap().to_rgb8();
+    let frame = image::open(std::path::Path::new("firmware_config/recorded-sim/frame_000.png")).unwrap().to_rgb8();
     let plain = graspd::model::preprocess::working_image(&frame, 416);
     assert!(img.pixels().zip(plain.pixels()).filter(|(a, b)| a != b).count() > 100);
 }

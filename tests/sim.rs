@@ -6,5 +6,8 @@ mod sim {
 }
 #[path = "sim/dataset.rs"]
 mod dataset;
+#[cfg(feature = "libtorch")]
+#[path = "sim/trained.rs"]
+mod trained;
 #[path = "sim/trial.rs"]
 mod trial;

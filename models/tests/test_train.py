@@ -287,6 +287,21 @@ def test_short_run_loss_falls_and_writes_the_released_layout(jsonl_data, tmp_pat
     assert res.detect_token_ids  # it ran; whether the box is valid after 40 steps is not the point
 
 
+def test_the_default_models_recipe_learns_in_a_shortened_run(jsonl_data, tmp_path):
+    """models/trained/sees-fast/README.md's command (preset, head, losses, batching), shortened:
+    the held-out loss falls. The full run is 12000 steps on 10000 scenes (docs/trained-model.md)."""
+    ck = run_train("--init", "preset:sees-fast", "--head", "lm", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"),
+                   "--train", "all", "--steps", "30", "--batch", "8", "--lr", "1.5e-3", "--warmup-steps", "5",
+                   "--batch-by-kind", "--bbox-ratio", "1", "--grasp-target", "central", "--loc-sigma", "8",
+                   "--aux-objectness", "1.0", "--eval-every", "15", "--log-every", "1", "--val-fraction", "0.2",
+                   "--seed", "1")
+    log = log_of(ck)
+    vals = [r["val_tok"] for r in log if "val_tok" in r]
+    assert len(vals) == 2 and vals[1] < vals[0], vals
+    assert sum(r["loss"] for r in log[-5:]) < 0.8 * sum(r["loss"] for r in log[:5])
+    assert load_checkpoint(ck).image_tokens == 64
+
+
 def test_training_is_deterministic_and_resumes_bit_for_bit(jsonl_data, tmp_path):
     common = ["--init", "preset:tiny", "--data", str(jsonl_data), "--train", "all", "--batch", "3", "--lr", "1e-3",
               "--steps", "4", "--eval-every", "100", "--seed", "5"]

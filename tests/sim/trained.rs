@@ -1,0 +1,109 @@
+//! The trained default model (`target/models/sees-fast-{fp32,int8}`, exported by set-up from
+//! the committed checkpoint `models/trained/sees-fast`) on scenes it never saw: held-out
+//! synthetic scenes scored with VCoT's metric, and closed-loop commands in the simulated cell.
+//! The floors sit far above what a pipeline that grasps at random scores (0 %), and well below
+//! the measured figures (docs/trained-model.md), so a regression anywhere — preprocessing,
+//! prompts, decoding, the crop, the metric, the geometry — fails here, not a flaky margin.
+
+use std::path::{Path, PathBuf};
+
+use crate::sim::common::{graspd, repo};
+
+// Measured with the release binary on exactly these scenes (seeds 9001 and 9002): seen 65.8 %
+// fp32 and 69.6 % int8 of 79 labels, box IoU >= 0.5 in 73 %; unseen colour 46.6 % of 58; the
+// cell 5/10 eye-to-hand and 7/10 eye-in-hand, no wrong object. The random model scores 0.
+const SEEN_FLOOR: f64 = 0.45;
+const BOX_FLOOR: f64 = 0.55;
+const UNSEEN_FLOOR: f64 = 0.30;
+const TRIAL_FLOOR: f64 = 0.30;
+
+fn package(q: &str) -> PathBuf {
+    let p = repo().join(format!("target/models/sees-fast-{q}"));
+    assert!(p.join("manifest.json").exists(), "{}: run scripts/setup.sh (it exports the trained model)", p.display());
+    p
+}
+
+fn json(out: std::process::Output, what: &str) -> serde_json::Value {
+    assert!(out.status.success(), "{what}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{what}: {e}: {}", String::from_utf8_lossy(&out.stdout)))
+}
+
+/// Held-out scenes of one split (a seed the training set never used), through the shipped
+/// cell's camera: what `graspd eval` scores for fp32 and int8 side by side.
+fn eval_split(split: &str, scenes: usize, dir: &Path) -> serde_json::Value {
+    let cfg = repo().join("firmware_config/graspd.toml");
+    let ds = dir.join(split);
+    let out = graspd()
+        .args(["sim", "dataset", "--split", split, "--scenes", &scenes.to_string(), "--seed", "9001", "--jobs", "2"])
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--out")
+        .arg(&ds)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "sim dataset: {}", String::from_utf8_lossy(&out.stderr));
+    let out = graspd()
+        .arg("eval")
+        .arg("--model")
+        .arg(package("fp32"))
+        .arg("--model")
+        .arg(package("int8"))
+        .arg("--dataset")
+        .arg(&ds)
+        .arg("--out")
+        .arg(dir.join(format!("eval-{split}")))
+        .arg("--json")
+        .output()
+        .unwrap();
+    json(out, "eval")
+}
+
+fn rate(m: &serde_json::Value) -> f64 {
+    m["success_rate"].as_f64().unwrap()
+}
+
+#[test]
+fn the_trained_model_grasps_held_out_scenes_well_above_chance_in_fp32_and_int8() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = eval_split("seen", 40, dir.path());
+    let (fp32, int8) = (&r["models"][0], &r["models"][1]);
+    let box_iou = fp32["box_iou_050"][0].as_f64().unwrap() / fp32["box_iou_050"][1].as_f64().unwrap();
+    assert!(fp32["samples"].as_u64().unwrap() >= 40, "{r}");
+    assert!(rate(fp32) >= SEEN_FLOOR, "fp32 success {:.3} < {SEEN_FLOOR}: {r}", rate(fp32));
+    assert!(rate(int8) >= SEEN_FLOOR, "int8 success {:.3} < {SEEN_FLOOR}: {r}", rate(int8));
+    assert!(box_iou >= BOX_FLOOR, "box IoU >= 0.5 in {box_iou:.3} < {BOX_FLOOR}: {r}");
+}
+
+#[test]
+fn the_trained_model_still_sees_an_unseen_colour() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = eval_split("unseen-colour", 30, dir.path());
+    assert!(rate(&r["models"][0]) >= UNSEEN_FLOOR, "{r}");
+}
+
+/// The whole loop: the simulated camera renders the scene, the trained model finds the named
+/// object, geometry turns its grasp into a pose, the fake arm closes on what is there.
+fn trial(setup: &str, trials: usize) -> serde_json::Value {
+    let dir = tempfile::tempdir().unwrap();
+    let out = graspd()
+        .args(["sim", "trial", "--setup", setup, "--trials", &trials.to_string(), "--seed", "9002", "--json"])
+        .arg("--model")
+        .arg(package("fp32"))
+        .arg("--config")
+        .arg(repo().join("firmware_config/graspd.toml"))
+        .arg("--out")
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    json(out, "sim trial")
+}
+
+#[test]
+fn the_trained_model_picks_up_the_named_object_in_the_simulated_cell() {
+    for setup in ["eye-to-hand", "eye-in-hand"] {
+        let t = trial(setup, 10);
+        assert!(t["success_rate"].as_f64().unwrap() >= TRIAL_FLOOR, "{setup}: {t}");
+        assert!(t["wrong_object_rate"].as_f64().unwrap() <= 0.1, "{setup}: {t}");
+    }
+}
