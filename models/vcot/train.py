@@ -51,20 +51,21 @@ from .checkpoint import PRESETS, Preset
 from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, load_checkpoint, log
 from .train_data import IGNORE, SampleSet, collate, read_any, split_by_image
 
-# The from-scratch preset of graspd's default trained model: small enough to learn on a 2-core
+# From-scratch presets (docs/trained-model.md): small enough to learn on a 2-core
 # CPU in half an hour, the VCoT architecture throughout (SigLIP-style ViT with 14-px patches on
 # 224 px, Gemma2 decoder, the MLP head), the tiny tokenizer (named objects tokenize in 1-2 pieces).
 LEARN_PRESETS = {
     "learn": Preset(base_vocab=1024, newline_id=None, vision_hidden=64, vision_inter=128, vision_layers=2,
                     vision_heads=2, text_hidden=96, text_inter=192, text_layers=2, text_heads=4,
                     text_kv_heads=2, head_dim=24, vocab_pad_multiple=64, head_hidden=64),
-    # graspd's default trained model (firmware_config/models/sees): a wider, deeper ViT (grounding
+    # runs 1-5 of docs/trained-model.md (MLP head): a wider, deeper ViT (grounding
     # a colour word in clutter is the hard part) and a wider decoder; still ~2 MB of weights.
     "sees": Preset(base_vocab=1024, newline_id=None, vision_hidden=96, vision_inter=192, vision_layers=3,
                    vision_heads=3, text_hidden=128, text_inter=256, text_layers=2, text_heads=4,
                    text_kv_heads=2, head_dim=32, vocab_pad_multiple=64, head_hidden=128),
-    # 28-px patches: 64 image tokens per image instead of 256, so a grasp query's decoder runs over
-    # ~150 positions instead of ~540 and a training step costs about a quarter; the saved compute
+    # graspd's default model (models/trained/sees-fast, with the LM head). 28-px patches: 64
+    # image tokens per image instead of 256, so a grasp query's decoder runs over ~150
+    # positions instead of ~540 and a training step costs about a quarter; the saved compute
     # buys a 4-layer decoder (finding the named object's patches and reading their position can
     # sit in different layers) and several times the steps in the same wall time.
     "sees-fast": Preset(base_vocab=1024, newline_id=None, vision_hidden=128, vision_inter=256, vision_layers=3,
