@@ -312,7 +312,7 @@ fn config_in(dir: &Path) -> String {
     let text = edit(&shipped(), "package =", &format!("package = {:?}", pkg.display().to_string()));
     let text = edit(&text, "systemd_credential", "password_file = \"pw\"");
     let text = edit(&text, "recorded_dir", "recorded_dir = \"frames\"");
-    edit(&text, "frames = \"recorded\"", "frames = \"frames\"")
+    edit(&text, "frames = \"recorded-sim\"", "frames = \"frames\"")
 }
 
 /// Issue 15 item 10: check-config (`Config::load_and_check_files`) checks every file the
@@ -374,8 +374,8 @@ fn every_relative_path_resolves_against_the_config_folder() {
     assert_eq!(c.model.package, base.join("models/pkg"));
     assert_eq!(c.geometry.intrinsics_path, base.join("intrinsics.yaml"));
     assert_eq!(c.geometry.extrinsics_path, base.join("extrinsics.yaml"));
-    assert_eq!(c.camera.recorded_dir, base.join("recorded"));
-    assert_eq!(c.dry_run.frames, base.join("recorded"));
+    assert_eq!(c.camera.recorded_dir, base.join("recorded-sim"));
+    assert_eq!(c.dry_run.frames, base.join("recorded-sim"));
     assert_eq!(c.dry_run.out_dir, PathBuf::from("/etc/out"));
     assert_eq!(c.credentials.password_file.as_deref(), Some(base.join("secrets/pw").as_path()));
     assert_eq!(c.commands.tcp_token_file.as_deref(), Some(base.join("secrets/token").as_path()));
