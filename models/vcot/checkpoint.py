@@ -297,7 +297,7 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool, ti
     ps = vc.get("patch_size", 14)
     w[pv + "embeddings.patch_embedding.weight"] = normal(Dv, 3, ps, ps, std=(3 * ps * ps) ** -0.5)
     w[pv + "embeddings.patch_embedding.bias"] = normal(Dv, std=0.02)
-    w[pv + "embeddings.position_embedding.weight"] = normal((224 // ps) ** 2, Dv, std=0.5)
+    w[pv + "embeddings.position_embedding.weight"] = normal(vc["num_positions"], Dv, std=0.5)
     for i in range(vc["num_hidden_layers"]):
         pre = f"{pv}encoder.layers.{i}."
         for ln in ("layer_norm1", "layer_norm2"):

@@ -294,8 +294,8 @@ def grasp_target(t: Target, rule: str) -> tuple[float, float, float, float, floa
 
 
 def patch_objectness(box: tuple[float, float, float, float], n_img: int = NUM_IMAGE_TOKENS) -> list[float]:
-    """1 for each of W's 16 x 16 ViT patches (n_img of them) whose centre lies in the box, else 0; an
-    object smaller than a patch marks the patch under its centre (train.py --aux-objectness)."""
+    """1 for each of W's n_img ViT patches (16 x 16 at PaliGemma's 14 px) whose centre lies in the
+    box, else 0; an object smaller than a patch marks the patch under its centre (--aux-objectness)."""
     side = int(round(math.sqrt(n_img)))
     step = WORKING_SIZE / side
     x1, y1, x2, y2 = box
