@@ -229,6 +229,15 @@ fn invalid_value_is_caught_by_validation() {
 }
 
 #[test]
+fn a_memory_budget_that_is_not_positive_is_named_with_its_line() {
+    let text = edit(&shipped(), "device = \"cpu\"", "device = \"cpu\"\nmemory_budget_mb = -5");
+    let e = &errors_of(&text)[0];
+    assert_eq!(e.key, "model.memory_budget_mb");
+    assert!(e.message.contains("-5"), "{}", e.message);
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "memory_budget_mb = -5"));
+}
+
+#[test]
 fn missing_section_is_named() {
     let text = shipped().replace("[model]", "[model_gone]");
     let errs = errors_of(&text);

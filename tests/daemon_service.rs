@@ -340,3 +340,35 @@ fn stop_and_shutdown_go_to_the_control_link() {
     p.shutdown();
     assert_eq!(control.0.load(Ordering::SeqCst), 2, "shutdown sends Stop too");
 }
+
+/// A package whose weights exceed `[model] memory_budget_mb` is refused with the figure
+/// before any arm session opens: the fake arm's port never sees a connection.
+#[test]
+fn a_model_over_its_memory_budget_is_refused_before_the_arm_session_opens() {
+    use graspd::daemon::notify::Notifier;
+    let dir = tempfile::tempdir().unwrap();
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    listener.set_nonblocking(true).unwrap();
+    let path = common::cell_config(dir.path(), listener.local_addr().unwrap().port(), false);
+    let mut cfg = graspd::config::Config::load(&path).unwrap();
+
+    // Within budget: the check passes and counts every file of the package.
+    let files: u64 = ["encode_images.pt", "embed_tokens.pt", "decoder.pt", "tokenizer.json"]
+        .iter()
+        .map(|f| std::fs::metadata(cfg.model.package.join(f)).unwrap().len())
+        .sum();
+    cfg.model.memory_budget_mb = Some(files as f64 / 1048576.0 + 1.0);
+    assert_eq!(cfg.model.check_memory_budget().unwrap(), files);
+
+    cfg.model.memory_budget_mb = Some(1.0);
+    let err = match graspd::daemon::service::build(&cfg, Arc::new(Notifier::disabled())) {
+        Ok(_) => panic!("a {files}-byte package was accepted under a 1 MiB budget"),
+        Err(e) => e.to_string(),
+    };
+    let need = format!("{:.1} MiB", files as f64 / 1048576.0);
+    assert!(err.contains("memory_budget_mb = 1 MiB") && err.contains(&need), "{err}");
+    match listener.accept() {
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+        other => panic!("the arm's port saw a connection: {other:?}"),
+    }
+}

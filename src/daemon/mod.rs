@@ -77,7 +77,12 @@ pub fn build_perception(
     if cfg.geometry.working_size != 416 && cfg.geometry.working_size != 0 {
         log::warn!("geometry.working_size {} differs from VCoT's 416", cfg.geometry.working_size);
     }
-    log::info!("loading model package {}", cfg.model.package.display());
+    let bytes = cfg.model.check_memory_budget()?;
+    log::info!(
+        "loading model package {} ({:.1} MiB of weights)",
+        cfg.model.package.display(),
+        bytes as f64 / 1048576.0
+    );
     let model = crate::model::load(&cfg.model.package, &cfg.model.device)?;
     if model.working_size() != cfg.geometry.working_size {
         return Err(DaemonError::Setup(format!(

@@ -115,6 +115,20 @@ impl Manifest {
         Ok(m)
     }
 
+    /// Bytes the package's files take once loaded: the sum of their sizes on disk. A
+    /// TorchScript archive stores its tensors uncompressed, so its size is its weights'
+    /// resident size to within the (small) code records; the tokenizer counts too.
+    pub fn resident_bytes(&self, package: &Path) -> Result<u64, ModelError> {
+        let mut total = 0;
+        for role in self.files.keys() {
+            let path = self.file(package, role)?;
+            let meta =
+                std::fs::metadata(&path).map_err(|source| ModelError::ManifestIo { path: path.clone(), source })?;
+            total += meta.len();
+        }
+        Ok(total)
+    }
+
     /// The file of `role` inside `package`: relative, without `..`, and (once symlinks are
     /// resolved) still inside the package folder.
     pub fn file(&self, package: &Path, role: &str) -> Result<PathBuf, ModelError> {

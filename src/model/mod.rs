@@ -60,6 +60,13 @@ pub enum ModelError {
     BadOutput(String),
     #[error("libtorch: {0}")]
     Torch(String),
+    /// The package's weights exceed `[model] memory_budget_mb`: refused before loading.
+    #[error(
+        "model package {}: its weights take {need_mb:.1} MiB, more than [model] memory_budget_mb = {budget_mb} MiB; \
+         refused before loading (use the int8 package, or raise the budget if the machine has the memory)",
+        package.display()
+    )]
+    OverBudget { package: PathBuf, need_mb: f64, budget_mb: f64 },
 }
 
 /// Special token ids of the package's tokenizer (PaliGemma layout).
@@ -88,6 +95,12 @@ pub struct ModelSettings {
     /// `cpu` or `cuda` (`cuda:N`).
     #[serde(default = "default_device")]
     pub device: String,
+    /// Most memory the package's weights may take, MiB (absent: no limit). A package over
+    /// it is refused before the arm session opens, so that an oversized model (the fp32 3B
+    /// on a small workstation) fails at start with the figure instead of being killed for
+    /// memory later, possibly mid-motion.
+    #[serde(default)]
+    pub memory_budget_mb: Option<f64>,
 }
 
 fn default_device() -> String {
@@ -105,9 +118,29 @@ impl ModelSettings {
         if d != "cpu" && d != "cuda" && !cuda_ok {
             errs.push(("device".into(), format!("`{d}` is not a device (cpu, cuda, cuda:N)")));
         }
+        if let Some(b) = self.memory_budget_mb {
+            if !(b.is_finite() && b > 0.0) {
+                errs.push(("memory_budget_mb".into(), format!("{b} MiB must be a positive number")));
+            }
+        }
         errs
     }
+
+    /// Refuses the package when its weights exceed `memory_budget_mb`; returns the weights'
+    /// size in bytes. Reads only the manifest and the files' sizes: nothing is loaded.
+    pub fn check_memory_budget(&self) -> Result<u64, ModelError> {
+        let manifest = Manifest::load(&self.package)?;
+        let bytes = manifest.resident_bytes(&self.package)?;
+        match self.memory_budget_mb {
+            Some(budget_mb) if bytes as f64 > budget_mb * MIB => {
+                Err(ModelError::OverBudget { package: self.package.clone(), need_mb: bytes as f64 / MIB, budget_mb })
+            }
+            _ => Ok(bytes),
+        }
+    }
 }
+
+const MIB: f64 = 1024.0 * 1024.0;
 
 /// Wall time of each stage of one query (serialised in milliseconds).
 #[derive(Debug, Clone, Default, Serialize)]

@@ -22,6 +22,8 @@ pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Sta
     crate::daemon::set_inference_threads(cfg.runtime.inference_threads);
     // The one dry-run switch (Config::load copies it into arm.dry_run).
     let dry_run = cfg.dry_run.enabled;
+    // A model that cannot fit is refused before any arm session opens.
+    cfg.model.check_memory_budget()?;
     notifier.status(&format!("starting: connecting to the arm at {}", cfg.arm.address));
     let connect = || -> Result<KortexClient, DaemonError> {
         let password = cfg.credentials.resolve()?;

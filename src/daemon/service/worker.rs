@@ -26,6 +26,18 @@ pub struct Pipeline {
     pub(super) threads: Vec<JoinHandle<()>>,
 }
 
+/// The next message, beating `pulse` as idle every [`IDLE_BEAT`] while none comes (waiting
+/// is not a hang); `None` once the sender is gone.
+fn recv_beating<T>(rx: &Receiver<T>, pulse: &Pulse) -> Option<T> {
+    loop {
+        match rx.recv_timeout(IDLE_BEAT) {
+            Ok(v) => return Some(v),
+            Err(RecvTimeoutError::Timeout) => pulse.beat(None),
+            Err(RecvTimeoutError::Disconnected) => return None,
+        }
+    }
+}
+
 struct ArmJob {
     rec: GraspRecord,
     target: GraspTarget,
@@ -77,14 +89,7 @@ impl Pipeline {
             .name("graspd-infer".into())
             .spawn(move || {
                 loop {
-                    let job = match jobs_rx.recv_timeout(IDLE_BEAT) {
-                        Ok(job) => job,
-                        Err(RecvTimeoutError::Timeout) => {
-                            s.infer_pulse.beat(None);
-                            continue;
-                        }
-                        Err(RecvTimeoutError::Disconnected) => break,
-                    };
+                    let Some(job) = recv_beating(&jobs_rx, &s.infer_pulse) else { break };
                     s.infer_pulse.beat(Some("perception"));
                     let started = Instant::now();
                     let cancel = Arc::new(AtomicBool::new(false));
@@ -133,14 +138,7 @@ impl Pipeline {
                                 }
                                 // Waiting on the arm is not a hang of this thread (the arm
                                 // thread's own pulse covers the motion): keep beating.
-                                let answer = loop {
-                                    match done_rx.recv_timeout(IDLE_BEAT) {
-                                        Err(RecvTimeoutError::Timeout) => s.infer_pulse.beat(None),
-                                        Ok(answer) => break answer,
-                                        Err(RecvTimeoutError::Disconnected) => break None,
-                                    }
-                                };
-                                if let Some(missed) = answer {
+                                if let Some(missed) = recv_beating(&done_rx, &s.infer_pulse).flatten() {
                                     log::warn!(
                                         "#{}: missed ({}); retrying once with the next frame",
                                         job.id,
@@ -170,14 +168,7 @@ impl Pipeline {
             .name("graspd-arm".into())
             .spawn(move || {
                 loop {
-                    let mut job = match arm_rx.recv_timeout(IDLE_BEAT) {
-                        Ok(job) => job,
-                        Err(RecvTimeoutError::Timeout) => {
-                            s.arm_pulse.beat(None);
-                            continue;
-                        }
-                        Err(RecvTimeoutError::Disconnected) => break,
-                    };
+                    let Some(mut job) = recv_beating(&arm_rx, &s.arm_pulse) else { break };
                     s.arm_pulse.beat(Some("a grasp sequence"));
                     // Re-arm the motion link for this command, unless a stop has
                     // already cancelled it (stop sets both under the state lock).
