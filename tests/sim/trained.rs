@@ -9,13 +9,14 @@ use std::path::{Path, PathBuf};
 
 use crate::sim::common::{graspd, repo};
 
-// Measured with the release binary on exactly these scenes (seeds 9001 and 9002): seen 65.8 %
-// fp32 and 69.6 % int8 of 79 labels, box IoU >= 0.5 in 73 %; unseen colour 46.6 % of 58; the
-// cell 5/10 eye-to-hand and 7/10 eye-in-hand, no wrong object. The random model scores 0.
-const SEEN_FLOOR: f64 = 0.45;
-const BOX_FLOOR: f64 = 0.55;
-const UNSEEN_FLOOR: f64 = 0.30;
-const TRIAL_FLOOR: f64 = 0.30;
+// Measured with the release binary on exactly these scenes (seeds 9001 and 9002): seen 69.6 %
+// fp32 and 78.5 % int8 of 79 labels, box IoU >= 0.5 in 83.5 %; unseen colour 58.6 % (int8
+// 53.4 %) of 58; the cell 9/10 eye-to-hand and 9/10 eye-in-hand, no wrong object. The random
+// model scores 0.
+const SEEN_FLOOR: f64 = 0.55;
+const BOX_FLOOR: f64 = 0.65;
+const UNSEEN_FLOOR: f64 = 0.40;
+const TRIAL_FLOOR: f64 = 0.50;
 
 fn package(q: &str) -> PathBuf {
     let p = repo().join(format!("target/models/sees-fast-{q}"));
