@@ -88,8 +88,7 @@ impl Pipeline {
         let inference = std::thread::Builder::new()
             .name("graspd-infer".into())
             .spawn(move || {
-                loop {
-                    let Some(job) = recv_beating(&jobs_rx, &s.infer_pulse) else { break };
+                while let Some(job) = recv_beating(&jobs_rx, &s.infer_pulse) {
                     s.infer_pulse.beat(Some("perception"));
                     let started = Instant::now();
                     let cancel = Arc::new(AtomicBool::new(false));
@@ -167,8 +166,7 @@ impl Pipeline {
         let arm = std::thread::Builder::new()
             .name("graspd-arm".into())
             .spawn(move || {
-                loop {
-                    let Some(mut job) = recv_beating(&arm_rx, &s.arm_pulse) else { break };
+                while let Some(mut job) = recv_beating(&arm_rx, &s.arm_pulse) {
                     s.arm_pulse.beat(Some("a grasp sequence"));
                     // Re-arm the motion link for this command, unless a stop has
                     // already cancelled it (stop sets both under the state lock).
