@@ -5,12 +5,12 @@
 # object, and not be so wide that fingers land on its neighbours. This runs the closed-loop
 # trial for each margin and camera set-up and prints one table (docs/trained-model.md).
 # Usage: scripts/sweep-gripper-margin.sh [MODEL] (default target/models/sees-fast-fp32);
-# MARGINS="0.01 0.02 0.03 0.085" TRIALS=100 SEED=1001 CONFIG=firmware_config/graspd.toml.
+# MARGINS="0.01 0.02 0.03 0.04 0.085" TRIALS=100 SEED=1001 CONFIG=firmware_config/graspd.toml.
 # Needs a release build (cargo build --release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model="${1:-target/models/sees-fast-fp32}"
-margins="${MARGINS:-0.01 0.02 0.03 0.085}"
+margins="${MARGINS:-0.01 0.02 0.03 0.04 0.085}"
 trials="${TRIALS:-100}"
 seed="${SEED:-1001}"
 config="${CONFIG:-firmware_config/graspd.toml}"

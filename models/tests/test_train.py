@@ -289,7 +289,7 @@ def test_short_run_loss_falls_and_writes_the_released_layout(jsonl_data, tmp_pat
 
 def test_the_default_models_recipe_learns_in_a_shortened_run(jsonl_data, tmp_path):
     """models/trained/sees-fast/README.md's command (preset, head, losses, batching), shortened:
-    the held-out loss falls. The full run is 12000 steps on 10000 scenes (docs/trained-model.md)."""
+    the held-out loss falls. The full run is four phases, 29500 steps on 30000 scenes (docs/trained-model.md)."""
     ck = run_train("--init", "preset:sees-fast", "--head", "lm", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"),
                    "--train", "all", "--steps", "30", "--batch", "8", "--lr", "1.5e-3", "--warmup-steps", "5",
                    "--batch-by-kind", "--bbox-ratio", "1", "--grasp-target", "central", "--loc-sigma", "8",

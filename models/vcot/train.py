@@ -51,9 +51,9 @@ from .checkpoint import PRESETS, Preset
 from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, load_checkpoint, log
 from .train_data import IGNORE, SampleSet, collate, read_any, split_by_image
 
-# From-scratch presets (docs/trained-model.md): small enough to learn on a 2-core
-# CPU in half an hour, the VCoT architecture throughout (SigLIP-style ViT with 14-px patches on
-# 224 px, Gemma2 decoder, the MLP head), the tiny tokenizer (named objects tokenize in 1-2 pieces).
+# From-scratch presets (docs/trained-model.md): small enough to learn on a 2-core CPU, the
+# VCoT architecture throughout (SigLIP-style ViT on 224 px, 14-px patches unless a preset says
+# otherwise; Gemma2 decoder; either head), the tiny tokenizer (named objects tokenize in 1-2 pieces).
 LEARN_PRESETS = {
     "learn": Preset(base_vocab=1024, newline_id=None, vision_hidden=64, vision_inter=128, vision_layers=2,
                     vision_heads=2, text_hidden=96, text_inter=192, text_layers=2, text_heads=4,

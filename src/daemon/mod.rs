@@ -81,7 +81,7 @@ pub fn build_perception(
     log::info!(
         "loading model package {} ({:.1} MiB of weights)",
         cfg.model.package.display(),
-        bytes as f64 / 1048576.0
+        bytes as f64 / crate::model::MIB
     );
     let model = crate::model::load(&cfg.model.package, &cfg.model.device)?;
     if model.working_size() != cfg.geometry.working_size {

@@ -140,7 +140,8 @@ impl ModelSettings {
     }
 }
 
-const MIB: f64 = 1024.0 * 1024.0;
+/// Bytes in a MiB, for the figures of `memory_budget_mb`.
+pub(crate) const MIB: f64 = 1024.0 * 1024.0;
 
 /// Wall time of each stage of one query (serialised in milliseconds).
 #[derive(Debug, Clone, Default, Serialize)]
