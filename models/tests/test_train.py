@@ -21,8 +21,9 @@ from vcot.reference import ReferenceOptions, crop_region, load_reference, run_qu
 from vcot.train import grasp_loc_loss
 from vcot.train_data import (
     IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
-    patch_objectness, write_labels_jsonl,
+    patch_objectness, pixels_from_small, siglip_small, write_labels_jsonl,
 )
+from vcot.reference import siglip_pixels
 
 torch.set_num_threads(1)
 
@@ -120,6 +121,25 @@ def test_batches_by_kind_cover_the_epoch_once_each_of_one_kind():
     assert all(len({kinds[i] for i in b}) == 1 and len(b) <= 2 for b in got)
     assert got == train.batches_by_kind(kinds, 2, seed=3, epoch=0)
     assert got != train.batches_by_kind(kinds, 2, seed=3, epoch=1)
+
+
+def test_the_image_cache_gives_siglip_pixels_bit_for_bit(jsonl_data, tiny_ckpt):
+    """The cache keeps bytes (W and its 224-px resize), not floats: what a sample sees from a cache
+    hit must be exactly what siglip_pixels gives, or --image-cache would change the result."""
+    import numpy as np
+    rng = np.random.default_rng(7)
+    for img in [Image.fromarray(rng.integers(0, 256, (416, 416, 3), dtype=np.uint8)),
+                Image.open(sorted(jsonl_data.glob("images/*.png"))[0])]:
+        assert torch.equal(pixels_from_small(siglip_small(img)), siglip_pixels(img))
+    m = load_checkpoint(tiny_ckpt)
+    targets = read_labels_jsonl(jsonl_data)
+    cached = SampleSet.make(targets, m.tokenizer, m.ids, "mlp", bbox_ratio=1.0, seed=0)
+    uncached = SampleSet.make(targets, m.tokenizer, m.ids, "mlp", bbox_ratio=1.0, seed=0)
+    uncached.cache_limit = 0
+    for k in [0, 1, 0, 1]:  # the second pass of 0 and 1 comes from the cache
+        a, b = cached.get(k), uncached.get(k)
+        assert a.ids == b.ids and all(torch.equal(x, y) for x, y in zip(a.images, b.images))
+    assert len(cached.cache) > 0 and len(uncached.cache) == 0
 
 
 def test_patch_objectness_marks_the_patches_under_the_box():
