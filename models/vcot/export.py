@@ -495,7 +495,9 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
                 continue
             if progress:
                 log(f"[int8] dynamic quantization of nn.Linear in {name}")
-            setattr(m, name, quantize_dynamic(mod, {nn.Linear}, dtype=torch.qint8, inplace=False))
+            # In place: a copy would first deep-copy the fp32 tower (2 x 10 GB for the 3B decoder);
+            # each Linear's fp32 weight is freed as its int8 replacement is swapped in.
+            setattr(m, name, quantize_dynamic(mod, {nn.Linear}, dtype=torch.qint8, inplace=True))
     return m
 
 
