@@ -275,8 +275,21 @@ def make_config(p: Preset, head: str, tok: Tokenizer, seed: int, demo: bool, pre
             "vision_config": vision, **note}
 
 
+class _CastOnStore(dict):
+    """A dict that stores each tensor in `dtype` as it is set: a bf16 3B checkpoint is drawn in
+    6 GB, not drawn whole in fp32 (12 GB) and converted after (18 GB at the peak). Drawing stays
+    in fp32, so the values are those of a conversion after the fact, bit for bit."""
+
+    def __init__(self, dtype: torch.dtype) -> None:
+        super().__init__()
+        self.dtype = dtype
+
+    def __setitem__(self, key: str, value: torch.Tensor) -> None:
+        super().__setitem__(key, value.to(self.dtype))
+
+
 def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool, tied: bool = False,
-                   pos0: int | None = None) -> dict[str, torch.Tensor]:
+                   pos0: int | None = None, dtype: torch.dtype = torch.float32) -> dict[str, torch.Tensor]:
     """Unit-variance-preserving random weights under the released key names.
 
     Norm weights get small random offsets (not zeros/ones) so a runtime that skipped or misread a
@@ -292,7 +305,7 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool, ti
     tc, vc = config["text_config"], config["vision_config"]
     D, Dv, V = tc["hidden_size"], vc["hidden_size"], tc["vocab_size"]
     hd, H, Hkv, F = tc["head_dim"], tc["num_attention_heads"], tc["num_key_value_heads"], tc["intermediate_size"]
-    w: dict[str, torch.Tensor] = {}
+    w: dict[str, torch.Tensor] = _CastOnStore(dtype)
     pv = "image_encoder.vision_model."
     ps = vc.get("patch_size", 14)
     w[pv + "embeddings.patch_embedding.weight"] = normal(Dv, 3, ps, ps, std=(3 * ps * ps) ** -0.5)
@@ -342,6 +355,7 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool, ti
             out_rows[pos0:pos0 + POS_COUNT] *= 4.0
     if not tied:
         w["language_model.lm_head.weight"] = lm_head
+    del lm_head, out_rows  # the 3B head's fp32 draw is 2.4 GB
 
     if head == "mlp":
         ah = ActionHead(D, hidden_dim=p.head_hidden)
@@ -468,9 +482,8 @@ def write_checkpoint(out: Path, preset_name: str, head: str, seed: int, demo: bo
         raise ValueError("LM_new checkpoints are written in the official layout only")
     config = make_config(p, head, run_tok, seed, demo, preset_name, layout, tied, dtype)
     pos0 = run_tok.token_to_id("<pos0000>") if head == "lm_new" else None
-    weights = random_weights(p, config, "lm" if head == "lm_new" else head, seed, demo, tied, pos0)
-    if dtype == "bf16":
-        weights = {k: v.to(torch.bfloat16) for k, v in weights.items()}
+    weights = random_weights(p, config, "lm" if head == "lm_new" else head, seed, demo, tied, pos0,
+                             torch.bfloat16 if dtype == "bf16" else torch.float32)
     save_checkpoint(out, config, weights, None if official else saved_tok, max_shard_bytes)
     tok_dir = None
     if official:

@@ -35,6 +35,7 @@ ours, and `--verify` (on by default) checks it against reference.py's HF forward
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -679,6 +680,8 @@ def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: 
     model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
                           quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter)
     ref = run_query(HFRunner(model, mask), image, obj)
+    del model  # one model in memory at a time: the fp32 3B is 12 GB, reference and package 24
+    gc.collect()
     got = run_query(TorchScriptRunner(pkg), image, obj)
     rep = compare(ref, got)
     log("[verify] " + json.dumps(rep))
