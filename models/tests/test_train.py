@@ -393,3 +393,30 @@ def test_bad_options_are_refused(jsonl_data, tmp_path):
         run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "x"), "--train", "eyes")
     with pytest.raises(LabelError, match="neither labels.jsonl"):
         read_any(str(tmp_path))
+
+
+# --- the grounding study (models/grounding_study.py) ------------------------------------------------
+def test_grounding_classes_and_thresholds():
+    from vcot.grounding import classify, thresholds
+    named, other = [0, 0, 100, 100], [200, 200, 300, 300]
+    assert classify([0, 0, 100, 90], named, [other]) == "right"
+    assert classify([200, 205, 300, 300], named, [other]) == "wrong"
+    assert classify([120, 120, 180, 180], named, [other]) == "off" and classify(None, named, []) == "nobox"
+    # two wrong boxes below every right one: refusing them keeps all right boxes
+    rows = [{"class": c, "scores": {"s": v}} for c, v in
+            [("wrong", 0.1), ("wrong", 0.2), ("right", 0.3), ("off", 0.35), ("right", 0.4), ("right", 0.9)]]
+    assert [kept for _, kept, _ in thresholds(rows, "s")] == [1.0, 1.0, 1.0, 1.0]
+    # a wrong box above every right one: letting none through refuses every right box
+    rows.append({"class": "wrong", "scores": {"s": 0.95}})
+    got = thresholds(rows, "s")
+    assert got[-1][1] == 0.0 and got[0][1] == 1.0  # at most half of 3 wrong: refuse the two lowest
+
+
+def test_grounding_study_runs_on_a_dataset(jsonl_data, tiny_ckpt, tmp_path, capsys):
+    from vcot.grounding import main as grounding_main
+    grounding_main(["--checkpoint", str(tiny_ckpt), "--dataset", str(jsonl_data), "--json", str(tmp_path / "r.jsonl")])
+    rows = [json.loads(x) for x in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert len(rows) == 24 and {r["class"] for r in rows} <= {"right", "wrong", "off", "nobox"}
+    # (random weights: the argmax need not be a <loc> token, whose mass is then 0)
+    assert all(0 <= r["scores"][k] <= 1 + 1e-9 for r in rows if r["scores"] for k in ("min p", "min mass"))
+    assert "| score |" in capsys.readouterr().out

@@ -470,7 +470,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lora", type=int, default=0, metavar="R", help="train rank-R LoRA adapters instead of the whole LM")
     ap.add_argument("--lora-alpha", type=float, default=16.0)
     ap.add_argument("--image-cache", type=int, default=4096,
-                    help="working images kept decoded in memory (about 1.1 MB each)")
+                    help="working images kept decoded in memory (about 0.67 MB each: W and its 224-px resize as bytes)")
     ap.add_argument("--seed", type=int, default=42)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--eval-every", type=int, default=200)
