@@ -67,7 +67,8 @@ for q in fp32 int8; do
   pkg="target/models/sees-fast-$q"
   if [ ! -e "$pkg/manifest.json" ] || [ "$trained/model.safetensors" -nt "$pkg/manifest.json" ]; then
     step "trained default model: $pkg"
-    quant=(); [ "$q" = int8 ] && quant=(--quantize int8)
+    # int8: every Linear but Gemma2's down_proj (export.py int8_spec: 3.7 points of unseen-background success)
+    quant=(); [ "$q" = int8 ] && quant=(--quantize int8 --keep-float down_proj)
     .venv/bin/python models/export.py --checkpoint "$trained" --out "$pkg" "${quant[@]}" 2>&1 | tail -n 1
   fi
 done

@@ -226,6 +226,24 @@ def test_int8_package_matches_quantized_reference(work):
     assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
 
 
+def test_int8_package_can_keep_named_layers_float(work):
+    """--keep-float down_proj: every Linear is int8 but the decoder's down_proj, in the reference
+    as in the package (parity), and the manifest says which were kept."""
+    d, scene = work
+    ck = _ckpt(work, "mlp", 0)
+    pkg = d / "pkg-int8-kf"
+    manifest = export(ck, pkg, quantize="int8", keep_float=("down_proj",))
+    assert manifest["int8_float_layers"] == ["down_proj"]
+    m = prepare_model(ck, "fp32", None, None, "int8", keep_float=("down_proj",))
+    from torch.ao.nn.quantized.dynamic import Linear as Int8Linear
+    int8 = {n: isinstance(x, Int8Linear) for n, x in m.lm.named_modules() if n.endswith(("down_proj", "up_proj"))}
+    assert int8 and not any(v for n, v in int8.items() if n.endswith("down_proj"))
+    assert all(v for n, v in int8.items() if n.endswith("up_proj"))
+    rep = compare(run_query(HFRunner(m, "prefix_bidirectional"), scene, "cup"),
+                  run_query(TorchScriptRunner(pkg), scene, "cup"))
+    assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
+
+
 def test_bf16_package_matches_bf16_reference(work):
     d, scene = work
     ck = _ckpt(work, "mlp", 0)

@@ -479,7 +479,7 @@ class DecoderWithGrasp(nn.Module):
 def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: float | None,
                   quantize: str | None, progress: bool = False, attention: str | None = None,
                   quant_engine: str | None = None, tokenizer: Path | None = None,
-                  adapter: Path | None = None) -> VCoTModel:
+                  adapter: Path | None = None, keep_float: tuple[str, ...] = ()) -> VCoTModel:
     """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to every nn.Linear
     (vision, projector, decoder, LM head, action head). The embedding table stays float: it is a
     lookup, and the real 257216-row table is handled by dtype, not by quantization."""
@@ -496,10 +496,24 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
                 continue
             if progress:
                 log(f"[int8] dynamic quantization of nn.Linear in {name}")
+            spec = int8_spec(mod, keep_float)
             # In place: a copy would first deep-copy the fp32 tower (2 x 10 GB for the 3B decoder);
             # each Linear's fp32 weight is freed as its int8 replacement is swapped in.
-            setattr(m, name, quantize_dynamic(mod, {nn.Linear}, dtype=torch.qint8, inplace=True))
+            setattr(m, name, quantize_dynamic(mod, spec, dtype=torch.qint8, inplace=True))
     return m
+
+
+def int8_spec(mod: nn.Module, keep_float: tuple[str, ...]):
+    """Which Linear layers of `mod` become int8: all of them, or (keep_float) all but those whose
+    name contains one of the given parts. Gemma2's `down_proj` is the one worth keeping: its input
+    (gelu(gate) x up) has the outliers that a per-tensor dynamic activation scale loses, and on the
+    trained sees-fast it alone cost 3.7 points of unseen-background success (docs/trained-model.md)."""
+    if not keep_float:
+        return {nn.Linear}
+    from torch.ao.quantization import default_dynamic_qconfig
+
+    return {n: default_dynamic_qconfig for n, sub in mod.named_modules()
+            if n and isinstance(sub, nn.Linear) and not any(k in n for k in keep_float)}
 
 
 def use_graspd_ops(m: VCoTModel) -> list[str]:
@@ -557,7 +571,7 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
 def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None = None, device: str = "cpu",
            head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None,
            attention: str | None = None, quant_engine: str | None = None, tokenizer: Path | None = None,
-           adapter: Path | None = None) -> dict:
+           adapter: Path | None = None, keep_float: tuple[str, ...] = ()) -> dict:
     """Checkpoint folder (+ PaliGemma2 tokenizer folder, + LoRA adapter) -> model package in `out`."""
     quant_engine = resolve_quant_engine(quant_engine, quantize)  # recorded in the manifest
     set_quant_engine(quant_engine)  # an engine this libtorch lacks fails here, before the slow load
@@ -575,7 +589,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     out.mkdir(parents=True, exist_ok=True)
     log(f"[load] {ckpt} as {dtype_name}")
     m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention,
-                      quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter)
+                      quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter, keep_float=keep_float)
     tc = m.lm.config
     log(f"[load] head={m.head} D={tc.hidden_size} layers={tc.num_hidden_layers} vocab={tc.vocab_size} "
         f"tied_head={m.tied_head} ({time.perf_counter() - t0:.1f} s)")
@@ -634,6 +648,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "dtype": dtype_name,
         "quantization": "dynamic_int8" if quantize else None,
         "quant_engine": quant_engine,
+        "int8_float_layers": sorted(keep_float) if quantize else [],
         "image_mean": list(IMAGE_MEAN),
         "image_std": list(IMAGE_STD),
         "source_checkpoint_sha256": checkpoint_sha256(ckpt, m.adapter.files if m.adapter else []),
@@ -671,14 +686,15 @@ def compare(ref: QueryResult, got: QueryResult) -> dict:
 
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
            attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
-           quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None) -> dict:
+           quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None,
+           keep_float: tuple[str, ...] = ()) -> dict:
     """Reload the package's TorchScript modules and compare one query with the HF reference.
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
     model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
-                          quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter)
+                          quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter, keep_float=keep_float)
     ref = run_query(HFRunner(model, mask), image, obj)
     del model  # one model in memory at a time: the fp32 3B is 12 GB, reference and package 24
     gc.collect()
@@ -716,18 +732,24 @@ def main() -> None:
                     help="libtorch quantized engine for --quantize int8 (default: onednn if available and the "
                          "CPU has VNNI/AMX, else x86); "
                          "recorded in the manifest, the runtime selects it before loading")
+    ap.add_argument("--keep-float", action="append", default=[], metavar="NAME",
+                    help="--quantize int8: Linear layers whose module name contains NAME stay fp32 (repeatable; "
+                         "e.g. down_proj, see int8_spec); recorded in the manifest as int8_float_layers")
     ap.add_argument("--verify-image", type=Path, help="image for the post-export parity check")
     ap.add_argument("--verify-object", default="cup")
     ap.add_argument("--no-verify", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.keep_float and not args.quantize:
+        sys.exit("export: --keep-float names layers to leave out of --quantize int8; there is no --quantize here")
     if args.mask is None:
         trained = json.loads((args.checkpoint / "config.json").read_text()).get("graspd_training") or {}
         args.mask = trained.get("mask", "prefix_bidirectional")
     try:
         export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask,
-               args.attn_softcap, args.attention, args.quant_engine, args.tokenizer, args.adapter)
+               args.attn_softcap, args.attention, args.quant_engine, args.tokenizer, args.adapter,
+               tuple(args.keep_float))
     except (ValueError, FileNotFoundError) as e:
         sys.exit(f"export: {e}")
     if args.no_verify:
@@ -744,7 +766,8 @@ def main() -> None:
         image = Path(tempfile.mkdtemp()) / "verify_scene.png"  # not inside the package
         tabletop_scene(seed=0).save(image)
     rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
-                 args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer, args.adapter)
+                 args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer, args.adapter,
+                 tuple(args.keep_float))
     if not all(v for k, v in rep.items() if k.endswith("_equal")):
         (args.out / "manifest.json").unlink()  # an unverified package must not load
         sys.exit("[verify] PARITY FAILURE: the package does not reproduce the reference (see above)")
