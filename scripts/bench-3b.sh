@@ -34,7 +34,7 @@ rss_gb() { awk '{printf "%.2f", $2 / 1024 / 1024}' "$out/$1.time"; }
 if [ ! -f "$ck/config.json" ]; then
   echo "== checkpoint $ck ($preset, bf16, official layout, 2 GB shards)"
   OMP_NUM_THREADS=2 timed generate "$py" models/make_checkpoint.py --preset "$preset" --head mlp --dtype bf16 \
-    --untied-head --shard-mb 2000 --out "$ck" 2>&1 | tail -n 1
+    --untied-head --shard-mb 2000 --out "$ck" --require-valid "$frame" cup 2>&1 | tail -n 1
 fi
 for q in $quants; do
   pkg="$ck-$q"
@@ -50,8 +50,9 @@ cargo build --release --bin graspd 2>/dev/null
 for q in $quants; do
   pkg="$ck-$q"
   # Load and one query in a fresh process: peak RSS is the package's resident cost.
+  # (Random weights may decode no valid box: the query then fails, and load time and RSS still count.)
   OMP_NUM_THREADS=2 timed "infer-$q" target/release/graspd infer --model "$pkg" --image "$frame" --object cup --json \
-    > "$out/infer-$q.json"
+    > "$out/infer-$q.json" || echo "graspd infer $q: the query failed (see above); load and RSS are still measured"
   for t in 1 2; do
     OMP_NUM_THREADS=$t cargo bench --bench vcot -- "$pkg" --iters "$n" --threads "$t" 2>/dev/null > "$out/bench-$q-t$t.txt"
   done
@@ -64,7 +65,7 @@ def t(name):
     f = out / f"{name}.time"
     if not f.exists():
         return None, None
-    w, kb = f.read_text().split()[:2]
+    w, kb = f.read_text().splitlines()[-1].split()[:2]  # GNU time puts "Command exited ..." first on failure
     return float(w), int(kb) / 1024 ** 2
 def size_gb(p):
     return sum(f.stat().st_size for f in pathlib.Path(p).rglob("*") if f.is_file()) / 1024 ** 3
@@ -76,7 +77,8 @@ def median_total(q, th):
         if parts[:2] == ["rust", f"{ck.name}-{q}"] and len(parts) == 7:
             return float(parts[6])
     return None
-print(f"CPU flags: {(out / 'cpu-flags.txt').read_text().strip() if (out / 'cpu-flags.txt').exists() else '?'}")
+flags = (out / "cpu-flags.txt").read_text().strip() if (out / "cpu-flags.txt").exists() else ""
+print(f"CPU flags: {flags or 'none of avx512f, avx512_vnni, avx512_bf16, amx_*'}")
 g = t("generate")
 if g[0] is not None:
     print(f"checkpoint {ck.name}: {size_gb(ck):.2f} GB on disk, generated in {g[0]:.0f} s, peak RSS {g[1]:.2f} GB")

@@ -151,7 +151,7 @@ class Runner(Protocol):
         """Greedy decode up to n_new tokens (stopping at eos); returns ids and each step's logits [V]."""
 
     def actions(self, ids: list[int], image_feats: torch.Tensor) -> torch.Tensor:
-        """One forward; the action head at the `<action>` positions -> f32[22]."""
+        """One forward; the action head at the `<action>` positions -> [22] in the model's dtype (decoded in it, §4.3)."""
 
 
 @dataclass
@@ -236,7 +236,9 @@ class HFRunner:
                          attention_mask=self._mask(attn_bias(L, 0, L, self.mask, m.dtype)), use_cache=False)
         hidden = out.last_hidden_state[0]  # after the final RMSNorm, = hidden_states[-1] in 4.48 (§4.2)
         where = (torch.tensor(ids) == self.ids.action).nonzero().squeeze(1)
-        return m.action_head(hidden[where]).float()
+        # In the model's dtype, as TorchScriptRunner returns a package's: the grasp is decoded by
+        # multiplying in that dtype (§4.3), and a bf16 model decoded in f32 is a pixel off at times.
+        return m.action_head(hidden[where])
 
 
 # --- The query ----------------------------------------------------------------------------------
