@@ -304,7 +304,9 @@ def random_weights(p: Preset, config: dict, head: str, seed: int, demo: bool, ti
 
     tc, vc = config["text_config"], config["vision_config"]
     D, Dv, V = tc["hidden_size"], vc["hidden_size"], tc["vocab_size"]
-    hd, H, Hkv, F = tc["head_dim"], tc["num_attention_heads"], tc["num_key_value_heads"], tc["intermediate_size"]
+    # The official layout leaves out head_dim when it is the default 256 (the released shapes).
+    hd, H, Hkv = tc.get("head_dim", p.head_dim), tc["num_attention_heads"], tc["num_key_value_heads"]
+    F = tc["intermediate_size"]
     w: dict[str, torch.Tensor] = _CastOnStore(dtype)
     pv = "image_encoder.vision_model."
     ps = vc.get("patch_size", 14)

@@ -693,6 +693,7 @@ def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
+    gc.collect()  # the exported model's modules hold cycles: free them before a second copy loads
     model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
                           quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter, keep_float=keep_float)
     ref = run_query(HFRunner(model, mask), image, obj)
