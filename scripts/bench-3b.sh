@@ -28,8 +28,6 @@ timed() {
   local name=$1; shift
   /usr/bin/time -f '%e %M' -o "$out/$name.time" "$@"
 }
-wall() { cut -d' ' -f1 "$out/$1.time"; }
-rss_gb() { awk '{printf "%.2f", $2 / 1024 / 1024}' "$out/$1.time"; }
 
 if [ ! -f "$ck/config.json" ]; then
   echo "== checkpoint $ck ($preset, bf16, official layout, 2 GB shards)"

@@ -21,9 +21,9 @@ from vcot.reference import ReferenceOptions, crop_region, load_reference, run_qu
 from vcot.train import grasp_loc_loss
 from vcot.train_data import (
     IGNORE, LabelError, SampleSet, Target, build_sample, collate, read_any, read_cvat, read_labels_jsonl,
-    patch_objectness, pixels_from_small, siglip_small, write_labels_jsonl,
+    patch_objectness, pixels_from_small, write_labels_jsonl,
 )
-from vcot.reference import siglip_pixels
+from vcot.reference import siglip_pixels, siglip_resize
 
 torch.set_num_threads(1)
 
@@ -130,7 +130,7 @@ def test_the_image_cache_gives_siglip_pixels_bit_for_bit(jsonl_data, tiny_ckpt):
     rng = np.random.default_rng(7)
     for img in [Image.fromarray(rng.integers(0, 256, (416, 416, 3), dtype=np.uint8)),
                 Image.open(sorted(jsonl_data.glob("images/*.png"))[0])]:
-        assert torch.equal(pixels_from_small(siglip_small(img)), siglip_pixels(img))
+        assert torch.equal(pixels_from_small(siglip_resize(img)), siglip_pixels(img))
     m = load_checkpoint(tiny_ckpt)
     targets = read_labels_jsonl(jsonl_data)
     cached = SampleSet.make(targets, m.tokenizer, m.ids, "mlp", bbox_ratio=1.0, seed=0)

@@ -76,19 +76,20 @@ def study(ckpt: Path, datasets: list[Path]) -> list[dict]:
     rows = []
     for ds in datasets:
         lines = [json.loads(x) for x in (ds / "labels.jsonl").read_text().splitlines() if x.strip()]
+        def scene(line: dict) -> str:
+            return line.get("scene", line["image"])  # older sets have no scene field
+
         by_scene = collections.defaultdict(list)
         for line in lines:
-            by_scene[line.get("scene", line["image"])].append(line)
-        feats_of: dict[str, torch.Tensor] = {}
+            by_scene[scene(line)].append(line)
+        image, feats = None, None  # labels of one image are consecutive: encode it once
         for t, line in zip(read_labels_jsonl(ds), lines):
-            key = str(t.image)
-            if key not in feats_of:
-                feats_of = {key: ref.encode_images(siglip_pixels(t.working())[None])}  # one image at a time
-            feats = feats_of[key]
+            if t.image != image:
+                image, feats = t.image, ref.encode_images(siglip_pixels(t.working())[None])
             new, logits = ref.greedy(turn1_ids(ref.tokenizer, ids, line["object"], feats.shape[1]), feats, 4)
             locs = decode_locs(_decode_text(ref.tokenizer, new), 4)
             box = box_from_locs(locs)[0] if locs else None
-            others = [o["box"] for o in by_scene[line.get("scene", line["image"])] if o["id"] != line["id"]]
+            others = [o["box"] for o in by_scene[scene(line)] if o["id"] != line["id"]]
             toks = [token_scores(k, lg, ids.loc0, ids.loc_count) for k, lg in zip(new, logits)]
             rows.append({"dataset": ds.name, "id": line["id"], "view": line.get("view"),
                          "class": classify(box, line["box"], others), "scores": query_scores(toks) if toks else None})

@@ -58,11 +58,15 @@ def working_image(img: Image.Image) -> Image.Image:
     return img
 
 
+def siglip_resize(img: Image.Image) -> np.ndarray:
+    """siglip_pixels' first step: PIL BICUBIC to 224x224, u8[224,224,3] (train.py caches these bytes)."""
+    return np.asarray(img.convert("RGB").resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BICUBIC), dtype=np.uint8)
+
+
 def siglip_pixels(img: Image.Image) -> torch.Tensor:
     """SiglipImageProcessor as configured for PaliGemma-224 (§5): PIL BICUBIC to 224x224,
     x/255 in float64 then float32, (x-0.5)/0.5 in float32, NCHW. Returns f32[3,224,224]."""
-    small = img.convert("RGB").resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BICUBIC)
-    x = (np.asarray(small, dtype=np.uint8).astype(np.float64) * (1 / 255)).astype(np.float32)
+    x = (siglip_resize(img).astype(np.float64) * (1 / 255)).astype(np.float32)
     x = (x - np.asarray(IMAGE_MEAN, np.float32)) / np.asarray(IMAGE_STD, np.float32)
     return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
 

@@ -36,7 +36,8 @@ import torch
 from PIL import Image
 
 from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE, TokenIds
-from .reference import IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, crop_region, encode_text, siglip_pixels, working_image
+from .reference import (IMAGE_MEAN, IMAGE_STD, crop_region, encode_text, siglip_pixels, siglip_resize,
+                        working_image)
 
 IGNORE = -100  # CrossEntropy's ignore_index: every position that is not part of a suffix
 
@@ -372,7 +373,7 @@ class SampleSet:
         hit = self.cache.get(key)
         if hit is None:
             W = t.working()
-            hit = (W, siglip_small(W))
+            hit = (W, siglip_resize(W))
             if len(self.cache) < self.cache_limit:
                 self.cache[key] = hit
         W, small = hit
@@ -382,18 +383,13 @@ class SampleSet:
 
 # The cache keeps W and its 224-px resize as bytes (0.67 MB an image, against 1.1 MB with the
 # float pixels), so that a 20000-scene set fits in RAM; the float pixels are one table lookup
-# of 256 values away, the very values siglip_pixels computes (test_train_data checks equality).
+# of 256 values away, the very values siglip_pixels computes (a test in test_train.py checks equality).
 _PIXEL_LUT = ((((np.arange(256, dtype=np.float64) * (1 / 255)).astype(np.float32))[:, None]
                - np.asarray(IMAGE_MEAN, np.float32)) / np.asarray(IMAGE_STD, np.float32)).astype(np.float32)
 
 
-def siglip_small(W: Image.Image) -> np.ndarray:
-    """siglip_pixels' first step: W resized to 224 with PIL BICUBIC, u8[224,224,3]."""
-    return np.asarray(W.convert("RGB").resize((IMAGE_SIZE, IMAGE_SIZE), Image.Resampling.BICUBIC), dtype=np.uint8)
-
-
 def pixels_from_small(small: np.ndarray) -> torch.Tensor:
-    """siglip_pixels from siglip_small's bytes: f32[3,224,224], equal to siglip_pixels(W)."""
+    """siglip_pixels from siglip_resize's bytes: f32[3,224,224], equal to siglip_pixels(W)."""
     x = _PIXEL_LUT[small, np.arange(3)]
     return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
 
