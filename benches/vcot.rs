@@ -2,7 +2,8 @@
 //! (default: the generated tiny fp32 and int8 packages), against Python runs of the
 //! same query in the same timeline.
 //!
-//!     cargo bench --bench vcot [-- PACKAGE[@aten]... [--iters N] [--burst K] [--threads N] [--python LABEL=ARGS]...]
+//!     cargo bench --bench vcot [-- PACKAGE[@aten]... [--iters N] [--burst K] [--threads N] [--python LABEL=ARGS]...
+//!                                  [--fallback-box]]
 //!
 //! `PACKAGE@aten` runs that package with ATen's kernels for graspd's own operators
 //! (src/model/kernels.cpp), beside the same package with graspd's.
@@ -21,6 +22,9 @@
 //! prints where their time goes: the ops with the most inclusive time, and the Linear layers'
 //! share of the query (`aten::linear` over the unprofiled query time), which bounds what an int8
 //! package can gain (models/int8_ceiling.py takes it as `--linear-share`).
+//! `--fallback-box`: where a package's turn 1 decodes no valid box (random weights: its tokens are
+//! noise), turn 2 runs on a fixed central box, so that both turns are timed; the same shapes are
+//! computed as for a box the model found. The table then says how many queries used it.
 //! `scripts/bench-vcot.sh` passes the packages of one preset and its Python runs: HF with SDPA
 //! (the reference) and, for `small`, HF eager and TorchScript fp32 and int8.
 
@@ -73,6 +77,8 @@ fn main() {
     let profile_queries = take("--profile", 0);
     let burst = take("--burst", 1).max(1);
     let threads = take("--threads", 1);
+    let fallback_box = args.iter().position(|a| a == "--fallback-box").map(|i| args.remove(i)).is_some();
+    let fallback = graspd::model::decode::PixelBox { x1: 104, y1: 104, x2: 312, y2: 312 };
     tch::set_num_threads(threads as i32);
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     // PACKAGE@aten: that package again with ATen's kernels for graspd's operators
@@ -122,6 +128,7 @@ fn main() {
         .map(|(i, p)| {
             graspd::model::use_fast_kernels(!aten(i));
             let mut m = graspd::model::load(p, "cpu").expect("load package");
+            m.set_bench_fallback_box(fallback_box.then_some(fallback));
             let working = graspd::model::preprocess::working_image(&frame, m.working_size());
             // Warm-up: first calls pay one-time allocation costs.
             for _ in 0..2 {
@@ -135,6 +142,8 @@ fn main() {
     let mut py_ms: Vec<Vec<[f64; 5]>> = vec![Vec::new(); pythons.len()];
     let mut rust_ms: Vec<Vec<[f64; 5]>> = vec![Vec::new(); packages.len()];
     let mut failed: Vec<Option<String>> = vec![None; packages.len()];
+    // Queries whose box was the fallback (turn 1 decoded none), per package.
+    let mut fell_back = vec![0usize; packages.len()];
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
     // The run of a burst with the median total (its stages stay one query's).
     let median_run = |mut runs: Vec<[f64; 5]>| {
@@ -169,6 +178,8 @@ fn main() {
             let runs: Result<Vec<[f64; 5]>, _> = (0..burst)
                 .map(|_| {
                     m.query(working, "cup").map(|o| {
+                        // A model's own box equal to the fallback would count too: harmless, as it times the same.
+                        fell_back[i] += usize::from(fallback_box && o.bbox == fallback);
                         let t = &o.timings;
                         [t.encode_image, t.detect, t.encode_crop, t.grasp, t.total].map(ms)
                     })
@@ -208,6 +219,9 @@ fn main() {
             Some(e) => println!("rust {name:<27} query failed: {e}"),
             None => row(&format!("rust {name}"), stage_medians(runs)),
         }
+    }
+    for (name, &n) in names.iter().zip(&fell_back).filter(|(_, &n)| n > 0) {
+        println!("rust {name}: {n} of {} queries ran turn 2 on the fallback box (turn 1 decoded none)", iters * burst);
     }
     // Paired ratio: a/b within each iteration; its median and quartiles over the iterations.
     let paired = |a: &[[f64; 5]], b: &[[f64; 5]]| {

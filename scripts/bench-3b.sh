@@ -50,9 +50,11 @@ for q in $quants; do
   # Load and one query in a fresh process: peak RSS is the package's resident cost.
   # (Random weights may decode no valid box: the query then fails, and load time and RSS still count.)
   OMP_NUM_THREADS=2 timed "infer-$q" target/release/graspd infer --model "$pkg" --image "$frame" --object cup --json \
-    > "$out/infer-$q.json" || echo "graspd infer $q: the query failed (see above); load and RSS are still measured"
+    > "$out/infer-$q.json" 2> "$out/infer-$q.err" || echo "graspd infer $q: the query failed (see above); load and RSS are still measured"
   for t in 1 2; do
-    OMP_NUM_THREADS=$t cargo bench --bench vcot -- "$pkg" --iters "$n" --threads "$t" 2>/dev/null > "$out/bench-$q-t$t.txt"
+    # --fallback-box: random weights may decode no box; turn 2 then runs on a fixed one (same shapes)
+    OMP_NUM_THREADS=$t cargo bench --bench vcot -- "$pkg" --iters "$n" --threads "$t" --fallback-box 2>/dev/null \
+      > "$out/bench-$q-t$t.txt"
   done
 done
 
@@ -80,8 +82,13 @@ print(f"CPU flags: {flags or 'none of avx512f, avx512_vnni, avx512_bf16, amx_*'}
 g = t("generate")
 if g[0] is not None:
     print(f"checkpoint {ck.name}: {size_gb(ck):.2f} GB on disk, generated in {g[0]:.0f} s, peak RSS {g[1]:.2f} GB")
-print("| package | export s | export peak RSS GB | size GB | graspd load+query s | graspd peak RSS GB | query 1 thread | query 2 threads |")
-print("|---|---|---|---|---|---|---|---|")
+def resident_gb(q):
+    """graspd infer's stderr line: "... loaded in S s; resident N MiB after load"."""
+    f = out / f"infer-{q}.err"
+    m = re.search(r"loaded in ([0-9.]+) s; resident ([0-9.]+) MiB", f.read_text() if f.exists() else "")
+    return (float(m[1]), float(m[2]) / 1024) if m else (None, None)
+print("| package | export s | export peak RSS GB | size GB | graspd load s | graspd RSS after load GB | graspd load+query s | graspd peak RSS GB | query 1 thread | query 2 threads |")
+print("|---|---|---|---|---|---|---|---|---|---|")
 for q in quants:
     e, i = t(f"export-{q}"), t(f"infer-{q}")
     try:
@@ -89,6 +96,8 @@ for q in quants:
     except Exception:
         qms = None
     fmt = lambda v, d=1: "-" if v is None else (f"{v:.{d}f}" if isinstance(v, float) else str(v))
-    print(f"| {ck.name}-{q} | {fmt(e[0], 0)} | {fmt(e[1], 2)} | {size_gb(f'{ck}-{q}'):.2f} | {fmt(i[0])} (query {fmt(qms, 0)} ms) | "
+    ls, rs = resident_gb(q)
+    print(f"| {ck.name}-{q} | {fmt(e[0], 0)} | {fmt(e[1], 2)} | {size_gb(f'{ck}-{q}'):.2f} | {fmt(ls)} | {fmt(rs, 2)} | "
+          f"{fmt(i[0])} (query {fmt(qms, 0)} ms) | "
           f"{fmt(i[1], 2)} | {fmt(median_total(q, 1), 0)} ms | {fmt(median_total(q, 2), 0)} ms |")
 PY

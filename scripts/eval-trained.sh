@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # A trained model's figures (docs/trained-model.md), reproducibly:
 #   1. 300 held-out scenes of each split (seed 1001; the training set is seed 1), scored with
-#      VCoT's metric for the fp32 and int8 packages side by side (per-object tables, failure images);
+#      VCoT's metric for the fp32, int8 and bf16 packages side by side (per-object tables, failure images);
 #   2. the simulated cell: N commands per camera set-up, closed loop, with the fp32 package.
 # Usage: scripts/eval-trained.sh [OUT] (default out/eval-trained); SCENES=300 TRIALS=50 by default;
-# FP32 / INT8: the two packages (default target/models/sees-fast-{fp32,int8}, which set-up exports from
-# models/trained/sees-fast). Needs a release build (cargo build --release).
+# FP32 / INT8 / BF16: the packages (default target/models/sees-fast-{fp32,int8,bf16}; set-up exports the
+# first two from models/trained/sees-fast, this script the bf16 one if it is missing).
+# Needs a release build (cargo build --release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${1:-out/eval-trained}"
@@ -14,13 +15,18 @@ trials="${TRIALS:-50}"
 bin=target/release/graspd
 fp32="${FP32:-target/models/sees-fast-fp32}"
 int8="${INT8:-target/models/sees-fast-int8}"
+bf16="${BF16:-target/models/sees-fast-bf16}"
+trained=models/trained/sees-fast
+if [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ]; then
+  .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 2>&1 | tail -n 1
+fi
 mkdir -p "$out"
 for split in seen unseen-colour unseen-background unseen-clutter; do
   ds="data/eval-$split-$scenes"
   [ -e "$ds/labels.jsonl" ] || "$bin" sim dataset --split "$split" --scenes "$scenes" --seed 1001 --out "$ds" --jobs 2
-  "$bin" eval --model "$fp32" --model "$int8" --dataset "$ds" \
+  "$bin" eval --model "$fp32" --model "$int8" --model "$bf16" --dataset "$ds" \
     --out "$out/$split" --json > "$out/eval-$split.json"
-  "$bin" eval --model "$fp32" --model "$int8" --dataset "$ds" \
+  "$bin" eval --model "$fp32" --model "$int8" --model "$bf16" --dataset "$ds" \
     --out "$out/$split" --resume > "$out/eval-$split.txt" 2>/dev/null
 done
 for setup in eye-to-hand eye-in-hand; do
@@ -30,12 +36,12 @@ done
 python3 - "$out" <<'PY'
 import json, sys, pathlib
 out = pathlib.Path(sys.argv[1])
-print("| split | fp32 success | int8 success | fp32 box IoU >= 0.5 | samples |")
-print("|---|---|---|---|---|")
+print("| split | fp32 success | int8 success | bf16 success | fp32 box IoU >= 0.5 | samples |")
+print("|---|---|---|---|---|---|")
 for split in ("seen", "unseen-colour", "unseen-background", "unseen-clutter"):
     r = json.loads((out / f"eval-{split}.json").read_text())
-    a, b = r["models"]
-    print(f"| {split} | {a['success_rate']:.1%} | {b['success_rate']:.1%} | "
+    a, b, c = r["models"]
+    print(f"| {split} | {a['success_rate']:.1%} | {b['success_rate']:.1%} | {c['success_rate']:.1%} | "
           f"{a['box_iou_050'][0] / a['box_iou_050'][1]:.1%} | {a['samples']} |")
 print()
 print("| set-up | success | wrong object | position error median / p90 (mm) | yaw error median / p90 (deg) |")

@@ -28,7 +28,7 @@ else
     echo "== cargo clippy: skipped, clippy is not installed (rustup component add clippy)" >&2
 fi
 echo "== the VCoT bench, one iteration on the tiny packages (a smoke run: debug-build timings mean nothing)"
-cargo test --locked --bench vcot -- --iters 1 --profile 1 --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
+cargo test --locked --bench vcot -- --iters 1 --profile 1 --fallback-box --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
 echo "== target/debug/graspd is the libtorch build"
 if ! ldd target/debug/graspd | grep -q libtorch; then
     # A target/ where the libtorch binary was already built (not a fresh clone): relink it.

@@ -319,7 +319,18 @@ fn infer(
     json: bool,
     annotate: Option<PathBuf>,
 ) -> anyhow::Result<()> {
+    let t0 = std::time::Instant::now();
     let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
+    let load_s = t0.elapsed().as_secs_f64();
+    // The package's resident cost once loaded (the peak during load can be higher): on stderr,
+    // beside the JSON (whose keys are the reference's), and there even when the query then fails
+    // (scripts/bench-3b.sh reads it).
+    let resident = resident_mib();
+    eprintln!(
+        "graspd infer: {} loaded in {load_s:.1} s; resident {} after load",
+        model.display(),
+        resident.map_or("unknown".into(), |r| format!("{r:.0} MiB"))
+    );
     // JPEG through libjpeg-turbo as PIL decodes it (the official code's pixels).
     let img = graspd::camera::jpeg::open_rgb(&image).map_err(|e| anyhow::anyhow!("reading {e}"))?;
     let working = graspd::model::preprocess::working_image(&img, m.working_size());
@@ -355,6 +366,14 @@ fn infer(
         );
     }
     Ok(())
+}
+
+/// This process's resident set (VmRSS) in MiB; `None` where /proc is not Linux's.
+fn resident_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 =
+        status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb / 1024.0)
 }
 
 fn print<T: serde::Serialize + std::fmt::Display>(v: &T, json: bool) -> anyhow::Result<()> {

@@ -161,6 +161,46 @@ fn queries_match_reference() {
     assert!(checked_fail >= 1, "no reference failure case compared");
 }
 
+/// The bench's fallback box: where turn 1 decodes no valid box (random weights), turn 2 runs on
+/// the given box instead, turn 1's tokens stay the reference's, and a valid box is never replaced.
+#[test]
+fn bench_fallback_box_only_replaces_a_box_that_decodes_to_nothing() {
+    tch::set_num_threads(1);
+    let fallback = model::decode::PixelBox { x1: 100, y1: 120, x2: 260, y2: 300 };
+    let (mut replaced, mut kept) = (0, 0);
+    for pkg in packages() {
+        let mut vcot = model::load(&pkg, "cpu").unwrap();
+        vcot.set_bench_fallback_box(Some(fallback));
+        for (case, image, object) in cases() {
+            let exp: Value = serde_json::from_str(
+                &std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap(),
+            )
+            .unwrap();
+            let img = image::open(&image).unwrap().to_rgb8();
+            let w = preprocess::working_image(&img, vcot.working_size());
+            let tag = format!("{} {case}", pkg.file_name().unwrap().to_string_lossy());
+            let degenerate = exp["error"].as_str().is_some_and(|e| e.starts_with("degenerate box"));
+            match vcot.query(&w, &object) {
+                Ok(got) if degenerate => {
+                    assert_eq!(got.detect_ids, ids(&exp["detect_token_ids"]), "{tag}: turn-1 tokens");
+                    assert_eq!(got.bbox, fallback, "{tag}");
+                    replaced += 1;
+                }
+                Ok(got) if exp["ok"] == Value::Bool(true) => {
+                    let b = ids(&exp["bbox_px"]);
+                    assert_eq!([got.bbox.x1, got.bbox.y1, got.bbox.x2, got.bbox.y2].to_vec(), b, "{tag}: box");
+                    kept += 1;
+                }
+                Ok(_) => panic!("{tag}: the reference failed ({}) and the query did not", exp["error"]),
+                // Turn 2's own answer may still be noise; turn 1 must have passed.
+                Err(e) if degenerate => assert!(!matches!(e, ModelError::BoxDecode(_)), "{tag}: fallback unused: {e}"),
+                Err(e) => assert!(exp["ok"] == Value::Bool(false), "{tag}: {e}"),
+            }
+        }
+    }
+    assert!(replaced >= 1 && kept >= 8, "replaced {replaced}, kept {kept}");
+}
+
 #[test]
 fn package_errors_are_clear() {
     let dir = tempfile::tempdir().unwrap();

@@ -244,6 +244,36 @@ def test_int8_package_can_keep_named_layers_float(work):
     assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
 
 
+def test_export_keeps_the_manifest_unverified_until_parity_passes(work, monkeypatch):
+    """graspd loads a package by its manifest.json: export writes it only once the parity check has
+    passed, so a check that is killed (the 3B one was OOM-killed) or fails leaves nothing loadable,
+    and a re-export removes the older package's manifest first."""
+    from vcot import export as ex
+
+    d, _ = work
+    pkg = d / "pkg-cli"
+    pkg.mkdir()
+    (pkg / ex.MANIFEST).write_text("{}")  # an older export's
+    argv = ["--checkpoint", str(_ckpt(work, "mlp", 0)), "--out", str(pkg)]
+
+    def killed(*a, **k):
+        assert not (pkg / ex.MANIFEST).exists() and (pkg / ex.UNVERIFIED_MANIFEST).exists()
+        raise MemoryError("killed in the parity check")
+
+    monkeypatch.setattr(ex, "verify", killed)
+    with pytest.raises(MemoryError):
+        ex.main(argv)
+    assert not (pkg / ex.MANIFEST).exists()
+    monkeypatch.setattr(ex, "verify", lambda *a, **k: {"box_equal": False})
+    with pytest.raises(SystemExit, match="PARITY FAILURE"):
+        ex.main(argv)
+    assert not (pkg / ex.MANIFEST).exists()
+    monkeypatch.undo()
+    ex.main(argv)  # the real check passes
+    assert (pkg / ex.MANIFEST).exists() and not (pkg / ex.UNVERIFIED_MANIFEST).exists()
+    assert TorchScriptRunner(pkg).manifest["head"] == "mlp"
+
+
 def test_bf16_package_matches_bf16_reference(work):
     d, scene = work
     ck = _ckpt(work, "mlp", 0)

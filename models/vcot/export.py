@@ -58,6 +58,8 @@ from .common import (
 from .reference import HFRunner, QueryResult, run_query
 from .runner import TorchScriptRunner
 
+MANIFEST = "manifest.json"  # what graspd (and TorchScriptRunner) load
+UNVERIFIED_MANIFEST = "manifest.unverified.json"  # until the parity check has passed
 FORMAT_VERSION = 3  # 2: decoder.next_token (exact greedy token without full fp32 logits); 3: custom_ops
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 warnings.filterwarnings("ignore", message=".*quantize_per_tensor.*")
@@ -571,8 +573,12 @@ def _trace(name: str, module: nn.Module, example: tuple | dict[str, tuple], out:
 def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None = None, device: str = "cpu",
            head: str | None = None, mask: str = "prefix_bidirectional", attn_softcap: float | None = None,
            attention: str | None = None, quant_engine: str | None = None, tokenizer: Path | None = None,
-           adapter: Path | None = None, keep_float: tuple[str, ...] = ()) -> dict:
-    """Checkpoint folder (+ PaliGemma2 tokenizer folder, + LoRA adapter) -> model package in `out`."""
+           adapter: Path | None = None, keep_float: tuple[str, ...] = (), manifest_name: str = MANIFEST) -> dict:
+    """Checkpoint folder (+ PaliGemma2 tokenizer folder, + LoRA adapter) -> model package in `out`.
+
+    The manifest is written last, as `manifest_name`: `main` names it UNVERIFIED_MANIFEST and renames
+    it to `manifest.json` only once the parity check passes, so an export or check that dies half way
+    (the 3B check was OOM-killed once) leaves no package that graspd would load."""
     quant_engine = resolve_quant_engine(quant_engine, quantize)  # recorded in the manifest
     set_quant_engine(quant_engine)  # an engine this libtorch lacks fails here, before the slow load
     if quantize and dtype_name != "fp32":
@@ -587,6 +593,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         raise SystemExit(f"--mask must be one of {MASK_MODES}")
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    (out / MANIFEST).unlink(missing_ok=True)  # an older package's manifest must not describe new files
     log(f"[load] {ckpt} as {dtype_name}")
     m = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, progress=True, attention=attention,
                       quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter, keep_float=keep_float)
@@ -655,7 +662,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "custom_ops": custom_ops,
         "files": files,
     }
-    (out / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    (out / manifest_name).write_text(json.dumps(manifest, indent=2) + "\n")
     log(f"[done] {out} in {time.perf_counter() - t0:.1f} s")
     return manifest
 
@@ -687,7 +694,7 @@ def compare(ref: QueryResult, got: QueryResult) -> dict:
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
            attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
            quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None,
-           keep_float: tuple[str, ...] = ()) -> dict:
+           keep_float: tuple[str, ...] = (), manifest_name: str = MANIFEST) -> dict:
     """Reload the package's TorchScript modules and compare one query with the HF reference.
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
@@ -699,13 +706,13 @@ def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: 
     ref = run_query(HFRunner(model, mask), image, obj)
     del model  # one model in memory at a time: the fp32 3B is 12 GB, reference and package 24
     gc.collect()
-    got = run_query(TorchScriptRunner(pkg), image, obj)
+    got = run_query(TorchScriptRunner(pkg, manifest_name=manifest_name), image, obj)
     rep = compare(ref, got)
     log("[verify] " + json.dumps(rep))
     return rep
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, required=True,
                     help="checkpoint folder as the official save_pretrained writes it (or graspd's older layout)")
@@ -740,23 +747,23 @@ def main() -> None:
     ap.add_argument("--verify-object", default="cup")
     ap.add_argument("--no-verify", action="store_true")
     ap.add_argument("--threads", type=int, default=1)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.keep_float and not args.quantize:
         sys.exit("export: --keep-float names layers to leave out of --quantize int8; there is no --quantize here")
     if args.mask is None:
         trained = json.loads((args.checkpoint / "config.json").read_text()).get("graspd_training") or {}
         args.mask = trained.get("mask", "prefix_bidirectional")
+    checked = not args.no_verify and args.device == "cpu"
     try:
         export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask,
                args.attn_softcap, args.attention, args.quant_engine, args.tokenizer, args.adapter,
-               tuple(args.keep_float))
+               tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST if checked else MANIFEST)
     except (ValueError, FileNotFoundError) as e:
         sys.exit(f"export: {e}")
-    if args.no_verify:
-        return
-    if args.device != "cpu":
-        log("[verify] skipped: the Python parity check runs on CPU packages")
+    if not checked:
+        if not args.no_verify:
+            log("[verify] skipped: the Python parity check runs on CPU packages")
         return
     image = args.verify_image
     if image is None:
@@ -768,10 +775,11 @@ def main() -> None:
         tabletop_scene(seed=0).save(image)
     rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
                  args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer, args.adapter,
-                 tuple(args.keep_float))
+                 tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST)
     if not all(v for k, v in rep.items() if k.endswith("_equal")):
-        (args.out / "manifest.json").unlink()  # an unverified package must not load
-        sys.exit("[verify] PARITY FAILURE: the package does not reproduce the reference (see above)")
+        sys.exit(f"[verify] PARITY FAILURE: the package does not reproduce the reference (see above); "
+                 f"its manifest stays {UNVERIFIED_MANIFEST}, which graspd does not load")
+    (args.out / UNVERIFIED_MANIFEST).rename(args.out / MANIFEST)
 
 
 if __name__ == "__main__":

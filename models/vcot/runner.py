@@ -20,15 +20,17 @@ from .common import TokenIds, attn_bias, dtype_from_name, set_quant_engine
 class TorchScriptRunner:
     """Runs a model package exactly through its TorchScript interface (mirror of the Rust runtime)."""
 
-    def __init__(self, pkg: Path, keep_logits: bool = True, device: str | torch.device = "cpu") -> None:
+    def __init__(self, pkg: Path, keep_logits: bool = True, device: str | torch.device = "cpu",
+                 manifest_name: str = "manifest.json") -> None:
         """keep_logits: also run the full LM head each step (for parity checks; the runtime does not).
         device: where the modules run and every input is made (a package exported with
-        `--device cuda` traced its graphs there: run it on "cuda"). The outputs stay there."""
+        `--device cuda` traced its graphs there: run it on "cuda"). The outputs stay there.
+        manifest_name: export's parity check reads the package before its manifest is final."""
         from tokenizers import Tokenizer
 
         self.keep_logits = keep_logits
         self.device = torch.device(device)
-        self.manifest = json.loads((pkg / "manifest.json").read_text())
+        self.manifest = json.loads((pkg / manifest_name).read_text())
         mf = self.manifest
         files = mf["files"]
         if mf.get("quant_engine"):

@@ -91,11 +91,22 @@ const LIMITS: [(&str, usize); 11] = [
     ("custom_ops", 64),
 ];
 
+/// What `models/export.py` names the manifest until its parity check passes: graspd refuses it.
+const UNVERIFIED: &str = "manifest.unverified.json";
+
 impl Manifest {
     pub fn load(dir: &Path) -> Result<Manifest, ModelError> {
         let path = dir.join("manifest.json");
         // A manifest is ~1 kB; refuse to read a huge file into memory.
         let io = |source| ModelError::ManifestIo { path: path.clone(), source };
+        let unverified = dir.join(UNVERIFIED);
+        if !path.exists() && unverified.exists() {
+            return Err(ModelError::Package(format!(
+                "{}: the export's parity check failed or did not finish (its manifest is still {UNVERIFIED}); \
+                 re-export the package",
+                dir.display()
+            )));
+        }
         let len = std::fs::metadata(&path).map_err(io)?.len();
         if len > 1 << 20 {
             return Err(ModelError::Package(format!(
@@ -316,4 +327,19 @@ fn physical_memory_bytes() -> Option<u64> {
     // SAFETY: sysconf has no preconditions.
     let (pages, size) = unsafe { (libc::sysconf(libc::_SC_PHYS_PAGES), libc::sysconf(libc::_SC_PAGE_SIZE)) };
     (pages > 0 && size > 0).then(|| pages as u64 * size as u64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_unverified_package_is_refused_with_the_reason() {
+        let dir = std::env::temp_dir().join(format!("graspd-unverified-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join(UNVERIFIED), "{}").unwrap();
+        let err = Manifest::load(&dir).unwrap_err().to_string();
+        assert!(err.contains("parity check failed or did not finish"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

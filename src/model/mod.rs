@@ -217,6 +217,10 @@ pub trait GraspModel: Send {
     /// How generated tokens are read: `graspd eval --decode official` sets the official rule;
     /// the daemon keeps the default strict one.
     fn set_decode_rule(&mut self, _rule: decode::DecodeRule) {}
+    /// Benchmarks only: when turn 1 decodes no valid box, turn 2 runs on this one, so that a
+    /// random-weight package (whose greedy tokens are noise) still times both turns. The daemon
+    /// and `eval` never set it; a query that used it keeps turn 1's real tokens.
+    fn set_bench_fallback_box(&mut self, _fallback: Option<decode::PixelBox>) {}
     /// Whether the strict rule reads this answer's tokens too (an answer the official rule
     /// accepted may hold non-`<loc>` tokens). Models without tokens: yes.
     fn strict_reads(&self, _out: &QueryOutput) -> bool {

@@ -60,6 +60,7 @@ impl TorchVcot {
         };
         let model = TorchVcot {
             decode_rule: DecodeRule::Strict,
+            bench_fallback_box: None,
             action_dtype: ActionDtype::from_manifest(&manifest.dtype)?,
             encode_images: load("encode_images")?,
             embed_tokens: load("embed_tokens")?,

@@ -44,6 +44,8 @@ pub struct TorchVcot {
     /// with the action head) over the same weights.
     decoder: CModule,
     decode_rule: DecodeRule,
+    /// [`GraspModel::set_bench_fallback_box`]; `None` outside benchmarks.
+    bench_fallback_box: Option<super::decode::PixelBox>,
     /// The package's dtype: the official decoding multiplies the actions in it.
     action_dtype: ActionDtype,
 }

@@ -24,6 +24,10 @@ impl GraspModel for TorchVcot {
         self.decode_rule = rule;
     }
 
+    fn set_bench_fallback_box(&mut self, fallback: Option<PixelBox>) {
+        self.bench_fallback_box = fallback;
+    }
+
     fn strict_reads(&self, out: &QueryOutput) -> bool {
         let t = &self.manifest.token_ids;
         let grasp0 = t.grasp0.unwrap_or(t.loc0);
@@ -55,9 +59,14 @@ impl GraspModel for TorchVcot {
         let detect_ids = self.greedy(&ids1, &feat_w, 4)?;
         timings.detect = t.elapsed();
         let tok = &self.manifest.token_ids;
-        let bbox: PixelBox = match self.decode_rule {
-            DecodeRule::Strict => decode::decode_box(&detect_ids, tok, size)?,
-            DecodeRule::Official => decode::decode_box_official(&self.prompter.decode(&detect_ids)?, tok, size)?,
+        let decoded = match self.decode_rule {
+            DecodeRule::Strict => decode::decode_box(&detect_ids, tok, size),
+            DecodeRule::Official => decode::decode_box_official(&self.prompter.decode(&detect_ids)?, tok, size),
+        };
+        let bbox: PixelBox = match (decoded, self.bench_fallback_box) {
+            (Ok(b), _) => b,
+            (Err(_), Some(b)) => b,
+            (Err(e), None) => return Err(e),
         };
         let crop = decode::crop_region(bbox, size as i64, size as i64);
 
