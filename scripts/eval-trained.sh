@@ -17,7 +17,7 @@ fp32="${FP32:-target/models/sees-fast-fp32}"
 int8="${INT8:-target/models/sees-fast-int8}"
 bf16="${BF16:-target/models/sees-fast-bf16}"
 trained=models/trained/sees-fast
-if [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ]; then
+if [ -z "${BF16:-}" ] && { [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ]; }; then
   .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 2>&1 | tail -n 1
 fi
 mkdir -p "$out"
