@@ -175,7 +175,8 @@ fn envelope_refusals_send_nothing() {
 
 #[test]
 fn place_sequence_moves_above_place_releases_and_retreats() {
-    let fake = fast_fake();
+    // Fingers stop on a 40 mm object, as aimed at (closing on nothing would be a miss: no place).
+    let fake = fake_with(FakeArmConfig { time_scale: 0.02, gripper_object_at: Some(0.53), ..FakeArmConfig::default() });
     let settings = graspd::arm::ArmSettings {
         place: Some(graspd::arm::PlacePose { x: 0.35, y: -0.3, z: 0.05, yaw_deg: 90.0 }),
         ..settings_for(&fake)

@@ -50,9 +50,9 @@ fn a_gripper_that_closes_on_nothing_is_a_missed_grasp_and_retry_tries_once_more(
         assert_eq!(rec["outcome"], "missed", "{policy:?}: {}", r.to_human());
         assert!(rec["gripper_opening_m"].as_f64().unwrap() < 0.001, "{rec}");
         assert!(rec["reason"].as_str().unwrap().contains("closed fully"), "{rec}");
-        // Report: one close; retry: a second perception and grasp.
+        // Report: one try; retry: a second perception and grasp. Each miss lets go in place.
         let closes = server.frames().iter().filter(|f| f.uid() == uids::SEND_GRIPPER_COMMAND).count();
-        assert_eq!(closes, 2 * queries, "{policy:?}: open + close per try");
+        assert_eq!(closes, 3 * queries, "{policy:?}: open + close + release per try");
         p.shutdown();
     }
 }

@@ -3,7 +3,10 @@
 //! The whole plan is built and checked against the safety envelope before
 //! the first command is sent, so a refused grasp sends nothing. During
 //! execution, any failure (abort, timeout, lost connection, server error)
-//! sends Stop and leaves the arm stopped.
+//! sends Stop and leaves the arm stopped. A close that measures a miss (nothing
+//! between the fingers, or an opening off the predicted width: something else)
+//! releases in place and retreats instead of lifting: the arm never carries what it
+//! was not aimed at.
 
 use nalgebra::Vector3;
 use serde::Serialize;
@@ -30,6 +33,13 @@ pub enum StepKind {
     Gripper {
         position: f64,
     },
+    /// Close the gripper fully and check the measured opening against the predicted width
+    /// ([`grasp_missed`]; not in a dry run, which measures nothing). On a miss, `on_miss` runs
+    /// (release, retreat, Home) in place of the rest of the plan.
+    Close {
+        expected_opening_m: f64,
+        on_miss: Vec<Step>,
+    },
     MoveTo(Pose<Base, Tool>),
     /// Run the stored joint action of this name.
     Home(String),
@@ -47,6 +57,8 @@ pub struct GraspReport {
     pub steps_done: usize,
     /// Gripper position measured after closing (0..1); ≈1 means it closed on nothing.
     pub closed_position: Option<f64>,
+    /// Why the close was a miss ([`grasp_missed`]); the arm then released and retreated.
+    pub missed: Option<String>,
 }
 
 /// Builds the grasp plan and checks every target; nothing is sent.
@@ -64,11 +76,23 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     let pre = raised(&at, settings.approach_clearance_m);
     let lift = raised(&at, settings.lift_height_m);
 
+    let home = settings
+        .home_after_grasp
+        .then(|| Step { label: "home", kind: StepKind::Home(settings.home_action_name.clone()) });
+    // A miss lets go where it closed and backs off straight up, then Home (the observe pose a
+    // retry's frame comes from): nothing it should not hold is carried.
+    let on_miss: Vec<Step> = [
+        Step { label: "release (missed)", kind: StepKind::Gripper { position: open_position } },
+        Step { label: "retreat (missed)", kind: StepKind::MoveTo(pre) },
+    ]
+    .into_iter()
+    .chain(home.clone())
+    .collect();
     let mut steps = vec![
         Step { label: "open gripper", kind: StepKind::Gripper { position: open_position } },
         Step { label: "pre-grasp", kind: StepKind::MoveTo(pre) },
         Step { label: "descend", kind: StepKind::MoveTo(at) },
-        Step { label: "close gripper", kind: StepKind::Gripper { position: 1.0 } },
+        Step { label: "close gripper", kind: StepKind::Close { expected_opening_m: grasp.opening_m, on_miss } },
         Step { label: "lift", kind: StepKind::MoveTo(lift) },
     ];
     if let Some(place) = &settings.place {
@@ -80,10 +104,14 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
             Step { label: "release", kind: StepKind::Gripper { position: open_position } },
             Step { label: "retreat", kind: StepKind::MoveTo(above) },
         ]);
-    } else if settings.home_after_grasp {
-        steps.push(Step { label: "home", kind: StepKind::Home(settings.home_action_name.clone()) });
+    } else if let Some(home) = home {
+        steps.push(home);
     }
-    for s in &steps {
+    let recovery = steps.iter().flat_map(|s| match &s.kind {
+        StepKind::Close { on_miss, .. } => on_miss.as_slice(),
+        _ => &[],
+    });
+    for s in steps.iter().chain(recovery) {
         if let StepKind::MoveTo(p) = &s.kind {
             env.check_grasp_pose(p)?;
         }
@@ -135,7 +163,7 @@ pub fn execute_plan<A: ArmMotion + ?Sized>(
     steps: &[Step],
     settings: &ArmSettings,
 ) -> Result<GraspReport, ArmError> {
-    let mut report = GraspReport { steps_done: 0, closed_position: None };
+    let mut report = GraspReport { steps_done: 0, closed_position: None, missed: None };
     execute_plan_into(arm, steps, settings, &mut report).map(|()| report)
 }
 
@@ -162,16 +190,21 @@ fn run_steps<A: ArmMotion + ?Sized>(
     report: &mut GraspReport,
 ) -> Result<(), ArmError> {
     let speed = settings.speed();
-    for (i, step) in steps.iter().enumerate() {
-        log::info!("grasp step {}: {}", i + 1, step.label);
+    // Step numbers run on through a miss's recovery steps, so a failure names the one that ran.
+    let mut n = 0;
+    let mut run = |arm: &mut A, step: &Step, report: &mut GraspReport| -> Result<(), ArmError> {
+        n += 1;
+        log::info!("grasp step {n}: {}", step.label);
         let result = match &step.kind {
             StepKind::MoveTo(p) => env
                 .check_grasp_pose(p)
                 .map_err(ArmError::from)
                 .and_then(|()| arm.move_to_pose(p, &speed, settings.move_timeout())),
-            StepKind::Gripper { position } => arm.set_gripper(*position, settings.gripper_timeout()).map(|measured| {
-                if *position >= 1.0 {
-                    report.closed_position = Some(measured);
+            StepKind::Gripper { position } => arm.set_gripper(*position, settings.gripper_timeout()).map(|_| ()),
+            StepKind::Close { expected_opening_m, .. } => arm.set_gripper(1.0, settings.gripper_timeout()).map(|p| {
+                report.closed_position = Some(p);
+                if !arm.is_dry_run() {
+                    report.missed = grasp_missed(p, *expected_opening_m, settings);
                 }
             }),
             StepKind::Home(name) => arm.home(name, settings.move_timeout()),
@@ -179,13 +212,24 @@ fn run_steps<A: ArmMotion + ?Sized>(
         if let Err(e) = result {
             let stop_outcome = stop_after_failure(arm);
             return Err(ArmError::StepFailed {
-                step: i + 1,
+                step: n,
                 description: step.label.to_owned(),
                 source: Box::new(e),
                 stop_outcome,
             });
         }
-        report.steps_done = i + 1;
+        report.steps_done = n;
+        Ok(())
+    };
+    for step in steps {
+        run(arm, step, report)?;
+        if let (StepKind::Close { on_miss, .. }, Some(why)) = (&step.kind, &report.missed) {
+            log::warn!("grasp missed: {why}; releasing in place and retreating");
+            for s in on_miss {
+                run(arm, s, report)?;
+            }
+            break;
+        }
     }
     Ok(())
 }
@@ -270,6 +314,70 @@ mod tests {
         // Every move keeps geometry's orientation.
         let StepKind::MoveTo(descend) = plan[2].kind else { panic!() };
         assert_eq!(descend, grasp().tool_pose);
+    }
+
+    /// An arm that records what it is sent and whose fingers stop at `closes_at` (0 open … 1 closed).
+    struct Recorder {
+        closes_at: f64,
+        dry: bool,
+        calls: Vec<String>,
+    }
+
+    impl ArmMotion for Recorder {
+        fn move_to_pose(
+            &mut self,
+            t: &Pose<Base, Tool>,
+            _: &super::super::CartesianSpeed,
+            _: std::time::Duration,
+        ) -> Result<(), ArmError> {
+            self.calls.push(format!("move z={:.2}", t.translation().z));
+            Ok(())
+        }
+        fn home(&mut self, name: &str, _: std::time::Duration) -> Result<(), ArmError> {
+            self.calls.push(format!("home {name}"));
+            Ok(())
+        }
+        fn set_gripper(&mut self, position: f64, _: std::time::Duration) -> Result<f64, ArmError> {
+            self.calls.push(format!("gripper {position:.3}"));
+            Ok(if position >= 1.0 { self.closes_at } else { position })
+        }
+        fn stop(&mut self) -> Result<(), ArmError> {
+            self.calls.push("stop".into());
+            Ok(())
+        }
+        fn is_dry_run(&self) -> bool {
+            self.dry
+        }
+    }
+
+    #[test]
+    fn a_missed_close_releases_in_place_and_never_lifts() {
+        let s = ArmSettings::default();
+        let plan = plan_grasp(&grasp(), &s).unwrap();
+        let open = format!("gripper {:.3}", 0.035 / 0.085);
+        let on_40mm = (0.085 - 0.04) / 0.085;
+        let before_close = vec![open.clone(), "move z=0.13".into(), "move z=0.03".into(), "gripper 1.000".into()];
+        // Closed on nothing, or on something 30 mm wider than aimed at: let go, back off, Home.
+        for closes_at in [1.0, (0.085 - 0.07) / 0.085] {
+            let mut arm = Recorder { closes_at, dry: false, calls: Vec::new() };
+            let report = execute_plan(&mut arm, &plan, &s).unwrap();
+            assert!(report.missed.is_some(), "{closes_at}");
+            let mut want = before_close.clone();
+            want.extend([open.clone(), "move z=0.13".into(), "home Home".into()]);
+            assert_eq!(arm.calls, want, "{closes_at}: released at the grasp, no lift (z=0.18)");
+            assert_eq!(report.steps_done, 7);
+        }
+        // On the object: the lift follows.
+        let mut arm = Recorder { closes_at: on_40mm, dry: false, calls: Vec::new() };
+        let report = execute_plan(&mut arm, &plan, &s).unwrap();
+        assert_eq!(report.missed, None);
+        let mut want = before_close.clone();
+        want.extend(["move z=0.18".into(), "home Home".into()]);
+        assert_eq!(arm.calls, want);
+        // A dry run measures nothing, so it never reads a miss.
+        let mut arm = Recorder { closes_at: 1.0, dry: true, calls: Vec::new() };
+        assert_eq!(execute_plan(&mut arm, &plan, &s).unwrap().missed, None);
+        assert!(arm.calls.contains(&"move z=0.18".to_string()));
     }
 
     #[test]

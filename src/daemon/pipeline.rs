@@ -225,7 +225,7 @@ pub fn execute(
     let t = Instant::now();
     let dry = link.is_dry_run();
     let mut lock = Interlock { arm: &mut *link, stopped, sent: Vec::new() };
-    let mut report = GraspReport { steps_done: 0, closed_position: None };
+    let mut report = GraspReport { steps_done: 0, closed_position: None, missed: None };
     let result = motion::plan_grasp(target, settings)
         .and_then(|plan| motion::execute_plan_into(&mut lock, &plan, settings, &mut report));
     let sent = std::mem::take(&mut lock.sent);
@@ -239,10 +239,11 @@ pub fn execute(
     match result {
         Ok(()) => {
             rec.outcome = Outcome::Succeeded;
-            // A dry run measures nothing; a live one checks what the fingers closed on.
+            // A dry run measures nothing; a live one checked what the fingers closed on (and
+            // on a miss let go in place, before the lift).
             if let (false, Some(p)) = (dry, report.closed_position) {
                 rec.gripper_opening_m = Some(motion::opening_of(p, settings));
-                if let Some(why) = motion::grasp_missed(p, target.opening_m, settings) {
+                if let Some(why) = report.missed.take() {
                     rec.end(Outcome::Missed, Stage::Arm, why);
                 }
             }
