@@ -18,15 +18,18 @@ int8="${INT8:-target/models/sees-fast-int8}"
 bf16="${BF16:-target/models/sees-fast-bf16}"
 trained=models/trained/sees-fast
 if [ -z "${BF16:-}" ] && { [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ]; }; then
-  .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 2>&1 | tail -n 1
+  .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 2>&1 | tail -n 1 || true
 fi
+models=(--model "$fp32" --model "$int8")
+# A bf16 export can fail its parity check (docs/trained-model.md): then fp32 and int8 only.
+if [ -e "$bf16/manifest.json" ]; then models+=(--model "$bf16"); else echo "no bf16 package at $bf16: scoring fp32 and int8" >&2; fi
 mkdir -p "$out"
 for split in seen unseen-colour unseen-background unseen-clutter; do
   ds="data/eval-$split-$scenes"
   [ -e "$ds/labels.jsonl" ] || "$bin" sim dataset --split "$split" --scenes "$scenes" --seed 1001 --out "$ds" --jobs 2
-  "$bin" eval --model "$fp32" --model "$int8" --model "$bf16" --dataset "$ds" \
+  "$bin" eval "${models[@]}" --dataset "$ds" \
     --out "$out/$split" --json > "$out/eval-$split.json"
-  "$bin" eval --model "$fp32" --model "$int8" --model "$bf16" --dataset "$ds" \
+  "$bin" eval "${models[@]}" --dataset "$ds" \
     --out "$out/$split" --resume > "$out/eval-$split.txt" 2>/dev/null
 done
 for setup in eye-to-hand eye-in-hand; do
@@ -36,12 +39,14 @@ done
 python3 - "$out" <<'PY'
 import json, sys, pathlib
 out = pathlib.Path(sys.argv[1])
-print("| split | fp32 success | int8 success | bf16 success | fp32 box IoU >= 0.5 | samples |")
-print("|---|---|---|---|---|---|")
+n = len(json.loads((out / "eval-seen.json").read_text())["models"])
+names = ["fp32", "int8", "bf16"][:n]
+print("| split | " + " | ".join(f"{m} success" for m in names) + " | fp32 box IoU >= 0.5 | samples |")
+print("|---|" + "---|" * (n + 2))
 for split in ("seen", "unseen-colour", "unseen-background", "unseen-clutter"):
     r = json.loads((out / f"eval-{split}.json").read_text())
-    a, b, c = r["models"]
-    print(f"| {split} | {a['success_rate']:.1%} | {b['success_rate']:.1%} | {c['success_rate']:.1%} | "
+    a = r["models"][0]
+    print(f"| {split} | " + " | ".join(f"{m['success_rate']:.1%}" for m in r["models"]) + " | "
           f"{a['box_iou_050'][0] / a['box_iou_050'][1]:.1%} | {a['samples']} |")
 print()
 print("| set-up | success | wrong object | position error median / p90 (mm) | yaw error median / p90 (deg) |")
