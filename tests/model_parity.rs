@@ -47,6 +47,16 @@ fn cases() -> Vec<(String, PathBuf, String)> {
         .collect()
 }
 
+/// The reference's result for one package and case (`expected/CASE.json`).
+fn expected(pkg: &Path, case: &str) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap()).unwrap()
+}
+
+/// A case's image as the query's working image.
+fn working(image: &Path, size: u32) -> image::RgbImage {
+    preprocess::working_image(&image::open(image).unwrap().to_rgb8(), size)
+}
+
 fn ids(v: &Value) -> Vec<i64> {
     v.as_array().unwrap().iter().map(|x| x.as_i64().unwrap()).collect()
 }
@@ -92,10 +102,7 @@ fn prompts_match_reference_tokenization() {
         let m = Manifest::load(&pkg).unwrap();
         let p = Prompter::load(&m.file(&pkg, "tokenizer").unwrap(), &m).unwrap();
         for (case, _, object) in cases() {
-            let exp: Value = serde_json::from_str(
-                &std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap(),
-            )
-            .unwrap();
+            let exp = expected(&pkg, &case);
             assert_eq!(p.detect(&object).unwrap(), ids(&exp["turn1_prompt_ids"]), "{} {case}", pkg.display());
             if !exp["turn2_prompt_ids"].is_null() {
                 assert_eq!(p.grasp(&object).unwrap(), ids(&exp["turn2_prompt_ids"]), "{} {case}", pkg.display());
@@ -113,12 +120,8 @@ fn queries_match_reference() {
         let mut vcot = model::load(&pkg, "cpu").unwrap();
         let int8 = pkg.to_string_lossy().contains("int8");
         for (case, image, object) in cases() {
-            let exp: Value = serde_json::from_str(
-                &std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap(),
-            )
-            .unwrap();
-            let img = image::open(&image).unwrap().to_rgb8();
-            let w = preprocess::working_image(&img, vcot.working_size());
+            let exp = expected(&pkg, &case);
+            let w = working(&image, vcot.working_size());
             let got = vcot.query(&w, &object);
             let tag = format!("{} {case}", pkg.file_name().unwrap().to_string_lossy());
             if exp["ok"] == Value::Bool(false) {
@@ -172,12 +175,8 @@ fn bench_fallback_box_only_replaces_a_box_that_decodes_to_nothing() {
         let mut vcot = model::load(&pkg, "cpu").unwrap();
         vcot.set_bench_fallback_box(Some(fallback));
         for (case, image, object) in cases() {
-            let exp: Value = serde_json::from_str(
-                &std::fs::read_to_string(pkg.join("expected").join(format!("{case}.json"))).unwrap(),
-            )
-            .unwrap();
-            let img = image::open(&image).unwrap().to_rgb8();
-            let w = preprocess::working_image(&img, vcot.working_size());
+            let exp = expected(&pkg, &case);
+            let w = working(&image, vcot.working_size());
             let tag = format!("{} {case}", pkg.file_name().unwrap().to_string_lossy());
             let degenerate = exp["error"].as_str().is_some_and(|e| e.starts_with("degenerate box"));
             match vcot.query(&w, &object) {

@@ -56,9 +56,8 @@ from .common import (
     load_checkpoint, log, resolve_attention, resolve_quant_engine, set_quant_engine,
 )
 from .reference import HFRunner, QueryResult, run_query
-from .runner import TorchScriptRunner
+from .runner import MANIFEST, TorchScriptRunner
 
-MANIFEST = "manifest.json"  # what graspd (and TorchScriptRunner) load
 UNVERIFIED_MANIFEST = "manifest.unverified.json"  # until the parity check has passed
 FORMAT_VERSION = 3  # 2: decoder.next_token (exact greedy token without full fp32 logits); 3: custom_ops
 warnings.filterwarnings("ignore", category=DeprecationWarning)

@@ -70,15 +70,16 @@ def query_scores(toks: list[dict[str, float]]) -> dict[str, float]:
             "mass product": math.prod(t["mass"] for t in toks), "-max entropy": -max(t["entropy"] for t in toks)}
 
 
+def scene(line: dict) -> str:
+    return line.get("scene", line["image"])  # older sets have no scene field
+
+
 def study(ckpt: Path, datasets: list[Path]) -> list[dict]:
     ref = load_reference(ckpt, ReferenceOptions())
     ids = ref.ids
     rows = []
     for ds in datasets:
         lines = [json.loads(x) for x in (ds / "labels.jsonl").read_text().splitlines() if x.strip()]
-        def scene(line: dict) -> str:
-            return line.get("scene", line["image"])  # older sets have no scene field
-
         by_scene = collections.defaultdict(list)
         for line in lines:
             by_scene[scene(line)].append(line)

@@ -17,11 +17,14 @@ import torch
 from .common import TokenIds, attn_bias, dtype_from_name, set_quant_engine
 
 
+MANIFEST = "manifest.json"  # what graspd and this runner load; export.py writes it once verified
+
+
 class TorchScriptRunner:
     """Runs a model package exactly through its TorchScript interface (mirror of the Rust runtime)."""
 
     def __init__(self, pkg: Path, keep_logits: bool = True, device: str | torch.device = "cpu",
-                 manifest_name: str = "manifest.json") -> None:
+                 manifest_name: str = MANIFEST) -> None:
         """keep_logits: also run the full LM head each step (for parity checks; the runtime does not).
         device: where the modules run and every input is made (a package exported with
         `--device cuda` traced its graphs there: run it on "cuda"). The outputs stay there.

@@ -335,11 +335,9 @@ mod tests {
 
     #[test]
     fn an_unverified_package_is_refused_with_the_reason() {
-        let dir = std::env::temp_dir().join(format!("graspd-unverified-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join(UNVERIFIED), "{}").unwrap();
-        let err = Manifest::load(&dir).unwrap_err().to_string();
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join(UNVERIFIED), "{}").unwrap();
+        let err = Manifest::load(dir.path()).unwrap_err().to_string();
         assert!(err.contains("parity check failed or did not finish"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
