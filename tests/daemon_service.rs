@@ -93,6 +93,8 @@ fn bad_model_output_and_unreachable_poses_never_move_the_arm() {
                 Err(ModelError::BoxDecode("degenerate box".into())),
                 answer(208.0, 208.0, 40.0),
                 answer(208.0, 208.0, 400.0),
+                // Far outside its own box (150..260 px): turn 2 aimed at something else.
+                answer(380.0, 380.0, 40.0),
             ],
         ),
         Box::new(client(&cfg, &server)),
@@ -102,13 +104,16 @@ fn bad_model_output_and_unreachable_poses_never_move_the_arm() {
         None,
     )
     .unwrap();
-    let ids: Vec<u64> = (0..3).map(|_| grasp(&p.handle, "cup", false).id.unwrap()).collect();
+    let ids: Vec<u64> = (0..4).map(|_| grasp(&p.handle, "cup", false).id.unwrap()).collect();
     let recs: Vec<_> = ids.iter().map(|id| p.handle.wait_for(*id, Duration::from_secs(20)).unwrap()).collect();
     assert_eq!((recs[0].outcome, recs[0].stage), (Outcome::Refused, Some(Stage::Model)));
     assert_eq!((recs[1].outcome, recs[1].stage), (Outcome::Refused, Some(Stage::Safety)));
     assert!(recs[1].reason.as_ref().unwrap().contains("workspace"), "{:?}", recs[1].reason);
     // 400 working px ≈ 0.2 m: wider than the 2F-85 opens.
     assert_eq!(recs[2].outcome, Outcome::Refused, "{:?}", recs[2].reason);
+    // Refused by the model check, before geometry and the envelope see it.
+    assert_eq!((recs[3].outcome, recs[3].stage), (Outcome::Refused, Some(Stage::Model)), "{:?}", recs[3].reason);
+    assert!(recs[3].reason.as_ref().unwrap().contains("outside the box"), "{:?}", recs[3].reason);
     assert!(server.motion_frames().is_empty(), "a refused command sent motion");
     p.shutdown();
 }

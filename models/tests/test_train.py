@@ -272,6 +272,25 @@ def test_samples_follow_the_official_layout(jsonl_data, tiny_ckpt):
     assert lm.ids[-6:-1] == [m.ids.loc0 + int(v * 1023) for v in (70 / 416, 80 / 416, 56 / 416, 14 / 416, 0.5)]
 
 
+def test_absent_samples_name_what_is_not_in_the_image_and_answer_eos(jsonl_data, tiny_ckpt, tmp_path):
+    m = load_checkpoint(tiny_ckpt)
+    # Every image holds a red box and a blue cup: the names absent from all of them are these two.
+    ts = [dataclasses.replace(t, kind="box", colour="red") if t.object == "red box"
+          else dataclasses.replace(t, object="blue cup", kind="cup", colour="blue") for t in read_labels_jsonl(jsonl_data)]
+    s = SampleSet.make(ts, m.tokenizer, m.ids, "mlp", 1.0, 0, absent_ratio=1.0)
+    assert len(s.absent) == len(ts) and set(s.absent.values()) == {"blue box", "red cup"}
+    k = next(iter(s.absent))
+    a = s.get(k)
+    assert a.kind == "absent" and len(a.images) == 1 and a.objectness == [0.0] * 256
+    assert a.labels[a.prefix_len:] == [m.ids.eos] and a.ids[-1] == m.ids.eos
+    assert f"detect {s.absent[k]}" in m.tokenizer.decode(a.ids[:a.prefix_len])
+    assert len(SampleSet.make(ts, m.tokenizer, m.ids, "mlp", 1.0, 0).absent) == 0  # off by default
+    # Labels without kinds and colours give no absent names: training says so instead of ignoring the flag.
+    with pytest.raises(SystemExit, match="kind and colour"):
+        run_train("--init", "preset:tiny", "--data", str(jsonl_data), "--out", str(tmp_path / "ck"),
+                  "--steps", "1", "--batch", "4", "--absent-ratio", "0.5")
+
+
 def test_collate_builds_the_prefix_lm_mask(jsonl_data, tiny_ckpt):
     m = load_checkpoint(tiny_ckpt)
     t = read_labels_jsonl(jsonl_data)[0]

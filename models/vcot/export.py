@@ -35,9 +35,10 @@ ours, and `--verify` (on by default) checks it against reference.py's HF forward
 from __future__ import annotations
 
 import argparse
-import gc
+import concurrent.futures
 import json
 import math
+import multiprocessing
 import os
 import shutil
 import sys
@@ -690,22 +691,51 @@ def compare(ref: QueryResult, got: QueryResult) -> dict:
     return rep
 
 
+def in_fresh_process(fn, *args, **kwargs):
+    """`fn(*args, **kwargs)` in a new Python process; its result (or exception) comes back here.
+
+    Each heavy step of a CLI export (the export, the reference query, the package query) runs in its
+    own process, so one step's memory is the OS's again before the next starts. In one process it was
+    not: the 3B int8 parity check was OOM-killed at 23.1 GiB although each step holds one model
+    (freed tensors stay in the allocator's arenas, and frozen TorchScript graphs keep their weights
+    as constants in the global compilation unit). A step killed for memory raises BrokenProcessPool."""
+    ctx = multiprocessing.get_context("spawn")  # no fork: the child must not inherit the parent's heap
+    with concurrent.futures.ProcessPoolExecutor(max_workers=1, mp_context=ctx) as pool:
+        return pool.submit(fn, *args, **kwargs).result()
+
+
+def _threaded(threads: int, fn, *args, **kwargs):
+    torch.set_num_threads(threads)
+    return fn(*args, **kwargs)
+
+
+def reference_query(ckpt: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
+                    attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
+                    quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None,
+                    keep_float: tuple[str, ...] = ()) -> QueryResult:
+    """HF's forward (reference.py) on the checkpoint prepared as the export prepared it."""
+    model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
+                          quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter, keep_float=keep_float)
+    return run_query(HFRunner(model, mask), image, obj)
+
+
+def package_query(pkg: Path, image: Path, obj: str, manifest_name: str = MANIFEST) -> QueryResult:
+    return run_query(TorchScriptRunner(pkg, manifest_name=manifest_name), image, obj)
+
+
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
            attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
            quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None,
-           keep_float: tuple[str, ...] = (), manifest_name: str = MANIFEST) -> dict:
-    """Reload the package's TorchScript modules and compare one query with the HF reference.
+           keep_float: tuple[str, ...] = (), manifest_name: str = MANIFEST, threads: int = 1) -> dict:
+    """Run one query through the HF reference and through the package's TorchScript modules, each in
+    its own process (one model in memory at a time: the fp32 3B is 12 GB), and compare them.
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
-    gc.collect()  # the exported model's modules hold cycles: free them before a second copy loads
-    model = prepare_model(ckpt, dtype_name, head, attn_softcap, quantize, attention=attention,
-                          quant_engine=quant_engine, tokenizer=tokenizer, adapter=adapter, keep_float=keep_float)
-    ref = run_query(HFRunner(model, mask), image, obj)
-    del model  # one model in memory at a time: the fp32 3B is 12 GB, reference and package 24
-    gc.collect()
-    got = run_query(TorchScriptRunner(pkg, manifest_name=manifest_name), image, obj)
+    ref = in_fresh_process(_threaded, threads, reference_query, ckpt, image, obj, dtype_name, head, mask,
+                           attn_softcap, quantize, attention, quant_engine, tokenizer, adapter, keep_float)
+    got = in_fresh_process(_threaded, threads, package_query, pkg, image, obj, manifest_name)
     rep = compare(ref, got)
     log("[verify] " + json.dumps(rep))
     return rep
@@ -754,12 +784,15 @@ def main(argv: list[str] | None = None) -> None:
         trained = json.loads((args.checkpoint / "config.json").read_text()).get("graspd_training") or {}
         args.mask = trained.get("mask", "prefix_bidirectional")
     checked = not args.no_verify and args.device == "cpu"
-    try:
-        export(args.checkpoint, args.out, args.dtype, args.quantize, args.device, args.head, args.mask,
-               args.attn_softcap, args.attention, args.quant_engine, args.tokenizer, args.adapter,
-               tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST if checked else MANIFEST)
+    try:  # in its own process: the parity check below then starts with this one's memory returned
+        in_fresh_process(_threaded, args.threads, export, args.checkpoint, args.out, args.dtype, args.quantize,
+                         args.device, args.head, args.mask, args.attn_softcap, args.attention, args.quant_engine,
+                         args.tokenizer, args.adapter, tuple(args.keep_float),
+                         manifest_name=UNVERIFIED_MANIFEST if checked else MANIFEST)
     except (ValueError, FileNotFoundError) as e:
         sys.exit(f"export: {e}")
+    except concurrent.futures.process.BrokenProcessPool:
+        sys.exit("export: the export process died (killed for memory?); no package was written")
     if not checked:
         if not args.no_verify:
             log("[verify] skipped: the Python parity check runs on CPU packages")
@@ -772,9 +805,13 @@ def main(argv: list[str] | None = None) -> None:
 
         image = Path(tempfile.mkdtemp()) / "verify_scene.png"  # not inside the package
         tabletop_scene(seed=0).save(image)
-    rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
-                 args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer, args.adapter,
-                 tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST)
+    try:
+        rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
+                     args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer,
+                     args.adapter, tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST, threads=args.threads)
+    except concurrent.futures.process.BrokenProcessPool:
+        sys.exit(f"[verify] the parity check's process died (killed for memory?); the manifest stays "
+                 f"{UNVERIFIED_MANIFEST}, which graspd does not load")
     if not all(v for k, v in rep.items() if k.endswith("_equal")):
         sys.exit(f"[verify] PARITY FAILURE: the package does not reproduce the reference (see above); "
                  f"its manifest stays {UNVERIFIED_MANIFEST}, which graspd does not load")

@@ -57,6 +57,8 @@ class Target:
     grasps: list[tuple[float, float, float, float, float]]
     roi: tuple[int, int, int] | None = None  # (x0, y0, side) of the frame; None: working_image()'s rule
     id: str = ""
+    kind: str | None = None  # graspd's labels carry the object's kind and colour (--absent-ratio)
+    colour: str | None = None
 
     def working(self) -> Image.Image:
         img = Image.open(self.image)
@@ -102,7 +104,8 @@ def read_labels_jsonl(folder: Path) -> list[Target]:
                 grasps.append((*map(float, g[:4]), _norm_theta(g[4])))
             if not grasps:
                 raise LabelError(f"{where}: field 'grasps' is empty")
-            out.append(Target(root / rec["image"], str(rec["object"]), box, grasps, id=str(rec.get("id", n))))
+            out.append(Target(root / rec["image"], str(rec["object"]), box, grasps, id=str(rec.get("id", n)),
+                              kind=rec.get("kind"), colour=rec.get("colour")))
     if not out:
         raise LabelError(f"{path}: no labelled objects")
     return out
@@ -310,11 +313,19 @@ def patch_objectness(box: tuple[float, float, float, float], n_img: int = NUM_IM
 
 
 def build_sample(t: Target, kind: str, tok, ids: TokenIds, head: str, W: Image.Image | None = None,
-                 pix_w: torch.Tensor | None = None, target_rule: str = "first", n_img: int = NUM_IMAGE_TOKENS) -> Sample:
-    """kind: detect | grasp. The grasp target is row 0 of the object's grasps (the official rule)
-    unless target_rule says otherwise (grasp_target). n_img: the model's `<image>` slots per image."""
+                 pix_w: torch.Tensor | None = None, target_rule: str = "first", n_img: int = NUM_IMAGE_TOKENS,
+                 absent: str | None = None) -> Sample:
+    """kind: detect | grasp | absent. The grasp target is row 0 of the object's grasps (the official
+    rule) unless target_rule says otherwise (grasp_target). n_img: the model's `<image>` slots per
+    image. absent: `detect {absent}` of an object that is not in t's image; the answer is `<eos>`."""
     W = W if W is not None else t.working()
     pix_w = pix_w if pix_w is not None else siglip_pixels(W)
+    if kind == "absent":
+        if absent is None:
+            raise ValueError("an absent sample needs the absent object's name")
+        prompt = [ids.image] * n_img + [ids.bos] + encode_text(tok, f"detect {absent}") + [ids.newline]
+        return Sample(prompt + [ids.eos], [IGNORE] * len(prompt) + [ids.eos], len(prompt), [pix_w], kind="absent",
+                      objectness=[0.0] * n_img)
     if kind == "detect":
         prompt = [ids.image] * n_img + [ids.bos] + encode_text(tok, f"detect {t.object}") + [ids.newline]
         suffix = [ids.loc0 + n for n in box_locs(t.box)] + [ids.eos]
@@ -349,10 +360,12 @@ class SampleSet:
     cache: dict = field(default_factory=dict)
     cache_limit: int = 4096
     image_tokens: int = NUM_IMAGE_TOKENS
+    absent: dict = field(default_factory=dict)  # item index -> the absent object's name
 
     @staticmethod
     def make(targets: list[Target], tok, ids: TokenIds, head: str, bbox_ratio: float, seed: int,
-             target_rule: str = "first", image_tokens: int = NUM_IMAGE_TOKENS) -> "SampleSet":
+             target_rule: str = "first", image_tokens: int = NUM_IMAGE_TOKENS,
+             absent_ratio: float = 0.0) -> "SampleSet":
         rng = random.Random(seed)
         # --bbox-ratio keeps this fraction of detect samples; above 1, each object's detect
         # sample comes int(ratio) times (and once more for the fraction)
@@ -361,7 +374,16 @@ class SampleSet:
         for i in range(len(targets)):
             items.append((i, "grasp"))
             items += [(i, "detect")] * (whole + (1 if rng.random() < frac else 0))
-        return SampleSet(targets, items, tok, ids, head, target_rule, image_tokens=image_tokens)
+        absent = {}
+        if absent_ratio > 0:
+            pick = AbsentNames(targets)
+            for i in range(len(targets)):
+                if rng.random() < absent_ratio:
+                    name = pick.name(targets[i], rng)
+                    if name is not None:
+                        absent[len(items)] = name
+                        items.append((i, "absent"))
+        return SampleSet(targets, items, tok, ids, head, target_rule, image_tokens=image_tokens, absent=absent)
 
     def __len__(self) -> int:
         return len(self.items)
@@ -378,7 +400,39 @@ class SampleSet:
                 self.cache[key] = hit
         W, small = hit
         return build_sample(t, kind, self.tok, self.ids, self.head, W, pixels_from_small(small),
-                            target_rule=self.target_rule, n_img=self.image_tokens)
+                            target_rule=self.target_rule, n_img=self.image_tokens, absent=self.absent.get(k))
+
+
+class AbsentNames:
+    """Names of objects that are not in an image, for --absent-ratio's `detect` samples answered
+    by `<eos>`: without them every prompt has an answer, so the model learns to box the object
+    most like the name, and in the simulated cell it boxed a yellow cup seen from above for
+    "ball" while the ball stood elsewhere. Half of the names are of a kind absent from the image
+    (bare or coloured), half of a present kind in a colour none of its objects has. Needs the
+    labels' kind and colour (graspd's labels.jsonl); an object's image is known by its labelled
+    objects only (one hidden below the labels' visibility floor may still be there)."""
+
+    def __init__(self, targets: list[Target]) -> None:
+        self.present: dict[str, set[tuple[str, str | None]]] = {}
+        for t in targets:
+            if t.kind is not None:
+                self.present.setdefault(str(t.image), set()).add((t.kind, t.colour))
+        self.kinds = sorted({k for p in self.present.values() for k, _ in p})
+        self.colours = sorted({c for p in self.present.values() for _, c in p if c is not None})
+
+    def name(self, t: Target, rng: random.Random) -> str | None:
+        here = self.present.get(str(t.image))
+        if not here or not self.colours:
+            return None
+        kinds_here = {k for k, _ in here}
+        if rng.random() < 0.5:
+            missing = [k for k in self.kinds if k not in kinds_here]
+            if missing:
+                k = rng.choice(missing)
+                return k if rng.random() < 0.5 else f"{rng.choice(self.colours)} {k}"
+        k = rng.choice(sorted(kinds_here))
+        colours = [c for c in self.colours if (k, c) not in here]
+        return f"{rng.choice(colours)} {k}" if colours else None
 
 
 # The cache keeps W and its 224-px resize as bytes (0.67 MB an image, against 1.1 MB with the

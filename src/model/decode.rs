@@ -98,6 +98,10 @@ pub fn strict_reads(ids: &[i64], first: i64, count: i64) -> bool {
 /// Turn-1 output: 4 `<loc>` ids in PaliGemma order (y1, x1, y2, x2) → a box in W.
 /// Strict: y2 > y1 and x2 > x1 on the raw numbers; pixel = int(n/1023 · size).
 pub fn decode_box(ids: &[i64], tok: &TokenIds, size: u32) -> Result<PixelBox, ModelError> {
+    if ids.first() == Some(&tok.eos) {
+        // A model trained with absent-object prompts (train.py --absent-ratio) answers so.
+        return Err(ModelError::BoxDecode("the model answered that the named object is not in view (<eos>)".into()));
+    }
     let n = loc_values(ids, tok, 4).map_err(ModelError::BoxDecode)?;
     box_of(&n, tok, size)
 }
@@ -304,6 +308,9 @@ mod tests {
         // y2 == y1 is degenerate.
         assert!(decode_box(&[256010, 256000, 256010, 256100], &t, 416).is_err());
         assert!(decode_box(&[257024, 256000, 256100, 256100], &t, 416).is_err());
+        // <eos> first: the model says the object is not there, and the error says so.
+        let e = decode_box(&[1, 256000, 256100, 256100], &t, 416).unwrap_err().to_string();
+        assert!(e.contains("not in view"), "{e}");
     }
 
     #[test]

@@ -6,6 +6,7 @@
 //! pieces run on libtorch behind the `libtorch` feature; without it,
 //! [`load`] answers [`ModelError::NoLibtorch`].
 
+pub mod check;
 pub mod decode;
 pub mod manifest;
 pub mod preprocess;
@@ -101,6 +102,10 @@ pub struct ModelSettings {
     /// memory later, possibly mid-motion.
     #[serde(default)]
     pub memory_budget_mb: Option<f64>,
+    /// A grasp whose centre lies outside the model's own box, grown by this fraction of
+    /// the box's longer side on each side, is refused (see [`check`]).
+    #[serde(default = "check::default_box_margin")]
+    pub grasp_box_margin: f64,
 }
 
 fn default_device() -> String {
@@ -123,7 +128,12 @@ impl ModelSettings {
                 errs.push(("memory_budget_mb".into(), format!("{b} MiB must be a positive number")));
             }
         }
+        errs.extend(self.checks().validate());
         errs
+    }
+
+    pub fn checks(&self) -> check::CheckSettings {
+        check::CheckSettings { grasp_box_margin: self.grasp_box_margin }
     }
 
     /// Refuses the package when its weights exceed `memory_budget_mb`; returns the weights'

@@ -236,7 +236,14 @@ pub fn run_trials(
         options: cfg.geometry.options(),
     };
     let mut perception =
-        Perception { camera: Box::new(camera), model, geometry, capture, frame_timeout: Duration::from_secs(1) };
+        Perception {
+        camera: Box::new(camera),
+        model,
+        geometry,
+        capture,
+        frame_timeout: Duration::from_secs(1),
+        checks: cfg.model.checks(),
+    };
     if let Some(out) = &opts.out {
         std::fs::create_dir_all(out).map_err(io)?;
     }
