@@ -274,6 +274,33 @@ def test_export_keeps_the_manifest_unverified_until_parity_passes(work, monkeypa
     assert TorchScriptRunner(pkg).manifest["head"] == "mlp"
 
 
+def test_the_bf16_greedy_head_soft_caps_in_bf16_as_hf_does():
+    """A trained model's bf16 package picked <loc> 1910 where HF picked 1907: HF soft-caps the bf16
+    logits in bf16, where tanh's rounded output tied the two (argmax: the first), and the head
+    soft-capped in f32, where they stay apart. The head now rounds as HF does."""
+    from vcot.export import PlainGreedyHead, _soft_cap
+
+    cap, D = 30.0, 4
+    # Two logits bf16 keeps apart, whose bf16 soft-caps tie and whose f32 soft-caps do not.
+    pair = None
+    for i in range(1, 400):
+        a = torch.tensor([40.0, 40.0 + 0.125 * i], dtype=torch.bfloat16)
+        if a[0] != a[1] and _soft_cap(a, cap)[0] == _soft_cap(a, cap)[1] and \
+                _soft_cap(a.float(), cap)[1] > _soft_cap(a.float(), cap)[0]:
+            pair = a
+            break
+    assert pair is not None
+    lin = torch.nn.Linear(D, 2, bias=False).to(torch.bfloat16)
+    with torch.no_grad():
+        lin.weight.zero_()
+        lin.weight[:, 0] = pair  # h = e0 reads column 0
+    h = torch.zeros(1, D, dtype=torch.bfloat16)
+    h[0, 0] = 1.0
+    head = torch.jit.script(PlainGreedyHead(lin, cap))
+    hf = int(_soft_cap(lin(h)[0], cap).float().argmax())  # Gemma2's logits path in bf16
+    assert hf == 0 and head(h).tolist() == [0, 2]
+
+
 def test_bf16_package_matches_bf16_reference(work):
     d, scene = work
     ck = _ckpt(work, "mlp", 0)

@@ -200,11 +200,17 @@ class PlainGreedyHead(nn.Module):
         self.softcap = float(final_softcap or 0.0)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
-        logits = self.lm_head(h)[0].float()
+        raw = self.lm_head(h)[0]
+        logits = raw.float()
         V = logits.shape[0]
         lo, hi = torch.aminmax(logits)  # one pass; both propagate NaN
         if not bool(torch.isfinite(lo) & torch.isfinite(hi)):
             return torch.tensor([-1, V], device=h.device)
+        if raw.dtype != torch.float32:
+            # HF soft-caps in the model's dtype: in bf16, tanh's output keeps 8 bits and merges
+            # logits that f32 keeps apart (a trained model's <loc> tokens 1907 and 1910 tied so),
+            # and the argmax takes the first. The same here, over the whole row.
+            return torch.stack([_soft_cap(raw, self.softcap).float().argmax(), torch.tensor(V, device=h.device)])
         return torch.stack([_soft_capped_argmax(logits, self.softcap, hi), torch.tensor(V, device=h.device)])
 
 
