@@ -226,6 +226,26 @@ def test_int8_package_matches_quantized_reference(work):
     assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
 
 
+def test_int8_package_stores_the_embedding_as_int8_rows(work):
+    """The released table is 257216 x 2304: in fp32 it was 2.37 of the int8 3B package's 5.4 GB.
+    As int8 rows it is a quarter of that, each row within half a step of the checkpoint's, and
+    the package's lookup gives the dequantized rows the reference runs on, bit for bit."""
+    d, _ = work
+    ck = _ckpt(work, "mlp", 0)
+    pkg = d / "pkg-int8-emb"
+    assert export(ck, pkg, quantize="int8")["embedding"] == "int8_rows"
+    fp32 = load_checkpoint(ck).lm.model.embed_tokens.weight.detach()
+    V, D = fp32.shape
+    emb = torch.jit.load(str(pkg / "embed_tokens.pt"))
+    assert (pkg / "embed_tokens.pt").stat().st_size < 0.3 * V * D * 4 + 200_000
+    ids = torch.tensor([[0, 1, 2, V // 2, V - 1]])
+    rows = emb(ids)[0]
+    step = fp32[ids[0]].abs().amax(1, keepdim=True) / 127
+    assert rows.dtype == torch.float32 and bool(((rows - fp32[ids[0]]).abs() <= step / 2 + 1e-7).all())
+    ref = prepare_model(ck, "fp32", None, None, "int8").lm.model.embed_tokens.weight.detach()
+    assert torch.equal(rows, ref[ids[0]])
+
+
 def test_int8_package_can_keep_named_layers_float(work):
     """--keep-float down_proj: every Linear is int8 but the decoder's down_proj, in the reference
     as in the package (parity), and the manifest says which were kept."""

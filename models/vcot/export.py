@@ -86,6 +86,52 @@ class EmbedTokens(nn.Module):
         return nn.functional.embedding(ids, self.weight).float()
 
 
+def int8_rows(w: torch.Tensor, chunk: int = 16384) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric int8 per row: (q i8[V,D], scale f32[V]) with q * scale the row, rounded. Chunked:
+    the 3B table has 593 M entries."""
+    V = w.shape[0]
+    q, scale = torch.empty(w.shape, dtype=torch.int8), torch.empty(V)
+    for i in range(0, V, chunk):
+        rows = w[i:i + chunk].detach().float()
+        sc = rows.abs().amax(1) / 127.0
+        sc = torch.where(sc > 0, sc, torch.ones_like(sc))  # an all-zero row: q = 0
+        scale[i:i + chunk] = sc
+        q[i:i + chunk] = torch.round(rows / sc[:, None]).clamp(-127, 127).to(torch.int8)
+    return q, scale
+
+
+def round_embedding_to_int8_rows(m: VCoTModel) -> None:
+    """int8 packages keep the token embedding as int8 rows (EmbedTokensInt8): the reference then
+    runs on the same table, dequantized in place (q * scale in f32, as the package computes it),
+    so the parity check still compares like with like. The rows are kept on the embedding module
+    for the export (quantizing the rounded table again could move a scale by one ulp)."""
+    emb = m.lm.model.embed_tokens
+    q, scale = int8_rows(emb.weight)
+    chunk = 16384
+    with torch.no_grad():
+        for i in range(0, q.shape[0], chunk):
+            emb.weight[i:i + chunk] = q[i:i + chunk].float() * scale[i:i + chunk, None]
+    emb.graspd_int8_rows = (q, scale)
+
+
+class EmbedTokensInt8(nn.Module):
+    """The int8 package's embedding: int8 rows and one f32 scale per row, a quarter of the fp32
+    table's bytes (the released model's 257216 x 2304 table: 0.59 GB against 2.37). A lookup reads
+    a handful of rows, so the table's size is all it costs; its values are those of
+    round_embedding_to_int8_rows, bit for bit."""
+
+    def __init__(self, m: VCoTModel) -> None:
+        super().__init__()
+        q, scale = m.lm.model.embed_tokens.graspd_int8_rows  # prepare_model's (int8)
+        self.register_buffer("q", q)
+        self.register_buffer("scale", scale)
+
+    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+        flat = ids.reshape(-1)
+        rows = self.q.index_select(0, flat).float() * self.scale.index_select(0, flat)[:, None]
+        return rows.reshape(ids.shape[0], ids.shape[1], -1)
+
+
 def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """HF's apply_rotary_pos_emb for one tensor as graspd::rope (ATen's ops in Python; one pass,
     bit-identical, in the runtime)."""
@@ -489,8 +535,8 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
                   quant_engine: str | None = None, tokenizer: Path | None = None,
                   adapter: Path | None = None, keep_float: tuple[str, ...] = ()) -> VCoTModel:
     """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to every nn.Linear
-    (vision, projector, decoder, LM head, action head). The embedding table stays float: it is a
-    lookup, and the real 257216-row table is handled by dtype, not by quantization."""
+    (vision, projector, decoder, LM head, action head), and round the token embedding to int8 rows
+    (the package stores it so: EmbedTokensInt8)."""
     m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention,
                         tokenizer_dir=tokenizer, adapter_dir=adapter)
     # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy.
@@ -508,6 +554,8 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
             # In place: a copy would first deep-copy the fp32 tower (2 x 10 GB for the 3B decoder);
             # each Linear's fp32 weight is freed as its int8 replacement is swapped in.
             setattr(m, name, quantize_dynamic(mod, spec, dtype=torch.qint8, inplace=True))
+        if m.lm.model.embed_tokens.weight.dtype == torch.float32:
+            round_embedding_to_int8_rows(m)  # after the (tied) head took its own int8 copy
     return m
 
 
@@ -615,7 +663,8 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     dev = torch.device(device)
     files: dict[str, str] = {}
     files["encode_images"] = _trace("encode_images", EncodeImages(m), (torch.randn(1, 3, IMAGE_SIZE, IMAGE_SIZE, device=dev),), out, device)
-    files["embed_tokens"] = _trace("embed_tokens", EmbedTokens(m), (torch.tensor([[m.ids.bos, m.ids.newline, m.ids.image]], device=dev),), out, device)
+    embed = EmbedTokensInt8(m) if quantize else EmbedTokens(m)
+    files["embed_tokens"] = _trace("embed_tokens", embed, (torch.tensor([[m.ids.bos, m.ids.newline, m.ids.image]], device=dev),), out, device)
     # Trace with P>0 and T>1 so neither dimension is specialised (both generalise: prefill P=0, step T=1).
     P, T = 5, 3
     ex = (torch.randn(1, T, D, device=dev) * D ** -0.5, torch.arange(P + 1, P + T + 1, device=dev)[None],
@@ -662,6 +711,7 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         "quantization": "dynamic_int8" if quantize else None,
         "quant_engine": quant_engine,
         "int8_float_layers": sorted(keep_float) if quantize else [],
+        "embedding": "int8_rows" if quantize else dtype_name,
         "image_mean": list(IMAGE_MEAN),
         "image_std": list(IMAGE_STD),
         "source_checkpoint_sha256": checkpoint_sha256(ckpt, m.adapter.files if m.adapter else []),
