@@ -628,18 +628,7 @@ fn main() -> ExitCode {
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
         })(),
-        Cmd::Sim(SimCmd::Trial {
-            trials,
-            seed,
-            setup,
-            model,
-            split,
-            out,
-            time_scale,
-            device,
-            config,
-            json,
-        }) => {
+        Cmd::Sim(SimCmd::Trial { trials, seed, setup, model, split, out, time_scale, device, config, json }) => {
             (|| {
                 use graspd::sim::{trial, Split};
                 let cfg = Config::load(&config)?;

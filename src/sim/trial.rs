@@ -235,8 +235,7 @@ pub fn run_trials(
         working: cell.map,
         options: cfg.geometry.options(),
     };
-    let mut perception =
-        Perception {
+    let mut perception = Perception {
         camera: Box::new(camera),
         model,
         geometry,
