@@ -294,6 +294,21 @@ def test_export_keeps_the_manifest_unverified_until_parity_passes(work, monkeypa
     assert TorchScriptRunner(pkg).manifest["head"] == "mlp"
 
 
+def test_a_box_wins_over_eos_by_its_total_probability():
+    """box_or_eos_token, with the cases of the Rust runtime's unit test (src/model/torch/infer.rs)."""
+    from vcot.common import TokenIds, box_or_eos_token
+
+    ids = TokenIds(0, 1, 2, 3, 38, 39, 10, 20)
+    logits = torch.full((40,), -10.0)
+    logits[1] = 2.0
+    logits[10:30] = 0.5  # 20 e^0.5 = 33.0 > e^2 = 7.39: a box, its first (tied) <loc>
+    assert box_or_eos_token(logits, ids) == 10
+    logits[17] = 0.6
+    assert box_or_eos_token(logits, ids) == 17
+    logits[10:30] = -1.0  # 20 e^-1 = 7.36 < 7.39: no box
+    assert box_or_eos_token(logits, ids) == 1
+
+
 def test_the_bf16_greedy_head_soft_caps_in_bf16_as_hf_does():
     """A trained model's bf16 package picked <loc> 1910 where HF picked 1907: HF soft-caps the bf16
     logits in bf16, where tanh's rounded output tied the two (argmax: the first), and the head

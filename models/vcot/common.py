@@ -680,3 +680,18 @@ def set_quant_engine(engine: str) -> None:
     if engine not in torch.backends.quantized.supported_engines:
         raise SystemExit(f"quantized engine {engine!r} not in {torch.backends.quantized.supported_engines}")
     torch.backends.quantized.engine = engine
+
+
+def box_or_eos_token(logits: torch.Tensor, ids: TokenIds) -> int:
+    """Turn 1's first token when greedy gave `<eos>`. A model trained with absent-object prompts
+    (train.py --absent-ratio) answers `<eos>` for "not in view", while a box's first `<loc>` is
+    spread over neighbouring bins (soft targets): greedy then prefers `<eos>` whenever it beats
+    the single likeliest bin, though a box is the likelier answer. So the choice is made by total
+    probability, all `<loc>` tokens against `<eos>`: if the `<loc>` mass wins, the likeliest
+    `<loc>` (first on ties) replaces `<eos>`. A model never trained to answer `<eos>` first (the
+    official checkpoints) is not affected: for it greedy never stops there."""
+    p = torch.softmax(logits.double(), dim=-1)
+    locs = p[ids.loc0:ids.loc0 + ids.loc_count]
+    if float(locs.sum()) > float(p[ids.eos]):
+        return ids.loc0 + int(torch.argmax(logits[ids.loc0:ids.loc0 + ids.loc_count]))
+    return ids.eos

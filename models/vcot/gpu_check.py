@@ -214,9 +214,9 @@ class DeviceHFRunner:
         with self._on():
             return self.base.encode_images(pixel_values.to(self.device))
 
-    def greedy(self, ids, feats, n_new):
+    def greedy(self, ids, feats, n_new, box_or_eos=False):
         with self._on():
-            return self.base.greedy(ids, feats, n_new)
+            return self.base.greedy(ids, feats, n_new, box_or_eos)
 
     def actions(self, ids, feats):
         with self._on():

@@ -15,7 +15,9 @@ refusing on keeps nearly every right box while it stops the wrong ones.
 Scores, per detect token from its step's softmax: `p` the argmax token's probability; `mass`
 the probability within +-16 `<loc>` bins of it (the model is trained on soft targets, so the
 mass of a peak, not its top, is its confidence); `entropy`. A query's score is the least
-confident of its 4 tokens (min p, min mass, max entropy) or the product of the masses.
+confident of its 4 tokens (min p, min mass, max entropy) or the product of the masses; and
+`1 - p(eos)`, the first step's odds of answering with a box at all, which a model trained with
+absent-object prompts (train.py --absent-ratio) learns. Boxes are read with box_or_eos_token.
 
   python models/grounding_study.py --checkpoint models/trained/sees-fast \\
       --dataset data/eval-seen-300 --dataset data/eval-unseen-background-300 [--json rows.jsonl]
@@ -87,13 +89,17 @@ def study(ckpt: Path, datasets: list[Path]) -> list[dict]:
         for t, line in zip(read_labels_jsonl(ds), lines):
             if t.image != image:
                 image, feats = t.image, ref.encode_images(siglip_pixels(t.working())[None])
-            new, logits = ref.greedy(turn1_ids(ref.tokenizer, ids, line["object"], feats.shape[1]), feats, 4)
+            new, logits = ref.greedy(turn1_ids(ref.tokenizer, ids, line["object"], feats.shape[1]), feats, 4,
+                                     box_or_eos=True)
             locs = decode_locs(_decode_text(ref.tokenizer, new), 4)
             box = box_from_locs(locs)[0] if locs else None
             others = [o["box"] for o in by_scene[scene(line)] if o["id"] != line["id"]]
             toks = [token_scores(k, lg, ids.loc0, ids.loc_count) for k, lg in zip(new, logits)]
+            scores = query_scores(toks) if toks else {}
+            if logits:  # the first step's odds of a box at all (models trained with --absent-ratio)
+                scores["1 - p(eos)"] = 1.0 - float(torch.softmax(logits[0].double(), 0)[ids.eos])
             rows.append({"dataset": ds.name, "id": line["id"], "view": line.get("view"),
-                         "class": classify(box, line["box"], others), "scores": query_scores(toks) if toks else None})
+                         "class": classify(box, line["box"], others), "scores": scores or None})
     return rows
 
 
@@ -122,7 +128,9 @@ def report(rows: list[dict]) -> str:
     lines += ["", "right boxes kept by the threshold that lets through at most this share of the wrong ones:", "",
               "| score | " + " | ".join(f"{f:.0%} of wrong" for f in KEEP_WRONG) + " |",
               "|---|" + "---|" * len(KEEP_WRONG)]
-    for score in ("min p", "min mass", "mass product", "-max entropy"):
+    for score in ("min p", "min mass", "mass product", "-max entropy", "1 - p(eos)"):
+        if not any(r["scores"] and score in r["scores"] for r in rows):
+            continue
         lines.append(f"| {score} | " + " | ".join(f"{kept:.0%}" for _, kept, _ in thresholds(rows, score)) + " |")
     return "\n".join(lines)
 

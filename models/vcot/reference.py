@@ -35,7 +35,7 @@ from PIL import Image
 from .common import (
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, LM_HEAD_NEW_TOKENS, LOC_COUNT, MASK_MODES, NUM_ACTION_TOKENS,
     NUM_IMAGE_TOKENS, TURN1_NEW_TOKENS, WORKING_SIZE, ATTENTION_MODES, TokenIds, VCoTModel, attn_bias,
-    dtype_from_name, load_checkpoint,
+    box_or_eos_token, dtype_from_name, load_checkpoint,
 )
 from .runner import TorchScriptRunner
 
@@ -151,8 +151,11 @@ class Runner(Protocol):
     def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """f32[N,3,224,224] -> f32[N,256,D] rows for the `<image>` slots (projector output / sqrt(D))."""
 
-    def greedy(self, ids: list[int], image_feats: torch.Tensor, n_new: int) -> tuple[list[int], list[torch.Tensor]]:
-        """Greedy decode up to n_new tokens (stopping at eos); returns ids and each step's logits [V]."""
+    def greedy(self, ids: list[int], image_feats: torch.Tensor, n_new: int,
+               box_or_eos: bool = False) -> tuple[list[int], list[torch.Tensor]]:
+        """Greedy decode up to n_new tokens (stopping at eos); returns ids and each step's logits [V].
+        box_or_eos (turn 1): a first `<eos>` stands only if it outweighs every `<loc>` together
+        (box_or_eos_token)."""
 
     def actions(self, ids: list[int], image_feats: torch.Tensor) -> torch.Tensor:
         """One forward; the action head at the `<action>` positions -> [22] in the model's dtype (decoded in it, §4.3)."""
@@ -204,7 +207,8 @@ class HFRunner:
         return {lt: bias for lt in set(self.layer_types)}
 
     @torch.no_grad()
-    def greedy(self, ids: list[int], image_feats: torch.Tensor, n_new: int) -> tuple[list[int], list[torch.Tensor]]:
+    def greedy(self, ids: list[int], image_feats: torch.Tensor, n_new: int,
+               box_or_eos: bool = False) -> tuple[list[int], list[torch.Tensor]]:
         from transformers import DynamicCache
 
         m = self.m
@@ -221,6 +225,8 @@ class HFRunner:
             cache = out.cache
             logits = out.logits[0, -1].float()
             nxt = int(torch.argmax(logits))
+            if step == 0 and box_or_eos and nxt == self.ids.eos:
+                nxt = box_or_eos_token(logits, self.ids)
             out_ids.append(nxt)
             step_logits.append(logits)
             if nxt == self.ids.eos:  # generate() stops at eos; the query then fails (§2.3)
@@ -311,7 +317,7 @@ def run_query(runner: Runner, image: Path | Image.Image, obj: str) -> QueryResul
 
     p1 = turn1_ids(tok, ids, obj, feats_w.shape[1])
     res.turn1_prompt_ids = p1
-    new1, logits1 = runner.greedy(p1, feats_w, TURN1_NEW_TOKENS)
+    new1, logits1 = runner.greedy(p1, feats_w, TURN1_NEW_TOKENS, box_or_eos=True)
     res.detect_token_ids = new1
     if logits1:  # a runner may skip the full head (TorchScriptRunner(keep_logits=False))
         res.tensors["turn1_step_logits"] = torch.stack(logits1)

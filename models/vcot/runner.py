@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from .common import TokenIds, attn_bias, dtype_from_name, set_quant_engine
+from .common import TokenIds, attn_bias, box_or_eos_token, dtype_from_name, set_quant_engine
 
 
 MANIFEST = "manifest.json"  # what graspd and this runner load; export.py writes it once verified
@@ -62,7 +62,7 @@ class TorchScriptRunner:
         return e
 
     @torch.no_grad()
-    def greedy(self, ids: list[int], feats: torch.Tensor, n_new: int):
+    def greedy(self, ids: list[int], feats: torch.Tensor, n_new: int, box_or_eos: bool = False):
         L = len(ids)
         e = self._embeds(ids, feats)
         pos = torch.arange(1, L + 1, device=self.device)[None]
@@ -82,6 +82,10 @@ class TorchScriptRunner:
                 if int(torch.argmax(logits[0])) != nxt:
                     raise AssertionError(f"next_token gave {nxt}, the full head's argmax is {int(torch.argmax(logits[0]))}")
                 logits_all.append(logits[0])
+            if step == 0 and box_or_eos and nxt == self.ids.eos:
+                # as the runtime: the full head decides, on the forward's own logits, k and v
+                logits, nk, nv = self.decoder(e, pos, bias, pk, pv)
+                nxt = box_or_eos_token(logits[0], self.ids)
             pk, pv = nk, nv
             out.append(nxt)
             if nxt == self.ids.eos:

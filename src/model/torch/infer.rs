@@ -123,7 +123,15 @@ impl TorchVcot {
 
     /// Greedy decoding of up to `n` tokens with a KV cache (HF `generate` with
     /// `do_sample=False`): stops early at `<eos>`, which is kept in the result.
-    pub(super) fn greedy(&self, ids: &[i64], features: &Tensor, n: usize) -> Result<Vec<i64>, ModelError> {
+    /// `box_or_eos` (turn 1): a first `<eos>` stands only if it outweighs every `<loc>` token
+    /// together ([`Self::box_or_eos`]).
+    pub(super) fn greedy(
+        &self,
+        ids: &[i64],
+        features: &Tensor,
+        n: usize,
+        box_or_eos: bool,
+    ) -> Result<Vec<i64>, ModelError> {
         let m = &self.manifest;
         let l = ids.len() as i64;
         let empty = Tensor::zeros(
@@ -131,8 +139,16 @@ impl TorchVcot {
             (Kind::Float, self.device),
         );
         let embeds = self.embed(ids, Some(features))?;
-        let (mut tok, mut k, mut v) =
-            self.decoder_step(embeds, self.positions(1, l), self.prompt_bias(l), empty.shallow_clone(), empty)?;
+        let (mut tok, mut k, mut v) = self.decoder_step(
+            embeds.shallow_clone(),
+            self.positions(1, l),
+            self.prompt_bias(l),
+            empty.shallow_clone(),
+            empty.shallow_clone(),
+        )?;
+        if box_or_eos && tok == m.token_ids.eos {
+            (tok, k, v) = self.box_or_eos(embeds, l, empty)?;
+        }
         let mut out = vec![tok];
         while out.len() < n && tok != m.token_ids.eos {
             let e = self.embed(&[tok], None)?;
@@ -142,6 +158,34 @@ impl TorchVcot {
             out.push(tok);
         }
         Ok(out)
+    }
+
+    /// Turn 1's first step again, through the package's full head (`forward`), when greedy
+    /// answered `<eos>` ("not in view", which models trained with absent-object prompts say):
+    /// a box's first `<loc>` is spread over neighbouring bins, so the single likeliest bin can
+    /// lose to `<eos>` while a box is the likelier answer. The total probability decides, all
+    /// `<loc>` tokens against `<eos>`, as `box_or_eos_token` in models/vcot/common.py does; a
+    /// box then starts with the likeliest `<loc>` (first on ties). Costs one more prompt pass,
+    /// on this path only.
+    fn box_or_eos(&self, embeds: Tensor, l: i64, empty: Tensor) -> Result<(i64, Tensor, Tensor), ModelError> {
+        let tok = &self.manifest.token_ids;
+        let bias = self.prompt_bias(l).unwrap_or_else(|| Tensor::zeros([1, 1, l, l], (Kind::Float, self.device)));
+        let out = self
+            .decoder
+            .method_is(
+                "forward",
+                &[embeds, self.positions(1, l), bias, empty.shallow_clone(), empty].map(IValue::Tensor),
+            )
+            .map_err(torch_err)?;
+        let IValue::Tuple(mut parts) = out else {
+            return Err(ModelError::BadOutput("decoder.forward did not return a tuple".into()));
+        };
+        let (Some(IValue::Tensor(v)), Some(IValue::Tensor(k)), Some(IValue::Tensor(logits)), None) =
+            (parts.pop(), parts.pop(), parts.pop(), parts.pop())
+        else {
+            return Err(ModelError::BadOutput("decoder.forward did not return (logits, k, v)".into()));
+        };
+        Ok((box_or_eos_choice(&logits, tok), k, v))
     }
 
     pub(super) fn mlp_actions(&self, ids: &[i64], features: &Tensor) -> Result<Vec<f32>, ModelError> {
@@ -167,5 +211,52 @@ impl TorchVcot {
         };
         let a = a.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1);
         Vec::<f32>::try_from(&a).map_err(torch_err)
+    }
+}
+
+/// `<eos>` or the likeliest `<loc>` (first on ties), whichever side has more probability in
+/// total: the rule of [`TorchVcot::box_or_eos`] on one step's logits (any shape of V values).
+fn box_or_eos_choice(logits: &Tensor, tok: &crate::model::TokenIds) -> i64 {
+    let logits = logits.to_device(Device::Cpu).to_kind(Kind::Double).flatten(0, -1);
+    let p = logits.softmax(0, Kind::Double);
+    let locs = p.narrow(0, tok.loc0, tok.loc_count).sum(Kind::Double).double_value(&[]);
+    if locs > p.double_value(&[tok.eos]) {
+        tok.loc0 + logits.narrow(0, tok.loc0, tok.loc_count).argmax(0, false).int64_value(&[])
+    } else {
+        tok.eos
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::TokenIds;
+
+    #[test]
+    fn a_box_wins_over_eos_by_its_total_probability() {
+        // The same cases as models/tests: `<eos>` at logit 2 against 20 `<loc>` tokens.
+        let tok = TokenIds {
+            pad: 0,
+            eos: 1,
+            bos: 2,
+            newline: 3,
+            image: 38,
+            action: 39,
+            loc0: 10,
+            loc_count: 20,
+            grasp0: None,
+        };
+        let mut v = vec![-10.0f32; 40];
+        v[1] = 2.0;
+        for x in &mut v[10..30] {
+            *x = 0.5; // 20 e^0.5 = 33.0 > e^2 = 7.39: a box, its first (tied) `<loc>`
+        }
+        assert_eq!(box_or_eos_choice(&Tensor::from_slice(&v), &tok), 10);
+        v[17] = 0.6;
+        assert_eq!(box_or_eos_choice(&Tensor::from_slice(&v).view([1, 40]), &tok), 17);
+        for x in &mut v[10..30] {
+            *x = -1.0; // 20 e^-1 = 7.36 < 7.39: no box
+        }
+        assert_eq!(box_or_eos_choice(&Tensor::from_slice(&v), &tok), 1);
     }
 }

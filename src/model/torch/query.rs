@@ -51,7 +51,7 @@ impl GraspModel for TorchVcot {
         timings.encode_image = t.elapsed();
 
         let t = Instant::now();
-        let detect_ids = self.greedy(&ids1, &feat_w, 4)?;
+        let detect_ids = self.greedy(&ids1, &feat_w, 4, true)?;
         timings.detect = t.elapsed();
         let tok = &self.manifest.token_ids;
         let decoded = self.decode_box(&detect_ids);
@@ -83,7 +83,7 @@ impl GraspModel for TorchVcot {
                 (a, Vec::new(), g)
             }
             Head::Lm => {
-                let ids = self.greedy(&ids2, &features, 5)?;
+                let ids = self.greedy(&ids2, &features, 5, false)?;
                 let g = match self.decode_rule {
                     DecodeRule::Strict => decode::decode_lm(&ids, tok, size)?,
                     DecodeRule::Official => decode::decode_lm_official(&self.prompter.decode(&ids)?, tok, size)?,
