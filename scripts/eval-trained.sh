@@ -18,10 +18,11 @@ int8="${INT8:-target/models/sees-fast-int8}"
 bf16="${BF16:-target/models/sees-fast-bf16}"
 trained=models/trained/sees-fast
 if [ -z "${BF16:-}" ] && { [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ]; }; then
-  .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 2>&1 | tail -n 1 || true
+  .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 \
+    --verify-image firmware_config/recorded-sim/frame_000.png --verify-object cup 2>&1 | tail -n 1 || true
 fi
 models=(--model "$fp32" --model "$int8")
-# A bf16 export can fail its parity check (docs/trained-model.md): then fp32 and int8 only.
+# A bf16 export that fails its parity check leaves no manifest.json: then fp32 and int8 only.
 if [ -e "$bf16/manifest.json" ]; then models+=(--model "$bf16"); else echo "no bf16 package at $bf16: scoring fp32 and int8" >&2; fi
 mkdir -p "$out"
 for split in seen unseen-colour unseen-background unseen-clutter; do

@@ -69,7 +69,10 @@ for q in fp32 int8; do
     step "trained default model: $pkg"
     # int8: every Linear but Gemma2's down_proj (export.py int8_spec: 3.7 points of unseen-background success)
     quant=(); [ "$q" = int8 ] && quant=(--quantize int8 --keep-float down_proj)
-    .venv/bin/python models/export.py --checkpoint "$trained" --out "$pkg" "${quant[@]}" 2>&1 | tail -n 1
+    # Verified on the shipped frame's cup: the trained model answers "not in view" (no turn 2 to
+    # check) on export.py's default scene, whose objects are not the cell's.
+    .venv/bin/python models/export.py --checkpoint "$trained" --out "$pkg" "${quant[@]}" \
+      --verify-image firmware_config/recorded-sim/frame_000.png --verify-object cup 2>&1 | tail -n 1
   fi
 done
 
