@@ -77,14 +77,16 @@ class TorchScriptRunner:
             nxt = int(tok[0])
             if nxt < 0:
                 raise ValueError("the decoder produced non-finite values")
+            full = None  # the full head's (logits, k, v) of this step, when it is needed
             if self.keep_logits:  # the full head too: its argmax must be next_token's token
-                logits, _, _ = self.decoder(e, pos, bias, pk, pv)
+                full = self.decoder(e, pos, bias, pk, pv)
+                logits = full[0]
                 if int(torch.argmax(logits[0])) != nxt:
                     raise AssertionError(f"next_token gave {nxt}, the full head's argmax is {int(torch.argmax(logits[0]))}")
                 logits_all.append(logits[0])
             if step == 0 and box_or_eos and nxt == self.ids.eos:
                 # as the runtime: the full head decides, on the forward's own logits, k and v
-                logits, nk, nv = self.decoder(e, pos, bias, pk, pv)
+                logits, nk, nv = full if full is not None else self.decoder(e, pos, bias, pk, pv)
                 nxt = box_or_eos_token(logits[0], self.ids)
             pk, pv = nk, nv
             out.append(nxt)

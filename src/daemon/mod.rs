@@ -97,7 +97,7 @@ pub fn build_perception(
         geometry,
         capture,
         frame_timeout: cfg.camera.read_timeout().max(Duration::from_millis(100)),
-        checks: cfg.model.checks(),
+        grasp_box_margin: cfg.model.grasp_box_margin,
     })
 }
 

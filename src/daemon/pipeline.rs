@@ -14,7 +14,7 @@ use crate::arm::{ArmControl, ArmError, ArmMotion, ArmSettings, CartesianSpeed, I
 use crate::camera::{Frame, FrameSource};
 use crate::clock::monotonic_now;
 use crate::geometry::{Base, Geometry, Pose, Tool};
-use crate::model::check::{self, CheckSettings};
+use crate::model::check;
 use crate::model::{preprocess, GraspModel};
 
 pub use super::record::{
@@ -39,8 +39,8 @@ pub struct Perception {
     pub geometry: Geometry,
     pub capture: CapturePose,
     pub frame_timeout: Duration,
-    /// Consistency checks on the model's answer, before any pose is planned.
-    pub checks: CheckSettings,
+    /// `[model] grasp_box_margin`: the check of the model's answer before any pose is planned.
+    pub grasp_box_margin: f64,
 }
 
 /// What perception hands to the arm, plus the working image for annotation.
@@ -114,7 +114,7 @@ impl Perception {
         rec.crop = Some(out.crop);
         rec.grasp_working = Some(out.grasp);
         rec.timings.model = Some((&out.timings).into());
-        if let Err(reason) = check::grasp_in_box(&out, self.checks.grasp_box_margin) {
+        if let Err(reason) = check::grasp_in_box(&out, self.grasp_box_margin) {
             rec.end(Outcome::Refused, Stage::Model, reason);
             return (None, Some(working));
         }

@@ -8,34 +8,11 @@
 
 use super::QueryOutput;
 
-/// The checks' settings: `[model]`'s `grasp_box_margin`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CheckSettings {
-    /// Grasp centre must lie inside the detected box grown on each side by this fraction of
-    /// the box's longer side (0.3: a marker's 24 x 96 px box accepts centres 29 px outside it).
-    pub grasp_box_margin: f64,
-}
-
+/// `[model] grasp_box_margin` when the file does not set it.
 pub(crate) fn default_box_margin() -> f64 {
     // In 300 eye-to-hand trials the grasps that held the named object lay up to 15 px
     // outside thin boxes; the one that held a neighbour lay 105 px outside.
     0.3
-}
-
-impl Default for CheckSettings {
-    fn default() -> CheckSettings {
-        CheckSettings { grasp_box_margin: default_box_margin() }
-    }
-}
-
-impl CheckSettings {
-    pub fn validate(&self) -> Vec<(String, String)> {
-        let mut errs = Vec::new();
-        if !(self.grasp_box_margin.is_finite() && self.grasp_box_margin >= 0.0) {
-            errs.push(("grasp_box_margin".into(), format!("{} must be 0 or more", self.grasp_box_margin)));
-        }
-        errs
-    }
 }
 
 /// Refuses a grasp whose centre lies outside the detected box, grown on each side by

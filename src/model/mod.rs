@@ -128,12 +128,11 @@ impl ModelSettings {
                 errs.push(("memory_budget_mb".into(), format!("{b} MiB must be a positive number")));
             }
         }
-        errs.extend(self.checks().validate());
+        let m = self.grasp_box_margin;
+        if !(m.is_finite() && m >= 0.0) {
+            errs.push(("grasp_box_margin".into(), format!("{m} must be 0 or more")));
+        }
         errs
-    }
-
-    pub fn checks(&self) -> check::CheckSettings {
-        check::CheckSettings { grasp_box_margin: self.grasp_box_margin }
     }
 
     /// Refuses the package when its weights exceed `memory_budget_mb`; returns the weights'

@@ -241,7 +241,7 @@ pub fn run_trials(
         geometry,
         capture,
         frame_timeout: Duration::from_secs(1),
-        checks: cfg.model.checks(),
+        grasp_box_margin: cfg.model.grasp_box_margin,
     };
     if let Some(out) = &opts.out {
         std::fs::create_dir_all(out).map_err(io)?;

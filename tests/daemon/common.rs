@@ -50,7 +50,7 @@ pub fn perception(cfg: &Config, outputs: Vec<Result<QueryOutput, ModelError>>) -
         geometry: Geometry::load(&cfg.geometry, 640, 480).unwrap(),
         capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
         frame_timeout: Duration::from_secs(1),
-        checks: cfg.model.checks(),
+        grasp_box_margin: cfg.model.grasp_box_margin,
     }
 }
 

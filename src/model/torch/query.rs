@@ -40,7 +40,12 @@ impl GraspModel for TorchVcot {
         let t0 = Instant::now();
         let object = prompt::check_object(object)?;
         let size = self.manifest.working_size;
-        self.check_working(working)?;
+        if working.dimensions() != (size, size) {
+            return Err(ModelError::BadInput(format!(
+                "working image is {:?}, expected {size}x{size}",
+                working.dimensions()
+            )));
+        }
         let mut timings = QueryTimings::default();
         let ids1 = self.prompter.detect(object)?;
         let ids2 = self.prompter.grasp(object)?;
@@ -54,7 +59,10 @@ impl GraspModel for TorchVcot {
         let detect_ids = self.greedy(&ids1, &feat_w, 4, true)?;
         timings.detect = t.elapsed();
         let tok = &self.manifest.token_ids;
-        let decoded = self.decode_box(&detect_ids);
+        let decoded = match self.decode_rule {
+            DecodeRule::Strict => decode::decode_box(&detect_ids, tok, size),
+            DecodeRule::Official => decode::decode_box_official(&self.prompter.decode(&detect_ids)?, tok, size),
+        };
         let bbox: PixelBox = match (decoded, self.bench_fallback_box) {
             (Ok(b), _) => b,
             (Err(_), Some(b)) => b,
@@ -94,27 +102,5 @@ impl GraspModel for TorchVcot {
         timings.grasp = t.elapsed();
         timings.total = t0.elapsed();
         Ok(QueryOutput { object: object.to_string(), detect_ids, bbox, crop, actions, grasp_ids, grasp, timings })
-    }
-}
-
-impl TorchVcot {
-    fn check_working(&self, working: &RgbImage) -> Result<(), ModelError> {
-        let size = self.manifest.working_size;
-        if working.dimensions() != (size, size) {
-            return Err(ModelError::BadInput(format!(
-                "working image is {:?}, expected {size}x{size}",
-                working.dimensions()
-            )));
-        }
-        Ok(())
-    }
-
-    /// Turn 1's tokens as a box, by the chosen decode rule.
-    fn decode_box(&self, detect_ids: &[i64]) -> Result<PixelBox, ModelError> {
-        let (tok, size) = (&self.manifest.token_ids, self.manifest.working_size);
-        match self.decode_rule {
-            DecodeRule::Strict => decode::decode_box(detect_ids, tok, size),
-            DecodeRule::Official => decode::decode_box_official(&self.prompter.decode(detect_ids)?, tok, size),
-        }
     }
 }
