@@ -120,6 +120,13 @@ enum SimCmd {
         /// Worker threads (the output does not depend on it).
         #[arg(long, default_value_t = 1)]
         jobs: usize,
+        /// Share of scenes seen by the eye-to-hand camera (training sets may lean on it).
+        #[arg(long, default_value_t = 0.5)]
+        eye_to_hand_share: f64,
+        /// Probability that a later graspable object shares a colour or kind with an earlier
+        /// one and stands near it (training sets; 0 for evaluation sets).
+        #[arg(long, default_value_t = 0.0)]
+        confusable: f64,
         #[arg(long)]
         json: bool,
     },
@@ -695,34 +702,37 @@ fn main() -> ExitCode {
             }
             Ok(true)
         })(),
-        Cmd::Sim(SimCmd::Dataset { split, scenes, seed, out, config, jobs, json }) => (|| {
-            use graspd::sim::{cell::CellViews, dataset, Split};
-            let cfg = Config::load(&config)?;
-            let cell = CellViews::from_config(&cfg)?;
-            let opts = dataset::DatasetOptions {
-                split: Split::parse(&split)?,
-                scenes,
-                seed,
-                out: out.clone(),
-                jobs,
-                progress: !json,
-            };
-            let r = dataset::write_dataset(&cell, &opts)?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&r)?);
-            } else {
-                println!(
-                    "{} scenes ({} eye-in-hand), {} labels of split {} in {:.1} s: wrote {}",
-                    r.scenes,
-                    r.eye_in_hand_scenes,
-                    r.labels,
-                    r.split,
-                    r.seconds,
-                    out.display()
-                );
-            }
-            Ok(true)
-        })(),
+        Cmd::Sim(SimCmd::Dataset { split, scenes, seed, out, config, jobs, eye_to_hand_share, confusable, json }) => {
+            (|| {
+                use graspd::sim::{cell::CellViews, dataset, Split};
+                let cfg = Config::load(&config)?;
+                let cell = CellViews::from_config(&cfg)?;
+                let opts = dataset::DatasetOptions {
+                    split: Split::parse(&split)?,
+                    scenes,
+                    seed,
+                    out: out.clone(),
+                    jobs,
+                    progress: !json,
+                    emphasis: dataset::Emphasis { eye_to_hand_share, confusable },
+                };
+                let r = dataset::write_dataset(&cell, &opts)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&r)?);
+                } else {
+                    println!(
+                        "{} scenes ({} eye-in-hand), {} labels of split {} in {:.1} s: wrote {}",
+                        r.scenes,
+                        r.eye_in_hand_scenes,
+                        r.labels,
+                        r.split,
+                        r.seconds,
+                        out.display()
+                    );
+                }
+                Ok(true)
+            })()
+        }
         Cmd::Record { config, frames, out } => (|| {
             let cfg = Config::load(&config)?;
             let mut source = graspd::camera::open_source(&cfg.camera)?;

@@ -76,19 +76,47 @@ fn round3(v: f64) -> f64 {
     (v * 1000.0).round() / 1000.0 + 0.0
 }
 
+/// How a training set leans away from the plain distribution, on the cases the model gets
+/// wrong: more fixed-camera (oblique) views, and neighbours sharing a colour or a kind
+/// (`generate`'s `confusable`). The default is the plain distribution, draw for draw.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Emphasis {
+    /// Share of scenes drawn from the eye-to-hand camera.
+    pub eye_to_hand_share: f64,
+    pub confusable: f64,
+}
+
+impl Default for Emphasis {
+    fn default() -> Self {
+        Emphasis { eye_to_hand_share: 0.5, confusable: 0.0 }
+    }
+}
+
+impl Emphasis {
+    pub fn validate(&self) -> Result<(), SimError> {
+        for (name, v) in [("eye-to-hand share", self.eye_to_hand_share), ("confusable", self.confusable)] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(SimError::BadArgument(format!("{name} {v}: expected a probability in [0, 1]")));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Scene `index` of the split: generated, drawn and labelled. Retries (from the same
 /// stream) until at least one object is labelled.
-pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64) -> Sample {
+pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64, lean: &Emphasis) -> Sample {
     let mut rng = Rng::derive(seed, split.name(), index);
     let id = format!("{}-s{seed}-{index:06}", split.name());
     let m = cell.map;
     let mut last = None;
     for _ in 0..12 {
-        let setup = if rng.chance(0.5) { HandEyeSetup::EyeInHand } else { HandEyeSetup::EyeToHand };
+        let setup =
+            if rng.chance(1.0 - lean.eye_to_hand_share) { HandEyeSetup::EyeInHand } else { HandEyeSetup::EyeToHand };
         let view = cell.sample_view(&mut rng, setup);
         let fits = |o: &super::SceneObject| cell.fits(&view.view, o);
         let place = cell.placement(&view.view, &fits);
-        let scene = generate(&mut rng, split, cell.table_z_m, &place);
+        let scene = generate(&mut rng, split, cell.table_z_m, &place, lean.confusable);
         let out = cell.renderer.render(&scene, &view.view, Some((m.x0, m.y0, m.side, m.side)));
         let working = preprocess::working_image_from(&out.rgb, m.x0, m.y0, m.side, m.working);
         let mut labels = Vec::new();
@@ -150,6 +178,7 @@ pub struct DatasetReport {
     pub roi: [u32; 3],
     pub grasp_plane_z_m: f64,
     pub jaw_m: f64,
+    pub emphasis: Emphasis,
     pub seconds: f64,
 }
 
@@ -160,6 +189,7 @@ pub struct DatasetOptions {
     pub out: PathBuf,
     pub jobs: usize,
     pub progress: bool,
+    pub emphasis: Emphasis,
 }
 
 fn werr(path: &Path, e: impl std::fmt::Display) -> SimError {
@@ -177,6 +207,7 @@ pub fn write_png(path: &Path, img: &RgbImage) -> Result<(), SimError> {
 
 /// Writes the dataset (see the module comment).
 pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetReport, SimError> {
+    opts.emphasis.validate()?;
     let start = Instant::now();
     let images = opts.out.join("images");
     std::fs::create_dir_all(&images).map_err(|e| werr(&images, e))?;
@@ -200,7 +231,7 @@ pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetR
                     s.spawn(move || {
                         let mut mine = Vec::new();
                         for i in (done + t..end).step_by(jobs) {
-                            let sample = make_sample(cell, opts.split, opts.seed, i as u64);
+                            let sample = make_sample(cell, opts.split, opts.seed, i as u64, &opts.emphasis);
                             let r =
                                 write_png(&images.join(format!("{}.png", sample.id)), &sample.working).map(|_| sample);
                             mine.push((i, r));
@@ -255,6 +286,7 @@ pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetR
         roi: [m.x0, m.y0, m.side],
         grasp_plane_z_m: cell.grasp_plane_z_m,
         jaw_m: JAW_M,
+        emphasis: opts.emphasis,
         seconds: start.elapsed().as_secs_f64(),
     };
     // The manifest leaves out the wall time, so that it too is identical run to run.

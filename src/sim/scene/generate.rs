@@ -103,7 +103,12 @@ pub struct Placement<'a> {
 /// A random scene of the split: 1–5 objects, at least one graspable, distractors
 /// sometimes among them; same-kind objects differ in colour, and in `unseen-colour`
 /// every kind is unique (its prompt names the kind only).
-pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement) -> Scene {
+///
+/// `confusable` leans a training stream on the neighbours that wrong-object groundings go
+/// to: with that probability each later graspable object takes the colour (another kind)
+/// or the kind (another colour) of an earlier one, and stands within 12 cm of it. At 0 the
+/// scene is drawn exactly as before, draw for draw (evaluation sets and trials use 0).
+pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement, confusable: f64) -> Scene {
     let mut n_total = [1usize, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5][rng.below(11)];
     if split == Split::UnseenClutter {
         n_total = n_total.max(2);
@@ -122,13 +127,28 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement) 
             Split::UnseenClutter => i == 1 || (i > 1 && rng.chance(0.35)),
             _ => i > 0 && rng.chance(0.35),
         };
+        // An earlier graspable object this one is to be confused with (never when confusable is 0).
+        let partner = if !distractor && confusable > 0.0 && rng.chance(confusable) {
+            let earlier: Vec<&SceneObject> = objects.iter().filter(|o| o.kind.is_target()).collect();
+            (!earlier.is_empty()).then(|| earlier[rng.below(earlier.len())].clone())
+        } else {
+            None
+        };
         let (kind, colour) = if distractor {
             (*rng.pick(split.distractors()), *rng.pick(&DISTRACTOR_COLOURS))
         } else {
             let mut pick = None;
             for _ in 0..20 {
-                let k = *rng.pick(&TARGET_KINDS);
-                let c = *rng.pick(split.colours());
+                let mut k = *rng.pick(&TARGET_KINDS);
+                let mut c = *rng.pick(split.colours());
+                if let Some(p) = &partner {
+                    // unseen-colour keeps every kind unique, so there the partner lends its colour.
+                    if split == Split::UnseenColour || rng.chance(0.5) {
+                        c = split.colours().iter().copied().find(|c| c.name == p.colour).unwrap_or(c);
+                    } else {
+                        k = p.kind;
+                    }
+                }
                 let clash = objects.iter().any(|o| o.kind == k && (split == Split::UnseenColour || o.colour == c.name));
                 if !clash {
                     pick = Some((k, c));
@@ -141,17 +161,16 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement) 
         let size_m = kind.random_size(rng);
         let yaw_deg = rng.range(-180.0, 180.0);
         let rgb = Some(jitter_rgb(rng, colour.rgb, 0.08));
-        for _ in 0..60 {
-            let o = SceneObject {
-                kind,
-                colour: colour.name.to_string(),
-                rgb,
-                x: rng.range(place.x.0, place.x.1),
-                y: rng.range(place.y.0, place.y.1),
-                yaw_deg,
-                size_m,
-                lift_m: 0.0,
+        for attempt in 0..60 {
+            let (x, y) = match &partner {
+                // Near the partner first (where an oblique view overlaps them), anywhere after.
+                Some(p) if attempt < 30 => (
+                    (p.x + rng.range(-0.12, 0.12)).clamp(place.x.0, place.x.1),
+                    (p.y + rng.range(-0.12, 0.12)).clamp(place.y.0, place.y.1),
+                ),
+                _ => (rng.range(place.x.0, place.x.1), rng.range(place.y.0, place.y.1)),
             };
+            let o = SceneObject { kind, colour: colour.name.to_string(), rgb, x, y, yaw_deg, size_m, lift_m: 0.0 };
             if objects.iter().any(|p| footprints_overlap(p, &o, 0.006)) || !(place.fits)(&o) {
                 continue;
             }
@@ -176,7 +195,7 @@ mod tests {
         let place = Placement { x: (0.3, 0.6), y: (-0.15, 0.15), fits: &fits };
         for split in Split::ALL {
             for i in 0..40 {
-                let s = generate(&mut Rng::derive(1, split.name(), i), split, 0.0, &place);
+                let s = generate(&mut Rng::derive(1, split.name(), i), split, 0.0, &place, 0.0);
                 assert!(s.objects.iter().any(|o| o.kind.is_target()), "{split:?} {i}");
                 for o in &s.objects {
                     if o.kind.is_target() {
@@ -196,5 +215,34 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn confusable_neighbours_share_a_colour_or_a_kind_and_stand_near() {
+        let fits = anywhere();
+        let place = Placement { x: (0.3, 0.6), y: (-0.15, 0.15), fits: &fits };
+        let (mut later, mut near, mut plain_shared, mut plain_later) = (0, 0, 0, 0);
+        for i in 0..200 {
+            for (confusable, seed) in [(1.0, 7), (0.0, 8)] {
+                let s = generate(&mut Rng::derive(seed, "seen", i), Split::Seen, 0.0, &place, confusable);
+                let targets: Vec<&SceneObject> = s.objects.iter().filter(|o| o.kind.is_target()).collect();
+                for (j, o) in targets.iter().enumerate().skip(1) {
+                    let partners: Vec<&&SceneObject> =
+                        targets[..j].iter().filter(|p| p.kind == o.kind || p.colour == o.colour).collect();
+                    if confusable == 0.0 {
+                        plain_later += 1;
+                        plain_shared += !partners.is_empty() as usize;
+                        continue;
+                    }
+                    later += 1;
+                    assert!(!partners.is_empty(), "scene {i}: {o:?} shares nothing with {:?}", &targets[..j]);
+                    near += partners.iter().any(|p| (p.x - o.x).abs() <= 0.12 && (p.y - o.y).abs() <= 0.12) as usize;
+                }
+            }
+        }
+        assert!(later > 100, "{later} later targets");
+        assert!(near * 10 >= later * 9, "{near} of {later} near a partner");
+        // The plain stream shares a colour or kind by chance only (1 - (7/8)^2 per pair, ~0.23).
+        assert!((plain_shared as f64) < 0.45 * plain_later as f64, "{plain_shared} of {plain_later}");
     }
 }
