@@ -82,6 +82,10 @@ enum SimCmd {
         time_scale: f64,
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Name an object that is not on the table in every command (the same scenes): the
+        /// right answer is a refusal, and the figure is how often another object is grasped.
+        #[arg(long)]
+        absent: bool,
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
         #[arg(long)]
@@ -635,40 +639,51 @@ fn main() -> ExitCode {
             print!("{}", graspd::daemon::doctor::table(&checks));
             Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
         })(),
-        Cmd::Sim(SimCmd::Trial { trials, seed, setup, model, split, out, time_scale, device, config, json }) => {
-            (|| {
-                use graspd::sim::{trial, Split};
-                let cfg = Config::load(&config)?;
-                let setup = match setup {
-                    Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
-                    None => cfg.geometry.mode,
-                };
-                let model = match model.as_str() {
-                    "oracle" => None,
-                    path => Some((
-                        path.to_string(),
-                        graspd::model::load(std::path::Path::new(path), &device)
-                            .with_context(|| format!("loading {path}"))?,
-                    )),
-                };
-                let opts = trial::TrialOptions {
-                    trials,
-                    seed,
-                    setup,
-                    split: Split::parse(&split)?,
-                    out,
-                    time_scale,
-                    progress: !json,
-                };
-                let r = trial::run_trials(&cfg, &opts, model)?;
-                if json {
-                    println!("{}", serde_json::to_string_pretty(&r)?);
-                } else {
-                    println!("{}", r.text());
-                }
-                Ok(r.success_rate > 0.0 || r.trials == 0)
-            })()
-        }
+        Cmd::Sim(SimCmd::Trial {
+            trials,
+            seed,
+            setup,
+            model,
+            split,
+            out,
+            time_scale,
+            device,
+            absent,
+            config,
+            json,
+        }) => (|| {
+            use graspd::sim::{trial, Split};
+            let cfg = Config::load(&config)?;
+            let setup = match setup {
+                Some(v) => graspd::geometry::HandEyeSetup::parse(&v)?,
+                None => cfg.geometry.mode,
+            };
+            let model = match model.as_str() {
+                "oracle" => None,
+                path => Some((
+                    path.to_string(),
+                    graspd::model::load(std::path::Path::new(path), &device)
+                        .with_context(|| format!("loading {path}"))?,
+                )),
+            };
+            let opts = trial::TrialOptions {
+                trials,
+                seed,
+                setup,
+                split: Split::parse(&split)?,
+                out,
+                time_scale,
+                progress: !json,
+                absent,
+            };
+            let r = trial::run_trials(&cfg, &opts, model)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!("{}", r.text());
+            }
+            Ok(r.success_rate > 0.0 || r.trials == 0)
+        })(),
         Cmd::Sim(SimCmd::Render { scene, out, view, working, config }) => (|| {
             use graspd::sim::{cell::CellViews, dataset::write_png, Scene};
             let cfg = Config::load(&config)?;

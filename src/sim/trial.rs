@@ -38,6 +38,10 @@ pub struct TrialOptions {
     /// The fake arm's time scale (0.01: a hundred times faster than real).
     pub time_scale: f64,
     pub progress: bool,
+    /// Every command names an object that is not on the table (`Scene::absent_name`, on the
+    /// same scenes): the right answer is a refusal with the arm still, and any held object is
+    /// a wrong-object grasp.
+    pub absent: bool,
 }
 
 /// One command of a trial run.
@@ -62,6 +66,8 @@ pub struct TrialResult {
 pub struct TrialReport {
     pub setup: HandEyeSetup,
     pub perception: String,
+    /// The commands named absent objects; success is then a refusal.
+    pub absent: bool,
     pub trials: usize,
     pub success_rate: f64,
     pub wrong_object_rate: f64,
@@ -79,6 +85,20 @@ pub struct TrialReport {
 impl TrialReport {
     pub fn text(&self) -> String {
         let f = |v: Option<f64>| v.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into());
+        if self.absent {
+            return format!(
+                "{} trials naming absent objects, {:?}, {}: refused (right) {:.1} %, grasped another object {:.1} %, \
+                 missed {}, failed {} ({:.1} s)",
+                self.trials,
+                self.setup,
+                self.perception,
+                self.success_rate * 100.0,
+                self.wrong_object_rate * 100.0,
+                self.missed,
+                self.failed,
+                self.seconds
+            );
+        }
         format!(
             "{} trials, {:?}, {}: success {:.1} %, wrong object {:.1} %, missed {}, refused {}, failed {}; \
              position error median {} mm p90 {} mm; yaw error median {}° p90 {}° ({:.1} s)",
@@ -112,8 +132,16 @@ fn io(e: impl std::fmt::Display) -> SimError {
     SimError::BadArgument(e.to_string())
 }
 
-/// A scene for trial `i` with one named, well-visible graspable object.
-fn trial_scene(cell: &CellViews, setup: HandEyeSetup, split: Split, seed: u64, i: usize) -> (Scene, usize, String) {
+/// A scene for trial `i` with one named, well-visible graspable object; `absent`: the same
+/// scene, and a name none of its objects answers to (no target).
+fn trial_scene(
+    cell: &CellViews,
+    setup: HandEyeSetup,
+    split: Split,
+    seed: u64,
+    i: usize,
+    absent: bool,
+) -> (Scene, Option<usize>, String) {
     let mut rng = Rng::derive(seed, &format!("trial-{setup:?}"), i as u64);
     let view = cell.nominal_view(setup).view;
     loop {
@@ -128,7 +156,11 @@ fn trial_scene(cell: &CellViews, setup: HandEyeSetup, split: Split, seed: u64, i
         }
         let k = ok[rng.below(ok.len())];
         let name = scene.prompt_name(k, split != Split::UnseenColour && rng.chance(0.5));
-        return (scene, k, name);
+        if absent {
+            let name = scene.absent_name(split.colours(), split == Split::UnseenColour, &mut rng);
+            return (scene, None, name);
+        }
+        return (scene, Some(k), name);
     }
 }
 
@@ -138,7 +170,7 @@ fn annotated(
     working: &image::RgbImage,
     rec: &GraspRecord,
     truth: Option<&Truth>,
-    target: usize,
+    target: Option<usize>,
     cell: &CellViews,
 ) -> image::RgbImage {
     let mut img = annotate::annotate(working, rec.bbox.as_ref(), rec.crop.as_ref(), rec.grasp_working.as_ref());
@@ -148,14 +180,14 @@ fn annotated(
             if !t.scene.objects[k].kind.is_target() {
                 continue;
             }
-            let c = if k == target { Rgb([60, 230, 60]) } else { Rgb([170, 170, 170]) };
+            let c = if Some(k) == target { Rgb([60, 230, 60]) } else { Rgb([170, 170, 170]) };
             let (x1, y1, x2, y2) = (b[0] as f64, b[1] as f64, b[2] as f64, b[3] as f64);
             for (p, q) in [((x1, y1), (x2, y1)), ((x2, y1), (x2, y2)), ((x2, y2), (x1, y2)), ((x1, y2), (x1, y1))] {
                 annotate::line(&mut img, p, q, c, 1);
             }
         }
-        if let Some(spec) = t.scene.objects[target].grasps().first() {
-            if let Some(g) = grasp_rect(&cell.renderer, &t.view, &cell.map, spec, cell.grasp_plane_z_m, JAW_M) {
+        if let Some(spec) = target.and_then(|k| t.scene.objects[k].grasps().first().copied()) {
+            if let Some(g) = grasp_rect(&cell.renderer, &t.view, &cell.map, &spec, cell.grasp_plane_z_m, JAW_M) {
                 annotate::draw_outline(&mut img, &g, Rgb([255, 230, 0]));
             }
         }
@@ -180,7 +212,7 @@ pub fn run_trials(
     let empty = Scene {
         objects: Vec::new(),
         table_z_m: cell.table_z_m,
-        ..trial_scene(&cell, opts.setup, opts.split, opts.seed, 0).0
+        ..trial_scene(&cell, opts.setup, opts.split, opts.seed, 0, false).0
     };
     let world = Arc::new(Mutex::new(World::new(empty.clone(), gripper)));
     let observe = cell.observe;
@@ -249,7 +281,7 @@ pub fn run_trials(
     let stopped = AtomicBool::new(false);
     let mut results = Vec::new();
     for i in 0..opts.trials {
-        let (scene, k, object) = trial_scene(&cell, opts.setup, opts.split, opts.seed, i);
+        let (scene, k, object) = trial_scene(&cell, opts.setup, opts.split, opts.seed, i, opts.absent);
         // Back to the observe pose over an empty table, faults cleared, gripper open.
         {
             let mut w = world.lock().unwrap_or_else(|p| p.into_inner());
@@ -288,7 +320,7 @@ pub fn run_trials(
         if let (Some(what), Some(r)) = (&collision, rec.reason.as_mut()) {
             *r = format!("{r} (a finger hit {what})");
         }
-        let specs = scene.objects[k].grasps();
+        let specs = k.map(|k| scene.objects[k].grasps()).unwrap_or_default();
         let (position_error_mm, yaw_error_deg) = match &rec.pose {
             Some(p) => {
                 let [x, y, _] = p.position_base_m;
@@ -311,8 +343,12 @@ pub fn run_trials(
             trial: i,
             object,
             outcome: rec.outcome,
-            success: held == Some(k),
-            wrong_object: held.is_some_and(|h| h != k),
+            // Asked for an absent object, only a refusal with nothing moved is right.
+            success: match k {
+                Some(k) => held == Some(k),
+                None => held.is_none() && rec.outcome == Outcome::Refused,
+            },
+            wrong_object: held.is_some_and(|h| Some(h) != k),
             position_error_mm,
             yaw_error_deg,
             gripper_opening_mm: rec.gripper_opening_m.map(|m| m * 1e3),
@@ -341,6 +377,7 @@ pub fn run_trials(
     let report = TrialReport {
         setup: opts.setup,
         perception: name,
+        absent: opts.absent,
         trials: results.len(),
         success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
         wrong_object_rate: results.iter().filter(|r| r.wrong_object).count() as f64 / n,

@@ -8,7 +8,7 @@ use graspd::sim::Split;
 
 use crate::sim::common::small_cell_config;
 
-fn oracle(setup: HandEyeSetup, trials: usize) -> graspd::sim::trial::TrialReport {
+fn oracle(setup: HandEyeSetup, trials: usize, absent: bool) -> graspd::sim::trial::TrialReport {
     let dir = tempfile::tempdir().unwrap();
     let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
     let out = dir.path().join("out");
@@ -20,6 +20,7 @@ fn oracle(setup: HandEyeSetup, trials: usize) -> graspd::sim::trial::TrialReport
         out: Some(out.clone()),
         time_scale: 0.005,
         progress: false,
+        absent,
     };
     let r = run_trials(&cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.
@@ -44,10 +45,27 @@ fn check(r: &graspd::sim::trial::TrialReport) {
 
 #[test]
 fn the_oracle_grasps_the_named_object_eye_to_hand() {
-    check(&oracle(HandEyeSetup::EyeToHand, 10));
+    check(&oracle(HandEyeSetup::EyeToHand, 10, false));
 }
 
 #[test]
 fn the_oracle_grasps_the_named_object_eye_in_hand() {
-    check(&oracle(HandEyeSetup::EyeInHand, 10));
+    check(&oracle(HandEyeSetup::EyeInHand, 10, false));
+}
+
+/// Asked for objects that are not on the table, the oracle (which finds objects by name in
+/// the true scene) refuses every command and the arm grasps nothing: the runner counts only a
+/// refusal as right, and a held object as a wrong one.
+#[test]
+fn absent_objects_are_refused_and_nothing_is_grasped() {
+    let r = oracle(HandEyeSetup::EyeToHand, 6, true);
+    let text = r.text();
+    assert!(r.absent && text.contains("absent"), "{text}");
+    assert_eq!(r.success_rate, 1.0, "{text}\n{:#?}", r.results);
+    assert_eq!(r.wrong_object_rate, 0.0, "{text}");
+    for t in &r.results {
+        assert_eq!(t.outcome, graspd::daemon::pipeline::Outcome::Refused, "{t:?}");
+        assert!(t.position_error_mm.is_none() && t.gripper_opening_mm.is_none(), "{t:?}");
+        assert!(t.reason.as_deref().is_some_and(|m| m.contains(&t.object)), "{t:?}");
+    }
 }

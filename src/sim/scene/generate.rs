@@ -40,7 +40,8 @@ impl Split {
         })
     }
 
-    fn colours(self) -> &'static [Colour] {
+    /// The graspable objects' colours of this split.
+    pub fn colours(self) -> &'static [Colour] {
         if self == Split::UnseenColour {
             &UNSEEN_COLOURS
         } else {

@@ -13,7 +13,7 @@
 //! - `file`: the scene file (load, write, validate);
 //! - `generate`: the seeded generator and its splits ([`Split`], [`generate`]).
 //!
-//! This file: the [`Scene`] and how a prompt names its objects.
+//! This file: the [`Scene`] and how a prompt names its objects (or one it does not hold).
 
 mod colours;
 mod file;
@@ -24,6 +24,8 @@ mod object;
 mod style;
 
 use serde::{Deserialize, Serialize};
+
+use crate::sim::Rng;
 
 pub use colours::{colour_by_name, Colour, DISTRACTOR_COLOURS, SEEN_COLOURS, UNSEEN_COLOURS};
 pub use generate::{generate, random_table, Placement, Split};
@@ -81,6 +83,30 @@ impl Scene {
     }
 }
 
+impl Scene {
+    /// A name that no object of the scene answers to (`find` gives None): a graspable kind
+    /// absent from it, or (unless `kinds_only`, as in `unseen-colour`, whose prompts name
+    /// kinds) a present kind in one of `colours` that no object of that kind has. The
+    /// operator's "grasp the ball" with no ball on the table, which must be refused.
+    pub fn absent_name(&self, colours: &[Colour], kinds_only: bool, rng: &mut Rng) -> String {
+        let present: Vec<Kind> = self.objects.iter().filter(|o| o.kind.is_target()).map(|o| o.kind).collect();
+        let missing: Vec<Kind> = TARGET_KINDS.iter().copied().filter(|k| !present.contains(k)).collect();
+        if kinds_only || present.is_empty() || rng.chance(0.5) {
+            // At most 5 objects of 8 kinds: a kind is always missing.
+            let k = *rng.pick(&missing);
+            return if kinds_only || rng.chance(0.5) {
+                k.name().to_string()
+            } else {
+                format!("{} {}", rng.pick(colours).name, k.name())
+            };
+        }
+        let k = *rng.pick(&present);
+        let free: Vec<&Colour> =
+            colours.iter().filter(|c| !self.objects.iter().any(|o| o.kind == k && o.colour == c.name)).collect();
+        format!("{} {}", free[rng.below(free.len())].name, k.name())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -112,5 +138,30 @@ mod tests {
         assert_eq!(s.find("ball"), Some(2));
         let back: Scene = toml::from_str(&s.to_toml()).unwrap();
         assert_eq!(back, s);
+    }
+
+    #[test]
+    fn absent_names_name_nothing_in_the_scene() {
+        let fits = |o: &SceneObject| o.x.abs() < 1.0;
+        let place = Placement { x: (0.3, 0.6), y: (-0.15, 0.15), fits: &fits };
+        let (mut kinds, mut colours) = (0, 0);
+        for split in Split::ALL {
+            for i in 0..100 {
+                let mut rng = Rng::derive(3, split.name(), i);
+                let s = generate(&mut rng, split, 0.0, &place, 0.0);
+                let only = split == Split::UnseenColour;
+                let name = s.absent_name(split.colours(), only, &mut rng);
+                assert_eq!(s.find(&name), None, "{name:?} in {:?}", s.objects);
+                let kind = name.rsplit(' ').next().unwrap();
+                let kind_present = s.objects.iter().any(|o| o.kind.name() == kind);
+                kinds += !kind_present as usize;
+                colours += kind_present as usize;
+                if only {
+                    assert!(!name.contains(' ') && !kind_present, "{name:?}");
+                }
+            }
+        }
+        // Both kinds of absent name are drawn: a missing kind, and a present kind in another colour.
+        assert!(kinds > 100 && colours > 50, "{kinds} missing kinds, {colours} other colours");
     }
 }
