@@ -3,7 +3,7 @@
 //! same query in the same timeline.
 //!
 //!     cargo bench --bench vcot [-- PACKAGE[@aten]... [--iters N] [--burst K] [--threads N] [--python LABEL=ARGS]...
-//!                                  [--fallback-box]]
+//!                                  [--fallback-box] [--warmup N (default 2)]]
 //!
 //! `PACKAGE@aten` runs that package with ATen's kernels for graspd's own operators
 //! (src/model/kernels.cpp), beside the same package with graspd's.
@@ -77,6 +77,9 @@ fn main() {
     let profile_queries = take("--profile", 0);
     let burst = take("--burst", 1).max(1);
     let threads = take("--threads", 1);
+    // Queries before the timed ones (first calls pay one-time allocation costs); fewer for a
+    // model whose query takes minutes on this machine (the 3B bf16 package without AVX-512 BF16).
+    let warmup = take("--warmup", 2);
     let fallback_box = args.iter().position(|a| a == "--fallback-box").map(|i| args.remove(i)).is_some();
     let fallback = graspd::model::decode::PixelBox { x1: 104, y1: 104, x2: 312, y2: 312 };
     tch::set_num_threads(threads as i32);
@@ -130,8 +133,7 @@ fn main() {
             let mut m = graspd::model::load(p, "cpu").expect("load package");
             m.set_bench_fallback_box(fallback_box.then_some(fallback));
             let working = graspd::model::preprocess::working_image(&frame, m.working_size());
-            // Warm-up: first calls pay one-time allocation costs.
-            for _ in 0..2 {
+            for _ in 0..warmup {
                 let _ = m.query(&working, "cup");
             }
             (m, working)

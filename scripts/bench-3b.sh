@@ -5,7 +5,8 @@
 # packages, then each package loaded by graspd and queried. Prints one table: export wall time
 # and peak RSS, package size, graspd's load time and peak RSS (graspd infer), and the query
 # latency at 1 and 2 threads (benches/vcot.rs, median of N after 2 warm-up queries).
-#   [PRESET=full3b] [N=3] [QUANTS="int8 bf16 fp32"] scripts/bench-3b.sh [OUT]   (default target/bench3b)
+#   [PRESET=full3b] [N=3] [QUANTS="int8 bf16 fp32"] [THREADS="1 2"] [WARMUP=2] scripts/bench-3b.sh [OUT]
+#   (default OUT target/bench3b; WARMUP=0 and THREADS=2 for a package whose query takes minutes here)
 # Memory: generation holds the bf16 weights once (6 GB); each export holds one model at a time
 # (fp32 3B: 12 GB; int8 is quantized in place); the packages are loaded one at a time.
 # PRESET=tiny runs the same steps in a minute (the test that the script works).
@@ -14,6 +15,8 @@ cd "$(dirname "$0")/.."
 preset="${PRESET:-full3b}"
 n="${N:-3}"
 quants="${QUANTS:-int8 bf16 fp32}"
+threads="${THREADS:-1 2}"
+warmup="${WARMUP:-2}"
 out="${1:-target/bench3b}"
 py=.venv/bin/python
 export PYTHONWARNINGS=ignore TRANSFORMERS_VERBOSITY=error
@@ -51,9 +54,9 @@ for q in $quants; do
   # (Random weights may decode no valid box: the query then fails, and load time and RSS still count.)
   OMP_NUM_THREADS=2 timed "infer-$q" target/release/graspd infer --model "$pkg" --image "$frame" --object cup --json \
     > "$out/infer-$q.json" 2> "$out/infer-$q.err" || echo "graspd infer $q: the query failed (see above); load and RSS are still measured"
-  for t in 1 2; do
+  for t in $threads; do
     # --fallback-box: random weights may decode no box; turn 2 then runs on a fixed one (same shapes)
-    OMP_NUM_THREADS=$t cargo bench --bench vcot -- "$pkg" --iters "$n" --threads "$t" --fallback-box 2>/dev/null \
+    OMP_NUM_THREADS=$t cargo bench --bench vcot -- "$pkg" --iters "$n" --threads "$t" --warmup "$warmup" --fallback-box 2>/dev/null \
       > "$out/bench-$q-t$t.txt"
   done
 done

@@ -2,7 +2,8 @@
 # A trained model's figures (docs/trained-model.md), reproducibly:
 #   1. 300 held-out scenes of each split (seed 1001; the training set is seed 1), scored with
 #      VCoT's metric for the fp32, int8 and bf16 packages side by side (per-object tables, failure images);
-#   2. the simulated cell: N commands per camera set-up, closed loop, with the fp32 package.
+#   2. the simulated cell: N commands per camera set-up, closed loop, with the fp32 package, and the
+#      same N naming an object that is not on the table (--absent: the right answer is a refusal).
 # Usage: scripts/eval-trained.sh [OUT] (default out/eval-trained); SCENES=300 TRIALS=50 by default;
 # FP32 / INT8 / BF16: the packages (default target/models/sees-fast-{fp32,int8,bf16}; set-up exports the
 # first two from models/trained/sees-fast, this script the bf16 one if it is missing).
@@ -36,6 +37,9 @@ done
 for setup in eye-to-hand eye-in-hand; do
   "$bin" sim trial --model "$fp32" --setup "$setup" --trials "$trials" --seed 1001 \
     --out "$out/trial-$setup" --json > "$out/trial-$setup.json"
+  # The same scenes, each command naming an object that is not on the table.
+  "$bin" sim trial --model "$fp32" --setup "$setup" --trials "$trials" --seed 1001 --absent \
+    --json > "$out/trial-absent-$setup.json" || true
 done
 python3 - "$out" <<'PY'
 import json, sys, pathlib
@@ -58,4 +62,11 @@ for setup in ("eye-to-hand", "eye-in-hand"):
     print(f"| {setup} | {t['success_rate']:.0%} of {t['trials']} | {t['wrong_object_rate']:.0%} | "
           f"{f(t['position_error_mm_median'])} / {f(t['position_error_mm_p90'])} | "
           f"{f(t['yaw_error_deg_median'])} / {f(t['yaw_error_deg_p90'])} |")
+print()
+print("| set-up, naming absent objects | refused (right) | another object grasped | missed / failed |")
+print("|---|---|---|---|")
+for setup in ("eye-to-hand", "eye-in-hand"):
+    t = json.loads((out / f"trial-absent-{setup}.json").read_text())
+    print(f"| {setup} | {t['success_rate']:.0%} of {t['trials']} | {t['wrong_object_rate']:.0%} | "
+          f"{t['missed']} / {t['failed']} |")
 PY

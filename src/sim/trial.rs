@@ -157,6 +157,7 @@ fn trial_scene(
         let k = ok[rng.below(ok.len())];
         let name = scene.prompt_name(k, split != Split::UnseenColour && rng.chance(0.5));
         if absent {
+            // Drawn after the plain trial's draws, so that the scene is the same.
             let name = scene.absent_name(split.colours(), split == Split::UnseenColour, &mut rng);
             return (scene, None, name);
         }
