@@ -125,11 +125,11 @@ enum SimCmd {
         #[arg(long, default_value_t = 1)]
         jobs: usize,
         /// Share of scenes seen by the eye-to-hand camera (training sets may lean on it).
-        #[arg(long, default_value_t = 0.5)]
+        #[arg(long, default_value_t = graspd::sim::dataset::Emphasis::default().eye_to_hand_share)]
         eye_to_hand_share: f64,
         /// Probability that a later graspable object shares a colour or kind with an earlier
         /// one and stands near it (training sets; 0 for evaluation sets).
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = graspd::sim::dataset::Emphasis::default().confusable)]
         confusable: f64,
         #[arg(long)]
         json: bool,

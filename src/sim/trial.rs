@@ -85,37 +85,35 @@ pub struct TrialReport {
 impl TrialReport {
     pub fn text(&self) -> String {
         let f = |v: Option<f64>| v.map(|v| format!("{v:.2}")).unwrap_or_else(|| "-".into());
-        if self.absent {
-            return format!(
-                "{} trials naming absent objects, {:?}, {}: refused (right) {:.1} %, grasped another object {:.1} %, \
-                 missed {}, failed {} ({:.1} s)",
-                self.trials,
-                self.setup,
-                self.perception,
-                self.success_rate * 100.0,
-                self.wrong_object_rate * 100.0,
-                self.missed,
-                self.failed,
-                self.seconds
-            );
-        }
-        format!(
-            "{} trials, {:?}, {}: success {:.1} %, wrong object {:.1} %, missed {}, refused {}, failed {}; \
-             position error median {} mm p90 {} mm; yaw error median {}° p90 {}° ({:.1} s)",
+        // Asked for absent objects, success is a refusal and every grasp is of another object.
+        let (what, success, wrong) = if self.absent {
+            ("trials naming absent objects", "refused (right)", "grasped another object")
+        } else {
+            ("trials", "success", "wrong object")
+        };
+        let head = format!(
+            "{} {what}, {:?}, {}: {success} {:.1} %, {wrong} {:.1} %, missed {}",
             self.trials,
             self.setup,
             self.perception,
             self.success_rate * 100.0,
             self.wrong_object_rate * 100.0,
             self.missed,
-            self.refused,
-            self.failed,
-            f(self.position_error_mm_median),
-            f(self.position_error_mm_p90),
-            f(self.yaw_error_deg_median),
-            f(self.yaw_error_deg_p90),
-            self.seconds
-        )
+        );
+        let errors = if self.absent {
+            format!(", failed {}", self.failed)
+        } else {
+            format!(
+                ", refused {}, failed {}; position error median {} mm p90 {} mm; yaw error median {}° p90 {}°",
+                self.refused,
+                self.failed,
+                f(self.position_error_mm_median),
+                f(self.position_error_mm_p90),
+                f(self.yaw_error_deg_median),
+                f(self.yaw_error_deg_p90),
+            )
+        };
+        format!("{head}{errors} ({:.1} s)", self.seconds)
     }
 }
 

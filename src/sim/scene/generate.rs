@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::colours::{Colour, DISTRACTOR_COLOURS, SEEN_COLOURS, UNSEEN_COLOURS};
+use super::colours::{colour_by_name, Colour, DISTRACTOR_COLOURS, SEEN_COLOURS, UNSEEN_COLOURS};
 use super::kinds::{Kind, SEEN_DISTRACTORS, TARGET_KINDS, UNSEEN_DISTRACTORS};
 use super::object::{footprints_overlap, SceneObject};
 use super::style::{Light, Pattern, TableStyle, SEEN_PATTERNS, UNSEEN_PATTERNS};
@@ -145,7 +145,7 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement, 
                 if let Some(p) = &partner {
                     // unseen-colour keeps every kind unique, so there the partner lends its colour.
                     if split == Split::UnseenColour || rng.chance(0.5) {
-                        c = split.colours().iter().copied().find(|c| c.name == p.colour).unwrap_or(c);
+                        c = colour_by_name(&p.colour).unwrap_or(c);
                     } else {
                         k = p.kind;
                     }

@@ -103,7 +103,7 @@ impl Scene {
         let k = *rng.pick(&present);
         let free: Vec<&Colour> =
             colours.iter().filter(|c| !self.objects.iter().any(|o| o.kind == k && o.colour == c.name)).collect();
-        format!("{} {}", free[rng.below(free.len())].name, k.name())
+        format!("{} {}", rng.pick(&free).name, k.name())
     }
 }
 
