@@ -431,6 +431,27 @@ def test_grounding_classes_and_thresholds():
     assert got[-1][1] == 0.0 and got[0][1] == 1.0  # at most half of 3 wrong: refuse the two lowest
 
 
+def test_grounding_second_looks(tiny_ckpt):
+    """The name check's one teacher-forced pass rates greedy's own tokens with greedy's own
+    step logits (its mask is the greedy loop's); rivals are the names one word away; the
+    crop windows stay inside the image."""
+    import torch
+    from PIL import Image
+    from vcot.grounding import forced_logprobs, rivals, window
+    from vcot.reference import ReferenceOptions, load_reference, siglip_pixels, turn1_ids
+    assert rivals("red cup", ["ball", "cup"], ["blue", "red"]) == ["red ball", "blue cup"]
+    assert rivals("cup", ["ball", "cup"], ["blue", "red"]) == ["ball"]
+    assert window((0, 0, 20, 20), 104, 416) == (0, 0, 208, 208)
+    assert window((400, 100, 416, 140), 104, 416) == (208, 16, 416, 224)
+    ref = load_reference(tiny_ckpt, ReferenceOptions())
+    feats = ref.encode_images(siglip_pixels(Image.new("RGB", (416, 416), (90, 120, 60)))[None])
+    new, logits = ref.greedy(turn1_ids(ref.tokenizer, ref.ids, "cup", feats.shape[1]), feats, 4)
+    forced = forced_logprobs(ref, "cup", feats, new)
+    assert forced.shape[0] == len(new)
+    for row, lg in zip(forced, logits):
+        assert torch.allclose(row, torch.log_softmax(lg.double(), -1), atol=1e-4)
+
+
 def test_grounding_study_runs_on_a_dataset(jsonl_data, tiny_ckpt, tmp_path, capsys):
     from vcot.grounding import main as grounding_main
     grounding_main(["--checkpoint", str(tiny_ckpt), "--dataset", str(jsonl_data), "--json", str(tmp_path / "r.jsonl")])
