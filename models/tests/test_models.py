@@ -346,6 +346,64 @@ def test_bf16_package_matches_bf16_reference(work):
     assert all(v for k, v in rep.items() if k.endswith("_equal")), rep
 
 
+@pytest.mark.parametrize("mask", ["prefix_bidirectional", "causal"])
+def test_bf16_decoder_is_bit_equal_to_hf_step_by_step(work, monkeypatch, mask):
+    """The bf16 3B package failed its parity check (turn 1's logits up to 0.4375 apart, tokens
+    changed): at a one-token step HF's SDPA path packs the query's grouped heads (pack_gqa, n_rep
+    rows per KV head) and the traced decoder did not, and the CPU flash-attention kernel rounds
+    the two shapes differently (one call in ~20 with the 3B's heads, 1 in 3-5 here). Eight
+    layers, 16 heads over 4 KV heads of 256 (n_rep 4) and several decode steps make it show at
+    once: every layer's K/V cache and every step's logits must be HF's bf16 forward's, bit for
+    bit, through the methods the runtime calls (next_token_visible for a prefix-bidirectional
+    prompt and the steps, next_token for a causal prompt)."""
+    import dataclasses
+
+    from transformers import DynamicCache
+
+    d, _ = work
+    monkeypatch.setitem(PRESETS, "gqa4", dataclasses.replace(
+        PRESETS["tiny"], text_layers=8, text_heads=16, text_kv_heads=4, head_dim=256))
+    ck, pkg = d / "ck-gqa4", d / "pkg-gqa4-bf16"
+    if not ck.exists():
+        write_checkpoint(ck, "gqa4", "lm", 0, demo=True, layout="graspd")
+    if not (pkg / "manifest.json").exists():
+        export(ck, pkg, dtype_name="bf16")
+    m = load_checkpoint(ck, torch.bfloat16)
+    dec = torch.jit.load(str(pkg / "decoder.pt"))
+    W = m.lm.model.embed_tokens.weight
+    NL, Hkv, hd = 8, 4, 256
+    g = torch.Generator().manual_seed(0)
+    for query in range(3):
+        L = 37 + 11 * query  # prefill: the last row in a q block of several rows, as HF runs it
+        e = torch.nn.functional.embedding(torch.randint(0, W.shape[0], (1, L), generator=g), W)
+        pos, past, P = torch.arange(1, L + 1)[None], torch.zeros(NL, 1, Hkv, 0, hd), 0
+        pk = pv = past
+        cache = DynamicCache(config=m.lm.config)
+        for step in range(6):
+            T = e.shape[1]
+            with torch.no_grad():
+                out = m.lm(inputs_embeds=e * m.normalizer(), position_ids=pos, cache=cache, use_cache=True,
+                           attention_mask={lt: attn_bias(T, P, L, mask, torch.bfloat16)
+                                           for lt in set(m.lm.config.layer_types)}, logits_to_keep=1)
+                b32 = attn_bias(T, P, L, mask, torch.float32)
+                logits, k, v = dec(e.float(), pos, b32, pk, pv)
+                if mask == "prefix_bidirectional" or step > 0:  # as TorchScriptRunner and graspd call it
+                    tok, k2, v2 = dec.next_token_visible(e.float(), pos, pk, pv)
+                else:
+                    tok, k2, v2 = dec.next_token(e.float(), pos, b32, pk, pv)
+            cache, ref = out.cache, out.logits[0, -1].float()
+            where = f"query {query} step {step}"
+            for i in range(NL):
+                assert torch.equal(cache.layers[i].keys.float(), k2[i]), f"{where}: layer {i} keys"
+                assert torch.equal(cache.layers[i].values.float(), v2[i]), f"{where}: layer {i} values"
+            assert torch.equal(k, k2) and torch.equal(v, v2), where
+            assert torch.equal(ref, logits[0]), f"{where}: max |d logit| {float((ref - logits[0]).abs().max())}"
+            assert int(tok[0]) == int(ref.argmax()), where
+            nxt, P = int(ref.argmax()), P + T
+            pk, pv = k2, v2
+            e, pos = torch.nn.functional.embedding(torch.tensor([[nxt]]), W), torch.tensor([[P + 1]])
+
+
 def test_head_override_and_missing_head_weights(work):
     d, _ = work
     ck = _ckpt(work, "lm", 102)

@@ -29,7 +29,8 @@ The modules are torch.jit.trace'd wrappers that call transformers' own Gemma2/Si
 the arithmetic is HF's. The tanh-GELU, the RMSNorms and the rotary step go through graspd's own
 operators (graspd::gelu_tanh, rms_norm, rope; `custom_ops` in the manifest): ATen's arithmetic in
 Python, graspd's kernels in the runtime. Only the layer loop (with an explicit stacked KV cache) is
-ours, and `--verify` (on by default) checks it against reference.py's HF forward on one query.
+ours, and `--verify` (on by default) checks it against reference.py's HF forward on one query;
+below fp32 its SDPA call too (`_sdpa_like_hf`: HF's query-length-dependent shaping, at run time).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Optional
 
 import torch
 import torch.nn as nn
@@ -138,6 +140,43 @@ def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor
     return torch.ops.graspd.rope(x, cos, sin)
 
 
+def _repeat_kv(x: torch.Tensor, n_rep: int) -> torch.Tensor:
+    """transformers' repeat_kv: [B, Hkv, S, hd] -> [B, Hkv * n_rep, S, hd]."""
+    B, Hkv, S, hd = x.shape
+    return x[:, :, None, :, :].expand(B, Hkv, n_rep, S, hd).reshape(B, Hkv * n_rep, S, hd)
+
+
+def _sdpa_like_hf(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: Optional[torch.Tensor], scaling: float,
+                  n_rep: int) -> torch.Tensor:
+    """transformers' sdpa_attention_forward (5.x) as the reference's forward calls it, with the
+    choice that depends on the query length made at run time (TorchScript `if`): a trace would
+    freeze the branch of its example's length, T=3, into every call.
+
+    HF passes a mask at every step (attn_bias), and for ONE query with grouped KV heads
+    (n_rep > 1) it packs the query (`pack_gqa`: [B, H, 1, hd] -> [B, Hkv, n_rep, hd]), so SDPA
+    sees n_rep query rows per KV head rather than one row per head. The CPU flash-attention
+    kernel rounds those two shapes differently: in bf16 one call in ~20 (8 heads over 4 KV heads
+    of 256, the 3B's) to one in 3-5 (16 over 4) comes out a bf16 step apart somewhere (in fp32
+    every call, by up to ~5e-6), which over 26 layers and 4 decode steps changed the 3B bf16
+    package's tokens. So T == 1 is packed here too, with or without a bias (an all-zero bias adds
+    +0.0 to each score: the same values, checked). T > 1: repeat_kv with a bias, SDPA's own GQA
+    without one, as HF does (the two are bit-identical to each other)."""
+    T = q.size(2)
+    if n_rep > 1 and T == 1:
+        qp = q.reshape(q.size(0), q.size(1) // n_rep, n_rep, q.size(3))
+        o = nn.functional.scaled_dot_product_attention(qp, k, v, attn_mask=bias, dropout_p=0.0, is_causal=False,
+                                                       scale=scaling)
+    elif n_rep > 1 and bias is None and k.size(-1) == v.size(-1) and v.size(-1) <= 256:  # HF's use_gqa_in_sdpa
+        o = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=None, dropout_p=0.0, is_causal=False,
+                                                       scale=scaling, enable_gqa=True)
+    else:
+        if n_rep > 1:
+            k, v = _repeat_kv(k, n_rep), _repeat_kv(v, n_rep)
+        o = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, dropout_p=0.0, is_causal=False,
+                                                       scale=scaling)
+    return o.reshape(o.size(0), -1, T, v.size(-1)).transpose(1, 2).contiguous()
+
+
 class _Layers(nn.Module):
     """Gemma2 decoder layers as HF runs them (eager attention), with an explicit stacked KV cache."""
 
@@ -152,6 +191,13 @@ class _Layers(nn.Module):
         self.register_buffer("normalizer", m.normalizer(), persistent=False)
         self.softcap = m.attn_softcap
         self.head_dim = m.lm.config.head_dim
+        # Below fp32, SDPA's rounding depends on how HF shapes a one-query step (_sdpa_like_hf), so
+        # that shaping is followed at run time. fp32 (and int8) packages keep the traced call: their
+        # arithmetic is as it was, bit for bit (within fp32 rounding of HF's, and token-exact).
+        self.n_rep = m.lm.config.num_attention_heads // m.lm.config.num_key_value_heads
+        self.sdpa_like_hf = attention == "sdpa" and m.dtype != torch.float32
+        # Scripted (its `if` on the query length survives the trace), and only where it is used.
+        self.sdpa = torch.jit.script(_sdpa_like_hf) if self.sdpa_like_hf else None
         # Dynamic int8 Linear quantizes its input with one scale per call, taken over all rows, so
         # a row subset would change the kept rows' values: prune the last layer for float only.
         self.prune_last = type(lm.layers[-1].self_attn.q_proj) is nn.Linear
@@ -162,7 +208,11 @@ class _Layers(nn.Module):
         of a float model still computes keys and values for every position (they go to the cache), but its query,
         attention, o_proj and MLP only for these rows. Every op there is row-wise, so the kept rows
         equal a full pass's up to float rounding (GEMM blocking): up to 1.5e-5 measured on the
-        logits, tokens identical (the parity tests check it against HF's full forward)."""
+        logits, tokens identical (the parity tests check it against HF's full forward).
+        Below fp32 (sdpa_like_hf) the last layer's attention still runs over every query row and
+        the rows are picked after it: the flash-attention kernel rounds a row differently in a
+        block of 1 query row than in HF's blocks of up to 64, where bf16 Linear layers, norms and
+        the MLP round each row alike however many there are (checked bit for bit against HF)."""
         h = embeds.to(self.dtype) * self.normalizer
         if bias is not None:  # None: every query sees every key (the *_visible methods)
             bias = bias.to(self.dtype)
@@ -176,7 +226,7 @@ class _Layers(nn.Module):
             kv_shape = (x.shape[0], x.shape[1], -1, self.head_dim)
             k = attn.k_proj(x).view(kv_shape).transpose(1, 2)
             v = attn.v_proj(x).view(kv_shape).transpose(1, 2)
-            if i == last:  # only the wanted rows from here on
+            if i == last and not self.sdpa_like_hf:  # only the wanted rows from here on
                 h, x, q_cos, q_sin = pick(h), pick(x), pick(cos), pick(sin)
                 if bias is not None:
                     bias = bias[:, :, -1:] if keep is None else bias.index_select(2, keep)
@@ -190,12 +240,17 @@ class _Layers(nn.Module):
             ks.append(k)
             vs.append(v)
             # is_causal=False: without a bias HF's SDPA path would otherwise turn causal.
-            if self.softcap is None:
+            if self.softcap is None and self.sdpa_like_hf:
+                o = self.sdpa(q, k, v, bias, attn.scaling, self.n_rep)
+                if i == last:  # only the wanted rows from here on (after attention, see above)
+                    h, o = pick(h), pick(o)
+            elif self.softcap is None:
                 o, _ = self.attention(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling, is_causal=False)
             else:
                 o, _ = eager_attention_forward(attn, q, k, v, bias, dropout=0.0, scaling=attn.scaling,
                                                softcap=self.softcap, is_causal=False)
-            o = attn.o_proj(o.reshape(x.shape[0], x.shape[1], -1))
+            q_rows = o.shape[1] if self.sdpa_like_hf else x.shape[1]  # (fp32: its graph as before)
+            o = attn.o_proj(o.reshape(x.shape[0], q_rows, -1))
             residual = h
             h = residual + layer.post_attention_layernorm(o)
             residual = h
