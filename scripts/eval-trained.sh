@@ -18,7 +18,9 @@ fp32="${FP32:-target/models/sees-fast-fp32}"
 int8="${INT8:-target/models/sees-fast-int8}"
 bf16="${BF16:-target/models/sees-fast-bf16}"
 trained=models/trained/sees-fast
-if [ -z "${BF16:-}" ] && { [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ]; }; then
+# (re-exported when the checkpoint or the exporter is newer than the package)
+if [ -z "${BF16:-}" ] && { [ ! -e "$bf16/manifest.json" ] || [ "$trained/model.safetensors" -nt "$bf16/manifest.json" ] \
+  || [ models/vcot/export.py -nt "$bf16/manifest.json" ]; }; then
   .venv/bin/python models/export.py --checkpoint "$trained" --out "$bf16" --dtype bf16 \
     --verify-image firmware_config/recorded-sim/frame_000.png --verify-object cup 2>&1 | tail -n 1 || true
 fi

@@ -65,7 +65,9 @@ bash models/make_fixtures.sh target/fixtures
 trained=models/trained/sees-fast
 for q in fp32 int8; do
   pkg="target/models/sees-fast-$q"
-  if [ ! -e "$pkg/manifest.json" ] || [ "$trained/model.safetensors" -nt "$pkg/manifest.json" ]; then
+  # (re-exported when the checkpoint or the exporter is newer than the package)
+  if [ ! -e "$pkg/manifest.json" ] || [ "$trained/model.safetensors" -nt "$pkg/manifest.json" ] \
+    || [ models/vcot/export.py -nt "$pkg/manifest.json" ]; then
     step "trained default model: $pkg"
     # int8: every Linear but Gemma2's down_proj (export.py int8_spec: 3.7 points of unseen-background success)
     quant=(); [ "$q" = int8 ] && quant=(--quantize int8 --keep-float down_proj)
