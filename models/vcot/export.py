@@ -51,7 +51,7 @@ from typing import Optional
 import torch
 import torch.nn as nn
 from transformers.integrations.sdpa_attention import sdpa_attention_forward
-from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward
+from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, repeat_kv
 
 from .common import (
     ANGLE_BINS, IMAGE_MEAN, IMAGE_SIZE, IMAGE_STD, MASK_MODES, NUM_ACTION_TOKENS, NUM_IMAGE_TOKENS, WORKING_SIZE,
@@ -140,12 +140,6 @@ def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor
     return torch.ops.graspd.rope(x, cos, sin)
 
 
-def _repeat_kv(x: torch.Tensor, n_rep: int) -> torch.Tensor:
-    """transformers' repeat_kv: [B, Hkv, S, hd] -> [B, Hkv * n_rep, S, hd]."""
-    B, Hkv, S, hd = x.shape
-    return x[:, :, None, :, :].expand(B, Hkv, n_rep, S, hd).reshape(B, Hkv * n_rep, S, hd)
-
-
 def _sdpa_like_hf(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: Optional[torch.Tensor], scaling: float,
                   n_rep: int) -> torch.Tensor:
     """transformers' sdpa_attention_forward (5.x) as the reference's forward calls it, with the
@@ -171,7 +165,7 @@ def _sdpa_like_hf(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: Optio
                                                        scale=scaling, enable_gqa=True)
     else:
         if n_rep > 1:
-            k, v = _repeat_kv(k, n_rep), _repeat_kv(v, n_rep)
+            k, v = repeat_kv(k, n_rep), repeat_kv(v, n_rep)
         o = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, dropout_p=0.0, is_causal=False,
                                                        scale=scaling)
     return o.reshape(o.size(0), -1, T, v.size(-1)).transpose(1, 2).contiguous()

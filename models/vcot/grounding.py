@@ -68,11 +68,16 @@ def classify(box, named, others) -> str:
     return "off"
 
 
+def loc_window(tok: int, bins: int, loc0: int, loc_count: int) -> slice:
+    """The vocabulary rows of the `<loc>` tokens within +-bins of `tok`, clipped to the `<loc>` range."""
+    k = tok - loc0
+    return slice(loc0 + max(0, k - bins), loc0 + min(loc_count - 1, k + bins) + 1)
+
+
 def token_scores(tok: int, logits: torch.Tensor, loc0: int, loc_count: int) -> dict[str, float]:
     p = torch.softmax(logits.double(), 0)
-    k = tok - loc0
-    lo, hi = max(0, k - MASS_BINS), min(loc_count - 1, k + MASS_BINS)
-    mass = float(p[loc0 + lo: loc0 + hi + 1].sum()) if 0 <= k < loc_count else 0.0
+    in_locs = 0 <= tok - loc0 < loc_count
+    mass = float(p[loc_window(tok, MASS_BINS, loc0, loc_count)].sum()) if in_locs else 0.0
     return {"p": float(p[tok]), "mass": mass, "entropy": float(-(p * p.clamp_min(1e-300).log()).sum())}
 
 
@@ -135,8 +140,7 @@ def box_loglik(ref, obj: str, feats, toks: list[int], bins: tuple[int, ...]) -> 
     for b in bins:
         total = 0.0
         for row, t in zip(lp, toks):
-            lo, hi = max(0, t - loc0 - b), min(n - 1, t - loc0 + b)
-            total += float(torch.logsumexp(row[loc0 + lo: loc0 + hi + 1], 0))
+            total += float(torch.logsumexp(row[loc_window(t, b, loc0, n)], 0))
         out.append(total)
     return out
 
@@ -184,8 +188,6 @@ def study(ckpt: Path, datasets: list[Path], crop_check: bool = False, name_check
                 alts = [box_loglik(ref, a, feats, new, bins) for a in rivals(line["object"], kinds, colours)]
                 for i, b in enumerate(bins):
                     scores[f"name margin {b}"] = own[i] - max(a[i] for a in alts)
-            if len(rows) % 100 == 0:
-                log(f"{ds.name}: {len(rows)} queries")
             if crop_check and slow:
                 for name, half in (("crop IoU", None), ("window 208 IoU", 104), ("window 300 IoU", 150)):
                     cbox = crop_look(ref, t.working(), box, line["object"], half)
@@ -195,6 +197,8 @@ def study(ckpt: Path, datasets: list[Path], crop_check: bool = False, name_check
             if sink is not None:
                 sink.write(json.dumps(rows[-1]) + "\n")
                 sink.flush()
+            if len(rows) % 100 == 0:
+                log(f"{ds.name}: {len(rows)} queries")
     return rows
 
 
