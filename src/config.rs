@@ -354,6 +354,12 @@ impl Config {
         section("commands", config.commands.validate());
         section("calibrate.collect", config.calibrate.collect.validate());
         section("runtime", config.runtime.validate());
+        if config.arm.lift_check_m > 0.0 && config.geometry.mode == crate::geometry::HandEyeSetup::EyeInHand {
+            // The check compares where the held object should appear with where the model
+            // sees the named object; a wrist camera moves with what it holds.
+            let msg = "needs geometry.mode = \"eye_to_hand\": an eye-in-hand camera moves with what it holds; set 0";
+            section("arm", vec![("lift_check_m".into(), msg.into())]);
+        }
         if !errors.is_empty() {
             return Err(ConfigError::Invalid(errors));
         }

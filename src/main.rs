@@ -86,6 +86,10 @@ enum SimCmd {
         /// right answer is a refusal, and the figure is how often another object is grasped.
         #[arg(long)]
         absent: bool,
+        /// `[arm] lift_check_m` for these trials (metres; 0 = off; default: the config's).
+        /// Eye-to-hand only: lift this far, look again, put back what is not the named object.
+        #[arg(long)]
+        lift_check: Option<f64>,
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
         #[arg(long)]
@@ -649,6 +653,7 @@ fn main() -> ExitCode {
             time_scale,
             device,
             absent,
+            lift_check,
             config,
             json,
         }) => (|| {
@@ -675,6 +680,7 @@ fn main() -> ExitCode {
                 time_scale,
                 progress: !json,
                 absent,
+                lift_check_m: lift_check,
             };
             let r = trial::run_trials(&cfg, &opts, model)?;
             if json {

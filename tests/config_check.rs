@@ -404,3 +404,23 @@ fn demo_config_needs_nothing_a_fresh_machine_lacks() {
     assert_eq!(c.arm.address, "127.0.0.1");
     assert!(!c.dry_run.enabled);
 }
+
+/// The lift check compares where a fixed camera must now see the held object with where the
+/// model sees the named one: an eye-in-hand cell that turns it on is refused at its line.
+#[test]
+fn the_lift_check_is_refused_for_an_eye_in_hand_camera() {
+    let text = insert_after(&shipped(), "lift_height_m", "lift_check_m = 0.05");
+    let errs = errors_of(&text);
+    assert_eq!(errs.len(), 1, "{errs:?}");
+    let e = &errs[0];
+    assert_eq!(e.key, "arm.lift_check_m");
+    assert_eq!(e.line_col.unwrap().0, line_of(&text, "lift_check_m"));
+    assert!(e.to_string().contains("eye_to_hand"), "{e}");
+    // With the fixed camera it loads; at the lift's own height it is refused.
+    let e2h = edit(&text, "mode = \"eye_in_hand\"", "mode = \"eye_to_hand\"");
+    let c = Config::from_str_at(&e2h, Path::new("cell.toml")).expect("an eye-to-hand cell may check its lifts");
+    assert_eq!(c.arm.lift_check_m, 0.05);
+    let high = edit(&e2h, "lift_check_m", "lift_check_m = 0.15");
+    let errs = errors_of(&high);
+    assert_eq!((errs.len(), errs[0].key.as_str()), (1, "arm.lift_check_m"), "{errs:?}");
+}

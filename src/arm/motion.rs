@@ -6,7 +6,8 @@
 //! sends Stop and leaves the arm stopped. A close that measures a miss (nothing
 //! between the fingers, or an opening off the predicted width: something else)
 //! releases in place and retreats instead of lifting: the arm never carries what it
-//! was not aimed at.
+//! was not aimed at. With `lift_check_m` set, the lift stops there for a second look
+//! ([`HeldCheck`]); a look that finds the named object elsewhere puts the object back.
 
 use nalgebra::Vector3;
 use serde::Serialize;
@@ -27,6 +28,13 @@ pub struct GraspTarget {
     pub opening_m: f64,
 }
 
+/// The lift check's question to perception: is what the fingers hold the object that was
+/// named? The pipeline answers it with a second frame and model query (eye-to-hand).
+pub trait HeldCheck {
+    /// `Ok(())`: carry on lifting; `Err(why)`: put the object back where it was taken.
+    fn check_held(&mut self) -> Result<(), String>;
+}
+
 #[derive(Debug, Clone, PartialEq)]
 pub enum StepKind {
     /// Gripper position, 0 = open … 1 = closed.
@@ -41,6 +49,12 @@ pub enum StepKind {
         on_miss: Vec<Step>,
     },
     MoveTo(Pose<Base, Tool>),
+    /// The lift check ([`HeldCheck`]; not in a dry run, which has no second frame). On a
+    /// rejection, `on_reject` (down to the grasp, release, retreat, Home) runs in place of
+    /// the rest of the plan.
+    CheckHeld {
+        on_reject: Vec<Step>,
+    },
     /// Run the stored joint action of this name.
     Home(String),
 }
@@ -52,13 +66,15 @@ pub struct Step {
 }
 
 /// What a completed grasp did.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct GraspReport {
     pub steps_done: usize,
     /// Gripper position measured after closing (0..1); ≈1 means it closed on nothing.
     pub closed_position: Option<f64>,
     /// Why the close was a miss ([`grasp_missed`]); the arm then released and retreated.
     pub missed: Option<String>,
+    /// Why the lift check put the object back ([`HeldCheck`]).
+    pub put_back: Option<String>,
 }
 
 /// Builds the grasp plan and checks every target; nothing is sent.
@@ -93,8 +109,23 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
         Step { label: "pre-grasp", kind: StepKind::MoveTo(pre) },
         Step { label: "descend", kind: StepKind::MoveTo(at) },
         Step { label: "close gripper", kind: StepKind::Close { expected_opening_m: grasp.opening_m, on_miss } },
-        Step { label: "lift", kind: StepKind::MoveTo(lift) },
     ];
+    if settings.lift_check_m > 0.0 {
+        // Lowered back onto the spot it came from, the object is let go as a miss lets go.
+        let on_reject = [
+            Step { label: "put back (lift check)", kind: StepKind::MoveTo(at) },
+            Step { label: "release (lift check)", kind: StepKind::Gripper { position: open_position } },
+            Step { label: "retreat (lift check)", kind: StepKind::MoveTo(pre) },
+        ]
+        .into_iter()
+        .chain(home.clone())
+        .collect();
+        steps.extend([
+            Step { label: "lift to look", kind: StepKind::MoveTo(raised(&at, settings.lift_check_m)) },
+            Step { label: "look again", kind: StepKind::CheckHeld { on_reject } },
+        ]);
+    }
+    steps.push(Step { label: "lift", kind: StepKind::MoveTo(lift) });
     if let Some(place) = &settings.place {
         let p = place.to_pose();
         let above = raised(&p, settings.approach_clearance_m);
@@ -109,6 +140,7 @@ pub fn plan_grasp(grasp: &GraspTarget, settings: &ArmSettings) -> Result<Vec<Ste
     }
     let recovery = steps.iter().flat_map(|s| match &s.kind {
         StepKind::Close { on_miss, .. } => on_miss.as_slice(),
+        StepKind::CheckHeld { on_reject } => on_reject.as_slice(),
         _ => &[],
     });
     for s in steps.iter().chain(recovery) {
@@ -163,7 +195,7 @@ pub fn execute_plan<A: ArmMotion + ?Sized>(
     steps: &[Step],
     settings: &ArmSettings,
 ) -> Result<GraspReport, ArmError> {
-    let mut report = GraspReport { steps_done: 0, closed_position: None, missed: None };
+    let mut report = GraspReport::default();
     execute_plan_into(arm, steps, settings, &mut report).map(|()| report)
 }
 
@@ -175,9 +207,21 @@ pub fn execute_plan_into<A: ArmMotion + ?Sized>(
     settings: &ArmSettings,
     report: &mut GraspReport,
 ) -> Result<(), ArmError> {
+    execute_plan_checked(arm, steps, settings, report, None)
+}
+
+/// [`execute_plan_into`] with the lift check's second look. A plan with a lift check and
+/// no `check` puts the object back: what cannot be checked is not carried.
+pub fn execute_plan_checked<A: ArmMotion + ?Sized>(
+    arm: &mut A,
+    steps: &[Step],
+    settings: &ArmSettings,
+    report: &mut GraspReport,
+    check: Option<&mut dyn HeldCheck>,
+) -> Result<(), ArmError> {
     let env = SafetyEnvelope::from_settings(settings);
     arm.begin_sequence();
-    let result = run_steps(arm, steps, settings, &env, report);
+    let result = run_steps(arm, steps, settings, &env, report, check);
     arm.end_sequence();
     result
 }
@@ -188,6 +232,7 @@ fn run_steps<A: ArmMotion + ?Sized>(
     settings: &ArmSettings,
     env: &SafetyEnvelope,
     report: &mut GraspReport,
+    mut check: Option<&mut dyn HeldCheck>,
 ) -> Result<(), ArmError> {
     let speed = settings.speed();
     // Step numbers run on through a miss's recovery steps, so a failure names the one that ran.
@@ -208,6 +253,8 @@ fn run_steps<A: ArmMotion + ?Sized>(
                 }
             }),
             StepKind::Home(name) => arm.home(name, settings.move_timeout()),
+            // Decided below, where the check is at hand; a dry run has no second frame.
+            StepKind::CheckHeld { .. } => Ok(()),
         };
         if let Err(e) = result {
             let stop_outcome = stop_after_failure(arm);
@@ -229,6 +276,19 @@ fn run_steps<A: ArmMotion + ?Sized>(
                 run(arm, s, report)?;
             }
             break;
+        }
+        if let (StepKind::CheckHeld { on_reject }, false) = (&step.kind, arm.is_dry_run()) {
+            report.put_back = match check.as_deref_mut() {
+                Some(c) => c.check_held().err(),
+                None => Some("the lift check is configured but this grasp has no camera to look with".into()),
+            };
+            if let Some(why) = &report.put_back {
+                log::warn!("lift check: {why}; putting the object back");
+                for s in on_reject {
+                    run(arm, s, report)?;
+                }
+                break;
+            }
         }
     }
     Ok(())
@@ -378,6 +438,75 @@ mod tests {
         let mut arm = Recorder { closes_at: 1.0, dry: true, calls: Vec::new() };
         assert_eq!(execute_plan(&mut arm, &plan, &s).unwrap().missed, None);
         assert!(arm.calls.contains(&"move z=0.18".to_string()));
+    }
+
+    /// The lift check's answer, scripted; counts the looks.
+    struct Looks {
+        answer: Result<(), String>,
+        asked: usize,
+    }
+
+    impl HeldCheck for Looks {
+        fn check_held(&mut self) -> Result<(), String> {
+            self.asked += 1;
+            self.answer.clone()
+        }
+    }
+
+    #[test]
+    fn a_lift_check_that_sees_the_object_elsewhere_puts_it_back_before_the_lift() {
+        let s = ArmSettings { lift_check_m: 0.05, ..ArmSettings::default() };
+        let plan = plan_grasp(&grasp(), &s).unwrap();
+        let labels: Vec<_> = plan.iter().map(|s| s.label).collect();
+        assert_eq!(
+            labels,
+            ["open gripper", "pre-grasp", "descend", "close gripper", "lift to look", "look again", "lift", "home"]
+        );
+        let open = format!("gripper {:.3}", 0.035 / 0.085);
+        let on_40mm = (0.085 - 0.04) / 0.085;
+        let to_look = vec![
+            open.clone(),
+            "move z=0.13".into(),
+            "move z=0.03".into(),
+            "gripper 1.000".into(),
+            "move z=0.08".into(),
+        ];
+        let run = |answer: Option<Result<(), String>>, dry: bool| {
+            let mut arm = Recorder { closes_at: on_40mm, dry, calls: Vec::new() };
+            let mut looks = answer.map(|answer| Looks { answer, asked: 0 });
+            let mut report = GraspReport::default();
+            let check = looks.as_mut().map(|l| l as &mut dyn HeldCheck);
+            execute_plan_checked(&mut arm, &plan, &s, &mut report, check).unwrap();
+            (arm.calls, report, looks.map_or(0, |l| l.asked))
+        };
+        // Seen where it should be: the lift goes on.
+        let (calls, report, asked) = run(Some(Ok(())), false);
+        let mut want = to_look.clone();
+        want.extend(["move z=0.18".into(), "home Home".into()]);
+        assert_eq!((calls, report.put_back, asked), (want, None, 1));
+        // Seen elsewhere: down onto the spot it came from, let go, back off, Home; no lift.
+        let (calls, report, _) = run(Some(Err("seen elsewhere".into())), false);
+        let mut want = to_look.clone();
+        want.extend(["move z=0.03".into(), open.clone(), "move z=0.13".into(), "home Home".into()]);
+        assert_eq!(calls, want);
+        assert_eq!(report.put_back.as_deref(), Some("seen elsewhere"));
+        // No camera to look with: what cannot be checked is not carried.
+        let (calls, report, _) = run(None, false);
+        assert!(report.put_back.unwrap().contains("no camera"));
+        assert!(!calls.contains(&"move z=0.18".to_string()), "{calls:?}");
+        // A dry run has no second frame: it plans the whole lift and asks nothing.
+        let (calls, report, asked) = run(Some(Err("never asked".into())), true);
+        assert_eq!((report.put_back, asked), (None, 0));
+        assert!(calls.contains(&"move z=0.18".to_string()));
+        // The check's height is validated against the lift.
+        let bad = ArmSettings { lift_check_m: 0.15, ..ArmSettings::default() };
+        assert!(
+            bad.validate().iter().any(|(k, m)| k == "lift_check_m" && m.contains("below lift_height_m")),
+            "{:?}",
+            bad.validate()
+        );
+        let bad = ArmSettings { lift_check_min_iou: 0.0, ..ArmSettings::default() };
+        assert!(bad.validate().iter().any(|(k, _)| k == "lift_check_min_iou"));
     }
 
     #[test]

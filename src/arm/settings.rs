@@ -113,6 +113,13 @@ pub struct ArmSettings {
     pub missed_grasp_tolerance_m: f64,
     /// What the daemon does with a missed grasp: report it, or retry once with the next frame.
     pub missed_grasp: MissedGraspPolicy,
+    /// The lift check (eye-to-hand only; 0 = off): after closing, lift this far, look again
+    /// for the named object, and put back what was taken if the model now sees the named
+    /// object elsewhere (a wrong-object grasp). Below `lift_height_m`.
+    pub lift_check_m: f64,
+    /// The lift check holds when the new box overlaps the first box, moved by the lift, by
+    /// at least this IoU.
+    pub lift_check_min_iou: f64,
     pub workspace: WorkspaceBox,
     /// Table plane height in the base frame: `[cell] table_z_m`, handed over by
     /// `Config::load` (not a key of `[arm]`; `arm.table_z_m` is refused with a pointer there).
@@ -156,6 +163,8 @@ impl Default for ArmSettings {
             gripper_margin_m: 0.01,
             missed_grasp_tolerance_m: 0.015,
             missed_grasp: MissedGraspPolicy::Report,
+            lift_check_m: 0.0,
+            lift_check_min_iou: 0.1,
             workspace: WorkspaceBox::default(),
             table_z_m: 0.0,
             min_height_m: 0.01,
@@ -241,6 +250,20 @@ impl ArmSettings {
         }
         if !(self.missed_grasp_tolerance_m.is_finite() && self.missed_grasp_tolerance_m > 0.0) {
             err("missed_grasp_tolerance_m", format!("must be > 0, got {}", self.missed_grasp_tolerance_m));
+        }
+        if !(self.lift_check_m.is_finite() && self.lift_check_m >= 0.0) {
+            err("lift_check_m", format!("must be ≥ 0 (0: no lift check), got {}", self.lift_check_m));
+        } else if self.lift_check_m > 0.0 && self.lift_check_m >= self.lift_height_m {
+            err(
+                "lift_check_m",
+                format!(
+                    "{} m must be below lift_height_m ({} m): the check looks on the way up",
+                    self.lift_check_m, self.lift_height_m
+                ),
+            );
+        }
+        if !(self.lift_check_min_iou > 0.0 && self.lift_check_min_iou <= 1.0) {
+            err("lift_check_min_iou", format!("must be in (0, 1], got {}", self.lift_check_min_iou));
         }
         let non_negative = [
             ("approach_clearance_m", self.approach_clearance_m),

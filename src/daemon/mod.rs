@@ -163,7 +163,7 @@ pub fn dry_run(cfg: &Config, text: &str) -> Result<(GraspRecord, Vec<PathBuf>), 
     let mut rec = GraspRecord::new(1, &object, true);
     let (target, working) = perception.perceive(&mut rec);
     if let Some(target) = target {
-        pipeline::execute(&mut link, &target, &arm_settings, &stopped, &mut rec);
+        pipeline::execute(&mut link, &target, &arm_settings, &stopped, &mut rec, None);
     }
     rec.timings.total_ms = t.elapsed().as_secs_f64() * 1e3;
     let written = write_outputs(&cfg.dry_run.out_dir, &rec, working.as_ref())?;

@@ -9,16 +9,18 @@ use std::time::{Duration, Instant};
 
 use image::RgbImage;
 
-use crate::arm::motion::{self, GraspReport, GraspTarget};
+use crate::arm::motion::{self, GraspReport, GraspTarget, HeldCheck};
 use crate::arm::{ArmControl, ArmError, ArmMotion, ArmSettings, CartesianSpeed, Interrupt, PlannedMotion};
 use crate::camera::{Frame, FrameSource};
 use crate::clock::monotonic_now;
-use crate::geometry::{Base, Geometry, Pose, Tool};
+use crate::geometry::{Base, Geometry, Point, Pose, Tool};
 use crate::model::check;
+use crate::model::decode::PixelBox;
 use crate::model::{preprocess, GraspModel};
 
 pub use super::record::{
-    FrameInfo, GraspRecord, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings, ToolPose,
+    FrameInfo, GraspRecord, LiftLook, ModelTimings, MotionKind, MotionRecord, Outcome, PoseInfo, Stage, StageTimings,
+    ToolPose,
 };
 
 /// The arm pose at capture time, which an eye-in-hand camera needs.
@@ -42,6 +44,17 @@ pub struct Perception {
     /// `[model] grasp_box_margin`: the check of the model's answer before any pose is planned.
     pub grasp_box_margin: f64,
 }
+
+/// What the lift check compares: the first look's box of the named object and the grasp
+/// it became (the arm's record of the command carries both).
+#[derive(Debug, Clone, Copy)]
+pub struct FirstLook {
+    pub bbox: PixelBox,
+    pub target: GraspTarget,
+}
+
+/// How many frames the lift check waits through for one exposed after the lift stopped.
+const LIFT_CHECK_FRAMES: usize = 5;
 
 /// What perception hands to the arm, plus the working image for annotation.
 pub struct Perceived {
@@ -142,6 +155,93 @@ impl Perception {
         let target = GraspTarget { tool_pose: pose.tool_pose, opening_m: pose.width_m };
         (Some(target), Some(working))
     }
+
+    /// The lift check's second look, the fingers closed and the arm `lift_m` above the grasp:
+    /// a fresh frame, the model asked for the same object, and the box it finds compared
+    /// with where the held object must now appear (the first box moved by the lift's image
+    /// shift). A wrong-object grasp shows as the named object seen elsewhere, since the
+    /// neighbour it was taken for has left its place. Seen nowhere counts against: what
+    /// cannot be confirmed is not carried.
+    pub fn look_again(
+        &mut self,
+        object: &str,
+        first: &FirstLook,
+        lift_m: f64,
+        min_iou: f64,
+    ) -> Result<LiftLook, String> {
+        // The fixed camera's view of the grasp point, before and after the lift.
+        let base_t_cam = crate::geometry::grasp::camera_pose(&self.geometry.extrinsics, None)
+            .map_err(|_| "the lift check needs a fixed (eye-to-hand) camera".to_string())?;
+        let cam_t_base = base_t_cam.inverse();
+        let project = |dz: f64| {
+            let p = first.target.tool_pose.translation();
+            let c = cam_t_base * Point::<Base>::xyz(p.x, p.y, p.z + dz);
+            let px = self.geometry.intrinsics.project(&c.p.coords)?;
+            Some(self.geometry.working.camera_to_working(px.x, px.y))
+        };
+        let (Some(a), Some(b)) = (project(0.0), project(lift_m)) else {
+            return Err("the grasp point does not project into the camera".into());
+        };
+        let expected = first.bbox.shifted(b.0 - a.0, b.1 - a.1);
+        let since = monotonic_now();
+        let mut frame = None;
+        for _ in 0..LIFT_CHECK_FRAMES {
+            match self.camera.latest(self.frame_timeout) {
+                Ok(f) if f.timestamp >= since => {
+                    frame = Some(f.clone());
+                    break;
+                }
+                Ok(_) => continue,
+                Err(e) => return Err(format!("no frame to look again with: {e}")),
+            }
+        }
+        let Some(frame) = frame else {
+            return Err(format!("no frame exposed after the lift within {LIFT_CHECK_FRAMES} frames"));
+        };
+        let map = self.geometry.working;
+        let working = preprocess::working_image_from(&frame.rgb, map.x0, map.y0, map.side, self.model.working_size());
+        let seen = self.model.query(&working, object).ok().map(|o| o.bbox);
+        let iou = seen.map_or(0.0, |s| s.iou(&expected));
+        Ok(LiftLook { expected, seen, iou, held: iou >= min_iou })
+    }
+}
+
+/// The lift check answered on the calling thread by a [`Perception`] (the simulated
+/// cell's trials; the daemon asks its inference thread instead).
+pub struct LocalLiftCheck<'a> {
+    pub perception: &'a mut Perception,
+    pub object: String,
+    pub first: FirstLook,
+    pub settings: &'a ArmSettings,
+    pub look: Option<LiftLook>,
+}
+
+impl HeldCheck for LocalLiftCheck<'_> {
+    fn check_held(&mut self) -> Result<(), String> {
+        let s = self.settings;
+        let look = self.perception.look_again(&self.object, &self.first, s.lift_check_m, s.lift_check_min_iou)?;
+        let verdict = lift_verdict(&look, &self.object);
+        self.look = Some(look);
+        verdict
+    }
+}
+
+/// A second look's verdict, worded for the record.
+pub fn lift_verdict(look: &LiftLook, object: &str) -> Result<(), String> {
+    let b = |b: &PixelBox| format!("({}, {}, {}, {})", b.x1, b.y1, b.x2, b.y2);
+    match (&look.seen, look.held) {
+        (_, true) => Ok(()),
+        (None, false) => Err(format!(
+            "after the lift the model finds no \"{object}\" (the held object should be at {}): not confirmed",
+            b(&look.expected)
+        )),
+        (Some(s), false) => Err(format!(
+            "after the lift the model sees \"{object}\" at {}, not where the held object is ({}, IoU {:.2}): another object was taken",
+            b(s),
+            b(&look.expected),
+            look.iou
+        )),
+    }
 }
 
 /// Refuses every motion command once the operator has said stop, so a grasp
@@ -221,19 +321,22 @@ impl ArmMotion for Interlock<'_> {
 
 /// Runs the checked grasp sequence for a perceived target on the motion link (a live one
 /// or a dry run that records the motions) and completes `rec`.
+/// `check` answers the lift check (`[arm] lift_check_m`); without one a plan that has the
+/// check puts the object back.
 pub fn execute(
     link: &mut dyn ArmMotion,
     target: &GraspTarget,
     settings: &ArmSettings,
     stopped: &AtomicBool,
     rec: &mut GraspRecord,
+    check: Option<&mut dyn HeldCheck>,
 ) {
     let t = Instant::now();
     let dry = link.is_dry_run();
     let mut lock = Interlock { arm: &mut *link, stopped, sent: Vec::new() };
-    let mut report = GraspReport { steps_done: 0, closed_position: None, missed: None };
+    let mut report = GraspReport::default();
     let result = motion::plan_grasp(target, settings)
-        .and_then(|plan| motion::execute_plan_into(&mut lock, &plan, settings, &mut report));
+        .and_then(|plan| motion::execute_plan_checked(&mut lock, &plan, settings, &mut report, check));
     let sent = std::mem::take(&mut lock.sent);
     rec.timings.arm_ms = t.elapsed().as_secs_f64() * 1e3;
     rec.steps_done = report.steps_done;
@@ -251,6 +354,8 @@ pub fn execute(
                 rec.gripper_opening_m = Some(motion::opening_of(p, settings));
                 if let Some(why) = report.missed.take() {
                     rec.end(Outcome::Missed, Stage::Arm, why);
+                } else if let Some(why) = report.put_back.take() {
+                    rec.end(Outcome::Missed, Stage::Model, format!("lift check: {why}; put back"));
                 }
             }
         }

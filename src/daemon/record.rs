@@ -199,6 +199,16 @@ pub struct StageTimings {
     pub total_ms: f64,
 }
 
+/// The lift check's second look, in working-image pixels: where the held object should
+/// appear (the first box moved by the lift) and where the model now sees the named object.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LiftLook {
+    pub expected: PixelBox,
+    pub seen: Option<PixelBox>,
+    pub iou: f64,
+    pub held: bool,
+}
+
 /// Everything one command did, for the operator, the logs and `last`.
 #[derive(Debug, Clone, Serialize)]
 pub struct GraspRecord {
@@ -219,6 +229,8 @@ pub struct GraspRecord {
     pub steps_done: usize,
     /// Measured opening after closing (live arm), metres.
     pub gripper_opening_m: Option<f64>,
+    /// The lift check's second look (`[arm] lift_check_m`), when it ran.
+    pub lift_check: Option<LiftLook>,
     pub outcome: Outcome,
     pub stage: Option<Stage>,
     pub reason: Option<String>,
@@ -240,6 +252,7 @@ impl GraspRecord {
             motions: Vec::new(),
             steps_done: 0,
             gripper_opening_m: None,
+            lift_check: None,
             outcome: Outcome::Refused,
             stage: None,
             reason: None,

@@ -24,6 +24,30 @@ pub struct PixelBox {
     pub y2: i64,
 }
 
+impl PixelBox {
+    /// Intersection over union with `other` (0 when either box is empty).
+    pub fn iou(&self, other: &PixelBox) -> f64 {
+        let area = |b: &PixelBox| ((b.x2 - b.x1).max(0) * (b.y2 - b.y1).max(0)) as f64;
+        let (w, h) = (
+            (self.x2.min(other.x2) - self.x1.max(other.x1)).max(0),
+            (self.y2.min(other.y2) - self.y1.max(other.y1)).max(0),
+        );
+        let inter = (w * h) as f64;
+        let union = area(self) + area(other) - inter;
+        if union > 0.0 {
+            inter / union
+        } else {
+            0.0
+        }
+    }
+
+    /// The same box moved by (dx, dy) pixels, rounded.
+    pub fn shifted(&self, dx: f64, dy: f64) -> PixelBox {
+        let (dx, dy) = (dx.round() as i64, dy.round() as i64);
+        PixelBox { x1: self.x1 + dx, y1: self.y1 + dy, x2: self.x2 + dx, y2: self.y2 + dy }
+    }
+}
+
 /// A square crop region (left, top inclusive; right, bottom exclusive).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct CropRegion {
@@ -275,6 +299,19 @@ fn lm_grasp_of(n: &[i64], tok: &TokenIds, size: u32) -> GraspRect {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn box_iou_and_shift() {
+        let a = PixelBox { x1: 0, y1: 0, x2: 10, y2: 10 };
+        assert_eq!(a.iou(&a), 1.0);
+        let b = a.shifted(5.0, 0.0);
+        assert_eq!(b, PixelBox { x1: 5, y1: 0, x2: 15, y2: 10 });
+        assert!((a.iou(&b) - 50.0 / 150.0).abs() < 1e-12);
+        assert_eq!(a.iou(&a.shifted(-10.4, 0.0)), 0.0, "touching edges share no area");
+        let empty = PixelBox { x1: 3, y1: 3, x2: 3, y2: 9 };
+        assert_eq!(empty.iou(&empty), 0.0);
+    }
+
     use super::*;
 
     fn tok() -> TokenIds {

@@ -42,6 +42,9 @@ pub struct TrialOptions {
     /// same scenes): the right answer is a refusal with the arm still, and any held object is
     /// a wrong-object grasp.
     pub absent: bool,
+    /// `[arm] lift_check_m` for these trials (None: the config's). Eye-to-hand only: an
+    /// eye-in-hand run turns it off.
+    pub lift_check_m: Option<f64>,
 }
 
 /// One command of a trial run.
@@ -59,6 +62,8 @@ pub struct TrialResult {
     /// Planned opening yaw against that grasp's (mod 180°), degrees.
     pub yaw_error_deg: Option<f64>,
     pub gripper_opening_mm: Option<f64>,
+    /// The lift check's second look, when it ran.
+    pub lift_check: Option<pipeline::LiftLook>,
     pub reason: Option<String>,
 }
 
@@ -72,6 +77,8 @@ pub struct TrialReport {
     pub success_rate: f64,
     pub wrong_object_rate: f64,
     pub missed: usize,
+    /// Of the missed: put back by the lift check.
+    pub put_back: usize,
     pub refused: usize,
     pub failed: usize,
     pub position_error_mm_median: Option<f64>,
@@ -92,13 +99,14 @@ impl TrialReport {
             ("trials", "success", "wrong object")
         };
         let head = format!(
-            "{} {what}, {:?}, {}: {success} {:.1} %, {wrong} {:.1} %, missed {}",
+            "{} {what}, {:?}, {}: {success} {:.1} %, {wrong} {:.1} %, missed {}{}",
             self.trials,
             self.setup,
             self.perception,
             self.success_rate * 100.0,
             self.wrong_object_rate * 100.0,
             self.missed,
+            if self.put_back > 0 { format!(" ({} put back by the lift check)", self.put_back) } else { String::new() },
         );
         let errors = if self.absent {
             format!(", failed {}", self.failed)
@@ -230,6 +238,12 @@ pub fn run_trials(
     settings.home_action_name = "Home".into();
     settings.home_after_grasp = true;
     settings.place = None;
+    if let Some(m) = opts.lift_check_m {
+        settings.lift_check_m = m;
+    }
+    if opts.setup == HandEyeSetup::EyeInHand {
+        settings.lift_check_m = 0.0;
+    }
     let creds = ArmCredentials { username: "admin".into(), password: "admin".into() };
     let connect = || KortexClient::connect(settings.kortex_config(&creds)).map_err(io);
     let mut link = connect()?;
@@ -302,7 +316,20 @@ pub fn run_trials(
             let (target, w) = perception.perceive(&mut rec);
             working = w;
             if let Some(t) = target {
-                pipeline::execute(&mut link, &t, &settings, &stopped, &mut rec);
+                match rec.bbox.filter(|_| settings.lift_check_m > 0.0) {
+                    Some(bbox) => {
+                        let mut check = pipeline::LocalLiftCheck {
+                            perception: &mut perception,
+                            object: object.clone(),
+                            first: pipeline::FirstLook { bbox, target: t },
+                            settings: &settings,
+                            look: None,
+                        };
+                        pipeline::execute(&mut link, &t, &settings, &stopped, &mut rec, Some(&mut check));
+                        rec.lift_check = check.look;
+                    }
+                    None => pipeline::execute(&mut link, &t, &settings, &stopped, &mut rec, None),
+                }
             }
             if !(rec.outcome == Outcome::Missed && settings.missed_grasp == MissedGraspPolicy::Retry) {
                 break;
@@ -351,6 +378,7 @@ pub fn run_trials(
             position_error_mm,
             yaw_error_deg,
             gripper_opening_mm: rec.gripper_opening_m.map(|m| m * 1e3),
+            lift_check: rec.lift_check.clone(),
             reason: rec.reason.clone(),
         });
         if opts.progress {
@@ -381,6 +409,7 @@ pub fn run_trials(
         success_rate: results.iter().filter(|r| r.success).count() as f64 / n,
         wrong_object_rate: results.iter().filter(|r| r.wrong_object).count() as f64 / n,
         missed: count(Outcome::Missed),
+        put_back: results.iter().filter(|r| r.lift_check.as_ref().is_some_and(|l| !l.held)).count(),
         refused: count(Outcome::Refused),
         failed: count(Outcome::Failed),
         position_error_mm_median: quantile(&pos, 0.5),

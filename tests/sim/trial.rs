@@ -9,6 +9,15 @@ use graspd::sim::Split;
 use crate::sim::common::small_cell_config;
 
 fn oracle(setup: HandEyeSetup, trials: usize, absent: bool) -> graspd::sim::trial::TrialReport {
+    oracle_checking(setup, trials, absent, None)
+}
+
+fn oracle_checking(
+    setup: HandEyeSetup,
+    trials: usize,
+    absent: bool,
+    lift_check_m: Option<f64>,
+) -> graspd::sim::trial::TrialReport {
     let dir = tempfile::tempdir().unwrap();
     let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
     let out = dir.path().join("out");
@@ -21,6 +30,7 @@ fn oracle(setup: HandEyeSetup, trials: usize, absent: bool) -> graspd::sim::tria
         time_scale: 0.005,
         progress: false,
         absent,
+        lift_check_m,
     };
     let r = run_trials(&cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.
@@ -68,4 +78,20 @@ fn absent_objects_are_refused_and_nothing_is_grasped() {
         assert!(t.position_error_mm.is_none() && t.gripper_opening_mm.is_none(), "{t:?}");
         assert!(t.reason.as_deref().is_some_and(|m| m.contains(&t.object)), "{t:?}");
     }
+}
+
+/// The lift check's geometry against the renderer: 5 cm up, the oracle's second look (the
+/// true box of the held, lifted object) lands where graspd projects the held object, so no
+/// right grasp is put back; an eye-in-hand run turns the check off.
+#[test]
+fn the_lift_check_confirms_every_oracle_grasp_eye_to_hand() {
+    let r = oracle_checking(HandEyeSetup::EyeToHand, 10, false, Some(0.05));
+    check(&r);
+    let looks: Vec<_> = r.results.iter().filter_map(|t| t.lift_check.as_ref()).collect();
+    assert_eq!(looks.len(), r.results.iter().filter(|t| t.success).count(), "{:#?}", r.results);
+    for l in &looks {
+        assert!(l.held && l.iou >= 0.6, "{l:?}");
+    }
+    let r = oracle_checking(HandEyeSetup::EyeInHand, 2, false, Some(0.05));
+    assert!(r.results.iter().all(|t| t.lift_check.is_none()), "{:#?}", r.results);
 }

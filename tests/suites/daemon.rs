@@ -8,6 +8,8 @@
 mod common;
 #[path = "../daemon_e2e.rs"]
 mod daemon_e2e;
+#[path = "../daemon_lift_check.rs"]
+mod daemon_lift_check;
 #[path = "../daemon_notify.rs"]
 mod daemon_notify;
 #[path = "../daemon_service.rs"]

@@ -12,12 +12,12 @@ use crossbeam_channel::{bounded, Receiver, RecvTimeoutError, Sender};
 
 use super::handle::{DaemonHandle, QUEUE_CAPACITY};
 use super::state::{lock, Job, Running, Shared, State};
-use crate::arm::motion::GraspTarget;
+use crate::arm::motion::{GraspTarget, HeldCheck};
 use crate::arm::{settings::MissedGraspPolicy, ArmControl, ArmMotion, ArmSettings};
 use crate::command::BusyPolicy;
 use crate::daemon::liveness::{Pulse, IDLE_BEAT};
 use crate::daemon::notify::Notifier;
-use crate::daemon::pipeline::{self, GraspRecord, Outcome, Perception};
+use crate::daemon::pipeline::{self, FirstLook, GraspRecord, LiftLook, Outcome, Perception};
 use crate::daemon::DaemonError;
 
 /// The pipeline threads (no command inputs): what tests drive through [`DaemonHandle`].
@@ -35,6 +35,41 @@ fn recv_beating<T>(rx: &Receiver<T>, pulse: &Pulse) -> Option<T> {
             Err(RecvTimeoutError::Timeout) => pulse.beat(None),
             Err(RecvTimeoutError::Disconnected) => return None,
         }
+    }
+}
+
+/// The lift check, asked of the inference thread (it owns the camera and the model, and
+/// waits on this very grasp while the arm moves).
+struct LookRequest {
+    object: String,
+    first: FirstLook,
+    reply: Sender<Result<LiftLook, String>>,
+}
+
+/// How long the arm thread waits for the inference thread's second look: a frame and one
+/// query, on the slowest model this runs (the 3B-shaped package on a CPU).
+const LOOK_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// The arm thread's side of the lift check.
+struct RemoteLiftCheck<'a> {
+    tx: &'a Sender<LookRequest>,
+    object: String,
+    first: FirstLook,
+    look: Option<LiftLook>,
+}
+
+impl HeldCheck for RemoteLiftCheck<'_> {
+    fn check_held(&mut self) -> Result<(), String> {
+        let (reply, answer) = bounded(1);
+        let req = LookRequest { object: self.object.clone(), first: self.first, reply };
+        self.tx.send(req).map_err(|_| "the inference thread is gone".to_string())?;
+        let look = match answer.recv_timeout(LOOK_TIMEOUT) {
+            Ok(r) => r?,
+            Err(_) => return Err(format!("no second look within {} s", LOOK_TIMEOUT.as_secs())),
+        };
+        let verdict = pipeline::lift_verdict(&look, &self.object);
+        self.look = Some(look);
+        verdict
     }
 }
 
@@ -83,6 +118,8 @@ impl Pipeline {
         // One grasp in flight: the next perception waits until the arm is done (an
         // eye-in-hand camera must not look while the arm moves).
         let (arm_tx, arm_rx) = bounded::<ArmJob>(1);
+        let (look_tx, look_rx) = bounded::<LookRequest>(1);
+        let (lift_m, min_iou) = (arm_settings.lift_check_m, arm_settings.lift_check_min_iou);
 
         let s = shared.clone();
         let inference = std::thread::Builder::new()
@@ -136,8 +173,21 @@ impl Pipeline {
                                     return;
                                 }
                                 // Waiting on the arm is not a hang of this thread (the arm
-                                // thread's own pulse covers the motion): keep beating.
-                                if let Some(missed) = recv_beating(&done_rx, &s.infer_pulse).flatten() {
+                                // thread's own pulse covers the motion): keep beating, and
+                                // answer the lift check's second look when it comes.
+                                let missed = loop {
+                                    crossbeam_channel::select! {
+                                        recv(done_rx) -> m => break m.ok().flatten(),
+                                        recv(look_rx) -> req => if let Ok(req) = req {
+                                            s.infer_pulse.beat(Some("lift check"));
+                                            let look = perception.look_again(&req.object, &req.first, lift_m, min_iou);
+                                            let _ = req.reply.send(look);
+                                            s.infer_pulse.beat(None);
+                                        },
+                                        default(IDLE_BEAT) => s.infer_pulse.beat(None),
+                                    }
+                                };
+                                if let Some(missed) = missed {
                                     log::warn!(
                                         "#{}: missed ({}); retrying once with the next frame",
                                         job.id,
@@ -176,7 +226,16 @@ impl Pipeline {
                             i.clear();
                         }
                     }
-                    pipeline::execute(&mut *motion, &job.target, &arm_settings, &job.cancel, &mut job.rec);
+                    let mut check =
+                        job.rec.bbox.filter(|_| arm_settings.lift_check_m > 0.0).map(|bbox| RemoteLiftCheck {
+                            tx: &look_tx,
+                            object: job.rec.object.clone(),
+                            first: FirstLook { bbox, target: job.target },
+                            look: None,
+                        });
+                    let held_check = check.as_mut().map(|c| c as &mut dyn HeldCheck);
+                    pipeline::execute(&mut *motion, &job.target, &arm_settings, &job.cancel, &mut job.rec, held_check);
+                    job.rec.lift_check = check.and_then(|c| c.look);
                     s.arm_pulse.beat(None);
                     if job.retry && job.rec.outcome == Outcome::Missed {
                         let _ = job.done.send(Some(job.rec));
