@@ -11,8 +11,8 @@ use crate::sim::common::{graspd, repo};
 
 // Measured with the release binary on exactly these scenes (seeds 9001 and 9002): seen 69.6 %
 // fp32 and 78.5 % int8 of 79 labels, box IoU >= 0.5 in 83.5 %; unseen colour 58.6 % (int8
-// 53.4 %) of 58; the cell 9/10 eye-to-hand and 9/10 eye-in-hand, no wrong object. The random
-// model scores 0.
+// 53.4 %) of 58; the cell 8/10 eye-to-hand (with the lift check, which confirmed all 8) and
+// 9/10 eye-in-hand, no wrong object. The random model scores 0.
 const SEEN_FLOOR: f64 = 0.55;
 const BOX_FLOOR: f64 = 0.65;
 const UNSEEN_FLOOR: f64 = 0.40;
@@ -85,10 +85,13 @@ fn the_trained_model_still_sees_an_unseen_colour() {
 
 /// The whole loop: the simulated camera renders the scene, the trained model finds the named
 /// object, geometry turns its grasp into a pose, the fake arm closes on what is there.
+/// Eye-to-hand runs with the lift check, as an eye-to-hand cell would.
 fn trial(setup: &str, trials: usize) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
+    let lift_check = if setup == "eye-to-hand" { "0.05" } else { "0" };
     let out = graspd()
         .args(["sim", "trial", "--setup", setup, "--trials", &trials.to_string(), "--seed", "9002", "--json"])
+        .args(["--lift-check", lift_check])
         .arg("--model")
         .arg(package("fp32"))
         .arg("--config")
@@ -106,5 +109,9 @@ fn the_trained_model_picks_up_the_named_object_in_the_simulated_cell() {
         let t = trial(setup, 10);
         assert!(t["success_rate"].as_f64().unwrap() >= TRIAL_FLOOR, "{setup}: {t}");
         assert!(t["wrong_object_rate"].as_f64().unwrap() <= 0.1, "{setup}: {t}");
+        // Every object held eye-to-hand was confirmed by the second look at 5 cm.
+        for r in t["results"].as_array().unwrap().iter().filter(|r| r["success"] == true) {
+            assert_eq!(r["lift_check"]["held"] == true, setup == "eye-to-hand", "{setup}: {r}");
+        }
     }
 }
