@@ -10,6 +10,10 @@ use crate::arm::ArmSettings;
 /// How often an idle worker thread shows it still runs its loop.
 pub const IDLE_BEAT: Duration = Duration::from_millis(200);
 
+/// How long the arm thread waits for the lift check's second look (a frame and one query on
+/// the slowest model this runs, the 3B-shaped package on a CPU) before putting the object back.
+pub const LIFT_LOOK_TIMEOUT: Duration = Duration::from_secs(60);
+
 /// What a worker thread last showed of itself: when, and whether it was inside a job.
 #[derive(Clone, Copy)]
 pub(crate) struct Beat {
@@ -45,11 +49,13 @@ pub struct Liveness {
 
 impl Liveness {
     /// Bounds for the daemon: a perception well beyond any measured CPU query, and the
-    /// arm's own per-motion timeouts summed over a grasp sequence (six motions, two
-    /// gripper moves), plus slack. Past these, the motion link's own timeouts have
-    /// failed too, and a restart is what is left.
+    /// arm's own per-motion timeouts summed over the longest grasp sequence (a place pose
+    /// and the lift check: seven motions, three gripper moves, and the check's wait for its
+    /// second look), plus slack. Past these, the motion link's own timeouts have failed
+    /// too, and a restart is what is left.
     pub fn for_arm(arm: &ArmSettings) -> Liveness {
-        let sequence = 6.0 * arm.move_timeout_s + 2.0 * arm.gripper_timeout_s;
+        let look = if arm.lift_check_m > 0.0 { LIFT_LOOK_TIMEOUT.as_secs_f64() } else { 0.0 };
+        let sequence = 7.0 * arm.move_timeout_s + 3.0 * arm.gripper_timeout_s + look;
         Liveness {
             idle: Duration::from_secs(5),
             perception: Duration::from_secs(120),
@@ -67,4 +73,20 @@ pub enum Unresponsive {
     Stuck { thread: &'static str, stage: &'static str, secs: f64, limit_s: f64 },
     #[error("the idle {thread} thread has not run its loop for {secs:.1} s")]
     Silent { thread: &'static str, secs: f64 },
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The arm's bound covers every timeout of the longest sequence, so a slow but healthy
+    /// grasp is never called hung: with the lift check, its wait for the second look too.
+    #[test]
+    fn the_arm_bound_covers_the_longest_sequence_and_the_lift_checks_look() {
+        let arm = ArmSettings::default();
+        let plain = Liveness::for_arm(&arm).arm.as_secs_f64();
+        assert_eq!(plain, 7.0 * 20.0 + 3.0 * 5.0 + 30.0);
+        let checked = Liveness::for_arm(&ArmSettings { lift_check_m: 0.05, ..arm }).arm.as_secs_f64();
+        assert_eq!(checked - plain, LIFT_LOOK_TIMEOUT.as_secs_f64());
+    }
 }

@@ -15,7 +15,7 @@ use super::state::{lock, Job, Running, Shared, State};
 use crate::arm::motion::{GraspTarget, HeldCheck};
 use crate::arm::{settings::MissedGraspPolicy, ArmControl, ArmMotion, ArmSettings};
 use crate::command::BusyPolicy;
-use crate::daemon::liveness::{Pulse, IDLE_BEAT};
+use crate::daemon::liveness::{Pulse, IDLE_BEAT, LIFT_LOOK_TIMEOUT};
 use crate::daemon::notify::Notifier;
 use crate::daemon::pipeline::{self, FirstLook, GraspRecord, LiftLook, Outcome, Perception};
 use crate::daemon::DaemonError;
@@ -46,10 +46,6 @@ struct LookRequest {
     reply: Sender<Result<LiftLook, String>>,
 }
 
-/// How long the arm thread waits for the inference thread's second look: a frame and one
-/// query, on the slowest model this runs (the 3B-shaped package on a CPU).
-const LOOK_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
-
 /// The arm thread's side of the lift check.
 struct RemoteLiftCheck<'a> {
     tx: &'a Sender<LookRequest>,
@@ -63,9 +59,9 @@ impl HeldCheck for RemoteLiftCheck<'_> {
         let (reply, answer) = bounded(1);
         let req = LookRequest { object: self.object.clone(), first: self.first, reply };
         self.tx.send(req).map_err(|_| "the inference thread is gone".to_string())?;
-        let look = match answer.recv_timeout(LOOK_TIMEOUT) {
+        let look = match answer.recv_timeout(LIFT_LOOK_TIMEOUT) {
             Ok(r) => r?,
-            Err(_) => return Err(format!("no second look within {} s", LOOK_TIMEOUT.as_secs())),
+            Err(_) => return Err(format!("no second look within {} s", LIFT_LOOK_TIMEOUT.as_secs())),
         };
         let verdict = pipeline::lift_verdict(&look, &self.object);
         self.look = Some(look);
