@@ -200,9 +200,12 @@ impl Perception {
         };
         let map = self.geometry.working;
         let working = preprocess::working_image_from(&frame.rgb, map.x0, map.y0, map.side, self.model.working_size());
-        let seen = self.model.query(&working, object).ok().map(|o| o.bbox);
+        let (seen, refused) = match self.model.query(&working, object) {
+            Ok(o) => (Some(o.bbox), None),
+            Err(e) => (None, Some(e.to_string())),
+        };
         let iou = seen.map_or(0.0, |s| s.iou(&expected));
-        Ok(LiftLook { expected, seen, iou, held: iou >= min_iou })
+        Ok(LiftLook { expected, seen, refused, iou, held: iou >= min_iou })
     }
 }
 
@@ -232,7 +235,8 @@ pub fn lift_verdict(look: &LiftLook, object: &str) -> Result<(), String> {
     match (&look.seen, look.held) {
         (_, true) => Ok(()),
         (None, false) => Err(format!(
-            "after the lift the model finds no \"{object}\" (the held object should be at {}): not confirmed",
+            "after the lift the model finds no \"{object}\" ({}; the held object should be at {}): not confirmed",
+            look.refused.as_deref().unwrap_or("no box"),
             b(&look.expected)
         )),
         (Some(s), false) => Err(format!(

@@ -205,6 +205,8 @@ pub struct StageTimings {
 pub struct LiftLook {
     pub expected: PixelBox,
     pub seen: Option<PixelBox>,
+    /// Why the model gave no box, when it gave none.
+    pub refused: Option<String>,
     pub iou: f64,
     pub held: bool,
 }
