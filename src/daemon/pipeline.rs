@@ -209,20 +209,29 @@ impl Perception {
     }
 }
 
-/// The lift check answered on the calling thread by a [`Perception`] (the simulated
-/// cell's trials; the daemon asks its inference thread instead).
-pub struct LocalLiftCheck<'a> {
-    pub perception: &'a mut Perception,
-    pub object: String,
-    pub first: FirstLook,
-    pub settings: &'a ArmSettings,
+/// The lift check of one command. `look_with` takes the second look ([`Perception::look_again`]
+/// on this thread in the simulated cell's trials; the daemon's arm thread asks the inference
+/// thread, which owns the camera and the model); the verdict and the record are the same.
+pub struct LiftCheck<F> {
+    object: String,
+    first: FirstLook,
+    look_with: F,
+    /// The look taken, for the command's record.
     pub look: Option<LiftLook>,
 }
 
-impl HeldCheck for LocalLiftCheck<'_> {
+impl<F: FnMut(&str, &FirstLook) -> Result<LiftLook, String>> LiftCheck<F> {
+    /// The check for a perceived command (its first box is in `rec`), when `[arm]
+    /// lift_check_m` asks for one.
+    pub fn for_command(rec: &GraspRecord, target: GraspTarget, settings: &ArmSettings, look_with: F) -> Option<Self> {
+        let bbox = rec.bbox.filter(|_| settings.lift_check_m > 0.0)?;
+        Some(LiftCheck { object: rec.object.clone(), first: FirstLook { bbox, target }, look_with, look: None })
+    }
+}
+
+impl<F: FnMut(&str, &FirstLook) -> Result<LiftLook, String>> HeldCheck for LiftCheck<F> {
     fn check_held(&mut self) -> Result<(), String> {
-        let s = self.settings;
-        let look = self.perception.look_again(&self.object, &self.first, s.lift_check_m, s.lift_check_min_iou)?;
+        let look = (self.look_with)(&self.object, &self.first)?;
         let verdict = lift_verdict(&look, &self.object);
         self.look = Some(look);
         verdict
@@ -230,7 +239,7 @@ impl HeldCheck for LocalLiftCheck<'_> {
 }
 
 /// A second look's verdict, worded for the record.
-pub fn lift_verdict(look: &LiftLook, object: &str) -> Result<(), String> {
+fn lift_verdict(look: &LiftLook, object: &str) -> Result<(), String> {
     let b = |b: &PixelBox| format!("({}, {}, {}, {})", b.x1, b.y1, b.x2, b.y2);
     match (&look.seen, look.held) {
         (_, true) => Ok(()),

@@ -25,7 +25,9 @@ pub struct PixelBox {
 }
 
 impl PixelBox {
-    /// Intersection over union with `other` (0 when either box is empty).
+    /// Intersection over union with `other`, ends exclusive as this type's boxes are (0 when
+    /// either box is empty). `eval::run::box_iou` scores against label extents, which are
+    /// inclusive.
     pub fn iou(&self, other: &PixelBox) -> f64 {
         let area = |b: &PixelBox| ((b.x2 - b.x1).max(0) * (b.y2 - b.y1).max(0)) as f64;
         let (w, h) = (

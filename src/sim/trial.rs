@@ -316,20 +316,13 @@ pub fn run_trials(
             let (target, w) = perception.perceive(&mut rec);
             working = w;
             if let Some(t) = target {
-                match rec.bbox.filter(|_| settings.lift_check_m > 0.0) {
-                    Some(bbox) => {
-                        let mut check = pipeline::LocalLiftCheck {
-                            perception: &mut perception,
-                            object: object.clone(),
-                            first: pipeline::FirstLook { bbox, target: t },
-                            settings: &settings,
-                            look: None,
-                        };
-                        pipeline::execute(&mut link, &t, &settings, &stopped, &mut rec, Some(&mut check));
-                        rec.lift_check = check.look;
-                    }
-                    None => pipeline::execute(&mut link, &t, &settings, &stopped, &mut rec, None),
-                }
+                let (lift_m, min_iou) = (settings.lift_check_m, settings.lift_check_min_iou);
+                let mut check = pipeline::LiftCheck::for_command(&rec, t, &settings, |object, first| {
+                    perception.look_again(object, first, lift_m, min_iou)
+                });
+                let held_check = check.as_mut().map(|c| c as &mut dyn crate::arm::motion::HeldCheck);
+                pipeline::execute(&mut link, &t, &settings, &stopped, &mut rec, held_check);
+                rec.lift_check = check.and_then(|c| c.look);
             }
             if !(rec.outcome == Outcome::Missed && settings.missed_grasp == MissedGraspPolicy::Retry) {
                 break;

@@ -17,7 +17,7 @@ use crate::arm::{settings::MissedGraspPolicy, ArmControl, ArmMotion, ArmSettings
 use crate::command::BusyPolicy;
 use crate::daemon::liveness::{Pulse, IDLE_BEAT, LIFT_LOOK_TIMEOUT};
 use crate::daemon::notify::Notifier;
-use crate::daemon::pipeline::{self, FirstLook, GraspRecord, LiftLook, Outcome, Perception};
+use crate::daemon::pipeline::{self, FirstLook, GraspRecord, LiftCheck, LiftLook, Outcome, Perception};
 use crate::daemon::DaemonError;
 
 /// The pipeline threads (no command inputs): what tests drive through [`DaemonHandle`].
@@ -46,26 +46,14 @@ struct LookRequest {
     reply: Sender<Result<LiftLook, String>>,
 }
 
-/// The arm thread's side of the lift check.
-struct RemoteLiftCheck<'a> {
-    tx: &'a Sender<LookRequest>,
-    object: String,
-    first: FirstLook,
-    look: Option<LiftLook>,
-}
-
-impl HeldCheck for RemoteLiftCheck<'_> {
-    fn check_held(&mut self) -> Result<(), String> {
-        let (reply, answer) = bounded(1);
-        let req = LookRequest { object: self.object.clone(), first: self.first, reply };
-        self.tx.send(req).map_err(|_| "the inference thread is gone".to_string())?;
-        let look = match answer.recv_timeout(LIFT_LOOK_TIMEOUT) {
-            Ok(r) => r?,
-            Err(_) => return Err(format!("no second look within {} s", LIFT_LOOK_TIMEOUT.as_secs())),
-        };
-        let verdict = pipeline::lift_verdict(&look, &self.object);
-        self.look = Some(look);
-        verdict
+/// The arm thread's side of the lift check: the look, asked of the inference thread.
+fn ask_for_look(tx: &Sender<LookRequest>, object: &str, first: &FirstLook) -> Result<LiftLook, String> {
+    let (reply, answer) = bounded(1);
+    tx.send(LookRequest { object: object.to_string(), first: *first, reply })
+        .map_err(|_| "the inference thread is gone".to_string())?;
+    match answer.recv_timeout(LIFT_LOOK_TIMEOUT) {
+        Ok(look) => look,
+        Err(_) => Err(format!("no second look within {} s", LIFT_LOOK_TIMEOUT.as_secs())),
     }
 }
 
@@ -222,13 +210,9 @@ impl Pipeline {
                             i.clear();
                         }
                     }
-                    let mut check =
-                        job.rec.bbox.filter(|_| arm_settings.lift_check_m > 0.0).map(|bbox| RemoteLiftCheck {
-                            tx: &look_tx,
-                            object: job.rec.object.clone(),
-                            first: FirstLook { bbox, target: job.target },
-                            look: None,
-                        });
+                    let mut check = LiftCheck::for_command(&job.rec, job.target, &arm_settings, |object, first| {
+                        ask_for_look(&look_tx, object, first)
+                    });
                     let held_check = check.as_mut().map(|c| c as &mut dyn HeldCheck);
                     pipeline::execute(&mut *motion, &job.target, &arm_settings, &job.cancel, &mut job.rec, held_check);
                     job.rec.lift_check = check.and_then(|c| c.look);
