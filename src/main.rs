@@ -90,6 +90,10 @@ enum SimCmd {
         /// Eye-to-hand only: lift this far, look again, put back what is not the named object.
         #[arg(long)]
         lift_check: Option<f64>,
+        /// Draw the gripper and the wrist in the fixed camera's frames (eye-to-hand): the
+        /// fingers hide part of what they hold, as on a real cell.
+        #[arg(long)]
+        draw_gripper: bool,
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
         #[arg(long)]
@@ -654,6 +658,7 @@ fn main() -> ExitCode {
             device,
             absent,
             lift_check,
+            draw_gripper,
             config,
             json,
         }) => (|| {
@@ -681,6 +686,7 @@ fn main() -> ExitCode {
                 progress: !json,
                 absent,
                 lift_check_m: lift_check,
+                draw_gripper,
             };
             let r = trial::run_trials(&cfg, &opts, model)?;
             if json {

@@ -291,6 +291,26 @@ def test_absent_samples_name_what_is_not_in_the_image_and_answer_eos(jsonl_data,
                   "--steps", "1", "--batch", "4", "--absent-ratio", "0.5")
 
 
+def test_lookalike_absent_names_are_absent_kinds_that_look_like_the_object(jsonl_data, tiny_ckpt):
+    m = load_checkpoint(tiny_ckpt)
+    ts = [dataclasses.replace(t, kind="box", colour="red") if t.object == "red box"
+          else dataclasses.replace(t, object="blue cup", kind="cup", colour="blue") for t in read_labels_jsonl(jsonl_data)]
+    # Only kinds the labels know are named; add a ball elsewhere so that "ball" is one of them.
+    ball = dataclasses.replace(ts[0], image=Path("elsewhere.png"), object="green ball", kind="ball", colour="green")
+    s = SampleSet.make(ts + [ball], m.tokenizer, m.ids, "mlp", 1.0, 0, absent_ratio=1.0, absent_names="lookalike")
+    names = {ts[i].kind: set() for i in range(len(ts))}
+    for k, name in s.absent.items():
+        i, kind = s.items[k]
+        assert kind == "absent"
+        if i < len(ts):
+            names[ts[i].kind].add(name)
+    # The cup's lookalike among the known kinds is the ball (bare or blue); the box has none here
+    # (its lookalike, a can, is a kind no label has), nor has the lone ball (cups and boxes are
+    # present only in other images, so in its own a cup is absent: "cup" or "green cup").
+    assert names["cup"] == {"ball", "blue ball"} and names["box"] == set()
+    assert {n for k, n in s.absent.items() if s.items[k][0] == len(ts)} <= {"cup", "green cup"}
+
+
 def test_collate_builds_the_prefix_lm_mask(jsonl_data, tiny_ckpt):
     m = load_checkpoint(tiny_ckpt)
     t = read_labels_jsonl(jsonl_data)[0]

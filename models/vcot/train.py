@@ -459,6 +459,10 @@ def main(argv: list[str] | None = None) -> None:
                     help="per object, with probability R, one more detect sample naming an object that is "
                          "not in its image, answered by <eos> (train_data.AbsentNames; not the official "
                          "recipe; the held-out set has none, so its CE stays comparable)")
+    ap.add_argument("--absent-names", choices=["any", "lookalike"], default="any",
+                    help="which absent names: any (an absent kind, or a present kind in an absent colour) "
+                         "or lookalike (an absent kind that looks like the object's own, in its colour or "
+                         "bare: train_data.AbsentNames.lookalike)")
     ap.add_argument("--aux-objectness", type=float, default=0.0, metavar="W",
                     help="weight of a training-only objectness loss on W's image tokens (0: off, the "
                          "official recipe; see ObjectnessProbe)")
@@ -562,7 +566,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     else:
         train_t, val_t = split_by_image(targets, args.val_fraction, args.seed)
     train = SampleSet.make(train_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed, args.grasp_target,
-                           m.image_tokens, absent_ratio=args.absent_ratio)
+                           m.image_tokens, absent_ratio=args.absent_ratio, absent_names=args.absent_names)
     if args.absent_ratio > 0 and not train.absent:
         sys.exit("train: --absent-ratio needs labels with each object's kind and colour (graspd's labels.jsonl)")
     val = SampleSet.make(val_t, m.tokenizer, m.ids, m.head, args.bbox_ratio, args.seed + 1,
@@ -599,7 +603,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
         "steps": args.steps, "batch": args.batch, "grad_accum": args.grad_accum, "lr": args.lr,
         "schedule": args.schedule, "warmup": args.warmup, "warmup_steps": args.warmup_steps, "bbox_ratio": args.bbox_ratio, "batch_by_kind": args.batch_by_kind, "seed": args.seed,
         "grasp_target": args.grasp_target, "loc_sigma": args.loc_sigma, "aux_objectness": args.aux_objectness,
-        "absent_ratio": args.absent_ratio, "aux_grasp_loc": args.aux_grasp_loc, "angle_weight": args.angle_weight,
+        "absent_ratio": args.absent_ratio, "absent_names": args.absent_names, "aux_grasp_loc": args.aux_grasp_loc, "angle_weight": args.angle_weight,
         "threads": args.threads, "device": args.device, "bf16": autocast,
         "command": "models/train.py " + " ".join(argv),
     }

@@ -365,7 +365,7 @@ class SampleSet:
     @staticmethod
     def make(targets: list[Target], tok, ids: TokenIds, head: str, bbox_ratio: float, seed: int,
              target_rule: str = "first", image_tokens: int = NUM_IMAGE_TOKENS,
-             absent_ratio: float = 0.0) -> "SampleSet":
+             absent_ratio: float = 0.0, absent_names: str = "any") -> "SampleSet":
         rng = random.Random(seed)
         # --bbox-ratio keeps this fraction of detect samples; above 1, each object's detect
         # sample comes int(ratio) times (and once more for the fraction)
@@ -377,9 +377,10 @@ class SampleSet:
         absent = {}
         if absent_ratio > 0:
             pick = AbsentNames(targets)
+            name_of = pick.lookalike if absent_names == "lookalike" else pick.name
             for i in range(len(targets)):
                 if rng.random() < absent_ratio:
-                    name = pick.name(targets[i], rng)
+                    name = name_of(targets[i], rng)
                     if name is not None:
                         absent[len(items)] = name
                         items.append((i, "absent"))
@@ -433,6 +434,32 @@ class AbsentNames:
         k = rng.choice(sorted(kinds_here))
         colours = [c for c in self.colours if (k, c) not in here]
         return f"{rng.choice(colours)} {k}" if colours else None
+
+    def lookalike(self, t: Target, rng: random.Random) -> str | None:
+        """`--absent-names lookalike`: a kind absent from t's image that looks like t's own from
+        some view (LOOKALIKES), bare or in t's colour: "ball" or "yellow ball" beside a yellow cup
+        seen from above and no ball, the confusion behind the simulated cell's wrong-object
+        grasps. Colours are those of present objects, so the samples teach kinds, not that an
+        unfamiliar colour is absent. None when t's kind has no absent lookalike here."""
+        here = self.present.get(str(t.image))
+        if not here or t.kind is None:
+            return None
+        kinds_here = {k for k, _ in here}
+        rivals = [k for k in LOOKALIKES.get(t.kind, ()) if k in self.kinds and k not in kinds_here]
+        if not rivals:
+            return None
+        k = rng.choice(rivals)
+        return f"{t.colour} {k}" if t.colour is not None and rng.random() < 0.5 else k
+
+
+# Kinds whose silhouettes meet in some view of graspd's renderer: round from above (a ball, a
+# cup's or a can's top, a bowl) and long and thin (marker, banana, bottle lying down). The wrong
+# groundings of the closed loop were all within these groups ("ball" on cups, "bottle" on a cup).
+LOOKALIKES: dict[str, tuple[str, ...]] = {
+    "ball": ("cup", "bowl", "can"), "cup": ("ball", "bowl", "can", "bottle"), "bowl": ("ball", "cup"),
+    "can": ("ball", "cup", "bottle"), "bottle": ("cup", "can", "marker", "banana"),
+    "marker": ("banana", "bottle"), "banana": ("marker", "bottle"), "box": ("can",),
+}
 
 
 # The cache keeps W and its 224-px resize as bytes (0.67 MB an image, against 1.1 MB with the

@@ -43,6 +43,9 @@ pub struct SimCamera {
     setup: HandEyeSetup,
     tool: ToolProbe,
     pub truth: Arc<Mutex<Option<Truth>>>,
+    /// Draw the gripper and the wrist (eye-to-hand views only: a wrist camera sits on the
+    /// arm above them, where the simple solids would enclose it).
+    pub draw_gripper: bool,
     frame: Frame,
     stats: FrameStats,
 }
@@ -55,6 +58,7 @@ impl SimCamera {
             setup,
             tool,
             truth: Arc::new(Mutex::new(None)),
+            draw_gripper: false,
             frame: Frame::empty(),
             stats: FrameStats::default(),
         }
@@ -68,8 +72,12 @@ impl FrameSource for SimCamera {
             HandEyeSetup::EyeInHand => self.cell.wrist_view(&tool),
             HandEyeSetup::EyeToHand => View { base_t_camera: self.cell.base_t_camera },
         };
-        let scene = self.world.lock().unwrap_or_else(|p| p.into_inner()).scene_at(&tool);
-        let out = self.cell.renderer.render(&scene, &view, None);
+        let (scene, gripper) = {
+            let world = self.world.lock().unwrap_or_else(|p| p.into_inner());
+            let draw = self.draw_gripper && self.setup == HandEyeSetup::EyeToHand;
+            (world.scene_at(&tool), if draw { world.gripper.solids(&tool, world.gripper_position) } else { Vec::new() })
+        };
+        let out = self.cell.renderer.render_with(&scene, &gripper, &view, None);
         let boxes =
             working_boxes(&out, &self.cell.map, scene.objects.len()).into_iter().map(|b| b.map(|(b, _)| b)).collect();
         *self.truth.lock().unwrap_or_else(|p| p.into_inner()) = Some(Truth { view, scene, boxes });

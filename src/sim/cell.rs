@@ -19,6 +19,12 @@ use crate::geometry::{
 pub const DEFAULT_OBSERVE: KortexPose =
     KortexPose { x: 0.45, y: 0.0, z: 0.22, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
 
+/// Where the arm waits in an eye-to-hand cell (its Home): high and back towards the base, out
+/// of the fixed camera's view, so that the frame a command perceives shows the table and not
+/// the arm. The observe pose above the scene would hide objects behind the gripper.
+pub const EYE_TO_HAND_PARK: KortexPose =
+    KortexPose { x: 0.15, y: 0.0, z: 0.45, theta_x: 180.0, theta_y: 0.0, theta_z: 90.0 };
+
 /// The two ways a cell's camera can be mounted, with their nominal poses.
 pub struct CellViews {
     pub renderer: Renderer,

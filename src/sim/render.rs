@@ -66,6 +66,11 @@ impl RenderOutput {
     }
 }
 
+/// `Candidate::object` of an occluder (the gripper), which is no scene object.
+const OCCLUDER: usize = usize::MAX;
+/// A Robotiq 2F-85's and a Gen3 link's dark grey.
+const GRIPPER_RGB: [u8; 3] = [58, 58, 62];
+
 struct Candidate {
     object: usize,
     solid: Solid,
@@ -202,6 +207,19 @@ impl Renderer {
     /// Renders the scene seen from `view`. Only pixels inside `region` (x, y, w, h) are
     /// drawn (the rest stay black); `None` draws the whole frame.
     pub fn render(&self, scene: &Scene, view: &View, region: Option<(u32, u32, u32, u32)>) -> RenderOutput {
+        self.render_with(scene, &[], view, region)
+    }
+
+    /// [`Renderer::render`] with `occluders` (the gripper: [`super::world::GripperModel::solids`])
+    /// drawn in the gripper's dark grey: they hide objects (but cast no shadow), and their pixels
+    /// belong to no object (id 0), so an object's visible box and fraction shrink behind them.
+    pub fn render_with(
+        &self,
+        scene: &Scene,
+        occluders: &[Solid],
+        view: &View,
+        region: Option<(u32, u32, u32, u32)>,
+    ) -> RenderOutput {
         let (w, h) = (self.width(), self.height());
         let (rx, ry, rw, rh) = region.unwrap_or((0, 0, w, h));
         let (rx1, ry1) = ((rx + rw).min(w), (ry + rh).min(h));
@@ -214,6 +232,17 @@ impl Renderer {
                 let bound = solid.bounds();
                 cands.push(Candidate { object: k, rect: self.rect_of(view, &bound.0, bound.1), solid, paint, bound });
             }
+        }
+        for solid in occluders {
+            let bound = solid.bounds();
+            let rect = self.rect_of(view, &bound.0, bound.1);
+            cands.push(Candidate {
+                object: OCCLUDER,
+                rect,
+                solid: solid.clone(),
+                paint: Paint::Fixed(GRIPPER_RGB),
+                bound,
+            });
         }
         let l = &scene.light;
         let (el, az) = (l.elevation_deg.to_radians(), l.azimuth_deg.to_radians());
@@ -248,7 +277,7 @@ impl Renderer {
                         if o.z + d.z * hit.t < scene.table_z_m - 1e-6 {
                             continue;
                         }
-                        if !seen_here[c.object] {
+                        if c.object != OCCLUDER && !seen_here[c.object] {
                             seen_here[c.object] = true;
                             silhouette_px[c.object] += 1;
                         }
@@ -260,9 +289,13 @@ impl Renderer {
                 let dn = d.normalize();
                 let (albedo, normal, p, spec, occl) = match &best {
                     Some((t, c, hit)) => {
-                        visible_px[c.object] += 1;
-                        ids[idx] = c.object as u8 + 1;
-                        let base = scene.objects[c.object].albedo();
+                        let base = if c.object == OCCLUDER {
+                            GRIPPER_RGB
+                        } else {
+                            visible_px[c.object] += 1;
+                            ids[idx] = c.object as u8 + 1;
+                            scene.objects[c.object].albedo()
+                        };
                         let (alb, spec) = match c.paint {
                             Paint::Albedo(f) => (V3::new(base[0] as f64, base[1] as f64, base[2] as f64) * f, 0.12),
                             Paint::Fixed(rgb) => (V3::new(rgb[0] as f64, rgb[1] as f64, rgb[2] as f64), 0.45),
@@ -305,7 +338,9 @@ impl Renderer {
 
     /// True when nothing blocks the light from `p`.
     fn unshadowed(&self, cands: &[Candidate], p: &V3, light: &V3) -> bool {
-        for c in cands {
+        // The gripper casts none: the rest of the arm is not drawn, and a floating gripper's
+        // shadow would be no truer than none (and would change the frames a model was trained on).
+        for c in cands.iter().filter(|c| c.object != OCCLUDER) {
             let (centre, r) = c.bound;
             let to = centre - p;
             let along = to.dot(light);

@@ -45,6 +45,9 @@ pub struct TrialOptions {
     /// `[arm] lift_check_m` for these trials (None: the config's). Eye-to-hand only: an
     /// eye-in-hand run turns it off.
     pub lift_check_m: Option<f64>,
+    /// The camera draws the gripper and the wrist (eye-to-hand): the fingers then hide part
+    /// of what they hold at the lift check's look, as on a real cell.
+    pub draw_gripper: bool,
 }
 
 /// One command of a trial run.
@@ -222,10 +225,14 @@ pub fn run_trials(
         ..trial_scene(&cell, opts.setup, opts.split, opts.seed, 0, false).0
     };
     let world = Arc::new(Mutex::new(World::new(empty.clone(), gripper)));
-    let observe = cell.observe;
+    // Home: the wrist camera's observe pose, or out of the fixed camera's view.
+    let home = match opts.setup {
+        HandEyeSetup::EyeInHand => cell.observe,
+        HandEyeSetup::EyeToHand => super::cell::EYE_TO_HAND_PARK.to_pose()?,
+    };
     let fake = FakeKortexServer::start_local(FakeArmConfig {
         time_scale: opts.time_scale,
-        home_pose: crate::arm::kortex::pose::to_wire(&observe),
+        home_pose: crate::arm::kortex::pose::to_wire(&home),
         home_duration: Duration::from_secs(2),
         world: Some(world.clone()),
         ..FakeArmConfig::default()
@@ -249,7 +256,8 @@ pub fn run_trials(
     let mut link = connect()?;
     let probe = fake.pose_probe();
     let tool = move || crate::arm::kortex::pose::from_wire(&probe()).unwrap_or_else(|_| Pose::identity());
-    let camera = SimCamera::new(cell.clone(), world.clone(), opts.setup, Box::new(tool));
+    let mut camera = SimCamera::new(cell.clone(), world.clone(), opts.setup, Box::new(tool));
+    camera.draw_gripper = opts.draw_gripper;
     let truth = camera.truth.clone();
     let (name, model) = match model {
         Some(m) => m,
@@ -295,7 +303,7 @@ pub fn run_trials(
     let mut results = Vec::new();
     for i in 0..opts.trials {
         let (scene, k, object) = trial_scene(&cell, opts.setup, opts.split, opts.seed, i, opts.absent);
-        // Back to the observe pose over an empty table, faults cleared, gripper open.
+        // Back Home over an empty table, faults cleared, gripper open.
         {
             let mut w = world.lock().unwrap_or_else(|p| p.into_inner());
             *w = World::new(empty.clone(), gripper);

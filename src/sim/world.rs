@@ -10,6 +10,7 @@
 use nalgebra::Vector3;
 
 use super::scene::Scene;
+use super::solids::Solid;
 use crate::geometry::{grasp::tool_yaw, Base, Point, Pose, Tool};
 
 type V3 = Vector3<f64>;
@@ -49,6 +50,38 @@ impl GripperModel {
         (1.0 - opening_m / self.max_opening_m).clamp(0.0, 1.0)
     }
 
+    /// The gripper and the wrist above it as a camera sees them, at `position`: two fingers,
+    /// the 2F-85's body and the Gen3's last link, for a tool pointing down (graspd's grasps
+    /// are top-down; the solids turn about base z only). Sizes are the parts' outer ones,
+    /// rounded: fingers 65 mm from tip to body, a 150 × 70 × 90 mm body, a 45 mm-radius
+    /// link 200 mm up. Drawn by the simulated camera, never collided with (the envelope
+    /// check keeps the tool above the table, and the fingers' own contacts are modelled).
+    pub fn solids(&self, tool: &Pose<Base, Tool>, position: f64) -> Vec<Solid> {
+        const FINGER_M: f64 = 0.065;
+        const BODY_HALF: [f64; 3] = [0.075, 0.035, 0.045];
+        const LINK_R_M: f64 = 0.045;
+        const LINK_M: f64 = 0.2;
+        let (c, u, _, down) = self.frame(tool);
+        let up = -down;
+        let yaw = u.y.atan2(u.x);
+        let half_t = self.finger_thickness_m / 2.0;
+        let opening = self.opening_at(position);
+        let mut solids: Vec<Solid> = [-1.0, 1.0]
+            .into_iter()
+            .map(|side| Solid::Cuboid {
+                c: c + u * side * (opening / 2.0 + half_t) + up * (FINGER_M / 2.0),
+                half: V3::new(half_t, self.pad_width_m / 2.0, FINGER_M / 2.0),
+                yaw,
+            })
+            .collect();
+        let body = c + up * (FINGER_M + BODY_HALF[2]);
+        solids.push(Solid::Cuboid { c: body, half: V3::from(BODY_HALF), yaw });
+        let top = body + up * BODY_HALF[2];
+        let (z0, z1) = (top.z.min(top.z + up.z * LINK_M), top.z.max(top.z + up.z * LINK_M));
+        solids.push(Solid::Cylinder { x: top.x, y: top.y, r: LINK_R_M, z0, z1, inner: 0.0, floor: 0.0 });
+        solids
+    }
+
     /// Fingertip centre, opening axis and jaw axis (unit, base frame) of a tool pose.
     fn frame(&self, tool: &Pose<Base, Tool>) -> (V3, V3, V3, V3) {
         let r = tool.rotation();
@@ -85,11 +118,13 @@ pub struct World {
     pub gripper: GripperModel,
     pub held: Option<Held>,
     pub events: Vec<WorldEvent>,
+    /// Where the fingers are now (0 open … 1 closed), for drawing them.
+    pub gripper_position: f64,
 }
 
 impl World {
     pub fn new(scene: Scene, gripper: GripperModel) -> World {
-        World { scene, gripper, held: None, events: Vec::new() }
+        World { scene, gripper, held: None, events: Vec::new(), gripper_position: 0.0 }
     }
 
     /// The scene as it is with the tool at `tool`: a held object is where the gripper carries it.
@@ -159,6 +194,11 @@ impl World {
     /// The gripper is commanded from `from` to `to` (0 open … 1 closed) with the tool at
     /// `tool`: the position where the fingers stop.
     pub fn on_gripper(&mut self, tool: &Pose<Base, Tool>, from: f64, to: f64) -> f64 {
+        self.gripper_position = self.move_fingers(tool, from, to);
+        self.gripper_position
+    }
+
+    fn move_fingers(&mut self, tool: &Pose<Base, Tool>, from: f64, to: f64) -> f64 {
         if to < from {
             // Opening: whatever was held is set down on the table where it is.
             if let Some(h) = self.held.take() {

@@ -11,8 +11,9 @@ use crate::sim::common::{graspd, repo};
 
 // Measured with the release binary on exactly these scenes (seeds 9001 and 9002): seen 69.6 %
 // fp32 and 78.5 % int8 of 79 labels, box IoU >= 0.5 in 83.5 %; unseen colour 58.6 % (int8
-// 53.4 %) of 58; the cell 8/10 eye-to-hand (with the lift check, which confirmed all 8) and
-// 9/10 eye-in-hand, no wrong object. The random model scores 0.
+// 53.4 %) of 58; the cell 8/10 eye-to-hand (with the lift check, which confirmed all 8; 7/10
+// with the gripper drawn in front of what it holds, one right grasp put back) and 9/10
+// eye-in-hand, no wrong object. The random model scores 0.
 const SEEN_FLOOR: f64 = 0.55;
 const BOX_FLOOR: f64 = 0.65;
 const UNSEEN_FLOOR: f64 = 0.40;
@@ -85,13 +86,15 @@ fn the_trained_model_still_sees_an_unseen_colour() {
 
 /// The whole loop: the simulated camera renders the scene, the trained model finds the named
 /// object, geometry turns its grasp into a pose, the fake arm closes on what is there.
-/// Eye-to-hand runs with the lift check, as an eye-to-hand cell would.
+/// Eye-to-hand runs with the lift check, as an eye-to-hand cell would, and the fixed camera
+/// draws the gripper (its fingers hide part of what they hold at the second look).
 fn trial(setup: &str, trials: usize) -> serde_json::Value {
     let dir = tempfile::tempdir().unwrap();
-    let lift_check = if setup == "eye-to-hand" { "0.05" } else { "0" };
+    let e2h = setup == "eye-to-hand";
     let out = graspd()
         .args(["sim", "trial", "--setup", setup, "--trials", &trials.to_string(), "--seed", "9002", "--json"])
-        .args(["--lift-check", lift_check])
+        .args(["--lift-check", if e2h { "0.05" } else { "0" }])
+        .args(e2h.then_some("--draw-gripper"))
         .arg("--model")
         .arg(package("fp32"))
         .arg("--config")

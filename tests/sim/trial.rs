@@ -9,7 +9,7 @@ use graspd::sim::Split;
 use crate::sim::common::small_cell_config;
 
 fn oracle(setup: HandEyeSetup, trials: usize, absent: bool) -> graspd::sim::trial::TrialReport {
-    oracle_checking(setup, trials, absent, None)
+    oracle_checking(setup, trials, absent, None, false)
 }
 
 fn oracle_checking(
@@ -17,6 +17,7 @@ fn oracle_checking(
     trials: usize,
     absent: bool,
     lift_check_m: Option<f64>,
+    draw_gripper: bool,
 ) -> graspd::sim::trial::TrialReport {
     let dir = tempfile::tempdir().unwrap();
     let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
@@ -31,6 +32,7 @@ fn oracle_checking(
         progress: false,
         absent,
         lift_check_m,
+        draw_gripper,
     };
     let r = run_trials(&cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.
@@ -81,17 +83,65 @@ fn absent_objects_are_refused_and_nothing_is_grasped() {
 }
 
 /// The lift check's geometry against the renderer: 5 cm up, the oracle's second look (the
-/// true box of the held, lifted object) lands where graspd projects the held object, so no
-/// right grasp is put back; an eye-in-hand run turns the check off.
+/// true box of the held, lifted object, with the fingers and the gripper drawn in front of
+/// it) lands where graspd projects the held object, so no right grasp is put back; an
+/// eye-in-hand run turns the check off.
 #[test]
 fn the_lift_check_confirms_every_oracle_grasp_eye_to_hand() {
-    let r = oracle_checking(HandEyeSetup::EyeToHand, 10, false, Some(0.05));
+    let r = oracle_checking(HandEyeSetup::EyeToHand, 10, false, Some(0.05), true);
     check(&r);
     let looks: Vec<_> = r.results.iter().filter_map(|t| t.lift_check.as_ref()).collect();
     assert_eq!(looks.len(), r.results.iter().filter(|t| t.success).count(), "{:#?}", r.results);
     for l in &looks {
         assert!(l.held && l.iou >= 0.6, "{l:?}");
     }
-    let r = oracle_checking(HandEyeSetup::EyeInHand, 2, false, Some(0.05));
+    let r = oracle_checking(HandEyeSetup::EyeInHand, 2, false, Some(0.05), false);
     assert!(r.results.iter().all(|t| t.lift_check.is_none()), "{:#?}", r.results);
+}
+
+/// The fixed camera sees the gripper where it is: parked at Home it is out of the view (the
+/// frame a command perceives shows the table alone), and holding an object 5 cm up, at the
+/// lift check's look, its fingers and body hide part of that object.
+#[test]
+fn the_fixed_camera_sees_the_gripper_only_over_the_table() {
+    use graspd::geometry::{KortexPose, Pose};
+    use graspd::sim::cell::{CellViews, DEFAULT_OBSERVE, EYE_TO_HAND_PARK};
+    use graspd::sim::scene::Light;
+    use graspd::sim::world::GripperModel;
+    use graspd::sim::{Kind, Scene, SceneObject, TableStyle, View};
+
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
+    let cell = CellViews::from_config(&cfg).unwrap();
+    let view = View { base_t_camera: cell.base_t_camera };
+    let o = DEFAULT_OBSERVE;
+    let cup = SceneObject {
+        kind: Kind::Cup,
+        colour: "red".into(),
+        rgb: None,
+        x: o.x,
+        y: o.y,
+        yaw_deg: 0.0,
+        size_m: [0.07, 0.07, 0.09],
+        lift_m: 0.05,
+    };
+    let scene = Scene {
+        table_z_m: 0.0,
+        table: TableStyle::default(),
+        light: Light::default(),
+        noise_seed: 0,
+        objects: vec![cup],
+    };
+    let g = GripperModel::default();
+    let bare = cell.renderer.render(&scene, &view, None);
+    let park = g.solids(&EYE_TO_HAND_PARK.to_pose().unwrap(), 0.0);
+    assert_eq!(cell.renderer.render_with(&scene, &park, &view, None).rgb.as_raw(), bare.rgb.as_raw());
+    // Holding the cup by its middle, 5 cm up: fingers closed on its 70 mm.
+    let at: Pose<_, _> = KortexPose { z: 0.05 + 0.045, ..o }.to_pose().unwrap();
+    let held = cell.renderer.render_with(&scene, &g.solids(&at, g.position_for(0.07)), &view, None);
+    if let Ok(p) = std::env::var("GRASPD_GRIPPER_PNG") {
+        held.rgb.save(p).unwrap();
+    }
+    let (before, after) = (bare.visible_px[0], held.visible_px[0]);
+    assert!(after < before && after > before / 4, "visible pixels of the held cup: {before} -> {after}");
 }
