@@ -2,7 +2,9 @@
 //! thread stops the lift 5 cm up and asks the inference thread (which owns the camera and the
 //! model, and is waiting on this very grasp) for a second look. A look that finds the named
 //! object where the held one must be lets the lift go on; one that finds it elsewhere puts
-//! the object back on its spot before the lift, and the command ends `missed`.
+//! the object back on its spot before the lift, and the command ends `missed`. And the same
+//! eye-to-hand cell's first look: a frame taken while the gripper is over the working image is
+//! refused before the model runs, and the arm stays still.
 
 use super::common;
 
@@ -47,7 +49,7 @@ impl FrameSource for FreshFrames {
 
 /// An eye-to-hand cell: the shipped intrinsics, the camera 0.8 m above (0.45, 0) looking
 /// straight down; the model answers the grasp at the working image's centre and then `second`.
-fn perception(cfg: &graspd::config::Config, second: PixelBox) -> Perception {
+fn perception(cfg: &graspd::config::Config, second: PixelBox, capture: CapturePose) -> Perception {
     let fc = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("firmware_config");
     let (intrinsics, _) = Intrinsics::load(&fc.join("intrinsics.yaml")).unwrap();
     let base_t_camera = Pose::from_parts(rot_x(PI), nalgebra::Vector3::new(0.45, 0.0, 0.8));
@@ -62,7 +64,7 @@ fn perception(cfg: &graspd::config::Config, second: PixelBox) -> Perception {
             working: WorkingImageMap::new(cfg.geometry.roi, 640, 480, cfg.geometry.working_size).unwrap(),
             options: cfg.geometry.options(),
         },
-        capture: CapturePose::NotNeeded,
+        capture,
         frame_timeout: Duration::from_secs(1),
         grasp_box_margin: cfg.model.grasp_box_margin,
     }
@@ -78,9 +80,15 @@ fn run(second: PixelBox) -> (serde_json::Value, Vec<f64>, f64) {
         ..Default::default()
     })
     .unwrap();
-    let p =
-        Pipeline::start(perception(&cfg, second), Box::new(client(&cfg, &server)), arm, None, Default::default(), None)
-            .unwrap();
+    let p = Pipeline::start(
+        perception(&cfg, second, CapturePose::NotNeeded),
+        Box::new(client(&cfg, &server)),
+        arm,
+        None,
+        Default::default(),
+        None,
+    )
+    .unwrap();
     let r = grasp(&p.handle, "cup", true);
     p.shutdown();
     let rec = r.fields["result"].clone();
@@ -129,4 +137,45 @@ fn a_second_look_that_finds_the_named_object_elsewhere_puts_the_held_one_back() 
     assert_eq!(grippers.len(), 3, "{rec}");
     assert!(grippers[2] < 1.0 && grippers[2] == grippers[0], "{grippers:?}");
     assert_eq!(rec["motions"].as_array().unwrap().last().unwrap()["kind"], "home", "{rec}");
+}
+
+/// One command in the cell above with the arm's pose watched at capture, the fake arm waiting
+/// at `home` (metres, degrees).
+fn run_watched(home: [f32; 6]) -> serde_json::Value {
+    let cfg = config();
+    let [x, y, z, theta_x, theta_y, theta_z] = home;
+    let server = FakeKortexServer::start_local(FakeArmConfig {
+        time_scale: 0.02,
+        gripper_object_at: Some(common::OBJECT_AT),
+        home_pose: graspd::arm::kortex::proto::base::Pose { x, y, z, theta_x, theta_y, theta_z },
+        ..Default::default()
+    })
+    .unwrap();
+    let watch = CapturePose::Watched(std::sync::Arc::new(client(&cfg, &server)));
+    let p = Pipeline::start(
+        perception(&cfg, PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 }, watch),
+        Box::new(client(&cfg, &server)),
+        cfg.arm.clone(),
+        None,
+        Default::default(),
+        None,
+    )
+    .unwrap();
+    let r = grasp(&p.handle, "cup", true);
+    p.shutdown();
+    r.fields["result"].clone()
+}
+
+#[test]
+fn a_frame_with_the_gripper_over_the_table_is_refused_and_the_arm_stays_still() {
+    // Kinova's Home, 43 cm up over (0.46, 0): straight under the camera.
+    let rec = run_watched([0.457, 0.0013, 0.434, 90.0, 0.0, 90.0]);
+    assert_eq!(rec["outcome"], "refused", "{rec}");
+    assert_eq!(rec["stage"], "camera", "{rec}");
+    assert!(rec["reason"].as_str().unwrap().contains("the arm is in the camera's view"), "{rec}");
+    assert!(rec["bbox"].is_null(), "the model never ran: {rec}");
+    assert!(rec["motions"].as_array().is_none_or(|m| m.is_empty()), "{rec}");
+    // Parked aside, out of the view: the same command grasps.
+    let rec = run_watched([0.1, -0.45, 0.45, 180.0, 0.0, 90.0]);
+    assert_eq!(rec["outcome"], "succeeded", "{rec}");
 }

@@ -31,6 +31,10 @@ pub enum CapturePose {
     Fixed(Pose<Base, Tool>),
     /// Live: read from the arm right after the frame, on the control link.
     Measured(Arc<dyn ArmControl>),
+    /// Eye-to-hand, live: the arm's pose is read right after the frame, and a frame that shows
+    /// the gripper over the working image is refused (the arm hides the table it would grasp
+    /// from; its Home must leave the view clear). Geometry does not use the pose.
+    Watched(Arc<dyn ArmControl>),
 }
 
 /// The perception half of the pipeline (camera, model, geometry): runs on the
@@ -85,6 +89,26 @@ impl Perception {
                     return (None, None);
                 }
             },
+            CapturePose::Watched(control) => {
+                let tool = match control.measured_pose() {
+                    Ok(p) => p,
+                    Err(e) => {
+                        rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
+                        return (None, None);
+                    }
+                };
+                if let Some(px) = self.geometry.gripper_in_view(&tool) {
+                    let t = tool.translation();
+                    let why = format!(
+                        "the arm is in the camera's view: the gripper at ({:.3}, {:.3}, {:.3}) m shows at ({:.0}, {:.0}) px, \
+                         over the working image; send it Home, out of the view, and ask again",
+                        t.x, t.y, t.z, px.x, px.y
+                    );
+                    rec.end(Outcome::Refused, Stage::Camera, why);
+                    return (None, None);
+                }
+                None
+            }
         };
         let now = monotonic_now();
         // Recorded frames carry their original timestamps: an age only means something

@@ -15,6 +15,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::grasp::GraspRect;
+use nalgebra::Vector2;
 
 pub mod extrinsics;
 pub mod frames;
@@ -259,11 +260,71 @@ impl Geometry {
         let cur = current_tool.or(arm_at_capture).map(grasp::tool_yaw).unwrap_or(0.0);
         pixel_to_pose(&self.intrinsics, &base_t_cam, &g, &self.options, cur)
     }
+
+    /// Eye-to-hand: where the gripper at `tool` shows in the working image, if it does. The
+    /// gripper is taken as a 150 mm square prism from the fingertips 355 mm back along the tool
+    /// axis (a 2F-85's fingers and body and a Gen3's last link); the first of its corners and
+    /// axis points that projects into the working image is returned, in camera pixels. Points
+    /// more than ~56° off the optical axis are skipped: the distortion polynomial folds there.
+    /// Always `None` eye-in-hand (the camera rides on the arm).
+    pub fn gripper_in_view(&self, tool: &Pose<Base, Tool>) -> Option<Vector2<f64>> {
+        const HALF_M: f64 = 0.075;
+        const BACK_M: [f64; 4] = [0.0, 0.065, 0.155, 0.355];
+        let Extrinsics::EyeToHand { base_t_camera } = &self.extrinsics else { return None };
+        let camera_t_base = base_t_camera.inverse();
+        let m = &self.working;
+        let (x0, y0, side) = (m.x0 as f64, m.y0 as f64, m.side as f64);
+        let tip = self.options.tcp_offset_m;
+        let offsets = [(0.0, 0.0), (-HALF_M, -HALF_M), (-HALF_M, HALF_M), (HALF_M, -HALF_M), (HALF_M, HALF_M)];
+        BACK_M
+            .iter()
+            .flat_map(|back| offsets.iter().map(move |(dx, dy)| Point::<Tool>::xyz(*dx, *dy, tip - back)))
+            .find_map(|p| {
+                let c = camera_t_base.transform_point(&tool.transform_point(&p)).p;
+                if c.z <= 0.0 || (c.x / c.z).hypot(c.y / c.z) > 1.5 {
+                    return None;
+                }
+                let px = self.intrinsics.project(&c.coords)?;
+                (px.x >= x0 && px.x < x0 + side && px.y >= y0 && px.y < y0 + side).then_some(px)
+            })
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_gripper_is_in_a_fixed_cameras_view_only_under_it() {
+        // 640 x 480, f = 500 px, 0.8 m straight above (0.45, 0) looking down.
+        let intrinsics = Intrinsics {
+            width: 640,
+            height: 480,
+            fx: 500.0,
+            fy: 500.0,
+            cx: 320.0,
+            cy: 240.0,
+            skew: 0.0,
+            dist: Distortion::default(),
+        };
+        let base_t_camera =
+            Pose::from_parts(frames::rot_x(std::f64::consts::PI), nalgebra::Vector3::new(0.45, 0.0, 0.8));
+        let g = Geometry {
+            intrinsics,
+            extrinsics: Extrinsics::EyeToHand { base_t_camera },
+            working: WorkingImageMap::new(RoiSpec::Centred, 640, 480, 416).unwrap(),
+            options: GeometrySettings::default().options(),
+        };
+        let over = Pose::top_down(0.45, 0.0, 0.25, 0.0);
+        let px = g.gripper_in_view(&over).expect("right under the camera");
+        assert!((px - nalgebra::Vector2::new(320.0, 240.0)).norm() < 1.0, "{px}");
+        // 0.5 m aside at the table's edge: the corners the camera sees lie outside the working image.
+        assert_eq!(g.gripper_in_view(&Pose::top_down(0.45, 0.5, 0.3, 0.0)), None);
+        // Behind the camera's plane (above it): never in view.
+        assert_eq!(g.gripper_in_view(&Pose::top_down(0.45, 0.0, 1.2, 0.0)), None);
+        let wrist = Geometry { extrinsics: Extrinsics::EyeInHand { tool_t_camera: Pose::identity() }, ..g };
+        assert_eq!(wrist.gripper_in_view(&over), None);
+    }
 
     #[test]
     fn defaults_validate() {

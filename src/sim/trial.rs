@@ -279,7 +279,7 @@ pub fn run_trials(
             (Extrinsics::EyeInHand { tool_t_camera: cell.tool_t_camera }, CapturePose::Measured(Arc::new(connect()?)))
         }
         HandEyeSetup::EyeToHand => {
-            (Extrinsics::EyeToHand { base_t_camera: cell.base_t_camera }, CapturePose::NotNeeded)
+            (Extrinsics::EyeToHand { base_t_camera: cell.base_t_camera }, CapturePose::Watched(Arc::new(connect()?)))
         }
     };
     let geometry = Geometry {

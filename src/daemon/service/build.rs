@@ -41,7 +41,8 @@ pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Sta
     let motion: Box<dyn ArmMotion + Send> =
         if dry_run { Box::new(DryRunArm::<KortexClient>::new(None)) } else { Box::new(connect()?) };
     let capture = match (cfg.geometry.mode, &control) {
-        (HandEyeSetup::EyeToHand, _) => CapturePose::NotNeeded,
+        (HandEyeSetup::EyeToHand, Some(c)) => CapturePose::Watched(c.clone()),
+        (HandEyeSetup::EyeToHand, None) => CapturePose::NotNeeded,
         (HandEyeSetup::EyeInHand, Some(c)) => CapturePose::Measured(c.clone()),
         (HandEyeSetup::EyeInHand, None) => match &cfg.dry_run.capture_pose {
             Some(p) => CapturePose::Fixed(p.to_pose()?),
