@@ -70,18 +70,24 @@ fn perception(cfg: &graspd::config::Config, second: PixelBox, capture: CapturePo
     }
 }
 
-fn run(second: PixelBox) -> (serde_json::Value, Vec<f64>, f64) {
+/// One "cup" command in the cell above against the fake arm, which waits at `home` (its
+/// default Home when `None`); `watched`: the arm's pose is read with the frame.
+fn command(
+    second: PixelBox,
+    arm: graspd::arm::ArmSettings,
+    home: Option<graspd::arm::kortex::proto::base::Pose>,
+    watched: bool,
+) -> serde_json::Value {
     let cfg = config();
-    let mut arm = cfg.arm.clone();
-    arm.lift_check_m = 0.05;
-    let server = FakeKortexServer::start_local(FakeArmConfig {
-        time_scale: 0.02,
-        gripper_object_at: Some(common::OBJECT_AT),
-        ..Default::default()
-    })
-    .unwrap();
+    let mut fake = FakeArmConfig { time_scale: 0.02, gripper_object_at: Some(common::OBJECT_AT), ..Default::default() };
+    if let Some(home) = home {
+        fake.home_pose = home;
+    }
+    let server = FakeKortexServer::start_local(fake).unwrap();
+    let capture =
+        if watched { CapturePose::Watched(std::sync::Arc::new(client(&cfg, &server))) } else { CapturePose::NotNeeded };
     let p = Pipeline::start(
-        perception(&cfg, second, CapturePose::NotNeeded),
+        perception(&cfg, second, capture),
         Box::new(client(&cfg, &server)),
         arm,
         None,
@@ -91,7 +97,13 @@ fn run(second: PixelBox) -> (serde_json::Value, Vec<f64>, f64) {
     .unwrap();
     let r = grasp(&p.handle, "cup", true);
     p.shutdown();
-    let rec = r.fields["result"].clone();
+    r.fields["result"].clone()
+}
+
+fn run(second: PixelBox) -> (serde_json::Value, Vec<f64>, f64) {
+    let mut arm = config().arm;
+    arm.lift_check_m = 0.05;
+    let rec = command(second, arm, None, false);
     let zs: Vec<f64> = rec["motions"]
         .as_array()
         .unwrap()
@@ -139,31 +151,12 @@ fn a_second_look_that_finds_the_named_object_elsewhere_puts_the_held_one_back() 
     assert_eq!(rec["motions"].as_array().unwrap().last().unwrap()["kind"], "home", "{rec}");
 }
 
-/// One command in the cell above with the arm's pose watched at capture, the fake arm waiting
-/// at `home` (metres, degrees).
+/// The cell above with the arm's pose watched at capture, the fake arm waiting at `home`
+/// (metres, degrees).
 fn run_watched(home: [f32; 6]) -> serde_json::Value {
-    let cfg = config();
     let [x, y, z, theta_x, theta_y, theta_z] = home;
-    let server = FakeKortexServer::start_local(FakeArmConfig {
-        time_scale: 0.02,
-        gripper_object_at: Some(common::OBJECT_AT),
-        home_pose: graspd::arm::kortex::proto::base::Pose { x, y, z, theta_x, theta_y, theta_z },
-        ..Default::default()
-    })
-    .unwrap();
-    let watch = CapturePose::Watched(std::sync::Arc::new(client(&cfg, &server)));
-    let p = Pipeline::start(
-        perception(&cfg, PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 }, watch),
-        Box::new(client(&cfg, &server)),
-        cfg.arm.clone(),
-        None,
-        Default::default(),
-        None,
-    )
-    .unwrap();
-    let r = grasp(&p.handle, "cup", true);
-    p.shutdown();
-    r.fields["result"].clone()
+    let home = graspd::arm::kortex::proto::base::Pose { x, y, z, theta_x, theta_y, theta_z };
+    command(PixelBox { x1: 150, y1: 150, x2: 260, y2: 260 }, config().arm, Some(home), true)
 }
 
 #[test]

@@ -67,6 +67,41 @@ pub struct Perceived {
 }
 
 impl Perception {
+    /// The tool pose geometry needs for the frame just taken (`None` where it needs none), or
+    /// why the command ends: the arm's pose could not be read, or (eye-to-hand, watched) the
+    /// gripper shows over the working image.
+    fn capture_pose(&self) -> Result<Option<Pose<Base, Tool>>, (Outcome, Stage, String)> {
+        let read = |control: &Arc<dyn ArmControl>| {
+            control
+                .measured_pose()
+                .map_err(|e| (Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}")))
+        };
+        match &self.capture {
+            CapturePose::NotNeeded => Ok(None),
+            CapturePose::Fixed(p) => Ok(Some(*p)),
+            CapturePose::Measured(control) => read(control).map(Some),
+            CapturePose::Watched(control) => {
+                let tool = read(control)?;
+                match self.geometry.gripper_in_view(&tool) {
+                    // Geometry does not use the pose eye-to-hand.
+                    None => Ok(None),
+                    Some(px) => {
+                        let t = tool.translation();
+                        Err((
+                            Outcome::Refused,
+                            Stage::Camera,
+                            format!(
+                                "the arm is in the camera's view: the gripper at ({:.3}, {:.3}, {:.3}) m shows at \
+                                 ({:.0}, {:.0}) px, over the working image; send it Home, out of the view, and ask again",
+                                t.x, t.y, t.z, px.x, px.y
+                            ),
+                        ))
+                    }
+                }
+            }
+        }
+    }
+
     /// Frame → model → pose. Fills `rec`; returns the grasp target, or `None`
     /// with `rec` ended at the failing stage. The working image is returned in
     /// both cases when a frame was taken, for the annotated image.
@@ -79,35 +114,11 @@ impl Perception {
                 return (None, None);
             }
         };
-        let capture = match &self.capture {
-            CapturePose::NotNeeded => None,
-            CapturePose::Fixed(p) => Some(*p),
-            CapturePose::Measured(control) => match control.measured_pose() {
-                Ok(p) => Some(p),
-                Err(e) => {
-                    rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
-                    return (None, None);
-                }
-            },
-            CapturePose::Watched(control) => {
-                let tool = match control.measured_pose() {
-                    Ok(p) => p,
-                    Err(e) => {
-                        rec.end(Outcome::Failed, Stage::Arm, format!("reading the arm pose at capture time: {e}"));
-                        return (None, None);
-                    }
-                };
-                if let Some(px) = self.geometry.gripper_in_view(&tool) {
-                    let t = tool.translation();
-                    let why = format!(
-                        "the arm is in the camera's view: the gripper at ({:.3}, {:.3}, {:.3}) m shows at ({:.0}, {:.0}) px, \
-                         over the working image; send it Home, out of the view, and ask again",
-                        t.x, t.y, t.z, px.x, px.y
-                    );
-                    rec.end(Outcome::Refused, Stage::Camera, why);
-                    return (None, None);
-                }
-                None
+        let capture = match self.capture_pose() {
+            Ok(p) => p,
+            Err((outcome, stage, why)) => {
+                rec.end(outcome, stage, why);
+                return (None, None);
             }
         };
         let now = monotonic_now();

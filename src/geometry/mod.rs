@@ -222,6 +222,15 @@ pub struct Geometry {
     pub options: PixelToPoseOptions,
 }
 
+/// The gripper's outline along the tool axis (a Robotiq 2F-85 on a Gen3), metres: what a
+/// fixed camera can see of the arm ([`Geometry::gripper_in_view`]) and what the simulated
+/// camera draws (`sim::world::GripperModel::solids`). Fingers from tip to body, the body's
+/// height and half its width across the fingers, the last link's length above it.
+pub const GRIPPER_FINGER_M: f64 = 0.065;
+pub const GRIPPER_BODY_M: f64 = 0.09;
+pub const GRIPPER_HALF_WIDTH_M: f64 = 0.075;
+pub const WRIST_LINK_M: f64 = 0.2;
+
 impl Geometry {
     /// Loads both files and checks them against the camera's negotiated size and the mode.
     pub fn load(settings: &GeometrySettings, cam_width: u32, cam_height: u32) -> Result<Self, GeometryError> {
@@ -268,8 +277,13 @@ impl Geometry {
     /// more than ~56° off the optical axis are skipped: the distortion polynomial folds there.
     /// Always `None` eye-in-hand (the camera rides on the arm).
     pub fn gripper_in_view(&self, tool: &Pose<Base, Tool>) -> Option<Vector2<f64>> {
-        const HALF_M: f64 = 0.075;
-        const BACK_M: [f64; 4] = [0.0, 0.065, 0.155, 0.355];
+        const HALF_M: f64 = GRIPPER_HALF_WIDTH_M;
+        const BACK_M: [f64; 4] = [
+            0.0,
+            GRIPPER_FINGER_M,
+            GRIPPER_FINGER_M + GRIPPER_BODY_M,
+            GRIPPER_FINGER_M + GRIPPER_BODY_M + WRIST_LINK_M,
+        ];
         let Extrinsics::EyeToHand { base_t_camera } = &self.extrinsics else { return None };
         let camera_t_base = base_t_camera.inverse();
         let m = &self.working;

@@ -57,10 +57,11 @@ impl GripperModel {
     /// link 200 mm up. Drawn by the simulated camera, never collided with (the envelope
     /// check keeps the tool above the table, and the fingers' own contacts are modelled).
     pub fn solids(&self, tool: &Pose<Base, Tool>, position: f64) -> Vec<Solid> {
-        const FINGER_M: f64 = 0.065;
-        const BODY_HALF: [f64; 3] = [0.075, 0.035, 0.045];
+        use crate::geometry::{
+            GRIPPER_BODY_M, GRIPPER_FINGER_M as FINGER_M, GRIPPER_HALF_WIDTH_M, WRIST_LINK_M as LINK_M,
+        };
+        const BODY_HALF: [f64; 3] = [GRIPPER_HALF_WIDTH_M, 0.035, GRIPPER_BODY_M / 2.0];
         const LINK_R_M: f64 = 0.045;
-        const LINK_M: f64 = 0.2;
         let (c, u, _, down) = self.frame(tool);
         let up = -down;
         let yaw = u.y.atan2(u.x);
