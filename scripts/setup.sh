@@ -77,6 +77,14 @@ for q in fp32 int8; do
       --verify-image firmware_config/recorded-sim/frame_000.png --verify-object cup 2>&1 | tail -n 1
   fi
 done
+# The kind check (docs/trained-model.md): a crop classifier trained apart from the model,
+# committed in models/trained/kind-check; exported with the verify cases graspd checks on load.
+kc=models/trained/kind-check
+if [ ! -e target/models/kind-check/manifest.json ] || [ "$kc/weights.safetensors" -nt target/models/kind-check/manifest.json ] \
+  || [ models/vcot/kind_check.py -nt target/models/kind-check/manifest.json ]; then
+  step "kind check: target/models/kind-check"
+  .venv/bin/python models/train_kind_check.py export --weights "$kc" --out target/models/kind-check
+fi
 
 step "cargo build"
 cargo build --locked 2>&1 | tail -n 3

@@ -375,6 +375,9 @@ impl Config {
             }
         };
         fix(&mut self.model.package);
+        if let Some(p) = self.model.kind_check.as_mut() {
+            fix(p);
+        }
         fix(&mut self.geometry.intrinsics_path);
         fix(&mut self.geometry.extrinsics_path);
         fix(&mut self.camera.recorded_dir);

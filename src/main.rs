@@ -94,6 +94,14 @@ enum SimCmd {
         /// fingers hide part of what they hold, as on a real cell.
         #[arg(long)]
         draw_gripper: bool,
+        /// The kind check's package (`off`: none; default: the config's `[model] kind_check`):
+        /// refuse a box that does not look like the named kind.
+        #[arg(long)]
+        kind_check: Option<String>,
+        /// `[model] kind_check_min_probability` for these trials (0: record, refuse nothing;
+        /// default: the config's).
+        #[arg(long)]
+        kind_check_min_probability: Option<f64>,
         #[arg(long, default_value = DEFAULT_CONFIG)]
         config: PathBuf,
         #[arg(long)]
@@ -659,6 +667,8 @@ fn main() -> ExitCode {
             absent,
             lift_check,
             draw_gripper,
+            kind_check,
+            kind_check_min_probability,
             config,
             json,
         }) => (|| {
@@ -687,6 +697,12 @@ fn main() -> ExitCode {
                 absent,
                 lift_check_m: lift_check,
                 draw_gripper,
+                kind_check: match kind_check.as_deref() {
+                    None => cfg.model.kind_check.clone(),
+                    Some("off") => None,
+                    Some(p) => Some(PathBuf::from(p)),
+                },
+                kind_check_min_probability: kind_check_min_probability.unwrap_or(cfg.model.kind_check_min_probability),
             };
             let r = trial::run_trials(&cfg, &opts, model)?;
             if json {

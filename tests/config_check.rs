@@ -295,6 +295,9 @@ fn counts_and_durations_are_bounded() {
         ("working_size = 416", "working_size = 1000000000", "geometry.working_size"),
         ("undistort_max_iter", "undistort_max_iter = 4000000000", "geometry.undistort_max_iter"),
         ("long_press_ms", "long_press_ms = 99999999999", "commands.button.long_press_ms"),
+        // A threshold of 1 would refuse every box, NaN none.
+        ("kind_check_min_probability", "kind_check_min_probability = 1.0", "model.kind_check_min_probability"),
+        ("kind_check_min_probability", "kind_check_min_probability = nan", "model.kind_check_min_probability"),
     ] {
         let text = edit(&shipped(), from, to);
         let errs = errors_of(&text);
@@ -319,6 +322,8 @@ fn config_in(dir: &Path) -> String {
     std::fs::write(dir.join("pw"), "admin\n").unwrap();
     let pkg = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/packages/tiny-mlp-fp32");
     let text = edit(&shipped(), "package =", &format!("package = {:?}", pkg.display().to_string()));
+    let kind = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/models/kind-check");
+    let text = edit(&text, "kind_check =", &format!("kind_check = {:?}", kind.display().to_string()));
     let text = edit(&text, "systemd_credential", "password_file = \"pw\"");
     let text = edit(&text, "recorded_dir", "recorded_dir = \"frames\"");
     edit(&text, "frames = \"recorded-sim\"", "frames = \"frames\"")
@@ -335,6 +340,7 @@ fn every_named_file_is_checked_at_its_key() {
     Config::load_and_check_files(&path).expect("every file is there");
     let cases = [
         ("package =", "package = \"no-such-package\"", "model.package"),
+        ("kind_check =", "kind_check = \"no-such-kind-check\"", "model.kind_check"),
         ("intrinsics_path", "intrinsics_path = \"missing.yaml\"", "geometry.intrinsics_path"),
         ("extrinsics_path", "extrinsics_path = \"intrinsics.yaml\"", "geometry.extrinsics_path"),
         ("frames = \"frames\"", "frames = \"nothing-here\"", "dry_run.frames"),
@@ -375,12 +381,14 @@ fn every_named_file_is_checked_at_its_key() {
 fn every_relative_path_resolves_against_the_config_folder() {
     let base = Path::new("/etc/graspd-test");
     let text = edit(&shipped(), "package =", "package = \"models/pkg\"");
+    let text = edit(&text, "kind_check =", "kind_check = \"models/kind\"");
     let text = edit(&text, "systemd_credential", "password_file = \"secrets/pw\"");
     let text = edit(&text, "model_path", "model_path = \"voice/en-us\"");
     let text =
         insert_after(&text, "busy_policy", "tcp_listen = \"127.0.0.1:7010\"\ntcp_token_file = \"secrets/token\"");
     let c = Config::from_str_at(&text, &base.join("graspd.toml")).unwrap();
     assert_eq!(c.model.package, base.join("models/pkg"));
+    assert_eq!(c.model.kind_check.as_deref(), Some(base.join("models/kind").as_path()));
     assert_eq!(c.geometry.intrinsics_path, base.join("intrinsics.yaml"));
     assert_eq!(c.geometry.extrinsics_path, base.join("extrinsics.yaml"));
     assert_eq!(c.camera.recorded_dir, base.join("recorded-sim"));

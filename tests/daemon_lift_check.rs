@@ -67,6 +67,7 @@ fn perception(cfg: &graspd::config::Config, second: PixelBox, capture: CapturePo
         capture,
         frame_timeout: Duration::from_secs(1),
         grasp_box_margin: cfg.model.grasp_box_margin,
+        kind_check: None,
     }
 }
 

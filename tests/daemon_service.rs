@@ -118,6 +118,47 @@ fn bad_model_output_and_unreachable_poses_never_move_the_arm() {
     p.shutdown();
 }
 
+/// The kind check refuses a box that looks like another kind before any pose is planned (the
+/// arm stays still), lets a box of the named kind through to the grasp, and a check that cannot
+/// answer fails the command rather than passing it.
+#[test]
+fn the_kind_check_refuses_a_box_of_another_kind_and_the_arm_stays_still() {
+    use graspd::model::kind_check::{FakeKindClassifier, KindCheck, KindManifest, VerifyCase, FORMAT};
+    let cfg = config();
+    let server = fake_arm(0.02);
+    let manifest = KindManifest {
+        format: FORMAT.into(),
+        kinds: ["ball", "cup", "none"].iter().map(|s| s.to_string()).collect(),
+        none: "none".into(),
+        margin: 0.15,
+        module: "unused.pt".into(),
+        verify: vec![VerifyCase { bbox: [0, 0, 9, 9], probabilities: vec![0.3, 0.3, 0.4] }],
+    };
+    // "ball" on a box that looks like a cup; then a cup that looks like a cup; then no answer.
+    let fake =
+        FakeKindClassifier { answers: vec![vec![0.03, 0.95, 0.02], vec![0.01, 0.98, 0.01]].into(), crops: vec![] };
+    let mut perception = perception(&cfg, (0..3).map(|_| answer(208.0, 208.0, 40.0)).collect());
+    perception.kind_check = Some(KindCheck::new(manifest, Box::new(fake), 0.1));
+    let p = common::live_pipeline(&cfg, &server, perception);
+    let r = grasp(&p.handle, "ball", true);
+    let rec = &r.fields["result"];
+    assert_eq!((rec["outcome"].as_str(), rec["stage"].as_str()), (Some("refused"), Some("model")), "{rec}");
+    let why = rec["reason"].as_str().unwrap();
+    assert!(why.contains("looks like a cup (p 0.95), not a ball (p 0.03"), "{why}");
+    assert_eq!(rec["kind_check"]["seen"], "cup", "{rec}");
+    assert!(rec["pose"].is_null() && server.motion_frames().is_empty(), "a refused command planned or sent motion");
+    let r = grasp(&p.handle, "red cup", true);
+    assert_eq!(r.fields["result"]["outcome"], "succeeded", "{}", r.to_human());
+    assert_eq!(r.fields["result"]["kind_check"]["passed"], true);
+    let moved = server.motion_frames().len();
+    let r = grasp(&p.handle, "cup", true);
+    let rec = &r.fields["result"];
+    assert_eq!(rec["outcome"], "failed", "{rec}");
+    assert!(rec["reason"].as_str().unwrap().contains("the kind check failed"), "{rec}");
+    assert_eq!(server.motion_frames().len(), moved, "a failed kind check sent motion");
+    p.shutdown();
+}
+
 #[test]
 fn busy_is_refused_with_the_running_id_and_stop_stops_at_once() {
     let cfg = config();

@@ -43,6 +43,16 @@ impl Config {
                 }
             }
         }
+        if let Some(package) = &self.model.kind_check {
+            match crate::model::kind_check::KindManifest::load(package) {
+                Err(e) => fail("model.kind_check", e.to_string()),
+                Ok(m) => {
+                    if let Err(why) = readable(&m.module_path(package), None) {
+                        fail("model.kind_check", why);
+                    }
+                }
+            }
+        }
         if let Err(e) = crate::geometry::intrinsics::Intrinsics::load(&self.geometry.intrinsics_path) {
             fail("geometry.intrinsics_path", e.to_string());
         } else if let Err(why) = readable(&self.geometry.intrinsics_path, Some(MAX_TEXT_FILE)) {

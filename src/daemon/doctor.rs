@@ -116,6 +116,21 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         ))
     })();
     checks.push(row("model", model, false));
+    if let Some(package) = &cfg.model.kind_check {
+        // Loading runs the package's verify cases: graspd's crops through its module.
+        let t = Instant::now();
+        let kind = crate::model::kind_check::KindCheck::load(package, cfg.model.kind_check_min_probability)
+            .map(|k| {
+                format!(
+                    "{}: loaded and verified in {:.0?}, kinds {}",
+                    package.display(),
+                    t.elapsed(),
+                    k.kinds().join(", ")
+                )
+            })
+            .map_err(|e| e.to_string());
+        checks.push(row("kind check", kind, false));
+    }
 
     // Arm: a session, its state and faults. Read-only.
     let arm = (|| -> Result<String, String> {

@@ -19,6 +19,7 @@ use std::time::Duration;
 use crate::arm::{DryRunArm, KortexClient};
 use crate::config::Config;
 use crate::geometry::{Geometry, HandEyeSetup};
+use crate::model::kind_check::KindCheck;
 use pipeline::{CapturePose, GraspRecord, Perception};
 
 #[derive(Debug, thiserror::Error)]
@@ -98,7 +99,15 @@ pub fn build_perception(
         capture,
         frame_timeout: cfg.camera.read_timeout().max(Duration::from_millis(100)),
         grasp_box_margin: cfg.model.grasp_box_margin,
+        kind_check: load_kind_check(&cfg.model)?,
     })
+}
+
+/// The kind check `[model] kind_check` names, loaded (none when it names none).
+pub fn load_kind_check(model: &crate::model::ModelSettings) -> Result<Option<KindCheck>, DaemonError> {
+    let Some(package) = &model.kind_check else { return Ok(None) };
+    log::info!("loading the kind check {}", package.display());
+    Ok(Some(KindCheck::load(package, model.kind_check_min_probability)?))
 }
 
 /// Sets libtorch's thread count from `[runtime]` (0 = leave libtorch's default).

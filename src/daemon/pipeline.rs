@@ -16,6 +16,7 @@ use crate::clock::monotonic_now;
 use crate::geometry::{Base, Geometry, Point, Pose, Tool};
 use crate::model::check;
 use crate::model::decode::PixelBox;
+use crate::model::kind_check::KindCheck;
 use crate::model::{preprocess, GraspModel};
 
 pub use super::record::{
@@ -47,6 +48,8 @@ pub struct Perception {
     pub frame_timeout: Duration,
     /// `[model] grasp_box_margin`: the check of the model's answer before any pose is planned.
     pub grasp_box_margin: f64,
+    /// `[model] kind_check`: the second opinion on the model's box, when configured.
+    pub kind_check: Option<KindCheck>,
 }
 
 /// What the lift check compares: the first look's box of the named object and the grasp
@@ -165,6 +168,24 @@ impl Perception {
         if let Err(reason) = check::grasp_in_box(&out, self.grasp_box_margin) {
             rec.end(Outcome::Refused, Stage::Model, reason);
             return (None, Some(working));
+        }
+        if let Some(kind) = self.kind_check.as_mut() {
+            match kind.look(&working, &out.bbox, &rec.object) {
+                Ok(look) => {
+                    let failed = look.as_ref().is_some_and(|l| !l.passed);
+                    let reason = look.as_ref().map(|l| l.reason(&rec.object));
+                    rec.kind_check = look;
+                    if failed {
+                        rec.end(Outcome::Refused, Stage::Model, reason.unwrap_or_default());
+                        return (None, Some(working));
+                    }
+                }
+                // A check that cannot run does not pass: the arm stays still.
+                Err(e) => {
+                    rec.end(Outcome::Failed, Stage::Model, format!("the kind check failed: {e}"));
+                    return (None, Some(working));
+                }
+            }
         }
         let t = Instant::now();
         let gw = out.grasp;

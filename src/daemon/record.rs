@@ -12,6 +12,7 @@ use crate::arm::{CartesianSpeed, PlannedMotion};
 use crate::camera::PixelFormat;
 use crate::geometry::{Base, KortexPose, Pose, Tool};
 use crate::grasp::GraspRect;
+use crate::model::kind_check::KindLook;
 use crate::model::{CropRegion, PixelBox, QueryTimings};
 
 /// Where a command ended.
@@ -231,6 +232,8 @@ pub struct GraspRecord {
     pub steps_done: usize,
     /// Measured opening after closing (live arm), metres.
     pub gripper_opening_m: Option<f64>,
+    /// The kind check's reading of the model's box (`[model] kind_check`), when it ran.
+    pub kind_check: Option<KindLook>,
     /// The lift check's second look (`[arm] lift_check_m`), when it ran.
     pub lift_check: Option<LiftLook>,
     pub outcome: Outcome,
@@ -254,6 +257,7 @@ impl GraspRecord {
             motions: Vec::new(),
             steps_done: 0,
             gripper_opening_m: None,
+            kind_check: None,
             lift_check: None,
             outcome: Outcome::Refused,
             stage: None,

@@ -8,6 +8,7 @@
 
 pub mod check;
 pub mod decode;
+pub mod kind_check;
 pub mod manifest;
 pub mod preprocess;
 pub mod prompt;
@@ -106,6 +107,14 @@ pub struct ModelSettings {
     /// the box's longer side on each side, is refused (see [`check`]).
     #[serde(default = "check::default_box_margin")]
     pub grasp_box_margin: f64,
+    /// The kind check's package (`models/train_kind_check.py export`; see [`kind_check`]):
+    /// a classifier, trained apart from the VCoT model, that reads the model's box and refuses
+    /// a command whose box does not look like the kind it names. Absent: no kind check.
+    #[serde(default)]
+    pub kind_check: Option<PathBuf>,
+    /// The kind check refuses a box whose probability of the named kind is below this.
+    #[serde(default = "kind_check::default_min_probability")]
+    pub kind_check_min_probability: f64,
 }
 
 fn default_device() -> String {
@@ -131,6 +140,13 @@ impl ModelSettings {
         let m = self.grasp_box_margin;
         if !(m.is_finite() && m >= 0.0) {
             errs.push(("grasp_box_margin".into(), format!("{m} must be 0 or more")));
+        }
+        let p = self.kind_check_min_probability;
+        if !(p.is_finite() && (0.0..1.0).contains(&p)) {
+            errs.push(("kind_check_min_probability".into(), format!("{p} must be in [0, 1)")));
+        }
+        if self.kind_check.as_ref().is_some_and(|k| k.as_os_str().is_empty()) {
+            errs.push(("kind_check".into(), "must name a kind-check package folder (or be left out)".into()));
         }
         errs
     }

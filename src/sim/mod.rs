@@ -36,6 +36,8 @@ pub enum SimError {
     BadArgument(String),
     #[error(transparent)]
     Geometry(#[from] crate::geometry::GeometryError),
+    #[error(transparent)]
+    Model(#[from] crate::model::ModelError),
     #[error("cannot write {path}: {message}")]
     Write { path: PathBuf, message: String },
 }

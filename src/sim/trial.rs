@@ -26,6 +26,7 @@ use crate::config::Config;
 use crate::daemon::pipeline::{self, CapturePose, GraspRecord, Outcome, Perception};
 use crate::geometry::grasp::fold_half_turn;
 use crate::geometry::{Extrinsics, Geometry, HandEyeSetup, Pose};
+use crate::model::kind_check::{KindCheck, KindLook};
 use crate::model::GraspModel;
 
 pub struct TrialOptions {
@@ -48,6 +49,10 @@ pub struct TrialOptions {
     /// The camera draws the gripper and the wrist (eye-to-hand): the fingers then hide part
     /// of what they hold at the lift check's look, as on a real cell.
     pub draw_gripper: bool,
+    /// The kind check's package for these trials (`[model] kind_check`; None: no kind check).
+    pub kind_check: Option<PathBuf>,
+    /// `[model] kind_check_min_probability` for these trials (0: record the check, refuse nothing).
+    pub kind_check_min_probability: f64,
 }
 
 /// One command of a trial run.
@@ -65,6 +70,8 @@ pub struct TrialResult {
     /// Planned opening yaw against that grasp's (mod 180°), degrees.
     pub yaw_error_deg: Option<f64>,
     pub gripper_opening_mm: Option<f64>,
+    /// The kind check's reading of the model's box, when it ran.
+    pub kind_check: Option<KindLook>,
     /// The lift check's second look, when it ran.
     pub lift_check: Option<pipeline::LiftLook>,
     pub reason: Option<String>,
@@ -83,6 +90,8 @@ pub struct TrialReport {
     /// Of the missed: put back by the lift check.
     pub put_back: usize,
     pub refused: usize,
+    /// Of the refused: by the kind check.
+    pub kind_refused: usize,
     pub failed: usize,
     pub position_error_mm_median: Option<f64>,
     pub position_error_mm_p90: Option<f64>,
@@ -115,8 +124,13 @@ impl TrialReport {
             format!(", failed {}", self.failed)
         } else {
             format!(
-                ", refused {}, failed {}; position error median {} mm p90 {} mm; yaw error median {}° p90 {}°",
+                ", refused {}{}, failed {}; position error median {} mm p90 {} mm; yaw error median {}° p90 {}°",
                 self.refused,
+                if self.kind_refused > 0 {
+                    format!(" ({} by the kind check)", self.kind_refused)
+                } else {
+                    String::new()
+                },
                 self.failed,
                 f(self.position_error_mm_median),
                 f(self.position_error_mm_p90),
@@ -295,6 +309,10 @@ pub fn run_trials(
         capture,
         frame_timeout: Duration::from_secs(1),
         grasp_box_margin: cfg.model.grasp_box_margin,
+        kind_check: match &opts.kind_check {
+            Some(p) => Some(KindCheck::load(p, opts.kind_check_min_probability)?),
+            None => None,
+        },
     };
     if let Some(out) = &opts.out {
         std::fs::create_dir_all(out).map_err(io)?;
@@ -379,6 +397,7 @@ pub fn run_trials(
             position_error_mm,
             yaw_error_deg,
             gripper_opening_mm: rec.gripper_opening_m.map(|m| m * 1e3),
+            kind_check: rec.kind_check.clone(),
             lift_check: rec.lift_check.clone(),
             reason: rec.reason.clone(),
         });
@@ -412,6 +431,10 @@ pub fn run_trials(
         missed: count(Outcome::Missed),
         put_back: results.iter().filter(|r| r.lift_check.as_ref().is_some_and(|l| !l.held)).count(),
         refused: count(Outcome::Refused),
+        kind_refused: results
+            .iter()
+            .filter(|r| r.outcome == Outcome::Refused && r.kind_check.as_ref().is_some_and(|l| !l.passed))
+            .count(),
         failed: count(Outcome::Failed),
         position_error_mm_median: quantile(&pos, 0.5),
         position_error_mm_p90: quantile(&pos, 0.9),

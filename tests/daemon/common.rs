@@ -51,6 +51,7 @@ pub fn perception(cfg: &Config, outputs: Vec<Result<QueryOutput, ModelError>>) -
         capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
         frame_timeout: Duration::from_secs(1),
         grasp_box_margin: cfg.model.grasp_box_margin,
+        kind_check: None,
     }
 }
 
@@ -82,6 +83,8 @@ pub fn cell_config(dir: &Path, port: u16, dry_run: bool) -> PathBuf {
     set(&mut t, "camera", "source", "recorded".into());
     set(&mut t, "camera", "recorded_dir", abs("recorded"));
     set(&mut t, "model", "package", abs("../target/fixtures/packages/tiny-mlp-fp32"));
+    // The random-weight model's boxes are noise: the kind check would refuse every one.
+    t["model"].as_table_mut().unwrap().remove("kind_check");
     set(&mut t, "geometry", "intrinsics_path", abs("intrinsics.yaml"));
     set(&mut t, "geometry", "extrinsics_path", abs("extrinsics.yaml"));
     set(&mut t, "arm", "address", "127.0.0.1".into());

@@ -28,7 +28,8 @@ pub fn small_cell_config(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
         )
         .replace("working_size = 416", "working_size = 104")
         .replace("width = 640\nheight = 480", "width = 160\nheight = 120")
-        .replace("package = \"../target", &format!("package = \"{}/target", repo().display()));
+        .replace("package = \"../target", &format!("package = \"{}/target", repo().display()))
+        .replace("kind_check = \"../target", &format!("kind_check = \"{}/target", repo().display()));
     for (from, to) in extra {
         assert!(text.contains(from), "{from}");
         text = text.replace(from, to);

@@ -118,3 +118,60 @@ fn the_trained_model_picks_up_the_named_object_in_the_simulated_cell() {
         }
     }
 }
+
+fn kind_check_package() -> PathBuf {
+    let p = repo().join("target/models/kind-check");
+    assert!(p.join("manifest.json").exists(), "{}: run scripts/setup.sh (it exports the kind check)", p.display());
+    p
+}
+
+/// The trained kind check (`target/models/kind-check`) loads (graspd's crops of its verify
+/// cases give the exporter's probabilities), names each object of the demo scene by its true
+/// box, and refuses each box named as another kind.
+#[test]
+fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind() {
+    use graspd::geometry::HandEyeSetup;
+    use graspd::model::kind_check::KindCheck;
+    use graspd::model::preprocess::working_image_from;
+    use graspd::model::PixelBox;
+    use graspd::sim::{cell::CellViews, labels::working_boxes, Scene};
+
+    let cfg = graspd::config::Config::load(&repo().join("firmware_config/graspd.toml")).unwrap();
+    let cell = CellViews::from_config(&cfg).unwrap();
+    let scene = Scene::load(&repo().join("firmware_config/scenes/demo.toml")).unwrap();
+    let view = cell.nominal_view(HandEyeSetup::EyeInHand).view;
+    let frame = cell.renderer.render(&scene, &view, None);
+    let m = cell.map;
+    let working = working_image_from(&frame.rgb, m.x0, m.y0, m.side, m.working);
+    let mut check = KindCheck::load(&kind_check_package(), 0.1).unwrap();
+    let boxes = working_boxes(&frame, &m, scene.objects.len());
+    for (o, b) in scene.objects.iter().zip(&boxes) {
+        let ([x1, y1, x2, y2], _) = b.expect("every demo object is in view");
+        let bbox = PixelBox { x1: x1 as i64, y1: y1 as i64, x2: x2 as i64, y2: y2 as i64 };
+        let kind = o.kind.name();
+        let look = check.look(&working, &bbox, kind).unwrap().unwrap();
+        assert!(look.passed && look.seen == kind, "{kind}: {look:?}");
+        let other = if kind == "ball" { "cup" } else { "ball" };
+        let look = check.look(&working, &bbox, &format!("{} {other}", o.colour)).unwrap().unwrap();
+        assert!(!look.passed, "the {kind} named {other}: {look:?}");
+    }
+}
+
+/// The oracle's boxes are the true ones: the kind check, in the loop, must pass every one
+/// (eye-to-hand, where the views are oblique), so it costs the cell no right grasp there.
+#[test]
+fn the_kind_check_passes_every_true_box_in_the_simulated_cell() {
+    let out = graspd()
+        .args(["sim", "trial", "--setup", "eye-to-hand", "--trials", "6", "--seed", "9002", "--json"])
+        .arg("--kind-check")
+        .arg(kind_check_package())
+        .arg("--config")
+        .arg(repo().join("firmware_config/graspd.toml"))
+        .output()
+        .unwrap();
+    let t = json(out, "sim trial --kind-check");
+    assert_eq!(t["success_rate"].as_f64().unwrap(), 1.0, "{t}");
+    for r in t["results"].as_array().unwrap() {
+        assert_eq!(r["kind_check"]["passed"], true, "{r}");
+    }
+}

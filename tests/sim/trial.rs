@@ -33,6 +33,8 @@ fn oracle_checking(
         absent,
         lift_check_m,
         draw_gripper,
+        kind_check: None,
+        kind_check_min_probability: 0.1,
     };
     let r = run_trials(&cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.

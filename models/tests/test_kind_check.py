@@ -1,0 +1,101 @@
+"""Tests of models/vcot/kind_check.py: the crop graspd reproduces, the trainer, the export.
+
+Run: .venv/bin/python -m pytest models/tests/test_kind_check.py -q
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, ImageDraw
+
+from vcot import kind_check as kc
+
+torch.set_num_threads(1)
+
+
+def test_the_crop_window_is_graspds():
+    # src/model/kind_check.rs `the_crop_window_is_the_trainers` asserts the same integers.
+    assert kc.crop_window((336, 244, 400, 304)) == (326, 232, 85)
+    assert kc.crop_window((0, 0, 3, 3)) == (-2, -2, 8)
+    assert kc.crop_window((380, 380, 415, 415)) == (375, 375, 47)
+
+
+def test_a_crop_off_the_image_is_black_there():
+    img = np.full((416, 416, 3), (200, 10, 10), dtype=np.uint8)
+    c = kc.square_crop(img, (380, 380, 415, 415))
+    assert c.shape == (3, 47, 47)
+    assert c[:, 0, 0].tolist() == [200, 10, 10]
+    assert c[:, 46, 46].tolist() == [0, 0, 0]
+
+
+def _dataset(root: Path, n: int) -> Path:
+    """Working images with a red disc ("ball") and a blue rectangle ("box") each."""
+    (root / "images").mkdir(parents=True)
+    lines = []
+    for i in range(n):
+        img = Image.new("RGB", (416, 416), (150, 140, 130))
+        d = ImageDraw.Draw(img)
+        bx, by = 40 + 11 * i, 60 + 7 * i
+        d.ellipse((bx, by, bx + 50, by + 50), fill=(200, 30, 30))
+        rx, ry = 250 - 5 * i, 250
+        d.rectangle((rx, ry, rx + 70, ry + 35), fill=(30, 40, 200))
+        img.save(root / "images" / f"{i:03d}.png")
+        lines.append({"image": f"images/{i:03d}.png", "kind": "ball", "box": [bx, by, bx + 50, by + 50]})
+        lines.append({"image": f"images/{i:03d}.png", "kind": "box", "box": [rx, ry, rx + 70, ry + 35]})
+    (root / "labels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    return root
+
+
+def test_extract_train_export_tells_the_kinds_apart(tmp_path):
+    data = _dataset(tmp_path / "data", 12)
+    cache = tmp_path / "cache.pt"
+    kc.extract([data], cache, jitters=3, seed=0, jobs=1)
+    c = torch.load(cache)
+    assert c["kinds"] == ["ball", "box", "none"]
+    assert c["x"].shape[1:] == (3, kc.INPUT, kc.INPUT) and c["x"].dtype == torch.uint8
+    # 12 images x 2 labels x 3 crops, and a bare-table crop per image where one fits.
+    assert (c["y"] < 2).sum() == 72 and (c["y"] == 2).sum() > 0
+    meta = kc.train(cache, tmp_path / "w", epochs=6, batch=16, lr=3e-3, seed=0, width=8)
+    assert meta["kinds"] == ["ball", "box", "none"]
+    kc.export(tmp_path / "w", tmp_path / "pkg")
+    manifest = json.loads((tmp_path / "pkg" / "manifest.json").read_text())
+    assert manifest["format"] == kc.FORMAT and manifest["kinds"] == ["ball", "box", "none"]
+    module = torch.jit.load(str(tmp_path / "pkg" / "kind_check.pt"))
+    img = np.asarray(Image.open(data / "images" / "005.png").convert("RGB"))
+    with torch.no_grad():
+        ball = module(kc.square_crop(img, (95, 95, 145, 145)))
+        box = module(kc.square_crop(img, (225, 250, 295, 285)))
+    assert abs(float(ball.sum()) - 1.0) < 1e-5
+    assert int(ball.argmax()) == 0 and int(box.argmax()) == 1, (ball, box)
+
+
+def test_export_refuses_a_folder_of_another_format(tmp_path):
+    kc.random_weights(tmp_path / "w", ["ball", "none"])
+    cfg = json.loads((tmp_path / "w" / "config.json").read_text())
+    cfg["format"] = "something-else"
+    (tmp_path / "w" / "config.json").write_text(json.dumps(cfg))
+    try:
+        kc.export(tmp_path / "w", tmp_path / "pkg")
+    except SystemExit as e:
+        assert "format" in str(e)
+    else:
+        raise AssertionError("export accepted another format")
+
+
+def test_sweep_drops_the_commands_a_threshold_refuses(tmp_path):
+    look = lambda p: {"named": "ball", "p_named": p, "seen": "cup", "p_seen": 0.9, "passed": True}  # noqa: E731
+    results = [
+        {"trial": 0, "success": True, "wrong_object": False, "kind_check": look(0.9)},
+        {"trial": 1, "success": False, "wrong_object": True, "kind_check": look(0.04)},
+        {"trial": 2, "success": True, "wrong_object": False, "kind_check": look(0.15)},
+        {"trial": 3, "success": False, "wrong_object": False, "kind_check": None},
+    ]
+    (tmp_path / "t.json").write_text(json.dumps({"results": results}))
+    rows = kc.sweep(tmp_path / "t.json", [0.0, 0.05, 0.2])
+    assert [(r["success"], r["wrong_object"], r["kind_refused"], r["right_refused"]) for r in rows] == [
+        (2, 1, 0, 0), (2, 0, 1, 0), (1, 0, 2, 1)]
+    assert rows[1]["wrong_refused"] == [1]

@@ -1,0 +1,395 @@
+"""The kind check: a small crop classifier that tells what kind of object a box shows.
+
+Why it exists: the VCoT model sometimes grounds a name on a neighbour (in the simulated cell's
+eye-to-hand trials, "ball" on a yellow cup seen obliquely) and is as sure of it as of a right
+box, and its own second look repeats the mistake; no check built on the same model separated
+those boxes (docs/trained-model.md). This classifier is trained apart from it, on the
+working image at full resolution around the box (the VCoT model sees the whole scene as 8 x 8
+patches), so its errors are not the model's. graspd runs it on the model's detect box and
+refuses the command when the box does not look like the kind the operator named.
+
+The exported package is one TorchScript module and a manifest:
+
+    forward(crop: uint8 [3, H, W]) -> float32 [K]   (probabilities over manifest["kinds"])
+
+The crop is cut by the caller (graspd's Rust, or `square_crop` here, which agree pixel for
+pixel: integer indices, zeros outside the image); resizing and normalising happen inside the
+module, so training and graspd feed it the same numbers.
+
+Commands (`python models/train_kind_check.py --help`):
+
+    extract: labels.jsonl datasets -> a crop cache (.pt): jittered boxes of every label, and
+             boxes on the bare table ("none")
+    train:   the cache -> weights (weights.safetensors, config.json with the held-out accuracy per kind)
+    export:  weights -> package (kind_check.pt, manifest.json), checked against the Python module
+    sweep:   a trial run recorded with threshold 0 -> what each threshold would have refused
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from PIL import Image
+from safetensors.torch import load_file, save_file
+
+FORMAT = "graspd-kind-check-1"
+NONE = "none"
+#: The side the module resizes every crop to.
+INPUT = 48
+#: The crop is the box's longer side grown by this much on each side, so the classifier sees
+#: the object's outline and a little table.
+MARGIN = 0.15
+
+
+def crop_window(box: tuple[int, int, int, int], margin: float = MARGIN) -> tuple[int, int, int]:
+    """The square crop of an inclusive working-image box: (x0, y0, side). graspd computes the
+    same integers (src/model/kind_check.rs, `crop_window`): floor(v + 0.5) rounding, no
+    banker's rounding."""
+    x1, y1, x2, y2 = box
+    w, h = x2 - x1 + 1, y2 - y1 + 1
+    side = max(8, int(math.floor(max(w, h) * (1.0 + 2.0 * margin) + 0.5)))
+    cx, cy = (x1 + x2 + 1) / 2.0, (y1 + y2 + 1) / 2.0
+    return int(math.floor(cx - side / 2.0 + 0.5)), int(math.floor(cy - side / 2.0 + 0.5)), side
+
+
+def square_crop(img: np.ndarray, box: tuple[int, int, int, int], margin: float = MARGIN) -> torch.Tensor:
+    """uint8 [3, side, side]: the crop of an HxWx3 uint8 image, zeros where it leaves the image."""
+    x0, y0, side = crop_window(box, margin)
+    h, w = img.shape[:2]
+    out = np.zeros((side, side, 3), dtype=np.uint8)
+    sx0, sy0, sx1, sy1 = max(0, x0), max(0, y0), min(w, x0 + side), min(h, y0 + side)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = img[sy0:sy1, sx0:sx1]
+    return torch.from_numpy(out).permute(2, 0, 1).contiguous()
+
+
+def resize_input(crop: torch.Tensor) -> torch.Tensor:
+    """uint8 [3, H, W] -> float [1, 3, INPUT, INPUT] in [-1, 1] (what the network reads)."""
+    x = crop.unsqueeze(0).to(torch.float32)
+    x = F.interpolate(x, size=(INPUT, INPUT), mode="bilinear", align_corners=False, antialias=True)
+    return x / 127.5 - 1.0
+
+
+class KindNet(nn.Module):
+    """Five 3x3 convolutions (batch-normed, strided down to 6x6), global average, one linear
+    layer: 0.2 M parameters, ~1 ms a crop on one core."""
+
+    def __init__(self, kinds: int, width: int = 32):
+        super().__init__()
+        w = width
+        chans = [(3, w, 2), (w, 2 * w, 2), (2 * w, 2 * w, 1), (2 * w, 4 * w, 2), (4 * w, 4 * w, 1)]
+        layers: list[nn.Module] = []
+        for cin, cout, stride in chans:
+            layers += [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+        self.features = nn.Sequential(*layers)
+        self.head = nn.Linear(4 * w, kinds)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3, INPUT, INPUT] -> logits [N, K]
+        return self.head(self.features(x).mean(dim=(2, 3)))
+
+
+class KindCheckModule(nn.Module):
+    """The exported interface: one uint8 crop in, probabilities out."""
+
+    def __init__(self, net: KindNet):
+        super().__init__()
+        self.net = net
+        self.size: int = INPUT
+
+    def forward(self, crop: torch.Tensor) -> torch.Tensor:
+        x = crop.unsqueeze(0).to(torch.float32)
+        x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
+        x = x / 127.5 - 1.0
+        return torch.softmax(self.net(x), dim=-1)[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# extract
+
+
+def _jittered(box: list[int], rng: random.Random, size: int) -> tuple[int, int, int, int]:
+    """A box near the labelled one, as the VCoT model's boxes are (89 % of seen boxes have
+    IoU >= 0.5 with the label): each side scaled by up to 1.35x either way, the centre moved
+    by up to 20 % of the box."""
+    x1, y1, x2, y2 = box
+    w, h = x2 - x1 + 1, y2 - y1 + 1
+    cx = (x1 + x2 + 1) / 2 + rng.uniform(-0.2, 0.2) * w
+    cy = (y1 + y2 + 1) / 2 + rng.uniform(-0.2, 0.2) * h
+    w *= math.exp(rng.uniform(-0.3, 0.3))
+    h *= math.exp(rng.uniform(-0.3, 0.3))
+    nx1, ny1 = int(max(0, cx - w / 2)), int(max(0, cy - h / 2))
+    nx2, ny2 = int(min(size - 1, cx + w / 2)), int(min(size - 1, cy + h / 2))
+    return nx1, ny1, max(nx1 + 3, nx2), max(ny1 + 3, ny2)
+
+
+def _iou(a, b) -> float:
+    ix = max(0, min(a[2], b[2]) - max(a[0], b[0]) + 1)
+    iy = max(0, min(a[3], b[3]) - max(a[1], b[1]) + 1)
+    inter = ix * iy
+    area = lambda r: (r[2] - r[0] + 1) * (r[3] - r[1] + 1)  # noqa: E731
+    return inter / float(area(a) + area(b) - inter)
+
+
+def _stored(img: np.ndarray, box) -> np.ndarray:
+    """A crop as the cache keeps it: resized to INPUT, uint8 [3, INPUT, INPUT] (a quarter of the
+    float). numpy, not torch: worker processes would pass tensors as shared-memory descriptors,
+    one per crop, and run out of them."""
+    return resize_input(square_crop(img, box))[0].add(1.0).mul(127.5).round().clamp(0, 255).to(torch.uint8).numpy()
+
+
+def _scene_crops(job) -> list[tuple[np.ndarray, str]]:
+    root, image, labels, jitters, seed = job
+    torch.set_num_threads(1)
+    img = np.asarray(Image.open(Path(root) / image).convert("RGB"))
+    size = img.shape[0]
+    rng = random.Random(seed)
+    out = []
+    boxes = [lab["box"] for lab in labels]
+    for lab in labels:
+        for j in range(jitters):
+            box = tuple(lab["box"]) if j == 0 else _jittered(lab["box"], rng, size)
+            out.append((_stored(img, box), lab["kind"]))
+    # One box on the bare table per scene, sized like a label's, overlapping none (a box the
+    # model drew on nothing must not look like the named kind).
+    for _ in range(20):
+        ref = rng.choice(boxes)
+        w, h = ref[2] - ref[0] + 1, ref[3] - ref[1] + 1
+        x1, y1 = rng.randrange(0, max(1, size - w)), rng.randrange(0, max(1, size - h))
+        cand = (x1, y1, x1 + w - 1, y1 + h - 1)
+        if all(_iou(cand, b) < 0.02 for b in boxes):
+            out.append((_stored(img, cand), NONE))
+            break
+    return out
+
+
+def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int) -> None:
+    work = []
+    for di, d in enumerate(datasets):
+        by_image: dict[str, list[dict]] = {}
+        for line in (d / "labels.jsonl").read_text().splitlines():
+            lab = json.loads(line)
+            by_image.setdefault(lab["image"], []).append(lab)
+        for i, (image, labs) in enumerate(sorted(by_image.items())):
+            work.append((str(d), image, labs, jitters, seed * 1_000_003 + di * 100_000 + i))
+    t = time.time()
+    crops, kinds = [], []
+    with ProcessPoolExecutor(jobs) as pool:
+        for n, res in enumerate(pool.map(_scene_crops, work, chunksize=64)):
+            for c, k in res:
+                crops.append(c)
+                kinds.append(k)
+            if n % 2000 == 0:
+                print(f"extract: {n}/{len(work)} images, {len(crops)} crops, {time.time() - t:.0f} s", flush=True)
+    names = sorted(set(kinds) - {NONE}) + [NONE]
+    index = {k: i for i, k in enumerate(names)}
+    y = torch.tensor([index[k] for k in kinds])
+    # Held-out by scene image: the last 2 % of the images, not the last crops of a shuffled set.
+    torch.save({"kinds": names, "x": torch.from_numpy(np.stack(crops)), "y": y, "images": len(work)}, out)
+    counts = {k: int((y == i).sum()) for k, i in index.items()}
+    print(f"extract: {len(crops)} crops from {len(work)} images in {time.time() - t:.0f} s -> {out}; {counts}")
+
+
+# ---------------------------------------------------------------------------------------------
+# train
+
+
+def _augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """Mirror and brightness: the kinds do not depend on either."""
+    flip = torch.rand(x.shape[0], generator=g) < 0.5
+    x = torch.where(flip[:, None, None, None], x.flip(3), x)
+    gain = 1.0 + 0.15 * (torch.rand(x.shape[0], 1, 1, 1, generator=g) * 2 - 1)
+    return ((x + 1.0) * gain - 1.0).clamp(-1.0, 1.0)
+
+
+def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int, width: int) -> dict:
+    torch.manual_seed(seed)
+    data = torch.load(cache)
+    kinds, x, y = data["kinds"], data["x"], data["y"]
+    n = len(y)
+    held = max(1, n // 50)
+    # The cache lists crops image by image, so its tail is whole held-out scenes.
+    xtr, ytr, xte, yte = x[:-held], y[:-held], x[-held:], y[-held:]
+    net = KindNet(len(kinds), width)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    steps = epochs * (len(ytr) // batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
+    g = torch.Generator().manual_seed(seed)
+    log = []
+    t = time.time()
+    step = 0
+    for epoch in range(epochs):
+        net.train()
+        perm = torch.randperm(len(ytr), generator=g)
+        for i in range(0, len(perm) - batch + 1, batch):
+            idx = perm[i:i + batch]
+            xb = _augment(xtr[idx].to(torch.float32) / 127.5 - 1.0, g)
+            loss = F.cross_entropy(net(xb), ytr[idx], label_smoothing=0.05)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            step += 1
+            if step % 500 == 0:
+                print(f"train: epoch {epoch} step {step}/{steps} loss {loss.item():.3f} {time.time() - t:.0f} s", flush=True)
+        acc, per_kind = evaluate(net, xte, yte, kinds)
+        log.append({"epoch": epoch, "held_out_accuracy": acc, "per_kind": per_kind, "seconds": time.time() - t})
+        print(f"train: epoch {epoch} held-out accuracy {acc:.4f} {per_kind}", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    save_file(net.state_dict(), str(out / "weights.safetensors"))
+    meta = {"format": FORMAT, "kinds": kinds, "width": width, "input": INPUT, "margin": MARGIN,
+            "cache_crops": n, "held_out_crops": held, "epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
+            "log": log}
+    (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return meta
+
+
+@torch.no_grad()
+def evaluate(net: KindNet, x: torch.Tensor, y: torch.Tensor, kinds: list[str]) -> tuple[float, dict]:
+    net.eval()
+    pred = torch.cat([net(x[i:i + 512].to(torch.float32) / 127.5 - 1.0).argmax(-1) for i in range(0, len(y), 512)])
+    per = {k: round(float((pred[y == i] == i).float().mean()), 4) for i, k in enumerate(kinds) if (y == i).any()}
+    return float((pred == y).float().mean()), per
+
+
+# ---------------------------------------------------------------------------------------------
+# export
+
+
+def load_net(weights_dir: Path) -> tuple[KindNet, dict]:
+    meta = json.loads((weights_dir / "config.json").read_text())
+    if meta.get("format") != FORMAT:
+        raise SystemExit(f"{weights_dir}/config.json: format {meta.get('format')!r}, expected {FORMAT!r}")
+    net = KindNet(len(meta["kinds"]), meta["width"])
+    net.load_state_dict(load_file(str(weights_dir / "weights.safetensors")))
+    return net.eval(), meta
+
+
+#: The verify cases' boxes on `pattern_image()`: inside, over two edges, thin, tiny.
+VERIFY_BOXES = [(100, 120, 180, 170), (380, 0, 415, 30), (0, 200, 12, 330), (200, 200, 203, 203)]
+
+
+def pattern_image(size: int = 416) -> np.ndarray:
+    """The verify cases' image: integer arithmetic graspd repeats exactly
+    (src/model/kind_check.rs `pattern_image`)."""
+    y, x = np.mgrid[0:size, 0:size].astype(np.int64)
+    return np.stack([(x * 7 + y * 3) % 256, (x * 5 + y * 11) % 256, (x * x + 3 * y) % 256], -1).astype(np.uint8)
+
+
+def export(weights_dir: Path, out: Path) -> None:
+    net, meta = load_net(weights_dir)
+    module = torch.jit.script(KindCheckModule(net).eval())
+    # The check: the scripted module against the Python one on crops of odd sizes.
+    g = torch.Generator().manual_seed(0)
+    for h, w in [(40, 40), (97, 97), (300, 300), (17, 17)]:
+        crop = torch.randint(0, 256, (3, h, w), generator=g, dtype=torch.uint8)
+        with torch.no_grad():
+            a = module(crop)
+            b = torch.softmax(net(resize_input(crop)), dim=-1)[0]
+        if not torch.allclose(a, b, atol=1e-6):
+            raise SystemExit(f"export: the scripted module disagrees with the Python one on a {h}x{w} crop")
+    # What graspd checks when it loads the package: its crop of these boxes through this module
+    # must give these probabilities.
+    img = pattern_image()
+    verify = []
+    for box in VERIFY_BOXES:
+        with torch.no_grad():
+            p = module(square_crop(img, box))
+        verify.append({"box": list(box), "probabilities": [round(float(v), 7) for v in p]})
+    out.mkdir(parents=True, exist_ok=True)
+    module.save(str(out / "kind_check.pt"))
+    manifest = {"format": FORMAT, "kinds": meta["kinds"], "none": NONE, "input": INPUT, "margin": MARGIN,
+                "verify": verify,
+                "module": "kind_check.pt", "parameters": sum(p.numel() for p in net.parameters()),
+                "trained": {k: meta[k] for k in ("cache_crops", "epochs", "seed") if k in meta},
+                "held_out_accuracy": meta["log"][-1]["held_out_accuracy"] if meta.get("log") else None}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    print(f"export: {out} ({manifest['parameters']} parameters, kinds {meta['kinds']})")
+
+
+def random_weights(out: Path, kinds: list[str], seed: int = 0, width: int = 8) -> None:
+    """A random-weight classifier folder (the tests' fixture): config.json + weights.safetensors."""
+    torch.manual_seed(seed)
+    net = KindNet(len(kinds), width)
+    out.mkdir(parents=True, exist_ok=True)
+    save_file(net.state_dict(), str(out / "weights.safetensors"))
+    (out / "config.json").write_text(json.dumps({"format": FORMAT, "kinds": kinds, "width": width,
+                                                 "input": INPUT, "margin": MARGIN}, indent=1) + "\n")
+
+
+def sweep(trials: Path, thresholds: list[float]) -> list[dict]:
+    """What each threshold would have done to a `graspd sim trial --json` run made with the
+    kind check recording only (`kind_check_min_probability = 0`): a first look below the
+    threshold is refused with the arm still, so its success or wrong grasp drops out; every
+    other command ends as it did. (A missed grasp's retry looks again; its second look is the
+    one recorded, so retried commands are approximate.)"""
+    r = json.loads(trials.read_text())["results"]
+    rows = []
+    for t in thresholds:
+        refused = [x for x in r if x.get("kind_check") and x["kind_check"]["p_named"] < t]
+        ids = {x["trial"] for x in refused}
+        kept = [x for x in r if x["trial"] not in ids]
+        rows.append({"threshold": t, "trials": len(r), "success": sum(x["success"] for x in kept),
+                     "wrong_object": sum(x["wrong_object"] for x in kept), "kind_refused": len(refused),
+                     "right_refused": sum(x["success"] for x in refused),
+                     "wrong_refused": [x["trial"] for x in refused if x["wrong_object"]]})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("extract", help="labels.jsonl datasets -> crop cache")
+    e.add_argument("--dataset", type=Path, action="append", required=True)
+    e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--jitters", type=int, default=3, help="crops per label: the label's box and this many - 1 jittered")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--jobs", type=int, default=2)
+    t = sub.add_parser("train", help="crop cache -> weights")
+    t.add_argument("--cache", type=Path, required=True)
+    t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--epochs", type=int, default=4)
+    t.add_argument("--batch", type=int, default=128)
+    t.add_argument("--lr", type=float, default=3e-3)
+    t.add_argument("--width", type=int, default=32)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=2)
+    x = sub.add_parser("export", help="weights -> package")
+    x.add_argument("--weights", type=Path, required=True)
+    x.add_argument("--out", type=Path, required=True)
+    w = sub.add_parser("sweep", help="a trial run recorded with threshold 0 -> each threshold's figures")
+    w.add_argument("--trials", type=Path, required=True)
+    w.add_argument("--thresholds", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.3, 0.5])
+    r = sub.add_parser("random", help="a random-weight classifier (test fixture)")
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.cmd == "extract":
+        extract(a.dataset, a.out, a.jitters, a.seed, a.jobs)
+    elif a.cmd == "train":
+        torch.set_num_threads(a.threads)
+        train(a.cache, a.out, a.epochs, a.batch, a.lr, a.seed, a.width)
+    elif a.cmd == "export":
+        export(a.weights, a.out)
+    elif a.cmd == "sweep":
+        print("| threshold | success | wrong object | refused by the kind check | of them right | wrong refused (trials) |")
+        print("|---|---|---|---|---|---|")
+        for row in sweep(a.trials, a.thresholds):
+            n = row["trials"]
+            print(f"| {row['threshold']} | {100 * row['success'] / n:.1f} % | {row['wrong_object']} | "
+                  f"{row['kind_refused']} | {row['right_refused']} | {row['wrong_refused']} |")
+    else:
+        random_weights(a.out, ["ball", "banana", "bottle", "bowl", "box", "can", "cup", "marker", NONE], a.seed)
+
+
+if __name__ == "__main__":
+    main()
