@@ -129,6 +129,7 @@ fn the_kind_check_refuses_a_box_of_another_kind_and_the_arm_stays_still() {
     let manifest = KindManifest {
         format: FORMAT.into(),
         kinds: ["ball", "cup", "none"].iter().map(|s| s.to_string()).collect(),
+        colours: vec![],
         none: "none".into(),
         margin: 0.15,
         module: "unused.pt".into(),

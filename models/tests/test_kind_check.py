@@ -44,8 +44,8 @@ def _dataset(root: Path, n: int) -> Path:
         rx, ry = 250 - 5 * i, 250
         d.rectangle((rx, ry, rx + 70, ry + 35), fill=(30, 40, 200))
         img.save(root / "images" / f"{i:03d}.png")
-        lines.append({"image": f"images/{i:03d}.png", "kind": "ball", "box": [bx, by, bx + 50, by + 50]})
-        lines.append({"image": f"images/{i:03d}.png", "kind": "box", "box": [rx, ry, rx + 70, ry + 35]})
+        lines.append({"image": f"images/{i:03d}.png", "kind": "ball", "colour": "red", "box": [bx, by, bx + 50, by + 50]})
+        lines.append({"image": f"images/{i:03d}.png", "kind": "box", "colour": "blue", "box": [rx, ry, rx + 70, ry + 35]})
     (root / "labels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
     return root
 
@@ -55,7 +55,8 @@ def test_extract_train_export_tells_the_kinds_apart(tmp_path):
     cache = tmp_path / "cache.pt"
     kc.extract([data], cache, jitters=3, seed=0, jobs=1)
     c = torch.load(cache)
-    assert c["kinds"] == ["ball", "box", "none"]
+    assert c["kinds"] == ["ball", "box", "none"] and c["colours"] == ["blue", "red"]
+    assert (c["yc"] == -100).sum() == (c["y"] == 2).sum(), "the bare table has no colour"
     assert c["x"].shape[1:] == (3, kc.INPUT, kc.INPUT) and c["x"].dtype == torch.uint8
     # 12 images x 2 labels x 3 crops, and a bare-table crop per image where one fits.
     assert (c["y"] < 2).sum() == 72 and (c["y"] == 2).sum() > 0
@@ -64,13 +65,16 @@ def test_extract_train_export_tells_the_kinds_apart(tmp_path):
     kc.export(tmp_path / "w", tmp_path / "pkg")
     manifest = json.loads((tmp_path / "pkg" / "manifest.json").read_text())
     assert manifest["format"] == kc.FORMAT and manifest["kinds"] == ["ball", "box", "none"]
+    assert manifest["colours"] == ["blue", "red"] and all(len(v["probabilities"]) == 5 for v in manifest["verify"])
     module = torch.jit.load(str(tmp_path / "pkg" / "kind_check.pt"))
     img = np.asarray(Image.open(data / "images" / "005.png").convert("RGB"))
     with torch.no_grad():
         ball = module(kc.square_crop(img, (95, 95, 145, 145)))
         box = module(kc.square_crop(img, (225, 250, 295, 285)))
-    assert abs(float(ball.sum()) - 1.0) < 1e-5
-    assert int(ball.argmax()) == 0 and int(box.argmax()) == 1, (ball, box)
+    # Two distributions: over the kinds, then over the colours.
+    assert abs(float(ball[:3].sum()) - 1.0) < 1e-5 and abs(float(ball[3:].sum()) - 1.0) < 1e-5
+    assert int(ball[:3].argmax()) == 0 and int(box[:3].argmax()) == 1, (ball, box)
+    assert int(ball[3:].argmax()) == 1 and int(box[3:].argmax()) == 0, (ball, box)
 
 
 def test_export_refuses_a_folder_of_another_format(tmp_path):
@@ -87,11 +91,12 @@ def test_export_refuses_a_folder_of_another_format(tmp_path):
 
 
 def test_sweep_drops_the_commands_a_threshold_refuses(tmp_path):
-    look = lambda p: {"named": "ball", "p_named": p, "seen": "cup", "p_seen": 0.9, "passed": True}  # noqa: E731
+    look = lambda p, c=None: {"named": "ball", "p_named": p, "seen": "cup", "p_seen": 0.9, "passed": True,  # noqa: E731
+                              "colour": None if c is None else {"named": "red", "p_named": c}}
     results = [
         {"trial": 0, "success": True, "wrong_object": False, "kind_check": look(0.9)},
         {"trial": 1, "success": False, "wrong_object": True, "kind_check": look(0.04)},
-        {"trial": 2, "success": True, "wrong_object": False, "kind_check": look(0.15)},
+        {"trial": 2, "success": True, "wrong_object": False, "kind_check": look(0.9, 0.15)},
         {"trial": 3, "success": False, "wrong_object": False, "kind_check": None},
     ]
     (tmp_path / "t.json").write_text(json.dumps({"results": results}))

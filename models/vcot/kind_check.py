@@ -1,4 +1,5 @@
-"""The kind check: a small crop classifier that tells what kind of object a box shows.
+"""The kind check: a small crop classifier that tells what kind of object a box shows, and
+its colour.
 
 Why it exists: the VCoT model sometimes grounds a name on a neighbour (in the simulated cell's
 eye-to-hand trials, "ball" on a yellow cup seen obliquely) and is as sure of it as of a right
@@ -10,7 +11,8 @@ refuses the command when the box does not look like the kind the operator named.
 
 The exported package is one TorchScript module and a manifest:
 
-    forward(crop: uint8 [3, H, W]) -> float32 [K]   (probabilities over manifest["kinds"])
+    forward(crop: uint8 [3, H, W]) -> float32 [K + C]
+        (probabilities over manifest["kinds"], then, apart, over manifest["colours"])
 
 The crop is cut by the caller (graspd's Rust, or `square_crop` here, which agree pixel for
 pixel: integer indices, zeros outside the image); resizing and normalising happen inside the
@@ -84,7 +86,7 @@ class KindNet(nn.Module):
     """Five 3x3 convolutions (batch-normed, strided down to 6x6), global average, one linear
     layer: 0.2 M parameters, ~1 ms a crop on one core."""
 
-    def __init__(self, kinds: int, width: int = 32):
+    def __init__(self, kinds: int, colours: int = 0, width: int = 32):
         super().__init__()
         w = width
         chans = [(3, w, 2), (w, 2 * w, 2), (2 * w, 2 * w, 1), (2 * w, 4 * w, 2), (4 * w, 4 * w, 1)]
@@ -92,25 +94,34 @@ class KindNet(nn.Module):
         for cin, cout, stride in chans:
             layers += [nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
         self.features = nn.Sequential(*layers)
-        self.head = nn.Linear(4 * w, kinds)
+        # One layer, two softmaxes: the kinds' logits, then the colours'.
+        self.head = nn.Linear(4 * w, kinds + colours)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3, INPUT, INPUT] -> logits [N, K]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3, INPUT, INPUT] -> logits [N, K + C]
         return self.head(self.features(x).mean(dim=(2, 3)))
 
 
 class KindCheckModule(nn.Module):
     """The exported interface: one uint8 crop in, probabilities out."""
 
-    def __init__(self, net: KindNet):
+    def __init__(self, net: KindNet, kinds: int):
         super().__init__()
         self.net = net
         self.size: int = INPUT
+        self.kinds: int = kinds
 
     def forward(self, crop: torch.Tensor) -> torch.Tensor:
         x = crop.unsqueeze(0).to(torch.float32)
         x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
         x = x / 127.5 - 1.0
-        return torch.softmax(self.net(x), dim=-1)[0]
+        z = self.net(x)[0]
+        return torch.cat([torch.softmax(z[: self.kinds], dim=0), torch.softmax(z[self.kinds:], dim=0)])
+
+
+def probabilities(net: KindNet, x: torch.Tensor, kinds: int) -> torch.Tensor:
+    """What the exported module answers, from the network's logits [N, K + C]."""
+    z = net(x)
+    return torch.cat([torch.softmax(z[:, :kinds], dim=-1), torch.softmax(z[:, kinds:], dim=-1)], dim=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -147,7 +158,7 @@ def _stored(img: np.ndarray, box) -> np.ndarray:
     return resize_input(square_crop(img, box))[0].add(1.0).mul(127.5).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
-def _scene_crops(job) -> list[tuple[np.ndarray, str]]:
+def _scene_crops(job) -> list[tuple[np.ndarray, str, str]]:
     root, image, labels, jitters, seed = job
     torch.set_num_threads(1)
     img = np.asarray(Image.open(Path(root) / image).convert("RGB"))
@@ -158,7 +169,7 @@ def _scene_crops(job) -> list[tuple[np.ndarray, str]]:
     for lab in labels:
         for j in range(jitters):
             box = tuple(lab["box"]) if j == 0 else _jittered(lab["box"], rng, size)
-            out.append((_stored(img, box), lab["kind"]))
+            out.append((_stored(img, box), lab["kind"], lab.get("colour") or NONE))
     # One box on the bare table per scene, sized like a label's, overlapping none (a box the
     # model drew on nothing must not look like the named kind).
     for _ in range(20):
@@ -167,7 +178,7 @@ def _scene_crops(job) -> list[tuple[np.ndarray, str]]:
         x1, y1 = rng.randrange(0, max(1, size - w)), rng.randrange(0, max(1, size - h))
         cand = (x1, y1, x1 + w - 1, y1 + h - 1)
         if all(_iou(cand, b) < 0.02 for b in boxes):
-            out.append((_stored(img, cand), NONE))
+            out.append((_stored(img, cand), NONE, NONE))
             break
     return out
 
@@ -182,19 +193,25 @@ def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int)
         for i, (image, labs) in enumerate(sorted(by_image.items())):
             work.append((str(d), image, labs, jitters, seed * 1_000_003 + di * 100_000 + i))
     t = time.time()
-    crops, kinds = [], []
+    crops, kinds, colours = [], [], []
     with ProcessPoolExecutor(jobs) as pool:
         for n, res in enumerate(pool.map(_scene_crops, work, chunksize=64)):
-            for c, k in res:
+            for c, k, col in res:
                 crops.append(c)
                 kinds.append(k)
+                colours.append(col)
             if n % 2000 == 0:
                 print(f"extract: {n}/{len(work)} images, {len(crops)} crops, {time.time() - t:.0f} s", flush=True)
     names = sorted(set(kinds) - {NONE}) + [NONE]
     index = {k: i for i, k in enumerate(names)}
     y = torch.tensor([index[k] for k in kinds])
+    # Colours are learnt only where a label names one: the bare table has none.
+    cnames = sorted(set(colours) - {NONE})
+    cindex = {c: i for i, c in enumerate(cnames)}
+    yc = torch.tensor([cindex.get(c, -100) for c in colours])
     # Held-out by scene image: the last 2 % of the images, not the last crops of a shuffled set.
-    torch.save({"kinds": names, "x": torch.from_numpy(np.stack(crops)), "y": y, "images": len(work)}, out)
+    torch.save({"kinds": names, "colours": cnames, "x": torch.from_numpy(np.stack(crops)), "y": y, "yc": yc,
+                "images": len(work)}, out)
     counts = {k: int((y == i).sum()) for k, i in index.items()}
     print(f"extract: {len(crops)} crops from {len(work)} images in {time.time() - t:.0f} s -> {out}; {counts}")
 
@@ -214,12 +231,12 @@ def _augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
 def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int, width: int) -> dict:
     torch.manual_seed(seed)
     data = torch.load(cache)
-    kinds, x, y = data["kinds"], data["x"], data["y"]
+    kinds, colours, x, y, yc = data["kinds"], data["colours"], data["x"], data["y"], data["yc"]
     n = len(y)
     held = max(1, n // 50)
     # The cache lists crops image by image, so its tail is whole held-out scenes.
-    xtr, ytr, xte, yte = x[:-held], y[:-held], x[-held:], y[-held:]
-    net = KindNet(len(kinds), width)
+    xtr, ytr, yctr, xte, yte, ycte = x[:-held], y[:-held], yc[:-held], x[-held:], y[-held:], yc[-held:]
+    net = KindNet(len(kinds), len(colours), width)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * (len(ytr) // batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
@@ -233,7 +250,10 @@ def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int,
         for i in range(0, len(perm) - batch + 1, batch):
             idx = perm[i:i + batch]
             xb = _augment(xtr[idx].to(torch.float32) / 127.5 - 1.0, g)
-            loss = F.cross_entropy(net(xb), ytr[idx], label_smoothing=0.05)
+            z = net(xb)
+            loss = F.cross_entropy(z[:, :len(kinds)], ytr[idx], label_smoothing=0.05)
+            if colours:
+                loss = loss + F.cross_entropy(z[:, len(kinds):], yctr[idx], label_smoothing=0.05, ignore_index=-100)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -241,12 +261,13 @@ def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int,
             step += 1
             if step % 500 == 0:
                 print(f"train: epoch {epoch} step {step}/{steps} loss {loss.item():.3f} {time.time() - t:.0f} s", flush=True)
-        acc, per_kind = evaluate(net, xte, yte, kinds)
-        log.append({"epoch": epoch, "held_out_accuracy": acc, "per_kind": per_kind, "seconds": time.time() - t})
-        print(f"train: epoch {epoch} held-out accuracy {acc:.4f} {per_kind}", flush=True)
+        acc, per_kind, cacc = evaluate(net, xte, yte, ycte, kinds)
+        log.append({"epoch": epoch, "held_out_accuracy": acc, "per_kind": per_kind, "colour_accuracy": cacc,
+                    "seconds": time.time() - t})
+        print(f"train: epoch {epoch} held-out accuracy {acc:.4f} colour {cacc:.4f} {per_kind}", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     save_file(net.state_dict(), str(out / "weights.safetensors"))
-    meta = {"format": FORMAT, "kinds": kinds, "width": width, "input": INPUT, "margin": MARGIN,
+    meta = {"format": FORMAT, "kinds": kinds, "colours": colours, "width": width, "input": INPUT, "margin": MARGIN,
             "cache_crops": n, "held_out_crops": held, "epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
             "log": log}
     (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
@@ -254,11 +275,16 @@ def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int,
 
 
 @torch.no_grad()
-def evaluate(net: KindNet, x: torch.Tensor, y: torch.Tensor, kinds: list[str]) -> tuple[float, dict]:
+def evaluate(net: KindNet, x: torch.Tensor, y: torch.Tensor, yc: torch.Tensor, kinds: list[str]):
+    """Kind accuracy, per kind, and colour accuracy (over crops with a colour)."""
     net.eval()
-    pred = torch.cat([net(x[i:i + 512].to(torch.float32) / 127.5 - 1.0).argmax(-1) for i in range(0, len(y), 512)])
-    per = {k: round(float((pred[y == i] == i).float().mean()), 4) for i, k in enumerate(kinds) if (y == i).any()}
-    return float((pred == y).float().mean()), per
+    k = len(kinds)
+    z = torch.cat([net(x[i:i + 512].to(torch.float32) / 127.5 - 1.0) for i in range(0, len(y), 512)])
+    pred = z[:, :k].argmax(-1)
+    per = {n: round(float((pred[y == i] == i).float().mean()), 4) for i, n in enumerate(kinds) if (y == i).any()}
+    has = yc >= 0
+    cacc = float((z[has, k:].argmax(-1) == yc[has]).float().mean()) if has.any() and z.shape[1] > k else float("nan")
+    return float((pred == y).float().mean()), per, cacc
 
 
 # ---------------------------------------------------------------------------------------------
@@ -269,7 +295,7 @@ def load_net(weights_dir: Path) -> tuple[KindNet, dict]:
     meta = json.loads((weights_dir / "config.json").read_text())
     if meta.get("format") != FORMAT:
         raise SystemExit(f"{weights_dir}/config.json: format {meta.get('format')!r}, expected {FORMAT!r}")
-    net = KindNet(len(meta["kinds"]), meta["width"])
+    net = KindNet(len(meta["kinds"]), len(meta.get("colours", [])), meta["width"])
     net.load_state_dict(load_file(str(weights_dir / "weights.safetensors")))
     return net.eval(), meta
 
@@ -287,14 +313,14 @@ def pattern_image(size: int = 416) -> np.ndarray:
 
 def export(weights_dir: Path, out: Path) -> None:
     net, meta = load_net(weights_dir)
-    module = torch.jit.script(KindCheckModule(net).eval())
+    module = torch.jit.script(KindCheckModule(net, len(meta["kinds"])).eval())
     # The check: the scripted module against the Python one on crops of odd sizes.
     g = torch.Generator().manual_seed(0)
     for h, w in [(40, 40), (97, 97), (300, 300), (17, 17)]:
         crop = torch.randint(0, 256, (3, h, w), generator=g, dtype=torch.uint8)
         with torch.no_grad():
             a = module(crop)
-            b = torch.softmax(net(resize_input(crop)), dim=-1)[0]
+            b = probabilities(net, resize_input(crop), len(meta["kinds"]))[0]
         if not torch.allclose(a, b, atol=1e-6):
             raise SystemExit(f"export: the scripted module disagrees with the Python one on a {h}x{w} crop")
     # What graspd checks when it loads the package: its crop of these boxes through this module
@@ -307,7 +333,7 @@ def export(weights_dir: Path, out: Path) -> None:
         verify.append({"box": list(box), "probabilities": [round(float(v), 7) for v in p]})
     out.mkdir(parents=True, exist_ok=True)
     module.save(str(out / "kind_check.pt"))
-    manifest = {"format": FORMAT, "kinds": meta["kinds"], "none": NONE, "input": INPUT, "margin": MARGIN,
+    manifest = {"format": FORMAT, "kinds": meta["kinds"], "colours": meta.get("colours", []), "none": NONE, "input": INPUT, "margin": MARGIN,
                 "verify": verify,
                 "module": "kind_check.pt", "parameters": sum(p.numel() for p in net.parameters()),
                 "trained": {k: meta[k] for k in ("cache_crops", "epochs", "seed") if k in meta},
@@ -316,14 +342,21 @@ def export(weights_dir: Path, out: Path) -> None:
     print(f"export: {out} ({manifest['parameters']} parameters, kinds {meta['kinds']})")
 
 
-def random_weights(out: Path, kinds: list[str], seed: int = 0, width: int = 8) -> None:
+def random_weights(out: Path, kinds: list[str], seed: int = 0, width: int = 8, colours: list[str] | None = None) -> None:
     """A random-weight classifier folder (the tests' fixture): config.json + weights.safetensors."""
     torch.manual_seed(seed)
-    net = KindNet(len(kinds), width)
+    colours = colours or []
+    net = KindNet(len(kinds), len(colours), width)
     out.mkdir(parents=True, exist_ok=True)
     save_file(net.state_dict(), str(out / "weights.safetensors"))
-    (out / "config.json").write_text(json.dumps({"format": FORMAT, "kinds": kinds, "width": width,
+    (out / "config.json").write_text(json.dumps({"format": FORMAT, "kinds": kinds, "colours": colours, "width": width,
                                                  "input": INPUT, "margin": MARGIN}, indent=1) + "\n")
+
+
+def _decisive(look: dict) -> float:
+    """The probability a threshold is held to: the named kind's, or the named colour's if lower."""
+    colour = look.get("colour")
+    return min(look["p_named"], colour["p_named"]) if colour else look["p_named"]
 
 
 def sweep(trials: Path, thresholds: list[float]) -> list[dict]:
@@ -335,7 +368,7 @@ def sweep(trials: Path, thresholds: list[float]) -> list[dict]:
     r = json.loads(trials.read_text())["results"]
     rows = []
     for t in thresholds:
-        refused = [x for x in r if x.get("kind_check") and x["kind_check"]["p_named"] < t]
+        refused = [x for x in r if x.get("kind_check") and _decisive(x["kind_check"]) < t]
         ids = {x["trial"] for x in refused}
         kept = [x for x in r if x["trial"] not in ids]
         rows.append({"threshold": t, "trials": len(r), "success": sum(x["success"] for x in kept),

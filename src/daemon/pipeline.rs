@@ -170,7 +170,7 @@ impl Perception {
             return (None, Some(working));
         }
         if let Some(kind) = self.kind_check.as_mut() {
-            match kind.look(&working, &out.bbox, &rec.object) {
+            match kind.look(&working, &out.bbox, (out.grasp.x, out.grasp.y), &rec.object) {
                 Ok(look) => {
                     let failed = look.as_ref().is_some_and(|l| !l.passed);
                     let reason = look.as_ref().map(|l| l.reason(&rec.object));

@@ -35,6 +35,10 @@ pub struct KindManifest {
     pub format: String,
     /// The classes, in the module's output order; `none` is the bare table.
     pub kinds: Vec<String>,
+    /// The colours it names, after the kinds in its output (a distribution of their own).
+    /// Empty: the package checks kinds only.
+    #[serde(default)]
+    pub colours: Vec<String>,
     pub none: String,
     /// The square crop is the box's longer side grown by this fraction on each side.
     pub margin: f64,
@@ -88,11 +92,11 @@ impl KindManifest {
         if !(m.margin.is_finite() && (0.0..=2.0).contains(&m.margin)) {
             return Err(ModelError::Package(format!("{}: margin {} is not in [0, 2]", path.display(), m.margin)));
         }
-        if m.verify.is_empty() || m.verify.iter().any(|c| c.probabilities.len() != m.kinds.len()) {
+        let n = m.kinds.len() + m.colours.len();
+        if m.verify.is_empty() || m.verify.iter().any(|c| c.probabilities.len() != n) {
             return Err(ModelError::Package(format!(
-                "{}: verify must hold cases of {} probabilities each (re-export the package)",
-                path.display(),
-                m.kinds.len()
+                "{}: verify must hold cases of {n} probabilities each, kinds then colours (re-export the package)",
+                path.display()
             )));
         }
         Ok(m)
@@ -137,27 +141,70 @@ pub fn square_crop(img: &RgbImage, b: &PixelBox, margin: f64) -> RgbImage {
 /// The one kind the command names, among the classifier's (`none` excluded): "the red cup" →
 /// cup. A command naming none of them, or two ("the cup by the ball"), is not checked.
 pub fn named_kind<'k>(object: &str, kinds: &'k [String], none: &str) -> Option<&'k str> {
+    the_one_named(object, kinds.iter().filter(|k| k.as_str() != none))
+}
+
+/// The one colour the command names among the classifier's: "the red cup" → red.
+pub fn named_colour<'c>(object: &str, colours: &'c [String]) -> Option<&'c str> {
+    the_one_named(object, colours.iter())
+}
+
+fn the_one_named<'a>(object: &str, names: impl Iterator<Item = &'a String>) -> Option<&'a str> {
     let words: Vec<String> =
         object.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(|w| w.to_lowercase()).collect();
-    let mut named = kinds.iter().filter(|k| k.as_str() != none && words.iter().any(|w| w == *k));
+    let mut named = names.filter(|n| words.iter().any(|w| w == *n));
     match (named.next(), named.next()) {
-        (Some(k), None) => Some(k.as_str()),
+        (Some(n), None) => Some(n.as_str()),
         _ => None,
     }
 }
 
-/// The check's reading of one box, for the command's record.
+/// Which window of the working image a look read.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Window {
+    /// The model's box.
+    Box,
+    /// The same box moved so that its centre is the grasp's: what the fingers will close on.
+    Grasp,
+}
+
+/// A grasp this many box sides (or less) from the box's centre reads the same window: one
+/// look is enough.
+const SAME_WINDOW: f64 = 0.1;
+
+/// The check's reading of a command, for its record: the deciding look (the lower probability
+/// of the named kind).
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct KindLook {
+    pub window: Window,
     /// The kind the command names.
     pub named: String,
     pub p_named: f64,
     /// What the box looks like most (possibly `none`, the bare table).
     pub seen: String,
     pub p_seen: f64,
-    /// The check's threshold on `p_named`.
+    /// The named colour's reading, when the command names one the classifier knows.
+    pub colour: Option<ColourLook>,
+    /// The check's threshold on `p_named` (and the colour's).
     pub min_probability: f64,
     pub passed: bool,
+}
+
+/// The colour half of a look.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ColourLook {
+    pub named: String,
+    pub p_named: f64,
+    pub seen: String,
+    pub p_seen: f64,
+}
+
+impl KindLook {
+    /// The probability the threshold holds: the named kind's, or the named colour's if lower.
+    pub fn decisive(&self) -> f64 {
+        self.colour.as_ref().map_or(self.p_named, |c| c.p_named.min(self.p_named))
+    }
 }
 
 /// The loaded check.
@@ -214,43 +261,102 @@ impl KindCheck {
         &self.manifest.kinds
     }
 
-    /// Looks at the box the model drew for `object`. `Ok(None)`: the command names no kind the
-    /// classifier knows, so there is nothing to check.
-    pub fn look(&mut self, working: &RgbImage, bbox: &PixelBox, object: &str) -> Result<Option<KindLook>, ModelError> {
-        let Some(named) = named_kind(object, &self.manifest.kinds, &self.manifest.none) else {
+    /// Looks at the box the model drew for `object` and, when the grasp is off its centre, at
+    /// the box moved onto the grasp: a box that straddles the named object and a neighbour
+    /// shows the named kind while the fingers close on the neighbour. The deciding look is the
+    /// one less like the named kind. `Ok(None)`: the command names no kind the classifier
+    /// knows, so there is nothing to check.
+    pub fn look(
+        &mut self,
+        working: &RgbImage,
+        bbox: &PixelBox,
+        grasp_xy: (f64, f64),
+        object: &str,
+    ) -> Result<Option<KindLook>, ModelError> {
+        let Some(named) = named_kind(object, &self.manifest.kinds, &self.manifest.none).map(str::to_string) else {
             return Ok(None);
         };
-        let p = self.classifier.classify(&square_crop(working, bbox, self.manifest.margin))?;
-        if p.len() != self.manifest.kinds.len() || p.iter().any(|v| !v.is_finite()) {
+        let colour = named_colour(object, &self.manifest.colours).map(str::to_string);
+        let named = (named.as_str(), colour.as_deref());
+        let mut look = self.look_in(working, bbox, named, Window::Box)?;
+        let (cx, cy) = ((bbox.x1 + bbox.x2) as f64 / 2.0, (bbox.y1 + bbox.y2) as f64 / 2.0);
+        let side = (bbox.x2 - bbox.x1).max(bbox.y2 - bbox.y1).max(1) as f64;
+        let (dx, dy) = (grasp_xy.0 - cx, grasp_xy.1 - cy);
+        if dx.hypot(dy) > SAME_WINDOW * side {
+            let at_grasp = self.look_in(working, &bbox.shifted(dx, dy), named, Window::Grasp)?;
+            if at_grasp.decisive() < look.decisive() {
+                look = at_grasp;
+            }
+        }
+        Ok(Some(look))
+    }
+
+    fn look_in(
+        &mut self,
+        working: &RgbImage,
+        bbox: &PixelBox,
+        (kind, colour): (&str, Option<&str>),
+        window: Window,
+    ) -> Result<KindLook, ModelError> {
+        let m = &self.manifest;
+        let p = self.classifier.classify(&square_crop(working, bbox, m.margin))?;
+        if p.len() != m.kinds.len() + m.colours.len() || p.iter().any(|v| !v.is_finite()) {
             return Err(ModelError::BadOutput(format!(
-                "the kind check answered {} values for {} kinds",
+                "the kind check answered {} values for {} kinds and {} colours",
                 p.len(),
-                self.manifest.kinds.len()
+                m.kinds.len(),
+                m.colours.len()
             )));
         }
-        let at = |k: &str| self.manifest.kinds.iter().position(|n| n == k).map_or(0.0, |i| p[i] as f64);
-        let (best, p_seen) = p.iter().enumerate().fold((0, f32::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
-        let p_named = at(named);
-        Ok(Some(KindLook {
-            named: named.to_string(),
+        let (pk, pc) = p.split_at(m.kinds.len());
+        // Over one distribution: p of the named, the likeliest and its p.
+        let read = |names: &[String], p: &[f32], named: &str| {
+            let at = names.iter().position(|n| n == named).map_or(0.0, |i| p[i] as f64);
+            let (best, top) = p.iter().enumerate().fold((0, f32::MIN), |a, (i, &v)| if v > a.1 { (i, v) } else { a });
+            (at, names[best].clone(), top as f64)
+        };
+        let (p_named, seen, p_seen) = read(&m.kinds, pk, kind);
+        let colour = colour.map(|c| {
+            let (p_named, seen, p_seen) = read(&m.colours, pc, c);
+            ColourLook { named: c.to_string(), p_named, seen, p_seen }
+        });
+        let mut look = KindLook {
+            window,
+            named: kind.to_string(),
             p_named,
-            seen: self.manifest.kinds[best].clone(),
-            p_seen: p_seen as f64,
+            seen,
+            p_seen,
+            colour,
             min_probability: self.min_probability,
-            passed: p_named >= self.min_probability,
-        }))
+            passed: false,
+        };
+        look.passed = look.decisive() >= self.min_probability;
+        Ok(look)
     }
 }
 
 impl KindLook {
     /// Why a failed look refuses the command.
     pub fn reason(&self, object: &str) -> String {
-        let seen = if self.seen == "none" { "the bare table".to_string() } else { format!("a {}", self.seen) };
-        format!(
-            "the box the model found for \"{object}\" looks like {seen} (p {:.2}), not a {} (p {:.2}, below the kind \
-             check's {:.2}): refused before it is grasped",
-            self.p_seen, self.named, self.p_named, self.min_probability
-        )
+        let what = match self.window {
+            Window::Box => format!("the box the model found for \"{object}\" looks"),
+            Window::Grasp => format!("the grasp the model chose for \"{object}\" closes on what looks"),
+        };
+        let min = self.min_probability;
+        match &self.colour {
+            Some(c) if self.p_named >= min => format!(
+                "{what} {} (p {:.2}), not {} (p {:.2}, below the kind check's {min:.2}): refused before it is grasped",
+                c.seen, c.p_seen, c.named, c.p_named
+            ),
+            _ => {
+                let seen = if self.seen == "none" { "the bare table".to_string() } else { format!("a {}", self.seen) };
+                format!(
+                    "{what} like {seen} (p {:.2}), not a {} (p {:.2}, below the kind check's {min:.2}): refused before \
+                     it is grasped",
+                    self.p_seen, self.named, self.p_named
+                )
+            }
+        }
     }
 }
 
@@ -314,6 +420,7 @@ mod tests {
         KindManifest {
             format: FORMAT.into(),
             kinds: kinds(),
+            colours: vec![],
             none: "none".into(),
             margin: 0.15,
             module: "m.pt".into(),
@@ -360,21 +467,70 @@ mod tests {
         let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
         let img = RgbImage::new(416, 416);
         let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
-        let look = check.look(&img, &b, "ball").unwrap().unwrap();
+        let centre = (129.5, 119.5);
+        let look = check.look(&img, &b, centre, "ball").unwrap().unwrap();
         assert!(!look.passed);
         assert_eq!((look.seen.as_str(), look.named.as_str()), ("cup", "ball"));
         let why = look.reason("ball");
         assert!(why.contains("looks like a cup (p 0.95), not a ball (p 0.02"), "{why}");
-        assert!(check.look(&img, &b, "red ball").unwrap().unwrap().passed);
+        assert!(check.look(&img, &b, centre, "red ball").unwrap().unwrap().passed);
         // Not a kind it knows: not checked, and nothing classified.
-        assert_eq!(check.look(&img, &b, "stapler").unwrap(), None);
+        assert_eq!(check.look(&img, &b, centre, "stapler").unwrap(), None);
+    }
+
+    /// Seed 4001's trial 211: a box over the named bottle and the ball beside it, the grasp on
+    /// the ball. The box looks like a bottle; the window on the grasp does not.
+    #[test]
+    fn a_grasp_off_the_box_centre_is_looked_at_too_and_the_worse_look_decides() {
+        let fake = FakeKindClassifier {
+            answers: vec![vec![0.2, 0.7, 0.1], vec![0.9, 0.05, 0.05], vec![0.1, 0.8, 0.1], vec![0.1, 0.85, 0.05]]
+                .into(),
+            crops: vec![],
+        };
+        let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
+        let img = RgbImage::new(416, 416);
+        let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
+        let look = check.look(&img, &b, (155.0, 125.0), "cup").unwrap().unwrap();
+        assert_eq!((look.window, look.seen.as_str(), look.passed), (Window::Grasp, "ball", false), "{look:?}");
+        assert!(look
+            .reason("cup")
+            .starts_with("the grasp the model chose for \"cup\" closes on what looks like a ball"));
+        // Both windows like a cup: the box's look stands when it is the lower.
+        let look = check.look(&img, &b, (155.0, 125.0), "cup").unwrap().unwrap();
+        assert_eq!((look.window, look.passed), (Window::Box, true), "{look:?}");
+    }
+
+    #[test]
+    fn a_named_colour_is_checked_apart_from_the_kind() {
+        let mut m = manifest();
+        m.colours = vec!["blue".into(), "red".into()];
+        m.verify[0].probabilities = vec![0.2, 0.3, 0.5, 0.5, 0.5];
+        // A cup, surely; blue, not red. Then a red cup. Then a cup with no colour named.
+        let answers = vec![
+            vec![0.01, 0.98, 0.01, 0.95, 0.05],
+            vec![0.01, 0.98, 0.01, 0.2, 0.8],
+            vec![0.01, 0.98, 0.01, 0.95, 0.05],
+        ];
+        let fake = FakeKindClassifier { answers: answers.into(), crops: vec![] };
+        let mut check = KindCheck::new(m, Box::new(fake), 0.1);
+        let img = RgbImage::new(416, 416);
+        let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
+        let look = check.look(&img, &b, (129.5, 119.5), "the red cup").unwrap().unwrap();
+        assert!(!look.passed && look.p_named > 0.9, "{look:?}");
+        let why = look.reason("the red cup");
+        assert!(why.contains("looks blue (p 0.95), not red (p 0.05"), "{why}");
+        assert!(check.look(&img, &b, (129.5, 119.5), "red cup").unwrap().unwrap().passed);
+        let look = check.look(&img, &b, (129.5, 119.5), "cup").unwrap().unwrap();
+        assert!(look.passed && look.colour.is_none(), "{look:?}");
     }
 
     #[test]
     fn a_wrong_sized_answer_is_an_error_not_a_pass() {
         let fake = FakeKindClassifier { answers: vec![vec![1.0]].into(), crops: vec![] };
         let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
-        let e = check.look(&RgbImage::new(416, 416), &PixelBox { x1: 0, y1: 0, x2: 9, y2: 9 }, "cup").unwrap_err();
-        assert!(e.to_string().contains("1 values for 3 kinds"), "{e}");
+        let e = check
+            .look(&RgbImage::new(416, 416), &PixelBox { x1: 0, y1: 0, x2: 9, y2: 9 }, (4.5, 4.5), "cup")
+            .unwrap_err();
+        assert!(e.to_string().contains("1 values for 3 kinds and 0 colours"), "{e}");
     }
 }

@@ -13,7 +13,8 @@ use crate::sim::common::{graspd, repo};
 // fp32 and 78.5 % int8 of 79 labels, box IoU >= 0.5 in 83.5 %; unseen colour 58.6 % (int8
 // 53.4 %) of 58; the cell 8/10 eye-to-hand (with the lift check, which confirmed all 8; 7/10
 // with the gripper drawn in front of what it holds, one right grasp put back) and 9/10
-// eye-in-hand, no wrong object. The random model scores 0.
+// eye-in-hand, no wrong object; the same with the shipped config's kind check, which refuses
+// none of these commands. The random model scores 0.
 const SEEN_FLOOR: f64 = 0.55;
 const BOX_FLOOR: f64 = 0.65;
 const UNSEEN_FLOOR: f64 = 0.40;
@@ -149,10 +150,11 @@ fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind() {
         let ([x1, y1, x2, y2], _) = b.expect("every demo object is in view");
         let bbox = PixelBox { x1: x1 as i64, y1: y1 as i64, x2: x2 as i64, y2: y2 as i64 };
         let kind = o.kind.name();
-        let look = check.look(&working, &bbox, kind).unwrap().unwrap();
+        let centre = ((x1 + x2) as f64 / 2.0, (y1 + y2) as f64 / 2.0);
+        let look = check.look(&working, &bbox, centre, kind).unwrap().unwrap();
         assert!(look.passed && look.seen == kind, "{kind}: {look:?}");
         let other = if kind == "ball" { "cup" } else { "ball" };
-        let look = check.look(&working, &bbox, &format!("{} {other}", o.colour)).unwrap().unwrap();
+        let look = check.look(&working, &bbox, centre, &format!("{} {other}", o.colour)).unwrap().unwrap();
         assert!(!look.passed, "the {kind} named {other}: {look:?}");
     }
 }
