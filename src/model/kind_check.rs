@@ -261,10 +261,10 @@ impl KindCheck {
         &self.manifest.kinds
     }
 
-    /// Looks at the box the model drew for `object` and, when the grasp is off its centre, at
-    /// the box moved onto the grasp: a box that straddles the named object and a neighbour
-    /// shows the named kind while the fingers close on the neighbour. The deciding look is the
-    /// one less like the named kind. `Ok(None)`: the command names no kind the classifier
+    /// Looks at the box the model drew for `object` (kind and colour) and, when the grasp is off
+    /// its centre, at the box moved onto the grasp (kind): a box that straddles the named object
+    /// and a neighbour shows the named kind while the fingers close on the neighbour. The
+    /// deciding look is the one less like what the command names. `Ok(None)`: the command names no kind the classifier
     /// knows, so there is nothing to check.
     pub fn look(
         &mut self,
@@ -283,7 +283,9 @@ impl KindCheck {
         let side = (bbox.x2 - bbox.x1).max(bbox.y2 - bbox.y1).max(1) as f64;
         let (dx, dy) = (grasp_xy.0 - cx, grasp_xy.1 - cy);
         if dx.hypot(dy) > SAME_WINDOW * side {
-            let at_grasp = self.look_in(working, &bbox.shifted(dx, dy), named, Window::Grasp)?;
+            // Kind only: the part under the fingers can be another colour than the object (a
+            // marker's white body under its green cap's name).
+            let at_grasp = self.look_in(working, &bbox.shifted(dx, dy), (named.0, None), Window::Grasp)?;
             if at_grasp.decisive() < look.decisive() {
                 look = at_grasp;
             }
@@ -522,6 +524,21 @@ mod tests {
         assert!(check.look(&img, &b, (129.5, 119.5), "red cup").unwrap().unwrap().passed);
         let look = check.look(&img, &b, (129.5, 119.5), "cup").unwrap().unwrap();
         assert!(look.passed && look.colour.is_none(), "{look:?}");
+    }
+
+    /// The oracle's grasp on a green marker's white body: the grasp window reads the kind only.
+    #[test]
+    fn the_grasp_window_does_not_judge_the_colour() {
+        let mut m = manifest();
+        m.colours = vec!["green".into(), "white".into()];
+        m.verify[0].probabilities = vec![0.2, 0.3, 0.5, 0.5, 0.5];
+        // The box: a green cup. At the grasp: a cup, white.
+        let answers = vec![vec![0.01, 0.98, 0.01, 0.9, 0.1], vec![0.01, 0.97, 0.02, 0.05, 0.95]];
+        let fake = FakeKindClassifier { answers: answers.into(), crops: vec![] };
+        let mut check = KindCheck::new(m, Box::new(fake), 0.1);
+        let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
+        let look = check.look(&RgbImage::new(416, 416), &b, (155.0, 125.0), "green cup").unwrap().unwrap();
+        assert!(look.passed, "{look:?}");
     }
 
     #[test]

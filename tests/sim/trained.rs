@@ -128,9 +128,9 @@ fn kind_check_package() -> PathBuf {
 
 /// The trained kind check (`target/models/kind-check`) loads (graspd's crops of its verify
 /// cases give the exporter's probabilities), names each object of the demo scene by its true
-/// box, and refuses each box named as another kind.
+/// box, and refuses each box named as another kind, or as its kind in another colour.
 #[test]
-fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind() {
+fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind_or_colour() {
     use graspd::geometry::HandEyeSetup;
     use graspd::model::kind_check::KindCheck;
     use graspd::model::preprocess::working_image_from;
@@ -156,24 +156,35 @@ fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind() {
         let other = if kind == "ball" { "cup" } else { "ball" };
         let look = check.look(&working, &bbox, centre, &format!("{} {other}", o.colour)).unwrap().unwrap();
         assert!(!look.passed, "the {kind} named {other}: {look:?}");
+        // The right kind in another colour.
+        let wrong = if o.colour == "blue" { "red" } else { "blue" };
+        let look = check.look(&working, &bbox, centre, &format!("{wrong} {kind}")).unwrap().unwrap();
+        assert!(
+            !look.passed && look.colour.as_ref().is_some_and(|c| c.seen == o.colour),
+            "the {} {kind} named {wrong}: {look:?}",
+            o.colour
+        );
     }
 }
 
-/// The oracle's boxes are the true ones: the kind check, in the loop, must pass every one
-/// (eye-to-hand, where the views are oblique), so it costs the cell no right grasp there.
+/// The oracle's boxes are the true ones: the kind check, in the loop, must pass every one, in
+/// oblique (eye-to-hand) and top-down (eye-in-hand) views, so it costs the cell no right grasp
+/// there.
 #[test]
 fn the_kind_check_passes_every_true_box_in_the_simulated_cell() {
-    let out = graspd()
-        .args(["sim", "trial", "--setup", "eye-to-hand", "--trials", "6", "--seed", "9002", "--json"])
-        .arg("--kind-check")
-        .arg(kind_check_package())
-        .arg("--config")
-        .arg(repo().join("firmware_config/graspd.toml"))
-        .output()
-        .unwrap();
-    let t = json(out, "sim trial --kind-check");
-    assert_eq!(t["success_rate"].as_f64().unwrap(), 1.0, "{t}");
-    for r in t["results"].as_array().unwrap() {
-        assert_eq!(r["kind_check"]["passed"], true, "{r}");
+    for setup in ["eye-to-hand", "eye-in-hand"] {
+        let out = graspd()
+            .args(["sim", "trial", "--setup", setup, "--trials", "6", "--seed", "9002", "--json"])
+            .arg("--kind-check")
+            .arg(kind_check_package())
+            .arg("--config")
+            .arg(repo().join("firmware_config/graspd.toml"))
+            .output()
+            .unwrap();
+        let t = json(out, "sim trial --kind-check");
+        assert_eq!(t["success_rate"].as_f64().unwrap(), 1.0, "{setup}: {t}");
+        for r in t["results"].as_array().unwrap() {
+            assert_eq!(r["kind_check"]["passed"], true, "{setup}: {r}");
+        }
     }
 }
