@@ -136,8 +136,7 @@ fn the_kind_check_refuses_a_box_of_another_kind_and_the_arm_stays_still() {
         verify: vec![VerifyCase { bbox: [0, 0, 9, 9], probabilities: vec![0.3, 0.3, 0.4] }],
     };
     // "ball" on a box that looks like a cup; then a cup that looks like a cup; then no answer.
-    let fake =
-        FakeKindClassifier { answers: vec![vec![0.03, 0.95, 0.02], vec![0.01, 0.98, 0.01]].into(), crops: vec![] };
+    let fake = FakeKindClassifier { answers: vec![vec![0.03, 0.95, 0.02], vec![0.01, 0.98, 0.01]].into() };
     let mut perception = perception(&cfg, (0..3).map(|_| answer(208.0, 208.0, 40.0)).collect());
     perception.kind_check = Some(KindCheck::new(manifest, Box::new(fake), 0.1));
     let p = common::live_pipeline(&cfg, &server, perception);

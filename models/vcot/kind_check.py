@@ -75,10 +75,11 @@ def square_crop(img: np.ndarray, box: tuple[int, int, int, int], margin: float =
     return torch.from_numpy(out).permute(2, 0, 1).contiguous()
 
 
-def resize_input(crop: torch.Tensor) -> torch.Tensor:
-    """uint8 [3, H, W] -> float [1, 3, INPUT, INPUT] in [-1, 1] (what the network reads)."""
+def resize_input(crop: torch.Tensor, size: int = INPUT) -> torch.Tensor:
+    """uint8 [3, H, W] -> float [1, 3, size, size] in [-1, 1] (what the network reads). The
+    exported module calls it too (TorchScript compiles it with the module)."""
     x = crop.unsqueeze(0).to(torch.float32)
-    x = F.interpolate(x, size=(INPUT, INPUT), mode="bilinear", align_corners=False, antialias=True)
+    x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
     return x / 127.5 - 1.0
 
 
@@ -111,10 +112,7 @@ class KindCheckModule(nn.Module):
         self.kinds: int = kinds
 
     def forward(self, crop: torch.Tensor) -> torch.Tensor:
-        x = crop.unsqueeze(0).to(torch.float32)
-        x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", align_corners=False, antialias=True)
-        x = x / 127.5 - 1.0
-        z = self.net(x)[0]
+        z = self.net(resize_input(crop, self.size))[0]
         return torch.cat([torch.softmax(z[: self.kinds], dim=0), torch.softmax(z[self.kinds:], dim=0)])
 
 
@@ -402,9 +400,6 @@ def main(argv: list[str] | None = None) -> None:
     w = sub.add_parser("sweep", help="a trial run recorded with threshold 0 -> each threshold's figures")
     w.add_argument("--trials", type=Path, required=True)
     w.add_argument("--thresholds", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.3, 0.5])
-    r = sub.add_parser("random", help="a random-weight classifier (test fixture)")
-    r.add_argument("--out", type=Path, required=True)
-    r.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     if a.cmd == "extract":
         extract(a.dataset, a.out, a.jitters, a.seed, a.jobs)
@@ -420,8 +415,6 @@ def main(argv: list[str] | None = None) -> None:
             n = row["trials"]
             print(f"| {row['threshold']} | {100 * row['success'] / n:.1f} % | {row['wrong_object']} | "
                   f"{row['kind_refused']} | {row['right_refused']} | {row['wrong_refused']} |")
-    else:
-        random_weights(a.out, ["ball", "banana", "bottle", "bowl", "box", "can", "cup", "marker", NONE], a.seed)
 
 
 if __name__ == "__main__":

@@ -171,15 +171,12 @@ impl Perception {
         }
         if let Some(kind) = self.kind_check.as_mut() {
             match kind.look(&working, &out.bbox, (out.grasp.x, out.grasp.y), &rec.object) {
-                Ok(look) => {
-                    let failed = look.as_ref().is_some_and(|l| !l.passed);
-                    let reason = look.as_ref().map(|l| l.reason(&rec.object));
-                    rec.kind_check = look;
-                    if failed {
-                        rec.end(Outcome::Refused, Stage::Model, reason.unwrap_or_default());
-                        return (None, Some(working));
-                    }
+                Ok(Some(look)) if !look.passed => {
+                    rec.end(Outcome::Refused, Stage::Model, look.reason(&rec.object));
+                    rec.kind_check = Some(look);
+                    return (None, Some(working));
                 }
+                Ok(look) => rec.kind_check = look,
                 // A check that cannot run does not pass: the arm stays still.
                 Err(e) => {
                     rec.end(Outcome::Failed, Stage::Model, format!("the kind check failed: {e}"));

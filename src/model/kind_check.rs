@@ -10,9 +10,10 @@
 //! wrong grasp costs the object.
 //!
 //! The package (`models/train_kind_check.py export`): `manifest.json` (format
-//! `graspd-kind-check-1`, the kinds, the crop margin) and one TorchScript module,
-//! `forward(uint8 [3, H, W]) -> float32 [K]` probabilities; it resizes the crop itself, so
-//! graspd and the Python trainer feed it the same numbers.
+//! `graspd-kind-check-1`, the kinds, the colours, the crop margin, the verify cases) and one
+//! TorchScript module, `forward(uint8 [3, H, W]) -> float32 [K + C]`: probabilities over the
+//! kinds, then, apart, over the colours. It resizes the crop itself, so graspd and the Python
+//! trainer feed it the same numbers.
 
 use std::path::{Path, PathBuf};
 
@@ -109,7 +110,7 @@ impl KindManifest {
 
 /// What classifies a crop: the TorchScript module, or a scripted fake in tests.
 pub trait KindClassifier: Send {
-    /// Probabilities over the manifest's kinds for an uncropped-size crop.
+    /// Probabilities over the manifest's kinds, then its colours, for a crop of any size.
     fn classify(&mut self, crop: &RgbImage) -> Result<Vec<f32>, ModelError>;
 }
 
@@ -173,8 +174,8 @@ pub enum Window {
 /// look is enough.
 const SAME_WINDOW: f64 = 0.1;
 
-/// The check's reading of a command, for its record: the deciding look (the lower probability
-/// of the named kind).
+/// The check's reading of a command, for its record: the deciding look (the lower
+/// [`KindLook::decisive`] of the two windows).
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct KindLook {
     pub window: Window,
@@ -211,7 +212,7 @@ impl KindLook {
 pub struct KindCheck {
     manifest: KindManifest,
     classifier: Box<dyn KindClassifier>,
-    /// Refuse when the named kind's probability is below this.
+    /// Refuse when the named kind's probability, or the named colour's, is below this.
     pub min_probability: f64,
 }
 
@@ -264,8 +265,8 @@ impl KindCheck {
     /// Looks at the box the model drew for `object` (kind and colour) and, when the grasp is off
     /// its centre, at the box moved onto the grasp (kind): a box that straddles the named object
     /// and a neighbour shows the named kind while the fingers close on the neighbour. The
-    /// deciding look is the one less like what the command names. `Ok(None)`: the command names no kind the classifier
-    /// knows, so there is nothing to check.
+    /// deciding look is the one less like what the command names. `Ok(None)`: the command
+    /// names no kind the classifier knows, so there is nothing to check.
     pub fn look(
         &mut self,
         working: &RgbImage,
@@ -399,13 +400,10 @@ mod torch {
 /// A scripted classifier for tests: answers the queued probabilities in order.
 pub struct FakeKindClassifier {
     pub answers: std::collections::VecDeque<Vec<f32>>,
-    /// The crops it was shown.
-    pub crops: Vec<(u32, u32)>,
 }
 
 impl KindClassifier for FakeKindClassifier {
-    fn classify(&mut self, crop: &RgbImage) -> Result<Vec<f32>, ModelError> {
-        self.crops.push(crop.dimensions());
+    fn classify(&mut self, _crop: &RgbImage) -> Result<Vec<f32>, ModelError> {
         self.answers.pop_front().ok_or_else(|| ModelError::BadOutput("fake kind classifier has no answer left".into()))
     }
 }
@@ -432,8 +430,7 @@ mod tests {
 
     #[test]
     fn verify_refuses_a_module_that_answers_otherwise() {
-        let fake =
-            FakeKindClassifier { answers: vec![vec![0.2, 0.3, 0.5], vec![0.2, 0.31, 0.49]].into(), crops: vec![] };
+        let fake = FakeKindClassifier { answers: vec![vec![0.2, 0.3, 0.5], vec![0.2, 0.31, 0.49]].into() };
         let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
         assert!(check.verify().is_ok());
         let e = check.verify().unwrap_err();
@@ -464,8 +461,7 @@ mod tests {
 
     #[test]
     fn a_box_that_looks_like_another_kind_fails_and_says_so() {
-        let fake =
-            FakeKindClassifier { answers: vec![vec![0.02, 0.95, 0.03], vec![0.6, 0.3, 0.1]].into(), crops: vec![] };
+        let fake = FakeKindClassifier { answers: vec![vec![0.02, 0.95, 0.03], vec![0.6, 0.3, 0.1]].into() };
         let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
         let img = RgbImage::new(416, 416);
         let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
@@ -487,7 +483,6 @@ mod tests {
         let fake = FakeKindClassifier {
             answers: vec![vec![0.2, 0.7, 0.1], vec![0.9, 0.05, 0.05], vec![0.1, 0.8, 0.1], vec![0.1, 0.85, 0.05]]
                 .into(),
-            crops: vec![],
         };
         let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
         let img = RgbImage::new(416, 416);
@@ -513,7 +508,7 @@ mod tests {
             vec![0.01, 0.98, 0.01, 0.2, 0.8],
             vec![0.01, 0.98, 0.01, 0.95, 0.05],
         ];
-        let fake = FakeKindClassifier { answers: answers.into(), crops: vec![] };
+        let fake = FakeKindClassifier { answers: answers.into() };
         let mut check = KindCheck::new(m, Box::new(fake), 0.1);
         let img = RgbImage::new(416, 416);
         let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
@@ -534,7 +529,7 @@ mod tests {
         m.verify[0].probabilities = vec![0.2, 0.3, 0.5, 0.5, 0.5];
         // The box: a green cup. At the grasp: a cup, white.
         let answers = vec![vec![0.01, 0.98, 0.01, 0.9, 0.1], vec![0.01, 0.97, 0.02, 0.05, 0.95]];
-        let fake = FakeKindClassifier { answers: answers.into(), crops: vec![] };
+        let fake = FakeKindClassifier { answers: answers.into() };
         let mut check = KindCheck::new(m, Box::new(fake), 0.1);
         let b = PixelBox { x1: 100, y1: 100, x2: 159, y2: 139 };
         let look = check.look(&RgbImage::new(416, 416), &b, (155.0, 125.0), "green cup").unwrap().unwrap();
@@ -543,7 +538,7 @@ mod tests {
 
     #[test]
     fn a_wrong_sized_answer_is_an_error_not_a_pass() {
-        let fake = FakeKindClassifier { answers: vec![vec![1.0]].into(), crops: vec![] };
+        let fake = FakeKindClassifier { answers: vec![vec![1.0]].into() };
         let mut check = KindCheck::new(manifest(), Box::new(fake), 0.1);
         let e = check
             .look(&RgbImage::new(416, 416), &PixelBox { x1: 0, y1: 0, x2: 9, y2: 9 }, (4.5, 4.5), "cup")
