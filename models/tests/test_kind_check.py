@@ -32,10 +32,11 @@ def test_a_crop_off_the_image_is_black_there():
     assert c[:, 46, 46].tolist() == [0, 0, 0]
 
 
-def _dataset(root: Path, n: int) -> Path:
-    """Working images with a red disc ("ball") and a blue rectangle ("box") each."""
+def _dataset(root: Path, n: int, pillars: bool = False) -> Path:
+    """Working images with a red disc ("ball") and a blue rectangle ("box") each, and with
+    `pillars` a grey square listed as a distractor in scenes.jsonl."""
     (root / "images").mkdir(parents=True)
-    lines = []
+    lines, scenes = [], []
     for i in range(n):
         img = Image.new("RGB", (416, 416), (150, 140, 130))
         d = ImageDraw.Draw(img)
@@ -43,10 +44,15 @@ def _dataset(root: Path, n: int) -> Path:
         d.ellipse((bx, by, bx + 50, by + 50), fill=(200, 30, 30))
         rx, ry = 250 - 5 * i, 250
         d.rectangle((rx, ry, rx + 70, ry + 35), fill=(30, 40, 200))
+        if pillars:
+            d.rectangle((300, 40, 340, 80), fill=(60, 60, 64))
+            scenes.append({"scene": f"{i:03d}", "clutter": [{"index": 2, "kind": "pillar", "colour": "grey", "box": [300, 40, 340, 80]}]})
         img.save(root / "images" / f"{i:03d}.png")
         lines.append({"image": f"images/{i:03d}.png", "kind": "ball", "colour": "red", "box": [bx, by, bx + 50, by + 50]})
         lines.append({"image": f"images/{i:03d}.png", "kind": "box", "colour": "blue", "box": [rx, ry, rx + 70, ry + 35]})
     (root / "labels.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    if pillars:
+        (root / "scenes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in scenes))
     return root
 
 
@@ -75,6 +81,22 @@ def test_extract_train_export_tells_the_kinds_apart(tmp_path):
     assert abs(float(ball[:3].sum()) - 1.0) < 1e-5 and abs(float(ball[3:].sum()) - 1.0) < 1e-5
     assert int(ball[:3].argmax()) == 0 and int(box[:3].argmax()) == 1, (ball, box)
     assert int(ball[3:].argmax()) == 1 and int(box[3:].argmax()) == 0, (ball, box)
+
+
+def test_extract_takes_the_listed_distractors_as_none(tmp_path):
+    data = _dataset(tmp_path / "data", 4, pillars=True)
+    cache = tmp_path / "cache.pt"
+    kc.extract([data], cache, jitters=3, seed=0, jobs=1)
+    c = torch.load(cache)
+    assert c["kinds"] == ["ball", "box", "none"]
+    # 4 images x 2 labels x 3 crops; per image a pillar box and 2 jittered ones, and a bare-table box where one fits.
+    none = int((c["y"] == 2).sum())
+    assert (c["y"] < 2).sum() == 24 and 12 <= none <= 16, none
+    assert (c["yc"] == -100).sum() == none, "a distractor is not learnt as a colour"
+    # The pillar's own box is among them, uncropped but for the resize.
+    img = np.asarray(Image.open(data / "images" / "000.png").convert("RGB"))
+    want = torch.from_numpy(kc._stored(img, (300, 40, 340, 80)))
+    assert any(torch.equal(want, x) for x, y in zip(c["x"], c["y"]) if y == 2)
 
 
 def test_export_refuses_a_folder_of_another_format(tmp_path):

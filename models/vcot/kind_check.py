@@ -21,7 +21,7 @@ module, so training and graspd feed it the same numbers.
 Commands (`python models/train_kind_check.py --help`):
 
     extract: labels.jsonl datasets -> a crop cache (.pt): jittered boxes of every label, and
-             boxes on the bare table ("none")
+             "none" boxes: on the bare table, and on each distractor scenes.jsonl lists
     train:   the cache -> weights (weights.safetensors, config.json with the held-out accuracy per kind)
     export:  weights -> package (kind_check.pt, manifest.json), checked against the Python module
     sweep:   a trial run recorded with threshold 0 -> what each threshold would have refused
@@ -157,7 +157,7 @@ def _stored(img: np.ndarray, box) -> np.ndarray:
 
 
 def _scene_crops(job) -> list[tuple[np.ndarray, str, str]]:
-    root, image, labels, jitters, seed = job
+    root, image, labels, clutter, jitters, seed = job
     torch.set_num_threads(1)
     img = np.asarray(Image.open(Path(root) / image).convert("RGB"))
     size = img.shape[0]
@@ -178,7 +178,26 @@ def _scene_crops(job) -> list[tuple[np.ndarray, str, str]]:
         if all(_iou(cand, b) < 0.02 for b in boxes):
             out.append((_stored(img, cand), NONE, NONE))
             break
+    # Distractors (plate, book, pillar) are no kind a command names: the model sometimes boxes
+    # one (a dark pillar for "marker"), and the check must not take it for the named kind.
+    for c in clutter:
+        for j in range(jitters):
+            box = tuple(c["box"]) if j == 0 else _jittered(c["box"], rng, size)
+            out.append((_stored(img, box), NONE, NONE))
     return out
+
+
+def _clutter(d: Path) -> dict[str, list[dict]]:
+    """Each scene's distractor boxes (scenes.jsonl `clutter`, docs/sim-dataset.md) by image;
+    none for a dataset written before graspd listed them."""
+    p = d / "scenes.jsonl"
+    if not p.exists():
+        return {}
+    by_image = {}
+    for line in p.read_text().splitlines():
+        s = json.loads(line)
+        by_image[f"images/{s['scene']}.png"] = s.get("clutter", [])
+    return by_image
 
 
 def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int) -> None:
@@ -188,8 +207,9 @@ def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int)
         for line in (d / "labels.jsonl").read_text().splitlines():
             lab = json.loads(line)
             by_image.setdefault(lab["image"], []).append(lab)
+        clutter = _clutter(d)
         for i, (image, labs) in enumerate(sorted(by_image.items())):
-            work.append((str(d), image, labs, jitters, seed * 1_000_003 + di * 100_000 + i))
+            work.append((str(d), image, labs, clutter.get(image, []), jitters, seed * 1_000_003 + di * 100_000 + i))
     t = time.time()
     crops, kinds, colours = [], [], []
     with ProcessPoolExecutor(jobs) as pool:
@@ -201,6 +221,7 @@ def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int)
             if n % 2000 == 0:
                 print(f"extract: {n}/{len(work)} images, {len(crops)} crops, {time.time() - t:.0f} s", flush=True)
     names = sorted(set(kinds) - {NONE}) + [NONE]
+    n_clutter = sum(len(w[3]) for w in work)
     index = {k: i for i, k in enumerate(names)}
     y = torch.tensor([index[k] for k in kinds])
     # Colours are learnt only where a label names one: the bare table has none.
@@ -211,7 +232,8 @@ def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int)
     torch.save({"kinds": names, "colours": cnames, "x": torch.from_numpy(np.stack(crops)), "y": y, "yc": yc,
                 "images": len(work)}, out)
     counts = {k: int((y == i).sum()) for k, i in index.items()}
-    print(f"extract: {len(crops)} crops from {len(work)} images in {time.time() - t:.0f} s -> {out}; {counts}")
+    print(f"extract: {len(crops)} crops from {len(work)} images ({n_clutter} distractors) in {time.time() - t:.0f} s "
+          f"-> {out}; {counts}")
 
 
 # ---------------------------------------------------------------------------------------------

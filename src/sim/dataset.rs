@@ -61,6 +61,23 @@ pub struct SceneLine {
     #[serde(rename = "base_T_camera")]
     pub base_t_camera: [[f64; 4]; 4],
     pub objects: Scene,
+    /// The distractors drawn in the working image, by the labels' visibility rules: what a
+    /// box on clutter looks like (the kind check learns these as "none").
+    #[serde(default)]
+    pub clutter: Vec<ClutterBox>,
+}
+
+/// A distractor's visible extent in the working image (`scenes.jsonl` `clutter`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClutterBox {
+    /// The object's index in the scene.
+    pub index: usize,
+    pub kind: String,
+    pub colour: String,
+    /// (x1, y1, x2, y2), inclusive working-image pixels, as a label's box.
+    #[serde(rename = "box")]
+    pub bbox: [u32; 4],
+    pub visible_fraction: f64,
 }
 
 /// A rendered scene and its labels.
@@ -70,6 +87,7 @@ pub struct Sample {
     pub view: SampledView,
     pub working: RgbImage,
     pub labels: Vec<LabelLine>,
+    pub clutter: Vec<ClutterBox>,
 }
 
 fn round3(v: f64) -> f64 {
@@ -119,14 +137,24 @@ pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64, lean: 
         let scene = generate(&mut rng, split, cell.table_z_m, &place, lean.confusable);
         let out = cell.renderer.render(&scene, &view.view, Some((m.x0, m.y0, m.side, m.side)));
         let working = preprocess::working_image_from(&out.rgb, m.x0, m.y0, m.side, m.working);
-        let mut labels = Vec::new();
+        let (mut labels, mut clutter) = (Vec::new(), Vec::new());
         let boxes = working_boxes(&out, &m, scene.objects.len());
         for (k, o) in scene.objects.iter().enumerate() {
-            if !o.kind.is_target() || out.visible_fraction(k) < MIN_VISIBLE_FRACTION {
+            if out.visible_fraction(k) < MIN_VISIBLE_FRACTION {
                 continue;
             }
             let Some((bbox, n)) = boxes[k] else { continue };
             if n < MIN_MASK_PX {
+                continue;
+            }
+            if !o.kind.is_target() {
+                clutter.push(ClutterBox {
+                    index: k,
+                    kind: o.kind.name().to_string(),
+                    colour: o.colour.clone(),
+                    bbox,
+                    visible_fraction: round3(out.visible_fraction(k)),
+                });
                 continue;
             }
             let grasps: Vec<[f64; 5]> = o
@@ -156,7 +184,7 @@ pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64, lean: 
             });
         }
         let done = !labels.is_empty();
-        last = Some(Sample { id: id.clone(), scene, view, working, labels });
+        last = Some(Sample { id: id.clone(), scene, view, working, labels, clutter });
         if done {
             break;
         }
@@ -259,6 +287,7 @@ pub fn write_dataset(cell: &CellViews, opts: &DatasetOptions) -> Result<DatasetR
                 view: sample.view.setup,
                 base_t_camera: sample.view.view.base_t_camera.to_rows(),
                 objects: sample.scene,
+                clutter: sample.clutter,
             };
             writeln!(scenes_f, "{}", serde_json::to_string(&line).expect("serialisable")).map_err(io)?;
         }

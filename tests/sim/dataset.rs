@@ -95,6 +95,31 @@ fn labels_follow_the_contract_and_unseen_colours_are_named_by_kind() {
 }
 
 #[test]
+fn scenes_list_each_visible_distractor_with_its_box_and_no_target_among_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = small_cell_config(dir.path(), &[]);
+    let out = dir.path().join("clutter");
+    // unseen-clutter always draws a distractor second.
+    write(&cfg, "unseen-clutter", 6, 2, 1, &out);
+    let text = std::fs::read_to_string(out.join("scenes.jsonl")).unwrap();
+    let mut listed = 0;
+    for line in text.lines() {
+        let s: serde_json::Value = serde_json::from_str(line).unwrap();
+        let objects = s["objects"]["objects"].as_array().unwrap();
+        for c in s["clutter"].as_array().unwrap() {
+            let k = c["index"].as_u64().unwrap() as usize;
+            assert_eq!(c["kind"], objects[k]["kind"], "{c}");
+            assert!(["egg", "cross", "dome", "plate", "book", "pillar"].contains(&c["kind"].as_str().unwrap()), "{c}");
+            assert!(c["visible_fraction"].as_f64().unwrap() >= 0.5, "{c}");
+            let b: Vec<u64> = c["box"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+            assert!(b[0] <= b[2] && b[1] <= b[3] && b[2] < 104 && b[3] < 104, "{b:?}");
+            listed += 1;
+        }
+    }
+    assert!(listed >= 3, "{listed} distractors listed in 6 cluttered scenes");
+}
+
+#[test]
 fn eval_reads_the_layout_and_scores_a_ground_truth_grasp_as_a_success() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = small_cell_config(dir.path(), &[]);
