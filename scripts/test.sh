@@ -29,6 +29,8 @@ else
 fi
 echo "== the VCoT bench, one iteration on the tiny packages (a smoke run: debug-build timings mean nothing)"
 cargo test --locked --bench vcot -- --iters 1 --profile 1 --fallback-box --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
+echo "== the kind-check bench, two iterations on the shipped packages (a smoke run)"
+cargo test --locked --bench kind_check -- --iters 2
 echo "== target/debug/graspd is the libtorch build"
 if ! ldd target/debug/graspd | grep -q libtorch; then
     # A target/ where the libtorch binary was already built (not a fresh clone): relink it.

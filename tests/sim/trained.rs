@@ -167,6 +167,47 @@ fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind_or_colo
     }
 }
 
+/// A box on a distractor (plate, book, pillar: never named) is no kind a command names. The
+/// model sometimes draws one (seed 4001's eye-in-hand trial 166: "marker" on a dark pillar), and
+/// a package whose `none` had seen only the bare table passed it for a marker (p 0.38). Here every
+/// distractor `graspd sim dataset` lists in held-out seen scenes (a seed no training set uses), in
+/// both set-ups' views, named as each of the eight kinds, must be refused.
+#[test]
+fn the_kind_check_refuses_a_box_on_a_distractor_whatever_kind_is_named() {
+    use graspd::model::kind_check::KindCheck;
+    use graspd::model::PixelBox;
+    use graspd::sim::dataset::{make_sample, Emphasis};
+    use graspd::sim::{cell::CellViews, Split};
+
+    let cfg = graspd::config::Config::load(&repo().join("firmware_config/graspd.toml")).unwrap();
+    let cell = CellViews::from_config(&cfg).unwrap();
+    let mut check = KindCheck::load(&kind_check_package(), 0.1).unwrap();
+    let kinds: Vec<String> = check.kinds().iter().filter(|k| *k != "none").cloned().collect();
+    let (mut boxes, mut passed) = (0, Vec::new());
+    for index in 0..24 {
+        let sample = make_sample(&cell, Split::Seen, 7007, index, &Emphasis::default());
+        for c in &sample.clutter {
+            let [x1, y1, x2, y2] = c.bbox;
+            let bbox = PixelBox { x1: x1 as i64, y1: y1 as i64, x2: x2 as i64, y2: y2 as i64 };
+            let centre = ((x1 + x2) as f64 / 2.0, (y1 + y2) as f64 / 2.0);
+            boxes += 1;
+            for kind in &kinds {
+                let look = check.look(&sample.working, &bbox, centre, kind).unwrap().unwrap();
+                if look.passed {
+                    passed.push(format!("{} {} {:?} as {kind} (p {:.2})", sample.id, c.kind, c.bbox, look.p_named));
+                }
+            }
+        }
+    }
+    assert!(boxes >= 12, "only {boxes} distractors in 24 scenes");
+    assert!(
+        passed.is_empty(),
+        "{} of {boxes} distractor boxes x {} kinds passed: {passed:#?}",
+        passed.len(),
+        kinds.len()
+    );
+}
+
 /// The oracle's boxes are the true ones: the kind check, in the loop, must pass every one, in
 /// oblique (eye-to-hand) and top-down (eye-in-hand) views, so it costs the cell no right grasp
 /// there.
