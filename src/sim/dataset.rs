@@ -2,7 +2,8 @@
 //!
 //! Layout (described for users in docs/sim-dataset.md):
 //! `images/<scene>.png` (the 416² working image, lossless), `labels.jsonl` (one line per
-//! graspable object), `scenes.jsonl` (each scene and its camera pose) and `dataset.json`.
+//! graspable object), `scenes.jsonl` (each scene, its camera pose and its visible distractors)
+//! and `dataset.json`.
 //! Scene `i` of (`seed`, `split`) depends on nothing else, so a dataset is bit-identical
 //! for a seed whatever `--jobs` or `--scenes` says.
 
