@@ -53,7 +53,7 @@ fn main() {
         let o = model.query(&working, "cup").expect("query");
         let query = ms(t);
         let b = o.bbox;
-        let centre = ((b.x1 + b.x2) as f64 / 2.0, (b.y1 + b.y2) as f64 / 2.0);
+        let centre = b.centre();
         let t = Instant::now();
         let one = check.look(&working, &b, centre, "cup").expect("look").expect("cup is a known kind");
         let one_ms = ms(t);

@@ -43,6 +43,11 @@ impl PixelBox {
         }
     }
 
+    /// The midpoint of the corners: where a grasp "at the box" lies (the kind check's windows).
+    pub fn centre(&self) -> (f64, f64) {
+        ((self.x1 + self.x2) as f64 / 2.0, (self.y1 + self.y2) as f64 / 2.0)
+    }
+
     /// The same box moved by (dx, dy) pixels, rounded.
     pub fn shifted(&self, dx: f64, dy: f64) -> PixelBox {
         let (dx, dy) = (dx.round() as i64, dy.round() as i64);

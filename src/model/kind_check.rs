@@ -280,7 +280,7 @@ impl KindCheck {
         let colour = named_colour(object, &self.manifest.colours).map(str::to_string);
         let named = (named.as_str(), colour.as_deref());
         let mut look = self.look_in(working, bbox, named, Window::Box)?;
-        let (cx, cy) = ((bbox.x1 + bbox.x2) as f64 / 2.0, (bbox.y1 + bbox.y2) as f64 / 2.0);
+        let (cx, cy) = bbox.centre();
         let side = (bbox.x2 - bbox.x1).max(bbox.y2 - bbox.y1).max(1) as f64;
         let (dx, dy) = (grasp_xy.0 - cx, grasp_xy.1 - cy);
         if dx.hypot(dy) > SAME_WINDOW * side {

@@ -5,6 +5,7 @@ use std::path::Path;
 
 use graspd::eval::dataset::Dataset;
 use graspd::grasp::GraspRect;
+use graspd::sim::Kind;
 
 use crate::sim::common::{graspd, small_cell_config};
 
@@ -31,6 +32,13 @@ fn files(dir: &Path) -> BTreeMap<String, Vec<u8>> {
         }
     }
     m
+}
+
+/// A `box` field: (x1, y1, x2, y2), inclusive, ordered and inside the working image of `side`.
+fn box_in_working_image(v: &serde_json::Value, side: u64) -> Vec<u64> {
+    let b: Vec<u64> = v.as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+    assert!(b.len() == 4 && b[0] <= b[2] && b[1] <= b[3] && b[2] < side && b[3] < side, "{b:?}");
+    b
 }
 
 #[test]
@@ -73,8 +81,7 @@ fn labels_follow_the_contract_and_unseen_colours_are_named_by_kind() {
             assert_eq!(l["frame_size"], serde_json::json!([160, 120]));
             let img = image::open(out.join(l["image"].as_str().unwrap())).unwrap();
             assert_eq!((img.width(), img.height()), (104, 104));
-            let b: Vec<u64> = l["box"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
-            assert!(b[0] <= b[2] && b[1] <= b[3] && b[2] < 104 && b[3] < 104, "{b:?}");
+            let b = box_in_working_image(&l["box"], 104);
             for g in l["grasps"].as_array().unwrap() {
                 let g: Vec<f64> = g.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
                 assert!((0.0..180.0).contains(&g[4]) && g[2] > 0.0 && g[3] > 0.0, "{g:?}");
@@ -109,10 +116,10 @@ fn scenes_list_each_visible_distractor_with_its_box_and_no_target_among_them() {
         for c in s["clutter"].as_array().unwrap() {
             let k = c["index"].as_u64().unwrap() as usize;
             assert_eq!(c["kind"], objects[k]["kind"], "{c}");
-            assert!(["egg", "cross", "dome", "plate", "book", "pillar"].contains(&c["kind"].as_str().unwrap()), "{c}");
+            let kind: Kind = serde_json::from_value(c["kind"].clone()).unwrap();
+            assert!(!kind.is_target(), "{c}");
             assert!(c["visible_fraction"].as_f64().unwrap() >= 0.5, "{c}");
-            let b: Vec<u64> = c["box"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
-            assert!(b[0] <= b[2] && b[1] <= b[3] && b[2] < 104 && b[3] < 104, "{b:?}");
+            box_in_working_image(&c["box"], 104);
             listed += 1;
         }
     }

@@ -126,6 +126,11 @@ fn kind_check_package() -> PathBuf {
     p
 }
 
+/// A label's inclusive extent as the model's box type (the kind check reads either).
+fn pixel_box([x1, y1, x2, y2]: [u32; 4]) -> graspd::model::PixelBox {
+    graspd::model::PixelBox { x1: x1 as i64, y1: y1 as i64, x2: x2 as i64, y2: y2 as i64 }
+}
+
 /// The trained kind check (`target/models/kind-check`) loads (graspd's crops of its verify
 /// cases give the exporter's probabilities), names each object of the demo scene by its true
 /// box, and refuses each box named as another kind, or as its kind in another colour.
@@ -134,7 +139,6 @@ fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind_or_colo
     use graspd::geometry::HandEyeSetup;
     use graspd::model::kind_check::KindCheck;
     use graspd::model::preprocess::working_image_from;
-    use graspd::model::PixelBox;
     use graspd::sim::{cell::CellViews, labels::working_boxes, Scene};
 
     let cfg = graspd::config::Config::load(&repo().join("firmware_config/graspd.toml")).unwrap();
@@ -147,10 +151,9 @@ fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind_or_colo
     let mut check = KindCheck::load(&kind_check_package(), 0.1).unwrap();
     let boxes = working_boxes(&frame, &m, scene.objects.len());
     for (o, b) in scene.objects.iter().zip(&boxes) {
-        let ([x1, y1, x2, y2], _) = b.expect("every demo object is in view");
-        let bbox = PixelBox { x1: x1 as i64, y1: y1 as i64, x2: x2 as i64, y2: y2 as i64 };
+        let bbox = pixel_box(b.expect("every demo object is in view").0);
         let kind = o.kind.name();
-        let centre = ((x1 + x2) as f64 / 2.0, (y1 + y2) as f64 / 2.0);
+        let centre = bbox.centre();
         let look = check.look(&working, &bbox, centre, kind).unwrap().unwrap();
         assert!(look.passed && look.seen == kind, "{kind}: {look:?}");
         let other = if kind == "ball" { "cup" } else { "ball" };
@@ -175,7 +178,6 @@ fn the_kind_check_names_the_demo_scenes_objects_and_refuses_another_kind_or_colo
 #[test]
 fn the_kind_check_refuses_a_box_on_a_distractor_whatever_kind_is_named() {
     use graspd::model::kind_check::KindCheck;
-    use graspd::model::PixelBox;
     use graspd::sim::dataset::{make_sample, Emphasis};
     use graspd::sim::{cell::CellViews, Split};
 
@@ -187,9 +189,8 @@ fn the_kind_check_refuses_a_box_on_a_distractor_whatever_kind_is_named() {
     for index in 0..24 {
         let sample = make_sample(&cell, Split::Seen, 7007, index, &Emphasis::default());
         for c in &sample.clutter {
-            let [x1, y1, x2, y2] = c.bbox;
-            let bbox = PixelBox { x1: x1 as i64, y1: y1 as i64, x2: x2 as i64, y2: y2 as i64 };
-            let centre = ((x1 + x2) as f64 / 2.0, (y1 + y2) as f64 / 2.0);
+            let bbox = pixel_box(c.bbox);
+            let centre = bbox.centre();
             boxes += 1;
             for kind in &kinds {
                 let look = check.look(&sample.working, &bbox, centre, kind).unwrap().unwrap();
