@@ -78,6 +78,33 @@ def test_official_layout_exports_with_paligemma_tokenizer(work, head, seed):
     _parity(m, pkg, scene)
 
 
+@pytest.mark.parametrize("head,seed", [("mlp", 0), ("lm_new", 5)])
+def test_paligemma_tokenizer_inside_the_checkpoint_is_treated_as_with_tokenizer(work, head, seed):
+    """PaliGemma2's own tokenizer.json saved in the checkpoint folder (no <action>) gets <action>
+    (and LM_new's <pos>) added as `--tokenizer` does, with the same id checks: the same package."""
+    d, _ = work
+    src, tok = _official(work, head, seed, max_shard_bytes=400_000)
+    ck = d / f"ck-tok-inside-{head}"
+    shutil.copytree(src, ck, dirs_exist_ok=True)
+    shutil.copy(tok / "tokenizer.json", ck / "tokenizer.json")
+    inside, beside = load_checkpoint(ck), load_checkpoint(src, tokenizer_dir=tok)
+    assert inside.ids == beside.ids
+    assert inside.tokenizer.to_str() == beside.tokenizer.to_str()
+    a = export(ck, d / f"pkg-tok-inside-{head}")
+    b = export(src, d / f"pkg-tok-beside-{head}", tokenizer=tok)
+    assert a["token_ids"] == b["token_ids"]
+    assert (d / f"pkg-tok-inside-{head}" / "tokenizer.json").read_text() == \
+        (d / f"pkg-tok-beside-{head}" / "tokenizer.json").read_text()
+    # The id checks still hold: a tokenizer inside whose <action> would land elsewhere is refused.
+    from tokenizers import Tokenizer
+
+    t = Tokenizer.from_file(str(tok / "tokenizer.json"))
+    t.add_tokens(["<extra>"])
+    t.save(str(ck / "tokenizer.json"))
+    with pytest.raises(ValueError, match="dummy_action_token_index"):
+        load_checkpoint(ck)
+
+
 def test_lm_new_grasp_digits_come_from_pos_tokens(work):
     """LM_new's turn 2 decodes <posNNNN> tokens: the package's tokenizer holds them as the
     official processor adds them (plain added tokens), and their digits are the grasp."""

@@ -538,6 +538,12 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
                 "as the official processor does")
         tokenizer = Tokenizer.from_file(str(tok_path))
         source = str(tok_path)
+        if tokenizer.token_to_id(ACTION_TOKEN) is None:
+            # PaliGemma2's own tokenizer saved beside the weights: treated as --tokenizer treats it
+            # (<action>, and <pos> for LM_new, added as the official processor adds them), with the
+            # same id checks below.
+            tokenizer = official_tokenizer(tok_path, grasp_tokens)
+            source = f"{tok_path} (PaliGemma2's, + <action>{' + <pos> tokens' if grasp_tokens == 'pos' else ''})"
     try:
         ids = TokenIds.from_tokenizer(tokenizer, grasp_tokens)
     except ValueError as e:
