@@ -10,6 +10,11 @@ fn main() {
             compile_torch_shims(std::path::Path::new(&dir));
         }
     }
+    // `graspd` itself runs no model (src/cli/mod.rs): it must not load libtorch at start-up. The
+    // library's archives still bring libtorch-calling objects into its link; with their symbols
+    // kept out of its dynamic symbol table, none of that code stays live (rust-lld collects it),
+    // and libtorch drops out of its DT_NEEDED list (`tests/cli.rs` checks with ldd).
+    println!("cargo:rustc-link-arg-bin=graspd=-Wl,--exclude-libs,ALL");
     compile_kortex_protos();
     compile_jpeg_shim();
 }

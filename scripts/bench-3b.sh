@@ -47,7 +47,7 @@ for q in $quants; do
 done
 
 cargo build --release --bench vcot 2>/dev/null || cargo build --release --bench vcot
-cargo build --release --bin graspd 2>/dev/null
+cargo build --release --bin graspd --bin graspd-model 2>/dev/null
 for q in $quants; do
   pkg="$ck-$q"
   # Load and one query in a fresh process: peak RSS is the package's resident cost.

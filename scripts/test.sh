@@ -13,8 +13,8 @@ fi
 ./scripts/setup.sh
 # One libtorch thread per test process: the suite runs tests in parallel on 2 cores.
 export OMP_NUM_THREADS=1
-# The no-libtorch run goes first: cargo copies a binary to target/debug/graspd only when it
-# builds it, so the build that runs last owns that path, and the README's main job needs
+# The no-libtorch run goes first: cargo copies a binary to target/debug/graspd-model only when
+# it builds it, so the build that runs last owns that path, and the README's main job needs
 # the libtorch one. (Both builds share target/: a second target dir would rebuild every
 # dependency, minutes of CI.)
 echo "== cargo test --no-default-features (no libtorch; includes the QEMU V4L2 capture test)"
@@ -31,14 +31,16 @@ echo "== the VCoT bench, one iteration on the tiny packages (a smoke run: debug-
 cargo test --locked --bench vcot -- --iters 1 --profile 1 --fallback-box --python "hf-sdpa=--checkpoint target/fixtures/checkpoints/tiny-mlp"
 echo "== the kind-check bench, two iterations on the shipped packages (a smoke run)"
 cargo test --locked --bench kind_check -- --iters 2
-echo "== target/debug/graspd is the libtorch build"
-if ! ldd target/debug/graspd | grep -q libtorch; then
+echo "== the client-start bench, two rounds (a smoke run): graspd's stop against graspd-model's"
+cargo test --locked --bench client_start -- --iters 2
+echo "== target/debug/graspd-model is the libtorch build (the README's main job runs it)"
+if ! ldd target/debug/graspd-model | grep -q libtorch; then
     # A target/ where the libtorch binary was already built (not a fresh clone): relink it.
-    touch src/main.rs
+    touch src/bin/graspd-model/main.rs
     cargo build --locked
 fi
-if ! ldd target/debug/graspd | grep -q libtorch; then
-    echo "target/debug/graspd is not the libtorch build" >&2
+if ! ldd target/debug/graspd-model | grep -q libtorch; then
+    echo "target/debug/graspd-model is not the libtorch build" >&2
     exit 1
 fi
 echo "== python: generator, reference, exporter"

@@ -231,3 +231,70 @@ fn calibrate_solve_recovers_a_known_mount() {
     // The written file is what the daemon reads.
     graspd::geometry::load_extrinsics(&out_file).unwrap();
 }
+
+/// The shared libraries a binary loads before `main` (`ldd`, from Debian's libc-bin).
+fn needed_libraries(binary: &str) -> String {
+    let out = Command::new("ldd").arg(binary).output().expect("ldd (libc-bin) is needed for this test");
+    assert!(out.status.success(), "ldd {binary}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// Issue 38 item 1: `graspd` links no libtorch (a libtorch binary spends ~0.3 s loading it
+/// before `graspd grasp stop` can send anything); `graspd-model`, which runs the model's
+/// commands, does.
+#[test]
+fn graspd_loads_no_libtorch_and_graspd_model_does() {
+    let thin = needed_libraries(env!("CARGO_BIN_EXE_graspd"));
+    for lib in ["libtorch", "libc10", "libgomp", "libcudart"] {
+        assert!(!thin.contains(lib), "graspd loads {lib}:\n{thin}");
+    }
+    let model = needed_libraries(env!("CARGO_BIN_EXE_graspd-model"));
+    assert_eq!(model.contains("libtorch_cpu"), cfg!(feature = "libtorch"), "graspd-model:\n{model}");
+}
+
+/// `graspd` copied alone (no `graspd-model` beside it) still serves an operator's stop; a
+/// command that loads a model says what is missing and exits 2, instead of failing obscurely.
+#[test]
+fn graspd_alone_stops_and_names_graspd_model_for_a_model_command() {
+    use graspd::command::socket::{ControlServer, Limits, ServerConfig};
+    use graspd::command::utterance::{Command as Cmd, UtteranceParser, Vocabulary};
+    use graspd::command::{CommandHandler, Request, Response};
+    use std::sync::{Arc, Mutex};
+
+    #[derive(Default)]
+    struct Seen(Mutex<Vec<Cmd>>);
+    impl CommandHandler for Seen {
+        fn handle(&self, r: Request) -> Response {
+            self.0.lock().unwrap().push(r.command);
+            Response::ok(None).with("state", "stopped")
+        }
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let alone = dir.path().join("graspd");
+    std::fs::copy(env!("CARGO_BIN_EXE_graspd"), &alone).unwrap();
+    let seen = Arc::new(Seen::default());
+    let config = ServerConfig {
+        socket_path: dir.path().join("control.sock"),
+        socket_group: None,
+        socket_mode: 0o600,
+        tcp: None,
+        limits: Limits::default(),
+    };
+    let srv = ControlServer::start(config, UtteranceParser::new(Vocabulary::default(), true), seen.clone()).unwrap();
+    let out = Command::new(&alone).args(["grasp", "ｓｔｏｐ", "--socket"]).arg(srv.socket_path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(*seen.0.lock().unwrap(), [Cmd::Stop]);
+    srv.shutdown();
+
+    let out = Command::new(&alone)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["dry-run", "--config", "firmware_config/graspd.toml"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("graspd-model") && err.contains(&dir.path().join("graspd-model").display().to_string()),
+        "{err}"
+    );
+}

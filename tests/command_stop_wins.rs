@@ -68,6 +68,18 @@ const HOSTILE: &[(&str, Option<&str>)] = &[
     ("grasp the cup, no wait", Some("negation")),
     ("wait", Some("not a command")),
     ("hold on", Some("not a command")),
+    // Compatibility forms and invisible characters are folded first (NFKC, lowercase, ASCII
+    // apostrophes), on every path: each means what its plain spelling means.
+    ("ｓｔｏｐ", None),
+    ("ＳＴＯＰ ＴＨＥ ＡＲＭ", None),
+    ("st\u{200B}op", None),
+    ("\u{FEFF}halt\u{200D}", None),
+    ("e\u{2011}stop", None),
+    ("ｄｏ ｎｏｔ ｓｔｏｐ", Some("negation")),
+    ("don\u{2019}t stop", Some("negation")),
+    ("don\u{2019}t grasp the cup", Some("negation")),
+    ("ｇｒａｓｐ ｓｔｏｐ", Some("together with other words")),
+    ("ｗａｉｔ", Some("not a command")),
     ("purple elephant", Some("expected a grasp verb")),
     ("grasp the purple elephant", Some("not in the configured vocabulary")),
 ];
@@ -109,7 +121,7 @@ fn hostile_phrases_never_become_grasps_on_any_path() {
         check(text, ok, v["error"].as_str(), *want, "grasp_cli");
     }
     // 3. The `graspd grasp` binary (a few: each start loads libtorch's libraries).
-    let binary = ["STOP STOP", "do not stop", "grasp stop", "wait"];
+    let binary = ["STOP STOP", "ｓｔｏｐ", "do not stop", "don\u{2019}t grasp the cup", "grasp stop", "wait"];
     for (text, want) in HOSTILE.iter().filter(|(t, _)| binary.contains(t)) {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_graspd"))
             .args(["grasp", "--json", "--socket"])
@@ -123,7 +135,7 @@ fn hostile_phrases_never_become_grasps_on_any_path() {
     }
     let seen = rec.seen.lock().unwrap().clone();
     assert!(seen.iter().all(|c| *c == Command::Stop), "a hostile phrase reached the daemon as {seen:?}");
-    assert_eq!(seen.len(), stops * 3 + 1, "each stop phrase stopped on each path");
+    assert_eq!(seen.len(), stops * 3 + 2, "each stop phrase stopped on each path");
     // And the vocabulary still works from the CLI, bare or in a sentence.
     for text in ["red cup", "grasp the red cpu", "please pick up the banana"] {
         let (_, ok) = grasp_cli(&path, text, false, true).unwrap();

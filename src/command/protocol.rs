@@ -97,7 +97,8 @@ impl Request {
             }
             Ok(Request { command, wait: w.wait, origin: origin.clone(), utterance: None, corrected_from: None })
         };
-        match w.cmd.as_str() {
+        // The keyword folded as a text is ("ＳＴＯＰ" is "stop"), so no client's keyboard keeps a stop out.
+        match super::utterance::fold(&w.cmd).trim() {
             "stop" => plain(Command::Stop, w),
             "status" => plain(Command::Status, w),
             "last" => plain(Command::Last, w),
@@ -245,6 +246,8 @@ mod tests {
         assert_eq!(r.utterance.as_deref(), Some("please pick up the banana"));
         assert_eq!(req(r#"{"cmd":"grasp","utterance":"stop"}"#).unwrap().command, Command::Stop);
         assert_eq!(req(r#"{"cmd":"stop"}"#).unwrap().command, Command::Stop);
+        assert_eq!(req(r#"{"cmd":"ＳＴＯＰ"}"#).unwrap().command, Command::Stop);
+        assert_eq!(req(r#"{"cmd":"grasp","utterance":"ｓｔｏｐ"}"#).unwrap().command, Command::Stop);
         assert_eq!(req(r#"{"cmd":"status"}"#).unwrap().command, Command::Status);
         assert_eq!(req(r#"{"cmd":"last","token":"x"}"#).unwrap().command, Command::Last);
     }

@@ -95,13 +95,40 @@ const LAST_PHRASES: &[&[&str]] =
 /// Longest object name accepted, in words: a guard against whole sentences as prompts.
 const MAX_OBJECT_WORDS: usize = 6;
 
-/// Lowercases, turns punctuation into spaces and splits into words. Hyphens and
-/// apostrophes inside words are kept ("t-shirt", "kid's").
+/// Characters that render as nothing (Unicode format characters: zero-width spaces and
+/// joiners, the byte-order mark, the soft hyphen, bidirectional controls). Removed before
+/// anything else, so that "st\u{200B}op" is "stop", not "st op".
+fn is_invisible(c: char) -> bool {
+    matches!(c,
+        '\u{00AD}' | '\u{061C}' | '\u{180E}' | '\u{200B}'..='\u{200F}' | '\u{202A}'..='\u{202E}'
+        | '\u{2060}'..='\u{2064}' | '\u{2066}'..='\u{206F}' | '\u{FEFF}' | '\u{FE00}'..='\u{FE0F}')
+}
+
+/// The text in one canonical form, whatever keyboard or recogniser wrote it: invisible
+/// characters removed, Unicode compatibility forms folded (NFKC: fullwidth "ｓｔｏｐ" is "stop",
+/// "ﬁ" is "fi"), lowercased, typographic apostrophes and hyphens made ASCII ("don’t" is
+/// "don't", so the guard sees the negation). Every command path goes through [`normalize`],
+/// which starts here.
+pub fn fold(text: &str) -> String {
+    use unicode_normalization::UnicodeNormalization;
+    let visible: String = text.chars().filter(|c| !is_invisible(*c)).collect();
+    // NFKC, lowercase, NFKC again: lowercasing can leave a sequence that NFKC composes.
+    let lower: String = visible.nfkc().flat_map(char::to_lowercase).collect();
+    lower
+        .nfkc()
+        .map(|c| match c {
+            '\u{2018}' | '\u{2019}' | '\u{201B}' | '\u{2032}' | '\u{02BC}' | '\u{0060}' => '\'',
+            '\u{2010}' | '\u{2011}' | '\u{2012}' | '\u{2013}' | '\u{2212}' => '-',
+            c => c,
+        })
+        .collect()
+}
+
+/// Folds the text ([`fold`]), turns punctuation into spaces and splits into words.
+/// Hyphens and apostrophes inside words are kept ("t-shirt", "kid's").
 pub fn normalize(text: &str) -> Vec<String> {
-    let cleaned: String = text
-        .chars()
-        .map(|c| if c.is_alphanumeric() || c == '-' || c == '\'' { c.to_ascii_lowercase() } else { ' ' })
-        .collect();
+    let cleaned: String =
+        fold(text).chars().map(|c| if c.is_alphanumeric() || c == '-' || c == '\'' { c } else { ' ' }).collect();
     cleaned
         .split_whitespace()
         .map(|w| w.trim_matches(|c| c == '-' || c == '\'').to_string())
@@ -453,6 +480,21 @@ mod tests {
         assert_eq!(parse("Could you take the blue bottle for me?").unwrap(), grasp("blue bottle"));
         assert_eq!(parse("robot, fetch an apple").unwrap(), grasp("apple"));
         assert_eq!(parse("  GRASP   the Red-Cup ").unwrap(), grasp("red-cup"));
+    }
+
+    #[test]
+    fn compatibility_forms_and_invisible_characters_mean_their_plain_spelling() {
+        assert_eq!(normalize("ｓｔｏｐ"), ["stop"]);
+        assert_eq!(normalize("ＧＲＡＳＰ the Ｒｅｄ ｃｕｐ"), ["grasp", "the", "red", "cup"]);
+        assert_eq!(normalize("st\u{200B}op\u{FEFF}"), ["stop"]);
+        assert_eq!(normalize("re\u{00AD}d cup"), ["red", "cup"]);
+        assert_eq!(normalize("don\u{2019}t"), ["don't"]);
+        assert_eq!(normalize("e\u{2011}stop"), ["e-stop"]);
+        assert_eq!(normalize("\u{FB01}sh"), ["fish"]); // the ligature ﬁ
+        assert_eq!(normalize("ÉCLAIR"), ["éclair"]); // lowercased beyond ASCII, kept composed
+        assert_eq!(parse("ｓｔｏｐ").unwrap(), Command::Stop);
+        assert_eq!(parse("ｐｉｃｋ ｕｐ ｔｈｅ ｂａｎａｎａ").unwrap(), grasp("banana"));
+        assert!(parse("don\u{2019}t grasp the cup").unwrap_err().to_string().contains("negation"));
     }
 
     #[test]

@@ -200,28 +200,36 @@ at::Tensor rope_cpu(const at::Tensor& x, const at::Tensor& cos, const at::Tensor
 
 }  // namespace
 
-TORCH_LIBRARY(graspd, m) {
-  m.def("gelu_tanh(Tensor self) -> Tensor");
-  m.def("rms_norm(Tensor self, Tensor weight, float eps) -> Tensor");
-  m.def("rope(Tensor self, Tensor cos, Tensor sin) -> Tensor");
-}
-// Every other device (CUDA): ATen's kernels.
-TORCH_LIBRARY_IMPL(graspd, CompositeExplicitAutograd, m) {
-  m.impl("gelu_tanh", gelu_tanh_aten);
-  m.impl("rms_norm", rms_norm_aten);
-  m.impl("rope", rope_aten);
-}
-TORCH_LIBRARY_IMPL(graspd, CPU, m) {
-  m.impl("gelu_tanh", gelu_tanh_cpu);
-  m.impl("rms_norm", rms_norm_cpu);
-  m.impl("rope", rope_cpu);
+// The operators are registered on first use (graspd_register_ops, which TorchVcot::load calls
+// before it loads a package that uses them), not by TORCH_LIBRARY's static
+// initialisers: a static initialiser is a root the linker keeps, so it made every binary that
+// links the library load libtorch at start-up, and `graspd grasp stop` must start in
+// milliseconds. Function-local statics: registered once, thread-safe, kept for the process.
+extern "C" void graspd_register_ops() {
+  static torch::Library def(torch::Library::DEF, "graspd", std::nullopt, __FILE__, __LINE__);
+  static torch::Library aten(torch::Library::IMPL, "graspd", c10::DispatchKey::CompositeExplicitAutograd,
+                             __FILE__, __LINE__);
+  static torch::Library cpu(torch::Library::IMPL, "graspd", c10::DispatchKey::CPU, __FILE__, __LINE__);
+  static const bool registered = [] {
+    def.def("gelu_tanh(Tensor self) -> Tensor");
+    def.def("rms_norm(Tensor self, Tensor weight, float eps) -> Tensor");
+    def.def("rope(Tensor self, Tensor cos, Tensor sin) -> Tensor");
+    // Every other device (CUDA): ATen's kernels.
+    aten.impl("gelu_tanh", gelu_tanh_aten);
+    aten.impl("rms_norm", rms_norm_aten);
+    aten.impl("rope", rope_aten);
+    cpu.impl("gelu_tanh", gelu_tanh_cpu);
+    cpu.impl("rms_norm", rms_norm_cpu);
+    cpu.impl("rope", rope_cpu);
+    return true;
+  }();
+  (void)registered;
 }
 
 // 1 when an operator of this name ("graspd::gelu_tanh") is registered in this process.
-// TorchVcot::load calls it for the manifest's custom_ops, which also keeps this object file,
-// and with it the registrations above, in every binary that loads a package.
 extern "C" int graspd_has_op(const char* name) {
   try {
+    graspd_register_ops();
     return c10::Dispatcher::singleton().findSchema({name, ""}).has_value() ? 1 : 0;
   } catch (...) {
     return 0;
@@ -246,6 +254,7 @@ extern "C" void graspd_rms_norm_op_f32(const float* x, int64_t rows, int64_t d, 
   const auto opts = at::TensorOptions().dtype(at::kFloat);
   at::Tensor xt = at::from_blob(const_cast<float*>(x), {rows, d}, opts);
   at::Tensor wt = at::from_blob(const_cast<float*>(w), {d}, opts);
+  graspd_register_ops();
   static const auto op = c10::Dispatcher::singleton()
                              .findSchemaOrThrow("graspd::rms_norm", "")
                              .typed<at::Tensor(const at::Tensor&, const at::Tensor&, double)>();
@@ -260,6 +269,7 @@ extern "C" void graspd_rope_op_f32(const float* x, int64_t b, int64_t h, int64_t
   at::Tensor xt = at::from_blob(const_cast<float*>(x), {b, t, h, d}, opts).transpose(1, 2);
   at::Tensor ct = at::from_blob(const_cast<float*>(cos), {b, t, d}, opts);
   at::Tensor st = at::from_blob(const_cast<float*>(sin), {b, t, d}, opts);
+  graspd_register_ops();
   static const auto op =
       c10::Dispatcher::singleton()
           .findSchemaOrThrow("graspd::rope", "")
