@@ -41,6 +41,7 @@ import json
 import math
 import multiprocessing
 import os
+import resource
 import shutil
 import sys
 import time
@@ -583,29 +584,50 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
                   quantize: str | None, progress: bool = False, attention: str | None = None,
                   quant_engine: str | None = None, tokenizer: Path | None = None,
                   adapter: Path | None = None, keep_float: tuple[str, ...] = ()) -> VCoTModel:
-    """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to every nn.Linear
-    (vision, projector, decoder, LM head, action head), and round the token embedding to int8 rows
-    (the package stores it so: EmbedTokensInt8)."""
+    """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to the nn.Linear
+    layers of the vision tower, the decoder, the LM head and the action head (the projector, a bare
+    Linear, stays fp32), and round the token embedding to int8 rows (the package stores it so:
+    EmbedTokensInt8)."""
+    # int8: the weights stay as stored (bf16 for the released checkpoint) until each Linear is
+    # quantized, so the fp32 model never exists whole (the 3B in fp32 is 14 GB; the export peaked
+    # at 21.3 GiB when it loaded it first).
     m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention,
-                        tokenizer_dir=tokenizer, adapter_dir=adapter)
+                        tokenizer_dir=tokenizer, adapter_dir=adapter, as_stored=bool(quantize))
     # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy.
     set_quant_engine(resolve_quant_engine(quant_engine, quantize))
     if quantize:
-        from torch.ao.quantization import quantize_dynamic
-
         for name in ("vision", "projector", "lm", "action_head"):
             mod = getattr(m, name)
             if mod is None:
                 continue
             if progress:
                 log(f"[int8] dynamic quantization of nn.Linear in {name}")
-            spec = int8_spec(mod, keep_float)
-            # In place: a copy would first deep-copy the fp32 tower (2 x 10 GB for the 3B decoder);
-            # each Linear's fp32 weight is freed as its int8 replacement is swapped in.
-            setattr(m, name, quantize_dynamic(mod, spec, dtype=torch.qint8, inplace=True))
+            setattr(m, name, quantize_linear_layers(mod, keep_float))
         if m.lm.model.embed_tokens.weight.dtype == torch.float32:
             round_embedding_to_int8_rows(m)  # after the (tied) head took its own int8 copy
     return m
+
+
+def quantize_linear_layers(mod: nn.Module, keep_float: tuple[str, ...]) -> nn.Module:
+    """torch.ao dynamic int8 quantization of `mod`'s Linear layers (int8_spec picks them), one layer
+    at a time: each is cast to fp32 (exact from bf16), quantized and swapped in, so its stored copy is
+    freed before the next is read; then what stays float is cast to fp32. The same modules, bit for
+    bit, as casting `mod` to fp32 and calling quantize_dynamic on it, in a fraction of the memory."""
+    from torch.ao.quantization import quantize_dynamic
+
+    spec = int8_spec(mod, keep_float)
+    chosen = [n for n, sub in mod.named_modules()
+              if isinstance(sub, nn.Linear) and (spec == {nn.Linear} or n in spec)]
+    if chosen == [""]:
+        # `mod` is itself one Linear (the projector): quantize_dynamic swaps a module's children, never
+        # the module itself, so the projector has always stayed fp32 (1152 x 2304 in the 3B: 0.1 %).
+        return mod.float()
+    for n in chosen:
+        parent_name, _, child = n.rpartition(".")
+        parent = mod.get_submodule(parent_name)
+        one = nn.Sequential(getattr(parent, child).float())  # a tied weight's module sees the cast too
+        setattr(parent, child, quantize_dynamic(one, {nn.Linear}, dtype=torch.qint8, inplace=True)[0])
+    return mod.float()
 
 
 def int8_spec(mod: nn.Module, keep_float: tuple[str, ...]):
@@ -810,8 +832,10 @@ def in_fresh_process(fn, *args, **kwargs):
 
 
 def _threaded(threads: int, fn, *args, **kwargs):
+    """`fn(*args, **kwargs)` on `threads` threads, and this process's peak resident set (GiB)."""
     torch.set_num_threads(threads)
-    return fn(*args, **kwargs)
+    out = fn(*args, **kwargs)
+    return out, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # Linux: KiB
 
 
 def reference_query(ckpt: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
@@ -831,16 +855,20 @@ def package_query(pkg: Path, image: Path, obj: str, manifest_name: str = MANIFES
 def verify(ckpt: Path, pkg: Path, image: Path, obj: str, dtype_name: str, head: str | None, mask: str,
            attn_softcap: float | None, quantize: str | None = None, attention: str | None = None,
            quant_engine: str | None = None, tokenizer: Path | None = None, adapter: Path | None = None,
-           keep_float: tuple[str, ...] = (), manifest_name: str = MANIFEST, threads: int = 1) -> dict:
+           keep_float: tuple[str, ...] = (), manifest_name: str = MANIFEST, threads: int = 1,
+           peaks: dict[str, float] | None = None) -> dict:
     """Run one query through the HF reference and through the package's TorchScript modules, each in
     its own process (one model in memory at a time: the fp32 3B is 12 GB), and compare them.
+    `peaks` gets each process's peak resident set (GiB) as "reference" and "package".
 
     For an int8 package the reference runs HF's forward on the same dynamically quantized modules,
     so this checks the export itself; the int8-vs-fp32 difference is a separate question.
     """
-    ref = in_fresh_process(_threaded, threads, reference_query, ckpt, image, obj, dtype_name, head, mask,
-                           attn_softcap, quantize, attention, quant_engine, tokenizer, adapter, keep_float)
-    got = in_fresh_process(_threaded, threads, package_query, pkg, image, obj, manifest_name)
+    peaks = {} if peaks is None else peaks
+    ref, peaks["reference"] = in_fresh_process(_threaded, threads, reference_query, ckpt, image, obj, dtype_name,
+                                               head, mask, attn_softcap, quantize, attention, quant_engine,
+                                               tokenizer, adapter, keep_float)
+    got, peaks["package"] = in_fresh_process(_threaded, threads, package_query, pkg, image, obj, manifest_name)
     rep = compare(ref, got)
     log("[verify] " + json.dumps(rep))
     return rep
@@ -889,8 +917,14 @@ def main(argv: list[str] | None = None) -> None:
         trained = json.loads((args.checkpoint / "config.json").read_text()).get("graspd_training") or {}
         args.mask = trained.get("mask", "prefix_bidirectional")
     checked = not args.no_verify and args.device == "cpu"
+    peaks: dict[str, float] = {}  # each step's peak resident set, GiB (the export's last line)
+
+    def done(what: str) -> None:
+        steps = ", ".join(f"{k} {v:.2f}" for k, v in peaks.items())
+        log(f"[done] {args.out}: {what}; peak resident {max(peaks.values()):.2f} GiB ({steps})")
+
     try:  # in its own process: the parity check below then starts with this one's memory returned
-        in_fresh_process(_threaded, args.threads, export, args.checkpoint, args.out, args.dtype, args.quantize,
+        _, peaks["export"] = in_fresh_process(_threaded, args.threads, export, args.checkpoint, args.out, args.dtype, args.quantize,
                          args.device, args.head, args.mask, args.attn_softcap, args.attention, args.quant_engine,
                          args.tokenizer, args.adapter, tuple(args.keep_float),
                          manifest_name=UNVERIFIED_MANIFEST if checked else MANIFEST)
@@ -901,6 +935,7 @@ def main(argv: list[str] | None = None) -> None:
     if not checked:
         if not args.no_verify:
             log("[verify] skipped: the Python parity check runs on CPU packages")
+        done("not verified")
         return
     image = args.verify_image
     if image is None:
@@ -913,7 +948,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         rep = verify(args.checkpoint, args.out, image, args.verify_object, args.dtype, args.head, args.mask,
                      args.attn_softcap, args.quantize, args.attention, args.quant_engine, args.tokenizer,
-                     args.adapter, tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST, threads=args.threads)
+                     args.adapter, tuple(args.keep_float), manifest_name=UNVERIFIED_MANIFEST, threads=args.threads,
+                     peaks=peaks)
     except concurrent.futures.process.BrokenProcessPool:
         sys.exit(f"[verify] the parity check's process died (killed for memory?); the manifest stays "
                  f"{UNVERIFIED_MANIFEST}, which graspd does not load")
@@ -921,6 +957,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"[verify] PARITY FAILURE: the package does not reproduce the reference (see above); "
                  f"its manifest stays {UNVERIFIED_MANIFEST}, which graspd does not load")
     (args.out / UNVERIFIED_MANIFEST).rename(args.out / MANIFEST)
+    done("verified against the reference")
 
 
 if __name__ == "__main__":
