@@ -5,6 +5,7 @@ Run: .venv/bin/python -m pytest models/tests/test_train.py -q
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 from pathlib import Path
@@ -480,3 +481,24 @@ def test_grounding_study_runs_on_a_dataset(jsonl_data, tiny_ckpt, tmp_path, caps
     # (random weights: the argmax need not be a <loc> token, whose mass is then 0)
     assert all(0 <= r["scores"][k] <= 1 + 1e-9 for r in rows if r["scores"] for k in ("min p", "min mass"))
     assert "| score |" in capsys.readouterr().out
+
+
+def test_finetuning_reads_head_and_mask_from_the_checkpoint(jsonl_data, tmp_path):
+    """Fine-tuning needs no --head or --mask: the checkpoint says what it is (issue 35: train.py's
+    default --head mlp failed on the shipped LM-head sees-fast with a traceback); a flag that
+    contradicts it is refused in one line that names the fix."""
+    common = ("--data", str(jsonl_data), "--steps", "1", "--batch", "2", "--val-fraction", "0")
+    lm = run_train("--init", "preset:tiny", "--head", "lm", "--mask", "causal", "--train", "all",
+                   "--out", str(tmp_path / "lm"), *common)
+    ft = run_train("--init", str(lm), "--out", str(tmp_path / "ft"), *common)
+    trained = json.loads((ft / "config.json").read_text())["graspd_training"]
+    assert (trained["head"], trained["mask"]) == ("lm", "causal")
+    run_train("--init", str(lm), "--head", "lm", "--mask", "causal", "--out", str(tmp_path / "same"), *common)
+    with pytest.raises(SystemExit, match=r"^train: --head mlp: .* has the LM head .*; drop --head"):
+        run_train("--init", str(lm), "--head", "mlp", "--out", str(tmp_path / "x"), *common)
+    with pytest.raises(SystemExit, match=r"^train: --mask prefix_bidirectional: .* trained with the causal mask"):
+        run_train("--init", str(lm), "--mask", "prefix_bidirectional", "--out", str(tmp_path / "y"), *common)
+    # The shipped default model is an LM-head checkpoint trained with the prefix mask.
+    shipped = argparse.Namespace(init=str(Path(__file__).parents[2] / "models/trained/sees-fast"), head=None, mask=None)
+    train.resolve_from_init(shipped, scratch=False)
+    assert (shipped.head, shipped.mask) == ("lm", "prefix_bidirectional")

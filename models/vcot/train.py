@@ -45,10 +45,12 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from safetensors import safe_open
 
 from . import checkpoint as make_checkpoint
 from .checkpoint import PRESETS, Preset
-from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, load_checkpoint, log
+from .common import (ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, load_checkpoint, log, resolve_head,
+                     vcot_key)
 from .train_data import IGNORE, SampleSet, collate, read_any, split_by_image
 
 # From-scratch presets (docs/trained-model.md): small enough to learn on a 2-core CPU, the
@@ -436,7 +438,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--images", type=Path, help="folder of the CVAT XML's images (default: beside the XML)")
     ap.add_argument("--roi", default="top_left", help="the cell's geometry.roi for CVAT frames: top_left | centred | x,y,side")
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--head", choices=["mlp", "lm"], default="mlp")
+    ap.add_argument("--head", choices=["mlp", "lm"],
+                    help="a from-scratch preset's head (default mlp); fine-tuning reads it from the checkpoint")
     ap.add_argument("--train", default=",".join(OFFICIAL_PARTS), help=f"comma list of {PARTS} or 'all'")
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=8)
@@ -471,7 +474,9 @@ def main(argv: list[str] | None = None) -> None:
                          "official recipe; see grasp_loc_loss)")
     ap.add_argument("--angle-weight", type=float, default=0.1,
                     help="weight of the 18-bin angle CE (0.1: the official recipe)")
-    ap.add_argument("--mask", choices=["prefix_bidirectional", "causal"], default="prefix_bidirectional")
+    ap.add_argument("--mask", choices=["prefix_bidirectional", "causal"],
+                    help="default: the mask the --init checkpoint was trained with (config.json "
+                         "graspd_training.mask), else prefix_bidirectional")
     ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     ap.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None, help="bf16 autocast (default: on CUDA)")
     ap.add_argument("--grad-checkpointing", action="store_true")
@@ -488,6 +493,44 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     run(args, argv if argv is not None else sys.argv[1:])
+
+
+def resolve_from_init(args: argparse.Namespace, scratch: bool) -> None:
+    """--head and --mask: a from-scratch preset takes them as given (mlp, prefix_bidirectional by
+    default); a checkpoint already says what it is (its head in arch_config or its weights, its mask
+    in graspd_training), so a flag may only repeat that, and one that contradicts it is refused in
+    one line that names the fix."""
+    if scratch:
+        args.head = args.head or "mlp"
+        args.mask = args.mask or "prefix_bidirectional"
+        return
+    init = Path(args.init)
+    try:
+        config = json.loads((init / "config.json").read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"train: --init {init}: no readable config.json ({e})") from None
+    keys: set[str] = set()
+    for f in sorted(init.glob("model*.safetensors")):
+        with safe_open(str(f), framework="pt") as st:
+            keys.update(vcot_key(k) for k in st.keys())
+    try:
+        head = resolve_head(config, keys, None)
+    except ValueError as e:
+        raise SystemExit(f"train: --init {init}: {e}") from None
+    if args.head not in (None, head):
+        raise SystemExit(f"train: --head {args.head}: {init} has the {head.upper()} head "
+                         f"({describe_head(config, head)}); drop --head (fine-tuning keeps the checkpoint's head)")
+    trained = (config.get("graspd_training") or {}).get("mask")
+    if args.mask is not None and trained is not None and args.mask != trained:
+        raise SystemExit(f"train: --mask {args.mask}: {init} was trained with the {trained} mask "
+                         f"(config.json graspd_training.mask); drop --mask to fine-tune with it")
+    args.head, args.mask = head, args.mask or trained or "prefix_bidirectional"
+    log(f"fine-tuning {init}: head {head}, mask {args.mask} (read from the checkpoint)")
+
+
+def describe_head(config: dict, head: str) -> str:
+    name = (config.get("arch_config") or {}).get("action_head")
+    return f"config.json arch_config.action_head = {name!r}" if name else f"its weights {'have' if head == 'mlp' else 'lack'} action_head.*"
 
 
 def run(args: argparse.Namespace, argv: list[str]) -> Path:
@@ -507,6 +550,7 @@ def run(args: argparse.Namespace, argv: list[str]) -> Path:
     state = torch.load(args.resume / "trainer_state.pt", weights_only=False) if args.resume else None
 
     scratch = args.init.startswith("preset:")
+    resolve_from_init(args, scratch)
     tmp = Path(tempfile.mkdtemp(prefix="graspd-train-"))
     try:
         if state is not None and not args.lora:
