@@ -8,6 +8,7 @@ Run: .venv/bin/python -m pytest models/tests -q   (tiny models only)
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import pytest
@@ -151,44 +152,6 @@ def test_graspllm_model_type_and_refusals(work):
         load_checkpoint(ck, tokenizer_dir=bad_tok)
 
 
-@pytest.mark.parametrize("keep_float", [(), ("down_proj",)])
-def test_int8_quantizes_a_bf16_checkpoint_layer_by_layer_as_the_whole_fp32_model(work, keep_float):
-    """prepare_model keeps the weights as stored (bf16) and quantizes one Linear at a time (the 3B
-    export never holds the fp32 model whole): the same modules, bit for bit, as loading in fp32 and
-    calling quantize_dynamic on each tower, as the export did before."""
-    from torch.ao.quantization import quantize_dynamic
-    from vcot.export import int8_spec, prepare_model, round_embedding_to_int8_rows
-
-    ck, tok = _official(work, "mlp", 0, dtype="bf16", max_shard_bytes=200_000)
-    new = prepare_model(ck, "fp32", None, None, "int8", tokenizer=tok, keep_float=keep_float)
-    old = load_checkpoint(ck, torch.float32, tokenizer_dir=tok)
-    for name in ("vision", "projector", "lm", "action_head"):
-        mod = getattr(old, name)
-        setattr(old, name, quantize_dynamic(mod, int8_spec(mod, keep_float), dtype=torch.qint8, inplace=True))
-    round_embedding_to_int8_rows(old)
-    for name in ("vision", "projector", "lm", "action_head"):
-        a, b = getattr(new, name).state_dict(), getattr(old, name).state_dict()
-        assert a.keys() == b.keys(), name
-        n_int8 = 0
-        for k in a:
-            x, y = a[k], b[k]
-            if isinstance(x, torch.Tensor):
-                assert x.dtype == y.dtype and torch.equal(x, y), f"{name}.{k}"
-                assert not x.is_floating_point() or x.dtype == torch.float32, f"{name}.{k} is {x.dtype}"
-            elif not isinstance(x, tuple):  # the packed params' dtype
-                assert x == y, f"{name}.{k}"
-            else:  # packed params: (int8 weight, bias)
-                n_int8 += 1
-                for u, v in zip(x, y):
-                    assert (u is None and v is None) or (torch.equal(u.int_repr(), v.int_repr())
-                                                         if u.is_quantized else torch.equal(u, v)), f"{name}.{k}"
-                    if u is not None and u.is_quantized:
-                        assert u.q_scale() == v.q_scale() and u.q_zero_point() == v.q_zero_point()
-        assert (n_int8 > 0) == (name != "projector"), name  # a bare Linear is not swapped (quantize_dynamic)
-    q, scale = new.lm.model.embed_tokens.graspd_int8_rows
-    assert torch.equal(q, old.lm.model.embed_tokens.graspd_int8_rows[0])
-
-
 def test_bf16_sharded_checkpoint_as_released(work):
     d, scene = work
     ck, tok = _official(work, "mlp", 0, dtype="bf16", max_shard_bytes=200_000)
@@ -323,3 +286,21 @@ def test_adapter_saved_by_peft_merges_as_peft_merges(work):
     mine = {p + k: v for p, mod in mods.items() for k, v in mod.state_dict().items()}
     assert set(want) <= set(mine)
     assert max((mine[k] - want[k]).abs().max().item() for k in want) < 1e-6
+
+
+def test_the_exports_last_line_gives_its_peak_memory(work, capsys):
+    """Issue 38: the export's last line says how much memory it needed (each step runs in its own
+    process: the export, the reference query, the package query), so an operator can size a
+    machine for the 3B from the line a smaller export printed."""
+    from vcot.export import main as export_main
+
+    d, scene = work
+    ck, tok = _official(work, "mlp", 0, max_shard_bytes=400_000)
+    export_main(["--checkpoint", str(ck), "--tokenizer", str(tok), "--out", str(d / "pkg-peak"), "--quantize", "int8",
+                 "--verify-image", str(scene)])
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    m = re.fullmatch(r"\[done\] \S+: verified against the reference; peak resident (\d+\.\d\d) GiB "
+                     r"\(export (\S+), reference (\S+), package (\S+)\)", last)
+    assert m, last
+    peak, steps = float(m.group(1)), [float(g) for g in m.groups()[1:]]
+    assert peak == max(steps) and all(0.1 < s < 8 for s in steps), last

@@ -491,17 +491,13 @@ def _merge_lora(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor, kind: str, sc
 def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_override: str | None = None,
                     attn_softcap: float | None = None, progress: bool = False,
                     attention: str | None = None, tokenizer_dir: Path | None = None,
-                    adapter_dir: Path | None = None, as_stored: bool = False) -> VCoTModel:
+                    adapter_dir: Path | None = None) -> VCoTModel:
     """Load a VCoT checkpoint folder (official or graspd layout) into transformers modules.
 
     Modules are built on the meta device and the tensors assigned as loaded (shard by shard,
     tensor by tensor, cast to `dtype` as read), so a 3B checkpoint costs its own size in memory
     once, not a random init plus a copy. `tokenizer_dir`: PaliGemma2's tokenizer (required when the
     folder has none, as official checkpoints do not). `adapter_dir`: a PEFT LoRA adapter merged in.
-    `as_stored`: floating tensors keep the dtype they are stored in (bf16 for the released
-    checkpoint) rather than being cast to `dtype` as read, and the caller converts them module by
-    module (the int8 export: a 3B model is then never in memory in fp32 all at once); tensors a
-    LoRA adapter is merged into are `dtype`.
     """
     ckpt = Path(ckpt)
     config = json.loads((ckpt / "config.json").read_text())
@@ -587,14 +583,11 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
             unexpected.append(k)
             continue
         if vk in full:
-            t = full[vk]
+            t = full[vk].to(dtype)
         else:
             with safe_open(str(f), framework="pt") as st:
-                t = st.get_tensor(k)
-        merged = adapter is not None and vk in adapter.pairs
-        if merged or not (as_stored and t.is_floating_point()):
-            t = t.to(dtype)
-        if merged:
+                t = st.get_tensor(k).to(dtype)
+        if adapter is not None and vk in adapter.pairs:
             a, b, kind = adapter.pairs[vk]
             t = _merge_lora(t, a, b, kind, adapter.scale, vk)
         groups[prefix][1][vk[len(prefix):]] = t

@@ -588,46 +588,27 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
     layers of the vision tower, the decoder, the LM head and the action head (the projector, a bare
     Linear, stays fp32), and round the token embedding to int8 rows (the package stores it so:
     EmbedTokensInt8)."""
-    # int8: the weights stay as stored (bf16 for the released checkpoint) until each Linear is
-    # quantized, so the fp32 model never exists whole (the 3B in fp32 is 14 GB; the export peaked
-    # at 21.3 GiB when it loaded it first).
     m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention,
-                        tokenizer_dir=tokenizer, adapter_dir=adapter, as_stored=bool(quantize))
+                        tokenizer_dir=tokenizer, adapter_dir=adapter)
     # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy.
     set_quant_engine(resolve_quant_engine(quant_engine, quantize))
     if quantize:
+        from torch.ao.quantization import quantize_dynamic
+
         for name in ("vision", "projector", "lm", "action_head"):
             mod = getattr(m, name)
             if mod is None:
                 continue
             if progress:
                 log(f"[int8] dynamic quantization of nn.Linear in {name}")
-            setattr(m, name, quantize_linear_layers(mod, keep_float))
+            spec = int8_spec(mod, keep_float)
+            # In place: a copy would first deep-copy the fp32 tower (2 x 10 GB for the 3B decoder);
+            # each Linear's fp32 weight is freed as its int8 replacement is swapped in. It swaps a
+            # module's children, never the module itself: the projector (one Linear) stays fp32.
+            setattr(m, name, quantize_dynamic(mod, spec, dtype=torch.qint8, inplace=True))
         if m.lm.model.embed_tokens.weight.dtype == torch.float32:
             round_embedding_to_int8_rows(m)  # after the (tied) head took its own int8 copy
     return m
-
-
-def quantize_linear_layers(mod: nn.Module, keep_float: tuple[str, ...]) -> nn.Module:
-    """torch.ao dynamic int8 quantization of `mod`'s Linear layers (int8_spec picks them), one layer
-    at a time: each is cast to fp32 (exact from bf16), quantized and swapped in, so its stored copy is
-    freed before the next is read; then what stays float is cast to fp32. The same modules, bit for
-    bit, as casting `mod` to fp32 and calling quantize_dynamic on it, in a fraction of the memory."""
-    from torch.ao.quantization import quantize_dynamic
-
-    spec = int8_spec(mod, keep_float)
-    chosen = [n for n, sub in mod.named_modules()
-              if isinstance(sub, nn.Linear) and (spec == {nn.Linear} or n in spec)]
-    if chosen == [""]:
-        # `mod` is itself one Linear (the projector): quantize_dynamic swaps a module's children, never
-        # the module itself, so the projector has always stayed fp32 (1152 x 2304 in the 3B: 0.1 %).
-        return mod.float()
-    for n in chosen:
-        parent_name, _, child = n.rpartition(".")
-        parent = mod.get_submodule(parent_name)
-        one = nn.Sequential(getattr(parent, child).float())  # a tied weight's module sees the cast too
-        setattr(parent, child, quantize_dynamic(one, {nn.Linear}, dtype=torch.qint8, inplace=True)[0])
-    return mod.float()
 
 
 def int8_spec(mod: nn.Module, keep_float: tuple[str, ...]):
