@@ -31,11 +31,11 @@ impl cli::ModelCommands for InProcess {
                 Err(code) => return code,
             },
             Cmd::Eval(args) => eval(args).map(|_| true),
-            Cmd::Doctor { config, .. } => (|| {
+            Cmd::Doctor { config, .. } => {
                 let checks = graspd::daemon::doctor::run(&config);
                 print!("{}", graspd::daemon::doctor::table(&checks));
                 Ok(checks.iter().all(|c| c.status != graspd::daemon::doctor::Status::Fail))
-            })(),
+            }
             Cmd::Sim(SimCmd::Trial {
                 trials,
                 seed,
