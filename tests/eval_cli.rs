@@ -135,3 +135,65 @@ fn eval_decode_official_counts_answers_under_both_rules() {
     let bad = run("tiny-mlp-fp32", "loose");
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("expected strict or official"));
 }
+
+/// Issue 35 item 2: `graspd prelabel` writes CVAT 1.1 XML that `models/train.py`'s CVAT reader
+/// reads back as the model's own answers: each found object's box and grasp, mapped into the
+/// working image exactly as `graspd infer` gave them (the shipped model on the recorded frame).
+#[cfg(feature = "libtorch")]
+#[test]
+fn prelabels_are_cvat_xml_that_train_py_reads_back_as_the_models_answers() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().unwrap();
+    let xml = dir.path().join("prelabels.xml");
+    let model = "target/models/sees-fast-fp32";
+    let out = Command::new(env!("CARGO_BIN_EXE_graspd"))
+        .current_dir(root)
+        .env("OMP_NUM_THREADS", "1")
+        .args(["prelabel", "--model", model, "--frames", "firmware_config/recorded-sim", "--objects", "cup,ball"])
+        .arg("--out")
+        .arg(&xml)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("cup: found in 1 of 1 frames"), "{text}");
+    // What train.py reads: one target per object with a box and a grasp, in working pixels.
+    let py = root.join(".venv/bin/python");
+    let read = Command::new(&py)
+        .arg("-c")
+        .arg(
+            "import json, sys; from vcot.train_data import read_cvat\n\
+             for t in read_cvat(sys.argv[1], sys.argv[2]): print(json.dumps([t.object, list(t.box), list(t.grasps[0])]))",
+        )
+        .arg(&xml)
+        .arg(root.join("firmware_config/recorded-sim"))
+        .output()
+        .unwrap();
+    assert!(read.status.success(), "{}", String::from_utf8_lossy(&read.stderr));
+    let targets: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&read.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for object in ["cup", "ball"] {
+        let infer = Command::new(env!("CARGO_BIN_EXE_graspd"))
+            .current_dir(root)
+            .env("OMP_NUM_THREADS", "1")
+            .args(["infer", "--model", model, "--image", "firmware_config/recorded-sim/frame_000.png", "--json"])
+            .args(["--object", object])
+            .output()
+            .unwrap();
+        assert!(infer.status.success(), "{}", String::from_utf8_lossy(&infer.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&infer.stdout).unwrap();
+        let t = targets.iter().find(|t| t[0] == object).unwrap_or_else(|| panic!("no {object} in {targets:?}"));
+        // (the XML keeps 2 decimals of frame pixels; infer's JSON truncates the grasp to whole pixels)
+        let close = |a: &serde_json::Value, b: f64, tol: f64, what: &str| {
+            assert!((a.as_f64().unwrap() - b).abs() < tol, "{object} {what}: {a} vs {b} (infer {v})");
+        };
+        for (k, b) in v["bbox_px"].as_array().unwrap().iter().enumerate() {
+            close(&t[1][k], b.as_f64().unwrap(), 0.02, "box");
+        }
+        let g = &v["grasp"];
+        for (k, key) in ["x", "y", "w", "h"].iter().enumerate() {
+            close(&t[2][k], g[key].as_f64().unwrap() + 0.5, 0.52, key);
+        }
+        close(&t[2][4], g["theta_deg"].as_f64().unwrap().rem_euclid(180.0), 0.02, "theta");
+    }
+}

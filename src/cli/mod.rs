@@ -216,6 +216,27 @@ pub enum Cmd {
         #[arg(long)]
         annotate: Option<PathBuf>,
     },
+    /// Pre-label recorded frames for correction in CVAT: the model boxes and grasps each named
+    /// object; writes CVAT 1.1 XML (a box and a rotated grasp box per object found).
+    Prelabel {
+        /// Model package folder (the deployed one, a fine-tuned one, or the exported 3B).
+        #[arg(long)]
+        model: PathBuf,
+        /// Recorded frames (PNG or JPEG), as `graspd record` writes them.
+        #[arg(long)]
+        frames: PathBuf,
+        /// The cell's object names, comma-separated ("red cup,banana").
+        #[arg(long, value_delimiter = ',', required = true)]
+        objects: Vec<String>,
+        /// The cell's config: its `geometry.roi` picks the working image, as inference does.
+        #[arg(long, default_value = DEFAULT_CONFIG)]
+        config: PathBuf,
+        /// The CVAT 1.1 annotations file to write.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
     /// Pixel grasp (camera pixels) → base-frame pose.
     PixelToPose {
         #[arg(long)]
@@ -377,13 +398,14 @@ fn arm(action: String, value: Option<String>, pose: Option<String>, config: Path
 
 impl Cmd {
     /// The commands that load a model, which only `graspd-model` runs: the daemon, dry-run,
-    /// `infer`, `eval`, the full `doctor` (its warm-up query) and `sim trial`.
+    /// `infer`, `prelabel`, `eval`, the full `doctor` (its warm-up query) and `sim trial`.
     pub fn needs_model(&self) -> bool {
         matches!(
             self,
             Cmd::Run { .. }
                 | Cmd::DryRun { .. }
                 | Cmd::Infer { .. }
+                | Cmd::Prelabel { .. }
                 | Cmd::Eval(_)
                 | Cmd::Doctor { device: None, .. }
                 | Cmd::Sim(SimCmd::Trial { .. })
@@ -595,6 +617,7 @@ pub fn main(models: &dyn ModelCommands) -> ExitCode {
         Cmd::Run { .. }
         | Cmd::DryRun { .. }
         | Cmd::Infer { .. }
+        | Cmd::Prelabel { .. }
         | Cmd::Eval(_)
         | Cmd::Doctor { device: None, .. }
         | Cmd::Sim(SimCmd::Trial { .. }) => unreachable!("needs_model() sent it to ModelCommands"),

@@ -2,5 +2,6 @@
 
 pub mod dataset;
 pub mod metric;
+pub mod prelabel;
 pub mod run;
 pub mod torchfile;

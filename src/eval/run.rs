@@ -36,6 +36,9 @@ pub enum EvalError {
     },
     #[error("model `{0}`: {1}")]
     Model(String, ModelError),
+    /// Input that cannot be scored or labelled (no frames; a frame the region does not fit).
+    #[error("{0}")]
+    BadInput(String),
 }
 
 /// One model's result on one sample: a line of `predictions-<model>.jsonl`.

@@ -31,6 +31,9 @@ impl cli::ModelCommands for InProcess {
                 Err(code) => return code,
             },
             Cmd::Eval(args) => eval(args).map(|_| true),
+            Cmd::Prelabel { model, frames, objects, config, out, device } => {
+                prelabel(model, frames, objects, config, out, device)
+            }
             Cmd::Doctor { config, .. } => {
                 let checks = graspd::daemon::doctor::run(&config);
                 print!("{}", graspd::daemon::doctor::table(&checks));
@@ -256,4 +259,37 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         print!("{}", report.text());
     }
     Ok(())
+}
+
+fn prelabel(
+    model: PathBuf,
+    frames: PathBuf,
+    objects: Vec<String>,
+    config: PathBuf,
+    out: PathBuf,
+    device: String,
+) -> anyhow::Result<bool> {
+    use graspd::eval::prelabel;
+    let objects: Vec<String> = objects.iter().map(|o| o.trim().to_string()).filter(|o| !o.is_empty()).collect();
+    anyhow::ensure!(!objects.is_empty(), "--objects: no object names");
+    let roi = Config::load(&config)?.geometry.roi;
+    let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
+    let files = prelabel::frame_files(&frames)?;
+    let labels = prelabel::prelabel(m.as_mut(), &files, &objects, roi)?;
+    std::fs::write(&out, prelabel::cvat_xml(&labels, &objects))
+        .with_context(|| format!("writing {}", out.display()))?;
+    for o in &objects {
+        let found = labels.iter().filter(|f| f.found.iter().any(|p| &p.object == o)).count();
+        println!("{o}: found in {found} of {} frames", labels.len());
+    }
+    for f in &labels {
+        for (o, why) in &f.not_found {
+            println!("  {}: no {o:?}: {why}", f.name);
+        }
+    }
+    println!(
+        "wrote {} (CVAT for images 1.1: import it into the task holding these frames, then correct)",
+        out.display()
+    );
+    Ok(true)
 }
