@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use graspd::arm::kortex::fake::{FakeArmConfig, FakeKortexServer};
 use graspd::arm::kortex::uids;
-use graspd::command::socket::{ControlServer, Limits, ServerConfig};
+use graspd::command::socket::{ControlServer, ServerConfig};
 use graspd::command::utterance::{Command as Cmd, UtteranceParser, Vocabulary};
 use graspd::command::{CommandHandler, Request, Response};
 
@@ -58,13 +58,7 @@ fn main() {
 
     // The daemon's control and stop sockets.
     let log = Arc::new(StopLog::default());
-    let config = ServerConfig {
-        socket_path: dir.path().join("control.sock"),
-        socket_group: None,
-        socket_mode: 0o600,
-        tcp: None,
-        limits: Limits::default(),
-    };
+    let config = ServerConfig::unix_only(dir.path().join("control.sock"));
     let srv = ControlServer::start(config, UtteranceParser::new(Vocabulary::default(), true), log.clone()).unwrap();
     let socket = srv.socket_path().display().to_string();
 

@@ -256,7 +256,7 @@ fn graspd_loads_no_libtorch_and_graspd_model_does() {
 /// command that loads a model says what is missing and exits 2, instead of failing obscurely.
 #[test]
 fn graspd_alone_stops_and_names_graspd_model_for_a_model_command() {
-    use graspd::command::socket::{ControlServer, Limits, ServerConfig};
+    use graspd::command::socket::{ControlServer, ServerConfig};
     use graspd::command::utterance::{Command as Cmd, UtteranceParser, Vocabulary};
     use graspd::command::{CommandHandler, Request, Response};
     use std::sync::{Arc, Mutex};
@@ -273,13 +273,7 @@ fn graspd_alone_stops_and_names_graspd_model_for_a_model_command() {
     let alone = dir.path().join("graspd");
     std::fs::copy(env!("CARGO_BIN_EXE_graspd"), &alone).unwrap();
     let seen = Arc::new(Seen::default());
-    let config = ServerConfig {
-        socket_path: dir.path().join("control.sock"),
-        socket_group: None,
-        socket_mode: 0o600,
-        tcp: None,
-        limits: Limits::default(),
-    };
+    let config = ServerConfig::unix_only(dir.path().join("control.sock"));
     let srv = ControlServer::start(config, UtteranceParser::new(Vocabulary::default(), true), seen.clone()).unwrap();
     let out = Command::new(&alone).args(["grasp", "ｓｔｏｐ", "--socket"]).arg(srv.socket_path()).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));

@@ -73,6 +73,12 @@ pub struct ServerConfig {
 }
 
 impl ServerConfig {
+    /// The Unix socket alone, owner-only (0600), default limits: a server for tests and
+    /// benchmarks of the command path.
+    pub fn unix_only(socket_path: PathBuf) -> Self {
+        ServerConfig { socket_path, socket_group: None, socket_mode: 0o600, tcp: None, limits: Limits::default() }
+    }
+
     /// From the settings, reading the token file when TCP is on.
     pub fn from_settings(s: &CommandSettings) -> Result<Self, CommandError> {
         let tcp = match (&s.tcp_listen, &s.tcp_token_file) {
