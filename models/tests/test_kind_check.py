@@ -126,3 +126,59 @@ def test_sweep_drops_the_commands_a_threshold_refuses(tmp_path):
     assert [(r["success"], r["wrong_object"], r["kind_refused"], r["right_refused"]) for r in rows] == [
         (2, 1, 0, 0), (2, 0, 1, 0), (1, 0, 2, 1)]
     assert rows[1]["wrong_refused"] == [1]
+
+
+def _cell_frames(root: Path, n: int) -> Path:
+    """A new cell's recorded frames (640 x 480) with a green "mug" and a yellow "tennis ball",
+    labelled in CVAT 1.1 XML as an operator would (a box and a rotated grasp box per object)."""
+    root.mkdir(parents=True)
+    images = []
+    for i in range(n):
+        img = Image.new("RGB", (640, 480), (90, 70, 50))
+        d = ImageDraw.Draw(img)
+        mx, my, tx, ty = 60 + 9 * i, 80 + 5 * i, 300 - 6 * i, 250
+        d.rectangle((mx, my, mx + 60, my + 80), fill=(40, 170, 60))
+        d.ellipse((tx, ty, tx + 50, ty + 50), fill=(230, 210, 40))
+        img.save(root / f"frame_{i:03d}.png")
+        images.append(
+            f'  <image id="{i}" name="frame_{i:03d}.png" width="640" height="480">\n'
+            f'    <box label="green mug" xtl="{mx}" ytl="{my}" xbr="{mx + 61}" ybr="{my + 81}"></box>\n'
+            f'    <box label="green mug" xtl="{mx + 10}" ytl="{my + 30}" xbr="{mx + 50}" ybr="{my + 50}" rotation="0"></box>\n'
+            f'    <box label="tennis ball" xtl="{tx}" ytl="{ty}" xbr="{tx + 51}" ybr="{ty + 51}"></box>\n'
+            f'    <box label="tennis ball" xtl="{tx + 5}" ytl="{ty + 15}" xbr="{tx + 45}" ybr="{ty + 35}" rotation="90"></box>\n'
+            "  </image>\n")
+    (root / "labels.xml").write_text('<?xml version="1.0"?>\n<annotations>\n  <version>1.1</version>\n'
+                                     + "".join(images) + "</annotations>\n")
+    return root / "labels.xml"
+
+
+def test_a_cells_cvat_labels_become_the_kind_checks_kinds_and_colours(tmp_path):
+    """Issue 35 item 4: the kind check trains from the cell's own labels: each object name's last
+    word is a kind, a colour word before it a colour, so the daemon checks every object the cell
+    names ("tennis ball" -> ball, "green mug" -> mug, green), with or without the simulated kinds."""
+    assert kc.kind_and_colour("green mug") == ("mug", "green")
+    assert kc.kind_and_colour("Tennis Ball") == ("ball", None)
+    xml = _cell_frames(tmp_path / "cell", 8)
+    cache = tmp_path / "cell.pt"
+    kc.extract([], cache, jitters=3, seed=0, jobs=1, labels=[str(xml)], roi="top_left")
+    c = torch.load(cache)
+    assert c["kinds"] == ["ball", "mug", "none"] and c["colours"] == ["green"]
+    # 8 frames x 2 objects x 3 crops, and a bare-table crop per frame where one fits.
+    assert (c["y"] < 2).sum() == 48 and (c["y"] == 2).sum() > 0
+    assert (c["yc"] == 0).sum() == 24, "the mug's crops carry its colour; the ball's name has none"
+    # The crop of a label is the working image's (the frame's top-left 480 square at 416/480).
+    frame = Image.open(tmp_path / "cell" / "frame_000.png").convert("RGB").crop((0, 0, 480, 480))
+    working = np.asarray(frame.resize((416, 416), Image.Resampling.BICUBIC))
+    s = 416 / 480
+    box = (round(60 * s), round(80 * s), round(121 * s) - 1, round(161 * s) - 1)
+    assert torch.equal(torch.from_numpy(kc._stored(working, box)), c["x"][0])
+    # With the simulated dataset too: the cell's kinds beside the simulated ones.
+    both = tmp_path / "both.pt"
+    kc.extract([_dataset(tmp_path / "sim", 4)], both, jitters=3, seed=0, jobs=1, labels=[str(xml)])
+    b = torch.load(both)
+    assert b["kinds"] == ["ball", "box", "mug", "none"] and b["colours"] == ["blue", "green", "red"]
+    # Trained and exported, the package names the cell's kinds (graspd's named_kind reads them).
+    kc.train(cache, tmp_path / "w", epochs=2, batch=16, lr=3e-3, seed=0, width=8)
+    kc.export(tmp_path / "w", tmp_path / "pkg")
+    manifest = json.loads((tmp_path / "pkg" / "manifest.json").read_text())
+    assert manifest["kinds"] == ["ball", "mug", "none"] and manifest["colours"] == ["green"]

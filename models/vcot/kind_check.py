@@ -20,8 +20,9 @@ module, so training and graspd feed it the same numbers.
 
 Commands (`python models/train_kind_check.py --help`):
 
-    extract: labels.jsonl datasets -> a crop cache (.pt): jittered boxes of every label, and
-             "none" boxes: on the bare table, and on each distractor scenes.jsonl lists
+    extract: labels.jsonl datasets and a cell's labels (CVAT XML) -> a crop cache (.pt): jittered
+             boxes of every label, and "none" boxes: on the bare table, and on each distractor
+             scenes.jsonl lists; a cell's object names become kinds and colours
     train:   the cache -> weights (weights.safetensors, config.json with the held-out accuracy per kind)
     export:  weights -> package (kind_check.pt, manifest.json), checked against the Python module
     sweep:   a trial run recorded with threshold 0 -> what each threshold would have refused
@@ -30,6 +31,7 @@ Commands (`python models/train_kind_check.py --help`):
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import random
@@ -160,6 +162,12 @@ def _scene_crops(job) -> list[tuple[np.ndarray, str, str]]:
     root, image, labels, clutter, jitters, seed = job
     torch.set_num_threads(1)
     img = np.asarray(Image.open(Path(root) / image).convert("RGB"))
+    return _crops(img, labels, clutter, jitters, seed)
+
+
+def _crops(img: np.ndarray, labels: list[dict], clutter: list[dict], jitters: int, seed: int):
+    """One working image's crops: each label's box and `jitters - 1` jittered ones (its kind and
+    colour), a box on the bare table, and each distractor's (both "none")."""
     size = img.shape[0]
     rng = random.Random(seed)
     out = []
@@ -187,6 +195,39 @@ def _scene_crops(job) -> list[tuple[np.ndarray, str, str]]:
     return out
 
 
+#: Colour words a cell's object names may start with ("red cup"): the kind check learns them as
+#: its colours and the rest of the name's last word as the kind, as graspd's commands name them.
+COLOUR_WORDS = ("red", "green", "blue", "yellow", "orange", "purple", "pink", "white", "black", "grey", "gray",
+                "brown", "cyan", "magenta", "silver", "gold")
+
+
+def kind_and_colour(name: str) -> tuple[str, str | None]:
+    """A cell's object name as the kind check's classes: its last word is the kind ("tennis ball"
+    -> ball), a colour word before it the colour ("red cup" -> red). graspd's daemon finds the
+    kind and colour a command names word by word (src/model/kind_check.rs, named_kind), so
+    each is one word."""
+    words = name.lower().split()
+    if not words:
+        raise ValueError("an empty object name")
+    colour = next((w for w in words[:-1] if w in COLOUR_WORDS), None)
+    return words[-1], colour
+
+
+def _label_crops(job) -> list[tuple[np.ndarray, str, str]]:
+    targets, jitters, seed = job
+    torch.set_num_threads(1)
+    img = np.asarray(targets[0].working().convert("RGB"))
+    size = img.shape[0]
+    labels = []
+    for t in targets:
+        kind, colour = (t.kind, t.colour) if t.kind else kind_and_colour(t.object)
+        x1, y1, x2, y2 = t.box  # working pixels, continuous ends -> the inclusive pixels they cover
+        box = [max(0, int(round(x1))), max(0, int(round(y1))), min(size - 1, int(round(x2)) - 1),
+               min(size - 1, int(round(y2)) - 1)]
+        labels.append({"box": box, "kind": kind, "colour": colour})
+    return _crops(img, labels, [], jitters, seed)
+
+
 def _clutter(d: Path) -> dict[str, list[dict]]:
     """Each scene's distractor boxes (scenes.jsonl `clutter`, docs/sim-dataset.md) by image;
     none for a dataset written before graspd listed them."""
@@ -200,7 +241,13 @@ def _clutter(d: Path) -> dict[str, list[dict]]:
     return by_image
 
 
-def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int) -> None:
+def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int,
+            labels: list[str] = (), roi: str = "top_left", images: Path | None = None) -> None:
+    """Crops of `datasets` (graspd's labels.jsonl folders, with their distractors) and of `labels`
+    (any models/train.py data spec: a cell's CVAT XML, read with the cell's `roi`), in one cache:
+    a cell's kind check keeps the simulated kinds by naming their datasets too, or drops them."""
+    from .train_data import read_any
+
     work = []
     for di, d in enumerate(datasets):
         by_image: dict[str, list[dict]] = {}
@@ -210,16 +257,26 @@ def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int)
         clutter = _clutter(d)
         for i, (image, labs) in enumerate(sorted(by_image.items())):
             work.append((str(d), image, labs, clutter.get(image, []), jitters, seed * 1_000_003 + di * 100_000 + i))
+    label_work = []
+    for li, spec in enumerate(labels):
+        by_frame: dict[Path, list] = {}
+        for t in read_any(spec, roi, images):
+            by_frame.setdefault(t.image, []).append(t)
+        for i, (_, ts) in enumerate(sorted(by_frame.items())):
+            label_work.append((ts, jitters, seed * 1_000_003 + (len(datasets) + li) * 100_000 + i))
     t = time.time()
     crops, kinds, colours = [], [], []
     with ProcessPoolExecutor(jobs) as pool:
-        for n, res in enumerate(pool.map(_scene_crops, work, chunksize=64)):
+        results = itertools.chain(pool.map(_scene_crops, work, chunksize=64),
+                                  pool.map(_label_crops, label_work, chunksize=8))
+        for n, res in enumerate(results):
             for c, k, col in res:
                 crops.append(c)
                 kinds.append(k)
                 colours.append(col)
             if n % 2000 == 0:
-                print(f"extract: {n}/{len(work)} images, {len(crops)} crops, {time.time() - t:.0f} s", flush=True)
+                print(f"extract: {n}/{len(work) + len(label_work)} images, {len(crops)} crops, "
+                      f"{time.time() - t:.0f} s", flush=True)
     names = sorted(set(kinds) - {NONE}) + [NONE]
     n_clutter = sum(len(w[3]) for w in work)
     index = {k: i for i, k in enumerate(names)}
@@ -230,9 +287,10 @@ def extract(datasets: list[Path], out: Path, jitters: int, seed: int, jobs: int)
     yc = torch.tensor([cindex.get(c, -100) for c in colours])
     # Held-out by scene image: the last 2 % of the images, not the last crops of a shuffled set.
     torch.save({"kinds": names, "colours": cnames, "x": torch.from_numpy(np.stack(crops)), "y": y, "yc": yc,
-                "images": len(work)}, out)
+                "images": len(work) + len(label_work)}, out)
     counts = {k: int((y == i).sum()) for k, i in index.items()}
-    print(f"extract: {len(crops)} crops from {len(work)} images ({n_clutter} distractors) in {time.time() - t:.0f} s "
+    print(f"extract: {len(crops)} crops from {len(work) + len(label_work)} images ({n_clutter} distractors) "
+          f"in {time.time() - t:.0f} s "
           f"-> {out}; {counts}")
 
 
@@ -401,8 +459,15 @@ def sweep(trials: Path, thresholds: list[float]) -> list[dict]:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("extract", help="labels.jsonl datasets -> crop cache")
-    e.add_argument("--dataset", type=Path, action="append", required=True)
+    e = sub.add_parser("extract", help="labels.jsonl datasets and a cell's labels -> crop cache")
+    e.add_argument("--dataset", type=Path, action="append", default=[],
+                   help="a graspd sim dataset folder (labels.jsonl, scenes.jsonl's distractors); repeatable")
+    e.add_argument("--labels", action="append", default=[],
+                   help="a cell's labels, any models/train.py --data spec (CVAT XML, labels.jsonl, "
+                        "Grasp-Anything); each object name's last word is a kind, a colour word before it "
+                        "a colour; repeatable")
+    e.add_argument("--roi", default="top_left", help="the cell's geometry.roi, for CVAT frames")
+    e.add_argument("--images", type=Path, help="folder of the CVAT XML's frames (default: beside the XML)")
     e.add_argument("--out", type=Path, required=True)
     e.add_argument("--jitters", type=int, default=3, help="crops per label: the label's box and this many - 1 jittered")
     e.add_argument("--seed", type=int, default=0)
@@ -424,7 +489,9 @@ def main(argv: list[str] | None = None) -> None:
     w.add_argument("--thresholds", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2, 0.3, 0.5])
     a = p.parse_args(argv)
     if a.cmd == "extract":
-        extract(a.dataset, a.out, a.jitters, a.seed, a.jobs)
+        if not a.dataset and not a.labels:
+            p.error("extract: give --dataset, --labels or both")
+        extract(a.dataset, a.out, a.jitters, a.seed, a.jobs, a.labels, a.roi, a.images)
     elif a.cmd == "train":
         torch.set_num_threads(a.threads)
         train(a.cache, a.out, a.epochs, a.batch, a.lr, a.seed, a.width)
