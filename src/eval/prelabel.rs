@@ -33,23 +33,11 @@ pub struct FrameLabels {
     pub not_found: Vec<(String, String)>,
 }
 
-/// The image files of a recorded-frames folder (PNG or JPEG), in name order.
+/// The frames of a recording folder, as dry-run replays them: its `recording.json`'s if it has
+/// one (what `graspd record` writes), else every PNG and JPEG in name order.
 pub fn frame_files(dir: &Path) -> Result<Vec<PathBuf>, EvalError> {
-    let io = |source| EvalError::Io { path: dir.to_path_buf(), source };
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(io)?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.extension()
-                .and_then(|e| e.to_str())
-                .is_some_and(|e| ["png", "jpg", "jpeg"].contains(&e.to_ascii_lowercase().as_str()))
-        })
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        return Err(EvalError::BadInput(format!("{}: no PNG or JPEG frames", dir.display())));
-    }
-    Ok(files)
+    let source = crate::camera::RecordedSource::open(dir, false)?;
+    Ok(source.recording().frames.iter().map(|f| dir.join(&f.file)).collect())
 }
 
 /// Working-image coordinates back to the frame's continuous ones: the inverse of

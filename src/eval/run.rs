@@ -28,6 +28,8 @@ pub enum EvalError {
     },
     #[error(transparent)]
     Image(#[from] crate::camera::jpeg::OpenImageError),
+    #[error(transparent)]
+    Frames(#[from] crate::camera::CameraError),
     #[error("{}: {source}", path.display())]
     Annotation {
         path: PathBuf,
@@ -36,7 +38,7 @@ pub enum EvalError {
     },
     #[error("model `{0}`: {1}")]
     Model(String, ModelError),
-    /// Input that cannot be scored or labelled (no frames; a frame the region does not fit).
+    /// Input that cannot be labelled (a frame the configured region does not fit).
     #[error("{0}")]
     BadInput(String),
 }
