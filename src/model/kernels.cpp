@@ -200,12 +200,12 @@ at::Tensor rope_cpu(const at::Tensor& x, const at::Tensor& cos, const at::Tensor
 
 }  // namespace
 
-// The operators are registered on first use (graspd_register_ops, which TorchVcot::load calls
-// before it loads a package that uses them), not by TORCH_LIBRARY's static
+// The operators are registered on first use (graspd_register_ops, which graspd_has_op calls:
+// TorchVcot::load asks it for each operator a package uses), not by TORCH_LIBRARY's static
 // initialisers: a static initialiser is a root the linker keeps, so it made every binary that
 // links the library load libtorch at start-up, and `graspd grasp stop` must start in
 // milliseconds. Function-local statics: registered once, thread-safe, kept for the process.
-extern "C" void graspd_register_ops() {
+static void graspd_register_ops() {
   static torch::Library def(torch::Library::DEF, "graspd", std::nullopt, __FILE__, __LINE__);
   static torch::Library aten(torch::Library::IMPL, "graspd", c10::DispatchKey::CompositeExplicitAutograd,
                              __FILE__, __LINE__);

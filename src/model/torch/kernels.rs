@@ -4,20 +4,12 @@
 use crate::model::{Manifest, ModelError};
 
 extern "C" {
-    /// src/model/kernels.cpp: registers graspd's operators with libtorch's dispatcher (once).
-    fn graspd_register_ops();
-    /// src/model/kernels.cpp: 1 when the operator ("graspd::rms_norm") is registered.
+    /// src/model/kernels.cpp: 1 when the operator ("graspd::rms_norm") is registered (it registers
+    /// graspd's operators first: they are not registered at start-up, so that a binary which
+    /// loads no model does not start libtorch).
     fn graspd_has_op(name: *const std::ffi::c_char) -> i32;
     fn graspd_use_fast_kernels(on: i32);
     fn graspd_fast_kernel_calls(name: *const std::ffi::c_char) -> i64;
-}
-
-/// Registers graspd's operators with libtorch (once per process; later calls return at once).
-/// Called before a TorchScript file is loaded: the operators are not registered at start-up, so
-/// that a binary which loads no model does not start libtorch (src/model/kernels.cpp).
-pub(crate) fn register_ops() {
-    // SAFETY: no arguments; C++ function-local statics make it once and thread-safe.
-    unsafe { graspd_register_ops() }
 }
 
 /// Whether graspd's operators run graspd's kernels (the default) or ATen's (also set by
@@ -37,7 +29,6 @@ pub fn fast_kernel_calls(op: &str) -> Option<u64> {
 
 /// Every graspd operator the package calls (`custom_ops`) must be registered in this process.
 pub(super) fn check_custom_ops(manifest: &Manifest) -> Result<(), ModelError> {
-    register_ops();
     for op in &manifest.custom_ops {
         let name = std::ffi::CString::new(op.as_str())
             .map_err(|_| ModelError::Package(format!("custom_ops: `{op}` is not an operator name")))?;
