@@ -5,7 +5,7 @@
 //!   command itself except those that load a model ([`Cmd::needs_model`]), for which it
 //!   executes `graspd-model` beside it with the same arguments.
 //! * `graspd-model` (src/bin/graspd-model) is the same command line built with the model
-//!   runtime: `run`, `dry-run`, `infer`, `eval`, `doctor` and `sim trial`.
+//!   runtime: `run`, `dry-run`, `infer`, `prelabel`, `eval`, `doctor` and `sim trial`.
 //!
 //! Thin by design: every subcommand parses its arguments and calls into the library.
 //!
@@ -427,13 +427,7 @@ pub fn main(models: &dyn ModelCommands) -> ExitCode {
         return models.run(cli.cmd);
     }
     let result: anyhow::Result<bool> = match cli.cmd {
-        Cmd::CheckConfig { file } => match Config::load_and_check_files(&file).map_err(|e| {
-            eprintln!("{e}");
-            match e {
-                ConfigError::Invalid(_) => ExitCode::from(3),
-                _ => ExitCode::from(1),
-            }
-        }) {
+        Cmd::CheckConfig { file } => match Config::load_and_check_files(&file).map_err(config_error) {
             Ok(c) => {
                 println!("{c:#?}");
                 println!("{}", c.shared_facts());
@@ -623,6 +617,16 @@ pub fn main(models: &dyn ModelCommands) -> ExitCode {
         | Cmd::Sim(SimCmd::Trial { .. }) => unreachable!("needs_model() sent it to ModelCommands"),
     };
     exit_code(result)
+}
+
+/// A configuration that cannot be used, on stderr, and its exit code: 3 when it is invalid (the
+/// error names file, key and line), 1 when it cannot be read.
+pub fn config_error(e: ConfigError) -> ExitCode {
+    eprintln!("{e}");
+    match e {
+        ConfigError::Invalid(_) => ExitCode::from(3),
+        _ => ExitCode::from(1),
+    }
 }
 
 /// The exit code of a command's result (see the module comment), its error on stderr.

@@ -2,12 +2,12 @@
 //! `graspd` executes it for the commands that load a model ([`cli::Cmd::needs_model`]);
 //! it runs the other commands too, as `graspd` does (src/cli/mod.rs).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 
-use graspd::config::{Config, ConfigError};
+use graspd::config::Config;
 
 #[path = "../../cli/mod.rs"]
 mod cli;
@@ -26,7 +26,7 @@ impl cli::ModelCommands for InProcess {
             Cmd::DryRun { config, object, frames, model, out, json } => {
                 dry_run(config, object, frames, model, out, json)
             }
-            Cmd::Run { config } => match load_config(&config) {
+            Cmd::Run { config } => match Config::load(&config).map_err(cli::config_error) {
                 Ok(cfg) => graspd::daemon::service::run_from_config(&cfg).map(|_| true).map_err(Into::into),
                 Err(code) => return code,
             },
@@ -105,16 +105,6 @@ impl cli::ModelCommands for InProcess {
 
 fn main() -> ExitCode {
     cli::main(&InProcess)
-}
-
-fn load_config(path: &Path) -> Result<Config, ExitCode> {
-    Config::load(path).map_err(|e| {
-        eprintln!("{e}");
-        match e {
-            ConfigError::Invalid(_) => ExitCode::from(3),
-            _ => ExitCode::from(1),
-        }
-    })
 }
 
 fn infer(
