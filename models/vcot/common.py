@@ -254,6 +254,16 @@ def _safetensors_files(ckpt: Path) -> list[Path]:
     raise FileNotFoundError(f"{ckpt}: neither model.safetensors nor model.safetensors.index.json")
 
 
+def checkpoint_head(ckpt: Path, config: dict) -> str:
+    """mlp | lm: the head a checkpoint folder holds, as load_checkpoint resolves it without an
+    override (arch_config.action_head, else the presence of action_head.* weights)."""
+    keys: set[str] = set()
+    for f in _safetensors_files(ckpt):
+        with safe_open(str(f), framework="pt") as st:
+            keys.update(vcot_key(k) for k in st.keys())
+    return resolve_head(config, keys, None)
+
+
 def checkpoint_sha256(ckpt: Path, extra: list[Path] = ()) -> str:
     """Hash of config.json + every weight file (+ `extra`: adapter files), in order: identifies the
     export's source."""

@@ -45,12 +45,10 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from safetensors import safe_open
 
 from . import checkpoint as make_checkpoint
 from .checkpoint import PRESETS, Preset
-from .common import (ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, load_checkpoint, log, resolve_head,
-                     vcot_key)
+from .common import ANGLE_BINS, LOC_COUNT, NUM_ACTION_TOKENS, VCoTModel, checkpoint_head, load_checkpoint, log
 from .train_data import IGNORE, SampleSet, collate, read_any, split_by_image
 
 # From-scratch presets (docs/trained-model.md): small enough to learn on a 2-core CPU, the
@@ -509,13 +507,9 @@ def resolve_from_init(args: argparse.Namespace, scratch: bool) -> None:
         config = json.loads((init / "config.json").read_text())
     except (OSError, ValueError) as e:
         raise SystemExit(f"train: --init {init}: no readable config.json ({e})") from None
-    keys: set[str] = set()
-    for f in sorted(init.glob("model*.safetensors")):
-        with safe_open(str(f), framework="pt") as st:
-            keys.update(vcot_key(k) for k in st.keys())
     try:
-        head = resolve_head(config, keys, None)
-    except ValueError as e:
+        head = checkpoint_head(init, config)
+    except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"train: --init {init}: {e}") from None
     if args.head not in (None, head):
         raise SystemExit(f"train: --head {args.head}: {init} has the {head.upper()} head "
