@@ -32,8 +32,10 @@ fn compile_jpeg_shim() {
 /// QNNPACK; onednn runs int8 Linear layers on AMX/VNNI, 3-4x faster than fbgemm there).
 /// kernels.cpp: graspd's own operators (`graspd::gelu_tanh`, ...), registered at start-up.
 /// profiler.cpp: libtorch's CPU profiler around Rust code (the vcot bench's `--profile`).
+/// packed.cpp: frees the int8 originals that oneDNN's packed Linear weights keep.
 fn compile_torch_shims(libtorch_lib: &std::path::Path) {
-    const SRC: [&str; 3] = ["src/model/qengine.cpp", "src/model/kernels.cpp", "src/model/profiler.cpp"];
+    const SRC: [&str; 4] =
+        ["src/model/qengine.cpp", "src/model/kernels.cpp", "src/model/profiler.cpp", "src/model/packed.cpp"];
     for f in SRC {
         println!("cargo:rerun-if-changed={f}");
     }

@@ -8,7 +8,8 @@
 #   [PRESET=full3b] [N=3] [QUANTS="int8 bf16 fp32"] [THREADS="1 2"] [WARMUP=2] scripts/bench-3b.sh [OUT]
 #   (default OUT target/bench3b; WARMUP=0 and THREADS=2 for a package whose query takes minutes here)
 # Memory: generation holds the bf16 weights once (6 GB); each export holds one model at a time
-# (fp32 3B: 12 GB; int8 is quantized in place); the packages are loaded one at a time.
+# (fp32 3B: 12 GB; int8 is quantized layer by layer as it loads, peak 12.2 GiB); the packages
+# are loaded one at a time.
 # PRESET=tiny runs the same steps in a minute (the test that the script works).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -69,7 +69,7 @@ for q in fp32 int8; do
   if [ ! -e "$pkg/manifest.json" ] || [ "$trained/model.safetensors" -nt "$pkg/manifest.json" ] \
     || [ models/vcot/export.py -nt "$pkg/manifest.json" ]; then
     step "trained default model: $pkg"
-    # int8: every Linear but Gemma2's down_proj (export.py int8_spec: 3.7 points of unseen-background success)
+    # int8: every Linear but Gemma2's down_proj (export.py prepare_model: 3.7 points of unseen-background success)
     quant=(); [ "$q" = int8 ] && quant=(--quantize int8 --keep-float down_proj)
     # Verified on the shipped frame's cup: the trained model answers "not in view" (no turn 2 to
     # check) on export.py's default scene, whose objects are not the cell's.

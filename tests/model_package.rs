@@ -193,3 +193,35 @@ fn lm_new_grasp_token_range_is_checked() {
         assert!(e.contains("token_ids.grasp0") && e.contains(want), "grasp0 = {value}: {e}");
     }
 }
+
+/// A copy of the tiny int8 package (embedding rows in their own file) in a temporary folder.
+fn int8_copy() -> tempfile::TempDir {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("target/fixtures/packages/tiny-mlp-int8");
+    let dir = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), dir.path().join(e.file_name())).unwrap();
+        }
+    }
+    dir
+}
+
+#[test]
+fn int8_embedding_rows_of_the_wrong_size_or_outside_the_package_are_refused() {
+    let dir = int8_copy();
+    model::load(dir.path(), "cpu").unwrap();
+    let rows = dir.path().join("embed_rows.i8");
+    let len = std::fs::metadata(&rows).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&rows).unwrap().set_len(len - 1).unwrap();
+    let e = load_error(dir.path());
+    assert!(e.contains("embed_rows.i8") && e.contains("vocab_size x hidden_size"), "{e}");
+
+    let dir = int8_copy();
+    let path = dir.path().join("manifest.json");
+    let mut m: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["files"]["embed_rows"] = "../embed_rows.i8".into();
+    std::fs::write(&path, m.to_string()).unwrap();
+    let e = load_error(dir.path());
+    assert!(e.contains("files.embed_rows"), "{e}");
+}

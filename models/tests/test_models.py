@@ -236,14 +236,71 @@ def test_int8_package_stores_the_embedding_as_int8_rows(work):
     assert export(ck, pkg, quantize="int8")["embedding"] == "int8_rows"
     fp32 = load_checkpoint(ck).lm.model.embed_tokens.weight.detach()
     V, D = fp32.shape
-    emb = torch.jit.load(str(pkg / "embed_tokens.pt"))
-    assert (pkg / "embed_tokens.pt").stat().st_size < 0.3 * V * D * 4 + 200_000
+    runner = TorchScriptRunner(pkg)
+    assert runner.manifest["files"]["embed_rows"] == "embed_rows.i8"
+    assert (pkg / "embed_rows.i8").stat().st_size == V * D  # the raw rows, mapped at load
+    assert (pkg / "embed_tokens.pt").stat().st_size < 4 * V + 200_000  # the scales, not the rows
     ids = torch.tensor([[0, 1, 2, V // 2, V - 1]])
-    rows = emb(ids)[0]
+    rows = runner.embed(ids)[0]
     step = fp32[ids[0]].abs().amax(1, keepdim=True) / 127
     assert rows.dtype == torch.float32 and bool(((rows - fp32[ids[0]]).abs() <= step / 2 + 1e-7).all())
     ref = prepare_model(ck, "fp32", None, None, "int8").lm.model.embed_tokens.weight.detach()
     assert torch.equal(rows, ref[ids[0]])
+
+
+def _whole_model_int8(ck, keep_float=(), tokenizer=None):
+    """The int8 model as it was made before streaming: the whole fp32 model, then quantize_dynamic."""
+    from torch.ao.quantization import default_dynamic_qconfig, quantize_dynamic
+
+    m = load_checkpoint(ck, tokenizer_dir=tokenizer)
+    for name in ("vision", "projector", "lm", "action_head"):
+        mod = getattr(m, name)
+        if mod is None:
+            continue
+        spec = {n: default_dynamic_qconfig for n, sub in mod.named_modules()
+                if n and isinstance(sub, torch.nn.Linear) and not any(k in n for k in keep_float)}
+        setattr(m, name, quantize_dynamic(mod, spec, dtype=torch.qint8, inplace=True))
+    return m
+
+
+def _int8_layers(m):
+    from torch.ao.nn.quantized.dynamic import Linear as Int8Linear
+
+    out = {}
+    for name in ("vision", "projector", "lm", "action_head"):
+        for n, sub in (getattr(m, name).named_modules() if getattr(m, name) is not None else []):
+            if isinstance(sub, Int8Linear):
+                w, b = sub._weight_bias()
+                out[f"{name}.{n}"] = (w.int_repr(), w.q_scale(), w.q_zero_point(), b)
+    return out
+
+
+@pytest.mark.parametrize("layout,keep_float", [("graspd", ()), ("official", ()), ("graspd", ("down_proj",))])
+def test_streaming_int8_is_the_whole_model_quantization(work, layout, keep_float):
+    """The int8 export quantizes each Linear as it loads (the fp32 3B never exists whole): the
+    same int8 layers, bit for bit, as quantize_dynamic on the whole fp32 model, the tied head's
+    copy (official layout) included; a layer kept float stays fp32 in both."""
+    d, _ = work
+    ck = d / f"ck-stream-{layout}"
+    if not ck.exists():
+        write_checkpoint(ck, "tiny", "mlp", 3, demo=True, layout=layout)
+    tok = d / f"ck-stream-{layout}-tokenizer" if layout == "official" else None
+    m = prepare_model(ck, "fp32", None, None, "int8", tokenizer=tok, keep_float=keep_float)
+    ref = _whole_model_int8(ck, keep_float, tok)
+    got, want = _int8_layers(m), _int8_layers(ref)
+    assert got.keys() == want.keys() and len(got) > 10
+    assert ("lm.lm_head" in got) and (not keep_float or not any("down_proj" in k for k in got))
+    for k in want:
+        (gq, gs, gz, gb), (wq, ws, wz, wb) = got[k], want[k]
+        assert torch.equal(gq, wq) and gs == ws and gz == wz, k
+        assert (gb is None and wb is None) or torch.equal(gb, wb), k
+    if layout == "official":
+        assert m.tied_head
+    for name in ("vision", "projector", "lm", "action_head"):  # the float tensors too
+        sd, ref_sd = getattr(m, name).state_dict(), getattr(ref, name).state_dict()
+        floats = [k for k, v in ref_sd.items() if isinstance(v, torch.Tensor) and v.is_floating_point()
+                  and "embed_tokens" not in k]  # prepare_model rounds the embedding to int8 rows
+        assert floats and all(torch.equal(sd[k], ref_sd[k]) for k in floats), name
 
 
 def test_int8_package_can_keep_named_layers_float(work):

@@ -501,13 +501,16 @@ def _merge_lora(w: torch.Tensor, a: torch.Tensor, b: torch.Tensor, kind: str, sc
 def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_override: str | None = None,
                     attn_softcap: float | None = None, progress: bool = False,
                     attention: str | None = None, tokenizer_dir: Path | None = None,
-                    adapter_dir: Path | None = None) -> VCoTModel:
+                    adapter_dir: Path | None = None, int8_keep_float: tuple[str, ...] | None = None) -> VCoTModel:
     """Load a VCoT checkpoint folder (official or graspd layout) into transformers modules.
 
     Modules are built on the meta device and the tensors assigned as loaded (shard by shard,
     tensor by tensor, cast to `dtype` as read), so a 3B checkpoint costs its own size in memory
     once, not a random init plus a copy. `tokenizer_dir`: PaliGemma2's tokenizer (required when the
     folder has none, as official checkpoints do not). `adapter_dir`: a PEFT LoRA adapter merged in.
+    `int8_keep_float`: not None, the Linear layers become torch.ao dynamic int8 as their tensors
+    arrive (StreamingInt8; all but those whose name contains one of the given parts), so the fp32
+    model never exists whole: the released 3B's int8 export holds 13 GiB less at its peak.
     """
     ckpt = Path(ckpt)
     config = json.loads((ckpt / "config.json").read_text())
@@ -574,6 +577,9 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
     }
     if action_head is not None:
         groups[PREFIX_HEAD] = (action_head, {})
+    tied = PREFIX_LM + "lm_head.weight" not in key_set
+    int8 = None if int8_keep_float is None else StreamingInt8(
+        {p: mod for p, (mod, _) in groups.items()}, int8_keep_float)
     unexpected: list[str] = []
     full = dict(adapter.full) if adapter is not None else {}
     in_files = {v for _, _, v in keys}
@@ -600,7 +606,15 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
         if adapter is not None and vk in adapter.pairs:
             a, b, kind = adapter.pairs[vk]
             t = _merge_lora(t, a, b, kind, adapter.scale, vk)
-        groups[prefix][1][vk[len(prefix):]] = t
+        local = vk[len(prefix):]
+        if int8 is not None and int8.takes(prefix, local):
+            int8.add(prefix, local, t)
+        else:
+            groups[prefix][1][local] = t
+        if int8 is not None and tied and vk == PREFIX_LM + "model.embed_tokens.weight" \
+                and int8.takes(PREFIX_LM, "lm_head.weight"):
+            int8.add(PREFIX_LM, "lm_head.weight", t)  # the tied head's int8 copy, from the fp32 rows
+        del t
         if progress and (i % 100 == 0 or i == n - 1):
             log(f"  loading tensors {i + 1}/{n}")
     if unexpected:
@@ -610,16 +624,18 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
             f"{len(adapter.full)} tensors replaced")
 
     lm_sd = groups[PREFIX_LM][1]
-    tied = "lm_head.weight" not in lm_sd
-    if tied:
+    head_int8 = int8 is not None and int8.takes(PREFIX_LM, "lm_head.weight")
+    if tied and not head_int8:
         # The released checkpoint ties the LM head to the embedding (spec §6.1).
         lm_sd["lm_head.weight"] = lm_sd["model.embed_tokens.weight"]
     for prefix, (module, sd) in groups.items():
         missing, extra = module.load_state_dict(sd, strict=False, assign=True)
+        if int8 is not None:
+            missing = int8.install(prefix, module, missing)
         if missing or extra:
             raise ValueError(f"{ckpt}: weights under {prefix!r} do not fit the config: "
                              f"missing {missing[:5]}, unexpected {extra[:5]}")
-    if tied:
+    if tied and not head_int8:
         lm.lm_head.weight = lm.model.embed_tokens.weight
     _fix_meta_buffers(vision, lm)
     for name, t in [*vision.named_buffers(), *lm.named_buffers()]:
@@ -633,6 +649,55 @@ def load_checkpoint(ckpt: Path, dtype: torch.dtype = torch.float32, head_overrid
                      action_head=action_head, tokenizer=tokenizer, ids=ids, dtype=dtype,
                      attn_softcap=attn_softcap, final_softcap=tcfg.final_logit_softcapping, tied_head=tied,
                      adapter=adapter)
+
+
+class StreamingInt8:
+    """torch.ao dynamic int8 for a checkpoint's Linear layers while it loads: each layer is
+    quantized as soon as its weight (and bias) arrive, and its fp32 tensors are dropped then.
+    The result is what `quantize_dynamic(inplace=True)` makes of the whole fp32 model (it swaps
+    each Linear for `nnqd.Linear.from_float` of it with the default dynamic qconfig), bit for
+    bit, without the fp32 model. Like it, it swaps children only: a group that is itself one
+    Linear (the projector) stays fp32. `keep_float`: name parts of layers left fp32 (export.prepare_model)."""
+
+    def __init__(self, groups: dict[str, nn.Module], keep_float: tuple[str, ...]) -> None:
+        self.targets = {(p, n): sub for p, mod in groups.items() for n, sub in mod.named_modules()
+                        if n and isinstance(sub, nn.Linear) and not any(k in n for k in keep_float)}
+        self.pending: dict[tuple[str, str], dict[str, torch.Tensor]] = {}
+        self.done: dict[tuple[str, str], nn.Module] = {}
+
+    def takes(self, prefix: str, local: str) -> bool:
+        owner, _, leaf = local.rpartition(".")
+        return leaf in ("weight", "bias") and (prefix, owner) in self.targets
+
+    def add(self, prefix: str, local: str, t: torch.Tensor) -> None:
+        from torch.ao.nn.quantized.dynamic import Linear as DynamicLinear
+        from torch.ao.quantization import default_dynamic_qconfig
+
+        owner, _, leaf = local.rpartition(".")
+        key = (prefix, owner)
+        parts = self.pending.setdefault(key, {})
+        parts[leaf] = t
+        lin = self.targets[key]
+        if "weight" not in parts or (lin.bias is not None and "bias" not in parts):
+            return
+        del self.pending[key]
+        fp32 = nn.Linear(lin.in_features, lin.out_features, bias=lin.bias is not None, device="meta")
+        fp32.weight = nn.Parameter(parts["weight"], requires_grad=False)
+        if lin.bias is not None:
+            fp32.bias = nn.Parameter(parts["bias"], requires_grad=False)
+        fp32.qconfig = default_dynamic_qconfig
+        self.done[key] = DynamicLinear.from_float(fp32)
+
+    def install(self, prefix: str, module: nn.Module, missing: list[str]) -> list[str]:
+        """Swaps the group's int8 layers in; returns `missing` less the keys they supplied."""
+        supplied = set()
+        for (p, owner), q in self.done.items():
+            if p != prefix:
+                continue
+            parent, _, name = owner.rpartition(".")
+            setattr(module.get_submodule(parent), name, q)
+            supplied |= {f"{owner}.weight", f"{owner}.bias"}
+        return [k for k in missing if k not in supplied]
 
 
 def dtype_from_name(name: str) -> torch.dtype:

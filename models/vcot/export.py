@@ -6,6 +6,10 @@ Package interface (what the Rust runtime is written against; all boundaries floa
   encode_images.pt  forward(pixel_values f32[N,3,224,224]) -> f32[N,256,D]
                     = projector(siglip(x).last_hidden_state) / sqrt(D): the rows for `<image>` slots.
   embed_tokens.pt   forward(ids i64[1,T]) -> f32[1,T,D], raw embedding rows, NOT x sqrt(D).
+                    int8 packages: forward(ids i64[1,T], rows i8[V,D]) -> the same, the rows being
+  embed_rows.i8     the table's int8 rows, raw (V x D bytes, row-major), which the runtime maps
+                    from the file (only the rows a prompt reads become resident; the per-row scales
+                    are inside embed_tokens.pt).
   decoder.pt        forward(inputs_embeds f32[1,T,D] (unscaled; x sqrt(D) inside), position_ids i64[1,T],
                             attn_bias f32[1,1,T,P+T] (0 visible, large negative blocked),
                             past_k f32[NL,1,Hkv,P,hd], past_v f32[NL,1,Hkv,P,hd])
@@ -119,20 +123,31 @@ def round_embedding_to_int8_rows(m: VCoTModel) -> None:
 
 class EmbedTokensInt8(nn.Module):
     """The int8 package's embedding: int8 rows and one f32 scale per row, a quarter of the fp32
-    table's bytes (the released model's 257216 x 2304 table: 0.59 GB against 2.37). A lookup reads
-    a handful of rows, so the table's size is all it costs; its values are those of
+    table's bytes (the released model's 257216 x 2304 table: 0.59 GB against 2.37). The rows are
+    not inside the module but an input, `embed_rows.i8` mapped from the file by the runtime: a
+    lookup reads a handful of rows, so only those pages become resident (0.55 GiB of the 3B
+    package's 3.4 that a TorchScript constant would hold in memory). Its values are those of
     round_embedding_to_int8_rows, bit for bit."""
 
     def __init__(self, m: VCoTModel) -> None:
         super().__init__()
-        q, scale = m.lm.model.embed_tokens.graspd_int8_rows  # prepare_model's (int8)
-        self.register_buffer("q", q)
+        _, scale = m.lm.model.embed_tokens.graspd_int8_rows  # prepare_model's (int8)
         self.register_buffer("scale", scale)
 
-    def forward(self, ids: torch.Tensor) -> torch.Tensor:
+    def forward(self, ids: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         flat = ids.reshape(-1)
-        rows = self.q.index_select(0, flat).float() * self.scale.index_select(0, flat)[:, None]
-        return rows.reshape(ids.shape[0], ids.shape[1], -1)
+        out = rows.index_select(0, flat).float() * self.scale.index_select(0, flat)[:, None]
+        return out.reshape(ids.shape[0], ids.shape[1], -1)
+
+
+EMBED_ROWS = "embed_rows.i8"
+
+
+def write_embed_rows(m: VCoTModel, out: Path) -> str:
+    """The int8 rows as the raw file EmbedTokensInt8 takes (`files.embed_rows`)."""
+    q, _ = m.lm.model.embed_tokens.graspd_int8_rows
+    q.contiguous().numpy().tofile(out / EMBED_ROWS)
+    return EMBED_ROWS
 
 
 def _rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -584,44 +599,27 @@ def prepare_model(ckpt: Path, dtype_name: str, head: str | None, attn_softcap: f
                   quantize: str | None, progress: bool = False, attention: str | None = None,
                   quant_engine: str | None = None, tokenizer: Path | None = None,
                   adapter: Path | None = None, keep_float: tuple[str, ...] = ()) -> VCoTModel:
-    """Load the checkpoint and, for int8, apply torch.ao dynamic quantization to the nn.Linear
-    layers of the vision tower, the decoder, the LM head and the action head (the projector, a bare
-    Linear, stays fp32), and round the token embedding to int8 rows (the package stores it so:
-    EmbedTokensInt8)."""
-    m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention,
-                        tokenizer_dir=tokenizer, adapter_dir=adapter)
-    # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy.
+    """Load the checkpoint and, for int8, make the nn.Linear layers of the vision tower, the
+    decoder, the LM head and the action head torch.ao dynamic int8 (the projector, a bare Linear,
+    stays fp32) as they load (common.StreamingInt8: the fp32 model never exists whole), and round
+    the token embedding to int8 rows (the package stores it so: EmbedTokensInt8).
+
+    `keep_float`: name parts of Linear layers left fp32. Gemma2's `down_proj` is the one worth
+    keeping: its input (gelu(gate) x up) has the outliers that a per-tensor dynamic activation
+    scale loses, and on the trained sees-fast it alone cost 3.7 points of unseen-background
+    success (docs/trained-model.md)."""
+    # Before anything is quantized: int8 Linear layers and the fp32 screened head's int8 copy
+    # pack for the engine current then.
     set_quant_engine(resolve_quant_engine(quant_engine, quantize))
-    if quantize:
-        from torch.ao.quantization import quantize_dynamic
-
-        for name in ("vision", "projector", "lm", "action_head"):
-            mod = getattr(m, name)
-            if mod is None:
-                continue
-            if progress:
-                log(f"[int8] dynamic quantization of nn.Linear in {name}")
-            spec = int8_spec(mod, keep_float)
-            # In place: a copy would first deep-copy the fp32 tower (2 x 10 GB for the 3B decoder);
-            # each Linear's fp32 weight is freed as its int8 replacement is swapped in. It swaps a
-            # module's children, never the module itself: the projector (one Linear) stays fp32.
-            setattr(m, name, quantize_dynamic(mod, spec, dtype=torch.qint8, inplace=True))
-        if m.lm.model.embed_tokens.weight.dtype == torch.float32:
-            round_embedding_to_int8_rows(m)  # after the (tied) head took its own int8 copy
+    if quantize and progress:
+        log("[int8] dynamic quantization of each nn.Linear as it loads"
+            + (f" (fp32 kept: {', '.join(keep_float)})" if keep_float else ""))
+    m = load_checkpoint(ckpt, dtype_from_name(dtype_name), head, attn_softcap, progress=progress, attention=attention,
+                        tokenizer_dir=tokenizer, adapter_dir=adapter,
+                        int8_keep_float=tuple(keep_float) if quantize else None)
+    if quantize and m.lm.model.embed_tokens.weight.dtype == torch.float32:
+        round_embedding_to_int8_rows(m)  # after the (tied) head took its own int8 copy
     return m
-
-
-def int8_spec(mod: nn.Module, keep_float: tuple[str, ...]):
-    """Which Linear layers of `mod` become int8: all of them, or (keep_float) all but those whose
-    name contains one of the given parts. Gemma2's `down_proj` is the one worth keeping: its input
-    (gelu(gate) x up) has the outliers that a per-tensor dynamic activation scale loses, and on the
-    trained sees-fast it alone cost 3.7 points of unseen-background success (docs/trained-model.md)."""
-    if not keep_float:
-        return {nn.Linear}
-    from torch.ao.quantization import default_dynamic_qconfig
-
-    return {n: default_dynamic_qconfig for n, sub in mod.named_modules()
-            if n and isinstance(sub, nn.Linear) and not any(k in n for k in keep_float)}
 
 
 def use_graspd_ops(m: VCoTModel) -> list[str]:
@@ -715,8 +713,14 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
     dev = torch.device(device)
     files: dict[str, str] = {}
     files["encode_images"] = _trace("encode_images", EncodeImages(m), (torch.randn(1, 3, IMAGE_SIZE, IMAGE_SIZE, device=dev),), out, device)
-    embed = EmbedTokensInt8(m) if quantize else EmbedTokens(m)
-    files["embed_tokens"] = _trace("embed_tokens", embed, (torch.tensor([[m.ids.bos, m.ids.newline, m.ids.image]], device=dev),), out, device)
+    probe_ids = torch.tensor([[m.ids.bos, m.ids.newline, m.ids.image]], device=dev)
+    if quantize:
+        files["embed_rows"] = write_embed_rows(m, out)
+        rows = m.lm.model.embed_tokens.graspd_int8_rows[0]
+        files["embed_tokens"] = _trace("embed_tokens", EmbedTokensInt8(m), (probe_ids, rows), out, device)
+        del rows
+    else:
+        files["embed_tokens"] = _trace("embed_tokens", EmbedTokens(m), (probe_ids,), out, device)
     # Trace with P>0 and T>1 so neither dimension is specialised (both generalise: prefill P=0, step T=1).
     P, T = 5, 3
     ex = (torch.randn(1, T, D, device=dev) * D ** -0.5, torch.arange(P + 1, P + T + 1, device=dev)[None],
@@ -885,7 +889,7 @@ def main(argv: list[str] | None = None) -> None:
                          "recorded in the manifest, the runtime selects it before loading")
     ap.add_argument("--keep-float", action="append", default=[], metavar="NAME",
                     help="--quantize int8: Linear layers whose module name contains NAME stay fp32 (repeatable; "
-                         "e.g. down_proj, see int8_spec); recorded in the manifest as int8_float_layers")
+                         "e.g. down_proj, see prepare_model); recorded in the manifest as int8_float_layers")
     ap.add_argument("--verify-image", type=Path, help="image for the post-export parity check")
     ap.add_argument("--verify-object", default="cup")
     ap.add_argument("--no-verify", action="store_true")

@@ -17,6 +17,14 @@ import torch
 from .common import TokenIds, attn_bias, box_or_eos_token, dtype_from_name, set_quant_engine
 
 
+def load_embed_rows(path: Path, vocab: int, hidden: int) -> torch.Tensor:
+    """`embed_rows.i8` mapped from the file (copy-on-write, so a read-only package loads), i8[V,D]."""
+    size = path.stat().st_size
+    if size != vocab * hidden:
+        raise ValueError(f"{path}: {size} bytes, expected vocab_size x hidden_size = {vocab} x {hidden}")
+    return torch.from_file(str(path), shared=False, size=vocab * hidden, dtype=torch.int8).view(vocab, hidden)
+
+
 MANIFEST = "manifest.json"  # what graspd and this runner load; export.py writes it once verified
 
 
@@ -40,7 +48,10 @@ class TorchScriptRunner:
             set_quant_engine(mf["quant_engine"])  # before loading: int8 weights pack for it
         loc = None if self.device.type == "cpu" else self.device  # CPU: loaded exactly as before
         self.encode = torch.jit.load(str(pkg / files["encode_images"]), map_location=loc)
-        self.embed = torch.jit.load(str(pkg / files["embed_tokens"]), map_location=loc)
+        self.embed_module = torch.jit.load(str(pkg / files["embed_tokens"]), map_location=loc)
+        # int8 packages: the table's rows, mapped from their file, are the module's second input.
+        self.embed_rows = (load_embed_rows(pkg / files["embed_rows"], mf["vocab_size"], mf["hidden_size"])
+                           if "embed_rows" in files else None)
         self.decoder = torch.jit.load(str(pkg / files["decoder"]), map_location=loc)
         self.tokenizer = Tokenizer.from_file(str(pkg / files["tokenizer"]))
         t = mf["token_ids"]
@@ -49,6 +60,11 @@ class TorchScriptRunner:
         self.dtype = dtype_from_name(mf["dtype"])
         self.head, self.mask = mf["head"], mf["mask"]
         self.shape = (mf["num_layers"], 1, mf["num_kv_heads"], 0, mf["head_dim"])
+
+    def embed(self, ids: torch.Tensor) -> torch.Tensor:
+        if self.embed_rows is None:
+            return self.embed_module(ids)
+        return self.embed_module(ids, self.embed_rows)
 
     @torch.no_grad()
     def encode_images(self, pixel_values: torch.Tensor) -> torch.Tensor:

@@ -65,13 +65,17 @@ pub struct Manifest {
     /// loads them.
     #[serde(default)]
     pub custom_ops: Vec<String>,
-    /// The package's files by role (`encode_images`, `embed_tokens`, `decoder`, `tokenizer`),
-    /// relative to the package folder and confined to it.
+    /// The package's files by role (`encode_images`, `embed_tokens`, `decoder`, `tokenizer`,
+    /// and for int8 packages `embed_rows`), relative to the package folder and confined to it.
     pub files: BTreeMap<String, String>,
 }
 
 /// The files every package has, by their role in `files`.
 pub const FILE_ROLES: [&str; 4] = ["encode_images", "embed_tokens", "decoder", "tokenizer"];
+
+/// The role of int8 packages' embedding rows (raw i8, vocab_size x hidden_size), which the
+/// runtime maps from the file and passes to `embed_tokens` (models/vcot/export.py).
+pub const EMBED_ROWS: &str = "embed_rows";
 
 /// Upper bounds on the manifest's sizes: each is several times the released model's
 /// (hidden 2304, vocabulary 257 216, 26 layers, 4 KV heads of 256, 256 image tokens at
@@ -128,7 +132,8 @@ impl Manifest {
 
     /// Bytes the package's files take once loaded: the sum of their sizes on disk. A
     /// TorchScript archive stores its tensors uncompressed, so its size is its weights'
-    /// resident size to within the (small) code records; the tokenizer counts too.
+    /// resident size to within the (small) code records; the tokenizer counts too. An upper
+    /// bound: int8 packages' `embed_rows` count whole, though only the rows read are resident.
     pub fn resident_bytes(&self, package: &Path) -> Result<u64, ModelError> {
         let mut total = 0;
         for role in self.files.keys() {
@@ -240,8 +245,14 @@ impl Manifest {
             let rel = self.files.get(role).ok_or_else(|| format!("files.{role} is missing"))?;
             check_relative(rel).map_err(|why| format!("files.{role}: {why}"))?;
         }
-        if let Some(extra) = self.files.keys().find(|k| !FILE_ROLES.contains(&k.as_str())) {
-            return Err(format!("files.{extra} is not a package file role ({})", FILE_ROLES.join(", ")));
+        if let Some(rel) = self.files.get(EMBED_ROWS) {
+            check_relative(rel).map_err(|why| format!("files.{EMBED_ROWS}: {why}"))?;
+        }
+        if let Some(extra) = self.files.keys().find(|k| !FILE_ROLES.contains(&k.as_str()) && *k != EMBED_ROWS) {
+            return Err(format!(
+                "files.{extra} is not a package file role ({}, {EMBED_ROWS})",
+                FILE_ROLES.join(", ")
+            ));
         }
         if self.head == Head::Mlp && self.num_action_tokens != 4 + self.angle_bins {
             return Err(format!(

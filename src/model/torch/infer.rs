@@ -31,10 +31,18 @@ impl TorchVcot {
         Ok(f.view([-1, self.manifest.hidden_size as i64]))
     }
 
+    /// The embedding module on token ids `[1, T]` (with the mapped rows for int8 packages).
+    pub(super) fn embed_ids(&self, ids: Tensor) -> Result<Tensor, tch::TchError> {
+        match &self.embed_rows {
+            Some(rows) => self.embed_tokens.forward_ts(&[ids, rows.shallow_clone()]),
+            None => self.embed_tokens.forward_ts(&[ids]),
+        }
+    }
+
     /// Token embeddings with the `<image>` rows replaced by image features, in order.
     fn embed(&self, ids: &[i64], features: Option<&Tensor>) -> Result<Tensor, ModelError> {
         let t = Tensor::from_slice(ids).view([1, -1]).to_device(self.device);
-        let mut e = self.embed_tokens.forward_ts(&[t]).map_err(torch_err)?;
+        let mut e = self.embed_ids(t).map_err(torch_err)?;
         let image_pos: Vec<i64> = ids
             .iter()
             .enumerate()

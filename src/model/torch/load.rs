@@ -9,10 +9,12 @@ use tch::{CModule, Device, IValue, Kind, Tensor};
 
 use super::kernels::check_custom_ops;
 use super::message::libtorch_message;
+use super::packed::release_packed_originals;
 use super::qengine::set_quant_engine;
 use super::TorchVcot;
 use crate::model::decode::{ActionDtype, DecodeRule};
 use crate::model::prompt::Prompter;
+use crate::model::manifest::EMBED_ROWS;
 use crate::model::{Manifest, ModelError};
 
 fn parse_device(d: &str) -> Result<Device, ModelError> {
@@ -30,6 +32,34 @@ fn parse_device(d: &str) -> Result<Device, ModelError> {
     Ok(dev)
 }
 
+/// Held while a package loads. The quantized engine is process-wide: a package loading on another
+/// thread must not switch it between this one's selection and its weights being packed (and
+/// freed: release_packed_originals asks the engine).
+pub(super) static LOADING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// An int8 package's embedding rows (raw i8, vocab_size x hidden_size) mapped from their file,
+/// copy-on-write: nothing is read until a lookup touches a row, and a read-only package loads.
+fn map_embed_rows(path: &Path, manifest: &Manifest, device: Device) -> Result<Tensor, ModelError> {
+    let (v, d) = (manifest.vocab_size as i64, manifest.hidden_size as i64);
+    let len = std::fs::metadata(path).map_err(|source| ModelError::ManifestIo { path: path.to_owned(), source })?.len();
+    if len != (v * d) as u64 {
+        return Err(ModelError::Package(format!(
+            "{}: {len} bytes, but files.{EMBED_ROWS} must hold vocab_size x hidden_size = {v} x {d} int8 rows",
+            path.display()
+        )));
+    }
+    if device != Device::Cpu {
+        return Err(ModelError::Package(format!("files.{EMBED_ROWS}: int8 packages run on the CPU only")));
+    }
+    let name = path
+        .to_str()
+        .ok_or_else(|| ModelError::Package(format!("{}: the path is not UTF-8", path.display())))?;
+    let rows = Tensor::f_from_file(name, false, v * d, (Kind::Int8, Device::Cpu)).map_err(|e| {
+        ModelError::Package(format!("cannot map {}: {}", path.display(), libtorch_message(&e.to_string())))
+    })?;
+    Ok(rows.view([v, d]))
+}
+
 impl TorchVcot {
     pub fn load(package: &Path, device: &str) -> Result<TorchVcot, ModelError> {
         let manifest = Manifest::load(package)?;
@@ -38,9 +68,6 @@ impl TorchVcot {
         // The profiling executor makes the first calls take seconds for no
         // steady-state gain on these graphs (measured: docs/benchmarks.md).
         tch::jit::set_graph_executor_optimize(false);
-        // The engine is process-wide: a package loading on another thread must not switch it
-        // between this one's selection and its weights being packed.
-        static LOADING: std::sync::Mutex<()> = std::sync::Mutex::new(());
         let _loading = LOADING.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(engine) = &manifest.quant_engine {
             set_quant_engine(engine)?;
@@ -56,7 +83,13 @@ impl TorchVcot {
                 ))
             })?;
             m.set_eval();
+            // Before the probe, so that it and every query run on what stays resident.
+            release_packed_originals(&mut m)?;
             Ok(m)
+        };
+        let embed_rows = match manifest.files.get(EMBED_ROWS) {
+            Some(_) => Some(map_embed_rows(&manifest.file(package, EMBED_ROWS)?, &manifest, device)?),
+            None => None,
         };
         let model = TorchVcot {
             decode_rule: DecodeRule::Strict,
@@ -64,6 +97,7 @@ impl TorchVcot {
             action_dtype: ActionDtype::from_manifest(&manifest.dtype)?,
             encode_images: load("encode_images")?,
             embed_tokens: load("embed_tokens")?,
+            embed_rows,
             decoder: load("decoder")?,
             manifest,
             prompter,
@@ -85,8 +119,7 @@ impl TorchVcot {
             |msg: String| ModelError::Package(format!("manifest.json disagrees with the package's modules: {msg}"));
         let last = m.vocab_size as i64 - 1;
         let e = self
-            .embed_tokens
-            .forward_ts(&[Tensor::from_slice(&[m.token_ids.bos, last]).view([1, 2]).to_device(self.device)])
+            .embed_ids(Tensor::from_slice(&[m.token_ids.bos, last]).view([1, 2]).to_device(self.device))
             .map_err(|e| {
                 bad(format!(
                     "vocab_size = {}: embed_tokens.pt cannot embed token {last} ({})",

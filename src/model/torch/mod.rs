@@ -12,6 +12,7 @@
 //! - `kernels`: graspd's operators (kernels.cpp): registered ops, the fast-kernel switch
 //!   and counters;
 //! - `qengine`: selecting libtorch's quantized engine (qengine.cpp);
+//! - `packed`: freeing the int8 originals oneDNN's packed weights keep (packed.cpp);
 //! - `profiler`: libtorch's CPU profiler (profiler.cpp), [`profile`];
 //! - `message`: libtorch's error texts as one line.
 
@@ -19,6 +20,7 @@ mod infer;
 mod kernels;
 mod load;
 mod message;
+mod packed;
 mod profiler;
 mod qengine;
 mod query;
@@ -40,6 +42,9 @@ pub struct TorchVcot {
     device: Device,
     encode_images: CModule,
     embed_tokens: CModule,
+    /// int8 packages: the embedding's int8 rows, mapped from `embed_rows` (embed_tokens' second
+    /// input); pages become resident as prompts read their rows.
+    embed_rows: Option<tch::Tensor>,
     /// `forward`: prefill / cached step; MLP packages add a `grasp` method (turn 2
     /// with the action head) over the same weights.
     decoder: CModule,
