@@ -95,6 +95,19 @@ pub struct Config {
     pub dry_run: DryRunSettings,
     #[serde(default)]
     pub runtime: RuntimeSettings,
+    #[serde(default)]
+    pub sim: SimSettings,
+}
+
+/// `[sim]`: how `graspd sim` draws this cell (trials, datasets, renders). The daemon never reads
+/// it: a real cell's camera sees what it sees.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimSettings {
+    /// `graspd` (the simulated cell every shipped model was trained on) or `workshop` (a
+    /// domain-shifted cell none of them saw; firmware_config/cell-workshop.toml).
+    #[serde(default)]
+    pub style: crate::sim::scene::CellStyle,
 }
 
 /// `[cell]`: facts of the physical cell that more than one stage reads, each set once here

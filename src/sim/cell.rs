@@ -6,7 +6,7 @@ use std::path::Path;
 use nalgebra::{Rotation3, Unit, Vector2, Vector3};
 
 use super::render::{Renderer, View};
-use super::scene::{Placement, SceneObject};
+use super::scene::{CellStyle, Placement, SceneObject};
 use super::{Rng, SimError};
 use crate::arm::settings::WorkspaceBox as Workspace;
 use crate::config::Config;
@@ -35,8 +35,11 @@ pub struct CellViews {
     /// The tool pose the wrist camera looks from.
     pub observe: Pose<Base, Tool>,
     /// The fixed camera (the configured one when mode is eye-to-hand, else a nominal
-    /// camera 50 cm above the table looking at the observe view's centre, 22° from vertical).
+    /// camera looking at the observe view's centre: 50 cm above the table, 22° from vertical,
+    /// in graspd's style; 62 cm up, from behind and to the side, in the workshop style).
     pub base_t_camera: Pose<Base, Camera>,
+    /// How the simulator draws the cell (`[sim] style`).
+    pub style: CellStyle,
     pub configured: HandEyeSetup,
     pub workspace: Workspace,
     pub table_z_m: f64,
@@ -94,7 +97,11 @@ impl CellViews {
                 let d = wrist.base_t_camera.rotation() * ray_cam;
                 let o = wrist.base_t_camera.translation();
                 let target = o + d * ((table_z_m - o.z) / d.z);
-                let eye = target + Vector3::new(0.20, 0.0, 0.50);
+                let eye = target
+                    + match cfg.sim.style {
+                        CellStyle::Graspd => Vector3::new(0.20, 0.0, 0.50),
+                        CellStyle::Workshop => Vector3::new(0.24, 0.12, 0.62),
+                    };
                 let z = (target - eye).normalize();
                 // Image x along base −y, so the picture is upright for someone at the arm's base.
                 let x = (Vector3::new(0.0, -1.0, 0.0) - z * -z.y).normalize();
@@ -110,6 +117,7 @@ impl CellViews {
             tool_t_camera,
             observe,
             base_t_camera,
+            style: cfg.sim.style,
             configured: ext.setup(),
             workspace: cfg.arm.workspace,
             table_z_m,

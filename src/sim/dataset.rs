@@ -126,7 +126,10 @@ impl Emphasis {
 /// stream) until at least one object is labelled.
 pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64, lean: &Emphasis) -> Sample {
     let mut rng = Rng::derive(seed, split.name(), index);
-    let id = format!("{}-s{seed}-{index:06}", split.name());
+    let id = match cell.style {
+        super::scene::CellStyle::Graspd => format!("{}-s{seed}-{index:06}", split.name()),
+        style => format!("{}-{}-s{seed}-{index:06}", style.name(), split.name()),
+    };
     let m = cell.map;
     let mut last = None;
     for _ in 0..12 {
@@ -135,7 +138,7 @@ pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64, lean: 
         let view = cell.sample_view(&mut rng, setup);
         let fits = |o: &super::SceneObject| cell.fits(&view.view, o);
         let place = cell.placement(&view.view, &fits);
-        let scene = generate(&mut rng, split, cell.table_z_m, &place, lean.confusable);
+        let scene = generate(&mut rng, split, cell.style, cell.table_z_m, &place, lean.confusable);
         let out = cell.renderer.render(&scene, &view.view, Some((m.x0, m.y0, m.side, m.side)));
         let working = preprocess::working_image_from(&out.rgb, m.x0, m.y0, m.side, m.working);
         let (mut labels, mut clutter) = (Vec::new(), Vec::new());

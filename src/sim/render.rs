@@ -5,7 +5,8 @@
 //! exactly where [`Intrinsics::project`] puts it, lens distortion included. The rays are
 //! computed once per camera and kept. Each ray meets the table plane and the scene's
 //! solids; the nearest hit is shaded (Lambert + a little specular, ambient, a hard
-//! shadow from one directional light, lens vignetting and seeded sensor noise).
+//! shadow from one directional light, lens vignetting and seeded sensor noise), as the
+//! scene's [`super::scene::Shading`] says (light tint, gloss, tone curve, noise).
 
 use std::f64::consts::PI;
 
@@ -151,6 +152,22 @@ pub fn table_albedo(t: &TableStyle, x: f64, y: f64) -> V3 {
             let f = if odd { u - u.floor() } else { v - v.floor() };
             mix(t.base, t.accent, 0.5 + 0.45 * (f * 2.0 * PI).sin() * 0.8 + 0.1 * vnoise(u, v, seed))
         }
+        Pattern::Concrete => {
+            // Mottled grey with dark pores.
+            let pore = lattice((u * 9.0) as i64, (v * 9.0) as i64, seed + 5) > 0.97;
+            mix(t.base, t.accent, if pore { 0.9 } else { 0.55 * fbm(u * 0.6, v * 0.6, seed) })
+        }
+        Pattern::Steel => {
+            // Brushed: fine streaks along u, a broad sheen across.
+            let streak = vnoise(u * 0.02, v * 12.0, seed);
+            mix(t.base, t.accent, 0.6 * streak + 0.4 * (0.5 + 0.5 * (u * 0.15).sin()))
+        }
+        Pattern::Plywood => {
+            // Wide, pale grain with the joints between sheets.
+            let g = ((v * 0.35 + 1.2 * fbm(u * 0.03, v * 0.2, seed)) * PI).sin();
+            let joint = (u / 18.0 - (u / 18.0).floor()) < 0.012;
+            mix(t.base, t.accent, if joint { 1.0 } else { 0.35 * (0.5 + 0.5 * g) })
+        }
     }
 }
 
@@ -245,6 +262,11 @@ impl Renderer {
             });
         }
         let l = &scene.light;
+        let sh = &scene.shading;
+        let tint = V3::from(sh.tint);
+        // graspd's own style computes exactly what it always did (its frames are the shipped
+        // models' training data): the same integer power and no tone curve.
+        let graspd_look = *sh == super::scene::Shading::default();
         let (el, az) = (l.elevation_deg.to_radians(), l.azimuth_deg.to_radians());
         let light = V3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
         let mut rgb = RgbImage::new(w, h);
@@ -320,14 +342,19 @@ impl Renderer {
                 };
                 let lambert = if lit { normal.dot(&light).max(0.0) * l.intensity } else { 0.0 };
                 let half = (light - dn).normalize();
-                let specular = if lit { spec * 255.0 * normal.dot(&half).max(0.0).powi(24) * l.intensity } else { 0.0 };
+                let glint = if graspd_look { normal.dot(&half).max(0.0).powi(24) } else { normal.dot(&half).max(0.0).powf(sh.gloss) };
+                let specular = if lit { spec * sh.specular * 255.0 * glint * l.intensity } else { 0.0 };
                 let r2 = ((uf - cxp).powi(2) + (vf - cyp).powi(2)) / diag2;
                 let vignette = 1.0 - 0.18 * r2;
-                let mut col = (albedo * (l.ambient * occl + lambert * occl) + V3::repeat(specular)) * vignette;
+                let diffuse = albedo * (l.ambient * occl + lambert * occl);
+                let mut col = (diffuse.component_mul(&tint) + V3::repeat(specular)) * vignette;
+                if !graspd_look {
+                    col = col.map(|c| 255.0 * (c.max(0.0) / 255.0).powf(sh.gamma));
+                }
                 if scene.noise_seed != 0 {
                     let n = hash3(scene.noise_seed, u as u64, v as u64);
                     for (ch, cv) in col.iter_mut().enumerate() {
-                        *cv += (((n >> (ch * 16)) & 0xff) as f64 / 255.0 - 0.5) * 6.0;
+                        *cv += (((n >> (ch * 16)) & 0xff) as f64 / 255.0 - 0.5) * sh.noise;
                     }
                 }
                 rgb.put_pixel(u, v, image::Rgb(col.map(|c| c.round().clamp(0.0, 255.0) as u8).into()));

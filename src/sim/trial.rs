@@ -169,7 +169,7 @@ fn trial_scene(
     let view = cell.nominal_view(setup).view;
     loop {
         let fits = |o: &super::SceneObject| cell.fits(&view, o);
-        let scene = generate(&mut rng, split, cell.table_z_m, &cell.placement(&view, &fits), 0.0);
+        let scene = generate(&mut rng, split, cell.style, cell.table_z_m, &cell.placement(&view, &fits), 0.0);
         let out = cell.renderer.render(&scene, &view, Some((cell.map.x0, cell.map.y0, cell.map.side, cell.map.side)));
         let ok: Vec<usize> = (0..scene.objects.len())
             .filter(|&k| scene.objects[k].kind.is_target() && out.visible_fraction(k) >= 0.8)

@@ -310,11 +310,18 @@ impl crate::arm::kortex::fake::FakeWorld for World {
 mod tests {
     use super::*;
     use crate::geometry::frames::{rot_x, rot_z};
-    use crate::sim::scene::{Kind, Light, SceneObject, TableStyle};
+    use crate::sim::scene::{Kind, Light, SceneObject, Shading, TableStyle};
 
     fn world(objects: Vec<SceneObject>) -> World {
         World::new(
-            Scene { table_z_m: 0.0, table: TableStyle::default(), light: Light::default(), noise_seed: 0, objects },
+            Scene {
+                table_z_m: 0.0,
+                table: TableStyle::default(),
+                light: Light::default(),
+                shading: Shading::default(),
+                noise_seed: 0,
+                objects,
+            },
             GripperModel::default(),
         )
     }

@@ -39,6 +39,25 @@ pub fn small_cell_config(dir: &Path, extra: &[(&str, &str)]) -> PathBuf {
     p
 }
 
+/// The workshop cell (firmware_config/cell-workshop.toml) at the small cell's size: its wider
+/// lens scaled to 160×120, the wrist camera at 27 cm, its 14 cm approach, `[sim] style = "workshop"`.
+pub fn small_workshop_config(dir: &Path) -> PathBuf {
+    let p = small_cell_config(
+        dir,
+        &[
+            ("capture_pose = { x = 0.45, y = 0.0, z = 0.22,", "capture_pose = { x = 0.45, y = 0.0, z = 0.27,"),
+            ("approach_clearance_m = 0.10", "approach_clearance_m = 0.14"),
+        ],
+    );
+    let wide = SMALL_INTRINSICS
+        .replace("[138.575, 0.0, 79.9, 0.0, 138.45, 60.3, 0.0, 0.0, 1.0]", "[117.05, 0.0, 82.1, 0.0, 116.875, 59.225, 0.0, 0.0, 1.0]")
+        .replace("[-0.0412, 0.0871, 0.00031, -0.00027, -0.0395]", "[-0.1183, 0.0942, 0.00052, -0.00041, -0.0218]");
+    std::fs::write(dir.join("intrinsics.yaml"), wide).unwrap();
+    let text = std::fs::read_to_string(&p).unwrap() + "\n[sim]\nstyle = \"workshop\"\n";
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
 pub fn graspd() -> std::process::Command {
     std::process::Command::new(env!("CARGO_BIN_EXE_graspd"))
 }

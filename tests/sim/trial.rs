@@ -6,7 +6,7 @@ use graspd::geometry::HandEyeSetup;
 use graspd::sim::trial::{run_trials, TrialOptions};
 use graspd::sim::Split;
 
-use crate::sim::common::small_cell_config;
+use crate::sim::common::{small_cell_config, small_workshop_config};
 
 fn oracle(setup: HandEyeSetup, trials: usize, absent: bool) -> graspd::sim::trial::TrialReport {
     oracle_checking(setup, trials, absent, None, false)
@@ -21,7 +21,19 @@ fn oracle_checking(
 ) -> graspd::sim::trial::TrialReport {
     let dir = tempfile::tempdir().unwrap();
     let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
-    let out = dir.path().join("out");
+    trials_in(&cfg, dir.path(), setup, trials, absent, lift_check_m, draw_gripper)
+}
+
+fn trials_in(
+    cfg: &Config,
+    dir: &std::path::Path,
+    setup: HandEyeSetup,
+    trials: usize,
+    absent: bool,
+    lift_check_m: Option<f64>,
+    draw_gripper: bool,
+) -> graspd::sim::trial::TrialReport {
+    let out = dir.join("out");
     let opts = TrialOptions {
         trials,
         seed: 11,
@@ -36,7 +48,7 @@ fn oracle_checking(
         kind_check: None,
         kind_check_min_probability: 0.1,
     };
-    let r = run_trials(&cfg, &opts, None).unwrap();
+    let r = run_trials(cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.
     assert_eq!(
         std::fs::read_dir(&out)
@@ -55,6 +67,19 @@ fn check(r: &graspd::sim::trial::TrialReport) {
     assert_eq!(r.wrong_object_rate, 0.0, "{text}");
     assert!(r.position_error_mm_p90.unwrap() <= 2.0, "{text}");
     assert!(r.yaw_error_deg_p90.unwrap() <= 2.0, "{text}");
+}
+
+/// The workshop cell (wider lens, higher wrist camera, its own look and object proportions):
+/// the geometry and the arm loop hold there too, so what a model scores in it is perception.
+#[test]
+fn the_oracle_grasps_the_named_object_in_the_workshop_cell() {
+    for setup in [HandEyeSetup::EyeInHand, HandEyeSetup::EyeToHand] {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = Config::load(&small_workshop_config(dir.path())).unwrap();
+        assert_eq!(cfg.sim.style, graspd::sim::scene::CellStyle::Workshop);
+        let r = trials_in(&cfg, dir.path(), setup, 10, false, None, false);
+        check(&r);
+    }
 }
 
 #[test]
@@ -131,6 +156,7 @@ fn the_fixed_camera_sees_the_gripper_only_over_the_table() {
         table_z_m: 0.0,
         table: TableStyle::default(),
         light: Light::default(),
+        shading: Default::default(),
         noise_seed: 0,
         objects: vec![cup],
     };

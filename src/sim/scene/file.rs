@@ -35,6 +35,13 @@ impl Scene {
 
     /// Checks sizes and names; the message names the object by index.
     pub fn validate(&self) -> Result<(), String> {
+        let sh = &self.shading;
+        if sh.tint.iter().chain([sh.gloss, sh.specular, sh.gamma, sh.noise].iter()).any(|v| !v.is_finite() || *v < 0.0)
+            || sh.gamma == 0.0
+            || sh.gloss == 0.0
+        {
+            return Err(format!("shading: tint, gloss, specular, gamma and noise must be finite and >= 0 (gamma and gloss > 0), got {sh:?}"));
+        }
         for (i, o) in self.objects.iter().enumerate() {
             let at = format!("objects[{i}] ({})", o.kind.name());
             if o.size_m.iter().chain([o.x, o.y, o.yaw_deg].iter()).any(|v| !v.is_finite())

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use super::colours::{colour_by_name, Colour, DISTRACTOR_COLOURS, SEEN_COLOURS, UNSEEN_COLOURS};
 use super::kinds::{Kind, SEEN_DISTRACTORS, TARGET_KINDS, UNSEEN_DISTRACTORS};
 use super::object::{footprints_overlap, SceneObject};
-use super::style::{Light, Pattern, TableStyle, SEEN_PATTERNS, UNSEEN_PATTERNS};
+use super::style::{CellStyle, Light, Pattern, Shading, TableStyle, SEEN_PATTERNS, UNSEEN_PATTERNS, WORKSHOP_PATTERNS};
 use super::Scene;
 use crate::sim::{Rng, SimError};
 
@@ -71,9 +71,13 @@ fn jitter_rgb(rng: &mut Rng, rgb: [u8; 3], amount: f64) -> [u8; 3] {
     rgb.map(|v| (v as f64 * k + rng.range(-6.0, 6.0)).round().clamp(0.0, 255.0) as u8)
 }
 
-/// A random table style of the split.
+/// A random table style of the split (graspd's style).
 pub fn random_table(rng: &mut Rng, split: Split) -> TableStyle {
-    let pattern = *rng.pick(split.patterns());
+    random_table_of(rng, split.patterns())
+}
+
+fn random_table_of(rng: &mut Rng, patterns: &[Pattern]) -> TableStyle {
+    let pattern = *rng.pick(patterns);
     let (base, accent, scale): ([u8; 3], [u8; 3], (f64, f64)) = match pattern {
         Pattern::Wood => ([186, 150, 110], [140, 102, 68], (0.01, 0.03)),
         Pattern::Laminate => ([150, 152, 150], [120, 122, 124], (0.004, 0.01)),
@@ -82,6 +86,9 @@ pub fn random_table(rng: &mut Rng, split: Split) -> TableStyle {
         Pattern::Checker => ([70, 70, 120], [190, 190, 205], (0.02, 0.05)),
         Pattern::Marble => ([228, 228, 226], [120, 124, 130], (0.02, 0.06)),
         Pattern::Weave => ([60, 84, 130], [110, 132, 170], (0.003, 0.007)),
+        Pattern::Concrete => ([150, 148, 142], [96, 94, 90], (0.01, 0.03)),
+        Pattern::Steel => ([176, 180, 184], [130, 134, 140], (0.002, 0.005)),
+        Pattern::Plywood => ([214, 186, 140], [176, 140, 96], (0.01, 0.02)),
     };
     TableStyle {
         pattern,
@@ -109,17 +116,55 @@ pub struct Placement<'a> {
 /// to: with that probability each later graspable object takes the colour (another kind)
 /// or the kind (another colour) of an earlier one, and stands within 12 cm of it. At 0 the
 /// scene is drawn exactly as before, draw for draw (evaluation sets and trials use 0).
-pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement, confusable: f64) -> Scene {
+///
+/// `style`: graspd's draws exactly what it always drew; `workshop` draws its own table tops
+/// (whatever the split), a lower, tinted light, its shading and its object proportions
+/// ([`Kind::random_size_in`]). Kinds, colours and placement follow the split in both.
+pub fn generate(
+    rng: &mut Rng,
+    split: Split,
+    style: CellStyle,
+    table_z_m: f64,
+    place: &Placement,
+    confusable: f64,
+) -> Scene {
     let mut n_total = [1usize, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5][rng.below(11)];
     if split == Split::UnseenClutter {
         n_total = n_total.max(2);
     }
-    let table = random_table(rng, split);
-    let light = Light {
-        azimuth_deg: rng.range(0.0, 360.0),
-        elevation_deg: rng.range(35.0, 85.0),
-        intensity: rng.range(0.6, 1.05),
-        ambient: rng.range(0.22, 0.45),
+    let (table, light, shading) = match style {
+        CellStyle::Graspd => {
+            let table = random_table(rng, split);
+            let light = Light {
+                azimuth_deg: rng.range(0.0, 360.0),
+                elevation_deg: rng.range(35.0, 85.0),
+                intensity: rng.range(0.6, 1.05),
+                ambient: rng.range(0.22, 0.45),
+            };
+            (table, light, Shading::default())
+        }
+        CellStyle::Workshop => {
+            let table = random_table_of(rng, &WORKSHOP_PATTERNS);
+            // Lamps at the side rather than overhead: long shadows, stronger direct light.
+            let light = Light {
+                azimuth_deg: rng.range(0.0, 360.0),
+                elevation_deg: rng.range(25.0, 55.0),
+                intensity: rng.range(0.85, 1.25),
+                ambient: rng.range(0.15, 0.3),
+            };
+            // Warm tungsten or cool fluorescent light, and a camera that lifts the shadows.
+            let warm = rng.chance(0.5);
+            let k = rng.range(0.06, 0.14);
+            let tint = if warm { [1.0 + k, 1.0, 1.0 - 1.5 * k] } else { [1.0 - k, 1.0, 1.0 + k] };
+            let shading = Shading {
+                tint,
+                gloss: rng.range(40.0, 90.0),
+                specular: rng.range(1.8, 3.0),
+                gamma: rng.range(0.72, 0.9),
+                noise: rng.range(9.0, 14.0),
+            };
+            (table, light, shading)
+        }
     };
     let mut objects: Vec<SceneObject> = Vec::new();
     for i in 0..n_total {
@@ -159,7 +204,7 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement, 
             let Some(p) = pick else { continue };
             p
         };
-        let size_m = kind.random_size(rng);
+        let size_m = kind.random_size_in(style, rng);
         let yaw_deg = rng.range(-180.0, 180.0);
         let rgb = Some(jitter_rgb(rng, colour.rgb, 0.08));
         for attempt in 0..60 {
@@ -179,7 +224,7 @@ pub fn generate(rng: &mut Rng, split: Split, table_z_m: f64, place: &Placement, 
             break;
         }
     }
-    Scene { table_z_m, table, light, noise_seed: rng.next_u64() | 1, objects }
+    Scene { table_z_m, table, light, shading, noise_seed: rng.next_u64() | 1, objects }
 }
 
 #[cfg(test)]
@@ -196,7 +241,7 @@ mod tests {
         let place = Placement { x: (0.3, 0.6), y: (-0.15, 0.15), fits: &fits };
         for split in Split::ALL {
             for i in 0..40 {
-                let s = generate(&mut Rng::derive(1, split.name(), i), split, 0.0, &place, 0.0);
+                let s = generate(&mut Rng::derive(1, split.name(), i), split, CellStyle::Graspd, 0.0, &place, 0.0);
                 assert!(s.objects.iter().any(|o| o.kind.is_target()), "{split:?} {i}");
                 for o in &s.objects {
                     if o.kind.is_target() {
@@ -219,13 +264,48 @@ mod tests {
     }
 
     #[test]
+    fn the_workshop_style_draws_its_own_tables_light_and_proportions() {
+        let fits = anywhere();
+        let place = Placement { x: (0.3, 0.6), y: (-0.15, 0.15), fits: &fits };
+        let (mut warm, mut n, mut squat_cups, mut cups) = (0, 0, 0, 0);
+        for split in Split::ALL {
+            for i in 0..40 {
+                let g = generate(&mut Rng::derive(1, split.name(), i), split, CellStyle::Graspd, 0.0, &place, 0.0);
+                let w = generate(&mut Rng::derive(1, split.name(), i), split, CellStyle::Workshop, 0.0, &place, 0.0);
+                assert_eq!(g.shading, Shading::default(), "graspd's style keeps its look");
+                assert!(!WORKSHOP_PATTERNS.contains(&g.table.pattern));
+                assert!(WORKSHOP_PATTERNS.contains(&w.table.pattern), "{split:?} {i}: {:?}", w.table.pattern);
+                assert!(w.shading.gamma < 1.0 && w.shading.gloss > 24.0 && w.shading.noise > 6.0);
+                assert!((25.0..=55.0).contains(&w.light.elevation_deg));
+                warm += (w.shading.tint[0] > w.shading.tint[2]) as usize;
+                n += 1;
+                for o in w.objects.iter().filter(|o| o.kind.is_target()) {
+                    // Still graspable: at most 75 mm across the narrow side.
+                    assert!(o.size_m[1].min(o.size_m[0]) <= 0.075 + 1e-9, "{o:?}");
+                    if o.kind == Kind::Cup {
+                        cups += 1;
+                        squat_cups += (o.size_m[2] < o.size_m[0]) as usize;
+                    }
+                }
+                // Kinds and colours still follow the split.
+                for o in w.objects.iter().filter(|o| o.kind.is_target()) {
+                    let unseen = UNSEEN_COLOURS.iter().any(|c| c.name == o.colour);
+                    assert_eq!(unseen, split == Split::UnseenColour, "{split:?} {o:?}");
+                }
+            }
+        }
+        assert!(warm > n / 4 && warm < 3 * n / 4, "{warm} of {n} warm");
+        assert!(cups > 10 && squat_cups * 2 > cups, "{squat_cups} of {cups} cups squat");
+    }
+
+    #[test]
     fn confusable_neighbours_share_a_colour_or_a_kind_and_stand_near() {
         let fits = anywhere();
         let place = Placement { x: (0.3, 0.6), y: (-0.15, 0.15), fits: &fits };
         let (mut later, mut near, mut plain_shared, mut plain_later) = (0, 0, 0, 0);
         for i in 0..200 {
             for (confusable, seed) in [(1.0, 7), (0.0, 8)] {
-                let s = generate(&mut Rng::derive(seed, "seen", i), Split::Seen, 0.0, &place, confusable);
+                let s = generate(&mut Rng::derive(seed, "seen", i), Split::Seen, CellStyle::Graspd, 0.0, &place, confusable);
                 let targets: Vec<&SceneObject> = s.objects.iter().filter(|o| o.kind.is_target()).collect();
                 for (j, o) in targets.iter().enumerate().skip(1) {
                     let partners: Vec<&&SceneObject> =

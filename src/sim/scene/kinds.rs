@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::style::CellStyle;
 use crate::sim::Rng;
 
 /// What an object is. The first eight are graspable and named in prompts; the rest are
@@ -83,10 +84,34 @@ impl Kind {
         }
     }
 
+    /// The workshop style's proportions: squat mugs, tall cans and slim bottles, small balls,
+    /// flat boxes, short bananas, wide bowls, thick markers (narrow sides still at most 75 mm).
+    fn workshop_size_ranges(self) -> [(f64, f64); 3] {
+        match self {
+            Kind::Cup => [(0.068, 0.075), (0.0, 0.0), (0.055, 0.07)],
+            Kind::Can => [(0.05, 0.058), (0.0, 0.0), (0.11, 0.13)],
+            Kind::Bottle => [(0.045, 0.058), (0.0, 0.0), (0.12, 0.15)],
+            Kind::Ball => [(0.04, 0.055), (0.0, 0.0), (0.0, 0.0)],
+            Kind::Box => [(0.09, 0.15), (0.05, 0.075), (0.025, 0.04)],
+            Kind::Banana => [(0.11, 0.13), (0.032, 0.042), (0.0, 0.0)],
+            Kind::Bowl => [(0.07, 0.075), (0.0, 0.0), (0.0, 0.0)],
+            Kind::Marker => [(0.12, 0.15), (0.03, 0.036), (0.0, 0.0)],
+            other => other.size_ranges(),
+        }
+    }
+
     /// A random size: round kinds have width = length, and derived heights where the
     /// shape fixes them.
     pub fn random_size(self, rng: &mut Rng) -> [f64; 3] {
-        let r = self.size_ranges();
+        self.random_size_in(CellStyle::Graspd, rng)
+    }
+
+    /// [`Kind::random_size`] with the cell style's proportions.
+    pub fn random_size_in(self, style: CellStyle, rng: &mut Rng) -> [f64; 3] {
+        let r = match style {
+            CellStyle::Graspd => self.size_ranges(),
+            CellStyle::Workshop => self.workshop_size_ranges(),
+        };
         let l = rng.range(r[0].0, r[0].1);
         let w = if r[1].1 > 0.0 { rng.range(r[1].0, r[1].1) } else { l };
         let h = match self {

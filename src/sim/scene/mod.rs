@@ -9,7 +9,8 @@
 //! - `colours`: the named colours ([`Colour`]) of each split;
 //! - `object`: one object on the table ([`SceneObject`]), its footprint and solids;
 //! - `grasps`: how an object is taken ([`GraspSpec`]);
-//! - `style`: the table-top pattern ([`TableStyle`]) and the [`Light`];
+//! - `style`: the table-top pattern ([`TableStyle`]), the [`Light`], the [`Shading`] and the
+//!   cell's [`CellStyle`];
 //! - `file`: the scene file (load, write, validate);
 //! - `generate`: the seeded generator and its splits ([`Split`], [`generate`]).
 //!
@@ -32,7 +33,7 @@ pub use generate::{generate, random_table, Placement, Split};
 pub use grasps::GraspSpec;
 pub use kinds::{Kind, SEEN_DISTRACTORS, TARGET_KINDS, UNSEEN_DISTRACTORS};
 pub use object::{footprints_overlap, Paint, SceneObject};
-pub use style::{Light, Pattern, TableStyle, SEEN_PATTERNS, UNSEEN_PATTERNS};
+pub use style::{CellStyle, Light, Pattern, Shading, TableStyle, SEEN_PATTERNS, UNSEEN_PATTERNS, WORKSHOP_PATTERNS};
 
 /// A tabletop scene in the base frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,6 +47,8 @@ pub struct Scene {
     pub table: TableStyle,
     #[serde(default)]
     pub light: Light,
+    #[serde(default)]
+    pub shading: Shading,
     /// Seeds the sensor noise (0: none).
     #[serde(default)]
     pub noise_seed: u64,
@@ -127,6 +130,7 @@ mod tests {
             table_z_m: 0.0,
             table: TableStyle::default(),
             light: Light::default(),
+            shading: Shading::default(),
             noise_seed: 0,
             objects: vec![o(Kind::Cup, "red", 0.3), o(Kind::Cup, "blue", 0.4), o(Kind::Ball, "green", 0.5)],
         };
@@ -148,7 +152,7 @@ mod tests {
         for split in Split::ALL {
             for i in 0..100 {
                 let mut rng = Rng::derive(3, split.name(), i);
-                let s = generate(&mut rng, split, 0.0, &place, 0.0);
+                let s = generate(&mut rng, split, CellStyle::Graspd, 0.0, &place, 0.0);
                 let only = split == Split::UnseenColour;
                 let name = s.absent_name(split.colours(), only, &mut rng);
                 assert_eq!(s.find(&name), None, "{name:?} in {:?}", s.objects);
