@@ -306,7 +306,25 @@ def _augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     return ((x + 1.0) * gain - 1.0).clamp(-1.0, 1.0)
 
 
-def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int, width: int) -> dict:
+def init_from(net: KindNet, weights_dir: Path, kinds: list[str], colours: list[str]) -> list[str]:
+    """Starts `net` from a trained kind check (a cell's commissioning fine-tunes the shipped one
+    instead of learning crops from a few hundred frames): its convolutions always, its head only
+    where the kinds and colours are the same lists (a cell with other names learns its own head).
+    Returns what was taken."""
+    meta = json.loads((weights_dir / "config.json").read_text())
+    from safetensors.torch import load_file
+
+    sd = load_file(str(weights_dir / "weights.safetensors"))
+    if meta.get("width") != net.head.in_features // 4:
+        raise SystemExit(f"--init {weights_dir}: width {meta.get('width')}, this run's is {net.head.in_features // 4}")
+    same_head = meta.get("kinds") == kinds and meta.get("colours") == colours
+    take = {k: v for k, v in sd.items() if same_head or not k.startswith("head.")}
+    net.load_state_dict(take, strict=False)
+    return sorted({k.split(".")[0] for k in take})
+
+
+def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int, width: int,
+          init: Path | None = None) -> dict:
     torch.manual_seed(seed)
     data = torch.load(cache)
     kinds, colours, x, y, yc = data["kinds"], data["colours"], data["x"], data["y"], data["yc"]
@@ -315,6 +333,8 @@ def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int,
     # The cache lists crops image by image, so its tail is whole held-out scenes.
     xtr, ytr, yctr, xte, yte, ycte = x[:-held], y[:-held], yc[:-held], x[-held:], y[-held:], yc[-held:]
     net = KindNet(len(kinds), len(colours), width)
+    if init is not None:
+        print(f"train: starting from {init} ({', '.join(init_from(net, init, kinds, colours))})", flush=True)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     steps = epochs * (len(ytr) // batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
@@ -347,7 +367,7 @@ def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int,
     save_file(net.state_dict(), str(out / "weights.safetensors"))
     meta = {"format": FORMAT, "kinds": kinds, "colours": colours, "width": width, "input": INPUT, "margin": MARGIN,
             "cache_crops": n, "held_out_crops": held, "epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
-            "log": log}
+            "init": str(init) if init is not None else None, "log": log}
     (out / "config.json").write_text(json.dumps(meta, indent=1) + "\n")
     return meta
 
@@ -481,6 +501,8 @@ def main(argv: list[str] | None = None) -> None:
     t.add_argument("--width", type=int, default=32)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=2)
+    t.add_argument("--init", type=Path, help="a trained kind check's weights folder to start from (its head too "
+                                             "where the kinds and colours are the same)")
     x = sub.add_parser("export", help="weights -> package")
     x.add_argument("--weights", type=Path, required=True)
     x.add_argument("--out", type=Path, required=True)
@@ -494,7 +516,7 @@ def main(argv: list[str] | None = None) -> None:
         extract(a.dataset, a.out, a.jitters, a.seed, a.jobs, a.labels, a.roi, a.images)
     elif a.cmd == "train":
         torch.set_num_threads(a.threads)
-        train(a.cache, a.out, a.epochs, a.batch, a.lr, a.seed, a.width)
+        train(a.cache, a.out, a.epochs, a.batch, a.lr, a.seed, a.width, a.init)
     elif a.cmd == "export":
         export(a.weights, a.out)
     elif a.cmd == "sweep":

@@ -249,10 +249,7 @@ impl Manifest {
             check_relative(rel).map_err(|why| format!("files.{EMBED_ROWS}: {why}"))?;
         }
         if let Some(extra) = self.files.keys().find(|k| !FILE_ROLES.contains(&k.as_str()) && *k != EMBED_ROWS) {
-            return Err(format!(
-                "files.{extra} is not a package file role ({}, {EMBED_ROWS})",
-                FILE_ROLES.join(", ")
-            ));
+            return Err(format!("files.{extra} is not a package file role ({}, {EMBED_ROWS})", FILE_ROLES.join(", ")));
         }
         if self.head == Head::Mlp && self.num_action_tokens != 4 + self.angle_bins {
             return Err(format!(

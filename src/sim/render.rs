@@ -342,7 +342,11 @@ impl Renderer {
                 };
                 let lambert = if lit { normal.dot(&light).max(0.0) * l.intensity } else { 0.0 };
                 let half = (light - dn).normalize();
-                let glint = if graspd_look { normal.dot(&half).max(0.0).powi(24) } else { normal.dot(&half).max(0.0).powf(sh.gloss) };
+                let glint = if graspd_look {
+                    normal.dot(&half).max(0.0).powi(24)
+                } else {
+                    normal.dot(&half).max(0.0).powf(sh.gloss)
+                };
                 let specular = if lit { spec * sh.specular * 255.0 * glint * l.intensity } else { 0.0 };
                 let r2 = ((uf - cxp).powi(2) + (vf - cyp).powi(2)) / diag2;
                 let vignette = 1.0 - 0.18 * r2;

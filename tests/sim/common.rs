@@ -50,7 +50,10 @@ pub fn small_workshop_config(dir: &Path) -> PathBuf {
         ],
     );
     let wide = SMALL_INTRINSICS
-        .replace("[138.575, 0.0, 79.9, 0.0, 138.45, 60.3, 0.0, 0.0, 1.0]", "[117.05, 0.0, 82.1, 0.0, 116.875, 59.225, 0.0, 0.0, 1.0]")
+        .replace(
+            "[138.575, 0.0, 79.9, 0.0, 138.45, 60.3, 0.0, 0.0, 1.0]",
+            "[117.05, 0.0, 82.1, 0.0, 116.875, 59.225, 0.0, 0.0, 1.0]",
+        )
         .replace("[-0.0412, 0.0871, 0.00031, -0.00027, -0.0395]", "[-0.1183, 0.0942, 0.00052, -0.00041, -0.0218]");
     std::fs::write(dir.join("intrinsics.yaml"), wide).unwrap();
     let text = std::fs::read_to_string(&p).unwrap() + "\n[sim]\nstyle = \"workshop\"\n";

@@ -13,8 +13,8 @@ use super::packed::release_packed_originals;
 use super::qengine::set_quant_engine;
 use super::TorchVcot;
 use crate::model::decode::{ActionDtype, DecodeRule};
-use crate::model::prompt::Prompter;
 use crate::model::manifest::EMBED_ROWS;
+use crate::model::prompt::Prompter;
 use crate::model::{Manifest, ModelError};
 
 fn parse_device(d: &str) -> Result<Device, ModelError> {
@@ -51,9 +51,8 @@ fn map_embed_rows(path: &Path, manifest: &Manifest, device: Device) -> Result<Te
     if device != Device::Cpu {
         return Err(ModelError::Package(format!("files.{EMBED_ROWS}: int8 packages run on the CPU only")));
     }
-    let name = path
-        .to_str()
-        .ok_or_else(|| ModelError::Package(format!("{}: the path is not UTF-8", path.display())))?;
+    let name =
+        path.to_str().ok_or_else(|| ModelError::Package(format!("{}: the path is not UTF-8", path.display())))?;
     let rows = Tensor::f_from_file(name, false, v * d, (Kind::Int8, Device::Cpu)).map_err(|e| {
         ModelError::Package(format!("cannot map {}: {}", path.display(), libtorch_message(&e.to_string())))
     })?;

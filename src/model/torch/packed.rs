@@ -45,7 +45,8 @@ mod tests {
         let (t, d) = (5, m.hidden_size as i64);
         let embeds = (Tensor::arange(t * d, tch::kind::FLOAT_CPU).view([1, t, d]) * 0.37).sin();
         let pos = Tensor::arange_start(1, t + 1, (Kind::Int64, tch::Device::Cpu)).view([1, t]);
-        let past = Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], tch::kind::FLOAT_CPU);
+        let past =
+            Tensor::zeros([m.num_layers as i64, 1, m.num_kv_heads as i64, 0, m.head_dim as i64], tch::kind::FLOAT_CPU);
         let inputs = [embeds, pos, past.shallow_clone(), past].map(IValue::Tensor);
         match decoder.method_is("next_token_visible", &inputs).unwrap() {
             IValue::Tuple(v) => v.into_iter().map(|x| Tensor::try_from(x).unwrap()).collect(),

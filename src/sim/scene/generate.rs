@@ -305,7 +305,14 @@ mod tests {
         let (mut later, mut near, mut plain_shared, mut plain_later) = (0, 0, 0, 0);
         for i in 0..200 {
             for (confusable, seed) in [(1.0, 7), (0.0, 8)] {
-                let s = generate(&mut Rng::derive(seed, "seen", i), Split::Seen, CellStyle::Graspd, 0.0, &place, confusable);
+                let s = generate(
+                    &mut Rng::derive(seed, "seen", i),
+                    Split::Seen,
+                    CellStyle::Graspd,
+                    0.0,
+                    &place,
+                    confusable,
+                );
                 let targets: Vec<&SceneObject> = s.objects.iter().filter(|o| o.kind.is_target()).collect();
                 for (j, o) in targets.iter().enumerate().skip(1) {
                     let partners: Vec<&&SceneObject> =
