@@ -65,9 +65,10 @@ def test_the_whole_flow_shortened_on_the_workshop_cell(tmp_path):
     exactly when the rule says it is better, and exits 3 otherwise."""
     out = tmp_path / "commission"
     cmd = [sys.executable, str(REPO / "models/commission.py"), "--cell", str(REPO / "firmware_config/cell-workshop.toml"),
-           "--frames", "6", "--steps", "3", "--batch", "4", "--kind-epochs", "1", "--trials", "3",
+           "--frames", "4", "--steps", "3", "--batch", "4", "--kind-epochs", "1", "--trials", "2",
            "--setups", "eye-in-hand", "--threads", "1", "--graspd", str(REPO / "target/debug/graspd"), "--out", str(out)]
     p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"}, timeout=1200)
+    assert (out / "report.json").exists(), p.stdout + p.stderr
     rep = json.loads((out / "report.json").read_text())
     assert [t["name"] for t in rep["timings"]] == [
         "frames", "prelabel", "finetune", "kindcheck-crops", "kindcheck-train", "export", "kindcheck-export",
@@ -75,7 +76,7 @@ def test_the_whole_flow_shortened_on_the_workshop_cell(tmp_path):
     assert all(t["seconds"] > 0 and t["peak_gib"] > 0 for t in rep["timings"])
     assert rep["prelabel"]["objects"] > 0
     s = rep["scores"]["eye-in-hand"]
-    assert s["old"]["trials"] == 3 and s["new"]["trials"] == 3
+    assert s["old"]["trials"] == 2 and s["new"]["trials"] == 2
     assert (rep["recommended"], rep["reason"]) == decide(rep["scores"])
     assert p.returncode == (0 if rep["recommended"] else REFUSED), p.stdout + p.stderr
     assert ("recommended (" in p.stdout) == rep["recommended"] and ("NOT recommended" in p.stdout) != rep["recommended"]

@@ -78,6 +78,8 @@ def run_step(report: Report, name: str, cmd: list[str], log: Path, env: dict | N
     report.timings.append(Step(name, round(seconds, 1), round(usage.ru_maxrss / 1024 ** 2, 2), [str(c) for c in cmd]))
     print(f"[{name}] {seconds:.1f} s, peak {usage.ru_maxrss / 1024 ** 2:.2f} GiB", flush=True)
     if p.returncode != 0:
+        report.reason = f"step {name} failed (exit {p.returncode}), see {log}"
+        (log.parent / "report.json").write_text(json.dumps(asdict(report), indent=1) + "\n")
         tail = log.read_text().strip().splitlines()[-5:]
         raise SystemExit(f"commission: step {name} failed (exit {p.returncode}); {log}:\n  " + "\n  ".join(tail))
 

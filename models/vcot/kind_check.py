@@ -336,6 +336,7 @@ def train(cache: Path, out: Path, epochs: int, batch: int, lr: float, seed: int,
     if init is not None:
         print(f"train: starting from {init} ({', '.join(init_from(net, init, kinds, colours))})", flush=True)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    batch = max(1, min(batch, len(ytr)))  # a cell's few frames may hold fewer crops than a batch
     steps = epochs * (len(ytr) // batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.1)
     g = torch.Generator().manual_seed(seed)
