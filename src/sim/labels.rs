@@ -77,7 +77,7 @@ pub(crate) mod tests {
     use super::*;
     use crate::geometry::frames::{rot_x, rot_z};
     use crate::geometry::{pixel_to_pose, Distortion, Intrinsics, PixelToPoseOptions, Pose, RoiSpec};
-    use crate::sim::scene::{Kind, Light, Scene, SceneObject, Shading, TableStyle};
+    use crate::sim::scene::{Kind, Scene, SceneObject};
 
     /// A small camera with the firmware's lens distortion (tests stay fast in debug builds).
     pub(crate) fn small_camera() -> Intrinsics {
@@ -105,12 +105,8 @@ pub(crate) mod tests {
 
     pub(crate) fn one_object(kind: Kind, x: f64, y: f64, yaw_deg: f64, size_m: [f64; 3]) -> Scene {
         Scene {
-            table_z_m: 0.0,
-            table: TableStyle::default(),
-            light: Light::default(),
-            shading: Shading::default(),
-            noise_seed: 0,
             objects: vec![SceneObject { kind, colour: "red".into(), rgb: None, x, y, yaw_deg, size_m, lift_m: 0.0 }],
+            ..Scene::empty(0.0)
         }
     }
 

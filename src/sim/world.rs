@@ -310,20 +310,10 @@ impl crate::arm::kortex::fake::FakeWorld for World {
 mod tests {
     use super::*;
     use crate::geometry::frames::{rot_x, rot_z};
-    use crate::sim::scene::{Kind, Light, SceneObject, Shading, TableStyle};
+    use crate::sim::scene::{Kind, SceneObject};
 
     fn world(objects: Vec<SceneObject>) -> World {
-        World::new(
-            Scene {
-                table_z_m: 0.0,
-                table: TableStyle::default(),
-                light: Light::default(),
-                shading: Shading::default(),
-                noise_seed: 0,
-                objects,
-            },
-            GripperModel::default(),
-        )
+        World::new(Scene { objects, ..Scene::empty(0.0) }, GripperModel::default())
     }
 
     fn obj(kind: Kind, x: f64, y: f64, yaw_deg: f64, size_m: [f64; 3]) -> SceneObject {

@@ -133,9 +133,8 @@ fn the_lift_check_confirms_every_oracle_grasp_eye_to_hand() {
 fn the_fixed_camera_sees_the_gripper_only_over_the_table() {
     use graspd::geometry::{KortexPose, Pose};
     use graspd::sim::cell::{CellViews, DEFAULT_OBSERVE, EYE_TO_HAND_PARK};
-    use graspd::sim::scene::Light;
     use graspd::sim::world::GripperModel;
-    use graspd::sim::{Kind, Scene, SceneObject, TableStyle, View};
+    use graspd::sim::{Kind, Scene, SceneObject, View};
 
     let dir = tempfile::tempdir().unwrap();
     let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
@@ -152,14 +151,7 @@ fn the_fixed_camera_sees_the_gripper_only_over_the_table() {
         size_m: [0.07, 0.07, 0.09],
         lift_m: 0.05,
     };
-    let scene = Scene {
-        table_z_m: 0.0,
-        table: TableStyle::default(),
-        light: Light::default(),
-        shading: Default::default(),
-        noise_seed: 0,
-        objects: vec![cup],
-    };
+    let scene = Scene { objects: vec![cup], ..Scene::empty(0.0) };
     let g = GripperModel::default();
     let bare = cell.renderer.render(&scene, &view, None);
     let park = g.solids(&EYE_TO_HAND_PARK.to_pose().unwrap(), 0.0);

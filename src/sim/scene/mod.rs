@@ -57,6 +57,19 @@ pub struct Scene {
 }
 
 impl Scene {
+    /// A table at `table_z_m` in graspd's style (the default table, light and shading), no
+    /// noise, no objects: the start of a hand-made scene.
+    pub fn empty(table_z_m: f64) -> Scene {
+        Scene {
+            table_z_m,
+            table: TableStyle::default(),
+            light: Light::default(),
+            shading: Shading::default(),
+            noise_seed: 0,
+            objects: Vec::new(),
+        }
+    }
+
     /// Index of the object a prompt names, if exactly one matches ("red cup", or "cup"
     /// when only one cup is on the table).
     pub fn find(&self, name: &str) -> Option<usize> {
@@ -127,12 +140,8 @@ mod tests {
             lift_m: 0.0,
         };
         let s = Scene {
-            table_z_m: 0.0,
-            table: TableStyle::default(),
-            light: Light::default(),
-            shading: Shading::default(),
-            noise_seed: 0,
             objects: vec![o(Kind::Cup, "red", 0.3), o(Kind::Cup, "blue", 0.4), o(Kind::Ball, "green", 0.5)],
+            ..Scene::empty(0.0)
         };
         assert_eq!(s.prompt_name(0, false), "red cup");
         assert_eq!(s.prompt_name(2, false), "ball");
