@@ -39,6 +39,9 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from .grounding import iou
+from .kind_check import kind_and_colour
+
 REPO = Path(__file__).resolve().parents[2]
 PY = sys.executable
 REFUSED = 3  # exit code: the new pair is not better
@@ -66,12 +69,14 @@ class Report:
     deploy: str = ""
 
 
-def run_step(report: Report, name: str, cmd: list[str], log: Path, env: dict | None = None) -> None:
+def run_step(report: Report, name: str, cmd: list[str], log: Path, env: dict | None = None,
+             stdout: Path | None = None) -> None:
     """Runs one step as its own process; records its wall time and peak resident set (the
-    process's and its children's, from wait4). A failing step stops the command with its log."""
+    process's and its children's, from wait4). Its output goes to `log` (stdout to `stdout`
+    where given). A failing step stops the command with its log."""
     t0 = time.perf_counter()
-    with open(log, "w") as f:
-        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+    with open(log, "w") as f, open(stdout or os.devnull, "w") as out:
+        p = subprocess.Popen(cmd, stdout=out if stdout else f, stderr=f, env={**os.environ, **(env or {})})
         _, status, usage = os.wait4(p.pid, 0)
     p.returncode = os.waitstatus_to_exitcode(status)
     seconds = time.perf_counter() - t0
@@ -96,19 +101,6 @@ def graspd_binary(given: Path | None) -> Path:
     raise SystemExit("commission: no target/{release,debug}/graspd with graspd-model beside it; run cargo build")
 
 
-def box_iou(a: list[float], b: list[float]) -> float:
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
-def kind_of(name: str) -> str:
-    """An object name's kind: its last word ("red cup" -> "cup"), as the kind check reads it."""
-    return name.split()[-1]
-
-
 def correction_share(labels: list[dict], prelabels: dict[tuple[str, str], list[float]]) -> dict:
     """How many of the corrected labels' objects the pre-labels got wrong. Pre-labels are asked
     by kind (the cell's vocabulary, "cup", "box", ...): an object needs correcting when its
@@ -117,15 +109,15 @@ def correction_share(labels: list[dict], prelabels: dict[tuple[str, str], list[f
     deleted. `prelabels`: (frame file name, kind) -> box, in the labels' pixels."""
     objects: dict[tuple[str, str], list[list[float]]] = {}
     for r in labels:
-        objects.setdefault((Path(r["image"]).name, kind_of(r["object"])), []).append(r["box"])
+        objects.setdefault((Path(r["image"]).name, kind_and_colour(r["object"])[0]), []).append(r["box"])
     n = sum(len(v) for v in objects.values())
     wrong = extra = 0
     for key, boxes in objects.items():
         pre = prelabels.get(key)
-        hit = pre is not None and any(box_iou(pre, b) >= 0.5 for b in boxes)
+        hit = pre is not None and any(iou(pre, b) >= 0.5 for b in boxes)
         wrong += len(boxes) - (1 if hit else 0)
     extra = sum(1 for key, pre in prelabels.items()
-                if not any(box_iou(pre, b) >= 0.5 for b in objects.get(key, [])))
+                if not any(iou(pre, b) >= 0.5 for b in objects.get(key, [])))
     return {"objects": n, "corrected": wrong, "deleted": extra, "share_corrected": round(wrong / max(1, n), 4)}
 
 
@@ -176,14 +168,6 @@ def trial(graspd: Path, cell: Path, setup: str, model: Path, kind_check: Path, t
     return cmd
 
 
-def trial_report(out: Path, log: Path) -> dict:
-    """The JSON report `graspd sim trial --json` printed (the log's stdout), less its per-trial rows."""
-    text = log.read_text()
-    start = text.index("{\n")
-    r = json.loads(text[start:text.rindex("}") + 1])
-    return {k: v for k, v in r.items() if k != "results"}
-
-
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cell", type=Path, required=True, help="the cell's graspd config (a simulated cell: its [sim] style)")
@@ -224,7 +208,7 @@ def main(argv: list[str] | None = None) -> None:
                              "--scenes", str(args.frames), "--seed", str(args.frames_seed), "--jobs", str(args.threads),
                              "--out", str(frames)], out / "frames.log")
     labels = [json.loads(line) for line in (frames / "labels.jsonl").read_text().splitlines() if line.strip()]
-    kinds = sorted({kind_of(r["object"]) for r in labels})
+    kinds = sorted({kind_and_colour(r["object"])[0] for r in labels})
 
     # 2. Pre-labels from the deployed package, against the corrected labels.
     pre = out / "prelabels.xml"
@@ -272,10 +256,11 @@ def main(argv: list[str] | None = None) -> None:
     for setup in [s.strip() for s in args.setups.split(",") if s.strip()]:
         rep.scores[setup] = {}
         for who, model, kind in (("old", args.deployed_package, args.deployed_kind_check), ("new", pkg, kc)):
-            log = out / f"score-{setup}-{who}.log"
+            report = out / f"score-{setup}-{who}.json"  # `graspd sim trial --json`'s report
             run_step(rep, f"score-{setup}-{who}", trial(g, cell, setup, model, kind, args.trials, args.trial_seed,
-                                                         lift, out / f"trials-{setup}-{who}"), log, threads)
-            rep.scores[setup][who] = trial_report(out, log)
+                                                         lift, out / f"trials-{setup}-{who}"),
+                     out / f"score-{setup}-{who}.log", threads, stdout=report)
+            rep.scores[setup][who] = {k: v for k, v in json.loads(report.read_text()).items() if k != "results"}
 
     # 7. Decide.
     rep.recommended, rep.reason = decide(rep.scores)

@@ -718,7 +718,6 @@ def export(ckpt: Path, out: Path, dtype_name: str = "fp32", quantize: str | None
         files["embed_rows"] = write_embed_rows(m, out)
         rows = m.lm.model.embed_tokens.graspd_int8_rows[0]
         files["embed_tokens"] = _trace("embed_tokens", EmbedTokensInt8(m), (probe_ids, rows), out, device)
-        del rows
     else:
         files["embed_tokens"] = _trace("embed_tokens", EmbedTokens(m), (probe_ids,), out, device)
     # Trace with P>0 and T>1 so neither dimension is specialised (both generalise: prefill P=0, step T=1).

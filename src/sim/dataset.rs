@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use super::cell::{CellViews, SampledView};
 use super::labels::{grasp_rect, working_boxes};
-use super::scene::{generate, Scene, Split};
+use super::scene::{generate, CellStyle, Scene, Split};
 use super::{Rng, SimError};
 use crate::geometry::HandEyeSetup;
 use crate::model::preprocess;
@@ -127,7 +127,7 @@ impl Emphasis {
 pub fn make_sample(cell: &CellViews, split: Split, seed: u64, index: u64, lean: &Emphasis) -> Sample {
     let mut rng = Rng::derive(seed, split.name(), index);
     let id = match cell.style {
-        super::scene::CellStyle::Graspd => format!("{}-s{seed}-{index:06}", split.name()),
+        CellStyle::Graspd => format!("{}-s{seed}-{index:06}", split.name()),
         style => format!("{}-{}-s{seed}-{index:06}", style.name(), split.name()),
     };
     let m = cell.map;

@@ -1,6 +1,8 @@
 //! `graspd sim trial` with the oracle perception: the geometry and arm loop on its own,
 //! eye-to-hand and eye-in-hand, through a lens with distortion.
 
+use std::path::{Path, PathBuf};
+
 use graspd::config::Config;
 use graspd::geometry::HandEyeSetup;
 use graspd::sim::trial::{run_trials, TrialOptions};
@@ -9,10 +11,17 @@ use graspd::sim::Split;
 use crate::sim::common::{small_cell_config, small_workshop_config};
 
 fn oracle(setup: HandEyeSetup, trials: usize, absent: bool) -> graspd::sim::trial::TrialReport {
-    oracle_checking(setup, trials, absent, None, false)
+    oracle_checking(small_cell, setup, trials, absent, None, false)
 }
 
+/// The small cell as the firmware configures it.
+fn small_cell(dir: &Path) -> PathBuf {
+    small_cell_config(dir, &[])
+}
+
+/// Oracle trials in the cell whose config `cell` writes into a temporary folder.
 fn oracle_checking(
+    cell: fn(&Path) -> PathBuf,
     setup: HandEyeSetup,
     trials: usize,
     absent: bool,
@@ -20,20 +29,8 @@ fn oracle_checking(
     draw_gripper: bool,
 ) -> graspd::sim::trial::TrialReport {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = Config::load(&small_cell_config(dir.path(), &[])).unwrap();
-    trials_in(&cfg, dir.path(), setup, trials, absent, lift_check_m, draw_gripper)
-}
-
-fn trials_in(
-    cfg: &Config,
-    dir: &std::path::Path,
-    setup: HandEyeSetup,
-    trials: usize,
-    absent: bool,
-    lift_check_m: Option<f64>,
-    draw_gripper: bool,
-) -> graspd::sim::trial::TrialReport {
-    let out = dir.join("out");
+    let cfg = Config::load(&cell(dir.path())).unwrap();
+    let out = dir.path().join("out");
     let opts = TrialOptions {
         trials,
         seed: 11,
@@ -48,7 +45,7 @@ fn trials_in(
         kind_check: None,
         kind_check_min_probability: 0.1,
     };
-    let r = run_trials(cfg, &opts, None).unwrap();
+    let r = run_trials(&cfg, &opts, None).unwrap();
     // One annotated image per trial, and the results file.
     assert_eq!(
         std::fs::read_dir(&out)
@@ -77,7 +74,7 @@ fn the_oracle_grasps_the_named_object_in_the_workshop_cell() {
         let dir = tempfile::tempdir().unwrap();
         let cfg = Config::load(&small_workshop_config(dir.path())).unwrap();
         assert_eq!(cfg.sim.style, graspd::sim::scene::CellStyle::Workshop);
-        let r = trials_in(&cfg, dir.path(), setup, 10, false, None, false);
+        let r = oracle_checking(small_workshop_config, setup, 10, false, None, false);
         check(&r);
     }
 }
@@ -115,14 +112,14 @@ fn absent_objects_are_refused_and_nothing_is_grasped() {
 /// eye-in-hand run turns the check off.
 #[test]
 fn the_lift_check_confirms_every_oracle_grasp_eye_to_hand() {
-    let r = oracle_checking(HandEyeSetup::EyeToHand, 10, false, Some(0.05), true);
+    let r = oracle_checking(small_cell, HandEyeSetup::EyeToHand, 10, false, Some(0.05), true);
     check(&r);
     let looks: Vec<_> = r.results.iter().filter_map(|t| t.lift_check.as_ref()).collect();
     assert_eq!(looks.len(), r.results.iter().filter(|t| t.success).count(), "{:#?}", r.results);
     for l in &looks {
         assert!(l.held && l.iou >= 0.6, "{l:?}");
     }
-    let r = oracle_checking(HandEyeSetup::EyeInHand, 2, false, Some(0.05), false);
+    let r = oracle_checking(small_cell, HandEyeSetup::EyeInHand, 2, false, Some(0.05), false);
     assert!(r.results.iter().all(|t| t.lift_check.is_none()), "{:#?}", r.results);
 }
 
