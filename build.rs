@@ -16,6 +16,7 @@ fn main() {
     // and libtorch drops out of its DT_NEEDED list (`tests/cli.rs` checks with ldd).
     println!("cargo:rustc-link-arg-bin=graspd=-Wl,--exclude-libs,ALL");
     compile_kortex_protos();
+    compile_triton_proto();
     compile_jpeg_shim();
 }
 
@@ -68,4 +69,16 @@ fn compile_kortex_protos() {
     prost_build::Config::new().compile_protos(&paths, &[DIR]).unwrap_or_else(|e| {
         panic!("compiling Kortex protos in {DIR} failed (is protoc installed? apt-get install protobuf-compiler): {e}")
     });
+}
+
+/// Our subset of Triton's gRPC service (src/model/remote/proto): the remote model backend's client.
+fn compile_triton_proto() {
+    const PROTO: &str = "src/model/remote/proto/grpc_service.proto";
+    println!("cargo:rerun-if-changed={PROTO}");
+    tonic_prost_build::configure()
+        .build_server(false)
+        .compile_protos(&[PROTO], &["src/model/remote/proto"])
+        .unwrap_or_else(|e| {
+            panic!("compiling {PROTO} failed (is protoc installed? apt-get install protobuf-compiler): {e}")
+        });
 }

@@ -88,3 +88,8 @@ fi
 
 step "cargo build"
 cargo build --locked 2>&1 | tail -n 3
+
+# A real Triton Inference Server (CPU-only, from PyPI's nvidia-pytriton wheel) for the remote
+# backend's tests and models/tests/test_triton.py; scripts/triton-serve.sh runs it.
+step "triton server: target/triton"
+scripts/setup-triton.sh

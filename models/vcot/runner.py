@@ -82,27 +82,37 @@ class TorchScriptRunner:
         L = len(ids)
         e = self._embeds(ids, feats)
         pos = torch.arange(1, L + 1, device=self.device)[None]
-        bias = attn_bias(L, 0, L, self.mask, torch.float32).to(self.device)
+        # The attention bias is made only when a call takes it (a prefix_bidirectional package's
+        # next_token_visible takes none): the same tensor as before, when it is used at all.
+        bias_args = (L, 0)
+        bias = None
+
+        def get_bias() -> torch.Tensor:
+            nonlocal bias
+            if bias is None:
+                bias = attn_bias(bias_args[0], bias_args[1], L, self.mask, torch.float32).to(self.device)
+            return bias
+
         pk = pv = torch.zeros(self.shape, device=self.device)
         out, logits_all = [], []
         for step in range(n_new):
             if step > 0 or self.mask == "prefix_bidirectional":  # all visible: as the runtime calls it
                 tok, nk, nv = self.decoder.next_token_visible(e, pos, pk, pv)
             else:
-                tok, nk, nv = self.decoder.next_token(e, pos, bias, pk, pv)
+                tok, nk, nv = self.decoder.next_token(e, pos, get_bias(), pk, pv)
             nxt = int(tok[0])
             if nxt < 0:
                 raise ValueError("the decoder produced non-finite values")
             full = None  # the full head's (logits, k, v) of this step, when it is needed
             if self.keep_logits:  # the full head too: its argmax must be next_token's token
-                full = self.decoder(e, pos, bias, pk, pv)
+                full = self.decoder(e, pos, get_bias(), pk, pv)
                 logits = full[0]
                 if int(torch.argmax(logits[0])) != nxt:
                     raise AssertionError(f"next_token gave {nxt}, the full head's argmax is {int(torch.argmax(logits[0]))}")
                 logits_all.append(logits[0])
             if step == 0 and box_or_eos and nxt == self.ids.eos:
                 # as the runtime: the full head decides, on the forward's own logits, k and v
-                logits, nk, nv = full if full is not None else self.decoder(e, pos, bias, pk, pv)
+                logits, nk, nv = full if full is not None else self.decoder(e, pos, get_bias(), pk, pv)
                 nxt = box_or_eos_token(logits[0], self.ids)
             pk, pv = nk, nv
             out.append(nxt)
@@ -111,7 +121,7 @@ class TorchScriptRunner:
             P = L + step
             e = self.embed(torch.tensor([[nxt]], device=self.device))
             pos = torch.tensor([[P + 1]], device=self.device)
-            bias = attn_bias(1, P, L, self.mask, torch.float32).to(self.device)
+            bias_args, bias = (1, P), None
         return out, logits_all
 
     @torch.no_grad()

@@ -77,7 +77,8 @@ pub enum SimCmd {
         /// eye-in-hand or eye-to-hand (default: the configured geometry.mode).
         #[arg(long)]
         setup: Option<String>,
-        /// Perception: `oracle` (the true box and grasp) or a model package folder.
+        /// Perception: `oracle` (the true box and grasp), a model package folder,
+        /// `remote:grpc://HOST:PORT/MODEL[?package_id=ID]` (a Triton server), or `remote` (the config's [model.remote]).
         #[arg(long, default_value = "oracle")]
         model: String,
         #[arg(long, default_value = "seen")]
@@ -191,7 +192,7 @@ pub enum Cmd {
         /// Recorded frames (default: the config's dry_run.frames).
         #[arg(long)]
         frames: Option<PathBuf>,
-        /// Model package (default: the config's model.package).
+        /// Model package or `remote:grpc://HOST:PORT/MODEL[?package_id=ID]` (default: the config's [model]).
         #[arg(long)]
         model: Option<PathBuf>,
         #[arg(long)]
@@ -201,7 +202,7 @@ pub enum Cmd {
     },
     /// Run one VCoT query on an image file.
     Infer {
-        /// Model package folder (models/export.py output).
+        /// Model package folder (models/export.py output), or `remote:grpc://HOST:PORT/MODEL[?package_id=ID]`.
         #[arg(long)]
         model: PathBuf,
         #[arg(long)]
@@ -327,7 +328,7 @@ pub enum Cmd {
 /// `graspd eval`'s options.
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// Model package; repeat to compare packages on the same samples.
+    /// Model package or `remote:grpc://HOST:PORT/MODEL[?package_id=ID]`; repeat to compare on the same samples.
     #[arg(long = "model", required = true)]
     pub models: Vec<PathBuf>,
     #[arg(long)]

@@ -28,7 +28,9 @@ impl Config {
         // The model package: its manifest parses and passes its checks, and every file it
         // lists is inside the package and readable. (Loading the modules needs libtorch and
         // seconds; `graspd doctor` does that.)
+        let local = self.model.backend == crate::model::Backend::Local;
         match crate::model::Manifest::load(&self.model.package) {
+            _ if !local => {} // the remote backend's package is on its server
             Err(e) => fail("model.package", e.to_string()),
             Ok(m) => {
                 for role in crate::model::manifest::FILE_ROLES {

@@ -92,7 +92,7 @@ pub fn run(config_path: &Path) -> Vec<Check> {
     // Model: load and one warm-up query.
     let model = (|| -> Result<String, String> {
         let t = Instant::now();
-        let mut m = crate::model::load(&cfg.model.package, &cfg.model.device).map_err(|e| e.to_string())?;
+        let mut m = crate::model::open(&cfg.model).map_err(|e| e.to_string())?;
         let load = t.elapsed();
         let img = match &frame {
             Some(f) => f.clone(),
@@ -111,7 +111,7 @@ pub fn run(config_path: &Path) -> Vec<Check> {
         };
         Ok(format!(
             "{}: loaded in {load:.0?}, warm-up \"{object}\" in {:.0?}: {answer}",
-            cfg.model.package.display(),
+            cfg.model.describe(),
             t.elapsed()
         ))
     })();

@@ -79,12 +79,15 @@ pub fn build_perception(
         log::warn!("geometry.working_size {} differs from VCoT's 416", cfg.geometry.working_size);
     }
     let bytes = cfg.model.check_memory_budget()?;
-    log::info!(
-        "loading model package {} ({:.1} MiB of weights)",
-        cfg.model.package.display(),
-        bytes as f64 / crate::model::MIB
-    );
-    let model = crate::model::load(&cfg.model.package, &cfg.model.device)?;
+    match cfg.model.backend {
+        crate::model::Backend::Local => log::info!(
+            "loading model package {} ({:.1} MiB of weights)",
+            cfg.model.package.display(),
+            bytes as f64 / crate::model::MIB
+        ),
+        crate::model::Backend::Remote => log::info!("model: {}", cfg.model.describe()),
+    }
+    let model = crate::model::open(&cfg.model)?;
     if model.working_size() != cfg.geometry.working_size {
         return Err(DaemonError::Setup(format!(
             "the model's working size is {} but geometry.working_size is {}",

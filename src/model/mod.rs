@@ -12,6 +12,7 @@ pub mod kind_check;
 pub mod manifest;
 pub mod preprocess;
 pub mod prompt;
+pub mod remote;
 #[cfg(feature = "libtorch")]
 mod torch;
 
@@ -69,6 +70,9 @@ pub enum ModelError {
         package.display()
     )]
     OverBudget { package: PathBuf, need_mb: f64, budget_mb: f64 },
+    /// The remote backend: the server or its answer failed; nothing is taken from it.
+    #[error("model server {server}: {cause}")]
+    Remote { server: String, cause: String },
 }
 
 /// Special token ids of the package's tokenizer (PaliGemma layout).
@@ -88,12 +92,29 @@ pub struct TokenIds {
     pub grasp0: Option<i64>,
 }
 
+/// Where the VCoT query runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// This machine, on libtorch, from `[model] package`.
+    #[default]
+    Local,
+    /// A Triton Inference Server, `[model.remote]` (see [`remote`]).
+    Remote,
+}
+
 /// `[model]` in graspd.toml.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSettings {
-    /// Model package folder written by `models/export.py`.
+    #[serde(default)]
+    pub backend: Backend,
+    /// Model package folder written by `models/export.py` (the local backend's).
+    #[serde(default)]
     pub package: PathBuf,
+    /// The remote backend's server and model.
+    #[serde(default)]
+    pub remote: Option<remote::RemoteSettings>,
     /// `cpu` or `cuda` (`cuda:N`).
     #[serde(default = "default_device")]
     pub device: String,
@@ -124,8 +145,38 @@ fn default_device() -> String {
 impl ModelSettings {
     pub fn validate(&self) -> Vec<(String, String)> {
         let mut errs = Vec::new();
-        if self.package.as_os_str().is_empty() {
-            errs.push(("package".into(), "must name a model package folder".into()));
+        match (self.backend, &self.remote) {
+            (Backend::Local, _) if self.package.as_os_str().is_empty() => {
+                errs.push(("package".into(), "must name a model package folder".into()));
+            }
+            (Backend::Local, Some(_)) => {
+                errs.push((
+                    "remote".into(),
+                    "[model.remote] is set but backend is \"local\" (set backend = \"remote\")".into(),
+                ));
+            }
+            (Backend::Remote, None) => {
+                errs.push((
+                    "backend".into(),
+                    "\"remote\" needs a [model.remote] table (url, model_name, package_id)".into(),
+                ));
+            }
+            (Backend::Remote, Some(r)) => {
+                if !self.package.as_os_str().is_empty() {
+                    errs.push((
+                        "package".into(),
+                        "the remote backend runs the server's package: leave package out".into(),
+                    ));
+                }
+                if r.package_id.is_none() {
+                    errs.push((
+                        "remote.package_id".into(),
+                        "must name the package the cell expects (models/triton_repo.py prints it)".into(),
+                    ));
+                }
+                errs.extend(r.validate().into_iter().map(|(f, why)| (format!("remote.{f}"), why)));
+            }
+            (Backend::Local, None) => {}
         }
         let d = self.device.as_str();
         let cuda_ok = d.strip_prefix("cuda:").is_some_and(|n| n.parse::<usize>().is_ok());
@@ -151,9 +202,22 @@ impl ModelSettings {
         errs
     }
 
+    /// What runs the query, for messages: the package folder, or the server, model and package id.
+    pub fn describe(&self) -> String {
+        match (self.backend, &self.remote) {
+            (Backend::Remote, Some(r)) => {
+                format!("{} model {} (package {})", r.url, r.model_name, r.package_id.as_deref().unwrap_or("as served"))
+            }
+            _ => self.package.display().to_string(),
+        }
+    }
+
     /// Refuses the package when its weights exceed `memory_budget_mb`; returns the weights'
     /// size in bytes. Reads only the manifest and the files' sizes: nothing is loaded.
     pub fn check_memory_budget(&self) -> Result<u64, ModelError> {
+        if self.backend == Backend::Remote {
+            return Ok(0); // the weights live on the server
+        }
         let manifest = Manifest::load(&self.package)?;
         let bytes = manifest.resident_bytes(&self.package)?;
         match self.memory_budget_mb {
@@ -262,10 +326,39 @@ pub fn load(package: &Path, device: &str) -> Result<Box<dyn GraspModel>, ModelEr
     Ok(Box::new(torch::TorchVcot::load(package, device)?))
 }
 
-/// Without libtorch there is no model backend.
+/// Without libtorch there is no local model backend.
 #[cfg(not(feature = "libtorch"))]
 pub fn load(_package: &Path, _device: &str) -> Result<Box<dyn GraspModel>, ModelError> {
     Err(ModelError::NoLibtorch)
+}
+
+/// The configured model: the local package, or the remote server (not dialled yet: a server
+/// that is down at start refuses commands until it is back).
+pub fn open(settings: &ModelSettings) -> Result<Box<dyn GraspModel>, ModelError> {
+    match (settings.backend, &settings.remote) {
+        (Backend::Remote, Some(r)) => Ok(Box::new(remote::RemoteVcot::new(r.clone())?)),
+        (Backend::Remote, None) => Err(ModelError::BadInput("backend = \"remote\" needs [model.remote]".into())),
+        (Backend::Local, _) => load(&settings.package, &settings.device),
+    }
+}
+
+/// A command line's `--model`: a package folder, `remote:grpc://HOST:PORT/MODEL[?package_id=ID]`,
+/// or `remote` for the config's `[model.remote]`. A remote model is dialled here, so that a
+/// command fails at once, naming the server, when it cannot be reached.
+pub fn open_spec(spec: &str, device: &str, settings: &ModelSettings) -> Result<Box<dyn GraspModel>, ModelError> {
+    let remote = if spec == "remote" {
+        settings
+            .remote
+            .clone()
+            .ok_or_else(|| ModelError::BadInput("--model remote: the config has no [model.remote]".into()))?
+    } else if spec.starts_with("remote:") {
+        remote::RemoteSettings::parse_spec(spec).map_err(ModelError::BadInput)?
+    } else {
+        return load(Path::new(spec), device);
+    };
+    let mut m = remote::RemoteVcot::new(remote)?;
+    m.check()?;
+    Ok(Box::new(m))
 }
 
 /// A scripted model for tests of the stages around inference (daemon, eval):

@@ -9,3 +9,5 @@ mod model_kernels;
 mod model_package;
 #[path = "../model_parity.rs"]
 mod model_parity;
+#[path = "../model_remote.rs"]
+mod model_remote;

@@ -64,11 +64,7 @@ impl cli::ModelCommands for InProcess {
                 };
                 let model = match model.as_str() {
                     "oracle" => None,
-                    path => Some((
-                        path.to_string(),
-                        graspd::model::load(std::path::Path::new(path), &device)
-                            .with_context(|| format!("loading {path}"))?,
-                    )),
+                    spec => Some((spec.to_string(), open_model(spec, &device, &cfg.model)?)),
                 };
                 let opts = trial::TrialOptions {
                     trials,
@@ -116,7 +112,7 @@ fn infer(
     annotate: Option<PathBuf>,
 ) -> anyhow::Result<()> {
     let t0 = std::time::Instant::now();
-    let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
+    let mut m = open_model(&model.to_string_lossy(), &device, &no_config())?;
     let load_s = t0.elapsed().as_secs_f64();
     // The package's resident cost once loaded (the peak during load can be higher): on stderr,
     // beside the JSON (whose keys are the reference's), and there even when the query then fails
@@ -164,6 +160,21 @@ fn infer(
     Ok(())
 }
 
+/// A `--model`: a package folder, `remote:grpc://HOST:PORT/MODEL[?package_id=ID]`, or (with a
+/// config) `remote` for its `[model.remote]`.
+fn open_model(
+    spec: &str,
+    device: &str,
+    settings: &graspd::model::ModelSettings,
+) -> anyhow::Result<Box<dyn graspd::model::GraspModel>> {
+    graspd::model::open_spec(spec, device, settings).with_context(|| format!("loading {spec}"))
+}
+
+/// The model settings of a command that reads no config (`remote` then names nothing).
+fn no_config() -> graspd::model::ModelSettings {
+    toml::from_str("").expect("every [model] field has a default")
+}
+
 /// This process's resident set (VmRSS) in MiB; `None` where /proc is not Linux's.
 fn resident_mib() -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -185,7 +196,16 @@ fn dry_run(
         cfg.dry_run.frames = f;
     }
     if let Some(m) = model {
-        cfg.model.package = m;
+        let spec = m.to_string_lossy();
+        if spec.starts_with("remote:") {
+            cfg.model.backend = graspd::model::Backend::Remote;
+            cfg.model.remote =
+                Some(graspd::model::remote::RemoteSettings::parse_spec(&spec).map_err(anyhow::Error::msg)?);
+            cfg.model.package = PathBuf::new();
+        } else {
+            cfg.model.backend = graspd::model::Backend::Local;
+            cfg.model.package = m;
+        }
     }
     if let Some(o) = out {
         cfg.dry_run.out_dir = o;
@@ -236,7 +256,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let mut loaded = Vec::new();
     for m in &models {
         let name = m.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| m.display().to_string());
-        loaded.push((name, graspd::model::load(m, &device).with_context(|| format!("loading {}", m.display()))?));
+        loaded.push((name, open_model(&m.to_string_lossy(), &device, &no_config())?));
     }
     // Ctrl-C ends the run after the current sample; what was scored is kept (--resume goes on).
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -263,7 +283,7 @@ fn prelabel(
     let objects: Vec<String> = objects.iter().map(|o| o.trim().to_string()).filter(|o| !o.is_empty()).collect();
     anyhow::ensure!(!objects.is_empty(), "--objects: no object names");
     let roi = Config::load(&config)?.geometry.roi;
-    let mut m = graspd::model::load(&model, &device).with_context(|| format!("loading {}", model.display()))?;
+    let mut m = open_model(&model.to_string_lossy(), &device, &no_config())?;
     let files = prelabel::frame_files(&frames)?;
     let labels = prelabel::prelabel(m.as_mut(), &files, &objects, roi)?;
     std::fs::write(&out, prelabel::cvat_xml(&labels, &objects))

@@ -52,7 +52,7 @@ pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Sta
     notifier.status("starting: opening the camera");
     let camera = crate::camera::open_source(&cfg.camera)?;
     log::info!("camera: {}", camera.describe());
-    notifier.status(&format!("starting: loading model {}", cfg.model.package.display()));
+    notifier.status(&format!("starting: loading model {}", cfg.model.describe()));
     let perception = crate::daemon::build_perception(cfg, camera, capture)?;
     let mut arm = cfg.arm.clone();
     arm.dry_run = dry_run;

@@ -158,7 +158,15 @@ fn serve(stages: Stages, shutdown: &Shutdown) -> Result<(), DaemonError> {
     let side = perception.model.working_size();
     let blank = image::RgbImage::from_pixel(side, side, image::Rgb([128, 128, 128]));
     // A blank image holds no cup: an error answer is expected; the query ran.
-    let _ = perception.model.query(&blank, "cup");
+    // A remote model's server may be down at start: graspd serves anyway (every command is
+    // refused naming the server until it answers), and says so in STATUS.
+    let server_down = match perception.model.query(&blank, "cup") {
+        Err(e @ crate::model::ModelError::Remote { .. }) => {
+            log::warn!("{e}: commands are refused until it answers");
+            format!("; {e}: commands are refused until it answers")
+        }
+        _ => String::new(),
+    };
     let warm_up = t.elapsed();
     log::info!("model warm-up query in {warm_up:.0?}");
     let dry_run = motion.is_dry_run();
@@ -180,7 +188,8 @@ fn serve(stages: Stages, shutdown: &Shutdown) -> Result<(), DaemonError> {
     let mode = if dry_run { " (dry-run: no motion is sent)" } else { "" };
     log::info!("graspd ready{mode}");
     drop(starting);
-    notifier.ready(&format!("ready{mode}: model warm-up query took {:.0} ms", warm_up.as_secs_f64() * 1e3));
+    notifier
+        .ready(&format!("ready{mode}: model warm-up query took {:.0} ms{server_down}", warm_up.as_secs_f64() * 1e3));
     pipeline.supervise(&notifier, &limits, &shutdown.0);
     log::info!("shutting down: stopping the arm, refusing new commands");
     notifier.stopping("stopping: sending Stop to the arm, refusing new commands");

@@ -1,0 +1,335 @@
+//! The remote model backend (`[model] backend = "remote"`) against a real Triton Inference
+//! Server: `scripts/triton-serve.sh` (the `tritonserver` of PyTriton's wheel, CPU, loopback) on
+//! a repository that `models/triton_repo.py` makes from the shipped packages, beside the test
+//! fakes of `tests/triton/fault` (Python models that answer wrongly on purpose). A machine
+//! without that server fails here with the command that installs it: nothing is skipped.
+//!
+//! One server serves the whole file's checks, in order (parity, then each fault, then the
+//! server killed and started again), because starting it and loading the models takes seconds.
+#![cfg(feature = "libtorch")]
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use graspd::model::remote::{RemoteSettings, RemoteVcot};
+use graspd::model::{self, GraspModel, ModelError, QueryOutput};
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A running `tritonserver`, killed when dropped.
+struct Triton {
+    child: Option<Child>,
+    repos: Vec<PathBuf>,
+    grpc: u16,
+    http: u16,
+    log: PathBuf,
+}
+
+impl Triton {
+    fn start(repos: &[PathBuf], ports: Option<(u16, u16)>, log: &Path) -> Triton {
+        let serve = root().join("scripts/triton-serve.sh");
+        let (grpc, http) = ports.unwrap_or_else(|| (free_port(), free_port()));
+        let mut cmd = Command::new("bash");
+        cmd.arg(&serve);
+        for r in repos {
+            cmd.arg("--repo").arg(r);
+        }
+        let child = cmd
+            .args(["--grpc-port", &grpc.to_string(), "--http-port", &http.to_string(), "--log"])
+            .arg(log)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("{}: {e}", serve.display()));
+        let mut t = Triton { child: Some(child), repos: repos.to_vec(), grpc, http, log: log.to_path_buf() };
+        t.wait_ready();
+        t
+    }
+
+    /// `GET /v2/health/ready` until 200 (the server is ready once every model has loaded or failed).
+    fn wait_ready(&mut self) {
+        let start = Instant::now();
+        while start.elapsed() < Duration::from_secs(120) {
+            if let Some(status) = self.child.as_mut().unwrap().try_wait().unwrap() {
+                let mut err = String::new();
+                self.child.as_mut().unwrap().stderr.take().unwrap().read_to_string(&mut err).unwrap();
+                let log = std::fs::read_to_string(&self.log).unwrap_or_default();
+                panic!(
+                    "tritonserver exited ({status}) before it was ready. Is it installed? \
+                     (bash scripts/setup-triton.sh)\n{err}\n{}",
+                    tail(&log)
+                );
+            }
+            if http_status(self.http, "/v2/health/ready") == Some(200) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        panic!("tritonserver not ready in 120 s\n{}", tail(&std::fs::read_to_string(&self.log).unwrap_or_default()));
+    }
+
+    fn url(&self) -> String {
+        format!("grpc://127.0.0.1:{}", self.grpc)
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+impl Drop for Triton {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn tail(s: &str) -> String {
+    let lines: Vec<&str> = s.lines().collect();
+    lines[lines.len().saturating_sub(30)..].join("\n")
+}
+
+fn http_status(port: u16, path: &str) -> Option<u16> {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(s, "GET {path} HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").ok()?;
+    let mut buf = String::new();
+    let _ = s.read_to_string(&mut buf);
+    buf.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// The shipped packages as Triton models `fp32` and `int8`, in a repository made for this run.
+fn make_repo(dir: &Path) -> PathBuf {
+    let repo = dir.join("repo");
+    for q in ["fp32", "int8"] {
+        let out = Command::new(root().join(".venv/bin/python"))
+            .arg(root().join("models/triton_repo.py"))
+            .arg("--package")
+            .arg(root().join(format!("target/models/sees-fast-{q}")))
+            .arg("--out")
+            .arg(&repo)
+            .args(["--name", q, "--threads", "1"])
+            .output()
+            .expect("running models/triton_repo.py");
+        assert!(out.status.success(), "triton_repo.py: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    repo
+}
+
+fn package_id(pkg: &Path) -> String {
+    use sha2::Digest;
+    let digest = sha2::Sha256::digest(std::fs::read(pkg.join("manifest.json")).unwrap());
+    digest.iter().take(8).map(|b| format!("{b:02x}")).collect()
+}
+
+fn settings(url: &str, model: &str, package_id: Option<String>) -> RemoteSettings {
+    let mut s = RemoteSettings::parse_spec(&format!("remote:{url}/{model}")).unwrap();
+    s.package_id = package_id;
+    s
+}
+
+fn same(local: &Result<QueryOutput, ModelError>, remote: &Result<QueryOutput, ModelError>, what: &str) {
+    match (local, remote) {
+        (Ok(l), Ok(r)) => {
+            assert_eq!(l.detect_ids, r.detect_ids, "{what}: detect tokens");
+            assert_eq!(l.bbox, r.bbox, "{what}: box");
+            assert_eq!(l.crop, r.crop, "{what}: crop");
+            assert_eq!(l.grasp_ids, r.grasp_ids, "{what}: grasp tokens");
+            assert_eq!(l.actions, r.actions, "{what}: actions");
+            assert_eq!(l.grasp, r.grasp, "{what}: grasp");
+        }
+        (Err(l), Err(r)) => assert_eq!(l.to_string(), r.to_string(), "{what}: refusal"),
+        (l, r) => panic!("{what}: local {:?}, remote {:?}", l.as_ref().map(|o| o.bbox), r.as_ref().map(|o| o.bbox)),
+    }
+}
+
+/// Recorded PNG frames, JPEG fixtures and a sim dataset's images: the working images of the parity check.
+fn parity_frames() -> Vec<PathBuf> {
+    let mut v = vec![
+        root().join("firmware_config/recorded-sim/frame_000.png"),
+        root().join("firmware_config/recorded/frame_000.png"),
+    ];
+    let jpeg = root().join("target/fixtures/jpeg");
+    let mut jpegs: Vec<PathBuf> = std::fs::read_dir(&jpeg)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "jpg"))
+        .collect();
+    jpegs.sort();
+    v.extend(jpegs.into_iter().take(3));
+    let images = root().join("target/fixtures/dataset/image");
+    let mut ds: Vec<PathBuf> = std::fs::read_dir(&images).unwrap().map(|e| e.unwrap().path()).collect();
+    ds.sort();
+    v.extend(ds.into_iter().take(4));
+    v
+}
+
+fn remote_error(m: &mut RemoteVcot, object: &str) -> String {
+    let working = image::RgbImage::new(416, 416);
+    match m.query(&working, object) {
+        Ok(o) => panic!("{object}: answered {:?}", o.bbox),
+        Err(e) => e.to_string(),
+    }
+}
+
+fn graspd(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_graspd-model")).args(args).output().unwrap();
+    assert!(out.status.success() || !out.stdout.is_empty(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("{args:?}: {e}: {}", String::from_utf8_lossy(&out.stderr)))
+}
+
+#[test]
+fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let repos = vec![make_repo(dir.path()), root().join("tests/triton/fault")];
+    let mut server = Triton::start(&repos, None, &dir.path().join("triton.log"));
+    let url = server.url();
+
+    // 1. Parity: the same tokens, box, crop and grasp as the local runtime, fp32 and int8.
+    for q in ["fp32", "int8"] {
+        let pkg = root().join(format!("target/models/sees-fast-{q}"));
+        let mut local = model::load(&pkg, "cpu").unwrap();
+        let mut remote = RemoteVcot::new(settings(&url, q, Some(package_id(&pkg)))).unwrap();
+        remote.check().unwrap();
+        let mut answered = 0;
+        for frame in parity_frames() {
+            let img = graspd::camera::jpeg::open_rgb(&frame).unwrap();
+            let working = model::preprocess::working_image(&img, 416);
+            for object in ["cup", "banana"] {
+                let (l, r) = (local.query(&working, object), remote.query(&working, object));
+                answered += r.is_ok() as usize;
+                same(&l, &r, &format!("{q} {} {object}", frame.display()));
+            }
+        }
+        assert!(answered >= 4, "{q}: only {answered} answers with a grasp: the parity check needs some");
+    }
+
+    // 2. The same closed-loop outcomes, trial by trial, and the same eval figures.
+    let fp32 = root().join("target/models/sees-fast-fp32");
+    let fp32 = fp32.to_str().unwrap();
+    let remote_spec = format!("remote:{url}/fp32?package_id={}", package_id(Path::new(fp32)));
+    let config = root().join("firmware_config/graspd.toml");
+    for setup in ["eye-in-hand", "eye-to-hand"] {
+        let run = |m: &str| {
+            graspd(&[
+                "sim",
+                "trial",
+                "--config",
+                config.to_str().unwrap(),
+                "--model",
+                m,
+                "--setup",
+                setup,
+                "--trials",
+                "6",
+                "--seed",
+                "7",
+                "--json",
+            ])
+        };
+        let (l, r) = (run(fp32), run(&remote_spec));
+        let key = |v: &serde_json::Value| -> Vec<String> {
+            v["results"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|t| format!("{} {} {} {}", t["object"], t["outcome"], t["success"], t["position_error_mm"]))
+                .collect()
+        };
+        assert_eq!(key(&l), key(&r), "{setup}: trial by trial");
+    }
+    let ds = root().join("target/fixtures/dataset");
+    let split = ds.join("split/test.csv");
+    let e = graspd(&[
+        "eval",
+        "--model",
+        fp32,
+        "--model",
+        &remote_spec,
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--split",
+        split.to_str().unwrap(),
+        "--limit",
+        "6",
+        "--json",
+    ]);
+    let rates: Vec<&serde_json::Value> = e["models"].as_array().unwrap().iter().map(|m| &m["success_rate"]).collect();
+    assert_eq!(rates[0], rates[1], "eval: local and remote success rates: {e}");
+    assert_eq!(e["different_predictions"], serde_json::json!([]), "eval: {e}");
+
+    // 3. Faults, each one line naming the server and the cause.
+    let fp32_id = package_id(Path::new(fp32));
+    let mut wrong = RemoteVcot::new(settings(&url, "fp32", Some("0123456789abcdef".into()))).unwrap();
+    let e = remote_error(&mut wrong, "cup");
+    assert!(e.contains(&url) && e.contains(&fp32_id) && e.contains("0123456789abcdef"), "wrong package id: {e}");
+    let e = remote_error(&mut RemoteVcot::new(settings(&url, "graspd_broken", None)).unwrap(), "cup");
+    assert!(e.contains(&url) && e.contains("not ready"), "broken model: {e}");
+    let e = remote_error(&mut RemoteVcot::new(settings(&url, "no_such_model", None)).unwrap(), "cup");
+    assert!(e.contains(&url) && e.contains("no_such_model"), "unknown model: {e}");
+
+    let mut fault = settings(&url, "graspd_fault", None);
+    fault.timeout_ms = 800;
+    let mut fault = RemoteVcot::new(fault).unwrap();
+    for (object, cause) in [
+        ("garbage", "not a graspd answer"),
+        ("oversized", "max_answer_bytes"),
+        ("no_answer", "no ANSWER output"),
+        ("error", "asked to fail"),
+        ("slow", "no answer within timeout_ms = 800 ms"),
+    ] {
+        let e = remote_error(&mut fault, object);
+        assert!(
+            e.starts_with(&format!("model server {url} model graspd_fault: ")) && e.contains(cause),
+            "{object}: {e}"
+        );
+        assert_eq!(e.lines().count(), 1, "{object}: {e}");
+    }
+    // After each fault the same client serves the next query.
+    let working = image::RgbImage::new(416, 416);
+    fault.query(&working, "cup").expect("the fault model's good answer after the faults");
+
+    // 4. The server killed mid-query: refused at once, not after the timeout.
+    let mut slow = settings(&url, "graspd_fault", None);
+    slow.timeout_ms = 20_000;
+    let mut slow = RemoteVcot::new(slow).unwrap();
+    slow.check().unwrap();
+    let query = std::thread::spawn(move || {
+        let t = Instant::now();
+        let r = slow.query(&image::RgbImage::new(416, 416), "slow");
+        (r.map(|o| o.bbox).map_err(|e| e.to_string()), t.elapsed())
+    });
+    std::thread::sleep(Duration::from_millis(1000));
+    server.kill();
+    let (r, took) = query.join().unwrap();
+    let e = r.expect_err("a query whose server died answered");
+    assert!(e.contains(&url) && took < Duration::from_secs(5), "killed mid-query ({took:?}): {e}");
+
+    // 5. Server down: refused naming it; back on the same ports: the same client serves again.
+    let pkg = root().join("target/models/sees-fast-fp32");
+    let mut cell = RemoteVcot::new(settings(&url, "fp32", Some(fp32_id.clone()))).unwrap();
+    let e = remote_error(&mut cell, "cup");
+    assert!(e.contains(&url) && e.contains("unreachable"), "server down: {e}");
+    let ports = Some((server.grpc, server.http));
+    let log = server.log.clone();
+    let repos = server.repos.clone();
+    drop(server);
+    let _back = Triton::start(&repos, ports, &log);
+    let img = graspd::camera::jpeg::open_rgb(&root().join("firmware_config/recorded-sim/frame_000.png")).unwrap();
+    let working = model::preprocess::working_image(&img, 416);
+    let local = model::load(&pkg, "cpu").unwrap().query(&working, "cup");
+    same(&local, &cell.query(&working, "cup"), "after the server came back");
+}
