@@ -163,6 +163,7 @@ pub struct RemoteVcot {
     settings: RemoteSettings,
     /// Declared before the runtime: dropped first, while the runtime still runs its tasks.
     client: GrpcInferenceServiceClient<Channel>,
+    endpoint: Endpoint,
     runtime: tokio::runtime::Runtime,
     /// What the served model states, read before the first query and after any failed one.
     served: Option<Served>,
@@ -202,14 +203,25 @@ impl RemoteVcot {
             }
             endpoint = endpoint.tls_config(tls).map_err(|e| here(format!("TLS: {e}")))?;
         }
-        // The channel's worker task lives on this runtime.
-        let channel = {
-            let _in = runtime.enter();
-            endpoint.connect_lazy()
-        };
-        let client =
-            GrpcInferenceServiceClient::new(channel).max_decoding_message_size(settings.max_answer_bytes + 4096);
-        Ok(RemoteVcot { settings, client, runtime, served: None, token, next_id: 0, official_decode: false })
+        let client = Self::client(&runtime, &endpoint, &settings);
+        Ok(RemoteVcot { settings, client, endpoint, runtime, served: None, token, next_id: 0, official_decode: false })
+    }
+
+    /// A client on a new channel (not dialled yet). Its worker task lives on `runtime`.
+    fn client(
+        runtime: &tokio::runtime::Runtime,
+        endpoint: &Endpoint,
+        settings: &RemoteSettings,
+    ) -> GrpcInferenceServiceClient<Channel> {
+        let _in = runtime.enter();
+        GrpcInferenceServiceClient::new(endpoint.connect_lazy()).max_decoding_message_size(settings.max_answer_bytes + 4096)
+    }
+
+    /// After a failed call: a new channel for the next one (a call cut off mid-flight can leave
+    /// the old connection unusable), and the model's config is read again before it.
+    fn reset(&mut self) {
+        self.served = None;
+        self.client = Self::client(&self.runtime, &self.endpoint, &self.settings);
     }
 
     /// `grpc://HOST:PORT model NAME`, as every message names the server.
@@ -240,16 +252,17 @@ impl RemoteVcot {
         F: std::future::Future<Output = Result<tonic::Response<T>, tonic::Status>>,
     {
         let client = self.client.clone();
-        let limit = Duration::from_millis(self.settings.timeout_ms);
+        // A backstop behind the request's own deadline (grpc-timeout), which tonic enforces.
+        let limit = Duration::from_millis(self.settings.timeout_ms + 250);
         // The timer is made inside the runtime (tokio's timers need its context).
         match self.runtime.block_on(async move { tokio::time::timeout(limit, f(client)).await }) {
             Ok(Ok(r)) => Ok(r.into_inner()),
             Ok(Err(status)) => {
-                self.served = None;
-                Err(self.fail(status_cause(what, &status, self.settings.max_answer_bytes)))
+                self.reset();
+                Err(self.fail(status_cause(what, &status, &self.settings)))
             }
             Err(_) => {
-                self.served = None;
+                self.reset();
                 Err(self.fail(format!("{what}: no answer within timeout_ms = {} ms", self.settings.timeout_ms)))
             }
         }
@@ -290,14 +303,17 @@ impl RemoteVcot {
 }
 
 /// One line for a failed call: what failed and gRPC's reason, in words.
-fn status_cause(what: &str, s: &tonic::Status, max_answer: usize) -> String {
+fn status_cause(what: &str, s: &tonic::Status, settings: &RemoteSettings) -> String {
     use tonic::Code;
     let msg = s.message().trim();
     match s.code() {
         Code::Unavailable => format!("{what}: server unreachable ({msg})"),
-        Code::DeadlineExceeded => format!("{what}: no answer in time ({msg})"),
+        // tonic's own deadline (the request's grpc-timeout) ends the call as Cancelled.
+        Code::DeadlineExceeded | Code::Cancelled if s.code() == Code::DeadlineExceeded || msg.contains("Timeout") => {
+            format!("{what}: no answer within timeout_ms = {} ms ({msg})", settings.timeout_ms)
+        }
         Code::OutOfRange | Code::ResourceExhausted if msg.contains("message length too large") => {
-            format!("{what}: the answer is larger than max_answer_bytes = {max_answer} ({msg})")
+            format!("{what}: the answer is larger than max_answer_bytes = {} ({msg})", settings.max_answer_bytes)
         }
         Code::NotFound => format!("{what}: not found on the server ({msg})"),
         Code::Unauthenticated | Code::PermissionDenied => format!("{what}: refused the token ({msg})"),
@@ -342,7 +358,7 @@ impl GraspModel for RemoteVcot {
         let answer = match wire::read_answer(&resp, self.settings.max_answer_bytes) {
             Ok(a) => a,
             Err(e) => {
-                self.served = None;
+                self.reset();
                 return Err(self.fail(format!("malformed answer: {e}")));
             }
         };
@@ -350,7 +366,7 @@ impl GraspModel for RemoteVcot {
             Ok(out) => Ok(out),
             Err(Refusal::Model(e)) => Err(e),
             Err(Refusal::Malformed(e)) => {
-                self.served = None;
+                self.reset();
                 Err(self.fail(format!("malformed answer: {e}")))
             }
         }
