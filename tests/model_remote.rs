@@ -193,9 +193,13 @@ fn graspd(args: &[&str]) -> serde_json::Value {
 
 #[test]
 fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
+    let t0 = Instant::now();
+    let phase = |what: &str| eprintln!("model_remote: {what} at {:.1} s", t0.elapsed().as_secs_f64());
     let dir = tempfile::tempdir().unwrap();
     let repos = vec![make_repo(dir.path()), root().join("tests/triton/fault")];
+    phase("repository made");
     let mut server = Triton::start(&repos, None, &dir.path().join("triton.log"));
+    phase("server ready");
     let url = server.url();
 
     // 1. Parity: the same tokens, box, crop and grasp as the local runtime, fp32 and int8.
@@ -217,11 +221,13 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
         assert!(answered >= 4, "{q}: only {answered} answers with a grasp: the parity check needs some");
     }
 
+    phase("parity of single queries");
     // 2. The same closed-loop outcomes, trial by trial, and the same eval figures.
     let fp32 = root().join("target/models/sees-fast-fp32");
     let fp32 = fp32.to_str().unwrap();
     let remote_spec = format!("remote:{url}/fp32?package_id={}", package_id(Path::new(fp32)));
-    let config = root().join("firmware_config/graspd.toml");
+    // The small cell (160x120 camera) with VCoT's 416 working image: the trials render fast.
+    let config = crate::sim_common::small_cell_config(dir.path(), &[("working_size = 104", "working_size = 416")]);
     for setup in ["eye-in-hand", "eye-to-hand"] {
         let run = |m: &str| {
             graspd(&[
@@ -250,7 +256,10 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
                 .collect()
         };
         assert_eq!(key(&l), key(&r), "{setup}: trial by trial");
+        let held = l["results"].as_array().unwrap().iter().filter(|t| t["success"] == true).count();
+        assert!(held > 0, "{setup}: no trial succeeded, so the comparison shows little: {l}");
     }
+    phase("sim trials");
     let ds = root().join("target/fixtures/dataset");
     let split = ds.join("split/test.csv");
     let e = graspd(&[
@@ -271,6 +280,7 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     assert_eq!(rates[0], rates[1], "eval: local and remote success rates: {e}");
     assert_eq!(e["different_predictions"], serde_json::json!([]), "eval: {e}");
 
+    phase("eval");
     // 3. Faults, each one line naming the server and the cause.
     let fp32_id = package_id(Path::new(fp32));
     let mut wrong = RemoteVcot::new(settings(&url, "fp32", Some("0123456789abcdef".into()))).unwrap();
@@ -302,6 +312,7 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     let working = image::RgbImage::new(416, 416);
     fault.query(&working, "cup").expect("the fault model's good answer after the faults");
 
+    phase("faults");
     // 4. The server killed mid-query: refused at once, not after the timeout.
     let mut slow = settings(&url, "graspd_fault", None);
     slow.timeout_ms = 20_000;
@@ -327,7 +338,9 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     let log = server.log.clone();
     let repos = server.repos.clone();
     drop(server);
+    phase("killed mid-query, down");
     let _back = Triton::start(&repos, ports, &log);
+    phase("server back");
     let img = graspd::camera::jpeg::open_rgb(&root().join("firmware_config/recorded-sim/frame_000.png")).unwrap();
     let working = model::preprocess::working_image(&img, 416);
     let local = model::load(&pkg, "cpu").unwrap().query(&working, "cup");

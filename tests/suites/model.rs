@@ -11,3 +11,7 @@ mod model_package;
 mod model_parity;
 #[path = "../model_remote.rs"]
 mod model_remote;
+// The sim suite's small cell (a 160x120 camera: debug builds render it fast), for model_remote's trials.
+#[allow(dead_code)]
+#[path = "../sim/common.rs"]
+mod sim_common;

@@ -214,7 +214,8 @@ impl RemoteVcot {
         settings: &RemoteSettings,
     ) -> GrpcInferenceServiceClient<Channel> {
         let _in = runtime.enter();
-        GrpcInferenceServiceClient::new(endpoint.connect_lazy()).max_decoding_message_size(settings.max_answer_bytes + 4096)
+        GrpcInferenceServiceClient::new(endpoint.connect_lazy())
+            .max_decoding_message_size(settings.max_answer_bytes + 4096)
     }
 
     /// After a failed call: a new channel for the next one (a call cut off mid-flight can leave
