@@ -126,7 +126,7 @@ impl CameraSettings {
             }
         }
         // OV5640's largest mode is 2592x1944; allow headroom but refuse nonsense.
-        if !(16..=8192).contains(&self.width) || self.width % 2 != 0 {
+        if !(16..=8192).contains(&self.width) || !self.width.is_multiple_of(2) {
             err("width", format!("{} is not an even width in 16..=8192", self.width));
         }
         if !(16..=8192).contains(&self.height) {
