@@ -11,6 +11,8 @@ mod model_package;
 mod model_parity;
 #[path = "../model_remote.rs"]
 mod model_remote;
+#[path = "../triton/harness.rs"]
+mod triton_harness;
 // The sim suite's small cell (a 160x120 camera: debug builds render it fast), for model_remote's trials.
 #[allow(dead_code)]
 #[path = "../sim/common.rs"]
