@@ -206,7 +206,10 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     fault.query(&working, "cup").expect("the fault model's good answer after the faults");
 
     phase("faults");
-    // 4. The server killed mid-query: refused at once, not after the timeout.
+    // 4. The daemon: stop wins while a remote query is in flight, and nothing moves after it.
+    stop_wins_during_a_remote_query(&url);
+    phase("stop during a remote query");
+    // 5. The server killed mid-query: refused at once, not after the timeout.
     let mut slow = settings(&url, "graspd_fault", None);
     slow.timeout_ms = 20_000;
     let mut slow = RemoteVcot::new(slow).unwrap();
@@ -222,7 +225,7 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     let e = r.expect_err("a query whose server died answered");
     assert!(e.contains(&url) && took < Duration::from_secs(5), "killed mid-query ({took:?}): {e}");
 
-    // 5. Server down: refused naming it; back on the same ports: the same client serves again.
+    // 6. Server down: refused naming it; back on the same ports: the same client serves again.
     let pkg = root().join("target/models/sees-fast-fp32");
     let mut cell = RemoteVcot::new(settings(&url, "fp32", Some(fp32_id.clone()))).unwrap();
     let e = remote_error(&mut cell, "cup");
@@ -238,4 +241,53 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     let working = model::preprocess::working_image(&img, 416);
     let local = model::load(&pkg, "cpu").unwrap().query(&working, "cup");
     same(&local, &cell.query(&working, "cup"), "after the server came back");
+}
+
+/// The daemon's pipeline on the fault model's "slow" query (3 s on the server): `stop` sends
+/// Stop to the fake arm at once, the command ends stopped, and no motion frame is ever sent.
+fn stop_wins_during_a_remote_query(url: &str) {
+    use graspd::arm::kortex::fake::{FakeArmConfig, FakeKortexServer};
+    use graspd::arm::kortex::uids;
+    use graspd::command::{BusyPolicy, Command, CommandHandler, Origin, Request};
+    use graspd::daemon::pipeline::{CapturePose, Outcome, Perception};
+    use graspd::daemon::service::Pipeline;
+
+    let cfg = graspd::config::Config::load(&root().join("firmware_config/graspd.toml")).unwrap();
+    let arm = FakeKortexServer::start_local(FakeArmConfig { time_scale: 0.02, ..Default::default() }).unwrap();
+    let client = || {
+        let mut a = cfg.arm.clone();
+        a.address = "127.0.0.1".into();
+        a.port = arm.addr().port();
+        graspd::arm::connect(&a, &a.credentials("admin".into())).unwrap()
+    };
+    let mut remote = settings(url, "graspd_fault", None);
+    remote.timeout_ms = 20_000;
+    let perception = Perception {
+        camera: Box::new(graspd::camera::RecordedSource::open(&cfg.dry_run.frames, true).unwrap()),
+        model: Box::new(RemoteVcot::new(remote).unwrap()),
+        geometry: graspd::geometry::Geometry::load(&cfg.geometry, 640, 480).unwrap(),
+        capture: CapturePose::Fixed(cfg.dry_run.capture_pose.unwrap().to_pose().unwrap()),
+        frame_timeout: Duration::from_secs(1),
+        grasp_box_margin: cfg.model.grasp_box_margin,
+        kind_check: None,
+    };
+    let stop_link = std::sync::Arc::new(client());
+    let p = Pipeline::start(perception, Box::new(client()), cfg.arm.clone(), Some(stop_link), BusyPolicy::Reject, None)
+        .unwrap();
+    let request = |command| {
+        p.handle.handle(Request { command, wait: false, origin: Origin::Button, utterance: None, corrected_from: None })
+    };
+    let id = request(Command::Grasp { object: "slow".into() }).id.expect("the grasp was taken");
+    std::thread::sleep(Duration::from_millis(800)); // the query is on the server now
+    let t0 = Instant::now();
+    request(Command::Stop);
+    let rec = p.handle.wait_for(id, Duration::from_secs(10)).expect("the grasp did not end");
+    let frames = arm.frames();
+    let stop = frames.iter().find(|f| f.uid() == uids::STOP && f.at >= t0).expect("no Stop on the wire");
+    let to_wire = stop.at.duration_since(t0);
+    eprintln!("stop during a remote query: Stop frame {:.1} ms after stop", to_wire.as_secs_f64() * 1e3);
+    assert!(to_wire < Duration::from_millis(500), "Stop reached the wire after {to_wire:?}");
+    assert_eq!(rec.outcome, Outcome::Stopped, "{:?}", rec.reason);
+    assert_eq!(frames.iter().filter(|f| f.uid() == uids::EXECUTE_ACTION).count(), 0, "a motion after stop");
+    p.shutdown();
 }

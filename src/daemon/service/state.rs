@@ -100,8 +100,15 @@ impl Shared {
         }
         st.finished.insert(rec.id, rec.clone());
         let queued = st.queued.len();
+        // A remote model's server fault is the cell's state, not one command's: STATUS names it.
+        let server = rec
+            .reason
+            .as_deref()
+            .filter(|r| r.contains("model server "))
+            .map(|r| format!(" ({r})"))
+            .unwrap_or_default();
         let line = format!(
-            "ready: #{} \"{}\" {}, {queued} queued",
+            "ready: #{} \"{}\" {}{server}, {queued} queued",
             rec.id,
             rec.object,
             format!("{:?}", rec.outcome).to_lowercase()
