@@ -373,3 +373,59 @@ impl GraspModel for RemoteVcot {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{Backend, ModelSettings};
+
+    /// The README's cell config for a remote model parses and validates as written.
+    #[test]
+    fn the_readme_remote_config_is_valid() {
+        let readme = include_str!("../../../README.md");
+        let at = readme.find("On the cell, `[model]` points at the server").expect("the README's remote section");
+        let block = readme[at..].split("```toml\n").nth(1).and_then(|b| b.split("```").next()).expect("its toml block");
+        let table: toml::Table = toml::from_str(block).expect("the README's TOML");
+        let m: ModelSettings = table["model"].clone().try_into().expect("a [model] table");
+        assert_eq!(m.backend, Backend::Remote);
+        assert_eq!(m.validate(), Vec::<(String, String)>::new());
+        assert_eq!(m.remote.unwrap().http_url().unwrap(), "http://gpu-server:8001");
+    }
+
+    #[test]
+    fn a_remote_config_missing_what_it_needs_names_the_field() {
+        let m: ModelSettings = toml::from_str("backend = \"remote\"").unwrap();
+        assert_eq!(m.validate()[0].0, "backend");
+        let m: ModelSettings =
+            toml::from_str("backend = \"remote\"\n[remote]\nurl = \"http://x:1\"\nmodel_name = \"m\"").unwrap();
+        let fields: Vec<String> = m.validate().into_iter().map(|(f, _)| f).collect();
+        assert_eq!(fields, ["remote.package_id", "remote.url"]);
+        let m: ModelSettings =
+            toml::from_str("package = \"p\"\n[remote]\nurl = \"grpc://x:1\"\nmodel_name = \"m\"").unwrap();
+        assert_eq!(m.validate()[0].0, "remote");
+    }
+
+    #[test]
+    fn command_line_specs() {
+        let s = RemoteSettings::parse_spec("remote:grpc://127.0.0.1:8001/fp32?package_id=ab&timeout_ms=900").unwrap();
+        assert_eq!((s.url.as_str(), s.model_name.as_str()), ("grpc://127.0.0.1:8001", "fp32"));
+        assert_eq!((s.package_id.as_deref(), s.timeout_ms), (Some("ab"), 900));
+        assert!(RemoteSettings::parse_spec("remote:grpc://127.0.0.1:8001").unwrap_err().contains("model's name"));
+        assert!(RemoteSettings::parse_spec("remote:http://h:1/m").unwrap_err().contains("url"));
+        assert!(RemoteSettings::parse_spec("remote:grpc://h:1/m?colour=red").unwrap_err().contains("unknown option"));
+    }
+
+    /// A server that is not there: one line naming it, within the connect timeout.
+    #[test]
+    fn an_unreachable_server_is_one_line_naming_it() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let mut m =
+            RemoteVcot::new(RemoteSettings::parse_spec(&format!("remote:grpc://127.0.0.1:{port}/m")).unwrap()).unwrap();
+        let e = m.query(&RgbImage::new(416, 416), "cup").map(|_| ()).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&format!("model server grpc://127.0.0.1:{port} model m: ")) && e.contains("unreachable"),
+            "{e}"
+        );
+        assert_eq!(e.lines().count(), 1);
+    }
+}
