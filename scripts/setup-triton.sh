@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# A real Triton Inference Server for the remote backend's tests (docs: /work/shared/docs/remote-inference.md §4):
+# A real Triton Inference Server for the remote backend's tests (see README, "Serving the model from a GPU server"):
 # the `tritonserver` binary of PyPI's nvidia-pytriton 0.7.0 wheel (Triton 2.51.0, Python backend
 # only), run CPU-only on plain model repositories (models/triton_repo.py, tests/triton/).
 #   target/triton/server/   the wheel's pytriton/tritonserver/ (bin/, lib/, backends/python/ + 3.11 stub)
