@@ -266,6 +266,7 @@ fn run_serves_a_grasp_and_a_stop_and_returns_on_the_shutdown_signal() {
         records: Some(dir.path().join("out")),
         commands: vec![CommandSource::control_socket(settings)],
         notifier: Arc::new(Notifier::to_socket(dir.path().join("notify").as_os_str()).unwrap()),
+        remote: None,
     };
     let shutdown = Shutdown::new();
     let daemon = {

@@ -230,6 +230,19 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     let mut cell = RemoteVcot::new(settings(&url, "fp32", Some(fp32_id.clone()))).unwrap();
     let e = remote_error(&mut cell, "cup");
     assert!(e.contains(&url) && e.contains("unreachable"), "server down: {e}");
+    // The daemon's watch of the server: STATUS says it is down, retries, and says when it is back.
+    let status_dir = tempfile::tempdir().unwrap();
+    let systemd = std::os::unix::net::UnixDatagram::bind(status_dir.path().join("notify")).unwrap();
+    systemd.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let notifier = graspd::daemon::notify::Notifier::to_socket(status_dir.path().join("notify").as_os_str()).unwrap();
+    let watch = graspd::daemon::service::remote_watch::watch(settings(&url, "fp32", None), notifier.into(), true);
+    let status = || {
+        let mut buf = [0u8; 4096];
+        let n = systemd.recv(&mut buf).expect("a STATUS line from the watch");
+        String::from_utf8_lossy(&buf[..n]).into_owned()
+    };
+    let down = status();
+    assert!(down.contains("STATUS=ready: model server") && down.contains("unreachable"), "{down}");
     let ports = Some((server.grpc, server.http));
     let log = server.log.clone();
     let repos = server.repos.clone();
@@ -237,6 +250,9 @@ fn remote_answers_equal_local_and_each_fault_refuses_with_one_line() {
     phase("killed mid-query, down");
     let _back = Triton::start(&repos, ports, &log);
     phase("server back");
+    let back = status();
+    assert!(back.contains("answers again") && back.contains(&url), "{back}");
+    drop(watch);
     let img = graspd::camera::jpeg::open_rgb(&root().join("firmware_config/recorded-sim/frame_000.png")).unwrap();
     let working = model::preprocess::working_image(&img, 416);
     let local = model::load(&pkg, "cpu").unwrap().query(&working, "cup");

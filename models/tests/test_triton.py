@@ -4,7 +4,7 @@ fault fakes of tests/triton/fault, served on free loopback ports, queried over H
 graspd's C++ kernels built for Python (vcot/kernels.py), and the server's query path
 (vcot/serve.py) against reference.run_query.
 
-Needs: scripts/setup-triton.sh (the server, its venv), target/release/graspd, target/models/
+Needs: scripts/setup-triton.sh (the server, its venv), target/debug/graspd-model (set-up builds it), target/models/
 sees-fast-{fp32,int8} (scripts/setup.sh). Missing pieces fail with the command that makes them.
 """
 
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[2]
 FRAME = ROOT / "firmware_config/recorded-sim/frame_000.png"
 PACKAGES = {"graspd_fp32": ROOT / "target/models/sees-fast-fp32", "graspd_int8": ROOT / "target/models/sees-fast-int8"}
 FAULT_REPO = ROOT / "tests/triton/fault"
-GRASPD = ROOT / "target/release/graspd"
+GRASPD = ROOT / "target/debug/graspd-model"  # what scripts/setup.sh builds (graspd runs it for infer)
 PY = ROOT / ".venv/bin/python"
 
 
@@ -215,7 +215,7 @@ def triton(tmp_path_factory):
 
 
 def graspd_infer(pkg: Path) -> dict:
-    need(GRASPD, "cargo build --release")
+    need(GRASPD, "cargo build")
     r = subprocess.run([str(GRASPD), "infer", "--model", str(pkg), "--image", str(FRAME), "--object", "cup", "--json"],
                        capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "2"})
     assert r.returncode == 0, r.stderr[-2000:]

@@ -1,6 +1,7 @@
 //! A real Triton Inference Server for tests and benches: `scripts/triton-serve.sh` (PyTriton's
 //! `tritonserver`, CPU, loopback) on repositories `models/triton_repo.py` makes. Included with
-//! `#[path]` by tests/model_remote.rs and benches/remote.rs.
+//! `#[path]` by tests/model_remote.rs and benches/remote.rs (both libtorch-only: they compare with the local runtime).
+#![cfg(feature = "libtorch")]
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};

@@ -68,5 +68,9 @@ pub fn build(cfg: &crate::config::Config, notifier: Arc<Notifier>) -> Result<Sta
             CommandSource::push_to_talk(cfg.commands.clone()),
         ],
         notifier,
+        remote: match cfg.model.backend {
+            crate::model::Backend::Remote => cfg.model.remote.clone(),
+            crate::model::Backend::Local => None,
+        },
     })
 }

@@ -37,6 +37,7 @@
 
 mod build;
 mod handle;
+pub mod remote_watch;
 mod sources;
 mod state;
 mod watchdog;
@@ -106,6 +107,8 @@ pub struct Stages {
     pub commands: Vec<CommandSource>,
     /// systemd's notify socket ([`Notifier::disabled`] outside systemd).
     pub notifier: Arc<Notifier>,
+    /// The remote model's server, watched for STATUS while serving ([`remote_watch`]); `None`: a local model.
+    pub remote: Option<crate::model::remote::RemoteSettings>,
 }
 
 /// Serves commands with built `stages` until `shutdown` is triggered, then stops the arm,
@@ -149,7 +152,7 @@ pub fn run_from_config(cfg: &crate::config::Config) -> Result<(), DaemonError> {
 }
 
 fn serve(stages: Stages, shutdown: &Shutdown) -> Result<(), DaemonError> {
-    let Stages { mut perception, motion, control, arm, busy_policy, records, commands, notifier } = stages;
+    let Stages { mut perception, motion, control, arm, busy_policy, records, commands, notifier, remote } = stages;
     let starting = ping_while_starting(&notifier);
     notifier.status("starting: model warm-up query");
     // One warm-up query, so the first operator command does not pay libtorch's
@@ -190,6 +193,7 @@ fn serve(stages: Stages, shutdown: &Shutdown) -> Result<(), DaemonError> {
     drop(starting);
     notifier
         .ready(&format!("ready{mode}: model warm-up query took {:.0} ms{server_down}", warm_up.as_secs_f64() * 1e3));
+    let _watch = remote.map(|r| remote_watch::watch(r, notifier.clone(), server_down.is_empty()));
     pipeline.supervise(&notifier, &limits, &shutdown.0);
     log::info!("shutting down: stopping the arm, refusing new commands");
     notifier.stopping("stopping: sending Stop to the arm, refusing new commands");

@@ -142,10 +142,15 @@ impl RemoteSettings {
     }
 
     fn read_token(&self) -> Result<Option<MetadataValue<Ascii>>, String> {
+        self.read_token_with(std::env::var_os("CREDENTIALS_DIRECTORY"))
+    }
+
+    /// `credentials`: systemd's `$CREDENTIALS_DIRECTORY` (set for a unit with `LoadCredential=`).
+    fn read_token_with(&self, credentials: Option<std::ffi::OsString>) -> Result<Option<MetadataValue<Ascii>>, String> {
         let Some(t) = &self.token_file else { return Ok(None) };
         let path = match t.strip_prefix("credential:") {
             Some(name) => {
-                let dir = std::env::var_os("CREDENTIALS_DIRECTORY").ok_or_else(|| {
+                let dir = credentials.ok_or_else(|| {
                     format!("token_file {t}: $CREDENTIALS_DIRECTORY is not set (LoadCredential= in the unit)")
                 })?;
                 PathBuf::from(dir).join(name)
@@ -297,6 +302,12 @@ impl RemoteVcot {
         Ok(self.served.as_ref().expect("set above"))
     }
 
+    /// Whether the server and the model answer now (their readiness and config, read again).
+    pub fn ping(&mut self) -> Result<(), ModelError> {
+        self.served = None;
+        self.check().map(|_| ())
+    }
+
     /// The package id the server serves (after [`RemoteVcot::check`]).
     pub fn package_id(&self) -> Option<&str> {
         self.served.as_ref().map(|s| s.package_id.as_str())
@@ -413,6 +424,21 @@ mod tests {
         assert!(RemoteSettings::parse_spec("remote:grpc://127.0.0.1:8001").unwrap_err().contains("model's name"));
         assert!(RemoteSettings::parse_spec("remote:http://h:1/m").unwrap_err().contains("url"));
         assert!(RemoteSettings::parse_spec("remote:grpc://h:1/m?colour=red").unwrap_err().contains("unknown option"));
+    }
+
+    #[test]
+    fn the_token_comes_from_a_file_or_a_systemd_credential() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("tok"), "s3cret\n").unwrap();
+        let mut s = RemoteSettings::parse_spec("remote:grpc://h:1/m").unwrap();
+        assert!(s.read_token_with(None).unwrap().is_none());
+        s.token_file = Some(dir.path().join("tok").display().to_string());
+        assert_eq!(s.read_token_with(None).unwrap().unwrap(), "Bearer s3cret");
+        s.token_file = Some("credential:tok".into());
+        assert_eq!(s.read_token_with(Some(dir.path().into())).unwrap().unwrap(), "Bearer s3cret");
+        assert!(s.read_token_with(None).unwrap_err().contains("CREDENTIALS_DIRECTORY"));
+        s.token_file = Some("credential:missing".into());
+        assert!(s.read_token_with(Some(dir.path().into())).unwrap_err().contains("missing"));
     }
 
     /// A server that is not there: one line naming it, within the connect timeout.
