@@ -307,3 +307,69 @@ fn stop_wins_during_a_remote_query(url: &str) {
     assert_eq!(frames.iter().filter(|f| f.uid() == uids::EXECUTE_ACTION).count(), 0, "a motion after stop");
     p.shutdown();
 }
+
+/// `grpcs://`: the server's certificate checked against `ca_file`; without it (the system's roots
+/// do not know a test CA), and in plain text to a TLS port, one line naming the server.
+#[test]
+fn tls_with_the_servers_ca_and_refusals_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let openssl = |args: &[&str]| {
+        let out = Command::new("openssl").args(args).current_dir(d).output().expect("openssl");
+        assert!(out.status.success(), "openssl {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    };
+    std::fs::write(
+        d.join("ext"),
+        "subjectAltName=IP:127.0.0.1\nbasicConstraints=CA:FALSE\nextendedKeyUsage=serverAuth\n",
+    )
+    .unwrap();
+    let ca = ["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2"];
+    openssl(&[&ca[..], &["-subj", "/CN=graspd test CA"]].concat());
+    openssl(&[
+        "req",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "server.key",
+        "-out",
+        "server.csr",
+        "-subj",
+        "/CN=127.0.0.1",
+    ]);
+    openssl(&[
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "server.pem",
+        "-days",
+        "2",
+        "-extfile",
+        "ext",
+    ]);
+    let p = |f: &str| d.join(f).display().to_string();
+    let tls = [
+        "--grpc-use-ssl=true".to_string(),
+        format!("--grpc-server-cert={}", p("server.pem")),
+        format!("--grpc-server-key={}", p("server.key")),
+        format!("--grpc-root-cert={}", p("ca.pem")),
+    ];
+    let server = Triton::start_with(&[root().join("tests/triton/fault")], None, &d.join("triton.log"), &tls);
+    let url = format!("grpcs://127.0.0.1:{}", server.grpc);
+    let mut s = settings(&url, "graspd_fault", None);
+    s.ca_file = Some(d.join("ca.pem"));
+    let mut m = RemoteVcot::new(s).unwrap();
+    m.query(&image::RgbImage::new(416, 416), "cup").expect("a query over TLS with the server's CA");
+    let e = remote_error(&mut RemoteVcot::new(settings(&url, "graspd_fault", None)).unwrap(), "cup");
+    assert!(e.starts_with(&format!("model server {url} model graspd_fault: ")), "no CA: {e}");
+    let plain = server.url();
+    let e = remote_error(&mut RemoteVcot::new(settings(&plain, "graspd_fault", None)).unwrap(), "cup");
+    assert!(e.starts_with(&format!("model server {plain} model graspd_fault: ")), "plain text to TLS: {e}");
+}

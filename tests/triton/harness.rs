@@ -28,6 +28,11 @@ pub struct Triton {
 
 impl Triton {
     pub fn start(repos: &[PathBuf], ports: Option<(u16, u16)>, log: &Path) -> Triton {
+        Triton::start_with(repos, ports, log, &[])
+    }
+
+    /// As [`Triton::start`], with more `tritonserver` options (TLS).
+    pub fn start_with(repos: &[PathBuf], ports: Option<(u16, u16)>, log: &Path, extra: &[String]) -> Triton {
         let serve = root().join("scripts/triton-serve.sh");
         let (grpc, http) = ports.unwrap_or_else(|| (free_port(), free_port()));
         let mut cmd = Command::new("bash");
@@ -38,6 +43,8 @@ impl Triton {
         let child = cmd
             .args(["--grpc-port", &grpc.to_string(), "--http-port", &http.to_string(), "--log"])
             .arg(log)
+            .arg("--")
+            .args(extra)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::piped())

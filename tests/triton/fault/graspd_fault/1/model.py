@@ -26,7 +26,8 @@ GRASP_LOCS = [200, 200, 100, 50, 384]  # x y w h theta: inside the box, so the a
 
 
 def crop_region(box, width=W, height=W):
-    """vcot/reference.py crop_region (VCoT's crop_bbox), integer arithmetic."""
+    """vcot/reference.py crop_region (VCoT's crop_bbox), integer arithmetic. A copy: this fake loads in a bare
+    Triton Python (numpy only), where vcot and torch are not importable."""
     x1, y1, x2, y2 = box
     if x1 + y1 + x2 + y2 < 5:
         s = max(width, height)
